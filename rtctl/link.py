@@ -126,11 +126,22 @@ class SerialLink:
         self.node_id = node_id
         self.stats = LinkStats()
         self.port = port or serial.Serial(transport.device, transport.baudrate, timeout=0)
+        self._fd = self.port.fileno()
         self.decoder = fp.SerialStreamDecoder()
         self.pending: deque[fp.Message] = deque()
 
     def send(self, msg: fp.Message) -> None:
-        self.port.write(fp.encode_serial(msg, self.node_id))
+        frame = fp.encode_serial(msg, self.node_id)
+        # One os.write on the descriptor: pyserial's blocking write follows every write
+        # with a select() for writability, which cost ~15 us a frame on the pty
+        # (profiled). A frame is 10-20 bytes, so a short write only happens when the
+        # tty's buffer is full; then pyserial's loop finishes it.
+        try:
+            written = os.write(self._fd, frame)  # the descriptor is O_NONBLOCK (pyserial opens it so)
+        except BlockingIOError:
+            written = 0
+        if written < len(frame):
+            self.port.write(frame[written:])
         self.stats.sent += 1
 
     def _feed(self, data: bytes) -> None:
@@ -146,7 +157,7 @@ class SerialLink:
         # select() on the descriptor rather than pyserial's timeout: setting
         # ``port.timeout`` reconfigures the tty (a tcsetattr) on every call.
         deadline = time.monotonic() + max(timeout_s, 0.0)
-        fd = self.port.fileno()
+        fd = self._fd
         while not self.pending:
             remaining = max(deadline - time.monotonic(), 0.0)
             ready, _, _ = select.select([fd], [], [], remaining)
