@@ -29,7 +29,8 @@ import firmware_protocol as fp
 import plants
 
 from .config import RigConfig
-from .estimate import design_kalman, kf_update
+from .cycle_estimator import CycleEstimator
+from .estimate import design_kalman
 from .gains import load_controller
 from .kernel import load_kernel
 from .layout import STATUS_OK
@@ -104,20 +105,17 @@ class ControlLoop:
         resolution[self.ith] = 2.0 * math.pi / enc.pend_counts_per_rev
         kf = design_kalman(self.plant, cfg.dt, resolution, accel_noise=cfg.estimator.accel_noise)
         self.kf = kf
-        self.xhat = np.zeros(2 * n)
-        self.xdiff = np.zeros(2 * n)
-        self.y = np.zeros(n)
-        self.y_prev = np.zeros(n)
-        self.pred = np.zeros(2 * n)
-        self.applied = np.zeros(1)       # force over the current period (sent this cycle)
-        self.applied_before = np.zeros(1)  # force over the period before
-        self.xctl = np.zeros(2 * n)      # what the controller sees: xhat, or xhat predicted one period on
+        tau_f = cfg.estimator.difference_filter_ms * 1e-3
+        self.estimator = CycleEstimator(kf, n, diff_alpha=1.0 if tau_f <= 0 else cfg.dt / (tau_f + cfg.dt),
+                                        rate_hz=cfg.loop.rate_hz, use_kalman=cfg.estimator.kind == "kalman",
+                                        delay_cycles=cfg.loop.sensor_delay_cycles)
+        est = self.estimator
+        # views into the estimator's packed buffer
+        self.xhat, self.xdiff, self.xctl, self.y = est.xhat, est.xdiff, est.xctl, est.y
+        self.applied = est.applied                # force over the current period (sent this cycle)
+        self.applied_before = est.applied_before  # force over the period before
         self.delay = cfg.loop.sensor_delay_cycles
         self.early_sensor: fp.Sensor | None = None
-        self.kf_L_zero = np.zeros_like(kf.L)
-        tau_f = cfg.estimator.difference_filter_ms * 1e-3
-        self.diff_alpha = 1.0 if tau_f <= 0 else cfg.dt / (tau_f + cfg.dt)
-        self.use_kalman = cfg.estimator.kind == "kalman"
         self.cart_unwrap = fp.CountUnwrapper()
         self.pend_unwrap = fp.CountUnwrapper()
         self.supervisor = Supervisor(cfg, self.ix, self.ith)
@@ -137,6 +135,14 @@ class ControlLoop:
         self.run_start_ns = 0
         self.have_estimate = False
         self.on_event: Callable[[str], None] = lambda text: None
+        self._warm_up()
+
+    def _warm_up(self) -> None:
+        """Call the kernel once on a scratch copy before the first deadline: a Numba
+        function's first call loads it from the cache (~4 ms, MEASURED.md), which the
+        first cycles would otherwise pay, while the driver is enabled. (The estimator
+        warms itself up.)"""
+        self.step(self.buf.copy())
 
     # -- driver set-up ------------------------------------------------------------------
     def handshake(self, timeout_s: float = 2.0) -> fp.VersionReport:
@@ -235,40 +241,17 @@ class ControlLoop:
     def _estimate(self, sensor: fp.Sensor | None) -> None:
         """Fold the SENSOR of cycle k - delay into the estimate; leave in ``xctl`` the
         state at this cycle's deadline (predicted one period on when delay = 1)."""
-        n, ix, ith = self.n, self.ix, self.ith
-        kf = self.kf
-        # the input over the period that ended at the measurement
-        u_meas = self.applied if self.delay == 0 else self.applied_before
         if sensor is not None:
             cart = self.cart_unwrap.update(sensor.cart_counts)
             pend = self.pend_unwrap.update(sensor.pend_counts) - self.cfg.encoders.pend_offset_counts
-            self.y[ix] = cart * self.metres_per_count
-            self.y[ith] = pend * self.rad_per_count
+            self.y[self.ix] = cart * self.metres_per_count
+            self.y[self.ith] = pend * self.rad_per_count
             if not self.have_estimate:
-                self.xhat[:n] = self.y
-                self.xhat[n:] = 0.0
-                self.xdiff[:n] = self.y
-                self.xdiff[n:] = 0.0
-                self.y_prev[:] = self.y
+                self.estimator.start()
                 self.have_estimate = True
-            else:
-                kf_update(self.xhat, self.y, u_meas, kf.Ad, kf.Bd, kf.L, kf.tau_eq, self.pred)
-                a = self.diff_alpha
-                for i in range(n):
-                    rate = (self.y[i] - self.y_prev[i]) * self.cfg.loop.rate_hz
-                    self.xdiff[n + i] += a * (rate - self.xdiff[n + i])
-                    self.xdiff[i] = self.y[i]
-                    self.y_prev[i] = self.y[i]
+            self.estimator.update(measured=True)
         elif self.have_estimate:
-            # no measurement this cycle: predict only
-            kf_update(self.xhat, self.y, u_meas, kf.Ad, kf.Bd, self.kf_L_zero, kf.tau_eq, self.pred)
-        source = self.xhat if self.use_kalman else self.xdiff
-        if self.delay == 0:
-            self.xctl[:] = source
-        else:
-            # the measurement is one period old: predict it to now with the force applied since
-            self.xctl[:] = source
-            kf_update(self.xctl, self.y, self.applied, kf.Ad, kf.Bd, self.kf_L_zero, kf.tau_eq, self.pred)
+            self.estimator.update(measured=False)  # no measurement this cycle: predict only
 
     def _wait_sensor(self, k_wire: int, until_ns: int) -> fp.Sensor | None:
         early = self.early_sensor

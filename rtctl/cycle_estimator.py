@@ -1,0 +1,136 @@
+"""The control loop's per-cycle estimate in one compiled call.
+
+Why it exists: the cycle's estimate used to be two or three ``kf_update`` calls
+and a Python loop for the filtered difference, ~3 us per cycle through Numba's
+dispatcher (eight array arguments each) and the interpreter, all of it between
+SENSOR received and COMMAND sent. Here the estimator's vectors live in one
+packed float64 buffer and its matrices in another, and one call through the
+compiled entry point does the whole update (MEASURED.md: pack a cycle's inputs
+into one preallocated array and call once).
+
+Layout of the state buffer (views are exposed as attributes)::
+
+    [n, m, diff_alpha, rate_hz, use_kalman, delay, measured]  header
+    xhat (2n)  xdiff (2n)  xctl (2n)  y (n)  y_prev (n)
+    applied (m)  applied_before (m)  pred (2n)
+
+``applied`` is the force over the current period, ``applied_before`` over the
+one before; ``xctl`` is what the controller sees: the chosen estimate, predicted
+one period on when the SENSOR is a period old (``delay = 1``).
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from numba import njit, types
+
+from .estimate import KalmanDesign
+
+HEADER = 7
+_MEASURED = 6
+
+
+@njit(cache=True, nogil=True)
+def _predict_update(s, o_x, o_y, o_u, mats, n, m, use_gain, o_pred):
+    """x <- Ad x + Bd (u - tau_eq) [+ L (y - prediction)], in place in ``s``."""
+    nx = 2 * n
+    o_bd = nx * nx
+    o_l = o_bd + nx * m
+    o_tau = o_l + nx * n
+    for i in range(nx):
+        acc = 0.0
+        for j in range(nx):
+            acc += mats[i * nx + j] * s[o_x + j]
+        for j in range(m):
+            acc += mats[o_bd + i * m + j] * (s[o_u + j] - mats[o_tau + j])
+        s[o_pred + i] = acc
+    for i in range(nx):
+        acc = s[o_pred + i]
+        if use_gain:
+            for j in range(n):
+                acc += mats[o_l + i * n + j] * (s[o_y + j] - s[o_pred + j])
+        s[o_x + i] = acc
+
+
+@njit(cache=True, nogil=True)
+def estimate_step(s, mats):
+    """One cycle: fold y (if measured) into both estimates, then fill xctl."""
+    n = int(s[0])
+    m = int(s[1])
+    alpha = s[2]
+    rate = s[3]
+    use_kalman = s[4] != 0.0
+    delay = s[5] != 0.0
+    measured = s[_MEASURED] != 0.0
+    nx = 2 * n
+    o_xhat = HEADER
+    o_xdiff = o_xhat + nx
+    o_xctl = o_xdiff + nx
+    o_y = o_xctl + nx
+    o_yprev = o_y + n
+    o_applied = o_yprev + n
+    o_before = o_applied + m
+    o_pred = o_before + m
+    # the input over the period that ended at the measurement
+    o_umeas = o_applied if not delay else o_before
+    _predict_update(s, o_xhat, o_y, o_umeas, mats, n, m, measured, o_pred)
+    if measured:
+        for i in range(n):
+            r = (s[o_y + i] - s[o_yprev + i]) * rate
+            s[o_xdiff + n + i] += alpha * (r - s[o_xdiff + n + i])
+            s[o_xdiff + i] = s[o_y + i]
+            s[o_yprev + i] = s[o_y + i]
+    o_src = o_xhat if use_kalman else o_xdiff
+    for i in range(nx):
+        s[o_xctl + i] = s[o_src + i]
+    if delay:
+        # the measurement is one period old: predict it to now with the force applied since
+        _predict_update(s, o_xctl, o_y, o_applied, mats, n, m, False, o_pred)
+
+
+class CycleEstimator:
+    """The loop's estimator buffers and its one compiled call per cycle."""
+
+    def __init__(self, kf: KalmanDesign, n: int, *, diff_alpha: float, rate_hz: float,
+                 use_kalman: bool, delay_cycles: int) -> None:
+        m = kf.Bd.shape[1]
+        nx = 2 * n
+        self.n, self.m = n, m
+        self.state = np.zeros(HEADER + 4 * nx + 2 * n + 2 * m)
+        self.state[:_MEASURED] = [n, m, diff_alpha, rate_hz, 1.0 if use_kalman else 0.0, float(delay_cycles)]
+        self.mats = np.ascontiguousarray(np.concatenate([kf.Ad.ravel(), kf.Bd.ravel(), kf.L.ravel(), kf.tau_eq]),
+                                         dtype=np.float64)
+        views, offset = {}, HEADER
+        for name, size in (("xhat", nx), ("xdiff", nx), ("xctl", nx), ("y", n), ("y_prev", n),
+                           ("applied", m), ("applied_before", m), ("pred", nx)):
+            views[name] = self.state[offset:offset + size]
+            offset += size
+        self.xhat, self.xdiff, self.xctl = views["xhat"], views["xdiff"], views["xctl"]
+        self.y, self.y_prev, self.pred = views["y"], views["y_prev"], views["pred"]
+        self.applied, self.applied_before = views["applied"], views["applied_before"]
+        self._step = _entry_point()
+        self._step(self.state.copy(), self.mats)  # load from the cache now, not in the first cycle
+
+    def start(self) -> None:
+        """First measurement in ``y``: both estimates start there, at rest."""
+        n = self.n
+        self.xhat[:n] = self.y
+        self.xhat[n:] = 0.0
+        self.xdiff[:n] = self.y
+        self.xdiff[n:] = 0.0
+        self.y_prev[:] = self.y
+
+    def update(self, measured: bool) -> None:
+        """One cycle's estimate: with the new ``y`` if ``measured``, else prediction only."""
+        self.state[_MEASURED] = 1.0 if measured else 0.0
+        self._step(self.state, self.mats)
+
+
+def _entry_point() -> Callable[[np.ndarray, np.ndarray], None]:
+    arr = types.Array(types.float64, 1, "C")
+    sig = (arr, arr)
+    if sig not in estimate_step.overloads:
+        estimate_step.compile(sig)
+    return estimate_step.overloads[sig].entry_point
