@@ -8,9 +8,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Callable, Sequence
 
 import plants
+
+EXAMPLE_RIG_CONFIG = Path(__file__).parent / "examples" / "rig-cartpole.toml"
 
 EXIT_USAGE = 2
 
@@ -255,19 +258,23 @@ def _cmd_hil(args: argparse.Namespace) -> int:
 def _cmd_profile(args: argparse.Namespace) -> int:
     from .profile import format_profile, plot_histograms, profile, write_hgrm
 
-    cfg = _load_config(args.config) if args.config else None
-    if cfg is None:
-        from .config import RigConfig
+    # Without --config: the shipped cart-pole rig configuration (its plant, controller,
+    # RT settings and wait), which is what a lab starts its own from.
+    cfg = _load_config(args.config or str(EXAMPLE_RIG_CONFIG))
+    bar = _progress_bar(100, "profile")
 
-        cfg = RigConfig()
-    sections = ["kernel", "wake-up lateness without RT settings", "wake-up lateness with RT settings",
-                "I/O: control loop and raw ping-pong against the responder", "cyclictest"]
-    bar = _progress_bar(len(sections), "profile")
+    def progress(what: str, done: float) -> None:
+        bar.set_postfix_str(what)
+        bar.n = int(100 * done)
+        bar.refresh()
+
     try:
         result = profile(cfg, rate_hz=args.rate or cfg.loop.rate_hz, duration_s=args.duration, rt=args.rt,
-                         transport=args.transport, progress=lambda what: (bar.set_postfix_str(what), bar.update(1)))
+                         transport=args.transport, target=args.target, progress=progress)
     except PermissionError as exc:
         raise CliError(f"--transport udp_multicast: {exc}") from None
+    except RuntimeError as exc:  # the peer process did not come up
+        raise CliError(f"--target {args.target}: {exc}") from None
     finally:
         bar.close()
     histograms = result.pop("_histograms")
@@ -387,18 +394,22 @@ def build_parser() -> argparse.ArgumentParser:
                           description="Measure whether this PC holds the loop rate: kernel cost, wake-up lateness "
                                       "with and without RT settings, SYNC->SENSOR->COMMAND against a responder and "
                                       "the raw ping-pong, cyclictest when installed, and the context (steal time).")
-    prof.add_argument("--config", help="rig configuration (plant, controller, RT settings); default: the cart-pole rig")
+    prof.add_argument("--config", help="rig configuration (plant, controller, RT settings, loop.wake); default: "
+                                       "the shipped cart-pole rig, rtctl/examples/rig-cartpole.toml")
     prof.add_argument("--rate", type=_positive_float, help="loop rate in Hz (default: the config's, 1000)")
     prof.add_argument("--duration", type=_positive_float, default=10.0, help="seconds in all (default 10)")
     prof.add_argument("--transport", choices=("serial", "udp_multicast"), default="serial",
-                      help="I/O path to the responder: a pty (default), or python-can udp_multicast in a private "
+                      help="I/O path to the peer: a pty (default), or python-can udp_multicast in a private "
                            "network namespace the profile creates (root)")
+    prof.add_argument("--target", choices=("minimal", "hil"), default="minimal",
+                      help="the peer in another process: the minimal responder (default) or the HIL rig")
     rt_group = prof.add_mutually_exclusive_group()
     rt_group.add_argument("--rt", dest="rt", action="store_true", default=True, help="also measure with RT settings (default)")
     rt_group.add_argument("--no-rt", dest="rt", action="store_false", help="only without RT settings")
     prof.add_argument("--json", action="store_true", help="print the figures as JSON")
     prof.add_argument("--plot", metavar="PNG", help="OSADL-style latency histogram (log counts)")
-    prof.add_argument("--hgrm", metavar="FILE", help="HdrHistogram percentile distribution of the wake-up lateness")
+    prof.add_argument("--hgrm", metavar="FILE", help="HdrHistogram percentile distribution of the wake-up lateness "
+                                                     "(RT settings, the configured wait)")
     prof.set_defaults(func=_cmd_profile)
 
     bench = sub.add_parser("bench", help="benchmarks that print figures",

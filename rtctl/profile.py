@@ -4,17 +4,24 @@ each beside the baseline measured in the same run, and the context that explains
 1. kernel: ns per call of the configured controller from the loop's own call
    site (the compiled entry point on the packed buffer), and from inside Numba
    (the floor);
-2. loop: wake-up lateness at the rate, with the daemon's RT settings and without;
+2. loop: wake-up lateness at the rate without RT settings, and with the daemon's
+   RT settings for both waits (``sleep``: clock_nanosleep; ``spin``: sleep until
+   ``loop.spin_us`` before the deadline, then spin), with the CPU each costs;
 3. I/O: SYNC sent -> SENSOR received -> COMMAND sent of the real control loop
-   against a minimal responder in another process (serial over a pty), and in
-   the same run the raw ping-pong of pre-encoded frames over the same pty, with
-   the ratio;
+   against a peer in another process (the minimal responder, or the HIL rig with
+   ``target = "hil"``) over a pty or udp_multicast, and the raw ping-pong of
+   pre-encoded frames over the same link, with the ratio;
 4. cyclictest (Debian ``rt-tests``) at the same interval and scheduling class
    when it is on PATH, with the ratio of p99s;
 5. context: page faults and context switches (getrusage), CPU steal time
    (/proc/stat: this VM stalls ~100 ms several times a minute, so a maximum
    without the steal beside it misleads), kernel version and preemption model,
    which RT settings were granted.
+
+Each baseline runs in blocks alternating with what it is the baseline of
+(cyclictest with the loop's wake-ups, the raw ping-pong with the loop), so a
+burst of background load lands on both: on a shared 2-core VM, baselines
+measured a few seconds apart gave ratios from 0.6x to 1.6x for the same code.
 
 Histograms are HdrHistogram (``hdrhistogram``), exported as ``.hgrm``; the PNG is
 an OSADL-style latency plot with a log count axis. Figures are printed, never
@@ -32,6 +39,7 @@ import select
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -142,30 +150,91 @@ def wakeup_lateness(rate_hz: float, duration_s: float, tick: Callable[[], None] 
 
 # -- 3. I/O ---------------------------------------------------------------------------------------
 MULTICAST_GROUP, MULTICAST_PORT = "239.74.163.9", 43119  # not the HIL's: a profile never hears a rig
+TARGETS = ("minimal", "hil")
 
 
-class _Responder:
-    """The minimal responder in its own process, on a pty or on udp_multicast."""
+class _Peer:
+    """The other end of the wire, in its own process: the minimal responder, or the HIL rig
+    (``python -m hil``, the whole simulated rig), on a pty or on udp_multicast.
 
-    def __init__(self, transport: str) -> None:
-        self.transport = transport
+    ``link`` is the ``[transport]`` table the loop connects with."""
 
-    def __enter__(self) -> "_Responder":
-        args = ["--udp-multicast", MULTICAST_GROUP, str(MULTICAST_PORT)] if self.transport == "udp_multicast" else []
-        self.proc = subprocess.Popen([sys.executable, "-m", "rtctl.responder", *args], stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE, text=True)
-        self.path = self.proc.stdout.readline().strip()
+    def __init__(self, target: str, transport: str, plant: str, workdir: Path) -> None:
+        if target not in TARGETS:
+            raise ValueError(f"target {target!r} is not one of {', '.join(TARGETS)}")
+        self.target, self.transport, self.plant, self.workdir = target, transport, plant, workdir
+        self.link: dict[str, Any] = {}
+
+    def __enter__(self) -> "_Peer":
+        udp = self.transport == "udp_multicast"
+        if udp:
+            self.link = {"kind": "can", "interface": "udp_multicast", "channel": MULTICAST_GROUP, "port": MULTICAST_PORT}
+        if self.target == "minimal":
+            args = ["--udp-multicast", MULTICAST_GROUP, str(MULTICAST_PORT)] if udp else []
+            self.proc = subprocess.Popen([sys.executable, "-m", "rtctl.responder", *args], stdin=subprocess.PIPE,
+                                         stdout=subprocess.PIPE, text=True)
+            where = self.proc.stdout.readline().strip()
+            if not udp:
+                self.link = {"kind": "serial", "interface": "serial", "device": where}
+            return self
+        self.proc = self._start_hil(udp)
         return self
 
+    def keep_off(self, cpus: tuple[int, ...]) -> None:
+        """Keep the peer off the loop's CPUs, as a real driver is off the rig PC: otherwise its
+        wake-ups queue behind the SCHED_FIFO loop on the same CPU (seen as +20 us per reply)."""
+        others = set(range(os.cpu_count() or 1)) - set(cpus)
+        if others:
+            os.sched_setaffinity(self.proc.pid, others)
+
+    def _start_hil(self, udp: bool) -> subprocess.Popen:
+        # The rig at rest at its equilibrium: with force 0 (the loop stays ARMED) nothing moves.
+        transport = (f'kind = "can"\ninterface = "udp_multicast"\nchannel = "{MULTICAST_GROUP}"\n'
+                     f"port = {MULTICAST_PORT}\n") if udp else 'kind = "serial"\n'
+        config = self.workdir / "hil-profile.toml"
+        config.write_text(f'[rig]\nplant = "{self.plant}"\n\n[transport]\n{transport}')
+        ready = self.workdir / "hil-profile-ready.json"
+        proc = subprocess.Popen([sys.executable, "-m", "hil", "-c", str(config), "--ready-file", str(ready),
+                                 "--quiet", "--idle-exit", "30"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                text=True)
+        end = time.monotonic() + 30.0
+        while not ready.exists():
+            if proc.poll() is not None:
+                raise RuntimeError(f"the HIL rig exited with {proc.returncode}: {proc.stderr.read().strip()[-500:]}")
+            if time.monotonic() > end:
+                proc.kill()
+                raise RuntimeError("the HIL rig did not come up within 30 s")
+            time.sleep(0.02)
+        import json
+
+        info = json.loads(ready.read_text())
+        if not udp:
+            self.link = {"kind": "serial", "interface": "serial", "device": info["serial_path"]}
+        return proc
+
+    @property
+    def description(self) -> str:
+        wire = "python-can udp_multicast in a private network namespace" if self.transport == "udp_multicast" \
+            else "serial over a pty"
+        peer = "the HIL rig (python -m hil)" if self.target == "hil" else "the minimal responder"
+        return f"{wire}, {peer} in another process"
+
     def __exit__(self, *exc: object) -> None:
-        self.proc.stdin.close()
-        self.proc.wait(timeout=5)
+        if self.target == "minimal":
+            self.proc.stdin.close()
+        else:
+            self.proc.terminate()
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
 
 
 def _paced_round_trips(rate_hz: float, cycles: int, send: Callable[[int], None],
-                       await_reply: Callable[[int], bool]) -> np.ndarray:
+                       await_reply: Callable[[int], int | None]) -> np.ndarray:
     """Round trips (ns), one per period at absolute deadlines: ``send(k)``, then
-    ``await_reply(end_ns)`` until the next deadline; a missing reply counts a full period."""
+    ``await_reply(end_ns)`` (the arrival time, or None) until the next deadline; a
+    missing reply counts a full period."""
     out = np.zeros(cycles, dtype=np.int64)
     period = int(round(1e9 / rate_hz))
     t0 = monotonic_ns() + period
@@ -173,30 +242,90 @@ def _paced_round_trips(rate_hz: float, cycles: int, send: Callable[[int], None],
         sleep_until_ns(t0 + k * period)
         sent = monotonic_ns()
         send(k)
-        out[k] = monotonic_ns() - sent if await_reply(sent + period) else period
+        arrived = await_reply(sent + period)
+        out[k] = period if arrived is None else arrived - sent
     return out
 
 
-def raw_ping_pong_can(rate_hz: float, cycles: int) -> np.ndarray:
-    """Round trips (ns) of pre-built SYNC frames answered by SENSOR on udp_multicast: no codec, no loop."""
-    import can
-
-    bus = can.Bus(interface="udp_multicast", channel=MULTICAST_GROUP, port=MULTICAST_PORT, hop_limit=1)
+def raw_ping_pong_can(bus: Any, rate_hz: float, cycles: int) -> np.ndarray:
+    """Round trips (ns) of pre-built SYNC frames answered by SENSOR on the loop's own
+    python-can bus: no codec, no loop. The clock stops when the SENSOR frame is in hand."""
     frames = [fp.encode_can(fp.Sync(cycle=k % fp.CYCLE_MODULUS)) for k in range(256)]
     sensor_id = fp.encode_can(fp.Sensor(cycle=0, cart_counts=0, pend_counts=0, driver_time_us=0,
                                         state=fp.DriverState.IDLE, command_missed=False,
                                         watchdog_armed=False)).arbitration_id
-    def await_sensor(end: int) -> bool:
+
+    def await_sensor(end: int) -> int | None:
         while monotonic_ns() < end:
             frame = bus.recv(timeout=max(end - monotonic_ns(), 0) * 1e-9)
-            if frame is not None and frame.arbitration_id == sensor_id:  # our own SYNC comes back too
-                return True
-        return False
+            # our own SYNC comes back too, and a rig sends STATUS and POWER between
+            if frame is not None and frame.arbitration_id == sensor_id:
+                return monotonic_ns()
+        return None
 
+    return _paced_round_trips(rate_hz, cycles, lambda k: bus.send(frames[k % 256]), await_sensor)
+
+
+def raw_ping_pong_serial(fd: int, rate_hz: float, cycles: int) -> np.ndarray:
+    """Round trips (ns) of pre-encoded SYNC frames answered by SENSOR on the loop's own
+    serial descriptor. The clock stops when the read that completed the SENSOR frame
+    returns; the frames are decoded only after that (a rig sends STATUS between)."""
+    frames = [fp.encode_serial(fp.Sync(cycle=k % fp.CYCLE_MODULUS)) for k in range(256)]
+    decoder = fp.SerialStreamDecoder()
+
+    def await_sensor(end: int) -> int | None:
+        while monotonic_ns() < end:
+            r, _, _ = select.select([fd], [], [], max(end - monotonic_ns(), 0) * 1e-9)
+            if r:
+                data = os.read(fd, 256)
+                arrived = monotonic_ns()
+                if any(isinstance(msg, fp.Sensor) for _, msg in decoder.feed(data)):
+                    return arrived
+        return None
+
+    return _paced_round_trips(rate_hz, cycles, lambda k: os.write(fd, frames[k % 256]), await_sensor)
+
+
+def raw_ping_pong(link: Any, rate_hz: float, cycles: int) -> np.ndarray:
+    """The raw ping-pong on whichever wire ``link`` (a :class:`rtctl.link.DriverLink`) uses."""
+    if hasattr(link, "bus"):
+        return raw_ping_pong_can(link.bus, rate_hz, cycles)
+    return raw_ping_pong_serial(link.port.fileno(), rate_hz, cycles)
+
+
+def interleaved_io(cfg: RigConfig, duration_s: float, blocks: int = 4,
+                   tick: Callable[[], None] | None = None) -> dict[str, Any]:
+    """The raw ping-pong and the real control loop (ARMED: cycling with force 0), in
+    alternating blocks over the same link, so both see the same background load.
+
+    Between loop blocks the driver is disabled: a real driver's watchdog would trip
+    while only SYNCs arrive."""
+    from .link import open_link
+    from .loop import ControlLoop
+
+    rate = cfg.loop.rate_hz
+    block_s = duration_s / (2 * blocks)
+    loop = ControlLoop(cfg, open_link(cfg.transport, cfg.rig.node_id))
+    raw: list[np.ndarray] = []
     try:
-        return _paced_round_trips(rate_hz, cycles, lambda k: bus.send(frames[k % 256]), await_sensor)
+        loop.handshake()
+        for _ in range(blocks):
+            raw.append(raw_ping_pong(loop.link, rate, max(50, int(block_s * rate))))
+            loop.arm()
+            with GcGuard(cfg.realtime.gc):
+                loop.run(duration_s=block_s)
+            loop.stop()
+            if tick is not None:
+                tick()
+        rows = min(loop.ring.head, loop.ring.rows)
+        data = loop.ring.data[:rows]
+        c = loop.ring.index
+        return {"raw_ns": np.concatenate(raw),
+                "sensor_ns": data[:, c["sensor_latency_us"]] * 1e3,
+                "sync_to_command_ns": data[:, c["sync_to_command_us"]] * 1e3,
+                "overruns": int(loop.counters.overruns), "missing": int(loop.counters.sensors_missing)}
     finally:
-        bus.shutdown()
+        loop.link.close()
 
 
 def enter_private_netns() -> None:
@@ -212,54 +341,16 @@ def enter_private_netns() -> None:
         subprocess.run(cmd, check=True, capture_output=True)
 
 
-def raw_ping_pong(path: str, rate_hz: float, cycles: int) -> np.ndarray:
-    """Round trips (ns) of pre-encoded SYNC frames answered by SENSOR, no codec, no loop."""
-    import serial
-
-    port = serial.Serial(path, 1_000_000, timeout=0)
-    fd = port.fileno()
-    frames = [fp.encode_serial(fp.Sync(cycle=k % fp.CYCLE_MODULUS)) for k in range(256)]
-
-    def await_frame(end: int) -> bool:
-        got = b""
-        while got.count(b"\x00") < 2 and monotonic_ns() < end:  # one whole delimited frame
-            r, _, _ = select.select([fd], [], [], max(end - monotonic_ns(), 0) * 1e-9)
-            if r:
-                got += os.read(fd, 64)
-        return got.count(b"\x00") >= 2
-
-    try:
-        return _paced_round_trips(rate_hz, cycles, lambda k: os.write(fd, frames[k % 256]), await_frame)
-    finally:
-        port.close()
-
-
-def loop_io(cfg: RigConfig, duration_s: float) -> dict[str, np.ndarray]:
-    """The real control loop (ARMED: cycling with force 0) against the responder: per-cycle timings."""
-    from .link import open_link
-    from .loop import ControlLoop
-
-    loop = ControlLoop(cfg, open_link(cfg.transport, cfg.rig.node_id))
-    try:
-        loop.handshake()
-        loop.arm()
-        with GcGuard(cfg.realtime.gc):
-            loop.run(duration_s=duration_s)
-        rows = min(loop.ring.head, loop.ring.rows)
-        data = loop.ring.data[:rows]
-        c = loop.ring.index
-        return {"sensor_ns": data[:, c["sensor_latency_us"]] * 1e3, "sync_to_command_ns": data[:, c["sync_to_command_us"]] * 1e3,
-                "lateness_ns": data[:, c["lateness_us"]] * 1e3, "overruns": int(loop.counters.overruns),
-                "missing": int(loop.counters.sensors_missing)}
-    finally:
-        loop.link.close()
-
-
 # -- 4. cyclictest ---------------------------------------------------------------------------------
-def run_cyclictest(rate_hz: float, duration_s: float, rt_priority: int) -> dict[str, Any]:
+CYCLICTEST_MISSING = "apt-get install rt-tests (Debian/Ubuntu) puts cyclictest on PATH"
+
+
+def run_cyclictest(rate_hz: float, duration_s: float, rt_priority: int) -> tuple[dict[str, Any], HdrHistogram | None]:
+    """One cyclictest run at the same interval (and SCHED_FIFO priority, 0 = none): its
+    description and its latency histogram (None when cyclictest is missing or failed)."""
     exe = shutil.which("cyclictest")
     if exe is None:
-        return {"available": False, "how": "apt-get install rt-tests (Debian/Ubuntu) puts cyclictest on PATH"}
+        return {"available": False, "how": CYCLICTEST_MISSING}, None
     interval_us = int(round(1e6 / rate_hz))
     loops = max(1, int(duration_s * rate_hz))
     cmd = [exe, "-m", "-q", "-i", str(interval_us), "-l", str(loops), "-h", "20000", "-t", "1"]
@@ -268,7 +359,7 @@ def run_cyclictest(rate_hz: float, duration_s: float, rt_priority: int) -> dict[
     try:
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s + 30).stdout
     except (subprocess.TimeoutExpired, OSError) as exc:
-        return {"available": True, "error": str(exc)}
+        return {"available": True, "error": str(exc)}, None
     h = new_histogram()
     for line in out.splitlines():
         m = re.match(r"^(\d+)\s+(\d+)\s*$", line)
@@ -276,11 +367,7 @@ def run_cyclictest(rate_hz: float, duration_s: float, rt_priority: int) -> dict[
             value_us, count = int(m.group(1)), int(m.group(2))
             if count:
                 h.record_value(max(1, value_us * 1000), count)
-    m = re.search(r"# Max Latencies:\s+(\d+)", out)
-    result = {"available": True, "command": " ".join(cmd), "lateness_us": summarize(h)}
-    if m:
-        result["lateness_us"]["max"] = float(m.group(1))
-    return result
+    return {"available": True, "command": " ".join(cmd)}, h
 
 
 # -- 5. context -----------------------------------------------------------------------------------------
@@ -301,62 +388,114 @@ def preemption_model() -> str:
 
 
 # -- the whole profile ---------------------------------------------------------------------------------
+BLOCKS = 8  # rounds of alternating measurements: a baseline shares the background load of its subject
+
+
+class _Budget:
+    """Wall time and CPU time spent in one kind of measurement, summed over its blocks."""
+
+    def __init__(self) -> None:
+        self.wall = self.cpu = 0.0
+
+    def __enter__(self) -> "_Budget":
+        self._w, self._c = time.monotonic(), time.process_time()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.wall += time.monotonic() - self._w
+        self.cpu += time.process_time() - self._c
+
+    @property
+    def cpu_percent(self) -> float | None:
+        return None if self.wall <= 0 else 100.0 * self.cpu / self.wall
+
+
+def _rt_settings(cfg: RigConfig) -> Any:
+    """The daemon's RT settings, with the usual values where the config leaves one off."""
+    return dataclasses.replace(cfg.realtime, sched_fifo_priority=cfg.realtime.sched_fifo_priority or 80,
+                               timer_slack_ns=cfg.realtime.timer_slack_ns or 1,
+                               mlockall=True, cpu_affinity=cfg.realtime.cpu_affinity or (os.cpu_count() - 1,),
+                               cpu_dma_latency_us=max(cfg.realtime.cpu_dma_latency_us, 0))
+
+
 def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, transport: str = "serial",
-            progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    say = progress or (lambda _: None)
+            target: str = "minimal", progress: Callable[[str, float], None] | None = None) -> dict[str, Any]:
+    """Every figure of ``rtctl profile`` (see the module docstring); ``progress(what, fraction done)``.
+
+    Time split: 10% wake-up without RT settings; 40% the loop's wake-up with RT settings
+    (sleep, sleep-then-spin) alternating with cyclictest; 50% I/O, the raw ping-pong
+    alternating with the control loop."""
+    say = progress or (lambda what, done: None)
     tick_hz = os.sysconf("SC_CLK_TCK")
     ru0, steal0, t_start = resource.getrusage(resource.RUSAGE_SELF), steal_ticks(), time.monotonic()
-    rt_cfg = dataclasses.replace(cfg.realtime, sched_fifo_priority=cfg.realtime.sched_fifo_priority or 80,
-                                 timer_slack_ns=cfg.realtime.timer_slack_ns or 1,
-                                 mlockall=True, cpu_affinity=cfg.realtime.cpu_affinity or (os.cpu_count() - 1,),
-                                 cpu_dma_latency_us=max(cfg.realtime.cpu_dma_latency_us, 0))
-    part = duration_s / 4.0
-    result: dict[str, Any] = {"rate_hz": rate_hz, "duration_s": duration_s,
-                              "wake": cfg.loop.wake + (f" ({cfg.loop.spin_us:g} us spin)" if cfg.loop.wake == "spin" else "")}
-    say("kernel")
+    rt_cfg = _rt_settings(cfg)
+    spin_us = cfg.loop.spin_us
+    result: dict[str, Any] = {"rate_hz": rate_hz, "duration_s": duration_s, "wake": cfg.loop.wake,
+                              "spin_us": spin_us}
+    say("kernel", 0.0)
     result["kernel"] = kernel_cost(cfg)
-    say("wake-up lateness without RT settings")
-    plain = wakeup_lateness(rate_hz, part)
+
+    say("wake-up lateness without RT settings", 0.05)
+    budgets = {name: _Budget() for name in ("plain", "sleep", "spin")}
+    with budgets["plain"]:
+        plain = histogram_of(wakeup_lateness(rate_hz, 0.1 * duration_s))
     granted: dict[str, Any] = {}
-    with_rt = None
+    h_sleep, h_spin, h_cyc = new_histogram(), new_histogram(), new_histogram()
+    cyclictest: dict[str, Any] = {}
+    block_s = 0.4 * duration_s / (3 * BLOCKS) if rt else 0.4 * duration_s / (2 * BLOCKS)
     if rt:
-        say("wake-up lateness with RT settings")
         report = apply_realtime(rt_cfg)
         granted = {"granted": report.granted, "refused": report.refused}
-        with GcGuard(rt_cfg.gc):
-            with_rt = wakeup_lateness(rate_hz, part, spin_us=cfg.loop.spin_us if cfg.loop.wake == "spin" else None)
-    h_plain, h_rt = histogram_of(plain), histogram_of(with_rt) if with_rt is not None else None
-    result["wakeup_lateness_us"] = {"without_rt": summarize(h_plain), "with_rt": summarize(h_rt) if h_rt else None}
-    say("I/O: control loop and raw ping-pong against the responder")
-    if transport == "udp_multicast":
-        enter_private_netns()  # before any socket: the responder inherits the namespace
-    with _Responder(transport) as responder:
+    try:
+        for b in range(BLOCKS):
+            say("wake-up lateness with RT settings, and cyclictest" if rt else "cyclictest", 0.15 + 0.35 * b / BLOCKS)
+            if rt:
+                with GcGuard(rt_cfg.gc):
+                    with budgets["sleep"]:
+                        h_sleep.add(histogram_of(wakeup_lateness(rate_hz, block_s)))
+                    with budgets["spin"]:
+                        h_spin.add(histogram_of(wakeup_lateness(rate_hz, block_s, spin_us=spin_us)))
+            else:
+                with budgets["plain"]:
+                    plain.add(histogram_of(wakeup_lateness(rate_hz, block_s)))
+            cyclictest, h = run_cyclictest(rate_hz, block_s, rt_cfg.sched_fifo_priority if rt else 0)
+            if h is None:
+                h_cyc = None
+            elif h_cyc is not None:
+                h_cyc.add(h)
+
+        say("I/O: raw ping-pong and the control loop, alternating", 0.5)
         if transport == "udp_multicast":
-            link_cfg = {"kind": "can", "interface": "udp_multicast", "channel": MULTICAST_GROUP, "port": MULTICAST_PORT}
-        else:
-            link_cfg = {"kind": "serial", "interface": "serial", "device": responder.path}
-        io_cfg = config_from_mapping({
-            "rig": {"plant": cfg.rig.plant}, "controller": {"gains": cfg.controller.gains},
-            "transport": link_cfg,
-            "loop": {"rate_hz": rate_hz, "max_missed_sensors": 1000, "overrun_bucket_capacity": 1e6},
-            "telemetry": {"path": "/tmp/rtctl-profile", "ring_rows": max(1024, int(part * rate_hz) + 16)},
-        })
-        cycles = max(100, int(part * rate_hz))
-        raw = raw_ping_pong_can(rate_hz, cycles) if transport == "udp_multicast" else \
-            raw_ping_pong(responder.path, rate_hz, cycles)
-        io = loop_io(io_cfg, part)
-    h_raw = histogram_of(raw)
+            enter_private_netns()  # before any socket: the peer inherits the namespace
+        with tempfile.TemporaryDirectory(prefix="rtctl-profile-") as tmp, \
+                _Peer(target, transport, cfg.rig.plant, Path(tmp)) as peer:
+            io_cfg = config_from_mapping({
+                "rig": {"plant": cfg.rig.plant}, "controller": {"gains": cfg.controller.gains},
+                "transport": peer.link,
+                "loop": {"rate_hz": rate_hz, "max_missed_sensors": 1000, "overrun_bucket_capacity": 1e6,
+                         "wake": cfg.loop.wake, "spin_us": spin_us},
+                "realtime": {"gc": rt_cfg.gc},
+                "telemetry": {"path": str(Path(tmp) / "telemetry"), "ring_rows": int(0.5 * duration_s * rate_hz) + 1024},
+            })
+            peer.keep_off(rt_cfg.cpu_affinity if rt else ())
+            done = iter(range(1, BLOCKS + 1))
+            io = interleaved_io(io_cfg, 0.5 * duration_s, BLOCKS,
+                                tick=lambda: say("I/O", 0.5 + 0.5 * next(done) / BLOCKS))
+            io_description = peer.description
+    finally:
+        if rt:
+            restore_scheduler()
+    result["wakeup_lateness_us"] = {"without_rt": summarize(plain),
+                                    "with_rt_sleep": summarize(h_sleep) if rt else None,
+                                    "with_rt_spin": summarize(h_spin) if rt else None}
+    result["wakeup_cpu_percent"] = {name: b.cpu_percent for name, b in budgets.items() if b.wall > 0}
+    result["cyclictest"] = {**cyclictest, "lateness_us": summarize(h_cyc)} if h_cyc is not None else cyclictest
+    h_raw = histogram_of(io["raw_ns"])
     h_loop = histogram_of(io["sync_to_command_ns"][np.isfinite(io["sync_to_command_ns"])])
     h_sensor = histogram_of(io["sensor_ns"][np.isfinite(io["sensor_ns"])])
-    result["io_us"] = {"transport": ("python-can udp_multicast in a private network namespace"
-                                     if transport == "udp_multicast" else "serial over a pty")
-                                    + ", minimal responder in another process",
+    result["io_us"] = {"transport": io_description, "target": target, "blocks": BLOCKS,
                        "sync_to_command": summarize(h_loop), "sync_to_sensor": summarize(h_sensor),
                        "raw_ping_pong": summarize(h_raw), "overruns": io["overruns"], "sensor_missing": io["missing"]}
-    say("cyclictest")
-    result["cyclictest"] = run_cyclictest(rate_hz, part, 80 if rt else 0)
-    if rt:
-        restore_scheduler()
     ru1, steal1 = resource.getrusage(resource.RUSAGE_SELF), steal_ticks()
     result["context"] = {
         "kernel": platform.release(), "preemption": preemption_model(), "python": platform.python_version(),
@@ -367,14 +506,25 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
         "steal_s": (steal1 - steal0) / tick_hz, "realtime": granted,
     }
     cyc = result["cyclictest"].get("lateness_us") or {}
-    ref = result["wakeup_lateness_us"]["with_rt"] or result["wakeup_lateness_us"]["without_rt"]
+    lateness = result["wakeup_lateness_us"]
+    configured = lateness[f"with_rt_{cfg.loop.wake}"] if rt else lateness["without_rt"]
     result["ratios"] = {
-        "wakeup_p99_vs_cyclictest": ratio(ref, cyc),
+        # the figure that counts: the wait the loop is configured with
+        "wakeup_p99_vs_cyclictest": ratio(configured, cyc),
+        "wakeup_p99_vs_cyclictest_sleep": ratio(lateness["with_rt_sleep"], cyc) if rt else None,
+        "wakeup_p99_vs_cyclictest_spin": ratio(lateness["with_rt_spin"], cyc) if rt else None,
         "sync_to_command_p99_vs_raw_ping_pong": ratio(result["io_us"]["sync_to_command"], result["io_us"]["raw_ping_pong"]),
         "targets": {"wakeup_p99_vs_cyclictest": 1.2, "sync_to_command_p99_vs_raw_ping_pong": 1.3},
     }
-    result["_histograms"] = {"wakeup_rt" if h_rt else "wakeup": h_rt or h_plain, "wakeup_plain": h_plain,
-                             "sync_to_command": h_loop, "raw_ping_pong": h_raw}
+    histograms = {f"wakeup rt {cfg.loop.wake}": h_spin if cfg.loop.wake == "spin" else h_sleep} if rt else {}
+    if rt:
+        histograms[f"wakeup rt {'sleep' if cfg.loop.wake == 'spin' else 'spin'}"] = \
+            h_sleep if cfg.loop.wake == "spin" else h_spin
+    histograms["wakeup no rt"] = plain
+    if h_cyc is not None:
+        histograms["cyclictest"] = h_cyc
+    histograms.update({"sync_to_command": h_loop, "raw_ping_pong": h_raw})
+    result["_histograms"] = histograms
     return result
 
 
@@ -417,28 +567,38 @@ def plot_histograms(result: dict[str, Any], path: str) -> None:
 
 
 def format_profile(r: dict[str, Any]) -> str:
+    """The human-readable table of :func:`profile`'s result."""
     def row(name: str, s: dict[str, float] | None) -> str:
         if not s or not s.get("count"):
-            return f"{name:<34} {'-':>8}"
-        return f"{name:<34} " + " ".join(f"{s[k]:>8.1f}" for k in ("p50", "p90", "p99", "p99.9", "max")) + f" {int(s['count']):>8}"
+            return f"{name:<36} {'-':>8}"
+        return f"{name:<36} " + " ".join(f"{s[k]:>8.1f}" for k in ("p50", "p90", "p99", "p99.9", "max")) + f" {int(s['count']):>8}"
 
-    k = r["kernel"]
+    def fmt(v: float | None) -> str:
+        return "-" if v is None else f"{v:.2f}x"
+
+    k, late, cpu = r["kernel"], r["wakeup_lateness_us"], r.get("wakeup_cpu_percent", {})
+
+    def cpu_of(name: str) -> str:
+        return f", {cpu[name]:.0f}% CPU" if cpu.get(name) is not None else ""
+
     lines = [
         f"kernel ({k['plant']}, {k['controller']}): {k['python_call_ns']:.0f} ns per call from the loop's call site, "
         f"{k['njit_floor_ns']:.0f} ns inside Numba",
-        f"{'microseconds':<34} {'p50':>8} {'p90':>8} {'p99':>8} {'p99.9':>8} {'max':>8} {'count':>8}",
-        row("wake-up lateness, no RT", r["wakeup_lateness_us"]["without_rt"]),
-        row(f"wake-up lateness, RT, {r['wake'].split()[0]}", r["wakeup_lateness_us"]["with_rt"]),
-        row("cyclictest", (r["cyclictest"].get("lateness_us") if r["cyclictest"].get("available") else None)),
+        f"{'microseconds':<36} {'p50':>8} {'p90':>8} {'p99':>8} {'p99.9':>8} {'max':>8} {'count':>8}",
+        row("wake-up, no RT, sleep" + cpu_of("plain"), late["without_rt"]),
+        row("wake-up, RT, sleep" + cpu_of("sleep"), late.get("with_rt_sleep")),
+        row(f"wake-up, RT, spin {r['spin_us']:g} us" + cpu_of("spin"), late.get("with_rt_spin")),
+        row("cyclictest", r["cyclictest"].get("lateness_us") if r["cyclictest"].get("available") else None),
         row("SYNC -> SENSOR", r["io_us"]["sync_to_sensor"]),
         row("SYNC -> SENSOR -> COMMAND", r["io_us"]["sync_to_command"]),
-        row("raw ping-pong (same transport)", r["io_us"]["raw_ping_pong"]),
+        row("raw ping-pong (same link)", r["io_us"]["raw_ping_pong"]),
     ]
     ratios = r["ratios"]
-    def fmt(v: float | None) -> str:
-        return "-" if v is None else f"{v:.2f}x"
-    lines.append(f"ratios: wake-up p99 / cyclictest p99 = {fmt(ratios['wakeup_p99_vs_cyclictest'])} (target <= 1.2x); "
-                 f"SYNC->COMMAND p99 / raw ping-pong p99 = {fmt(ratios['sync_to_command_p99_vs_raw_ping_pong'])} (target <= 1.3x)")
+    lines.append(f"wake-up p99 / cyclictest p99 = {fmt(ratios['wakeup_p99_vs_cyclictest'])} with the configured "
+                 f"loop.wake = {r['wake']!r} (target <= 1.2x); sleep {fmt(ratios.get('wakeup_p99_vs_cyclictest_sleep'))}, "
+                 f"spin {fmt(ratios.get('wakeup_p99_vs_cyclictest_spin'))}")
+    lines.append(f"SYNC->COMMAND p99 / raw ping-pong p99 = {fmt(ratios['sync_to_command_p99_vs_raw_ping_pong'])} "
+                 f"(target <= 1.3x)")
     if not r["cyclictest"].get("available"):
         lines.append(f"cyclictest not found: {r['cyclictest']['how']}")
     c = r["context"]
@@ -449,5 +609,6 @@ def format_profile(r: dict[str, Any]) -> str:
     if rt:
         lines.append(f"RT granted: {rt.get('granted')}; refused: {rt.get('refused') or 'nothing'}")
     io = r["io_us"]
-    lines.append(f"I/O over {io['transport']}: {io['overruns']} overruns, {io['sensor_missing']} SENSOR missing")
+    lines.append(f"I/O over {io['transport']}, {io['blocks']} alternating blocks: {io['overruns']} overruns, "
+                 f"{io['sensor_missing']} SENSOR missing")
     return "\n".join(lines)

@@ -34,8 +34,10 @@ def test_a_short_profile_prints_every_figure(tmp_path, capsys):
     assert main(["profile", "--duration", "2", "--rate", "500", "--json", "--hgrm", str(hgrm), "--plot", str(png)]) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["kernel"]["python_call_ns"] > 0 and r["kernel"]["njit_floor_ns"] > 0
-    for key in ("without_rt", "with_rt"):
+    for key in ("without_rt", "with_rt_sleep", "with_rt_spin"):
         assert r["wakeup_lateness_us"][key]["count"] > 0
+    assert r["wake"] == "spin"  # the shipped rig configuration is the default
+    assert set(r["wakeup_cpu_percent"]) >= {"plain", "sleep", "spin"}
     for key in ("sync_to_command", "sync_to_sensor", "raw_ping_pong"):
         assert r["io_us"][key]["count"] > 0 and r["io_us"][key]["p99"] >= r["io_us"][key]["p50"]
     assert "steal_s" in r["context"] and "preemption" in r["context"]
@@ -59,3 +61,60 @@ def test_profile_over_udp_multicast_in_its_own_namespace(tmp_path):
     r = json.loads(out.stdout)
     assert "udp_multicast" in r["io_us"]["transport"]
     assert r["io_us"]["sync_to_command"]["count"] > 0 and r["io_us"]["raw_ping_pong"]["count"] > 0
+
+
+@pytest.mark.realtime
+def test_profile_against_the_hil_rig(tmp_path):
+    """--target hil: the I/O figures come from the whole simulated rig in its own process."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "rtctl.cli", "profile", "--duration", "2", "--rate", "500",
+                          "--target", "hil", "--no-rt", "--json"], capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stderr[-2000:]
+    r = json.loads(out.stdout)
+    assert r["io_us"]["target"] == "hil" and "HIL rig" in r["io_us"]["transport"]
+    assert r["io_us"]["sync_to_command"]["count"] > 0 and r["io_us"]["raw_ping_pong"]["count"] > 0
+    assert r["io_us"]["blocks"] >= 2
+
+
+def test_interleaving_gives_every_block_its_share(monkeypatch):
+    """The raw ping-pong and the loop alternate over the same link, block by block."""
+    from rtctl import profile as prof
+
+    calls = []
+
+    class FakeLoop:
+        def __init__(self, cfg, link):
+            self.link = link
+            self.ring = type("R", (), {"head": 0, "rows": 10, "data": np.zeros((10, 3)),
+                                       "index": {"sensor_latency_us": 0, "sync_to_command_us": 1, "lateness_us": 2}})()
+            self.counters = type("C", (), {"overruns": 0, "sensors_missing": 0})()
+
+        def handshake(self):
+            calls.append("hello")
+
+        def arm(self):
+            calls.append("arm")
+
+        def run(self, duration_s):
+            calls.append(("loop", round(duration_s, 3)))
+
+        def stop(self):
+            calls.append("stop")
+
+    class FakeLink:
+        def close(self):
+            calls.append("close")
+
+    monkeypatch.setattr("rtctl.loop.ControlLoop", FakeLoop)
+    monkeypatch.setattr("rtctl.link.open_link", lambda transport, node: FakeLink())
+    monkeypatch.setattr(prof, "raw_ping_pong", lambda link, rate, cycles: (calls.append(("raw", cycles)),
+                                                                           np.full(cycles, 1000))[1])
+    from rtctl.config import RigConfig
+
+    io = prof.interleaved_io(RigConfig(), duration_s=0.8, blocks=4)
+    assert calls[0] == "hello" and calls[-1] == "close"
+    body = calls[1:-1]
+    assert body == [("raw", 100), "arm", ("loop", 0.1), "stop"] * 4
+    assert len(io["raw_ns"]) == 400
