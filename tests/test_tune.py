@@ -102,3 +102,64 @@ def test_tune_says_why_for_a_brockett_failing_plant(capsys):
     assert cert["brockett_ok"] is False and "no smooth static feedback" in cert["verdict"]
     assert main(["tune", "usv", "--lqr"]) == 2
     assert "not controllable" in capsys.readouterr().err
+
+
+def test_digital_runs_are_judged_against_the_controllers_quantisation_floor():
+    """With encoders a loop never comes to rest: the Furuta LQR ends a few counts from
+    upright with ~0.1 rad/s of ripple, over the fixed 0.05 rad/s tolerance. Judged against
+    its own floor the small initial condition converges; exact states are judged as before."""
+    from rtctl.design.region import FLOOR_MARGIN, digital_scenario, judged_scenario, outcomes
+    from rtctl.rollout import OUTCOME_CONVERGED
+
+    plant = plants.get("furuta")
+    kind, gains = load_controller("tuned-lqr", plant)
+    kernel = load_kernel(plant, kind=kind)
+    buf = kernel.new_buffer(gains)
+    exact = exact_scenario(plant)
+    assert judged_scenario(kernel, buf, exact) == (exact, None)
+
+    fixed = digital_scenario(plant)
+    judged, floor = judged_scenario(kernel, buf, fixed)
+    assert floor is not None and np.all(np.isfinite(floor))
+    np.testing.assert_array_equal(judged.tol, np.maximum(fixed.tol, FLOOR_MARGIN * floor))
+    assert np.any(judged.tol > fixed.tol)          # the velocity ripple is over 0.05 rad/s
+    assert np.all(floor[:plant.n] < 0.05)          # but the angles stay within a few counts
+    # Against the fixed tolerance the verdict is a lottery on the ripple's phase at the end:
+    # some small conditions "fail" between ones that "converge". Against the floor, none fails.
+    x0s = np.outer([0.005, 0.01, 0.02, 0.03, 0.05, 0.07, 0.1], plant.initial_state())
+    assert np.any(outcomes(kernel, buf, x0s, fixed)[:, 0] != OUTCOME_CONVERGED)
+    assert np.all(outcomes(kernel, buf, x0s, judged)[:, 0] == OUTCOME_CONVERGED)
+
+
+@pytest.mark.parametrize("name, expected_failure, phrase", [
+    ("tora", "not converged", "does not settle even in 40 s"),
+    ("furuta", "psi near-singular", "the trajectory meets psi = 0 at t ="),
+    ("acrobot", "non-finite", "the law itself diverges (in continuous time too)"),
+    ("vtol", "state limit", "theta_dot leaves its limit"),
+])
+def test_every_failure_of_the_books_gains_comes_with_its_why(name, expected_failure, phrase):
+    from rtctl.design.certificate import BOOK_SCALES
+    from rtctl.design.diagnosis import diagnose
+    from rtctl.design.region import recovery
+    from rtctl.design.tune import book_direction
+
+    plant = plants.get(name)
+    kind, gains = load_controller("book", plant)
+    kernel = load_kernel(plant, kind=kind)
+    buf = kernel.new_buffer(gains, input_limit=plant.input_limit)
+    scenario = exact_scenario(plant)
+    r = recovery(kernel, buf, book_direction(plant), scenario, BOOK_SCALES)
+    assert r.failure == expected_failure
+    assert phrase in diagnose(kernel, buf, r.failure_scale * book_direction(plant), scenario, r.failure)
+
+
+def test_a_slow_loop_is_told_apart_from_one_that_never_settles():
+    from rtctl.design.diagnosis import diagnose
+
+    plant = plants.get("cartpole")
+    kind, gains = load_controller("tuned-lqr", plant)
+    kernel = load_kernel(plant, kind=kind)
+    buf = kernel.new_buffer(gains, input_limit=plant.input_limit)
+    short = exact_scenario(plant, duration_s=0.5)  # far too short to settle from 0.1 rad
+    why = diagnose(kernel, buf, np.array(plant.initial_state()), short, "not converged")
+    assert why.startswith("slow rather than unstable: it settles in")

@@ -4,6 +4,9 @@ Collected for ``rtctl tune`` (written into the gains file and printed with
 ``--json``) and for ``rtctl report``. Keys promised to users: ``plant``,
 ``controllable``, ``brockett_ok``, ``zero_dynamics_eigs``, ``closed_loop_eigs``,
 ``psi_margin``, ``roa_estimate``, ``gains``. Eigenvalues are ``[re, im]`` pairs.
+``quantisation_floor`` gives, per scenario with encoders, the residual motion of
+each state at rest (None: the controller fails even there); those scenarios'
+tolerances are widened to twice it (``rtctl.design.region.judged_scenario``).
 """
 
 from __future__ import annotations
@@ -17,8 +20,9 @@ from plants.base import Plant
 from ..gains import Gains, LqrGains
 from ..kernel import load_kernel
 from ..rollout import OUTCOME_CONVERGED, rollout_batch
+from .diagnosis import diagnose
 from .linear import linearise, zero_dynamics_eigs
-from .region import Scenario, psi_margin, recovery
+from .region import Scenario, judged_scenario, psi_margin, recovery
 from .structure import StructureReport, analyse_structure
 from .tune import book_direction, closed_loop_eigs
 
@@ -54,8 +58,10 @@ def roa_estimate(plant: Plant, kind: str, gains: Gains | LqrGains, scenarios: li
     for sc in scenarios:
         along = recovery(kernel, buf, book, sc, BOOK_SCALES)
         alone = recovery(kernel, buf, axis, sc, AXIS_VALUES)
+        why = None if along.failure is None else \
+            diagnose(kernel, buf, along.failure_scale * book, sc, along.failure)
         out[sc.name] = {"book_ic_scale": along.scale, "settle_s_at_scale": along.settle_s,
-                        "beyond_fails_by": along.failure,
+                        "beyond_fails_by": along.failure, "beyond_scale": along.failure_scale, "why": why,
                         f"largest_{plant.q_names[i1]}0": alone.scale, "settle_s_at_largest": alone.settle_s,
                         f"beyond_{plant.q_names[i1]}0_fails_by": alone.failure,
                         "scenario": sc.describe()}
@@ -113,7 +119,17 @@ def certificate(plant: Plant, kind: str, gains: Gains | LqrGains, scenarios: lis
         buf = kernel.new_buffer(gains, input_limit=input_limit)
         box = default_box(plant) if box is None else box
         cert["psi_margin"] = {**psi_margin(kernel, buf, box), "box": dict(zip(plant.state_names, map(float, box)))}
-    cert["roa_estimate"] = roa_estimate(plant, kind, gains, scenarios, input_limit)
+    # with encoders, each controller is judged against its own quantisation floor
+    kernel = load_kernel(plant, kind=kind)
+    buf = kernel.new_buffer(gains, input_limit=input_limit)
+    judged, floors = [], {}
+    for sc in scenarios:
+        jsc, floor = judged_scenario(kernel, buf, sc)
+        judged.append(jsc)
+        if sc.estimator is not None:
+            floors[sc.name] = None if floor is None else dict(zip(plant.state_names, map(float, floor)))
+    cert["quantisation_floor"] = floors
+    cert["roa_estimate"] = roa_estimate(plant, kind, gains, judged, input_limit)
     cert["from_book_initial_condition"] = {sc.name: what_it_achieves(plant, kind, gains, sc, input_limit)
-                                           for sc in scenarios}
+                                           for sc in judged}
     return cert

@@ -122,6 +122,13 @@ def format_certificate(cert: dict[str, Any]) -> str:
         if r:
             lines.append(f"region ({name:<7}) book IC x {r['book_ic_scale']:.2f};  largest {axis}0 alone "
                          f"{r[f'largest_{axis}0']:.2f}  [{r['scenario']}]")
+            if r.get("why"):
+                lines.append(f"  beyond, at x {r['beyond_scale']:.3g}: {r['beyond_fails_by']}: {r['why']}")
+    floors = {k: v for k, v in (cert.get("quantisation_floor") or {}).items()}
+    for name, floor in floors.items():
+        text = "none: it fails even 3 counts off the equilibrium" if floor is None else \
+            ", ".join(f"{k} {v:.2g}" for k, v in floor.items())
+        lines.append(f"quantisation floor ({name}) {text}")
     for name, res in cert["from_book_initial_condition"].items():
         status = f"converged in {res['settle_s']:.2f} s" if res["converged"] else "does not converge"
         stalled = [f"{k}={v['final']:.3g}" for k, v in res["states"].items() if not v["within_tolerance"]]

@@ -31,7 +31,7 @@ from ..gains import Gains
 from ..kernel import Kernel, load_kernel
 from .linear import error_subsystem_eigs, linearise, zero_dynamics_eigs
 from .lqr import LqrGains, design_lqr
-from .region import Scenario, largest_recoverable_scale
+from .region import Scenario, judged_scenario, largest_recoverable_scale
 
 ZERO_DYNAMICS_MARGIN = 0.05  # 1/s: candidates with slower (or unstable) zero dynamics are rejected
 
@@ -134,7 +134,8 @@ def score_gains(kernel: Kernel, gains: Gains, config: TuneConfig, direction: np.
     if len(z) != 2 * plant.n1 or np.max(z.real) >= -ZERO_DYNAMICS_MARGIN:
         return 0.0, None
     buf = kernel.new_buffer(gains, input_limit=config.input_limit)
-    return largest_recoverable_scale(kernel, buf, direction, config.scenario, config.scales)
+    scenario, _ = judged_scenario(kernel, buf, config.scenario)  # with encoders: against its own floor
+    return largest_recoverable_scale(kernel, buf, direction, scenario, config.scales)
 
 
 def _objective(score: float, settle: float | None, duration: float) -> float:
@@ -208,7 +209,8 @@ def tune_lqr(plant: Plant, config: TuneConfig, rhos: np.ndarray | None = None) -
     for rho in (rhos if rhos is not None else np.geomspace(0.03, 30.0, 9)):
         gains = design_lqr(plant, rho=float(rho), input_limit=config.input_limit, dt=1.0 / config.scenario.rate_hz)
         buf = kernel.new_buffer(gains, input_limit=config.input_limit)
-        score, settle = largest_recoverable_scale(kernel, buf, direction, config.scenario, config.scales)
+        scenario, _ = judged_scenario(kernel, buf, config.scenario)
+        score, settle = largest_recoverable_scale(kernel, buf, direction, scenario, config.scales)
         if best is None or (score, -(settle or 1e9)) > (best[1], -(best[2] or 1e9)):
             best = (gains, score, settle)
     assert best is not None
