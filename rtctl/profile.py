@@ -437,8 +437,16 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
 
     say("wake-up lateness without RT settings", 0.05)
     budgets = {name: _Budget() for name in ("plain", "sleep", "spin")}
+    period_ns = 1e9 / rate_hz
+    overruns = {name: 0 for name in budgets}
+
+    def late(values_ns: np.ndarray, name: str) -> HdrHistogram:
+        # a wake-up more than a period late is a deadline the loop would have missed
+        overruns[name] += int(np.count_nonzero(values_ns > period_ns))
+        return histogram_of(values_ns)
+
     with budgets["plain"]:
-        plain = histogram_of(wakeup_lateness(rate_hz, 0.1 * duration_s))
+        plain = late(wakeup_lateness(rate_hz, 0.1 * duration_s), "plain")
     granted: dict[str, Any] = {}
     h_sleep, h_spin, h_cyc = new_histogram(), new_histogram(), new_histogram()
     cyclictest: dict[str, Any] = {}
@@ -452,12 +460,12 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
             if rt:
                 with GcGuard(rt_cfg.gc):
                     with budgets["sleep"]:
-                        h_sleep.add(histogram_of(wakeup_lateness(rate_hz, block_s)))
+                        h_sleep.add(late(wakeup_lateness(rate_hz, block_s), "sleep"))
                     with budgets["spin"]:
-                        h_spin.add(histogram_of(wakeup_lateness(rate_hz, block_s, spin_us=spin_us)))
+                        h_spin.add(late(wakeup_lateness(rate_hz, block_s, spin_us=spin_us), "spin"))
             else:
                 with budgets["plain"]:
-                    plain.add(histogram_of(wakeup_lateness(rate_hz, block_s)))
+                    plain.add(late(wakeup_lateness(rate_hz, block_s), "plain"))
             cyclictest, h = run_cyclictest(rate_hz, block_s, rt_cfg.sched_fifo_priority if rt else 0)
             if h is None:
                 h_cyc = None
@@ -489,6 +497,7 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
                                     "with_rt_sleep": summarize(h_sleep) if rt else None,
                                     "with_rt_spin": summarize(h_spin) if rt else None}
     result["wakeup_cpu_percent"] = {name: b.cpu_percent for name, b in budgets.items() if b.wall > 0}
+    result["wakeup_overruns"] = {name: overruns[name] for name, b in budgets.items() if b.wall > 0}
     result["cyclictest"] = {**cyclictest, "lateness_us": summarize(h_cyc)} if h_cyc is not None else cyclictest
     h_raw = histogram_of(io["raw_ns"])
     h_loop = histogram_of(io["sync_to_command_ns"][np.isfinite(io["sync_to_command_ns"])])
@@ -568,26 +577,30 @@ def plot_histograms(result: dict[str, Any], path: str) -> None:
 
 def format_profile(r: dict[str, Any]) -> str:
     """The human-readable table of :func:`profile`'s result."""
-    def row(name: str, s: dict[str, float] | None) -> str:
+    def row(name: str, s: dict[str, float] | None, note: str = "") -> str:
         if not s or not s.get("count"):
-            return f"{name:<36} {'-':>8}"
-        return f"{name:<36} " + " ".join(f"{s[k]:>8.1f}" for k in ("p50", "p90", "p99", "p99.9", "max")) + f" {int(s['count']):>8}"
+            return f"{name:<30} {'-':>8}"
+        return (f"{name:<30} " + " ".join(f"{s[k]:>8.1f}" for k in ("p50", "p90", "p99", "p99.9", "max"))
+                + f" {int(s['count']):>8}" + (f"  {note}" if note else ""))
 
     def fmt(v: float | None) -> str:
         return "-" if v is None else f"{v:.2f}x"
 
     k, late, cpu = r["kernel"], r["wakeup_lateness_us"], r.get("wakeup_cpu_percent", {})
 
+    missed = r.get("wakeup_overruns", {})
+
     def cpu_of(name: str) -> str:
-        return f", {cpu[name]:.0f}% CPU" if cpu.get(name) is not None else ""
+        text = f"{cpu[name]:.0f}% CPU" if cpu.get(name) is not None else ""
+        return text + (f", {missed[name]} more than a period late" if missed.get(name) else "")
 
     lines = [
         f"kernel ({k['plant']}, {k['controller']}): {k['python_call_ns']:.0f} ns per call from the loop's call site, "
         f"{k['njit_floor_ns']:.0f} ns inside Numba",
-        f"{'microseconds':<36} {'p50':>8} {'p90':>8} {'p99':>8} {'p99.9':>8} {'max':>8} {'count':>8}",
-        row("wake-up, no RT, sleep" + cpu_of("plain"), late["without_rt"]),
-        row("wake-up, RT, sleep" + cpu_of("sleep"), late.get("with_rt_sleep")),
-        row(f"wake-up, RT, spin {r['spin_us']:g} us" + cpu_of("spin"), late.get("with_rt_spin")),
+        f"{'microseconds':<30} {'p50':>8} {'p90':>8} {'p99':>8} {'p99.9':>8} {'max':>8} {'count':>8}",
+        row("wake-up, no RT, sleep", late["without_rt"], cpu_of("plain")),
+        row("wake-up, RT, sleep", late.get("with_rt_sleep"), cpu_of("sleep")),
+        row(f"wake-up, RT, spin {r['spin_us']:g} us", late.get("with_rt_spin"), cpu_of("spin")),
         row("cyclictest", r["cyclictest"].get("lateness_us") if r["cyclictest"].get("available") else None),
         row("SYNC -> SENSOR", r["io_us"]["sync_to_sensor"]),
         row("SYNC -> SENSOR -> COMMAND", r["io_us"]["sync_to_command"]),

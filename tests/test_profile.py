@@ -38,6 +38,7 @@ def test_a_short_profile_prints_every_figure(tmp_path, capsys):
         assert r["wakeup_lateness_us"][key]["count"] > 0
     assert r["wake"] == "spin"  # the shipped rig configuration is the default
     assert set(r["wakeup_cpu_percent"]) >= {"plain", "sleep", "spin"}
+    assert all(v >= 0 for v in r["wakeup_overruns"].values()) and set(r["wakeup_overruns"]) == set(r["wakeup_cpu_percent"])
     for key in ("sync_to_command", "sync_to_sensor", "raw_ping_pong"):
         assert r["io_us"][key]["count"] > 0 and r["io_us"][key]["p99"] >= r["io_us"][key]["p50"]
     assert "steal_s" in r["context"] and "preemption" in r["context"]
