@@ -607,9 +607,13 @@ def format_profile(r: dict[str, Any]) -> str:
         row("raw ping-pong (same link)", r["io_us"]["raw_ping_pong"]),
     ]
     ratios = r["ratios"]
-    lines.append(f"wake-up p99 / cyclictest p99 = {fmt(ratios['wakeup_p99_vs_cyclictest'])} with the configured "
-                 f"loop.wake = {r['wake']!r} (target <= 1.2x); sleep {fmt(ratios.get('wakeup_p99_vs_cyclictest_sleep'))}, "
-                 f"spin {fmt(ratios.get('wakeup_p99_vs_cyclictest_spin'))}")
+    if late.get("with_rt_sleep") is None:
+        lines.append(f"wake-up p99 / cyclictest p99 = {fmt(ratios['wakeup_p99_vs_cyclictest'])} without RT settings "
+                     f"(both; the 1.2x target is for the RT settings: drop --no-rt)")
+    else:
+        lines.append(f"wake-up p99 / cyclictest p99 = {fmt(ratios['wakeup_p99_vs_cyclictest'])} with the configured "
+                     f"loop.wake = {r['wake']!r} (target <= 1.2x); sleep {fmt(ratios.get('wakeup_p99_vs_cyclictest_sleep'))}, "
+                     f"spin {fmt(ratios.get('wakeup_p99_vs_cyclictest_spin'))}")
     lines.append(f"SYNC->COMMAND p99 / raw ping-pong p99 = {fmt(ratios['sync_to_command_p99_vs_raw_ping_pong'])} "
                  f"(target <= 1.3x)")
     if not r["cyclictest"].get("available"):
