@@ -71,7 +71,7 @@ def _plan_signal(signal: Signal, field: FieldSpec) -> _SignalPlan:
 class _CompiledMessage:
     """Encoder and decoder for one message type."""
 
-    __slots__ = ("_schema", "_length", "_decode_plan", "_encode_plan")
+    __slots__ = ("_schema", "_length", "_decode_plan", "_encode_plan", "decode")
 
     def __init__(self, schema: MessageSchema) -> None:
         self._schema = schema
@@ -90,7 +90,45 @@ class _CompiledMessage:
             for p in plans
         )
 
-    def decode(self, data: bytes | bytearray | memoryview) -> Message:
+        self.decode = self._generate_decoder(plans)  # type: ignore[method-assign]
+
+    def _generate_decoder(self, plans: tuple[_SignalPlan, ...]) -> Callable[[Any], Message]:
+        """The plan of :meth:`decode_by_plan` unrolled into straight-line source for this
+        message: constants inlined, no loop, no per-field tuple unpacking, ``int()`` skipped
+        on integer fields (the raw value already is one). About half the cost per SENSOR.
+        Same checks, same order, same errors; tested equal to cantools on random bytes."""
+        name = self._schema.dbc.name
+        env: dict[str, Any] = {"_cls": self._schema.cls, "_LengthError": LengthError,
+                               "_SignalValueError": SignalValueError, "_from_bytes": int.from_bytes}
+        lines = ["def decode(data):",
+                 f"    if len(data) != {self._length}:",
+                 f"        raise _LengthError(f'{name} needs {self._length} data bytes, got {{len(data)}}')",
+                 "    v = _from_bytes(data, 'little')"]
+        for i, p in enumerate(plans):
+            x = f"x{i}"
+            lines.append(f"    {x} = (v >> {p.shift}) & {p.mask}")
+            if p.sign_bit:
+                lines.append(f"    if {x} & {p.sign_bit}:")
+                lines.append(f"        {x} -= {p.mask + 1}")
+            if not p.identity:
+                env[f"_conv{i}"] = p.raw_to_scaled
+                lines.append(f"    {x} = _conv{i}({x}, False)")
+            env[f"_lo{i}"], env[f"_hi{i}"] = p.field.lowest, p.field.highest
+            lines.append(f"    if not _lo{i} <= {x} <= _hi{i}:")
+            lines.append(f"        raise _SignalValueError(f'{name}: value {{{x}}} outside [{{_lo{i}}}, {{_hi{i}}}]')")
+            if p.field.to_field is int and p.identity:
+                continue  # already an int
+            env[f"_field{i}"] = p.field.to_field
+            lines += [f"    try:",
+                      f"        {x} = _field{i}({x})",
+                      f"    except (KeyError, ValueError):",
+                      f"        raise _SignalValueError(f'{name}: {{{x}}} is not a valid value') from None"]
+        lines.append(f"    return _cls({', '.join(f'x{i}' for i in range(len(plans)))})")
+        exec(compile("\n".join(lines), f"<fast_codec decode {name}>", "exec"), env)  # noqa: S102 - our own source
+        return env["decode"]
+
+    def decode_by_plan(self, data: bytes | bytearray | memoryview) -> Message:
+        """The decoder the generated one unrolls (kept as its specification and for tests)."""
         if len(data) != self._length:
             raise LengthError(f"{self._schema.dbc.name} needs {self._length} data bytes, got {len(data)}")
         packed = int.from_bytes(data, "little")
