@@ -71,18 +71,13 @@ def _plan_signal(signal: Signal, field: FieldSpec) -> _SignalPlan:
 class _CompiledMessage:
     """Encoder and decoder for one message type."""
 
-    __slots__ = ("_schema", "_length", "_decode_plan", "_encode_plan", "decode")
+    __slots__ = ("_schema", "_length", "_encode_plan", "decode")
 
     def __init__(self, schema: MessageSchema) -> None:
         self._schema = schema
         self._length = schema.length
         plans = tuple(_plan_signal(schema.dbc.get_signal_by_name(f.name), f) for f in schema.fields)
         # Flattened tuples: attribute access on a plan object costs more than unpacking.
-        self._decode_plan = tuple(
-            (p.shift, p.mask, p.sign_bit, None if p.identity else p.raw_to_scaled,
-             p.field.lowest, p.field.highest, p.field.to_field)
-            for p in plans
-        )
         # The physical bounds are cantools' strict-encode bounds (see FieldSpec).
         self._encode_plan = tuple(
             (p.name, p.shift, p.mask, -p.sign_bit, p.sign_bit - 1 if p.sign_bit else p.mask,
@@ -93,10 +88,11 @@ class _CompiledMessage:
         self.decode = self._generate_decoder(plans)  # type: ignore[method-assign]
 
     def _generate_decoder(self, plans: tuple[_SignalPlan, ...]) -> Callable[[Any], Message]:
-        """The plan of :meth:`decode_by_plan` unrolled into straight-line source for this
-        message: constants inlined, no loop, no per-field tuple unpacking, ``int()`` skipped
-        on integer fields (the raw value already is one). About half the cost per SENSOR.
-        Same checks, same order, same errors; tested equal to cantools on random bytes."""
+        """The decode plan unrolled into straight-line source for this message: for each
+        signal, shift and mask, sign-extend, convert (cantools' own conversion), check the
+        DBC range, convert to the field type; constants inlined, no loop, no per-field
+        tuple unpacking, ``int()`` skipped on integer fields (the raw value already is
+        one): SENSOR 2.4 -> 1.8 us. Tested equal to cantools on random bytes, errors too."""
         name = self._schema.dbc.name
         env: dict[str, Any] = {"_cls": self._schema.cls, "_LengthError": LengthError,
                                "_SignalValueError": SignalValueError, "_from_bytes": int.from_bytes}
@@ -126,26 +122,6 @@ class _CompiledMessage:
         lines.append(f"    return _cls({', '.join(f'x{i}' for i in range(len(plans)))})")
         exec(compile("\n".join(lines), f"<fast_codec decode {name}>", "exec"), env)  # noqa: S102 - our own source
         return env["decode"]
-
-    def decode_by_plan(self, data: bytes | bytearray | memoryview) -> Message:
-        """The decoder the generated one unrolls (kept as its specification and for tests)."""
-        if len(data) != self._length:
-            raise LengthError(f"{self._schema.dbc.name} needs {self._length} data bytes, got {len(data)}")
-        packed = int.from_bytes(data, "little")
-        values = []
-        for shift, mask, sign_bit, raw_to_scaled, lowest, highest, to_field in self._decode_plan:
-            value = (packed >> shift) & mask
-            if value & sign_bit:
-                value -= mask + 1
-            if raw_to_scaled is not None:
-                value = raw_to_scaled(value, False)
-            if not lowest <= value <= highest:
-                raise SignalValueError(f"{self._schema.dbc.name}: value {value} outside [{lowest}, {highest}]")
-            try:
-                values.append(to_field(value))
-            except (KeyError, ValueError):
-                raise SignalValueError(f"{self._schema.dbc.name}: {value} is not a valid value") from None
-        return self._schema.cls(*values)
 
     def encode(self, msg: Message) -> bytes:
         packed = 0
