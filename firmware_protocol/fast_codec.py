@@ -115,9 +115,9 @@ class _CompiledMessage:
             if p.field.to_field is int and p.identity:
                 continue  # already an int
             env[f"_field{i}"] = p.field.to_field
-            lines += [f"    try:",
+            lines += ["    try:",
                       f"        {x} = _field{i}({x})",
-                      f"    except (KeyError, ValueError):",
+                      "    except (KeyError, ValueError):",
                       f"        raise _SignalValueError(f'{name}: {{{x}}} is not a valid value') from None"]
         lines.append(f"    return _cls({', '.join(f'x{i}' for i in range(len(plans)))})")
         exec(compile("\n".join(lines), f"<fast_codec decode {name}>", "exec"), env)  # noqa: S102 - our own source
