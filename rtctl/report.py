@@ -21,7 +21,8 @@ import plants
 from plants.base import Plant
 
 from .design.certificate import certificate
-from .design.region import FLOOR_MARGIN, digital_scenario, exact_scenario, judged_scenario, region_2d
+from .design.region import (FLOOR_CAP_POSITION, FLOOR_CAP_VELOCITY, FLOOR_MARGIN, digital_scenario, exact_scenario,
+                            floor_within_caps, judged_scenario, region_2d)
 from .design.structure import analyse_structure
 from .gains import Gains, load_controller
 from .kernel import load_kernel
@@ -151,7 +152,12 @@ def plant_section(plant: Plant, fig_dir: Path, rel: str, progress: Callable[[str
         elif isinstance(floor, dict):
             widened = {k: v for k, v, base in zip(floor, floor.values(), digital_scenario(plant).tol)
                        if FLOOR_MARGIN * v > base}
-            if widened:
+            if not floor_within_caps(np.array(list(floor.values()))):
+                notes.append(f"- **{label}**, digital: does not hold the equilibrium with encoders: from 3 counts off "
+                             "it keeps moving by " + ", ".join(f"{k} {v:.2g}" for k, v in widened.items())
+                             + f" (more than {FLOOR_CAP_POSITION:g} or {FLOOR_CAP_VELOCITY:g}/s: judged by the "
+                             "fixed tolerance).")
+            elif widened:
                 notes.append(f"- **{label}**, digital: quantisation floor " + ", ".join(
                     f"{k} {v:.2g}" for k, v in widened.items()) + " (tolerance widened to twice that).")
         if not structure.brockett_ok:
@@ -216,7 +222,8 @@ def build_report(out_dir: Path, progress: Callable[[str], None] | None = None,
         "converges when every state is within 0.01 (0.05 for velocities) at the end and stays there; in the "
         "digital case within twice the controller's **quantisation floor** where that is wider (the limit "
         "cycle a few counts of quantisation leave at rest, measured from a run started 3 counts off the "
-        "equilibrium; listed under each table where it widens a tolerance). It fails "
+        "equilibrium; listed under each table where it widens a tolerance; a residual motion over 0.05 rad or m, "
+        "or 1 per s, is not a floor). It fails "
         "when it leaves the state limits (the rig's +-0.5 m rail), psi becomes near-singular or it diverges. "
         "'Region: x book IC' is the largest multiple of the book's initial condition recovered along that "
         "direction; the psi margin is the smallest fraction of the operating box (+-pi/2 rad or +-0.5 m, "

@@ -163,3 +163,18 @@ def test_a_slow_loop_is_told_apart_from_one_that_never_settles():
     short = exact_scenario(plant, duration_s=0.5)  # far too short to settle from 0.1 rad
     why = diagnose(kernel, buf, np.array(plant.initial_state()), short, "not converged")
     assert why.startswith("slow rather than unstable: it settles in")
+
+
+def test_a_residual_motion_over_the_caps_is_not_a_floor():
+    """The book's inertia-wheel gains let the pendulum fall and the wheel race even from
+    3 counts off upright: that motion must not widen the tolerance into 'converged'."""
+    from rtctl.design.region import digital_scenario, floor_within_caps, judged_scenario
+
+    plant = plants.get("iwp")
+    kind, gains = load_controller("book", plant)
+    kernel = load_kernel(plant, kind=kind)
+    buf = kernel.new_buffer(gains)
+    fixed = digital_scenario(plant)
+    judged, floor = judged_scenario(kernel, buf, fixed)
+    assert floor is not None and not floor_within_caps(floor)
+    np.testing.assert_array_equal(judged.tol, fixed.tol)

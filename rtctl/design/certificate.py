@@ -6,7 +6,8 @@ Collected for ``rtctl tune`` (written into the gains file and printed with
 ``psi_margin``, ``roa_estimate``, ``gains``. Eigenvalues are ``[re, im]`` pairs.
 ``quantisation_floor`` gives, per scenario with encoders, the residual motion of
 each state at rest (None: the controller fails even there); those scenarios'
-tolerances are widened to twice it (``rtctl.design.region.judged_scenario``).
+tolerances are widened to twice it when it is within the caps
+(``rtctl.design.region.judged_scenario``).
 """
 
 from __future__ import annotations

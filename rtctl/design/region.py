@@ -85,6 +85,11 @@ def digital_scenario(plant: Plant, duration_s: float | None = None) -> Scenario:
 # with 0.05-0.12 rad/s of velocity ripple, over the fixed 0.05 rad/s tolerance).
 FLOOR_COUNTS = 3      # the floor run starts this many counts off the equilibrium in every coordinate
 FLOOR_MARGIN = 2.0    # a run has converged when it stays within this multiple of the floor
+# Residual motion larger than this is not a floor but a controller that does not hold the
+# equilibrium with encoders (the inertia wheel's tuned law lets the wheel wander +-0.9 rad
+# at 11 rad/s): judged by the fixed tolerance then.
+FLOOR_CAP_POSITION = 0.05   # rad or m
+FLOOR_CAP_VELOCITY = 1.0    # rad/s or m/s
 
 
 def quantisation_floor(kernel: Kernel, buf: np.ndarray, scenario: Scenario) -> np.ndarray | None:
@@ -109,12 +114,19 @@ def quantisation_floor(kernel: Kernel, buf: np.ndarray, scenario: Scenario) -> n
     return np.max(np.abs(states[len(states) // 2:]), axis=0)
 
 
+def floor_within_caps(floor: np.ndarray) -> bool:
+    """Whether a residual motion is small enough to count as a quantisation floor."""
+    n = len(floor) // 2
+    return bool(np.all(floor[:n] <= FLOOR_CAP_POSITION) and np.all(floor[n:] <= FLOOR_CAP_VELOCITY))
+
+
 def judged_scenario(kernel: Kernel, buf: np.ndarray, scenario: Scenario) -> tuple[Scenario, np.ndarray | None]:
-    """The scenario a controller is judged in, and its quantisation floor: with encoders,
-    the tolerance widens to FLOOR_MARGIN x the floor where that is larger (never narrower)."""
+    """The scenario a controller is judged in, and its residual motion at rest: with
+    encoders, the tolerance widens to FLOOR_MARGIN x the floor where that is larger (never
+    narrower), if the floor is within the caps."""
     floor = quantisation_floor(kernel, buf, scenario)
-    if floor is None:
-        return scenario, None
+    if floor is None or not floor_within_caps(floor):
+        return scenario, floor
     return replace(scenario, tol=np.maximum(scenario.tol, FLOOR_MARGIN * floor)), floor
 
 
