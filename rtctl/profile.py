@@ -388,7 +388,9 @@ def preemption_model() -> str:
 
 
 # -- the whole profile ---------------------------------------------------------------------------------
-BLOCKS = 8  # rounds of alternating measurements: a baseline shares the background load of its subject
+# Rounds of alternating measurements: a baseline shares the background load of its subject.
+BLOCKS = 8        # wake-up vs cyclictest (each cyclictest block is a process start)
+IO_BLOCKS = 40    # raw ping-pong vs the loop: ~60 ms each at the default 10 s
 
 
 class _Budget:
@@ -486,9 +488,9 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
                 "telemetry": {"path": str(Path(tmp) / "telemetry"), "ring_rows": int(0.5 * duration_s * rate_hz) + 1024},
             })
             peer.keep_off(rt_cfg.cpu_affinity if rt else ())
-            done = iter(range(1, BLOCKS + 1))
-            io = interleaved_io(io_cfg, 0.5 * duration_s, BLOCKS,
-                                tick=lambda: say("I/O", 0.5 + 0.5 * next(done) / BLOCKS))
+            done = iter(range(1, IO_BLOCKS + 1))
+            io = interleaved_io(io_cfg, 0.5 * duration_s, IO_BLOCKS,
+                                tick=lambda: say("I/O", 0.5 + 0.5 * next(done) / IO_BLOCKS))
             io_description = peer.description
     finally:
         if rt:
@@ -502,7 +504,7 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
     h_raw = histogram_of(io["raw_ns"])
     h_loop = histogram_of(io["sync_to_command_ns"][np.isfinite(io["sync_to_command_ns"])])
     h_sensor = histogram_of(io["sensor_ns"][np.isfinite(io["sensor_ns"])])
-    result["io_us"] = {"transport": io_description, "target": target, "blocks": BLOCKS,
+    result["io_us"] = {"transport": io_description, "target": target, "blocks": IO_BLOCKS,
                        "sync_to_command": summarize(h_loop), "sync_to_sensor": summarize(h_sensor),
                        "raw_ping_pong": summarize(h_raw), "overruns": io["overruns"], "sensor_missing": io["missing"]}
     ru1, steal1 = resource.getrusage(resource.RUSAGE_SELF), steal_ticks()
