@@ -8,6 +8,8 @@ bitstruct format dispatch, dict building). Here each message becomes a flat
 list of (shift, mask, sign, conversion, range) taken from the cantools
 ``Signal`` objects, and the data bytes are one little-endian integer (not
 ``struct`` formats: SENSOR's 12-, 2- and 1-bit fields are not byte-aligned).
+Decoding goes one step further: each message's list is unrolled into generated
+straight-line Python (constants inlined), since SENSOR is decoded every cycle.
 
 Nothing about the layout is written down here: bit positions, lengths,
 signedness, scales and ranges all come from ``rig.dbc`` via cantools, and the
