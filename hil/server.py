@@ -108,9 +108,17 @@ class RigServer:
         if decision is not None and decision.duplicate:
             self.endpoint.send(msg, decision)
 
-    def _send_now(self, msg: Message, decision: TxDecision | None) -> None:
+    def _transmit(self, msg: Message, decision: TxDecision | None) -> None:
+        """Send a frame whose injected latency has passed, or hold it back behind the next one.
+
+        Reordering acts here, in transmit order, after the latency: held before the delay,
+        a frame skipped its latency and, after a stall had queued many frames, overtook all
+        of them (one injected reordering made ~20 frames late)."""
+        if decision is not None and decision.reorder and self._held is None:
+            self._held = (msg, decision)
+            return
         self._emit(msg, decision)
-        if self._held is not None and self._held[0] is not msg:
+        if self._held is not None:
             held, self._held = self._held, None
             self._emit(*held)  # the frame held back goes right behind the one that overtook it
 
@@ -122,19 +130,16 @@ class RigServer:
             decision = self.injector.tx(type(msg).DBC_NAME)
             if decision.drop:
                 continue
-            if decision.reorder and self._held is None:
-                self._held = (msg, decision)
-                continue
             if decision.delay_s > 0:
                 due = now + int(decision.delay_s * 1e9)
                 heapq.heappush(self._delayed, (due, next(self._order), msg, decision))
             else:
-                self._send_now(msg, decision)
+                self._transmit(msg, decision)
 
     def _flush_delayed(self, now: int) -> None:
         while self._delayed and self._delayed[0][0] <= now:
             _, _, msg, decision = heapq.heappop(self._delayed)
-            self._send_now(msg, decision)
+            self._transmit(msg, decision)
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, duration_s: float | None = None, should_stop: Callable[[], bool] = lambda: False,

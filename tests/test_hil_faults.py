@@ -107,3 +107,39 @@ def test_no_faults_configured_means_nothing_is_drawn_or_changed():
     assert injector.glitch() == (0, 0) and not injector.rx_lost("SYNC")
     decision = injector.tx("SENSOR")
     assert not (decision.drop or decision.duplicate or decision.reorder) and decision.delay_s == 0.0
+
+
+def test_a_reordered_frame_swaps_with_its_successor_even_after_a_burst():
+    """After a stall the rig answers a burst of SYNCs at once, and the injected latency
+    queues all the SENSORs. A frame chosen for reordering must still only swap with the
+    next one: held back before its latency, it used to overtake every frame queued ahead."""
+    from types import SimpleNamespace
+
+    from firmware_protocol.sequence import SequenceTracker
+    from hil.faults import TxDecision
+    from hil.server import RigServer
+
+    class Injector:
+        active = True
+
+        def __init__(self):
+            self.k = 0
+
+        def tx(self, lane):
+            self.k += 1
+            return TxDecision(False, False, self.k == 11, 0.002, None, 1)  # the 11th frame is reordered
+
+    sent = []
+    endpoint = SimpleNamespace(send=lambda msg, decision=None: sent.append(msg.cycle))
+    rig = SimpleNamespace(injector=Injector(), h=1e-4, config=SimpleNamespace(rig=SimpleNamespace(pace_chunk_ms=1.0)))
+    server = RigServer(rig, endpoint)
+    burst = [Sensor(cycle=k, cart_counts=0, pend_counts=0, driver_time_us=0, state=DriverState.ENABLED,
+                    command_missed=False, watchdog_armed=True) for k in range(20)]
+    server._queue(burst, now=0)
+    assert sent == []                       # all still inside their 2 ms
+    server._flush_delayed(3_000_000)
+    assert sent == list(range(10)) + [11, 10] + list(range(12, 20))
+    tracker = SequenceTracker()
+    for cycle in sent:
+        tracker.observe(cycle)
+    assert tracker.late == 1
