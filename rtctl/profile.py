@@ -230,11 +230,15 @@ class _Peer:
             self.proc.kill()
 
 
+RAW_CYCLES = 256  # the raw ping-pong's SYNCs carry cycle k % RAW_CYCLES
+
+
 def _paced_round_trips(rate_hz: float, cycles: int, send: Callable[[int], None],
-                       await_reply: Callable[[int], int | None]) -> np.ndarray:
+                       await_reply: Callable[[int, int], int | None]) -> np.ndarray:
     """Round trips (ns), one per period at absolute deadlines: ``send(k)``, then
-    ``await_reply(end_ns)`` (the arrival time, or None) until the next deadline; a
-    missing reply counts a full period."""
+    ``await_reply(k, end_ns)`` (the arrival time of the SENSOR for that SYNC, or None)
+    until the next deadline. A missing reply is -1: left out of the histogram and
+    counted, as the loop leaves out a cycle whose SENSOR did not come."""
     out = np.zeros(cycles, dtype=np.int64)
     period = int(round(1e9 / rate_hz))
     t0 = monotonic_ns() + period
@@ -242,48 +246,55 @@ def _paced_round_trips(rate_hz: float, cycles: int, send: Callable[[int], None],
         sleep_until_ns(t0 + k * period)
         sent = monotonic_ns()
         send(k)
-        arrived = await_reply(sent + period)
-        out[k] = period if arrived is None else arrived - sent
+        arrived = await_reply(k % RAW_CYCLES, sent + period)
+        out[k] = -1 if arrived is None else arrived - sent
     return out
 
 
 def raw_ping_pong_can(bus: Any, rate_hz: float, cycles: int) -> np.ndarray:
     """Round trips (ns) of pre-built SYNC frames answered by SENSOR on the loop's own
-    python-can bus: no codec, no loop. The clock stops when the SENSOR frame is in hand."""
-    frames = [fp.encode_can(fp.Sync(cycle=k % fp.CYCLE_MODULUS)) for k in range(256)]
+    python-can bus: no codec, no loop. The clock stops when the SENSOR frame is in hand;
+    it is decoded after that, to match its cycle (a late reply must not pass for the next)."""
+    frames = [fp.encode_can(fp.Sync(cycle=k)) for k in range(RAW_CYCLES)]
     sensor_id = fp.encode_can(fp.Sensor(cycle=0, cart_counts=0, pend_counts=0, driver_time_us=0,
                                         state=fp.DriverState.IDLE, command_missed=False,
                                         watchdog_armed=False)).arbitration_id
 
-    def await_sensor(end: int) -> int | None:
+    def await_sensor(cycle: int, end: int) -> int | None:
         while monotonic_ns() < end:
             frame = bus.recv(timeout=max(end - monotonic_ns(), 0) * 1e-9)
             # our own SYNC comes back too, and a rig sends STATUS and POWER between
             if frame is not None and frame.arbitration_id == sensor_id:
-                return monotonic_ns()
+                arrived = monotonic_ns()
+                try:
+                    if fp.decode_can(frame)[1].cycle == cycle:
+                        return arrived
+                except fp.ProtocolError:
+                    pass
         return None
 
-    return _paced_round_trips(rate_hz, cycles, lambda k: bus.send(frames[k % 256]), await_sensor)
+    return _paced_round_trips(rate_hz, cycles, lambda k: bus.send(frames[k % RAW_CYCLES]), await_sensor)
 
 
 def raw_ping_pong_serial(fd: int, rate_hz: float, cycles: int) -> np.ndarray:
     """Round trips (ns) of pre-encoded SYNC frames answered by SENSOR on the loop's own
     serial descriptor. The clock stops when the read that completed the SENSOR frame
-    returns; the frames are decoded only after that (a rig sends STATUS between)."""
-    frames = [fp.encode_serial(fp.Sync(cycle=k % fp.CYCLE_MODULUS)) for k in range(256)]
+    returns; the frames are decoded only after that (to match the cycle; a rig sends
+    STATUS between)."""
+    frames = [fp.encode_serial(fp.Sync(cycle=k)) for k in range(RAW_CYCLES)]
     decoder = fp.SerialStreamDecoder()
 
-    def await_sensor(end: int) -> int | None:
+    def await_sensor(cycle: int, end: int) -> int | None:
         while monotonic_ns() < end:
             r, _, _ = select.select([fd], [], [], max(end - monotonic_ns(), 0) * 1e-9)
             if r:
                 data = os.read(fd, 256)
                 arrived = monotonic_ns()
-                if any(isinstance(msg, fp.Sensor) for _, msg in decoder.feed(data)):
+                if any(isinstance(msg, fp.Sensor) and msg.cycle == cycle for _, msg in decoder.feed(data)):
                     return arrived
         return None
 
-    return _paced_round_trips(rate_hz, cycles, lambda k: os.write(fd, frames[k % 256]), await_sensor)
+    return _paced_round_trips(rate_hz, cycles, lambda k: os.write(fd, frames[k % RAW_CYCLES]), await_sensor)
 
 
 def raw_ping_pong(link: Any, rate_hz: float, cycles: int) -> np.ndarray:
@@ -501,12 +512,14 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
     result["wakeup_cpu_percent"] = {name: b.cpu_percent for name, b in budgets.items() if b.wall > 0}
     result["wakeup_overruns"] = {name: overruns[name] for name, b in budgets.items() if b.wall > 0}
     result["cyclictest"] = {**cyclictest, "lateness_us": summarize(h_cyc)} if h_cyc is not None else cyclictest
-    h_raw = histogram_of(io["raw_ns"])
+    raw_ns = io["raw_ns"]
+    h_raw = histogram_of(raw_ns[raw_ns >= 0])
     h_loop = histogram_of(io["sync_to_command_ns"][np.isfinite(io["sync_to_command_ns"])])
     h_sensor = histogram_of(io["sensor_ns"][np.isfinite(io["sensor_ns"])])
     result["io_us"] = {"transport": io_description, "target": target, "blocks": IO_BLOCKS,
                        "sync_to_command": summarize(h_loop), "sync_to_sensor": summarize(h_sensor),
-                       "raw_ping_pong": summarize(h_raw), "overruns": io["overruns"], "sensor_missing": io["missing"]}
+                       "raw_ping_pong": summarize(h_raw), "raw_missing": int(np.count_nonzero(raw_ns < 0)),
+                       "overruns": io["overruns"], "sensor_missing": io["missing"]}
     ru1, steal1 = resource.getrusage(resource.RUSAGE_SELF), steal_ticks()
     result["context"] = {
         "kernel": platform.release(), "preemption": preemption_model(), "python": platform.python_version(),
@@ -553,7 +566,7 @@ def plot_histograms(result: dict[str, Any], path: str) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 4.5))
-    edges = np.geomspace(1.0, 1e5, 81)  # microseconds, 20 bins a decade
+    edges = np.geomspace(0.1, 1e5, 121)  # microseconds, 20 bins a decade (a spinning wake-up is < 1 us)
     for name, h in result["_histograms"].items():
         values, counts = [], []
         for item in h.get_recorded_iterator():
@@ -628,6 +641,7 @@ def format_profile(r: dict[str, Any]) -> str:
     if rt:
         lines.append(f"RT granted: {rt.get('granted')}; refused: {rt.get('refused') or 'nothing'}")
     io = r["io_us"]
-    lines.append(f"I/O over {io['transport']}, {io['blocks']} alternating blocks: {io['overruns']} overruns, "
-                 f"{io['sensor_missing']} SENSOR missing")
+    lines.append(f"I/O over {io['transport']}, {io['blocks']} alternating blocks: loop {io['overruns']} overruns, "
+                 f"{io['sensor_missing']} SENSOR missing; raw ping-pong {io.get('raw_missing', 0)} replies missing "
+                 "(both left out of their histograms)")
     return "\n".join(lines)

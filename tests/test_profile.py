@@ -119,3 +119,28 @@ def test_interleaving_gives_every_block_its_share(monkeypatch):
     body = calls[1:-1]
     assert body == [("raw", 100), "arm", ("loop", 0.1), "stop"] * 4
     assert len(io["raw_ns"]) == 400
+
+
+def test_raw_ping_pong_counts_only_the_reply_to_its_own_sync():
+    """A late SENSOR (from the loop's block, or a reply that missed its period) must not
+    pass for the next SYNC's reply: it would read as a round trip of a few microseconds."""
+    import os
+    import tty
+
+    import firmware_protocol as fp
+    from rtctl.profile import raw_ping_pong_serial
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    try:
+        def sensor(cycle):
+            return fp.encode_serial(fp.Sensor(cycle=cycle, cart_counts=0, pend_counts=0, driver_time_us=0,
+                                              state=fp.DriverState.IDLE, command_missed=False,
+                                              watchdog_armed=False))
+        os.write(master, sensor(3000) + sensor(1))  # stale, and one for the second SYNC before it is sent
+        out = raw_ping_pong_serial(slave, rate_hz=500.0, cycles=4)  # nobody answers
+        assert list(out) == [-1, -1, -1, -1]
+    finally:
+        os.close(master)
+        os.close(slave)
