@@ -108,7 +108,7 @@ class CycleEstimator:
             views[name] = self.state[offset:offset + size]
             offset += size
         self.xhat, self.xdiff, self.xctl = views["xhat"], views["xdiff"], views["xctl"]
-        self.y, self.y_prev, self.pred = views["y"], views["y_prev"], views["pred"]
+        self.y, self.y_prev = views["y"], views["y_prev"]
         self.applied, self.applied_before = views["applied"], views["applied_before"]
         self._step = _entry_point()
         self._step(self.state.copy(), self.mats)  # load from the cache now, not in the first cycle

@@ -104,7 +104,6 @@ class ControlLoop:
         resolution[self.ix] = 1.0 / enc.cart_counts_per_m
         resolution[self.ith] = 2.0 * math.pi / enc.pend_counts_per_rev
         kf = design_kalman(self.plant, cfg.dt, resolution, accel_noise=cfg.estimator.accel_noise)
-        self.kf = kf
         tau_f = cfg.estimator.difference_filter_ms * 1e-3
         self.estimator = CycleEstimator(kf, n, diff_alpha=1.0 if tau_f <= 0 else cfg.dt / (tau_f + cfg.dt),
                                         rate_hz=cfg.loop.rate_hz, use_kalman=cfg.estimator.kind == "kalman",

@@ -127,7 +127,7 @@ def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[s
 
 
 # -- 2. wake-up lateness -------------------------------------------------------------------------
-def wakeup_lateness(rate_hz: float, duration_s: float, tick: Callable[[], None] | None = None,
+def wakeup_lateness(rate_hz: float, duration_s: float,
                     spin_us: float | None = None) -> np.ndarray:
     """Lateness (ns) of each wake-up at absolute deadlines t0 + k dt: clock_nanosleep, or
     with ``spin_us`` the loop's sleep-then-spin (``loop.wake = "spin"``)."""
@@ -143,8 +143,6 @@ def wakeup_lateness(rate_hz: float, duration_s: float, tick: Callable[[], None] 
         else:
             spin_until_ns(d, spin_ns)
         out[k] = monotonic_ns() - d
-        if tick is not None and k % 100 == 0:
-            tick()
     return out
 
 
