@@ -79,6 +79,10 @@ def ratio(measured: dict[str, float], baseline: dict[str, float], key: str = "p9
     return a / b
 
 
+def _finite(values: np.ndarray) -> np.ndarray:
+    return values[np.isfinite(values)]
+
+
 def histogram_of(values_ns: np.ndarray) -> HdrHistogram:
     h = new_histogram()
     for v in np.clip(np.asarray(values_ns, dtype=np.int64), 1, MAX_NS):
@@ -229,27 +233,32 @@ class _Peer:
 
 
 RAW_CYCLES = 256  # the raw ping-pong's SYNCs carry cycle k % RAW_CYCLES
+WARMUP_CYCLES = 5  # left out at the start of every block, raw and loop alike (reported apart)
 
 
 def _paced_round_trips(rate_hz: float, cycles: int, send: Callable[[int], None],
-                       await_reply: Callable[[int, int], int | None]) -> np.ndarray:
-    """Round trips (ns), one per period at absolute deadlines: ``send(k)``, then
+                       await_reply: Callable[[int, int], int | None],
+                       wait: Callable[[int], None] = sleep_until_ns) -> np.ndarray:
+    """Round trips (ns), one per period at absolute deadlines reached with ``wait`` (the
+    loop's own wait, so both sides leave the CPU in the same state): ``send(k)``, then
     ``await_reply(k, end_ns)`` (the arrival time of the SENSOR for that SYNC, or None)
-    until the next deadline. A missing reply is -1: left out of the histogram and
-    counted, as the loop leaves out a cycle whose SENSOR did not come."""
+    until the next deadline. The clock starts when ``send`` returns, as the loop's does.
+    A missing reply is -1: left out of the histogram and counted, as the loop leaves
+    out a cycle whose SENSOR did not come."""
     out = np.zeros(cycles, dtype=np.int64)
     period = int(round(1e9 / rate_hz))
     t0 = monotonic_ns() + period
     for k in range(cycles):
-        sleep_until_ns(t0 + k * period)
-        sent = monotonic_ns()
+        wait(t0 + k * period)
         send(k)
+        sent = monotonic_ns()
         arrived = await_reply(k % RAW_CYCLES, sent + period)
         out[k] = -1 if arrived is None else arrived - sent
     return out
 
 
-def raw_ping_pong_can(bus: Any, rate_hz: float, cycles: int) -> np.ndarray:
+def raw_ping_pong_can(bus: Any, rate_hz: float, cycles: int,
+                      wait: Callable[[int], None] = sleep_until_ns) -> np.ndarray:
     """Round trips (ns) of pre-built SYNC frames answered by SENSOR on the loop's own
     python-can bus: no codec, no loop. The clock stops when the SENSOR frame is in hand;
     it is decoded after that, to match its cycle (a late reply must not pass for the next)."""
@@ -271,10 +280,11 @@ def raw_ping_pong_can(bus: Any, rate_hz: float, cycles: int) -> np.ndarray:
                     pass
         return None
 
-    return _paced_round_trips(rate_hz, cycles, lambda k: bus.send(frames[k % RAW_CYCLES]), await_sensor)
+    return _paced_round_trips(rate_hz, cycles, lambda k: bus.send(frames[k % RAW_CYCLES]), await_sensor, wait)
 
 
-def raw_ping_pong_serial(fd: int, rate_hz: float, cycles: int) -> np.ndarray:
+def raw_ping_pong_serial(fd: int, rate_hz: float, cycles: int,
+                         wait: Callable[[int], None] = sleep_until_ns) -> np.ndarray:
     """Round trips (ns) of pre-encoded SYNC frames answered by SENSOR on the loop's own
     serial descriptor. The clock stops when the read that completed the SENSOR frame
     returns; the frames are decoded only after that (to match the cycle; a rig sends
@@ -292,20 +302,27 @@ def raw_ping_pong_serial(fd: int, rate_hz: float, cycles: int) -> np.ndarray:
                     return arrived
         return None
 
-    return _paced_round_trips(rate_hz, cycles, lambda k: os.write(fd, frames[k % RAW_CYCLES]), await_sensor)
+    return _paced_round_trips(rate_hz, cycles, lambda k: os.write(fd, frames[k % RAW_CYCLES]), await_sensor, wait)
 
 
-def raw_ping_pong(link: Any, rate_hz: float, cycles: int) -> np.ndarray:
+def raw_ping_pong(link: Any, rate_hz: float, cycles: int,
+                  wait: Callable[[int], None] = sleep_until_ns) -> np.ndarray:
     """The raw ping-pong on whichever wire ``link`` (a :class:`rtctl.link.DriverLink`) uses."""
     if hasattr(link, "bus"):
-        return raw_ping_pong_can(link.bus, rate_hz, cycles)
-    return raw_ping_pong_serial(link.port.fileno(), rate_hz, cycles)
+        return raw_ping_pong_can(link.bus, rate_hz, cycles, wait)
+    return raw_ping_pong_serial(link.port.fileno(), rate_hz, cycles, wait)
 
 
 def interleaved_io(cfg: RigConfig, duration_s: float, blocks: int = 4,
                    tick: Callable[[], None] | None = None) -> dict[str, Any]:
     """The raw ping-pong and the real control loop (ARMED: cycling with force 0), in
-    alternating blocks over the same link, so both see the same background load.
+    alternating blocks over the same link, so both see the same background load. Both
+    are paced by the loop's configured wait.
+
+    The first ``WARMUP_CYCLES`` of every block, raw and loop alike, are returned apart
+    (``*_warmup_ns``): they pay for the switch between the two (code and data gone cold,
+    the driver enabling), which the daemon's steady state never does; at ~125 cycles a
+    block they would be ~4% of the samples and set the p99.
 
     Between loop blocks the driver is disabled: a real driver's watchdog would trip
     while only SYNCs arrive."""
@@ -314,24 +331,35 @@ def interleaved_io(cfg: RigConfig, duration_s: float, blocks: int = 4,
 
     rate = cfg.loop.rate_hz
     block_s = duration_s / (2 * blocks)
+    spin_ns = int(cfg.loop.spin_us * 1000)
+    wait = (lambda d: spin_until_ns(d, spin_ns)) if cfg.loop.wake == "spin" else sleep_until_ns
     loop = ControlLoop(cfg, open_link(cfg.transport, cfg.rig.node_id))
     raw: list[np.ndarray] = []
+    loop_rows: list[tuple[int, int]] = []
     try:
         loop.handshake()
         for _ in range(blocks):
-            raw.append(raw_ping_pong(loop.link, rate, max(50, int(block_s * rate))))
+            raw.append(raw_ping_pong(loop.link, rate, max(50, int(block_s * rate)), wait))
+            start = loop.ring.head
             loop.arm()
             with GcGuard(cfg.realtime.gc):
                 loop.run(duration_s=block_s)
             loop.stop()
+            loop_rows.append((start, loop.ring.head))
             if tick is not None:
                 tick()
-        rows = min(loop.ring.head, loop.ring.rows)
-        data = loop.ring.data[:rows]
         c = loop.ring.index
-        return {"raw_ns": np.concatenate(raw),
-                "sensor_ns": data[:, c["sensor_latency_us"]] * 1e3,
-                "sync_to_command_ns": data[:, c["sync_to_command_us"]] * 1e3,
+        data = loop.ring.data
+
+        def column(name: str, warmup: bool) -> np.ndarray:
+            parts = [data[a:min(b, a + WARMUP_CYCLES)] if warmup else data[a + WARMUP_CYCLES:b] for a, b in loop_rows]
+            return np.concatenate([p[:, c[name]] for p in parts]) * 1e3
+
+        return {"raw_ns": np.concatenate([r[WARMUP_CYCLES:] for r in raw]),
+                "raw_warmup_ns": np.concatenate([r[:WARMUP_CYCLES] for r in raw]),
+                "sensor_ns": column("sensor_latency_us", False),
+                "sync_to_command_ns": column("sync_to_command_us", False),
+                "sync_to_command_warmup_ns": column("sync_to_command_us", True),
                 "overruns": int(loop.counters.overruns), "missing": int(loop.counters.sensors_missing)}
     finally:
         loop.link.close()
@@ -512,12 +540,15 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
     result["cyclictest"] = {**cyclictest, "lateness_us": summarize(h_cyc)} if h_cyc is not None else cyclictest
     raw_ns = io["raw_ns"]
     h_raw = histogram_of(raw_ns[raw_ns >= 0])
-    h_loop = histogram_of(io["sync_to_command_ns"][np.isfinite(io["sync_to_command_ns"])])
-    h_sensor = histogram_of(io["sensor_ns"][np.isfinite(io["sensor_ns"])])
+    h_loop = histogram_of(_finite(io["sync_to_command_ns"]))
+    h_sensor = histogram_of(_finite(io["sensor_ns"]))
     result["io_us"] = {"transport": io_description, "target": target, "blocks": IO_BLOCKS,
                        "sync_to_command": summarize(h_loop), "sync_to_sensor": summarize(h_sensor),
                        "raw_ping_pong": summarize(h_raw), "raw_missing": int(np.count_nonzero(raw_ns < 0)),
-                       "overruns": io["overruns"], "sensor_missing": io["missing"]}
+                       "overruns": io["overruns"], "sensor_missing": io["missing"],
+                       "warmup_cycles_per_block": WARMUP_CYCLES,
+                       "warmup": {"sync_to_command": summarize(histogram_of(_finite(io["sync_to_command_warmup_ns"]))),
+                                  "raw_ping_pong": summarize(histogram_of(io["raw_warmup_ns"][io["raw_warmup_ns"] >= 0]))}}
     ru1, steal1 = resource.getrusage(resource.RUSAGE_SELF), steal_ticks()
     result["context"] = {
         "kernel": platform.release(), "preemption": preemption_model(), "python": platform.python_version(),
@@ -618,6 +649,8 @@ def format_profile(r: dict[str, Any]) -> str:
         row("SYNC -> SENSOR", r["io_us"]["sync_to_sensor"]),
         row("SYNC -> SENSOR -> COMMAND", r["io_us"]["sync_to_command"]),
         row("raw ping-pong (same link)", r["io_us"]["raw_ping_pong"]),
+        row("  block warm-ups, loop", r["io_us"]["warmup"]["sync_to_command"]),
+        row("  block warm-ups, raw", r["io_us"]["warmup"]["raw_ping_pong"]),
     ]
     ratios = r["ratios"]
     if late.get("with_rt_sleep") is None:
@@ -641,5 +674,6 @@ def format_profile(r: dict[str, Any]) -> str:
     io = r["io_us"]
     lines.append(f"I/O over {io['transport']}, {io['blocks']} alternating blocks: loop {io['overruns']} overruns, "
                  f"{io['sensor_missing']} SENSOR missing; raw ping-pong {io.get('raw_missing', 0)} replies missing "
-                 "(both left out of their histograms)")
+                 f"(both left out of their histograms); the first {io['warmup_cycles_per_block']} cycles of every "
+                 "block are the warm-up rows, apart")
     return "\n".join(lines)

@@ -88,7 +88,10 @@ def test_interleaving_gives_every_block_its_share(monkeypatch):
     class FakeLoop:
         def __init__(self, cfg, link):
             self.link = link
-            self.ring = type("R", (), {"head": 0, "rows": 10, "data": np.zeros((10, 3)),
+            # every loop block writes 10 rows; a row's SYNC->COMMAND is its position in its block
+            data = np.zeros((40, 3))
+            data[:, 1] = np.tile(np.arange(10.0), 4)
+            self.ring = type("R", (), {"head": 0, "rows": 40, "data": data,
                                        "index": {"sensor_latency_us": 0, "sync_to_command_us": 1, "lateness_us": 2}})()
             self.counters = type("C", (), {"overruns": 0, "sensors_missing": 0})()
 
@@ -100,6 +103,7 @@ def test_interleaving_gives_every_block_its_share(monkeypatch):
 
         def run(self, duration_s):
             calls.append(("loop", round(duration_s, 3)))
+            self.ring.head += 10
 
         def stop(self):
             calls.append("stop")
@@ -110,7 +114,7 @@ def test_interleaving_gives_every_block_its_share(monkeypatch):
 
     monkeypatch.setattr("rtctl.loop.ControlLoop", FakeLoop)
     monkeypatch.setattr("rtctl.link.open_link", lambda transport, node: FakeLink())
-    monkeypatch.setattr(prof, "raw_ping_pong", lambda link, rate, cycles: (calls.append(("raw", cycles)),
+    monkeypatch.setattr(prof, "raw_ping_pong", lambda link, rate, cycles, wait: (calls.append(("raw", cycles)),
                                                                            np.full(cycles, 1000))[1])
     from rtctl.config import RigConfig
 
@@ -118,7 +122,12 @@ def test_interleaving_gives_every_block_its_share(monkeypatch):
     assert calls[0] == "hello" and calls[-1] == "close"
     body = calls[1:-1]
     assert body == [("raw", 100), "arm", ("loop", 0.1), "stop"] * 4
-    assert len(io["raw_ns"]) == 400
+    # the first WARMUP_CYCLES of every block, raw and loop, are kept apart
+    w = prof.WARMUP_CYCLES
+    assert len(io["raw_ns"]) == 4 * (100 - w) and len(io["raw_warmup_ns"]) == 4 * w
+    assert sorted(set(io["sync_to_command_warmup_ns"] / 1e3)) == list(range(w))
+    assert sorted(set(io["sync_to_command_ns"] / 1e3)) == list(range(w, 10))
+    assert len(io["sync_to_command_ns"]) == 4 * (10 - w)
 
 
 def test_raw_ping_pong_counts_only_the_reply_to_its_own_sync():
