@@ -13,7 +13,7 @@ Typical host cycle::
     bus.send(encode_can(Command(cycle=sensor.cycle, force=force_n), node_id))
 """
 
-from .can_codec import decode_can, encode_can
+from .can_codec import can_frame, decode_can, encode_can, is_classical_data_frame
 from .dbc import DBC_PATH, PROTOCOL_VERSION
 from .errors import (
     ChecksumError,
@@ -49,7 +49,14 @@ from .messages import (
     WatchdogConfig,
 )
 from .sequence import CYCLE_MODULUS, SequenceEvent, SequenceKind, SequenceTracker, cycle_delta, wire_cycle
-from .serial_framing import MAX_WIRE_FRAME, SerialStreamDecoder, SerialStreamStats, decode_serial_frame, encode_serial
+from .serial_framing import (
+    MAX_WIRE_FRAME,
+    SerialStreamDecoder,
+    SerialStreamStats,
+    decode_serial_frame,
+    encode_serial,
+    serial_frame,
+)
 from .unwrap import CountUnwrapper, DriverClockUnwrapper
 
 __all__ = [
@@ -59,6 +66,7 @@ __all__ = [
     "ProtocolError", "Sensor", "SequenceEvent", "SequenceKind", "SequenceTracker", "SerialStreamDecoder",
     "SerialStreamStats", "SetLimits", "SetWatchdog", "SignalValueError", "Status", "Sync", "UnknownMessageError",
     "VersionMismatchError", "VersionReport", "WatchdogAction", "WatchdogConfig",
-    "arbitration_id", "check_driver_version", "cycle_delta", "decode_can", "decode_serial_frame",
-    "encode_can", "encode_serial", "host_hello", "is_compatible", "split_arbitration_id", "wire_cycle",
+    "arbitration_id", "can_frame", "check_driver_version", "cycle_delta", "decode_can", "decode_serial_frame",
+    "encode_can", "encode_serial", "host_hello", "is_classical_data_frame", "is_compatible", "serial_frame",
+    "split_arbitration_id", "wire_cycle",
 ]

@@ -13,12 +13,24 @@ from .messages import Message
 def encode_can(msg: Message, node_id: int = 0) -> can.Message:
     """Build the CAN frame carrying ``msg`` for driver ``node_id`` (0..63)."""
     cmd_id, data = encode_payload(msg)
+    return can_frame(arbitration_id(node_id, cmd_id), data)
+
+
+def can_frame(arb_id: int, data: bytes) -> can.Message:
+    """The classical CAN data frame of already-encoded data bytes."""
     return can.Message(
-        arbitration_id=arbitration_id(node_id, cmd_id),
+        arbitration_id=arb_id,
         data=data,
         is_extended_id=False,
         check=False,  # our own ids and lengths are valid by construction; skip the cost
     )
+
+
+def is_classical_data_frame(frame: can.Message) -> bool:
+    """True for a frame ``decode_can`` would not reject for its kind: classical, data,
+    standard id, DLC agreeing with the data."""
+    return not (frame.is_remote_frame or frame.is_error_frame or frame.is_fd or frame.is_extended_id) \
+        and frame.data is not None and frame.dlc == len(frame.data)
 
 
 def decode_can(frame: can.Message) -> tuple[int, Message]:

@@ -73,7 +73,7 @@ def _plan_signal(signal: Signal, field: FieldSpec) -> _SignalPlan:
 class _CompiledMessage:
     """Encoder and decoder for one message type."""
 
-    __slots__ = ("_schema", "_length", "_encode_plan", "decode")
+    __slots__ = ("_schema", "_length", "_encode_plan", "decode", "decode_values", "encode_values")
 
     def __init__(self, schema: MessageSchema) -> None:
         self._schema = schema
@@ -88,13 +88,19 @@ class _CompiledMessage:
         )
 
         self.decode = self._generate_decoder(plans)  # type: ignore[method-assign]
+        self.decode_values = self._generate_decoder(plans, as_values=True)
+        self.encode_values = self._generate_encoder()
 
-    def _generate_decoder(self, plans: tuple[_SignalPlan, ...]) -> Callable[[Any], Message]:
+    def _generate_decoder(self, plans: tuple[_SignalPlan, ...], as_values: bool = False) -> Callable[[Any], Any]:
         """The decode plan unrolled into straight-line source for this message: for each
         signal, shift and mask, sign-extend, convert (cantools' own conversion), check the
         DBC range, convert to the field type; constants inlined, no loop, no per-field
         tuple unpacking, ``int()`` skipped on integer fields (the raw value already is
-        one): SENSOR 2.4 -> 1.8 us. Tested equal to cantools on random bytes, errors too."""
+        one): SENSOR 2.4 -> 1.8 us. Tested equal to cantools on random bytes, errors too.
+
+        ``as_values``: the same checks, but the result is the tuple of field values before
+        the field conversion (an enum or flag as its int), not a message object. The
+        control loop's SENSOR takes this path: the dataclass was half of a decode."""
         name = self._schema.dbc.name
         env: dict[str, Any] = {"_cls": self._schema.cls, "_LengthError": LengthError,
                                "_SignalValueError": SignalValueError, "_from_bytes": int.from_bytes}
@@ -116,14 +122,39 @@ class _CompiledMessage:
             lines.append(f"        raise _SignalValueError(f'{name}: value {{{x}}} outside [{{_lo{i}}}, {{_hi{i}}}]')")
             if p.field.to_field is int and p.identity:
                 continue  # already an int
+            if as_values and p.field.to_field is bool:
+                continue  # a flag within its range is a valid bool
             env[f"_field{i}"] = p.field.to_field
+            converted = f"_field{i}({x})" if as_values else f"{x} = _field{i}({x})"  # values: validate only
             lines += ["    try:",
-                      f"        {x} = _field{i}({x})",
+                      f"        {converted}",
                       "    except (KeyError, ValueError):",
                       f"        raise _SignalValueError(f'{name}: {{{x}}} is not a valid value') from None"]
-        lines.append(f"    return _cls({', '.join(f'x{i}' for i in range(len(plans)))})")
+        values = ", ".join(f"x{i}" for i in range(len(plans)))
+        lines.append(f"    return ({values},)" if as_values else f"    return _cls({values})")
         exec(compile("\n".join(lines), f"<fast_codec decode {name}>", "exec"), env)  # noqa: S102 - our own source
         return env["decode"]
+
+    def _generate_encoder(self) -> Callable[..., bytes]:
+        """``encode_values(*field values)``: :meth:`encode` without a message object, for the
+        loop's per-cycle COMMAND; the same conversions and checks, in the same order."""
+        names = [plan[0] for plan in self._encode_plan]
+        # A value that fails a check falls back to encode(cls(...)), which raises the codec's own error.
+        env: dict[str, Any] = {"_encode": self.encode, "_cls": self._schema.cls}
+        lines = [f"def encode_values({', '.join(names)}):", "    packed = 0"]
+        for i, (name, shift, mask, raw_lo, raw_hi, to_raw, choices, lowest, highest) in enumerate(self._encode_plan):
+            env.update({f"_to_raw{i}": to_raw, f"_choices{i}": choices, f"_lo{i}": lowest, f"_hi{i}": highest})
+            lines += ["    try:",
+                      f"        raw = _to_raw{i}({name})",
+                      f"        in_range = raw in _choices{i} or _lo{i} <= {name} <= _hi{i}",
+                      "    except (ValueError, OverflowError, TypeError):",
+                      f"        return _encode(_cls({', '.join(names)}))",
+                      f"    if not in_range or not {raw_lo} <= raw <= {raw_hi}:",
+                      f"        return _encode(_cls({', '.join(names)}))",
+                      f"    packed |= (raw & {mask}) << {shift}"]
+        lines.append(f"    return packed.to_bytes({self._length}, 'little')")
+        exec(compile("\n".join(lines), f"<fast_codec encode {self._schema.dbc.name}>", "exec"), env)  # noqa: S102
+        return env["encode_values"]
 
     def encode(self, msg: Message) -> bytes:
         packed = 0
@@ -162,6 +193,23 @@ def encode_payload(msg: Message) -> tuple[int, bytes]:
     if compiled is None:
         return cantools_codec.encode_payload(msg)
     return _CMD_ID_BY_TYPE[type(msg)], compiled.encode(msg)
+
+
+def field_names(cls: type) -> tuple[str, ...]:
+    """The field order of ``cls``'s value tuples."""
+    return tuple(f.name for f in SCHEMA_BY_TYPE[cls].fields)
+
+
+def values_decoder(cls: type) -> Callable[[Any], tuple]:
+    """The generated decoder of ``cls``'s data bytes into a tuple of field values, in the
+    field order of the message (enums and flags as ints); ProtocolError as ``decode_payload``."""
+    return _COMPILED_BY_TYPE[cls].decode_values
+
+
+def values_encoder(cls: type) -> Callable[..., bytes]:
+    """The generated encoder of ``cls``'s field values (positional, field order) into data
+    bytes, equal to ``encode_payload(cls(*values))[1]``."""
+    return _COMPILED_BY_TYPE[cls].encode_values
 
 
 def decode_payload(cmd_id: int, data: bytes | bytearray | memoryview) -> Message:

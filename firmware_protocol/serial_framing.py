@@ -55,7 +55,12 @@ def frame_crc(id_and_data: bytes) -> int:
 def encode_serial(msg: Message, node_id: int = 0) -> bytes:
     """Return the complete wire frame (delimiters included) for ``msg`` from/to ``node_id``."""
     cmd_id, data = encode_payload(msg)
-    body = arbitration_id(node_id, cmd_id).to_bytes(ID_BYTES, "little") + data
+    return serial_frame(arbitration_id(node_id, cmd_id).to_bytes(ID_BYTES, "little"), data)
+
+
+def serial_frame(id_bytes: bytes, data: bytes) -> bytes:
+    """The wire frame of already-encoded data bytes (``id_bytes``: the little-endian id)."""
+    body = id_bytes + data
     return DELIMITER + cobs.encode(body + frame_crc(body).to_bytes(CRC_BYTES, "big")) + DELIMITER
 
 
@@ -131,6 +136,15 @@ class SerialStreamDecoder:
         self.stats = SerialStreamStats()
         self._pending = b""  # bytes after the last delimiter
         self._discarding = False  # inside an oversize run: drop everything up to the next delimiter
+
+    @property
+    def between_frames(self) -> bool:
+        """True when no partial frame is pending: the next chunk starts afresh."""
+        return not self._pending and not self._discarding
+
+    def count_fast_frame(self) -> None:
+        """Count a frame its reader decoded itself (``njit_frames.SensorFrameReader``)."""
+        self.stats.frames += 1
 
     def feed(self, chunk: bytes | bytearray | memoryview) -> list[tuple[int, Message]]:
         """Consume ``chunk`` and return the ``(node_id, message)`` pairs completed by it, in order."""

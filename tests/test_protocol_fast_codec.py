@@ -87,3 +87,46 @@ def test_both_codecs_reject_unknown_cmd_ids(cmd_id):
     assert _outcome(fast_codec.decode_payload, cmd_id, b"") is _outcome(cantools_codec.decode_payload, cmd_id, b"")
     with pytest.raises(ProtocolError):
         fast_codec.decode_payload(cmd_id, b"\x00" * 8)
+
+
+# -- the value codecs: the loop's per-cycle SENSOR, SYNC and COMMAND without message objects --
+
+def _as_values(msg):
+    """A message's field values the way the value decoder gives them (enums and flags as ints)."""
+    return tuple(int(v) if isinstance(v, (bool, int)) else v
+                 for v in (getattr(msg, spec.name) for spec in SCHEMA_BY_TYPE[type(msg)].fields))
+
+
+@pytest.mark.parametrize("cls", ALL_MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_the_values_decoder_gives_the_decoders_fields_and_rejects_the_same_bytes(cls):
+    schema = SCHEMA_BY_TYPE[cls]
+    decode_values = fast_codec.values_decoder(cls)
+
+    @EQUIVALENCE
+    @given(data=st.one_of(st.binary(min_size=schema.length, max_size=schema.length), st.binary(max_size=12)))
+    def check(data):
+        reference = _outcome(cantools_codec.decode_payload, schema.cmd_id, data)
+        values = _outcome(decode_values, data)
+        if isinstance(reference, type):
+            assert values is reference  # the same ProtocolError subclass
+        else:
+            assert values == _as_values(reference)
+            assert [type(v) for v in values] == [type(v) for v in _as_values(reference)]
+
+    check()
+
+
+@pytest.mark.parametrize("cls", ALL_MESSAGE_TYPES, ids=lambda c: c.__name__)
+def test_the_values_encoder_rounds_and_rejects_exactly_like_the_message_encoder(cls):
+    fields = {spec.name: _any_value_for(cls, spec.name) for spec in SCHEMA_BY_TYPE[cls].fields}
+    encode_values = fast_codec.values_encoder(cls)
+
+    @EQUIVALENCE
+    @given(msg=st.builds(cls, **fields))
+    def check(msg):
+        values = [getattr(msg, spec.name) for spec in SCHEMA_BY_TYPE[cls].fields]
+        reference = _outcome(cantools_codec.encode_payload, msg)
+        expected = reference if isinstance(reference, type) else reference[1]
+        assert _outcome(encode_values, *values) == expected
+
+    check()
