@@ -1,0 +1,268 @@
+"""The host's per-cycle serial frames in Numba-compiled code: SENSOR in, COMMAND out.
+
+Why it exists: ``rtctl profile`` measured the control loop's SYNC -> COMMAND on a pty
+at 1.3-1.6x the raw ping-pong's p99, and the Python between SENSOR read and COMMAND
+written, measured in place, was ~16 us a cycle, ~5 us of it the SENSOR frame
+(``cobs.decode``, the CRC, the signal decoder) and ~3.5 us the COMMAND frame. Each of
+those is a handful of Python calls, slow when the cycle's code runs cache-cold. Here
+each is one call through a compiled entry point.
+
+What is and is not hand-written:
+* the layout (ids, bit positions, widths, signedness, scales, ranges) is read from
+  ``rig.dbc`` through cantools, as in :mod:`fast_codec`; nothing is restated here;
+* the CRC table is built with the standard library's ``binascii.crc_hqx`` (entry
+  ``b`` is the CRC of the single byte ``b`` from 0, which is what the table-driven
+  form needs), so only the six-line table walk is ours;
+* COBS is ours (the ``cobs`` library cannot be called from compiled code): ~20
+  lines, tested byte for byte against ``cobs.encode``/``cobs.decode`` and the
+  whole frames against :func:`encode_serial` / :class:`SerialStreamDecoder` on
+  random input. The libraries stay the reference and every other path's code.
+
+Both functions decline rather than raise: a frame that is not exactly one intact
+SENSOR, or a value a COMMAND cannot carry, returns None, and the caller takes the
+library path, which counts the frame or raises the codec's own error.
+"""
+
+from __future__ import annotations
+
+import binascii
+import math
+from typing import Any
+
+import numpy as np
+from numba import njit, types
+
+from .messages import Command, Sensor
+from .schema import SCHEMA_BY_TYPE
+from .serial_framing import CRC_INIT, ID_BYTES, MAX_WIRE_FRAME
+
+# entry b: CRC-16/IBM-3740 register after shifting byte b in from 0 (crc_hqx with init 0)
+CRC_TABLE = np.array([binascii.crc_hqx(bytes([b]), 0) for b in range(256)], dtype=np.int64)
+
+
+@njit(cache=True, nogil=True)
+def crc16(buf, start, end, table):
+    """CRC-16/IBM-3740 (init CRC_INIT, 0xFFFF) of ``buf[start:end]``, table-driven."""
+    crc = CRC_INIT
+    for i in range(start, end):
+        crc = ((crc << 8) & 0xFFFF) ^ table[((crc >> 8) ^ buf[i]) & 0xFF]
+    return crc
+
+
+@njit(cache=True, nogil=True)
+def cobs_decode(src, start, end, dst):
+    """COBS-decode ``src[start:end]`` into ``dst``; the decoded length, or -1 where the
+    ``cobs`` library raises DecodeError (a zero byte, a block past the end)."""
+    i = start
+    o = 0
+    while i < end:
+        code = src[i]
+        if code == 0:
+            return -1
+        i += 1
+        for _ in range(code - 1):
+            if i >= end:
+                return -1
+            b = src[i]
+            if b == 0:
+                return -1
+            dst[o] = b
+            o += 1
+            i += 1
+        if code < 0xFF and i < end:
+            dst[o] = 0
+            o += 1
+    return o
+
+
+@njit(cache=True, nogil=True)
+def cobs_encode(src, n, dst, start):
+    """COBS-encode ``src[:n]`` (n < 254) into ``dst`` from ``start``; the end index."""
+    code_at = start
+    o = start + 1
+    code = 1
+    for i in range(n):
+        b = src[i]
+        if b == 0:
+            dst[code_at] = code
+            code_at = o
+            o += 1
+            code = 1
+        else:
+            dst[o] = b
+            o += 1
+            code += 1
+    dst[code_at] = code
+    return o
+
+
+# -- SENSOR in -------------------------------------------------------------------------
+# int64 work array: [id lo, id hi, data bytes, signals, then per signal
+# (shift, mask, sign bit, raw lo, raw hi)], then the decoded values, one per signal.
+_SIG = 5
+
+
+@njit(cache=True, nogil=True)
+def sensor_from_frame(chunk, work, tmp, table):
+    """Decode ``chunk`` if it is exactly one intact SENSOR frame for the work array's id:
+    the values into the work array's tail, and the signal count returned; else 0."""
+    n = len(chunk)
+    if n < 4 or n > tmp.size + 2 or chunk[0] != 0 or chunk[n - 1] != 0:
+        return 0
+    m = cobs_decode(chunk, 1, n - 1, tmp)
+    data_len = work[2]
+    if m != ID_BYTES + data_len + 2:
+        return 0
+    body = m - 2
+    if crc16(tmp, 0, body, table) != (tmp[body] << 8 | tmp[body + 1]):
+        return 0
+    if tmp[0] != work[0] or tmp[1] != work[1]:
+        return 0
+    v = np.uint64(0)
+    for i in range(data_len):
+        v |= np.uint64(tmp[ID_BYTES + i]) << np.uint64(8 * i)
+    signals = work[3]
+    out = 4 + _SIG * signals
+    for s in range(signals):
+        p = 4 + _SIG * s
+        x = np.int64((v >> np.uint64(work[p])) & np.uint64(work[p + 1]))
+        if work[p + 2] != 0 and x & work[p + 2]:
+            x -= work[p + 1] + 1
+        if x < work[p + 3] or x > work[p + 4]:
+            return 0
+        work[out + s] = x
+    return signals
+
+
+def _sensor_plan(node_id: int) -> np.ndarray | None:
+    """The work array for SENSOR frames from ``node_id``, or None when some SENSOR signal
+    is not a plain integer the compiled decoder can check by its range alone."""
+    schema = SCHEMA_BY_TYPE[Sensor]
+    rows = []
+    for spec in schema.fields:
+        signal = schema.dbc.get_signal_by_name(spec.name)
+        conv = signal.conversion
+        if signal.byte_order != "little_endian" or signal.is_float or conv.scale != 1 or conv.offset != 0:
+            return None
+        lo, hi = math.ceil(spec.lowest), math.floor(spec.highest)
+        if isinstance(spec.to_field, type) and issubclass(spec.to_field, int) and spec.to_field not in (int, bool):
+            # an enum or flag field: every raw value in range must be a member
+            try:
+                for raw in range(lo, hi + 1):
+                    spec.to_field(raw)
+            except (KeyError, ValueError):
+                return None
+        rows.append((signal.start, (1 << signal.length) - 1,
+                     (1 << (signal.length - 1)) if signal.is_signed else 0, lo, hi))
+    arb = (node_id << 5 | schema.cmd_id).to_bytes(ID_BYTES, "little")
+    head = [arb[0], arb[1], schema.length, len(rows)]
+    return np.array(head + [x for row in rows for x in row] + [0] * len(rows), dtype=np.int64)
+
+
+class SensorFrameReader:
+    """Decode the cycle's SENSOR read for one node in one compiled call."""
+
+    def __init__(self, node_id: int) -> None:
+        plan = _sensor_plan(node_id)
+        self.available = plan is not None
+        self._work = plan if plan is not None else np.zeros(4, dtype=np.int64)
+        self._values = self._work[len(self._work) - int(self._work[3]):] if plan is not None else self._work[:0]
+        self._tmp = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
+        self._call = _entry(sensor_from_frame, (types.Bytes(types.uint8, 1, "C", readonly=True), _I64, _U8, _I64))
+        self._call(b"", self._work, self._tmp, CRC_TABLE)  # loaded from the cache now, not in a cycle
+
+    def read(self, chunk: bytes) -> tuple[int, ...] | None:
+        """The SENSOR's field values (field order, enums and flags as ints) when ``chunk``
+        is exactly one intact, in-range SENSOR frame from this node; else None."""
+        if not self.available or not self._call(chunk, self._work, self._tmp, CRC_TABLE):
+            return None
+        return tuple(self._values.tolist())
+
+
+# -- COMMAND out ------------------------------------------------------------------------
+# float64 work array: [signals, values (one per signal), id lo, id hi, data bytes, signals, then
+# per signal (shift, mask, scale, offset, lowest, highest, raw lo, raw hi)].
+_CSIG = 8
+
+
+@njit(cache=True, nogil=True)
+def command_frame(work, out, table, body):
+    """Encode the work array's values as one whole wire frame into ``out``; its length,
+    or 0 when a value is not finite or outside its signal (the library path raises)."""
+    signals = int(work[0])
+    head = 1 + signals
+    data_len = int(work[head + 2])
+    v = np.uint64(0)
+    for s in range(signals):
+        p = head + 4 + _CSIG * s
+        value = work[1 + s]
+        if not (work[p + 4] <= value <= work[p + 5]):  # NaN fails too
+            return 0
+        raw = np.int64(round((value - work[p + 3]) / work[p + 2]))
+        if raw < work[p + 6] or raw > work[p + 7]:
+            return 0
+        v |= (np.uint64(raw) & np.uint64(work[p + 1])) << np.uint64(work[p])
+    body[0] = np.uint8(work[head])
+    body[1] = np.uint8(work[head + 1])
+    for i in range(data_len):
+        body[ID_BYTES + i] = np.uint8((v >> np.uint64(8 * i)) & np.uint64(0xFF))
+    n = ID_BYTES + data_len
+    crc = crc16(body, 0, n, table)
+    body[n] = np.uint8(crc >> 8)
+    body[n + 1] = np.uint8(crc & 0xFF)
+    out[0] = 0
+    end = cobs_encode(body, n + 2, out, 1)
+    out[end] = 0
+    return end + 1
+
+
+def _command_plan(node_id: int) -> np.ndarray:
+    schema = SCHEMA_BY_TYPE[Command]
+    rows = []
+    for spec in schema.fields:
+        signal = schema.dbc.get_signal_by_name(spec.name)
+        conv = signal.conversion
+        if signal.byte_order != "little_endian" or signal.is_float or conv.choices:
+            raise ValueError(f"COMMAND.{spec.name} is not a plain linear integer signal")
+        raw_lo, raw_hi = (-(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1) if signal.is_signed \
+            else (0, (1 << signal.length) - 1)
+        rows.append((signal.start, (1 << signal.length) - 1, conv.scale, conv.offset,
+                     spec.lowest, spec.highest, raw_lo, raw_hi))
+    arb = (node_id << 5 | schema.cmd_id).to_bytes(ID_BYTES, "little")
+    return np.array([len(rows)] + [0.0] * len(rows) + [arb[0], arb[1], schema.length, len(rows)]
+                    + [x for row in rows for x in row], dtype=np.float64)
+
+
+class CommandFrameWriter:
+    """Build the cycle's COMMAND frame for one node in one compiled call."""
+
+    def __init__(self, node_id: int) -> None:
+        if tuple(spec.name for spec in SCHEMA_BY_TYPE[Command].fields) != ("cycle", "force"):
+            raise ValueError("COMMAND's fields are no longer (cycle, force): update frame()")
+        self._work = _command_plan(node_id)
+        self._out = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
+        self._body = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
+        self._view = memoryview(self._out)
+        self._call = _entry(command_frame, (_F64, _U8, _I64, _U8))
+        self.frame(0, 0.0)  # loaded from the cache now, not in a cycle
+
+    def frame(self, cycle: int, force: float) -> memoryview | None:
+        """The wire frame of COMMAND(cycle, force), a view valid until the next call; None
+        when the library encoder must handle (and reject) the values."""
+        work = self._work
+        work[1] = cycle
+        work[2] = force
+        n = self._call(work, self._out, CRC_TABLE, self._body)
+        return self._view[:n] if n else None
+
+
+_I64 = types.Array(types.int64, 1, "C")
+_U8 = types.Array(types.uint8, 1, "C")
+_F64 = types.Array(types.float64, 1, "C")
+
+
+def _entry(function: Any, sig: tuple) -> Any:
+    """The compiled entry point for ``sig``: no dispatcher type checks per call."""
+    if sig not in function.overloads:
+        function.compile(sig)
+    return function.overloads[sig].entry_point

@@ -1,0 +1,152 @@
+"""The compiled per-cycle frames equal the library path byte for byte: COBS against the
+``cobs`` library, the CRC against ``binascii``, whole SENSOR and COMMAND frames against
+encode_serial and the stream decoder, on random and corrupted input."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from cobs import cobs
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from firmware_protocol import (
+    Command,
+    ProtocolError,
+    Sensor,
+    SerialStreamDecoder,
+    Sync,
+    encode_serial,
+)
+from firmware_protocol.fast_codec import values_decoder
+from firmware_protocol.njit_frames import (
+    CRC_TABLE,
+    CommandFrameWriter,
+    SensorFrameReader,
+    cobs_decode,
+    cobs_encode,
+    crc16,
+)
+from firmware_protocol.serial_framing import frame_crc
+from firmware_protocol.strategies import messages_of
+
+MANY = settings(max_examples=1_500, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+NODE = 5
+
+
+@MANY
+@given(data=st.binary(max_size=64))
+def test_crc_equals_binascii(data):
+    buf = np.frombuffer(data, dtype=np.uint8)
+    assert crc16(buf, 0, len(buf), CRC_TABLE) == frame_crc(data)
+
+
+@MANY
+@given(data=st.binary(max_size=253))
+def test_cobs_encode_equals_the_library(data):
+    out = np.zeros(len(data) + 2, dtype=np.uint8)
+    end = cobs_encode(np.frombuffer(data, dtype=np.uint8), len(data), out, 0)
+    assert bytes(out[:end]) == cobs.encode(data)
+
+
+@MANY
+@given(data=st.one_of(st.binary(max_size=40), st.binary(max_size=30).map(cobs.encode)))
+def test_cobs_decode_equals_the_library_and_fails_where_it_raises(data):
+    out = np.zeros(len(data) + 1, dtype=np.uint8)
+    n = cobs_decode(np.frombuffer(data, dtype=np.uint8), 0, len(data), out)
+    try:
+        expected = cobs.decode(data)
+    except cobs.DecodeError:
+        assert n == -1
+    else:
+        assert n >= 0 and bytes(out[:n]) == expected
+
+
+def _one_byte_changed(frame: bytes) -> st.SearchStrategy[bytes]:
+    return st.tuples(st.integers(0, len(frame) - 1), st.integers(0, 255)).map(
+        lambda e: frame[:e[0]] + bytes([e[1]]) + frame[e[0] + 1:])
+
+
+_reader = SensorFrameReader(NODE)
+
+
+@MANY
+@given(msg=messages_of(Sensor))
+def test_every_sensor_frame_reads_as_the_decoder_reads_it(msg):
+    frame = encode_serial(msg, NODE)
+    (node, decoded), = SerialStreamDecoder().feed(frame)
+    assert node == NODE and _reader.read(frame) == values_decoder(Sensor)(_data_of(decoded))
+
+
+def _data_of(msg):
+    from firmware_protocol.fast_codec import encode_payload
+
+    return encode_payload(msg)[1]
+
+
+@MANY
+@given(chunk=st.one_of(
+    st.binary(max_size=30),
+    messages_of(Sensor).map(lambda m: encode_serial(m, NODE)).flatmap(_one_byte_changed),
+    st.sampled_from([encode_serial(Sync(cycle=3), NODE), encode_serial(Command(cycle=1, force=1.0), NODE)]),
+    messages_of(Sensor).map(lambda m: encode_serial(m, NODE + 1)),   # another node's
+    messages_of(Sensor).map(lambda m: encode_serial(m, NODE) * 2),   # two frames in one read
+    st.binary(min_size=8, max_size=8).map(lambda d: b"\x00" + cobs.encode(_sensor_body(d)) + b"\x00"),  # any data
+))
+def test_the_reader_accepts_exactly_one_intact_sensor_frame_and_declines_the_rest(chunk):
+    """Whenever the stream decoder finds anything but exactly one valid SENSOR from this node
+    in the chunk, the reader declines (and the link takes the decoder's path); otherwise both
+    give the same values."""
+    decoded = SerialStreamDecoder().feed(chunk)
+    one_sensor = (len(decoded) == 1 and decoded[0][0] == NODE and isinstance(decoded[0][1], Sensor)
+                  and chunk[:1] == b"\x00" and chunk[-1:] == b"\x00" and chunk[1:-1].count(0) == 0)
+    got = _reader.read(chunk)
+    if one_sensor:
+        assert got == values_decoder(Sensor)(_data_of(decoded[0][1]))
+    else:
+        assert got is None
+
+
+def _sensor_body(data: bytes) -> bytes:
+    """id + data + CRC of a SENSOR from NODE with arbitrary data bytes (values maybe out of range)."""
+    from firmware_protocol.schema import SCHEMA_BY_TYPE
+
+    body = (NODE << 5 | SCHEMA_BY_TYPE[Sensor].cmd_id).to_bytes(2, "little") + data
+    return body + frame_crc(body).to_bytes(2, "big")
+
+
+def test_an_out_of_range_state_is_declined():
+    data = bytearray(_data_of(Sensor(cycle=1, cart_counts=0, pend_counts=0, driver_time_us=0,
+                                     state=0, command_missed=False, watchdog_armed=False)))
+    data[7] |= 0x30  # state = 3
+    with pytest.raises(ProtocolError):
+        values_decoder(Sensor)(bytes(data))
+    assert _reader.read(b"\x00" + cobs.encode(_sensor_body(bytes(data))) + b"\x00") is None
+
+
+_writer = CommandFrameWriter(NODE)
+
+
+@MANY
+@given(msg=messages_of(Command))
+def test_every_command_frame_equals_encode_serial(msg):
+    assert bytes(_writer.frame(msg.cycle, msg.force)) == encode_serial(msg, NODE)
+
+
+@MANY
+@given(cycle=st.integers(-5, 70000), force=st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                                                       st.floats(-16.6, 16.6)))
+def test_the_writer_rounds_like_the_codec_and_declines_what_the_codec_rejects(cycle, force):
+    try:
+        expected = encode_serial(Command(cycle=cycle, force=force), NODE)
+    except ProtocolError:
+        assert _writer.frame(cycle, force) is None
+    else:
+        assert bytes(_writer.frame(cycle, force)) == expected
+
+
+def test_rounding_at_half_steps_is_the_codecs():
+    for force in (0.0005, 0.0015, -0.0025, 16.4995, math.nextafter(0.0005, 1.0)):
+        assert bytes(_writer.frame(9, force)) == encode_serial(Command(cycle=9, force=force), NODE), force
