@@ -13,15 +13,23 @@ Layout of the state buffer (views are exposed as attributes)::
     [n, m, diff_alpha, rate_hz, use_kalman, delay, measured]  header
     xhat (2n)  xdiff (2n)  xctl (2n)  y (n)  y_prev (n)
     applied (m)  applied_before (m)  pred (2n)
+    [channels, restart]  then per encoder channel:
+    [y index, scale, offset counts, modulus, value, last raw, seen, raw]
 
 ``applied`` is the force over the current period, ``applied_before`` over the
 one before; ``xctl`` is what the controller sees: the chosen estimate, predicted
 one period on when the SENSOR is a period old (``delay = 1``).
+
+The encoder channels let the loop hand over a SENSOR's raw wrapped counts:
+``counts_step`` unwraps them (as ``firmware_protocol.CountUnwrapper``), scales
+them into ``y`` and (re)starts the estimates on the first measurement after
+arming, inside the same compiled call (the two unwrappers were ~1.5 us of the
+cycle in Python).
 """
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 from numba import njit, types
@@ -90,16 +98,68 @@ def estimate_step(s, mats):
         _predict_update(s, o_xctl, o_y, o_applied, mats, n, m, False, o_pred)
 
 
+CHANNEL = 8  # slots per encoder channel
+_IDX, _SCALE, _OFFSET, _MODULUS, _VALUE, _LAST, _SEEN, _RAW = range(CHANNEL)
+
+
+@njit(cache=True, nogil=True)
+def counts_step(s, mats):
+    """Unwrap each channel's raw count into y, restart the estimates there if asked, then
+    ``estimate_step`` with y measured."""
+    n = int(s[0])
+    m = int(s[1])
+    nx = 2 * n
+    o_xhat = HEADER
+    o_xdiff = o_xhat + nx
+    o_y = o_xdiff + 2 * nx
+    o_yprev = o_y + n
+    o_enc = HEADER + 4 * nx + 2 * n + 2 * m
+    for c in range(int(s[o_enc])):
+        o = o_enc + 2 + CHANNEL * c
+        raw = int(s[o + _RAW])
+        if s[o + _SEEN] == 0.0:
+            value = raw  # the first sample at face value
+            s[o + _SEEN] = 1.0
+        else:
+            modulus = int(s[o + _MODULUS])
+            half = modulus // 2
+            value = int(s[o + _VALUE]) + (raw - int(s[o + _LAST]) + half) % modulus - half
+        s[o + _VALUE] = value
+        s[o + _LAST] = raw
+        s[o_y + int(s[o + _IDX])] = (value - s[o + _OFFSET]) * s[o + _SCALE]
+    if s[o_enc + 1] != 0.0:
+        for i in range(n):
+            s[o_xhat + i] = s[o_y + i]
+            s[o_xhat + n + i] = 0.0
+            s[o_xdiff + i] = s[o_y + i]
+            s[o_xdiff + n + i] = 0.0
+            s[o_yprev + i] = s[o_y + i]
+        s[o_enc + 1] = 0.0
+    s[_MEASURED] = 1.0
+    estimate_step(s, mats)
+
+
 class CycleEstimator:
     """The loop's estimator buffers and its one compiled call per cycle."""
 
     def __init__(self, kf: KalmanDesign, n: int, *, diff_alpha: float, rate_hz: float,
-                 use_kalman: bool, delay_cycles: int) -> None:
+                 use_kalman: bool, delay_cycles: int,
+                 encoders: tuple[tuple[int, float, int, int], ...] = ()) -> None:
+        """``encoders``: for :meth:`update_counts`, one ``(y index, units per count, offset
+        counts, wire bits)`` per channel; y[index] = (unwrapped count - offset) x units."""
         m = kf.Bd.shape[1]
         nx = 2 * n
         self.n, self.m = n, m
-        self.state = np.zeros(HEADER + 4 * nx + 2 * n + 2 * m)
+        o_enc = HEADER + 4 * nx + 2 * n + 2 * m
+        self.state = np.zeros(o_enc + 2 + CHANNEL * len(encoders))
         self.state[:_MEASURED] = [n, m, diff_alpha, rate_hz, 1.0 if use_kalman else 0.0, float(delay_cycles)]
+        self.state[o_enc] = len(encoders)
+        self._o_restart = o_enc + 1
+        self._o_raw = [o_enc + 2 + CHANNEL * c + _RAW for c in range(len(encoders))]
+        for c, (index, scale, offset, bits) in enumerate(encoders):
+            o = o_enc + 2 + CHANNEL * c
+            self.state[o + _IDX], self.state[o + _SCALE], self.state[o + _OFFSET] = index, scale, offset
+            self.state[o + _MODULUS] = 1 << bits
         self.mats = np.ascontiguousarray(np.concatenate([kf.Ad.ravel(), kf.Bd.ravel(), kf.L.ravel(), kf.tau_eq]),
                                          dtype=np.float64)
         views, offset = {}, HEADER
@@ -110,8 +170,11 @@ class CycleEstimator:
         self.xhat, self.xdiff, self.xctl = views["xhat"], views["xdiff"], views["xctl"]
         self.y, self.y_prev = views["y"], views["y_prev"]
         self.applied, self.applied_before = views["applied"], views["applied_before"]
-        self._step = _entry_point()
-        self._step(self.state.copy(), self.mats)  # load from the cache now, not in the first cycle
+        self._step = _entry_point(estimate_step)
+        self._counts_step = _entry_point(counts_step)
+        # load both from the cache now, not in the first cycles
+        self._step(self.state.copy(), self.mats)
+        self._counts_step(self.state.copy(), self.mats)
 
     def start(self) -> None:
         """First measurement in ``y``: both estimates start there, at rest."""
@@ -127,10 +190,20 @@ class CycleEstimator:
         self.state[_MEASURED] = 1.0 if measured else 0.0
         self._step(self.state, self.mats)
 
+    def update_counts(self, first: int, second: int, restart: bool) -> None:
+        """One measured cycle from the two encoder channels' raw wire counts (in the order
+        of ``encoders``); ``restart``: the estimates start afresh at this measurement."""
+        s = self.state
+        s[self._o_raw[0]] = first
+        s[self._o_raw[1]] = second
+        if restart:
+            s[self._o_restart] = 1.0
+        self._counts_step(s, self.mats)
 
-def _entry_point() -> Callable[[np.ndarray, np.ndarray], None]:
+
+def _entry_point(function: Any) -> Callable[[np.ndarray, np.ndarray], None]:
     arr = types.Array(types.float64, 1, "C")
     sig = (arr, arr)
-    if sig not in estimate_step.overloads:
-        estimate_step.compile(sig)
-    return estimate_step.overloads[sig].entry_point
+    if sig not in function.overloads:
+        function.compile(sig)
+    return function.overloads[sig].entry_point

@@ -72,3 +72,34 @@ def test_packed_step_matches_the_written_out_filter(use_kalman, delay):
             np.testing.assert_allclose(got, ref[k], rtol=1e-12, atol=1e-12)
         est.applied_before[0], est.applied[0] = est.applied[0], forces[k]
     assert started and np.any(est.xhat[n:] != 0.0)
+
+
+def test_counts_step_unwraps_scales_and_restarts_like_the_python_path():
+    """update_counts(raw cart, raw pend, restart) equals CountUnwrapper on each channel, the
+    scaling into y, start() when restarting, and update(measured=True); across wraps of
+    the 16-bit fields and a restart in the middle (the unwrappers carry on through it)."""
+    import firmware_protocol as fp
+
+    plant = plants.get("cartpole")
+    n, dt = plant.n, 1e-3
+    kf = design_kalman(plant, dt, np.array([1 / 51200, 2 * np.pi / 2048]), accel_noise=0.03)
+    scales, offset = (1 / 51200, -2 * np.pi / 2048), 1024
+    kwargs = dict(diff_alpha=0.1, rate_hz=1 / dt, use_kalman=True, delay_cycles=0)
+    fast = CycleEstimator(kf, n, encoders=((0, scales[0], 0, 16), (1, scales[1], offset, 16)), **kwargs)
+    slow = CycleEstimator(kf, n, **kwargs)
+    cart_u, pend_u = fp.CountUnwrapper(16), fp.CountUnwrapper(16)
+    rng = np.random.default_rng(7)
+    true = np.cumsum(rng.integers(-9000, 9000, (600, 2)), axis=0) + [32000, -32000]  # wraps many times
+    wire = (true + 32768) % 65536 - 32768
+    assert np.ptp(true[:, 0]) > 65536 and np.ptp(true[:, 1]) > 65536
+    for k, (cart, pend) in enumerate(wire):
+        restart = k in (0, 300)
+        fast.update_counts(int(cart), int(pend), restart)
+        slow.y[0] = cart_u.update(int(cart)) * scales[0]
+        slow.y[1] = (pend_u.update(int(pend)) - offset) * scales[1]
+        if restart:
+            slow.start()
+        slow.update(measured=True)
+        assert np.array_equal(fast.y, slow.y), k
+        assert np.array_equal(fast.xhat, slow.xhat) and np.array_equal(fast.xctl, slow.xctl), k
+    assert cart_u.value == true[-1, 0] - true[0, 0] + wire[0, 0]
