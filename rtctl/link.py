@@ -17,6 +17,9 @@ from typing import Protocol
 
 import firmware_protocol as fp
 from firmware_protocol.dbc import dbc_message
+from firmware_protocol.fast_codec import encode_payload, field_names, values_decoder, values_encoder
+from firmware_protocol.njit_frames import CommandFrameWriter, SensorFrameReader
+from firmware_protocol.schema import SCHEMA_BY_TYPE
 
 from .config import TransportSection
 
@@ -24,6 +27,25 @@ from .config import TransportSection
 DRIVER_MESSAGES: tuple[type, ...] = tuple(
     cls for cls in fp.ALL_MESSAGE_TYPES if "DRIVER" in (dbc_message(cls.DBC_NAME).senders or [])
 )
+
+# The per-cycle messages without message objects (send_sync, recv_cycle, send_command):
+# ~2 us of dataclasses and generic dispatch each, inside the SYNC -> COMMAND window. A
+# SENSOR is the tuple of its field values in this order; SYNC and COMMAND are built
+# from their values.
+SENSOR_FIELDS: tuple[str, ...] = field_names(fp.Sensor)
+SensorValues = tuple
+_decode_sensor = values_decoder(fp.Sensor)
+_encode_command = values_encoder(fp.Command)
+_encode_sync = values_encoder(fp.Sync)
+_SENSOR_CMD_ID = SCHEMA_BY_TYPE[fp.Sensor].cmd_id
+_COMMAND_CMD_ID = SCHEMA_BY_TYPE[fp.Command].cmd_id
+_SYNC_CMD_ID = SCHEMA_BY_TYPE[fp.Sync].cmd_id
+
+
+def sensor_values(msg: fp.Sensor) -> SensorValues:
+    """A decoded SENSOR as the tuple ``recv_cycle`` gives (through its own data bytes, so
+    both paths give the same values)."""
+    return _decode_sensor(encode_payload(msg)[1])
 
 
 @dataclass
@@ -40,6 +62,15 @@ class DriverLink(Protocol):
     def send(self, msg: fp.Message) -> None: ...
 
     def recv(self, timeout_s: float) -> fp.Message | None: ...
+
+    def recv_cycle(self, timeout_s: float) -> SensorValues | fp.Message | None:
+        """As ``recv``, but a SENSOR comes as its field values (``SENSOR_FIELDS`` order)."""
+
+    def send_command(self, cycle: int, force: float) -> None:
+        """Send COMMAND(cycle, force), as ``send(fp.Command(cycle=cycle, force=force))``."""
+
+    def send_sync(self, cycle: int) -> None:
+        """Send SYNC(cycle), as ``send(fp.Sync(cycle=cycle))``."""
 
     def close(self) -> None: ...
 
@@ -82,15 +113,32 @@ class CanLink:
             bus = can.Bus(**kwargs)
         self.bus = bus
         self._logger = can.Logger(transport.can_log) if transport.can_log else None
+        self._sensor_id = fp.arbitration_id(node_id, _SENSOR_CMD_ID)
+        self._command_id = fp.arbitration_id(node_id, _COMMAND_CMD_ID)
+        self._sync_id = fp.arbitration_id(node_id, _SYNC_CMD_ID)
 
     def send(self, msg: fp.Message) -> None:
-        frame = fp.encode_can(msg, self.node_id)
+        self._send_frame(fp.encode_can(msg, self.node_id))
+
+    def send_command(self, cycle: int, force: float) -> None:
+        self._send_frame(fp.can_frame(self._command_id, _encode_command(cycle, force)))
+
+    def send_sync(self, cycle: int) -> None:
+        self._send_frame(fp.can_frame(self._sync_id, _encode_sync(cycle)))
+
+    def _send_frame(self, frame: object) -> None:
         self.bus.send(frame)
         self.stats.sent += 1
         if self._logger is not None:
             self._logger.on_message_received(frame)
 
     def recv(self, timeout_s: float) -> fp.Message | None:
+        return self._receive(timeout_s, False)
+
+    def recv_cycle(self, timeout_s: float) -> SensorValues | fp.Message | None:
+        return self._receive(timeout_s, True)
+
+    def _receive(self, timeout_s: float, sensor_as_values: bool) -> SensorValues | fp.Message | None:
         deadline = time.monotonic() + max(timeout_s, 0.0)
         while True:
             remaining = deadline - time.monotonic()
@@ -99,15 +147,24 @@ class CanLink:
                 return None
             if self._logger is not None:
                 self._logger.on_message_received(frame)
-            try:
-                node, msg = fp.decode_can(frame)
-            except fp.ProtocolError:
-                self.stats.malformed += 1
-            else:
-                if node == self.node_id and isinstance(msg, DRIVER_MESSAGES):
+            if sensor_as_values and frame.arbitration_id == self._sensor_id and fp.is_classical_data_frame(frame):
+                try:
+                    values = _decode_sensor(frame.data)
+                except fp.ProtocolError:
+                    self.stats.malformed += 1
+                else:
                     self.stats.received += 1
-                    return msg
-                self.stats.foreign += 1
+                    return values
+            else:
+                try:
+                    node, msg = fp.decode_can(frame)
+                except fp.ProtocolError:
+                    self.stats.malformed += 1
+                else:
+                    if node == self.node_id and isinstance(msg, DRIVER_MESSAGES):
+                        self.stats.received += 1
+                        return sensor_values(msg) if sensor_as_values and isinstance(msg, fp.Sensor) else msg
+                    self.stats.foreign += 1
             if remaining <= 0:
                 return None
 
@@ -129,9 +186,24 @@ class SerialLink:
         self._fd = self.port.fileno()
         self.decoder = fp.SerialStreamDecoder()
         self.pending: deque[fp.Message] = deque()
+        # the cycle's SENSOR and COMMAND frames in compiled code; the library path is the fallback
+        self._sensor_reader = SensorFrameReader(node_id)
+        self._command_writer = CommandFrameWriter(node_id)
+        self._command_id = fp.arbitration_id(node_id, _COMMAND_CMD_ID).to_bytes(2, "little")
+        self._sync_id = fp.arbitration_id(node_id, _SYNC_CMD_ID).to_bytes(2, "little")
 
     def send(self, msg: fp.Message) -> None:
-        frame = fp.encode_serial(msg, self.node_id)
+        self._write(fp.encode_serial(msg, self.node_id))
+
+    def send_command(self, cycle: int, force: float) -> None:
+        frame = self._command_writer.frame(cycle, force)
+        # None: a value the frame cannot carry; the library encoder raises the codec's error
+        self._write(frame if frame is not None else fp.serial_frame(self._command_id, _encode_command(cycle, force)))
+
+    def send_sync(self, cycle: int) -> None:
+        self._write(fp.serial_frame(self._sync_id, _encode_sync(cycle)))
+
+    def _write(self, frame: bytes | memoryview) -> None:
         # One os.write on the descriptor: pyserial's blocking write follows every write
         # with a select() for writability, which cost ~15 us a frame on the pty
         # (profiled). A frame is 10-20 bytes, so a short write only happens when the
@@ -154,6 +226,12 @@ class SerialLink:
         self.stats.malformed = self.decoder.stats.rejected
 
     def recv(self, timeout_s: float) -> fp.Message | None:
+        return self._receive(timeout_s, False)
+
+    def recv_cycle(self, timeout_s: float) -> SensorValues | fp.Message | None:
+        return self._receive(timeout_s, True)
+
+    def _receive(self, timeout_s: float, sensor_as_values: bool) -> SensorValues | fp.Message | None:
         # select() on the descriptor rather than pyserial's timeout: setting
         # ``port.timeout`` reconfigures the tty (a tcsetattr) on every call.
         deadline = time.monotonic() + max(timeout_s, 0.0)
@@ -162,10 +240,23 @@ class SerialLink:
             remaining = max(deadline - time.monotonic(), 0.0)
             ready, _, _ = select.select([fd], [], [], remaining)
             if ready:
-                self._feed(os.read(fd, 4096))
+                chunk = os.read(fd, 4096)
+                if sensor_as_values and self.decoder.between_frames:
+                    # The cycle's read is nearly always exactly our SENSOR frame: decode it
+                    # straight to values. Anything else takes the stream decoder's path,
+                    # which also counts what was wrong.
+                    values = self._sensor_reader.read(chunk)
+                    if values is not None:
+                        self.decoder.count_fast_frame()
+                        self.stats.received += 1
+                        return values
+                self._feed(chunk)
             elif remaining <= 0.0:
                 break
-        return self.pending.popleft() if self.pending else None
+        if not self.pending:
+            return None
+        msg = self.pending.popleft()
+        return sensor_values(msg) if sensor_as_values and isinstance(msg, fp.Sensor) else msg
 
     def close(self) -> None:
         self.port.close()

@@ -27,6 +27,7 @@ import numpy as np
 
 import firmware_protocol as fp
 import plants
+from firmware_protocol.unwrap import CART_COUNT_BITS, PEND_COUNT_BITS
 
 from .config import RigConfig
 from .cycle_estimator import CycleEstimator
@@ -34,11 +35,16 @@ from .estimate import design_kalman
 from .gains import load_controller
 from .kernel import load_kernel
 from .layout import STATUS_OK
-from .link import DriverLink
+from .link import SENSOR_FIELDS, DriverLink, SensorValues
 from .realtime import monotonic_ns, sleep_until_ns, spin_until_ns
 from .reference import Reference
 from .supervisor import Fault, Supervisor
 from .telemetry import TelemetryRing, columns_for
+
+
+# Where each SENSOR field sits in the values the link gives for it
+S_CYCLE, S_CART, S_PEND, S_TIME, S_STATE = (SENSOR_FIELDS.index(name) for name in
+                                            ("cycle", "cart_counts", "pend_counts", "driver_time_us", "state"))
 
 
 class Mode(enum.IntEnum):
@@ -107,16 +113,17 @@ class ControlLoop:
         tau_f = cfg.estimator.difference_filter_ms * 1e-3
         self.estimator = CycleEstimator(kf, n, diff_alpha=1.0 if tau_f <= 0 else cfg.dt / (tau_f + cfg.dt),
                                         rate_hz=cfg.loop.rate_hz, use_kalman=cfg.estimator.kind == "kalman",
-                                        delay_cycles=cfg.loop.sensor_delay_cycles)
+                                        delay_cycles=cfg.loop.sensor_delay_cycles,
+                                        encoders=((self.ix, self.metres_per_count, 0, CART_COUNT_BITS),
+                                                  (self.ith, self.rad_per_count, enc.pend_offset_counts,
+                                                   PEND_COUNT_BITS)))
         est = self.estimator
         # views into the estimator's packed buffer
         self.xhat, self.xdiff, self.xctl, self.y = est.xhat, est.xdiff, est.xctl, est.y
         self.applied = est.applied                # force over the current period (sent this cycle)
         self.applied_before = est.applied_before  # force over the period before
         self.delay = cfg.loop.sensor_delay_cycles
-        self.early_sensor: fp.Sensor | None = None
-        self.cart_unwrap = fp.CountUnwrapper()
-        self.pend_unwrap = fp.CountUnwrapper()
+        self.early_sensor: SensorValues | None = None
         self.supervisor = Supervisor(cfg, self.ix, self.ith)
         self.reference = Reference(cfg.reference, cfg.dt)
         self.ring = TelemetryRing(columns_for(self.plant.state_names, self.plant.n2), cfg.telemetry.ring_rows)
@@ -237,43 +244,38 @@ class ControlLoop:
         return self.mode in (Mode.ARMED, Mode.CATCHING, Mode.RUNNING)
 
     # -- one cycle --------------------------------------------------------------------------
-    def _estimate(self, sensor: fp.Sensor | None) -> None:
+    def _estimate(self, sensor: SensorValues | None) -> None:
         """Fold the SENSOR of cycle k - delay into the estimate; leave in ``xctl`` the
         state at this cycle's deadline (predicted one period on when delay = 1)."""
         if sensor is not None:
-            cart = self.cart_unwrap.update(sensor.cart_counts)
-            pend = self.pend_unwrap.update(sensor.pend_counts) - self.cfg.encoders.pend_offset_counts
-            self.y[self.ix] = cart * self.metres_per_count
-            self.y[self.ith] = pend * self.rad_per_count
-            if not self.have_estimate:
-                self.estimator.start()
-                self.have_estimate = True
-            self.estimator.update(measured=True)
+            # unwrapped, scaled into y, (re)started after arming, estimated: one compiled call
+            self.estimator.update_counts(sensor[S_CART], sensor[S_PEND], not self.have_estimate)
+            self.have_estimate = True
         elif self.have_estimate:
             self.estimator.update(measured=False)  # no measurement this cycle: predict only
 
-    def _wait_sensor(self, k_wire: int, until_ns: int) -> fp.Sensor | None:
+    def _wait_sensor(self, k_wire: int, until_ns: int) -> SensorValues | None:
         early = self.early_sensor
         if early is not None:
             self.early_sensor = None
-            if early.cycle == k_wire:
+            if early[S_CYCLE] == k_wire:
                 return early
         while True:
             remaining = (until_ns - monotonic_ns()) * 1e-9
             if remaining <= 0:
                 return None
-            msg = self.link.recv(remaining)
-            if msg is None:
+            got = self.link.recv_cycle(remaining)
+            if got is None:
                 return None
-            if isinstance(msg, fp.Sensor):
-                if msg.cycle == k_wire:
-                    return msg
-                if fp.cycle_delta(msg.cycle, k_wire) > 0:
-                    self.early_sensor = msg  # already the next cycle's (delay mode): keep it
+            if type(got) is tuple:  # a SENSOR's values
+                if got[S_CYCLE] == k_wire:
+                    return got
+                if fp.cycle_delta(got[S_CYCLE], k_wire) > 0:
+                    self.early_sensor = got  # already the next cycle's (delay mode): keep it
                 else:
                     self.counters.sensors_stale += 1
             else:
-                self._absorb(msg)
+                self._absorb(got)
 
     def cycle(self, deadline_ns: int, wake_ns: int, period_ns: int) -> tuple[bool, int]:
         """One control cycle (the loop has already waited for ``deadline_ns``).
@@ -283,7 +285,7 @@ class ControlLoop:
         cfg = self.cfg
         k = self.k
         k_wire = fp.wire_cycle(k)
-        self.link.send(fp.Sync(cycle=k_wire))
+        self.link.send_sync(k_wire)
         sync_ns = monotonic_ns()
         sensor = self._wait_sensor(fp.wire_cycle(k - self.delay),
                                    deadline_ns + int(cfg.loop.sensor_timeout_fraction * cfg.dt * 1e9))
@@ -294,7 +296,7 @@ class ControlLoop:
         self._estimate(sensor)
         if sensor is not None and self.cycling:
             expect_enabled = self.mode in (Mode.CATCHING, Mode.RUNNING) and k > 50
-            self.supervisor.driver(sensor.state.name, self.driver.faults, expect_enabled, k)
+            self.supervisor.driver(sensor[S_STATE], self.driver.faults, expect_enabled, k)
         x = self.xctl
         buf = self.buf
         status = STATUS_OK
@@ -325,7 +327,7 @@ class ControlLoop:
         # when there is something fresh to act on (the SENSOR it answers, or in delay
         # mode the estimate predicted to this cycle).
         if (sensor is not None or (self.delay and self.have_estimate)) and self.mode != Mode.FAULT:
-            self.link.send(fp.Command(cycle=k_wire, force=force))
+            self.link.send_command(k_wire, force)
             command_ns = monotonic_ns()
         self.applied_before[0] = self.applied[0]
         self.applied[0] = force
@@ -345,9 +347,9 @@ class ControlLoop:
         row[c["sync_to_command_us"]] = (command_ns - sync_ns) * 1e-3
         row[c["cycle_us"]] = (end_ns - wake_ns) * 1e-3
         if sensor is not None:
-            row[c["cart_counts"]] = sensor.cart_counts
-            row[c["pend_counts"]] = sensor.pend_counts
-            row[c["driver_time_us"]] = sensor.driver_time_us
+            row[c["cart_counts"]] = sensor[S_CART]
+            row[c["pend_counts"]] = sensor[S_PEND]
+            row[c["driver_time_us"]] = sensor[S_TIME]
         else:
             row[c["cart_counts"]] = row[c["pend_counts"]] = row[c["driver_time_us"]] = math.nan
         row[self.col_est:self.col_est + 2 * self.n] = self.xhat

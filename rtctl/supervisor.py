@@ -12,8 +12,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from firmware_protocol import DriverState
+
 from .config import RigConfig
 from .layout import STATUS_NAMES, STATUS_OK
+
+
+_FAULT, _ENABLED = int(DriverState.FAULT), int(DriverState.ENABLED)  # plain ints: compared every cycle
 
 
 @dataclass(frozen=True)
@@ -67,11 +72,12 @@ class Supervisor:
             return self.trip(f"control kernel: {STATUS_NAMES.get(kernel_status, kernel_status)}", cycle)
         return None
 
-    def driver(self, state_name: str, faults: str, expected_enabled: bool, cycle: int) -> Fault | None:
-        if state_name == "FAULT":
+    def driver(self, state: int, faults: str, expected_enabled: bool, cycle: int) -> Fault | None:
+        """The driver's state from this cycle's SENSOR (a ``DriverState`` value)."""
+        if state == _FAULT:
             return self.trip(f"driver fault: {faults or 'unspecified'}", cycle)
-        if expected_enabled and state_name != "ENABLED":
-            return self.trip(f"driver left ENABLED (now {state_name})", cycle)
+        if expected_enabled and state != _ENABLED:
+            return self.trip(f"driver left ENABLED (now {DriverState(state).name})", cycle)
         return None
 
     def reset(self) -> None:

@@ -1,0 +1,125 @@
+"""The link's per-cycle calls (send_sync, recv_cycle, send_command) put the same bytes on
+the wire and read the same values as the message path, over a real pty and a real
+python-can bus, and leave everything else to the message path."""
+
+from __future__ import annotations
+
+import os
+import tty
+import uuid
+
+import can
+import pytest
+
+import firmware_protocol as fp
+from rtctl.config import TransportSection
+from rtctl.link import SENSOR_FIELDS, CanLink, SerialLink, sensor_values
+
+NODE = 3
+SENSOR = fp.Sensor(cycle=65535, cart_counts=-32768, pend_counts=1234, driver_time_us=4095,
+                   state=fp.DriverState.ENABLED, command_missed=True, watchdog_armed=True)
+STATUS = fp.Status(state=fp.DriverState.IDLE, watchdog_armed=False, watchdog_action=fp.WatchdogAction.BRAKE,
+                   handshake_ok=True, faults=fp.FaultFlags(0), last_command_cycle=5, applied_force=0.0,
+                   stale_commands=0)
+
+
+def test_sensor_values_follow_the_field_order():
+    values = sensor_values(SENSOR)
+    assert dict(zip(SENSOR_FIELDS, values)) == {
+        "cycle": 65535, "cart_counts": -32768, "pend_counts": 1234, "driver_time_us": 4095,
+        "state": int(fp.DriverState.ENABLED), "command_missed": 1, "watchdog_armed": 1}
+
+
+@pytest.fixture
+def pty_link():
+    import serial
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    port = serial.Serial(os.ttyname(slave), 1_000_000, timeout=0)
+    link = SerialLink(TransportSection(kind="serial", interface="serial"), NODE, port=port)
+    yield link, master
+    link.close()
+    os.close(master)
+    os.close(slave)
+
+
+def _read_all(fd: int) -> bytes:
+    import select
+
+    out = b""
+    while select.select([fd], [], [], 0.05)[0]:
+        out += os.read(fd, 4096)
+    return out
+
+
+def test_serial_sync_and_command_bytes_equal_the_message_encoder(pty_link):
+    link, master = pty_link
+    link.send_sync(40000)
+    link.send_command(40000, -6.0)
+    assert _read_all(master) == (fp.encode_serial(fp.Sync(cycle=40000), NODE)
+                                 + fp.encode_serial(fp.Command(cycle=40000, force=-6.0), NODE))
+    assert link.stats.sent == 2
+    with pytest.raises(fp.SignalValueError):
+        link.send_command(1, 99.0)  # outside the DBC's range: the codec's own error
+
+
+def test_serial_recv_cycle_gives_sensor_values_on_both_paths_and_messages_otherwise(pty_link):
+    link, master = pty_link
+    frame = fp.encode_serial(SENSOR, NODE)
+    os.write(master, frame)  # one whole frame: the single-frame path
+    assert link.recv_cycle(0.5) == sensor_values(SENSOR)
+    assert link.decoder.stats.frames == 1 and link.stats.received == 1
+    os.write(master, frame + fp.encode_serial(STATUS, NODE) + frame)  # several: the stream decoder's path
+    got = [link.recv_cycle(0.5) for _ in range(3)]
+    assert got == [sensor_values(SENSOR), STATUS, sensor_values(SENSOR)]
+    os.write(master, fp.encode_serial(SENSOR, NODE + 1))  # another node's
+    bad = bytearray(frame)
+    bad[4] ^= 0x01
+    os.write(master, bytes(bad))  # CRC wrong
+    assert link.recv_cycle(0.1) is None
+    assert link.stats.foreign == 1 and link.stats.malformed == 1 and link.decoder.stats.crc_errors == 1
+    os.write(master, frame[:6])  # a frame split across two reads
+    assert link.recv_cycle(0.05) is None
+    os.write(master, frame[6:])
+    assert link.recv_cycle(0.5) == sensor_values(SENSOR)
+    assert link.recv(0.05) is None
+
+
+@pytest.fixture
+def can_links():
+    channel = f"test-{uuid.uuid4().hex}"
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    driver_bus = can.Bus(interface="virtual", channel=channel)
+    link = CanLink(TransportSection(interface="virtual", channel=channel), NODE, bus=host_bus)
+    yield link, driver_bus
+    link.close()
+    driver_bus.shutdown()
+
+
+def test_can_sync_and_command_frames_equal_the_message_encoder(can_links):
+    link, driver = can_links
+    link.send_sync(7)
+    link.send_command(7, 1.234)
+    got = [driver.recv(1.0) for _ in range(2)]
+    expected = [fp.encode_can(fp.Sync(cycle=7), NODE), fp.encode_can(fp.Command(cycle=7, force=1.234), NODE)]
+    for frame, want in zip(got, expected):
+        assert (frame.arbitration_id, bytes(frame.data), frame.is_extended_id) == \
+            (want.arbitration_id, bytes(want.data), want.is_extended_id)
+
+
+def test_can_recv_cycle_gives_sensor_values_and_rejects_what_decode_can_rejects(can_links):
+    link, driver = can_links
+    driver.send(fp.encode_can(SENSOR, NODE))
+    assert link.recv_cycle(1.0) == sensor_values(SENSOR)
+    driver.send(fp.encode_can(STATUS, NODE))
+    assert link.recv_cycle(1.0) == STATUS
+    sensor_id = fp.encode_can(SENSOR, NODE).arbitration_id
+    data = bytearray(fp.encode_can(SENSOR, NODE).data)
+    data[7] = 0xF0  # state = 3: outside the DBC's range
+    driver.send(can.Message(arbitration_id=sensor_id, data=data, is_extended_id=False))
+    driver.send(can.Message(arbitration_id=sensor_id, data=bytes(8), is_extended_id=True))  # extended id
+    driver.send(can.Message(arbitration_id=sensor_id, data=bytes(4), is_extended_id=False))  # too short
+    assert link.recv_cycle(0.2) is None
+    assert link.stats.malformed == 3 and link.stats.received == 2
