@@ -56,6 +56,13 @@ class Mode(enum.IntEnum):
     FAULT = 5
 
 
+# The members the cycle compares against, as module globals: an enum member looked up on
+# its class costs ~110 ns in Python 3.11 (a global, ~20), and the cycle made a dozen.
+_ARMED, _CATCHING, _RUNNING, _FAULT = Mode.ARMED, Mode.CATCHING, Mode.RUNNING, Mode.FAULT
+_CYCLING = frozenset((Mode.ARMED, Mode.CATCHING, Mode.RUNNING))
+_ENGAGED = frozenset((Mode.CATCHING, Mode.RUNNING))
+
+
 class HandshakeError(RuntimeError):
     """The driver did not answer HELLO, or speaks another protocol major."""
 
@@ -241,7 +248,7 @@ class ControlLoop:
 
     @property
     def cycling(self) -> bool:
-        return self.mode in (Mode.ARMED, Mode.CATCHING, Mode.RUNNING)
+        return self.mode in _CYCLING
 
     # -- one cycle --------------------------------------------------------------------------
     def _estimate(self, sensor: SensorValues | None) -> None:
@@ -295,38 +302,38 @@ class ControlLoop:
         self.supervisor.sensor(sensor is not None, k)
         self._estimate(sensor)
         if sensor is not None and self.cycling:
-            expect_enabled = self.mode in (Mode.CATCHING, Mode.RUNNING) and k > 50
+            expect_enabled = self.mode in _ENGAGED and k > 50
             self.supervisor.driver(sensor[S_STATE], self.driver.faults, expect_enabled, k)
         x = self.xctl
         buf = self.buf
         status = STATUS_OK
         force = 0.0
         t_run = (deadline_ns - self.run_start_ns) * 1e-9
-        if self.mode == Mode.CATCHING and self.have_estimate:
+        if self.mode == _CATCHING and self.have_estimate:
             th, thd = x[self.ith], x[self.n + self.ith]
             if abs(th) < cfg.safety.catch_angle_rad and abs(thd) < cfg.safety.catch_rate_rad_s:
-                self.mode = Mode.RUNNING
+                self.mode = _RUNNING
                 buf[self.o_chi:self.o_chi + self.plant.n2] = 0.0
                 self.run_start_ns = deadline_ns
                 t_run = 0.0
                 self.on_event(f"caught at cycle {k}: theta = {th:+.4f} rad")
-        if self.mode == Mode.RUNNING:
+        if self.mode == _RUNNING:
             buf[self.o_x:self.o_x + 2 * self.n] = x
             buf[self.o_ref] = self.reference.value(t_run)
             status = self.step(buf)
             force = buf[self.o_tau] if status == STATUS_OK else 0.0
         if self.cycling and self.have_estimate:
-            self.supervisor.state(x[self.ix], x[self.ith], status, self.mode == Mode.RUNNING, k)
+            self.supervisor.state(x[self.ix], x[self.ith], status, self.mode == _RUNNING, k)
         if self.ring.overflowed:
             self.supervisor.trip("telemetry writer a full ring behind: stopping rather than losing rows", k)
-        if self.supervisor.fault is not None and self.mode != Mode.FAULT:
+        if self.supervisor.fault is not None and self.mode != _FAULT:
             self._trip(self.supervisor.fault.reason)
             force = 0.0
         command_ns = math.nan
         # The driver ignores a COMMAND for any cycle but the last SYNC's: send one only
         # when there is something fresh to act on (the SENSOR it answers, or in delay
         # mode the estimate predicted to this cycle).
-        if (sensor is not None or (self.delay and self.have_estimate)) and self.mode != Mode.FAULT:
+        if (sensor is not None or (self.delay and self.have_estimate)) and self.mode != _FAULT:
             self.link.send_command(k_wire, force)
             command_ns = monotonic_ns()
         self.applied_before[0] = self.applied[0]
@@ -359,7 +366,7 @@ class ControlLoop:
         row[c["z2_0"]:c["z2_0"] + n2] = buf[self.o_z2:self.o_z2 + n2]
         row[c["chi_0"]:c["chi_0"] + n2] = buf[self.o_chi:self.o_chi + n2]
         row[c["u_0"]:c["u_0"] + n2] = buf[self.o_u:self.o_u + n2]
-        row[c["force_raw"]] = buf[self.o_raw] if self.mode == Mode.RUNNING else 0.0
+        row[c["force_raw"]] = buf[self.o_raw] if self.mode == _RUNNING else 0.0
         row[c["force_cmd"]] = force
         row[c["ref"]] = buf[self.o_ref]
         row[c["mode"]] = int(self.mode)
