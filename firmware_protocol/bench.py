@@ -6,6 +6,10 @@ Paths measured:
 
 * ``can``: ``encode_can`` + ``decode_can`` (python-can frames, fast codec);
 * ``serial``: ``encode_serial`` + ``SerialStreamDecoder.feed`` (CRC + COBS);
+* ``can_cycle``: the loop's own per-cycle CAN path: the value encoder into a
+  python-can frame, the value decoder on the SENSOR data (no message objects);
+* ``serial_cycle``: the loop's own per-cycle serial path: ``njit_frames``
+  (CRC + COBS + signals in one compiled call each way);
 * ``can_cantools_codec``: the same CAN path with cantools doing the payload
   (why the fast codec exists);
 * ``cantools_direct``: bare ``Message.encode``/``decode`` on dicts and bytes,
@@ -61,6 +65,34 @@ def _serial_cycle() -> Callable[[int], Any]:
     return cycle
 
 
+def _can_values_cycle() -> Callable[[int], Any]:
+    from .can_codec import can_frame
+    from .fast_codec import values_decoder, values_encoder
+
+    frame = encode_can(_SENSOR)
+    command_id = encode_can(Command(cycle=0, force=0.0)).arbitration_id
+    encode_command, decode_sensor = values_encoder(Command), values_decoder(Sensor)
+
+    def cycle(k: int) -> Any:
+        can_frame(command_id, encode_command(k & 0xFFFF, 1.234))
+        return decode_sensor(frame.data)
+
+    return cycle
+
+
+def _serial_compiled_cycle() -> Callable[[int], Any]:
+    from .njit_frames import CommandFrameWriter, SensorFrameReader
+
+    wire = encode_serial(_SENSOR)
+    reader, writer = SensorFrameReader(0), CommandFrameWriter(0)
+
+    def cycle(k: int) -> Any:
+        writer.frame(k & 0xFFFF, 1.234)
+        return reader.read(wire)
+
+    return cycle
+
+
 def _can_cantools_codec_cycle() -> Callable[[int], Any]:
     frame = encode_can(_SENSOR)
 
@@ -87,6 +119,8 @@ def _cantools_direct_cycle() -> Callable[[int], Any]:
 _PATHS: dict[str, Callable[[], Callable[[int], Any]]] = {
     "can": _can_cycle,
     "serial": _serial_cycle,
+    "can_cycle": _can_values_cycle,
+    "serial_cycle": _serial_compiled_cycle,
     "can_cantools_codec": _can_cantools_codec_cycle,
     BASELINE: _cantools_direct_cycle,
 }
