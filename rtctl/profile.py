@@ -10,7 +10,8 @@ each beside the baseline measured in the same run, and the context that explains
 3. I/O: SYNC sent -> SENSOR received -> COMMAND sent of the real control loop
    against a peer in another process (the minimal responder, or the HIL rig with
    ``target = "hil"``) over a pty or udp_multicast, and the raw ping-pong of
-   pre-encoded frames over the same link, with the ratio;
+   pre-encoded frames over the same link, with the ratio (the first
+   ``WARMUP_CYCLES`` of every block, raw and loop, are reported apart);
 4. cyclictest (Debian ``rt-tests``) at the same interval and scheduling class
    when it is on PATH, with the ratio of p99s;
 5. context: page faults and context switches (getrusage), CPU steal time
