@@ -27,6 +27,7 @@ from .config import TransportSection
 DRIVER_MESSAGES: tuple[type, ...] = tuple(
     cls for cls in fp.ALL_MESSAGE_TYPES if "DRIVER" in (dbc_message(cls.DBC_NAME).senders or [])
 )
+HOST_MESSAGES: tuple[type, ...] = tuple(cls for cls in fp.ALL_MESSAGE_TYPES if cls not in DRIVER_MESSAGES)
 
 # The per-cycle messages without message objects (send_sync, recv_cycle, send_command):
 # ~2 us of dataclasses and generic dispatch each, inside the SYNC -> COMMAND window. A
@@ -116,6 +117,10 @@ class CanLink:
         self._sensor_id = fp.arbitration_id(node_id, _SENSOR_CMD_ID)
         self._command_id = fp.arbitration_id(node_id, _COMMAND_CMD_ID)
         self._sync_id = fp.arbitration_id(node_id, _SYNC_CMD_ID)
+        # Ids of what hosts send to any node: on udp_multicast our own SYNC and COMMAND come
+        # back every cycle, and decoding each echo only to drop it cost ~3 us of the cycle.
+        self._host_ids = frozenset(fp.arbitration_id(node, SCHEMA_BY_TYPE[cls].cmd_id)
+                                   for node in range(fp.MAX_NODE_ID + 1) for cls in HOST_MESSAGES)
 
     def send(self, msg: fp.Message) -> None:
         self._send_frame(fp.encode_can(msg, self.node_id))
@@ -147,7 +152,9 @@ class CanLink:
                 return None
             if self._logger is not None:
                 self._logger.on_message_received(frame)
-            if sensor_as_values and frame.arbitration_id == self._sensor_id and fp.is_classical_data_frame(frame):
+            if frame.arbitration_id in self._host_ids and not frame.is_extended_id:
+                self.stats.foreign += 1  # an echo of ours, or another host's: never for us
+            elif sensor_as_values and frame.arbitration_id == self._sensor_id and fp.is_classical_data_frame(frame):
                 try:
                     values = _decode_sensor(frame.data)
                 except fp.ProtocolError:

@@ -123,3 +123,16 @@ def test_can_recv_cycle_gives_sensor_values_and_rejects_what_decode_can_rejects(
     driver.send(can.Message(arbitration_id=sensor_id, data=bytes(4), is_extended_id=False))  # too short
     assert link.recv_cycle(0.2) is None
     assert link.stats.malformed == 3 and link.stats.received == 2
+
+
+def test_can_frames_with_host_ids_are_foreign_without_a_decode(can_links):
+    """Our own SYNC and COMMAND come back on udp_multicast every cycle; any host-to-driver id
+    (any node's) is dropped by its id alone, even a frame that would not decode."""
+    link, driver = can_links
+    driver.send(fp.encode_can(fp.Sync(cycle=1), NODE))
+    driver.send(fp.encode_can(fp.Command(cycle=1, force=0.5), NODE + 1))
+    driver.send(can.Message(arbitration_id=fp.encode_can(fp.Sync(cycle=1), NODE).arbitration_id, data=b"\x01",
+                            is_extended_id=False))  # wrong length: still only an echo-like id
+    driver.send(fp.encode_can(SENSOR, NODE))
+    assert link.recv_cycle(1.0) == sensor_values(SENSOR)
+    assert link.stats.foreign == 3 and link.stats.malformed == 0
