@@ -134,20 +134,29 @@ def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[s
 # -- 2. wake-up lateness -------------------------------------------------------------------------
 def wakeup_lateness(rate_hz: float, duration_s: float,
                     spin_us: float | None = None) -> np.ndarray:
-    """Lateness (ns) of each wake-up at absolute deadlines t0 + k dt: clock_nanosleep, or
-    with ``spin_us`` the loop's sleep-then-spin (``loop.wake = "spin"``)."""
+    """Lateness (ns) of each of ``duration_s x rate_hz`` wake-ups at absolute deadlines
+    t0 + k dt: clock_nanosleep, or with ``spin_us`` the loop's sleep-then-spin
+    (``loop.wake = "spin"``).
+
+    A deadline already past at a wake-up is skipped, as cyclictest does (and the loop's
+    ``overrun_policy = "skip"``): one stall is one late wake-up. Waking at every missed
+    deadline instead would count a 10 ms host stall ten times at 1 kHz, against once in
+    cyclictest's histogram, and that alone set the p99 of a ~1,300-sample block."""
     period = int(round(1e9 / rate_hz))
     n = max(1, int(duration_s * rate_hz))
     out = np.zeros(n, dtype=np.int64)
-    t0 = monotonic_ns() + period
+    deadline = monotonic_ns() + period
     spin_ns = None if spin_us is None else int(spin_us * 1000)
     for k in range(n):
-        d = t0 + k * period
         if spin_ns is None:
-            sleep_until_ns(d)
+            sleep_until_ns(deadline)
         else:
-            spin_until_ns(d, spin_ns)
-        out[k] = monotonic_ns() - d
+            spin_until_ns(deadline, spin_ns)
+        now = monotonic_ns()
+        out[k] = now - deadline
+        deadline += period
+        while now > deadline:  # cyclictest: while (tsgreater(&now, &next)) next += interval
+            deadline += period
     return out
 
 

@@ -153,3 +153,23 @@ def test_raw_ping_pong_counts_only_the_reply_to_its_own_sync():
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_a_stall_is_one_late_wake_up_as_in_cyclictest(monkeypatch):
+    """After a wake-up past the next deadlines, those deadlines are skipped (cyclictest's
+    rule), not each woken for at once: a 10 ms stall at 1 kHz is one late sample, not ten."""
+    from rtctl import profile as prof
+
+    clock = {"now": 0, "sleeps": 0}
+
+    def fake_sleep(deadline_ns):
+        clock["sleeps"] += 1
+        late = 10_000_000 if clock["sleeps"] == 3 else 10_000  # the third wake-up comes 10 ms late
+        clock["now"] = max(clock["now"], deadline_ns + late)
+
+    monkeypatch.setattr(prof, "sleep_until_ns", fake_sleep)
+    monkeypatch.setattr(prof, "monotonic_ns", lambda: clock["now"])
+    out = prof.wakeup_lateness(1000.0, 0.02)
+    assert len(out) == 20
+    assert sorted(out)[-2:] == [10_000, 10_000_000]  # one stall sample; every other wake-up 10 us late
+    assert np.count_nonzero(out > 1_000_000) == 1
