@@ -25,12 +25,14 @@ import os
 import time
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 from .config import RealtimeSection
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
 PR_SET_TIMERSLACK = 29
+PR_GET_TIMERSLACK = 30
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
 _libc = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True)
@@ -90,8 +92,16 @@ _COSTS = {
 _pm_qos_fd: int | None = None  # the request holds only while the file stays open
 
 
+# What apply_realtime found before it changed anything, for restore_scheduler.
+_before: dict[str, Any] = {}
+
+
 def apply_realtime(rt: RealtimeSection) -> RealtimeReport:
-    """Apply the configured settings to this process; never raises for a refusal."""
+    """Apply the configured settings to this process; never raises for a refusal.
+    ``restore_scheduler`` undoes them (the daemon never needs to; a measurement does)."""
+    if not _before:
+        _before.update(affinity=os.sched_getaffinity(0), slack=_libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0),
+                       policy=os.sched_getscheduler(0), param=os.sched_getparam(0))
     report = RealtimeReport()
     if rt.timer_slack_ns:
         libc_prctl = _libc.prctl
@@ -153,11 +163,23 @@ class GcGuard:
 
 
 def restore_scheduler() -> None:
-    """Back to SCHED_OTHER and unlocked memory (after a measurement inside a long-lived process)."""
+    """Undo apply_realtime (after a measurement inside a long-lived process): the scheduling
+    class, the CPU affinity and the timer slack it found, memory unlocked, the PM QoS
+    request withdrawn. The affinity matters most: children inherit it, and a process
+    left pinned to one CPU put every later subprocess of the test run (the HIL rig and
+    the daemon) on that CPU too."""
     try:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setscheduler(0, _before.get("policy", os.SCHED_OTHER), _before.get("param", os.sched_param(0)))
     except OSError:
         pass
+    if "affinity" in _before:
+        try:
+            os.sched_setaffinity(0, _before["affinity"])
+        except OSError:
+            pass
+    if "slack" in _before and _before["slack"] > 0:
+        _libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(_before["slack"]), 0, 0, 0)
+    _before.clear()
     _libc.munlockall()
     global _pm_qos_fd
     if _pm_qos_fd is not None:

@@ -1,0 +1,37 @@
+"""apply_realtime and restore_scheduler: a measurement inside a long-lived process (rtctl
+profile from the CLI entry point, or in a test run) leaves the process as it found it."""
+
+import os
+
+import pytest
+
+from rtctl.config import RealtimeSection
+from rtctl.realtime import PR_GET_TIMERSLACK, _libc, apply_realtime, restore_scheduler
+
+
+def _state():
+    return (os.sched_getaffinity(0), _libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0), os.sched_getscheduler(0))
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="pinning needs a second CPU to show")
+def test_restore_undoes_the_affinity_the_timer_slack_and_the_scheduling_class():
+    before = _state()
+    report = apply_realtime(RealtimeSection(cpu_affinity=(0,), timer_slack_ns=1, sched_fifo_priority=10,
+                                            mlockall=False, cpu_dma_latency_us=-1))
+    try:
+        assert os.sched_getaffinity(0) == {0}
+        if "sched_fifo_priority" in report.granted:
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO
+            # Linux gives real-time tasks no timer slack at all, whatever was asked
+            assert _libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0) in (0, 1)
+        else:
+            assert _libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0) == 1
+    finally:
+        restore_scheduler()
+    assert _state() == before
+
+
+def test_restore_without_apply_changes_nothing_it_did_not_set():
+    before = _state()
+    restore_scheduler()
+    assert _state() == before
