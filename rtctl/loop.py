@@ -111,8 +111,8 @@ class ControlLoop:
         n = self.plant.n
         self.n = n
         enc = cfg.encoders
-        self.metres_per_count = enc.cart_sign / enc.cart_counts_per_m
-        self.rad_per_count = enc.pend_sign * 2.0 * math.pi / enc.pend_counts_per_rev
+        metres_per_count = enc.cart_sign / enc.cart_counts_per_m
+        rad_per_count = enc.pend_sign * 2.0 * math.pi / enc.pend_counts_per_rev
         resolution = np.zeros(n)
         resolution[self.ix] = 1.0 / enc.cart_counts_per_m
         resolution[self.ith] = 2.0 * math.pi / enc.pend_counts_per_rev
@@ -121,12 +121,12 @@ class ControlLoop:
         self.estimator = CycleEstimator(kf, n, diff_alpha=1.0 if tau_f <= 0 else cfg.dt / (tau_f + cfg.dt),
                                         rate_hz=cfg.loop.rate_hz, use_kalman=cfg.estimator.kind == "kalman",
                                         delay_cycles=cfg.loop.sensor_delay_cycles,
-                                        encoders=((self.ix, self.metres_per_count, 0, CART_COUNT_BITS),
-                                                  (self.ith, self.rad_per_count, enc.pend_offset_counts,
+                                        encoders=((self.ix, metres_per_count, 0, CART_COUNT_BITS),
+                                                  (self.ith, rad_per_count, enc.pend_offset_counts,
                                                    PEND_COUNT_BITS)))
         est = self.estimator
         # views into the estimator's packed buffer
-        self.xhat, self.xdiff, self.xctl, self.y = est.xhat, est.xdiff, est.xctl, est.y
+        self.xhat, self.xdiff, self.xctl = est.xhat, est.xdiff, est.xctl
         self.applied = est.applied                # force over the current period (sent this cycle)
         self.applied_before = est.applied_before  # force over the period before
         self.delay = cfg.loop.sensor_delay_cycles
