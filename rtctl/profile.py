@@ -11,7 +11,8 @@ each beside the baseline measured in the same run, and the context that explains
    against a peer in another process (the minimal responder, or the HIL rig with
    ``target = "hil"``) over a pty or udp_multicast, and the raw ping-pong of
    pre-encoded frames over the same link, with the ratio (the first
-   ``WARMUP_CYCLES`` of every block, raw and loop, are reported apart);
+   ``WARMUP_CYCLES`` of every block, raw and loop, are reported apart), and
+   each baseline's noise floor: its even blocks against its odd ones;
 4. cyclictest (Debian ``rt-tests``) at the same interval and scheduling class
    when it is on PATH, with the ratio of p99s;
 5. context: page faults and context switches (getrusage), CPU steal time
@@ -82,6 +83,14 @@ def ratio(measured: dict[str, float], baseline: dict[str, float], key: str = "p9
 
 def _finite(values: np.ndarray) -> np.ndarray:
     return values[np.isfinite(values)]
+
+
+def spread(a: dict[str, float], b: dict[str, float], key: str = "p99") -> float | None:
+    """How far apart two measurements of the same thing are: the larger ``key`` over the
+    smaller (>= 1; None if either is missing or zero). For a baseline's own two halves
+    (even and odd blocks) it is the noise floor of a ratio taken in the same run."""
+    hi, lo = ratio(a, b, key), ratio(b, a, key)
+    return None if hi is None or lo is None else max(hi, lo)
 
 
 def histogram_of(values_ns: np.ndarray) -> HdrHistogram:
@@ -365,7 +374,9 @@ def interleaved_io(cfg: RigConfig, duration_s: float, blocks: int = 4,
             parts = [data[a:min(b, a + WARMUP_CYCLES)] if warmup else data[a + WARMUP_CYCLES:b] for a, b in loop_rows]
             return np.concatenate([p[:, c[name]] for p in parts]) * 1e3
 
-        return {"raw_ns": np.concatenate([r[WARMUP_CYCLES:] for r in raw]),
+        steady = [r[WARMUP_CYCLES:] for r in raw]
+        return {"raw_ns": np.concatenate(steady),
+                "raw_halves_ns": (np.concatenate(steady[0::2]), np.concatenate(steady[1::2] or [np.zeros(0)])),
                 "raw_warmup_ns": np.concatenate([r[:WARMUP_CYCLES] for r in raw]),
                 "sensor_ns": column("sensor_latency_us", False),
                 "sync_to_command_ns": column("sync_to_command_us", False),
@@ -498,6 +509,7 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
         plain = late(wakeup_lateness(rate_hz, 0.1 * duration_s), "plain")
     granted: dict[str, Any] = {}
     h_sleep, h_spin, h_cyc = new_histogram(), new_histogram(), new_histogram()
+    h_cyc_halves = (new_histogram(), new_histogram())  # even and odd blocks: the baseline against itself
     cyclictest: dict[str, Any] = {}
     block_s = 0.4 * duration_s / (3 * BLOCKS) if rt else 0.4 * duration_s / (2 * BLOCKS)
     if rt:
@@ -520,6 +532,7 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
                 h_cyc = None
             elif h_cyc is not None:
                 h_cyc.add(h)
+                h_cyc_halves[b % 2].add(h)
 
         say("I/O: raw ping-pong and the control loop, alternating", 0.5)
         if transport == "udp_multicast":
@@ -578,6 +591,11 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
         "wakeup_p99_vs_cyclictest_spin": ratio(lateness["with_rt_spin"], cyc) if rt else None,
         "sync_to_command_p99_vs_raw_ping_pong": ratio(result["io_us"]["sync_to_command"], result["io_us"]["raw_ping_pong"]),
         "targets": {"wakeup_p99_vs_cyclictest": 1.2, "sync_to_command_p99_vs_raw_ping_pong": 1.3},
+        # each baseline's even blocks against its odd ones, same run: how much of a ratio is noise
+        "noise_floor": {
+            "cyclictest_halves_p99_spread": spread(*(summarize(h) for h in h_cyc_halves)) if h_cyc is not None else None,
+            "raw_ping_pong_halves_p99_spread": spread(*(summarize(histogram_of(r[r >= 0])) for r in io["raw_halves_ns"])),
+        },
     }
     histograms = {f"wakeup rt {cfg.loop.wake}": h_spin if cfg.loop.wake == "spin" else h_sleep} if rt else {}
     if rt:
@@ -672,6 +690,11 @@ def format_profile(r: dict[str, Any]) -> str:
                      f"spin {fmt(ratios.get('wakeup_p99_vs_cyclictest_spin'))}")
     lines.append(f"SYNC->COMMAND p99 / raw ping-pong p99 = {fmt(ratios['sync_to_command_p99_vs_raw_ping_pong'])} "
                  f"(target <= 1.3x)")
+    floor = ratios.get("noise_floor") or {}
+    lines.append(f"noise floor (p99 of each baseline's even blocks against its odd ones, larger / smaller): "
+                 f"cyclictest {fmt(floor.get('cyclictest_halves_p99_spread'))}, raw ping-pong "
+                 f"{fmt(floor.get('raw_ping_pong_halves_p99_spread'))}; one run's ratio is good to about that "
+                 "factor (a longer --duration narrows it)")
     if not r["cyclictest"].get("available"):
         lines.append(f"cyclictest not found: {r['cyclictest']['how']}")
     c = r["context"]

@@ -7,6 +7,7 @@ import pytest
 
 from rtctl.cli import main
 from rtctl.profile import histogram_of, ratio, summarize
+from rtctl.profile import spread as prof_spread
 
 
 def test_summary_percentiles_of_a_known_distribution():
@@ -23,6 +24,9 @@ def test_ratio_of_p99s_and_its_edge_cases():
     fast = summarize(histogram_of(np.full(1000, 20_000)))    # 20 us
     slow = summarize(histogram_of(np.full(1000, 30_000)))    # 30 us
     assert ratio(slow, fast) == pytest.approx(1.5, rel=2e-3)
+    assert prof_spread(fast, slow) == prof_spread(slow, fast) == pytest.approx(1.5, rel=2e-3)
+    assert prof_spread(fast, fast) == pytest.approx(1.0)
+    assert prof_spread(fast, {}) is None
     assert ratio(slow, {}) is None
     assert ratio(slow, {"p99": 0.0}) is None
     assert summarize(histogram_of(np.zeros(0)))["count"] == 0
@@ -44,6 +48,7 @@ def test_a_short_profile_prints_every_figure(tmp_path, capsys):
     assert "steal_s" in r["context"] and "preemption" in r["context"]
     assert set(r["ratios"]) >= {"wakeup_p99_vs_cyclictest", "sync_to_command_p99_vs_raw_ping_pong"}
     assert r["ratios"]["sync_to_command_p99_vs_raw_ping_pong"] is not None
+    assert r["ratios"]["noise_floor"]["raw_ping_pong_halves_p99_spread"] >= 1.0
     assert "Percentile" in hgrm.read_text() and png.read_bytes()[:4] == b"\x89PNG"
 
 
@@ -128,6 +133,8 @@ def test_interleaving_gives_every_block_its_share(monkeypatch):
     assert sorted(set(io["sync_to_command_warmup_ns"] / 1e3)) == list(range(w))
     assert sorted(set(io["sync_to_command_ns"] / 1e3)) == list(range(w, 10))
     assert len(io["sync_to_command_ns"]) == 4 * (10 - w)
+    even, odd = io["raw_halves_ns"]  # blocks 0 and 2 against 1 and 3: the baseline's own noise floor
+    assert len(even) == len(odd) == 2 * (100 - w)
 
 
 def test_raw_ping_pong_counts_only_the_reply_to_its_own_sync():
