@@ -152,9 +152,7 @@ class CanLink:
                 return None
             if self._logger is not None:
                 self._logger.on_message_received(frame)
-            if frame.arbitration_id in self._host_ids and not frame.is_extended_id:
-                self.stats.foreign += 1  # an echo of ours, or another host's: never for us
-            elif sensor_as_values and frame.arbitration_id == self._sensor_id and fp.is_classical_data_frame(frame):
+            if sensor_as_values and frame.arbitration_id == self._sensor_id and fp.is_classical_data_frame(frame):
                 try:
                     values = _decode_sensor(frame.data)
                 except fp.ProtocolError:
@@ -162,6 +160,8 @@ class CanLink:
                 else:
                     self.stats.received += 1
                     return values
+            elif frame.arbitration_id in self._host_ids and not frame.is_extended_id:
+                self.stats.foreign += 1  # an echo of ours, or another host's: never for us
             else:
                 try:
                     node, msg = fp.decode_can(frame)
