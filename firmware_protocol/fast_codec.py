@@ -73,7 +73,7 @@ def _plan_signal(signal: Signal, field: FieldSpec) -> _SignalPlan:
 class _CompiledMessage:
     """Encoder and decoder for one message type."""
 
-    __slots__ = ("_schema", "_length", "_encode_plan", "decode", "decode_values", "encode_values")
+    __slots__ = ("_schema", "_length", "_encode_plan", "_fields", "decode", "decode_values", "encode_values")
 
     def __init__(self, schema: MessageSchema) -> None:
         self._schema = schema
@@ -87,6 +87,7 @@ class _CompiledMessage:
             for p in plans
         )
 
+        self._fields = tuple(p.name for p in plans)
         self.decode = self._generate_decoder(plans)  # type: ignore[method-assign]
         self.decode_values = self._generate_decoder(plans, as_values=True)
         self.encode_values = self._generate_encoder()
@@ -136,43 +137,35 @@ class _CompiledMessage:
         return env["decode"]
 
     def _generate_encoder(self) -> Callable[..., bytes]:
-        """``encode_values(*field values)``: :meth:`encode` without a message object, for the
-        loop's per-cycle COMMAND; the same conversions and checks, in the same order."""
-        names = [plan[0] for plan in self._encode_plan]
-        # A value that fails a check falls back to encode(cls(...)), which raises the codec's own error.
-        env: dict[str, Any] = {"_encode": self.encode, "_cls": self._schema.cls}
-        lines = [f"def encode_values({', '.join(names)}):", "    packed = 0"]
-        for i, (name, shift, mask, raw_lo, raw_hi, to_raw, choices, lowest, highest) in enumerate(self._encode_plan):
+        """``encode_values(*field values)``, the encode plan unrolled into straight-line
+        source like the decoders: for each signal, cantools' own conversion to raw, its
+        strict range rule (a raw value from the value table skips the range check), the
+        bit-width check, then shift and mask. ``encode(msg)`` is this on the message's
+        fields; the control loop calls it directly with its per-cycle COMMAND's values."""
+        name = self._schema.dbc.name
+        env: dict[str, Any] = {"_SignalValueError": SignalValueError}
+        params = [f"v{i}" for i in range(len(self._encode_plan))]
+        lines = [f"def encode_values({', '.join(params)}):", "    packed = 0"]
+        for i, (field, shift, mask, raw_lo, raw_hi, to_raw, choices, lowest, highest) in enumerate(self._encode_plan):
+            v = params[i]
             env.update({f"_to_raw{i}": to_raw, f"_choices{i}": choices, f"_lo{i}": lowest, f"_hi{i}": highest})
             lines += ["    try:",
-                      f"        raw = _to_raw{i}({name})",
-                      f"        in_range = raw in _choices{i} or _lo{i} <= {name} <= _hi{i}",
-                      "    except (ValueError, OverflowError, TypeError):",
-                      f"        return _encode(_cls({', '.join(names)}))",
-                      f"    if not in_range or not {raw_lo} <= raw <= {raw_hi}:",
-                      f"        return _encode(_cls({', '.join(names)}))",
+                      f"        raw = _to_raw{i}({v})",
+                      f"        in_range = raw in _choices{i} or _lo{i} <= {v} <= _hi{i}",
+                      "    except (ValueError, OverflowError, TypeError) as exc:  # NaN, infinity, not a number",
+                      f"        raise _SignalValueError(f'cannot encode {name}.{field}={{{v}!r}}: {{exc}}') from None",
+                      "    if not in_range:",
+                      f"        raise _SignalValueError(f'{name}.{field}={{{v}!r}} outside [{{_lo{i}}}, {{_hi{i}}}]')",
+                      # only reachable if rig.dbc gives a [min|max] wider than the bit field
+                      f"    if not {raw_lo} <= raw <= {raw_hi}:",
+                      f"        raise _SignalValueError(f'{name}.{field} raw {{raw}} does not fit its bits')",
                       f"    packed |= (raw & {mask}) << {shift}"]
         lines.append(f"    return packed.to_bytes({self._length}, 'little')")
-        exec(compile("\n".join(lines), f"<fast_codec encode {self._schema.dbc.name}>", "exec"), env)  # noqa: S102
+        exec(compile("\n".join(lines), f"<fast_codec encode {name}>", "exec"), env)  # noqa: S102 - our own source
         return env["encode_values"]
 
     def encode(self, msg: Message) -> bytes:
-        packed = 0
-        for name, shift, mask, raw_lowest, raw_highest, scaled_to_raw, choices, lowest, highest in self._encode_plan:
-            value = getattr(msg, name)
-            try:
-                raw = scaled_to_raw(value)
-                # cantools' strict rule: a raw value from the value table skips the range check.
-                in_range = raw in choices or lowest <= value <= highest
-            except (ValueError, OverflowError, TypeError) as exc:  # NaN, infinity, not a number
-                raise SignalValueError(f"cannot encode {self._schema.dbc.name}.{name}={value!r}: {exc}") from None
-            if not in_range:
-                raise SignalValueError(f"{self._schema.dbc.name}.{name}={value!r} outside [{lowest}, {highest}]")
-            if not raw_lowest <= raw <= raw_highest:
-                # Only reachable if rig.dbc gives a [min|max] wider than the bit field.
-                raise SignalValueError(f"{self._schema.dbc.name}.{name} raw {raw} does not fit its bits")
-            packed |= (raw & mask) << shift
-        return packed.to_bytes(self._length, "little")
+        return self.encode_values(*[getattr(msg, field) for field in self._fields])
 
 
 _COMPILED_BY_TYPE: dict[type, _CompiledMessage] = {
