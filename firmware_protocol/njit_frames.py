@@ -168,7 +168,7 @@ class SensorFrameReader:
         self._work = plan if plan is not None else np.zeros(4, dtype=np.int64)
         self._values = self._work[len(self._work) - int(self._work[3]):] if plan is not None else self._work[:0]
         self._tmp = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
-        self._call = _entry(sensor_from_frame, (types.Bytes(types.uint8, 1, "C", readonly=True), _I64, _U8, _I64))
+        self._call = entry_point(sensor_from_frame, (types.Bytes(types.uint8, 1, "C", readonly=True), _I64, _U8, _I64))
         self._call(b"", self._work, self._tmp, CRC_TABLE)  # loaded from the cache now, not in a cycle
 
     def read(self, chunk: bytes) -> tuple[int, ...] | None:
@@ -243,7 +243,7 @@ class CommandFrameWriter:
         self._out = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._body = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._view = memoryview(self._out)
-        self._call = _entry(command_frame, (_F64, _U8, _I64, _U8))
+        self._call = entry_point(command_frame, (_F64, _U8, _I64, _U8))
         self.frame(0, 0.0)  # loaded from the cache now, not in a cycle
 
     def frame(self, cycle: int, force: float) -> memoryview | None:
@@ -261,8 +261,11 @@ _U8 = types.Array(types.uint8, 1, "C")
 _F64 = types.Array(types.float64, 1, "C")
 
 
-def _entry(function: Any, sig: tuple) -> Any:
-    """The compiled entry point for ``sig``: no dispatcher type checks per call."""
+def entry_point(function: Any, sig: tuple) -> Any:
+    """The compiled entry point of Numba ``function`` for the argument types ``sig``
+    (compiled or loaded from the cache first if needed): callable from Python without
+    the dispatcher's type checks, about half the cost per call (MEASURED.md). The
+    control loop's kernel and estimator calls go through it too."""
     if sig not in function.overloads:
         function.compile(sig)
     return function.overloads[sig].entry_point

@@ -34,6 +34,8 @@ from typing import Any, Callable
 import numpy as np
 from numba import njit, types
 
+from firmware_protocol.njit_frames import entry_point
+
 from .estimate import KalmanDesign
 
 HEADER = 7
@@ -203,7 +205,4 @@ class CycleEstimator:
 
 def _entry_point(function: Any) -> Callable[[np.ndarray, np.ndarray], None]:
     arr = types.Array(types.float64, 1, "C")
-    sig = (arr, arr)
-    if sig not in function.overloads:
-        function.compile(sig)
-    return function.overloads[sig].entry_point
+    return entry_point(function, (arr, arr))

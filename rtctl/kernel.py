@@ -70,11 +70,9 @@ class Kernel:
         a 1-D C-contiguous float64 buffer (measured ~2x cheaper per call from Python)."""
         from numba import types
 
-        step = self.module.step
-        sig = (types.Array(types.float64, 1, "C"),)
-        if sig not in step.overloads:
-            step.compile(sig)
-        return step.overloads[sig].entry_point
+        from firmware_protocol.njit_frames import entry_point
+
+        return entry_point(self.module.step, (types.Array(types.float64, 1, "C"),))
 
     def new_buffer(
         self,
