@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 from numba import njit, types
 
+from .ids import arbitration_id
 from .messages import Command, Sensor
 from .schema import SCHEMA_BY_TYPE
 from .serial_framing import CRC_INIT, ID_BYTES, MAX_WIRE_FRAME
@@ -154,7 +155,7 @@ def _sensor_plan(node_id: int) -> np.ndarray | None:
                 return None
         rows.append((signal.start, (1 << signal.length) - 1,
                      (1 << (signal.length - 1)) if signal.is_signed else 0, lo, hi))
-    arb = (node_id << 5 | schema.cmd_id).to_bytes(ID_BYTES, "little")
+    arb = arbitration_id(node_id, schema.cmd_id).to_bytes(ID_BYTES, "little")
     head = [arb[0], arb[1], schema.length, len(rows)]
     return np.array(head + [x for row in rows for x in row] + [0] * len(rows), dtype=np.int64)
 
@@ -228,7 +229,7 @@ def _command_plan(node_id: int) -> np.ndarray:
             else (0, (1 << signal.length) - 1)
         rows.append((signal.start, (1 << signal.length) - 1, conv.scale, conv.offset,
                      spec.lowest, spec.highest, raw_lo, raw_hi))
-    arb = (node_id << 5 | schema.cmd_id).to_bytes(ID_BYTES, "little")
+    arb = arbitration_id(node_id, schema.cmd_id).to_bytes(ID_BYTES, "little")
     return np.array([len(rows)] + [0.0] * len(rows) + [arb[0], arb[1], schema.length, len(rows)]
                     + [x for row in rows for x in row], dtype=np.float64)
 

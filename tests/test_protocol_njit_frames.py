@@ -18,6 +18,7 @@ from firmware_protocol import (
     Sensor,
     SerialStreamDecoder,
     Sync,
+    arbitration_id,
     encode_serial,
 )
 from firmware_protocol.fast_codec import values_decoder
@@ -113,7 +114,7 @@ def _sensor_body(data: bytes) -> bytes:
     """id + data + CRC of a SENSOR from NODE with arbitrary data bytes (values maybe out of range)."""
     from firmware_protocol.schema import SCHEMA_BY_TYPE
 
-    body = (NODE << 5 | SCHEMA_BY_TYPE[Sensor].cmd_id).to_bytes(2, "little") + data
+    body = arbitration_id(NODE, SCHEMA_BY_TYPE[Sensor].cmd_id).to_bytes(2, "little") + data
     return body + frame_crc(body).to_bytes(2, "big")
 
 
