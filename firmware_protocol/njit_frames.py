@@ -135,7 +135,13 @@ def sensor_from_frame(chunk, work, tmp, table):
     return signals
 
 
-def _sensor_plan(node_id: int) -> np.ndarray | None:
+@njit(cache=True, nogil=True)
+def sensor_value(work, index):
+    """The decoded value of SENSOR signal ``index`` (field order) after ``sensor_from_frame``."""
+    return work[4 + _SIG * work[3] + index]
+
+
+def sensor_plan(node_id: int) -> np.ndarray | None:
     """The work array for SENSOR frames from ``node_id``, or None when some SENSOR signal
     is not a plain integer the compiled decoder can check by its range alone."""
     schema = SCHEMA_BY_TYPE[Sensor]
@@ -164,7 +170,7 @@ class SensorFrameReader:
     """Decode the cycle's SENSOR read for one node in one compiled call."""
 
     def __init__(self, node_id: int) -> None:
-        plan = _sensor_plan(node_id)
+        plan = sensor_plan(node_id)
         self.available = plan is not None
         self._work = plan if plan is not None else np.zeros(4, dtype=np.int64)
         self._values = self._work[len(self._work) - int(self._work[3]):] if plan is not None else self._work[:0]
@@ -217,8 +223,20 @@ def command_frame(work, out, table, body):
     return end + 1
 
 
-def _command_plan(node_id: int) -> np.ndarray:
+@njit(cache=True, nogil=True)
+def command_frame_of(work, cycle, force, out, table, body):
+    """``command_frame`` for COMMAND(cycle, force): the fields' order is checked by
+    :class:`CommandFrameWriter`."""
+    work[1] = cycle
+    work[2] = force
+    return command_frame(work, out, table, body)
+
+
+def command_plan(node_id: int) -> np.ndarray:
+    """The work array of ``command_frame`` for COMMAND frames to ``node_id``."""
     schema = SCHEMA_BY_TYPE[Command]
+    if tuple(spec.name for spec in schema.fields) != ("cycle", "force"):
+        raise ValueError("COMMAND's fields are no longer (cycle, force): update command_frame_of()")
     rows = []
     for spec in schema.fields:
         signal = schema.dbc.get_signal_by_name(spec.name)
@@ -238,22 +256,17 @@ class CommandFrameWriter:
     """Build the cycle's COMMAND frame for one node in one compiled call."""
 
     def __init__(self, node_id: int) -> None:
-        if tuple(spec.name for spec in SCHEMA_BY_TYPE[Command].fields) != ("cycle", "force"):
-            raise ValueError("COMMAND's fields are no longer (cycle, force): update frame()")
-        self._work = _command_plan(node_id)
+        self._work = command_plan(node_id)
         self._out = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._body = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._view = memoryview(self._out)
-        self._call = entry_point(command_frame, (_F64, _U8, _I64, _U8))
+        self._call = entry_point(command_frame_of, (_F64, types.int64, types.float64, _U8, _I64, _U8))
         self.frame(0, 0.0)  # loaded from the cache now, not in a cycle
 
     def frame(self, cycle: int, force: float) -> memoryview | None:
         """The wire frame of COMMAND(cycle, force), a view valid until the next call; None
         when the library encoder must handle (and reject) the values."""
-        work = self._work
-        work[1] = cycle
-        work[2] = force
-        n = self._call(work, self._out, CRC_TABLE, self._body)
+        n = self._call(self._work, cycle, force, self._out, CRC_TABLE, self._body)
         return self._view[:n] if n else None
 
 

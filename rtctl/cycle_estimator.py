@@ -105,6 +105,12 @@ _IDX, _SCALE, _OFFSET, _MODULUS, _VALUE, _LAST, _SEEN, _RAW = range(CHANNEL)
 
 
 @njit(cache=True, nogil=True)
+def encoder_offset(n, m):
+    """Where the encoder channels' block starts in the state buffer of an n-DOF, m-input plant."""
+    return HEADER + 10 * n + 2 * m
+
+
+@njit(cache=True, nogil=True)
 def counts_step(s, mats):
     """Unwrap each channel's raw count into y, restart the estimates there if asked, then
     ``estimate_step`` with y measured."""
@@ -115,7 +121,7 @@ def counts_step(s, mats):
     o_xdiff = o_xhat + nx
     o_y = o_xdiff + 2 * nx
     o_yprev = o_y + n
-    o_enc = HEADER + 4 * nx + 2 * n + 2 * m
+    o_enc = encoder_offset(n, m)
     for c in range(int(s[o_enc])):
         o = o_enc + 2 + CHANNEL * c
         raw = int(s[o + _RAW])
@@ -141,6 +147,35 @@ def counts_step(s, mats):
     estimate_step(s, mats)
 
 
+@njit(cache=True, nogil=True)
+def measure_counts(s, mats, first, second, restart):
+    """One measured cycle from the two encoder channels' raw wire counts: ``counts_step``
+    with the raws (and the restart flag) written in first. Also called from the
+    compiled cycle decision (:mod:`rtctl.cycle_decision`)."""
+    o_enc = encoder_offset(int(s[0]), int(s[1]))
+    channels = int(s[o_enc])
+    if channels > 0:
+        s[o_enc + 2 + _RAW] = first
+    if channels > 1:
+        s[o_enc + 2 + CHANNEL + _RAW] = second
+    if restart:
+        s[o_enc + 1] = 1.0
+    counts_step(s, mats)
+
+
+@njit(cache=True, nogil=True)
+def predict_only(s, mats):
+    """A cycle without a measurement: both estimates predicted one period on."""
+    s[_MEASURED] = 0.0
+    estimate_step(s, mats)
+
+
+@njit(cache=True, nogil=True)
+def xctl_offset(s):
+    """Where ``xctl`` (the state the controller sees) starts in the state buffer."""
+    return HEADER + 4 * int(s[0])
+
+
 class CycleEstimator:
     """The loop's estimator buffers and its one compiled call per cycle."""
 
@@ -152,12 +187,10 @@ class CycleEstimator:
         m = kf.Bd.shape[1]
         nx = 2 * n
         self.n, self.m = n, m
-        o_enc = HEADER + 4 * nx + 2 * n + 2 * m
+        o_enc = encoder_offset(n, m)
         self.state = np.zeros(o_enc + 2 + CHANNEL * len(encoders))
         self.state[:_MEASURED] = [n, m, diff_alpha, rate_hz, 1.0 if use_kalman else 0.0, float(delay_cycles)]
         self.state[o_enc] = len(encoders)
-        self._o_restart = o_enc + 1
-        self._o_raw = [o_enc + 2 + CHANNEL * c + _RAW for c in range(len(encoders))]
         for c, (index, scale, offset, bits) in enumerate(encoders):
             o = o_enc + 2 + CHANNEL * c
             self.state[o + _IDX], self.state[o + _SCALE], self.state[o + _OFFSET] = index, scale, offset
@@ -173,10 +206,10 @@ class CycleEstimator:
         self.y, self.y_prev = views["y"], views["y_prev"]
         self.applied, self.applied_before = views["applied"], views["applied_before"]
         self._step = _entry_point(estimate_step)
-        self._counts_step = _entry_point(counts_step)
+        self._measure_counts = entry_point(measure_counts, (_ARRAY, _ARRAY, types.int64, types.int64, types.boolean))
         # load both from the cache now, not in the first cycles
         self._step(self.state.copy(), self.mats)
-        self._counts_step(self.state.copy(), self.mats)
+        self._measure_counts(self.state.copy(), self.mats, 0, 0, False)
 
     def start(self) -> None:
         """First measurement in ``y``: both estimates start there, at rest."""
@@ -195,14 +228,11 @@ class CycleEstimator:
     def update_counts(self, first: int, second: int, restart: bool) -> None:
         """One measured cycle from the two encoder channels' raw wire counts (in the order
         of ``encoders``); ``restart``: the estimates start afresh at this measurement."""
-        s = self.state
-        s[self._o_raw[0]] = first
-        s[self._o_raw[1]] = second
-        if restart:
-            s[self._o_restart] = 1.0
-        self._counts_step(s, self.mats)
+        self._measure_counts(self.state, self.mats, first, second, restart)
+
+
+_ARRAY = types.Array(types.float64, 1, "C")
 
 
 def _entry_point(function: Any) -> Callable[[np.ndarray, np.ndarray], None]:
-    arr = types.Array(types.float64, 1, "C")
-    return entry_point(function, (arr, arr))
+    return entry_point(function, (_ARRAY, _ARRAY))

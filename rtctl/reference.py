@@ -43,12 +43,21 @@ class Reference:
             return c.setpoint_m + (c.amplitude_m if phase < 0.5 else -c.amplitude_m)
         return c.setpoint_m + c.amplitude_m * math.sin(2.0 * math.pi * phase)  # smooth
 
-    def value(self, t: float) -> float:
-        want = self._raw(t)
-        delta = want - self.current
+    def peek(self, t: float) -> float:
+        """The value ``value(t)`` would give, without moving the reference: the loop works
+        it out while it waits for the SENSOR, and commits it only if the law ran."""
+        delta = self._raw(t) - self.current
         if delta > self.max_step:
             delta = self.max_step
         elif delta < -self.max_step:
             delta = -self.max_step
-        self.current += delta
+        return self.current + delta
+
+    def commit(self, value: float) -> None:
+        """The reference has moved to ``value`` (one that ``peek`` gave)."""
+        self.current = value
+
+    def value(self, t: float) -> float:
+        """The set point at ``t``, rate-limited from the last one."""
+        self.current = self.peek(t)
         return self.current
