@@ -57,6 +57,27 @@ class LinkStats:
     malformed: int = 0      # frames the codec rejected (ProtocolError)
 
 
+class SensorHandler(Protocol):
+    """Acts on the cycle's SENSOR bytes as they are read (the control loop's compiled
+    decision, :class:`rtctl.cycle_decision.CycleDecision`)."""
+
+    reply: memoryview | bytes | None  # the frame to write back at once, if any
+
+    def handle(self, chunk: bytes) -> bool:
+        """True when ``chunk`` was exactly the SENSOR it waits for and it acted on it;
+        False (nothing changed) for anything else, which the link decodes as usual."""
+
+
+class Handled:
+    """What ``recv_cycle`` returns when its ``handler`` took the read."""
+
+    def __repr__(self) -> str:
+        return "HANDLED"
+
+
+HANDLED = Handled()
+
+
 class DriverLink(Protocol):
     stats: LinkStats
 
@@ -64,8 +85,11 @@ class DriverLink(Protocol):
 
     def recv(self, timeout_s: float) -> fp.Message | None: ...
 
-    def recv_cycle(self, timeout_s: float) -> SensorValues | fp.Message | None:
-        """As ``recv``, but a SENSOR comes as its field values (``SENSOR_FIELDS`` order)."""
+    def recv_cycle(self, timeout_s: float,
+                   handler: SensorHandler | None = None) -> SensorValues | fp.Message | Handled | None:
+        """As ``recv``, but a SENSOR comes as its field values (``SENSOR_FIELDS`` order);
+        a link that reads bytes first offers each read to ``handler`` (then HANDLED, with
+        the handler's reply written)."""
 
     def send_command(self, cycle: int, force: float) -> None:
         """Send COMMAND(cycle, force), as ``send(fp.Command(cycle=cycle, force=force))``."""
@@ -140,7 +164,10 @@ class CanLink:
     def recv(self, timeout_s: float) -> fp.Message | None:
         return self._receive(timeout_s, False)
 
-    def recv_cycle(self, timeout_s: float) -> SensorValues | fp.Message | None:
+    def recv_cycle(self, timeout_s: float,
+                   handler: SensorHandler | None = None) -> SensorValues | fp.Message | Handled | None:
+        # python-can hands over frames, not bytes: the value decoder is already one call,
+        # so the handler is not used; the loop decides on the values.
         return self._receive(timeout_s, True)
 
     def _receive(self, timeout_s: float, sensor_as_values: bool) -> SensorValues | fp.Message | None:
@@ -233,12 +260,14 @@ class SerialLink:
         self.stats.malformed = self.decoder.stats.rejected
 
     def recv(self, timeout_s: float) -> fp.Message | None:
-        return self._receive(timeout_s, False)
+        return self._receive(timeout_s, False, None)
 
-    def recv_cycle(self, timeout_s: float) -> SensorValues | fp.Message | None:
-        return self._receive(timeout_s, True)
+    def recv_cycle(self, timeout_s: float,
+                   handler: SensorHandler | None = None) -> SensorValues | fp.Message | Handled | None:
+        return self._receive(timeout_s, True, handler)
 
-    def _receive(self, timeout_s: float, sensor_as_values: bool) -> SensorValues | fp.Message | None:
+    def _receive(self, timeout_s: float, sensor_as_values: bool,
+                 handler: SensorHandler | None) -> SensorValues | fp.Message | Handled | None:
         # select() on the descriptor rather than pyserial's timeout: setting
         # ``port.timeout`` reconfigures the tty (a tcsetattr) on every call.
         deadline = time.monotonic() + max(timeout_s, 0.0)
@@ -249,9 +278,16 @@ class SerialLink:
             if ready:
                 chunk = os.read(fd, 4096)
                 if sensor_as_values and self.decoder.between_frames:
-                    # The cycle's read is nearly always exactly our SENSOR frame: decode it
-                    # straight to values. Anything else takes the stream decoder's path,
-                    # which also counts what was wrong.
+                    # The cycle's read is nearly always exactly our SENSOR frame: the
+                    # handler acts on it, or it is decoded straight to values. Anything
+                    # else takes the stream decoder's path, which also counts what was wrong.
+                    if handler is not None and handler.handle(chunk):
+                        reply = handler.reply
+                        if reply is not None:
+                            self._write(reply)
+                        self.decoder.count_fast_frame()
+                        self.stats.received += 1
+                        return HANDLED
                     values = self._sensor_reader.read(chunk)
                     if values is not None:
                         self.decoder.count_fast_frame()

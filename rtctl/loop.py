@@ -16,7 +16,6 @@ catch window) -> RUNNING (the law balances) -> STOPPED; any check that trips
 
 from __future__ import annotations
 
-import enum
 import math
 import queue
 import time
@@ -30,35 +29,23 @@ import plants
 from firmware_protocol.unwrap import CART_COUNT_BITS, PEND_COUNT_BITS
 
 from .config import RigConfig
+from .cycle_decision import (CART_COUNTS, CAUGHT, DRIVER_STATE, DRIVER_TIME, FIELD_CYCLE, FORCE, HAVE_ESTIMATE,
+                             KERNEL_STATUS, PEND_COUNTS, SEND, TRIP, TRIPPED, CycleDecision)
 from .cycle_estimator import CycleEstimator
 from .estimate import design_kalman
 from .gains import load_controller
 from .kernel import load_kernel
-from .layout import STATUS_OK
-from .link import SENSOR_FIELDS, DriverLink, SensorValues
+from .link import HANDLED, DriverLink, Handled, SensorValues
+from .modes import Mode
 from .realtime import monotonic_ns, sleep_until_ns, spin_until_ns
 from .reference import Reference
 from .supervisor import Fault, Supervisor
 from .telemetry import TelemetryRing, columns_for
 
 
-# Where each SENSOR field sits in the values the link gives for it
-S_CYCLE, S_CART, S_PEND, S_TIME, S_STATE = (SENSOR_FIELDS.index(name) for name in
-                                            ("cycle", "cart_counts", "pend_counts", "driver_time_us", "state"))
-
-
-class Mode(enum.IntEnum):
-    IDLE = 0
-    ARMED = 1
-    CATCHING = 2
-    RUNNING = 3
-    STOPPED = 4
-    FAULT = 5
-
-
 # The members the cycle compares against, as module globals: an enum member looked up on
 # its class costs ~110 ns in Python 3.11 (a global, ~20), and the cycle made a dozen.
-_ARMED, _CATCHING, _RUNNING, _FAULT = Mode.ARMED, Mode.CATCHING, Mode.RUNNING, Mode.FAULT
+_CATCHING, _RUNNING, _FAULT = Mode.CATCHING, Mode.RUNNING, Mode.FAULT
 _CYCLING = frozenset((Mode.ARMED, Mode.CATCHING, Mode.RUNNING))
 _ENGAGED = frozenset((Mode.CATCHING, Mode.RUNNING))
 
@@ -75,6 +62,7 @@ class LoopCounters:
     overruns: int = 0
     skipped_deadlines: int = 0
     status_messages: int = 0
+    decided_on_read: int = 0  # SENSORs the compiled decision took straight from the link's read
 
 
 @dataclass
@@ -102,7 +90,6 @@ class ControlLoop:
         self.layout = L
         self.buf = self.kernel.new_buffer(gains, input_limit=(cfg.controller.force_limit_n,))
         self.buf[L.offset("dt")] = cfg.dt  # the kernel advances chi, frozen while the force saturates
-        self.step = self.kernel.fast_step()
         self.o_x, self.o_chi, self.o_ref = L.offset("x"), L.offset("chi"), L.offset("ref")
         self.o_tau, self.o_raw = L.offset("tau"), L.offset("tau_raw")
         self.o_z1, self.o_z2, self.o_u = L.offset("z1"), L.offset("z2"), L.offset("u")
@@ -131,8 +118,15 @@ class ControlLoop:
         self.applied_before = est.applied_before  # force over the period before
         self.delay = cfg.loop.sensor_delay_cycles
         self.early_sensor: SensorValues | None = None
-        self.supervisor = Supervisor(cfg, self.ix, self.ith)
+        self.supervisor = Supervisor(cfg)
         self.reference = Reference(cfg.reference, cfg.dt)
+        # estimate, catch, law and checks: one compiled call per cycle (loaded now, not in a cycle)
+        self.decision = CycleDecision(self.kernel, self.buf, est, node_id=cfg.rig.node_id, x_index=self.ix,
+                                      theta_index=self.ith, delay_cycles=self.delay,
+                                      catch_angle=cfg.safety.catch_angle_rad, catch_rate=cfg.safety.catch_rate_rad_s,
+                                      cart_limit=cfg.safety.cart_soft_limit_m, angle_window=cfg.safety.angle_window_rad,
+                                      driver_fault_state=int(fp.DriverState.FAULT),
+                                      driver_enabled_state=int(fp.DriverState.ENABLED))
         self.ring = TelemetryRing(columns_for(self.plant.state_names, self.plant.n2), cfg.telemetry.ring_rows)
         self.col = self.ring.index
         # first column of each estimate block, looked up once (the names are built strings)
@@ -148,14 +142,6 @@ class ControlLoop:
         self.run_start_ns = 0
         self.have_estimate = False
         self.on_event: Callable[[str], None] = lambda text: None
-        self._warm_up()
-
-    def _warm_up(self) -> None:
-        """Call the kernel once on a scratch copy before the first deadline: a Numba
-        function's first call loads it from the cache (~4 ms, MEASURED.md), which the
-        first cycles would otherwise pay, while the driver is enabled. (The estimator
-        warms itself up.)"""
-        self.step(self.buf.copy())
 
     # -- driver set-up ------------------------------------------------------------------
     def handshake(self, timeout_s: float = 2.0) -> fp.VersionReport:
@@ -251,33 +237,26 @@ class ControlLoop:
         return self.mode in _CYCLING
 
     # -- one cycle --------------------------------------------------------------------------
-    def _estimate(self, sensor: SensorValues | None) -> None:
-        """Fold the SENSOR of cycle k - delay into the estimate; leave in ``xctl`` the
-        state at this cycle's deadline (predicted one period on when delay = 1)."""
-        if sensor is not None:
-            # unwrapped, scaled into y, (re)started after arming, estimated: one compiled call
-            self.estimator.update_counts(sensor[S_CART], sensor[S_PEND], not self.have_estimate)
-            self.have_estimate = True
-        elif self.have_estimate:
-            self.estimator.update(measured=False)  # no measurement this cycle: predict only
-
-    def _wait_sensor(self, k_wire: int, until_ns: int) -> SensorValues | None:
+    def _wait_sensor(self, k_wire: int, until_ns: int,
+                     handler: CycleDecision | None) -> SensorValues | Handled | None:
+        """This cycle's SENSOR: HANDLED when the link's read went straight to the compiled
+        decision, its values when it came another way, None when it did not come in time."""
         early = self.early_sensor
         if early is not None:
             self.early_sensor = None
-            if early[S_CYCLE] == k_wire:
+            if early[FIELD_CYCLE] == k_wire:
                 return early
         while True:
             remaining = (until_ns - monotonic_ns()) * 1e-9
             if remaining <= 0:
                 return None
-            got = self.link.recv_cycle(remaining)
-            if got is None:
-                return None
+            got = self.link.recv_cycle(remaining, handler)
+            if got is None or got is HANDLED:
+                return got
             if type(got) is tuple:  # a SENSOR's values
-                if got[S_CYCLE] == k_wire:
+                if got[FIELD_CYCLE] == k_wire:
                     return got
-                if fp.cycle_delta(got[S_CYCLE], k_wire) > 0:
+                if fp.cycle_delta(got[FIELD_CYCLE], k_wire) > 0:
                     self.early_sensor = got  # already the next cycle's (delay mode): keep it
                 else:
                     self.counters.sensors_stale += 1
@@ -294,46 +273,55 @@ class ControlLoop:
         k_wire = fp.wire_cycle(k)
         self.link.send_sync(k_wire)
         sync_ns = monotonic_ns()
-        sensor = self._wait_sensor(fp.wire_cycle(k - self.delay),
-                                   deadline_ns + int(cfg.loop.sensor_timeout_fraction * cfg.dt * 1e9))
+        # While the SENSOR is on its way: the decision's inputs, the reference included
+        # (peeked; it moves only if the law runs).
+        decision = self.decision
+        io = decision.io
+        mode = self.mode
+        expect = fp.wire_cycle(k - self.delay)
+        t_run = (deadline_ns - self.run_start_ns) * 1e-9
+        decision.prepare(mode, expect, k_wire, self.have_estimate, mode in _ENGAGED and k > 50,
+                         self.reference.peek(t_run) if mode == _RUNNING else 0.0,
+                         self.reference.peek(0.0) if mode == _CATCHING else 0.0)
+        # The decision may act on the SENSOR's bytes at once (and the link write its
+        # COMMAND) only when no Python-side check can stop this cycle first.
+        handler = decision if self.supervisor.fault is None and not self.ring.overflowed else None
+        sensor = self._wait_sensor(expect, deadline_ns + int(cfg.loop.sensor_timeout_fraction * cfg.dt * 1e9),
+                                   handler)
         got_ns = monotonic_ns()
-        if sensor is None:
+        measured = sensor is not None
+        if not measured:
             self.counters.sensors_missing += 1
-        self.supervisor.sensor(sensor is not None, k)
-        self._estimate(sensor)
-        if sensor is not None and self.cycling:
-            expect_enabled = self.mode in _ENGAGED and k > 50
-            self.supervisor.driver(sensor[S_STATE], self.driver.faults, expect_enabled, k)
+        self.supervisor.sensor(measured, k)  # before the decision's checks: its reason comes first
+        command_ns = math.nan
+        if sensor is HANDLED:
+            self.counters.decided_on_read += 1
+            code = decision.code
+            if decision.sent_frame:
+                command_ns = got_ns  # written by the link before it returned
+            got_ns = decision.read_ns
+        else:
+            code = decision.from_values(sensor)
+        self.have_estimate = io[HAVE_ESTIMATE] != 0.0
         x = self.xctl
         buf = self.buf
-        status = STATUS_OK
-        force = 0.0
-        t_run = (deadline_ns - self.run_start_ns) * 1e-9
-        if self.mode == _CATCHING and self.have_estimate:
-            th, thd = x[self.ith], x[self.n + self.ith]
-            if abs(th) < cfg.safety.catch_angle_rad and abs(thd) < cfg.safety.catch_rate_rad_s:
-                self.mode = _RUNNING
-                buf[self.o_chi:self.o_chi + self.plant.n2] = 0.0
-                self.run_start_ns = deadline_ns
-                t_run = 0.0
-                self.on_event(f"caught at cycle {k}: theta = {th:+.4f} rad")
+        if io[CAUGHT] != 0.0:
+            self.mode = _RUNNING
+            self.run_start_ns = deadline_ns
+            self.on_event(f"caught at cycle {k}: theta = {x[self.ith]:+.4f} rad")
         if self.mode == _RUNNING:
-            buf[self.o_x:self.o_x + 2 * self.n] = x
-            buf[self.o_ref] = self.reference.value(t_run)
-            status = self.step(buf)
-            force = buf[self.o_tau] if status == STATUS_OK else 0.0
-        if self.cycling and self.have_estimate:
-            self.supervisor.state(x[self.ix], x[self.ith], status, self.mode == _RUNNING, k)
+            self.reference.commit(buf[self.o_ref])  # the law ran with it
+        status = int(io[KERNEL_STATUS])
+        if code == TRIPPED:
+            self.supervisor.decision_trip(int(io[TRIP]), k, x=x[self.ix], theta=x[self.ith], kernel_status=status,
+                                          driver_state=int(io[DRIVER_STATE]), driver_faults=self.driver.faults)
         if self.ring.overflowed:
             self.supervisor.trip("telemetry writer a full ring behind: stopping rather than losing rows", k)
+        force = io[FORCE]
         if self.supervisor.fault is not None and self.mode != _FAULT:
             self._trip(self.supervisor.fault.reason)
             force = 0.0
-        command_ns = math.nan
-        # The driver ignores a COMMAND for any cycle but the last SYNC's: send one only
-        # when there is something fresh to act on (the SENSOR it answers, or in delay
-        # mode the estimate predicted to this cycle).
-        if (sensor is not None or (self.delay and self.have_estimate)) and self.mode != _FAULT:
+        if code == SEND and self.mode != _FAULT and math.isnan(command_ns):
             self.link.send_command(k_wire, force)
             command_ns = monotonic_ns()
         self.applied_before[0] = self.applied[0]
@@ -350,13 +338,13 @@ class ControlLoop:
         row[c["deadline_ns"]] = deadline_ns - self.t0_ns
         row[c["wake_ns"]] = wake_ns - self.t0_ns
         row[c["lateness_us"]] = (wake_ns - deadline_ns) * 1e-3
-        row[c["sensor_latency_us"]] = (got_ns - sync_ns) * 1e-3 if sensor is not None else math.nan
+        row[c["sensor_latency_us"]] = (got_ns - sync_ns) * 1e-3 if measured else math.nan
         row[c["sync_to_command_us"]] = (command_ns - sync_ns) * 1e-3
         row[c["cycle_us"]] = (end_ns - wake_ns) * 1e-3
-        if sensor is not None:
-            row[c["cart_counts"]] = sensor[S_CART]
-            row[c["pend_counts"]] = sensor[S_PEND]
-            row[c["driver_time_us"]] = sensor[S_TIME]
+        if measured:
+            row[c["cart_counts"]] = io[CART_COUNTS]
+            row[c["pend_counts"]] = io[PEND_COUNTS]
+            row[c["driver_time_us"]] = io[DRIVER_TIME]
         else:
             row[c["cart_counts"]] = row[c["pend_counts"]] = row[c["driver_time_us"]] = math.nan
         row[self.col_est:self.col_est + 2 * self.n] = self.xhat
@@ -371,7 +359,7 @@ class ControlLoop:
         row[c["ref"]] = buf[self.o_ref]
         row[c["mode"]] = int(self.mode)
         row[c["kernel_status"]] = status
-        row[c["sensor_ok"]] = 1.0 if sensor is not None else 0.0
+        row[c["sensor_ok"]] = 1.0 if measured else 0.0
         row[c["overrun"]] = 1.0 if overran else 0.0
         row[c["skipped"]] = skip
         self.ring.commit()

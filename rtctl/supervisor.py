@@ -2,23 +2,23 @@
 
 Each check that trips leads to the same safe stop -- COMMAND 0, driver
 disabled, a latched FAULT with the reason and the cycle it happened on -- and
-only an explicit reset clears it. The loop asks :meth:`Supervisor.check` once
-per cycle with the figures it already has; the supervisor allocates nothing on
-the good path.
+only an explicit reset clears it. The loop tells it each cycle whether the
+SENSOR came and whether the cycle overran; the supervisor allocates nothing on
+the good path. The per-cycle state and driver checks run in compiled code
+(:mod:`rtctl.cycle_decision`), which reports a trip by its code; the reason is
+worded here.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from firmware_protocol import DriverState
 
 from .config import RigConfig
-from .layout import STATUS_NAMES, STATUS_OK
-
-
-_FAULT, _ENABLED = int(DriverState.FAULT), int(DriverState.ENABLED)  # plain ints: compared every cycle
+from .cycle_decision import (TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED,
+                             TRIP_KERNEL_STATUS, TRIP_NON_FINITE)
+from .layout import STATUS_NAMES
 
 
 @dataclass(frozen=True)
@@ -30,14 +30,12 @@ class Fault:
 class Supervisor:
     """Latching checks over one run."""
 
-    def __init__(self, cfg: RigConfig, x_index: int, theta_index: int) -> None:
+    def __init__(self, cfg: RigConfig) -> None:
         self.cart_limit = cfg.safety.cart_soft_limit_m
         self.angle_window = cfg.safety.angle_window_rad
         self.max_missed = cfg.loop.max_missed_sensors
         self.bucket_capacity = cfg.loop.overrun_bucket_capacity
         self.bucket_leak = cfg.loop.overrun_bucket_leak
-        self.x_index = x_index
-        self.theta_index = theta_index
         self.missed_in_a_row = 0
         self.bucket = 0.0
         self.fault: Fault | None = None
@@ -61,24 +59,25 @@ class Supervisor:
             return self.trip(f"overrun bucket full ({self.bucket_capacity:g}): the loop cannot hold its rate", cycle)
         return None
 
-    def state(self, x: float, theta: float, kernel_status: int, balancing: bool, cycle: int) -> Fault | None:
-        if not (math.isfinite(x) and math.isfinite(theta)):
-            return self.trip("non-finite state estimate", cycle)
-        if abs(x) > self.cart_limit:
-            return self.trip(f"cart at {x:+.3f} m beyond the soft limit +-{self.cart_limit} m", cycle)
-        if balancing and abs(theta) > self.angle_window:
-            return self.trip(f"pendulum at {theta:+.3f} rad outside the window +-{self.angle_window} rad", cycle)
-        if balancing and kernel_status != STATUS_OK:
-            return self.trip(f"control kernel: {STATUS_NAMES.get(kernel_status, kernel_status)}", cycle)
-        return None
-
-    def driver(self, state: int, faults: str, expected_enabled: bool, cycle: int) -> Fault | None:
-        """The driver's state from this cycle's SENSOR (a ``DriverState`` value)."""
-        if state == _FAULT:
-            return self.trip(f"driver fault: {faults or 'unspecified'}", cycle)
-        if expected_enabled and state != _ENABLED:
-            return self.trip(f"driver left ENABLED (now {DriverState(state).name})", cycle)
-        return None
+    def decision_trip(self, code: int, cycle: int, *, x: float, theta: float, kernel_status: int,
+                      driver_state: int, driver_faults: str) -> Fault:
+        """Latch the check the compiled cycle decision reports as tripped (its ``TRIP_*``
+        code, :mod:`rtctl.cycle_decision`), worded with the figures it tripped on."""
+        if code == TRIP_DRIVER_FAULT:
+            reason = f"driver fault: {driver_faults or 'unspecified'}"
+        elif code == TRIP_DRIVER_NOT_ENABLED:
+            reason = f"driver left ENABLED (now {DriverState(driver_state).name})"
+        elif code == TRIP_NON_FINITE:
+            reason = "non-finite state estimate"
+        elif code == TRIP_CART_LIMIT:
+            reason = f"cart at {x:+.3f} m beyond the soft limit +-{self.cart_limit} m"
+        elif code == TRIP_ANGLE_WINDOW:
+            reason = f"pendulum at {theta:+.3f} rad outside the window +-{self.angle_window} rad"
+        elif code == TRIP_KERNEL_STATUS:
+            reason = f"control kernel: {STATUS_NAMES.get(kernel_status, kernel_status)}"
+        else:
+            raise ValueError(f"no such trip code: {code}")
+        return self.trip(reason, cycle)
 
     def reset(self) -> None:
         self.fault = None

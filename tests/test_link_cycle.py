@@ -13,7 +13,7 @@ import pytest
 
 import firmware_protocol as fp
 from rtctl.config import TransportSection
-from rtctl.link import SENSOR_FIELDS, CanLink, SerialLink, sensor_values
+from rtctl.link import HANDLED, SENSOR_FIELDS, CanLink, SerialLink, sensor_values
 
 NODE = 3
 SENSOR = fp.Sensor(cycle=65535, cart_counts=-32768, pend_counts=1234, driver_time_us=4095,
@@ -85,6 +85,36 @@ def test_serial_recv_cycle_gives_sensor_values_on_both_paths_and_messages_otherw
     os.write(master, frame[6:])
     assert link.recv_cycle(0.5) == sensor_values(SENSOR)
     assert link.recv(0.05) is None
+
+
+class _TakesOnlyCycle:
+    """A SensorHandler that takes exactly the one SENSOR frame it waits for, and answers it."""
+
+    def __init__(self, wanted: bytes, answer: bytes | None) -> None:
+        self.wanted, self.answer, self.reply, self.seen = wanted, answer, None, []
+
+    def handle(self, chunk: bytes) -> bool:
+        self.seen.append(chunk)
+        self.reply = self.answer if chunk == self.wanted else None
+        return chunk == self.wanted
+
+
+def test_serial_recv_cycle_offers_each_read_to_the_handler_and_writes_its_reply(pty_link):
+    link, master = pty_link
+    frame = fp.encode_serial(SENSOR, NODE)
+    answer = fp.encode_serial(fp.Command(cycle=65535, force=1.5), NODE)
+    handler = _TakesOnlyCycle(frame, answer)
+    os.write(master, frame)
+    assert link.recv_cycle(0.5, handler) is HANDLED
+    assert _read_all(master) == answer  # written before recv_cycle returned
+    assert link.stats.received == 1 and link.stats.sent == 1 and link.decoder.stats.frames == 1
+    os.write(master, fp.encode_serial(STATUS, NODE))  # declined: decoded as ever
+    assert link.recv_cycle(0.5, handler) == STATUS
+    assert handler.seen[-1] == fp.encode_serial(STATUS, NODE)
+    handler.answer = None  # taken without a reply (a trip): nothing written
+    os.write(master, frame)
+    assert link.recv_cycle(0.5, handler) is HANDLED
+    assert _read_all(master) == b"" and link.stats.sent == 1
 
 
 @pytest.fixture

@@ -3,37 +3,65 @@
 telemetry without gaps, the supervisor's stops, no memory growth per cycle."""
 
 import gc
+import os
+import time
 import tracemalloc
+import tty
 import uuid
 
 import can
 import numpy as np
 import pytest
 
+import firmware_protocol as fp
 from rtctl.config import ConfigError, config_from_mapping, load_config
-from rtctl.link import CanLink
+from rtctl.link import CanLink, SerialLink
 from rtctl.loop import ControlLoop, Mode
 from rtctl.responder import MinimalResponder
 from rtctl.telemetry import TelemetryWriter, load
 
 
-@pytest.fixture
-def rig(tmp_path):
-    channel = f"test-{uuid.uuid4().hex}"
-    cfg = config_from_mapping({
-        "transport": {"interface": "virtual", "channel": channel},
-        "controller": {"gains": "tuned"},
-        "telemetry": {"path": str(tmp_path / "run"), "ring_rows": 4096},
-        "loop": {"rate_hz": 500.0, "max_missed_sensors": 20},
-    })
-    responder = MinimalResponder(can.Bus(interface="virtual", channel=channel))
+@pytest.fixture(params=["can", "serial"])
+def rig(request, tmp_path):
+    """The loop against the minimal responder in a thread: over the in-process python-can
+    ``virtual`` bus (the SENSOR decoded to values, then decided), or over a real pty (the
+    SENSOR's bytes decided on in one compiled call)."""
+    import serial
+
+    loop_cfg = {"rate_hz": 500.0, "max_missed_sensors": 20}
+    common = {"controller": {"gains": "tuned"}, "telemetry": {"path": str(tmp_path / "run"), "ring_rows": 4096},
+              "loop": loop_cfg}
+    if request.param == "can":
+        channel = f"test-{uuid.uuid4().hex}"
+        cfg = config_from_mapping({"transport": {"interface": "virtual", "channel": channel}, **common})
+        responder = MinimalResponder(can.Bus(interface="virtual", channel=channel))
+        link = CanLink(cfg.transport, cfg.rig.node_id, bus=can.Bus(interface="virtual", channel=channel))
+        closers = [link.close, responder.bus.shutdown]
+    else:
+        master, slave = os.openpty()
+        tty.setraw(master)
+        tty.setraw(slave)
+        cfg = config_from_mapping({"transport": {"kind": "serial", "interface": "serial",
+                                                 "device": os.ttyname(slave)}, **common})
+        responder = MinimalResponder(fd=master)
+        link = SerialLink(cfg.transport, cfg.rig.node_id,
+                          port=serial.Serial(os.ttyname(slave), 1_000_000, timeout=0))
+        closers = [link.close, lambda: os.close(master), lambda: os.close(slave)]
     responder.start_thread()
-    link = CanLink(cfg.transport, cfg.rig.node_id, bus=can.Bus(interface="virtual", channel=channel))
     loop = ControlLoop(cfg, link)
     yield cfg, loop, responder
     responder.stop()
-    link.close()
-    responder.bus.shutdown()
+    for close in closers:
+        close()
+
+
+def _decided_as_the_transport_allows(loop: ControlLoop) -> None:
+    """Over serial nearly every SENSOR is decided on straight from the read; CAN never is."""
+    counters = loop.counters
+    if isinstance(loop.link, SerialLink):
+        assert counters.decided_on_read >= 0.8 * (counters.cycles - counters.sensors_missing)
+    else:
+        assert counters.decided_on_read == 0
 
 
 def test_handshake_then_armed_cycles_with_zero_force(rig):
@@ -45,6 +73,7 @@ def test_handshake_then_armed_cycles_with_zero_force(rig):
     assert loop.counters.cycles >= 200
     assert loop.counters.sensors_missing <= loop.counters.cycles // 10
     assert responder.commands and all(f == 0.0 for f in responder.commands)
+    _decided_as_the_transport_allows(loop)
 
 
 def test_telemetry_has_every_cycle(rig):
@@ -89,6 +118,13 @@ def test_pendulum_outside_the_window_stops_the_balancing(rig):
     responder.pend_counts = 250        # 0.77 rad: out of the window while balancing
     loop.run(duration_s=0.5)
     assert loop.mode == Mode.FAULT and "outside the window" in loop.supervisor.fault.reason
+    # the safe stop disabled the driver (the responder's thread handles it a moment later)
+    give_up = time.monotonic() + 2.0
+    while responder.state == fp.DriverState.ENABLED and time.monotonic() < give_up:
+        time.sleep(0.01)
+    assert responder.state != fp.DriverState.ENABLED
+    assert any(f != 0.0 for f in responder.commands)  # the law did act while it balanced
+    _decided_as_the_transport_allows(loop)
 
 
 @pytest.fixture

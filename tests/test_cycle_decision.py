@@ -1,0 +1,170 @@
+"""The compiled cycle decision (rtctl.cycle_decision): both entries decide alike, the
+frame entry declines without changing anything, the law's force is the kernel's, and
+every check trips with its code and the supervisor's wording."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import firmware_protocol as fp
+from rtctl import cycle_decision as cd
+from rtctl.config import config_from_mapping
+from rtctl.link import sensor_values
+from rtctl.loop import ControlLoop, Mode
+
+NODE = 0
+
+
+def _loop(cart_counts_per_m: float = 51200.0, **loop_section) -> ControlLoop:
+    cfg = config_from_mapping({"controller": {"gains": "tuned"}, "loop": {"rate_hz": 500.0, **loop_section},
+                               "encoders": {"cart_counts_per_m": cart_counts_per_m}})
+    return ControlLoop(cfg, link=None)  # the decision alone: no cycle runs, the link is never used
+
+
+def _sensor(cycle: int, cart: int = 0, pend: int = 0, state: fp.DriverState = fp.DriverState.ENABLED) -> fp.Sensor:
+    return fp.Sensor(cycle=cycle, cart_counts=cart, pend_counts=pend, driver_time_us=cycle % 4096, state=state,
+                     command_missed=False, watchdog_armed=True)
+
+
+def _prepare(loop: ControlLoop, mode: Mode, cycle: int, *, have: bool, expect_enabled: bool = False,
+             ref: float = 0.0, ref_caught: float = 0.0) -> None:
+    loop.decision.prepare(int(mode), cycle, cycle, have, expect_enabled, ref, ref_caught)
+
+
+def _snapshot(loop: ControlLoop) -> tuple[np.ndarray, ...]:
+    return loop.decision.io.copy(), loop.estimator.state.copy(), loop.buf.copy()
+
+
+def test_the_frame_and_the_values_entries_decide_alike_and_the_reply_is_the_command_frame():
+    # a fine cart encoder (32768 counts = 0.16 m), so its 16-bit count wraps inside the soft limit
+    by_frame, by_values = _loop(cart_counts_per_m=200_000.0), _loop(cart_counts_per_m=200_000.0)
+    rng = np.random.default_rng(7)
+    cart, pend = 32000, 3
+    have = False
+    for k in range(60):
+        cart = (cart + int(rng.integers(-40, 120)) + 32768) % 65536 - 32768
+        pend = int(np.clip(pend + rng.integers(-3, 4), -30, 30))
+        sensor = _sensor(k, cart, pend)
+        for loop in (by_frame, by_values):
+            _prepare(loop, Mode.RUNNING, k, have=have, ref=0.01)
+        assert by_frame.decision.handle(fp.encode_serial(sensor, NODE))
+        assert by_values.decision.from_values(sensor_values(sensor)) == by_frame.decision.code == cd.SEND
+        for a, b in zip(_snapshot(by_frame), _snapshot(by_values)):
+            np.testing.assert_array_equal(a[:cd.FRAME_LENGTH], b[:cd.FRAME_LENGTH])
+        force = by_frame.decision.io[cd.FORCE]
+        assert bytes(by_frame.decision.reply) == fp.encode_serial(fp.Command(cycle=k, force=force), NODE)
+        have = True
+    assert abs(force) > 0.0  # the law acted (the wrap is a metre-scale jump if unwrapped wrongly)
+
+
+def test_the_force_is_the_kernels_at_the_estimate():
+    loop = _loop()
+    _prepare(loop, Mode.RUNNING, 0, have=False)
+    loop.decision.from_values(sensor_values(_sensor(0, 0, 0)))
+    _prepare(loop, Mode.RUNNING, 1, have=True, ref=0.05)
+    before = loop.buf.copy()
+    loop.decision.from_values(sensor_values(_sensor(1, 512, 6)))
+    work = before.copy()
+    work[loop.o_ref] = 0.05
+    status, after = loop.kernel.evaluate(work, loop.xctl)
+    assert status == loop.decision.io[cd.KERNEL_STATUS] == 0
+    assert loop.decision.io[cd.FORCE] == after[loop.o_tau] != 0.0
+    np.testing.assert_array_equal(loop.buf, after)
+
+
+@pytest.mark.parametrize("frame", [
+    fp.encode_serial(_sensor(8), NODE),                   # a SENSOR, but for another cycle
+    fp.encode_serial(_sensor(9), NODE + 1),               # for another node
+    fp.encode_serial(_sensor(9), NODE)[:-3] + b"\x01\x02\x00",  # CRC broken
+    fp.encode_serial(_sensor(9), NODE) * 2,               # two frames in one read
+    fp.encode_serial(fp.Sync(cycle=9), NODE),             # not a SENSOR
+    b"",
+], ids=["other-cycle", "other-node", "bad-crc", "two-frames", "not-a-sensor", "empty"])
+def test_the_frame_entry_declines_anything_else_and_changes_nothing(frame):
+    loop = _loop()
+    _prepare(loop, Mode.RUNNING, 9, have=True)
+    before = _snapshot(loop)
+    assert not loop.decision.handle(frame)
+    assert loop.decision.reply is None and loop.decision.code == cd.DECLINED
+    for a, b in zip(before, _snapshot(loop)):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize(("mode", "sensor", "expect_enabled", "trip", "words"), [
+    (Mode.ARMED, _sensor(0, state=fp.DriverState.FAULT), False, cd.TRIP_DRIVER_FAULT, "driver fault: unspecified"),
+    (Mode.RUNNING, _sensor(0, state=fp.DriverState.IDLE), True, cd.TRIP_DRIVER_NOT_ENABLED,
+     "driver left ENABLED (now IDLE)"),
+    (Mode.ARMED, _sensor(0, cart=25600), False, cd.TRIP_CART_LIMIT, "cart at +0.500 m beyond the soft limit"),
+    (Mode.RUNNING, _sensor(0, pend=250), False, cd.TRIP_ANGLE_WINDOW, "pendulum at +0.767 rad outside the window"),
+])
+def test_each_check_trips_with_its_code_no_command_and_the_supervisors_words(mode, sensor, expect_enabled, trip,
+                                                                            words):
+    loop = _loop()
+    _prepare(loop, mode, 0, have=False, expect_enabled=expect_enabled)
+    assert loop.decision.handle(fp.encode_serial(sensor, NODE))
+    io = loop.decision.io
+    assert loop.decision.code == cd.TRIPPED and io[cd.TRIP] == trip
+    assert io[cd.FORCE] == 0.0 and loop.decision.reply is None
+    fault = loop.supervisor.decision_trip(int(io[cd.TRIP]), 0, x=loop.xctl[loop.ix], theta=loop.xctl[loop.ith],
+                                          kernel_status=int(io[cd.KERNEL_STATUS]),
+                                          driver_state=int(io[cd.DRIVER_STATE]), driver_faults="")
+    assert fault.reason.startswith(words)
+
+
+def test_armed_does_not_check_the_pendulum_window():
+    loop = _loop()
+    _prepare(loop, Mode.ARMED, 0, have=False)
+    assert loop.decision.from_values(sensor_values(_sensor(0, pend=250))) == cd.SEND
+    assert loop.decision.io[cd.FORCE] == 0.0
+
+
+def test_the_catch_starts_the_law_from_zero_integrators_at_the_catch_reference():
+    loop = _loop()
+    loop.buf[loop.o_chi:loop.o_chi + loop.plant.n2] = 7.0
+    _prepare(loop, Mode.CATCHING, 0, have=False, ref=0.3, ref_caught=0.02)
+    assert loop.decision.from_values(sensor_values(_sensor(0, pend=200))) == cd.SEND  # 0.61 rad: not yet
+    assert loop.decision.io[cd.CAUGHT] == 0.0 and loop.decision.io[cd.MODE] == Mode.CATCHING
+    _prepare(loop, Mode.CATCHING, 1, have=True, ref=0.3, ref_caught=0.02)
+    loop.estimator.xctl[:] = 0.0  # at rest upright (the estimator is tested on its own)
+    loop.estimator.xhat[:] = 0.0
+    loop.decision.from_values(sensor_values(_sensor(1, pend=0)))
+    io = loop.decision.io
+    assert io[cd.CAUGHT] == 1.0 and io[cd.MODE] == Mode.RUNNING
+    assert loop.buf[loop.o_ref] == 0.02
+    expected = loop.buf.copy()
+    expected[loop.o_chi:loop.o_chi + loop.plant.n2] = 0.0
+    expected[loop.o_ref] = 0.02
+    status, after = loop.kernel.evaluate(expected, loop.xctl)  # the law from zero integrators
+    assert io[cd.FORCE] == after[loop.o_tau]
+
+
+@pytest.mark.parametrize(("delay", "have", "code"), [(0, True, cd.NO_SEND), (1, True, cd.SEND), (1, False, cd.NO_SEND)])
+def test_without_a_sensor_a_command_goes_only_in_delay_mode_with_an_estimate(delay, have, code):
+    loop = _loop(sensor_delay_cycles=delay)
+    if have:
+        _prepare(loop, Mode.ARMED, 0, have=False)
+        loop.decision.from_values(sensor_values(_sensor(0, cart=100)))
+    state_before = loop.estimator.state.copy()
+    _prepare(loop, Mode.ARMED, 1, have=have)
+    assert loop.decision.from_values(None) == code
+    predicted = not np.array_equal(state_before, loop.estimator.state)
+    assert predicted == have  # predicted on with an estimate, untouched without
+
+
+def test_an_unknown_trip_code_is_an_error_not_a_reason():
+    loop = _loop()
+    with pytest.raises(ValueError, match="no such trip code: 99"):
+        loop.supervisor.decision_trip(99, 0, x=0.0, theta=0.0, kernel_status=0, driver_state=0, driver_faults="")
+
+
+def test_the_generated_module_imports_the_kernel_and_the_template_must_have_its_placeholder(tmp_path, monkeypatch):
+    loop = _loop()
+    source = cd.decision_source(loop.kernel.module.__name__)
+    assert f"from {loop.kernel.module.__name__} import step as kernel_step" in source
+    assert "kernel_step = None" not in source
+    broken = tmp_path / "template.py"
+    broken.write_text("kernel_step = something_else\n")
+    monkeypatch.setattr(cd, "_TEMPLATE", broken)
+    with pytest.raises(RuntimeError, match="exactly once"):
+        cd.decision_source("anything")
