@@ -1,9 +1,9 @@
 """``rtctl profile``: does this PC hold the loop rate? Kernel, wake-up and I/O figures,
 each beside the baseline measured in the same run, and the context that explains them.
 
-1. kernel: ns per call of the configured controller from the loop's own call
-   site (the compiled entry point on the packed buffer), and from inside Numba
-   (the floor);
+1. kernel: ns per cycle of the configured controller from the loop's own call
+   site (the one compiled cycle decision: SENSOR frame -> estimate -> law ->
+   checks -> COMMAND frame), and of the law alone from inside Numba (the floor);
 2. loop: wake-up lateness at the rate without RT settings, and with the daemon's
    RT settings for both waits (``sleep``: clock_nanosleep; ``spin``: sleep until
    ``loop.spin_us`` before the deadline, then spin), with the CPU each costs;
@@ -101,22 +101,25 @@ def histogram_of(values_ns: np.ndarray) -> HdrHistogram:
 
 
 # -- 1. kernel ---------------------------------------------------------------------------------
-def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[str, float]:
+def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[str, float | str]:
+    """ns per cycle of the loop's one compiled call (its cycle decision on one SENSOR frame
+    while the law runs: decode, estimate, law, checks, COMMAND frame) from Python, as the
+    loop calls it; and the kernel alone called from compiled code (the floor)."""
     from numba import njit
 
-    import plants
+    from .cycle_decision import SEND
+    from .loop import ControlLoop, Mode
 
-    from .gains import load_controller
-    from .kernel import load_kernel
-
-    plant = plants.get(cfg.rig.plant)
-    kind, gains = load_controller(cfg.controller.gains, plant)
-    kernel = load_kernel(plant, kind=kind)
-    buf = kernel.new_buffer(gains, input_limit=(cfg.controller.force_limit_n,))
-    buf[kernel.layout.slice("x")] = 0.01
-    buf[kernel.layout.offset("dt")] = 0.0
-    entry = kernel.fast_step()
-    step = kernel.module.step
+    loop = ControlLoop(cfg, link=None)  # the loop's own decision and kernel; no cycle runs
+    decision = loop.decision
+    sensor = fp.encode_serial(fp.Sensor(cycle=7, cart_counts=0, pend_counts=6, driver_time_us=0,
+                                        state=fp.DriverState.ENABLED, command_missed=False, watchdog_armed=True),
+                              cfg.rig.node_id)
+    decision.prepare(int(Mode.RUNNING), 7, 7, True, True, 0.0, 0.0)
+    if not (decision.handle(sensor) and decision.code == SEND):
+        raise RuntimeError("the cycle decision did not take a plain SENSOR frame: the profile cannot time it")
+    buf = loop.buf.copy()
+    step = loop.kernel.module.step
 
     @njit(nogil=True)
     def floor_loop(b, n):  # the kernel called from compiled code: no Python call overhead
@@ -126,18 +129,18 @@ def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[s
         return s
 
     floor_loop(buf, 10)
-    entry(buf)
+    handle = decision.handle
     py, jit = [], []
     for _ in range(repeats):
         t = time.perf_counter_ns()
         for _ in range(calls):
-            entry(buf)
+            handle(sensor)
         py.append((time.perf_counter_ns() - t) / calls)
         t = time.perf_counter_ns()
         floor_loop(buf, calls)
         jit.append((time.perf_counter_ns() - t) / calls)
-    return {"python_call_ns": float(np.median(py)), "njit_floor_ns": float(np.median(jit)),
-            "plant": plant.name, "controller": kind}
+    return {"loop_call_ns": float(np.median(py)), "njit_floor_ns": float(np.median(jit)),
+            "plant": loop.plant.name, "controller": loop.controller_kind}
 
 
 # -- 2. wake-up lateness -------------------------------------------------------------------------
@@ -334,7 +337,8 @@ def raw_ping_pong(link: Any, rate_hz: float, cycles: int,
 
 def interleaved_io(cfg: RigConfig, duration_s: float, blocks: int = 4,
                    tick: Callable[[], None] | None = None) -> dict[str, Any]:
-    """The raw ping-pong and the real control loop (ARMED: cycling with force 0), in
+    """The raw ping-pong and the real control loop (started: the law runs once the
+    pendulum is in the catch window, at once against a rig at rest upright), in
     alternating blocks over the same link, so both see the same background load. Both
     are paced by the loop's configured wait.
 
@@ -346,7 +350,7 @@ def interleaved_io(cfg: RigConfig, duration_s: float, blocks: int = 4,
     Between loop blocks the driver is disabled: a real driver's watchdog would trip
     while only SYNCs arrive."""
     from .link import open_link
-    from .loop import ControlLoop
+    from .loop import ControlLoop, Mode
 
     rate = cfg.loop.rate_hz
     block_s = duration_s / (2 * blocks)
@@ -361,6 +365,7 @@ def interleaved_io(cfg: RigConfig, duration_s: float, blocks: int = 4,
             raw.append(raw_ping_pong(loop.link, rate, max(50, int(block_s * rate)), wait))
             start = loop.ring.head
             loop.arm()
+            loop.start()  # the law runs from the first cycle in the catch window (a rig at rest upright)
             with GcGuard(cfg.realtime.gc):
                 loop.run(duration_s=block_s)
             loop.stop()
@@ -381,7 +386,10 @@ def interleaved_io(cfg: RigConfig, duration_s: float, blocks: int = 4,
                 "sensor_ns": column("sensor_latency_us", False),
                 "sync_to_command_ns": column("sync_to_command_us", False),
                 "sync_to_command_warmup_ns": column("sync_to_command_us", True),
-                "overruns": int(loop.counters.overruns), "missing": int(loop.counters.sensors_missing)}
+                "overruns": int(loop.counters.overruns), "missing": int(loop.counters.sensors_missing),
+                "law_cycles": int(sum(np.count_nonzero(data[a + WARMUP_CYCLES:b, c["mode"]] == int(Mode.RUNNING))
+                                      for a, b in loop_rows)),
+                "decided_on_read": int(loop.counters.decided_on_read), "cycles": int(loop.counters.cycles)}
     finally:
         loop.link.close()
 
@@ -569,6 +577,8 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
                        "sync_to_command": summarize(h_loop), "sync_to_sensor": summarize(h_sensor),
                        "raw_ping_pong": summarize(h_raw), "raw_missing": int(np.count_nonzero(raw_ns < 0)),
                        "overruns": io["overruns"], "sensor_missing": io["missing"],
+                       "law_cycles": io["law_cycles"], "decided_on_read": io["decided_on_read"],
+                       "loop_cycles": io["cycles"],
                        "warmup_cycles_per_block": WARMUP_CYCLES,
                        "warmup": {"sync_to_command": summarize(histogram_of(_finite(io["sync_to_command_warmup_ns"]))),
                                   "raw_ping_pong": summarize(histogram_of(io["raw_warmup_ns"][io["raw_warmup_ns"] >= 0]))}}
@@ -667,8 +677,9 @@ def format_profile(r: dict[str, Any]) -> str:
         return text + (f", {missed[name]} more than a period late" if missed.get(name) else "")
 
     lines = [
-        f"kernel ({k['plant']}, {k['controller']}): {k['python_call_ns']:.0f} ns per call from the loop's call site, "
-        f"{k['njit_floor_ns']:.0f} ns inside Numba",
+        f"kernel ({k['plant']}, {k['controller']}): {k['loop_call_ns']:.0f} ns per cycle from the loop's call site "
+        f"(the cycle decision: SENSOR frame -> COMMAND frame, the law included), {k['njit_floor_ns']:.0f} ns "
+        f"inside Numba",
         f"{'microseconds':<30} {'p50':>8} {'p90':>8} {'p99':>8} {'p99.9':>8} {'max':>8} {'count':>8}",
         row("wake-up, no RT, sleep", late["without_rt"], cpu_of("plain")),
         row("wake-up, RT, sleep", late.get("with_rt_sleep"), cpu_of("sleep")),
@@ -709,4 +720,6 @@ def format_profile(r: dict[str, Any]) -> str:
                  f"{io['sensor_missing']} SENSOR missing; raw ping-pong {io.get('raw_missing', 0)} replies missing "
                  f"(both left out of their histograms); the first {io['warmup_cycles_per_block']} cycles of every "
                  "block are the warm-up rows, apart")
+    lines.append(f"loop cycles: {io['loop_cycles']}, the law ran in {io['law_cycles']} (after the warm-up rows), "
+                 f"{io['decided_on_read']} decided on the SENSOR's bytes as read")
     return "\n".join(lines)

@@ -37,7 +37,7 @@ def test_a_short_profile_prints_every_figure(tmp_path, capsys):
     hgrm, png = tmp_path / "l.hgrm", tmp_path / "l.png"
     assert main(["profile", "--duration", "2", "--rate", "500", "--json", "--hgrm", str(hgrm), "--plot", str(png)]) == 0
     r = json.loads(capsys.readouterr().out)
-    assert r["kernel"]["python_call_ns"] > 0 and r["kernel"]["njit_floor_ns"] > 0
+    assert r["kernel"]["loop_call_ns"] > 0 and r["kernel"]["njit_floor_ns"] > 0
     for key in ("without_rt", "with_rt_sleep", "with_rt_spin"):
         assert r["wakeup_lateness_us"][key]["count"] > 0
     assert r["wake"] == "spin"  # the shipped rig configuration is the default
@@ -94,17 +94,23 @@ def test_interleaving_gives_every_block_its_share(monkeypatch):
         def __init__(self, cfg, link):
             self.link = link
             # every loop block writes 10 rows; a row's SYNC->COMMAND is its position in its block
-            data = np.zeros((40, 3))
+            data = np.zeros((40, 4))
             data[:, 1] = np.tile(np.arange(10.0), 4)
+            data[:, 3] = np.where(data[:, 1] >= 7, 3.0, 2.0)  # the law runs (RUNNING) in the last 3 rows of a block
             self.ring = type("R", (), {"head": 0, "rows": 40, "data": data,
-                                       "index": {"sensor_latency_us": 0, "sync_to_command_us": 1, "lateness_us": 2}})()
-            self.counters = type("C", (), {"overruns": 0, "sensors_missing": 0})()
+                                       "index": {"sensor_latency_us": 0, "sync_to_command_us": 1, "lateness_us": 2,
+                                                 "mode": 3}})()
+            self.counters = type("C", (), {"overruns": 0, "sensors_missing": 0, "decided_on_read": 33,
+                                           "cycles": 40})()
 
         def handshake(self):
             calls.append("hello")
 
         def arm(self):
             calls.append("arm")
+
+        def start(self):
+            calls.append("start")
 
         def run(self, duration_s):
             calls.append(("loop", round(duration_s, 3)))
@@ -126,7 +132,8 @@ def test_interleaving_gives_every_block_its_share(monkeypatch):
     io = prof.interleaved_io(RigConfig(), duration_s=0.8, blocks=4)
     assert calls[0] == "hello" and calls[-1] == "close"
     body = calls[1:-1]
-    assert body == [("raw", 100), "arm", ("loop", 0.1), "stop"] * 4
+    assert body == [("raw", 100), "arm", "start", ("loop", 0.1), "stop"] * 4
+    assert io["law_cycles"] == 4 * 3 and io["decided_on_read"] == 33 and io["cycles"] == 40
     # the first WARMUP_CYCLES of every block, raw and loop, are kept apart
     w = prof.WARMUP_CYCLES
     assert len(io["raw_ns"]) == 4 * (100 - w) and len(io["raw_warmup_ns"]) == 4 * w
