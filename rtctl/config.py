@@ -50,6 +50,9 @@ class LoopSection:
     overrun_bucket_leak: float = field(default=0.05, metadata=_rng(0.0, 1.0))
     wake: str = field(default="sleep", metadata=_rng(choices=("sleep", "spin")))
     spin_us: float = field(default=200.0, metadata=_rng(0.0, 5000.0))
+    # With wake = "spin": run the cycle's compiled decision once on scratch copies when the
+    # spinning starts, so its code and data are cache-warm when the SENSOR comes.
+    rehearse: bool = True
     max_missed_sensors: int = field(default=10, metadata=_rng(1, 1000))
     # 0: SENSOR(k) answers SYNC(k) within the period. 1: the reply latency is about a period,
     # so cycle k acts on SENSOR(k-1), predicted one period on by the estimator.

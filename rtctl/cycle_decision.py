@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numba import types
 
+import firmware_protocol as fp
 from firmware_protocol.njit_frames import CRC_TABLE, MAX_WIRE_FRAME, command_plan, entry_point, sensor_plan
 from plants import codegen
 
@@ -139,6 +140,7 @@ class CycleDecision:
         self._tmp = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._command_work = command_plan(node_id)
         self._out = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
+        self._rehearsal_out = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)  # never the frame the link may write
         self._body = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._view = memoryview(self._out)
         self._from_frame = entry_point(module.decide_from_frame,
@@ -146,6 +148,11 @@ class CycleDecision:
         self.reply: memoryview | None = None
         self.code = DECLINED
         self.read_ns = 0
+        # rehearse(): a whole decision on scratch copies, on a SENSOR frame built for it
+        self._rehearsal = tuple(np.zeros_like(a) for a in (self.io, self._est, self._kbuf))
+        self._rehearsal_frame = fp.encode_serial(fp.Sensor(
+            cycle=0, cart_counts=0, pend_counts=0, driver_time_us=0, state=fp.DriverState(driver_enabled_state),
+            command_missed=False, watchdog_armed=True), node_id)
         self._warm_up()
 
     def _warm_up(self) -> None:
@@ -153,6 +160,24 @@ class CycleDecision:
         self._from_values(self.io.copy(), self._est.copy(), self._mats, self._kbuf.copy())
         self._from_frame(b"", self._sensor_work.copy(), self._tmp, CRC_TABLE, self.io.copy(), self._est.copy(),
                          self._mats, self._kbuf.copy(), self._command_work.copy(), self._out, self._body)
+
+    def rehearse(self) -> None:
+        """Run a whole decision (frame decoded, estimate, law in the loop's current mode,
+        checks, COMMAND frame) on scratch copies of the live buffers, changing nothing the
+        loop sees: called while the loop spins before a deadline, so that the cycle's
+        code and data are in the CPU's caches when the SENSOR comes (a cold compiled
+        call costs ~2.5-3 us against ~0.5 warm)."""
+        io, est, kbuf = self._rehearsal
+        np.copyto(io, self.io)
+        np.copyto(est, self._est)
+        np.copyto(kbuf, self._kbuf)
+        io[EXPECT_CYCLE] = 0
+        io[MEASURED] = 1.0
+        if self.frames:
+            self._from_frame(self._rehearsal_frame, self._sensor_work, self._tmp, CRC_TABLE, io, est, self._mats,
+                             kbuf, self._command_work, self._rehearsal_out, self._body)
+        else:
+            self._from_values(io, est, self._mats, kbuf)
 
     def prepare(self, mode: int, expect_cycle: int, command_cycle: int, have_estimate: bool,
                 expect_enabled: bool, ref: float, ref_caught: float) -> None:

@@ -374,7 +374,8 @@ class ControlLoop:
         cfg = self.cfg
         period_ns = int(round(1e9 / cfg.loop.rate_hz))
         spin_ns = int(cfg.loop.spin_us * 1000)
-        wait = (lambda d: spin_until_ns(d, spin_ns)) if cfg.loop.wake == "spin" else sleep_until_ns
+        rehearse = self.decision.rehearse if cfg.loop.rehearse else None
+        wait = (lambda d: spin_until_ns(d, spin_ns, rehearse)) if cfg.loop.wake == "spin" else sleep_until_ns
         self.t0_ns = monotonic_ns() + period_ns
         self.run_start_ns = self.t0_ns
         self.slot = 0

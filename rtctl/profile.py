@@ -348,7 +348,9 @@ def interleaved_io(cfg: RigConfig, duration_s: float, blocks: int = 4,
     block they would be ~4% of the samples and set the p99.
 
     Between loop blocks the driver is disabled: a real driver's watchdog would trip
-    while only SYNCs arrive."""
+    while only SYNCs arrive. Against the HIL rig that lets the pendulum fall after the
+    first loop block, so the law runs in that block only (``law_cycles`` says how many
+    cycles ran it); the minimal responder holds the rig still and upright throughout."""
     from .link import open_link
     from .loop import ControlLoop, Mode
 
@@ -499,7 +501,7 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
     rt_cfg = _rt_settings(cfg)
     spin_us = cfg.loop.spin_us
     result: dict[str, Any] = {"rate_hz": rate_hz, "duration_s": duration_s, "wake": cfg.loop.wake,
-                              "spin_us": spin_us}
+                              "spin_us": spin_us, "rehearse": cfg.loop.rehearse}
     say("kernel", 0.0)
     result["kernel"] = kernel_cost(cfg)
 
@@ -551,7 +553,7 @@ def profile(cfg: RigConfig, *, rate_hz: float, duration_s: float, rt: bool, tran
                 "rig": {"plant": cfg.rig.plant}, "controller": {"gains": cfg.controller.gains},
                 "transport": peer.link,
                 "loop": {"rate_hz": rate_hz, "max_missed_sensors": 1000, "overrun_bucket_capacity": 1e6,
-                         "wake": cfg.loop.wake, "spin_us": spin_us},
+                         "wake": cfg.loop.wake, "spin_us": spin_us, "rehearse": cfg.loop.rehearse},
                 "realtime": {"gc": rt_cfg.gc},
                 "telemetry": {"path": str(Path(tmp) / "telemetry"), "ring_rows": int(0.5 * duration_s * rate_hz) + 1024},
             })
@@ -720,6 +722,7 @@ def format_profile(r: dict[str, Any]) -> str:
                  f"{io['sensor_missing']} SENSOR missing; raw ping-pong {io.get('raw_missing', 0)} replies missing "
                  f"(both left out of their histograms); the first {io['warmup_cycles_per_block']} cycles of every "
                  "block are the warm-up rows, apart")
+    rehearsed = "; the cycle rehearsed while spinning" if r.get("rehearse") and r["wake"] == "spin" else ""
     lines.append(f"loop cycles: {io['loop_cycles']}, the law ran in {io['law_cycles']} (after the warm-up rows), "
-                 f"{io['decided_on_read']} decided on the SENSOR's bytes as read")
+                 f"{io['decided_on_read']} decided on the SENSOR's bytes as read{rehearsed}")
     return "\n".join(lines)

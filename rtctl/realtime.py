@@ -25,7 +25,7 @@ import os
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable
 
 from .config import RealtimeSection
 
@@ -59,11 +59,14 @@ def sleep_until_ns(deadline_ns: int) -> None:
         pass
 
 
-def spin_until_ns(deadline_ns: int, spin_ns: int) -> None:
-    """Sleep until ``spin_ns`` before the deadline, then busy-wait on the clock."""
+def spin_until_ns(deadline_ns: int, spin_ns: int, on_spin: Callable[[], None] | None = None) -> None:
+    """Sleep until ``spin_ns`` before the deadline, then busy-wait on the clock;
+    ``on_spin()`` runs once when the spinning starts (the loop rehearses its cycle there)."""
     early = deadline_ns - spin_ns
     if monotonic_ns() < early:
         sleep_until_ns(early)
+    if on_spin is not None:
+        on_spin()
     while monotonic_ns() < deadline_ns:
         pass
 

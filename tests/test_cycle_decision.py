@@ -168,3 +168,17 @@ def test_the_generated_module_imports_the_kernel_and_the_template_must_have_its_
     monkeypatch.setattr(cd, "_TEMPLATE", broken)
     with pytest.raises(RuntimeError, match="exactly once"):
         cd.decision_source("anything")
+
+
+def test_a_rehearsal_runs_the_whole_decision_and_changes_nothing_the_loop_sees():
+    loop = _loop()
+    _prepare(loop, Mode.RUNNING, 3, have=False)
+    assert loop.decision.handle(fp.encode_serial(_sensor(3, 100, 4), NODE))
+    reply = bytes(loop.decision.reply)
+    before = _snapshot(loop)
+    loop.decision.rehearse()
+    for a, b in zip(before, _snapshot(loop)):
+        np.testing.assert_array_equal(a, b)
+    assert bytes(loop.decision.reply) == reply  # the frame the link would write is untouched
+    scratch_io = loop.decision._rehearsal[0]
+    assert scratch_io[cd.FRAME_LENGTH] > 0 and scratch_io[cd.MODE] == Mode.RUNNING  # decoded, decided, framed

@@ -76,6 +76,23 @@ def test_handshake_then_armed_cycles_with_zero_force(rig):
     _decided_as_the_transport_allows(loop)
 
 
+def test_a_spinning_loop_rehearses_its_cycle_once_a_cycle(rig):
+    import dataclasses
+
+    cfg, loop, responder = rig
+    loop.cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, wake="spin", spin_us=100.0))
+    rehearsals = []
+    real = loop.decision.rehearse
+    loop.decision.rehearse = lambda: (rehearsals.append(1), real())
+    loop.handshake()
+    loop.arm()
+    loop.start()
+    loop.run(duration_s=0.4)
+    assert loop.mode == Mode.RUNNING  # the rehearsals left the real cycle alone: it caught and balances
+    assert abs(len(rehearsals) - loop.counters.cycles) <= 1
+    _decided_as_the_transport_allows(loop)
+
+
 def test_telemetry_has_every_cycle(rig):
     cfg, loop, _ = rig
     writer = TelemetryWriter(loop.ring, cfg.telemetry.path)

@@ -45,6 +45,10 @@ def test_a_short_profile_prints_every_figure(tmp_path, capsys):
     assert all(v >= 0 for v in r["wakeup_overruns"].values()) and set(r["wakeup_overruns"]) == set(r["wakeup_cpu_percent"])
     for key in ("sync_to_command", "sync_to_sensor", "raw_ping_pong"):
         assert r["io_us"][key]["count"] > 0 and r["io_us"][key]["p99"] >= r["io_us"][key]["p50"]
+    io = r["io_us"]
+    # the law ran in the measured window (the minimal responder holds the rig upright), and
+    # over the pty the SENSORs were decided on as read
+    assert 0 < io["law_cycles"] <= io["loop_cycles"] and 0 < io["decided_on_read"] <= io["loop_cycles"]
     assert "steal_s" in r["context"] and "preemption" in r["context"]
     assert set(r["ratios"]) >= {"wakeup_p99_vs_cyclictest", "sync_to_command_p99_vs_raw_ping_pong"}
     assert r["ratios"]["sync_to_command_p99_vs_raw_ping_pong"] is not None

@@ -35,3 +35,14 @@ def test_restore_without_apply_changes_nothing_it_did_not_set():
     before = _state()
     restore_scheduler()
     assert _state() == before
+
+
+def test_the_spin_wait_calls_its_hook_once_when_the_spinning_starts():
+    from rtctl.realtime import monotonic_ns, spin_until_ns
+
+    calls = []
+    deadline = monotonic_ns() + 3_000_000
+    spin_until_ns(deadline, 1_000_000, lambda: calls.append(monotonic_ns()))
+    assert len(calls) == 1 and calls[0] < deadline <= monotonic_ns()
+    spin_until_ns(monotonic_ns() - 1, 1_000_000, lambda: calls.append(0))  # already late: still once, no wait
+    assert len(calls) == 2
