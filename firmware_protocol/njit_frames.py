@@ -225,8 +225,8 @@ def command_frame(work, out, table, body):
 
 @njit(cache=True, nogil=True)
 def command_frame_of(work, cycle, force, out, table, body):
-    """``command_frame`` for COMMAND(cycle, force): the fields' order is checked by
-    :class:`CommandFrameWriter`."""
+    """``command_frame`` for COMMAND(cycle, force) (``command_plan`` checks that these
+    are COMMAND's fields, in this order)."""
     work[1] = cycle
     work[2] = force
     return command_frame(work, out, table, body)

@@ -6,7 +6,10 @@ dispatcher (eight array arguments each) and the interpreter, all of it between
 SENSOR received and COMMAND sent. Here the estimator's vectors live in one
 packed float64 buffer and its matrices in another, and one call through the
 compiled entry point does the whole update (MEASURED.md: pack a cycle's inputs
-into one preallocated array and call once).
+into one preallocated array and call once). The control loop calls the compiled
+functions (``measure_counts``, ``predict_only``) from inside its cycle decision
+(:mod:`rtctl.cycle_decision`); :class:`CycleEstimator` owns the buffers and calls
+the same functions from Python.
 
 Layout of the state buffer (views are exposed as attributes)::
 
@@ -177,7 +180,7 @@ def xctl_offset(s):
 
 
 class CycleEstimator:
-    """The loop's estimator buffers and its one compiled call per cycle."""
+    """The loop's estimator buffers, and the per-cycle update called from Python."""
 
     def __init__(self, kf: KalmanDesign, n: int, *, diff_alpha: float, rate_hz: float,
                  use_kalman: bool, delay_cycles: int,
