@@ -15,7 +15,8 @@ from .config import ReferenceSection
 
 
 class Reference:
-    """``value(t)``: the cart set point in metres at time ``t`` since the run started."""
+    """The cart set point in metres at time ``t`` since the run started: ``peek(t)``
+    gives it, rate-limited from the last one committed; ``commit`` moves there."""
 
     def __init__(self, cfg: ReferenceSection, dt: float) -> None:
         self.cfg = cfg
@@ -44,8 +45,9 @@ class Reference:
         return c.setpoint_m + c.amplitude_m * math.sin(2.0 * math.pi * phase)  # smooth
 
     def peek(self, t: float) -> float:
-        """The value ``value(t)`` would give, without moving the reference: the loop works
-        it out while it waits for the SENSOR, and commits it only if the law ran."""
+        """The set point at ``t``, at most ``max_step`` from the current one, without
+        moving the reference: the loop works it out while it waits for the SENSOR, and
+        commits it only if the law ran."""
         delta = self._raw(t) - self.current
         if delta > self.max_step:
             delta = self.max_step
@@ -56,8 +58,3 @@ class Reference:
     def commit(self, value: float) -> None:
         """The reference has moved to ``value`` (one that ``peek`` gave)."""
         self.current = value
-
-    def value(self, t: float) -> float:
-        """The set point at ``t``, rate-limited from the last one."""
-        self.current = self.peek(t)
-        return self.current
