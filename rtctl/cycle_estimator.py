@@ -4,8 +4,8 @@ Why it exists: the cycle's estimate used to be two or three ``kf_update`` calls
 and a Python loop for the filtered difference, ~3 us per cycle through Numba's
 dispatcher (eight array arguments each) and the interpreter, all of it between
 SENSOR received and COMMAND sent. Here the estimator's vectors live in one
-packed float64 buffer and its matrices in another, and one call through the
-compiled entry point does the whole update (MEASURED.md: pack a cycle's inputs
+packed float64 buffer and its matrices in another, and one compiled call does the
+whole update (MEASURED.md: pack a cycle's inputs
 into one preallocated array and call once). The control loop calls the compiled
 functions (``measure_counts``, ``predict_only``) from inside its cycle decision
 (:mod:`rtctl.cycle_decision`); :class:`CycleEstimator` owns the buffers and calls
@@ -32,12 +32,8 @@ cycle in Python).
 
 from __future__ import annotations
 
-from typing import Any, Callable
-
 import numpy as np
-from numba import njit, types
-
-from firmware_protocol.njit_frames import entry_point
+from numba import njit
 
 from .estimate import KalmanDesign
 
@@ -180,7 +176,7 @@ def xctl_offset(s):
 
 
 class CycleEstimator:
-    """The loop's estimator buffers, and the per-cycle update called from Python."""
+    """The loop's estimator buffers (the state and the matrices the compiled steps take)."""
 
     def __init__(self, kf: KalmanDesign, n: int, *, diff_alpha: float, rate_hz: float,
                  use_kalman: bool, delay_cycles: int,
@@ -208,11 +204,6 @@ class CycleEstimator:
         self.xhat, self.xdiff, self.xctl = views["xhat"], views["xdiff"], views["xctl"]
         self.y, self.y_prev = views["y"], views["y_prev"]
         self.applied, self.applied_before = views["applied"], views["applied_before"]
-        self._step = _entry_point(estimate_step)
-        self._measure_counts = entry_point(measure_counts, (_ARRAY, _ARRAY, types.int64, types.int64, types.boolean))
-        # load both from the cache now, not in the first cycles
-        self._step(self.state.copy(), self.mats)
-        self._measure_counts(self.state.copy(), self.mats, 0, 0, False)
 
     def start(self) -> None:
         """First measurement in ``y``: both estimates start there, at rest."""
@@ -223,19 +214,14 @@ class CycleEstimator:
         self.xdiff[n:] = 0.0
         self.y_prev[:] = self.y
 
+    # The loop's cycle calls the compiled steps from its decision, not these: they are the
+    # estimator's Python-side calls (tests, tools), through Numba's dispatcher.
     def update(self, measured: bool) -> None:
         """One cycle's estimate: with the new ``y`` if ``measured``, else prediction only."""
         self.state[_MEASURED] = 1.0 if measured else 0.0
-        self._step(self.state, self.mats)
+        estimate_step(self.state, self.mats)
 
     def update_counts(self, first: int, second: int, restart: bool) -> None:
         """One measured cycle from the two encoder channels' raw wire counts (in the order
         of ``encoders``); ``restart``: the estimates start afresh at this measurement."""
-        self._measure_counts(self.state, self.mats, first, second, restart)
-
-
-_ARRAY = types.Array(types.float64, 1, "C")
-
-
-def _entry_point(function: Any) -> Callable[[np.ndarray, np.ndarray], None]:
-    return entry_point(function, (_ARRAY, _ARRAY))
+        measure_counts(self.state, self.mats, first, second, restart)
