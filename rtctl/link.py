@@ -3,7 +3,9 @@
 Both transports carry the same messages (``firmware_protocol``); the link hides
 which one, filters what is not for this host (other nodes; on
 ``udp_multicast`` our own frames come back to us) and counts what it dropped.
-``send`` and ``recv`` are the only calls the control loop makes.
+The control loop calls ``send``/``recv`` for messages and, every cycle,
+``send_sync``, ``recv_cycle`` (which on serial offers each read to the loop's
+compiled decision) and ``send_command``.
 """
 
 from __future__ import annotations

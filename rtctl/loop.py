@@ -124,7 +124,8 @@ class ControlLoop:
         self.decision = CycleDecision(self.kernel, self.buf, est, node_id=cfg.rig.node_id, x_index=self.ix,
                                       theta_index=self.ith, delay_cycles=self.delay,
                                       catch_angle=cfg.safety.catch_angle_rad, catch_rate=cfg.safety.catch_rate_rad_s,
-                                      cart_limit=cfg.safety.cart_soft_limit_m, angle_window=cfg.safety.angle_window_rad,
+                                      cart_limit=self.supervisor.cart_limit,
+                                      angle_window=self.supervisor.angle_window,
                                       driver_fault_state=int(fp.DriverState.FAULT),
                                       driver_enabled_state=int(fp.DriverState.ENABLED))
         self.ring = TelemetryRing(columns_for(self.plant.state_names, self.plant.n2), cfg.telemetry.ring_rows)
