@@ -47,10 +47,14 @@ def rig(request, tmp_path):
         link = SerialLink(cfg.transport, cfg.rig.node_id,
                           port=serial.Serial(os.ttyname(slave), 1_000_000, timeout=0))
         closers = [link.close, lambda: os.close(master), lambda: os.close(slave)]
-    responder.start_thread()
+    serving = responder.start_thread()
     loop = ControlLoop(cfg, link)
     yield cfg, loop, responder
     responder.stop()
+    # Before the descriptors close: a thread still in select() on a closed pty's number
+    # would read from the next test's pty that reuses it, stealing its bytes.
+    serving.join(timeout=2.0)
+    assert not serving.is_alive()
     for close in closers:
         close()
 
