@@ -106,6 +106,10 @@ class Plant:
     book_duration_s: float = 10.0
     notes: str = ""
     state_units: Mapping[str, str] = field(default_factory=dict)
+    # Physical limits of the rig on coordinates, |q| <= limit (e.g. the cart's rail): a run
+    # that leaves them did not converge, whatever it does afterwards. Coordinates not named
+    # here have none (a wheel or an arm may turn many times on its way to rest).
+    state_limits: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if set(self.unactuated) | set(self.actuated) != set(self.q_names):
@@ -120,6 +124,9 @@ class Plant:
         unknown = set(self.book_initial_condition) - set(self.state_names)
         if unknown:
             raise ValueError(f"{self.name}: initial condition names unknown states {sorted(unknown)}")
+        unknown = set(self.state_limits) - set(self.q_names)
+        if unknown or not all(v > 0 for v in self.state_limits.values()):
+            raise ValueError(f"{self.name}: state limits must be > 0 and name coordinates, got {dict(self.state_limits)}")
 
     # -- sizes and names -------------------------------------------------------------
     @property

@@ -30,6 +30,7 @@ RIG_PARAMS = {
 }
 RIG_UNITS = {"M": "kg", "m": "kg", "l": "m", "J": "kg m^2", "b": "kg/s", "b_theta": "N m s/rad", "g": "m/s^2"}
 FORCE_LIMIT_N = 6.0  # the book's rig: motor capable of 16.5 N, used at 6 N
+RAIL_HALF_LENGTH_M = 0.5  # the cart's travel either side of the rail centre
 
 
 def cart_pendulum_dynamics(q, p, tau, P, *, hanging: bool):
@@ -77,5 +78,6 @@ PLANT = Plant(
     input_limit=(FORCE_LIMIT_N,),
     book_duration_s=10.0,
     state_units={"x": "m", "theta": "rad", "x_dot": "m/s", "theta_dot": "rad/s"},
+    state_limits={"x": RAIL_HALF_LENGTH_M},
     notes="The book gives no initial condition for the real-time run: 0.1 rad is this project's.",
 )

@@ -10,7 +10,7 @@ docs/book-errata.md.
 from __future__ import annotations
 
 from .base import BookGains, Plant
-from .cartpole import FORCE_LIMIT_N, RIG_PARAMS, RIG_UNITS, cart_pendulum_dynamics
+from .cartpole import FORCE_LIMIT_N, RAIL_HALF_LENGTH_M, RIG_PARAMS, RIG_UNITS, cart_pendulum_dynamics
 
 
 def _dynamics(q, p, tau, P):
@@ -35,5 +35,6 @@ PLANT = Plant(
     input_limit=(FORCE_LIMIT_N,),
     book_duration_s=20.0,
     state_units={"x": "m", "theta": "rad", "x_dot": "m/s", "theta_dot": "rad/s"},
+    state_limits={"x": RAIL_HALF_LENGTH_M},
     notes="The book gives no initial condition: 0.3 rad is this project's.",
 )

@@ -57,3 +57,20 @@ def test_rig_parameters_are_the_books():
     p = plants.get("cartpole")
     assert dict(p.params) | {} == {"M": 1.12, "m": 0.095, "l": 0.402, "J": 0.014, "b": 0.05, "b_theta": 0.0, "g": 9.81}
     assert p.input_limit == (6.0,)
+
+
+def test_the_rail_is_a_state_limit_of_both_cart_plants_and_bad_limits_are_refused():
+    import dataclasses
+
+    import plants
+    from rtctl.design.region import default_state_bound
+
+    for name in ("cartpole", "crane"):
+        plant = plants.get(name)
+        assert plant.state_limits == {"x": 0.5}
+        assert default_state_bound(plant)[plant.q_names.index("x")] == 0.5
+    plant = plants.get("cartpole")
+    with pytest.raises(ValueError, match="state limits"):
+        dataclasses.replace(plant, state_limits={"y": 1.0})
+    with pytest.raises(ValueError, match="state limits"):
+        dataclasses.replace(plant, state_limits={"x": 0.0})

@@ -53,13 +53,13 @@ def encoder_resolution(plant: Plant) -> np.ndarray:
 
 
 def default_state_bound(plant: Plant) -> np.ndarray:
-    """Limits a run must respect: the rig's +-0.5 m rail for the cart plants. Elsewhere only
-    a divergence guard: a wheel or an arm may turn many times on its way to rest, so an
-    angle bound would call a converging run a failure."""
+    """Limits a run must respect: the plant's own state limits (the rig's +-0.5 m rail for
+    the cart plants). Elsewhere only a divergence guard: a wheel or an arm may turn many
+    times on its way to rest, so an angle bound would call a converging run a failure."""
     bound = np.concatenate([np.full(plant.n, 1e3), np.full(plant.n, 1e4)])
     for i, q in enumerate(plant.q_names):
-        if plant.name in ("cartpole", "crane") and q == "x":
-            bound[i] = 0.5
+        if q in plant.state_limits:
+            bound[i] = plant.state_limits[q]
     return bound
 
 
