@@ -20,11 +20,16 @@ stop, telemetry. The decision only says what happened, in the ``io`` block below
 
 Two entries, one body:
 
-* ``decide_from_frame``: the serial link's read, when it is exactly one intact SENSOR
-  frame for the expected cycle (else DECLINED, with nothing changed, and the link's
-  library path takes the bytes); the COMMAND frame is built in the same call;
-* ``decide_from_values``: a SENSOR already decoded (CAN, or the serial library path),
-  or none this cycle (predict only).
+* ``offer_frame``: the serial link's read, when it is exactly one intact SENSOR frame
+  for this node (else DECLINED, with nothing changed, and the link's library path takes
+  the bytes); when that decides to SEND, the COMMAND frame is built in the same call;
+* ``offer_values``: a SENSOR already decoded (CAN, or the serial library path);
+* ``decide_now``: the SENSOR wait is over (or a fresh enough SENSOR was folded in an
+  earlier cycle): decide on the estimate carried to this cycle.
+
+A SENSOR older than the loop waits for (``loop.sensor_delay_cycles``) is folded into
+the estimate and the wait goes on (FOLDED_ONLY); one not newer than the last folded is
+ignored (STALE_ONLY); see :mod:`rtctl.cycle_estimator`.
 """
 
 from __future__ import annotations
@@ -42,7 +47,8 @@ from firmware_protocol.njit_frames import CRC_TABLE, MAX_WIRE_FRAME, command_pla
 from plants import codegen
 
 from .layout import STATUS_OK
-from .link import SENSOR_FIELDS, SensorValues
+from . import cycle_estimator
+from .link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, SENSOR_FIELDS, SensorValues
 from .modes import Mode
 from .realtime import monotonic_ns
 
@@ -52,18 +58,22 @@ if TYPE_CHECKING:
 
 # -- the io block: the loop writes the inputs, the decision the outputs ----------------
 # inputs, per cycle
-MODE, EXPECT_CYCLE, COMMAND_CYCLE, HAVE_ESTIMATE, EXPECT_ENABLED, REF, REF_CAUGHT, MEASURED = range(8)
-# the SENSOR's values (written by the loop for decide_from_values, by the frame entry otherwise)
-SENSOR_CYCLE, CART_COUNTS, PEND_COUNTS, DRIVER_TIME, DRIVER_STATE = range(8, 13)
+MODE, CYCLE, COMMAND_CYCLE, EXPECT_ENABLED, REF, REF_CAUGHT = range(6)
+# the SENSOR on offer (written by the loop for offer_values, by the frame entry otherwise)
+SENSOR_CYCLE, CART_COUNTS, PEND_COUNTS, DRIVER_TIME, DRIVER_STATE = range(6, 11)
 # constants, written once
-N, IX, ITH, O_X, O_CHI, O_REF, O_TAU, N2 = range(13, 21)
-CATCH_ANGLE, CATCH_RATE, CART_LIMIT, ANGLE_WINDOW, DELAY, STATE_FAULT, STATE_ENABLED = range(21, 28)
-# outputs
-FORCE, KERNEL_STATUS, TRIP, CAUGHT, FRAME_LENGTH = range(28, 33)
-IO_SIZE = 33
+N, IX, ITH, O_X, O_CHI, O_REF, O_TAU, N2 = range(11, 19)
+CATCH_ANGLE, CATCH_RATE, CART_LIMIT, ANGLE_WINDOW, DELAY, STATE_FAULT, STATE_ENABLED, MAX_AGE = range(19, 27)
+# outputs: the decision
+FORCE, KERNEL_STATUS, TRIP, CAUGHT, FRAME_LENGTH, AGE, HAVE = range(27, 34)
+# outputs: this cycle's SENSORs (counted since prepare) and the newest one folded
+FOLDED, LATE, STALE, LAST_STATE, LAST_CART, LAST_PEND, LAST_TIME = range(34, 41)
+IO_SIZE = 41
 
-# What the entries return
-DECLINED, SEND, NO_SEND, TRIPPED = 0, 1, 2, 3
+# What the entries return: DECLINED (frame entry: not a SENSOR of ours), the cycle's
+# decision (SEND, NO_SEND, TRIPPED), or a SENSOR taken without deciding yet.
+DECLINED, SEND, NO_SEND, TRIPPED, FOLDED_ONLY, STALE_ONLY = range(6)
+DECIDED = frozenset((SEND, NO_SEND, TRIPPED))
 
 # Why a check tripped (io[TRIP]); the supervisor words the reason
 TRIP_NONE, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_NON_FINITE, TRIP_CART_LIMIT, TRIP_ANGLE_WINDOW, \
@@ -72,6 +82,7 @@ TRIP_NONE, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_NON_FINITE, TRIP_CAR
 # Plain ints for the compiled code (Numba freezes module-level ints as constants)
 MODE_CATCHING, MODE_RUNNING = int(Mode.CATCHING), int(Mode.RUNNING)
 KERNEL_OK = STATUS_OK
+WIRE_MASK = (1 << 16) - 1  # the wire's cycle counter is the host's modulo 65536
 FIELD_CYCLE, FIELD_CART, FIELD_PEND, FIELD_TIME, FIELD_STATE = (
     SENSOR_FIELDS.index(name) for name in ("cycle", "cart_counts", "pend_counts", "driver_time_us", "state"))
 
@@ -120,7 +131,7 @@ class CycleDecision:
     hook (:meth:`handle`, the link's ``SensorHandler``)."""
 
     def __init__(self, kernel: "Kernel", kernel_buffer: np.ndarray, estimator: "CycleEstimator", *,
-                 node_id: int, x_index: int, theta_index: int, delay_cycles: int,
+                 node_id: int, x_index: int, theta_index: int, delay_cycles: int, max_age_cycles: int,
                  catch_angle: float, catch_rate: float, cart_limit: float, angle_window: float,
                  driver_fault_state: int, driver_enabled_state: int) -> None:
         module = load_decision_module(kernel)
@@ -129,22 +140,25 @@ class CycleDecision:
         io[N], io[IX], io[ITH], io[N2] = kernel.plant.n, x_index, theta_index, kernel.plant.n2
         io[O_X], io[O_CHI], io[O_REF], io[O_TAU] = L.offset("x"), L.offset("chi"), L.offset("ref"), L.offset("tau")
         io[CATCH_ANGLE], io[CATCH_RATE] = catch_angle, catch_rate
-        io[CART_LIMIT], io[ANGLE_WINDOW], io[DELAY] = cart_limit, angle_window, delay_cycles
+        io[CART_LIMIT], io[ANGLE_WINDOW], io[DELAY], io[MAX_AGE] = cart_limit, angle_window, delay_cycles, max_age_cycles
         io[STATE_FAULT], io[STATE_ENABLED] = driver_fault_state, driver_enabled_state
+        self.delay = delay_cycles
         self._kbuf = kernel_buffer
+        self._estimator = estimator
         self._est, self._mats = estimator.state, estimator.mats
-        self._from_values = entry_point(module.decide_from_values, (_F64, _F64, _F64, _F64))
-        plan = sensor_plan(node_id)
-        self._sensor_work = plan if plan is not None else np.zeros(0, dtype=np.int64)
-        self.frames = plan is not None  # False: every SENSOR goes through decide_from_values
+        self._offer_values = entry_point(module.offer_values, (_F64, _F64, _F64, _F64))
+        self._decide_now = entry_point(module.decide_now, (_F64, _F64, _F64, _F64))
+        self._sensor_work = sensor_plan(node_id)
+        if self._sensor_work is None:  # a DBC edit the compiled frames cannot follow
+            raise RuntimeError("rig.dbc's SENSOR has a signal the compiled frame decoder cannot check")
         self._tmp = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._command_work = command_plan(node_id)
         self._out = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._rehearsal_out = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)  # never the frame the link may write
         self._body = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._view = memoryview(self._out)
-        self._from_frame = entry_point(module.decide_from_frame,
-                                       (_CHUNK, _I64, _U8, _I64, _F64, _F64, _F64, _F64, _F64, _U8, _U8))
+        self._offer_frame = entry_point(module.offer_frame,
+                                        (_CHUNK, _I64, _U8, _I64, _F64, _F64, _F64, _F64, _F64, _U8, _U8))
         self.reply: memoryview | None = None
         self.code = DECLINED
         self.read_ns = 0
@@ -156,10 +170,11 @@ class CycleDecision:
         self._warm_up()
 
     def _warm_up(self) -> None:
-        """Both entries once on scratch copies: loaded from the cache now, not in a cycle."""
-        self._from_values(self.io.copy(), self._est.copy(), self._mats, self._kbuf.copy())
-        self._from_frame(b"", self._sensor_work.copy(), self._tmp, CRC_TABLE, self.io.copy(), self._est.copy(),
-                         self._mats, self._kbuf.copy(), self._command_work.copy(), self._out, self._body)
+        """Every entry once on scratch copies: loaded from the cache now, not in a cycle."""
+        for call in (self._offer_values, self._decide_now):
+            call(self.io.copy(), self._est.copy(), self._mats, self._kbuf.copy())
+        self._offer_frame(b"", self._sensor_work.copy(), self._tmp, CRC_TABLE, self.io.copy(), self._est.copy(),
+                          self._mats, self._kbuf.copy(), self._command_work.copy(), self._out, self._body)
 
     def rehearse(self) -> None:
         """Run a whole decision (frame decoded, estimate, law in the loop's current mode,
@@ -171,57 +186,68 @@ class CycleDecision:
         np.copyto(io, self.io)
         np.copyto(est, self._est)
         np.copyto(kbuf, self._kbuf)
-        io[EXPECT_CYCLE] = 0
-        io[MEASURED] = 1.0
-        if self.frames:
-            self._from_frame(self._rehearsal_frame, self._sensor_work, self._tmp, CRC_TABLE, io, est, self._mats,
-                             kbuf, self._command_work, self._rehearsal_out, self._body)
-        else:
-            self._from_values(io, est, self._mats, kbuf)
+        # the prepared frame is SENSOR(0): make it exactly as fresh as the loop waits for
+        io[COMMAND_CYCLE] = self.delay
+        io[FOLDED] = io[LATE] = io[STALE] = 0.0
+        est[cycle_estimator.HAVE] = 1.0
+        est[cycle_estimator.LAST_CYCLE] = io[CYCLE] - self.delay - 1
+        self._offer_frame(self._rehearsal_frame, self._sensor_work, self._tmp, CRC_TABLE, io, est, self._mats,
+                          kbuf, self._command_work, self._rehearsal_out, self._body)
 
-    def prepare(self, mode: int, expect_cycle: int, command_cycle: int, have_estimate: bool,
-                expect_enabled: bool, ref: float, ref_caught: float) -> None:
+    def prepare(self, mode: int, cycle: int, command_cycle: int, expect_enabled: bool, ref: float,
+                ref_caught: float) -> None:
         """This cycle's inputs (the loop writes them while the SENSOR is on its way)."""
         io = self.io
         io[MODE] = mode
-        io[EXPECT_CYCLE] = expect_cycle
+        io[CYCLE] = cycle
         io[COMMAND_CYCLE] = command_cycle
-        io[HAVE_ESTIMATE] = 1.0 if have_estimate else 0.0
         io[EXPECT_ENABLED] = 1.0 if expect_enabled else 0.0
         io[REF] = ref
         io[REF_CAUGHT] = ref_caught
+        io[FOLDED] = io[LATE] = io[STALE] = 0.0
+        io[LAST_STATE] = -1.0
         self.code = DECLINED
         self.reply = None
 
-    def handle(self, chunk: bytes) -> bool:
-        """The serial link's hook: decide on ``chunk`` if it is exactly the expected
-        SENSOR frame (then ``reply`` is the COMMAND frame to write, or None) and say
-        True; else False, with nothing changed."""
-        if not self.frames:
-            return False
-        self.read_ns = monotonic_ns()  # the SENSOR is in: the loop's SYNC -> SENSOR ends here
-        code = self._from_frame(chunk, self._sensor_work, self._tmp, CRC_TABLE, self.io, self._est, self._mats,
-                                self._kbuf, self._command_work, self._out, self._body)
+    def fresh(self) -> bool:
+        """A SENSOR as fresh as the loop waits for was folded already (in an earlier cycle)."""
+        est = self._est
+        return est[cycle_estimator.HAVE] != 0.0 and est[cycle_estimator.LAST_CYCLE] >= self.io[CYCLE] - self.delay
+
+    def handle(self, chunk: bytes) -> int:
+        """The serial link's hook: ``chunk`` if it is exactly one SENSOR frame of ours is
+        offered; OFFER_DECIDED when that decided the cycle (then ``reply`` is the COMMAND
+        frame to write, or None), OFFER_TAKEN when it was folded or ignored (keep
+        reading), OFFER_DECLINED (nothing changed) for anything else."""
+        self.read_ns = monotonic_ns()  # a SENSOR is in: the loop's SYNC -> SENSOR ends here
+        code = self._offer_frame(chunk, self._sensor_work, self._tmp, CRC_TABLE, self.io, self._est, self._mats,
+                                 self._kbuf, self._command_work, self._out, self._body)
         if code == DECLINED:
-            return False
+            return OFFER_DECLINED
+        if code == FOLDED_ONLY or code == STALE_ONLY:
+            return OFFER_TAKEN
         self.code = code
         n = int(self.io[FRAME_LENGTH])
         self.reply = self._view[:n] if code == SEND and n else None
-        return True
+        return OFFER_DECIDED
 
-    def from_values(self, sensor: SensorValues | None) -> int:
-        """Decide on a decoded SENSOR (its ``recv_cycle`` values), or on none this cycle."""
+    def offer_values(self, sensor: SensorValues) -> int:
+        """Offer a decoded SENSOR (its ``recv_cycle`` values): a code of DECIDED, or
+        FOLDED_ONLY / STALE_ONLY (not decided yet)."""
         io = self.io
-        if sensor is None:
-            io[MEASURED] = 0.0
-        else:
-            io[MEASURED] = 1.0
-            io[SENSOR_CYCLE] = sensor[FIELD_CYCLE]
-            io[CART_COUNTS] = sensor[FIELD_CART]
-            io[PEND_COUNTS] = sensor[FIELD_PEND]
-            io[DRIVER_TIME] = sensor[FIELD_TIME]
-            io[DRIVER_STATE] = sensor[FIELD_STATE]
-        self.code = self._from_values(io, self._est, self._mats, self._kbuf)
+        io[SENSOR_CYCLE] = sensor[FIELD_CYCLE]
+        io[CART_COUNTS] = sensor[FIELD_CART]
+        io[PEND_COUNTS] = sensor[FIELD_PEND]
+        io[DRIVER_TIME] = sensor[FIELD_TIME]
+        io[DRIVER_STATE] = sensor[FIELD_STATE]
+        code = self._offer_values(io, self._est, self._mats, self._kbuf)
+        if code in DECIDED:
+            self.code = code
+        return code
+
+    def decide_now(self) -> int:
+        """Decide the cycle on the estimate carried to it (no fresher SENSOR is coming)."""
+        self.code = self._decide_now(self.io, self._est, self._mats, self._kbuf)
         return self.code
 
     @property

@@ -5,10 +5,17 @@ placeholder line below replaced by an import of one kernel's ``step``. It is a v
 module so that linters and readers see ordinary code. The io block's slots, the
 return codes and the trip codes are the constants of :mod:`rtctl.cycle_decision`.
 
+Every SENSOR the link reads is offered (``offer``): a stale one (not newer than the
+last folded, or older than the force history) is ignored; a newer one is folded into
+the estimate; if it is as fresh as the loop waits for (at most ``DELAY`` cycles old)
+the cycle is decided at once. At the SENSOR timeout the loop decides on what it has
+(``decide_now``): the estimate carried to this cycle.
+
 The order of the checks is the supervisor's: a driver fault or a driver that left
-ENABLED first, then the state (non-finite, cart limit, pendulum window, kernel
-status); the first that trips is the reason, and the decision still finishes the
-cycle's estimate and law so telemetry shows what the law would have done.
+ENABLED first (from the newest SENSOR folded this cycle), then the state (non-finite,
+cart limit, pendulum window, kernel status); the first that trips is the reason, and
+the decision still finishes the cycle's estimate and law so telemetry shows what the
+law would have done.
 """
 
 import math
@@ -17,33 +24,33 @@ from numba import njit
 
 from firmware_protocol.njit_frames import command_frame_of, sensor_from_frame, sensor_value
 from rtctl.cycle_decision import (
-    ANGLE_WINDOW, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, DECLINED, DELAY,
-    DRIVER_STATE, DRIVER_TIME, EXPECT_CYCLE, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND, FIELD_STATE,
-    FIELD_TIME, FORCE, FRAME_LENGTH, HAVE_ESTIMATE, ITH, IX, KERNEL_OK, KERNEL_STATUS, MEASURED, MODE,
-    MODE_CATCHING, MODE_RUNNING, N, N2, NO_SEND, O_CHI, O_REF, O_TAU, O_X, PEND_COUNTS, REF, REF_CAUGHT, SEND,
-    SENSOR_CYCLE, STATE_ENABLED, STATE_FAULT, TRIP, TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT,
-    TRIP_DRIVER_NOT_ENABLED, TRIP_KERNEL_STATUS, TRIP_NON_FINITE, TRIP_NONE, TRIPPED,
+    AGE, ANGLE_WINDOW, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE,
+    DECLINED, DELAY, DRIVER_STATE, DRIVER_TIME, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND, FIELD_STATE,
+    FIELD_TIME, FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HAVE, ITH, IX, KERNEL_OK, KERNEL_STATUS, LAST_CART,
+    LAST_PEND, LAST_STATE, LAST_TIME, LATE, MAX_AGE, MODE, MODE_CATCHING, MODE_RUNNING, N, N2, NO_SEND, O_CHI,
+    O_REF, O_TAU, O_X, PEND_COUNTS, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED,
+    STATE_FAULT, TRIP, TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED,
+    TRIP_KERNEL_STATUS, TRIP_NON_FINITE, TRIP_NONE, TRIPPED, WIRE_MASK,
 )
-from rtctl.cycle_estimator import measure_counts, predict_only, xctl_offset
+from rtctl.cycle_estimator import adopt_model_free, measure_counts, predict_to, record_force, xctl_offset
 
 kernel_step = None  # rtctl: replaced by the kernel's import
 
 
 @njit(cache=True, nogil=True)
 def decide(io, est, mats, kbuf):
-    """Estimate, catch, law, checks; the force into io[FORCE]; SEND, NO_SEND or TRIPPED."""
-    measured = io[MEASURED] != 0.0
-    have = io[HAVE_ESTIMATE] != 0.0
-    if measured:
-        # unwrapped, scaled, (re)started after arming and estimated, in the estimator's code
-        measure_counts(est, mats, int(io[CART_COUNTS]), int(io[PEND_COUNTS]), not have)
-        have = True
-    elif have:
-        predict_only(est, mats)  # no measurement this cycle
-    io[HAVE_ESTIMATE] = 1.0 if have else 0.0
+    """Estimate carried to this cycle, catch, law, checks; the force into io[FORCE] (and
+    into the estimator's force history); SEND, NO_SEND (no estimate yet) or TRIPPED."""
+    k = int(io[CYCLE])
+    mode = int(io[MODE])
+    # until the catch the model-free estimate (a hand may be holding the pendulum)
+    age = predict_to(est, mats, k, mode != MODE_RUNNING)
+    have = 0 <= age <= io[MAX_AGE]
+    io[AGE] = age
+    io[HAVE] = 1.0 if have else 0.0
     trip = TRIP_NONE
-    if measured:
-        state = int(io[DRIVER_STATE])
+    if io[FOLDED] > 0.0:
+        state = int(io[LAST_STATE])
         if state == int(io[STATE_FAULT]):
             trip = TRIP_DRIVER_FAULT
         elif io[EXPECT_ENABLED] != 0.0 and state != int(io[STATE_ENABLED]):
@@ -53,7 +60,6 @@ def decide(io, est, mats, kbuf):
     x = est[o_x + int(io[IX])]
     theta = est[o_x + int(io[ITH])]
     theta_rate = est[o_x + n + int(io[ITH])]
-    mode = int(io[MODE])
     caught = False
     if mode == MODE_CATCHING and have and abs(theta) < io[CATCH_ANGLE] and abs(theta_rate) < io[CATCH_RATE]:
         mode = MODE_RUNNING
@@ -61,9 +67,11 @@ def decide(io, est, mats, kbuf):
         o_chi = int(io[O_CHI])
         for i in range(int(io[N2])):
             kbuf[o_chi + i] = 0.0  # the integrators start from zero at the catch
+        adopt_model_free(est)  # the Kalman filter starts where the hand let go
+        predict_to(est, mats, k, False)
     status = KERNEL_OK
     force = 0.0
-    if mode == MODE_RUNNING:
+    if mode == MODE_RUNNING and have:
         o_k = int(io[O_X])
         for i in range(2 * n):
             kbuf[o_k + i] = est[o_x + i]
@@ -87,39 +95,63 @@ def decide(io, est, mats, kbuf):
     io[TRIP] = trip
     io[FRAME_LENGTH] = 0.0
     if trip != TRIP_NONE:
-        io[FORCE] = 0.0
-        return TRIPPED
+        force = 0.0
     io[FORCE] = force
-    # The driver ignores a COMMAND for any cycle but the last SYNC's: one goes out only
-    # when there is something fresh to act on (this SENSOR, or in delay mode the
-    # estimate predicted to this cycle).
-    if measured or (io[DELAY] != 0.0 and have):
-        return SEND
-    return NO_SEND
+    record_force(est, k, force)
+    if trip != TRIP_NONE:
+        return TRIPPED
+    # A COMMAND goes out whenever there is an estimate to act on (this cycle's SENSOR,
+    # or the last one carried to now): the driver takes only the last SYNC's cycle.
+    return SEND if have else NO_SEND
 
 
 @njit(cache=True, nogil=True)
-def decide_from_values(io, est, mats, kbuf):
-    """``decide`` on the SENSOR values the loop wrote into io (or on none: io[MEASURED] = 0)."""
+def offer(io, est, mats, kbuf):
+    """The SENSOR whose values are in io: STALE_ONLY (ignored), FOLDED_ONLY (folded in,
+    older than the loop waits for: keep waiting), or the cycle's decision."""
+    age = (int(io[COMMAND_CYCLE]) - int(io[SENSOR_CYCLE])) & WIRE_MASK
+    if age > io[MAX_AGE]:
+        io[STALE] += 1.0
+        return STALE_ONLY
+    if not measure_counts(est, mats, int(io[CART_COUNTS]), int(io[PEND_COUNTS]), int(io[CYCLE]) - age):
+        io[STALE] += 1.0
+        return STALE_ONLY
+    io[FOLDED] += 1.0
+    io[LAST_STATE] = io[DRIVER_STATE]
+    io[LAST_CART] = io[CART_COUNTS]
+    io[LAST_PEND] = io[PEND_COUNTS]
+    io[LAST_TIME] = io[DRIVER_TIME]
+    if age > io[DELAY]:
+        io[LATE] += 1.0
+        return FOLDED_ONLY
     return decide(io, est, mats, kbuf)
 
 
 @njit(cache=True, nogil=True)
-def decide_from_frame(chunk, swork, tmp, table, io, est, mats, kbuf, cwork, out, body):
-    """``chunk`` if it is exactly one intact SENSOR frame for io[EXPECT_CYCLE]: decoded,
-    decided and, to SEND, the COMMAND frame built into ``out`` (its length in
+def offer_values(io, est, mats, kbuf):
+    """``offer`` on the SENSOR values the loop wrote into io."""
+    return offer(io, est, mats, kbuf)
+
+
+@njit(cache=True, nogil=True)
+def decide_now(io, est, mats, kbuf):
+    """The cycle's decision on what the estimator has (the SENSOR wait is over)."""
+    return decide(io, est, mats, kbuf)
+
+
+@njit(cache=True, nogil=True)
+def offer_frame(chunk, swork, tmp, table, io, est, mats, kbuf, cwork, out, body):
+    """``chunk`` if it is exactly one intact SENSOR frame for this node: offered, and when
+    that decides to SEND, the COMMAND frame built into ``out`` (its length in
     io[FRAME_LENGTH]; 0 when the force cannot be framed). Else DECLINED, nothing changed."""
     if sensor_from_frame(chunk, swork, tmp, table) == 0:
         return DECLINED
-    if sensor_value(swork, FIELD_CYCLE) != int(io[EXPECT_CYCLE]):
-        return DECLINED  # stale, or the next cycle's: the loop sorts those out
     io[SENSOR_CYCLE] = sensor_value(swork, FIELD_CYCLE)
     io[CART_COUNTS] = sensor_value(swork, FIELD_CART)
     io[PEND_COUNTS] = sensor_value(swork, FIELD_PEND)
     io[DRIVER_TIME] = sensor_value(swork, FIELD_TIME)
     io[DRIVER_STATE] = sensor_value(swork, FIELD_STATE)
-    io[MEASURED] = 1.0
-    code = decide(io, est, mats, kbuf)
+    code = offer(io, est, mats, kbuf)
     if code == SEND:
         io[FRAME_LENGTH] = command_frame_of(cwork, int(io[COMMAND_CYCLE]), io[FORCE], out, table, body)
     return code

@@ -1,129 +1,215 @@
-"""The control loop's per-cycle estimate in one compiled call.
+"""The control loop's estimate: measurements folded in when they come, predicted to now.
 
-Why it exists: the cycle's estimate used to be two or three ``kf_update`` calls
-and a Python loop for the filtered difference, ~3 us per cycle through Numba's
-dispatcher (eight array arguments each) and the interpreter, all of it between
-SENSOR received and COMMAND sent. Here the estimator's vectors live in one
-packed float64 buffer and its matrices in another, and one compiled call does the
-whole update (MEASURED.md: pack a cycle's inputs
-into one preallocated array and call once). The control loop calls the compiled
-functions (``measure_counts``, ``predict_only``) from inside its cycle decision
-(:mod:`rtctl.cycle_decision`); :class:`CycleEstimator` owns the buffers and calls
-the same functions from Python.
+A SENSOR is latched by the driver at SYNC(j) and reaches the host some time later:
+in the same period (the usual case on a quiet machine), a period or more later (a
+busy machine, a slow link, an injected delay), or never (a lost frame). The loop
+acts at cycle k on whatever it has, so the estimator keeps two things apart:
 
-Layout of the state buffer (views are exposed as attributes)::
+* the filtered state ``xm`` at the cycle ``jm`` of the newest measurement folded in
+  (steady-state Kalman filter on the linearisation, :mod:`rtctl.estimate`, and beside
+  it a filtered difference of the counts);
+* the forces commanded in the last ``H`` cycles (``record_force``), the input each
+  period really had.
 
-    [n, m, diff_alpha, rate_hz, use_kalman, delay, measured]  header
-    xhat (2n)  xdiff (2n)  xctl (2n)  y (n)  y_prev (n)
-    applied (m)  applied_before (m)  pred (2n)
-    [channels, restart]  then per encoder channel:
-    [y index, scale, offset counts, modulus, value, last raw, seen, raw]
+``fold`` takes a measurement of cycle ``j > jm`` whenever it arrives: ``xm`` is
+predicted open loop across the cycles whose SENSORs never came, then predicted and
+updated at ``j``. ``predict_to(k)`` gives ``xctl``, what the controller sees: the
+chosen estimate carried from ``jm`` to ``k`` with the forces applied since. A
+SENSOR one period old (``loop.sensor_delay_cycles = 1``), three periods old (an
+injected 3 ms at 1 kHz), late, or lost all go through the same two calls; a
+SENSOR older than ``jm`` (duplicated, reordered, or overtaken) is stale and
+ignored.
 
-``applied`` is the force over the current period, ``applied_before`` over the
-one before; ``xctl`` is what the controller sees: the chosen estimate, predicted
-one period on when the SENSOR is a period old (``delay = 1``).
-
-The encoder channels let the loop hand over a SENSOR's raw wrapped counts:
-``counts_step`` unwraps them (as ``firmware_protocol.CountUnwrapper``), scales
-them into ``y`` and (re)starts the estimates on the first measurement after
-arming, inside the same compiled call (the two unwrappers were ~1.5 us of the
-cycle in Python).
+Why one packed buffer and module-level compiled functions: the cycle's compiled
+decision (:mod:`rtctl.cycle_decision`) calls them from inside its own compiled
+call (Numba calls a compiled function from another only as a global), and one
+array argument is the cheapest call from Python (MEASURED.md). The buffer's
+layout is :class:`EstimatorLayout`.
 """
 
 from __future__ import annotations
+
+import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
 from .estimate import KalmanDesign
 
-HEADER = 7
-_MEASURED = 6
-
-
-@njit(cache=True, nogil=True)
-def _predict_update(s, o_x, o_y, o_u, mats, n, m, use_gain, o_pred):
-    """x <- Ad x + Bd (u - tau_eq) [+ L (y - prediction)], in place in ``s``."""
-    nx = 2 * n
-    o_bd = nx * nx
-    o_l = o_bd + nx * m
-    o_tau = o_l + nx * n
-    for i in range(nx):
-        acc = 0.0
-        for j in range(nx):
-            acc += mats[i * nx + j] * s[o_x + j]
-        for j in range(m):
-            acc += mats[o_bd + i * m + j] * (s[o_u + j] - mats[o_tau + j])
-        s[o_pred + i] = acc
-    for i in range(nx):
-        acc = s[o_pred + i]
-        if use_gain:
-            for j in range(n):
-                acc += mats[o_l + i * n + j] * (s[o_y + j] - s[o_pred + j])
-        s[o_x + i] = acc
-
-
-@njit(cache=True, nogil=True)
-def estimate_step(s, mats):
-    """One cycle: fold y (if measured) into both estimates, then fill xctl."""
-    n = int(s[0])
-    m = int(s[1])
-    alpha = s[2]
-    rate = s[3]
-    use_kalman = s[4] != 0.0
-    delay = s[5] != 0.0
-    measured = s[_MEASURED] != 0.0
-    nx = 2 * n
-    o_xhat = HEADER
-    o_xdiff = o_xhat + nx
-    o_xctl = o_xdiff + nx
-    o_y = o_xctl + nx
-    o_yprev = o_y + n
-    o_applied = o_yprev + n
-    o_before = o_applied + m
-    o_pred = o_before + m
-    # the input over the period that ended at the measurement
-    o_umeas = o_applied if not delay else o_before
-    _predict_update(s, o_xhat, o_y, o_umeas, mats, n, m, measured, o_pred)
-    if measured:
-        for i in range(n):
-            r = (s[o_y + i] - s[o_yprev + i]) * rate
-            s[o_xdiff + n + i] += alpha * (r - s[o_xdiff + n + i])
-            s[o_xdiff + i] = s[o_y + i]
-            s[o_yprev + i] = s[o_y + i]
-    o_src = o_xhat if use_kalman else o_xdiff
-    for i in range(nx):
-        s[o_xctl + i] = s[o_src + i]
-    if delay:
-        # the measurement is one period old: predict it to now with the force applied since
-        _predict_update(s, o_xctl, o_y, o_applied, mats, n, m, False, o_pred)
-
+# -- the header: named slots (the blocks after it are placed by EstimatorLayout) --------
+N, M, DIFF_ALPHA, RATE, USE_KALMAN, HIST, LAST_CYCLE, HAVE = range(8)
+O_XM, O_XDIFF, O_XCTL, O_Y, O_YPREV, O_PRED, O_WORK, O_HIST, O_ENC = range(8, 17)
+HEADER = 17
 
 CHANNEL = 8  # slots per encoder channel
 _IDX, _SCALE, _OFFSET, _MODULUS, _VALUE, _LAST, _SEEN, _RAW = range(CHANNEL)
 
 
-@njit(cache=True, nogil=True)
-def encoder_offset(n, m):
-    """Where the encoder channels' block starts in the state buffer of an n-DOF, m-input plant."""
-    return HEADER + 10 * n + 2 * m
+@dataclass(frozen=True)
+class EstimatorLayout:
+    """Where each block of the state buffer starts, for an n-DOF, m-input plant with a
+    force history of ``history`` cycles and ``channels`` encoder channels."""
+
+    n: int
+    m: int
+    history: int
+    channels: int
+
+    @property
+    def blocks(self) -> tuple[tuple[str, int], ...]:
+        nx = 2 * self.n
+        return (("xm", nx), ("xdiff", nx), ("xctl", nx), ("y", self.n), ("y_prev", self.n), ("pred", nx),
+                ("work", nx), ("hist", self.history * self.m), ("enc", 2 + CHANNEL * self.channels))
+
+    def offset(self, name: str) -> int:
+        at = HEADER
+        for block, size in self.blocks:
+            if block == name:
+                return at
+            at += size
+        raise KeyError(name)
+
+    @property
+    def size(self) -> int:
+        return HEADER + sum(size for _, size in self.blocks)
+
+
+def history_length(cycles: int) -> int:
+    """The force history's length: a power of two above ``cycles`` (the oldest
+    measurement the estimator must still be able to carry to now), at least 8."""
+    return max(8, 1 << math.ceil(math.log2(cycles + 1)))
 
 
 @njit(cache=True, nogil=True)
-def counts_step(s, mats):
-    """Unwrap each channel's raw count into y, restart the estimates there if asked, then
-    ``estimate_step`` with y measured."""
-    n = int(s[0])
-    m = int(s[1])
+def _predict(s, mats, o_from, o_to, u_cycle):
+    """s[o_to] <- Ad s[o_from] + Bd (u(u_cycle) - tau_eq); o_from may equal o_to."""
+    n = int(s[N])
+    m = int(s[M])
     nx = 2 * n
-    o_xhat = HEADER
-    o_xdiff = o_xhat + nx
-    o_y = o_xdiff + 2 * nx
-    o_yprev = o_y + n
-    o_enc = encoder_offset(n, m)
-    for c in range(int(s[o_enc])):
+    o_bd = nx * nx
+    o_tau = o_bd + nx * m + nx * n
+    o_u = int(s[O_HIST]) + (u_cycle % int(s[HIST])) * m
+    o_w = int(s[O_WORK])
+    for i in range(nx):
+        acc = 0.0
+        for j in range(nx):
+            acc += mats[i * nx + j] * s[o_from + j]
+        for j in range(m):
+            acc += mats[o_bd + i * m + j] * (s[o_u + j] - mats[o_tau + j])
+        s[o_w + i] = acc
+    for i in range(nx):
+        s[o_to + i] = s[o_w + i]
+
+
+@njit(cache=True, nogil=True)
+def _start(s, j):
+    """Both estimates start at the measurement y of cycle j, at rest."""
+    n = int(s[N])
+    o_xm, o_xd, o_y, o_yp = int(s[O_XM]), int(s[O_XDIFF]), int(s[O_Y]), int(s[O_YPREV])
+    for i in range(n):
+        s[o_xm + i] = s[o_y + i]
+        s[o_xm + n + i] = 0.0
+        s[o_xd + i] = s[o_y + i]
+        s[o_xd + n + i] = 0.0
+        s[o_yp + i] = s[o_y + i]
+    s[LAST_CYCLE] = j
+    s[HAVE] = 1.0
+
+
+@njit(cache=True, nogil=True)
+def fold(s, mats, j):
+    """Fold the measurement in ``y`` (latched at host cycle ``j``) into the estimates.
+
+    Returns False, changing nothing, when it is not newer than the last one folded
+    (stale). The first measurement after :func:`restart`, or one older than the force
+    history reaches, starts both estimates there."""
+    if s[HAVE] != 0.0 and j <= s[LAST_CYCLE]:
+        return False
+    if s[HAVE] == 0.0 or j - s[LAST_CYCLE] >= s[HIST]:
+        _start(s, j)
+        return True
+    n = int(s[N])
+    o_xm, o_y, o_pred = int(s[O_XM]), int(s[O_Y]), int(s[O_PRED])
+    jm = int(s[LAST_CYCLE])
+    # across the cycles whose SENSORs never came: open loop, with the forces applied then
+    for c in range(jm, j - 1):
+        _predict(s, mats, o_xm, o_xm, c)
+    # the period that ended at the measurement, then the update
+    _predict(s, mats, o_xm, o_pred, j - 1)
+    nx = 2 * n
+    o_l = nx * nx + nx * int(s[M])
+    for i in range(nx):  # xm is always the Kalman estimate; USE_KALMAN picks what xctl carries
+        acc = s[o_pred + i]
+        for r in range(n):
+            acc += mats[o_l + i * n + r] * (s[o_y + r] - s[o_pred + r])
+        s[o_xm + i] = acc
+    # the filtered difference, over the cycles since the previous measurement
+    o_xd, o_yp = int(s[O_XDIFF]), int(s[O_YPREV])
+    gap = j - jm
+    alpha = s[DIFF_ALPHA]
+    for i in range(n):
+        rate = (s[o_y + i] - s[o_yp + i]) * s[RATE] / gap
+        s[o_xd + n + i] += alpha * (rate - s[o_xd + n + i])
+        s[o_xd + i] = s[o_y + i]
+        s[o_yp + i] = s[o_y + i]
+    s[LAST_CYCLE] = j
+    return True
+
+
+@njit(cache=True, nogil=True)
+def predict_to(s, mats, k, model_free):
+    """``xctl``: the chosen estimate carried from the last measurement to cycle ``k`` with
+    the forces applied since; returns the measurement's age ``k - jm`` in cycles (-1:
+    no estimate yet, xctl untouched).
+
+    ``model_free``: carry the filtered difference instead of the Kalman estimate. Before
+    the catch a hand moves the pendulum, which the model knows nothing of: a pendulum
+    held still at 0.1 rad drove the filter to 0.138 rad and 0.37 rad/s (the model says
+    it must fall), outside the catch window for good."""
+    if s[HAVE] == 0.0:
+        return -1
+    n = int(s[N])
+    o_ctl = int(s[O_XCTL])
+    o_src = int(s[O_XM]) if s[USE_KALMAN] != 0.0 and not model_free else int(s[O_XDIFF])
+    for i in range(2 * n):
+        s[o_ctl + i] = s[o_src + i]
+    jm = int(s[LAST_CYCLE])
+    age = k - jm
+    steps = age if age < s[HIST] else int(s[HIST]) - 1
+    for c in range(k - steps, k):
+        _predict(s, mats, o_ctl, o_ctl, c)
+    return age
+
+
+@njit(cache=True, nogil=True)
+def adopt_model_free(s):
+    """The Kalman estimate starts from the filtered difference (at the catch: from here
+    on the model describes the rig)."""
+    o_xm, o_xd = int(s[O_XM]), int(s[O_XDIFF])
+    for i in range(2 * int(s[N])):
+        s[o_xm + i] = s[o_xd + i]
+
+
+@njit(cache=True, nogil=True)
+def record_force(s, k, force):
+    """The force commanded in cycle ``k`` (it acts over the period that starts at SYNC(k));
+    every input of a multi-input plant gets ``force`` (the runtime's plants have one)."""
+    m = int(s[M])
+    o = int(s[O_HIST]) + (k % int(s[HIST])) * m
+    for i in range(m):
+        s[o + i] = force
+
+
+@njit(cache=True, nogil=True)
+def unwrap_counts(s, first, second):
+    """The two encoder channels' raw wire counts, unwrapped and scaled into ``y``."""
+    o_enc = int(s[O_ENC])
+    o_y = int(s[O_Y])
+    channels = int(s[o_enc])
+    for c in range(channels):
         o = o_enc + 2 + CHANNEL * c
-        raw = int(s[o + _RAW])
+        raw = first if c == 0 else second
         if s[o + _SEEN] == 0.0:
             value = raw  # the first sample at face value
             s[o + _SEEN] = 1.0
@@ -133,95 +219,89 @@ def counts_step(s, mats):
             value = int(s[o + _VALUE]) + (raw - int(s[o + _LAST]) + half) % modulus - half
         s[o + _VALUE] = value
         s[o + _LAST] = raw
+        s[o + _RAW] = raw
         s[o_y + int(s[o + _IDX])] = (value - s[o + _OFFSET]) * s[o + _SCALE]
-    if s[o_enc + 1] != 0.0:
-        for i in range(n):
-            s[o_xhat + i] = s[o_y + i]
-            s[o_xhat + n + i] = 0.0
-            s[o_xdiff + i] = s[o_y + i]
-            s[o_xdiff + n + i] = 0.0
-            s[o_yprev + i] = s[o_y + i]
-        s[o_enc + 1] = 0.0
-    s[_MEASURED] = 1.0
-    estimate_step(s, mats)
 
 
 @njit(cache=True, nogil=True)
-def measure_counts(s, mats, first, second, restart):
-    """One measured cycle from the two encoder channels' raw wire counts: ``counts_step``
-    with the raws (and the restart flag) written in first. Also called from the
-    compiled cycle decision (:mod:`rtctl.cycle_decision`)."""
-    o_enc = encoder_offset(int(s[0]), int(s[1]))
-    channels = int(s[o_enc])
-    if channels > 0:
-        s[o_enc + 2 + _RAW] = first
-    if channels > 1:
-        s[o_enc + 2 + CHANNEL + _RAW] = second
-    if restart:
-        s[o_enc + 1] = 1.0
-    counts_step(s, mats)
+def measure_counts(s, mats, first, second, j):
+    """A SENSOR's raw counts latched at host cycle ``j``: unwrapped, scaled and folded in.
+    The unwrappers see every SENSOR that is not older than the last one folded (their
+    wrap tracking needs the newest count); returns what :func:`fold` returns."""
+    if s[HAVE] != 0.0 and j <= s[LAST_CYCLE]:
+        return False
+    unwrap_counts(s, first, second)
+    return fold(s, mats, j)
 
 
 @njit(cache=True, nogil=True)
-def predict_only(s, mats):
-    """A cycle without a measurement: both estimates predicted one period on."""
-    s[_MEASURED] = 0.0
-    estimate_step(s, mats)
+def restart(s):
+    """The next measurement starts the estimates afresh (after arming)."""
+    s[HAVE] = 0.0
 
 
 @njit(cache=True, nogil=True)
 def xctl_offset(s):
     """Where ``xctl`` (the state the controller sees) starts in the state buffer."""
-    return HEADER + 4 * int(s[0])
+    return int(s[O_XCTL])
 
 
 class CycleEstimator:
-    """The loop's estimator buffers (the state and the matrices the compiled steps take)."""
+    """The loop's estimator buffers (the packed state and the matrices the compiled steps
+    take), with views of the blocks by name."""
 
     def __init__(self, kf: KalmanDesign, n: int, *, diff_alpha: float, rate_hz: float,
-                 use_kalman: bool, delay_cycles: int,
+                 use_kalman: bool, history: int,
                  encoders: tuple[tuple[int, float, int, int], ...] = ()) -> None:
-        """``encoders``: for :meth:`update_counts`, one ``(y index, units per count, offset
-        counts, wire bits)`` per channel; y[index] = (unwrapped count - offset) x units."""
+        """``history``: how many cycles of commanded force are kept (:func:`history_length`);
+        ``encoders``: one ``(y index, units per count, offset counts, wire bits)`` per
+        channel; y[index] = (unwrapped count - offset) x units."""
         m = kf.Bd.shape[1]
-        nx = 2 * n
         self.n, self.m = n, m
-        o_enc = encoder_offset(n, m)
-        self.state = np.zeros(o_enc + 2 + CHANNEL * len(encoders))
-        self.state[:_MEASURED] = [n, m, diff_alpha, rate_hz, 1.0 if use_kalman else 0.0, float(delay_cycles)]
-        self.state[o_enc] = len(encoders)
+        self.layout = L = EstimatorLayout(n, m, history, len(encoders))
+        self.state = s = np.zeros(L.size)
+        s[N], s[M], s[DIFF_ALPHA], s[RATE] = n, m, diff_alpha, rate_hz
+        s[USE_KALMAN], s[HIST] = (1.0 if use_kalman else 0.0), history
+        for slot, name in zip((O_XM, O_XDIFF, O_XCTL, O_Y, O_YPREV, O_PRED, O_WORK, O_HIST, O_ENC),
+                              ("xm", "xdiff", "xctl", "y", "y_prev", "pred", "work", "hist", "enc")):
+            s[slot] = L.offset(name)
+        o_enc = L.offset("enc")
+        s[o_enc] = len(encoders)
         for c, (index, scale, offset, bits) in enumerate(encoders):
             o = o_enc + 2 + CHANNEL * c
-            self.state[o + _IDX], self.state[o + _SCALE], self.state[o + _OFFSET] = index, scale, offset
-            self.state[o + _MODULUS] = 1 << bits
+            s[o + _IDX], s[o + _SCALE], s[o + _OFFSET] = index, scale, offset
+            s[o + _MODULUS] = 1 << bits
         self.mats = np.ascontiguousarray(np.concatenate([kf.Ad.ravel(), kf.Bd.ravel(), kf.L.ravel(), kf.tau_eq]),
                                          dtype=np.float64)
-        views, offset = {}, HEADER
-        for name, size in (("xhat", nx), ("xdiff", nx), ("xctl", nx), ("y", n), ("y_prev", n),
-                           ("applied", m), ("applied_before", m), ("pred", nx)):
-            views[name] = self.state[offset:offset + size]
-            offset += size
-        self.xhat, self.xdiff, self.xctl = views["xhat"], views["xdiff"], views["xctl"]
-        self.y, self.y_prev = views["y"], views["y_prev"]
-        self.applied, self.applied_before = views["applied"], views["applied_before"]
+        for name, size in L.blocks:
+            setattr(self, name, s[L.offset(name):L.offset(name) + size])
+        self.xhat = self.xm  # the filtered estimate at the last measurement (telemetry's name)
 
-    def start(self) -> None:
-        """First measurement in ``y``: both estimates start there, at rest."""
-        n = self.n
-        self.xhat[:n] = self.y
-        self.xhat[n:] = 0.0
-        self.xdiff[:n] = self.y
-        self.xdiff[n:] = 0.0
-        self.y_prev[:] = self.y
+    @property
+    def have(self) -> bool:
+        return self.state[HAVE] != 0.0
 
-    # The loop's cycle calls the compiled steps from its decision, not these: they are the
-    # estimator's Python-side calls (tests, tools), through Numba's dispatcher.
-    def update(self, measured: bool) -> None:
-        """One cycle's estimate: with the new ``y`` if ``measured``, else prediction only."""
-        self.state[_MEASURED] = 1.0 if measured else 0.0
-        estimate_step(self.state, self.mats)
+    @property
+    def last_cycle(self) -> int:
+        """Host cycle of the newest measurement folded in (meaningless before the first)."""
+        return int(self.state[LAST_CYCLE])
 
-    def update_counts(self, first: int, second: int, restart: bool) -> None:
-        """One measured cycle from the two encoder channels' raw wire counts (in the order
-        of ``encoders``); ``restart``: the estimates start afresh at this measurement."""
-        measure_counts(self.state, self.mats, first, second, restart)
+    # The loop's cycle calls the compiled functions from its decision; these are the
+    # estimator's Python-side calls (the simulator, tests, tools), through the dispatcher.
+    def fold_y(self, j: int) -> bool:
+        """Fold the measurement already written into ``y``, latched at cycle ``j``."""
+        return bool(fold(self.state, self.mats, j))
+
+    def fold_counts(self, first: int, second: int, j: int) -> bool:
+        """Fold a SENSOR's raw wire counts latched at cycle ``j`` (in ``encoders`` order)."""
+        return bool(measure_counts(self.state, self.mats, first, second, j))
+
+    def predict_to(self, k: int, model_free: bool = False) -> int:
+        """Fill ``xctl`` for cycle ``k``; the measurement's age in cycles (-1: none yet)."""
+        return int(predict_to(self.state, self.mats, k, model_free))
+
+    def record_force(self, k: int, force: float) -> None:
+        record_force(self.state, k, force)
+
+    def restart(self) -> None:
+        restart(self.state)

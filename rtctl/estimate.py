@@ -19,12 +19,14 @@ allocation-free).
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 from numba import njit
 
+from plants import codegen
 from plants.base import Plant
 
 
@@ -42,6 +44,8 @@ class KalmanDesign:
 
 def discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Zero-order-hold discretisation via the exponential of the augmented matrix."""
+    import scipy.linalg
+
     n, m = A.shape[0], B.shape[1]
     aug = np.zeros((n + m, n + m))
     aug[:n, :n], aug[:n, n:] = A, B
@@ -55,7 +59,35 @@ def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
 
     ``accel_noise`` (1/s^2 units of the coordinate) is the standard deviation of
     the unmodelled acceleration per step: larger trusts the encoders more.
+
+    The design is kept in the generated-code cache (keyed like the kernels, by the
+    plants' source and every input here): the linearisation needs sympy and the
+    Riccati equation scipy, ~1 s of imports a daemon start does not need to pay.
     """
+    values = tuple(plant.param_vector() if params is None else params)
+    res = tuple(float(r) for r in np.asarray(resolution, dtype=float))
+    key = codegen.cache_key("kalman", plant.name, plant.source_fingerprint(), values, float(dt), res,
+                            float(accel_noise))
+    path = codegen.cache_dir() / f"rtctl_kalman_{key}.npz"
+    try:
+        with np.load(path) as f:
+            return KalmanDesign(Ad=f["Ad"], Bd=f["Bd"], L=f["L"], tau_eq=f["tau_eq"], resolution=f["resolution"],
+                                dt=float(f["dt"]))
+    except (OSError, KeyError, ValueError):
+        pass
+    design = _design_kalman(plant, dt, np.asarray(resolution, dtype=float), accel_noise, list(values))
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
+    with os.fdopen(fd, "wb") as fh:
+        np.savez(fh, Ad=design.Ad, Bd=design.Bd, L=design.L, tau_eq=design.tau_eq, resolution=design.resolution,
+                 dt=design.dt)
+    os.replace(tmp, path)  # atomic: a concurrent reader sees all of it or nothing
+    return design
+
+
+def _design_kalman(plant: Plant, dt: float, resolution: np.ndarray, accel_noise: float,
+                   params: list[float]) -> KalmanDesign:
+    import scipy.linalg
+
     from .design.linear import linearise
 
     lin = linearise(plant, params)

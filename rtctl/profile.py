@@ -108,6 +108,8 @@ def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[s
     from numba import njit
 
     from .cycle_decision import SEND
+    from .cycle_estimator import LAST_CYCLE
+    from .link import OFFER_DECIDED
     from .loop import ControlLoop, Mode
 
     loop = ControlLoop(cfg, link=None)  # the loop's own decision and kernel; no cycle runs
@@ -115,8 +117,9 @@ def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[s
     sensor = fp.encode_serial(fp.Sensor(cycle=7, cart_counts=0, pend_counts=6, driver_time_us=0,
                                         state=fp.DriverState.ENABLED, command_missed=False, watchdog_armed=True),
                               cfg.rig.node_id)
-    decision.prepare(int(Mode.RUNNING), 7, 7, True, True, 0.0, 0.0)
-    if not (decision.handle(sensor) and decision.code == SEND):
+    decision.prepare(int(Mode.RUNNING), 7, 7, True, 0.0, 0.0)
+    est = loop.estimator.state
+    if not (decision.handle(sensor) == OFFER_DECIDED and decision.code == SEND):
         raise RuntimeError("the cycle decision did not take a plain SENSOR frame: the profile cannot time it")
     buf = loop.buf.copy()
     step = loop.kernel.module.step
@@ -134,6 +137,7 @@ def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[s
     for _ in range(repeats):
         t = time.perf_counter_ns()
         for _ in range(calls):
+            est[LAST_CYCLE] = 6.0  # SENSOR(7) is new again: each call folds it and decides (~60 ns of this)
             handle(sensor)
         py.append((time.perf_counter_ns() - t) / calls)
         t = time.perf_counter_ns()

@@ -1,6 +1,7 @@
 """The compiled cycle decision (rtctl.cycle_decision): both entries decide alike, the
-frame entry declines without changing anything, the law's force is the kernel's, and
-every check trips with its code and the supervisor's wording."""
+frame entry declines without changing anything, older SENSORs are folded without a
+decision and stale ones ignored, the law's force is the kernel's, and every check trips
+with its code and the supervisor's wording."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import pytest
 import firmware_protocol as fp
 from rtctl import cycle_decision as cd
 from rtctl.config import config_from_mapping
-from rtctl.link import sensor_values
+from rtctl.link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, sensor_values
 from rtctl.loop import ControlLoop, Mode
 
 NODE = 0
@@ -27,9 +28,9 @@ def _sensor(cycle: int, cart: int = 0, pend: int = 0, state: fp.DriverState = fp
                      command_missed=False, watchdog_armed=True)
 
 
-def _prepare(loop: ControlLoop, mode: Mode, cycle: int, *, have: bool, expect_enabled: bool = False,
+def _prepare(loop: ControlLoop, mode: Mode, cycle: int, *, expect_enabled: bool = False,
              ref: float = 0.0, ref_caught: float = 0.0) -> None:
-    loop.decision.prepare(int(mode), cycle, cycle, have, expect_enabled, ref, ref_caught)
+    loop.decision.prepare(int(mode), cycle, cycle % 65536, expect_enabled, ref, ref_caught)
 
 
 def _snapshot(loop: ControlLoop) -> tuple[np.ndarray, ...]:
@@ -41,30 +42,28 @@ def test_the_frame_and_the_values_entries_decide_alike_and_the_reply_is_the_comm
     by_frame, by_values = _loop(cart_counts_per_m=200_000.0), _loop(cart_counts_per_m=200_000.0)
     rng = np.random.default_rng(7)
     cart, pend = 32000, 3
-    have = False
     for k in range(60):
         cart = (cart + int(rng.integers(-40, 120)) + 32768) % 65536 - 32768
         pend = int(np.clip(pend + rng.integers(-3, 4), -30, 30))
         sensor = _sensor(k, cart, pend)
         for loop in (by_frame, by_values):
-            _prepare(loop, Mode.RUNNING, k, have=have, ref=0.01)
-        assert by_frame.decision.handle(fp.encode_serial(sensor, NODE))
-        assert by_values.decision.from_values(sensor_values(sensor)) == by_frame.decision.code == cd.SEND
+            _prepare(loop, Mode.RUNNING, k, ref=0.01)
+        assert by_frame.decision.handle(fp.encode_serial(sensor, NODE)) == OFFER_DECIDED
+        assert by_values.decision.offer_values(sensor_values(sensor)) == by_frame.decision.code == cd.SEND
         for a, b in zip(_snapshot(by_frame), _snapshot(by_values)):
             np.testing.assert_array_equal(a[:cd.FRAME_LENGTH], b[:cd.FRAME_LENGTH])
         force = by_frame.decision.io[cd.FORCE]
         assert bytes(by_frame.decision.reply) == fp.encode_serial(fp.Command(cycle=k, force=force), NODE)
-        have = True
     assert abs(force) > 0.0  # the law acted (the wrap is a metre-scale jump if unwrapped wrongly)
 
 
 def test_the_force_is_the_kernels_at_the_estimate():
     loop = _loop()
-    _prepare(loop, Mode.RUNNING, 0, have=False)
-    loop.decision.from_values(sensor_values(_sensor(0, 0, 0)))
-    _prepare(loop, Mode.RUNNING, 1, have=True, ref=0.05)
+    _prepare(loop, Mode.RUNNING, 0)
+    loop.decision.offer_values(sensor_values(_sensor(0, 0, 0)))
+    _prepare(loop, Mode.RUNNING, 1, ref=0.05)
     before = loop.buf.copy()
-    loop.decision.from_values(sensor_values(_sensor(1, 512, 6)))
+    loop.decision.offer_values(sensor_values(_sensor(1, 512, 6)))
     work = before.copy()
     work[loop.o_ref] = 0.05
     status, after = loop.kernel.evaluate(work, loop.xctl)
@@ -74,21 +73,38 @@ def test_the_force_is_the_kernels_at_the_estimate():
 
 
 @pytest.mark.parametrize("frame", [
-    fp.encode_serial(_sensor(8), NODE),                   # a SENSOR, but for another cycle
     fp.encode_serial(_sensor(9), NODE + 1),               # for another node
     fp.encode_serial(_sensor(9), NODE)[:-3] + b"\x01\x02\x00",  # CRC broken
     fp.encode_serial(_sensor(9), NODE) * 2,               # two frames in one read
     fp.encode_serial(fp.Sync(cycle=9), NODE),             # not a SENSOR
     b"",
-], ids=["other-cycle", "other-node", "bad-crc", "two-frames", "not-a-sensor", "empty"])
+], ids=["other-node", "bad-crc", "two-frames", "not-a-sensor", "empty"])
 def test_the_frame_entry_declines_anything_else_and_changes_nothing(frame):
     loop = _loop()
-    _prepare(loop, Mode.RUNNING, 9, have=True)
+    _prepare(loop, Mode.RUNNING, 9)
     before = _snapshot(loop)
-    assert not loop.decision.handle(frame)
+    assert loop.decision.handle(frame) == OFFER_DECLINED
     assert loop.decision.reply is None and loop.decision.code == cd.DECLINED
     for a, b in zip(before, _snapshot(loop)):
         np.testing.assert_array_equal(a, b)
+
+
+def test_an_older_sensor_is_folded_without_deciding_and_a_stale_one_changes_nothing():
+    loop = _loop(sensor_delay_cycles=1)  # cycle k waits for SENSOR(k-1)
+    _prepare(loop, Mode.ARMED, 10)
+    assert loop.decision.handle(fp.encode_serial(_sensor(7, cart=10), NODE)) == OFFER_TAKEN  # 3 cycles old: late
+    io = loop.decision.io
+    assert io[cd.FOLDED] == 1 and io[cd.LATE] == 1 and loop.decision.reply is None
+    assert loop.estimator.last_cycle == 7
+    before = _snapshot(loop)
+    assert loop.decision.handle(fp.encode_serial(_sensor(6, cart=99), NODE)) == OFFER_TAKEN  # older still: stale
+    after = _snapshot(loop)
+    assert after[0][cd.STALE] == 1
+    for a, b in zip(before[1:], after[1:]):
+        np.testing.assert_array_equal(a, b)
+    assert loop.decision.handle(fp.encode_serial(_sensor(9, cart=12), NODE)) == OFFER_DECIDED  # the one it waits for
+    assert loop.decision.code == cd.SEND and io[cd.AGE] == 1 and loop.estimator.last_cycle == 9
+    assert bytes(loop.decision.reply) == fp.encode_serial(fp.Command(cycle=10, force=0.0), NODE)
 
 
 @pytest.mark.parametrize(("mode", "sensor", "expect_enabled", "trip", "words"), [
@@ -101,34 +117,33 @@ def test_the_frame_entry_declines_anything_else_and_changes_nothing(frame):
 def test_each_check_trips_with_its_code_no_command_and_the_supervisors_words(mode, sensor, expect_enabled, trip,
                                                                             words):
     loop = _loop()
-    _prepare(loop, mode, 0, have=False, expect_enabled=expect_enabled)
-    assert loop.decision.handle(fp.encode_serial(sensor, NODE))
+    _prepare(loop, mode, 0, expect_enabled=expect_enabled)
+    assert loop.decision.handle(fp.encode_serial(sensor, NODE)) == OFFER_DECIDED
     io = loop.decision.io
     assert loop.decision.code == cd.TRIPPED and io[cd.TRIP] == trip
     assert io[cd.FORCE] == 0.0 and loop.decision.reply is None
     fault = loop.supervisor.decision_trip(int(io[cd.TRIP]), 0, x=loop.xctl[loop.ix], theta=loop.xctl[loop.ith],
                                           kernel_status=int(io[cd.KERNEL_STATUS]),
-                                          driver_state=int(io[cd.DRIVER_STATE]), driver_faults="")
+                                          driver_state=int(io[cd.LAST_STATE]), driver_faults="")
     assert fault.reason.startswith(words)
 
 
 def test_armed_does_not_check_the_pendulum_window():
     loop = _loop()
-    _prepare(loop, Mode.ARMED, 0, have=False)
-    assert loop.decision.from_values(sensor_values(_sensor(0, pend=250))) == cd.SEND
+    _prepare(loop, Mode.ARMED, 0)
+    assert loop.decision.offer_values(sensor_values(_sensor(0, pend=250))) == cd.SEND
     assert loop.decision.io[cd.FORCE] == 0.0
 
 
 def test_the_catch_starts_the_law_from_zero_integrators_at_the_catch_reference():
     loop = _loop()
     loop.buf[loop.o_chi:loop.o_chi + loop.plant.n2] = 7.0
-    _prepare(loop, Mode.CATCHING, 0, have=False, ref=0.3, ref_caught=0.02)
-    assert loop.decision.from_values(sensor_values(_sensor(0, pend=200))) == cd.SEND  # 0.61 rad: not yet
+    _prepare(loop, Mode.CATCHING, 0, ref=0.3, ref_caught=0.02)
+    assert loop.decision.offer_values(sensor_values(_sensor(0, pend=200))) == cd.SEND  # 0.61 rad: not yet
     assert loop.decision.io[cd.CAUGHT] == 0.0 and loop.decision.io[cd.MODE] == Mode.CATCHING
-    _prepare(loop, Mode.CATCHING, 1, have=True, ref=0.3, ref_caught=0.02)
-    loop.estimator.xctl[:] = 0.0  # at rest upright (the estimator is tested on its own)
-    loop.estimator.xhat[:] = 0.0
-    loop.decision.from_values(sensor_values(_sensor(1, pend=0)))
+    loop.estimator.restart()  # the next SENSOR starts the estimate at rest, upright
+    _prepare(loop, Mode.CATCHING, 1, ref=0.3, ref_caught=0.02)
+    loop.decision.offer_values(sensor_values(_sensor(1, pend=0)))
     io = loop.decision.io
     assert io[cd.CAUGHT] == 1.0 and io[cd.MODE] == Mode.RUNNING
     assert loop.buf[loop.o_ref] == 0.02
@@ -139,17 +154,15 @@ def test_the_catch_starts_the_law_from_zero_integrators_at_the_catch_reference()
     assert io[cd.FORCE] == after[loop.o_tau]
 
 
-@pytest.mark.parametrize(("delay", "have", "code"), [(0, True, cd.NO_SEND), (1, True, cd.SEND), (1, False, cd.NO_SEND)])
-def test_without_a_sensor_a_command_goes_only_in_delay_mode_with_an_estimate(delay, have, code):
+@pytest.mark.parametrize("delay", [0, 1])
+def test_without_a_new_sensor_the_estimate_is_carried_on_and_a_command_goes_only_with_one(delay):
     loop = _loop(sensor_delay_cycles=delay)
-    if have:
-        _prepare(loop, Mode.ARMED, 0, have=False)
-        loop.decision.from_values(sensor_values(_sensor(0, cart=100)))
-    state_before = loop.estimator.state.copy()
-    _prepare(loop, Mode.ARMED, 1, have=have)
-    assert loop.decision.from_values(None) == code
-    predicted = not np.array_equal(state_before, loop.estimator.state)
-    assert predicted == have  # predicted on with an estimate, untouched without
+    _prepare(loop, Mode.ARMED, 0)
+    assert loop.decision.decide_now() == cd.NO_SEND  # no estimate yet: nothing to act on
+    loop.decision.offer_values(sensor_values(_sensor(0, cart=100)))
+    _prepare(loop, Mode.ARMED, 3)
+    assert loop.decision.decide_now() == cd.SEND
+    assert loop.decision.io[cd.AGE] == 3 and loop.decision.io[cd.FOLDED] == 0
 
 
 def test_an_unknown_trip_code_is_an_error_not_a_reason():
@@ -172,8 +185,8 @@ def test_the_generated_module_imports_the_kernel_and_the_template_must_have_its_
 
 def test_a_rehearsal_runs_the_whole_decision_and_changes_nothing_the_loop_sees():
     loop = _loop()
-    _prepare(loop, Mode.RUNNING, 3, have=False)
-    assert loop.decision.handle(fp.encode_serial(_sensor(3, 100, 4), NODE))
+    _prepare(loop, Mode.RUNNING, 3)
+    assert loop.decision.handle(fp.encode_serial(_sensor(3, 100, 4), NODE)) == OFFER_DECIDED
     reply = bytes(loop.decision.reply)
     before = _snapshot(loop)
     loop.decision.rehearse()
@@ -182,3 +195,20 @@ def test_a_rehearsal_runs_the_whole_decision_and_changes_nothing_the_loop_sees()
     assert bytes(loop.decision.reply) == reply  # the frame the link would write is untouched
     scratch_io = loop.decision._rehearsal[0]
     assert scratch_io[cd.FRAME_LENGTH] > 0 and scratch_io[cd.MODE] == Mode.RUNNING  # decoded, decided, framed
+
+
+def test_a_pendulum_held_still_by_hand_is_caught_and_the_kalman_filter_starts_there():
+    """Held at 33 counts (0.101 rad) for two seconds, the model says it must fall: the
+    Kalman estimate alone drifts out of the 0.12 rad catch window. The catch is judged on
+    the model-free estimate, and the filter starts from it."""
+    loop = _loop()
+    for k in range(1000):  # ARMED at 500 Hz: 2 s held
+        _prepare(loop, Mode.ARMED, k)
+        loop.decision.offer_values(sensor_values(_sensor(k, pend=33)))
+    assert loop.estimator.xm[1] > 0.12  # the model-based estimate left the window
+    assert abs(loop.xctl[1] - 33 * 2 * np.pi / 2048) < 1e-9 and loop.xctl[3] == 0.0  # what the loop sees
+    _prepare(loop, Mode.CATCHING, 1000)
+    loop.decision.offer_values(sensor_values(_sensor(1000, pend=33)))
+    io = loop.decision.io
+    assert io[cd.CAUGHT] == 1.0 and io[cd.FORCE] != 0.0
+    np.testing.assert_allclose(loop.estimator.xm[:2], [0.0, 33 * 2 * np.pi / 2048])

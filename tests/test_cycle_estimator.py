@@ -1,105 +1,192 @@
-"""The loop's packed, compiled estimator step equals the filter written out with kf_update."""
+"""The loop's estimator (rtctl.cycle_estimator): measurements folded when they come, the
+estimate carried to now with the forces applied, equal to the filter written out with
+numpy; late, lost and stale SENSORs; unwrapping of the 16-bit counts."""
 
 import numpy as np
 import pytest
 
+import firmware_protocol as fp
 import plants
-from rtctl.cycle_estimator import CycleEstimator
-from rtctl.estimate import design_kalman, kf_update
+from rtctl.cycle_estimator import CycleEstimator, history_length
+from rtctl.estimate import design_kalman
+
+DT = 1e-3
 
 
-def reference_run(kf, n, ys, measured, forces, *, alpha, rate, use_kalman, delay):
-    """The estimate the loop computed before the packed step: kf_update and a Python loop."""
-    xhat, xdiff, pred = np.zeros(2 * n), np.zeros(2 * n), np.zeros(2 * n)
-    y_prev = np.zeros(n)
-    applied, before = np.zeros(1), np.zeros(1)
-    L0 = np.zeros_like(kf.L)
-    started = False
-    out = []
-    for y, got, force in zip(ys, measured, forces):
-        u_meas = applied if delay == 0 else before
-        if got:
-            if not started:
-                xhat[:n], xhat[n:] = y, 0.0
-                xdiff[:n], xdiff[n:] = y, 0.0
-                y_prev[:] = y
-                started = True
-            kf_update(xhat, y, u_meas, kf.Ad, kf.Bd, kf.L, kf.tau_eq, pred)
-            for i in range(n):
-                xdiff[n + i] += alpha * ((y[i] - y_prev[i]) * rate - xdiff[n + i])
-                xdiff[i] = y[i]
-                y_prev[i] = y[i]
-        elif started:
-            kf_update(xhat, y, u_meas, kf.Ad, kf.Bd, L0, kf.tau_eq, pred)
-        xctl = (xhat if use_kalman else xdiff).copy()
-        if delay and started:
-            kf_update(xctl, y, applied, kf.Ad, kf.Bd, L0, kf.tau_eq, pred)
-        out.append(np.concatenate([xhat, xdiff, xctl]) if started else None)
-        before[0], applied[0] = applied[0], force
-    return out
+@pytest.fixture(scope="module")
+def kf():
+    return design_kalman(plants.get("cartpole"), DT, np.array([1 / 51200, 2 * np.pi / 2048]), accel_noise=0.03)
 
 
-@pytest.mark.parametrize("use_kalman", [True, False])
-@pytest.mark.parametrize("delay", [0, 1])
-def test_packed_step_matches_the_written_out_filter(use_kalman, delay):
-    plant = plants.get("cartpole")
-    n, dt = plant.n, 1e-3
-    kf = design_kalman(plant, dt, np.array([1 / 51200, 2 * np.pi / 2048]), accel_noise=0.03)
+def _estimator(kf, use_kalman=True, history=16, encoders=()):
+    return CycleEstimator(kf, 2, diff_alpha=DT / (0.01 + DT), rate_hz=1 / DT, use_kalman=use_kalman,
+                          history=history, encoders=encoders)
+
+
+class Reference:
+    """The filter written out with numpy: predict with the force of each period, update
+    with a measurement when there is one, carry to the cycle asked for."""
+
+    def __init__(self, kf, forces):
+        self.Ad, self.Bd, self.L, self.tau_eq = kf.Ad, kf.Bd, kf.L, kf.tau_eq
+        self.forces = forces
+
+    def step(self, x, c):
+        return self.Ad @ x + self.Bd @ (np.array([self.forces[c]]) - self.tau_eq)
+
+    def filtered(self, ys, measured_at):
+        """x at the last measured cycle, every measured cycle folded in order."""
+        first = measured_at[0]
+        x = np.concatenate([ys[first], np.zeros(2)])
+        for prev, j in zip(measured_at, measured_at[1:]):
+            for c in range(prev, j - 1):
+                x = self.step(x, c)
+            pred = self.step(x, j - 1)
+            x = pred + self.L @ (ys[j] - pred[:2])
+        return x
+
+    def carried(self, x, j, k):
+        for c in range(j, k):
+            x = self.step(x, c)
+        return x
+
+
+def test_folding_every_sensor_in_its_cycle_is_the_written_out_filter(kf):
     rng = np.random.default_rng(3)
-    steps = 400
-    ys = np.cumsum(rng.normal(0, 1e-3, (steps, n)), axis=0)
-    measured = rng.random(steps) > 0.1
-    measured[0] = False  # nothing yet: the estimate must not start
+    steps = 300
+    ys = np.cumsum(rng.normal(0, 1e-3, (steps, 2)), axis=0)
     forces = rng.normal(0, 2.0, steps)
-    alpha = dt / (0.01 + dt)
-    ref = reference_run(kf, n, ys, measured, forces, alpha=alpha, rate=1 / dt, use_kalman=use_kalman, delay=delay)
-
-    est = CycleEstimator(kf, n, diff_alpha=alpha, rate_hz=1 / dt, use_kalman=use_kalman, delay_cycles=delay)
-    started = False
+    ref = Reference(kf, forces)
+    est = _estimator(kf)
+    assert est.predict_to(0) == -1  # nothing yet: no estimate
     for k in range(steps):
-        if measured[k]:
-            est.y[:] = ys[k]
-            if not started:
-                est.start()
-                started = True
-            est.update(measured=True)
-        elif started:
-            est.update(measured=False)
-        if ref[k] is None:
-            assert not started
-        else:
-            got = np.concatenate([est.xhat, est.xdiff, est.xctl])
-            np.testing.assert_allclose(got, ref[k], rtol=1e-12, atol=1e-12)
-        est.applied_before[0], est.applied[0] = est.applied[0], forces[k]
-    assert started and np.any(est.xhat[n:] != 0.0)
+        est.y[:] = ys[k]
+        assert est.fold_y(k)
+        assert est.predict_to(k) == 0
+        expected = ref.filtered(ys, list(range(k + 1)))
+        np.testing.assert_allclose(est.xm, expected, rtol=1e-10, atol=1e-12)
+        np.testing.assert_array_equal(est.xctl, est.xm)
+        est.record_force(k, forces[k])
+    assert np.any(est.xm[2:] != 0.0)
 
 
-def test_counts_step_unwraps_scales_and_restarts_like_the_python_path():
-    """update_counts(raw cart, raw pend, restart) equals CountUnwrapper on each channel, the
-    scaling into y, start() when restarting, and update(measured=True); across wraps of
-    the 16-bit fields and a restart in the middle (the unwrappers carry on through it)."""
-    import firmware_protocol as fp
+@pytest.mark.parametrize("delay", [1, 3])
+def test_a_sensor_delay_of_several_periods_is_carried_to_now_with_the_forces_applied(kf, delay):
+    rng = np.random.default_rng(5)
+    steps = 200
+    ys = np.cumsum(rng.normal(0, 1e-3, (steps, 2)), axis=0)
+    forces = rng.normal(0, 2.0, steps)
+    ref = Reference(kf, forces)
+    est = _estimator(kf)
+    for k in range(steps):
+        j = k - delay
+        if j >= 0:
+            est.y[:] = ys[j]
+            assert est.fold_y(j)
+            assert est.predict_to(k) == delay
+            expected = ref.carried(ref.filtered(ys, list(range(j + 1))), j, k)
+            np.testing.assert_allclose(est.xctl, expected, rtol=1e-9, atol=1e-11)
+        est.record_force(k, forces[k])
 
-    plant = plants.get("cartpole")
-    n, dt = plant.n, 1e-3
-    kf = design_kalman(plant, dt, np.array([1 / 51200, 2 * np.pi / 2048]), accel_noise=0.03)
+
+def test_lost_sensors_are_predicted_across_and_a_late_one_is_still_folded(kf):
+    rng = np.random.default_rng(7)
+    steps = 120
+    ys = np.cumsum(rng.normal(0, 1e-3, (steps, 2)), axis=0)
+    forces = rng.normal(0, 2.0, steps)
+    ref = Reference(kf, forces)
+    lost = {5, 6, 7, 30, 31, 60, 91}
+    late = {40: 43, 80: 82, 90: 92}  # SENSOR(j) arrives in cycle k
+    arrivals: dict[int, list[int]] = {}
+    for j in range(steps):
+        if j not in lost:
+            arrivals.setdefault(late.get(j, j), []).append(j)
+    est = _estimator(kf)
+    folded = []
+    for k in range(steps):
+        for j in sorted(arrivals.get(k, [])):
+            est.y[:] = ys[j]
+            assert est.fold_y(j) == (not folded or j > folded[-1])
+            if not folded or j > folded[-1]:
+                folded.append(j)
+        age = est.predict_to(k)
+        assert age == k - folded[-1]
+        expected = ref.carried(ref.filtered(ys, folded), folded[-1], k)
+        np.testing.assert_allclose(est.xctl, expected, rtol=1e-9, atol=1e-11)
+        est.record_force(k, forces[k])
+    # SENSOR(40) came after SENSOR(41..42): it was stale by then and changed nothing
+    assert 40 not in folded and 80 not in folded and 41 in folded
+    assert 90 in folded and 92 in folded  # late, but the newest when it came: folded, then SENSOR(92)
+
+
+def test_a_stale_sensor_changes_nothing(kf):
+    est = _estimator(kf)
+    for j, y in ((0, 0.0), (1, 1e-3), (2, 2e-3)):
+        est.y[:] = y
+        est.fold_y(j)
+    before = est.state.copy()
+    est.y[:] = 9.0
+    assert not est.fold_y(2) and not est.fold_y(1)
+    est.y[:] = before[est.layout.offset("y"):est.layout.offset("y") + 2]
+    np.testing.assert_array_equal(est.state, before)
+
+
+def test_a_gap_longer_than_the_history_restarts_at_the_measurement(kf):
+    est = _estimator(kf, history=8)
+    est.y[:] = (0.01, 0.02)
+    est.fold_y(0)
+    est.record_force(0, 3.0)
+    est.y[:] = (0.05, -0.01)
+    assert est.fold_y(20)
+    np.testing.assert_array_equal(est.xm, [0.05, -0.01, 0.0, 0.0])
+
+
+def test_the_filtered_difference_uses_the_gap_between_measurements(kf):
+    est = _estimator(kf, use_kalman=False)
+    est.y[:] = (0.0, 0.0)
+    est.fold_y(0)
+    est.y[:] = (0.004, 0.0)
+    est.fold_y(4)  # 4 mm in 4 periods: 1 m/s, filtered
+    alpha = DT / (0.01 + DT)
+    assert est.xdiff[2] == pytest.approx(alpha * 1.0)
+    est.predict_to(4)
+    np.testing.assert_array_equal(est.xctl, est.xdiff)
+
+
+def test_restart_starts_afresh_at_the_next_measurement(kf):
+    est = _estimator(kf)
+    est.y[:] = (0.1, 0.1)
+    est.fold_y(0)
+    est.restart()
+    assert est.predict_to(1) == -1
+    est.y[:] = (0.2, -0.1)
+    assert est.fold_y(1)
+    np.testing.assert_array_equal(est.xm, [0.2, -0.1, 0.0, 0.0])
+
+
+def test_history_length_is_a_power_of_two_above_the_oldest_useful_sensor():
+    assert history_length(1) == 8
+    assert history_length(11) == 16 and history_length(15) == 16 and history_length(16) == 32
+
+
+def test_counts_unwrap_and_scale_like_the_python_unwrapper(kf):
+    """fold_counts(raw cart, raw pend, j) equals CountUnwrapper on each channel and the
+    scaling into y, across many wraps of the 16-bit fields and a restart in the middle
+    (the unwrappers carry on through it)."""
     scales, offset = (1 / 51200, -2 * np.pi / 2048), 1024
-    kwargs = dict(diff_alpha=0.1, rate_hz=1 / dt, use_kalman=True, delay_cycles=0)
-    fast = CycleEstimator(kf, n, encoders=((0, scales[0], 0, 16), (1, scales[1], offset, 16)), **kwargs)
-    slow = CycleEstimator(kf, n, **kwargs)
+    fast = _estimator(kf, encoders=((0, scales[0], 0, 16), (1, scales[1], offset, 16)))
     cart_u, pend_u = fp.CountUnwrapper(16), fp.CountUnwrapper(16)
     rng = np.random.default_rng(7)
     true = np.cumsum(rng.integers(-9000, 9000, (600, 2)), axis=0) + [32000, -32000]  # wraps many times
     wire = (true + 32768) % 65536 - 32768
     assert np.ptp(true[:, 0]) > 65536 and np.ptp(true[:, 1]) > 65536
     for k, (cart, pend) in enumerate(wire):
-        restart = k in (0, 300)
-        fast.update_counts(int(cart), int(pend), restart)
-        slow.y[0] = cart_u.update(int(cart)) * scales[0]
-        slow.y[1] = (pend_u.update(int(pend)) - offset) * scales[1]
-        if restart:
-            slow.start()
-        slow.update(measured=True)
-        assert np.array_equal(fast.y, slow.y), k
-        assert np.array_equal(fast.xhat, slow.xhat) and np.array_equal(fast.xctl, slow.xctl), k
+        if k == 300:
+            fast.restart()
+        assert fast.fold_counts(int(cart), int(pend), k)
+        expected = (cart_u.update(int(cart)) * scales[0], (pend_u.update(int(pend)) - offset) * scales[1])
+        assert tuple(fast.y) == expected, k
+        if k == 300:
+            np.testing.assert_array_equal(fast.xm[:2], fast.y)  # restarted there, at rest
+            np.testing.assert_array_equal(fast.xm[2:], 0.0)
     assert cart_u.value == true[-1, 0] - true[0, 0] + wire[0, 0]

@@ -13,7 +13,8 @@ import pytest
 
 import firmware_protocol as fp
 from rtctl.config import TransportSection
-from rtctl.link import HANDLED, SENSOR_FIELDS, CanLink, SerialLink, sensor_values
+from rtctl.link import (HANDLED, OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, SENSOR_FIELDS, CanLink, SerialLink,
+                        sensor_values)
 
 NODE = 3
 SENSOR = fp.Sensor(cycle=65535, cart_counts=-32768, pend_counts=1234, driver_time_us=4095,
@@ -88,15 +89,18 @@ def test_serial_recv_cycle_gives_sensor_values_on_both_paths_and_messages_otherw
 
 
 class _TakesOnlyCycle:
-    """A SensorHandler that takes exactly the one SENSOR frame it waits for, and answers it."""
+    """A SensorHandler that decides on exactly the one SENSOR frame it waits for (and
+    answers it), takes ``older`` without deciding, and declines everything else."""
 
-    def __init__(self, wanted: bytes, answer: bytes | None) -> None:
-        self.wanted, self.answer, self.reply, self.seen = wanted, answer, None, []
+    def __init__(self, wanted: bytes, answer: bytes | None, older: bytes = b"") -> None:
+        self.wanted, self.answer, self.older, self.reply, self.seen = wanted, answer, older, None, []
 
-    def handle(self, chunk: bytes) -> bool:
+    def handle(self, chunk: bytes) -> int:
         self.seen.append(chunk)
         self.reply = self.answer if chunk == self.wanted else None
-        return chunk == self.wanted
+        if chunk == self.wanted:
+            return OFFER_DECIDED
+        return OFFER_TAKEN if chunk == self.older else OFFER_DECLINED
 
 
 def test_serial_recv_cycle_offers_each_read_to_the_handler_and_writes_its_reply(pty_link):
@@ -115,6 +119,24 @@ def test_serial_recv_cycle_offers_each_read_to_the_handler_and_writes_its_reply(
     os.write(master, frame)
     assert link.recv_cycle(0.5, handler) is HANDLED
     assert _read_all(master) == b"" and link.stats.sent == 1
+
+
+def test_serial_recv_cycle_keeps_reading_after_a_sensor_taken_without_a_decision(pty_link):
+    import threading
+
+    link, master = pty_link
+    older = fp.encode_serial(fp.Sensor(cycle=65534, cart_counts=0, pend_counts=0, driver_time_us=0,
+                                       state=fp.DriverState.ENABLED, command_missed=False, watchdog_armed=True), NODE)
+    frame = fp.encode_serial(SENSOR, NODE)
+    handler = _TakesOnlyCycle(frame, b"", older)
+    os.write(master, older)
+    later = threading.Timer(0.05, lambda: os.write(master, frame))
+    later.start()
+    assert link.recv_cycle(1.0, handler) is HANDLED  # the older one was taken, the wait went on
+    later.join()
+    assert handler.seen == [older, frame] and link.stats.received == 2
+    os.write(master, older)
+    assert link.recv_cycle(0.05, handler) is None  # taken, nothing decided before the timeout
 
 
 @pytest.fixture
