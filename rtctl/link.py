@@ -51,6 +51,11 @@ def sensor_values(msg: fp.Sensor) -> SensorValues:
     return _decode_sensor(encode_payload(msg)[1])
 
 
+class LinkLost(OSError):
+    """The link to the driver is gone (the port closed, the adapter unplugged, the bus down):
+    the loop trips with this reason; the driver's watchdog stops the motor."""
+
+
 @dataclass
 class LinkStats:
     sent: int = 0
@@ -59,15 +64,21 @@ class LinkStats:
     malformed: int = 0      # frames the codec rejected (ProtocolError)
 
 
+# What a SensorHandler says of a read it was offered
+OFFER_DECLINED, OFFER_TAKEN, OFFER_DECIDED = 0, 1, 2
+
+
 class SensorHandler(Protocol):
-    """Acts on the cycle's SENSOR bytes as they are read (the control loop's compiled
-    decision, :class:`rtctl.cycle_decision.CycleDecision`)."""
+    """Acts on SENSOR bytes as they are read (the control loop's compiled decision,
+    :class:`rtctl.cycle_decision.CycleDecision`)."""
 
     reply: memoryview | bytes | None  # the frame to write back at once, if any
 
-    def handle(self, chunk: bytes) -> bool:
-        """True when ``chunk`` was exactly the SENSOR it waits for and it acted on it;
-        False (nothing changed) for anything else, which the link decodes as usual."""
+    def handle(self, chunk: bytes) -> int:
+        """OFFER_DECIDED when ``chunk`` was exactly one SENSOR of ours and it decided the
+        cycle (``reply`` is then written at once); OFFER_TAKEN when it took the SENSOR
+        without deciding (an older one, folded or ignored: keep reading); OFFER_DECLINED
+        (nothing changed) for anything else, which the link decodes as usual."""
 
 
 class Handled:
@@ -125,13 +136,13 @@ class CanLink:
 
         self.node_id = node_id
         self.stats = LinkStats()
+        self.channel = transport.channel
         if bus is None:
-            if transport.interface == "udp_multicast" and not (transport.allow_host_multicast or in_private_network_namespace()):
+            if transport.interface == "udp_multicast" and not in_private_network_namespace():
                 # The multicast bus is the HIL bench's stand-in for kernel CAN; on the host's
                 # interfaces it would put rig traffic on the lab network.
                 raise OSError("udp_multicast is for the HIL bench inside a private network namespace "
-                              "(run both sides under `python -m hil.netns -- ...`); set "
-                              "transport.allow_host_multicast = true to use it on this host's network")
+                              "(run both sides under `rtctl hil --netns` / `python -m hil.netns --join PID -- ...`)")
             kwargs: dict[str, object] = {"interface": transport.interface, "channel": transport.channel}
             if transport.interface == "udp_multicast":
                 kwargs.update(port=transport.port, hop_limit=1)
@@ -158,7 +169,12 @@ class CanLink:
         self._send_frame(fp.can_frame(self._sync_id, _encode_sync(cycle)))
 
     def _send_frame(self, frame: object) -> None:
-        self.bus.send(frame)
+        import can
+
+        try:
+            self.bus.send(frame)
+        except (can.CanError, OSError) as exc:
+            raise LinkLost(f"CAN {self.channel}: send failed: {exc}") from None
         self.stats.sent += 1
         if self._logger is not None:
             self._logger.on_message_received(frame)
@@ -173,10 +189,15 @@ class CanLink:
         return self._receive(timeout_s, True)
 
     def _receive(self, timeout_s: float, sensor_as_values: bool) -> SensorValues | fp.Message | None:
+        import can
+
         deadline = time.monotonic() + max(timeout_s, 0.0)
         while True:
             remaining = deadline - time.monotonic()
-            frame = self.bus.recv(timeout=max(remaining, 0.0))
+            try:
+                frame = self.bus.recv(timeout=max(remaining, 0.0))
+            except (can.CanError, OSError) as exc:
+                raise LinkLost(f"CAN {self.channel}: receive failed: {exc}") from None
             if frame is None:
                 return None
             if self._logger is not None:
@@ -218,7 +239,10 @@ class SerialLink:
 
         self.node_id = node_id
         self.stats = LinkStats()
-        self.port = port or serial.Serial(transport.device, transport.baudrate, timeout=0)
+        # exclusive: a second process opening the port (another daemon on the same config)
+        # is refused by the OS instead of reading half of this daemon's replies
+        self.port = port or serial.Serial(transport.device, transport.baudrate, timeout=0, exclusive=True)
+        self.device = transport.device if port is None else getattr(port, "port", transport.device)
         self._fd = self.port.fileno()
         self.decoder = fp.SerialStreamDecoder()
         self.pending: deque[fp.Message] = deque()
@@ -227,6 +251,11 @@ class SerialLink:
         self._command_writer = CommandFrameWriter(node_id)
         self._command_id = fp.arbitration_id(node_id, _COMMAND_CMD_ID).to_bytes(2, "little")
         self._sync_id = fp.arbitration_id(node_id, _SYNC_CMD_ID).to_bytes(2, "little")
+
+    @property
+    def crc_errors(self) -> int:
+        """Frames that arrived whole but corrupted (a CAN controller drops those itself)."""
+        return self.decoder.stats.crc_errors
 
     def send(self, msg: fp.Message) -> None:
         self._write(fp.encode_serial(msg, self.node_id))
@@ -248,8 +277,13 @@ class SerialLink:
             written = os.write(self._fd, frame)  # the descriptor is O_NONBLOCK (pyserial opens it so)
         except BlockingIOError:
             written = 0
+        except OSError as exc:
+            raise LinkLost(f"{self.device}: write failed: {exc.strerror}") from None
         if written < len(frame):
-            self.port.write(frame[written:])
+            try:
+                self.port.write(frame[written:])
+            except (OSError, ValueError) as exc:  # pyserial's SerialException is an OSError
+                raise LinkLost(f"{self.device}: write failed: {exc}") from None
         self.stats.sent += 1
 
     def _feed(self, data: bytes) -> None:
@@ -278,17 +312,25 @@ class SerialLink:
             remaining = max(deadline - time.monotonic(), 0.0)
             ready, _, _ = select.select([fd], [], [], remaining)
             if ready:
-                chunk = os.read(fd, 4096)
+                try:
+                    chunk = os.read(fd, 4096)
+                except OSError as exc:
+                    raise LinkLost(f"{self.device}: read failed: {exc.strerror} (the other side closed?)") from None
+                if not chunk:
+                    raise LinkLost(f"{self.device}: end of file (the other side closed)")
                 if sensor_as_values and self.decoder.between_frames:
                     # The cycle's read is nearly always exactly our SENSOR frame: the
                     # handler acts on it, or it is decoded straight to values. Anything
                     # else takes the stream decoder's path, which also counts what was wrong.
-                    if handler is not None and handler.handle(chunk):
+                    offered = handler.handle(chunk) if handler is not None else OFFER_DECLINED
+                    if offered != OFFER_DECLINED:
+                        self.decoder.count_fast_frame()
+                        self.stats.received += 1
+                        if offered == OFFER_TAKEN:
+                            continue
                         reply = handler.reply
                         if reply is not None:
                             self._write(reply)
-                        self.decoder.count_fast_frame()
-                        self.stats.received += 1
                         return HANDLED
                     values = self._sensor_reader.read(chunk)
                     if values is not None:

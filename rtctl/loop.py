@@ -17,7 +17,6 @@ catch window) -> RUNNING (the law balances) -> STOPPED; any check that trips
 from __future__ import annotations
 
 import math
-import queue
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable
@@ -29,14 +28,14 @@ import plants
 from firmware_protocol.unwrap import CART_COUNT_BITS, PEND_COUNT_BITS
 
 from .config import RigConfig
-from .cycle_decision import (CART_COUNTS, CAUGHT, DRIVER_STATE, DRIVER_TIME, FIELD_CYCLE, FORCE, HAVE_ESTIMATE,
-                             KERNEL_STATUS, PEND_COUNTS, SEND, TRIP, TRIPPED, CycleDecision)
-from .cycle_estimator import CycleEstimator
+from .cycle_decision import (AGE, CAUGHT, DECIDED, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND,
+                             LAST_STATE, LAST_TIME, LATE, SEND, STALE, TRIP, TRIPPED, CycleDecision)
+from .cycle_estimator import CycleEstimator, history_length
 from .estimate import design_kalman
 from .gains import load_controller
 from .kernel import load_kernel
-from .link import HANDLED, DriverLink, Handled, SensorValues
-from .modes import Mode
+from .link import HANDLED, DriverLink, LinkLost
+from .modes import COMMANDS, CommandRefused, Mode, check_command
 from .realtime import monotonic_ns, sleep_until_ns, spin_until_ns
 from .reference import Reference
 from .supervisor import Fault, Supervisor
@@ -50,6 +49,9 @@ _CYCLING = frozenset((Mode.ARMED, Mode.CATCHING, Mode.RUNNING))
 _ENGAGED = frozenset((Mode.CATCHING, Mode.RUNNING))
 
 
+HELLO_ANSWER_NS = 1_000_000_000  # a VERSION_REPORT this long after our last HELLO is a reboot's
+
+
 class HandshakeError(RuntimeError):
     """The driver did not answer HELLO, or speaks another protocol major."""
 
@@ -57,8 +59,9 @@ class HandshakeError(RuntimeError):
 @dataclass
 class LoopCounters:
     cycles: int = 0
-    sensors_missing: int = 0
-    sensors_stale: int = 0
+    sensors_missing: int = 0   # cycles in which no new SENSOR was folded into the estimate
+    sensors_late: int = 0      # SENSORs older than the loop waits for, folded in when they came
+    sensors_stale: int = 0     # SENSORs not newer than one already folded (duplicated, overtaken): ignored
     overruns: int = 0
     skipped_deadlines: int = 0
     status_messages: int = 0
@@ -67,19 +70,32 @@ class LoopCounters:
 
 @dataclass
 class DriverView:
-    """What the host last heard from the driver (STATUS, POWER, VERSION)."""
+    """What the host last heard from the driver (STATUS, POWER, VERSION), and when."""
 
-    state: str = "IDLE"
-    faults: str = ""
+    state: str = "unknown"
+    heard_ns: int = 0                  # monotonic time of the last STATUS (0: none yet)
+    fault_names: list[str] = field(default_factory=list)   # the faults latched in the last STATUS
+    fault_cycles: dict[str, int] = field(default_factory=dict)  # each fault's first report, by loop cycle
     applied_force: float = 0.0
     version: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def faults(self) -> str:
+        """The latched faults by name ("WATCHDOG, CART_LIMIT"), "" for none."""
+        return ", ".join(self.fault_names)
+
+
+def fault_names(flags: fp.FaultFlags) -> list[str]:
+    """Every fault bit set, by its name (``str(flags)`` is "1" on Python 3.11)."""
+    return [flag.name for flag in fp.FaultFlags if flag and flag in flags]
 
 
 class ControlLoop:
     """The rig's control loop over one :class:`DriverLink`."""
 
-    def __init__(self, cfg: RigConfig, link: DriverLink) -> None:
+    def __init__(self, cfg: RigConfig, link: DriverLink | None) -> None:
+        """``link`` may be given later (the daemon opens it once it owns the rig)."""
         self.cfg = cfg
         self.link = link
         self.plant = plants.get(cfg.rig.plant)
@@ -105,24 +121,24 @@ class ControlLoop:
         resolution[self.ith] = 2.0 * math.pi / enc.pend_counts_per_rev
         kf = design_kalman(self.plant, cfg.dt, resolution, accel_noise=cfg.estimator.accel_noise)
         tau_f = cfg.estimator.difference_filter_ms * 1e-3
+        self.delay = cfg.loop.sensor_delay_cycles
+        # The oldest SENSOR worth acting on: the one the loop waits for, and the cycles the
+        # supervisor lets pass without one before it trips.
+        max_age = self.delay + cfg.loop.max_missed_sensors
         self.estimator = CycleEstimator(kf, n, diff_alpha=1.0 if tau_f <= 0 else cfg.dt / (tau_f + cfg.dt),
                                         rate_hz=cfg.loop.rate_hz, use_kalman=cfg.estimator.kind == "kalman",
-                                        delay_cycles=cfg.loop.sensor_delay_cycles,
+                                        history=history_length(max_age + 1),
                                         encoders=((self.ix, metres_per_count, 0, CART_COUNT_BITS),
                                                   (self.ith, rad_per_count, enc.pend_offset_counts,
                                                    PEND_COUNT_BITS)))
         est = self.estimator
         # views into the estimator's packed buffer
         self.xhat, self.xdiff, self.xctl = est.xhat, est.xdiff, est.xctl
-        self.applied = est.applied                # force over the current period (sent this cycle)
-        self.applied_before = est.applied_before  # force over the period before
-        self.delay = cfg.loop.sensor_delay_cycles
-        self.early_sensor: SensorValues | None = None
         self.supervisor = Supervisor(cfg)
         self.reference = Reference(cfg.reference, cfg.dt)
         # estimate, catch, law and checks: one compiled call per cycle (loaded now, not in a cycle)
         self.decision = CycleDecision(self.kernel, self.buf, est, node_id=cfg.rig.node_id, x_index=self.ix,
-                                      theta_index=self.ith, delay_cycles=self.delay,
+                                      theta_index=self.ith, delay_cycles=self.delay, max_age_cycles=max_age,
                                       catch_angle=cfg.safety.catch_angle_rad, catch_rate=cfg.safety.catch_rate_rad_s,
                                       cart_limit=self.supervisor.cart_limit,
                                       angle_window=self.supervisor.angle_window,
@@ -136,21 +152,34 @@ class ControlLoop:
         self.mode = Mode.IDLE
         self.counters = LoopCounters()
         self.driver = DriverView()
-        self.commands: queue.SimpleQueue = queue.SimpleQueue()
         self.k = 0
         self.slot = 0
         self.t0_ns = 0
-        self.run_start_ns = 0
-        self.have_estimate = False
+        self.run_start_k = 0       # cycle of the catch: the reference's clock starts there
+        self.catching_since_k = 0
+        self.catch_timeout_cycles = int(cfg.safety.catch_timeout_s * cfg.loop.rate_hz)
+        self.armed_k = 0
+        self.hello_ns = 0
+        self.link_dead = False
+        self.lockstep = cfg.loop.pacing == "lockstep"
+        self.sensor_timeout_ns = int(cfg.loop.sensor_timeout_fraction * cfg.dt * 1e9)
+        self.lockstep_timeout_ns = int(cfg.loop.lockstep_timeout_s * 1e9)
+        # Set by the daemon when the telemetry writer fails (disk full, I/O error): a trip.
+        self.telemetry_error: str | None = None
         self.on_event: Callable[[str], None] = lambda text: None
 
     # -- driver set-up ------------------------------------------------------------------
-    def handshake(self, timeout_s: float = 2.0) -> fp.VersionReport:
-        """HELLO until VERSION_REPORT; then the watchdog and limits (IDLE only)."""
+    def handshake(self, timeout_s: float = 2.0,
+                  should_stop: Callable[[], bool] = lambda: False) -> fp.VersionReport | None:
+        """HELLO until VERSION_REPORT; then the watchdog and limits (IDLE only). None when
+        ``should_stop()`` said so first (a signal during start-up)."""
         end = time.monotonic() + timeout_s
         report = None
         while report is None and time.monotonic() < end:
+            if should_stop():
+                return None
             self.link.send(fp.host_hello())
+            self.hello_ns = time.monotonic_ns()
             wait_end = time.monotonic() + 0.1
             while time.monotonic() < wait_end:
                 msg = self.link.recv(wait_end - time.monotonic())
@@ -169,47 +198,112 @@ class ControlLoop:
         self.driver.version = f"{report}"
         self.link.send(fp.SetWatchdog(timeout_us=int(self.cfg.daemon.driver_watchdog_ms * 1000),
                                       action=fp.WatchdogAction.BRAKE))
-        limits = getattr(fp, "SetLimits", None)
-        if limits is not None:
-            window = int(self.cfg.safety.cart_soft_limit_m * self.cfg.encoders.cart_counts_per_m * 1.15)
-            window = min(window, 32767)
-            self.link.send(limits(force_limit=self.cfg.controller.force_limit_n,
-                                  cart_min_counts=-window, cart_max_counts=window))
+        window = int(self.cfg.safety.cart_soft_limit_m * self.cfg.encoders.cart_counts_per_m * 1.15)
+        window = min(window, 32767)
+        self.link.send(fp.SetLimits(force_limit=self.cfg.controller.force_limit_n,
+                                    cart_min_counts=-window, cart_max_counts=window))
         return report
+
+    def listen(self, timeout_s: float) -> None:
+        """Between runs: take what the driver sends (STATUS heartbeats, a reboot's
+        VERSION_REPORT) so the status stays true while the loop is not cycling."""
+        if self.link_dead:
+            time.sleep(timeout_s)
+            return
+        end = time.monotonic() + timeout_s
+        try:
+            while True:
+                remaining = end - time.monotonic()
+                if remaining <= 0:
+                    return
+                msg = self.link.recv(remaining)
+                if msg is None:
+                    return
+                if not isinstance(msg, fp.Sensor):
+                    self._absorb(msg)
+        except LinkLost as exc:
+            self.link_lost(exc)
+
+    def link_counters(self) -> dict[str, int]:
+        """The wire's error counters: CRC errors, malformed and foreign frames."""
+        stats = self.link.stats if self.link is not None else None
+        out = {"malformed_frames": 0, "foreign_frames": 0, "crc_errors": 0}
+        if stats is not None:
+            out["malformed_frames"] = stats.malformed
+            out["foreign_frames"] = stats.foreign
+            out["crc_errors"] = getattr(self.link, "crc_errors", 0)
+        return out
 
     def _absorb(self, msg: fp.Message) -> None:
         """Bookkeeping of driver messages other than the cycle's SENSOR."""
         if isinstance(msg, fp.Status):
             self.counters.status_messages += 1
-            self.driver.state = msg.state.name
-            self.driver.faults = str(msg.faults) if msg.faults else ""
-            self.driver.applied_force = msg.applied_force
-        elif isinstance(msg, fp.VersionReport) and self.mode not in (Mode.IDLE,):
-            self._trip("driver sent VERSION_REPORT unasked: it rebooted")
+            driver = self.driver
+            driver.state = msg.state.name
+            driver.heard_ns = time.monotonic_ns()
+            driver.fault_names = fault_names(msg.faults)
+            for name in driver.fault_names:
+                driver.fault_cycles.setdefault(name, self.k)
+            driver.applied_force = msg.applied_force
+        elif isinstance(msg, fp.VersionReport):
+            # An answer to one of our HELLOs (a duplicate, a late one) is not a reboot; a
+            # VERSION_REPORT long after the last HELLO is the driver's boot announcement.
+            if self.mode not in (Mode.IDLE,) and time.monotonic_ns() - self.hello_ns > HELLO_ANSWER_NS:
+                self._trip("driver sent VERSION_REPORT unasked: it rebooted")
         else:
             self.driver.extra[type(msg).__name__] = msg
 
     # -- modes ----------------------------------------------------------------------------
+    def command(self, name: str, arg: Any = None) -> None:
+        """Carry out an operator command if the mode table allows it in this mode
+        (:data:`rtctl.modes.COMMANDS`), else raise :class:`CommandRefused` naming the mode.
+        Run by the loop's own thread, between cycles."""
+        check_command(name, self.mode, self.supervisor.fault.reason if self.supervisor.fault else None)
+        try:
+            self._carry_out(name, arg)
+        except LinkLost as exc:
+            self.link_lost(exc)
+            raise CommandRefused(f"{name} failed: {exc}") from None
+
+    def _carry_out(self, name: str, arg: Any) -> None:
+        if name == "arm":
+            self.arm()
+        elif name == "start":
+            self.start()
+        elif name == "stop":
+            self.stop()
+        elif name == "estop":
+            self.estop()
+        elif name == "reset":
+            self.reset()
+        elif name == "setpoint":
+            self.reference.set_point(arg)
+        elif name == "trajectory":
+            self.reference = arg
+        else:  # pragma: no cover - check_command knows every command
+            raise CommandRefused(f"unknown command {name!r}")
+
     def arm(self) -> None:
-        """Enable the driver and start cycling with zero force."""
-        if self.mode == Mode.FAULT:
-            raise RuntimeError(f"reset the fault first ({self.supervisor.fault.reason})")
+        """Enable the driver and start cycling with zero force (IDLE or STOPPED only)."""
+        check_command("arm", self.mode, self.supervisor.fault.reason if self.supervisor.fault else None)
         self.link.send(fp.Control(request=fp.ControlRequest.ENABLE))
         self.mode = Mode.ARMED
-        self.have_estimate = False
+        self.estimator.restart()  # the next SENSOR starts the estimate afresh
+        self.armed_k = self.k
         self.on_event("armed")
 
     def start(self) -> None:
         """From ARMED: wait for the catch window, then balance."""
-        if self.mode != Mode.ARMED:
-            raise RuntimeError(f"start needs ARMED, the loop is {self.mode.name}")
+        check_command("start", self.mode, None)
         self.mode = Mode.CATCHING
+        self.catching_since_k = self.k
         self.on_event("catching")
 
     def stop(self) -> None:
-        """Force 0, driver disabled."""
-        self.link.send(fp.Command(cycle=fp.wire_cycle(self.k), force=0.0))
-        self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))
+        """Force 0, driver disabled: allowed in every mode (it only ever makes the rig safer)."""
+        if not self.link_dead:
+            self.link.send(fp.Command(cycle=fp.wire_cycle(self.k), force=0.0))
+            self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))
         if self.mode != Mode.FAULT:
             self.mode = Mode.STOPPED
         self.on_event("stopped")
@@ -219,50 +313,66 @@ class ControlLoop:
         self._trip("e-stop from the operator")
 
     def reset(self) -> None:
+        """Clear a latched fault (the driver's too, if its cause is gone): FAULT only."""
+        check_command("reset", self.mode, None)
         self.link.send(fp.Control(request=fp.ControlRequest.RESET_FAULT))
         self.supervisor.reset()
+        self.driver.fault_cycles.clear()
         self.mode = Mode.IDLE
         self.on_event("reset")
+
+    def trip_now(self, reason: str) -> Fault:
+        """Trip from outside a cycle (a helper of the daemon failed while the loop idled)."""
+        return self._trip(reason)
 
     def _trip(self, reason: str) -> Fault:
         fault = self.supervisor.trip(reason, self.k)
         if self.mode != Mode.FAULT:
             self.mode = Mode.FAULT
-            self.link.send(fp.Command(cycle=fp.wire_cycle(self.k), force=0.0))
-            self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))
+            try:
+                self.link.send(fp.Command(cycle=fp.wire_cycle(self.k), force=0.0))
+                self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))
+            except LinkLost:
+                pass  # nothing reaches the driver any more: its watchdog stops the motor
             self.on_event(f"FAULT at cycle {fault.cycle}: {fault.reason}")
         return fault
+
+    def link_lost(self, exc: LinkLost) -> None:
+        """The driver's link failed: a trip with its reason (the driver's watchdog stops the
+        motor, since no COMMAND reaches it any more)."""
+        self.link_dead = True
+        self._trip(f"driver link lost: {exc}")
 
     @property
     def cycling(self) -> bool:
         return self.mode in _CYCLING
 
     # -- one cycle --------------------------------------------------------------------------
-    def _wait_sensor(self, k_wire: int, until_ns: int,
-                     handler: CycleDecision | None) -> SensorValues | Handled | None:
-        """This cycle's SENSOR: HANDLED when the link's read went straight to the compiled
-        decision, its values when it came another way, None when it did not come in time."""
-        early = self.early_sensor
-        if early is not None:
-            self.early_sensor = None
-            if early[FIELD_CYCLE] == k_wire:
-                return early
+    def _sense_and_decide(self, until_ns: int, handler: CycleDecision | None) -> int:
+        """Offer every SENSOR that comes until one is as fresh as the loop waits for (the
+        decision then decides the cycle) or ``until_ns``; then decide on what there is.
+        Returns the decision's code."""
+        decision = self.decision
+        link = self.link
+        if decision.fresh():
+            until_ns = 0  # folded already in an earlier cycle: decide now
         while True:
             remaining = (until_ns - monotonic_ns()) * 1e-9
             if remaining <= 0:
-                return None
-            got = self.link.recv_cycle(remaining, handler)
-            if got is None or got is HANDLED:
-                return got
+                break
+            got = link.recv_cycle(remaining, handler)
+            if got is None:
+                break
+            if got is HANDLED:
+                self.counters.decided_on_read += 1
+                return decision.code
             if type(got) is tuple:  # a SENSOR's values
-                if got[FIELD_CYCLE] == k_wire:
-                    return got
-                if fp.cycle_delta(got[FIELD_CYCLE], k_wire) > 0:
-                    self.early_sensor = got  # already the next cycle's (delay mode): keep it
-                else:
-                    self.counters.sensors_stale += 1
+                code = decision.offer_values(got)
+                if code in DECIDED:
+                    return code
             else:
                 self._absorb(got)
+        return decision.decide_now()
 
     def cycle(self, deadline_ns: int, wake_ns: int, period_ns: int) -> tuple[bool, int]:
         """One control cycle (the loop has already waited for ``deadline_ns``).
@@ -275,61 +385,62 @@ class ControlLoop:
         self.link.send_sync(k_wire)
         sync_ns = monotonic_ns()
         # While the SENSOR is on its way: the decision's inputs, the reference included
-        # (peeked; it moves only if the law runs).
+        # (peeked; it moves only if the law runs). The reference's clock is the cycle count
+        # since the catch (k dt): the same on a lockstep bench as on the rig.
         decision = self.decision
         io = decision.io
         mode = self.mode
-        expect = fp.wire_cycle(k - self.delay)
-        t_run = (deadline_ns - self.run_start_ns) * 1e-9
-        decision.prepare(mode, expect, k_wire, self.have_estimate, mode in _ENGAGED and k > 50,
+        t_run = (k - self.run_start_k) * cfg.dt
+        decision.prepare(mode, k, k_wire, mode in _ENGAGED and k - self.armed_k > 50,
                          self.reference.peek(t_run) if mode == _RUNNING else 0.0,
                          self.reference.peek(0.0) if mode == _CATCHING else 0.0)
         # The decision may act on the SENSOR's bytes at once (and the link write its
         # COMMAND) only when no Python-side check can stop this cycle first.
         handler = decision if self.supervisor.fault is None and not self.ring.overflowed else None
-        sensor = self._wait_sensor(expect, deadline_ns + int(cfg.loop.sensor_timeout_fraction * cfg.dt * 1e9),
-                                   handler)
+        until_ns = sync_ns + (self.sensor_timeout_ns if not self.lockstep else self.lockstep_timeout_ns)
+        code = self._sense_and_decide(until_ns, handler)
         got_ns = monotonic_ns()
-        measured = sensor is not None
-        if not measured:
-            self.counters.sensors_missing += 1
-        self.supervisor.sensor(measured, k)  # before the decision's checks: its reason comes first
         command_ns = math.nan
-        if sensor is HANDLED:
-            self.counters.decided_on_read += 1
-            code = decision.code
-            if decision.sent_frame:
-                command_ns = got_ns  # written by the link before it returned
-            got_ns = decision.read_ns
-        else:
-            code = decision.from_values(sensor)
-        self.have_estimate = io[HAVE_ESTIMATE] != 0.0
+        if decision.sent_frame:
+            command_ns = got_ns  # written by the link right after the decision
+            got_ns = decision.read_ns  # SYNC -> SENSOR ends at the read
+        folded = io[FOLDED]
+        measured = folded > 0.0
+        counters = self.counters
+        if not measured:
+            counters.sensors_missing += 1
+        counters.sensors_late += int(io[LATE])
+        counters.sensors_stale += int(io[STALE])
+        self.supervisor.sensor(measured, k)  # before the decision's checks: its reason comes first
         x = self.xctl
         buf = self.buf
         if io[CAUGHT] != 0.0:
             self.mode = _RUNNING
-            self.run_start_ns = deadline_ns
+            self.run_start_k = k
             self.on_event(f"caught at cycle {k}: theta = {x[self.ith]:+.4f} rad")
         if self.mode == _RUNNING:
             self.reference.commit(buf[self.o_ref])  # the law ran with it
+        elif self.mode == _CATCHING and k - self.catching_since_k > self.catch_timeout_cycles:
+            self.supervisor.trip(f"not caught within {cfg.safety.catch_timeout_s:g} s of start", k)
         status = int(io[KERNEL_STATUS])
         if code == TRIPPED:
             self.supervisor.decision_trip(int(io[TRIP]), k, x=x[self.ix], theta=x[self.ith], kernel_status=status,
-                                          driver_state=int(io[DRIVER_STATE]), driver_faults=self.driver.faults)
+                                          driver_state=int(io[LAST_STATE]), driver_faults=self.driver.faults)
         if self.ring.overflowed:
             self.supervisor.trip("telemetry writer a full ring behind: stopping rather than losing rows", k)
+        if self.telemetry_error is not None:
+            self.supervisor.trip(f"telemetry: {self.telemetry_error}", k)
         force = io[FORCE]
         if self.supervisor.fault is not None and self.mode != _FAULT:
             self._trip(self.supervisor.fault.reason)
             force = 0.0
-        if code == SEND and self.mode != _FAULT and math.isnan(command_ns):
+            self.estimator.record_force(k, 0.0)
+        elif code == SEND and self.mode != _FAULT and math.isnan(command_ns):
             self.link.send_command(k_wire, force)
             command_ns = monotonic_ns()
-        self.applied_before[0] = self.applied[0]
-        self.applied[0] = force
         end_ns = monotonic_ns()
         next_deadline = deadline_ns + period_ns
-        overran = end_ns > next_deadline
+        overran = end_ns > next_deadline and not self.lockstep
         skip = 0
         if overran and cfg.loop.overrun_policy == "skip":
             skip = int((end_ns - next_deadline) // period_ns) + 1
@@ -338,18 +449,20 @@ class ControlLoop:
         row[c["cycle"]] = k
         row[c["deadline_ns"]] = deadline_ns - self.t0_ns
         row[c["wake_ns"]] = wake_ns - self.t0_ns
-        row[c["lateness_us"]] = (wake_ns - deadline_ns) * 1e-3
+        row[c["lateness_us"]] = (wake_ns - deadline_ns) * 1e-3 if not self.lockstep else math.nan
         row[c["sensor_latency_us"]] = (got_ns - sync_ns) * 1e-3 if measured else math.nan
         row[c["sync_to_command_us"]] = (command_ns - sync_ns) * 1e-3
         row[c["cycle_us"]] = (end_ns - wake_ns) * 1e-3
         if measured:
-            row[c["cart_counts"]] = io[CART_COUNTS]
-            row[c["pend_counts"]] = io[PEND_COUNTS]
-            row[c["driver_time_us"]] = io[DRIVER_TIME]
+            row[c["cart_counts"]] = io[LAST_CART]
+            row[c["pend_counts"]] = io[LAST_PEND]
+            row[c["driver_time_us"]] = io[LAST_TIME]
         else:
             row[c["cart_counts"]] = row[c["pend_counts"]] = row[c["driver_time_us"]] = math.nan
-        row[self.col_est:self.col_est + 2 * self.n] = self.xhat
-        row[self.col_diff:self.col_diff + 2 * self.n] = self.xdiff
+        valid = io[HAVE] != 0.0 and self.mode != _FAULT
+        # what the law saw (NaN when there is no valid estimate: never an extrapolation past a trip)
+        row[self.col_est:self.col_est + 2 * self.n] = x if valid else math.nan
+        row[self.col_diff:self.col_diff + 2 * self.n] = self.xdiff if valid else math.nan
         n2 = self.plant.n2
         row[c["z1_0"]:c["z1_0"] + n2] = buf[self.o_z1:self.o_z1 + n2]
         row[c["z2_0"]:c["z2_0"] + n2] = buf[self.o_z2:self.o_z2 + n2]
@@ -361,40 +474,63 @@ class ControlLoop:
         row[c["mode"]] = int(self.mode)
         row[c["kernel_status"]] = status
         row[c["sensor_ok"]] = 1.0 if measured else 0.0
+        row[c["sensor_age"]] = io[AGE] if valid else math.nan
+        row[c["sensors_late"]] = io[LATE]
+        row[c["sensors_stale"]] = io[STALE]
+        row[c["malformed_frames"]] = self.link.stats.malformed
         row[c["overrun"]] = 1.0 if overran else 0.0
         row[c["skipped"]] = skip
         self.ring.commit()
-        self.counters.cycles += 1
+        counters.cycles += 1
         self.k += 1
         return overran, skip
 
     # -- the loop ------------------------------------------------------------------------------
     def run(self, *, duration_s: float | None = None, should_stop: Callable[[], bool] = lambda: False,
-            handle_commands: Callable[[], None] | None = None) -> None:
-        """Cycle at the configured rate until ``should_stop()``, the duration, or the loop leaves cycling."""
+            handle_commands: Callable[[], None] | None = None,
+            after_cycle: Callable[[], None] | None = None) -> None:
+        """Cycle until ``should_stop()``, the duration (of wall time; of cycles x dt in
+        lockstep pacing), or the loop leaves cycling. ``after_cycle`` runs after each
+        cycle's telemetry row, outside the SYNC -> COMMAND window."""
         cfg = self.cfg
         period_ns = int(round(1e9 / cfg.loop.rate_hz))
         spin_ns = int(cfg.loop.spin_us * 1000)
         rehearse = self.decision.rehearse if cfg.loop.rehearse else None
-        wait = (lambda d: spin_until_ns(d, spin_ns, rehearse)) if cfg.loop.wake == "spin" else sleep_until_ns
+        if self.lockstep:
+            wait = None  # a lockstep bench: the rig's time is the cycle count, the next cycle starts at once
+        elif cfg.loop.wake == "spin":
+            wait = lambda d: spin_until_ns(d, spin_ns, rehearse)  # noqa: E731
+        else:
+            wait = sleep_until_ns
         self.t0_ns = monotonic_ns() + period_ns
-        self.run_start_ns = self.t0_ns
         self.slot = 0
+        cycles = None if duration_s is None else int(round(duration_s * cfg.loop.rate_hz))
         end_ns = None if duration_s is None else self.t0_ns + int(duration_s * 1e9)
+        first_k = self.k
         while self.cycling and not should_stop():
             deadline = self.t0_ns + self.slot * period_ns
-            if end_ns is not None and deadline >= end_ns:
+            if self.lockstep:
+                if cycles is not None and self.k - first_k >= cycles:
+                    break
+            elif end_ns is not None and deadline >= end_ns:
                 break
-            wait(deadline)
+            if wait is not None:
+                wait(deadline)
             wake = monotonic_ns()
             if handle_commands is not None:
                 handle_commands()
                 if not self.cycling:
                     break
-            overran, skip = self.cycle(deadline, wake, period_ns)
+            try:
+                overran, skip = self.cycle(deadline, wake, period_ns)
+            except LinkLost as exc:
+                self.link_lost(exc)
+                return
             self.slot += 1 + skip
             self.counters.overruns += overran
             self.counters.skipped_deadlines += skip
             fault = self.supervisor.overrun(overran, self.k)
             if fault is not None and self.mode != Mode.FAULT:
                 self._trip(fault.reason)
+            if after_cycle is not None:
+                after_cycle()

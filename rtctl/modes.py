@@ -1,4 +1,12 @@
-"""The control loop's modes (their integer values also cross into compiled code)."""
+"""The control loop's modes (their integer values also cross into compiled code), and
+which operator command is allowed in which mode.
+
+The mode table is the one place that says what a command may do: every command from
+the control socket (and ``--autostart``) is checked against it by the loop's own
+thread, just before it is carried out, so no order of commands can leave the motor
+driven without the loop's checks (``arm`` while RUNNING used to zero the force of a
+balancing pendulum with the driver still enabled).
+"""
 
 from __future__ import annotations
 
@@ -16,3 +24,44 @@ class Mode(enum.IntEnum):
     RUNNING = 3
     STOPPED = 4
     FAULT = 5
+
+
+class CommandRefused(RuntimeError):
+    """An operator command the mode table does not allow now; the message names the mode."""
+
+
+_ALL = frozenset(Mode)
+
+# command -> (the modes it is allowed in, what it does to the driver and the loop)
+COMMANDS: dict[str, tuple[frozenset[Mode], str]] = {
+    "status": (_ALL, "nothing: reports the loop, the driver and the counters"),
+    "arm": (frozenset({Mode.IDLE, Mode.STOPPED}),
+            "driver ENABLED, force 0; the loop cycles and checks the cart (ARMED)"),
+    "start": (frozenset({Mode.ARMED}), "waits for the catch window, then the law balances (CATCHING)"),
+    "stop": (_ALL, "force 0, driver disabled (STOPPED; a FAULT stays latched)"),
+    "estop": (_ALL, "ESTOP to the driver, force 0, latched FAULT"),
+    "reset": (frozenset({Mode.FAULT}), "clears the latched fault, here and in the driver if its cause is gone (IDLE)"),
+    "setpoint": (_ALL, "a new cart set point inside the soft limits (acts while RUNNING, rate-limited)"),
+    "trajectory": (_ALL, "a new cart reference from a trajectory file (acts while RUNNING, rate-limited)"),
+}
+
+
+def allowed_modes(command: str) -> frozenset[Mode]:
+    """The modes ``command`` is allowed in; KeyError for an unknown command."""
+    return COMMANDS[command][0]
+
+
+def check_command(command: str, mode: Mode, fault_reason: str | None = None) -> None:
+    """Raise :class:`CommandRefused`, naming the mode and what would be allowed, unless
+    the table allows ``command`` in ``mode``."""
+    if command not in COMMANDS:
+        raise CommandRefused(f"unknown command {command!r}; commands: {', '.join(COMMANDS)}")
+    modes = allowed_modes(command)
+    if mode in modes:
+        return
+    if mode == Mode.FAULT:
+        raise CommandRefused(f"{command} refused: the loop is in FAULT ({fault_reason or 'latched'}); "
+                             f"reset the fault first")
+    where = ", ".join(m.name for m in Mode if m in modes)
+    advice = " (stop first)" if mode in (Mode.ARMED, Mode.CATCHING, Mode.RUNNING) else ""
+    raise CommandRefused(f"{command} refused: the loop is {mode.name}; {command} is allowed in {where}{advice}")

@@ -23,7 +23,7 @@ import ctypes.util
 import gc
 import os
 import time
-import warnings
+import sys
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
@@ -78,9 +78,11 @@ class RealtimeReport:
     granted: dict[str, object] = field(default_factory=dict)
     refused: dict[str, str] = field(default_factory=dict)
 
-    def warn(self) -> None:
+    def warn(self, say: Callable[[str], None] | None = None) -> None:
+        """One readable line per refused setting (stderr by default)."""
+        say = say or (lambda text: print(text, file=sys.stderr, flush=True))
         for name, why in self.refused.items():
-            warnings.warn(f"real-time setting {name} refused: {why}", RuntimeWarning, stacklevel=2)
+            say(f"rtctl: warning: real-time setting {name} refused: {why}")
 
 
 _COSTS = {
@@ -163,6 +165,25 @@ class GcGuard:
             gc.unfreeze()
         if self._was_enabled:
             gc.enable()
+
+
+def demote_current_thread(loop_cpus: tuple[int, ...] | list[int] | set[int] = ()) -> None:
+    """Make the calling thread an ordinary one, off the loop's CPUs: SCHED_OTHER, and
+    every allowed CPU but ``loop_cpus`` (all of them if that leaves none).
+
+    Every thread a SCHED_FIFO, pinned process starts inherits its class, priority and
+    CPUs: the daemon's helper threads (telemetry writer, control socket) call this first
+    so that nothing they do can preempt the loop or share its CPU."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
+    try:
+        everything = set(range(os.cpu_count() or 1))
+        others = everything - set(loop_cpus)
+        os.sched_setaffinity(0, others or everything)
+    except OSError:
+        pass
 
 
 def restore_scheduler() -> None:

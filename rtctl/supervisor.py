@@ -39,10 +39,13 @@ class Supervisor:
         self.missed_in_a_row = 0
         self.bucket = 0.0
         self.fault: Fault | None = None
+        self.history: list[Fault] = []  # every fault latched in this daemon's life, oldest first
 
     def trip(self, reason: str, cycle: int) -> Fault:
         if self.fault is None:  # the first reason is the one that matters
             self.fault = Fault(reason, cycle)
+            self.history.append(self.fault)
+            del self.history[:-100]
         return self.fault
 
     def sensor(self, received: bool, cycle: int) -> Fault | None:
