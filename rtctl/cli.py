@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import threading
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -16,6 +18,11 @@ import plants
 EXAMPLE_RIG_CONFIG = Path(__file__).parent / "examples" / "rig-cartpole.toml"
 
 EXIT_USAGE = 2
+
+
+def threading_main() -> bool:
+    """Signal handlers can be installed only from the main thread (tests call main() from others)."""
+    return threading.current_thread() is threading.main_thread()
 
 
 class CliError(Exception):
@@ -168,11 +175,20 @@ def _load_config(path: str):
         raise CliError(str(exc)) from None
 
 
-def _cmd_daemon(args: argparse.Namespace) -> int:
-    from .daemon import Daemon
-    from .gains import GainsError
-    from .loop import HandshakeError
+EXIT_REFUSED = 1
 
+
+def _cmd_daemon(args: argparse.Namespace) -> int:
+    from .daemon_signals import StartupInterrupted
+
+    try:
+        return _daemon(args)
+    except StartupInterrupted:
+        print("rtctl daemon: stopped by a signal during start-up; nothing was sent to the driver", file=sys.stderr)
+        return 0
+
+
+def _daemon(args: argparse.Namespace) -> int:
     if args.help_config:
         from .config import describe_defaults
 
@@ -180,29 +196,44 @@ def _cmd_daemon(args: argparse.Namespace) -> int:
         return 0
     if not args.config:
         raise CliError("--config is required (see --help-config for the keys)")
+    signals = getattr(args, "stop_signals", None)
     cfg = _load_config(args.config)
-    try:
-        daemon = Daemon(cfg)
-    except (GainsError, KeyError, ValueError) as exc:
-        raise CliError(f"{args.config}: {exc}") from None
-    except OSError as exc:
-        raise CliError(f"cannot open the {cfg.transport.kind} transport: {exc}") from None
+    from .config import ConfigError
+    from .daemon import Daemon, DaemonRefused
+    from .gains import GainsError
+    from .loop import HandshakeError
+
+    daemon = Daemon(cfg, signals=signals)
     try:
         summary = daemon.serve(autostart=args.autostart, duration_s=args.duration, with_socket=not args.no_socket)
+    except (ConfigError, GainsError) as exc:
+        raise CliError(f"{args.config}: {exc}") from None
+    except DaemonRefused as exc:
+        print(f"rtctl: refused: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
     except HandshakeError as exc:
-        raise CliError(str(exc)) from None
-    except RuntimeError as exc:
-        raise CliError(str(exc)) from None
-    print(json.dumps(summary, indent=1, default=str) if args.json else _format_run(summary))
-    return 0 if summary.get("fault") is None else 1
+        print(f"rtctl: error: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
+    except OSError as exc:
+        where = cfg.transport.device if cfg.transport.kind == "serial" else cfg.transport.channel
+        print(f"rtctl: error: cannot open the {cfg.transport.kind} transport {where}: {exc.strerror or exc}",
+              file=sys.stderr)
+        return EXIT_REFUSED
+    if args.json:
+        print(json.dumps(summary, indent=1, default=str))
+    else:
+        print(_format_run(summary))
+    return 0 if summary.get("fault") is None and not summary.get("problems") else 1
 
 
 def _format_run(summary: dict) -> str:
     c = summary["counters"]
     lines = [f"stopped in {summary['mode']}" + (f": {summary['fault']['reason']} (cycle {summary['fault']['cycle']})"
-                                                if summary.get("fault") else ""),
-             f"cycles {c['cycles']}, overruns {c['overruns']}, skipped deadlines {c['skipped_deadlines']}, "
-             f"SENSOR missing {c['sensors_missing']}"]
+                                                if summary.get("fault") else "")]
+    if c:
+        lines.append(f"cycles {c['cycles']}, overruns {c['overruns']}, skipped deadlines {c['skipped_deadlines']}, "
+                     f"SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, stale {c['sensors_stale']}, "
+                     f"CRC errors {c['crc_errors']}, malformed frames {c['malformed_frames']}")
     perf = summary.get("performance", {})
     if "settling_s" in perf:
         lines.append(f"balanced {perf['balanced_s']:.2f} s; settling (|theta| < 0.005 rad) "
@@ -211,12 +242,36 @@ def _format_run(summary: dict) -> str:
     if "lateness_us" in perf:
         la = perf["lateness_us"]
         lines.append(f"wake-up lateness p50 {la['p50']:.1f} us, p99 {la['p99']:.1f} us, max {la['max']:.0f} us")
-    for k, v in summary.get("files", {}).items():
-        lines.append(f"telemetry {k}: {v}")
+    if summary.get("run_dir"):
+        lines.append(f"telemetry    {summary['run_dir']}")
+    for problem in summary.get("problems", []):
+        lines.append(f"problem      {problem}")
+    return "\n".join(lines)
+
+
+def _format_status(reply: dict) -> str:
+    driver = reply["driver"]
+    age = driver.get("state_age_s")
+    fault = reply.get("fault")
+    lines = [f"mode         {reply['mode']} at cycle {reply['cycle']} ({reply['plant']}, {reply['controller']})",
+             f"fault        " + ("none" if fault is None else f"{fault['reason']} (cycle {fault['cycle']})"),
+             f"driver       {driver['state']}" + ("" if age is None else f", reported {age:.2f} s ago")
+             + (f"; faults {', '.join(driver['faults'])}" if driver["faults"] else ""),
+             f"reference    x = {reply['reference_m']:+.3f} m"]
+    c = reply["counters"]
+    lines.append(f"counters     cycles {c['cycles']}, SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, "
+                 f"stale {c['sensors_stale']}, CRC errors {c['crc_errors']}, malformed {c['malformed_frames']}, "
+                 f"overruns {c['overruns']}")
+    if reply.get("telemetry"):
+        lines.append(f"telemetry    {reply['telemetry']}")
+    for event in reply.get("events", [])[-5:]:
+        lines.append(f"event        {event}")
     return "\n".join(lines)
 
 
 def _cmd_ctl(args: argparse.Namespace) -> int:
+    import os
+
     from .ctl import parse_setpoint, send_command
 
     path = args.socket or (_load_config(args.config).daemon.socket if args.config else "/run/rtctl/rtctl.sock")
@@ -225,15 +280,52 @@ def _cmd_ctl(args: argparse.Namespace) -> int:
         if not args.arg:
             raise CliError(f"{args.command} needs an argument ({'x=0.1' if args.command == 'setpoint' else 'FILE'})")
         try:
-            arg = parse_setpoint(args.arg) if args.command == "setpoint" else args.arg
+            # a trajectory file is named from here: the daemon gets its absolute path
+            arg = parse_setpoint(args.arg) if args.command == "setpoint" else os.path.abspath(args.arg)
         except ValueError as exc:
             raise CliError(str(exc)) from None
     try:
         reply = send_command(path, args.command, arg)
     except OSError as exc:
-        raise CliError(f"no daemon on {path}: {exc.strerror or exc}") from None
-    print(json.dumps(reply, indent=1))
-    return 0 if reply.get("ok") else 1
+        raise CliError(f"no daemon on {path}: {exc.strerror or exc} (is `rtctl daemon` running with this "
+                       f"socket?)") from None
+    except ValueError as exc:
+        raise CliError(f"the daemon on {path} did not answer in JSON: {exc}") from None
+    if args.json:
+        print(json.dumps(reply, indent=1))
+    if not reply.get("ok"):
+        print(f"rtctl: refused: {reply.get('error', 'no reason given')}", file=sys.stderr)
+        return EXIT_REFUSED
+    if not args.json:
+        print(_format_status(reply) if args.command == "status" else f"ok: {args.command}; mode {reply.get('mode')}")
+    return 0
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from .demo import format_table, run_demo
+
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CliError(f"--out {out}: a file is in the way; give a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CliError(f"--out {out}: cannot create it: {exc.strerror}") from None
+    if args.transport == "udp_multicast" and os.geteuid() != 0:
+        raise CliError("--transport udp_multicast needs a private network namespace, which needs root; "
+                       "use --transport serial (a pty)")
+    results, report = run_demo(args.plant, args.controller, args.transport, args.rate, out)
+    if args.json:
+        print(json.dumps(report, indent=1, default=str))
+    else:
+        print(format_table(results))
+        for result in results:
+            if result.figure:
+                print(f"figure       {result.figure}")
+        if report.get("comparison_figure"):
+            print(f"figure       {report['comparison_figure']}")
+        print(f"report       {out / (args.plant + '-demo.json')}  ({report['wall_s']:.0f} s)")
+    return 0 if results and all(r.balanced for r in results) else 1
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
@@ -369,7 +461,8 @@ def build_parser() -> argparse.ArgumentParser:
     daemon.add_argument("--autostart", action="store_true", help="arm and start at once (catch, then balance)")
     daemon.add_argument("--duration", type=_positive_float, help="stop after this many seconds of cycling")
     daemon.add_argument("--no-socket", action="store_true", help="no control socket (batch runs)")
-    daemon.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    daemon.add_argument("--json", action="store_true",
+                        help="print the run summary as JSON on stdout (events go to stderr)")
     daemon.set_defaults(func=_cmd_daemon)
 
     ctl = sub.add_parser("ctl", help="talk to a running daemon",
@@ -378,7 +471,25 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("arg", nargs="?", help="x=METRES for setpoint, a TOML [reference] file for trajectory")
     ctl.add_argument("--socket", help="the daemon's socket (default: from --config, else /run/rtctl/rtctl.sock)")
     ctl.add_argument("--config", help="rig configuration, to find the socket")
+    ctl.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
     ctl.set_defaults(func=_cmd_ctl)
+
+    demo = sub.add_parser("demo", help="the book's rig experiment on the simulated rig, end to end",
+                          description="Start the HIL rig and the lab daemon as processes placed for this machine, "
+                                      "arm, pause, start, and run the book's real-time experiment (cart-pole: "
+                                      "section 4.6.2, crane: 4.7) with the tuned law and then the LQR peer; print "
+                                      "them side by side and write telemetry and figures. Exit 0 only if every run "
+                                      "balanced to the end.",
+                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    demo.add_argument("--plant", choices=("cartpole", "crane"), default="cartpole", help="which experiment")
+    demo.add_argument("--controller", choices=("tuned", "tuned-lqr", "both"), default="both",
+                      help="the tuned law, the LQR peer, or both one after the other")
+    demo.add_argument("--transport", choices=("serial", "udp_multicast"), default="serial",
+                      help="a pty, or python-can udp_multicast in a private network namespace (root)")
+    demo.add_argument("--rate", type=_positive_float, default=1000.0, help="control rate [Hz]")
+    demo.add_argument("--out", default="demo-out", help="directory for telemetry, figures and the report")
+    demo.add_argument("--json", action="store_true", help="print the report as JSON")
+    demo.set_defaults(func=_cmd_demo)
 
     plot = sub.add_parser("plot", help="plot a telemetry log", description="States, force and lateness of a run.")
     plot.add_argument("log", help="telemetry .npz (or the .f64 stem of an unfinished run)")
@@ -424,6 +535,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    stop_signals = None
+    if argv[:1] == ["daemon"] and argv is not None and threading_main():
+        # Before anything else: a SIGTERM during start-up must end it cleanly, never
+        # by the default action half-way through (rtctl.daemon.StopSignals).
+        from .daemon_signals import install_stop_signals
+
+        stop_signals = install_stop_signals()
+        print(f"rtctl daemon: starting (pid {os.getpid()})", file=sys.stderr, flush=True)
     if argv[:1] == ["hil"]:
         # everything after 'hil' belongs to the HIL rig's own parser (its --help included)
         return _cmd_hil(argparse.Namespace(hil_args=argv[1:]))
@@ -433,6 +552,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return EXIT_USAGE
+    if stop_signals is not None:
+        args.stop_signals = stop_signals
     try:
         return func(args)
     except CliError as exc:

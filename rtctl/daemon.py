@@ -1,106 +1,192 @@
 """``rtctl daemon``: the lab daemon on the rig PC.
 
-It owns the loop, the driver link, the telemetry writer and a local control
-socket (Unix domain, mode 0660 by default, no network listener). Commands from
-the socket (``rtctl ctl``) are queued and executed by the loop thread at the
-start of a cycle, so the loop never shares state with another thread except
-through that queue. SIGTERM and SIGINT stop safely: force 0, driver disabled,
-telemetry drained and exported.
+It owns the loop, the driver link, the telemetry writer and a local control socket
+(Unix domain, mode 0660 by default, no network listener). Commands from the socket
+(``rtctl ctl``) are queued and carried out by the loop's thread between cycles,
+checked against the mode table (:mod:`rtctl.modes`).
+
+Start-up, in the order that keeps the driver safe (nothing reaches the wire before the
+daemon owns the rig):
+
+1. SIGTERM/SIGINT handlers (installed by the CLI before anything heavy is imported:
+   :func:`rtctl.daemon_signals.install_stop_signals`); until the link is open a signal ends start-up at
+   once, after that it requests a safe stop that every step checks;
+2. every path checked (telemetry directory, socket directory, trajectory directory);
+3. the rig's lock (``<socket>.lock``, flock): a second daemon on the same config is
+   refused here, before it could talk to the driver;
+4. the loop built (kernel, estimator, compiled decision: no wire traffic), the
+   telemetry run directory, the control socket bound;
+5. the link opened (pyserial with ``exclusive=True``), HELLO, watchdog and limits;
+6. ready: ``READY=1`` to systemd (sd_notify), a ``ready`` line on stderr; the loop
+   thread pets systemd's watchdog (``WatchdogSec``) while it runs.
+
+Any failure of a part the loop relies on is a trip with its reason: telemetry
+(disk full), the control socket's thread, the link. Shutdown always completes:
+force 0 and driver disabled, telemetry drained and exported, socket and lock removed,
+the summary written.
 """
 
 from __future__ import annotations
 
-import json
+import asyncio
+import concurrent.futures
+import fcntl
+import math
 import os
 import queue
-import signal
-import socket
-import socketserver
+import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
 from .config import ConfigError, ReferenceSection, RigConfig, check_setpoint, config_from_mapping
-from .link import DriverLink, open_link
-from .loop import ControlLoop, Mode
-from .realtime import GcGuard, apply_realtime
-from .telemetry import TelemetryWriter, load
+from .control_socket import ControlServer, SocketPathError, prepare_socket_path
+from .daemon_signals import StartupInterrupted, StopSignals
+from .modes import COMMANDS, CommandRefused, Mode
+from .realtime import GcGuard, apply_realtime, demote_current_thread
+from .telemetry import STEM, TelemetryWriter, load, new_run_dir
 
-COMMANDS = ("status", "arm", "start", "stop", "estop", "reset", "setpoint", "trajectory")
-
-
-class _Handler(socketserver.StreamRequestHandler):
-    def handle(self) -> None:
-        daemon: Daemon = self.server.daemon  # type: ignore[attr-defined]
-        for line in self.rfile:
-            try:
-                request = json.loads(line)
-                reply = daemon.submit(request)
-            except (ValueError, KeyError, TypeError) as exc:
-                reply = {"ok": False, "error": str(exc)}
-            self.wfile.write((json.dumps(reply) + "\n").encode())
-            self.wfile.flush()
+REQUEST_TIMEOUT_S = 2.0   # a queued command the loop has not taken by then is dropped, never run late
+MAX_TRAJECTORY_BYTES = 64 * 1024
+HELPER_STACK_BYTES = 1 << 20  # the helper threads' stacks (under mlockall every byte is locked)
 
 
-class _Server(socketserver.ThreadingMixIn, socketserver.UnixStreamServer):
-    daemon_threads = True
-    allow_reuse_address = True
+class Notifier:
+    """systemd's notify protocol (the ``sdnotify`` library): READY, STATUS, STOPPING and
+    the watchdog, petted from the loop's thread at half of ``WatchdogSec``."""
+
+    def __init__(self) -> None:
+        import sdnotify
+
+        self._notifier = sdnotify.SystemdNotifier()
+        usec = os.environ.get("WATCHDOG_USEC", "")
+        pid = os.environ.get("WATCHDOG_PID", "")
+        mine = not pid or pid == str(os.getpid())
+        self.interval_ns = int(usec) * 500 if usec.isdigit() and int(usec) > 0 and mine else 0
+        self._next_ns = 0
+
+    def notify(self, state: str) -> None:
+        self._notifier.notify(state)
+
+    def pet(self) -> None:
+        """WATCHDOG=1 when due (cheap to call every cycle)."""
+        if self.interval_ns:
+            now = time.monotonic_ns()
+            if now >= self._next_ns:
+                self._next_ns = now + self.interval_ns
+                self._notifier.notify("WATCHDOG=1")
+
+
+def _check_writable_dir(path: Path, what: str, key: str) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise ConfigError(f"{key}: {what} {path} is a file, not a directory") from None
+    except OSError as exc:
+        raise ConfigError(f"{key}: cannot create the {what} {path}: {exc.strerror}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ConfigError(f"{key}: the {what} {path} is not writable by this user")
+
+
+class DaemonRefused(RuntimeError):
+    """The daemon will not start (the rig is taken, a path is unusable); one line."""
+
+
+class RigLock:
+    """An exclusive lock on ``<socket>.lock``: one daemon per rig, taken before the link."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.fd: int | None = None
+
+    def acquire(self) -> None:
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise DaemonRefused(f"another daemon (pid {holder}) holds {self.path}: this rig is taken; "
+                                f"nothing was sent to the driver") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self.fd = fd
+
+    def release(self) -> None:
+        # The file stays: unlinking a lock file lets two daemons lock two different inodes.
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
 
 
 class Daemon:
     """One rig: loop + link + telemetry + control socket."""
 
-    def __init__(self, cfg: RigConfig, link: DriverLink | None = None) -> None:
+    def __init__(self, cfg: RigConfig, *, signals: StopSignals | None = None,
+                 link_factory: Callable[..., Any] | None = None,
+                 say: Callable[[str], None] | None = None) -> None:
         self.cfg = cfg
-        self.link = link or open_link(cfg.transport, cfg.rig.node_id)
-        self.loop = ControlLoop(cfg, self.link)
-        self.events: list[str] = []
-        self.loop.on_event = self._event
-        self.stop_requested = threading.Event()
+        self.signals = signals or StopSignals()
+        self.stop_requested = self.signals.requested
+        self._link_factory = link_factory
+        self.say = say or (lambda text: print(text, file=sys.stderr, flush=True))
+        self.loop = None
+        self.link = None
+        self.events: list[dict[str, Any]] = []
         self.requests: queue.SimpleQueue = queue.SimpleQueue()
         self.writer: TelemetryWriter | None = None
-        self.server: _Server | None = None
+        self.server: ControlServer | None = None
+        self.lock = RigLock(Path(cfg.daemon.socket + ".lock"))
+        self.run_dir: Path | None = None
         self.realtime = None
+        self.notifier = Notifier()
+        self.failure: str | None = None  # a helper that failed (its reason becomes a trip)
+        self.started_ns = time.monotonic_ns()
 
+    # -- events -------------------------------------------------------------------------
     def _event(self, text: str) -> None:
-        stamp = time.strftime("%H:%M:%S")
-        self.events.append(f"{stamp} {text}")
-        print(f"rtctl daemon: {text}", flush=True)
+        cycle = self.loop.k if self.loop is not None else 0
+        self.events.append({"cycle": cycle, "time": time.strftime("%H:%M:%S"), "text": text})
+        del self.events[:-200]
+        self.say(f"rtctl daemon: {text}")
 
-    # -- control socket ---------------------------------------------------------------------
-    def open_socket(self) -> None:
-        path = Path(self.cfg.daemon.socket)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        if path.exists():
-            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            try:
-                probe.connect(str(path))
-            except OSError:
-                path.unlink()  # a stale socket of a daemon that died
-            else:
-                probe.close()
-                raise RuntimeError(f"another daemon is listening on {path}")
-        self.server = _Server(str(path), _Handler)
-        self.server.daemon = self  # type: ignore[attr-defined]
-        os.chmod(path, self.cfg.daemon.socket_mode)
-        threading.Thread(target=self.server.serve_forever, name="rtctl-ctl", daemon=True).start()
+    def _helper_failed(self, reason: str) -> None:
+        """From a helper thread: the loop trips with this reason at its next cycle."""
+        self.failure = reason
+        if self.loop is not None:
+            self.loop.telemetry_error = reason
 
+    def _demote(self) -> None:
+        demote_current_thread(self.cfg.realtime.cpu_affinity)
+
+    # -- the control socket's side (its own thread) --------------------------------------
     def status(self) -> dict[str, Any]:
+        """The loop, the driver and the counters, as the loop last left them."""
         loop = self.loop
-        fault = loop.supervisor.fault
+        sup = loop.supervisor
+        fault = sup.fault
+        driver = loop.driver
+        now = time.monotonic_ns()
         return {
             "ok": True, "mode": loop.mode.name, "cycle": loop.k, "plant": loop.plant.name,
-            "controller": loop.controller_kind, "fault": None if fault is None else {"reason": fault.reason, "cycle": fault.cycle},
-            "driver": {"state": loop.driver.state, "faults": loop.driver.faults, "version": loop.driver.version},
-            "counters": loop.counters.__dict__, "reference_m": float(loop.buf[loop.o_ref]),
-            "events": self.events[-10:],
+            "controller": loop.controller_kind,
+            "fault": None if fault is None else {"reason": fault.reason, "cycle": fault.cycle},
+            "faults": [{"reason": f.reason, "cycle": f.cycle} for f in sup.history],
+            "driver": {"state": driver.state,
+                       "state_age_s": None if not driver.heard_ns else round((now - driver.heard_ns) * 1e-9, 3),
+                       "faults": driver.fault_names, "fault_cycles": dict(driver.fault_cycles),
+                       "version": driver.version},
+            "counters": {**loop.counters.__dict__, **loop.link_counters()},
+            "reference_m": float(loop.buf[loop.o_ref]),
+            "telemetry": None if self.run_dir is None else str(self.run_dir),
+            "events": [f"{e['time']} {e['text']}" for e in self.events[-10:]],
         }
 
-    def submit(self, request: dict[str, Any]) -> dict[str, Any]:
-        """Called from the socket thread: validate, queue for the loop, wait for its answer."""
+    async def handle_request(self, request: dict[str, Any]) -> dict[str, Any]:
+        """One request from the control socket: validated here, carried out by the loop."""
         cmd = request.get("cmd")
         if cmd not in COMMANDS:
             return {"ok": False, "error": f"unknown command {cmd!r}; commands: {', '.join(COMMANDS)}"}
@@ -109,36 +195,27 @@ class Daemon:
         arg = request.get("arg")
         try:
             if cmd == "setpoint":
+                if isinstance(arg, bool) or not isinstance(arg, (int, float)):
+                    raise ValueError(f"setpoint needs a number of metres, got {arg!r}")
                 arg = check_setpoint(self.cfg, float(arg))
             elif cmd == "trajectory":
-                arg = _reference_from_file(self.cfg, str(arg))
-        except (ConfigError, TypeError, ValueError, OSError) as exc:
-            return {"ok": False, "error": str(exc)}
-        reply: queue.SimpleQueue = queue.SimpleQueue()
-        self.requests.put((cmd, arg, reply))
+                arg = reference_from_file(self.cfg, arg)
+        except (ConfigError, TypeError, ValueError) as exc:
+            return {"ok": False, "error": str(exc), "mode": self.loop.mode.name}
+        done: concurrent.futures.Future = concurrent.futures.Future()
+        self.requests.put((cmd, arg, done, time.monotonic() + REQUEST_TIMEOUT_S))
         try:
-            return reply.get(timeout=2.0)
-        except queue.Empty:
-            return {"ok": False, "error": "the loop did not answer within 2 s"}
+            return await asyncio.wait_for(asyncio.wrap_future(done), REQUEST_TIMEOUT_S + 0.5)
+        except asyncio.TimeoutError:
+            return {"ok": False, "error": f"the loop did not take the command within {REQUEST_TIMEOUT_S:g} s "
+                                          f"(it was dropped, not run)", "mode": self.loop.mode.name}
 
+    # -- the loop's side ----------------------------------------------------------------
     def _execute(self, cmd: str, arg: Any) -> dict[str, Any]:
         loop = self.loop
         try:
-            if cmd == "arm":
-                loop.arm()
-            elif cmd == "start":
-                loop.start()
-            elif cmd == "stop":
-                loop.stop()
-            elif cmd == "estop":
-                loop.estop()
-            elif cmd == "reset":
-                loop.reset()
-            elif cmd == "setpoint":
-                loop.reference.set_point(arg)
-            elif cmd == "trajectory":
-                loop.reference = arg
-        except RuntimeError as exc:
+            loop.command(cmd, arg)
+        except CommandRefused as exc:
             return {"ok": False, "error": str(exc), "mode": loop.mode.name}
         return {"ok": True, "mode": loop.mode.name}
 
@@ -146,90 +223,199 @@ class Daemon:
         """Run queued commands (in the loop thread, at a cycle boundary)."""
         while True:
             try:
-                cmd, arg, reply = self.requests.get_nowait()
+                cmd, arg, done, expires = self.requests.get_nowait()
             except queue.Empty:
                 return
-            reply.put(self._execute(cmd, arg))
+            if time.monotonic() > expires:
+                continue  # its client was told it was dropped
+            if not done.done():
+                done.set_result(self._execute(cmd, arg))
 
-    # -- life cycle -----------------------------------------------------------------------------
+    def _after_cycle(self) -> None:
+        self.notifier.pet()
+
+    # -- life cycle -----------------------------------------------------------------------
+    def _prepare_offline(self, with_socket: bool) -> None:
+        """Everything before the wire: paths, the lock, the loop, telemetry, the socket."""
+        cfg = self.cfg
+        telemetry_root = Path(cfg.telemetry.path)
+        _check_writable_dir(telemetry_root, "telemetry directory", "telemetry.path")
+        if not Path(cfg.daemon.trajectory_dir).is_dir():
+            raise ConfigError(f"daemon.trajectory_dir: {cfg.daemon.trajectory_dir} is not a directory")
+        socket_path = Path(cfg.daemon.socket)
+        try:
+            prepare_socket_path(socket_path)
+        except SocketPathError as exc:
+            raise DaemonRefused(str(exc)) from None
+        self.lock.acquire()
+        from .loop import ControlLoop
+
+        self.loop = ControlLoop(cfg, link=None)
+        self.loop.on_event = self._event
+        self.run_dir = new_run_dir(telemetry_root)
+        threading.stack_size(HELPER_STACK_BYTES)
+        self.writer = TelemetryWriter(self.loop.ring, self.run_dir / STEM, mat=cfg.telemetry.mat,
+                                      meta={"plant": self.loop.plant.name, "rate_hz": cfg.loop.rate_hz,
+                                            "controller": self.loop.controller_kind},
+                                      on_error=self._helper_failed, on_start=self._demote)
+        self.writer.start()
+        self._event(f"telemetry: {self.run_dir}")
+        if with_socket:
+            self.server = ControlServer(socket_path, self.handle_request, mode=cfg.daemon.socket_mode,
+                                        max_clients=cfg.daemon.max_clients, on_thread_start=self._demote,
+                                        on_failure=self._helper_failed)
+            self.server.start()
+
+    def _open_link(self) -> None:
+        from .link import open_link
+
+        factory = self._link_factory or open_link
+        self.link = factory(self.cfg.transport, self.cfg.rig.node_id)
+        self.loop.link = self.link
+
     def serve(self, *, autostart: bool = False, duration_s: float | None = None,
               with_socket: bool = True) -> dict[str, Any]:
-        """Run until SIGTERM/SIGINT, ``duration_s`` of wall time, or (without a socket) a stop or fault; then stop safely."""
-        self.realtime = apply_realtime(self.cfg.realtime)
-        self.realtime.warn()
-        previous = {s: signal.signal(s, lambda *_: self.stop_requested.set()) for s in (signal.SIGTERM, signal.SIGINT)}
+        """Run until SIGTERM/SIGINT, ``duration_s`` of cycling, or (without a socket) a stop
+        or fault; then stop safely. StartupInterrupted/DaemonRefused/ConfigError/OSError
+        may end start-up (before the link, nothing to undo on the wire)."""
         try:
-            report = self.loop.handshake()
+            self._prepare_offline(with_socket)
+            self.realtime = apply_realtime(self.cfg.realtime)
+            self.realtime.warn(self.say)
+            self.signals.on_wire = True  # from here a signal only requests the safe stop
+            if self.stop_requested.is_set():
+                raise StartupInterrupted(self.signals.signal_name)
+            self._open_link()
+            report = self.loop.handshake(should_stop=self.stop_requested.is_set)
+            if report is None:
+                raise StartupInterrupted(self.signals.signal_name)
             self._event(f"driver answered: {report}")
-            self.writer = TelemetryWriter(self.loop.ring, self.cfg.telemetry.path, mat=self.cfg.telemetry.mat,
-                                          meta={"plant": self.loop.plant.name, "rate_hz": self.cfg.loop.rate_hz})
-            self.writer.start()
-            if with_socket:
-                self.open_socket()
-            if autostart:
-                self.loop.arm()
-                self.loop.start()
-            end = None if duration_s is None else time.monotonic() + duration_s
-            while not self.stop_requested.is_set():
-                remaining = None if end is None else end - time.monotonic()
-                if remaining is not None and remaining <= 0:
-                    break
-                if self.loop.cycling:
-                    with GcGuard(self.cfg.realtime.gc):
-                        self.loop.run(duration_s=remaining, should_stop=self.stop_requested.is_set,
-                                      handle_commands=self.handle_commands)
-                        if self.loop.cycling:
-                            # stopped by a signal or the duration: force 0 and disable at once,
-                            # before anything (the collector coming back, files) can delay it
-                            # past the driver's watchdog
-                            self.loop.stop()
-                    continue
-                if self.server is None and self.loop.mode in (Mode.FAULT, Mode.STOPPED):
-                    break  # a batch run (no socket): nobody can reset or restart it
-                try:
-                    cmd, arg, reply = self.requests.get(timeout=0.05)
-                except queue.Empty:
-                    continue
-                reply.put(self._execute(cmd, arg))
+            self.notifier.notify(f"READY=1\nSTATUS=IDLE, {self.loop.plant.name}")
+            self._event(f"ready: {self.loop.plant.name}, {self.loop.controller_kind} controller at "
+                        f"{self.cfg.loop.rate_hz:g} Hz" + (f"; socket {self.cfg.daemon.socket}" if with_socket else ""))
+            if autostart and not self.stop_requested.is_set():
+                self.loop.command("arm")
+                self.loop.command("start")
+            self._run(duration_s, batch=not with_socket)
+        except StartupInterrupted:
+            self._event(f"{self.signals.signal_name or 'a signal'} during start-up: stopped before the driver "
+                        f"was enabled")
         finally:
             summary = self.shutdown()
-            for s, handler in previous.items():
-                signal.signal(s, handler)
         return summary
+
+    def _run(self, duration_s: float | None, *, batch: bool) -> None:
+        loop = self.loop
+        end = None if duration_s is None else time.monotonic() + duration_s
+        while not self.stop_requested.is_set():
+            remaining = None if end is None else end - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                break
+            if self.failure is not None and loop.supervisor.fault is None:
+                loop.supervisor.trip(self.failure, loop.k)
+                if loop.mode != Mode.FAULT:
+                    loop.trip_now(self.failure)
+            if loop.cycling:
+                with GcGuard(self.cfg.realtime.gc):
+                    loop.run(duration_s=remaining, should_stop=self.stop_requested.is_set,
+                             handle_commands=self.handle_commands, after_cycle=self._after_cycle)
+                    if loop.cycling:
+                        # stopped by a signal or the duration: force 0 and disable at once,
+                        # before anything (the collector coming back, files) can delay it
+                        # past the driver's watchdog
+                        loop.stop()
+                self.notifier.notify(f"STATUS={loop.mode.name}")
+                continue
+            if batch and loop.mode in (Mode.FAULT, Mode.STOPPED):
+                break  # a batch run (no socket): nobody can reset or restart it
+            if loop.link_dead:
+                break  # nothing can reach the driver again: exit, and let systemd restart it
+            self.notifier.pet()
+            loop.listen(0.02)  # STATUS heartbeats, a rebooted driver: the status stays true while idle
+            self.handle_commands()
 
     def shutdown(self) -> dict[str, Any]:
-        """Safe stop: force 0 and driver disabled, telemetry drained, socket closed."""
-        try:
-            if self.loop.mode not in (Mode.IDLE, Mode.STOPPED):
-                self.loop.stop()
-        except OSError:
-            pass  # the bus is gone: the driver's watchdog stops the motor
-        files = self.writer.stop() if self.writer is not None else {}
-        if self.server is not None:
-            self.server.shutdown()
-            self.server.server_close()
+        """Safe stop: force 0 and driver disabled, telemetry drained and exported, socket
+        and lock removed. Every step runs whatever the others did."""
+        problems: list[str] = []
+        self.notifier.notify("STOPPING=1")
+        loop = self.loop
+        if loop is not None and self.link is not None and loop.mode not in (Mode.IDLE, Mode.STOPPED):
             try:
-                os.unlink(self.cfg.daemon.socket)
-            except FileNotFoundError:
-                pass
-        self.link.close()
-        summary = {"files": files, "counters": self.loop.counters.__dict__, "mode": self.loop.mode.name,
-                   "fault": None if self.loop.supervisor.fault is None else self.loop.supervisor.fault.__dict__,
-                   "realtime": None if self.realtime is None else {"granted": self.realtime.granted,
-                                                                   "refused": self.realtime.refused}}
-        if files.get("npz"):
-            summary["performance"] = performance(load(files["npz"]), self.loop.plant.state_names)
+                loop.stop()
+            except OSError as exc:
+                problems.append(f"link: {exc} (the driver's watchdog stops the motor)")
+        if loop is not None and loop.link_dead:
+            problems.append("the driver's link was lost (the driver's watchdog stopped the motor)")
+        fault = None if loop is None or loop.supervisor.fault is None else loop.supervisor.fault.__dict__
+        files: dict[str, str] = {}
+        if self.writer is not None:
+            files = self.writer.stop({"events": self.events, "fault": fault,
+                                      "faults": [] if loop is None else [f.__dict__ for f in loop.supervisor.history]})
+            if self.writer.error:
+                problems.append(f"telemetry: {self.writer.error}")
+        if self.server is not None:
+            try:
+                self.server.close()
+            except OSError as exc:
+                problems.append(f"control socket: {exc}")
+        if self.link is not None:
+            try:
+                self.link.close()
+            except OSError as exc:
+                problems.append(f"link close: {exc}")
+        try:
+            self.lock.release()
+        except OSError as exc:
+            problems.append(f"lock: {exc}")
+        summary: dict[str, Any] = {
+            "files": files, "run_dir": None if self.run_dir is None else str(self.run_dir),
+            "counters": {} if loop is None else {**loop.counters.__dict__, **loop.link_counters()},
+            "mode": "IDLE" if loop is None else loop.mode.name, "fault": fault,
+            "problems": problems,
+            "realtime": None if self.realtime is None else {"granted": self.realtime.granted,
+                                                            "refused": self.realtime.refused},
+        }
+        if files.get("npz") and loop is not None:
+            try:
+                summary["performance"] = performance(load(files["npz"]), self.cfg.loop.rate_hz)
+            except (OSError, ValueError, KeyError) as exc:
+                problems.append(f"performance: {exc}")
+        if self.run_dir is not None:
+            try:
+                import json
+
+                (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+            except OSError as exc:
+                problems.append(f"summary: {exc.strerror}")
+        for text in problems:
+            self.say(f"rtctl daemon: {text}")
         return summary
 
 
-def _reference_from_file(cfg: RigConfig, path: str):
-    """A trajectory file: a TOML [reference] table (kind, amplitude_m, period_s, ...)."""
+def reference_from_file(cfg: RigConfig, path: Any):
+    """A trajectory file: a TOML [reference] table (kind, amplitude_m, period_s, ...),
+    inside ``daemon.trajectory_dir``; ValueError/ConfigError with one line otherwise."""
     import tomllib
 
     from .reference import Reference
 
-    data = tomllib.loads(Path(path).read_text())
-    merged = config_from_mapping({"reference": data.get("reference", data), "safety": cfg.safety.__dict__})
+    if not isinstance(path, str) or not path:
+        raise ValueError(f"trajectory needs a file path, got {path!r}")
+    allowed = Path(cfg.daemon.trajectory_dir).resolve()
+    target = (allowed / path).resolve()
+    if not target.is_relative_to(allowed):
+        raise ValueError(f"trajectory files must be in {allowed} (daemon.trajectory_dir); {path!r} is not")
+    if not target.is_file():
+        raise ValueError(f"no trajectory file {target}")
+    if target.stat().st_size > MAX_TRAJECTORY_BYTES:
+        raise ValueError(f"trajectory file {target} is larger than {MAX_TRAJECTORY_BYTES} bytes")
+    try:
+        data = tomllib.loads(target.read_bytes().decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"{target.name} is not a TOML [reference] table: {exc}") from None
+    table = data.get("reference", data)
+    merged = config_from_mapping({"reference": table, "safety": cfg.safety.__dict__})
     ref: ReferenceSection = merged.reference
     return Reference(ref, cfg.dt)
 
@@ -252,29 +438,28 @@ def settling_time(t: np.ndarray, theta: np.ndarray, tol: float, hold_s: float) -
     return None
 
 
-def performance(log: dict[str, np.ndarray], state_names: tuple[str, ...], tol_theta: float = 0.005) -> dict[str, Any]:
+def performance(log: dict[str, np.ndarray], rate_hz: float, tol_theta: float = 0.005) -> dict[str, Any]:
     """Balance figures from a telemetry log: settling time, RMS theta, force RMS, overruns."""
     mode = log["mode"]
     running = mode == int(Mode.RUNNING)
     out: dict[str, Any] = {"cycles": int(len(mode)), "overruns": int(np.sum(log["overrun"])),
                            "skipped_deadlines": int(np.sum(log["skipped"])),
                            "sensor_missing": int(np.sum(log["sensor_ok"] == 0))}
-    lat = log["lateness_us"]
+    lat = log["lateness_us"][np.isfinite(log["lateness_us"])]  # none on a lockstep bench
     if len(lat):
         out["lateness_us"] = {p: float(np.percentile(lat, q)) for p, q in (("p50", 50), ("p99", 99), ("max", 100))}
     if not running.any():
         return out
-    theta_col = "est_theta" if "est_theta" in log else None
-    th = log[theta_col][running] if theta_col else np.zeros(0)
+    th = log["est_theta"][running] if "est_theta" in log else np.zeros(0)
     force = log["force_cmd"][running]
-    t = (log["deadline_ns"][running] - log["deadline_ns"][running][0]) * 1e-9
-    settle = settling_time(t, th, tol_theta, hold_s=3.0)
+    t = (log["cycle"][running] - log["cycle"][running][0]) / rate_hz
+    settle = settling_time(t, np.nan_to_num(th, nan=math.inf), tol_theta, hold_s=3.0)
     half = len(th) // 2
     out.update({
         "balanced_s": float(t[-1]) if len(t) else 0.0,
         "settling_s": settle,
-        "rms_theta_steady": float(np.sqrt(np.mean(th[half:] ** 2))) if half else None,
-        "max_abs_theta_steady": float(np.max(np.abs(th[half:]))) if half else None,
+        "rms_theta_steady": float(np.sqrt(np.nanmean(th[half:] ** 2))) if half else None,
+        "max_abs_theta_steady": float(np.nanmax(np.abs(th[half:]))) if half else None,
         "force_rms_steady": float(np.sqrt(np.mean(force[half:] ** 2))) if half else None,
         "force_peak": float(np.max(np.abs(force))) if len(force) else 0.0,
     })

@@ -1,0 +1,233 @@
+"""The daemon's control socket: one JSON object per line each way, served so that no
+client, however many or however hostile, can hold up the control loop.
+
+Why it is built this way (a hostile test of the first version: 200 idle connections
+tripped the driver's watchdog, a 10 MB request line made a 20-28 ms cycle):
+
+* one thread for every connection (asyncio), not a thread per connection: a thread
+  made by the SCHED_FIFO loop process inherits its priority, and under mlockall its
+  8 MB stack is locked; this one thread demotes itself to SCHED_OTHER, off the loop's
+  CPUs, before it serves anything;
+* bounded: at most ``max_clients`` connections (the next gets an error reply and is
+  closed), request lines of at most :data:`MAX_LINE` bytes (asyncio's reader limit),
+  an idle timeout per connection, and a global rate of requests (the socket thread
+  shares the interpreter lock with the loop: what it does, it does briefly);
+* every request gets a reply, errors included: a line that is not JSON, JSON that is
+  not an object, an unknown command.
+
+The replies are worked out by the daemon (``handler(request) -> reply``), called from
+this thread: it reads the loop's state and queues commands for the loop's thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import socket
+import stat
+import threading
+import time
+from pathlib import Path
+from typing import Any, Awaitable, Callable
+
+MAX_LINE = 64 * 1024          # bytes in one request line
+FIRST_LINE_TIMEOUT_S = 2.0    # a new connection must say something soon (idle ones would hold the slots)
+IDLE_TIMEOUT_S = 30.0         # between requests of a connection
+REQUESTS_PER_S = 200.0        # every connection together
+BURST = 50
+
+
+class SocketPathError(RuntimeError):
+    """The control socket's path cannot be used (taken by another file, no directory)."""
+
+
+def prepare_socket_path(path: Path) -> None:
+    """Make the socket's directory if needed, and remove a stale socket left there by a
+    daemon that died; refuse (SocketPathError, one line) anything else at the path."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise SocketPathError(f"cannot create the socket directory {path.parent}: a file of that name is in the way") \
+            from None
+    except PermissionError:
+        raise SocketPathError(f"cannot create the socket directory {path.parent}: permission denied (set "
+                              f"daemon.socket to a path you can write, or run under the systemd unit, which "
+                              f"creates /run/rtctl)") from None
+    if not os.access(path.parent, os.W_OK | os.X_OK):
+        raise SocketPathError(f"cannot create the socket in {path.parent}: permission denied (set daemon.socket to "
+                              f"a path you can write)")
+    try:
+        mode = path.lstat().st_mode
+    except FileNotFoundError:
+        return
+    if not stat.S_ISSOCK(mode):
+        raise SocketPathError(f"{path} exists and is not a socket: refusing to remove it (set daemon.socket to "
+                              f"another path, or remove the file yourself)")
+    probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        probe.connect(str(path))
+    except OSError:
+        path.unlink()  # a stale socket of a daemon that died
+    else:
+        raise SocketPathError(f"another daemon is listening on {path}")
+    finally:
+        probe.close()
+
+
+class _RateLimit:
+    """Token bucket shared by every connection."""
+
+    def __init__(self, rate: float, burst: int) -> None:
+        self.rate, self.burst = rate, float(burst)
+        self.tokens = float(burst)
+        self.stamp = time.monotonic()
+
+    async def take(self) -> None:
+        while True:
+            now = time.monotonic()
+            self.tokens = min(self.burst, self.tokens + (now - self.stamp) * self.rate)
+            self.stamp = now
+            if self.tokens >= 1.0:
+                self.tokens -= 1.0
+                return
+            await asyncio.sleep((1.0 - self.tokens) / self.rate)
+
+
+def _reply_bytes(reply: dict[str, Any]) -> bytes:
+    return (json.dumps(reply, default=str) + "\n").encode()
+
+
+class ControlServer:
+    """Serves ``handler`` on a Unix socket from a thread of its own (``start``/``close``)."""
+
+    def __init__(self, path: str | Path, handler: Callable[[dict[str, Any]], Awaitable[dict[str, Any]]], *,
+                 mode: int = 0o660, max_clients: int = 8, on_thread_start: Callable[[], None] | None = None,
+                 on_failure: Callable[[str], None] | None = None) -> None:
+        self.path = Path(path)
+        self.handler = handler
+        self.mode = mode
+        self.max_clients = max_clients
+        self.on_thread_start = on_thread_start
+        self.on_failure = on_failure
+        self.clients = 0
+        self.refused = 0
+        self.requests = 0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._server: asyncio.AbstractServer | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._closing = False
+        self._error: BaseException | None = None
+        self._limit = _RateLimit(REQUESTS_PER_S, BURST)
+
+    # -- life cycle ----------------------------------------------------------------------
+    def start(self) -> None:
+        """Bind the socket (the path must have been prepared) and serve in a thread;
+        returns once the socket accepts connections (OSError if it could not bind)."""
+        self._thread = threading.Thread(target=self._run, name="rtctl-ctl", daemon=True)
+        self._thread.start()
+        self._ready.wait(10.0)
+        if self._error is not None:
+            raise self._error
+        if not self._ready.is_set():
+            raise OSError(f"the control socket {self.path} did not come up within 10 s")
+
+    def _run(self) -> None:
+        if self.on_thread_start is not None:
+            self.on_thread_start()
+        loop = asyncio.new_event_loop()
+        self._loop = loop
+        try:
+            self._server = loop.run_until_complete(
+                asyncio.start_unix_server(self._serve, path=str(self.path), limit=MAX_LINE, backlog=64))
+            os.chmod(self.path, self.mode)
+        except BaseException as exc:  # noqa: BLE001 - handed to start()'s caller
+            self._error = exc
+            self._ready.set()
+            loop.close()
+            return
+        self._ready.set()
+        try:
+            loop.run_forever()
+        except BaseException as exc:  # noqa: BLE001 - a dead socket thread must be a trip, not silence
+            if not self._closing and self.on_failure is not None:
+                self.on_failure(f"control socket thread died: {exc!r}")
+        finally:
+            self._server.close()
+            loop.run_until_complete(self._server.wait_closed())
+            loop.close()
+        if not self._closing and self.on_failure is not None:
+            self.on_failure("control socket thread stopped")
+
+    def close(self) -> None:
+        """Stop serving, close every connection, remove the socket file."""
+        self._closing = True
+        if self._loop is not None and self._thread is not None and self._thread.is_alive():
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(5.0)
+        try:
+            if stat.S_ISSOCK(self.path.lstat().st_mode):
+                self.path.unlink()
+        except FileNotFoundError:
+            pass
+
+    # -- one connection -------------------------------------------------------------------
+    async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if self.clients >= self.max_clients:
+            self.refused += 1
+            await self._send(writer, {"ok": False, "error": f"busy: {self.clients} clients connected "
+                                                            f"(daemon.max_clients = {self.max_clients})"})
+            await self._close(writer)
+            return
+        self.clients += 1
+        timeout = FIRST_LINE_TIMEOUT_S
+        try:
+            while True:
+                try:
+                    line = await asyncio.wait_for(reader.readline(), timeout)
+                except asyncio.TimeoutError:
+                    break
+                except (ValueError, asyncio.LimitOverrunError):
+                    await self._send(writer, {"ok": False, "error": f"request longer than {MAX_LINE} bytes"})
+                    break
+                if not line:
+                    break
+                await self._limit.take()
+                self.requests += 1
+                await self._send(writer, await self._answer(line))
+                timeout = IDLE_TIMEOUT_S
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            self.clients -= 1
+            await self._close(writer)
+
+    async def _answer(self, line: bytes) -> dict[str, Any]:
+        try:
+            request = json.loads(line)
+        except (ValueError, RecursionError) as exc:
+            return {"ok": False, "error": f"not JSON: {str(exc)[:200]}"}
+        if not isinstance(request, dict):
+            return {"ok": False, "error": f"a request is a JSON object like {{\"cmd\": \"status\"}}, "
+                                          f"not {type(request).__name__}"}
+        try:
+            return await self.handler(request)
+        except Exception as exc:  # noqa: BLE001 - a request must never take the socket down
+            return {"ok": False, "error": f"internal error: {exc!r}"}
+
+    @staticmethod
+    async def _send(writer: asyncio.StreamWriter, reply: dict[str, Any]) -> None:
+        try:
+            writer.write(_reply_bytes(reply))
+            await asyncio.wait_for(writer.drain(), 5.0)
+        except (ConnectionError, OSError, asyncio.TimeoutError):
+            pass
+
+    @staticmethod
+    async def _close(writer: asyncio.StreamWriter) -> None:
+        try:
+            writer.close()
+            await asyncio.wait_for(writer.wait_closed(), 2.0)
+        except (ConnectionError, OSError, asyncio.TimeoutError):
+            pass

@@ -1,0 +1,52 @@
+"""SIGTERM/SIGINT for the daemon's start-up, in a module that imports nothing heavy.
+
+``rtctl daemon`` installs these handlers before it imports numpy, numba or its config
+(the CLI's first act), so a signal at any moment of start-up ends it cleanly: before
+the link is open the handler raises :class:`StartupInterrupted` where the daemon is;
+after, it only sets :attr:`StopSignals.requested`, which every step (the handshake,
+ENABLE, each cycle) checks.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from typing import Any
+
+
+class StartupInterrupted(Exception):
+    """SIGTERM/SIGINT before the daemon touched the driver: start-up ends here, cleanly."""
+
+
+class StopSignals:
+    """SIGTERM/SIGINT: before the link is open they end start-up at once (raise
+    :class:`StartupInterrupted`), after that they only request a safe stop."""
+
+    def __init__(self) -> None:
+        self.requested = threading.Event()
+        self.signal_name = ""
+        self.on_wire = False
+        self.previous: dict[int, Any] = {}
+
+    def install(self) -> "StopSignals":
+        for s in (signal.SIGTERM, signal.SIGINT):
+            self.previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: object) -> None:  # noqa: ARG002 - signal handler signature
+        first = not self.requested.is_set()
+        self.requested.set()
+        self.signal_name = self.signal_name or signal.Signals(signum).name
+        if first and not self.on_wire:
+            # Only the first: a second signal must not interrupt the shutdown the first began.
+            self.on_wire = True
+            raise StartupInterrupted(self.signal_name)
+
+    def restore(self) -> None:
+        for s, handler in self.previous.items():
+            signal.signal(s, handler)
+
+
+def install_stop_signals() -> StopSignals:
+    """The first thing ``rtctl daemon`` does (before numpy, numba or the config)."""
+    return StopSignals().install()

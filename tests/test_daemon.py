@@ -1,0 +1,338 @@
+"""The daemon's own logic in this process, against the minimal responder on python-can's
+in-process ``virtual`` bus: the mode table (every command in every mode), a failed
+telemetry disk, a lost link, paths checked before the wire, the control socket's
+replies, and the status that tells the truth."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import socket
+import subprocess
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import pytest
+
+import firmware_protocol as fp
+from rtctl.config import ConfigError, config_from_mapping, load_config
+from rtctl.daemon import Daemon, DaemonRefused
+from rtctl.link import CanLink
+from rtctl.loop import ControlLoop, Mode
+from rtctl.modes import COMMANDS, CommandRefused, allowed_modes
+from rtctl.responder import MinimalResponder
+
+
+# -- the mode table ----------------------------------------------------------------------------
+@pytest.fixture
+def rig(tmp_path):
+    channel = f"test-{uuid.uuid4().hex}"
+    cfg = config_from_mapping({"transport": {"interface": "virtual", "channel": channel},
+                               "controller": {"gains": "tuned"}, "loop": {"rate_hz": 500.0, "max_missed_sensors": 20},
+                               "telemetry": {"path": str(tmp_path / "runs"), "ring_rows": 4096}})
+    responder = MinimalResponder(can.Bus(interface="virtual", channel=channel))
+    link = CanLink(cfg.transport, 0, bus=can.Bus(interface="virtual", channel=channel))
+    serving = responder.start_thread()
+    loop = ControlLoop(cfg, link)
+    loop.handshake()
+    yield loop, responder
+    responder.stop()
+    serving.join(2.0)
+    link.close()
+    responder.bus.shutdown()
+
+
+def _into(loop: ControlLoop, responder: MinimalResponder, mode: Mode) -> None:
+    """Bring the loop into ``mode`` through the operator's own commands."""
+    # 0.61 rad: never caught; else a few counts off upright, so the law has something to do
+    responder.pend_counts = 200 if mode == Mode.CATCHING else 3
+    if mode == Mode.IDLE:
+        return
+    loop.command("arm")
+    loop.run(duration_s=0.05)
+    if mode == Mode.ARMED:
+        return
+    if mode == Mode.STOPPED:
+        loop.command("stop")
+        return
+    if mode == Mode.FAULT:
+        loop.command("estop")
+        return
+    loop.command("start")
+    loop.run(duration_s=0.3, should_stop=lambda: loop.mode == Mode.RUNNING)
+    assert loop.mode == mode
+
+
+def _driver_state_soon(responder, loop) -> fp.DriverState:
+    loop.listen(0.05)  # the responder's thread has handled what we sent
+    return responder.state
+
+
+@pytest.mark.parametrize("mode", [Mode.IDLE, Mode.ARMED, Mode.CATCHING, Mode.RUNNING, Mode.STOPPED, Mode.FAULT])
+@pytest.mark.parametrize("command", sorted(set(COMMANDS) - {"status"}))
+def test_every_command_in_every_mode_is_carried_out_or_refused_by_the_table(rig, mode, command):
+    loop, responder = rig
+    _into(loop, responder, mode)
+    arg = {"setpoint": 0.05, "trajectory": loop.reference}.get(command)
+    forces_before = len(responder.commands)
+    if mode not in allowed_modes(command):
+        with pytest.raises(CommandRefused, match=mode.name):
+            loop.command(command, arg)
+        assert loop.mode == mode  # nothing changed
+        if mode in (Mode.ARMED, Mode.CATCHING, Mode.RUNNING):
+            loop.run(duration_s=0.1)
+            assert loop.mode == mode and len(responder.commands) > forces_before  # still cycling, supervised
+            if mode == Mode.RUNNING:
+                assert any(f != 0.0 for f in responder.commands[forces_before:])  # the law still acts
+        return
+    loop.command(command, arg)
+    expected = {"arm": Mode.ARMED, "start": Mode.CATCHING, "stop": Mode.FAULT if mode == Mode.FAULT else Mode.STOPPED,
+                "estop": Mode.FAULT, "reset": Mode.IDLE}.get(command, mode)
+    assert loop.mode == expected
+    state = _driver_state_soon(responder, loop)
+    if command in ("stop", "estop"):
+        assert state != fp.DriverState.ENABLED  # the motor is off
+    if command == "arm":
+        assert state == fp.DriverState.ENABLED
+    if command == "setpoint":
+        assert loop.reference.target == 0.05
+
+
+def test_arm_while_running_is_refused_and_the_pendulum_stays_balanced(rig):
+    """The defect this table fixes: `arm` while RUNNING zeroed the force with the driver
+    enabled and no angle window; now it is refused and the law goes on."""
+    loop, responder = rig
+    _into(loop, responder, Mode.RUNNING)
+    with pytest.raises(CommandRefused, match="arm refused: the loop is RUNNING; arm is allowed in IDLE, STOPPED"):
+        loop.command("arm")
+    loop.run(duration_s=0.2)
+    assert loop.mode == Mode.RUNNING and loop.supervisor.fault is None
+
+
+# -- the daemon around the loop ------------------------------------------------------------------
+def _daemon_config(tmp_path: Path, channel: str, **sections) -> object:
+    doc = {"transport": {"interface": "virtual", "channel": channel}, "controller": {"gains": "tuned"},
+           "loop": {"rate_hz": 500.0, "max_missed_sensors": 20},
+           "telemetry": {"path": str(tmp_path / "runs"), "ring_rows": 4096},
+           "daemon": {"socket": str(tmp_path / "ctl" / "rtctl.sock")}}
+    for key, table in sections.items():
+        doc[key] = {**doc.get(key, {}), **table}
+    return config_from_mapping(doc)
+
+
+@pytest.fixture
+def bus_channel():
+    channel = f"test-{uuid.uuid4().hex}"
+    responder = MinimalResponder(can.Bus(interface="virtual", channel=channel))
+    serving = responder.start_thread()
+    yield channel, responder
+    responder.stop()
+    serving.join(2.0)
+    responder.bus.shutdown()
+
+
+def _virtual_link(channel: str):
+    return lambda transport, node: CanLink(transport, node, bus=can.Bus(interface="virtual", channel=channel))
+
+
+def test_a_telemetry_write_error_trips_within_two_cycles_and_shutdown_still_completes(tmp_path, bus_channel,
+                                                                                    monkeypatch):
+    channel, responder = bus_channel
+    cfg = _daemon_config(tmp_path, channel)
+    lines: list[str] = []
+    daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lines.append)
+    from rtctl import telemetry
+
+    real_drain = telemetry.TelemetryWriter._drain
+    failed_at: list[int] = []
+
+    def drain(writer):
+        if daemon.loop is not None and daemon.loop.k > 300:
+            failed_at.append(daemon.loop.k)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        real_drain(writer)
+
+    monkeypatch.setattr(telemetry.TelemetryWriter, "_drain", drain)
+    summary = daemon.serve(autostart=True, duration_s=5.0, with_socket=True)
+    assert summary["fault"] is not None and "No space left on device" in summary["fault"]["reason"]
+    assert summary["fault"]["cycle"] - failed_at[0] <= 2  # the safe stop came within two cycles
+    assert summary["mode"] == "FAULT" and responder.state != fp.DriverState.ENABLED
+    assert any("telemetry" in p for p in summary["problems"])
+    assert not Path(cfg.daemon.socket).exists()  # the socket is gone
+    assert (Path(summary["run_dir"]) / "summary.json").exists()  # the summary was written
+
+
+def test_a_full_disk_trips_the_rig(tmp_path, bus_channel):
+    """A real ENOSPC: telemetry on a 64 KiB tmpfs (root can mount one; skipped otherwise)."""
+    mount = tmp_path / "small"
+    mount.mkdir()
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mount)], capture_output=True)
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.decode().strip()}")
+    try:
+        channel, responder = bus_channel
+        cfg = _daemon_config(tmp_path, channel, telemetry={"path": str(mount / "runs")})
+        daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
+        summary = daemon.serve(autostart=True, duration_s=6.0, with_socket=True)
+        assert "No space left on device" in summary["fault"]["reason"], summary["fault"]
+        assert summary["fault"]["cycle"] < 1000  # at the full disk (~180 kB of rows a second), not at the end
+        assert responder.state != fp.DriverState.ENABLED
+        assert not Path(cfg.daemon.socket).exists()
+    finally:
+        subprocess.run(["umount", str(mount)], capture_output=True)
+
+
+def test_a_lost_link_is_a_trip_with_its_reason(tmp_path):
+    """The pty's other side closes while the loop balances: a trip naming the link, and
+    the daemon's batch run ends instead of spinning on a dead descriptor."""
+    import tty
+
+    import serial
+
+    from rtctl.link import SerialLink
+
+    master, slave = os.openpty()
+    tty.setraw(master)
+    tty.setraw(slave)
+    cfg = config_from_mapping({"transport": {"kind": "serial", "interface": "serial", "device": os.ttyname(slave)},
+                               "controller": {"gains": "tuned"}, "loop": {"rate_hz": 500.0},
+                               "telemetry": {"path": str(tmp_path / "runs")},
+                               "daemon": {"socket": str(tmp_path / "rtctl.sock")}})
+    responder = MinimalResponder(fd=master)
+    serving = responder.start_thread()
+    link = SerialLink(cfg.transport, 0, port=serial.Serial(os.ttyname(slave), 1_000_000, timeout=0))
+    os.close(slave)
+    daemon = Daemon(cfg, link_factory=lambda transport, node: link, say=lambda text: None)
+    closer = threading.Timer(0.8, lambda: (responder.stop(), serving.join(), os.close(master)))
+    closer.start()
+    summary = daemon.serve(autostart=True, duration_s=10.0, with_socket=False)
+    closer.join()
+    assert summary["fault"] is not None and "driver link lost" in summary["fault"]["reason"]
+    assert any("link was lost" in p for p in summary["problems"])
+
+
+# -- before the wire ------------------------------------------------------------------------------
+def test_a_second_daemon_on_the_same_config_is_refused_before_it_opens_the_link(tmp_path, bus_channel):
+    channel, _ = bus_channel
+    cfg = _daemon_config(tmp_path, channel)
+    first = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
+    first._prepare_offline(with_socket=True)
+    opened = []
+    second = Daemon(cfg, link_factory=lambda *a: opened.append(a), say=lambda text: None)
+    try:
+        with pytest.raises(DaemonRefused, match="another daemon"):
+            second.serve(autostart=True, with_socket=True)
+        assert not opened  # nothing was opened, nothing reached the wire
+    finally:
+        first.shutdown()
+
+
+@pytest.mark.parametrize(("section", "value", "words"), [
+    ("telemetry", {"path": "/proc/version/runs"}, "telemetry.path"),
+    ("daemon", {"trajectory_dir": "/nonexistent-dir"}, "daemon.trajectory_dir"),
+])
+def test_unusable_paths_are_found_before_the_wire(tmp_path, bus_channel, section, value, words):
+    channel, _ = bus_channel
+    cfg = _daemon_config(tmp_path, channel, **{section: value})
+    opened = []
+    daemon = Daemon(cfg, link_factory=lambda *a: opened.append(a), say=lambda text: None)
+    with pytest.raises(ConfigError, match=words):
+        daemon.serve(autostart=True)
+    assert not opened
+
+
+def test_a_regular_file_at_the_socket_path_is_refused_not_removed(tmp_path, bus_channel):
+    channel, _ = bus_channel
+    cfg = _daemon_config(tmp_path, channel)
+    path = Path(cfg.daemon.socket)
+    path.parent.mkdir(parents=True)
+    path.write_text("precious")
+    daemon = Daemon(cfg, link_factory=lambda *a: None, say=lambda text: None)
+    with pytest.raises(DaemonRefused, match="is not a socket"):
+        daemon.serve()
+    assert path.read_text() == "precious"
+
+
+def test_config_file_errors_name_the_file_and_the_problem(tmp_path):
+    with pytest.raises(ConfigError, match="is a directory"):
+        load_config(tmp_path)
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes(b'[rig]\nplant = "cartp\xf6le"\n')
+    with pytest.raises(ConfigError, match="not UTF-8"):
+        load_config(bad)
+    with pytest.raises(ConfigError, match="CPU 64 does not exist"):
+        config_from_mapping({"realtime": {"cpu_affinity": [64]}})
+    with pytest.raises(ConfigError, match="unknown key transport.allow_host_multicast"):
+        config_from_mapping({"transport": {"allow_host_multicast": True}})
+
+
+def test_relative_paths_resolve_against_the_config_files_directory(tmp_path, monkeypatch):
+    where = tmp_path / "etc"
+    where.mkdir()
+    (where / "rig.toml").write_text('[telemetry]\npath = "runs"\n[controller]\ngains = "mine.toml"\n'
+                                    '[daemon]\nsocket = "ctl.sock"\n')
+    monkeypatch.chdir(tmp_path)
+    cfg = load_config(where / "rig.toml")
+    assert cfg.telemetry.path == str(where / "runs") and cfg.controller.gains == str(where / "mine.toml")
+    assert cfg.daemon.socket == str(where / "ctl.sock") and cfg.daemon.trajectory_dir == str(where)
+    assert load_config(where / "rig.toml").controller.gains != "tuned"
+    (where / "named.toml").write_text('[controller]\ngains = "tuned-lqr"\n')
+    assert load_config(where / "named.toml").controller.gains == "tuned-lqr"
+
+
+# -- the control socket ----------------------------------------------------------------------------
+def _request(path: str, payload: bytes) -> list[dict]:
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        s.settimeout(5.0)
+        s.connect(path)
+        s.sendall(payload)
+        data = b""
+        while data.count(b"\n") < payload.count(b"\n"):
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+    return [json.loads(line) for line in data.splitlines()]
+
+
+def test_the_control_socket_answers_every_request_and_status_tells_the_truth(tmp_path, bus_channel):
+    channel, responder = bus_channel
+    cfg = _daemon_config(tmp_path, channel, daemon={"trajectory_dir": str(tmp_path)})
+    (tmp_path / "square.toml").write_text('[reference]\nkind = "square"\namplitude_m = 0.05\n')
+    daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
+    result = {}
+    runner = threading.Thread(target=lambda: result.update(daemon.serve(duration_s=None, with_socket=True)))
+    runner.start()
+    sock = cfg.daemon.socket
+    try:
+        deadline = time.monotonic() + 30
+        while not os.path.exists(sock) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.3)
+        replies = _request(sock, b'[1, 2]\nnull\n{"cmd": "fly"}\n{"cmd": "setpoint", "arg": "up"}\n'
+                                 b'{"cmd": "trajectory", "arg": null}\n{"cmd": "trajectory", "arg": "/etc/passwd"}\n'
+                                 b'{"cmd": "status"}\n')
+        assert [r["ok"] for r in replies] == [False] * 6 + [True]
+        assert "JSON object" in replies[0]["error"] and "JSON object" in replies[1]["error"]
+        assert "unknown command 'fly'" in replies[2]["error"]
+        assert "needs a number" in replies[3]["error"]
+        assert "needs a file path" in replies[4]["error"] and "must be in" in replies[5]["error"]
+        state = replies[6]
+        assert state["mode"] == "IDLE" and state["driver"]["state"] in ("IDLE", "unknown")
+        assert _request(sock, b'{"cmd": "trajectory", "arg": "square.toml"}\n')[0]["ok"]
+        assert _request(sock, b'{"cmd": "arm"}\n')[0]["ok"]
+        assert _request(sock, b'{"cmd": "arm"}\n')[0]["error"].startswith("arm refused: the loop is ARMED")
+        responder.state = fp.DriverState.FAULT  # the driver faults on its own: the loop trips
+        deadline = time.monotonic() + 5
+        while (s := _request(sock, b'{"cmd": "status"}\n')[0])["mode"] != "FAULT" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert s["mode"] == "FAULT" and "driver fault" in s["fault"]["reason"]
+        assert s["faults"][-1]["reason"] == s["fault"]["reason"]
+    finally:
+        daemon.stop_requested.set()
+        runner.join(30)
+    assert not os.path.exists(sock)
