@@ -143,13 +143,17 @@ def serve(config: HilConfig, args: argparse.Namespace) -> int:
         print(f"hil: cannot open the {config.transport.kind} transport: {exc}{reason}", file=sys.stderr)
         return 1
 
-    stop = {"flag": False}
+    stop = {"flag": False, "release": False}
 
     def request_stop(signum, frame) -> None:  # noqa: ARG001 - signal handler signature
         stop["flag"] = True
 
+    def request_release(signum, frame) -> None:  # noqa: ARG001 - signal handler signature
+        stop["release"] = True  # the hand lets go of a held plant (rig.hold)
+
     signal.signal(signal.SIGTERM, request_stop)
     signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGUSR1, request_release)
     info = {**endpoint.connect_info(), "plant": config.rig.plant, "pid": os.getpid(), "netns_pid": netns_pid,
             "netns_path": f"/proc/{netns_pid}/ns/net" if netns_pid else None,
             "protocol_version": f"{PROTOCOL_VERSION[0]}.{PROTOCOL_VERSION[1]}",
@@ -165,7 +169,7 @@ def serve(config: HilConfig, args: argparse.Namespace) -> int:
     server = RigServer(rig, endpoint)
     try:
         stats = server.run(duration_s=args.duration, should_stop=lambda: stop["flag"],
-                           idle_exit_s=args.idle_exit, on_ready=on_ready)
+                           idle_exit_s=args.idle_exit, on_ready=on_ready, should_release=lambda: stop["release"])
     finally:
         endpoint.close()
         if args.ready_file:

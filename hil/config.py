@@ -43,8 +43,17 @@ class RigSection:
                                  doc="longest stretch of plant time integrated in one go without bus traffic"))
     initial: Mapping[str, float] = field(default_factory=dict, metadata=_spec(doc="initial state by state name"))
     params: Mapping[str, float] = field(default_factory=dict, metadata=_spec(doc="plant parameter overrides"))
-    hold_until_enabled: bool = field(default=False, metadata=_spec(
-        doc="hold the plant at `initial` (as a hand holds the pendulum) until the driver is first ENABLED"))
+    hold: str = field(default="none", metadata=_spec(
+        choices=("none", "until_driven", "until_enabled"),
+        doc="a hand holds the plant at `initial` until the controller first drives the motor (a COMMAND with "
+            "a force), or until the driver is first ENABLED; SIGUSR1 to the rig releases it at once"))
+    clock: str = field(default="wall", metadata=_spec(
+        choices=("wall", "lockstep"),
+        doc="wall: rig time follows the wall clock; lockstep: it advances one control period per SYNC"))
+    lockstep_rate_hz: float = field(default=1000.0, metadata=_spec(10.0, 10_000.0,
+                                    doc="clock = lockstep: the host's control rate (one period per SYNC)"))
+    scenario_clock: str = field(default="rig", metadata=_spec(
+        choices=("rig", "release"), doc="scenario times (at_s) count from the rig's start, or from the hand's release"))
 
 
 @dataclass(frozen=True)
@@ -238,6 +247,13 @@ def check_config(config: HilConfig) -> None:
                           "(a CAN controller drops a corrupted frame: use faults.tx_loss_rate)")
     if config.transport.netns and config.transport.interface != "udp_multicast":
         raise ConfigError("transport.netns: a private namespace is only for interface = 'udp_multicast'")
+    if config.rig.clock == "lockstep":
+        steps = config.rig.internal_hz / config.rig.lockstep_rate_hz
+        if abs(steps - round(steps)) > 1e-9:
+            raise ConfigError(f"rig.lockstep_rate_hz: {config.rig.lockstep_rate_hz:g} Hz must divide rig.internal_hz "
+                              f"({config.rig.internal_hz:g} Hz) into whole steps")
+    if config.rig.scenario_clock == "release" and config.rig.hold == "none":
+        raise ConfigError("rig.scenario_clock = 'release' needs a hold (rig.hold)")
     if config.faults.latency_jitter != "none" and config.faults.latency_jitter_us <= 0:
         raise ConfigError("faults.latency_jitter_us: must be > 0 when faults.latency_jitter is not 'none'")
     for i, event in enumerate(config.scenario):

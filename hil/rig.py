@@ -72,11 +72,14 @@ class Rig:
         self.timeline = Timeline()
         self._pushes = 0.0
         self._schedule_heartbeats()
-        self._schedule_scenario()
+        # A person holds the pendulum at the initial state until the controller takes over
+        # (rig.hold); the scenario's clock may start at that release.
+        self.holding = config.rig.hold != "none"
+        self.released_at: float | None = None if self.holding else 0.0
+        if config.rig.scenario_clock == "rig":
+            self._schedule_scenario(0.0)
         self._schedule_driver_faults()
         self.sensors_sent = 0
-        # A person holds the pendulum at the initial state until the controller takes over.
-        self.holding = config.rig.hold_until_enabled
 
     # -- set-up -------------------------------------------------------------------------
     def _configure_power_stage(self) -> None:
@@ -105,10 +108,11 @@ class Rig:
         self.timeline.add(status_steps, status, "status")
         self.timeline.add(power_steps, power, "power")
 
-    def _schedule_scenario(self) -> None:
+    def _schedule_scenario(self, origin_s: float) -> None:
+        """The scenario's events, their times counted from ``origin_s`` of rig time."""
         q_names, param_names = self.plant.q_names, list(self.plant.params)
         for event in self.config.scenario:
-            step = self._steps(event.at_s)
+            step = self._steps(origin_s + event.at_s)
             if event.kind == "impulse":
                 rate = self.plant.n + q_names.index(event.coordinate or self.plant.unactuated[0])
                 self.timeline.add(step, lambda i=rate, dv=event.delta_rate: self._kick(i, dv), "impulse")
@@ -116,7 +120,7 @@ class Rig:
                 index = param_names.index(event.name)
                 self.timeline.add(step, lambda i=index, v=event.value: self._set_param(i, v), "param")
             elif event.kind == "push":
-                end = self._steps(event.at_s + event.duration_s)
+                end = self._steps(origin_s + event.at_s + event.duration_s)
                 self.timeline.add(step, lambda f=event.force_n: self._push(f), "push start")
                 self.timeline.add(end, lambda f=event.force_n: self._push(-f), "push end")
 
@@ -189,12 +193,25 @@ class Rig:
                 self.firmware.cart_left_window(self.t)
             self._due()
 
+    def release(self, why: str = "released") -> None:
+        """The hand lets go of the plant (the controller drives, or an explicit release)."""
+        if not self.holding:
+            return
+        self.holding = False
+        self.released_at = self.t
+        self.release_reason = why
+        if self.config.rig.scenario_clock == "release":
+            self._schedule_scenario(self.t)
+
     def _run(self, steps: int) -> int:
-        if self.holding:
-            if self.firmware.state is not DriverState.ENABLED:
-                return steps  # time passes, the held plant does not move
-            self.holding = False
+        if self.holding and self.config.rig.hold == "until_enabled" and self.firmware.state is DriverState.ENABLED:
+            self.release("enabled")
         log = self.truth.steps
+        if self.holding:
+            # time passes, the held plant does not move (and the step log says so, row for row)
+            if log is not None:
+                self.truth.held(self.stepper.x, steps, int(self.stepper.drive[st.MODE]))
+            return steps
         if log is None:
             return self.stepper.advance(steps)
         done = 0
@@ -216,7 +233,10 @@ class Rig:
         elif isinstance(msg, Command):
             fresh_before = fw.counters["fresh_commands"]
             fw.on_message(msg, self.t)
-            self.truth.command(self.t, msg.cycle, msg.force, fw.counters["fresh_commands"] > fresh_before)
+            fresh = fw.counters["fresh_commands"] > fresh_before
+            self.truth.command(self.t, msg.cycle, msg.force, fresh)
+            if fresh and self.holding and self.config.rig.hold == "until_driven" and fw.setpoint != 0.0:
+                self.release("driven")
         else:
             fw.on_message(msg, self.t)
         self._due()  # e.g. ENABLE outside the window, or a deadline that is now past
@@ -271,6 +291,7 @@ class Rig:
                             for tr in fw.transitions],
             "faults_injected": self.injector.summary(),
             "final_x": dict(zip(self.plant.state_names, map(float, self.stepper.x))),
+            "released_at_s": self.released_at,
         }
 
     def truth_arrays(self) -> dict[str, np.ndarray]:
@@ -279,12 +300,8 @@ class Rig:
         arrays["param_values"] = np.array(self.plant.param_vector(self.config.rig.params))
         arrays["internal_hz"] = np.array(self.config.rig.internal_hz)
         arrays["plant"] = np.array(self.plant.name)
+        arrays["release_t"] = np.array(np.nan if self.released_at is None else self.released_at)
         return arrays
-
-
-def is_host_message(msg: Message) -> bool:
-    """True for the messages a host sends (the rig ignores its own echoes and other drivers)."""
-    return type(msg) in HOST_MESSAGE_TYPES
 
 
 # Read from the DBC's transmitter field, never kept by hand.

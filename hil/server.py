@@ -1,6 +1,10 @@
 """The rig on the wire, paced to wall-clock time.
 
-One thread, one loop. Rig time follows the wall clock from the moment the rig
+One thread, one loop. With ``rig.clock = "lockstep"`` rig time is the host's: each
+SYNC advances the plant by exactly one control period before the SENSOR is latched,
+and nothing else moves it (a stall of either process changes nothing the rig
+computes; injected latencies are in rig time too), so a run is a function of the
+seed and the host's frames. Otherwise rig time follows the wall clock from the moment the rig
 is ready: before anything is handled the plant is integrated up to "now"
 (``floor(elapsed / h)`` internal steps), so a SYNC latches the encoders at
 the internal step it arrived in and the plant steps on its own clock, not on
@@ -24,7 +28,7 @@ from typing import Callable
 
 import numpy as np
 
-from firmware_protocol import Message, Sensor
+from firmware_protocol import Message, Sensor, Sync
 
 from .faults import TxDecision
 from .rig import Rig
@@ -122,7 +126,7 @@ class RigServer:
             held, self._held = self._held, None
             self._emit(*held)  # the frame held back goes right behind the one that overtook it
 
-    def _queue(self, messages: list[Message], now: int) -> None:
+    def _queue(self, messages: list[Message], now: int, lockstep: bool = False) -> None:
         for msg in messages:
             if not self.injector.active:
                 self.endpoint.send(msg)
@@ -130,7 +134,10 @@ class RigServer:
             decision = self.injector.tx(type(msg).DBC_NAME)
             if decision.drop:
                 continue
-            if decision.delay_s > 0:
+            # In lockstep rig time moves only with SYNCs: a delayed answer to HELLO or CONTROL
+            # (or a heartbeat) would wait for the next SYNC, or for ever before the first.
+            # Injected latency there is a SENSOR's, counted in SYNC periods.
+            if decision.delay_s > 0 and (not lockstep or isinstance(msg, Sensor)):
                 due = now + int(decision.delay_s * 1e9)
                 heapq.heappush(self._delayed, (due, next(self._order), msg, decision))
             else:
@@ -143,8 +150,12 @@ class RigServer:
 
     # -- the loop -----------------------------------------------------------------------
     def run(self, duration_s: float | None = None, should_stop: Callable[[], bool] = lambda: False,
-            idle_exit_s: float | None = None, on_ready: Callable[[], None] | None = None) -> RunStats:
-        """Serve until ``duration_s`` of wall time, ``should_stop()``, or ``idle_exit_s`` without host frames."""
+            idle_exit_s: float | None = None, on_ready: Callable[[], None] | None = None,
+            should_release: Callable[[], bool] = lambda: False) -> RunStats:
+        """Serve until ``duration_s`` of wall time, ``should_stop()``, or ``idle_exit_s`` without host frames;
+        ``should_release()`` (a SIGUSR1) lets go of a held plant."""
+        if self.rig.config.rig.clock == "lockstep":
+            return self._run_lockstep(duration_s, should_stop, idle_exit_s, on_ready, should_release)
         rig, endpoint, clock = self.rig, self.endpoint, self.clock
         self._t0 = clock()
         cpu0 = _cpu_seconds()
@@ -166,6 +177,8 @@ class RigServer:
             if idle_ns is not None and now - last_host >= idle_ns:
                 self.stats.stop_reason = "idle"
                 break
+            if should_release():
+                rig.release("signal")
             self._catch_up(now)
             self._queue(rig.drain(), now)
             self._flush_delayed(now)
@@ -186,7 +199,10 @@ class RigServer:
             self._queue(replies, arrived)
             if replies and isinstance(replies[-1], Sensor):
                 self.stats.add_turnaround(clock() - arrived)
-        self.stats.wall_s = (clock() - self._t0) / 1e9
+        return self._finish(cpu0)
+
+    def _finish(self, cpu0: float) -> RunStats:
+        self.stats.wall_s = (self.clock() - self._t0) / 1e9
         self.stats.cpu_s = _cpu_seconds() - cpu0
         # Frames still waiting for their injected latency are sent now rather than lost silently.
         self._flush_delayed(1 << 62)
@@ -194,3 +210,53 @@ class RigServer:
             self._emit(*self._held)
             self._held = None
         return self.stats
+
+    def _run_lockstep(self, duration_s: float | None, should_stop: Callable[[], bool], idle_exit_s: float | None,
+                      on_ready: Callable[[], None] | None, should_release: Callable[[], bool]) -> RunStats:
+        """Rig time advances one control period per SYNC; the wall clock only ends the run."""
+        rig, endpoint, clock = self.rig, self.endpoint, self.clock
+        self._t0 = clock()
+        cpu0 = _cpu_seconds()
+        end = None if duration_s is None else self._t0 + int(duration_s * 1e9)
+        idle_ns = None if idle_exit_s is None else int(idle_exit_s * 1e9)
+        steps_per_sync = int(round(rig.config.rig.internal_hz / rig.config.rig.lockstep_rate_hz))
+        syncs = 0
+        last_host = self._t0
+        rig.boot()
+        self._queue(rig.drain(), 0, lockstep=True)
+        if on_ready is not None:
+            on_ready()
+        while True:
+            now = clock()
+            if should_stop():
+                self.stats.stop_reason = "signal"
+                break
+            if end is not None and now >= end:
+                self.stats.stop_reason = "duration"
+                break
+            if idle_ns is not None and now - last_host >= idle_ns:
+                self.stats.stop_reason = "idle"
+                break
+            if should_release():
+                rig.release("signal")
+            self.stats.loop_wakeups += 1
+            msg = endpoint.recv(0.05 if end is None else max(0.0, min(0.05, (end - now) / 1e9)))
+            if msg is None:
+                continue
+            arrived = clock()
+            last_host = arrived
+            if self.injector.rx_lost(type(msg).DBC_NAME):
+                continue
+            if isinstance(msg, Sync):
+                if syncs:
+                    rig.advance_to(rig.step + steps_per_sync)
+                syncs += 1
+                rig_ns = int(round(rig.t * 1e9))
+                self._queue(rig.drain(), rig_ns, lockstep=True)  # heartbeats due on the way
+                self._flush_delayed(rig_ns)                      # SENSORs whose latency has passed in rig time
+            rig.handle(msg)
+            replies = rig.drain()
+            self._queue(replies, int(round(rig.t * 1e9)), lockstep=True)
+            if replies and isinstance(replies[-1], Sensor):
+                self.stats.add_turnaround(clock() - arrived)
+        return self._finish(cpu0)

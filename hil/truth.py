@@ -18,6 +18,7 @@ it holds and rig time ``t`` is seconds since the rig became ready:
 * with ``record_steps``, per internal step: ``step_t``, ``step_x`` (state
   after the step), ``step_motor_force`` and ``step_mode`` (0 coast, 1 drive,
   2 brake) used during the step;
+* ``release_t``: when the hand let go of the plant (0 without a hold, NaN if never);
 * ``summary_json``: the run's summary (the same JSON as ``--summary``).
 """
 
@@ -79,12 +80,26 @@ class TruthRecorder:
         self._sync = RowLog(10 + nx)
         self._commands = RowLog(4)
         self.steps = RowLog(log_columns) if enabled and record_steps else None
-        self.first_logged_step = 1  # the log starts with the state after step 1
+        # Row i of the step log is the state after internal step i + 1, for every step the
+        # rig ran, held or not (a gap while a hand held the plant made step_t early).
+        self.first_logged_step = 1
 
     def sync(self, t: float, cycle: int, x: list[float], motor_force: float, setpoint: float,
              counts: tuple[int, int], wire: tuple[int, int], state: int, command_missed: bool) -> None:
         if self.enabled:
             self._sync.append((t, cycle, *x, motor_force, setpoint, *counts, *wire, state, command_missed))
+
+    def held(self, x, steps: int, mode: int) -> None:
+        """``steps`` internal steps in which a hand held the plant at ``x``."""
+        done = 0
+        while done < steps:
+            block, row, rows = self.steps.reserve(steps - done)
+            nx = len(self.state_names)
+            block[row:row + rows, :nx] = x
+            block[row:row + rows, nx] = 0.0
+            block[row:row + rows, nx + 1] = mode
+            self.steps.commit(rows)
+            done += rows
 
     def command(self, t: float, cycle: int, force: float, fresh: bool) -> None:
         if self.enabled:

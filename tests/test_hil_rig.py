@@ -453,13 +453,8 @@ def test_open_loop_hil_plant_matches_an_independent_offline_simulation():
 
 
 def test_hold_until_enabled_keeps_the_pendulum_where_the_hand_holds_it():
-    """With rig.hold_until_enabled the initial state does not move until ENABLE, then falls."""
-    from firmware_protocol import Control, ControlRequest, host_hello
-
-    from hil.config import config_from_mapping as hil_config
-    from hil.rig import Rig
-
-    rig = Rig(hil_config({"rig": {"plant": "cartpole", "initial": {"theta": 0.1}, "hold_until_enabled": True}}))
+    """With rig.hold = until_enabled the initial state does not move until ENABLE, then falls."""
+    rig = Rig(config_from_mapping({"rig": {"plant": "cartpole", "initial": {"theta": 0.1}, "hold": "until_enabled"}}))
     rig.boot()
     rig.advance_to(rig.step + 5000)  # 0.5 s held
     assert rig.stepper.x[1] == 0.1 and rig.stepper.x[3] == 0.0
@@ -467,3 +462,48 @@ def test_hold_until_enabled_keeps_the_pendulum_where_the_hand_holds_it():
     rig.handle(Control(request=ControlRequest.ENABLE))
     rig.advance_to(rig.step + 2000)
     assert rig.stepper.x[1] > 0.1  # released: the upright pendulum falls
+    assert rig.released_at == pytest.approx(0.5)
+
+
+def _enabled_rig(doc: dict) -> Rig:
+    rig = Rig(config_from_mapping(doc), record_truth=True)
+    rig.boot()
+    rig.handle(host_hello())
+    rig.handle(Control(request=ControlRequest.ENABLE))
+    rig.drain()
+    return rig
+
+
+def test_hold_until_driven_lets_go_at_the_first_command_with_a_force_not_at_enable_or_zero_force():
+    rig = _enabled_rig({"rig": {"plant": "cartpole", "initial": {"theta": 0.1}, "hold": "until_driven"},
+                        "output": {"record_steps": True}})
+    for k in range(300):  # ARMED: COMMANDs of 0 N feed the watchdog, the hand still holds
+        rig.handle(Sync(cycle=k))
+        rig.handle(Command(cycle=k, force=0.0))
+        rig.advance_to(rig.step + STEPS_PER_MS)
+    assert rig.holding and rig.stepper.x[1] == 0.1
+    rig.handle(Sync(cycle=300))
+    rig.handle(Command(cycle=300, force=1.0))
+    assert not rig.holding and rig.released_at == pytest.approx(0.3)
+    rig.advance_to(rig.step + 1000)
+    assert rig.stepper.x[1] != 0.1
+    truth = rig.truth_arrays()
+    # the step log has a row for every step, the held ones too, so step_t is rig time
+    assert len(truth["step_t"]) == rig.step
+    assert truth["step_t"][-1] == pytest.approx(rig.t)
+    held = truth["step_t"] <= 0.3 + 1e-9
+    assert np.all(truth["step_x"][held, 1] == 0.1) and np.all(truth["step_x"][~held, 1] != 0.1)
+    assert truth["release_t"] == pytest.approx(0.3)
+
+
+def test_the_scenario_clock_can_start_at_the_release():
+    rig = _enabled_rig({"rig": {"plant": "cartpole", "initial": {"theta": 0.0}, "hold": "until_driven",
+                                "scenario_clock": "release"},
+                        "scenario": [{"kind": "impulse", "at_s": 0.2, "delta_rate": 0.5}]})
+    rig.advance_to(rig.step + 5000)
+    rig.release("test")
+    t_release = rig.t
+    rig.advance_to(rig.step + 1999)
+    assert rig.stepper.x[3] == 0.0  # upright at rest: nothing moves before the impulse
+    rig.advance_to(rig.step + 2)
+    assert rig.stepper.x[3] != 0.0 and rig.t == pytest.approx(t_release + 0.2001)
