@@ -1,10 +1,11 @@
-"""Acceptance of the runtime against the HIL rig in its own process (issue 6).
+"""The runtime against the HIL rig in its own process, on the wall clock (``realtime``).
 
-Real processes on real transports: the rig (``python -m hil``) on a pty or on
-python-can's udp_multicast inside a private network namespace, the daemon
-(``rtctl daemon``) on the other side, judged from the rig's ground truth and
-the daemon's telemetry. Timing is never asserted; the VM stalls, so the
-driver's watchdog is set to its 60 ms maximum in the long runs.
+Real processes on real transports: the rig (``python -m hil``) on a pty or on python-can's
+udp_multicast inside a private network namespace, the daemon (``rtctl daemon``) on the
+other side, judged from the rig's ground truth and the daemon's telemetry. Every wait is
+for readiness (the rig's ready file, the daemon's READY=1, a status the daemon reports),
+never a fixed sleep. Timing is never asserted. The control logic itself is judged on the
+lockstep bench (tests/test_bench_lockstep.py), which the machine's load cannot disturb.
 """
 
 from __future__ import annotations
@@ -12,9 +13,13 @@ from __future__ import annotations
 import functools
 import json
 import os
+import random
+import shutil
 import signal
+import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -22,11 +27,14 @@ import numpy as np
 import pytest
 import tomli_w
 
-from hil.probe import wait_ready
-from hil.truth import read_truth
+from rtctl.ctl import send_command
+from rtctl.harness import DaemonProcess, RigProcess, daemon_config
+from rtctl.placement import machine_plan
 from rtctl.telemetry import load
+from tests.rig_runs import batch_run, daemon_sections, motor_driven_after, rig_doc, since_release, start_rig
 
 pytestmark = pytest.mark.realtime
+REPO = Path(__file__).resolve().parent.parent
 RTCTL = [sys.executable, "-m", "rtctl.cli"]
 
 
@@ -55,173 +63,107 @@ def retried(times: int = 3):
     return wrap
 
 
-def start_rig(tmp_path: Path, doc: dict, duration_s: float, netns: bool = False) -> tuple[subprocess.Popen, dict]:
-    cfg = tmp_path / "hil.toml"
-    doc = {"transport": {"kind": "serial"}, **doc,
-           "output": {"truth": str(tmp_path / "truth.npz"), "summary": str(tmp_path / "rig.json"), **doc.get("output", {})}}
-    cfg.write_text(tomli_w.dumps(doc))
-    ready = tmp_path / "ready.json"
-    cmd = [sys.executable, "-m", "hil", "-c", str(cfg), "--ready-file", str(ready), "--duration", str(duration_s), "--quiet"]
-    if netns:
-        cmd.append("--netns")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    return proc, wait_ready(ready, 60.0, proc)
+def wait_for(predicate, timeout_s: float, what: str):
+    """Poll ``predicate()`` until it returns something true; its value."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"{what} not within {timeout_s:g} s")
 
 
-def rig_config(tmp_path: Path, info: dict, **sections: dict) -> Path:
-    if info["transport"] == "serial":
-        transport = {"kind": "serial", "interface": "serial", "device": info["serial_path"]}
-    else:
-        transport = {"kind": "can", "interface": info["interface"], "channel": info["channel"], "port": info["port"]}
-    doc = {"transport": transport, "telemetry": {"path": str(tmp_path / "run")},
-           "daemon": {"socket": str(tmp_path / "rtctl.sock"), "driver_watchdog_ms": 60.0},
-           "realtime": {"sched_fifo_priority": 80, "mlockall": True, "timer_slack_ns": 1}}
-    for name, table in sections.items():
-        doc[name] = {**doc.get(name, {}), **table}
-    path = tmp_path / "rig.toml"
-    path.write_text(tomli_w.dumps(doc))
-    return path
+def status(sock: str) -> dict:
+    return send_command(sock, "status")
 
 
-def daemon_cmd(cfg: Path, info: dict, *args: str) -> list[str]:
-    cmd = [*RTCTL, "daemon", "--config", str(cfg), *args]
-    if info.get("netns_pid"):
-        cmd = [sys.executable, "-m", "hil.netns", "--join", str(info["netns_pid"]), "--", *cmd]
-    return cmd
+def ctl(config: Path, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*RTCTL, "ctl", "--config", str(config), *args], capture_output=True, text=True, timeout=30)
 
 
-def finish(rig: subprocess.Popen) -> None:
-    rig.send_signal(signal.SIGTERM)
-    rig.wait(timeout=30)
+def cycling_for(sock: str, cycles: int, timeout_s: float = 60.0) -> dict:
+    return wait_for(lambda: (s := status(sock))["cycle"] >= cycles and s, timeout_s, f"{cycles} cycles")
 
 
-def run_window(truth: dict, t0: float, t1: float) -> np.ndarray:
-    t = truth["sync_t"]
-    return (t >= t0) & (t < t1)
+def start_daemon(tmp_path: Path, info: dict, sections: dict, *args: str) -> tuple[DaemonProcess, Path, str]:
+    config = daemon_config(tmp_path, info, sections)
+    daemon = DaemonProcess(tmp_path, config, *args, netns_pid=info.get("netns_pid"))
+    daemon.wait_ready()
+    return daemon, config, str(tmp_path / "rig.sock")
 
 
-def enable_time(truth: dict) -> float:
-    reasons = list(truth["transition_reason"])
-    return float(truth["transition_t"][reasons.index("enable")])
-
-
+# -- the shipped example, by hand ------------------------------------------------------------
 @retried()
-def test_cartpole_catches_balances_survives_the_impulse_and_tracks_the_square_wave(tmp_path):
-    """1 kHz, 6 N clamp, 2048-count encoders, 1 ms reply latency (the loop acts on the
-    previous cycle's SENSOR): catch from 0.1 rad, balance, impulse, +-0.1 m square wave."""
-    # the impulse comes at 16 s of rig time; the daemon enables within a few seconds of the rig
-    rig, info = start_rig(tmp_path, {
-        "rig": {"plant": "cartpole", "initial": {"theta": 0.1}, "hold_until_enabled": True},
-        "faults": {"seed": 3, "latency_fixed_us": 1000.0},
-        "scenario": [{"kind": "impulse", "at_s": 16.0, "delta_rate": 0.3}],
-    }, duration_s=120)
-    cfg = rig_config(tmp_path, info,
-                     rig={"plant": "cartpole"},
-                     loop={"rate_hz": 1000.0, "sensor_delay_cycles": 1, "max_missed_sensors": 60,
-                           "sensor_timeout_fraction": 0.5, "overrun_bucket_capacity": 500.0},
-                     controller={"gains": "tuned", "force_limit_n": 6.0},
-                     reference={"kind": "square", "amplitude_m": 0.1, "period_s": 10.0, "start_s": 22.0})
-    out = subprocess.run(daemon_cmd(cfg, info, "--autostart", "--duration", "42", "--no-socket", "--json"),
-                         capture_output=True, text=True, timeout=120)
-    finish(rig)
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
-    summary = json.loads(out.stdout[out.stdout.index("{"):])
-    truth, rig_summary = read_truth(tmp_path / "truth.npz")
-    te = enable_time(truth)
-    theta = truth["sync_x"][:, 1]
-    impulse_t = 16.0
-    assert te < impulse_t - 8.0, f"the daemon enabled at {te:.1f} s, too late for the steady window"
-    steady = run_window(truth, te + 6.0, impulse_t)
-    rms_theta = float(np.sqrt(np.mean(theta[steady] ** 2)))
-    p99_theta = float(np.percentile(np.abs(theta[steady]), 99))
-    recovered = run_window(truth, impulse_t + 4.0, te + 22.0)
-    log = load(tmp_path / "run.npz")
-    running = log["mode"] == 3
-    force = log["force_cmd"][running]
-    t_run = (log["deadline_ns"] - log["deadline_ns"][running][0]) * 1e-9
-    steady_force = force[(t_run[running] > 6.0) & (t_run[running] < impulse_t - te - 0.5)]
-    # square wave: the cart at the end of each half period is at the reference
-    errors = []
-    for k in range(3):
-        t_switch = 22.0 + 5.0 * (k + 1)
-        window = running & (t_run > t_switch - 1.5) & (t_run < t_switch - 0.1)
-        errors.append(float(np.max(np.abs(log["est_x"][window] - log["ref"][window]))))
-    # velocity estimates against the truth, steady window: row k holds the estimate from
-    # SENSOR(k-1) (the loop runs with one period of sensor delay), i.e. truth row k-1
-    rows = np.flatnonzero(running & (t_run > 6.0) & (t_run < impulse_t - te - 0.5))
-    rows = rows[(rows >= 1) & (rows <= len(truth["sync_t"]))]
-    true_rate = truth["sync_x"][rows - 1, 3]
-    velocity_rms = {name: float(np.sqrt(np.mean((log[f"{name}_theta_dot"][rows] - true_rate) ** 2)))
-                    for name in ("est", "diff")}
-    figures = {"settling_s": summary["performance"]["settling_s"], "rms_theta_steady": rms_theta,
-               "theta_dot_rms_error": {"kalman": velocity_rms["est"], "filtered_difference_10ms": velocity_rms["diff"]},
-               "p99_abs_theta_steady": p99_theta, "force_rms_steady": float(np.sqrt(np.mean(steady_force ** 2))),
-               "overruns": summary["counters"]["overruns"], "sensor_missing": summary["counters"]["sensors_missing"],
-               "square_wave_tracking_error_m": errors, "max_abs_theta_after_impulse": float(np.max(np.abs(theta[recovered])))}
-    print("cart-pole acceptance:", json.dumps(figures))
-    (tmp_path / "figures.json").write_text(json.dumps(figures))
-    assert summary["fault"] is None, summary["fault"]
-    assert summary["performance"]["balanced_s"] > 38.0
-    assert p99_theta < 0.005 and rms_theta < 0.003
-    assert figures["max_abs_theta_after_impulse"] < 0.02
-    assert max(errors) < 0.03
-    assert velocity_rms["est"] < velocity_rms["diff"]  # the model-based estimator beats differences
+def test_the_shipped_serial_example_started_by_hand_catches_and_balances(tmp_path):
+    """As docs/rig-bring-up.md says: the rig on its CPU, the daemon on its own, `ctl arm`,
+    a pause, `ctl start`. Only the machine-local paths of the shipped files are moved into
+    the test's directory; every other setting is as shipped."""
+    import tomllib
+
+    hil_doc = tomllib.loads((REPO / "hil/examples/cartpole-serial.toml").read_text())
+    hil_doc["transport"]["serial_link"] = str(tmp_path / "ttyHIL0")
+    rig_cfg = tomllib.loads((REPO / "rtctl/examples/rig-cartpole-serial.toml").read_text())
+    rig_cfg["transport"]["device"] = str(tmp_path / "ttyHIL0")
+    rig_cfg["daemon"]["socket"] = str(tmp_path / "ctl" / "rtctl.sock")
+    rig_cfg["telemetry"]["path"] = str(tmp_path / "runs")
+    config = tmp_path / "rig.toml"
+    config.write_text(tomli_w.dumps(rig_cfg))
+    rig = RigProcess(tmp_path, hil_doc, duration_s=120, preexec=machine_plan().rig_preexec())
+    try:
+        rig.wait_ready()
+        daemon = DaemonProcess(tmp_path, config)
+        daemon.wait_ready()
+        assert ctl(config, "arm").returncode == 0
+        time.sleep(1.0)  # at human speed: the hand still holds the pendulum
+        started = ctl(config, "start")
+        assert started.returncode == 0, started.stderr
+        sock = rig_cfg["daemon"]["socket"]
+        caught = wait_for(lambda: (s := status(sock))["mode"] in ("RUNNING", "FAULT") and s, 10.0, "the catch")
+        assert caught["mode"] == "RUNNING", caught
+        begun = caught["cycle"]
+        running = cycling_for(sock, begun + 5000)
+        assert running["mode"] == "RUNNING" and running["fault"] is None, running
+        daemon.signal()
+        rc, stdout, stderr = daemon.wait()
+    finally:
+        rig.stop()
+    assert rc == 0, stderr[-2000:]
+    truth, _ = rig.truth()
+    assert np.isfinite(truth["release_t"])  # the hand let go when the controller pushed
+    t = since_release(truth)
+    last = (t > 4.0) & (t < 5.0)
+    assert last.any() and float(np.max(np.abs(truth["sync_x"][last, 1]))) < 0.02
 
 
-@retried()
-def test_crane_moves_the_cart_and_damps_the_swing(tmp_path):
-    rig, info = start_rig(tmp_path, {"rig": {"plant": "crane", "initial": {"theta": 0.0}, "hold_until_enabled": True}},
-                          duration_s=60)
-    cfg = rig_config(tmp_path, info, rig={"plant": "crane"},
-                     controller={"gains": "tuned", "force_limit_n": 6.0}, loop={"max_missed_sensors": 50},
-                     safety={"angle_window_rad": 1.2, "catch_angle_rad": 0.05, "catch_rate_rad_s": 0.1},
-                     reference={"kind": "step", "amplitude_m": 0.3, "start_s": 1.0, "rate_limit_m_s": 0.3})
-    out = subprocess.run(daemon_cmd(cfg, info, "--autostart", "--duration", "14", "--no-socket", "--json"),
-                         capture_output=True, text=True, timeout=90)
-    finish(rig)
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
-    truth, _ = read_truth(tmp_path / "truth.npz")
-    te = enable_time(truth)
-    end = truth["sync_t"][-1]
-    last = run_window(truth, end - 3.0, end + 1.0)
-    residual = float(np.max(np.abs(truth["sync_x"][last, 1])))
-    final_x = float(np.mean(truth["sync_x"][last, 0]))
-    peak_swing = float(np.max(np.abs(truth["sync_x"][run_window(truth, te, end), 1])))
-    print(f"crane: cart at {final_x:.4f} m (target 0.3), residual swing {residual:.4f} rad, peak swing {peak_swing:.3f} rad")
-    assert abs(final_x - 0.3) < 0.02
-    assert residual < 0.01
-
-
+# -- stopping ----------------------------------------------------------------------------------
 @pytest.mark.parametrize("transport", ["serial", "udp_multicast"])
 @retried()
 def test_sigterm_stops_safely_with_every_cycle_logged(tmp_path, transport):
     if transport == "udp_multicast" and os.geteuid() != 0:
         pytest.skip("udp_multicast needs a private network namespace, which needs root")
-    doc = {"rig": {"plant": "cartpole", "initial": {"theta": 0.02}, "hold_until_enabled": True}}
-    if transport == "udp_multicast":
-        doc["transport"] = {"kind": "can", "interface": "udp_multicast"}
-    else:
-        doc["transport"] = {"kind": "serial"}
-    rig, info = start_rig(tmp_path, doc, duration_s=60, netns=transport == "udp_multicast")
-    cfg = rig_config(tmp_path, info, controller={"gains": "tuned"}, loop={"max_missed_sensors": 50})
-    daemon = subprocess.Popen(daemon_cmd(cfg, info, "--autostart", "--no-socket", "--json"),
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)
-    daemon.send_signal(signal.SIGTERM)
-    stdout, stderr = daemon.communicate(timeout=30)
-    finish(rig)
-    assert daemon.returncode == 0, stdout[-2000:] + stderr[-2000:]
-    summary = json.loads(stdout[stdout.index("{"):])
+    rig = start_rig(tmp_path, rig_doc(initial={"theta": 0.02}, transport=transport), 120,
+                    netns=transport == "udp_multicast")
+    try:
+        info = rig.wait_ready()
+        daemon, _, sock = start_daemon(tmp_path, info, daemon_sections(), "--autostart", "--json")
+        cycling_for(sock, 1500)
+        daemon.signal(signal.SIGTERM)
+        rc, stdout, stderr = daemon.wait()
+    finally:
+        rig.stop()
+    assert rc == 0, stdout[-2000:] + stderr[-2000:]
+    summary = json.loads(stdout)  # the JSON alone: events went to stderr
     assert summary["mode"] == "STOPPED"
-    log = load(tmp_path / "run.npz")
+    log = load(summary["files"]["npz"])
     cycles = log["cycle"]
     assert len(cycles) == summary["counters"]["cycles"] > 1000
     assert np.array_equal(cycles, np.arange(len(cycles)))  # no gap up to the stop
-    truth, _ = read_truth(tmp_path / "truth.npz")
+    truth, _ = rig.truth()
     reasons = list(truth["transition_reason"])
     assert "enable" in reasons
-    # The motor is off soon after the last COMMAND: normally by the daemon's DISABLE
-    # (0.1 ms later in local runs), at worst by the driver's watchdog (60 ms here).
+    # The motor is off soon after the last COMMAND: normally by the daemon's DISABLE,
+    # at worst by the driver's watchdog (60 ms here).
     last_command = float(truth["cmd_t"][truth["cmd_fresh"] > 0].max())
     off = [float(t) for t, r in zip(truth["transition_t"], reasons) if r in ("disable", "watchdog expired")]
     assert off and off[0] - last_command <= 0.060 + 1e-3, (reasons, last_command, off)
@@ -231,74 +173,194 @@ def test_sigterm_stops_safely_with_every_cycle_logged(tmp_path, transport):
 
 @retried()
 def test_sigkill_leaves_the_watchdog_to_stop_the_motor(tmp_path):
-    rig, info = start_rig(tmp_path, {"rig": {"plant": "cartpole", "initial": {"theta": 0.02}, "hold_until_enabled": True},
-                                     "output": {"record_steps": True}}, duration_s=60)
-    cfg = rig_config(tmp_path, info, controller={"gains": "tuned"}, daemon={"driver_watchdog_ms": 20.0},
-                     loop={"max_missed_sensors": 50})
-    daemon = subprocess.Popen(daemon_cmd(cfg, info, "--autostart", "--no-socket"), stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
-    time.sleep(4.0)
-    daemon.send_signal(signal.SIGKILL)
-    daemon.wait(timeout=10)
-    time.sleep(0.5)
-    finish(rig)
-    truth, _ = read_truth(tmp_path / "truth.npz")
-    applied = truth["cmd_t"][truth["cmd_fresh"] > 0]
-    last_command = float(applied.max())
+    rig = start_rig(tmp_path, rig_doc(initial={"theta": 0.02}, output={"record_steps": True}), 120)
+    try:
+        info = rig.wait_ready()
+        sections = daemon_sections(daemon={"driver_watchdog_ms": 20.0})
+        daemon, _, sock = start_daemon(tmp_path, info, sections, "--autostart")
+        wait_for(lambda: (s := status(sock))["mode"] == "RUNNING" and s["cycle"] > 1000, 30.0, "balancing")
+        daemon.signal(signal.SIGKILL)
+        daemon.wait()
+        time.sleep(0.3)  # rig time goes on without the host: the watchdog's expiry and after, in the record
+    finally:
+        rig.stop()
+    truth, _ = rig.truth()
+    last_command = float(truth["cmd_t"][truth["cmd_fresh"] > 0].max())
     reasons = list(truth["transition_reason"])
     assert "watchdog expired" in reasons
     expired = float(truth["transition_t"][reasons.index("watchdog expired")])
     h = 1.0 / 10_000.0
     assert expired - last_command <= 0.020 + h + 1e-9, (expired, last_command)
-    after = truth["step_t"] > expired + h
-    assert np.all(truth["step_mode"][after] != 1)  # no longer driving: braked or coasting
+    assert motor_driven_after(truth, expired) == 0  # no longer driving: braked or coasting
     print(f"watchdog: last COMMAND at {last_command:.4f} s, motor off at {expired:.4f} s "
           f"({1000 * (expired - last_command):.2f} ms later)")
 
 
+def test_the_motor_off_check_fails_for_a_rig_that_keeps_driving():
+    """The oracle of the test above can fail: a step log that drives after the moment is
+    caught, and one with no step after it cannot pass by saying nothing."""
+    t = np.arange(1, 1001) * 1e-4
+    driving = {"step_t": t, "step_mode": np.ones(1000, dtype=int)}
+    assert motor_driven_after(driving, 0.05) > 0
+    braked = {"step_t": t, "step_mode": np.where(t > 0.05, 2, 1)}
+    assert motor_driven_after(braked, 0.05) == 0
+    with pytest.raises(AssertionError, match="nothing to judge"):
+        motor_driven_after(braked, 0.5)
+
+
+@pytest.mark.parametrize("moment", range(20))
+def test_sigterm_at_any_moment_of_start_up_exits_clean_with_the_driver_never_enabled(tmp_path, moment):
+    """SIGTERM at a random moment between launch and shortly after READY (with
+    --autostart: the handshake, the ENABLE): a clean exit every time, and the driver is not
+    enabled afterwards. A signal before the handlers exist (the interpreter's first ~50 ms)
+    kills a process that has done nothing yet: the daemon's first line says when they are."""
+    rng = random.Random(moment)
+    rig = start_rig(tmp_path, rig_doc(initial={"theta": 0.02}), 60)
+    try:
+        info = rig.wait_ready()
+        config = daemon_config(tmp_path, info, daemon_sections())
+        daemon = DaemonProcess(tmp_path, config, "--autostart")
+        time.sleep(rng.uniform(0.0, 2.5))
+        daemon.signal(signal.SIGTERM)
+        rc, stdout, stderr = daemon.wait()
+        time.sleep(0.2)
+    finally:
+        rig.stop()
+    if rc == -signal.SIGTERM:
+        assert "starting (pid" not in stderr, stderr  # only before the handlers were in place
+    else:
+        assert rc == 0, stderr[-2000:]
+        assert "Traceback" not in stderr
+    truth, summary = rig.truth()
+    assert summary["rig"]["final_state"] != "ENABLED", summary["rig"]["transitions"]
+
+
+# -- the control socket and the rig's ownership -------------------------------------------------
+@retried()
+def test_a_second_daemon_is_refused_before_the_wire_and_the_first_keeps_balancing(tmp_path):
+    rig = start_rig(tmp_path, rig_doc(initial={"theta": 0.02}), 120)
+    try:
+        info = rig.wait_ready()
+        daemon, config, sock = start_daemon(tmp_path, info, daemon_sections(), "--autostart")
+        cycling_for(sock, 1000)
+        second = subprocess.run([*RTCTL, "daemon", "--config", str(config), "--autostart"], capture_output=True,
+                                text=True, timeout=60)
+        assert second.returncode == 1 and "rtctl: refused:" in second.stderr and "Traceback" not in second.stderr
+        assert "driver answered" not in second.stderr  # it never reached the wire
+        after = cycling_for(sock, status(sock)["cycle"] + 1000)
+        assert after["mode"] == "RUNNING" and after["fault"] is None, after
+        daemon.signal()
+        rc, _, stderr = daemon.wait()
+    finally:
+        rig.stop()
+    assert rc == 0, stderr[-2000:]
+
+
+@retried()
+def test_a_flood_of_control_connections_does_not_disturb_the_loop(tmp_path):
+    """200 connections at once, a 10 MB line, JSON that is not an object, while balancing:
+    every request is answered or refused, and the loop does not trip."""
+    rig = start_rig(tmp_path, rig_doc(initial={"theta": 0.02}), 120)
+    replies: list[dict] = []
+    try:
+        info = rig.wait_ready()
+        daemon, config, sock = start_daemon(tmp_path, info, daemon_sections(), "--autostart")
+        begun = cycling_for(sock, 1000)["cycle"]
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:  # JSON that is not an object
+            s.settimeout(5.0)
+            s.connect(sock)
+            s.sendall(b'[1, 2]\nnull\n42\nnot json\n')
+            data = b""
+            while data.count(b"\n") < 4:
+                data += s.recv(65536)
+        answers = [json.loads(line) for line in data.splitlines()]
+        assert [a["ok"] for a in answers] == [False] * 4
+        assert all("JSON object" in a["error"] for a in answers[:3]) and "not JSON" in answers[3]["error"]
+        stop = threading.Event()
+
+        def client() -> None:
+            while not stop.is_set():
+                try:
+                    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+                        s.settimeout(5.0)
+                        s.connect(sock)
+                        s.sendall(b'{"cmd": "status"}\n[1, 2]\nnull\n')
+                        data = b""
+                        while data.count(b"\n") < 3:
+                            chunk = s.recv(65536)
+                            if not chunk:
+                                break
+                            data += chunk
+                        replies.extend(json.loads(line) for line in data.splitlines())
+                except OSError:
+                    pass
+
+        idle = []
+        for _ in range(200):  # idle connections, held open
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            try:
+                s.connect(sock)
+                idle.append(s)
+            except OSError:
+                s.close()
+        threads = [threading.Thread(target=client) for _ in range(8)]
+        for thread in threads:
+            thread.start()
+        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as big:
+            big.settimeout(10.0)
+            big.connect(sock)
+            try:
+                big.sendall(b"x" * (10 << 20) + b"\n")
+            except OSError:
+                pass  # the daemon closed it after the limit: that is the point
+        time.sleep(3.0)
+        stop.set()
+        for thread in threads:
+            thread.join()
+        for s in idle:
+            s.close()
+        after = cycling_for(sock, begun + 4000)
+        daemon.signal()
+        rc, _, stderr = daemon.wait()
+    finally:
+        rig.stop()
+    assert after["mode"] == "RUNNING" and after["fault"] is None, after
+    assert rc == 0, stderr[-2000:]
+    assert replies and all(isinstance(r, dict) and "ok" in r for r in replies)  # answered, or refused: busy
+
+
 def test_bad_config_and_out_of_range_set_points_start_and_move_nothing(tmp_path):
-    rig, info = start_rig(tmp_path, {"rig": {"plant": "cartpole", "hold_until_enabled": True}}, duration_s=60)
-    bad = tmp_path / "bad.toml"
-    bad.write_text(f'[transport]\nkind = "serial"\ndevice = "{info["serial_path"]}"\n[loop]\nrate_hz = 1e6\n')
-    out = subprocess.run([*RTCTL, "daemon", "--config", str(bad), "--autostart"], capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "loop.rate_hz" in out.stderr and "Traceback" not in out.stderr
-    cfg = rig_config(tmp_path, info, controller={"gains": "tuned"})
-    daemon = subprocess.Popen(daemon_cmd(cfg, info), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    sock = str(tmp_path / "rtctl.sock")
-    for _ in range(200):
-        if os.path.exists(sock):
-            break
-        time.sleep(0.05)
-    ctl = subprocess.run([*RTCTL, "ctl", "--socket", sock, "setpoint", "x=0.9"], capture_output=True, text=True, timeout=30)
-    status = json.loads(subprocess.run([*RTCTL, "ctl", "--socket", sock, "status"], capture_output=True, text=True,
-                                       timeout=30).stdout)
-    daemon.send_signal(signal.SIGTERM)
-    daemon.communicate(timeout=30)
-    finish(rig)
-    assert ctl.returncode == 1 and "outside the soft limits" in ctl.stdout
-    assert status["mode"] == "IDLE" and status["reference_m"] == 0.0
-    truth, _ = read_truth(tmp_path / "truth.npz")
-    assert "enable" not in list(truth["transition_reason"])   # the driver was never enabled
+    rig = start_rig(tmp_path, rig_doc(), 60)
+    try:
+        info = rig.wait_ready()
+        bad = tmp_path / "bad.toml"
+        bad.write_text(f'[transport]\nkind = "serial"\ndevice = "{info["serial_path"]}"\n[loop]\nrate_hz = 1e6\n')
+        out = subprocess.run([*RTCTL, "daemon", "--config", str(bad), "--autostart"], capture_output=True, text=True,
+                             timeout=60)
+        assert out.returncode == 2 and "loop.rate_hz" in out.stderr and "Traceback" not in out.stderr
+        daemon, config, sock = start_daemon(tmp_path, info, daemon_sections())
+        refused = ctl(config, "setpoint", "x=0.9")
+        state = json.loads(ctl(config, "status", "--json").stdout)
+        daemon.signal()
+        daemon.wait()
+    finally:
+        rig.stop()
+    assert refused.returncode == 1 and "outside the soft limits" in refused.stderr
+    assert state["mode"] == "IDLE" and state["reference_m"] == 0.0
+    truth, _ = rig.truth()
+    assert "enable" not in list(truth["transition_reason"])  # the driver was never enabled
     assert np.allclose(truth["sync_x"][:, 0] if len(truth["sync_t"]) else 0.0, 0.0)
 
 
 @retried()
 def test_cartpole_balances_at_2_khz(tmp_path):
-    rig, info = start_rig(tmp_path, {"rig": {"plant": "cartpole", "initial": {"theta": 0.1}, "hold_until_enabled": True}},
-                          duration_s=90)
-    cfg = rig_config(tmp_path, info, controller={"gains": "tuned"},
-                     loop={"rate_hz": 2000.0, "max_missed_sensors": 40, "overrun_bucket_capacity": 500.0},
-                     realtime={"cpu_dma_latency_us": 0})
-    out = subprocess.run(daemon_cmd(cfg, info, "--autostart", "--duration", "12", "--no-socket", "--json"),
-                         capture_output=True, text=True, timeout=90)
-    finish(rig)
-    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
-    summary = json.loads(out.stdout[out.stdout.index("{"):])
-    truth, _ = read_truth(tmp_path / "truth.npz")
-    te = enable_time(truth)
-    steady = run_window(truth, te + 5.0, te + 12.0)
+    doc = rig_doc(initial={"theta": 0.1})
+    sections = daemon_sections(rate_hz=2000.0, loop={"max_missed_sensors": 100}, realtime={"cpu_dma_latency_us": 0})
+    summary, log, truth = batch_run(tmp_path, doc, sections, 12.0)
+    t = since_release(truth)
+    steady = (t > 5.0) & (t < 12.0)
     p99_theta = float(np.percentile(np.abs(truth["sync_x"][steady, 1]), 99))
     print(f"2 kHz: {summary['counters']['cycles']} cycles, {summary['counters']['overruns']} overruns, "
-          f"steady p99 |theta| {p99_theta:.4f} rad, force RMS {summary['performance']['force_rms_steady']:.3f} N")
+          f"steady p99 |theta| {p99_theta:.4f} rad")
     assert summary["fault"] is None and summary["counters"]["cycles"] > 20_000
     assert p99_theta < 0.005

@@ -1,0 +1,400 @@
+"""``rtctl demo``: the book's real-time experiment on the simulated rig, end to end.
+
+The HIL rig runs as its own process and the lab daemon as another (the real loop,
+link, wire and telemetry), placed on this machine's CPUs by :mod:`rtctl.placement`.
+The operator's part is played through the control socket: ``arm``, a pause, ``start``.
+
+Cart-pole (section 4.6.2, Fig. 4.34-4.36, time-compressed): the pendulum is held at
+0.1 rad and let go when the controller first drives the cart; balance; an impulse
+on the pendulum; then the cart tracks a +-0.1 m square wave. Crane (section 4.7,
+Fig. 4.38-4.40): a 0.3 m cart move, then an impulse on the payload. Each controller
+(the tuned law, then the tuned LQR peer) runs the same experiment; the table puts
+them side by side, the figures are written to ``--out``.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .harness import DaemonProcess, HarnessError, RigProcess, daemon_config
+from .placement import MachinePlan, machine_plan
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One plant's experiment: the rig's start, its scenario (times from the release),
+    the daemon's reference, how long it runs, and what 'balanced' means."""
+
+    plant: str
+    initial: dict[str, float]
+    scenario: tuple[dict[str, Any], ...]
+    reference: dict[str, Any]
+    safety: dict[str, Any]
+    duration_s: float
+    impulse_s: float
+    settle_window: tuple[float, float]    # the steady window before the impulse, from the catch
+    tracking_switches: tuple[float, ...]  # reference switch times (from the catch) to judge tracking before
+    book: str
+
+
+EXPERIMENTS: dict[str, Experiment] = {
+    "cartpole": Experiment(
+        plant="cartpole", initial={"theta": 0.1},
+        scenario=({"kind": "impulse", "at_s": 8.0, "delta_rate": 0.3},),
+        reference={"kind": "square", "amplitude_m": 0.1, "period_s": 8.0, "start_s": 12.0},
+        safety={},
+        duration_s=28.0, impulse_s=8.0, settle_window=(4.0, 8.0), tracking_switches=(16.0, 20.0, 24.0, 28.0),
+        book="section 4.6.2 (Fig. 4.34-4.36): held at 0.1 rad, released at start; impulse at 8 s; "
+             "+-0.1 m square wave from 12 s",
+    ),
+    "crane": Experiment(
+        plant="crane", initial={"theta": 0.0},
+        scenario=({"kind": "impulse", "at_s": 10.0, "delta_rate": 1.0},),
+        reference={"kind": "step", "amplitude_m": 0.3, "start_s": 1.0, "rate_limit_m_s": 0.3},
+        safety={"angle_window_rad": 1.2, "catch_angle_rad": 0.05, "catch_rate_rad_s": 0.1},
+        duration_s=18.0, impulse_s=10.0, settle_window=(6.0, 10.0), tracking_switches=(10.0, 18.0),
+        book="section 4.7 (Fig. 4.38-4.40), time-compressed: 0.3 m cart move at 1 s; impulse on the payload at "
+             "10 s (the book's 40 s)",
+    ),
+}
+
+CONTROLLERS = {"tuned": "the tuned block backstepping law", "tuned-lqr": "the tuned LQR peer"}
+
+
+@dataclass
+class RunResult:
+    """One controller's run: the figures of the table and where its files are."""
+
+    controller: str
+    balanced: bool = False
+    verdict: str = ""
+    caught_s: float | None = None
+    rms_theta: float = math.nan
+    peak_theta_after_impulse: float = math.nan
+    rms_force: float = math.nan
+    tracking_error_m: float = math.nan
+    overruns: int = 0
+    missed_sensors: int = 0
+    late_sensors: int = 0
+    sensor_latency_p99_us: float = math.nan
+    ready_s: float = math.nan
+    run_dir: str = ""
+    figure: str = ""
+    fault: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def row(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k != "extra"} | self.extra
+
+
+def _say(text: str) -> None:
+    print(f"demo: {text}", file=sys.stderr, flush=True)
+
+
+def warm_caches(exp: Experiment, controllers: list[str], plan: MachinePlan, rate_hz: float) -> float:
+    """Derive and compile what the daemon loads (kernel, estimator, cycle decision), in this
+    process, so that a first run's compiling is not mistaken for a slow start; seconds taken."""
+    from .config import config_from_mapping
+    from .loop import ControlLoop
+
+    t0 = time.monotonic()
+    for name in controllers:
+        sections = _daemon_sections(exp, name, plan, rate_hz)
+        sections.pop("realtime")
+        ControlLoop(config_from_mapping(sections), link=None)
+    return time.monotonic() - t0
+
+
+def _rig_doc(exp: Experiment, transport: str) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "rig": {"plant": exp.plant, "initial": dict(exp.initial), "hold": "until_driven", "scenario_clock": "release"},
+        "scenario": [dict(event) for event in exp.scenario],
+    }
+    doc["transport"] = {"kind": "serial"} if transport == "serial" else {"kind": "can", "interface": "udp_multicast"}
+    return doc
+
+
+def _daemon_sections(exp: Experiment, controller: str, plan: MachinePlan, rate_hz: float) -> dict[str, dict]:
+    sections = plan.loop_sections()
+    sections["loop"]["rate_hz"] = rate_hz
+    return {**sections, "rig": {"plant": exp.plant}, "controller": {"gains": controller, "force_limit_n": 6.0},
+            "reference": dict(exp.reference), "safety": dict(exp.safety),
+            # a VM stalls for ~100 ms now and then (MEASURED.md): the driver's longest
+            # watchdog rides through the shorter stalls; the loop's checks still run
+            "daemon": {"driver_watchdog_ms": 60.0}}
+
+
+def run_one(exp: Experiment, controller: str, workdir: Path, plan: MachinePlan, *, transport: str,
+            rate_hz: float, pause_s: float = 1.0) -> RunResult:
+    """The experiment with one controller: rig + daemon processes, arm, pause, start, run, stop."""
+    result = RunResult(controller)
+    workdir.mkdir(parents=True, exist_ok=True)
+    netns = transport == "udp_multicast"
+    total = exp.duration_s + 30.0
+    rig = RigProcess(workdir, _rig_doc(exp, transport), duration_s=total + 60, netns=netns,
+                     preexec=plan.rig_preexec())
+    daemon = None
+    try:
+        info = rig.wait_ready()
+        config = daemon_config(workdir, info, _daemon_sections(exp, controller, plan, rate_hz))
+        daemon = DaemonProcess(workdir, config, "--json", netns_pid=info.get("netns_pid"))
+        result.ready_s = daemon.wait_ready()
+        _say(f"{controller}: daemon ready in {result.ready_s:.2f} s; arm")
+        sock = str(workdir / "rig.sock")
+        from .ctl import send_command
+
+        _check(send_command(sock, "arm"), "arm")
+        time.sleep(pause_s)  # at human speed: the hand still holds the pendulum
+        _check(send_command(sock, "start"), "start")
+        _say(f"{controller}: start; running {exp.duration_s:g} s")
+        t_start = time.monotonic()
+        next_report = t_start + 5.0
+        while time.monotonic() - t_start < exp.duration_s + 0.5:
+            if daemon.proc.poll() is not None:
+                break
+            if time.monotonic() >= next_report:
+                status = send_command(sock, "status")
+                _say(f"{controller}: {time.monotonic() - t_start:4.0f} s  {status.get('mode')}"
+                     + (f" ({status['fault']['reason']})" if status.get("fault") else ""))
+                if status.get("mode") == "FAULT":
+                    break
+                next_report += 5.0
+            time.sleep(0.1)
+        daemon.signal()
+        rc, stdout, stderr = daemon.wait()
+    except HarnessError as exc:
+        result.verdict = f"did not run: {exc}"
+        if daemon is not None:
+            daemon.signal()
+            daemon.wait()
+        rig.stop()
+        return result
+    rig.stop()
+    summary = daemon.summary(stdout) if stdout.strip().startswith("{") else {}
+    if rc not in (0, 1) or not summary:
+        result.verdict = f"the daemon exited with {rc}: {stderr.strip().splitlines()[-1] if stderr.strip() else ''}"
+        return result
+    _judge(exp, result, summary, rig, rate_hz)
+    return result
+
+
+def _check(reply: dict[str, Any], what: str) -> None:
+    if not reply.get("ok"):
+        raise HarnessError(f"{what} refused: {reply.get('error')}")
+
+
+def _judge(exp: Experiment, result: RunResult, summary: dict[str, Any], rig: RigProcess, rate_hz: float) -> None:
+    from .telemetry import load
+
+    counters = summary.get("counters", {})
+    result.overruns = int(counters.get("overruns", 0))
+    result.missed_sensors = int(counters.get("sensors_missing", 0))
+    result.late_sensors = int(counters.get("sensors_late", 0))
+    result.run_dir = summary.get("run_dir") or ""
+    fault = summary.get("fault")
+    result.fault = None if fault is None else fault["reason"]
+    try:
+        log = load(summary["files"]["npz"])
+        truth, _ = rig.truth()
+    except (KeyError, OSError) as exc:
+        result.verdict = f"no telemetry: {exc}"
+        return
+    running = log["mode"] == 3
+    lat = log["sensor_latency_us"][np.isfinite(log["sensor_latency_us"])]
+    result.sensor_latency_p99_us = float(np.percentile(lat, 99)) if len(lat) else math.nan
+    release = float(truth["release_t"])
+    if not running.any() or not math.isfinite(release):
+        result.verdict = "never caught" + (f": {result.fault}" if result.fault else "")
+        return
+    first = int(np.flatnonzero(running)[0])
+    result.caught_s = float((log["cycle"][first] - log["cycle"][0]) / rate_hz)
+    t = truth["sync_t"] - release
+    theta, x = truth["sync_x"][:, 1], truth["sync_x"][:, 0]
+    steady = (t >= exp.settle_window[0]) & (t < exp.settle_window[1])
+    after = (t >= exp.impulse_s) & (t < exp.impulse_s + 4.0)
+    result.rms_theta = float(np.sqrt(np.mean(theta[steady] ** 2))) if steady.any() else math.nan
+    result.peak_theta_after_impulse = float(np.max(np.abs(theta[after]))) if after.any() else math.nan
+    t_log = (log["cycle"] - log["cycle"][first]) / rate_hz
+    run_rows = running & (t_log >= 0) & (t_log <= exp.duration_s)
+    result.rms_force = float(np.sqrt(np.mean(log["force_cmd"][run_rows] ** 2)))
+    errors = []
+    for switch in exp.tracking_switches:
+        window = running & (t_log > switch - 1.0) & (t_log < switch - 0.05)
+        if window.any():
+            errors.append(float(np.max(np.abs(log["est_x"][window] - log["ref"][window]))))
+    result.tracking_error_m = max(errors) if errors else math.nan
+    ran_s = float(t_log[running][-1]) if running.any() else 0.0
+    window = float(exp.safety.get("angle_window_rad", 0.6))
+    upright = bool(np.all(np.abs(theta[t >= 0]) < window)) if (t >= 0).any() else False
+    result.balanced = result.fault is None and ran_s >= exp.duration_s - 0.5 and upright
+    result.extra["log"], result.extra["truth"] = summary["files"]["npz"], str(rig.truth_path)
+    if result.balanced:
+        result.verdict = "balanced to the end"
+    elif result.fault:
+        result.verdict = f"FAULT: {result.fault}" + _timing_hint(result)
+    else:
+        result.verdict = f"stopped after {ran_s:.1f} s of {exp.duration_s:g} s" + _timing_hint(result)
+
+
+def _timing_hint(result: RunResult) -> str:
+    """Which timing figure explains a failed run, if one does."""
+    hints = []
+    if result.missed_sensors > 100:
+        hints.append(f"{result.missed_sensors} cycles without a SENSOR (SENSOR latency p99 "
+                     f"{result.sensor_latency_p99_us:.0f} us)")
+    if result.overruns > 20:
+        hints.append(f"{result.overruns} overruns")
+    return f" ({'; '.join(hints)}: this machine did not hold the loop's timing)" if hints else ""
+
+
+def figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray], log: dict[str, np.ndarray],
+           rate_hz: float, out: Path) -> str:
+    """The book's figures for one run: theta, x against its reference, force, loop lateness."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    release = float(truth["release_t"])
+    t = truth["sync_t"] - release
+    running = log["mode"] == 3
+    first = int(np.flatnonzero(running)[0]) if running.any() else 0
+    t_log = (log["cycle"] - log["cycle"][first]) / rate_hz
+    shown = (t >= -0.5) & (t <= exp.duration_s)
+    shown_log = (t_log >= -0.5) & (t_log <= exp.duration_s)
+    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    axes[0].plot(t[shown], truth["sync_x"][shown, 1], lw=0.8, label="theta (rig)")
+    axes[0].set_ylabel("theta [rad]")
+    axes[1].plot(t[shown], truth["sync_x"][shown, 0], lw=0.8, label="x (rig)")
+    axes[1].plot(t_log[shown_log], log["ref"][shown_log], lw=0.8, ls="--", color="k", label="reference")
+    axes[1].set_ylabel("x [m]")
+    axes[2].plot(t_log[shown_log], log["force_cmd"][shown_log], lw=0.5, label="commanded force")
+    axes[2].set_ylabel("F [N]")
+    axes[3].plot(t_log[shown_log], log["sync_to_command_us"][shown_log], lw=0.4, label="SYNC -> COMMAND")
+    axes[3].plot(t_log[shown_log], log["lateness_us"][shown_log], lw=0.4, label="wake-up lateness")
+    axes[3].set_yscale("symlog", linthresh=10)
+    axes[3].set_ylabel("[us]")
+    axes[3].set_xlabel("time since the catch [s]")
+    for ax in axes:
+        ax.axvline(exp.impulse_s, color="r", lw=0.6, ls=":")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    fig.suptitle(f"{exp.plant}, {CONTROLLERS.get(result.controller, result.controller)}: {result.verdict}\n"
+                 f"{exp.book}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return str(out)
+
+
+def comparison_figure(exp: Experiment, runs: list[tuple[RunResult, dict, dict]], rate_hz: float, out: Path) -> str:
+    """Both controllers on the same axes: theta, and x against the reference."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    for result, truth, log in runs:
+        t = truth["sync_t"] - float(truth["release_t"])
+        shown = (t >= -0.5) & (t <= exp.duration_s)
+        label = CONTROLLERS.get(result.controller, result.controller)
+        axes[0].plot(t[shown], truth["sync_x"][shown, 1], lw=0.8, label=label)
+        axes[1].plot(t[shown], truth["sync_x"][shown, 0], lw=0.8, label=label)
+        running = log["mode"] == 3
+        first = int(np.flatnonzero(running)[0]) if running.any() else 0
+        t_log = (log["cycle"] - log["cycle"][first]) / rate_hz
+        shown_log = (t_log >= -0.5) & (t_log <= exp.duration_s)
+        axes[2].plot(t_log[shown_log], log["force_cmd"][shown_log], lw=0.5, label=label)
+    if runs:
+        result, truth, log = runs[0]
+        running = log["mode"] == 3
+        first = int(np.flatnonzero(running)[0]) if running.any() else 0
+        t_log = (log["cycle"] - log["cycle"][first]) / rate_hz
+        shown_log = (t_log >= -0.5) & (t_log <= exp.duration_s)
+        axes[1].plot(t_log[shown_log], log["ref"][shown_log], lw=0.8, ls="--", color="k", label="reference")
+    for ax, unit in zip(axes, ("theta [rad]", "x [m]", "F [N]")):
+        ax.set_ylabel(unit)
+        ax.axvline(exp.impulse_s, color="r", lw=0.6, ls=":")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("time since the catch [s]")
+    fig.suptitle(f"{exp.plant}: the tuned law and the LQR peer on the same experiment\n{exp.book}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return str(out)
+
+
+TABLE_ROWS = (
+    ("caught", lambda r: "-" if r.caught_s is None else f"at {r.caught_s:.2f} s"),
+    ("RMS theta, steady [rad]", lambda r: f"{r.rms_theta:.2e}"),
+    ("peak |theta| after the impulse [rad]", lambda r: f"{r.peak_theta_after_impulse:.4f}"),
+    ("RMS force [N]", lambda r: f"{r.rms_force:.3f}"),
+    ("tracking error [mm]", lambda r: f"{1000 * r.tracking_error_m:.1f}"),
+    ("overruns", lambda r: str(r.overruns)),
+    ("missed SENSORs (late)", lambda r: f"{r.missed_sensors} ({r.late_sensors})"),
+    ("SENSOR latency p99 [us]", lambda r: f"{r.sensor_latency_p99_us:.0f}"),
+    ("daemon ready [s]", lambda r: f"{r.ready_s:.2f}"),
+    ("verdict", lambda r: r.verdict),
+)
+
+
+def format_table(results: list[RunResult]) -> str:
+    """The runs side by side."""
+    heads = [CONTROLLERS.get(r.controller, r.controller) for r in results]
+    width = max(len(name) for name, _ in TABLE_ROWS) + 2
+    cols = [max(len(h), *(len(fmt(r)) for _, fmt in TABLE_ROWS)) + 2 for h, r in zip(heads, results)]
+    lines = [" " * width + "".join(h.ljust(c) for h, c in zip(heads, cols))]
+    for name, fmt in TABLE_ROWS:
+        lines.append(name.ljust(width) + "".join(fmt(r).ljust(c) for r, c in zip(results, cols)))
+    return "\n".join(line.rstrip() for line in lines)
+
+
+def run_demo(plant: str = "cartpole", controller: str = "both", transport: str = "serial", rate_hz: float = 1000.0,
+             out: str | Path = "demo", pause_s: float = 1.0) -> tuple[list[RunResult], dict[str, Any]]:
+    """The whole demo: every controller's run, its figures, the table; (results, report)."""
+    import json
+
+    from .telemetry import load
+
+    exp = EXPERIMENTS[plant]
+    controllers = list(CONTROLLERS) if controller == "both" else [controller]
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    plan = machine_plan()
+    _say(f"{plant}: {exp.book}")
+    _say(f"placement: {plan.describe()}")
+    t0 = time.monotonic()
+    compiled = warm_caches(exp, controllers, plan, rate_hz)
+    if compiled > 2.0:
+        _say(f"compiled the controllers in {compiled:.1f} s (first run only: cached for the next)")
+    results, runs = [], []
+    for name in controllers:
+        work = out / f"{plant}-{name}"
+        shutil.rmtree(work, ignore_errors=True)
+        _say(f"{name}: starting the HIL rig ({transport}) and the daemon")
+        result = run_one(exp, name, work, plan, transport=transport, rate_hz=rate_hz, pause_s=pause_s)
+        if "log" in result.extra:
+            log = load(result.extra["log"])
+            with np.load(result.extra["truth"]) as f:
+                truth = {k: f[k] for k in f.files if k != "summary_json"}
+            result.figure = figure(exp, result, truth, log, rate_hz, out / f"{plant}-{name}.png")
+            runs.append((result, truth, log))
+        _say(f"{name}: {result.verdict}")
+        results.append(result)
+    report = {"plant": plant, "experiment": exp.book, "placement": plan.describe(), "transport": transport,
+              "rate_hz": rate_hz, "wall_s": time.monotonic() - t0, "compile_s": compiled,
+              "runs": [r.row() for r in results]}
+    if len(runs) > 1:
+        report["comparison_figure"] = comparison_figure(exp, runs, rate_hz, out / f"{plant}-comparison.png")
+    (out / f"{plant}-demo.json").write_text(json.dumps(report, indent=1, default=str))
+    return results, report

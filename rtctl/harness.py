@@ -1,0 +1,191 @@
+"""The simulated rig and the lab daemon as real processes, for ``rtctl demo`` and the tests.
+
+The HIL rig (``python -m hil``) and the daemon (``python -m rtctl.cli daemon``) are
+started as the user would start them, and meet only on the wire: a pty, or python-can's
+udp_multicast inside the rig's private network namespace (the daemon then joins it
+through ``python -m hil.netns --join``). Nothing here imports ``hil``: the rig is a
+program, its results a ``.npz`` and a JSON file.
+
+Readiness is awaited, never slept for: the rig writes its ``--ready-file``; the daemon
+sends systemd's ``READY=1`` to the ``NOTIFY_SOCKET`` this harness binds for it, exactly
+as it would under ``Type=notify``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+
+# Every process started here and not yet waited for: a test's teardown kills what is left
+# (a failed assertion must not leave a daemon or a rig running).
+LIVE: set[subprocess.Popen] = set()
+
+
+def kill_leftovers() -> None:
+    """Kill every process this harness started that is still running."""
+    for proc in list(LIVE):
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        LIVE.discard(proc)
+
+
+class HarnessError(RuntimeError):
+    """A process did not come up (or died); the message says which and how."""
+
+
+def _write_toml(path: Path, doc: dict[str, Any]) -> Path:
+    import tomli_w
+
+    path.write_text(tomli_w.dumps(doc))
+    return path
+
+
+class RigProcess:
+    """``python -m hil`` on a config written from ``doc``; ``wait_ready`` gives its connect info."""
+
+    def __init__(self, workdir: Path, doc: dict[str, Any], *, duration_s: float, netns: bool = False,
+                 preexec: Callable[[], None] | None = None, name: str = "hil") -> None:
+        self.workdir = workdir
+        self.truth_path = workdir / f"{name}-truth.npz"
+        self.summary_path = workdir / f"{name}-summary.json"
+        doc = {**doc, "output": {**doc.get("output", {}), "truth": str(self.truth_path),
+                                 "summary": str(self.summary_path)}}
+        self.config_path = _write_toml(workdir / f"{name}.toml", doc)
+        self.ready_file = workdir / f"{name}-ready.json"
+        self.log_path = workdir / f"{name}.log"
+        cmd = [sys.executable, "-m", "hil", "-c", str(self.config_path), "--ready-file", str(self.ready_file),
+               "--duration", str(duration_s), "--quiet"]
+        if netns:
+            cmd.append("--netns")
+        self._log = open(self.log_path, "w")
+        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, preexec_fn=preexec)
+        LIVE.add(self.proc)
+        self.info: dict[str, Any] = {}
+
+    def wait_ready(self, timeout_s: float = 120.0) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.ready_file.exists():
+                self.info = json.loads(self.ready_file.read_text())
+                return self.info
+            if self.proc.poll() is not None:
+                raise HarnessError(f"the HIL rig exited ({self.proc.returncode}) before it was ready: "
+                                   f"{self.log_path.read_text()[-800:]}")
+            time.sleep(0.02)
+        raise HarnessError(f"the HIL rig was not ready within {timeout_s:g} s (see {self.log_path})")
+
+    def release(self) -> None:
+        """The hand lets go of the held plant (SIGUSR1)."""
+        self.proc.send_signal(signal.SIGUSR1)
+
+    def stop(self, timeout_s: float = 30.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        finally:
+            LIVE.discard(self.proc)
+            self._log.close()
+
+    def truth(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """The rig's ground truth (``hil.truth``'s arrays) and its summary."""
+        with np.load(self.truth_path) as data:
+            arrays = {name: data[name] for name in data.files if name != "summary_json"}
+            summary = json.loads(str(data["summary_json"]))
+        return arrays, summary
+
+
+def transport_section(info: dict[str, Any]) -> dict[str, Any]:
+    """The daemon's [transport] for a rig's connect info."""
+    if info["transport"] == "serial":
+        return {"kind": "serial", "interface": "serial", "device": info["serial_path"]}
+    return {"kind": "can", "interface": info["interface"], "channel": info["channel"], "port": info["port"]}
+
+
+class DaemonProcess:
+    """``rtctl daemon`` on ``config_path``; readiness through a NOTIFY_SOCKET of ours."""
+
+    def __init__(self, workdir: Path, config_path: Path, *args: str, netns_pid: int | None = None,
+                 preexec: Callable[[], None] | None = None, env: dict[str, str] | None = None,
+                 name: str = "daemon") -> None:
+        self.workdir = workdir
+        self.notify_path = workdir / f"{name}-notify.sock"
+        self.notify_path.unlink(missing_ok=True)
+        self._notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self._notify.bind(str(self.notify_path))
+        cmd = [sys.executable, "-m", "rtctl.cli", "daemon", "--config", str(config_path), *args]
+        if netns_pid:
+            cmd = [sys.executable, "-m", "hil.netns", "--join", str(netns_pid), "--", *cmd]
+        self.stdout_path, self.stderr_path = workdir / f"{name}.out", workdir / f"{name}.err"
+        self._out, self._err = open(self.stdout_path, "w"), open(self.stderr_path, "w")
+        self.started = time.monotonic()
+        self.proc = subprocess.Popen(cmd, stdout=self._out, stderr=self._err, preexec_fn=preexec,
+                                     env={**os.environ, **(env or {}), "NOTIFY_SOCKET": str(self.notify_path)})
+        LIVE.add(self.proc)
+        self.notifications: list[str] = []
+
+    def wait_ready(self, timeout_s: float = 120.0) -> float:
+        """Seconds from launch to READY=1; HarnessError if the daemon exits or times out first."""
+        deadline = time.monotonic() + timeout_s
+        self._notify.settimeout(0.05)
+        while time.monotonic() < deadline:
+            try:
+                message = self._notify.recv(4096).decode(errors="replace")
+            except socket.timeout:
+                if self.proc.poll() is not None:
+                    raise HarnessError(f"the daemon exited ({self.proc.returncode}) before it was ready: "
+                                       f"{self.stderr()[-800:]}") from None
+                continue
+            self.notifications.append(message)
+            if "READY=1" in message.split("\n"):
+                return time.monotonic() - self.started
+        raise HarnessError(f"the daemon was not ready within {timeout_s:g} s: {self.stderr()[-800:]}")
+
+    def stderr(self) -> str:
+        self._err.flush()
+        return self.stderr_path.read_text()
+
+    def signal(self, signum: int = signal.SIGTERM) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signum)
+
+    def wait(self, timeout_s: float = 60.0) -> tuple[int, str, str]:
+        """(exit status, stdout, stderr) once the daemon has exited."""
+        try:
+            rc = self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rc = self.proc.wait()
+        LIVE.discard(self.proc)
+        for stream in (self._out, self._err):
+            stream.close()
+        self._notify.close()
+        self.notify_path.unlink(missing_ok=True)
+        return rc, self.stdout_path.read_text(), self.stderr_path.read_text()
+
+    def summary(self, stdout: str) -> dict[str, Any]:
+        """The ``--json`` summary: stdout is exactly one JSON object."""
+        return json.loads(stdout)
+
+
+def daemon_config(workdir: Path, info: dict[str, Any], sections: dict[str, dict[str, Any]],
+                  name: str = "rig") -> Path:
+    """A rig config for the daemon against the rig of ``info``, with ``sections`` merged in."""
+    doc: dict[str, dict[str, Any]] = {
+        "transport": transport_section(info), "telemetry": {"path": str(workdir / f"{name}-runs")},
+        "daemon": {"socket": str(workdir / f"{name}.sock")},
+    }
+    for key, table in sections.items():
+        doc[key] = {**doc.get(key, {}), **table}
+    return _write_toml(workdir / f"{name}.toml", doc)
