@@ -22,7 +22,7 @@ import numpy as np
 
 from plants import codegen
 from plants.base import Plant
-from plants.numeric import compiled_plant, plant_module_key
+from plants.numeric import compiled_plant, plant_module_key, plant_module_name
 
 from .layout import KernelLayout
 
@@ -139,15 +139,25 @@ def _generate(plant: Plant, values: list[float], kind: str) -> str:
     return kernel_source(plant, derive_law(plant), values)
 
 
-def load_kernel(plant: Plant, params: dict[str, float] | None = None, kind: str = "backstepping") -> Kernel:
-    """The compiled kernel of ``kind`` for ``plant`` with parameter overrides ``params``."""
+def load_kernel(plant: Plant, params: dict[str, float] | None = None, kind: str = "backstepping",
+                progress: Callable[[str], None] | None = None) -> Kernel:
+    """The compiled kernel of ``kind`` for ``plant`` with parameter overrides ``params``.
+
+    ``progress(what)`` is called before each step of a cache miss (deriving the plant's
+    equations, deriving the law, generating the code); a cached kernel never calls it,
+    so a caller that was called knows that the Numba compile of the new module's
+    functions is still to come, at their first call."""
     if kind not in KINDS:
         raise ValueError(f"controller kind must be one of {', '.join(KINDS)}, not {kind!r}")
     values = plant.param_vector(params)
+    if progress is not None and not (codegen.cache_dir() / f"{plant_module_name(plant)}.py").exists():
+        progress(f"deriving the {plant.name} equations of motion (sympy)")
     compiled_plant(plant)  # the kernel module imports the plant's compiled rhs by name
     key = kernel_key(plant, values, kind)
     module = codegen.import_cached_module(_PREFIX, key)
     if module is None:
+        if progress is not None:
+            progress(f"deriving the {'LQR peer' if kind == 'lqr' else 'control law'} and generating its code (sympy)")
         module = codegen.load_generated_module(_PREFIX, key, _generate(plant, values, kind))
     layout = KernelLayout(n=plant.n, n1=plant.n1, n2=plant.n2, m=len(plant.input_names), lqr=kind == "lqr")
     return Kernel(plant=plant, module=module, layout=layout, params=np.array(values, dtype=np.float64), kind=kind)
