@@ -1,8 +1,13 @@
 """``python -m hil`` / ``rtctl hil``: start the simulated rig on a bus or a pty.
 
-Wiring only: parse the arguments, load the config, enter a private network
-namespace if asked, build the rig and its endpoint, announce where to
-connect, serve, write the results.
+Wiring only: parse the arguments, load the config, check the output paths,
+enter a private network namespace if asked, build the rig and its endpoint,
+announce where to connect, serve, write the results.
+
+Exit status (the same convention as ``rtctl``): 0 done; 1 refused (the
+transport or the network namespace could not be had), the reason on stderr;
+2 usage or configuration error (a bad option or key, an output path that
+cannot be written), one line on stderr before any work.
 """
 
 from __future__ import annotations
@@ -31,12 +36,31 @@ udp_multicast (in a private network namespace with --netns), socketcan (vcan0),
 or a pseudo-terminal (the controller opens the printed slave path with pyserial).
 On start it prints one line saying where to connect (and writes it as JSON with
 --ready-file). SIGTERM / SIGINT stop it cleanly and write the results.
-See docs/hil.md; config keys: --help-config."""
+See docs/hil.md; config keys: --help-config.
+
+Exit status: 0 done; 1 refused (the transport or the network namespace could
+not be had); 2 usage or configuration error."""
+
+EXIT_REFUSED = 1
+EXIT_USAGE = 2
+DEFAULT_PROG = "python -m hil"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m hil", description=_DESCRIPTION,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+class _HelpFormatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown where there is one to show (not None, not a flag's False); the
+    description kept as written. (rtctl.cli has the same for its own commands.)"""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text.lower() or action.default is None or action.default is argparse.SUPPRESS \
+                or action.nargs == 0 or not action.option_strings:
+            return text
+        return text + " (default: %(default)s)"
+
+
+def build_parser(prog: str = DEFAULT_PROG) -> argparse.ArgumentParser:
+    """The rig's options; ``prog`` is how it was started (``rtctl hil`` or ``python -m hil``)."""
+    parser = argparse.ArgumentParser(prog=prog, description=_DESCRIPTION, formatter_class=_HelpFormatter)
     parser.add_argument("-c", "--config", metavar="TOML", help="rig config (default: the book's cart-pole on "
                         "udp_multicast 239.74.163.2:43113, node 0)")
     parser.add_argument("--ready-file", metavar="PATH", help="write the connection info as JSON here once ready")
@@ -123,8 +147,8 @@ def serve(config: HilConfig, args: argparse.Namespace) -> int:
         try:
             enter_private_netns()  # before any socket exists, so the bus lives in the namespace
         except NetnsError as exc:
-            print(f"hil: {exc}", file=sys.stderr)
-            return 1
+            print(f"{_prog(args)}: error: {exc}", file=sys.stderr)
+            return EXIT_REFUSED
         netns_pid = os.getpid()
 
     if args.ready_file:
@@ -140,8 +164,9 @@ def serve(config: HilConfig, args: argparse.Namespace) -> int:
     except OSError as exc:
         reason = " (this kernel has no CAN: use interface = 'udp_multicast' with --netns)" \
             if config.transport.interface == "socketcan" else ""
-        print(f"hil: cannot open the {config.transport.kind} transport: {exc}{reason}", file=sys.stderr)
-        return 1
+        print(f"{_prog(args)}: error: cannot open the {config.transport.kind} transport: {exc}{reason}",
+              file=sys.stderr)
+        return EXIT_REFUSED
 
     stop = {"flag": False}
 
@@ -181,9 +206,32 @@ def serve(config: HilConfig, args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``python -m hil`` and ``rtctl hil``; returns the exit status."""
-    args = build_parser().parse_args(argv)
+def _prog(args: argparse.Namespace) -> str:
+    return getattr(args, "prog", DEFAULT_PROG)
+
+
+def output_path_problem(path: str) -> str | None:
+    """Why the rig could not write a file at ``path`` (its parent directories are created
+    when missing), or None: checked before the rig starts, not after the run."""
+    target = Path(path)
+    if target.is_dir():
+        return "is a directory; give a file name in it"
+    ancestor = target.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        return f"{ancestor} is not a directory"
+    if not os.access(ancestor, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)) \
+            or os.statvfs(ancestor).f_flag & os.ST_RDONLY:
+        return "not writable here; choose another place"
+    return None
+
+
+def main(argv: list[str] | None = None, prog: str = DEFAULT_PROG) -> int:
+    """Entry point of ``python -m hil`` and ``rtctl hil`` (``prog`` says which, for help and errors);
+    returns the exit status."""
+    args = build_parser(prog).parse_args(argv)
+    args.prog = prog
     if args.help_config:
         print(describe_keys())
         return 0
@@ -198,6 +246,12 @@ def main(argv: list[str] | None = None) -> int:
         config = _apply_overrides(config, args)
         check_config(config)  # again: the overrides may combine badly with the file
     except ConfigError as exc:
-        print(f"hil: config error: {exc}", file=sys.stderr)
-        return 2
+        print(f"{prog}: error: config: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    for what, path in (("--ready-file", args.ready_file), ("--truth / output.truth", config.output.truth),
+                       ("--summary / output.summary", config.output.summary)):
+        problem = output_path_problem(path) if path else None
+        if problem:
+            print(f"{prog}: error: {what} {path}: {problem}", file=sys.stderr)
+            return EXIT_USAGE
     return serve(config, args)

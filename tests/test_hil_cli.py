@@ -1,0 +1,62 @@
+"""The HIL rig's command line follows rtctl's convention: usage and configuration errors exit 2
+with one line on stderr (output paths checked before the rig starts), refusals exit 1 with the
+reason; its help and errors name the command it was started as."""
+
+import subprocess
+import sys
+
+import pytest
+
+import hil.cli
+from hil.cli import build_parser, main
+from hil.netns import in_private_netns
+
+
+def test_help_names_the_command_it_was_started_as():
+    assert build_parser("rtctl hil").format_usage().startswith("usage: rtctl hil ")
+    assert build_parser().format_usage().startswith("usage: python -m hil ")
+    own = subprocess.run([sys.executable, "-m", "hil", "--help"], capture_output=True, text=True, timeout=60)
+    assert own.returncode == 0 and own.stdout.startswith("usage: python -m hil ")
+    assert "(default: 10.0)" in own.stdout and "(default: None)" not in own.stdout
+
+
+def test_config_error_exits_2_with_one_line(tmp_path, capsys):
+    path = tmp_path / "hil.toml"
+    path.write_text("[faults]\ntx_loss_rate = 2.0\n")
+    assert main(["--config", str(path)], prog="rtctl hil") == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rtctl hil: error: ") and "faults.tx_loss_rate" in err and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("option", ["--truth", "--summary", "--ready-file"])
+@pytest.mark.parametrize("where,needle", [("{tmp}/file/out.x", "is not a directory"), ("{tmp}", "is a directory")])
+def test_output_paths_are_checked_before_the_rig_starts(tmp_path, monkeypatch, capsys, option, where, needle):
+    (tmp_path / "file").write_text("")
+    monkeypatch.setattr(hil.cli, "serve", lambda *a: pytest.fail("the rig started before its outputs were checked"))
+    assert main([option, where.format(tmp=tmp_path)], prog="rtctl hil") == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"rtctl hil: error: {option}") and needle in err and err.count("\n") == 1
+
+
+def test_the_configs_output_paths_are_checked_too(tmp_path, monkeypatch, capsys):
+    (tmp_path / "file").write_text("")
+    path = tmp_path / "hil.toml"
+    path.write_text(f'[output]\nsummary = "{tmp_path}/file/rig.json"\n')
+    monkeypatch.setattr(hil.cli, "serve", lambda *a: pytest.fail("the rig started before its outputs were checked"))
+    assert main(["--config", str(path)]) == 2
+    assert "output.summary" in capsys.readouterr().err
+
+
+def test_an_output_path_in_a_new_directory_is_fine(tmp_path, monkeypatch):
+    """The rig creates missing parent directories of its outputs, so those are not refused."""
+    monkeypatch.setattr(hil.cli, "serve", lambda *a: 0)
+    assert main(["--truth", str(tmp_path / "new" / "truth.npz")]) == 0
+
+
+def test_a_refusal_exits_1_with_the_reason(capsys):
+    """The default config is udp_multicast, which the rig opens only inside a private network namespace."""
+    if in_private_netns():
+        pytest.skip("this process is in a private network namespace: the rig would serve, not refuse")
+    assert main(["--duration", "0.5", "--quiet"], prog="rtctl hil") == 1
+    err = capsys.readouterr().err
+    assert err.startswith("rtctl hil: error: cannot open the can transport") and "--netns" in err
