@@ -1,13 +1,19 @@
 """The ``rtctl`` command line: wiring only; the work is done by the modules it calls.
 
-Bad input gives one line ``rtctl: error: ...`` and exit status 2, never a traceback.
+One convention for every command: bad usage or configuration gives one line
+``rtctl: error: ...`` on stderr and exit status 2 (before any work: output paths
+are checked first); a request that is refused, or a run that fails what it was
+asked to do (``rtctl sim`` that does not converge), exits 1 with the reason on
+stderr, and its result still on stdout (JSON with ``--json``). Never a traceback.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
+import time
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -15,11 +21,59 @@ import plants
 
 EXAMPLE_RIG_CONFIG = Path(__file__).parent / "examples" / "rig-cartpole.toml"
 
+EXIT_REFUSED = 1
 EXIT_USAGE = 2
+
+# rtctl.sim's DEFAULT_TOLERANCE and DEFAULT_VELOCITY_TOLERANCE, restated so that --help
+# shows them without importing numpy and Numba (a test keeps the two equal).
+DEFAULT_POSITION_TOL = 0.01
+DEFAULT_VELOCITY_TOL = 0.05
+
+# What matplotlib writes (Figure.savefig infers the format from the suffix).
+IMAGE_SUFFIXES = (".png", ".pdf", ".svg", ".svgz", ".jpg", ".jpeg", ".tif", ".tiff", ".webp", ".eps", ".ps")
 
 
 class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Every sub-command's ``--help``: the defaults shown, unless the help already says its
+    default or there is none to show (None, a flag's False)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        if "default" in text.lower() or action.default is None or action.default is argparse.SUPPRESS \
+                or action.nargs == 0 or not action.option_strings:  # flags, positionals: nothing to show
+            return text
+        return text + " (default: %(default)s)"
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("rtctl")
+    except PackageNotFoundError:  # pragma: no cover - run from a source tree without installing
+        return "unknown (not installed)"
+
+
+def check_output_path(path: str, option: str, *, image: bool = False) -> None:
+    """Raise :class:`CliError` unless ``path`` can be written as a file: run before the work
+    it is the output of, so a typo costs nothing."""
+    target = Path(path)
+    if target.is_dir():
+        raise CliError(f"{option} {path}: is a directory; give a file name in it")
+    if image and target.suffix.lower() not in IMAGE_SUFFIXES:
+        raise CliError(f"{option} {path}: give an image file name ending in .png, .pdf or .svg")
+    parent = target.parent
+    if not parent.exists():
+        raise CliError(f"{option} {path}: directory {parent} does not exist; create it first")
+    if not parent.is_dir():
+        raise CliError(f"{option} {path}: {parent} is not a directory")
+    if not os.access(parent, os.W_OK) or (target.exists() and not os.access(target, os.W_OK)) \
+            or os.statvfs(parent).f_flag & os.ST_RDONLY:
+        raise CliError(f"{option} {path}: not writable here; choose another place")
 
 
 def _positive_float(text: str) -> float:
@@ -42,6 +96,25 @@ def _limits(text: str) -> tuple[float, ...]:
     return values
 
 
+class _Tolerances(tuple):
+    """``--tol POS,VEL`` (or one value for every state); printed as it is written."""
+
+    def __str__(self) -> str:
+        return ",".join(f"{v:g}" for v in self)
+
+
+def _tolerances(text: str) -> _Tolerances:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers") from None
+    if not all(v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: tolerances must be > 0")
+    if len(values) not in (1, 2):
+        raise argparse.ArgumentTypeError(f"{text!r}: give POSITIONS,VELOCITIES (e.g. 0.01,0.05) or one value")
+    return _Tolerances(values * 2 if len(values) == 1 else values)
+
+
 def _progress_bar(total: int, desc: str):
     """A tqdm bar on stderr that shows itself only on a terminal and for long runs."""
     from tqdm import tqdm
@@ -51,7 +124,7 @@ def _progress_bar(total: int, desc: str):
 
 # -- sim ----------------------------------------------------------------------------------
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from .sim import SimRequest, format_summary, parse_ic, plot, run, summarize
+    from .sim import SimRequest, format_summary, parse_assignments, parse_ic, plot, run, summarize
 
     if args.list:
         for name in plants.NAMES:
@@ -65,12 +138,17 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         raise CliError(f"unknown plant {args.plant!r}; choose one of: {', '.join(plants.NAMES)}")
     try:
         ic = parse_ic(args.ic or "")
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+        plant_params = parse_assignments(args.plant_param or "", "--plant-param")
+        plants.get(args.plant).param_vector(plant_params)  # names and values, before any work
+    except (KeyError, ValueError) as exc:
+        raise CliError(str(exc).strip("'\"")) from None
+    if args.plot:
+        check_output_path(args.plot, "--plot", image=True)
     request = SimRequest(
         plant=args.plant, gains=args.gains, ic=ic, duration_s=args.duration, rate_hz=args.rate,
         mode=args.mode, delay_steps=(1 if args.digital else 0) if args.delay_steps is None else args.delay_steps,
-        input_limit=args.input_limit, unlimited=args.no_limit, tolerance=args.tol, digital=args.digital,
+        input_limit=args.input_limit, unlimited=args.no_limit, tolerance=args.tol[0], velocity_tolerance=args.tol[1],
+        digital=args.digital, plant_params=plant_params,
     )
     if request.delay_steps < 0:
         raise CliError("--delay-steps must be >= 0")
@@ -85,23 +163,37 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         bar.n = done
         bar.refresh()
 
+    started = time.perf_counter()
+
+    def stage(what: str) -> None:
+        print(f"rtctl: first run of this kernel: {what} ...", file=sys.stderr, flush=True)
+
     try:
-        plant, gains, result = run(request, progress=progress)
+        sim = run(request, progress=progress, stage=stage)
     except (KeyError, ValueError) as exc:
         raise CliError(str(exc).strip("'\"")) from None
     finally:
         if bar is not None:
             bar.close()
-    summary = summarize(plant, gains, result, request)
+    if sim.cold:
+        print(f"rtctl: derived, compiled and ran in {time.perf_counter() - started:.1f} s; later runs load the "
+              f"kernel from the cache", file=sys.stderr, flush=True)
+    summary = summarize(sim, request)
     if args.plot:
-        plot(plant, result, args.plot)
+        try:
+            plot(sim.plant, sim.result, args.plot)
+        except OSError as exc:
+            raise CliError(f"--plot {args.plot}: cannot write it: {exc.strerror or exc}") from None
         summary["plot"] = args.plot
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
-        print(format_summary(summary, plant))
+        print(format_summary(summary, sim.plant))
         if args.plot:
             print(f"plot         {args.plot}")
+    if not summary["converged"]:
+        print(f"rtctl: sim {args.plant}: did not converge: {summary['why']}", file=sys.stderr)
+        return EXIT_REFUSED
     return 0
 
 
@@ -237,12 +329,15 @@ def _cmd_ctl(args: argparse.Namespace) -> int:
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
+    check_output_path(args.out, "--out", image=True)
     from .plot import plot_log
 
     try:
         print(plot_log(args.log, args.out))
     except (FileNotFoundError, ValueError, KeyError) as exc:
-        raise CliError(str(exc)) from None
+        raise CliError(str(exc).strip("'\"")) from None
+    except OSError as exc:
+        raise CliError(f"{args.log}: cannot read or write: {exc.strerror or exc}") from None
     return 0
 
 
@@ -251,7 +346,7 @@ def _cmd_hil(args: argparse.Namespace) -> int:
         from hil.cli import main as hil_main
     except ImportError:
         raise CliError("the HIL rig is not available in this build") from None
-    return hil_main(args.hil_args)
+    return hil_main(args.hil_args, prog="rtctl hil")
 
 
 # -- profile ------------------------------------------------------------------------------
@@ -301,6 +396,23 @@ def _cmd_bench(args: argparse.Namespace) -> int:
                                   progress=None if args.json else lambda n: print(f"  timing {n} ...", file=sys.stderr))
         print(json.dumps(result, indent=2) if args.json else format_kernel_bench(result))
         return 0
+    if args.what == "startup":
+        from .bench import format_startup_bench, run_startup_bench
+
+        names = args.plants.split(",") if args.plants else ["cartpole"]
+        unknown = [n for n in names if n not in plants.NAMES]
+        if unknown:
+            raise CliError(f"unknown plant {unknown[0]!r}; choose from: {', '.join(plants.NAMES)}")
+        if args.repeats < 1:
+            raise CliError("--repeats must be at least 1")
+        try:
+            result = run_startup_bench(names, repeats=args.repeats, progress=None if args.json else lambda n: print(
+                f"  rtctl sim {n}: cold, then {args.repeats} warm ...", file=sys.stderr))
+        except RuntimeError as exc:
+            print(f"rtctl: bench startup: {exc}", file=sys.stderr)
+            return EXIT_REFUSED
+        print(json.dumps(result, indent=2) if args.json else format_startup_bench(result))
+        return 0
     if args.what == "protocol":
         try:
             from firmware_protocol.bench import format_protocol_bench, run_protocol_bench
@@ -316,17 +428,29 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rtctl",
         description="Real-time block backstepping controller for underactuated lab rigs.",
+        epilog="Exit status: 0 done; 1 refused, or the run failed what it was asked (the reason on stderr); "
+               "2 usage or configuration error.",
+        formatter_class=HelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
-    sim = sub.add_parser("sim", help="simulate a plant's closed loop offline",
-                         description="Simulate the block backstepping closed loop of one of the book's plants.")
+    def add(name: str, **kwargs) -> argparse.ArgumentParser:
+        return sub.add_parser(name, formatter_class=HelpFormatter, **kwargs)
+
+    sim = add("sim", help="simulate a plant's closed loop offline",
+              description="Simulate the block backstepping (or LQR) closed loop of one of the book's plants and "
+                          "say what happened: converged (every position and velocity within its tolerance to the "
+                          "end, and never outside the plant's state limits, e.g. the cart's rail), when, peaks, "
+                          "and why not. Exit status 1 when the run did not converge.")
     sim.add_argument("plant", nargs="?", help=f"one of: {', '.join(plants.NAMES)}")
     sim.add_argument("--list", action="store_true", help="list the plants with their state names")
-    sim.add_argument("--gains", default="book", help="'book' (the case study's), 'tuned' or 'tuned-lqr' (shipped by rtctl tune), or a controller file")
+    sim.add_argument("--gains", help="'tuned' or 'tuned-lqr' (the controller files rtctl tune wrote, shipped in "
+                                     "rtctl/tuned/), 'book' (the case study's), or a controller file "
+                                     "(default: tuned where it ships, else book)")
     sim.add_argument("--ic", help="initial condition overrides, e.g. theta=0.2,x_dot=0 (others: the book's)")
     sim.add_argument("--duration", type=_positive_float, help="simulated seconds (default: the book's span)")
-    sim.add_argument("--rate", type=_positive_float, default=1000.0, help="control rate in Hz (default 1000)")
+    sim.add_argument("--rate", type=_positive_float, default=1000.0, help="control rate in Hz")
     sim.add_argument("--mode", choices=("zoh", "continuous"), default="zoh",
                      help="zoh: digital loop with zero-order hold; continuous: ideal continuous-time law")
     sim.add_argument("--delay-steps", type=int, help="transport delay in control periods (zoh; default 0, 1 with --digital)")
@@ -334,12 +458,18 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the controller sees 2048-count encoders through a Kalman filter (with 1 period of delay)")
     sim.add_argument("--input-limit", type=_limits, help="clamp of each physical input (default: the plant's)")
     sim.add_argument("--no-limit", action="store_true", help="no input clamp at all")
-    sim.add_argument("--tol", type=_positive_float, default=1e-2, help="convergence tolerance on every state")
-    sim.add_argument("--plot", metavar="PNG", help="write states and input versus time to this PNG")
+    sim.add_argument("--plant-param", metavar="NAME=VALUE,...",
+                     help="simulate a plant with other parameters than the controller's model (model mismatch), "
+                          "e.g. m=0.1425; the names are the plant's parameters")
+    sim.add_argument("--tol", type=_tolerances, metavar="POS,VEL",
+                     default=_Tolerances((DEFAULT_POSITION_TOL, DEFAULT_VELOCITY_TOL)),
+                     help="convergence tolerance of the positions (m, rad) and of the velocities (m/s, rad/s); "
+                          "one value: every state")
+    sim.add_argument("--plot", metavar="PNG", help="write states and input versus time to this image")
     sim.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     sim.set_defaults(func=_cmd_sim)
 
-    tune = sub.add_parser("tune", help="design gains with a certificate (or the LQR peer)",
+    tune = add("tune", help="design gains with a certificate (or the LQR peer)",
                           description="Search the law's gains for the largest region of attraction under the "
                                       "input limit, and certify them: structure, zero dynamics, psi, region.")
     tune.add_argument("plant", help=f"one of: {', '.join(plants.NAMES)}")
@@ -355,13 +485,13 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--json", action="store_true", help="print the certificate as JSON")
     tune.set_defaults(func=_cmd_tune)
 
-    report = sub.add_parser("report", help="regenerate docs/case-studies.md and its plots",
+    report = add("report", help="regenerate docs/case-studies.md and its plots",
                             description="Run the book's gains, the tuned gains and the LQR peer on every plant "
                                         "and write the case studies with plots.")
     report.add_argument("--out", default="docs", help="directory for case-studies.md (default: docs)")
     report.set_defaults(func=_cmd_report)
 
-    daemon = sub.add_parser("daemon", help="the lab daemon: run the rig's control loop",
+    daemon = add("daemon", help="the lab daemon: run the rig's control loop",
                             description="Run the control loop against the driver (or the HIL rig) with a local "
                                         "control socket; SIGTERM/SIGINT stop safely.")
     daemon.add_argument("--config", help="rig configuration (TOML; examples in rtctl/examples/)")
@@ -372,7 +502,7 @@ def build_parser() -> argparse.ArgumentParser:
     daemon.add_argument("--json", action="store_true", help="print the run summary as JSON")
     daemon.set_defaults(func=_cmd_daemon)
 
-    ctl = sub.add_parser("ctl", help="talk to a running daemon",
+    ctl = add("ctl", help="talk to a running daemon",
                          description="status | arm | start | stop | estop | reset | setpoint x=0.1 | trajectory FILE")
     ctl.add_argument("command", choices=("status", "arm", "start", "stop", "estop", "reset", "setpoint", "trajectory"))
     ctl.add_argument("arg", nargs="?", help="x=METRES for setpoint, a TOML [reference] file for trajectory")
@@ -380,17 +510,19 @@ def build_parser() -> argparse.ArgumentParser:
     ctl.add_argument("--config", help="rig configuration, to find the socket")
     ctl.set_defaults(func=_cmd_ctl)
 
-    plot = sub.add_parser("plot", help="plot a telemetry log", description="States, force and lateness of a run.")
-    plot.add_argument("log", help="telemetry .npz (or the .f64 stem of an unfinished run)")
-    plot.add_argument("--out", required=True, metavar="PNG")
+    plot = add("plot", help="plot a telemetry log",
+               description="States (with the reference under x), force and wake-up lateness of a daemon run, "
+                           "in SI units, with the moment of a FAULT marked with its reason.")
+    plot.add_argument("log", help="telemetry .npz (or the .f64 / .json / stem of an unfinished run)")
+    plot.add_argument("--out", required=True, metavar="PNG", help="the image to write")
     plot.set_defaults(func=_cmd_plot)
 
-    hil = sub.add_parser("hil", help="the simulated rig (hardware in the loop)", add_help=False,
-                         description="Everything after 'hil' goes to the HIL rig (python -m hil --help).")
+    hil = add("hil", help="the simulated rig (hardware in the loop)", add_help=False,
+              description="Everything after 'hil' goes to the HIL rig (rtctl hil --help).")
     hil.add_argument("hil_args", nargs=argparse.REMAINDER)
     hil.set_defaults(func=_cmd_hil)
 
-    prof = sub.add_parser("profile", help="latency profile: kernel, wake-up, I/O, against baselines",
+    prof = add("profile", help="latency profile: kernel, wake-up, I/O, against baselines",
                           description="Measure whether this PC holds the loop rate: kernel cost, wake-up lateness "
                                       "with and without RT settings, SYNC->SENSOR->COMMAND against a responder and "
                                       "the raw ping-pong, cyclictest when installed, and the context (steal time).")
@@ -412,11 +544,15 @@ def build_parser() -> argparse.ArgumentParser:
                                                      "(RT settings, the configured wait)")
     prof.set_defaults(func=_cmd_profile)
 
-    bench = sub.add_parser("bench", help="benchmarks that print figures",
-                           description="Benchmarks; figures are printed with their baseline, never asserted.")
-    bench.add_argument("what", choices=("kernel", "protocol"), help="kernel: ns per control call; protocol: codec cost")
-    bench.add_argument("--plants", help="comma-separated plants (kernel; default all)")
-    bench.add_argument("--calls", type=int, default=20000, help="calls per timing repeat")
+    bench = add("bench", help="benchmarks that print figures",
+                description="Benchmarks; figures are printed with their baseline, never asserted. kernel: ns per "
+                            "control call beside a sympy-lambdify baseline, and a fresh process's start-up with "
+                            "the kernel cached; startup: the cold start (empty caches: derive and compile) and "
+                            "the warm start of 'rtctl sim PLANT', as a user meets them; protocol: codec cost.")
+    bench.add_argument("what", choices=("kernel", "startup", "protocol"), help="which benchmark")
+    bench.add_argument("--plants", help="comma-separated plants (kernel: default all; startup: default cartpole)")
+    bench.add_argument("--calls", type=int, default=20000, help="calls per timing repeat (kernel, protocol)")
+    bench.add_argument("--repeats", type=int, default=3, help="warm starts timed per plant (startup)")
     bench.add_argument("--json", action="store_true", help="print JSON")
     bench.set_defaults(func=_cmd_bench)
     return parser
@@ -426,13 +562,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["hil"]:
         # everything after 'hil' belongs to the HIL rig's own parser (its --help included)
-        return _cmd_hil(argparse.Namespace(hil_args=argv[1:]))
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    func: Callable[[argparse.Namespace], int] | None = getattr(args, "func", None)
-    if func is None:
-        parser.print_help()
-        return EXIT_USAGE
+        func: Callable[[argparse.Namespace], int] | None = _cmd_hil
+        args = argparse.Namespace(hil_args=argv[1:])
+    else:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        func = getattr(args, "func", None)
+        if func is None:
+            parser.print_help(sys.stderr)
+            return EXIT_USAGE
     try:
         return func(args)
     except CliError as exc:

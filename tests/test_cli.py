@@ -19,7 +19,7 @@ def test_list_names_every_plant_with_states(capsys):
 
 
 def test_json_has_the_promised_fields(capsys):
-    assert main(["sim", "cartpole", "--duration", "1", "--json"]) == 0
+    assert main(["sim", "cartpole", "--duration", "4", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     for key in ("plant", "converged", "time_to_converge_s", "max_abs_u", "max_abs_input", "psi_singular_at_s", "final_state"):
         assert key in summary
@@ -29,22 +29,22 @@ def test_json_has_the_promised_fields(capsys):
 
 
 def test_book_gains_report_what_happens(capsys):
-    """From the project's 0.1 rad the book's cart-pole gains drive psi through zero."""
-    assert main(["sim", "cartpole", "--json"]) == 0
+    """From the project's 0.1 rad the book's cart-pole gains drive psi through zero (exit 1: not converged)."""
+    assert main(["sim", "cartpole", "--gains", "book", "--json"]) == 1
     summary = json.loads(capsys.readouterr().out)
     assert summary["converged"] is False
     assert summary["psi_singular_at_s"] is not None and summary["psi_singular_at_s"] < 5.0
 
 
 def test_small_angle_converges_with_book_gains(capsys):
-    assert main(["sim", "cartpole", "--ic", "theta=0.02", "--duration", "10", "--json"]) == 0
+    assert main(["sim", "cartpole", "--gains", "book", "--ic", "theta=0.02", "--duration", "10", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["converged"] is True and summary["psi_singular_at_s"] is None
 
 
 def test_plot_writes_a_png(tmp_path, capsys):
     target = tmp_path / "run.png"
-    assert main(["sim", "crane", "--duration", "0.5", "--plot", str(target)]) == 0
+    assert main(["sim", "crane", "--duration", "0.5", "--plot", str(target)]) == 1  # too short to converge
     assert target.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
@@ -72,7 +72,7 @@ def test_bad_gains_file_names_the_key(tmp_path, capsys):
 def test_gains_file_is_used(tmp_path, capsys):
     path = tmp_path / "g.toml"
     path.write_text('[gains]\nplant = "cartpole"\nK1 = [[1.0]]\nK2 = [[1.0]]\nc1 = 10\nc2 = 10\nlambda = 0.001\n')
-    assert main(["sim", "cartpole", "--gains", str(path), "--duration", "0.2", "--json"]) == 0
+    assert main(["sim", "cartpole", "--gains", str(path), "--duration", "0.2", "--json"]) == 1  # too short
     assert json.loads(capsys.readouterr().out)["gains"]["source"] == str(path)
 
 

@@ -99,6 +99,18 @@ def test_cli_writes_the_png(tmp_path, capsys):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+@pytest.mark.parametrize("out,needle", [
+    ("{tmp}/no-such-dir/run.png", "does not exist"),
+    ("{tmp}", "is a directory"),
+    ("{tmp}/run.txt", "image file name"),
+])
+def test_bad_output_is_refused_before_reading_the_log(tmp_path, capsys, out, needle):
+    # the log does not exist either: the output is checked first
+    assert main(["plot", str(tmp_path / "missing.npz"), "--out", out.format(tmp=tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and err.count("\n") == 1 and "Traceback" not in err
+
+
 def test_missing_log_is_one_line(tmp_path, capsys):
     assert main(["plot", str(tmp_path / "missing.npz"), "--out", str(tmp_path / "x.png")]) == 2
     err = capsys.readouterr().err

@@ -1,0 +1,152 @@
+"""``rtctl sim`` says truthfully what happened (issue 13, items 1 and 5)."""
+
+import json
+
+import pytest
+
+import plants
+from rtctl import cli, sim
+from rtctl.cli import main
+from rtctl.gains import tuned_path
+
+
+def run_json(capsys, *argv):
+    """(exit status, the JSON, stderr without the cold start's progress lines)."""
+    code = main(["sim", *argv, "--json"])
+    captured = capsys.readouterr()
+    return code, json.loads(captured.out), without_cold_start(captured.err)
+
+
+def without_cold_start(err: str) -> str:
+    """stderr less the lines a cold start (an empty kernel cache) adds before the run."""
+    return "".join(line for line in err.splitlines(keepends=True)
+                   if not line.startswith(("rtctl: first run", "rtctl: derived")))
+
+
+def test_the_cart_leaving_the_rail_is_not_converged(capsys):
+    """The LQR peer from 0.23 rad with encoders takes the cart to 0.60 m: past the +-0.5 m rail."""
+    code, summary, err = run_json(capsys, "cartpole", "--gains", "tuned-lqr", "--ic", "theta=0.23", "--digital")
+    assert summary["state_limits"] == {"x": 0.5}
+    assert summary["left_state_limits"] is True and summary["left_state_limits_at_s"] < 1.0
+    assert summary["peak_abs_state"]["x"] > 0.5
+    assert summary["converged"] is False and summary["time_to_converge_s"] is None
+    assert code == 1
+    assert err.count("\n") == 1 and "x left its limit +-0.5 m" in err
+
+
+def test_the_table_prints_the_state_limits(capsys):
+    assert main(["sim", "cartpole", "--gains", "tuned-lqr", "--ic", "theta=0.23", "--digital"]) == 1
+    out = capsys.readouterr().out
+    assert "|x| <= 0.5 m" in out and "LEFT at t = " in out
+    assert "converged    no" in out
+
+
+def test_default_tolerances_separate_positions_and_velocities(capsys):
+    """With encoders the velocities ripple by a few hundredths: 0.01 on every state called the
+    tuned cart-pole settled at 9.9 s; positions 0.01 and velocities 0.05 give its 2.2 s."""
+    code, summary, _ = run_json(capsys, "cartpole", "--digital")
+    assert code == 0
+    assert summary["tolerance"] == 0.01 and summary["velocity_tolerance"] == 0.05
+    assert 1.5 < summary["time_to_converge_s"] < 3.0
+    code, one_for_all, _ = run_json(capsys, "cartpole", "--digital", "--tol", "0.01")
+    assert one_for_all["velocity_tolerance"] == 0.01
+    assert one_for_all["time_to_converge_s"] is None or one_for_all["time_to_converge_s"] > 5.0
+
+
+def test_help_defaults_are_the_simulations_own():
+    assert (cli.DEFAULT_POSITION_TOL, cli.DEFAULT_VELOCITY_TOL) == (sim.DEFAULT_TOLERANCE, sim.DEFAULT_VELOCITY_TOLERANCE)
+
+
+def test_not_converged_exits_1_with_the_json_on_stdout_and_the_reason_on_stderr(capsys):
+    code, summary, err = run_json(capsys, "cartpole", "--gains", "book")
+    assert code == 1 and summary["converged"] is False
+    assert err.startswith("rtctl: sim cartpole: did not converge: ") and err.count("\n") == 1
+    assert "psi = 0" in summary["why"] and "Traceback" not in err
+
+
+def test_default_gains_are_the_tuned_ones_and_the_output_names_the_file(capsys):
+    code, summary, _ = run_json(capsys, "cartpole")
+    assert code == 0 and summary["converged"] is True
+    assert summary["gains_spec"] == "tuned" and summary["gains_default"] is True
+    assert summary["gains"]["source"] == str(tuned_path(plants.get("cartpole")))
+    assert main(["sim", "cartpole"]) == 0
+    out = capsys.readouterr().out
+    assert "tuned (the default): " in out and "cartpole.toml" in out and "--gains book" in out
+
+
+def test_the_book_gains_say_they_do_not_converge_from_the_book_ic_and_why(capsys):
+    assert main(["sim", "cartpole", "--gains", "book"]) == 1
+    out = capsys.readouterr().out
+    assert "the book's gains (Table 4.11 (k = 1))" in out
+    assert "theta=0.1 (the book's initial condition)" in out
+    assert "the book's gains do not converge from the book's initial condition" in out
+    assert "why          the trajectory meets psi = 0 at t = 1.160 s" in out
+
+
+def test_a_plant_without_tuned_gains_runs_the_books_and_says_so(capsys):
+    code, summary, _ = run_json(capsys, "manipulator", "--duration", "0.1")
+    assert summary["gains_spec"] == "book" and summary["gains_default"] is True
+    main(["sim", "manipulator", "--duration", "0.1"])
+    assert "no tuned gains ship for manipulator" in capsys.readouterr().out
+
+
+def test_plant_param_runs_another_plant_than_the_controllers_model(capsys):
+    _, nominal, _ = run_json(capsys, "cartpole")
+    code, heavier, _ = run_json(capsys, "cartpole", "--plant-param", "m=0.1425,M=1.3")
+    assert heavier["plant_params"] == {"m": 0.1425, "M": 1.3}
+    assert heavier["controller_params"] == {"m": 0.095, "M": 1.12}
+    assert heavier["final_state"] != nominal["final_state"]
+    assert heavier["peak_abs_state"]["x"] != pytest.approx(nominal["peak_abs_state"]["x"], rel=1e-3)
+    assert code == 0
+    main(["sim", "cartpole", "--plant-param", "m=0.1425"])
+    assert "plant params m=0.1425 kg (the controller's model: m=0.095)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("value,needle", [
+    ("q=1", "cartpole has no parameter 'q'; known: M, m, l"),
+    ("m=x", "--plant-param 'm=x': 'x' is not a number"),
+    ("m", "is not NAME=VALUE"),
+])
+def test_bad_plant_param_is_one_line_and_exit_2(capsys, value, needle):
+    assert main(["sim", "cartpole", "--plant-param", value]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and err.count("\n") == 1
+
+
+def test_json_keeps_its_keys(capsys):
+    _, summary, _ = run_json(capsys, "cartpole", "--duration", "4")
+    for key in ("plant", "controller", "gains", "mode", "digital", "delay_steps", "rate_hz", "duration_s",
+                "simulated_s", "initial_state", "tolerance", "converged", "time_to_converge_s", "max_abs_u",
+                "max_abs_input", "input_limit", "input_saturated_fraction", "psi_singular_at_s", "stopped",
+                "final_state"):
+        assert key in summary
+
+
+def test_cold_start_says_what_it_is_doing(tmp_path, monkeypatch, capsys):
+    """An empty kernel cache: the derivation and the compile are announced on stderr, not silent."""
+    monkeypatch.setenv("RTCTL_CACHE_DIR", str(tmp_path / "cache"))
+    assert main(["sim", "crane", "--duration", "0.05", "--json"]) == 1  # too short to converge
+    err = capsys.readouterr().err
+    assert "deriving the crane equations of motion (sympy)" in err
+    assert "deriving the control law" in err and "compiling the kernel" in err
+    assert "later runs load the kernel from the cache" in err
+    assert main(["sim", "crane", "--duration", "0.05", "--json"]) == 1
+    assert "first run" not in capsys.readouterr().err  # warm: quiet
+
+
+@pytest.mark.parametrize("plot,needle", [
+    ("{tmp}/no-such-dir/x.png", "directory {tmp}/no-such-dir does not exist"),
+    ("{tmp}", "is a directory"),
+    ("{tmp}/x.txt", "give an image file name"),
+    ("{tmp}/file/x.png", "is not a directory"),
+])
+def test_a_bad_plot_path_is_refused_before_the_run(tmp_path, monkeypatch, capsys, plot, needle):
+    (tmp_path / "file").write_text("")
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("the simulation ran before the output path was checked")
+
+    monkeypatch.setattr(sim, "run", no_run)
+    assert main(["sim", "cartpole", "--plot", plot.format(tmp=tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert needle.format(tmp=tmp_path) in err and err.count("\n") == 1 and "Traceback" not in err
