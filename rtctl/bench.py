@@ -1,4 +1,5 @@
-"""``rtctl bench kernel``: cost of one control-kernel call from a Python loop.
+"""``rtctl bench kernel``: cost of one control-kernel call from a Python loop;
+``rtctl bench startup``: how long ``rtctl sim PLANT`` takes cold and warm.
 
 For each plant it times, in the same run, (1) the compiled kernel through its
 entry point (the way the runtime loop calls it), (2) the same kernel through the
@@ -6,13 +7,23 @@ Numba dispatcher, and (3) the baseline: the same law evaluated by a
 sympy-``lambdify`` numpy function, and prints the ratio baseline / kernel.
 Figures are medians over repeats, so a noisy shared machine moves them little;
 they are printed, never asserted.
+
+The start-up benchmark runs ``rtctl sim PLANT`` in fresh processes as a user
+meets it: first with empty caches (``RTCTL_CACHE_DIR`` and ``NUMBA_CACHE_DIR``
+pointing at new directories: the law is derived with sympy and compiled by
+Numba, as on a fresh clone), then again with those caches filled, and prints the
+wall times beside the machine's load and the steal time over the runs (a shared
+VM's neighbours move these figures by seconds).
 """
 
 from __future__ import annotations
 
+import os
+import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from typing import Any, Callable, Sequence
 
@@ -83,16 +94,8 @@ def bench_plant(name: str, calls: int = 20000, repeats: int = 7, baseline_calls:
 
 def startup_seconds(name: str = "cartpole") -> float:
     """Wall time for a fresh process to import and be ready to call a cached kernel."""
-    code = (
-        "import time; t0 = time.perf_counter()\n"
-        "import plants; from rtctl.kernel import load_kernel; from rtctl.gains import Gains\n"
-        f"p = plants.get({name!r}); k = load_kernel(p); b = k.new_buffer(Gains.book(p)); k.fast_step()(b)\n"
-        "import sys; assert 'sympy' not in sys.modules, 'sympy was imported'\n"
-        "print(time.perf_counter() - t0)\n"
-    )
     load_kernel(plants.get(name))  # make sure it is cached
-    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
-    return float(out.stdout.strip().splitlines()[-1])
+    return _ready_seconds(name, dict(os.environ))
 
 
 def run_kernel_bench(names: Sequence[str], calls: int = 20000, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
@@ -113,4 +116,79 @@ def format_kernel_bench(result: dict[str, Any]) -> str:
         lines.append(f"fresh process ready with the cached cart-pole kernel (no sympy): {result['startup_s_cached_cartpole']:.2f} s")
     t = result["targets"]
     lines.append(f"targets: cart-pole <= {t['cartpole_kernel_ns_max']} ns per call, >= {t['speedup_vs_lambdify_min']}x the lambdify baseline")
+    return "\n".join(lines)
+
+
+def _cpu_times() -> tuple[int, int]:
+    """(total, steal) jiffies of all CPUs from /proc/stat; (0, 0) where there is none."""
+    try:
+        with open("/proc/stat") as fh:
+            fields = [int(v) for v in fh.readline().split()[1:]]
+    except (OSError, ValueError):
+        return 0, 0
+    return sum(fields[:8]), fields[7] if len(fields) > 7 else 0
+
+
+def _timed_run(argv: Sequence[str], env: dict[str, str]) -> tuple[float, int, str]:
+    t0 = time.perf_counter()
+    out = subprocess.run(argv, env=env, capture_output=True, text=True)
+    return time.perf_counter() - t0, out.returncode, out.stderr
+
+
+def startup_bench_plant(name: str, repeats: int = 3) -> dict[str, Any]:
+    """Cold and warm wall time of ``rtctl sim NAME`` in fresh processes (own, empty caches)."""
+    argv = [sys.executable, "-m", "rtctl.cli", "sim", name]
+    root = tempfile.mkdtemp(prefix="rtctl-bench-startup-")
+    env = {**os.environ, "RTCTL_CACHE_DIR": os.path.join(root, "rtctl"), "NUMBA_CACHE_DIR": os.path.join(root, "numba")}
+    try:
+        cold, rc, err = _timed_run(argv, env)
+        if rc not in (0, 1):  # 1: the run did not converge, which is not the benchmark's business
+            last = (err.strip().splitlines() or ["no message"])[-1]
+            raise RuntimeError(f"rtctl sim {name} failed (exit {rc}): {last}")
+        warm = [_timed_run(argv, env)[0] for _ in range(max(1, repeats))]
+        ready = _ready_seconds(name, env)
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+    return {"plant": name, "command": f"rtctl sim {name}", "cold_s": cold, "warm_s": warm,
+            "warm_median_s": statistics.median(warm), "ready_s": ready}
+
+
+def _ready_seconds(name: str, env: dict[str, str]) -> float:
+    """A fresh process importing and calling the cached kernel once (what a daemon start waits for)."""
+    code = (
+        "import time; t0 = time.perf_counter()\n"
+        "import plants; from rtctl.kernel import load_kernel; from rtctl.gains import Gains\n"
+        f"p = plants.get({name!r}); k = load_kernel(p); b = k.new_buffer(Gains.book(p)); k.fast_step()(b)\n"
+        "import sys; assert 'sympy' not in sys.modules, 'sympy was imported'\n"
+        "print(time.perf_counter() - t0)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, text=True)
+    return float(out.stdout.strip().splitlines()[-1])
+
+
+def run_startup_bench(names: Sequence[str], repeats: int = 3,
+                      progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    total0, steal0 = _cpu_times()
+    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    rows = []
+    for name in names:
+        if progress:
+            progress(name)
+        rows.append(startup_bench_plant(name, repeats=repeats))
+    total1, steal1 = _cpu_times()
+    return {"rows": rows, "cpus": os.cpu_count(), "loadavg_1min_before": load_before,
+            "steal_percent": 100.0 * (steal1 - steal0) / (total1 - total0) if total1 > total0 else None,
+            "python": sys.version.split()[0]}
+
+
+def format_startup_bench(result: dict[str, Any]) -> str:
+    lines = [f"{'command':<22} {'cold (empty caches)':>20} {'warm median':>12} {'warm min-max':>14} {'kernel ready':>13}"]
+    for r in result["rows"]:
+        lines.append(f"{r['command']:<22} {r['cold_s']:>19.1f}s {r['warm_median_s']:>11.2f}s "
+                     f"{min(r['warm_s']):>6.2f}-{max(r['warm_s']):.2f}s {r['ready_s']:>12.2f}s")
+    steal = result["steal_percent"]
+    lines.append(f"{result['cpus']} CPUs, load {result['loadavg_1min_before']:.2f} before, steal "
+                 f"{'-' if steal is None else format(steal, '.1f')}% during; Python {result['python']}. cold: a "
+                 f"fresh clone's first run (sympy derives the law, Numba compiles it); warm: every later run; "
+                 f"kernel ready: a fresh process with the cached kernel imported and called once")
     return "\n".join(lines)
