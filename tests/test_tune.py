@@ -92,7 +92,8 @@ def test_tune_cli_json_has_the_certificate_fields(tmp_path, capsys):
         assert key in cert
     assert cert["controllable"] and cert["brockett_ok"]
     assert cert["roa_estimate"]["exact"]["book_ic_scale"] > 0
-    assert main(["sim", "cartpole", "--gains", str(out), "--duration", "1", "--json"]) == 0
+    # 1 s is too short to settle in: rtctl sim exits 1 then (not converged), 2 if it could not use the file
+    assert main(["sim", "cartpole", "--gains", str(out), "--duration", "1", "--json"]) in (0, 1)
     assert json.loads(capsys.readouterr().out)["gains"]["source"] == str(out)
 
 
