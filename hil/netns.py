@@ -17,7 +17,7 @@ Three ways in:
   bench talk to a rig this way.
 * ``python -m hil.netns [--join PID] -- CMD ...``: run CMD in a fresh (or
   PID's) namespace; use it to start a rig and a controller in one namespace:
-  ``python -m hil.netns -- sh -c 'python -m hil -c hil.toml & rtctl run ...'``.
+  ``python -m hil.netns -- sh -c 'python -m hil -c hil.toml & rtctl daemon --config rig.toml'``.
 
 A namespace made by unshare disappears by itself when its last process (and
 last socket) is gone, so nothing is left to delete.

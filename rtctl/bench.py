@@ -25,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -166,6 +167,44 @@ def _ready_seconds(name: str, env: dict[str, str]) -> float:
     return float(out.stdout.strip().splitlines()[-1])
 
 
+def _median_seconds(argv: Sequence[str], repeats: int) -> float:
+    return statistics.median(_timed_run(argv, dict(os.environ))[0] for _ in range(max(1, repeats)))
+
+
+def daemon_startup(repeats: int = 3) -> dict[str, Any]:
+    """The lab daemon from launch to READY=1 and to armed (``--autostart``) against the
+    minimal responder on a pty, with the kernel cached (a first run warms the cache), beside
+    a bare ``python -c "import numpy, numba"`` timed in the same run."""
+    from .harness import DaemonProcess
+
+    responder = subprocess.Popen([sys.executable, "-m", "rtctl.responder"], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, text=True)
+    work = Path(tempfile.mkdtemp(prefix="rtctl-bench-daemon-"))
+    try:
+        device = responder.stdout.readline().strip()
+        config = work / "rig.toml"
+        config.write_text(f'[transport]\nkind = "serial"\ninterface = "serial"\ndevice = "{device}"\n'
+                          f'[telemetry]\npath = "{work / "runs"}"\n[daemon]\nsocket = "{work / "rtctl.sock"}"\n')
+        ready, armed = [], []
+        for attempt in range(max(1, repeats) + 1):  # the first warms the caches (not counted)
+            daemon = DaemonProcess(work, config, "--autostart", "--duration", "0.2", "--no-socket",
+                                   name=f"daemon{attempt}")
+            r = daemon.wait_ready()
+            a = daemon.wait_notification("STATUS=armed")
+            daemon.wait()
+            if attempt:
+                ready.append(r)
+                armed.append(a)
+        baseline = _median_seconds([sys.executable, "-c", "import numpy, numba"], repeats)
+    finally:
+        responder.stdin.close()
+        responder.wait(timeout=10)
+        shutil.rmtree(work, ignore_errors=True)
+    return {"command": "rtctl daemon --autostart (kernel cached)", "ready_s": ready, "armed_s": armed,
+            "armed_median_s": statistics.median(armed), "baseline_import_numpy_numba_s": baseline,
+            "armed_vs_baseline": statistics.median(armed) / baseline}
+
+
 def run_startup_bench(names: Sequence[str], repeats: int = 3,
                       progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     total0, steal0 = _cpu_times()
@@ -175,8 +214,11 @@ def run_startup_bench(names: Sequence[str], repeats: int = 3,
         if progress:
             progress(name)
         rows.append(startup_bench_plant(name, repeats=repeats))
+    if progress:
+        progress("the daemon")
+    daemon = daemon_startup(repeats)
     total1, steal1 = _cpu_times()
-    return {"rows": rows, "cpus": os.cpu_count(), "loadavg_1min_before": load_before,
+    return {"rows": rows, "daemon": daemon, "cpus": os.cpu_count(), "loadavg_1min_before": load_before,
             "steal_percent": 100.0 * (steal1 - steal0) / (total1 - total0) if total1 > total0 else None,
             "python": sys.version.split()[0]}
 
@@ -186,6 +228,12 @@ def format_startup_bench(result: dict[str, Any]) -> str:
     for r in result["rows"]:
         lines.append(f"{r['command']:<22} {r['cold_s']:>19.1f}s {r['warm_median_s']:>11.2f}s "
                      f"{min(r['warm_s']):>6.2f}-{max(r['warm_s']):.2f}s {r['ready_s']:>12.2f}s")
+    d = result.get("daemon")
+    if d:
+        lines.append(f"{d['command']}: READY=1 after {statistics.median(d['ready_s']):.2f} s, armed after "
+                     f"{d['armed_median_s']:.2f} s (median of {len(d['armed_s'])}: "
+                     f"{', '.join(f'{a:.2f}' for a in d['armed_s'])}); a bare `python -c \"import numpy, numba\"` "
+                     f"{d['baseline_import_numpy_numba_s']:.2f} s: ratio {d['armed_vs_baseline']:.2f}x")
     steal = result["steal_percent"]
     lines.append(f"{result['cpus']} CPUs, load {result['loadavg_1min_before']:.2f} before, steal "
                  f"{'-' if steal is None else format(steal, '.1f')}% during; Python {result['python']}. cold: a "

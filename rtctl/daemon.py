@@ -142,7 +142,7 @@ class Daemon:
         self.lock = RigLock(Path(cfg.daemon.socket + ".lock"))
         self.run_dir: Path | None = None
         self.realtime = None
-        self.notifier = Notifier()
+        self.notifier = Notifier()  # before the first event
         self.failure: str | None = None  # a helper that failed (its reason becomes a trip)
         self.started_ns = time.monotonic_ns()
 
@@ -152,6 +152,7 @@ class Daemon:
         self.events.append({"cycle": cycle, "time": time.strftime("%H:%M:%S"), "text": text})
         del self.events[:-200]
         self.say(f"rtctl daemon: {text}")
+        self.notifier.notify(f"STATUS={text}")  # systemctl status shows the latest
 
     def _helper_failed(self, reason: str) -> None:
         """From a helper thread: the loop trips with this reason at its next cycle."""

@@ -133,10 +133,18 @@ class DaemonProcess:
         self.proc = subprocess.Popen(cmd, stdout=self._out, stderr=self._err, preexec_fn=preexec,
                                      env={**os.environ, **(env or {}), "NOTIFY_SOCKET": str(self.notify_path)})
         LIVE.add(self.proc)
-        self.notifications: list[str] = []
+        self.notifications: list[tuple[float, str]] = []  # (monotonic time, message)
 
     def wait_ready(self, timeout_s: float = 120.0) -> float:
         """Seconds from launch to READY=1; HarnessError if the daemon exits or times out first."""
+        return self.wait_notification("READY=1", timeout_s)
+
+    def wait_notification(self, line: str, timeout_s: float = 120.0) -> float:
+        """Seconds from launch to the first sd_notify message holding ``line`` (e.g.
+        READY=1, STATUS=armed); HarnessError if the daemon exits or times out first."""
+        for stamp, message in self.notifications:
+            if line in message.split("\n"):
+                return stamp - self.started
         deadline = time.monotonic() + timeout_s
         self._notify.settimeout(0.05)
         while time.monotonic() < deadline:
@@ -144,13 +152,14 @@ class DaemonProcess:
                 message = self._notify.recv(4096).decode(errors="replace")
             except socket.timeout:
                 if self.proc.poll() is not None:
-                    raise HarnessError(f"the daemon exited ({self.proc.returncode}) before it was ready: "
+                    raise HarnessError(f"the daemon exited ({self.proc.returncode}) before {line}: "
                                        f"{self.stderr()[-800:]}") from None
                 continue
-            self.notifications.append(message)
-            if "READY=1" in message.split("\n"):
-                return time.monotonic() - self.started
-        raise HarnessError(f"the daemon was not ready within {timeout_s:g} s: {self.stderr()[-800:]}")
+            stamp = time.monotonic()
+            self.notifications.append((stamp, message))
+            if line in message.split("\n"):
+                return stamp - self.started
+        raise HarnessError(f"no {line} from the daemon within {timeout_s:g} s: {self.stderr()[-800:]}")
 
     def stderr(self) -> str:
         self._err.flush()

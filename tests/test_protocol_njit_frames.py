@@ -151,3 +151,20 @@ def test_the_writer_rounds_like_the_codec_and_declines_what_the_codec_rejects(cy
 def test_rounding_at_half_steps_is_the_codecs():
     for force in (0.0005, 0.0015, -0.0025, 16.4995, math.nextafter(0.0005, 1.0)):
         assert bytes(_writer.frame(9, force)) == encode_serial(Command(cycle=9, force=force), NODE), force
+
+
+CAMPAIGN = settings(max_examples=100_000, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@pytest.mark.slow
+@CAMPAIGN
+@given(chunk=st.one_of(
+    st.binary(max_size=30),
+    messages_of(Sensor).map(lambda m: encode_serial(m, NODE)).flatmap(_one_byte_changed),
+    messages_of(Sensor).map(lambda m: encode_serial(m, NODE) * 2),
+    st.binary(min_size=8, max_size=8).map(lambda d: b"\x00" + cobs.encode(_sensor_body(d)) + b"\x00"),
+))
+def test_fuzz_campaign_compiled_reader_agrees_with_the_library_decoder(chunk):
+    """The campaign of 10^5 mutated serial reads: the compiled reader and the library's
+    stream decoder never disagree, and neither raises anything (run by .ci/run)."""
+    test_the_reader_accepts_exactly_one_intact_sensor_frame_and_declines_the_rest.hypothesis.inner_test(chunk)
