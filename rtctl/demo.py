@@ -43,6 +43,10 @@ class Experiment:
     settle_window: tuple[float, float]    # the steady window before the impulse, from the catch
     tracking_switches: tuple[float, ...]  # reference switch times (from the catch) to judge tracking before
     book: str
+    # The payload hangs at rest: no hand to wait for, it is let go at `start` (SIGUSR1 to the
+    # rig), so the scenario's clock starts with the run. The cart-pole's hand lets go when the
+    # controller first pushes the cart.
+    release_at_start: bool = False
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -57,12 +61,13 @@ EXPERIMENTS: dict[str, Experiment] = {
     ),
     "crane": Experiment(
         plant="crane", initial={"theta": 0.0},
-        scenario=({"kind": "impulse", "at_s": 10.0, "delta_rate": 1.0},),
-        reference={"kind": "step", "amplitude_m": 0.3, "start_s": 1.0, "rate_limit_m_s": 0.3},
+        scenario=({"kind": "impulse", "at_s": 10.0, "delta_rate": 0.8},),
+        reference={"kind": "step", "amplitude_m": 0.2, "start_s": 1.0, "rate_limit_m_s": 0.3},
         safety={"angle_window_rad": 1.2, "catch_angle_rad": 0.05, "catch_rate_rad_s": 0.1},
         duration_s=18.0, impulse_s=10.0, settle_window=(6.0, 10.0), tracking_switches=(10.0, 18.0),
-        book="section 4.7 (Fig. 4.38-4.40), time-compressed: 0.3 m cart move at 1 s; impulse on the payload at "
+        book="section 4.7 (Fig. 4.38-4.40), time-compressed: 0.2 m cart move at 1 s; impulse on the payload at "
              "10 s (the book's 40 s)",
+        release_at_start=True,
     ),
 }
 
@@ -154,6 +159,8 @@ def run_one(exp: Experiment, controller: str, workdir: Path, plan: MachinePlan, 
         _check(send_command(sock, "arm"), "arm")
         time.sleep(pause_s)  # at human speed: the hand still holds the pendulum
         _check(send_command(sock, "start"), "start")
+        if exp.release_at_start:
+            rig.release()
         _say(f"{controller}: start; running {exp.duration_s:g} s")
         t_start = time.monotonic()
         next_report = t_start + 5.0
@@ -186,6 +193,19 @@ def run_one(exp: Experiment, controller: str, workdir: Path, plan: MachinePlan, 
     return result
 
 
+def _since_catch(log: dict[str, np.ndarray], truth: dict[str, np.ndarray],
+                 rate_hz: float) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Time since the catch of each telemetry row and of each SYNC of the rig's truth (row k
+    of the truth is SYNC(k) when the rig saw every SYNC); False if never caught."""
+    running = log["mode"] == 3
+    if not running.any():
+        return (log["cycle"] - log["cycle"][0]) / rate_hz, truth["sync_t"] - truth["sync_t"][0], False
+    k = int(log["cycle"][np.flatnonzero(running)[0]])
+    rows = np.flatnonzero(truth["sync_cycle"] == k % 65536)
+    at = float(truth["sync_t"][rows[np.argmin(np.abs(rows - k))]]) if len(rows) else float(truth["release_t"])
+    return (log["cycle"] - k) / rate_hz, truth["sync_t"] - at, True
+
+
 def _check(reply: dict[str, Any], what: str) -> None:
     if not reply.get("ok"):
         raise HarnessError(f"{what} refused: {reply.get('error')}")
@@ -210,19 +230,19 @@ def _judge(exp: Experiment, result: RunResult, summary: dict[str, Any], rig: Rig
     running = log["mode"] == 3
     lat = log["sensor_latency_us"][np.isfinite(log["sensor_latency_us"])]
     result.sensor_latency_p99_us = float(np.percentile(lat, 99)) if len(lat) else math.nan
-    release = float(truth["release_t"])
-    if not running.any() or not math.isfinite(release):
+    t_log, t, caught = _since_catch(log, truth, rate_hz)
+    if not caught:
         result.verdict = "never caught" + (f": {result.fault}" if result.fault else "")
         return
     first = int(np.flatnonzero(running)[0])
-    result.caught_s = float((log["cycle"][first] - log["cycle"][0]) / rate_hz)
-    t = truth["sync_t"] - release
+    catching = np.flatnonzero(log["mode"] == 2)
+    started = int(catching[0]) if len(catching) else first
+    result.caught_s = float((log["cycle"][first] - log["cycle"][started]) / rate_hz)  # from `start`
     theta, x = truth["sync_x"][:, 1], truth["sync_x"][:, 0]
     steady = (t >= exp.settle_window[0]) & (t < exp.settle_window[1])
     after = (t >= exp.impulse_s) & (t < exp.impulse_s + 4.0)
     result.rms_theta = float(np.sqrt(np.mean(theta[steady] ** 2))) if steady.any() else math.nan
     result.peak_theta_after_impulse = float(np.max(np.abs(theta[after]))) if after.any() else math.nan
-    t_log = (log["cycle"] - log["cycle"][first]) / rate_hz
     run_rows = running & (t_log >= 0) & (t_log <= exp.duration_s)
     result.rms_force = float(np.sqrt(np.mean(log["force_cmd"][run_rows] ** 2)))
     errors = []
@@ -263,11 +283,7 @@ def figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray], log
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    release = float(truth["release_t"])
-    t = truth["sync_t"] - release
-    running = log["mode"] == 3
-    first = int(np.flatnonzero(running)[0]) if running.any() else 0
-    t_log = (log["cycle"] - log["cycle"][first]) / rate_hz
+    t_log, t, _ = _since_catch(log, truth, rate_hz)
     shown = (t >= -0.5) & (t <= exp.duration_s)
     shown_log = (t_log >= -0.5) & (t_log <= exp.duration_s)
     fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
@@ -286,7 +302,7 @@ def figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray], log
     for ax in axes:
         ax.axvline(exp.impulse_s, color="r", lw=0.6, ls=":")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(loc="best", fontsize=8)
     fig.suptitle(f"{exp.plant}, {CONTROLLERS.get(result.controller, result.controller)}: {result.verdict}\n"
                  f"{exp.book}", fontsize=9)
     fig.tight_layout()
@@ -304,28 +320,23 @@ def comparison_figure(exp: Experiment, runs: list[tuple[RunResult, dict, dict]],
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
     for result, truth, log in runs:
-        t = truth["sync_t"] - float(truth["release_t"])
+        t_log, t, _ = _since_catch(log, truth, rate_hz)
         shown = (t >= -0.5) & (t <= exp.duration_s)
         label = CONTROLLERS.get(result.controller, result.controller)
         axes[0].plot(t[shown], truth["sync_x"][shown, 1], lw=0.8, label=label)
         axes[1].plot(t[shown], truth["sync_x"][shown, 0], lw=0.8, label=label)
-        running = log["mode"] == 3
-        first = int(np.flatnonzero(running)[0]) if running.any() else 0
-        t_log = (log["cycle"] - log["cycle"][first]) / rate_hz
         shown_log = (t_log >= -0.5) & (t_log <= exp.duration_s)
         axes[2].plot(t_log[shown_log], log["force_cmd"][shown_log], lw=0.5, label=label)
     if runs:
         result, truth, log = runs[0]
-        running = log["mode"] == 3
-        first = int(np.flatnonzero(running)[0]) if running.any() else 0
-        t_log = (log["cycle"] - log["cycle"][first]) / rate_hz
+        t_log, _, _ = _since_catch(log, truth, rate_hz)
         shown_log = (t_log >= -0.5) & (t_log <= exp.duration_s)
         axes[1].plot(t_log[shown_log], log["ref"][shown_log], lw=0.8, ls="--", color="k", label="reference")
     for ax, unit in zip(axes, ("theta [rad]", "x [m]", "F [N]")):
         ax.set_ylabel(unit)
         ax.axvline(exp.impulse_s, color="r", lw=0.6, ls=":")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper right", fontsize=8)
+        ax.legend(loc="best", fontsize=8)
     axes[-1].set_xlabel("time since the catch [s]")
     fig.suptitle(f"{exp.plant}: the tuned law and the LQR peer on the same experiment\n{exp.book}", fontsize=9)
     fig.tight_layout()
