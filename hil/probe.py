@@ -71,15 +71,25 @@ class Probe:
     def _open_bus(info: dict):
         import can
 
-        kwargs: dict = {"interface": info["interface"], "channel": info["channel"]}
-        if info["interface"] == "udp_multicast":
-            kwargs.update(port=info["port"], hop_limit=1)
-        if info.get("netns_pid"):
-            from .netns import joined
+        from .netns import in_private_netns, joined
 
+        kwargs: dict = {"interface": info["interface"], "channel": info["channel"]}
+        multicast = info["interface"] == "udp_multicast"
+        if multicast:
+            kwargs.update(port=info["port"], hop_limit=1)
+
+        def open_here():
+            # The multicast bus stands in for kernel CAN on the bench: never on a namespace
+            # with a real interface (the lab network), whoever's namespace we joined.
+            if multicast and not in_private_netns():
+                raise ProbeError("udp_multicast only inside a private network namespace (loopback only); "
+                                 f"this one has other interfaces (netns_pid {info.get('netns_pid')})")
+            return can.Bus(**kwargs)
+
+        if info.get("netns_pid"):
             with joined(int(info["netns_pid"])):
-                return can.Bus(**kwargs)
-        return can.Bus(**kwargs)
+                return open_here()
+        return open_here()
 
     # -- wire ---------------------------------------------------------------------------
     def send(self, msg: fp.Message) -> None:

@@ -504,6 +504,16 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             return EXIT_REFUSED
         print(json.dumps(result, indent=2) if args.json else format_startup_bench(result))
         return 0
+    if args.what == "faults":
+        from .fault_bench import CASES, format_fault_bench, run_fault_bench
+
+        names = [n.strip() for n in args.cases.split(",")] if args.cases else None
+        unknown = [n for n in names or () if n not in {c.name for c in CASES}]
+        if unknown:
+            raise CliError(f"unknown case {unknown[0]!r}; cases: {', '.join(c.name for c in CASES)}")
+        result = run_fault_bench(args.duration, names, progress=lambda what: print(f"  {what} ...", file=sys.stderr))
+        print(json.dumps(result, indent=2) if args.json else format_fault_bench(result))
+        return 0 if all(r["balanced"] for r in result["rows"]) else EXIT_REFUSED
     if args.what == "protocol":
         try:
             from firmware_protocol.bench import format_protocol_bench, run_protocol_bench
@@ -657,11 +667,17 @@ def build_parser() -> argparse.ArgumentParser:
                 description="Benchmarks; figures are printed with their baseline, never asserted. kernel: ns per "
                             "control call beside a sympy-lambdify baseline, and a fresh process's start-up with "
                             "the kernel cached; startup: the cold start (empty caches: derive and compile) and "
-                            "the warm start of 'rtctl sim PLANT', as a user meets them; protocol: codec cost.")
-    bench.add_argument("what", choices=("kernel", "startup", "protocol"), help="which benchmark")
+                            "the warm start of 'rtctl sim PLANT', as a user meets them, and the daemon's; protocol: "
+                            "codec cost; faults: balancing on the HIL rig through loss, delay, jitter and "
+                            "corruption, one at a time and all together.")
+    bench.add_argument("what", choices=("kernel", "startup", "protocol", "faults"), help="which benchmark")
     bench.add_argument("--plants", help="comma-separated plants (kernel: default all; startup: default cartpole)")
     bench.add_argument("--calls", type=int, default=20000, help="calls per timing repeat (kernel, protocol)")
     bench.add_argument("--repeats", type=int, default=3, help="warm starts timed per plant (startup)")
+    bench.add_argument("--duration", type=_positive_float, default=60.0,
+                       help="faults: seconds of balancing per case")
+    bench.add_argument("--cases", help="faults: comma-separated cases (default all: none, loss 5%%, delay 3 ms, "
+                                       "jitter 0-400 us, corruption 1%%, all together)")
     bench.add_argument("--json", action="store_true", help="print JSON")
     bench.set_defaults(func=_cmd_bench)
     return parser

@@ -42,6 +42,10 @@ class SocketPathError(RuntimeError):
     """The control socket's path cannot be used (taken by another file, no directory)."""
 
 
+class SocketTaken(RuntimeError):
+    """Another daemon is listening on the control socket."""
+
+
 def prepare_socket_path(path: Path) -> None:
     """Make the socket's directory if needed, and remove a stale socket left there by a
     daemon that died; refuse (SocketPathError, one line) anything else at the path."""
@@ -70,7 +74,7 @@ def prepare_socket_path(path: Path) -> None:
     except OSError:
         path.unlink()  # a stale socket of a daemon that died
     else:
-        raise SocketPathError(f"another daemon is listening on {path}")
+        raise SocketTaken(f"another daemon is listening on {path}")
     finally:
         probe.close()
 

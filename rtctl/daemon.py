@@ -43,7 +43,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .config import ConfigError, ReferenceSection, RigConfig, check_setpoint, config_from_mapping
-from .control_socket import ControlServer, SocketPathError, prepare_socket_path
+from .control_socket import ControlServer, SocketPathError, SocketTaken, prepare_socket_path
 from .daemon_signals import StartupInterrupted, StopSignals
 from .modes import COMMANDS, CommandRefused, Mode
 from .realtime import GcGuard, apply_realtime, demote_current_thread
@@ -170,14 +170,15 @@ class Daemon:
         sup = loop.supervisor
         fault = sup.fault
         driver = loop.driver
+        state, heard_ns = driver.latest_state()
         now = time.monotonic_ns()
         return {
             "ok": True, "mode": loop.mode.name, "cycle": loop.k, "plant": loop.plant.name,
             "controller": loop.controller_kind,
             "fault": None if fault is None else {"reason": fault.reason, "cycle": fault.cycle},
             "faults": [{"reason": f.reason, "cycle": f.cycle} for f in sup.history],
-            "driver": {"state": driver.state,
-                       "state_age_s": None if not driver.heard_ns else round((now - driver.heard_ns) * 1e-9, 3),
+            "driver": {"state": state,
+                       "state_age_s": None if not heard_ns else round((now - heard_ns) * 1e-9, 3),
                        "faults": driver.fault_names, "fault_cycles": dict(driver.fault_cycles),
                        "version": driver.version},
             "counters": {**loop.counters.__dict__, **loop.link_counters()},
@@ -247,6 +248,8 @@ class Daemon:
         try:
             prepare_socket_path(socket_path)
         except SocketPathError as exc:
+            raise ConfigError(f"daemon.socket: {exc}") from None
+        except SocketTaken as exc:
             raise DaemonRefused(str(exc)) from None
         self.lock.acquire()
         from .loop import ControlLoop

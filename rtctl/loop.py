@@ -79,6 +79,14 @@ class DriverView:
     applied_force: float = 0.0
     version: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    sensor_state: int = -1     # the state field of the newest SENSOR folded, and when it came
+    sensor_heard_ns: int = 0
+
+    def latest_state(self) -> tuple[str, int]:
+        """The driver's state as last reported (STATUS or SENSOR, the newer) and when."""
+        if self.sensor_heard_ns > self.heard_ns and self.sensor_state >= 0:
+            return fp.DriverState(self.sensor_state).name, self.sensor_heard_ns
+        return self.state, self.heard_ns
 
     @property
     def faults(self) -> str:
@@ -406,6 +414,10 @@ class ControlLoop:
             got_ns = decision.read_ns  # SYNC -> SENSOR ends at the read
         folded = io[FOLDED]
         measured = folded > 0.0
+        if measured:
+            driver = self.driver
+            driver.sensor_state = int(io[LAST_STATE])
+            driver.sensor_heard_ns = got_ns
         counters = self.counters
         if not measured:
             counters.sensors_missing += 1

@@ -111,6 +111,10 @@ def main() -> None:
     if sys.argv[1:2] == ["--udp-multicast"]:
         import can
 
+        from .link import in_private_network_namespace
+
+        if not in_private_network_namespace():
+            sys.exit("rtctl.responder: udp_multicast only inside a private network namespace (loopback only)")
         group, port = sys.argv[2], int(sys.argv[3])
         bus = can.Bus(interface="udp_multicast", channel=group, port=port, hop_limit=1)
         responder = MinimalResponder(bus=bus, record_commands=False)

@@ -252,9 +252,37 @@ def test_a_regular_file_at_the_socket_path_is_refused_not_removed(tmp_path, bus_
     path.parent.mkdir(parents=True)
     path.write_text("precious")
     daemon = Daemon(cfg, link_factory=lambda *a: None, say=lambda text: None)
-    with pytest.raises(DaemonRefused, match="is not a socket"):
+    with pytest.raises(ConfigError, match="daemon.socket: .* is not a socket"):
         daemon.serve()
     assert path.read_text() == "precious"
+
+
+def test_socket_directories_that_cannot_be_made_are_one_line_exit_2(tmp_path):
+    """A file where the socket's directory should be, and a user who may not write /run:
+    one line naming the path and what to do, exit 2, no traceback."""
+    import sys
+
+    blocker = tmp_path / "blocker"
+    blocker.write_text("")
+    config = tmp_path / "rig.toml"
+    config.write_text(f'[transport]\ninterface = "virtual"\n[daemon]\nsocket = "{blocker}/rtctl.sock"\n'
+                      f'[telemetry]\npath = "{tmp_path}/runs"\n')
+    out = subprocess.run([sys.executable, "-m", "rtctl.cli", "daemon", "--config", str(config)], capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert f"cannot create the socket directory {blocker}: a file of that name is in the way" in out.stderr
+    from rtctl import control_socket
+
+    # a user who may not write /run (root may write anything: the refusal is simulated)
+    cfg = config_from_mapping({"transport": {"interface": "virtual"}, "telemetry": {"path": str(tmp_path / "runs")}})
+    real_access = os.access
+    try:
+        control_socket.os.access = lambda path, mode: False if str(path).startswith("/run") else real_access(path, mode)
+        with pytest.raises(ConfigError, match=r"daemon.socket: cannot create the socket in /run/rtctl: permission "
+                                              r"denied \(set daemon.socket to a path you can write\)"):
+            Daemon(cfg, link_factory=lambda *a: None, say=lambda text: None).serve()
+    finally:
+        control_socket.os.access = real_access
 
 
 def test_config_file_errors_name_the_file_and_the_problem(tmp_path):
@@ -332,6 +360,7 @@ def test_the_control_socket_answers_every_request_and_status_tells_the_truth(tmp
             time.sleep(0.05)
         assert s["mode"] == "FAULT" and "driver fault" in s["fault"]["reason"]
         assert s["faults"][-1]["reason"] == s["fault"]["reason"]
+        assert s["driver"]["state"] == "FAULT" and s["driver"]["state_age_s"] is not None  # not ENABLED
     finally:
         daemon.stop_requested.set()
         runner.join(30)
