@@ -365,3 +365,62 @@ def test_the_control_socket_answers_every_request_and_status_tells_the_truth(tmp
         daemon.stop_requested.set()
         runner.join(30)
     assert not os.path.exists(sock)
+
+
+def test_every_run_gets_its_own_telemetry_directory_and_latest_points_at_the_newest(tmp_path, bus_channel):
+    channel, _ = bus_channel
+    cfg = _daemon_config(tmp_path, channel)
+    dirs = []
+    for _ in range(2):
+        daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
+        summary = daemon.serve(autostart=True, duration_s=0.3, with_socket=False)
+        dirs.append(Path(summary["run_dir"]))
+    assert dirs[0] != dirs[1] and all((d / "telemetry.npz").is_file() for d in dirs)
+    assert (tmp_path / "runs" / "latest").resolve() == dirs[1].resolve()
+    meta = json.loads((dirs[1] / "telemetry.json").read_text())
+    assert meta["events"] and meta["events"][0]["text"].startswith("telemetry:") and "fault" in meta
+
+
+def test_ctl_refusals_exit_1_with_the_reason_on_stderr_and_the_reply_as_json(tmp_path, bus_channel):
+    import sys
+
+    channel, _ = bus_channel
+    cfg = _daemon_config(tmp_path, channel)
+    daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
+    runner = threading.Thread(target=lambda: daemon.serve(with_socket=True))
+    runner.start()
+    sock = cfg.daemon.socket
+    try:
+        deadline = time.monotonic() + 30
+        while not os.path.exists(sock) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.3)
+        ctl = [sys.executable, "-m", "rtctl.cli", "ctl", "--socket", sock]
+        out = subprocess.run([*ctl, "setpoint", "x=5"], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 1 and out.stdout == ""
+        assert out.stderr.startswith("rtctl: refused: set point x = 5.0 m is outside the soft limits")
+        out = subprocess.run([*ctl, "start", "--json"], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 1 and "start refused: the loop is IDLE" in out.stderr
+        assert json.loads(out.stdout)["ok"] is False
+        out = subprocess.run([*ctl, "status"], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0 and out.stdout.startswith("mode         IDLE")
+    finally:
+        daemon.stop_requested.set()
+        runner.join(30)
+
+
+def test_help_config_describes_every_key_with_its_unit_and_modes_in_octal():
+    from dataclasses import fields
+
+    from rtctl.config import RigConfig, describe_defaults
+
+    text = describe_defaults()
+    blocks = {block.lstrip("[").split("]")[0]: block for block in text.split("\n[")}
+    for section in fields(RigConfig):
+        block = blocks[section.name].splitlines()
+        for key in fields(type(section.default)):
+            line = next(line for line in block if line.strip().startswith(f"{key.name} ="))
+            assert key.metadata.get("doc"), f"{section.name}.{key.name} has no description"
+            assert key.metadata["doc"] in line
+    assert "socket_mode = 0o660" in text and "432" not in text
+    assert "rate_hz = 1000.0 [Hz]" in text
