@@ -168,14 +168,9 @@ class RigServer:
             on_ready()
         while True:
             now = clock()
-            if should_stop():
-                self.stats.stop_reason = "signal"
-                break
-            if end is not None and now >= end:
-                self.stats.stop_reason = "duration"
-                break
-            if idle_ns is not None and now - last_host >= idle_ns:
-                self.stats.stop_reason = "idle"
+            reason = self._end_reason(now, end, idle_ns, last_host, should_stop)
+            if reason:
+                self.stats.stop_reason = reason
                 break
             if should_release():
                 rig.release("signal")
@@ -200,6 +195,18 @@ class RigServer:
             if replies and isinstance(replies[-1], Sensor):
                 self.stats.add_turnaround(clock() - arrived)
         return self._finish(cpu0)
+
+    @staticmethod
+    def _end_reason(now: int, end: int | None, idle_ns: int | None, last_host: int,
+                    should_stop: Callable[[], bool]) -> str:
+        """Why the run ends now ("" if it goes on): a signal, the duration, or no host."""
+        if should_stop():
+            return "signal"
+        if end is not None and now >= end:
+            return "duration"
+        if idle_ns is not None and now - last_host >= idle_ns:
+            return "idle"
+        return ""
 
     def _finish(self, cpu0: float) -> RunStats:
         self.stats.wall_s = (self.clock() - self._t0) / 1e9
@@ -228,14 +235,9 @@ class RigServer:
             on_ready()
         while True:
             now = clock()
-            if should_stop():
-                self.stats.stop_reason = "signal"
-                break
-            if end is not None and now >= end:
-                self.stats.stop_reason = "duration"
-                break
-            if idle_ns is not None and now - last_host >= idle_ns:
-                self.stats.stop_reason = "idle"
+            reason = self._end_reason(now, end, idle_ns, last_host, should_stop)
+            if reason:
+                self.stats.stop_reason = reason
                 break
             if should_release():
                 rig.release("signal")

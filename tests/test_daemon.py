@@ -313,6 +313,23 @@ def test_relative_paths_resolve_against_the_config_files_directory(tmp_path, mon
 
 
 # -- the control socket ----------------------------------------------------------------------------
+def _serving(daemon: Daemon) -> tuple[threading.Thread, str]:
+    """The daemon serving in a thread, once its socket answers."""
+    runner = threading.Thread(target=lambda: daemon.serve(with_socket=True))
+    runner.start()
+    sock = daemon.cfg.daemon.socket
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        if os.path.exists(sock) and daemon.loop is not None and daemon.link is not None:
+            try:
+                if _request(sock, b'{"cmd": "status"}\n')[0].get("ok"):
+                    return runner, sock
+            except OSError:
+                pass
+        time.sleep(0.02)
+    raise AssertionError("the daemon's socket did not answer within 30 s")
+
+
 def _request(path: str, payload: bytes) -> list[dict]:
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.settimeout(5.0)
@@ -332,15 +349,8 @@ def test_the_control_socket_answers_every_request_and_status_tells_the_truth(tmp
     cfg = _daemon_config(tmp_path, channel, daemon={"trajectory_dir": str(tmp_path)})
     (tmp_path / "square.toml").write_text('[reference]\nkind = "square"\namplitude_m = 0.05\n')
     daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
-    result = {}
-    runner = threading.Thread(target=lambda: result.update(daemon.serve(duration_s=None, with_socket=True)))
-    runner.start()
-    sock = cfg.daemon.socket
+    runner, sock = _serving(daemon)
     try:
-        deadline = time.monotonic() + 30
-        while not os.path.exists(sock) and time.monotonic() < deadline:
-            time.sleep(0.02)
-        time.sleep(0.3)
         replies = _request(sock, b'[1, 2]\nnull\n{"cmd": "fly"}\n{"cmd": "setpoint", "arg": "up"}\n'
                                  b'{"cmd": "trajectory", "arg": null}\n{"cmd": "trajectory", "arg": "/etc/passwd"}\n'
                                  b'{"cmd": "status"}\n')
@@ -387,14 +397,8 @@ def test_ctl_refusals_exit_1_with_the_reason_on_stderr_and_the_reply_as_json(tmp
     channel, _ = bus_channel
     cfg = _daemon_config(tmp_path, channel)
     daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
-    runner = threading.Thread(target=lambda: daemon.serve(with_socket=True))
-    runner.start()
-    sock = cfg.daemon.socket
+    runner, sock = _serving(daemon)
     try:
-        deadline = time.monotonic() + 30
-        while not os.path.exists(sock) and time.monotonic() < deadline:
-            time.sleep(0.02)
-        time.sleep(0.3)
         ctl = [sys.executable, "-m", "rtctl.cli", "ctl", "--socket", sock]
         out = subprocess.run([*ctl, "setpoint", "x=5"], capture_output=True, text=True, timeout=60)
         assert out.returncode == 1 and out.stdout == ""
