@@ -48,7 +48,10 @@ class MachinePlan:
             # on a busy machine) is then never on the SYNC -> COMMAND path; the
             # estimator predicts the period on with the force applied.
             "sensor_delay_cycles": 1,
-            "sensor_timeout_fraction": 0.9,
+            # SENSOR(k-1) has had a period already: waiting longer than half of this one
+            # buys little (a later one is still folded in the next cycle) and brings the
+            # cycle's end close to the next deadline (overruns)
+            "sensor_timeout_fraction": 0.5,
             "max_missed_sensors": 50,
             "overrun_bucket_capacity": 500.0,
             "wake": "spin" if spin else "sleep",
