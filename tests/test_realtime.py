@@ -41,8 +41,13 @@ def test_the_spin_wait_calls_its_hook_once_when_the_spinning_starts():
     from rtctl.realtime import monotonic_ns, spin_until_ns
 
     calls = []
-    deadline = monotonic_ns() + 3_000_000
+    start = monotonic_ns()
+    deadline = start + 3_000_000
     spin_until_ns(deadline, 1_000_000, lambda: calls.append(monotonic_ns()))
-    assert len(calls) == 1 and calls[0] < deadline <= monotonic_ns()
+    returned = monotonic_ns()
+    # once, after the sleep (not at once) and before the return, which is at the deadline or
+    # later; whether the hook ran before the deadline is the machine's business (a stall of
+    # more than 2 ms here made it run after, in a CI run)
+    assert len(calls) == 1 and start + 1_000_000 < calls[0] <= returned and deadline <= returned
     spin_until_ns(monotonic_ns() - 1, 1_000_000, lambda: calls.append(0))  # already late: still once, no wait
     assert len(calls) == 2
