@@ -4,7 +4,7 @@ and the LQR peer's, and the TOML controller file that carries either.
 A controller file (written by ``rtctl tune``, or by hand)::
 
     [controller]
-    kind = "backstepping"   # or "lqr"; a file with only [gains] is backstepping
+    kind = "backstepping"   # or "lqr" or "chain"; a file with only [gains] is backstepping
     plant = "cartpole"
 
     [gains]                 # for kind = "backstepping"
@@ -14,9 +14,21 @@ A controller file (written by ``rtctl tune``, or by hand)::
     c1 = 10.0
     c2 = 10.0
     lambda = 0.001
+    sat = [0.0]             # optional: 1/width of the saturation of q2 - r in z1 (0: linear)
+
+    [[stage]]               # for kind = "chain": two or more, the last holds the equilibrium;
+    K1 = [[...]]            # each as [gains] plus its certified region V = e^T P e <= rho
+    K2 = [[...]]            # (e = x - x_ref; the first stage's region is everywhere),
+    c1 = ...                # and optionally psi_min (its |det psi| bound)
+    rho = 0.5
+    P = [[...]]             # 2n rows of 2n values
+    # controller.hysteresis = 1.2: a stage keeps control while V <= 1.2 rho
 
     [lqr]                   # for kind = "lqr": tau = tau_eq - K (x - x_ref)
     K = [[...]]             # m rows of 2n values (state order: q then p)
+
+    [estimator]             # optional: the Kalman filter the design assumed (the rig's
+    accel_noise = 0.03      # estimator.accel_noise should match it; informative for the runtime)
 
     [certificate]           # what rtctl tune found; informative, not read back
 
@@ -52,6 +64,11 @@ class Gains:
     c2: float
     lam: float
     source: str = ""
+    sat: tuple[float, ...] = ()   # 1/width of sigma(q2 - r) per actuated coordinate; () = all 0
+    accel_noise: float | None = None  # the Kalman filter's acceleration noise the design assumed
+
+    def sat_values(self, n2: int) -> tuple[float, ...]:
+        return tuple(self.sat) if self.sat else (0.0,) * n2
 
     @staticmethod
     def book(plant: Plant) -> "Gains":
@@ -69,6 +86,8 @@ class Gains:
         for key, v in (("c1", self.c1), ("c2", self.c2), ("lambda", self.lam)):
             if not math.isfinite(v):
                 raise GainsError(f"{key} must be finite, got {v!r}")
+        if self.sat and (len(self.sat) != plant.n2 or not all(math.isfinite(v) and v >= 0 for v in self.sat)):
+            raise GainsError(f"sat must be {plant.n2} finite values >= 0")
         return self
 
     def write_into(self, layout: KernelLayout, buf: np.ndarray) -> None:
@@ -77,10 +96,83 @@ class Gains:
         buf[layout.offset("c1")] = self.c1
         buf[layout.offset("c2")] = self.c2
         buf[layout.offset("lam")] = self.lam
+        buf[layout.slice("sat")] = self.sat_values(layout.n2)
+        buf[layout.offset("stages")] = 0.0
 
     def as_dict(self) -> dict[str, Any]:
-        return {"K1": [list(r) for r in self.K1], "K2": [list(r) for r in self.K2],
-                "c1": self.c1, "c2": self.c2, "lambda": self.lam, "source": self.source}
+        d = {"K1": [list(r) for r in self.K1], "K2": [list(r) for r in self.K2],
+             "c1": self.c1, "c2": self.c2, "lambda": self.lam, "source": self.source}
+        if any(self.sat):
+            d["sat"] = list(self.sat)
+        return d
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One law of a chain and its certified region ``e^T P e <= rho`` (e = x - x_ref)."""
+
+    gains: Gains
+    rho: float
+    P: tuple[tuple[float, ...], ...]
+    psi_min: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**self.gains.as_dict(), "rho": self.rho, "P": [list(r) for r in self.P], "psi_min": self.psi_min}
+
+
+@dataclass(frozen=True)
+class ChainGains:
+    """A chain of block backstepping laws (sequential composition): the last stage holds
+    the equilibrium, each earlier one brings the state into a later one's region."""
+
+    stages: tuple[Stage, ...]
+    hysteresis: float = 1.2
+    source: str = ""
+    accel_noise: float | None = None  # the Kalman filter's acceleration noise the design assumed
+
+    @property
+    def final(self) -> Gains:
+        return self.stages[-1].gains
+
+    def check(self, plant: Plant) -> "ChainGains":
+        from .layout import MAX_STAGES
+
+        if not 1 <= len(self.stages) <= MAX_STAGES:
+            raise GainsError(f"a chain has 1 to {MAX_STAGES} stages, got {len(self.stages)}")
+        nx = 2 * plant.n
+        for i, st in enumerate(self.stages):
+            try:
+                st.gains.check(plant)
+            except GainsError as exc:
+                raise GainsError(f"stage {i + 1}: {exc}") from None
+            if len(st.P) != nx or any(len(r) != nx for r in st.P):
+                raise GainsError(f"stage {i + 1}: P must be {nx} rows of {nx} values")
+            if not (st.rho > 0) or math.isnan(st.rho):
+                raise GainsError(f"stage {i + 1}: rho must be > 0")
+        if not (self.hysteresis >= 1.0 and math.isfinite(self.hysteresis)):
+            raise GainsError("controller.hysteresis must be >= 1")
+        return self
+
+    def write_into(self, layout: KernelLayout, buf: np.ndarray) -> None:
+        self.final.write_into(layout, buf)  # the law's slots start as the final stage's
+        for i, st in enumerate(self.stages):
+            g = st.gains
+            o = layout.stage_offset
+            k = layout.n2 * layout.n1
+            buf[o(i, "K1"):o(i, "K1") + k] = np.asarray(g.K1, dtype=np.float64).ravel()
+            buf[o(i, "K2"):o(i, "K2") + k] = np.asarray(g.K2, dtype=np.float64).ravel()
+            buf[o(i, "c1")], buf[o(i, "c2")], buf[o(i, "lam")] = g.c1, g.c2, g.lam
+            buf[o(i, "sat"):o(i, "sat") + layout.n2] = g.sat_values(layout.n2)
+            buf[o(i, "psi_min")] = st.psi_min
+            buf[o(i, "rho")] = np.inf if i == 0 else st.rho
+            buf[o(i, "P"):o(i, "P") + 4 * layout.n ** 2] = np.asarray(st.P, dtype=np.float64).ravel()
+        buf[layout.offset("stages")] = float(len(self.stages))
+        buf[layout.offset("active")] = -1.0
+        buf[layout.offset("hysteresis")] = self.hysteresis
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**self.final.as_dict(), "kind": "chain", "hysteresis": self.hysteresis, "source": self.source,
+                "stages": [st.as_dict() for st in self.stages]}
 
 
 @dataclass(frozen=True)
@@ -90,6 +182,8 @@ class LqrGains:
     K: tuple[tuple[float, ...], ...]
     rho: float = 1.0
     source: str = ""
+    Q: tuple[float, ...] = ()     # the diagonal of Q it was designed with (informative)
+    accel_noise: float | None = None  # the Kalman filter's acceleration noise the design assumed
 
     def check(self, plant: Plant) -> "LqrGains":
         m, nx = len(plant.input_names), 2 * plant.n
@@ -103,10 +197,13 @@ class LqrGains:
         buf[layout.slice("K_lqr")] = np.asarray(self.K, dtype=np.float64).ravel()
 
     def as_dict(self) -> dict[str, Any]:
-        return {"kind": "lqr", "K": [list(r) for r in self.K], "rho": self.rho, "source": self.source}
+        d = {"kind": "lqr", "K": [list(r) for r in self.K], "rho": self.rho, "source": self.source}
+        if self.Q:
+            d["Q"] = list(self.Q)
+        return d
 
 
-ControllerSpec = tuple[str, "Gains | LqrGains"]
+ControllerSpec = tuple[str, "Gains | LqrGains | ChainGains"]
 
 
 def _matrix(table: Mapping[str, Any], key: str) -> tuple[tuple[float, ...], ...]:
@@ -142,7 +239,42 @@ def gains_from_mapping(table: Mapping[str, Any], plant: Plant, source: str = "")
             scalars[key] = float(table[key])
         except (TypeError, ValueError):
             raise GainsError(f"gains.{key} must be a number, got {table[key]!r}") from None
-    return Gains(K1=K1, K2=K2, c1=scalars["c1"], c2=scalars["c2"], lam=scalars["lambda"], source=source).check(plant)
+    sat: tuple[float, ...] = ()
+    if "sat" in table:
+        value = table["sat"]
+        value = [value] if isinstance(value, (int, float)) else value
+        try:
+            sat = tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            raise GainsError(f"gains.sat must be a list of numbers, got {table['sat']!r}") from None
+    return Gains(K1=K1, K2=K2, c1=scalars["c1"], c2=scalars["c2"], lam=scalars["lambda"], source=source,
+                 sat=sat).check(plant)
+
+
+def chain_from_mapping(data: Mapping[str, Any], plant: Plant, source: str = "") -> ChainGains:
+    """A chain from a parsed file: ``[[stage]]`` tables (and ``controller.hysteresis``)."""
+    stages_data = data.get("stage")
+    if not isinstance(stages_data, list) or not stages_data or not all(isinstance(s, dict) for s in stages_data):
+        raise GainsError(f"{source}: kind = 'chain' needs [[stage]] tables")
+    stages = []
+    for i, table in enumerate(stages_data):
+        try:
+            gains = gains_from_mapping(table, plant, source=source)
+        except GainsError as exc:
+            raise GainsError(f"{source}: stage {i + 1}: {exc}") from None
+        try:
+            rho = float(table.get("rho", math.inf))
+            P = _matrix(table, "P") if "P" in table else tuple(tuple(0.0 for _ in range(2 * plant.n))
+                                                              for _ in range(2 * plant.n))
+            psi_min = float(table.get("psi_min", 0.0))
+        except (TypeError, ValueError, GainsError) as exc:
+            raise GainsError(f"{source}: stage {i + 1}: {exc}") from None
+        stages.append(Stage(gains=gains, rho=rho, P=P, psi_min=psi_min))
+    try:
+        hysteresis = float(data.get("controller", {}).get("hysteresis", 1.2))
+    except (TypeError, ValueError):
+        raise GainsError(f"{source}: controller.hysteresis must be a number") from None
+    return ChainGains(stages=tuple(stages), hysteresis=hysteresis, source=source).check(plant)
 
 
 TUNED_DIR = Path(__file__).parent / "tuned"
@@ -156,7 +288,8 @@ def tuned_path(plant: Plant) -> Path:
 def load_controller(spec: str, plant: Plant) -> ControllerSpec:
     """``"book"``, ``"tuned"`` (the shipped tuned gains), ``"tuned-lqr"`` or a controller file.
 
-    Returns ``(kind, gains)`` with kind ``"backstepping"`` or ``"lqr"``."""
+    Returns ``(kind, gains)`` with kind ``"backstepping"`` (the gains a :class:`Gains` or,
+    for a file of kind "chain", a :class:`ChainGains`: the same kernel runs both) or ``"lqr"``."""
     if spec == "book":
         return "backstepping", Gains.book(plant)
     if spec in ("tuned", "tuned-lqr"):
@@ -175,6 +308,25 @@ def load_controller(spec: str, plant: Plant) -> ControllerSpec:
     controller = data.get("controller", {})
     if not isinstance(controller, dict):
         raise GainsError(f"{spec}: [controller] must be a table")
+    kind, gains = _controller_from(data, controller, spec, path, plant)
+    est = data.get("estimator")
+    if est is not None:
+        if not isinstance(est, dict) or "accel_noise" not in est:
+            raise GainsError(f"{spec}: [estimator] needs accel_noise")
+        try:
+            accel = float(est["accel_noise"])
+        except (TypeError, ValueError):
+            raise GainsError(f"{spec}: estimator.accel_noise must be a number") from None
+        if not accel > 0:
+            raise GainsError(f"{spec}: estimator.accel_noise must be > 0")
+        import dataclasses
+
+        gains = dataclasses.replace(gains, accel_noise=accel)
+    return kind, gains
+
+
+def _controller_from(data: Mapping[str, Any], controller: Mapping[str, Any], spec: str, path: Path,
+                     plant: Plant) -> ControllerSpec:
     kind = controller.get("kind", "backstepping")
     if controller.get("plant", plant.name) != plant.name:
         raise GainsError(f"{spec}: controller.plant is {controller['plant']!r} but the plant is {plant.name!r}")
@@ -187,8 +339,10 @@ def load_controller(spec: str, plant: Plant) -> ControllerSpec:
         except ValueError as exc:
             raise GainsError(f"{spec}: lqr.K: {exc}") from None
         return "lqr", gains
+    if kind == "chain":
+        return "backstepping", chain_from_mapping(data, plant, source=str(path))
     if kind != "backstepping":
-        raise GainsError(f"{spec}: controller.kind must be 'backstepping' or 'lqr', not {kind!r}")
+        raise GainsError(f"{spec}: controller.kind must be 'backstepping', 'chain' or 'lqr', not {kind!r}")
     if "gains" not in data or not isinstance(data["gains"], dict):
         raise GainsError(f"{spec}: no [gains] table")
     return "backstepping", gains_from_mapping(data["gains"], plant, source=str(path))
@@ -207,17 +361,34 @@ def jsonable(value: Any) -> Any:
     return value
 
 
-def write_controller_file(path: str | Path, plant: Plant, kind: str, gains: "Gains | LqrGains",
-                          certificate: Mapping[str, Any] | None = None) -> None:
-    """Write a controller file that :func:`load_controller` reads back."""
+def _gains_table(g: Gains) -> dict[str, Any]:
+    d = g.as_dict()
+    table = {"K1": d["K1"], "K2": d["K2"], "c1": d["c1"], "c2": d["c2"], "lambda": d["lambda"]}
+    if "sat" in d:
+        table["sat"] = d["sat"]
+    return table
+
+
+def write_controller_file(path: str | Path, plant: Plant, kind: str, gains: "Gains | LqrGains | ChainGains",
+                          certificate: Mapping[str, Any] | None = None,
+                          extra: Mapping[str, Any] | None = None) -> None:
+    """Write a controller file that :func:`load_controller` reads back (``extra``: more
+    tables, e.g. the estimator the design assumed)."""
     import tomli_w
 
     doc: dict[str, Any] = {"controller": {"kind": kind, "plant": plant.name}}
     if kind == "lqr":
         doc["lqr"] = {"K": [list(r) for r in gains.K], "rho": gains.rho}  # type: ignore[union-attr]
+    elif isinstance(gains, ChainGains):
+        doc["controller"] = {"kind": "chain", "plant": plant.name, "hysteresis": gains.hysteresis}
+        doc["stage"] = [{**_gains_table(st.gains), "rho": st.rho, "P": [list(r) for r in st.P],
+                         "psi_min": st.psi_min} for st in gains.stages]
     else:
-        g = gains.as_dict()
-        doc["gains"] = {"K1": g["K1"], "K2": g["K2"], "c1": g["c1"], "c2": g["c2"], "lambda": g["lambda"]}
+        doc["gains"] = _gains_table(gains)  # type: ignore[arg-type]
+    if getattr(gains, "accel_noise", None) is not None:
+        doc["estimator"] = {"accel_noise": float(gains.accel_noise)}  # type: ignore[arg-type]
+    for key, table in (extra or {}).items():
+        doc[key] = dict(table)
     if certificate:
         doc["certificate"] = jsonable(dict(certificate))
     Path(path).write_text(tomli_w.dumps(jsonable(doc)))

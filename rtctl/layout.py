@@ -21,7 +21,17 @@ Outputs (written by the kernel):
     z1, z2   n2 each
     psi_det  1
     saturated 1   1.0 when any input was clamped (chi then is not advanced: anti-windup)
-LQR kernels append:
+Block backstepping kernels append (the generalised output and the chain):
+    sat      n2   1/width of the saturation of each actuated error in z1:
+                  z1 = sigma(q2 - r) - K1 q1 - K2 (p1 - g p2), sigma(e) = e / sqrt(1 + (sat e)^2)
+                  (0: the book's linear z1)
+    stages   1    number of stages of a chain (0: one law, the gains above)
+    active   1    the stage in control (written by the kernel; -1 before the first step)
+    hysteresis 1  a stage keeps control while V <= hysteresis * rho (>= 1)
+    then MAX_STAGES blocks of STAGE_SIZE: the stage's K1, K2, c1, c2, lam, sat, psi_min
+    (0: the buffer's), rho (its region V(x - x_ref) <= rho; inf: everywhere) and P
+    (2n x 2n, row-major, V(e) = e^T P e)
+LQR kernels append instead:
     K_lqr    m*2n the state-feedback gain, row-major (tau = tau_eq - K_lqr (x - x_ref))
 
 Both kinds of kernel share every other offset, so the same simulation loops,
@@ -33,6 +43,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+MAX_STAGES = 4  # stages a chain kernel holds
 
 STATUS_OK = 0
 STATUS_PSI_SINGULAR = 1
@@ -50,9 +62,30 @@ class KernelLayout:
     m: int
     lqr: bool = False
 
+    @property
+    def stage_size(self) -> int:
+        """Floats of one stage block of a chain: K1, K2, c1, c2, lam, sat, psi_min, rho, P."""
+        n, n1, n2 = self.n, self.n1, self.n2
+        return 2 * n2 * n1 + 3 + n2 + 2 + 4 * n * n
+
+    def stage_offset(self, stage: int, name: str) -> int:
+        """Offset of ``name`` inside stage block ``stage`` of a chain."""
+        n, n1, n2 = self.n, self.n1, self.n2
+        at = self.offset("stage_blocks") + stage * self.stage_size
+        for field, size in (("K1", n2 * n1), ("K2", n2 * n1), ("c1", 1), ("c2", 1), ("lam", 1), ("sat", n2),
+                            ("psi_min", 1), ("rho", 1), ("P", 4 * n * n)):
+            if field == name:
+                return at
+            at += size
+        raise KeyError(name)
+
     def _fields(self) -> list[tuple[str, int]]:
         n, n1, n2, m = self.n, self.n1, self.n2, self.m
-        extra = [("K_lqr", m * 2 * n)] if self.lqr else []
+        if self.lqr:
+            extra = [("K_lqr", m * 2 * n)]
+        else:
+            extra = [("sat", n2), ("stages", 1), ("active", 1), ("hysteresis", 1),
+                     ("stage_blocks", MAX_STAGES * self.stage_size)]
         return [
             ("x", 2 * n), ("chi", n2), ("ref", n2), ("dt", 1),
             ("K1", n2 * n1), ("K2", n2 * n1), ("c1", 1), ("c2", 1), ("lam", 1),
@@ -81,4 +114,7 @@ class KernelLayout:
     def new_buffer(self) -> np.ndarray:
         buf = np.zeros(self.size, dtype=np.float64)
         buf[self.slice("tau_max")] = np.inf
+        if not self.lqr:
+            buf[self.offset("active")] = -1.0
+            buf[self.offset("hysteresis")] = 1.0
         return buf

@@ -50,7 +50,9 @@ OUTCOME_NOT_CONVERGED = 1
 OUTCOME_PSI_SINGULAR = 2
 OUTCOME_NON_FINITE = 3
 OUTCOME_STATE_LIMIT = 4
-_OUTCOME_LINES = "\n".join(f"{k} = {v}" for k, v in dict(globals()).items() if k.startswith("OUTCOME_"))
+DIVERGENCE_GUARD = 999.0  # state bounds this large are divergence guards, not limits
+_OUTCOME_LINES = "\n".join(f"{k} = {v}" for k, v in dict(globals()).items()
+                           if k.startswith("OUTCOME_") or k == "DIVERGENCE_GUARD")
 
 ROLLOUT_SOURCE = '''
 from rtctl.estimate import kf_update, quantise
@@ -212,10 +214,11 @@ def rollout_outcomes(buf, x0s, P, h, substeps, delay, n_ctrl, state_bound, tol, 
             inside = True
             for i in range(NX):
                 if abs(x[i]) > state_bound[i]:
-                    outcome = OUTCOME_STATE_LIMIT
+                    # a bound of DIVERGENCE_GUARD or more is no physical limit, only a guard: diverged
+                    outcome = OUTCOME_STATE_LIMIT if state_bound[i] < DIVERGENCE_GUARD else OUTCOME_NON_FINITE
                 if abs(x[i]) > tol[i]:
                     inside = False
-            if outcome == OUTCOME_STATE_LIMIT:
+            if outcome == OUTCOME_STATE_LIMIT or outcome == OUTCOME_NON_FINITE:
                 break
             if not inside:
                 last_outside = k

@@ -28,10 +28,13 @@ def gain_sets(plant):
     K = np.array(book.K1)
     other = Gains(K1=tuple(map(tuple, 1.3 * K + 0.1)), K2=tuple(map(tuple, 0.6 * K - 0.05)),
                   c1=2.0, c2=3.0, lam=0.5, source="test")
-    return {"book": book, "other": other}
+    # the generalised output: the actuated error saturated in z1 (widths 0.5 and 2)
+    saturated = Gains(K1=other.K1, K2=other.K2, c1=2.0, c2=3.0, lam=0.5, source="test",
+                      sat=tuple([2.0, 0.5][:plant.n2]))
+    return {"book": book, "other": other, "saturated": saturated}
 
 
-CASES = [(name, which) for name in plants.NAMES for which in ("book", "other")]
+CASES = [(name, which) for name in plants.NAMES for which in ("book", "other", "saturated")]
 
 
 @pytest.fixture(scope="module")
@@ -110,13 +113,15 @@ def test_kernel_equals_sympy(name, which, kernels):
             for j in range(plant.n1):
                 gain_values[Ksym[i, j]] = Kval[i][j]
     gain_values.update({s.c1: gains.c1, s.c2: gains.c2, s.lam: gains.lam})
+    gain_values.update(dict(zip(s.sat, gains.sat_values(plant.n2))))
     args = list(s.q) + list(s.p) + list(s.chi) + list(s.ref)
     fixed = {**numeric, **gain_values}
     exprs = [m.xreplace(fixed) for m in (law.z1, law.z2, law.psi, law.rhs, law.input_offset, law.input_gain)]
     f = sp.lambdify(args, exprs, "numpy")
     rng = np.random.default_rng(4)
     for x, chi in good_states(kernel, buf, rng, 30):
-        ref = np.zeros(plant.n2)
+        ref = rng.normal(0.0, 0.1, plant.n2)
+        buf[L.slice("ref")] = ref
         z1, z2, psi, rhs, off, gain = (np.asarray(v, dtype=float) for v in f(*x, *chi, *ref))
         u = np.linalg.solve(psi, rhs.reshape(-1))
         tau = off.reshape(-1) + gain @ u

@@ -135,7 +135,7 @@ def test_digital_runs_are_judged_against_the_controllers_quantisation_floor():
     ("tora", "not converged", "does not settle even in 40 s"),
     ("furuta", "psi near-singular", "the trajectory meets psi = 0 at t ="),
     ("acrobot", "non-finite", "the law itself diverges (in continuous time too)"),
-    ("vtol", "state limit", "theta_dot leaves its limit"),
+    ("vtol", "psi near-singular", "the trajectory meets psi = 0 at t ="),
 ])
 def test_every_failure_of_the_books_gains_comes_with_its_why(name, expected_failure, phrase):
     from rtctl.design.certificate import BOOK_SCALES

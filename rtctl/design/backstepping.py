@@ -1,20 +1,27 @@
 """The block backstepping law of the book's chapter 3, derived by sympy for any plant.
 
 For the collocated normal form ``q1'' = f(q, p) + g(q) u``, ``q2'' = u`` (n1
-unactuated, n2 actuated coordinates) and gains ``K1, K2`` (n2 x n1), ``c1, c2,
-lambda``:
+unactuated, n2 actuated coordinates), gains ``K1, K2`` (n2 x n1), ``c1, c2, lambda``
+and the saturation ``b`` (n2, the generalised output of Remark 3.1):
 
-    z1    = (q2 - r) - K1 q1 - K2 (p1 - g p2)          the book has K1 = K2 = K
-    h     = K1 p1 + K2 (f - D(g) p2)                    so that z1' = p2 - h
-    alpha = -c1 z1 - lambda chi + h,   chi' = z1
-    z2    = p2 - alpha                                   so z1' = z2 - c1 z1 - lambda chi
-    psi   = I - (dh/dp1) g - dh/dp2
-    Phi   = -((dh/dq) p + (dh/dp1) f)                   so z2' = psi u + c1 z1' + lambda z1 + Phi
-    u     = psi^-1 [ -(1 - c1^2 + lambda) z1 - (c1 + c2) z2 + lambda c1 chi - Phi ]
+    z1    = sigma_b(q2 - r) - K1 q1 - K2 (p1 - g p2)      the book has K1 = K2 = K, b = 0
+    sigma_b(e) = e / sqrt(1 + b^2 e^2)                    (linear for b = 0, bounded by 1/b)
+    z1'   = L1(q, p)                                      no u: z1 has relative degree 2
+    alpha = -c1 z1 - lambda chi,   chi' = z1              the virtual control for z1'
+    z2    = z1' - alpha = L1 + c1 z1 + lambda chi         so z1' = z2 - c1 z1 - lambda chi
+    z2'   = L2 + psi u + c1 L1 + lambda z1,   L2 = (dL1/dq) p + (dL1/dp1) f,
+            psi = (dL1/dp1) g + dL1/dp2
+    u     = psi^-1 [ -(1 + lambda) z1 - c2 z2 - c1 L1 - L2 ]
 
-which gives ``z2' = -z1 - c2 z2``. ``D(g)`` is the time derivative of ``g`` along
-the flow, ``sum_k dg/dq_k p_k``. ``r`` is a constant set point of the actuated
-coordinates (it only shifts z1, so the error dynamics are unchanged).
+which gives ``z2' = -z1 - c2 z2`` and ``V = (lambda chi^2 + z1^2 + z2^2) / 2`` with
+``V' = -c1 z1^2 - c2 z2^2``. For b = 0 this is exactly the book's
+``h = K1 p1 + K2 (f - D(g) p2)`` form (L1 = p2 - h, psi = I - (dh/dp1) g - dh/dp2,
+L2 = Phi = -((dh/dq) p + (dh/dp1) f), u = psi^-1 [-(1 - c1^2 + lambda) z1 - (c1 + c2) z2
++ lambda c1 chi - Phi]); the saturation lets the actuated coordinate's error pull on z1
+with a bounded weight (a cart far from its set point does not ask for the pendulum's
+whole input), and its derivative enters the law by the same differentiation.
+``D(g)`` is the time derivative of ``g`` along the flow, ``sum_k dg/dq_k p_k``.
+``r`` is a constant set point of the actuated coordinates.
 
 Nothing here is specific to a plant: f and g come from
 :meth:`plants.base.Plant.normal_form`. The expanded formulas the book prints for
@@ -58,6 +65,7 @@ class LawSymbols:
     c1: sp.Symbol
     c2: sp.Symbol
     lam: sp.Symbol
+    sat: sp.Matrix
     params: Mapping[str, sp.Symbol]
 
 
@@ -72,11 +80,11 @@ class LawExpressions:
     symbols: LawSymbols
     normal_form: NormalForm
     z1: sp.Matrix
-    h: sp.Matrix
+    L1: sp.Matrix          # z1' (no u)
     alpha: sp.Matrix
     z2: sp.Matrix
     psi: sp.Matrix
-    Phi: sp.Matrix
+    L2: sp.Matrix          # the u-free part of L1' (the book's Phi for b = 0)
     rhs: sp.Matrix
     input_offset: sp.Matrix
     input_gain: sp.Matrix
@@ -111,19 +119,22 @@ def derive_law(plant: Plant, structure: GainStructure | None = None) -> LawExpre
     q, p = model.q, model.p
     q1, q2, p1, p2, f, g = nf.q1, nf.q2, nf.p1, nf.p2, nf.f, nf.g
 
-    z1 = (q2 - ref) - K1 * q1 - K2 * (p1 - g * p2)
-    h = K1 * p1 + K2 * (f - time_derivative_of(g, q, p) * p2)
-    alpha = -c1 * z1 - lam * chi + h
-    z2 = p2 - alpha
-    dh_dq = h.jacobian(q)
-    dh_dp1 = h.jacobian(p1)
-    dh_dp2 = h.jacobian(p2)
-    psi = sp.eye(n2) - dh_dp1 * g - dh_dp2
-    Phi = -(dh_dq * p + dh_dp1 * f)
-    rhs = -(1 - c1**2 + lam) * z1 - (c1 + c2) * z2 + lam * c1 * chi - Phi
+    sat = sp.Matrix([sp.Symbol(f"sat{i}", real=True) for i in range(n2)])
+    err = q2 - ref
+    sigma = sp.Matrix([err[i] / sp.sqrt(1 + sat[i] ** 2 * err[i] ** 2) for i in range(n2)])
+    z1 = sigma - K1 * q1 - K2 * (p1 - g * p2)
+    # z1 has relative degree 2: its p-dependence is through p1 - g p2, so u drops out of z1'
+    L1 = z1.jacobian(q) * p + z1.jacobian(p1) * f
+    alpha = -c1 * z1 - lam * chi
+    z2 = L1 - alpha
+    dL1_dp1 = L1.jacobian(p1)
+    psi = dL1_dp1 * g + L1.jacobian(p2)
+    L2 = L1.jacobian(q) * p + dL1_dp1 * f
+    rhs = -(1 + lam) * z1 - c2 * z2 - c1 * L1 - L2
     return LawExpressions(
-        symbols=LawSymbols(q=q, p=p, chi=chi, ref=ref, K1=K1, K2=K2, c1=c1, c2=c2, lam=lam, params=model.params),
+        symbols=LawSymbols(q=q, p=p, chi=chi, ref=ref, K1=K1, K2=K2, c1=c1, c2=c2, lam=lam, sat=sat,
+                           params=model.params),
         normal_form=nf,
-        z1=z1, h=h, alpha=alpha, z2=z2, psi=psi, Phi=Phi, rhs=rhs,
+        z1=z1, L1=L1, alpha=alpha, z2=z2, psi=psi, L2=L2, rhs=rhs,
         input_offset=nf.alpha, input_gain=nf.beta,
     )

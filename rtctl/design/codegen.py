@@ -39,6 +39,11 @@ def _det_expr(n2: int) -> str:
     return sp.pycode(P.det(method="berkowitz").expand())
 
 
+def _actuated_ref(plant: Plant) -> list[int]:
+    actuated = list(plant.actuated_index)
+    return [actuated.index(i) if i in actuated else -1 for i in range(2 * plant.n)]
+
+
 def kernel_source(plant: Plant, law: LawExpressions, params: list[float]) -> str:
     """The full source of the generated kernel module for ``plant`` with ``params``."""
     n, n1, n2, m = plant.n, plant.n1, plant.n2, len(plant.input_names)
@@ -62,6 +67,8 @@ def kernel_source(plant: Plant, law: LawExpressions, params: list[float]) -> str
                     names[K[i, j]] = f"buf[{base + i * n1 + j}]"
     for sym, key in ((s.c1, "c1"), (s.c2, "c2"), (s.lam, "lam")):
         names[sym] = f"buf[{L.offset(key)}]"
+    for i in range(n2):
+        names[s.sat[i]] = f"buf[{L.offset('sat') + i}]"
 
     targets: list[tuple[str, sp.Expr]] = []
     targets += [(f"z1_{i}", law.z1[i]) for i in range(n2)]
@@ -136,6 +143,7 @@ def kernel_source(plant: Plant, law: LawExpressions, params: list[float]) -> str
         f"M_IN = {m}",
         f"PARAMS = np.array({[float(v) for v in params]!r})",
         *[f"BUF_{k.upper()} = {L.offset(k)}" for k in ("x", "chi", "ref", "dt", "u", "tau", "z1", "z2", "psi_det")],
+        f"ACTUATED_REF = np.array({_actuated_ref(plant)!r}, dtype=np.int64)  # state index -> set-point index (-1: none)",
         *[f"LOG_{k.upper()} = {v}" for k, v in cols.items()],
         "",
         "",
@@ -145,6 +153,101 @@ def kernel_source(plant: Plant, law: LawExpressions, params: list[float]) -> str
         "",
         "",
         "@njit(cache=True, nogil=True)",
-        "def step(buf):",
+        "def _law(buf):",
+        '    """The law with the gains in the buffer\'s own slots."""',
     ]
-    return emit.join_lines([header, body, tail, ["", ""], ROLLOUT_SOURCE.splitlines()])
+    return emit.join_lines([header, body, tail, ["", ""], _chain_source(L).splitlines(), ["", ""],
+                            ROLLOUT_SOURCE.splitlines()])
+
+
+def _chain_source(L: KernelLayout) -> str:
+    """``step(buf)``: one law, or the chain's switch and then the law of the stage in control.
+
+    A chain (``buf[stages] > 0``) is a sequence of laws, the last the one that holds the
+    equilibrium, each with its certified region ``V_i(e) = e^T P_i e <= rho_i``, e = x with
+    the set point subtracted from the actuated coordinates (stage 0's region is everywhere).
+    The stage in control is the last whose region holds the state; the one in control keeps
+    it while ``V <= hysteresis * rho`` (no chattering on a region's edge). On a switch the
+    stage's gains are copied into the law's slots and chi restarts at zero (each region is
+    certified from chi = 0). Allocation-free; no branch on Python objects."""
+    n, n1, n2 = L.n, L.n1, L.n2
+    nx = 2 * n
+    k = n2 * n1
+    so = {name: L.stage_offset(0, name) - L.offset("stage_blocks")
+          for name in ("K1", "K2", "c1", "c2", "lam", "sat", "psi_min", "rho", "P")}
+    actuated_ref = []  # (state index, ref index) of the actuated coordinates
+    return f'''
+STAGE0 = {L.offset("stage_blocks")}
+STAGE_SIZE = {L.stage_size}
+O_STAGES = {L.offset("stages")}
+O_ACTIVE = {L.offset("active")}
+O_HYST = {L.offset("hysteresis")}
+O_GAINS = {L.offset("K1")}
+N_GAINS = {2 * k + 3}
+O_SAT = {L.offset("sat")}
+O_PSI_MIN = {L.offset("psi_min")}
+S_GAINS = {so["K1"]}
+S_SAT = {so["sat"]}
+S_PSI_MIN = {so["psi_min"]}
+S_RHO = {so["rho"]}
+S_P = {so["P"]}
+
+
+@njit(cache=True, nogil=True)
+def _region_value(buf, stage, act):
+    """V_stage at the buffer's state, relative to the set point of the actuated coordinates."""
+    base = STAGE0 + stage * STAGE_SIZE + S_P
+    v = 0.0
+    for i in range(NX):
+        ei = buf[BUF_X + i]
+        if act[i] >= 0:
+            ei -= buf[BUF_REF + act[i]]
+        acc = 0.0
+        for j in range(NX):
+            ej = buf[BUF_X + j]
+            if act[j] >= 0:
+                ej -= buf[BUF_REF + act[j]]
+            acc += buf[base + i * NX + j] * ej
+        v += ei * acc
+    return v
+
+
+@njit(cache=True, nogil=True)
+def _select_stage(buf):
+    count = int(buf[O_STAGES])
+    cur = int(buf[O_ACTIVE])
+    act = ACTUATED_REF
+    sel = 0
+    for i in range(count - 1, 0, -1):
+        rho = buf[STAGE0 + i * STAGE_SIZE + S_RHO]
+        if _region_value(buf, i, act) <= rho:
+            sel = i
+            break
+    if cur > sel and cur < count:
+        rho = buf[STAGE0 + cur * STAGE_SIZE + S_RHO]
+        if _region_value(buf, cur, act) <= buf[O_HYST] * rho:
+            sel = cur
+    if sel != cur:
+        base = STAGE0 + sel * STAGE_SIZE
+        for i in range(N_GAINS):
+            buf[O_GAINS + i] = buf[base + S_GAINS + i]
+        for i in range(N2):
+            buf[O_SAT + i] = buf[base + S_SAT + i]
+            buf[BUF_CHI + i] = 0.0
+        pm = buf[base + S_PSI_MIN]
+        if pm > 0.0:
+            buf[O_PSI_MIN] = pm
+        buf[O_ACTIVE] = sel
+
+
+@njit(cache=True, nogil=True)
+def step(buf):
+    """One control step: the chain's switch (if the buffer holds a chain), then the law."""
+    if buf[O_STAGES] > 0.0:
+        if not _finite(buf[BUF_X:BUF_X + NX], NX):
+            _zero_outputs(buf)
+            return {STATUS_NON_FINITE}
+        _select_stage(buf)
+    return _law(buf)
+'''
+
