@@ -114,7 +114,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 # -- tune ---------------------------------------------------------------------------------
 def _cmd_tune(args: argparse.Namespace) -> int:
-    from .design.run import TuneRequest, format_certificate, run_tune
+    from .design.run import ProgressPrinter, TuneRequest, estimate_for, format_certificate, run_tune
     from .sim import parse_ic
 
     if args.plant not in plants.NAMES:
@@ -123,28 +123,22 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         box = parse_ic(args.box) if args.box else None
     except ValueError as exc:
         raise CliError(f"--box: {exc}") from None
-    if args.budget < 1:
-        raise CliError("--budget must be at least 1")
     request = TuneRequest(plant=args.plant, input_limit=args.input_limit, box=box, seed=args.seed,
-                          budget=args.budget, lqr=args.lqr, scenario=args.scenario, duration_s=args.duration,
-                          out=args.out)
-    bar = None
-
-    def progress(done: int, total: int, best: float) -> None:
-        nonlocal bar
-        if bar is None:
-            bar = _progress_bar(total, f"tune {args.plant}")
-        bar.n = done
-        bar.set_postfix_str(f"best x{best:.2f} of the book IC")
-        bar.refresh()
-
+                          budget=args.budget, lqr=args.lqr, peer=not args.no_peer, scenario=args.scenario,
+                          objective=args.objective, duration_s=args.duration, out=args.out, peer_out=args.peer_out,
+                          no_state_limits=args.no_state_limits, limit=not args.no_limit,
+                          max_settle_s=args.max_settle, max_rms_input=args.max_rms_input,
+                          max_slowest_pole=args.max_slowest_pole, max_offset=args.max_offset,
+                          max_peak_input=args.max_peak_input)
+    progress = ProgressPrinter(sys.stderr, estimate=estimate_for(request))
     try:
         cert = run_tune(request, progress=progress)
     except (KeyError, ValueError) as exc:
         raise CliError(str(exc).strip("'\"")) from None
     finally:
-        if bar is not None:
-            bar.close()
+        progress.close()
+    cert.pop("_certs", None)
+    cert.pop("_region_maps", None)
     if args.json:
         from .gains import jsonable
 
@@ -160,7 +154,12 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     from .report import build_report
 
-    path = build_report(Path(args.out), progress=lambda what: print(f"  {what} ...", file=sys.stderr))
+    names = tuple(args.plants.split(",")) if args.plants else None
+    unknown = [n for n in names or () if n not in plants.NAMES]
+    if unknown:
+        raise CliError(f"unknown plant {unknown[0]!r}; choose from: {', '.join(plants.NAMES)}")
+    path = build_report(Path(args.out), progress=lambda what: print(f"  {what} ...", file=sys.stderr), names=names,
+                        limit=not args.no_limit)
     print(f"wrote {path} and its plots in {path.parent / 'case-studies'}")
     return 0
 
@@ -431,26 +430,49 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     sim.set_defaults(func=_cmd_sim)
 
-    tune = sub.add_parser("tune", help="design gains with a certificate (or the LQR peer)",
-                          description="Search the law's gains for the largest region of attraction under the "
-                                      "input limit, and certify them: structure, zero dynamics, psi, region.")
+    from .design.run import DEFAULT_BUDGET, OBJECTIVES
+
+    tune = sub.add_parser("tune", help="design a controller with a certificate, beside its LQR peer",
+                          formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                          description="Search the law's gains (and the estimator's bandwidth, digitally) on the "
+                                      "plant's objective, search the LQR peer the same way, compute the physical "
+                                      "limit by trajectory optimisation, and certify both: structure, zero dynamics, "
+                                      "psi, regions against the limit, performance.")
     tune.add_argument("plant", help=f"one of: {', '.join(plants.NAMES)}")
     tune.add_argument("--input-limit", type=_limits, help="clamp of each physical input (default: the plant's)")
     tune.add_argument("--box", help="operating box half-widths for the psi search, e.g. theta=1.2,x=0.5")
     tune.add_argument("--seed", type=int, default=0, help="random seed: the same seed gives the same gains")
-    tune.add_argument("--budget", type=int, default=600, help="closed-loop evaluations of the search")
-    tune.add_argument("--scenario", choices=("exact", "digital"), default="exact",
-                      help="what the search scores: exact states, or 1 kHz ZOH + 1 ms delay + 2048-count encoders")
+    tune.add_argument("--budget", type=int, default=DEFAULT_BUDGET,
+                      help="candidates each search evaluates (the law's and the peer's: the same)")
+    tune.add_argument("--objective", choices=OBJECTIVES,
+                      help="what is searched for: region (2-D grid share), book (multiple of the book's initial "
+                           "condition), axis (the first unactuated coordinate alone), swing (time to damp it); "
+                           "default: region for the cart-pole, swing for the crane, book otherwise")
+    tune.add_argument("--scenario", choices=("exact", "digital"),
+                      help="what the search scores: exact states, or 1 kHz ZOH + 1 ms delay + 2048-count encoders "
+                           "with the Kalman filter (default: digital for the rig's plants, exact otherwise)")
     tune.add_argument("--duration", type=_positive_float, help="seconds each run may take to settle")
-    tune.add_argument("--lqr", action="store_true", help="design the LQR peer on the same linearisation instead")
-    tune.add_argument("--out", metavar="TOML", help="write the gains and the certificate to this file")
+    tune.add_argument("--no-state-limits", action="store_true", help="drop the plant's state limits (the cart's rail)")
+    tune.add_argument("--max-settle", type=_positive_float, metavar="S", help="constraint: settling from the book's condition")
+    tune.add_argument("--max-rms-input", type=_positive_float, metavar="U", help="constraint: RMS input at rest")
+    tune.add_argument("--max-slowest-pole", type=float, metavar="P", help="constraint: largest real part of the closed-loop poles")
+    tune.add_argument("--max-offset", type=_positive_float, metavar="X", help="constraint: the actuated coordinate's offset at 10 s")
+    tune.add_argument("--max-peak-input", type=_positive_float, metavar="U", help="constraint: peak input from the book's condition")
+    tune.add_argument("--lqr", action="store_true", help="design only the LQR peer")
+    tune.add_argument("--no-peer", action="store_true", help="design only the law (no LQR peer to compare with)")
+    tune.add_argument("--no-limit", action="store_true", help="skip the physical limit (trajectory optimisation)")
+    tune.add_argument("--out", metavar="TOML", help="write the controller and its certificate to this file")
+    tune.add_argument("--peer-out", metavar="TOML", help="write the LQR peer and its certificate to this file")
     tune.add_argument("--json", action="store_true", help="print the certificate as JSON")
     tune.set_defaults(func=_cmd_tune)
 
     report = sub.add_parser("report", help="regenerate docs/case-studies.md and its plots",
-                            description="Run the book's gains, the tuned gains and the LQR peer on every plant "
-                                        "and write the case studies with plots.")
-    report.add_argument("--out", default="docs", help="directory for case-studies.md (default: docs)")
+                            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                            description="Run the book's gains, the shipped controllers and their LQR peers on every "
+                                        "plant against the physical limit, and write the case studies with plots.")
+    report.add_argument("--out", default="docs", help="directory for case-studies.md")
+    report.add_argument("--plants", help="comma-separated plants (default: all)")
+    report.add_argument("--no-limit", action="store_true", help="skip the physical limit (trajectory optimisation)")
     report.set_defaults(func=_cmd_report)
 
     daemon = sub.add_parser("daemon", help="the lab daemon: run the rig's control loop",

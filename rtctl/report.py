@@ -1,12 +1,15 @@
 """``rtctl report``: regenerate ``docs/case-studies.md`` and its plots.
 
-For every plant: the structure verdict, and for the book's gains, the tuned gains
-(shipped in ``rtctl/tuned``) and the LQR peer, each from the book's initial
-condition in the exact and the digital scenario: converged or not, settling
-time, peak input, the estimated region, psi margin -- and, where a controller
-does not converge from the book's condition, the largest scaled-down condition
-that does and what stops it beyond. The cart-pole rig gets the tuned-law-vs-LQR
-comparison and 2-D regions of attraction (theta0, theta_dot0).
+For every plant: the structure verdict, the physical limit (trajectory optimisation,
+:mod:`rtctl.design.limit`: how far ANY admissible input gets, from rest along the first
+unactuated coordinate and along the book's condition), and for the book's gains, the
+tuned controller (shipped in ``rtctl/tuned``: a law or a chain of laws) and its LQR
+peer, each from the book's initial condition in the exact and the digital scenario:
+converged or not, settling time, peak input, the estimated region and its share of the
+limit, psi margin -- and, where a controller does not converge from the book's
+condition, the largest scaled-down condition that does and what stops it beyond. The
+rig's plants get the law-vs-LQR comparison and 2-D regions of attraction
+(theta0, theta_dot0) beside the limit's.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from plants.base import Plant
 
 from .design.certificate import certificate
 from .design.region import (FLOOR_CAP_POSITION, FLOOR_CAP_VELOCITY, FLOOR_MARGIN, digital_scenario, exact_scenario,
-                            floor_within_caps, judged_scenario, region_2d)
+                            floor_within_caps)
 from .design.structure import analyse_structure
 from .gains import Gains, load_controller
 from .kernel import load_kernel
@@ -78,36 +81,64 @@ def _plot_regions(maps: list[tuple[str, np.ndarray]], q: np.ndarray, p: np.ndarr
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(maps), figsize=(4.2 * len(maps), 3.8), sharey=True)
-    for ax, (label, grid) in zip(np.atleast_1d(axes), maps):
+    cols = min(len(maps), 3)
+    rows = -(-len(maps) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.6 * rows), sharex=True, sharey=True, squeeze=False)
+    limit = next((grid for label, grid in maps if label == "physical limit"), None)
+    for ax, (label, grid) in zip(axes.ravel(), maps):
         ax.imshow(grid.T, origin="lower", extent=(q[0], q[-1], p[0], p[-1]), aspect="auto",
-                  cmap="Greens", vmin=0, vmax=1.4)
+                  cmap="Greens" if label != "physical limit" else "Blues", vmin=0, vmax=1.4)
+        if limit is not None and label != "physical limit":
+            ax.contour(q, p, limit.T.astype(float), levels=[0.5], colors="k", linewidths=0.8)
         ax.set_title(f"{label}: {100 * grid.mean():.0f}% of the grid", fontsize=9)
         ax.set_xlabel(f"{qname}0 [rad]")
-    np.atleast_1d(axes)[0].set_ylabel(f"{qname}_dot0 [rad/s]")
-    fig.suptitle("Region of attraction (green: recovered within the rail and 6 N)")
+    for ax in axes.ravel()[len(maps):]:
+        ax.axis("off")
+    for ax in axes[:, 0]:
+        ax.set_ylabel(f"{qname}_dot0 [rad/s]")
+    fig.suptitle("Region of attraction (green: recovered within the rail and 6 N; black line: the physical limit)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
-def plant_section(plant: Plant, fig_dir: Path, rel: str, progress: Callable[[str], None] | None) -> tuple[list[str], dict]:
+def plant_section(plant: Plant, fig_dir: Path, rel: str, progress: Callable[[str], None] | None,
+                  limit: bool = True) -> tuple[list[str], dict]:
+    from .design.run import TuneRequest, compute_limit, make_plan
+
     structure = analyse_structure(plant)
     scenarios = [exact_scenario(plant), digital_scenario(plant)]
+    plan = make_plan(TuneRequest(plant=plant.name))
+    limit_grid, limit_summary = None, None
+    if limit and structure.controllable:
+        if progress:
+            progress(f"{plant.name}: the physical limit")
+        limit_grid, limit_summary = compute_limit(plan)
     lines = [f"## {plant.title}", "", f"`{plant.name}` (book {plant.book_section}). {structure.verdict}.", ""]
     book_ic = ", ".join(f"{k} = {v:.4g}" for k, v in plant.book_initial_condition.items())
     lines += [f"Book's initial condition: {book_ic}. Input limit: "
               f"{plant.input_limit if plant.input_limit else 'none in the book'}.", ""]
+    q1 = plant.q_names[plant.unactuated_index[0]]
+    if limit_summary and "error" not in limit_summary:
+        lines += [f"**Physical limit** (any admissible input: {limit_summary['method']}): from rest, "
+                  f"|{q1}0| up to {limit_summary[f'largest_{q1}0']:.3f}; along the book's condition up to "
+                  f"{limit_summary['book_ic_scale']:.3g} x it"
+                  + (f" ({'feasible' if limit_summary['book_ic_feasible'] else 'infeasible'} from the book's condition)")
+                  + (f"; {100 * limit_summary['grid_share']:.1f}% of the 2-D grid ({limit_summary['grid']})"
+                     if "grid_share" in limit_summary else "") + ".", ""]
     header = ("| controller | from book IC (exact) | from book IC (digital) | peak input | region: x book IC "
-              "(exact / digital) | largest " + plant.q_names[plant.unactuated_index[0]] + "0 alone (exact / digital) "
+              "(exact / digital) | largest " + q1 + "0 alone (exact / digital) | of the limit (exact / digital) "
               "| beyond, fails by | psi margin | zero dynamics |")
-    lines += [header, "|" + "---|" * 9]
+    lines += [header, "|" + "---|" * 10]
     certs: dict[str, dict] = {}
     runs = []
     for label, kind, gains in controllers_for(plant):
         if progress:
             progress(f"{plant.name}: {label}")
-        cert = certificate(plant, kind, gains, scenarios, plant.input_limit, structure=structure)
+        cert = certificate(plant, kind, gains, scenarios, plant.input_limit, structure=structure, grid=plan.grid,
+                           limit=limit_grid, limit_summary=limit_summary)
+        if limit_grid is not None:
+            cert["_limit_map"] = limit_grid.feasible
         certs[label] = cert
         fb = cert["from_book_initial_condition"]
         roa = cert["roa_estimate"]
@@ -120,10 +151,16 @@ def plant_section(plant: Plant, fig_dir: Path, rel: str, progress: Callable[[str
         pm = cert.get("psi_margin")
         pm_text = "-" if not pm else (f"{pm['margin']:.2f} of box" + (f", at {axis} = {pm['axis_margin']:.2f}" if pm["axis_margin"] is not None else ""))
         zd = ", ".join(f"{re:.3g}" + (f"{im:+.3g}j" if abs(im) > 1e-9 else "") for re, im in cert["zero_dynamics_eigs"]) or "-"
+        def share(name: str) -> str:
+            v = roa[name].get(f"largest_{axis}0_to_limit")
+            return "-" if v is None else f"{100 * v:.0f}%"
+
+        kind_text = label if cert["controller"] != "chain" else f"{label} (chain of {len(cert['gains']['stages'])})"
         lines.append(
-            f"| {label} | {outcome('exact')} | {outcome('digital')} | {fb['exact']['peak_input']:.3g} "
+            f"| {kind_text} | {outcome('exact')} | {outcome('digital')} | {fb['exact']['peak_input']:.3g} "
             f"| {roa['exact']['book_ic_scale']:.3g} / {roa['digital']['book_ic_scale']:.3g} "
-            f"| {roa['exact'][f'largest_{axis}0']:.2f} / {roa['digital'][f'largest_{axis}0']:.2f} "
+            f"| {roa['exact'][f'largest_{axis}0']:.3f} / {roa['digital'][f'largest_{axis}0']:.3f} "
+            f"| {share('exact')} / {share('digital')} "
             f"| {roa['exact']['beyond_fails_by'] or '-'} | {pm_text} | {zd} |"
         )
         kernel = load_kernel(plant, kind=kind)
@@ -174,40 +211,51 @@ def plant_section(plant: Plant, fig_dir: Path, rel: str, progress: Callable[[str
     return lines, certs
 
 
-def cartpole_comparison(fig_dir: Path, rel: str, certs: dict[str, dict]) -> list[str]:
-    """Tuned law vs LQR on the rig, with 2-D regions of attraction."""
-    plant = plants.get("cartpole")
-    lines = ["## The rig: tuned law vs LQR (6 N, cart within +-0.5 m)", ""]
+def rig_comparison(plant: Plant, fig_dir: Path, rel: str, certs: dict[str, dict]) -> list[str]:
+    """The shipped controller vs its LQR peer on the rig, with 2-D regions beside the limit's."""
+    from .design.run import comparison
+
+    lines = [f"## The rig ({plant.name}): the shipped controller vs its LQR peer (6 N, cart within +-0.5 m)", ""]
     if "tuned" not in certs or "LQR" not in certs:
-        return lines + ["Tuned gains or the LQR peer are missing: run `rtctl tune cartpole` (and `--lqr`).", ""]
-    lines += ["| | largest theta0 (exact) | largest theta0 (digital) | settling from 0.1 rad | peak force from 0.1 rad |",
-              "|---|---|---|---|---|"]
-    for label in ("tuned", "LQR"):
-        c = certs[label]
-        r = c["roa_estimate"]
-        fb = c["from_book_initial_condition"]["exact"]
-        lines.append(f"| {label} | {r['exact']['largest_theta0']:.2f} rad | {r['digital']['largest_theta0']:.2f} rad "
-                     f"| {_fmt(fb['settle_s'], '.2f')} s | {fb['peak_input']:.2f} N |")
-    q = np.linspace(-0.3, 0.3, 25)
-    p = np.linspace(-1.5, 1.5, 25)
+        return lines + [f"A shipped controller or its LQR peer is missing: run `rtctl tune {plant.name}`.", ""]
+    law, lqr = certs["tuned"], certs["LQR"]
+    lines += ["| figure | shipped | LQR peer |", "|---|---|---|"]
+    for r in comparison(law, lqr):
+        lines.append(f"| {r['figure']} | {_fmt(r['law'], '.4g')} | {_fmt(r['lqr'], '.4g')} |")
+    lines.append("")
     maps = []
-    for label, kind in (("tuned", "backstepping"), ("LQR", "lqr")):
-        _, gains = load_controller("tuned" if label == "tuned" else "tuned-lqr", plant)
-        kernel = load_kernel(plant, kind=kind)
-        buf = kernel.new_buffer(gains, input_limit=plant.input_limit)
-        for sc in (exact_scenario(plant, 6.0), digital_scenario(plant, 6.0)):
-            sc, _ = judged_scenario(kernel, buf, sc)
-            maps.append((f"{label}, {sc.name}", region_2d(kernel, buf, sc, plant.unactuated_index[0], q, p)))
-    fig = fig_dir / "cartpole-regions.png"
-    _plot_regions(maps, q, p, fig, "theta")
-    lines += ["", "Share of the grid theta0 in [-0.3, 0.3] rad x theta_dot0 in [-1.5, 1.5] rad/s recovered:", ""]
-    lines += [f"- {label}: {100 * grid.mean():.1f}%" for label, grid in maps]
-    lines += ["", f"![regions of attraction]({rel}/{fig.name})", ""]
+    for label, cert in (("shipped", law), ("LQR", lqr)):
+        for name, grid in (cert.get("_region_maps") or {}).items():
+            maps.append((f"{label}, {name}", grid))
+    lim = law.get("limit") or {}
+    r2 = law.get("regions_2d") or {}
+    if maps:
+        from .design.certificate import default_grid
+
+        g = default_grid(plant)
+        limit_map = _limit_map(law)
+        if limit_map is not None:
+            maps.append(("physical limit", limit_map))
+        fig = fig_dir / f"{plant.name}-regions.png"
+        _plot_regions(maps, g.q_values, g.p_values, fig, plant.q_names[g.index])
+        lines += [f"Share of the grid ({r2.get('grid', '')}) recovered:", ""]
+        lines += [f"- {label}: {100 * grid.mean():.1f}%" for label, grid in maps]
+        if lim.get("grid_share") is not None:
+            lines += ["", f"The limit's grid is computed by {lim['method']}; where a controller recovers from a point "
+                          "the program missed, its own run is the witness and the limit counts the point "
+                          f"({r2.get('digital', {}).get('limit_missed_points', 0)} such points digitally for the "
+                          "shipped controller)."]
+        lines += ["", f"![regions of attraction]({rel}/{fig.name})", ""]
     return lines
 
 
+def _limit_map(cert: dict) -> np.ndarray | None:
+    maps = cert.get("_limit_map")
+    return None if maps is None else np.asarray(maps, dtype=bool)
+
+
 def build_report(out_dir: Path, progress: Callable[[str], None] | None = None,
-                 names: tuple[str, ...] | None = None) -> Path:
+                 names: tuple[str, ...] | None = None, limit: bool = True) -> Path:
     out_dir.mkdir(parents=True, exist_ok=True)
     fig_dir = out_dir / "case-studies"
     fig_dir.mkdir(exist_ok=True)
@@ -233,11 +281,12 @@ def build_report(out_dir: Path, progress: Callable[[str], None] | None = None,
     ]
     all_certs: dict[str, dict] = {}
     for name in names or plants.NAMES:
-        section, certs = plant_section(plants.get(name), fig_dir, rel, progress)
+        section, certs = plant_section(plants.get(name), fig_dir, rel, progress, limit=limit)
         all_certs[name] = certs
         lines += section
-    if "cartpole" in all_certs:
-        lines += cartpole_comparison(fig_dir, rel, all_certs["cartpole"])
+    for name in ("cartpole", "crane"):
+        if name in all_certs:
+            lines += rig_comparison(plants.get(name), fig_dir, rel, all_certs[name])
     path = out_dir / "case-studies.md"
     path.write_text("\n".join(lines) + "\n")
     return path

@@ -54,10 +54,23 @@ DIVERGENCE_GUARD = 999.0  # state bounds this large are divergence guards, not l
 _OUTCOME_LINES = "\n".join(f"{k} = {v}" for k, v in dict(globals()).items()
                            if k.startswith("OUTCOME_") or k == "DIVERGENCE_GUARD")
 
-ROLLOUT_SOURCE = '''
-from rtctl.estimate import kf_update, quantise
+# Columns of one run of ``batch_runs`` (printed into the generated code too).
+COL_OUTCOME = 0      # OUTCOME_*
+COL_SETTLE = 1       # control steps until every state stays within tol
+COL_PEAK = 2         # largest |tau| applied
+COL_RMS_REST = 3     # RMS of tau - tau_eq over the second half of the run
+COL_SWING = 4        # control steps until the swing coordinate stays within swing_tol
+COL_STEPS = 5        # control steps run
+COL_FINAL = 6        # then the final state (2n), then max |x_i| over the second half (2n)
+_COL_LINES = "\n".join(f"{k} = {v}" for k, v in dict(globals()).items() if k.startswith("COL_"))
 
+ESTIMATOR_EXACT = 0  # the controller sees the true state
+ESTIMATOR_COLD = 1   # Kalman filter started at the first reading at rest (as the runtime restarts it at arming)
+ESTIMATOR_WARM = 2   # Kalman filter started on the true state (it has been watching the motion)
+
+ROLLOUT_SOURCE = '''
 ''' + _OUTCOME_LINES + '''
+''' + _COL_LINES + '''
 
 
 @njit(cache=True, nogil=True)
@@ -85,22 +98,53 @@ def _finite(v, n):
 
 
 @njit(cache=True, nogil=True)
-def _controller_view(k, x, buf, meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred, applied):
+def _model_step(xin, u, Ad, Bd, tau_eq, out):
+    \"\"\"out = Ad xin + Bd (u - tau_eq): the filter's one-period prediction.\"\"\"
+    for i in range(NX):
+        acc = 0.0
+        for j in range(NX):
+            acc += Ad[i, j] * xin[j]
+        for j in range(M_IN):
+            acc += Bd[i, j] * (u[j] - tau_eq[j])
+        out[i] = acc
+
+
+@njit(cache=True, nogil=True)
+def _controller_view(k, x, buf, meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred, applied, pending, delay, predict, ubuf):
     \"\"\"Write into buf the state the controller sees at step k: the true state, or the
-    Kalman estimate from quantised positions and the input applied over the last period.\"\"\"
+    Kalman estimate from quantised positions and the input applied over the last period,
+    predicted over the ``delay`` periods its command will wait (with the commands already
+    on their way) when ``predict``: the runtime's estimator with its SENSOR delay.\"\"\"
     if meas_on == 0:
         for i in range(NX):
             buf[BUF_X + i] = x[i]
         return
-    quantise(x[:N], res, y)
+    for i in range(N):
+        r = res[i]
+        y[i] = x[i] if r == 0.0 else r * np.floor(x[i] / r + 0.5)
     if k == 0:
         for i in range(N):
             xhat[i] = y[i]
-            xhat[N + i] = 0.0
+            xhat[N + i] = x[N + i] if meas_on == 2 else 0.0
     else:
-        kf_update(xhat, y, applied, Ad, Bd, Lk, tau_eq, pred)
+        _model_step(xhat, applied, Ad, Bd, tau_eq, pred)
+        for i in range(NX):
+            acc = pred[i]
+            for j in range(N):
+                acc += Lk[i, j] * (y[j] - pred[j])
+            xhat[i] = acc
     for i in range(NX):
         buf[BUF_X + i] = xhat[i]
+    if predict and delay > 0:
+        for d in range(delay):
+            kk = k - delay + d  # the step whose command is applied over [k + d, k + d + 1]
+            for j in range(M_IN):
+                ubuf[j] = pending[kk % (delay + 1), j] if kk >= 0 else 0.0
+            for i in range(NX):
+                pred[i] = buf[BUF_X + i]
+            _model_step(pred, ubuf, Ad, Bd, tau_eq, xhat[NX:])  # scratch after xhat
+            for i in range(NX):
+                buf[BUF_X + i] = xhat[NX + i]
 
 
 @njit(cache=True, nogil=True)
@@ -117,14 +161,15 @@ def _apply_and_integrate(k, buf, x, P, h, substeps, delay, pending, applied, wor
 
 @njit(cache=True, nogil=True)
 def simulate_zoh(buf, x, P, h, substeps, delay, log, work, pending, applied, chi_used, k0,
-                 meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred):
+                 meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred, predict, ubuf):
     \"\"\"Digital loop; returns the number of log rows written (stops at a bad status).
 
     ``k0`` is the control-step index of the first row (runs are done in chunks).\"\"\"
     rows = log.shape[0]
     for r in range(rows):
         k = k0 + r
-        _controller_view(k, x, buf, meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred, applied)
+        _controller_view(k, x, buf, meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred, applied, pending, delay,
+                         predict, ubuf)
         for i in range(N2):
             chi_used[i] = buf[BUF_CHI + i]
         status = step(buf)
@@ -187,60 +232,167 @@ def simulate_continuous(buf, xa, P, h, substeps, log, work):
 
 
 @njit(cache=True, nogil=True)
-def rollout_outcomes(buf, x0s, P, h, substeps, delay, n_ctrl, state_bound, tol, out,
-                     meas_on, res, Ad, Bd, Lk, tau_eq, stop_on_failure):
-    \"\"\"Digital closed loop from each row of x0s; out[b] = (outcome, settle_steps, peak |tau|).
-
-    With ``stop_on_failure`` the rows after the first failed one are not run
-    (outcome -1): a region search that walks outwards needs no more.
+def _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, Ad, Bd, Lk, tau_eq,
+             predict, swing_index, swing_tol, row):
+    \"\"\"One digital closed-loop run from x (changed in place) with the gains in bb; its figures into row.
 
     A run fails as soon as a state leaves ``state_bound`` (|x_i| <= bound_i), psi
     becomes near-singular or a value is non-finite; it converged when every state is
-    within ``tol`` at the end; settle_steps is the first step after which it stayed there.
-    \"\"\"
-    for b in range(x0s.shape[0]):
-        bb = buf.copy()
-        x = x0s[b].copy()
-        work = np.zeros((5, NX))
-        pending = np.zeros((delay + 1, M_IN))
-        applied = np.zeros(M_IN)
-        xhat = np.zeros(NX)
-        y = np.zeros(N)
-        pred = np.zeros(NX)
-        outcome = OUTCOME_NOT_CONVERGED
-        last_outside = -1
-        peak = 0.0
-        for k in range(n_ctrl):
-            inside = True
-            for i in range(NX):
-                if abs(x[i]) > state_bound[i]:
-                    # a bound of DIVERGENCE_GUARD or more is no physical limit, only a guard: diverged
-                    outcome = OUTCOME_STATE_LIMIT if state_bound[i] < DIVERGENCE_GUARD else OUTCOME_NON_FINITE
-                if abs(x[i]) > tol[i]:
-                    inside = False
-            if outcome == OUTCOME_STATE_LIMIT or outcome == OUTCOME_NON_FINITE:
-                break
-            if not inside:
-                last_outside = k
-            _controller_view(k, x, bb, meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred, applied)
-            status = step(bb)
-            if status == 1:
-                outcome = OUTCOME_PSI_SINGULAR
-                break
-            if status != 0:
-                outcome = OUTCOME_NON_FINITE
-                break
+    within ``tol`` at the end; settle is the first step after which it stayed there.\"\"\"
+    work = np.zeros((5, NX))
+    pending = np.zeros((delay + 1, M_IN))
+    applied = np.zeros(M_IN)
+    xhat = np.zeros(2 * NX)
+    y = np.zeros(N)
+    pred = np.zeros(NX)
+    ubuf = np.zeros(M_IN)
+    outcome = OUTCOME_NOT_CONVERGED
+    last_outside = -1
+    last_swing = -1
+    peak = 0.0
+    sq = 0.0
+    count = 0
+    half = n_ctrl // 2
+    for i in range(NX):
+        row[COL_FINAL + NX + i] = 0.0
+    k = 0
+    for k in range(n_ctrl):
+        inside = True
+        for i in range(NX):
+            if abs(x[i]) > state_bound[i]:
+                # a bound of DIVERGENCE_GUARD or more is no physical limit, only a guard: diverged
+                outcome = OUTCOME_STATE_LIMIT if state_bound[i] < DIVERGENCE_GUARD else OUTCOME_NON_FINITE
+            if abs(x[i]) > tol[i]:
+                inside = False
+        if outcome == OUTCOME_STATE_LIMIT or outcome == OUTCOME_NON_FINITE:
+            break
+        if not inside:
+            last_outside = k
+        if swing_index >= 0 and abs(x[swing_index]) > swing_tol:
+            last_swing = k
+        _controller_view(k, x, bb, meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred, applied, pending, delay,
+                         predict, ubuf)
+        status = step(bb)
+        if status == 1:
+            outcome = OUTCOME_PSI_SINGULAR
+            break
+        if status != 0:
+            outcome = OUTCOME_NON_FINITE
+            break
+        for j in range(M_IN):
+            peak = max(peak, abs(bb[BUF_TAU + j]))
+        if k >= half:
             for j in range(M_IN):
-                peak = max(peak, abs(bb[BUF_TAU + j]))
-            _apply_and_integrate(k, bb, x, P, h, substeps, delay, pending, applied, work)
-            if not _finite(x, NX):
-                outcome = OUTCOME_NON_FINITE
-                break
-        if outcome == OUTCOME_NOT_CONVERGED and last_outside < n_ctrl - 1:
-            outcome = OUTCOME_CONVERGED
+                d = bb[BUF_TAU + j] - tau_eq[j]
+                sq += d * d
+            count += 1
+            for i in range(NX):
+                row[COL_FINAL + NX + i] = max(row[COL_FINAL + NX + i], abs(x[i]))
+        _apply_and_integrate(k, bb, x, P, h, substeps, delay, pending, applied, work)
+        if not _finite(x, NX):
+            outcome = OUTCOME_NON_FINITE
+            break
+    if outcome == OUTCOME_NOT_CONVERGED and last_outside < n_ctrl - 1:
+        outcome = OUTCOME_CONVERGED
+    row[COL_OUTCOME] = outcome
+    row[COL_SETTLE] = last_outside + 1
+    row[COL_PEAK] = peak
+    row[COL_RMS_REST] = math.sqrt(sq / (count * M_IN)) if count > 0 else math.inf
+    row[COL_SWING] = last_swing + 1
+    row[COL_STEPS] = k + 1
+    for i in range(NX):
+        row[COL_FINAL + i] = x[i]
+    return outcome
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def batch_runs(bufs, x0s, P, h, substeps, delay, n_ctrl, state_bound, tols, meas_on, res, Ad, Bd, Lks, tau_eq,
+               predict, swing_index, swing_tol, out):
+    \"\"\"Every buffer (row of bufs: a controller, judged within tols[b], its filter gain
+    Lks[b]) from every initial state (row of x0s), in parallel: out[b, s] the figures of
+    the run (COL_*).\"\"\"
+    B = bufs.shape[0]
+    S = x0s.shape[0]
+    for t in prange(B * S):
+        b = t // S
+        s = t % S
+        bb = bufs[b].copy()
+        x = x0s[s].copy()
+        _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tols[b], meas_on, res, Ad, Bd, Lks[b], tau_eq,
+                 predict, swing_index, swing_tol, out[b, s])
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def batch_pairs(bufs, x0s, which, P, h, substeps, delay, n_ctrl, state_bound, tols, meas_on, res, Ad, Bd, Lks,
+                tau_eq, predict, swing_index, swing_tol, out):
+    \"\"\"Run s of out from x0s[s] with the controller bufs[which[s]] (tols, Lks likewise), in parallel.\"\"\"
+    for s in prange(x0s.shape[0]):
+        b = which[s]
+        bb = bufs[b].copy()
+        x = x0s[s].copy()
+        _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tols[b], meas_on, res, Ad, Bd, Lks[b], tau_eq,
+                 predict, swing_index, swing_tol, out[s])
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def batch_bisect(bufs, dirs, lo, hi, iters, P, h, substeps, delay, n_ctrl, state_bound, tols, meas_on, res,
+                 Ad, Bd, Lks, tau_eq, predict, out):
+    \"\"\"For every buffer and direction, in parallel: the largest s in [lo, hi] with a converged
+    run from s * direction, by ``iters`` bisection steps (0 when lo itself fails; hi when hi
+    converges). out[b, d] = (s, settle steps at s).\"\"\"
+    B = bufs.shape[0]
+    D = dirs.shape[0]
+    for t in prange(B * D):
+        b = t // D
+        d = t % D
+        tol = tols[b]
+        Lk = Lks[b]
+        row = np.zeros(COL_FINAL + 2 * NX)
+        x = np.zeros(NX)
+        a = lo
+        c = hi
+        for i in range(NX):
+            x[i] = c * dirs[d, i]
+        if _one_run(bufs[b].copy(), x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, Ad, Bd,
+                    Lk, tau_eq, predict, -1, 0.0, row) == OUTCOME_CONVERGED:
+            out[b, d, 0] = c
+            out[b, d, 1] = row[COL_SETTLE]
+            continue
+        for i in range(NX):
+            x[i] = a * dirs[d, i]
+        if _one_run(bufs[b].copy(), x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, Ad, Bd,
+                    Lk, tau_eq, predict, -1, 0.0, row) != OUTCOME_CONVERGED:
+            out[b, d, 0] = 0.0
+            out[b, d, 1] = -1.0
+            continue
+        settle = row[COL_SETTLE]
+        for _ in range(iters):
+            m = 0.5 * (a + c)
+            for i in range(NX):
+                x[i] = m * dirs[d, i]
+            if _one_run(bufs[b].copy(), x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, Ad,
+                        Bd, Lk, tau_eq, predict, -1, 0.0, row) == OUTCOME_CONVERGED:
+                a = m
+                settle = row[COL_SETTLE]
+            else:
+                c = m
+        out[b, d, 0] = a
+        out[b, d, 1] = settle
+
+
+@njit(cache=True, nogil=True)
+def rollout_outcomes(buf, x0s, P, h, substeps, delay, n_ctrl, state_bound, tol, out,
+                     meas_on, res, Ad, Bd, Lk, tau_eq, predict, stop_on_failure):
+    \"\"\"Digital closed loop from each row of x0s, one after the other; out[b] = (outcome,
+    settle_steps, peak |tau|). With ``stop_on_failure`` the rows after the first failed
+    one are not run (outcome -1): a region search that walks outwards needs no more.\"\"\"
+    row = np.zeros(COL_FINAL + 2 * NX)
+    for b in range(x0s.shape[0]):
+        outcome = _one_run(buf.copy(), x0s[b].copy(), P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on,
+                           res, Ad, Bd, Lk, tau_eq, predict, -1, 0.0, row)
         out[b, 0] = outcome
-        out[b, 1] = last_outside + 1
-        out[b, 2] = peak
+        out[b, 1] = row[COL_SETTLE]
+        out[b, 2] = row[COL_PEAK]
         if stop_on_failure and outcome != OUTCOME_CONVERGED:
             for rest in range(b + 1, x0s.shape[0]):
                 out[rest, 0] = OUTCOME_NOT_RUN
@@ -261,14 +413,117 @@ def psi_det_batch(buf, X, out):
 OUTCOME_NAMES = {-1: "not run", 0: "converged", 1: "not converged", 2: "psi near-singular", 3: "non-finite", 4: "state limit"}
 
 
-def _measurement_args(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz: float) -> tuple:
+def _measurement_args(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz: float,
+                      start: str = "cold") -> tuple:
     """The (meas_on, resolution, Ad, Bd, L, tau_eq) arguments of the compiled loops."""
     from .estimate import no_estimator
 
     est = estimator or no_estimator(kernel.plant)
     if estimator is not None and abs(estimator.dt - 1.0 / rate_hz) > 1e-12:
         raise ValueError(f"the estimator was designed for {1 / estimator.dt:g} Hz, the loop runs at {rate_hz:g} Hz")
-    return (1 if estimator is not None else 0, est.resolution, est.Ad, est.Bd, est.L, est.tau_eq)
+    if start not in ("cold", "warm"):
+        raise ValueError(f"the estimator starts 'cold' or 'warm', not {start!r}")
+    meas = ESTIMATOR_EXACT if estimator is None else (ESTIMATOR_COLD if start == "cold" else ESTIMATOR_WARM)
+    return (meas, est.resolution, est.Ad, est.Bd, est.L, est.tau_eq)
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    """How the compiled loops run: rates, delay, limits, tolerance, estimator."""
+
+    duration_s: float
+    rate_hz: float = 1000.0
+    internal_hz: float | None = None
+    delay_steps: int = 0
+    state_bound: np.ndarray | None = None
+    tol: np.ndarray | float = 1e-2
+    estimator: "KalmanDesign | None" = None
+    estimator_start: str = "cold"
+    predict: bool = True                  # the estimate is predicted over the delay (as the runtime does)
+    swing_index: int = -1                 # a coordinate whose own settling (within swing_tol) is timed
+    swing_tol: float = 0.0
+
+    def args(self, kernel: "Kernel") -> tuple:
+        nx = 2 * kernel.layout.n
+        internal = self.internal_hz or max(10.0 * self.rate_hz, 10_000.0)
+        substeps = max(1, int(round(internal / self.rate_hz)))
+        h = 1.0 / (self.rate_hz * substeps)
+        bound = np.full(nx, np.inf) if self.state_bound is None else np.asarray(self.state_bound, dtype=np.float64)
+        tolv = np.broadcast_to(np.asarray(self.tol, dtype=np.float64), (nx,)).copy()
+        meas = _measurement_args(kernel, self.estimator, self.rate_hz, self.estimator_start)
+        return (h, substeps, int(self.delay_steps), int(round(self.duration_s * self.rate_hz)), bound, tolv, *meas,
+                bool(self.predict and self.estimator is not None))
+
+
+def _buffers(kernel: "Kernel", bufs: np.ndarray, rate_hz: float) -> np.ndarray:
+    bufs = np.array(np.atleast_2d(bufs), dtype=np.float64, order="C")
+    bufs[:, kernel.layout.slice("dt")] = 1.0 / rate_hz
+    return bufs
+
+
+def _per_buffer(B: int, tolv: np.ndarray, L: np.ndarray, tols: np.ndarray | None,
+                gains: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Tolerances (B, 2n) and filter gains (B, 2n, n): the spec's, or one per controller."""
+    t = np.broadcast_to(tolv, (B, len(tolv))) if tols is None else np.asarray(tols, dtype=np.float64)
+    g = np.broadcast_to(L, (B, *L.shape)) if gains is None else np.asarray(gains, dtype=np.float64)
+    if t.shape[0] != B or g.shape[0] != B:
+        raise ValueError("tols and filter gains need one row per controller")
+    return np.ascontiguousarray(t), np.ascontiguousarray(g)
+
+
+def batch_runs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, spec: LoopSpec,
+               params: np.ndarray | None = None, tols: np.ndarray | None = None,
+               filter_gains: np.ndarray | None = None) -> np.ndarray:
+    """Every controller buffer (rows of ``bufs``) from every initial state, in parallel:
+    an array (B, S, COL_FINAL + 4n) of each run's figures (``COL_*``; settle times in steps).
+    ``tols`` (B, 2n) and ``filter_gains`` (B, 2n, n) give each controller its own
+    tolerance and Kalman gain (the estimator is part of a design)."""
+    bufs = _buffers(kernel, bufs, spec.rate_hz)
+    x0s = np.ascontiguousarray(np.atleast_2d(x0s), dtype=np.float64)
+    nx = 2 * kernel.layout.n
+    out = np.zeros((len(bufs), len(x0s), COL_FINAL + 2 * nx))
+    P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
+    h, substeps, delay, n_ctrl, bound, tolv, meas, res, Ad, Bd, L, tau_eq, predict = spec.args(kernel)
+    T, G = _per_buffer(len(bufs), tolv, L, tols, filter_gains)
+    kernel.module.batch_runs(bufs, x0s, P, h, substeps, delay, n_ctrl, bound, T, meas, res, Ad, Bd, G, tau_eq,
+                             predict, int(spec.swing_index), float(spec.swing_tol), out)
+    return out
+
+
+def batch_pairs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, which: np.ndarray, spec: LoopSpec,
+                params: np.ndarray | None = None, tols: np.ndarray | None = None,
+                filter_gains: np.ndarray | None = None) -> np.ndarray:
+    """Run s from x0s[s] under the controller bufs[which[s]], all in parallel: (S, columns)."""
+    bufs = _buffers(kernel, bufs, spec.rate_hz)
+    x0s = np.ascontiguousarray(np.atleast_2d(x0s), dtype=np.float64)
+    nx = 2 * kernel.layout.n
+    out = np.zeros((len(x0s), COL_FINAL + 2 * nx))
+    P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
+    h, substeps, delay, n_ctrl, bound, tolv, meas, res, Ad, Bd, L, tau_eq, predict = spec.args(kernel)
+    T, G = _per_buffer(len(bufs), tolv, L, tols, filter_gains)
+    kernel.module.batch_pairs(bufs, x0s, np.ascontiguousarray(which, dtype=np.int64), P, h, substeps, delay,
+                              n_ctrl, bound, T, meas, res, Ad, Bd, G, tau_eq, predict, int(spec.swing_index),
+                              float(spec.swing_tol), out)
+    return out
+
+
+def batch_bisect(kernel: "Kernel", bufs: np.ndarray, dirs: np.ndarray, spec: LoopSpec, *, lo: float, hi: float,
+                 iters: int, params: np.ndarray | None = None, tols: np.ndarray | None = None,
+                 filter_gains: np.ndarray | None = None) -> np.ndarray:
+    """Largest recovered scale of every direction for every controller, by bisection in
+    [lo, hi] (assumes the recovered scales of a direction are an interval from 0):
+    (B, D, 2) = (scale, settle seconds at it; -1 when lo fails)."""
+    bufs = _buffers(kernel, bufs, spec.rate_hz)
+    dirs = np.ascontiguousarray(np.atleast_2d(dirs), dtype=np.float64)
+    out = np.zeros((len(bufs), len(dirs), 2))
+    P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
+    h, substeps, delay, n_ctrl, bound, tolv, meas, res, Ad, Bd, L, tau_eq, predict = spec.args(kernel)
+    T, G = _per_buffer(len(bufs), tolv, L, tols, filter_gains)
+    kernel.module.batch_bisect(bufs, dirs, float(lo), float(hi), int(iters), P, h, substeps, delay, n_ctrl, bound,
+                               T, meas, res, Ad, Bd, G, tau_eq, predict, out)
+    ok = out[:, :, 1] >= 0
+    out[:, :, 1] = np.where(ok, out[:, :, 1] / spec.rate_hz, -1.0)
+    return out
 
 
 def rollout_batch(
@@ -285,26 +540,23 @@ def rollout_batch(
     params: np.ndarray | None = None,
     estimator: "KalmanDesign | None" = None,
     stop_on_failure: bool = False,
+    estimator_start: str = "cold",
+    predict: bool = True,
 ) -> np.ndarray:
-    """Outcomes of the digital loop from many initial states: rows (outcome, settle_s, peak |tau|).
+    """Outcomes of the digital loop from many initial states, one after the other: rows
+    (outcome, settle_s, peak |tau|).
 
     With ``estimator`` the controller sees the Kalman estimate from quantised
-    positions instead of the true state."""
-    layout = kernel.layout
-    nx = 2 * layout.n
-    internal_hz = internal_hz or max(10.0 * rate_hz, 10_000.0)
-    substeps = max(1, int(round(internal_hz / rate_hz)))
-    h = 1.0 / (rate_hz * substeps)
-    buf = buf.copy()
-    buf[layout.slice("dt")] = 1.0 / rate_hz
-    bound = np.full(nx, np.inf) if state_bound is None else np.asarray(state_bound, dtype=np.float64)
-    tolv = np.broadcast_to(np.asarray(tol, dtype=np.float64), (nx,)).copy()
+    positions instead of the true state (predicted over the delay when ``predict``)."""
+    spec = LoopSpec(duration_s=duration_s, rate_hz=rate_hz, internal_hz=internal_hz, delay_steps=delay_steps,
+                    state_bound=state_bound, tol=tol, estimator=estimator, estimator_start=estimator_start,
+                    predict=predict)
+    buf = _buffers(kernel, buf, rate_hz)[0]
     out = np.zeros((len(x0s), 3))
     P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
-    meas = _measurement_args(kernel, estimator, rate_hz)
-    kernel.module.rollout_outcomes(buf, np.ascontiguousarray(x0s, dtype=np.float64), P, h, substeps,
-                                   int(delay_steps), int(round(duration_s * rate_hz)), bound, tolv, out, *meas,
-                                   bool(stop_on_failure))
+    h, substeps, delay, n_ctrl, bound, tolv, *meas, pred = spec.args(kernel)
+    kernel.module.rollout_outcomes(buf, np.ascontiguousarray(x0s, dtype=np.float64), P, h, substeps, delay, n_ctrl,
+                                   bound, tolv, out, *meas, pred, bool(stop_on_failure))
     out[:, 1] /= rate_hz
     return out
 
@@ -363,6 +615,8 @@ def simulate(
     progress: Callable[[int, int], None] | None = None,
     chunk_rows: int = 5000,
     estimator: "KalmanDesign | None" = None,
+    estimator_start: str = "cold",
+    predict: bool = True,
 ) -> SimResult:
     """Run the closed loop from ``x0`` for ``duration_s``; ``buf`` holds gains and limits.
 
@@ -371,7 +625,9 @@ def simulate(
     integrated with RK4 at ``internal_hz`` (default: 10 x ``rate_hz``, at least
     10 kHz). ``progress(done_rows, total_rows)`` is called between chunks. With
     ``estimator`` (zoh only) the controller sees the Kalman estimate from quantised
-    positions; the log keeps both the true state and what the controller saw.
+    positions (started at rest, or ``estimator_start="warm"`` on the true state, and
+    predicted over the delay when ``predict``, as the runtime does); the log keeps both
+    the true state and what the controller saw.
     """
     if duration_s <= 0 or rate_hz <= 0:
         raise ValueError("duration and rate must be positive")
@@ -395,12 +651,14 @@ def simulate(
         work = np.zeros((5, 2 * layout.n))
         pending = np.zeros((delay_steps + 1, layout.m))
         applied, chi_used = np.zeros(layout.m), np.zeros(layout.n2)
-        meas = _measurement_args(kernel, estimator, rate_hz)
-        xhat, y, pred = np.zeros(2 * layout.n), np.zeros(layout.n), np.zeros(2 * layout.n)
+        meas = _measurement_args(kernel, estimator, rate_hz, estimator_start)
+        xhat, y, pred = np.zeros(4 * layout.n), np.zeros(layout.n), np.zeros(2 * layout.n)
+        ubuf = np.zeros(layout.m)
+        do_predict = bool(predict and estimator is not None)
 
         def run(chunk: np.ndarray, k0: int) -> int:
             return mod.simulate_zoh(buf, x, P, h, substeps, int(delay_steps), chunk, work,
-                                    pending, applied, chi_used, k0, *meas, xhat, y, pred)
+                                    pending, applied, chi_used, k0, *meas, xhat, y, pred, do_predict, ubuf)
     else:
         if estimator is not None or delay_steps:
             raise ValueError("the continuous mode has no estimator or delay: use mode='zoh'")

@@ -11,7 +11,7 @@ from rtctl.design.linear import linearise, zero_dynamics_eigs
 from rtctl.design.lqr import design_lqr
 from rtctl.design.region import exact_scenario, psi_margin
 from rtctl.design.structure import analyse_structure
-from rtctl.design.tune import TuneConfig, tune
+from rtctl.design.tune import Constraints, Objective, TuneConfig, book_direction, tune, tune_lqr
 from rtctl.gains import Gains, GainsError, load_controller, write_controller_file
 from rtctl.kernel import load_kernel
 from rtctl.layout import STATUS_OK
@@ -22,9 +22,10 @@ def test_brockett_flags_exactly_the_usv_and_the_manipulator():
     assert failing == {"usv", "manipulator"}
 
 
-def small_config(plant, seed):
-    return TuneConfig(scenario=exact_scenario(plant, 4.0), input_limit=plant.input_limit,
-                      scales=np.round(np.arange(0.5, 3.01, 0.25), 4), seed=seed, budget=40)
+def small_config(plant, seed, budget=24):
+    objective = Objective(kind="book", scenario=exact_scenario(plant, 4.0), probe=book_direction(plant),
+                          direction=book_direction(plant), scale_hi=3.0)
+    return TuneConfig(objective=objective, input_limit=plant.input_limit, seed=seed, budget=budget)
 
 
 def test_tuning_is_reproducible_for_a_seed_and_never_worse_than_its_start():
@@ -32,9 +33,61 @@ def test_tuning_is_reproducible_for_a_seed_and_never_worse_than_its_start():
     a = tune(plant, small_config(plant, 3))
     b = tune(plant, small_config(plant, 3))
     assert a.gains == b.gains and a.score == b.score
-    assert a.score >= a.start_score
+    assert a.evaluation.value <= a.start_evaluation.value  # the start is in the population
     z = zero_dynamics_eigs(plant, np.array(a.gains.K1), np.array(a.gains.K2))
     assert np.max(z.real) < 0
+
+
+def test_the_budget_is_honoured_or_refused_with_the_minimum(capsys):
+    """Issue 14: a budget below 80 was silently raised to 80."""
+    plant = plants.get("cartpole")
+    r = tune(plant, small_config(plant, 0, budget=20))
+    assert r.evaluations <= 20 and r.evaluations >= 20 - r.population
+    with pytest.raises(ValueError, match="at least 12"):
+        tune(plant, small_config(plant, 0, budget=5))
+    assert main(["tune", "cartpole", "--budget", "5", "--no-limit"]) == 2
+    assert "--budget must be at least 12" in capsys.readouterr().err
+
+
+def test_the_lqr_peer_is_searched_on_the_same_objective_and_budget():
+    plant = plants.get("cartpole")
+    config = small_config(plant, 1, budget=30)
+    peer, law = tune_lqr(plant, config), tune(plant, config)
+    assert peer.evaluations == law.evaluations <= 30
+    assert peer.gains.Q and peer.gains.source.startswith("discrete LQR")  # its diagonal weights are searched
+    assert peer.evaluation.value <= peer.start_evaluation.value
+
+
+def test_progress_shows_from_the_first_evaluation_and_for_each_phase():
+    """Issue 14: the bar first appeared at 25 s of 30 s, and nothing showed during the certificate."""
+    import io
+
+    from rtctl.design.run import ProgressPrinter, TuneRequest, estimate_for, run_tune
+    from rtctl.design.tune import CHUNK
+
+    events = []
+    request = TuneRequest(plant="cartpole", budget=16, duration_s=2.0, limit=False)
+    run_tune(request, progress=lambda *e: events.append(e))
+    phases = [e[0] for e in events]
+    for phase in ("search (LQR)", "search (law)", "certificate (LQR)", "certificate (law)"):
+        assert phase in phases
+        mine = [e for e in events if e[0] == phase]
+        assert mine[0][1] <= CHUNK and mine[-1][1] == mine[-1][2]  # from the first step to the last
+        assert len(mine) >= 2
+    stream = io.StringIO()
+    printer = ProgressPrinter(stream, tty=False, estimate=estimate_for(request))
+    for e in events:
+        printer(*e)
+    text = stream.getvalue()
+    assert "estimated" in text and "s in all" in text
+    assert text.index("estimated") < text.index("search (law)")
+
+
+def test_help_shows_the_defaults():
+    from rtctl.cli import build_parser
+
+    text = build_parser()._subparsers._group_actions[0].choices["tune"].format_help()
+    assert "default: 320" in text and "default: 0" in text
 
 
 def test_lqr_kernel_is_the_linear_feedback_and_stabilises_the_linearisation():
@@ -85,15 +138,20 @@ def test_controller_files_round_trip(tmp_path):
 
 def test_tune_cli_json_has_the_certificate_fields(tmp_path, capsys):
     out = tmp_path / "g.toml"
-    assert main(["tune", "cartpole", "--budget", "16", "--duration", "3", "--seed", "2", "--out", str(out), "--json"]) == 0
+    peer = tmp_path / "p.toml"
+    assert main(["tune", "cartpole", "--budget", "16", "--duration", "3", "--seed", "2", "--out", str(out),
+                 "--peer-out", str(peer), "--no-limit", "--json"]) == 0
     cert = json.loads(capsys.readouterr().out)
     for key in ("plant", "controllable", "brockett_ok", "zero_dynamics_eigs", "closed_loop_eigs",
                 "psi_margin", "roa_estimate", "gains"):
         assert key in cert
     assert cert["controllable"] and cert["brockett_ok"]
     assert cert["roa_estimate"]["exact"]["book_ic_scale"] > 0
+    assert {r["figure"] for r in cert["comparison"]} >= {"2-D region share (digital)", "RMS input at rest (digital)"}
+    assert 0 <= cert["regions_2d"]["digital"]["share"] <= 1
     assert main(["sim", "cartpole", "--gains", str(out), "--duration", "1", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["gains"]["source"] == str(out)
+    assert load_controller(str(peer), plants.get("cartpole"))[0] == "lqr"
 
 
 def test_tune_says_why_for_a_brockett_failing_plant(capsys):

@@ -1,37 +1,77 @@
-"""The certificate of a controller: what is known about how far it works.
+"""The certificate of a controller: what is known about how far it works, and how far
+anything could.
 
-Collected for ``rtctl tune`` (written into the gains file and printed with
+Collected for ``rtctl tune`` (written into the controller file and printed with
 ``--json``) and for ``rtctl report``. Keys promised to users: ``plant``,
 ``controllable``, ``brockett_ok``, ``zero_dynamics_eigs``, ``closed_loop_eigs``,
-``psi_margin``, ``roa_estimate``, ``gains``. Eigenvalues are ``[re, im]`` pairs.
-``quantisation_floor`` gives, per scenario with encoders, the residual motion of
-each state at rest (None: the controller fails even there); those scenarios'
-tolerances are widened to twice it when it is within the caps
+``psi_margin``, ``roa_estimate``, ``gains``; with a limit (:mod:`rtctl.design.limit`)
+also ``limit`` and ``regions_2d`` (per scenario: the share of the 2-D grid the
+controller recovers, the physical limit's share on the same grid and their ratio), and
+``performance`` (settling, RMS input at rest, slowest pole, offset, peak, swing).
+Eigenvalues are ``[re, im]`` pairs. ``quantisation_floor`` gives, per scenario with
+encoders, the residual motion of each state at rest (None: the controller fails even
+there); those scenarios' tolerances are widened to twice it when it is within the caps
 (``rtctl.design.region.judged_scenario``).
+
+Every region figure is a closed-loop simulation in the scenario named beside it (the
+search's coarse, faster runs are never reported): the walk along a direction runs every
+scale, the 2-D grid every point, at the scenario's plant integration rate.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import numpy as np
 
 from plants.base import Plant
 
-from ..gains import Gains, LqrGains
+from ..gains import ChainGains, Gains, LqrGains
 from ..kernel import load_kernel
-from ..rollout import OUTCOME_CONVERGED, rollout_batch
+from ..rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_SWING, OUTCOME_CONVERGED,
+                       OUTCOME_NAMES, batch_bisect, batch_runs, rollout_batch)
 from .diagnosis import diagnose
 from .linear import linearise, zero_dynamics_eigs
-from .region import Scenario, judged_scenario, psi_margin, recovery
+from .region import (FLOOR_COUNTS, Scenario, judged_scenario, psi_margin, scenario_for, spec_of)
 from .structure import StructureReport, analyse_structure
 from .tune import book_direction, closed_loop_eigs
-
 
 # Where the region is probed: multiples of the book's initial condition (fine near 0,
 # where the book's conditions are far too large), and the first unactuated coordinate alone.
 BOOK_SCALES = np.round(np.concatenate([[0.005, 0.01, 0.02, 0.03, 0.05, 0.07], np.arange(0.1, 5.0001, 0.05)]), 4)
 AXIS_VALUES = np.round(np.arange(0.01, 1.5001, 0.01), 4)
+REFINE_ITERS = 7   # bisection steps between the walk's last success and first failure (0.01 / 128)
+
+
+@dataclass(frozen=True)
+class Grid2D:
+    """The 2-D grid of initial (q_index, q_index_dot), other states 0."""
+
+    index: int
+    q_values: np.ndarray
+    p_values: np.ndarray
+
+    def states(self, n: int) -> np.ndarray:
+        qq, pp = np.meshgrid(self.q_values, self.p_values, indexing="ij")
+        X = np.zeros((qq.size, 2 * n))
+        X[:, self.index] = qq.ravel()
+        X[:, n + self.index] = pp.ravel()
+        return X
+
+    def describe(self, plant: Plant) -> str:
+        q = plant.q_names[self.index]
+        return (f"{q}0 in [{self.q_values[0]:g}, {self.q_values[-1]:g}] x {q}_dot0 in [{self.p_values[0]:g}, "
+                f"{self.p_values[-1]:g}], {len(self.q_values)} x {len(self.p_values)}, other states 0")
+
+
+def default_grid(plant: Plant, points: int = 25) -> Grid2D | None:
+    """The report's 2-D grid for the rig's plants (those with state limits): +-0.3 rad x +-1.5 rad/s."""
+    if not plant.state_limits:
+        return None
+    return Grid2D(plant.unactuated_index[0], np.linspace(-0.3, 0.3, points), np.linspace(-1.5, 1.5, points))
 
 
 def default_box(plant: Plant) -> np.ndarray:
@@ -44,32 +84,50 @@ def _pairs(eigs: np.ndarray) -> list[list[float]]:
     return [[float(z.real), float(z.imag)] for z in np.sort_complex(np.asarray(eigs, dtype=complex))]
 
 
-def roa_estimate(plant: Plant, kind: str, gains: Gains | LqrGains, scenarios: list[Scenario],
+def _walk(kernel, buf, direction: np.ndarray, scenario: Scenario, scales: np.ndarray, refine: bool):
+    """Every scale run (in parallel); the largest with every smaller one converged, refined by
+    bisection towards the first failure; (scale, settle_s, failure name, failure scale)."""
+    out = batch_runs(kernel, buf, np.outer(scales, direction), spec_of(scenario))[0]
+    ok = out[:, COL_OUTCOME] == OUTCOME_CONVERGED
+    if ok.all():
+        return float(scales[-1]), float(out[-1, COL_SETTLE] / scenario.rate_hz), None, None
+    first = int(np.argmin(ok))
+    failure = OUTCOME_NAMES[int(out[first, COL_OUTCOME])]
+    if first == 0:
+        return 0.0, None, failure, float(scales[0])
+    scale, settle = float(scales[first - 1]), float(out[first - 1, COL_SETTLE] / scenario.rate_hz)
+    if refine:
+        r = batch_bisect(kernel, buf, (direction,), spec_of(scenario), lo=scale, hi=float(scales[first]),
+                         iters=REFINE_ITERS)[0, 0]
+        if r[0] >= scale and r[1] >= 0:
+            scale, settle = float(r[0]), float(r[1])
+    return scale, settle, failure, float(scales[first])
+
+
+def roa_estimate(plant: Plant, kind: str, gains, scenarios: list[Scenario],
                  input_limit: tuple[float, ...] | None) -> dict[str, Any]:
-    """Largest recovered multiple of the book's initial condition, and the largest
-    initial angle of the first unactuated coordinate alone, per scenario."""
+    """Largest recovered multiple of the book's initial condition, and the largest initial
+    value of the first unactuated coordinate alone (refined by bisection), per scenario."""
     kernel = load_kernel(plant, kind=kind)
     buf = kernel.new_buffer(gains, input_limit=input_limit)
     book = book_direction(plant)
     axis = np.zeros(2 * plant.n)
     i1 = plant.unactuated_index[0]
     axis[i1] = 1.0
-    out: dict[str, Any] = {"book_initial_condition": dict(zip(plant.state_names, map(float, book))),
-                           "axis": plant.q_names[i1]}
+    q = plant.q_names[i1]
+    out: dict[str, Any] = {"book_initial_condition": dict(zip(plant.state_names, map(float, book))), "axis": q}
     for sc in scenarios:
-        along = recovery(kernel, buf, book, sc, BOOK_SCALES)
-        alone = recovery(kernel, buf, axis, sc, AXIS_VALUES)
-        why = None if along.failure is None else \
-            diagnose(kernel, buf, along.failure_scale * book, sc, along.failure)
-        out[sc.name] = {"book_ic_scale": along.scale, "settle_s_at_scale": along.settle_s,
-                        "beyond_fails_by": along.failure, "beyond_scale": along.failure_scale, "why": why,
-                        f"largest_{plant.q_names[i1]}0": alone.scale, "settle_s_at_largest": alone.settle_s,
-                        f"beyond_{plant.q_names[i1]}0_fails_by": alone.failure,
-                        "scenario": sc.describe()}
+        scale, settle, failure, fscale = _walk(kernel, buf, book, sc, BOOK_SCALES, refine=False)
+        a_scale, a_settle, a_failure, _ = _walk(kernel, buf, axis, sc, AXIS_VALUES, refine=True)
+        why = None if failure is None else diagnose(kernel, buf, fscale * book, sc, failure)
+        out[sc.name] = {"book_ic_scale": scale, "settle_s_at_scale": settle,
+                        "beyond_fails_by": failure, "beyond_scale": fscale, "why": why,
+                        f"largest_{q}0": a_scale, "settle_s_at_largest": a_settle,
+                        f"beyond_{q}0_fails_by": a_failure, "scenario": sc.describe()}
     return out
 
 
-def what_it_achieves(plant: Plant, kind: str, gains: Gains | LqrGains, scenario: Scenario,
+def what_it_achieves(plant: Plant, kind: str, gains, scenario: Scenario,
                      input_limit: tuple[float, ...] | None) -> dict[str, Any]:
     """From the book's initial condition: the outcome and, per state, where it ends up."""
     from ..rollout import simulate
@@ -79,9 +137,11 @@ def what_it_achieves(plant: Plant, kind: str, gains: Gains | LqrGains, scenario:
     x0 = book_direction(plant)
     outcome = rollout_batch(kernel, buf, x0[None, :], duration_s=scenario.duration_s, rate_hz=scenario.rate_hz,
                             internal_hz=scenario.internal_hz, delay_steps=scenario.delay_steps,
-                            state_bound=scenario.state_bound, tol=scenario.tol, estimator=scenario.estimator)[0]
+                            state_bound=scenario.state_bound, tol=scenario.tol, estimator=scenario.estimator,
+                            estimator_start=scenario.estimator_start)[0]
     res = simulate(kernel, buf, x0, duration_s=scenario.duration_s, rate_hz=scenario.rate_hz,
-                   internal_hz=scenario.internal_hz, delay_steps=scenario.delay_steps, estimator=scenario.estimator)
+                   internal_hz=scenario.internal_hz, delay_steps=scenario.delay_steps, estimator=scenario.estimator,
+                   estimator_start=scenario.estimator_start)
     final = res.states[-1]
     return {
         "converged": bool(outcome[0] == OUTCOME_CONVERGED),
@@ -93,14 +153,90 @@ def what_it_achieves(plant: Plant, kind: str, gains: Gains | LqrGains, scenario:
     }
 
 
-def certificate(plant: Plant, kind: str, gains: Gains | LqrGains, scenarios: list[Scenario],
+def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit: tuple[float, ...] | None,
+                probe: np.ndarray | None = None, probe_s: float = 10.0, swing_tol: float = 0.01) -> dict[str, Any]:
+    """From the probe (the book's condition) in the scenario: settling, peak input, the actuated
+    coordinate's offset at ``probe_s``, the swing's settling within ``swing_tol``; at rest
+    (3 counts off the equilibrium, the scenario's estimator): the RMS input about its
+    equilibrium value over the second half; the slowest pole of the linearised closed loop."""
+    kernel = load_kernel(plant, kind=kind)
+    buf = kernel.new_buffer(gains, input_limit=input_limit)
+    x0 = book_direction(plant) if probe is None else np.asarray(probe, dtype=float)
+    i1, ia = plant.unactuated_index[0], plant.actuated_index[0]
+    row = batch_runs(kernel, buf, x0[None, :], spec_of(scenario, duration_s=max(probe_s, scenario.duration_s),
+                                                     swing_index=i1, swing_tol=swing_tol))[0, 0]
+    short = batch_runs(kernel, buf, x0[None, :], spec_of(scenario, duration_s=probe_s))[0, 0]
+    conv = row[COL_OUTCOME] == OUTCOME_CONVERGED
+    rest = np.zeros(2 * plant.n)
+    if scenario.estimator is not None:
+        rest[:plant.n] = FLOOR_COUNTS * scenario.estimator.resolution
+    rrow = batch_runs(kernel, buf, rest[None, :], spec_of(scenario))[0, 0]
+    lin = linearise(plant)
+    if kind == "lqr":
+        poles = np.linalg.eigvals(lin.A - lin.B @ np.asarray(gains.K))
+    else:
+        poles = closed_loop_eigs(plant, gains.final if isinstance(gains, ChainGains) else gains)
+    return {
+        "probe": dict(zip(plant.state_names, map(float, x0))),
+        "converged": bool(conv),
+        "settle_s": float(row[COL_SETTLE] / scenario.rate_hz) if conv else None,
+        "peak_input": float(row[COL_PEAK]),
+        f"{plant.q_names[i1]}_within_{swing_tol:g}_after_s": float(row[COL_SWING] / scenario.rate_hz) if conv else None,
+        f"{plant.q_names[ia]}_offset_at_{probe_s:g}_s": float(abs(short[COL_FINAL + ia])),
+        "rms_input_at_rest": float(rrow[COL_RMS_REST]),
+        "slowest_pole": float(np.max(np.real(poles))),
+        "scenario": scenario.describe(),
+    }
+
+
+def regions_2d(plant: Plant, kind: str, gains, scenarios: list[Scenario], input_limit, grid: Grid2D,
+               limit: "Any | None" = None) -> dict[str, Any]:
+    """Share of the grid recovered per scenario; with the limit's grid, its share, the ratio,
+    and the points the controller recovered that the limit program missed (its own run is
+    the witness: the limit counts them)."""
+    kernel = load_kernel(plant, kind=kind)
+    buf = kernel.new_buffer(gains, input_limit=input_limit)
+    X = grid.states(plant.n)
+    out: dict[str, Any] = {"grid": grid.describe(plant)}
+    maps: dict[str, np.ndarray] = {}
+    for sc in scenarios:
+        rec = batch_runs(kernel, buf, X, spec_of(sc))[0][:, COL_OUTCOME] == OUTCOME_CONVERGED
+        m = rec.reshape(len(grid.q_values), len(grid.p_values))
+        maps[sc.name] = m
+        entry: dict[str, Any] = {"share": float(m.mean()), "scenario": sc.describe()}
+        if limit is not None:
+            missed = m & ~limit.feasible
+            lim = limit.feasible | missed
+            entry.update(limit_share=float(lim.mean()), ratio_to_limit=float(m.mean() / lim.mean()) if lim.any()
+                         else None, limit_missed_points=int(missed.sum()))
+        out[sc.name] = entry
+    out["_maps"] = maps
+    return out
+
+
+def certificate(plant: Plant, kind: str, gains, scenarios: list[Scenario],
                 input_limit: tuple[float, ...] | None, box: np.ndarray | None = None,
-                structure: StructureReport | None = None) -> dict[str, Any]:
+                structure: StructureReport | None = None, grid: Grid2D | None = None, limit: Any | None = None,
+                limit_summary: dict | None = None, progress: Callable[[str, int, int, str], None] | None = None,
+                swing_tol: float = 0.01) -> dict[str, Any]:
+    """Everything known about one controller. Scenarios with an estimator are run with the
+    controller's own estimator bandwidth when its file names one."""
+    steps = 6
+    done = [0]
+    t0 = time.perf_counter()
+
+    def tick(what: str) -> None:
+        done[0] += 1
+        if progress:
+            progress("certificate", done[0], steps, what)
+
+    accel = getattr(gains, "accel_noise", None)
+    scenarios = [scenario_for(plant, sc, accel) for sc in scenarios]
     structure = structure or analyse_structure(plant)
     lin = linearise(plant)
     cert: dict[str, Any] = {
         "plant": plant.name,
-        "controller": kind,
+        "controller": "chain" if isinstance(gains, ChainGains) else kind,
         "controllable": structure.controllable,
         "controllability_rank": structure.controllability_rank,
         "brockett_ok": structure.brockett_ok,
@@ -109,17 +245,21 @@ def certificate(plant: Plant, kind: str, gains: Gains | LqrGains, scenarios: lis
         "open_loop_eigs": _pairs(np.linalg.eigvals(lin.A)),
         "gains": gains.as_dict(),
     }
+    if accel is not None:
+        cert["estimator"] = {"accel_noise": accel}
     if kind == "lqr":
         cert["zero_dynamics_eigs"] = []
         cert["closed_loop_eigs"] = _pairs(np.linalg.eigvals(lin.A - lin.B @ np.asarray(gains.K)))
         cert["psi_margin"] = None
     else:
-        cert["zero_dynamics_eigs"] = _pairs(zero_dynamics_eigs(plant, np.asarray(gains.K1), np.asarray(gains.K2)))
-        cert["closed_loop_eigs"] = _pairs(closed_loop_eigs(plant, gains))
+        law = gains.final if isinstance(gains, ChainGains) else gains
+        cert["zero_dynamics_eigs"] = _pairs(zero_dynamics_eigs(plant, np.asarray(law.K1), np.asarray(law.K2)))
+        cert["closed_loop_eigs"] = _pairs(closed_loop_eigs(plant, law))
         kernel = load_kernel(plant)
-        buf = kernel.new_buffer(gains, input_limit=input_limit)
+        buf = kernel.new_buffer(law, input_limit=input_limit)
         box = default_box(plant) if box is None else box
         cert["psi_margin"] = {**psi_margin(kernel, buf, box), "box": dict(zip(plant.state_names, map(float, box)))}
+    tick("linear analysis")
     # with encoders, each controller is judged against its own quantisation floor
     kernel = load_kernel(plant, kind=kind)
     buf = kernel.new_buffer(gains, input_limit=input_limit)
@@ -130,7 +270,27 @@ def certificate(plant: Plant, kind: str, gains: Gains | LqrGains, scenarios: lis
         if sc.estimator is not None:
             floors[sc.name] = None if floor is None else dict(zip(plant.state_names, map(float, floor)))
     cert["quantisation_floor"] = floors
+    tick("quantisation floor")
     cert["roa_estimate"] = roa_estimate(plant, kind, gains, judged, input_limit)
+    tick("regions along the book's condition and the axis")
     cert["from_book_initial_condition"] = {sc.name: what_it_achieves(plant, kind, gains, sc, input_limit)
                                            for sc in judged}
+    tick("from the book's condition")
+    cert["performance"] = {sc.name: performance(plant, kind, gains, sc, input_limit, swing_tol=swing_tol)
+                           for sc in judged}
+    tick("performance")
+    if grid is not None:
+        r = regions_2d(plant, kind, gains, judged, input_limit, grid, limit)
+        cert["_region_maps"] = r.pop("_maps")
+        cert["regions_2d"] = r
+    if limit_summary is not None:
+        cert["limit"] = limit_summary
+        axis = cert["roa_estimate"]["axis"]
+        lim_axis = limit_summary.get(f"largest_{axis}0")
+        if lim_axis:
+            for sc in judged:
+                r = cert["roa_estimate"][sc.name]
+                r[f"largest_{axis}0_to_limit"] = r[f"largest_{axis}0"] / lim_axis
+    tick("2-D regions")
+    cert["certificate_seconds"] = round(time.perf_counter() - t0, 2)
     return cert

@@ -54,6 +54,30 @@ def design_lqr(plant: Plant, *, rho: float = 1.0, input_limit: tuple[float, ...]
                     source=f"discrete LQR at {1 / dt:g} Hz (Bryson weights, rho = {rho:g})")
 
 
+def lqr_from_weights(plant: Plant, q_diag: np.ndarray, *, input_limit: tuple[float, ...] | None = None,
+                     dt: float = 1e-3) -> LqrGains:
+    """Discrete LQR with ``Q = diag(q_diag)`` and Bryson's ``R = diag(1 / tau_max^2)``."""
+    from ..estimate import discretise
+
+    lin = linearise(plant)
+    limit = np.asarray(input_limit or plant.input_limit or [1.0] * len(plant.input_names), dtype=float)
+    Q = np.diag(np.asarray(q_diag, dtype=float))
+    R = np.diag(1.0 / limit**2)
+    Ad, Bd = discretise(lin.A, lin.B, dt)
+    try:
+        X = scipy.linalg.solve_discrete_are(Ad, Bd, Q * dt, R * dt)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ValueError(f"{plant.name}: no LQR (linearisation not stabilisable): {exc}") from None
+    K = np.linalg.solve(R * dt + Bd.T @ X @ Bd, Bd.T @ X @ Ad)
+    if not np.all(np.isfinite(K)) or np.max(np.abs(np.linalg.eigvals(Ad - Bd @ K))) >= 1.0:
+        raise ValueError(f"{plant.name}: the LQR does not stabilise the linearisation")
+    scales = default_state_scales(plant)
+    rel = np.asarray(q_diag, dtype=float) * scales**2
+    return LqrGains(K=tuple(tuple(float(v) for v in row) for row in K), rho=1.0,
+                    source="discrete LQR at %g Hz, Q = diag(%s) / Bryson scales^2, R = 1 / u_max^2"
+                    % (1 / dt, ", ".join(f"{v:.4g}" for v in rel)), Q=tuple(float(v) for v in q_diag))
+
+
 def lqr_kernel_source(plant: Plant, tau_eq: np.ndarray) -> str:
     """Source of the LQR kernel module: ``step(buf)`` plus the shared simulation loops."""
     n, n2, m = plant.n, plant.n2, len(plant.input_names)

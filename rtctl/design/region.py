@@ -3,16 +3,21 @@ the distance to where psi vanishes, estimated by batches of compiled closed-loop
 
 A :class:`Scenario` fixes how a run is judged: control rate, plant integration
 rate, transport delay, the estimator (``None`` = exact states; the digital case
-has 2048-count encoders and a Kalman filter), the state limits a run must never
-leave (the rig's cart travel) and the tolerance it must settle into. With
-encoders a controller is judged against its own quantisation floor
-(:func:`judged_scenario`): the limit cycle that a few counts of quantisation
-cause at rest, which no gain choice removes.
+has 2048-count encoders and the rig's Kalman filter, predicted over the delay as the
+runtime does, started at the first reading at rest as the runtime restarts it at
+arming), the state limits a run must never leave (the rig's cart travel) and the
+tolerance it must settle into. With encoders a controller is judged against its own
+quantisation floor (:func:`judged_scenario`): the limit cycle that a few counts of
+quantisation cause at rest, which no gain choice removes. A controller designed with
+its own estimator bandwidth (a controller file's ``[estimator] accel_noise``) is run
+with it (:func:`scenario_for`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+
+import functools
 
 import numpy as np
 
@@ -36,10 +41,14 @@ class Scenario:
     internal_hz: float = 5000.0
     delay_steps: int = 0
     estimator: KalmanDesign | None = field(default=None, compare=False)
+    estimator_start: str = "cold"
+    accel_noise: float | None = None   # the Kalman filter's acceleration noise (its bandwidth)
 
     def describe(self) -> str:
         est = "exact states" if self.estimator is None else \
-            f"2048-count encoders + Kalman filter, judged within {FLOOR_MARGIN:g}x the quantisation floor"
+            (f"2048-count encoders + Kalman filter (acceleration noise {self.accel_noise:g}, started "
+             f"{'at rest' if self.estimator_start == 'cold' else 'on the true state'}, predicted over the delay), "
+             f"judged within {FLOOR_MARGIN:g}x the quantisation floor")
         return f"{self.name}: {self.rate_hz:g} Hz ZOH, {self.delay_steps} step(s) delay, {est}"
 
 
@@ -72,11 +81,41 @@ def exact_scenario(plant: Plant, duration_s: float | None = None) -> Scenario:
                     state_bound=default_state_bound(plant), tol=default_tolerance(plant))
 
 
-def digital_scenario(plant: Plant, duration_s: float | None = None) -> Scenario:
-    """1 kHz zero-order hold, 1 ms delay, 2048-count encoders and the Kalman filter."""
+def rig_accel_noise() -> float:
+    """The rig's default Kalman acceleration noise (the runtime configuration's default)."""
+    from ..config import EstimatorSection
+
+    return float(EstimatorSection().accel_noise)
+
+
+@functools.lru_cache(maxsize=512)
+def _kalman(plant: Plant, dt: float, resolution: tuple[float, ...], accel: float) -> KalmanDesign:
+    return design_kalman(plant, dt, np.array(resolution), accel_noise=accel)
+
+
+def kalman_for(plant: Plant, scenario: Scenario, accel: float | None) -> KalmanDesign:
+    """The scenario's filter with acceleration noise ``accel`` (None: the scenario's own)."""
+    if scenario.estimator is None:
+        raise ValueError("an exact-state scenario has no estimator")
+    a = scenario.accel_noise if accel is None else float(accel)
+    return _kalman(plant, 1.0 / scenario.rate_hz, tuple(float(v) for v in scenario.estimator.resolution), a)
+
+
+def scenario_for(plant: Plant, scenario: Scenario, accel: float | None) -> Scenario:
+    """The scenario run with a controller's own estimator bandwidth (None: unchanged)."""
+    if scenario.estimator is None or accel is None:
+        return scenario
+    return replace(scenario, estimator=kalman_for(plant, scenario, accel), accel_noise=float(accel))
+
+
+def digital_scenario(plant: Plant, duration_s: float | None = None, accel_noise: float | None = None,
+                     estimator_start: str = "cold") -> Scenario:
+    """1 kHz zero-order hold, 1 ms delay, 2048-count encoders and the rig's Kalman filter."""
     base = exact_scenario(plant, duration_s)
-    est = design_kalman(plant, 1.0 / base.rate_hz, encoder_resolution(plant))
-    return replace(base, name="digital", delay_steps=1, estimator=est)
+    accel = rig_accel_noise() if accel_noise is None else float(accel_noise)
+    est = _kalman(plant, 1.0 / base.rate_hz, tuple(float(v) for v in encoder_resolution(plant)), accel)
+    return replace(base, name="digital", delay_steps=1, estimator=est, accel_noise=accel,
+                   estimator_start=estimator_start)
 
 
 # The quantisation floor: encoders of finite resolution never let a high-gain loop come
@@ -106,7 +145,8 @@ def quantisation_floor(kernel: Kernel, buf: np.ndarray, scenario: Scenario) -> n
     x0 = np.zeros(2 * n)
     x0[:n] = FLOOR_COUNTS * scenario.estimator.resolution
     run = simulate(kernel, buf, x0, duration_s=scenario.duration_s, rate_hz=scenario.rate_hz,
-                   internal_hz=scenario.internal_hz, delay_steps=scenario.delay_steps, estimator=scenario.estimator)
+                   internal_hz=scenario.internal_hz, delay_steps=scenario.delay_steps, estimator=scenario.estimator,
+                   estimator_start=scenario.estimator_start)
     states = run.states
     expected = int(round(scenario.duration_s * scenario.rate_hz)) + 1
     if len(states) < expected or not np.all(np.isfinite(states)) or np.any(np.abs(states) > scenario.state_bound):
@@ -134,7 +174,18 @@ def outcomes(kernel: Kernel, buf: np.ndarray, x0s: np.ndarray, scenario: Scenari
     return rollout_batch(kernel, buf, x0s, duration_s=scenario.duration_s, rate_hz=scenario.rate_hz,
                          internal_hz=scenario.internal_hz, delay_steps=scenario.delay_steps,
                          state_bound=scenario.state_bound, tol=scenario.tol, estimator=scenario.estimator,
-                         stop_on_failure=stop_on_failure)
+                         stop_on_failure=stop_on_failure, estimator_start=scenario.estimator_start)
+
+
+def spec_of(scenario: Scenario, **overrides) -> "LoopSpec":
+    """The compiled loops' spec of a scenario."""
+    from ..rollout import LoopSpec
+
+    kw = dict(duration_s=scenario.duration_s, rate_hz=scenario.rate_hz, internal_hz=scenario.internal_hz,
+              delay_steps=scenario.delay_steps, state_bound=scenario.state_bound, tol=scenario.tol,
+              estimator=scenario.estimator, estimator_start=scenario.estimator_start)
+    kw.update(overrides)
+    return LoopSpec(**kw)
 
 
 @dataclass(frozen=True)
@@ -177,8 +228,10 @@ def region_2d(kernel: Kernel, buf: np.ndarray, scenario: Scenario, index: int,
     qq, pp = np.meshgrid(q_values, p_values, indexing="ij")
     grid[:, index] = qq.ravel()
     grid[:, n + index] = pp.ravel()
-    out = outcomes(kernel, buf, grid, scenario)
-    return (out[:, 0] == OUTCOME_CONVERGED).reshape(len(q_values), len(p_values))
+    from ..rollout import COL_OUTCOME, batch_runs
+
+    out = batch_runs(kernel, buf, grid, spec_of(scenario))[0]
+    return (out[:, COL_OUTCOME] == OUTCOME_CONVERGED).reshape(len(q_values), len(p_values))
 
 
 def psi_margin(kernel: Kernel, buf: np.ndarray, box: np.ndarray, *, rays: int = 256, samples: int = 200,

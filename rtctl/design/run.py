@@ -1,9 +1,26 @@
-"""``rtctl tune PLANT``: structure checks, the search (or the LQR peer), the certificate
-and the gains file, in the order a user reads them."""
+"""``rtctl tune PLANT``: structure checks, the physical limit, the searches (the law and its
+LQR peer, one optimiser, one objective, one budget), the certificates and the controller
+files, in the order a user reads them.
+
+What is searched for, per plant (each can be overridden):
+
+- the rig's cart-pole: the share of the 2-D grid of initial (theta, theta_dot) it
+  recovers in the digital scenario (the rig's encoders, delay and Kalman filter, whose
+  bandwidth is part of the design), under the rail, with settling from 0.1 rad, the RMS
+  force at rest, the slowest pole and the cart's offset at 10 s as constraints;
+- the crane: how soon the swing stays below 0.01 rad from 0.3 rad (digital), with the
+  peak force and the cart's offset as constraints;
+- the book's other plants: the largest multiple of the book's initial condition
+  recovered with exact states and the book's unlimited inputs.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import math
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -11,11 +28,17 @@ import numpy as np
 import plants
 from plants.base import Plant
 
-from ..gains import Gains, LqrGains, write_controller_file
-from .certificate import certificate
-from .region import Scenario, digital_scenario, exact_scenario
+from ..gains import ChainGains, Gains, LqrGains, write_controller_file
+from .certificate import Grid2D, certificate, default_grid
+from .region import Scenario, digital_scenario, exact_scenario, rig_accel_noise
 from .structure import analyse_structure
-from .tune import TuneConfig, tune, tune_lqr
+from .tune import Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
+
+DEFAULT_BUDGET = 320
+SEARCH_POINTS = 9          # the search's 2-D grid (the certificate's has 25 x 25)
+OBJECTIVES = ("region", "book", "axis", "swing")
+
+Progress = Callable[[str, int, int, str], None]
 
 
 @dataclass(frozen=True)
@@ -24,77 +47,374 @@ class TuneRequest:
     input_limit: tuple[float, ...] | None = None
     box: dict[str, float] | None = None
     seed: int = 0
-    budget: int = 600
-    lqr: bool = False
-    scenario: str = "exact"         # what the search optimises: exact or digital
+    budget: int = DEFAULT_BUDGET
+    lqr: bool = False               # the LQR peer only
+    peer: bool = True               # with the law, search the LQR peer too (same objective and budget)
+    scenario: str | None = None     # what the search scores: exact or digital (None: the plant's default)
+    objective: str | None = None    # region | book | axis | swing (None: the plant's default)
     duration_s: float | None = None
     out: str | None = None
+    peer_out: str | None = None
+    no_state_limits: bool = False   # drop the plant's state limits (the cart without its rail)
+    limit: bool = True              # compute the physical limit (trajectory optimisation; cached on disk)
+    max_settle_s: float | None = None
+    max_rms_input: float | None = None
+    max_slowest_pole: float | None = None
+    max_offset: float | None = None
+    max_peak_input: float | None = None
+    chain: bool = True              # book objectives: add stages in front while the chain falls short
+    chain_target: float = 1.0       # ... of this multiple of the book's initial condition
 
 
-def scales_for(plant: Plant) -> np.ndarray:
-    """Multiples of the book's initial condition the search walks: fine below 0.1 (where
-    the book's conditions are far too large), then up to 4x."""
-    return np.round(np.concatenate([[0.01, 0.02, 0.03, 0.05, 0.07], np.arange(0.1, 4.0001, 0.1)]), 4)
+@dataclass
+class Plan:
+    plant: Plant
+    input_limit: tuple[float, ...] | None
+    objective: Objective
+    scenarios: list[Scenario]
+    grid: Grid2D | None
+    state_bound: np.ndarray
 
 
-def run_tune(request: TuneRequest, progress: Callable[[int, int, float], None] | None = None) -> dict[str, Any]:
-    """Tune (or design the LQR), certify, write the file if asked; the certificate dict."""
+def _default_objective(plant: Plant) -> tuple[str, str]:
+    if plant.name == "crane":
+        return "swing", "digital"
+    if plant.state_limits:
+        return "region", "digital"
+    return "book", "exact"
+
+
+def _default_constraints(plant: Plant, kind: str) -> Constraints:
+    if kind == "region":
+        return Constraints(settle_s=2.5, rms_input=0.25, slowest_pole=-0.5, final_offset=1e-3)
+    if kind == "swing":
+        return Constraints(peak_input=4.0, final_offset=1e-4, slowest_pole=-0.5)
+    return Constraints()
+
+
+def make_plan(request: TuneRequest) -> Plan:
     plant = plants.get(request.plant)
     limit = request.input_limit or plant.input_limit
+    kind, scen = _default_objective(plant)
+    kind = request.objective or kind
+    scen = request.scenario or scen
+    if kind not in OBJECTIVES:
+        raise ValueError(f"objective must be one of {', '.join(OBJECTIVES)}, not {kind!r}")
+    exact = exact_scenario(plant, request.duration_s)
+    digital = digital_scenario(plant, request.duration_s)
+    if request.no_state_limits:
+        from .limit import angle_window
+
+        bound = exact.state_bound.copy()
+        for i, name in enumerate(plant.q_names):
+            if name in plant.state_limits:
+                bound[i] = 1e3
+        window = angle_window(plant)
+        for i in plant.unactuated_index:
+            if plant.state_units.get(plant.q_names[i], "rad") == "rad" and math.isfinite(window):
+                bound[i] = window
+        exact, digital = replace(exact, state_bound=bound), replace(digital, state_bound=bound)
+    scored = digital if scen == "digital" else exact
+    search_sc = replace(scored, duration_s=min(scored.duration_s, 6.0 if kind == "region" else 10.0))
+    base = _default_constraints(plant, kind)
+    over = {k: v for k, v in (("settle_s", request.max_settle_s), ("rms_input", request.max_rms_input),
+                              ("slowest_pole", request.max_slowest_pole), ("final_offset", request.max_offset),
+                              ("peak_input", request.max_peak_input)) if v is not None}
+    constraints = replace(base, **over)
+    grid = None if request.no_state_limits else default_grid(plant)
+    i1 = plant.unactuated_index[0]
+    probe = book_direction(plant)
+    if kind == "region":
+        g = grid or Grid2D(i1, np.linspace(-0.3, 0.3, 25), np.linspace(-1.5, 1.5, 25))
+        objective = Objective(kind="region", scenario=search_sc, probe=probe, constraints=constraints, index=g.index,
+                              q_values=np.linspace(g.q_values[0], g.q_values[-1], SEARCH_POINTS),
+                              p_values=np.linspace(g.p_values[0], g.p_values[-1], SEARCH_POINTS),
+                              symmetric=_is_odd(plant))
+    elif kind in ("book", "axis"):
+        d = probe if kind == "book" else np.eye(2 * plant.n)[i1]
+        hi = 4.0 if kind == "book" else 1.2
+        # unlimited inputs make stiff closed loops: the search integrates the plant as the certificate does
+        objective = Objective(kind="book", scenario=search_sc, probe=probe, constraints=constraints, direction=d,
+                              scale_hi=hi, internal_hz=2000.0 if limit else search_sc.internal_hz)
+    else:
+        objective = Objective(kind="swing", scenario=search_sc, probe=probe, constraints=constraints,
+                              swing_index=i1, swing_tol=0.01)
+    return Plan(plant=plant, input_limit=limit, objective=objective, scenarios=[exact, digital], grid=grid,
+                state_bound=exact.state_bound)
+
+
+def _is_odd(plant: Plant) -> bool:
+    """Whether the dynamics are odd (x -> -x, u -> -u maps solutions to solutions) at random states."""
+    from plants.numeric import compiled_plant
+
+    from .linear import linearise
+
+    cp = compiled_plant(plant)
+    if np.any(linearise(plant).tau_eq != 0):
+        return False
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        x = rng.normal(0, 0.5, 2 * plant.n)
+        u = rng.normal(0, 1.0, len(plant.input_names))
+        if not np.allclose(cp.derivative(-x, -u), -cp.derivative(x, u), rtol=1e-9, atol=1e-12):
+            return False
+    return True
+
+
+# -- the limit ------------------------------------------------------------------------------
+def compute_limit(plan: Plan, progress: Progress | None = None) -> tuple[Any, dict | None]:
+    """The physical limit on the plan's grid and along the first unactuated axis (and the
+    book's direction), cached on disk: (LimitGrid or None, summary)."""
+    from .limit import LimitSolver, cached, cached_limit_grid, limit_along, plant_problem, plant_state_bound
+
+    plant = plan.plant
+    bound = plant_state_bound(plant)  # the rail (unless the plan dropped it) and the angle window
+    for i, name in enumerate(plant.q_names):
+        if name in plant.state_limits and not plan.state_bound[i] < 1e3:
+            bound[i] = math.inf
+    t0 = time.perf_counter()
+    horizon = 4.0 if plan.input_limit else 3.0
+    try:
+        problem = plant_problem(plant, input_limit=plan.input_limit, state_bound=bound, horizon_s=horizon,
+                                intervals=int(20 * horizon))
+    except ValueError as exc:  # no LQR to hold the end: not controllable
+        return None, {"error": str(exc)}
+    summary: dict[str, Any] = {"method": problem.describe()}
+    solver: list[LimitSolver] = []
+
+    def get_solver() -> LimitSolver:
+        if not solver:
+            solver.append(LimitSolver(problem))
+        return solver[0]
+
+    i1 = plant.unactuated_index[0]
+    q = plant.q_names[i1]
+    axis = np.eye(2 * plant.n)[i1]
+    if progress:
+        progress("limit", 0, 3, f"{q}0 from rest")
+    along = cached(problem.key, ("axis", i1), lambda: limit_along(get_solver(), axis, lo=0.0, hi=0.25, iters=10))
+    summary[f"largest_{q}0"] = along["scale"]
+    summary[f"largest_{q}0_bracket"] = [along["scale"], along["infeasible_above"]]
+    if progress:
+        progress("limit", 1, 3, "the book's condition")
+    book = book_direction(plant)
+    b = cached(problem.key, ("book",), lambda: limit_along(get_solver(), book, lo=0.0, hi=1.0, iters=8))
+    summary["book_ic_scale"] = b["scale"]
+    summary["book_ic_feasible"] = bool(b["scale"] >= 1.0)
+    grid = None
+    if plan.grid is not None:
+        def rows(done: int, total: int) -> None:
+            if progress:
+                progress("limit", 2, 3, f"2-D grid row {done}/{total}")
+
+        grid = cached_limit_grid(problem, plant.n, plan.grid.index, plan.grid.q_values, plan.grid.p_values,
+                                 progress=rows, solver=get_solver)
+        summary["grid_share"] = grid.share
+        summary["grid"] = plan.grid.describe(plant)
+        summary["grid_solves"] = grid.solves
+        summary["grid_program_only"] = grid.program_only
+    if progress:
+        progress("limit", 3, 3, "done")
+    summary["seconds"] = round(time.perf_counter() - t0, 2)
+    return grid, summary
+
+
+# -- the whole run ----------------------------------------------------------------------
+def _config(plan: Plan, request: TuneRequest) -> TuneConfig:
+    return TuneConfig(objective=plan.objective, input_limit=plan.input_limit, seed=request.seed,
+                      budget=request.budget)
+
+
+def _with_accel(result: TuneResult):
+    g = result.gains
+    if result.accel_noise is None:
+        return g
+    return replace(g, accel_noise=float(result.accel_noise))
+
+
+def _search_note(result: TuneResult, request: TuneRequest, method: str) -> dict:
+    note = {"method": method, "seed": request.seed, "budget": request.budget, "evaluations": result.evaluations,
+            "population": result.population, "generations": result.generations, "runs": result.runs,
+            "seconds": round(result.seconds, 2), **result.evaluation.as_dict()}
+    if result.start_evaluation is not None:
+        note["start"] = result.start_evaluation.as_dict()
+    if result.start is not None:
+        note["start_gains"] = result.start.as_dict()
+    return note
+
+
+def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str, Any]:
+    """Tune (the law and its LQR peer, or the peer alone), certify, write the files asked
+    for; the certificate dict (the law's, with the peer's as ``peer`` and the comparison)."""
+    t_start = time.perf_counter()
+    plan = make_plan(request)
+    plant = plan.plant
     box = None
     if request.box:
-        full = dict(zip(plant.state_names, _default_box_values(plant)))
+        from .certificate import default_box
+
+        full = dict(zip(plant.state_names, list(default_box(plant))))
         for k, v in request.box.items():
             if k not in full:
                 raise KeyError(f"{plant.name} has no state {k!r} for --box; states: {', '.join(plant.state_names)}")
             full[k] = abs(float(v))
         box = np.array([full[n] for n in plant.state_names])
-    exact = exact_scenario(plant, request.duration_s)
-    digital = digital_scenario(plant, request.duration_s)
-    search: Scenario = digital if request.scenario == "digital" else exact
     structure = analyse_structure(plant)
-    config = TuneConfig(scenario=search, input_limit=limit, scales=scales_for(plant), seed=request.seed,
-                        budget=request.budget)
-    search_note: dict[str, Any]
-    kind: str
-    gains: Gains | LqrGains
-    if request.lqr:
-        if not structure.controllable:
-            raise ValueError(f"{plant.name}: the linearisation is not controllable, so there is no LQR peer "
-                             f"({structure.verdict})")
-        gains, score, settle = tune_lqr(plant, config)
-        kind = "lqr"
-        search_note = {"method": "LQR, rho chosen from a grid for the largest recovered scale",
-                       "score": score, "settle_s": settle}
-    elif not (structure.controllable and structure.brockett_ok):
-        kind, gains = "backstepping", Gains.book(plant)
-        search_note = {"method": "none: " + structure.verdict + "; the book's gains are certified as they are",
-                       "score": None, "settle_s": None}
+    config = _config(plan, request)
+    from .tune import population_plan
+
+    population_plan(request.budget, 8)  # refuses a budget below the minimum before any work
+    if request.lqr and not structure.controllable:
+        raise ValueError(f"{plant.name}: the linearisation is not controllable, so there is no LQR peer "
+                         f"({structure.verdict})")
+    searchable = structure.controllable and structure.brockett_ok
+    limit_grid, limit_summary = (None, None)
+    if request.limit and structure.controllable:
+        limit_grid, limit_summary = compute_limit(plan, progress)
+    designs: list[tuple[str, str, Any, dict]] = []  # (label, kind, gains, search note)
+    if searchable or request.lqr:
+        if request.lqr or request.peer:
+            r = tune_lqr(plant, config, progress, accel0=rig_accel_noise())
+            designs.append(("LQR", "lqr", _with_accel(r),
+                            _search_note(r, request, "differential evolution over log diag(Q) of a discrete LQR"
+                                         + (" and the Kalman filter's acceleration noise"
+                                            if plan.objective.scenario.estimator is not None else ""))))
+        if not request.lqr:
+            r = tune(plant, config, progress, accel0=rig_accel_noise())
+            note = _search_note(r, request, "differential evolution on the LQR peer's weights (the law's "
+                                "linearisation placed on the LQR(Q)'s poles) with the law's own lambda and "
+                                "saturation" + (" and the Kalman filter's acceleration noise"
+                                                if plan.objective.scenario.estimator is not None else ""))
+            gains = _with_accel(r)
+            if request.chain and plan.objective.kind == "book" and r.score < request.chain_target:
+                gains, chain_note = design_chain(plan, config, r, request, progress)
+                note["chain"] = chain_note
+            designs.append(("law", "backstepping", gains, note))
     else:
-        result = tune(plant, config, progress=progress)
-        kind, gains = "backstepping", result.gains
-        search_note = {"method": "differential evolution from a pole-placement start", "seed": request.seed,
-                       "budget": request.budget, "evaluations": result.evaluations, "score": result.score,
-                       "settle_s": result.settle_s, "start_gains": result.start.as_dict(),
-                       "start_score": result.start_score}
-    cert = certificate(plant, kind, gains, [exact, digital], limit, box=box, structure=structure)
-    cert["search"] = {**search_note, "scenario": search.describe()}
+        designs.append(("law", "backstepping", Gains.book(plant),
+                        {"method": "none: " + structure.verdict + "; the book's gains are certified as they are",
+                         "score": None, "settle_s": None}))
+    certs: dict[str, dict] = {}
+    for label, kind, gains, note in designs:
+        def cprog(phase: str, done: int, total: int, what: str, _label=label) -> None:
+            if progress:
+                progress(f"certificate ({_label})", done, total, what)
+
+        cert = certificate(plant, kind, gains, plan.scenarios, plan.input_limit, box=box, structure=structure,
+                           grid=plan.grid, limit=limit_grid, limit_summary=limit_summary, progress=cprog)
+        cert["search"] = {**note, "objective": plan.objective.describe(),
+                          "constraints": plan.objective.constraints.as_dict(),
+                          "scenario": plan.objective.scenario.describe()}
+        certs[label] = cert
+    main_label = "LQR" if request.lqr else "law"
+    cert = certs[main_label]
+    if "LQR" in certs and "law" in certs:
+        cert["peer"] = {k: v for k, v in certs["LQR"].items() if not k.startswith("_")}
+        cert["comparison"] = comparison(certs["law"], certs["LQR"])
     if request.out:
-        write_controller_file(request.out, plant, kind, gains, cert)
+        kind = "lqr" if request.lqr else "backstepping"
+        gains = next(g for label, _, g, _ in designs if label == main_label)
+        write_controller_file(request.out, plant, kind, gains, _public(cert, drop=("peer",)))
         cert["written_to"] = request.out
+    if request.peer_out and "LQR" in certs:
+        gains = next(g for label, _, g, _ in designs if label == "LQR")
+        write_controller_file(request.peer_out, plant, "lqr", gains, _public(certs["LQR"]))
+        cert["peer_written_to"] = request.peer_out
+    cert["tune_seconds"] = round(time.perf_counter() - t_start, 2)
+    cert["_certs"] = certs
     return cert
 
 
-def _default_box_values(plant: Plant) -> list[float]:
-    from .certificate import default_box
+def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: TuneRequest,
+                 progress: Progress | None) -> tuple[Any, dict]:
+    """Sequential composition: certify the law's region, search a law in front of it that
+    brings the state there from further out, and repeat while the chain falls short of the
+    target (at most MAX_STAGES stages). Each stage is the same search, on the chain's score."""
+    from ..kernel import load_kernel
+    from ..layout import MAX_STAGES
+    from .chain import certify_level, chain_of, region_matrix
+    from .lqr import default_state_scales
+    from .tune import ChainFamily, LawFamily, search
 
-    return list(default_box(plant))
+    plant = plan.plant
+    kernel = load_kernel(plant)
+    scales = default_state_scales(plant)
+    sc = plan.objective.scenario
+    stages = [(first.gains, math.inf, np.zeros((2 * plant.n, 2 * plant.n)))]
+    best_gains, best_score = first.gains, first.score
+    history = [{"stages": 1, "score": first.score}]
+    later = None
+    for count in range(2, MAX_STAGES + 1):
+        head = stages[0][0]
+        try:
+            P = region_matrix(kernel, head, scales)
+        except ValueError as exc:
+            history.append({"stages": count, "stopped": f"the first stage has no region: {exc}"})
+            break
+        probe_chain = chain_of(kernel, [(g, r, p) for g, r, p in stages[1:]]) if len(stages) > 1 else None
+        buf = kernel.new_buffer(head if probe_chain is None else
+                                chain_of(kernel, [(head, math.inf, P)] + stages[1:]), input_limit=plan.input_limit)
+        cert = certify_level(kernel, buf, P, sc, rho_hi=1.0)
+        if cert.rho <= 0:
+            history.append({"stages": count, "stopped": "no sampled level of the first stage's region is certified"})
+            break
+        stages[0] = (head, cert.rho, P)
+        later = chain_of(kernel, stages)
+        family = ChainFamily(LawFamily(plant, head, digital=sc.estimator is not None, poles=False,
+                                       zero_dynamics_margin=-1.0), later, kernel)
+        r = search(kernel, family, config, progress, phase=f"search (chain, stage {count})")
+        history.append({"stages": count, "score": r.score, "region_rho": cert.rho, "seconds": round(r.seconds, 2)})
+        if r.score <= best_score:
+            break
+        best_gains, best_score = r.gains, r.score
+        stages = [(g.gains, g.rho, np.asarray(g.P)) for g in r.gains.stages]
+        if best_score >= request.chain_target:
+            break
+    return best_gains, {"history": history, "stages": len(getattr(best_gains, "stages", ())) or 1,
+                        "score": best_score}
+
+
+def _public(cert: dict, drop: tuple[str, ...] = ()) -> dict:
+    return {k: v for k, v in cert.items() if not k.startswith("_") and k not in drop}
+
+
+def comparison(law: dict, lqr: dict) -> list[dict]:
+    """The figures users compare, the law's beside the LQR peer's (same run)."""
+    rows = []
+    axis = law["roa_estimate"]["axis"]
+
+    def row(name: str, a, b, better: str) -> None:
+        rows.append({"figure": name, "law": a, "lqr": b, "better": better})
+
+    for sc in ("exact", "digital"):
+        ra, rb = (law.get("regions_2d") or {}).get(sc), (lqr.get("regions_2d") or {}).get(sc)
+        if ra and rb:
+            row(f"2-D region share ({sc})", ra["share"], rb["share"], "higher")
+            if ra.get("ratio_to_limit") is not None:
+                row(f"2-D region / limit ({sc})", ra["ratio_to_limit"], rb["ratio_to_limit"], "higher")
+        row(f"largest {axis}0 from rest ({sc})", law["roa_estimate"][sc][f"largest_{axis}0"],
+            lqr["roa_estimate"][sc][f"largest_{axis}0"], "higher")
+        pa, pb = law["performance"][sc], lqr["performance"][sc]
+        row(f"settling from the book's condition ({sc}) [s]", pa["settle_s"], pb["settle_s"], "lower")
+        if sc == "digital":
+            row("RMS input at rest (digital)", pa["rms_input_at_rest"], pb["rms_input_at_rest"], "lower")
+        off = next(k for k in pa if k.endswith("_s") and "_offset_at_" in k)
+        row(f"{off.replace('_', ' ')} ({sc}) [m or rad]", pa[off], pb[off], "lower")
+        row(f"peak input from the book's condition ({sc})", pa["peak_input"], pb["peak_input"], "lower")
+        sw = next(k for k in pa if "_within_" in k)
+        row(f"{sw.replace('_', ' ')} ({sc}) [s]", pa[sw], pb[sw], "lower")
+    row("slowest closed-loop pole [1/s]", law["performance"]["exact"]["slowest_pole"],
+        lqr["performance"]["exact"]["slowest_pole"], "lower")
+    return rows
 
 
 def format_certificate(cert: dict[str, Any]) -> str:
     """The certificate as a person reads it."""
     def eigs(pairs: list[list[float]]) -> str:
         return ", ".join(f"{re:.3g}{im:+.3g}j" if abs(im) > 1e-9 else f"{re:.3g}" for re, im in pairs) or "-"
+
+    def num(v, spec=".3g") -> str:
+        return "-" if v is None else format(v, spec)
 
     lines = [
         f"plant            {cert['plant']} ({cert['controller']})",
@@ -103,12 +423,18 @@ def format_certificate(cert: dict[str, Any]) -> str:
     ]
     g = cert["gains"]
     if cert["controller"] == "lqr":
-        lines.append(f"gains            K = {[[round(v, 4) for v in r] for r in g['K']]} (rho {g['rho']:g})")
+        lines.append(f"gains            K = {[[round(v, 4) for v in r] for r in g['K']]}")
     else:
+        sat = f"  sat = {g['sat']}" if g.get("sat") else ""
         lines.append(f"gains            K1 = {[[round(v, 4) for v in r] for r in g['K1']]}  "
                      f"K2 = {[[round(v, 4) for v in r] for r in g['K2']]}  c1 = {g['c1']:.4g}  c2 = {g['c2']:.4g}  "
-                     f"lambda = {g['lambda']:.4g}")
+                     f"lambda = {g['lambda']:.4g}{sat}")
+        if g.get("stages"):
+            lines.append(f"chain            {len(g['stages'])} stages; the last holds the equilibrium")
         lines.append(f"zero dynamics    {eigs(cert['zero_dynamics_eigs'])}")
+    if cert.get("estimator"):
+        lines.append(f"estimator        Kalman filter, acceleration noise {cert['estimator']['accel_noise']:.3g} "
+                     f"(set estimator.accel_noise in the rig configuration to match)")
     lines.append(f"closed loop      {eigs(cert['closed_loop_eigs'])}")
     pm = cert.get("psi_margin")
     if pm:
@@ -117,13 +443,29 @@ def format_certificate(cert: dict[str, Any]) -> str:
                      f"{100 * pm['singular_fraction']:.1f}% of the box singular")
     roa = cert["roa_estimate"]
     axis = roa["axis"]
+    lim = cert.get("limit") or {}
     for name in ("exact", "digital"):
         r = roa.get(name)
         if r:
+            to = r.get(f"largest_{axis}0_to_limit")
             lines.append(f"region ({name:<7}) book IC x {r['book_ic_scale']:.2f};  largest {axis}0 alone "
-                         f"{r[f'largest_{axis}0']:.2f}  [{r['scenario']}]")
+                         f"{r[f'largest_{axis}0']:.3f}" + (f" ({100 * to:.0f}% of the limit)" if to else "")
+                         + f"  [{r['scenario']}]")
             if r.get("why"):
                 lines.append(f"  beyond, at x {r['beyond_scale']:.3g}: {r['beyond_fails_by']}: {r['why']}")
+    if lim and "error" not in lim:
+        lines.append(f"physical limit   largest {axis}0 from rest {lim.get(f'largest_{axis}0', 0):.3f}; the book's "
+                     f"condition x {lim.get('book_ic_scale', 0):.3g}"
+                     + (f"; 2-D grid {100 * lim['grid_share']:.1f}%" if "grid_share" in lim else "")
+                     + f"  [{lim['method']}]")
+    r2 = cert.get("regions_2d")
+    if r2:
+        for name in ("exact", "digital"):
+            e = r2.get(name)
+            if e:
+                extra = "" if e.get("ratio_to_limit") is None else \
+                    f" = {100 * e['ratio_to_limit']:.0f}% of the limit's {100 * e['limit_share']:.1f}%"
+                lines.append(f"2-D region ({name:<7}) {100 * e['share']:.1f}% of the grid{extra}")
     floors = {k: v for k, v in (cert.get("quantisation_floor") or {}).items()}
     for name, floor in floors.items():
         text = "none: it fails even 3 counts off the equilibrium" if floor is None else \
@@ -134,8 +476,92 @@ def format_certificate(cert: dict[str, Any]) -> str:
         stalled = [f"{k}={v['final']:.3g}" for k, v in res["states"].items() if not v["within_tolerance"]]
         extra = f"; not settled: {', '.join(stalled)}" if stalled else ""
         lines.append(f"from book IC     ({name}) {status}, peak input {res['peak_input']:.3g}{extra}")
+    perf = cert.get("performance", {}).get("digital") or cert.get("performance", {}).get("exact")
+    if perf:
+        off = next(k for k in perf if "_offset_at_" in k)
+        sw = next(k for k in perf if "_within_" in k)
+        lines.append(f"performance      settle {num(perf['settle_s'], '.2f')} s, {sw.replace('_', ' ')} "
+                     f"{num(perf[sw], '.2f')} s, {off.replace('_', ' ')} {num(perf[off], '.2g')}, RMS input at rest "
+                     f"{num(perf['rms_input_at_rest'], '.3g')}, slowest pole {perf['slowest_pole']:.3g}  "
+                     f"[{'digital' if 'digital' in cert.get('performance', {}) else 'exact'}]")
     s = cert["search"]
-    lines.append(f"search           {s['method']}" + (f", {s['evaluations']} evaluations" if "evaluations" in s else ""))
+    lines.append(f"search           {s['method']}" + (f", {s['evaluations']} evaluations in {s['seconds']:.1f} s"
+                                                    if "evaluations" in s else ""))
+    if s.get("objective"):
+        lines.append(f"  objective      {s['objective']}; constraints {s.get('constraints') or 'none'}")
+    comp = cert.get("comparison")
+    if comp:
+        lines.append("")
+        lines.append(f"{'the law beside its LQR peer (same objective, optimiser and budget)':<58} {'law':>10} {'LQR':>10}")
+        for r in comp:
+            lines.append(f"  {r['figure']:<56} {num(r['law'], '.4g'):>10} {num(r['lqr'], '.4g'):>10}")
     if cert.get("written_to"):
         lines.append(f"written to       {cert['written_to']}")
+    if cert.get("peer_written_to"):
+        lines.append(f"peer written to  {cert['peer_written_to']}")
+    if "tune_seconds" in cert:
+        lines.append(f"wall time        {cert['tune_seconds']:.1f} s")
     return "\n".join(lines)
+
+
+class ProgressPrinter:
+    """Progress of ``rtctl tune`` on stderr, by phase: a bar on a terminal (tqdm), else a
+    line when a phase starts, at its first step (with the pace) and every ~10 s. After the
+    first step of the first search it prints an estimate of the whole run."""
+
+    def __init__(self, stream, *, tty: bool | None = None, estimate: Callable[[float], float] | None = None) -> None:
+        self.stream = stream
+        self.tty = stream.isatty() if tty is None else tty
+        self.phase: str | None = None
+        self.bar = None
+        self.t_phase = self.t_line = time.perf_counter()
+        self.t0 = time.perf_counter()
+        self.estimate = estimate
+        self.estimated = False
+
+    def __call__(self, phase: str, done: int, total: int, note: str) -> None:
+        now = time.perf_counter()
+        if phase != self.phase:
+            self.close()
+            self.phase, self.t_phase, self.t_line = phase, now, now
+            if self.tty:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=total or None, desc=phase, file=self.stream, leave=False, mininterval=0.2)
+            else:
+                print(f"rtctl tune: {phase}: {total} steps" if total else f"rtctl tune: {phase}", file=self.stream,
+                      flush=True)
+        if self.bar is not None:
+            self.bar.n = done
+            self.bar.set_postfix_str(note)
+            self.bar.refresh()
+        elif done and (done == 1 or now - self.t_line >= 10.0 or done == total):
+            pace = (now - self.t_phase) / done
+            print(f"rtctl tune: {phase}: {done}/{total} {note} ({pace:.2g} s per step)", file=self.stream, flush=True)
+            self.t_line = now
+        if not self.estimated and self.estimate is not None and phase.startswith("search") and done:
+            self.estimated = True
+            eta = self.estimate((now - self.t_phase) / done)
+            msg = f"rtctl tune: estimated {now - self.t0 + eta:.0f} s in all at this pace"
+            if self.bar is not None:
+                self.bar.write(msg, file=self.stream)
+            else:
+                print(msg, file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def estimate_for(request: TuneRequest) -> Callable[[float], float]:
+    """Seconds left after the first search step, from its pace (seconds per candidate)."""
+    searches = 1 if request.lqr or not request.peer else 2
+
+    def eta(pace: float) -> float:
+        return pace * (searches * request.budget + CERTIFICATE_CANDIDATES * searches)
+
+    return eta
+
+
+CERTIFICATE_CANDIDATES = 120  # a certificate costs about as much as this many search candidates
