@@ -69,6 +69,8 @@ ESTIMATOR_COLD = 1   # Kalman filter started at the first reading at rest (as th
 ESTIMATOR_WARM = 2   # Kalman filter started on the true state (it has been watching the motion)
 
 ROLLOUT_SOURCE = '''
+from rtctl.cycle_estimator import HAVE as EST_HAVE, HIST as EST_HIST, O_HIST as EST_O_HIST, O_XCTL as EST_O_XCTL
+from rtctl.cycle_estimator import O_XM as EST_O_XM, O_Y as EST_O_Y, fold as est_fold, predict_to as est_predict_to
 ''' + _OUTCOME_LINES + '''
 ''' + _COL_LINES + '''
 
@@ -98,85 +100,97 @@ def _finite(v, n):
 
 
 @njit(cache=True, nogil=True)
-def _model_step(xin, u, Ad, Bd, tau_eq, out):
-    \"\"\"out = Ad xin + Bd (u - tau_eq): the filter's one-period prediction.\"\"\"
-    for i in range(NX):
-        acc = 0.0
-        for j in range(NX):
-            acc += Ad[i, j] * xin[j]
-        for j in range(M_IN):
-            acc += Bd[i, j] * (u[j] - tau_eq[j])
-        out[i] = acc
+def _controller_view(k, x, buf, meas_on, res, delay, est, mats, ring):
+    \"\"\"Write into buf the state the controller sees at step k; False when it has none yet.
 
-
-@njit(cache=True, nogil=True)
-def _controller_view(k, x, buf, meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred, applied, pending, delay, predict, ubuf):
-    \"\"\"Write into buf the state the controller sees at step k: the true state, or the
-    Kalman estimate from quantised positions and the input applied over the last period,
-    predicted over the ``delay`` periods its command will wait (with the commands already
-    on their way) when ``predict``: the runtime's estimator with its SENSOR delay.\"\"\"
+    Exact states (meas_on 0): the true state. Digital: the runtime's own estimator
+    (rtctl.cycle_estimator): the quantised positions latched at step k reach it ``delay``
+    periods later (the SENSOR's latency); each is folded in when it comes and the estimate
+    is carried to now with the forces commanded since (predict_to). The first reading
+    starts it at rest (meas_on 1: a push the estimator has not seen) or, meas_on 2, on the
+    true velocity (the catch: the estimate adopted from a difference that tracked the motion).\"\"\"
     if meas_on == 0:
         for i in range(NX):
             buf[BUF_X + i] = x[i]
-        return
+        return True
+    slot = k % (delay + 1)
     for i in range(N):
         r = res[i]
-        y[i] = x[i] if r == 0.0 else r * np.floor(x[i] / r + 0.5)
-    if k == 0:
+        ring[slot, i] = x[i] if r == 0.0 else r * np.floor(x[i] / r + 0.5)
+        ring[slot, N + i] = x[N + i]
+    if k >= delay:
+        j = k - delay
+        js = j % (delay + 1)
+        o_y = int(est[EST_O_Y])
         for i in range(N):
-            xhat[i] = y[i]
-            xhat[N + i] = x[N + i] if meas_on == 2 else 0.0
-    else:
-        _model_step(xhat, applied, Ad, Bd, tau_eq, pred)
-        for i in range(NX):
-            acc = pred[i]
-            for j in range(N):
-                acc += Lk[i, j] * (y[j] - pred[j])
-            xhat[i] = acc
+            est[o_y + i] = ring[js, i]
+        first = est[EST_HAVE] == 0.0
+        est_fold(est, mats, j)
+        if first and meas_on == 2:
+            o_xm = int(est[EST_O_XM])
+            for i in range(N):
+                est[o_xm + N + i] = ring[js, N + i]
+    if est_predict_to(est, mats, k, False) < 0:
+        return False
+    o_c = int(est[EST_O_XCTL])
     for i in range(NX):
-        buf[BUF_X + i] = xhat[i]
-    if predict and delay > 0:
-        for d in range(delay):
-            kk = k - delay + d  # the step whose command is applied over [k + d, k + d + 1]
-            for j in range(M_IN):
-                ubuf[j] = pending[kk % (delay + 1), j] if kk >= 0 else 0.0
-            for i in range(NX):
-                pred[i] = buf[BUF_X + i]
-            _model_step(pred, ubuf, Ad, Bd, tau_eq, xhat[NX:])  # scratch after xhat
-            for i in range(NX):
-                buf[BUF_X + i] = xhat[NX + i]
+        buf[BUF_X + i] = est[o_c + i]
+    return True
 
 
 @njit(cache=True, nogil=True)
-def _apply_and_integrate(k, buf, x, P, h, substeps, delay, pending, applied, work):
-    \"\"\"Queue this step's command behind ``delay`` periods, hold what is due over the period.\"\"\"
-    slot = k % (delay + 1)
+def _record(est, k, buf):
+    \"\"\"The forces commanded at step k into the estimator's history (every input).\"\"\"
+    o = int(est[EST_O_HIST]) + (k % int(est[EST_HIST])) * M_IN
     for j in range(M_IN):
-        pending[slot, j] = buf[BUF_TAU + j]
-    for j in range(M_IN):
-        applied[j] = pending[(k - delay) % (delay + 1), j] if k >= delay else 0.0
+        est[o + j] = buf[BUF_TAU + j]
+
+
+@njit(cache=True, nogil=True)
+def _control(k, x, buf, meas_on, res, delay, est, mats, ring):
+    \"\"\"The controller's step k: its view, the kernel (zero force before it has a view).\"\"\"
+    if not _controller_view(k, x, buf, meas_on, res, delay, est, mats, ring):
+        for j in range(M_IN):
+            buf[BUF_TAU + j] = 0.0
+        return 0
+    return step(buf)
+
+
+@njit(cache=True, nogil=True)
+def _apply_and_integrate(k, buf, x, P, h, substeps, delay, pending, applied, work, meas_on, est):
+    \"\"\"Exact states: queue this step's command behind ``delay`` periods; digital: the delay
+    was the SENSOR's, the command acts now (and is recorded for the estimator). Hold what
+    is due over the period.\"\"\"
+    if meas_on == 0:
+        slot = k % (delay + 1)
+        for j in range(M_IN):
+            pending[slot, j] = buf[BUF_TAU + j]
+        for j in range(M_IN):
+            applied[j] = pending[(k - delay) % (delay + 1), j] if k >= delay else 0.0
+    else:
+        _record(est, k, buf)
+        for j in range(M_IN):
+            applied[j] = buf[BUF_TAU + j]
     for _ in range(substeps):
         rk4_step(x, applied, P, h, work)
 
 
 @njit(cache=True, nogil=True)
 def simulate_zoh(buf, x, P, h, substeps, delay, log, work, pending, applied, chi_used, k0,
-                 meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred, predict, ubuf):
+                 meas_on, res, est, mats, ring):
     \"\"\"Digital loop; returns the number of log rows written (stops at a bad status).
 
     ``k0`` is the control-step index of the first row (runs are done in chunks).\"\"\"
     rows = log.shape[0]
     for r in range(rows):
         k = k0 + r
-        _controller_view(k, x, buf, meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred, applied, pending, delay,
-                         predict, ubuf)
+        status = _control(k, x, buf, meas_on, res, delay, est, mats, ring)
         for i in range(N2):
             chi_used[i] = buf[BUF_CHI + i]
-        status = step(buf)
         _log_row(log, r, buf, x, chi_used, status)
         if status != 0:
             return r + 1
-        _apply_and_integrate(k, buf, x, P, h, substeps, delay, pending, applied, work)
+        _apply_and_integrate(k, buf, x, P, h, substeps, delay, pending, applied, work, meas_on, est)
         if not _finite(x, NX):
             return r + 1
     return rows
@@ -232,8 +246,8 @@ def simulate_continuous(buf, xa, P, h, substeps, log, work):
 
 
 @njit(cache=True, nogil=True)
-def _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, Ad, Bd, Lk, tau_eq,
-             predict, swing_index, swing_tol, row):
+def _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, est0, mats, tau_eq,
+             swing_index, swing_tol, row):
     \"\"\"One digital closed-loop run from x (changed in place) with the gains in bb; its figures into row.
 
     A run fails as soon as a state leaves ``state_bound`` (|x_i| <= bound_i), psi
@@ -242,10 +256,8 @@ def _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, re
     work = np.zeros((5, NX))
     pending = np.zeros((delay + 1, M_IN))
     applied = np.zeros(M_IN)
-    xhat = np.zeros(2 * NX)
-    y = np.zeros(N)
-    pred = np.zeros(NX)
-    ubuf = np.zeros(M_IN)
+    est = est0.copy()
+    ring = np.zeros((delay + 1, NX))
     outcome = OUTCOME_NOT_CONVERGED
     last_outside = -1
     last_swing = -1
@@ -270,9 +282,7 @@ def _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, re
             last_outside = k
         if swing_index >= 0 and abs(x[swing_index]) > swing_tol:
             last_swing = k
-        _controller_view(k, x, bb, meas_on, res, Ad, Bd, Lk, tau_eq, xhat, y, pred, applied, pending, delay,
-                         predict, ubuf)
-        status = step(bb)
+        status = _control(k, x, bb, meas_on, res, delay, est, mats, ring)
         if status == 1:
             outcome = OUTCOME_PSI_SINGULAR
             break
@@ -288,7 +298,7 @@ def _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, re
             count += 1
             for i in range(NX):
                 row[COL_FINAL + NX + i] = max(row[COL_FINAL + NX + i], abs(x[i]))
-        _apply_and_integrate(k, bb, x, P, h, substeps, delay, pending, applied, work)
+        _apply_and_integrate(k, bb, x, P, h, substeps, delay, pending, applied, work, meas_on, est)
         if not _finite(x, NX):
             outcome = OUTCOME_NON_FINITE
             break
@@ -306,11 +316,11 @@ def _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, re
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def batch_runs(bufs, x0s, P, h, substeps, delay, n_ctrl, state_bound, tols, meas_on, res, Ad, Bd, Lks, tau_eq,
-               predict, swing_index, swing_tol, out):
-    \"\"\"Every buffer (row of bufs: a controller, judged within tols[b], its filter gain
-    Lks[b]) from every initial state (row of x0s), in parallel: out[b, s] the figures of
-    the run (COL_*).\"\"\"
+def batch_runs(bufs, x0s, P, h, substeps, delay, n_ctrl, state_bound, tols, meas_on, res, est0, matss, tau_eq,
+               swing_index, swing_tol, out):
+    \"\"\"Every buffer (row of bufs: a controller, judged within tols[b], its estimator's
+    matrices matss[b]) from every initial state (row of x0s), in parallel: out[b, s] the
+    figures of the run (COL_*).\"\"\"
     B = bufs.shape[0]
     S = x0s.shape[0]
     for t in prange(B * S):
@@ -318,25 +328,25 @@ def batch_runs(bufs, x0s, P, h, substeps, delay, n_ctrl, state_bound, tols, meas
         s = t % S
         bb = bufs[b].copy()
         x = x0s[s].copy()
-        _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tols[b], meas_on, res, Ad, Bd, Lks[b], tau_eq,
-                 predict, swing_index, swing_tol, out[b, s])
+        _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tols[b], meas_on, res, est0, matss[b], tau_eq,
+                 swing_index, swing_tol, out[b, s])
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def batch_pairs(bufs, x0s, which, P, h, substeps, delay, n_ctrl, state_bound, tols, meas_on, res, Ad, Bd, Lks,
-                tau_eq, predict, swing_index, swing_tol, out):
-    \"\"\"Run s of out from x0s[s] with the controller bufs[which[s]] (tols, Lks likewise), in parallel.\"\"\"
+def batch_pairs(bufs, x0s, which, P, h, substeps, delay, n_ctrl, state_bound, tols, meas_on, res, est0, matss,
+                tau_eq, swing_index, swing_tol, out):
+    \"\"\"Run s of out from x0s[s] with the controller bufs[which[s]] (tols, matss likewise), in parallel.\"\"\"
     for s in prange(x0s.shape[0]):
         b = which[s]
         bb = bufs[b].copy()
         x = x0s[s].copy()
-        _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tols[b], meas_on, res, Ad, Bd, Lks[b], tau_eq,
-                 predict, swing_index, swing_tol, out[s])
+        _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tols[b], meas_on, res, est0, matss[b], tau_eq,
+                 swing_index, swing_tol, out[s])
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def batch_bisect(bufs, dirs, lo, hi, iters, P, h, substeps, delay, n_ctrl, state_bound, tols, meas_on, res,
-                 Ad, Bd, Lks, tau_eq, predict, out):
+                 est0, matss, tau_eq, out):
     \"\"\"For every buffer and direction, in parallel: the largest s in [lo, hi] with a converged
     run from s * direction, by ``iters`` bisection steps (0 when lo itself fails; hi when hi
     converges). out[b, d] = (s, settle steps at s).\"\"\"
@@ -346,22 +356,22 @@ def batch_bisect(bufs, dirs, lo, hi, iters, P, h, substeps, delay, n_ctrl, state
         b = t // D
         d = t % D
         tol = tols[b]
-        Lk = Lks[b]
+        mats = matss[b]
         row = np.zeros(COL_FINAL + 2 * NX)
         x = np.zeros(NX)
         a = lo
         c = hi
         for i in range(NX):
             x[i] = c * dirs[d, i]
-        if _one_run(bufs[b].copy(), x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, Ad, Bd,
-                    Lk, tau_eq, predict, -1, 0.0, row) == OUTCOME_CONVERGED:
+        if _one_run(bufs[b].copy(), x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, est0,
+                    mats, tau_eq, -1, 0.0, row) == OUTCOME_CONVERGED:
             out[b, d, 0] = c
             out[b, d, 1] = row[COL_SETTLE]
             continue
         for i in range(NX):
             x[i] = a * dirs[d, i]
-        if _one_run(bufs[b].copy(), x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, Ad, Bd,
-                    Lk, tau_eq, predict, -1, 0.0, row) != OUTCOME_CONVERGED:
+        if _one_run(bufs[b].copy(), x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, est0,
+                    mats, tau_eq, -1, 0.0, row) != OUTCOME_CONVERGED:
             out[b, d, 0] = 0.0
             out[b, d, 1] = -1.0
             continue
@@ -370,8 +380,8 @@ def batch_bisect(bufs, dirs, lo, hi, iters, P, h, substeps, delay, n_ctrl, state
             m = 0.5 * (a + c)
             for i in range(NX):
                 x[i] = m * dirs[d, i]
-            if _one_run(bufs[b].copy(), x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, Ad,
-                        Bd, Lk, tau_eq, predict, -1, 0.0, row) == OUTCOME_CONVERGED:
+            if _one_run(bufs[b].copy(), x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, res, est0,
+                        mats, tau_eq, -1, 0.0, row) == OUTCOME_CONVERGED:
                 a = m
                 settle = row[COL_SETTLE]
             else:
@@ -382,14 +392,14 @@ def batch_bisect(bufs, dirs, lo, hi, iters, P, h, substeps, delay, n_ctrl, state
 
 @njit(cache=True, nogil=True)
 def rollout_outcomes(buf, x0s, P, h, substeps, delay, n_ctrl, state_bound, tol, out,
-                     meas_on, res, Ad, Bd, Lk, tau_eq, predict, stop_on_failure):
+                     meas_on, res, est0, mats, tau_eq, stop_on_failure):
     \"\"\"Digital closed loop from each row of x0s, one after the other; out[b] = (outcome,
     settle_steps, peak |tau|). With ``stop_on_failure`` the rows after the first failed
     one are not run (outcome -1): a region search that walks outwards needs no more.\"\"\"
     row = np.zeros(COL_FINAL + 2 * NX)
     for b in range(x0s.shape[0]):
         outcome = _one_run(buf.copy(), x0s[b].copy(), P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on,
-                           res, Ad, Bd, Lk, tau_eq, predict, -1, 0.0, row)
+                           res, est0, mats, tau_eq, -1, 0.0, row)
         out[b, 0] = outcome
         out[b, 1] = row[COL_SETTLE]
         out[b, 2] = row[COL_PEAK]
@@ -413,23 +423,45 @@ def psi_det_batch(buf, X, out):
 OUTCOME_NAMES = {-1: "not run", 0: "converged", 1: "not converged", 2: "psi near-singular", 3: "non-finite", 4: "state limit"}
 
 
-def _measurement_args(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz: float,
-                      start: str = "cold") -> tuple:
-    """The (meas_on, resolution, Ad, Bd, L, tau_eq) arguments of the compiled loops."""
+def estimator_arrays(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz: float, delay_steps: int,
+                     filter_gain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The runtime estimator's packed state (a template each run copies) and matrices for
+    the compiled loops (:mod:`rtctl.cycle_estimator`); placeholders for exact states.
+    ``filter_gain``: another Kalman gain L than the design's (the tuner's candidates)."""
+    from .cycle_estimator import CycleEstimator, history_length
     from .estimate import no_estimator
 
     est = estimator or no_estimator(kernel.plant)
     if estimator is not None and abs(estimator.dt - 1.0 / rate_hz) > 1e-12:
         raise ValueError(f"the estimator was designed for {1 / estimator.dt:g} Hz, the loop runs at {rate_hz:g} Hz")
+    ce = CycleEstimator(est, kernel.plant.n, diff_alpha=1.0, rate_hz=rate_hz, use_kalman=True,
+                        history=history_length(int(delay_steps) + 1))
+    mats = ce.mats
+    if filter_gain is not None:
+        L = np.asarray(filter_gain, dtype=np.float64)
+        mats = np.ascontiguousarray(np.concatenate([est.Ad.ravel(), est.Bd.ravel(), L.ravel(), est.tau_eq]))
+    return ce.state.copy(), mats
+
+
+def _measurement_args(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz: float,
+                      start: str = "cold") -> tuple[int, np.ndarray, np.ndarray]:
+    """(meas_on, resolution, tau_eq) of the compiled loops."""
+    from .estimate import no_estimator
+
     if start not in ("cold", "warm"):
         raise ValueError(f"the estimator starts 'cold' or 'warm', not {start!r}")
+    est = estimator or no_estimator(kernel.plant)
     meas = ESTIMATOR_EXACT if estimator is None else (ESTIMATOR_COLD if start == "cold" else ESTIMATOR_WARM)
-    return (meas, est.resolution, est.Ad, est.Bd, est.L, est.tau_eq)
+    return meas, np.asarray(est.resolution, dtype=np.float64), np.asarray(est.tau_eq, dtype=np.float64)
 
 
 @dataclass(frozen=True)
 class LoopSpec:
-    """How the compiled loops run: rates, delay, limits, tolerance, estimator."""
+    """How the compiled loops run: rates, delay, limits, tolerance, estimator.
+
+    With an estimator, ``delay_steps`` is the SENSOR's latency (the runtime's
+    ``loop.sensor_delay_cycles``): the estimator folds each reading when it comes and
+    carries it to now; with exact states it is a delay of the command."""
 
     duration_s: float
     rate_hz: float = 1000.0
@@ -439,7 +471,6 @@ class LoopSpec:
     tol: np.ndarray | float = 1e-2
     estimator: "KalmanDesign | None" = None
     estimator_start: str = "cold"
-    predict: bool = True                  # the estimate is predicted over the delay (as the runtime does)
     swing_index: int = -1                 # a coordinate whose own settling (within swing_tol) is timed
     swing_tol: float = 0.0
 
@@ -450,9 +481,9 @@ class LoopSpec:
         h = 1.0 / (self.rate_hz * substeps)
         bound = np.full(nx, np.inf) if self.state_bound is None else np.asarray(self.state_bound, dtype=np.float64)
         tolv = np.broadcast_to(np.asarray(self.tol, dtype=np.float64), (nx,)).copy()
-        meas = _measurement_args(kernel, self.estimator, self.rate_hz, self.estimator_start)
-        return (h, substeps, int(self.delay_steps), int(round(self.duration_s * self.rate_hz)), bound, tolv, *meas,
-                bool(self.predict and self.estimator is not None))
+        meas, res, tau_eq = _measurement_args(kernel, self.estimator, self.rate_hz, self.estimator_start)
+        return h, substeps, int(self.delay_steps), int(round(self.duration_s * self.rate_hz)), bound, tolv, meas, \
+            res, tau_eq
 
 
 def _buffers(kernel: "Kernel", bufs: np.ndarray, rate_hz: float) -> np.ndarray:
@@ -461,14 +492,23 @@ def _buffers(kernel: "Kernel", bufs: np.ndarray, rate_hz: float) -> np.ndarray:
     return bufs
 
 
-def _per_buffer(B: int, tolv: np.ndarray, L: np.ndarray, tols: np.ndarray | None,
-                gains: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """Tolerances (B, 2n) and filter gains (B, 2n, n): the spec's, or one per controller."""
+def _per_buffer(kernel: "Kernel", spec: LoopSpec, B: int, tolv: np.ndarray, tols: np.ndarray | None,
+                gains: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Tolerances (B, 2n), the estimator's template and matrices (B, .): the spec's, or
+    one tolerance and Kalman gain per controller."""
     t = np.broadcast_to(tolv, (B, len(tolv))) if tols is None else np.asarray(tols, dtype=np.float64)
-    g = np.broadcast_to(L, (B, *L.shape)) if gains is None else np.asarray(gains, dtype=np.float64)
-    if t.shape[0] != B or g.shape[0] != B:
-        raise ValueError("tols and filter gains need one row per controller")
-    return np.ascontiguousarray(t), np.ascontiguousarray(g)
+    if t.shape[0] != B:
+        raise ValueError("tols need one row per controller")
+    est0, mats = estimator_arrays(kernel, spec.estimator, spec.rate_hz, spec.delay_steps)
+    if gains is None:
+        M = np.broadcast_to(mats, (B, len(mats)))
+    else:
+        g = np.asarray(gains, dtype=np.float64)
+        if g.shape[0] != B:
+            raise ValueError("filter gains need one per controller")
+        M = np.stack([estimator_arrays(kernel, spec.estimator, spec.rate_hz, spec.delay_steps, gi)[1]
+                      if spec.estimator is not None else mats for gi in g])
+    return np.ascontiguousarray(t), est0, np.ascontiguousarray(M)
 
 
 def batch_runs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, spec: LoopSpec,
@@ -483,10 +523,10 @@ def batch_runs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, spec: LoopSp
     nx = 2 * kernel.layout.n
     out = np.zeros((len(bufs), len(x0s), COL_FINAL + 2 * nx))
     P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
-    h, substeps, delay, n_ctrl, bound, tolv, meas, res, Ad, Bd, L, tau_eq, predict = spec.args(kernel)
-    T, G = _per_buffer(len(bufs), tolv, L, tols, filter_gains)
-    kernel.module.batch_runs(bufs, x0s, P, h, substeps, delay, n_ctrl, bound, T, meas, res, Ad, Bd, G, tau_eq,
-                             predict, int(spec.swing_index), float(spec.swing_tol), out)
+    h, substeps, delay, n_ctrl, bound, tolv, meas, res, tau_eq = spec.args(kernel)
+    T, est0, M = _per_buffer(kernel, spec, len(bufs), tolv, tols, filter_gains)
+    kernel.module.batch_runs(bufs, x0s, P, h, substeps, delay, n_ctrl, bound, T, meas, res, est0, M, tau_eq,
+                             int(spec.swing_index), float(spec.swing_tol), out)
     return out
 
 
@@ -499,10 +539,10 @@ def batch_pairs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, which: np.n
     nx = 2 * kernel.layout.n
     out = np.zeros((len(x0s), COL_FINAL + 2 * nx))
     P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
-    h, substeps, delay, n_ctrl, bound, tolv, meas, res, Ad, Bd, L, tau_eq, predict = spec.args(kernel)
-    T, G = _per_buffer(len(bufs), tolv, L, tols, filter_gains)
+    h, substeps, delay, n_ctrl, bound, tolv, meas, res, tau_eq = spec.args(kernel)
+    T, est0, M = _per_buffer(kernel, spec, len(bufs), tolv, tols, filter_gains)
     kernel.module.batch_pairs(bufs, x0s, np.ascontiguousarray(which, dtype=np.int64), P, h, substeps, delay,
-                              n_ctrl, bound, T, meas, res, Ad, Bd, G, tau_eq, predict, int(spec.swing_index),
+                              n_ctrl, bound, T, meas, res, est0, M, tau_eq, int(spec.swing_index),
                               float(spec.swing_tol), out)
     return out
 
@@ -517,10 +557,10 @@ def batch_bisect(kernel: "Kernel", bufs: np.ndarray, dirs: np.ndarray, spec: Loo
     dirs = np.ascontiguousarray(np.atleast_2d(dirs), dtype=np.float64)
     out = np.zeros((len(bufs), len(dirs), 2))
     P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
-    h, substeps, delay, n_ctrl, bound, tolv, meas, res, Ad, Bd, L, tau_eq, predict = spec.args(kernel)
-    T, G = _per_buffer(len(bufs), tolv, L, tols, filter_gains)
+    h, substeps, delay, n_ctrl, bound, tolv, meas, res, tau_eq = spec.args(kernel)
+    T, est0, M = _per_buffer(kernel, spec, len(bufs), tolv, tols, filter_gains)
     kernel.module.batch_bisect(bufs, dirs, float(lo), float(hi), int(iters), P, h, substeps, delay, n_ctrl, bound,
-                               T, meas, res, Ad, Bd, G, tau_eq, predict, out)
+                               T, meas, res, est0, M, tau_eq, out)
     ok = out[:, :, 1] >= 0
     out[:, :, 1] = np.where(ok, out[:, :, 1] / spec.rate_hz, -1.0)
     return out
@@ -541,22 +581,21 @@ def rollout_batch(
     estimator: "KalmanDesign | None" = None,
     stop_on_failure: bool = False,
     estimator_start: str = "cold",
-    predict: bool = True,
 ) -> np.ndarray:
     """Outcomes of the digital loop from many initial states, one after the other: rows
     (outcome, settle_s, peak |tau|).
 
-    With ``estimator`` the controller sees the Kalman estimate from quantised
-    positions instead of the true state (predicted over the delay when ``predict``)."""
+    With ``estimator`` the controller sees the runtime estimator's view from quantised
+    positions delayed by ``delay_steps`` (the SENSOR's latency) instead of the true state."""
     spec = LoopSpec(duration_s=duration_s, rate_hz=rate_hz, internal_hz=internal_hz, delay_steps=delay_steps,
-                    state_bound=state_bound, tol=tol, estimator=estimator, estimator_start=estimator_start,
-                    predict=predict)
+                    state_bound=state_bound, tol=tol, estimator=estimator, estimator_start=estimator_start)
     buf = _buffers(kernel, buf, rate_hz)[0]
     out = np.zeros((len(x0s), 3))
     P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
-    h, substeps, delay, n_ctrl, bound, tolv, *meas, pred = spec.args(kernel)
+    h, substeps, delay, n_ctrl, bound, tolv, meas, res, tau_eq = spec.args(kernel)
+    est0, mats = estimator_arrays(kernel, estimator, rate_hz, delay_steps)
     kernel.module.rollout_outcomes(buf, np.ascontiguousarray(x0s, dtype=np.float64), P, h, substeps, delay, n_ctrl,
-                                   bound, tolv, out, *meas, pred, bool(stop_on_failure))
+                                   bound, tolv, out, meas, res, est0, mats, tau_eq, bool(stop_on_failure))
     out[:, 1] /= rate_hz
     return out
 
@@ -616,7 +655,6 @@ def simulate(
     chunk_rows: int = 5000,
     estimator: "KalmanDesign | None" = None,
     estimator_start: str = "cold",
-    predict: bool = True,
 ) -> SimResult:
     """Run the closed loop from ``x0`` for ``duration_s``; ``buf`` holds gains and limits.
 
@@ -624,10 +662,10 @@ def simulate(
     ``continuous`` mode ``rate_hz`` is only the logging rate. The plant is
     integrated with RK4 at ``internal_hz`` (default: 10 x ``rate_hz``, at least
     10 kHz). ``progress(done_rows, total_rows)`` is called between chunks. With
-    ``estimator`` (zoh only) the controller sees the Kalman estimate from quantised
-    positions (started at rest, or ``estimator_start="warm"`` on the true state, and
-    predicted over the delay when ``predict``, as the runtime does); the log keeps both
-    the true state and what the controller saw.
+    ``estimator`` (zoh only) the controller sees the runtime estimator's view
+    (:mod:`rtctl.cycle_estimator`) of quantised positions that reach it ``delay_steps``
+    periods late (started at rest, or ``estimator_start="warm"`` on the true velocity);
+    the log keeps both the true state and what the controller saw.
     """
     if duration_s <= 0 or rate_hz <= 0:
         raise ValueError("duration and rate must be positive")
@@ -651,14 +689,13 @@ def simulate(
         work = np.zeros((5, 2 * layout.n))
         pending = np.zeros((delay_steps + 1, layout.m))
         applied, chi_used = np.zeros(layout.m), np.zeros(layout.n2)
-        meas = _measurement_args(kernel, estimator, rate_hz, estimator_start)
-        xhat, y, pred = np.zeros(4 * layout.n), np.zeros(layout.n), np.zeros(2 * layout.n)
-        ubuf = np.zeros(layout.m)
-        do_predict = bool(predict and estimator is not None)
+        meas, res, _ = _measurement_args(kernel, estimator, rate_hz, estimator_start)
+        est, mats = estimator_arrays(kernel, estimator, rate_hz, delay_steps)
+        ring = np.zeros((delay_steps + 1, 2 * layout.n))
 
         def run(chunk: np.ndarray, k0: int) -> int:
             return mod.simulate_zoh(buf, x, P, h, substeps, int(delay_steps), chunk, work,
-                                    pending, applied, chi_used, k0, *meas, xhat, y, pred, do_predict, ubuf)
+                                    pending, applied, chi_used, k0, meas, res, est, mats, ring)
     else:
         if estimator is not None or delay_steps:
             raise ValueError("the continuous mode has no estimator or delay: use mode='zoh'")

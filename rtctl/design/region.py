@@ -93,11 +93,18 @@ def _kalman(plant: Plant, dt: float, resolution: tuple[float, ...], accel: float
     return design_kalman(plant, dt, np.array(resolution), accel_noise=accel)
 
 
+def snap_accel(accel: float) -> float:
+    """The acceleration noise on a grid of 16 per decade (the filter designs are cached on
+    disk per value: a search must not leave one file per candidate)."""
+    return float(10.0 ** (round(16.0 * np.log10(accel)) / 16.0))
+
+
 def kalman_for(plant: Plant, scenario: Scenario, accel: float | None) -> KalmanDesign:
-    """The scenario's filter with acceleration noise ``accel`` (None: the scenario's own)."""
+    """The scenario's filter with acceleration noise ``accel`` (None: the scenario's own),
+    snapped to :func:`snap_accel`'s grid."""
     if scenario.estimator is None:
         raise ValueError("an exact-state scenario has no estimator")
-    a = scenario.accel_noise if accel is None else float(accel)
+    a = scenario.accel_noise if accel is None else snap_accel(float(accel))
     return _kalman(plant, 1.0 / scenario.rate_hz, tuple(float(v) for v in scenario.estimator.resolution), a)
 
 
@@ -105,7 +112,7 @@ def scenario_for(plant: Plant, scenario: Scenario, accel: float | None) -> Scena
     """The scenario run with a controller's own estimator bandwidth (None: unchanged)."""
     if scenario.estimator is None or accel is None:
         return scenario
-    return replace(scenario, estimator=kalman_for(plant, scenario, accel), accel_noise=float(accel))
+    return replace(scenario, estimator=kalman_for(plant, scenario, accel), accel_noise=snap_accel(float(accel)))
 
 
 def digital_scenario(plant: Plant, duration_s: float | None = None, accel_noise: float | None = None,

@@ -52,7 +52,7 @@ from ..rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTL
                        LoopSpec, batch_bisect, batch_runs)
 from .linear import error_subsystem_eigs, linearise, zero_dynamics_eigs
 from .lqr import design_lqr, lqr_from_weights
-from .region import (FLOOR_COUNTS, FLOOR_MARGIN, Scenario, floor_within_caps, kalman_for)
+from .region import (FLOOR_COUNTS, FLOOR_MARGIN, Scenario, floor_within_caps, kalman_for, snap_accel)
 
 ZERO_DYNAMICS_MARGIN = 0.05  # 1/s: candidates with slower (or unstable) zero dynamics are rejected
 CHUNK = 8                    # candidates per compiled batch (progress is reported after each)
@@ -261,7 +261,7 @@ class LawFamily(Family):
 
     def candidate(self, theta: np.ndarray) -> Candidate:
         g = self.gains(theta)
-        accel = float(math.exp(theta[-1])) if self.digital else None
+        accel = snap_accel(math.exp(theta[-1])) if self.digital else None
         if g is None:
             return Candidate(None, accel, np.array([1.0]))
         z = zero_dynamics_eigs(self.plant, np.asarray(g.K1), np.asarray(g.K2))
@@ -424,7 +424,7 @@ class LqrFamily(Family):
         return np.exp(theta[: 2 * self.plant.n]) / self.scales ** 2
 
     def candidate(self, theta: np.ndarray) -> Candidate:
-        accel = float(math.exp(theta[-1])) if self.digital else None
+        accel = snap_accel(math.exp(theta[-1])) if self.digital else None
         try:
             g = lqr_from_weights(self.plant, self.weights(theta), input_limit=self.input_limit, dt=self.dt)
         except ValueError:
