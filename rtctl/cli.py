@@ -129,7 +129,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
                           no_state_limits=args.no_state_limits, limit=not args.no_limit,
                           max_settle_s=args.max_settle, max_rms_input=args.max_rms_input,
                           max_slowest_pole=args.max_slowest_pole, max_offset=args.max_offset,
-                          max_peak_input=args.max_peak_input)
+                          max_peak_input=args.max_peak_input, stages=args.stages)
     progress = ProgressPrinter(sys.stderr, estimate=estimate_for(request))
     try:
         cert = run_tune(request, progress=progress)
@@ -458,6 +458,9 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--max-slowest-pole", type=float, metavar="P", help="constraint: largest real part of the closed-loop poles")
     tune.add_argument("--max-offset", type=_positive_float, metavar="X", help="constraint: the actuated coordinate's offset at 10 s")
     tune.add_argument("--max-peak-input", type=_positive_float, metavar="U", help="constraint: peak input from the book's condition")
+    tune.add_argument("--stages", type=int, choices=range(1, 5), metavar="N",
+                      help="a chain of N laws (1-4; default: 1, and for the book objective up to 4 while the "
+                           "chain falls short of the book's condition)")
     tune.add_argument("--lqr", action="store_true", help="design only the LQR peer")
     tune.add_argument("--no-peer", action="store_true", help="design only the law (no LQR peer to compare with)")
     tune.add_argument("--no-limit", action="store_true", help="skip the physical limit (trajectory optimisation)")

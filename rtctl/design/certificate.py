@@ -181,7 +181,7 @@ def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit:
         "converged": bool(conv),
         "settle_s": float(row[COL_SETTLE] / scenario.rate_hz) if conv else None,
         "peak_input": float(row[COL_PEAK]),
-        f"{plant.q_names[i1]}_within_{swing_tol:g}_after_s": float(row[COL_SWING] / scenario.rate_hz) if conv else None,
+        f"{plant.q_names[i1]}_stays_below_{swing_tol:g}_after_s": float(row[COL_SWING] / scenario.rate_hz) if conv else None,
         f"{plant.q_names[ia]}_offset_at_{probe_s:g}_s": float(abs(short[COL_FINAL + ia])),
         "rms_input_at_rest": float(rrow[COL_RMS_REST]),
         "slowest_pole": float(np.max(np.real(poles))),
@@ -210,6 +210,21 @@ def regions_2d(plant: Plant, kind: str, gains, scenarios: list[Scenario], input_
             entry.update(limit_share=float(lim.mean()), ratio_to_limit=float(m.mean() / lim.mean()) if lim.any()
                          else None, limit_missed_points=int(missed.sum()))
         out[sc.name] = entry
+    digital = next((sc for sc in scenarios if sc.estimator is not None), None)
+    if digital is not None:
+        # the same estimator started on the true velocity: the catch, where the loop adopts a
+        # difference that tracked the motion (the region is otherwise what a push meets)
+        from dataclasses import replace
+
+        warm = replace(digital, estimator_start="warm")
+        rec = batch_runs(kernel, buf, X, spec_of(warm))[0][:, COL_OUTCOME] == OUTCOME_CONVERGED
+        m = rec.reshape(len(grid.q_values), len(grid.p_values))
+        entry = {"share": float(m.mean()), "scenario": warm.describe()}
+        if limit is not None:
+            lim = limit.feasible | (m & ~limit.feasible)
+            entry.update(limit_share=float(lim.mean()), ratio_to_limit=float(m.mean() / lim.mean()) if lim.any()
+                         else None, limit_missed_points=int((m & ~limit.feasible).sum()))
+        out["digital_catch"] = entry
     out["_maps"] = maps
     return out
 
@@ -284,13 +299,23 @@ def certificate(plant: Plant, kind: str, gains, scenarios: list[Scenario],
         cert["_region_maps"] = r.pop("_maps")
         cert["regions_2d"] = r
     if limit_summary is not None:
-        cert["limit"] = limit_summary
+        cert["limit"] = dict(limit_summary)
         axis = cert["roa_estimate"]["axis"]
         lim_axis = limit_summary.get(f"largest_{axis}0")
-        if lim_axis:
+        if lim_axis is not None:
+            # a controller's own run is a witness: where it recovers beyond what the program
+            # found, the limit is at least that (and the certificate says the program missed it)
+            best = max([lim_axis] + [cert["roa_estimate"][sc.name][f"largest_{axis}0"] for sc in judged])
+            if best > lim_axis:
+                cert["limit"][f"largest_{axis}0_witnessed_by_the_controller"] = best
             for sc in judged:
                 r = cert["roa_estimate"][sc.name]
-                r[f"largest_{axis}0_to_limit"] = r[f"largest_{axis}0"] / lim_axis
+                r[f"largest_{axis}0_to_limit"] = r[f"largest_{axis}0"] / best if best > 0 else None
+        lim_book = limit_summary.get("book_ic_scale")
+        if lim_book is not None:
+            best = max([lim_book] + [cert["roa_estimate"][sc.name]["book_ic_scale"] for sc in judged])
+            if best > lim_book:
+                cert["limit"]["book_ic_scale_witnessed_by_the_controller"] = best
     tick("2-D regions")
     cert["certificate_seconds"] = round(time.perf_counter() - t0, 2)
     return cert

@@ -148,6 +148,7 @@ class LimitSolver:
         self._lbg, self._ubg = np.array(lbg), np.array(ubg)
         self._u_eq = u_eq
         self._warm: np.ndarray | None = None
+        self.last_note = ""
         self._warm_lam: tuple[np.ndarray, np.ndarray] | None = None
 
     def _initial_guess(self, x0: np.ndarray) -> np.ndarray:
@@ -197,6 +198,7 @@ class LimitSolver:
         if self.problem.resimulate is None:
             return LimitPoint(True, s, False, "not re-simulated", u, x), wopt
         ok, err, note = self.problem.resimulate(np.asarray(x0, dtype=float), u, x)
+        self.last_note = note
         return LimitPoint(bool(ok), s, bool(ok), note, u, x), wopt
 
 
@@ -311,7 +313,34 @@ def plant_problem(plant: Plant, *, input_limit: tuple[float, ...] | None, state_
     K = np.asarray(lqr.K)
     tau_eq = lin.tau_eq
 
+    def intervals_hold(u: np.ndarray, xplan: np.ndarray) -> bool:
+        """Each interval of the plan replayed from the plan's own state at its start: the plan
+        is a trajectory of the compiled plant to within the tolerance (scaled per interval)."""
+        N = len(u)
+        h_int = horizon_s / N
+        sub = max(10, int(round(h_int * rate_hz * 5)))
+        work = cp.work()
+        for k in range(N):
+            x = xplan[k].copy()
+            tau = np.clip(u[k], -u_max, u_max)
+            for _ in range(sub):
+                cp.rk4_step(x, tau, P, h_int / sub, work)
+            if not np.all(np.abs(x - xplan[k + 1]) <= 1e-3 * (1.0 + np.abs(xplan[k + 1]))):
+                return False
+        return True
+
     def resimulate(x0: np.ndarray, u: np.ndarray, xplan: np.ndarray) -> tuple[bool, float, str]:
+        ok, err, note = replay(x0, u, xplan)
+        if ok or not np.all(np.isinf(u_max)):
+            return ok, err, note
+        # Unlimited inputs make violent plans (an arm at 60 rad/s) that a fixed tracking gain
+        # cannot follow over the horizon: there the plan is checked interval by interval.
+        if intervals_hold(u, xplan):
+            return True, err, ("re-simulated interval by interval (with no input limit the whole-horizon "
+                               "replay with a fixed tracking gain does not hold the plan: " + note + ")")
+        return ok, err, note
+
+    def replay(x0: np.ndarray, u: np.ndarray, xplan: np.ndarray) -> tuple[bool, float, str]:
         N = len(u)
         h_int = horizon_s / N
         steps = max(1, int(round(h_int * rate_hz)))
@@ -517,6 +546,22 @@ def cached(problem_key: str, what, compute: Callable[[], LimitAlong]) -> dict:
     r = compute()
     data = {"scale": r.scale, "infeasible_above": r.infeasible_above if math.isfinite(r.infeasible_above) else None,
             "solves": r.solves, "note": r.note}
+    _store(path, data)
+    return data
+
+
+def cached_point(problem_key: str, what, compute: Callable[[], LimitPoint]) -> dict:
+    """One point's verdict, kept on disk."""
+    path = _cache_path(problem_key, what)
+    if path.is_file():
+        try:
+            return json.loads(path.read_text())
+        except ValueError:
+            pass
+    pt = compute()
+    data = {"feasible": bool(pt.feasible), "resimulated": bool(pt.resimulated),
+            "program_error": None if not math.isfinite(pt.program_error) else float(pt.program_error),
+            "note": pt.note}
     _store(path, data)
     return data
 

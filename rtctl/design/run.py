@@ -30,7 +30,7 @@ from plants.base import Plant
 
 from ..gains import ChainGains, Gains, LqrGains, write_controller_file
 from .certificate import Grid2D, certificate, default_grid
-from .region import Scenario, digital_scenario, exact_scenario, rig_accel_noise
+from .region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
 from .structure import analyse_structure
 from .tune import Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
 
@@ -62,8 +62,8 @@ class TuneRequest:
     max_slowest_pole: float | None = None
     max_offset: float | None = None
     max_peak_input: float | None = None
-    chain: bool = True              # book objectives: add stages in front while the chain falls short
-    chain_target: float = 1.0       # ... of this multiple of the book's initial condition
+    stages: int | None = None       # a chain of this many stages (None: book objectives add stages in
+    chain_target: float = 1.0       # front, up to 4, while the chain falls short of this multiple)
 
 
 @dataclass
@@ -165,7 +165,8 @@ def _is_odd(plant: Plant) -> bool:
 def compute_limit(plan: Plan, progress: Progress | None = None) -> tuple[Any, dict | None]:
     """The physical limit on the plan's grid and along the first unactuated axis (and the
     book's direction), cached on disk: (LimitGrid or None, summary)."""
-    from .limit import LimitSolver, cached, cached_limit_grid, limit_along, plant_problem, plant_state_bound
+    from .limit import (LimitSolver, cached, cached_limit_grid, cached_point, limit_along, plant_problem,
+                        plant_state_bound)
 
     plant = plan.plant
     bound = plant_state_bound(plant)  # the rail (unless the plan dropped it) and the angle window
@@ -174,9 +175,10 @@ def compute_limit(plan: Plan, progress: Progress | None = None) -> tuple[Any, di
             bound[i] = math.inf
     t0 = time.perf_counter()
     horizon = 4.0 if plan.input_limit else 3.0
+    per_second = 20 if plan.input_limit else 60  # unlimited inputs make fast plans
     try:
         problem = plant_problem(plant, input_limit=plan.input_limit, state_bound=bound, horizon_s=horizon,
-                                intervals=int(20 * horizon))
+                                intervals=int(per_second * horizon))
     except ValueError as exc:  # no LQR to hold the end: not controllable
         return None, {"error": str(exc)}
     summary: dict[str, Any] = {"method": problem.describe()}
@@ -194,13 +196,16 @@ def compute_limit(plan: Plan, progress: Progress | None = None) -> tuple[Any, di
         progress("limit", 0, 3, f"{q}0 from rest")
     along = cached(problem.key, ("axis", i1), lambda: limit_along(get_solver(), axis, lo=0.0, hi=0.25, iters=10))
     summary[f"largest_{q}0"] = along["scale"]
-    summary[f"largest_{q}0_bracket"] = [along["scale"], along["infeasible_above"]]
+    above = along["infeasible_above"]
+    summary[f"largest_{q}0_bracket"] = [along["scale"], math.inf if above is None else above]
     if progress:
         progress("limit", 1, 3, "the book's condition")
     book = book_direction(plant)
     b = cached(problem.key, ("book",), lambda: limit_along(get_solver(), book, lo=0.0, hi=1.0, iters=8))
     summary["book_ic_scale"] = b["scale"]
-    summary["book_ic_feasible"] = bool(b["scale"] >= 1.0)
+    point = cached_point(problem.key, ("book-point",), lambda: get_solver().point(book)[0])
+    summary["book_ic_feasible"] = bool(point["feasible"] or b["scale"] >= 1.0)
+    summary["book_ic_program"] = point
     grid = None
     if plan.grid is not None:
         def rows(done: int, total: int) -> None:
@@ -286,8 +291,10 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
                                 "saturation" + (" and the Kalman filter's acceleration noise"
                                                 if plan.objective.scenario.estimator is not None else ""))
             gains = _with_accel(r)
-            if request.chain and plan.objective.kind == "book" and r.score < request.chain_target:
-                gains, chain_note = design_chain(plan, config, r, request, progress)
+            stages = request.stages or (MAX_AUTO_STAGES if plan.objective.kind == "book" else 1)
+            if stages > 1 and (request.stages or r.score < request.chain_target):
+                gains, chain_note = design_chain(plan, config, r, request, progress, max_stages=stages)
+                gains = _with_accel_value(gains, r.accel_noise)
                 note["chain"] = chain_note
             designs.append(("law", "backstepping", gains, note))
     else:
@@ -325,8 +332,15 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
     return cert
 
 
+MAX_AUTO_STAGES = 4
+
+
+def _with_accel_value(gains, accel: float | None):
+    return gains if accel is None else replace(gains, accel_noise=float(accel))
+
+
 def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: TuneRequest,
-                 progress: Progress | None) -> tuple[Any, dict]:
+                 progress: Progress | None, max_stages: int = MAX_AUTO_STAGES) -> tuple[Any, dict]:
     """Sequential composition: certify the law's region, search a law in front of it that
     brings the state there from further out, and repeat while the chain falls short of the
     target (at most MAX_STAGES stages). Each stage is the same search, on the chain's score."""
@@ -344,7 +358,7 @@ def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: Tun
     best_gains, best_score = first.gains, first.score
     history = [{"stages": 1, "score": first.score}]
     later = None
-    for count in range(2, MAX_STAGES + 1):
+    for count in range(2, min(MAX_STAGES, max_stages) + 1):
         head = stages[0][0]
         try:
             P = region_matrix(kernel, head, scales)
@@ -354,21 +368,22 @@ def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: Tun
         probe_chain = chain_of(kernel, [(g, r, p) for g, r, p in stages[1:]]) if len(stages) > 1 else None
         buf = kernel.new_buffer(head if probe_chain is None else
                                 chain_of(kernel, [(head, math.inf, P)] + stages[1:]), input_limit=plan.input_limit)
-        cert = certify_level(kernel, buf, P, sc, rho_hi=1.0)
+        sc_est = sc if first.accel_noise is None else scenario_for(plant, sc, first.accel_noise)
+        cert = certify_level(kernel, buf, P, sc_est, rho_hi=1.0)
         if cert.rho <= 0:
             history.append({"stages": count, "stopped": "no sampled level of the first stage's region is certified"})
             break
         stages[0] = (head, cert.rho, P)
         later = chain_of(kernel, stages)
-        family = ChainFamily(LawFamily(plant, head, digital=sc.estimator is not None, poles=False,
-                                       zero_dynamics_margin=-1.0), later, kernel)
+        family = ChainFamily(LawFamily(plant, head, digital=False, poles=False, zero_dynamics_margin=-1.0),
+                             later, kernel, accel_noise=first.accel_noise)
         r = search(kernel, family, config, progress, phase=f"search (chain, stage {count})")
         history.append({"stages": count, "score": r.score, "region_rho": cert.rho, "seconds": round(r.seconds, 2)})
         if r.score <= best_score:
             break
         best_gains, best_score = r.gains, r.score
         stages = [(g.gains, g.rho, np.asarray(g.P)) for g in r.gains.stages]
-        if best_score >= request.chain_target:
+        if plan.objective.kind == "book" and best_score >= request.chain_target:
             break
     return best_gains, {"history": history, "stages": len(getattr(best_gains, "stages", ())) or 1,
                         "score": best_score}
@@ -386,12 +401,17 @@ def comparison(law: dict, lqr: dict) -> list[dict]:
     def row(name: str, a, b, better: str) -> None:
         rows.append({"figure": name, "law": a, "lqr": b, "better": better})
 
-    for sc in ("exact", "digital"):
+    for sc in ("exact", "digital", "digital_catch"):
         ra, rb = (law.get("regions_2d") or {}).get(sc), (lqr.get("regions_2d") or {}).get(sc)
         if ra and rb:
             row(f"2-D region share ({sc})", ra["share"], rb["share"], "higher")
             if ra.get("ratio_to_limit") is not None:
                 row(f"2-D region / limit ({sc})", ra["ratio_to_limit"], rb["ratio_to_limit"], "higher")
+            if sc == "digital":
+                row("2-D region, law / LQR (digital)", ra["share"] / rb["share"] if rb["share"] else None, 1.0,
+                    "higher")
+        if sc == "digital_catch":
+            continue
         row(f"largest {axis}0 from rest ({sc})", law["roa_estimate"][sc][f"largest_{axis}0"],
             lqr["roa_estimate"][sc][f"largest_{axis}0"], "higher")
         pa, pb = law["performance"][sc], lqr["performance"][sc]
@@ -401,7 +421,7 @@ def comparison(law: dict, lqr: dict) -> list[dict]:
         off = next(k for k in pa if k.endswith("_s") and "_offset_at_" in k)
         row(f"{off.replace('_', ' ')} ({sc}) [m or rad]", pa[off], pb[off], "lower")
         row(f"peak input from the book's condition ({sc})", pa["peak_input"], pb["peak_input"], "lower")
-        sw = next(k for k in pa if "_within_" in k)
+        sw = next(k for k in pa if "_stays_below_" in k)
         row(f"{sw.replace('_', ' ')} ({sc}) [s]", pa[sw], pb[sw], "lower")
     row("slowest closed-loop pole [1/s]", law["performance"]["exact"]["slowest_pole"],
         lqr["performance"]["exact"]["slowest_pole"], "lower")
@@ -454,13 +474,19 @@ def format_certificate(cert: dict[str, Any]) -> str:
             if r.get("why"):
                 lines.append(f"  beyond, at x {r['beyond_scale']:.3g}: {r['beyond_fails_by']}: {r['why']}")
     if lim and "error" not in lim:
+        missed = [k for k in lim if k.endswith("_witnessed_by_the_controller")]
+        if missed:
+            lines.append("physical limit   the program missed what the controller's own runs witness: "
+                         + ", ".join(f"{k.replace('_witnessed_by_the_controller', '')} >= {lim[k]:.3g}"
+                                     for k in missed))
+    if lim and "error" not in lim:
         lines.append(f"physical limit   largest {axis}0 from rest {lim.get(f'largest_{axis}0', 0):.3f}; the book's "
                      f"condition x {lim.get('book_ic_scale', 0):.3g}"
                      + (f"; 2-D grid {100 * lim['grid_share']:.1f}%" if "grid_share" in lim else "")
                      + f"  [{lim['method']}]")
     r2 = cert.get("regions_2d")
     if r2:
-        for name in ("exact", "digital"):
+        for name in ("exact", "digital", "digital_catch"):
             e = r2.get(name)
             if e:
                 extra = "" if e.get("ratio_to_limit") is None else \
@@ -479,7 +505,7 @@ def format_certificate(cert: dict[str, Any]) -> str:
     perf = cert.get("performance", {}).get("digital") or cert.get("performance", {}).get("exact")
     if perf:
         off = next(k for k in perf if "_offset_at_" in k)
-        sw = next(k for k in perf if "_within_" in k)
+        sw = next(k for k in perf if "_stays_below_" in k)
         lines.append(f"performance      settle {num(perf['settle_s'], '.2f')} s, {sw.replace('_', ' ')} "
                      f"{num(perf[sw], '.2f')} s, {off.replace('_', ' ')} {num(perf[off], '.2g')}, RMS input at rest "
                      f"{num(perf['rms_input_at_rest'], '.3g')}, slowest pole {perf['slowest_pole']:.3g}  "

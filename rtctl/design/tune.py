@@ -91,8 +91,13 @@ class Objective:
 
     def walk_scales(self) -> np.ndarray:
         """The multiples of ``direction`` the book objective walks (all run in parallel)."""
-        step = 0.025 if self.scale_hi <= 1.5 else (0.1 if self.scale_hi <= 2.0 else 0.2)
-        return np.round(np.concatenate([[0.02, 0.05], np.arange(0.1, self.scale_hi + 1e-9, step)]), 4)
+        if self.scale_hi <= 1.5:
+            return np.round(np.concatenate([[0.02, 0.05], np.arange(0.1, self.scale_hi + 1e-9, 0.025)]), 4)
+        # the certificate's own walk steps 0.05 (BOOK_SCALES): 0.05 up to 1.2 (the book's condition
+        # itself is on it), then coarser
+        fine = np.arange(0.1, 1.2 + 1e-9, 0.05)
+        coarse = np.arange(1.3, self.scale_hi + 1e-9, 0.1 if self.scale_hi <= 2.0 else 0.25)
+        return np.round(np.concatenate([[0.02, 0.05], fine, coarse]), 4)
 
     def describe(self) -> str:
         if self.kind == "region":
@@ -288,7 +293,7 @@ class WeightedLawFamily(LawFamily):
         self.scales = default_state_scales(plant)
         self._lin = linearise(plant)
         n = plant.n
-        self.names = ([f"log q_{s}" for s in plant.state_names] + ["log lambda"]
+        self.names = ([f"log q_{s}" for s in plant.state_names] + ["log p3 (chi's pole)"]
                       + ([f"log width_{i}" for i in range(plant.n2)] if saturation else [])
                       + (["log accel_noise"] if digital else []))
         self._nq = 2 * n
@@ -302,7 +307,10 @@ class WeightedLawFamily(LawFamily):
         return b
 
     def start(self) -> np.ndarray:
-        t = [0.0] * self._nq + [math.log(LAMBDA_OFF) - 1.0]
+        poles = np.linalg.eigvals(self._lin.A - self._lin.B @ np.asarray(
+            lqr_from_weights(self.plant, 1.0 / self.scales ** 2, input_limit=self.input_limit, dt=self.dt).K))
+        p3 = LAMBDA_OFF / math.e if _split_poles(poles) is not None else float(np.min(np.abs(poles)))
+        t = [0.0] * self._nq + [math.log(p3)]
         if self.saturation:
             t += [math.log(MAX_WIDTH)] * self.plant.n2
         if self.digital:
@@ -317,19 +325,16 @@ class WeightedLawFamily(LawFamily):
         except ValueError:
             return None
         poles = np.linalg.eigvals(self._lin.A - self._lin.B @ np.asarray(lqr.K))
-        split = _split_poles(poles)
+        s = self._nq
+        p3 = float(np.exp(theta[s]))  # the third (chi) pole of the error subsystem; below LAMBDA_OFF: none
+        split = _split_poles(poles, None if p3 < LAMBDA_OFF else p3)
         if split is None:
             return None
-        zd, err = split
+        zd, (c1, c2, lam) = split
         shape = np.log(np.maximum(np.real(np.poly(zd))[1:][::-1], 1e-9))
         K = self._gains_K(shape)
         if K is None:
             return None
-        c1, c2, _ = _error_gains_for(err)
-        s = self._nq
-        lam = float(np.exp(theta[s]))
-        if lam < LAMBDA_OFF:
-            lam = 0.0
         sat: tuple[float, ...] = ()
         if self.saturation:
             widths = np.exp(theta[s + 1:s + 1 + p.n2])
@@ -341,28 +346,52 @@ class WeightedLawFamily(LawFamily):
                      source="rtctl tune", sat=sat)
 
 
-def _split_poles(poles: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """Two poles for the zero dynamics, two for the (z1, z2) subsystem, which can only have a
-    product > 1 and an imaginary part <= 1: the slowest realisable conjugate-closed split."""
+def _error_gains(err: np.ndarray, p3: float | None) -> tuple[float, float, float] | None:
+    """(c1, c2, lambda) putting the (chi, z1, z2) subsystem's poles on the pair ``err`` (and
+    -p3): with lambda = 0 s^2 + (c1 + c2) s + 1 + c1 c2 (a product > 1, an imaginary part
+    <= 1); with the integrator s^3 + (c1 + c2) s^2 + (1 + c1 c2 + lambda) s + lambda c2, any
+    pair for a suitable p3. None when it cannot."""
+    if p3 is None:
+        s, prod = float(-np.sum(err).real), float(np.prod(err).real)
+        disc = s * s - 4.0 * (prod - 1.0)
+        if not (s > 0 and prod > 1.0 and disc >= 0):
+            return None
+        c1 = 0.5 * (s - math.sqrt(disc))
+        return (c1, 0.5 * (s + math.sqrt(disc)), 0.0) if c1 > 0 else None
+    coeff = np.real(np.poly(np.concatenate([err, [-p3]])))  # 1, S1, S2, S3
+    S1, S2, S3 = coeff[1:]
+    # c1 = S1 - c2, lambda = S3 / c2, 1 + c1 c2 + lambda = S2  =>  -c2^3 + S1 c2^2 + (1 - S2) c2 + S3 = 0
+    best = None
+    for r in np.roots([-1.0, S1, 1.0 - S2, S3]):
+        if abs(r.imag) > 1e-9 or r.real <= 0:
+            continue
+        c2 = float(r.real)
+        c1, lam = S1 - c2, S3 / c2
+        if c1 > 0 and lam > 0 and (best is None or c2 < best[1]):
+            best = (float(c1), c2, float(lam))
+    return best
+
+
+def _split_poles(poles: np.ndarray, p3: float | None = None) -> tuple[np.ndarray, tuple] | None:
+    """Two poles for the zero dynamics, two for the (z1, z2) subsystem (with -p3 for chi
+    when given): the realisable conjugate-closed split with the zero dynamics on the
+    slowest poles; (zero-dynamics pair, (c1, c2, lambda))."""
     p = np.sort_complex(np.asarray(poles, dtype=complex))
     if len(p) != 4:
         return None
-    idx = range(4)
     best = None
-    for a in idx:
-        for b in idx:
-            if b <= a:
-                continue
+    for a in range(4):
+        for b in range(a + 1, 4):
             zd = p[[a, b]]
-            err = p[[i for i in idx if i not in (a, b)]]
+            err = p[[i for i in range(4) if i not in (a, b)]]
             if not (abs(np.sum(zd).imag) < 1e-9 and abs(np.sum(err).imag) < 1e-9):
                 continue
-            s, prod = float(-np.sum(err).real), float(np.prod(err).real)
-            if not (s > 0 and prod > 1.0 and s * s - 4.0 * (prod - 1.0) >= 0):
+            gains = _error_gains(err, p3)
+            if gains is None:
                 continue
-            key = float(np.max(np.abs(zd)))  # prefer the zero dynamics on the slow poles
+            key = float(np.max(np.abs(zd)))
             if best is None or key < best[0]:
-                best = (key, zd, err)
+                best = (key, zd, gains)
     return None if best is None else (best[1], best[2])
 
 
@@ -372,9 +401,12 @@ class ChainFamily(Family):
 
     kind = "backstepping"
 
-    def __init__(self, law: LawFamily, later: ChainGains, kernel: Kernel) -> None:
+    def __init__(self, law: LawFamily, later: ChainGains, kernel: Kernel, accel_noise: float | None = None) -> None:
+        """``law`` without the filter's noise: a chain shares the estimator of its final stage
+        (``accel_noise``), fixed here."""
         self.law, self.later, self.kernel = law, later, kernel
         self.names = law.names
+        self.accel = accel_noise
         self._final_poles = closed_loop_eigs(law.plant, later.final)
 
     def bounds(self) -> list[tuple[float, float]]:
@@ -392,7 +424,7 @@ class ChainFamily(Family):
                       psi_min=float(probe[self.kernel.layout.offset("psi_min")]))
         chain = ChainGains(stages=(first, *self.later.stages), hysteresis=self.later.hysteresis,
                            source="rtctl tune (chain)")
-        return Candidate(chain, c.accel_noise, self._final_poles)
+        return Candidate(chain, self.accel, self._final_poles)
 
 
 LAMBDA_OFF = 1e-3  # below this the search's lambda is 0 (no integral action)
@@ -781,9 +813,7 @@ def tune(plant: Plant, config: TuneConfig, progress: Progress | None = None, *, 
     sc = config.objective.scenario
     start = start or law_start(plant, config.input_limit, 1.0 / sc.rate_hz, seed=config.seed)
     digital = sc.estimator is not None
-    if plant.n1 == 1 and plant.n2 == 1 and _split_poles(np.linalg.eigvals(
-            linearise(plant).A - linearise(plant).B @ np.asarray(
-                design_lqr(plant, input_limit=config.input_limit, dt=1.0 / sc.rate_hz).K))) is not None:
+    if plant.n1 == 1 and plant.n2 == 1:
         family: Family = WeightedLawFamily(plant, config.input_limit, 1.0 / sc.rate_hz, start, digital=digital,
                                            saturation=saturation, accel0=accel0)
     else:
