@@ -218,7 +218,7 @@ def test_a_slow_loop_is_told_apart_from_one_that_never_settles():
     kind, gains = load_controller("tuned-lqr", plant)
     kernel = load_kernel(plant, kind=kind)
     buf = kernel.new_buffer(gains, input_limit=plant.input_limit)
-    short = exact_scenario(plant, duration_s=0.5)  # far too short to settle from 0.1 rad
+    short = exact_scenario(plant, duration_s=0.6)  # far too short to settle from 0.1 rad (it takes ~2 s)
     why = diagnose(kernel, buf, np.array(plant.initial_state()), short, "not converged")
     assert why.startswith("slow rather than unstable: it settles in")
 

@@ -174,7 +174,9 @@ def compute_limit(plan: Plan, progress: Progress | None = None) -> tuple[Any, di
         if name in plant.state_limits and not plan.state_bound[i] < 1e3:
             bound[i] = math.inf
     t0 = time.perf_counter()
-    horizon = 4.0 if plan.input_limit else 3.0
+    dropped = any(name in plant.state_limits and not plan.state_bound[i] < 1e3 for i, name in enumerate(plant.q_names))
+    # without the rail the cart may take its time (0.434 rad at 4 s, 0.457 at 6 s, 0.461 at 10 s)
+    horizon = 8.0 if dropped else (4.0 if plan.input_limit else 3.0)
     per_second = 20 if plan.input_limit else 60  # unlimited inputs make fast plans
     try:
         problem = plant_problem(plant, input_limit=plan.input_limit, state_bound=bound, horizon_s=horizon,
@@ -195,7 +197,9 @@ def compute_limit(plan: Plan, progress: Progress | None = None) -> tuple[Any, di
     if progress:
         progress("limit", 0, 3, f"{q}0 from rest")
     along = cached(problem.key, ("axis", i1), lambda: limit_along(get_solver(), axis, lo=0.0, hi=0.25, iters=10))
-    summary[f"largest_{q}0"] = along["scale"]
+    if along["note"]:
+        summary[f"largest_{q}0_note"] = f"{along['note']} ({along['scale']:g})"
+    summary[f"largest_{q}0"] = None if along["note"] else along["scale"]
     above = along["infeasible_above"]
     summary[f"largest_{q}0_bracket"] = [along["scale"], math.inf if above is None else above]
     if progress:
@@ -203,6 +207,8 @@ def compute_limit(plan: Plan, progress: Progress | None = None) -> tuple[Any, di
     book = book_direction(plant)
     b = cached(problem.key, ("book",), lambda: limit_along(get_solver(), book, lo=0.0, hi=1.0, iters=8))
     summary["book_ic_scale"] = b["scale"]
+    if b["note"]:
+        summary["book_ic_note"] = f"{b['note']} (x {b['scale']:g})"
     point = cached_point(problem.key, ("book-point",), lambda: get_solver().point(book)[0])
     summary["book_ic_feasible"] = bool(point["feasible"] or b["scale"] >= 1.0)
     summary["book_ic_program"] = point
@@ -480,7 +486,9 @@ def format_certificate(cert: dict[str, Any]) -> str:
                          + ", ".join(f"{k.replace('_witnessed_by_the_controller', '')} >= {lim[k]:.3g}"
                                      for k in missed))
     if lim and "error" not in lim:
-        lines.append(f"physical limit   largest {axis}0 from rest {lim.get(f'largest_{axis}0', 0):.3f}; the book's "
+        la = lim.get(f"largest_{axis}0")
+        lines.append(f"physical limit   largest {axis}0 from rest "
+                     f"{format(la, '.3f') if la is not None else lim.get(f'largest_{axis}0_note', '-')}; the book's "
                      f"condition x {lim.get('book_ic_scale', 0):.3g}"
                      + (f"; 2-D grid {100 * lim['grid_share']:.1f}%" if "grid_share" in lim else "")
                      + f"  [{lim['method']}]")
