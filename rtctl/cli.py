@@ -430,10 +430,10 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     sim.set_defaults(func=_cmd_sim)
 
-    from .design.run import DEFAULT_BUDGET, OBJECTIVES
+    from .design.run import DEFAULT_BUDGET, OBJECTIVES, HelpFormatter
 
     tune = sub.add_parser("tune", help="design a controller with a certificate, beside its LQR peer",
-                          formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                          formatter_class=HelpFormatter,
                           description="Search the law's gains (and the estimator's bandwidth, digitally) on the "
                                       "plant's objective, search the LQR peer the same way, compute the physical "
                                       "limit by trajectory optimisation, and certify both: structure, zero dynamics, "
@@ -470,7 +470,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune.set_defaults(func=_cmd_tune)
 
     report = sub.add_parser("report", help="regenerate docs/case-studies.md and its plots",
-                            formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                            formatter_class=HelpFormatter,
                             description="Run the book's gains, the shipped controllers and their LQR peers on every "
                                         "plant against the physical limit, and write the case studies with plots.")
     report.add_argument("--out", default="docs", help="directory for case-studies.md")

@@ -1,20 +1,28 @@
-"""Closed-loop simulation of a plant under its compiled kernel (used by ``rtctl sim``
-and by the tuner).
+"""Closed-loop simulation of a plant under its compiled kernel (used by ``rtctl sim``,
+the tuner and the certificates).
 
 The loops themselves are Numba code compiled *inside* each generated kernel
 module (``ROLLOUT_SOURCE`` is appended to it by :mod:`rtctl.design.codegen`), so
-that they call that module's ``step`` and the plant's ``rhs`` directly and are
-cached on disk with them. Two modes:
+that they call that module's ``step`` (one law, or a chain's switch and its law) and
+the plant's ``rhs`` directly and are cached on disk with them. Two modes:
 
 - ``zoh``: the digital loop: the kernel runs once per control period, its input
-  is held (zero-order hold) over ``substeps`` RK4 steps of the plant, optionally
-  after ``delay`` whole control periods of transport delay; chi is advanced by
-  the kernel (forward Euler, frozen while the input saturates);
+  is held (zero-order hold) over ``substeps`` RK4 steps of the plant; chi is
+  advanced by the kernel (forward Euler, frozen while the input saturates). With
+  exact states an optional delay of whole periods holds back the command; with
+  encoders the controller sees the runtime's own estimator (:mod:`rtctl.cycle_estimator`,
+  its compiled ``fold`` and ``predict_to``): quantised readings reach it ``delay``
+  periods late, are folded in when they come and carried to now with the forces
+  commanded since, as in the loop;
 - ``continuous``: the law is evaluated at every RK4 stage and chi is integrated
   with the plant state: the ideal continuous-time closed loop.
 
-This module also has the Python side: :func:`simulate` allocates the log and
-calls the compiled loop, and :class:`SimResult` reads the log.
+Batches for the tuner and the certificates: :func:`batch_runs` (every controller
+buffer from every initial state, in parallel with ``prange``, each controller with its
+own tolerance and Kalman gain), :func:`batch_bisect`, :func:`rollout_batch` (one after
+the other, optionally stopping at the first failure). This module also has the
+Python side: :func:`simulate` allocates the log and calls the compiled loop, and
+:class:`SimResult` reads the log.
 """
 
 from __future__ import annotations

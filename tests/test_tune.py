@@ -11,7 +11,7 @@ from rtctl.design.linear import linearise, zero_dynamics_eigs
 from rtctl.design.lqr import design_lqr
 from rtctl.design.region import exact_scenario, psi_margin
 from rtctl.design.structure import analyse_structure
-from rtctl.design.tune import Constraints, Objective, TuneConfig, book_direction, tune, tune_lqr
+from rtctl.design.tune import Objective, TuneConfig, book_direction, tune, tune_lqr
 from rtctl.gains import Gains, GainsError, load_controller, write_controller_file
 from rtctl.kernel import load_kernel
 from rtctl.layout import STATUS_OK

@@ -20,7 +20,6 @@ scale, the 2-D grid every point, at the scenario's plant integration rate.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 from typing import Any, Callable
@@ -29,7 +28,7 @@ import numpy as np
 
 from plants.base import Plant
 
-from ..gains import ChainGains, Gains, LqrGains
+from ..gains import ChainGains
 from ..kernel import load_kernel
 from ..rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_SWING, OUTCOME_CONVERGED,
                        OUTCOME_NAMES, batch_bisect, batch_runs, rollout_batch)

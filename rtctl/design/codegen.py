@@ -2,13 +2,16 @@
 
 The generated module holds:
 
-- ``step(buf) -> status``: one control step over the packed buffer of
-  :mod:`rtctl.layout` (reads state, chi, set point, gains; writes u, the physical
-  input before and after the clamp, z1, z2, det psi; advances chi unless the
-  input saturated). Plant parameters are baked in as constants (they are part of
-  the cache key), gains are read from the buffer (the tuner varies them without
+- ``_law(buf) -> status``: one control step of the law over the packed buffer of
+  :mod:`rtctl.layout` (reads state, chi, set point, gains, saturation; writes u, the
+  physical input before and after the clamp, z1, z2, det psi; advances chi unless the
+  input saturated). Plant parameters are baked in as constants (they are part of the
+  cache key), gains are read from the buffer (the tuner varies them without
   recompiling). It never allocates and never raises: a non-finite result or
   ``|det psi| < psi_min`` zeroes the outputs and comes back as a status code.
+- ``step(buf) -> status``: ``_law`` behind the chain's switch (when the buffer holds a
+  chain: the stage in control chosen by its region, its gains copied into the law's
+  slots), the kernel contract of docs/architecture.md for one law or a chain alike;
 - the closed-loop simulation loops of :mod:`rtctl.rollout`, compiled against
   this ``step`` and the plant's ``rhs``.
 """
@@ -170,12 +173,10 @@ def _chain_source(L: KernelLayout) -> str:
     it while ``V <= hysteresis * rho`` (no chattering on a region's edge). On a switch the
     stage's gains are copied into the law's slots and chi restarts at zero (each region is
     certified from chi = 0). Allocation-free; no branch on Python objects."""
-    n, n1, n2 = L.n, L.n1, L.n2
-    nx = 2 * n
+    n1, n2 = L.n1, L.n2
     k = n2 * n1
     so = {name: L.stage_offset(0, name) - L.offset("stage_blocks")
           for name in ("K1", "K2", "c1", "c2", "lam", "sat", "psi_min", "rho", "P")}
-    actuated_ref = []  # (state index, ref index) of the actuated coordinates
     return f'''
 STAGE0 = {L.offset("stage_blocks")}
 STAGE_SIZE = {L.stage_size}

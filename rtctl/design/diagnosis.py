@@ -79,7 +79,8 @@ def diagnose(kernel: Kernel, buf: np.ndarray, x0: np.ndarray, scenario: Scenario
         return (f"the trajectory meets psi = 0 at t = {t_end:.3f} s ({where}); psi is regular on the straight "
                 f"segment to this condition")
     if failure == "non-finite":
-        peak_u = float(np.nanmax(np.abs(run.u))) if len(run.u) else float("nan")
+        signal = run.u if kernel.kind == "backstepping" else run.tau  # the LQR kernel writes no u
+        peak_u = float(np.nanmax(np.abs(signal))) if len(signal) else float("nan")
         if kernel.kind == "backstepping":
             cont = simulate(kernel, buf, x0, duration_s=scenario.duration_s, rate_hz=scenario.rate_hz,
                             internal_hz=max(scenario.internal_hz, 20_000.0), mode="continuous")

@@ -25,7 +25,7 @@ from plants.base import Plant
 
 from ..estimate import KalmanDesign, design_kalman
 from ..kernel import Kernel
-from ..rollout import OUTCOME_CONVERGED, OUTCOME_NAMES, rollout_batch
+from ..rollout import OUTCOME_CONVERGED, OUTCOME_NAMES, LoopSpec, rollout_batch
 
 PENDULUM_COUNTS_PER_REV = 2048
 CART_COUNTS_PER_METRE = 51200.0  # 2048-count motor encoder on a 40 mm-per-turn belt pulley (firmware_protocol)
@@ -184,10 +184,8 @@ def outcomes(kernel: Kernel, buf: np.ndarray, x0s: np.ndarray, scenario: Scenari
                          stop_on_failure=stop_on_failure, estimator_start=scenario.estimator_start)
 
 
-def spec_of(scenario: Scenario, **overrides) -> "LoopSpec":
+def spec_of(scenario: Scenario, **overrides) -> LoopSpec:
     """The compiled loops' spec of a scenario."""
-    from ..rollout import LoopSpec
-
     kw = dict(duration_s=scenario.duration_s, rate_hz=scenario.rate_hz, internal_hz=scenario.internal_hz,
               delay_steps=scenario.delay_steps, state_bound=scenario.state_bound, tol=scenario.tol,
               estimator=scenario.estimator, estimator_start=scenario.estimator_start)

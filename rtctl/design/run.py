@@ -16,11 +16,10 @@ What is searched for, per plant (each can be overridden):
 
 from __future__ import annotations
 
-import json
+import argparse
 import math
 import time
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
@@ -28,7 +27,7 @@ import numpy as np
 import plants
 from plants.base import Plant
 
-from ..gains import ChainGains, Gains, LqrGains, write_controller_file
+from ..gains import Gains, write_controller_file
 from .certificate import Grid2D, certificate, default_grid
 from .region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
 from .structure import analyse_structure
@@ -599,3 +598,12 @@ def estimate_for(request: TuneRequest) -> Callable[[float], float]:
 
 
 CERTIFICATE_CANDIDATES = 120  # a certificate costs about as much as this many search candidates
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """--help with each option's default, where it has one (``rtctl tune``, ``rtctl report``)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default is None or action.default is False or action.default is argparse.SUPPRESS:
+            return action.help or ""
+        return super()._get_help_string(action)

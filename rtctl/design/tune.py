@@ -38,7 +38,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -49,7 +49,7 @@ from plants.base import Plant
 from ..gains import ChainGains, Gains, LqrGains, Stage
 from ..kernel import Kernel, load_kernel
 from ..rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_SWING, OUTCOME_CONVERGED,
-                       LoopSpec, batch_bisect, batch_runs)
+                       LoopSpec, batch_runs)
 from .linear import error_subsystem_eigs, linearise, zero_dynamics_eigs
 from .lqr import design_lqr, lqr_from_weights
 from .region import (FLOOR_COUNTS, FLOOR_MARGIN, Scenario, floor_within_caps, kalman_for, snap_accel)
@@ -227,7 +227,6 @@ class LawFamily(Family):
         key = tuple(np.round(shape, 10))
         if key not in self._solved:
             a0, a1 = np.exp(shape)
-            target = np.roots([1.0, a1, a0])
             x0 = np.concatenate([np.ravel(self._start.K1), np.ravel(self._start.K2)])
 
             def res(x: np.ndarray) -> np.ndarray:
