@@ -367,16 +367,21 @@ def _cmd_ctl(args: argparse.Namespace) -> int:
 
     path = args.socket or (_load_config(args.config).daemon.socket if args.config else "/run/rtctl/rtctl.sock")
     arg = None
+    extra: dict = {}
     if args.command in ("setpoint", "trajectory"):
         if not args.arg:
             raise CliError(f"{args.command} needs an argument ({'x=0.1' if args.command == 'setpoint' else 'FILE'})")
         try:
             # a trajectory file is named from here: the daemon gets its absolute path
-            arg = parse_setpoint(args.arg) if args.command == "setpoint" else os.path.abspath(args.arg)
+            if args.command == "setpoint":
+                name, arg = parse_setpoint(args.arg)
+                extra = {} if name is None else {"name": name}
+            else:
+                arg = os.path.abspath(args.arg)
         except ValueError as exc:
             raise CliError(str(exc)) from None
     try:
-        reply = send_command(path, args.command, arg)
+        reply = send_command(path, args.command, arg, **extra)
     except OSError as exc:
         raise CliError(f"no daemon on {path}: {exc.strerror or exc} (is `rtctl daemon` running with this "
                        f"socket?)") from None

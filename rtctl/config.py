@@ -14,7 +14,13 @@ from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import plants
 from firmware_protocol.driver_rules import MOTOR_FORCE_LIMIT_N
+
+# The plants a rig of two encoders and one motor can run (the wire's SENSOR has two counts,
+# COMMAND one input): rtctl.rig_model maps their coordinates onto the channels.
+RUNTIME_PLANTS: tuple[str, ...] = tuple(
+    name for name in plants.NAMES if plants.get(name).n == 2 and len(plants.get(name).input_names) == 1)
 
 
 class ConfigError(ValueError):
@@ -32,7 +38,8 @@ def _key(default: Any = None, *, lo: float | None = None, hi: float | None = Non
 
 @dataclass(frozen=True)
 class RigSection:
-    plant: str = _key("cartpole", choices=("cartpole", "crane"), doc="the plant the rig runs (plants/)")
+    plant: str = _key("cartpole", choices=RUNTIME_PLANTS,
+                      doc="the plant the rig runs (plants/): two coordinates, one input")
     node_id: int = _key(0, lo=0, hi=63, doc="the motor driver's node id on the bus")
 
 
@@ -93,8 +100,9 @@ class RealtimeSection:
 class ControllerSection:
     gains: str = _key("tuned", doc="book | tuned | tuned-lqr | path of a controller file from rtctl tune "
                                    "(relative to this config file)")
-    force_limit_n: float = _key(6.0, lo=0.1, hi=MOTOR_FORCE_LIMIT_N, unit="N",
-                                doc="the force clamp (the law's and the driver's SET_LIMITS)")
+    force_limit_n: float = _key(0.0, lo=0.0, hi=MOTOR_FORCE_LIMIT_N, unit="N or N m",
+                                doc="the input clamp (the law's and the driver's SET_LIMITS); 0 = the plant's "
+                                    "own (the book's rig: 6 N), else the motor's")
 
 
 @dataclass(frozen=True)
@@ -117,11 +125,14 @@ class EstimatorSection:
 
 @dataclass(frozen=True)
 class SafetySection:
-    cart_soft_limit_m: float = _key(0.42, lo=0.01, hi=2.0, unit="m", doc="|x| beyond this trips (the rail ends at 0.5)")
+    cart_soft_limit_m: float = _key(0.42, lo=0.01, hi=2.0, unit="m",
+                                    doc="the actuated coordinate beyond this trips, where the plant has a travel "
+                                        "limit (the cart's rail ends at 0.5 m)")
     angle_window_rad: float = _key(0.6, lo=0.01, hi=math.pi, unit="rad",
-                                   doc="while balancing, |theta| beyond this trips")
-    catch_angle_rad: float = _key(0.12, lo=0.0, hi=math.pi, unit="rad", doc="start: the law engages inside |theta| < this")
-    catch_rate_rad_s: float = _key(1.0, lo=0.0, hi=100.0, unit="rad/s", doc="... and |theta_dot| < this")
+                                   doc="while balancing, the unactuated angle beyond this trips")
+    catch_angle_rad: float = _key(0.12, lo=0.0, hi=math.pi, unit="rad",
+                                  doc="start: the law engages with the unactuated angle inside this")
+    catch_rate_rad_s: float = _key(1.0, lo=0.0, hi=100.0, unit="rad/s", doc="... and its rate inside this")
     catch_timeout_s: float = _key(120.0, lo=0.1, hi=1e6, unit="s", doc="not caught this long after start: trip")
 
 
@@ -234,10 +245,12 @@ def config_from_mapping(data: dict[str, Any]) -> RigConfig:
     missing = [c for c in cfg.realtime.cpu_affinity if not 0 <= c < cpus]
     if missing:
         raise ConfigError(f"realtime.cpu_affinity: CPU {missing[0]} does not exist (this machine has CPUs 0-{cpus - 1})")
-    if cfg.safety.cart_soft_limit_m <= cfg.reference.amplitude_m and cfg.reference.kind != "setpoint":
-        raise ConfigError("reference.amplitude_m must be inside safety.cart_soft_limit_m")
-    if abs(cfg.reference.setpoint_m) >= cfg.safety.cart_soft_limit_m:
-        raise ConfigError("reference.setpoint_m must be inside safety.cart_soft_limit_m")
+    plant = plants.get(cfg.rig.plant)
+    if plant.actuated[0] in plant.state_limits:  # a travel limit: the reference must stay inside it
+        if cfg.safety.cart_soft_limit_m <= cfg.reference.amplitude_m and cfg.reference.kind != "setpoint":
+            raise ConfigError("reference.amplitude_m must be inside safety.cart_soft_limit_m")
+        if abs(cfg.reference.setpoint_m) >= cfg.safety.cart_soft_limit_m:
+            raise ConfigError("reference.setpoint_m must be inside safety.cart_soft_limit_m")
     return cfg
 
 
@@ -323,11 +336,3 @@ def describe_defaults() -> str:
             text = f"  {g.name} = {_shown(getattr(f.default, g.name), meta)}{unit}"
             lines.append(f"{text:<46} {allowed:<28} {meta.get('doc', '')}".rstrip())
     return "\n".join(lines)
-
-
-def check_setpoint(cfg: RigConfig, x: float) -> float:
-    """A cart set point the supervisor will accept, else ConfigError naming the limit."""
-    if not math.isfinite(x) or abs(x) >= cfg.safety.cart_soft_limit_m:
-        raise ConfigError(f"set point x = {x!r} m is outside the soft limits +-{cfg.safety.cart_soft_limit_m} m")
-    return float(x)
-

@@ -62,6 +62,7 @@ MODE, CYCLE, COMMAND_CYCLE, EXPECT_ENABLED, REF, REF_CAUGHT = range(6)
 # the SENSOR on offer (written by the loop for offer_values, by the frame entry otherwise)
 SENSOR_CYCLE, CART_COUNTS, PEND_COUNTS, DRIVER_TIME, DRIVER_STATE = range(6, 11)
 # constants, written once
+# IX, ITH: the actuated and the unactuated coordinate (the travel limit's, the window's)
 N, IX, ITH, O_X, O_CHI, O_REF, O_TAU, N2 = range(11, 19)
 CATCH_ANGLE, CATCH_RATE, CART_LIMIT, ANGLE_WINDOW, DELAY, STATE_FAULT, STATE_ENABLED, MAX_AGE = range(19, 27)
 # outputs: the decision
@@ -131,16 +132,16 @@ class CycleDecision:
     hook (:meth:`handle`, the link's ``SensorHandler``)."""
 
     def __init__(self, kernel: "Kernel", kernel_buffer: np.ndarray, estimator: "CycleEstimator", *,
-                 node_id: int, x_index: int, theta_index: int, delay_cycles: int, max_age_cycles: int,
-                 catch_angle: float, catch_rate: float, cart_limit: float, angle_window: float,
+                 node_id: int, actuated: int, unactuated: int, delay_cycles: int, max_age_cycles: int,
+                 catch_angle: float, catch_rate: float, travel_limit: float, angle_window: float,
                  driver_fault_state: int, driver_enabled_state: int) -> None:
         module = load_decision_module(kernel)
         L = kernel.layout
         self.io = io = np.zeros(IO_SIZE)
-        io[N], io[IX], io[ITH], io[N2] = kernel.plant.n, x_index, theta_index, kernel.plant.n2
+        io[N], io[IX], io[ITH], io[N2] = kernel.plant.n, actuated, unactuated, kernel.plant.n2
         io[O_X], io[O_CHI], io[O_REF], io[O_TAU] = L.offset("x"), L.offset("chi"), L.offset("ref"), L.offset("tau")
         io[CATCH_ANGLE], io[CATCH_RATE] = catch_angle, catch_rate
-        io[CART_LIMIT], io[ANGLE_WINDOW], io[DELAY], io[MAX_AGE] = cart_limit, angle_window, delay_cycles, max_age_cycles
+        io[CART_LIMIT], io[ANGLE_WINDOW], io[DELAY], io[MAX_AGE] = travel_limit, angle_window, delay_cycles, max_age_cycles
         io[STATE_FAULT], io[STATE_ENABLED] = driver_fault_state, driver_enabled_state
         self.delay = delay_cycles
         self._kbuf = kernel_buffer

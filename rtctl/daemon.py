@@ -42,11 +42,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config import ConfigError, ReferenceSection, RigConfig, check_setpoint, config_from_mapping
+from .config import ConfigError, ReferenceSection, RigConfig, config_from_mapping
 from .control_socket import ControlServer, SocketPathError, SocketTaken, prepare_socket_path
 from .daemon_signals import StartupInterrupted, StopSignals
 from .modes import COMMANDS, CommandRefused, Mode
 from .realtime import GcGuard, apply_realtime, demote_current_thread
+from .rig_model import check_setpoint
 from .telemetry import STEM, TelemetryWriter, load, new_run_dir
 
 REQUEST_TIMEOUT_S = 2.0   # a queued command the loop has not taken by then is dropped, never run late
@@ -198,8 +199,9 @@ class Daemon:
         try:
             if cmd == "setpoint":
                 if isinstance(arg, bool) or not isinstance(arg, (int, float)):
-                    raise ValueError(f"setpoint needs a number of metres, got {arg!r}")
-                arg = check_setpoint(self.cfg, float(arg))
+                    raise ValueError(f"setpoint needs a number, got {arg!r}")
+                name = request.get("name", self.loop.rig.actuated.name)
+                arg = check_setpoint(self.loop.rig, str(name), float(arg))
             elif cmd == "trajectory":
                 arg = reference_from_file(self.cfg, arg)
         except (ConfigError, TypeError, ValueError) as exc:

@@ -25,7 +25,6 @@ import numpy as np
 
 import firmware_protocol as fp
 import plants
-from firmware_protocol.unwrap import CART_COUNT_BITS, PEND_COUNT_BITS
 
 from .config import RigConfig
 from .cycle_decision import (AGE, CAUGHT, DECIDED, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND,
@@ -38,6 +37,7 @@ from .link import HANDLED, DriverLink, LinkLost
 from .modes import COMMANDS, CommandRefused, Mode, check_command
 from .realtime import monotonic_ns, sleep_until_ns, spin_until_ns
 from .reference import Reference
+from .rig_model import rig_model
 from .supervisor import Fault, Supervisor
 from .telemetry import TelemetryRing, columns_for
 
@@ -107,26 +107,22 @@ class ControlLoop:
         self.cfg = cfg
         self.link = link
         self.plant = plants.get(cfg.rig.plant)
+        # which coordinate each encoder reads, their scales, the limits: from the plant and the config
+        self.rig = rig = rig_model(cfg)
         kind, gains = load_controller(cfg.controller.gains, self.plant)
         self.controller_kind = kind
         self.kernel = load_kernel(self.plant, kind=kind)
         L = self.kernel.layout
         self.layout = L
-        self.buf = self.kernel.new_buffer(gains, input_limit=(cfg.controller.force_limit_n,))
+        self.buf = self.kernel.new_buffer(gains, input_limit=(rig.input_limit,))
         self.buf[L.offset("dt")] = cfg.dt  # the kernel advances chi, frozen while the force saturates
         self.o_x, self.o_chi, self.o_ref = L.offset("x"), L.offset("chi"), L.offset("ref")
         self.o_tau, self.o_raw = L.offset("tau"), L.offset("tau_raw")
         self.o_z1, self.o_z2, self.o_u = L.offset("z1"), L.offset("z2"), L.offset("u")
-        self.ix = self.plant.q_names.index("x")
-        self.ith = self.plant.q_names.index("theta")
+        self.ix, self.ith = rig.actuated.coordinate, rig.unactuated.coordinate
         n = self.plant.n
         self.n = n
-        enc = cfg.encoders
-        metres_per_count = enc.cart_sign / enc.cart_counts_per_m
-        rad_per_count = enc.pend_sign * 2.0 * math.pi / enc.pend_counts_per_rev
-        resolution = np.zeros(n)
-        resolution[self.ix] = 1.0 / enc.cart_counts_per_m
-        resolution[self.ith] = 2.0 * math.pi / enc.pend_counts_per_rev
+        resolution = np.array(rig.resolution)
         kf = design_kalman(self.plant, cfg.dt, resolution, accel_noise=cfg.estimator.accel_noise)
         tau_f = cfg.estimator.difference_filter_ms * 1e-3
         self.delay = cfg.loop.sensor_delay_cycles
@@ -136,20 +132,18 @@ class ControlLoop:
         self.estimator = CycleEstimator(kf, n, diff_alpha=1.0 if tau_f <= 0 else cfg.dt / (tau_f + cfg.dt),
                                         rate_hz=cfg.loop.rate_hz, use_kalman=cfg.estimator.kind == "kalman",
                                         history=history_length(max_age + 1),
-                                        encoders=((self.ix, metres_per_count, 0, CART_COUNT_BITS),
-                                                  (self.ith, rad_per_count, enc.pend_offset_counts,
-                                                   PEND_COUNT_BITS)))
+                                        encoders=tuple((ch.coordinate, ch.per_count, ch.offset, ch.bits)
+                                                       for ch in (rig.actuated, rig.unactuated)))
         est = self.estimator
         # views into the estimator's packed buffer
         self.xhat, self.xdiff, self.xctl = est.xhat, est.xdiff, est.xctl
-        self.supervisor = Supervisor(cfg)
+        self.supervisor = Supervisor(cfg, rig)
         self.reference = Reference(cfg.reference, cfg.dt)
         # estimate, catch, law and checks: one compiled call per cycle (loaded now, not in a cycle)
-        self.decision = CycleDecision(self.kernel, self.buf, est, node_id=cfg.rig.node_id, x_index=self.ix,
-                                      theta_index=self.ith, delay_cycles=self.delay, max_age_cycles=max_age,
+        self.decision = CycleDecision(self.kernel, self.buf, est, node_id=cfg.rig.node_id, actuated=self.ix,
+                                      unactuated=self.ith, delay_cycles=self.delay, max_age_cycles=max_age,
                                       catch_angle=cfg.safety.catch_angle_rad, catch_rate=cfg.safety.catch_rate_rad_s,
-                                      cart_limit=self.supervisor.cart_limit,
-                                      angle_window=self.supervisor.angle_window,
+                                      travel_limit=rig.travel_limit, angle_window=rig.angle_window,
                                       driver_fault_state=int(fp.DriverState.FAULT),
                                       driver_enabled_state=int(fp.DriverState.ENABLED))
         self.ring = TelemetryRing(columns_for(self.plant.state_names, self.plant.n2), cfg.telemetry.ring_rows)
@@ -206,10 +200,9 @@ class ControlLoop:
         self.driver.version = f"{report}"
         self.link.send(fp.SetWatchdog(timeout_us=int(self.cfg.daemon.driver_watchdog_ms * 1000),
                                       action=fp.WatchdogAction.BRAKE))
-        window = int(self.cfg.safety.cart_soft_limit_m * self.cfg.encoders.cart_counts_per_m * 1.15)
-        window = min(window, 32767)
-        self.link.send(fp.SetLimits(force_limit=self.cfg.controller.force_limit_n,
-                                    cart_min_counts=-window, cart_max_counts=window))
+        window = self.rig.travel_window_counts()
+        self.link.send(fp.SetLimits(force_limit=self.rig.input_limit, cart_min_counts=-window,
+                                    cart_max_counts=window))
         return report
 
     def listen(self, timeout_s: float) -> None:
@@ -429,7 +422,7 @@ class ControlLoop:
         if io[CAUGHT] != 0.0:
             self.mode = _RUNNING
             self.run_start_k = k
-            self.on_event(f"caught at cycle {k}: theta = {x[self.ith]:+.4f} rad")
+            self.on_event(f"caught at cycle {k}: {self.rig.unactuated.name} = {x[self.ith]:+.4f} rad")
         if self.mode == _RUNNING:
             self.reference.commit(buf[self.o_ref])  # the law ran with it
         elif self.mode == _CATCHING and k - self.catching_since_k > self.catch_timeout_cycles:

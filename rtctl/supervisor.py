@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from firmware_protocol import DriverState
 
 from .config import RigConfig
+from .rig_model import RigModel
 from .cycle_decision import (TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED,
                              TRIP_KERNEL_STATUS, TRIP_NON_FINITE)
 from .layout import STATUS_NAMES
@@ -30,9 +31,10 @@ class Fault:
 class Supervisor:
     """Latching checks over one run."""
 
-    def __init__(self, cfg: RigConfig) -> None:
-        self.cart_limit = cfg.safety.cart_soft_limit_m
-        self.angle_window = cfg.safety.angle_window_rad
+    def __init__(self, cfg: RigConfig, rig: RigModel) -> None:
+        self.rig = rig
+        self.travel_limit = rig.travel_limit
+        self.angle_window = rig.angle_window
         self.max_missed = cfg.loop.max_missed_sensors
         self.bucket_capacity = cfg.loop.overrun_bucket_capacity
         self.bucket_leak = cfg.loop.overrun_bucket_leak
@@ -73,9 +75,11 @@ class Supervisor:
         elif code == TRIP_NON_FINITE:
             reason = "non-finite state estimate"
         elif code == TRIP_CART_LIMIT:
-            reason = f"cart at {x:+.3f} m beyond the soft limit +-{self.cart_limit} m"
+            a = self.rig.actuated
+            reason = f"{a.name} at {x:+.3f} {a.unit} beyond the soft limit +-{self.travel_limit} {a.unit}"
         elif code == TRIP_ANGLE_WINDOW:
-            reason = f"pendulum at {theta:+.3f} rad outside the window +-{self.angle_window} rad"
+            u = self.rig.unactuated
+            reason = f"{u.name} at {theta:+.3f} {u.unit} outside the window +-{self.angle_window} {u.unit}"
         elif code == TRIP_KERNEL_STATUS:
             reason = f"control kernel: {STATUS_NAMES.get(kernel_status, kernel_status)}"
         else:

@@ -111,8 +111,8 @@ def test_an_older_sensor_is_folded_without_deciding_and_a_stale_one_changes_noth
     (Mode.ARMED, _sensor(0, state=fp.DriverState.FAULT), False, cd.TRIP_DRIVER_FAULT, "driver fault: unspecified"),
     (Mode.RUNNING, _sensor(0, state=fp.DriverState.IDLE), True, cd.TRIP_DRIVER_NOT_ENABLED,
      "driver left ENABLED (now IDLE)"),
-    (Mode.ARMED, _sensor(0, cart=25600), False, cd.TRIP_CART_LIMIT, "cart at +0.500 m beyond the soft limit"),
-    (Mode.RUNNING, _sensor(0, pend=250), False, cd.TRIP_ANGLE_WINDOW, "pendulum at +0.767 rad outside the window"),
+    (Mode.ARMED, _sensor(0, cart=25600), False, cd.TRIP_CART_LIMIT, "x at +0.500 m beyond the soft limit"),
+    (Mode.RUNNING, _sensor(0, pend=250), False, cd.TRIP_ANGLE_WINDOW, "theta at +0.767 rad outside the window"),
 ])
 def test_each_check_trips_with_its_code_no_command_and_the_supervisors_words(mode, sensor, expect_enabled, trip,
                                                                             words):

@@ -200,7 +200,7 @@ def test_config_errors_name_the_key(tmp_path):
     with pytest.raises(ConfigError, match="unknown key loop.rat_hz"):
         config_from_mapping({"loop": {"rat_hz": 100}})
     with pytest.raises(ConfigError, match="rig.plant must be one of"):
-        config_from_mapping({"rig": {"plant": "acrobot"}})
+        config_from_mapping({"rig": {"plant": "vtol"}})  # three coordinates, two inputs: not this rig
     with pytest.raises(ConfigError, match="unknown section"):
         config_from_mapping({"lop": {}})
     with pytest.raises(ConfigError, match="setpoint_m must be inside"):

@@ -1,0 +1,114 @@
+"""What the runtime knows of the rig it drives, from the plant's declaration and the rig config.
+
+The rig has two encoders and one motor (the DBC's SENSOR carries two counts, COMMAND one
+input): the first channel (the wire's ``cart_counts``) reads the plant's actuated
+coordinate, the second (``pend_counts``) its unactuated one, each scaled by its unit
+(a coordinate in metres by ``encoders.cart_counts_per_m``, one in radians by
+``encoders.pend_counts_per_rev``, the rule the HIL rig's encoders follow too). The
+travel limit applies to the actuated coordinate when the plant declares one
+(``Plant.state_limits``: the cart's rail), the angle window and the catch to the
+unactuated one. Nothing in the loop names a plant or a coordinate: the cart-pole,
+the crane, the Furuta pendulum and the inertia wheel run through the same code.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import plants
+from firmware_protocol.driver_rules import MOTOR_FORCE_LIMIT_N
+from firmware_protocol.unwrap import CART_COUNT_BITS, PEND_COUNT_BITS
+from plants.base import Plant
+
+from .config import RUNTIME_PLANTS, ConfigError, RigConfig
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One encoder channel: the coordinate it reads (index into q), units per count (sign
+    included), counts at the plant's zero, the wire's bits."""
+
+    coordinate: int
+    name: str
+    unit: str
+    per_count: float
+    offset: int
+    bits: int
+
+
+@dataclass(frozen=True)
+class RigModel:
+    """The rig as the loop drives it."""
+
+    plant: Plant
+    actuated: Channel              # the wire's first count (cart_counts)
+    unactuated: Channel            # the wire's second (pend_counts)
+    travel_limit: float            # |actuated| beyond this trips (inf: none declared)
+    angle_window: float            # |unactuated| beyond this trips while balancing
+    input_limit: float             # the motor's clamp, in the plant's input unit
+    input_unit: str
+
+    @property
+    def resolution(self) -> list[float]:
+        """Quantisation step of each coordinate (q order), for the estimator's design."""
+        res = [0.0] * self.plant.n
+        for channel in (self.actuated, self.unactuated):
+            res[channel.coordinate] = abs(channel.per_count)
+        return res
+
+    def travel_window_counts(self, margin: float = 1.15) -> int:
+        """The driver's SET_LIMITS window on the actuated channel: the soft limit with a
+        margin, as wire counts (the whole 16-bit range when there is no limit)."""
+        full = (1 << (self.actuated.bits - 1)) - 1
+        if not math.isfinite(self.travel_limit):
+            return full
+        return min(int(self.travel_limit * margin / abs(self.actuated.per_count)), full)
+
+
+def _per_count(unit: str, cfg: RigConfig, sign: int) -> float:
+    enc = cfg.encoders
+    if unit == "m":
+        return sign / enc.cart_counts_per_m
+    if unit == "rad":
+        return sign * 2.0 * math.pi / enc.pend_counts_per_rev
+    raise ConfigError(f"rig.plant: no encoder reads a coordinate in {unit!r}")
+
+
+def rig_model(cfg: RigConfig) -> RigModel:
+    """The rig of ``cfg``: its plant's channels, limits and clamp; ConfigError naming the key
+    when the plant cannot run on a two-encoder, one-motor rig or a limit does not fit."""
+    if cfg.rig.plant not in RUNTIME_PLANTS:
+        raise ConfigError(f"rig.plant: {cfg.rig.plant!r} cannot run on a rig of two encoders and one motor "
+                          f"(choose {', '.join(RUNTIME_PLANTS)})")
+    plant = plants.get(cfg.rig.plant)
+    act, un = plant.actuated_index[0], plant.unactuated_index[0]
+    unit = lambda i: plant.state_units.get(plant.q_names[i], "rad")  # noqa: E731 - tiny lookup
+    enc = cfg.encoders
+    actuated = Channel(act, plant.q_names[act], unit(act), _per_count(unit(act), cfg, enc.cart_sign), 0,
+                       CART_COUNT_BITS)
+    unactuated = Channel(un, plant.q_names[un], unit(un), _per_count(unit(un), cfg, enc.pend_sign),
+                         enc.pend_offset_counts, PEND_COUNT_BITS)
+    declared = plant.state_limits.get(actuated.name)
+    travel = math.inf
+    if declared is not None:
+        travel = cfg.safety.cart_soft_limit_m
+        if travel >= declared:
+            raise ConfigError(f"safety.cart_soft_limit_m = {travel} must be inside {plant.name}'s travel limit "
+                              f"+-{declared} {actuated.unit}")
+    limit = cfg.controller.force_limit_n or (plant.input_limit[0] if plant.input_limit else MOTOR_FORCE_LIMIT_N)
+    return RigModel(plant=plant, actuated=actuated, unactuated=unactuated, travel_limit=travel,
+                    angle_window=cfg.safety.angle_window_rad, input_limit=float(limit),
+                    input_unit=plant.input_units[0])
+
+
+def check_setpoint(model: RigModel, name: str, value: float) -> float:
+    """A set point of the actuated coordinate the supervisor will accept, else ConfigError
+    naming the coordinate and the limit."""
+    channel = model.actuated
+    if name != channel.name:
+        raise ConfigError(f"set point {name}: only the actuated coordinate {channel.name} can be set")
+    if not math.isfinite(value) or abs(value) >= model.travel_limit:
+        raise ConfigError(f"set point {name} = {value!r} {channel.unit} is outside the soft limits "
+                          f"+-{model.travel_limit} {channel.unit}")
+    return float(value)
