@@ -59,6 +59,30 @@ def test_crane_moves_the_cart_and_damps_the_swing(tmp_path):
     assert float(np.max(np.abs(truth["sync_x"][last, 1]))) < 0.01
 
 
+# The runtime is generic in the plant (rtctl.rig_model): the rotary rigs run through the same
+# daemon, wire and HIL with their tuned controllers, nothing in rtctl naming them. The
+# inertia wheel is not among them: its wheel spins tens of revolutions while balancing and
+# the driver's SET_LIMITS window (16-bit counts, compared with the 32-bit accumulated count)
+# latches CART_LIMIT after 16 (docs/rig-bring-up.md).
+@pytest.mark.parametrize("plant, start, impulse", [
+    ("furuta", {"phi": 0.0, "theta": 0.1}, 0.3),        # arm phi actuated, pendulum theta
+    ("pendubot", {"theta1": 0.0, "theta2": 0.05}, 0.2),  # shoulder actuated, elbow free
+])
+def test_a_rotary_rig_is_caught_balanced_and_rides_an_impulse(tmp_path, plant, start, impulse):
+    doc = rig_doc(plant, lockstep=True, initial=start,
+                  scenario=[{"kind": "impulse", "at_s": 5.0, "delta_rate": impulse}])
+    # the plant's own input limit (none: the motor's 16.5 N m)
+    sections = daemon_sections(lockstep=True, controller={"force_limit_n": 0.0})
+    summary, log, truth = batch_run(tmp_path, doc, sections, 10.0)
+    assert summary["fault"] is None and summary["mode"] == "STOPPED"
+    assert (log["mode"] == 3).any()  # caught: RUNNING
+    unactuated = truth["sync_x"][:, 1]
+    assert float(np.max(np.abs(unactuated[_window(truth, 3.0, 5.0)]))) < 0.02   # balanced
+    assert float(np.max(np.abs(unactuated[_window(truth, 5.0, 6.0)]))) > 0.02   # the impulse hit
+    assert float(np.max(np.abs(unactuated[_window(truth, 8.5, 10.0)]))) < 0.05  # and it recovered
+    assert float(np.max(np.abs(log["force_cmd"]))) <= 16.5
+
+
 def test_saturation_at_the_force_limit_still_recovers(tmp_path):
     # upright at rest, no hand needed: in lockstep rig time starts with the first SYNC
     doc = rig_doc(lockstep=True, initial={"theta": 0.0}, hold="none",
