@@ -12,9 +12,9 @@ Model, discretised with a zero-order hold at the control period ``dt``::
 
 with ``C`` picking the measured coordinates, ``v`` the quantisation noise
 (variance ``res^2 / 12``) and ``w`` a process noise for what the linear model
-misses. The gain ``L`` solves the discrete Riccati equation once; each cycle
-then costs two small matrix-vector products (:func:`kf_update`, Numba,
-allocation-free).
+misses. The gain ``L`` solves the discrete Riccati equation once; the filter itself
+runs in one place, the loop's compiled estimator (:mod:`rtctl.cycle_estimator`), which
+the digital simulations call too.
 """
 
 from __future__ import annotations
@@ -110,26 +110,6 @@ def quantise(q, resolution, out):
     for i in range(q.shape[0]):
         r = resolution[i]
         out[i] = q[i] if r == 0.0 else r * np.floor(q[i] / r + 0.5)
-
-
-@njit(cache=True, nogil=True)
-def kf_update(xhat, y, tau_applied, Ad, Bd, L, tau_eq, pred):
-    """One predict + update in place: xhat <- filter(xhat, last applied input, new reading y)."""
-    nx = xhat.shape[0]
-    n = y.shape[0]
-    m = tau_applied.shape[0]
-    for i in range(nx):
-        acc = 0.0
-        for j in range(nx):
-            acc += Ad[i, j] * xhat[j]
-        for j in range(m):
-            acc += Bd[i, j] * (tau_applied[j] - tau_eq[j])
-        pred[i] = acc
-    for i in range(nx):
-        acc = pred[i]
-        for j in range(n):
-            acc += L[i, j] * (y[j] - pred[j])
-        xhat[i] = acc
 
 
 def no_estimator(plant: Plant) -> KalmanDesign:

@@ -3,7 +3,8 @@
 import numpy as np
 
 import plants
-from rtctl.estimate import design_kalman, discretise, kf_update, quantise
+from rtctl.cycle_estimator import CycleEstimator
+from rtctl.estimate import design_kalman, discretise, quantise
 from rtctl.design.linear import linearise
 
 
@@ -24,23 +25,25 @@ def test_discretisation_matches_the_matrix_exponential_of_a_double_integrator():
 
 
 def test_filter_tracks_the_linear_plant_from_quantised_positions():
-    """On the linearised cart-pole (open loop, small input), the velocity estimate
-    converges to the truth although only quantised positions are measured."""
+    """On the linearised cart-pole (open loop, small input), the loop's estimator (the one
+    the digital simulations run too) converges on the velocity although only quantised
+    positions are measured."""
     plant = plants.get("cartpole")
     dt = 1e-3
     res = np.array([1 / 51200, 2 * np.pi / 2048])
     kf = design_kalman(plant, dt, res, accel_noise=1.0)
     lin = linearise(plant)
     Ad, Bd = discretise(lin.A, lin.B, dt)
+    est = CycleEstimator(kf, 2, diff_alpha=1.0, rate_hz=1 / dt, use_kalman=True, history=16, encoders=())
     x = np.array([0.0, 0.01, 0.05, 0.0])
-    xhat = np.zeros(4)
-    y, pred = np.zeros(2), np.zeros(4)
-    tau = np.zeros(1)
+    y = np.zeros(2)
     errs = []
     for k in range(1500):
-        tau[0] = 0.3 * np.sin(0.01 * k)
-        x = Ad @ x + Bd @ tau
         quantise(x[:2], res, y)
-        kf_update(xhat, y, tau, kf.Ad, kf.Bd, kf.L, kf.tau_eq, pred)
-        errs.append(abs(xhat[3] - x[3]))
+        est.y[:] = y
+        assert est.fold_y(k) and est.predict_to(k) == 0
+        errs.append(abs(est.xctl[3] - x[3]))
+        force = 0.3 * np.sin(0.01 * k)
+        est.record_force(k, force)
+        x = Ad @ x + Bd @ np.array([force])
     assert np.mean(errs[-300:]) < 0.02  # rad/s; one count per ms would be 3 rad/s
