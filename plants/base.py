@@ -20,7 +20,6 @@ that a process that only needs compiled kernels from the disk cache starts fast.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import hashlib
 import math
@@ -198,10 +197,6 @@ class Plant:
         """The collocated normal form and input map, derived from ``physical_model``."""
         return _normal_form(self)
 
-    def with_params(self, **overrides: float) -> "Plant":
-        """The same plant with other default parameter values (e.g. a second rig)."""
-        self.param_vector(overrides)  # validates names and values
-        return dataclasses.replace(self, params={**self.params, **{k: float(v) for k, v in overrides.items()}})
 
 
 @functools.lru_cache(maxsize=1)

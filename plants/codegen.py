@@ -121,14 +121,5 @@ def _import(path: Path) -> ModuleType:
     return importlib.import_module(name)
 
 
-def float_literal(value: float) -> str:
-    """``repr`` of a float that Python reads back exactly (inf as float('inf'))."""
-    if value == float("inf"):
-        return "math.inf"
-    if value == float("-inf"):
-        return "-math.inf"
-    return repr(float(value))
-
-
 def join_lines(blocks: Iterable[Iterable[str]]) -> str:
     return "\n".join(line for block in blocks for line in block) + "\n"

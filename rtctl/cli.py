@@ -344,7 +344,7 @@ def _format_status(reply: dict) -> str:
     age = driver.get("state_age_s")
     fault = reply.get("fault")
     lines = [f"mode         {reply['mode']} at cycle {reply['cycle']} ({reply['plant']}, {reply['controller']})",
-             f"fault        " + ("none" if fault is None else f"{fault['reason']} (cycle {fault['cycle']})"),
+             "fault        " + ("none" if fault is None else f"{fault['reason']} (cycle {fault['cycle']})"),
              f"driver       {driver['state']}" + ("" if age is None else f", reported {age:.2f} s ago")
              + (f"; faults {', '.join(driver['faults'])}" if driver["faults"] else ""),
              f"reference    x = {reply['reference_m']:+.3f} m"]

@@ -20,7 +20,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -238,7 +238,7 @@ def _judge(exp: Experiment, result: RunResult, summary: dict[str, Any], rig: Rig
     catching = np.flatnonzero(log["mode"] == 2)
     started = int(catching[0]) if len(catching) else first
     result.caught_s = float((log["cycle"][first] - log["cycle"][started]) / rate_hz)  # from `start`
-    theta, x = truth["sync_x"][:, 1], truth["sync_x"][:, 0]
+    theta = truth["sync_x"][:, 1]
     steady = (t >= exp.settle_window[0]) & (t < exp.settle_window[1])
     after = (t >= exp.impulse_s) & (t < exp.impulse_s + 4.0)
     result.rms_theta = float(np.sqrt(np.mean(theta[steady] ** 2))) if steady.any() else math.nan

@@ -115,9 +115,6 @@ class Kernel:
         status = self.step(work)
         return status, work
 
-    def read(self, buf: np.ndarray, field: str) -> np.ndarray:
-        return buf[self.layout.slice(field)]
-
 
 def kernel_key(plant: Plant, params: list[float], kind: str = "backstepping") -> str:
     return codegen.cache_key(

@@ -34,7 +34,7 @@ from .estimate import design_kalman
 from .gains import load_controller
 from .kernel import load_kernel
 from .link import HANDLED, DriverLink, LinkLost
-from .modes import COMMANDS, CommandRefused, Mode, check_command
+from .modes import CommandRefused, Mode, check_command
 from .realtime import monotonic_ns, sleep_until_ns, spin_until_ns
 from .reference import Reference
 from .rig_model import rig_model

@@ -14,7 +14,6 @@ import functools
 import json
 import os
 import random
-import shutil
 import signal
 import socket
 import subprocess
