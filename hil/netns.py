@@ -65,21 +65,6 @@ def enter_private_netns() -> None:
     setup_loopback_multicast()
 
 
-def in_private_netns() -> bool:
-    """True when this thread's network namespace has no interface but loopback.
-
-    That is what the bench's private namespaces look like, and it is the property
-    that matters: multicast sent here cannot leave the machine. (Comparing with
-    /proc/1/ns/net needs rights a sandboxed root may not have.)
-    """
-    try:
-        lines = open("/proc/thread-self/net/dev").read().splitlines()[2:]
-    except OSError:
-        return False
-    names = {line.split(":", 1)[0].strip() for line in lines if ":" in line}
-    return names <= {"lo"}
-
-
 def netns_path(pid: int) -> str:
     return f"/proc/{pid}/ns/net"
 

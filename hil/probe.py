@@ -23,6 +23,7 @@ from pathlib import Path
 from subprocess import Popen
 
 import firmware_protocol as fp
+from firmware_protocol.bus import MulticastOutsideNamespace, open_bus
 from firmware_protocol.dbc import dbc_message
 
 DRIVER_MESSAGE_TYPES: tuple[type, ...] = tuple(
@@ -69,22 +70,16 @@ class Probe:
 
     @staticmethod
     def _open_bus(info: dict):
-        import can
-
-        from .netns import in_private_netns, joined
-
-        kwargs: dict = {"interface": info["interface"], "channel": info["channel"]}
-        multicast = info["interface"] == "udp_multicast"
-        if multicast:
-            kwargs.update(port=info["port"], hop_limit=1)
+        from .netns import joined
 
         def open_here():
-            # The multicast bus stands in for kernel CAN on the bench: never on a namespace
-            # with a real interface (the lab network), whoever's namespace we joined.
-            if multicast and not in_private_netns():
-                raise ProbeError("udp_multicast only inside a private network namespace (loopback only); "
-                                 f"this one has other interfaces (netns_pid {info.get('netns_pid')})")
-            return can.Bus(**kwargs)
+            # The guard runs in whatever namespace we joined: never multicast on one with a
+            # real interface (the lab network).
+            try:
+                return open_bus(info["interface"], info["channel"], port=info.get("port"),
+                                hint=f"this one has other interfaces (netns_pid {info.get('netns_pid')})")
+            except MulticastOutsideNamespace as exc:
+                raise ProbeError(str(exc)) from None
 
         if info.get("netns_pid"):
             with joined(int(info["netns_pid"])):

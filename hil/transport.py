@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import firmware_protocol as fp
+from firmware_protocol.bus import open_bus
 from firmware_protocol.ids import arbitration_id
 from firmware_protocol.schema import SCHEMA_BY_TYPE
 
@@ -53,24 +54,13 @@ class CanEndpoint:
     """A python-can bus: ``udp_multicast`` (in a private netns), ``socketcan`` (vcan0) or ``virtual``."""
 
     def __init__(self, section: TransportSection, node_id: int) -> None:
-        import can
-
         self.section = section
         self.node_id = node_id
         self.stats = EndpointStats()
-        kwargs: dict = {"interface": section.interface, "channel": section.channel}
-        if section.interface == "udp_multicast":
-            from .netns import in_private_netns
-
-            if not in_private_netns():
-                # the multicast bus stands in for kernel CAN on the bench; on the host's own
-                # interfaces it would put the rig's traffic on the lab network
-                raise OSError("udp_multicast only inside a private network namespace: start the rig with "
-                              "--netns (or transport.netns = true), or use a pty (transport.kind = 'serial')")
-            kwargs.update(port=section.port, hop_limit=1)
-        elif section.interface == "virtual":
-            kwargs.update(receive_own_messages=False)
-        self.bus = can.Bus(**kwargs)
+        extra = {"receive_own_messages": False} if section.interface == "virtual" else {}
+        self.bus = open_bus(section.interface, section.channel, port=section.port,
+                            hint="start the rig with --netns (or transport.netns = true), or use a pty "
+                                 "(transport.kind = 'serial')", **extra)
         # Ids worth decoding: the host's messages to this node (checked before the codec runs).
         self._host_ids = frozenset(arbitration_id(node_id, SCHEMA_BY_TYPE[cls].cmd_id) for cls in HOST_MESSAGE_TYPES)
 

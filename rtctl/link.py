@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import firmware_protocol as fp
+from firmware_protocol.bus import open_bus
 from firmware_protocol.dbc import dbc_message
 from firmware_protocol.fast_codec import encode_payload, field_names, values_decoder, values_encoder
 from firmware_protocol.njit_frames import CommandFrameWriter, SensorFrameReader
@@ -113,21 +114,6 @@ class DriverLink(Protocol):
     def close(self) -> None: ...
 
 
-def in_private_network_namespace() -> bool:
-    """True when this thread's network namespace has no interface but loopback.
-
-    That is what the bench's private namespaces look like, and it is the property
-    that matters: multicast sent here cannot leave the machine. (Comparing with
-    /proc/1/ns/net needs rights a sandboxed root may not have.)
-    """
-    try:
-        lines = open("/proc/thread-self/net/dev").read().splitlines()[2:]
-    except OSError:
-        return False
-    names = {line.split(":", 1)[0].strip() for line in lines if ":" in line}
-    return names <= {"lo"}
-
-
 class CanLink:
     """python-can bus (socketcan, udp_multicast, virtual, ...) to one driver node."""
 
@@ -138,17 +124,8 @@ class CanLink:
         self.stats = LinkStats()
         self.channel = transport.channel
         if bus is None:
-            if transport.interface == "udp_multicast" and not in_private_network_namespace():
-                # The multicast bus is the HIL bench's stand-in for kernel CAN; on the host's
-                # interfaces it would put rig traffic on the lab network.
-                raise OSError("udp_multicast is for the HIL bench inside a private network namespace "
-                              "(run both sides under `rtctl hil --netns` / `python -m hil.netns --join PID -- ...`)")
-            kwargs: dict[str, object] = {"interface": transport.interface, "channel": transport.channel}
-            if transport.interface == "udp_multicast":
-                kwargs.update(port=transport.port, hop_limit=1)
-            elif transport.interface not in ("virtual",):
-                kwargs["bitrate"] = transport.bitrate
-            bus = can.Bus(**kwargs)
+            bus = open_bus(transport.interface, transport.channel, port=transport.port, bitrate=transport.bitrate,
+                           hint="run both sides under `rtctl hil --netns` / `python -m hil.netns --join PID -- ...`")
         self.bus = bus
         self._logger = can.Logger(transport.can_log) if transport.can_log else None
         self._sensor_id = fp.arbitration_id(node_id, _SENSOR_CMD_ID)

@@ -109,14 +109,13 @@ def main() -> None:
     """``python -m rtctl.responder [--udp-multicast GROUP PORT]``: serve on a new pty (prints
     its path) or on a udp_multicast bus (prints "ready"); runs until stdin closes."""
     if sys.argv[1:2] == ["--udp-multicast"]:
-        import can
+        from firmware_protocol.bus import MulticastOutsideNamespace, open_bus
 
-        from .link import in_private_network_namespace
-
-        if not in_private_network_namespace():
-            sys.exit("rtctl.responder: udp_multicast only inside a private network namespace (loopback only)")
         group, port = sys.argv[2], int(sys.argv[3])
-        bus = can.Bus(interface="udp_multicast", channel=group, port=port, hop_limit=1)
+        try:
+            bus = open_bus("udp_multicast", group, port=port)
+        except MulticastOutsideNamespace as exc:
+            sys.exit(f"rtctl.responder: {exc}")
         responder = MinimalResponder(bus=bus, record_commands=False)
         print("ready", flush=True)
     else:

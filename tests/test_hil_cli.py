@@ -9,7 +9,7 @@ import pytest
 
 import hil.cli
 from hil.cli import build_parser, main
-from hil.netns import in_private_netns
+from firmware_protocol.bus import in_private_network_namespace as in_private_netns
 
 
 def test_help_names_the_command_it_was_started_as():

@@ -1,0 +1,51 @@
+"""One place opens a CAN bus (firmware_protocol.bus), and its udp_multicast guard holds."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+
+from firmware_protocol.bus import MulticastOutsideNamespace, in_private_network_namespace, open_bus
+
+ROOT = Path(__file__).resolve().parent.parent
+OPENER = re.compile(r"\bcan\.(interface\.)?Bus\(|\bBus\(\s*interface\s*=|udp_multicast\.UdpMulticastBus\(")
+
+
+def test_no_bus_is_opened_anywhere_but_the_wire_endpoint():
+    where = []
+    for package in ("rtctl", "hil", "firmware_protocol"):
+        for path in (ROOT / package).rglob("*.py"):
+            if path == ROOT / "firmware_protocol" / "bus.py":
+                continue
+            for number, line in enumerate(path.read_text().splitlines(), 1):
+                if OPENER.search(line):
+                    where.append(f"{path.relative_to(ROOT)}:{number}: {line.strip()}")
+    assert not where, "a bus opened outside firmware_protocol/bus.py:\n" + "\n".join(where)
+
+
+def test_the_scan_would_see_an_opener():
+    assert OPENER.search("        bus = can.Bus(interface='udp_multicast', channel=g)")
+    assert OPENER.search("can.interface.Bus(**kwargs)")
+
+
+def test_udp_multicast_is_refused_outside_a_private_namespace_before_any_socket():
+    if in_private_network_namespace():
+        pytest.skip("this process is in a private network namespace: multicast would open here")
+    with pytest.raises(MulticastOutsideNamespace, match="private network namespace.*: start it in one"):
+        open_bus("udp_multicast", "239.74.163.2", port=43113, hint="start it in one")
+
+
+def test_a_virtual_bus_opens_and_carries_a_frame():
+    import can
+
+    a = open_bus("virtual", "wire-endpoint-test", receive_own_messages=False)
+    b = open_bus("virtual", "wire-endpoint-test")
+    try:
+        a.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
+        got = b.recv(timeout=1.0)
+        assert got is not None and got.arbitration_id == 0x123 and bytes(got.data) == b"\x01\x02"
+    finally:
+        a.shutdown()
+        b.shutdown()
