@@ -27,7 +27,7 @@ from plants.numeric import compiled_plant, plant_module_key, plant_module_name
 from .layout import KernelLayout
 
 _PREFIX = "rtctl_kernel"
-_GENERATOR_FILES = ("design/backstepping.py", "design/codegen.py", "design/lqr.py", "layout.py", "rollout.py", "kernel.py")
+_GENERATOR_FILES = ("design/backstepping.py", "design/codegen.py", "design/lqr.py", "layout.py", "rollout_loops.py", "kernel.py")
 KINDS = ("backstepping", "lqr")
 
 

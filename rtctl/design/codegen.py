@@ -25,7 +25,7 @@ from plants.base import Plant
 from plants.numeric import plant_module_name
 
 from ..layout import STATUS_NON_FINITE, STATUS_OK, STATUS_PSI_SINGULAR, KernelLayout
-from ..rollout import ROLLOUT_SOURCE, log_columns
+from ..rollout_loops import ROLLOUT_SOURCE, log_columns
 from .backstepping import LawExpressions
 
 

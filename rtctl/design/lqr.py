@@ -21,7 +21,7 @@ from plants.numeric import plant_module_name
 
 from ..gains import LqrGains
 from ..layout import STATUS_NON_FINITE, STATUS_OK, KernelLayout
-from ..rollout import ROLLOUT_SOURCE, log_columns
+from ..rollout_loops import ROLLOUT_SOURCE, log_columns
 from .linear import linearise
 
 
