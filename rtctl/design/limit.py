@@ -535,35 +535,37 @@ def _store(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
-def cached(problem_key: str, what, compute: Callable[[], LimitAlong]) -> dict:
-    """A limit along a direction, kept on disk (it depends only on the problem and ``what``)."""
+def _kept(problem_key: str, what, compute: Callable[[], dict]) -> dict:
+    """``compute()``'s JSON-able answer, kept on disk under the problem and ``what`` (a file
+    that cannot be read back is computed again)."""
     path = _cache_path(problem_key, what)
     if path.is_file():
         try:
             return json.loads(path.read_text())
         except ValueError:
             pass
-    r = compute()
-    data = {"scale": r.scale, "infeasible_above": r.infeasible_above if math.isfinite(r.infeasible_above) else None,
-            "solves": r.solves, "note": r.note}
+    data = compute()
     _store(path, data)
     return data
+
+
+def cached(problem_key: str, what, compute: Callable[[], LimitAlong]) -> dict:
+    """A limit along a direction, kept on disk (it depends only on the problem and ``what``)."""
+    def answer() -> dict:
+        r = compute()
+        return {"scale": r.scale, "infeasible_above": r.infeasible_above if math.isfinite(r.infeasible_above) else None,
+                "solves": r.solves, "note": r.note}
+    return _kept(problem_key, what, answer)
 
 
 def cached_point(problem_key: str, what, compute: Callable[[], LimitPoint]) -> dict:
     """One point's verdict, kept on disk."""
-    path = _cache_path(problem_key, what)
-    if path.is_file():
-        try:
-            return json.loads(path.read_text())
-        except ValueError:
-            pass
-    pt = compute()
-    data = {"feasible": bool(pt.feasible), "resimulated": bool(pt.resimulated),
-            "program_error": None if not math.isfinite(pt.program_error) else float(pt.program_error),
-            "note": pt.note}
-    _store(path, data)
-    return data
+    def answer() -> dict:
+        pt = compute()
+        return {"feasible": bool(pt.feasible), "resimulated": bool(pt.resimulated),
+                "program_error": None if not math.isfinite(pt.program_error) else float(pt.program_error),
+                "note": pt.note}
+    return _kept(problem_key, what, answer)
 
 
 def cached_limit_grid(problem: LimitProblem, n: int, index: int, q_values: np.ndarray, p_values: np.ndarray,
