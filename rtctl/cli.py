@@ -574,7 +574,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     sim.set_defaults(func=_cmd_sim)
 
-    from .design.run import DEFAULT_BUDGET, OBJECTIVES
+    from .design.choices import DEFAULT_BUDGET, OBJECTIVES
 
     tune = add("tune", help="design a controller with a certificate, beside its LQR peer",
                description="Search the law's gains (and the estimator's bandwidth, digitally) on the "
@@ -712,6 +712,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    from .daemon_signals import StartupInterrupted  # light: the signal handling, nothing else
+
     argv = list(sys.argv[1:] if argv is None else argv)
     stop_signals = None
     if argv[:1] == ["daemon"] and argv is not None and threading_main():
@@ -726,8 +728,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         func: Callable[[argparse.Namespace], int] | None = _cmd_hil
         args = argparse.Namespace(hil_args=argv[1:])
     else:
-        parser = build_parser()
-        args = parser.parse_args(argv)
+        try:
+            parser = build_parser()
+            args = parser.parse_args(argv)
+        except StartupInterrupted:  # a signal while the arguments were read: nothing was sent yet
+            print("rtctl daemon: stopped by a signal during start-up; nothing was sent to the driver", file=sys.stderr)
+            return 0
         func = getattr(args, "func", None)
         if func is None:
             parser.print_help(sys.stderr)

@@ -71,3 +71,15 @@ def test_bad_usage_is_exit_2_on_stderr_for_every_offline_command():
         out = run(*argv)
         assert out.returncode == 2, argv
         assert needle in out.stderr and "Traceback" not in out.stderr and out.stdout == "", argv
+
+
+def test_building_the_parser_imports_nothing_heavy():
+    """The daemon builds the parser with its stop signals already armed: a heavy import there
+    (scipy, sympy, Numba) would stretch the window in which a SIGTERM lands mid-import."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from rtctl.cli import build_parser; build_parser(); "
+            "print(' '.join(m for m in ('scipy', 'sympy', 'numba', 'casadi', 'matplotlib') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "", f"building the parser imported {out}"

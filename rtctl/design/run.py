@@ -28,13 +28,12 @@ from plants.base import Plant
 
 from ..gains import Gains, write_controller_file
 from .certificate import Grid2D, certificate, default_grid
+from .choices import DEFAULT_BUDGET, OBJECTIVES  # noqa: F401 - re-exported for the tuner's callers
 from .region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
 from .structure import analyse_structure
 from .tune import Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
 
-DEFAULT_BUDGET = 320
 SEARCH_POINTS = 9          # the search's 2-D grid (the certificate's has 25 x 25)
-OBJECTIVES = ("region", "book", "axis", "swing")
 
 Progress = Callable[[str, int, int, str], None]
 
