@@ -13,7 +13,7 @@ from firmware_protocol import Command, Power, Sensor, SetLimits, fast_codec
 from firmware_protocol.c_codegen import C_DIR, GENERATED_FILES, generate_c_sources, normalised
 from firmware_protocol.driver_rules import BOOT_LIMITS_CONFIG, BOOT_WATCHDOG_CONFIG
 from firmware_protocol.dbc import PROTOCOL_VERSION
-from firmware_protocol.strategies import random_message
+from tests.strategies import random_message
 
 GCC = shutil.which("gcc")
 needs_gcc = pytest.mark.skipif(GCC is None, reason="gcc not installed")

@@ -28,7 +28,7 @@ from firmware_protocol.messages import (
     WatchdogAction,
 )
 from firmware_protocol.schema import SCHEMA_BY_TYPE
-from firmware_protocol.strategies import raw_bounds
+from tests.strategies import raw_bounds
 
 PACKAGE_DIR = Path(firmware_protocol.__file__).parent
 

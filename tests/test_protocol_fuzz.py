@@ -28,7 +28,7 @@ from firmware_protocol import (
     encode_serial,
 )
 from firmware_protocol.dbc import DATABASE
-from firmware_protocol.strategies import random_message
+from tests.strategies import random_message
 
 DEFAULT = settings(max_examples=10_000, deadline=None, database=None,
                    suppress_health_check=[HealthCheck.too_slow])

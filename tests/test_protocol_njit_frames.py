@@ -31,7 +31,7 @@ from firmware_protocol.njit_frames import (
     crc16,
 )
 from firmware_protocol.serial_framing import frame_crc
-from firmware_protocol.strategies import messages_of
+from tests.strategies import messages_of
 
 MANY = settings(max_examples=1_500, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
 NODE = 5

@@ -32,7 +32,7 @@ from firmware_protocol import (
     encode_serial,
 )
 from firmware_protocol.serial_framing import DELIMITER, MAX_WIRE_FRAME
-from firmware_protocol.strategies import messages_of
+from tests.strategies import messages_of
 
 node_ids = st.integers(0, 63)
 ROUND_TRIP = settings(max_examples=300, deadline=None, database=None)

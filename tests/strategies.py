@@ -16,8 +16,8 @@ from typing import Any
 
 from hypothesis import strategies as st
 
-from .messages import ALL_MESSAGE_TYPES, Message
-from .schema import SCHEMA_BY_TYPE
+from firmware_protocol.messages import ALL_MESSAGE_TYPES, Message
+from firmware_protocol.schema import SCHEMA_BY_TYPE
 
 
 def raw_bounds(signal: Any) -> tuple[int, int]:
