@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from firmware_protocol import ALL_MESSAGE_TYPES, ProtocolError, cantools_codec, fast_codec
 from firmware_protocol.schema import SCHEMA_BY_TYPE
-from firmware_protocol.strategies import field_values, messages_of
+from tests.strategies import field_values, messages_of
 
 EQUIVALENCE = settings(max_examples=1_000, deadline=None, database=None,
                        suppress_health_check=[HealthCheck.too_slow])

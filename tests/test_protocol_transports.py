@@ -24,7 +24,7 @@ from firmware_protocol import (
     encode_can,
     encode_serial,
 )
-from firmware_protocol.strategies import random_message
+from tests.strategies import random_message
 
 RECV_TIMEOUT_S = 5.0  # generous: only bounds a hang, never asserted on
 
