@@ -25,6 +25,25 @@ DEFAULT_CART_METRES_PER_REV = 20 * 0.002  # 20-tooth GT2 pulley
 DEFAULT_CART_COUNTS_PER_METRE = DEFAULT_CART_COUNTS_PER_REV / DEFAULT_CART_METRES_PER_REV
 
 
+def counts_per_unit(unit: str, *, cart_counts_per_m: float, pend_counts_per_rev: int) -> float:
+    """Counts per metre or per radian of a coordinate, by its unit: a linear axis is counted
+    like the cart, an angle like the pendulum (2048 per revolution on the lab rig)."""
+    if unit == "m":
+        return float(cart_counts_per_m)
+    if unit == "rad":
+        return pend_counts_per_rev / (2.0 * math.pi)
+    raise ValueError(f"no encoder reads a coordinate in {unit!r}")
+
+
+def units_per_count(unit: str, *, cart_counts_per_m: float, pend_counts_per_rev: int) -> float:
+    """The inverse scale (metres or radians per count), written as the host scales a count."""
+    if unit == "m":
+        return 1.0 / cart_counts_per_m
+    if unit == "rad":
+        return 2.0 * math.pi / pend_counts_per_rev
+    raise ValueError(f"no encoder reads a coordinate in {unit!r}")
+
+
 @dataclass(frozen=True, slots=True)
 class EncoderScales:
     """Counts-per-unit of both encoders; the defaults are the lab rig's."""

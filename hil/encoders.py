@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from firmware_protocol import encoder_scales
 from plants.base import Plant
 
 from .config import EncoderSection
@@ -58,21 +59,17 @@ class Channel:
 
 def counts_per_unit(unit: str, section: EncoderSection) -> float:
     """Counts per metre or per radian, by the coordinate's unit."""
-    if unit == "m":
-        return float(section.cart_counts_per_m)
-    if unit == "rad":
-        return section.pend_counts_per_rev / (2.0 * math.pi)
-    raise ValueError(f"no encoder for a coordinate in {unit!r}")
+    return encoder_scales.counts_per_unit(unit, cart_counts_per_m=section.cart_counts_per_m,
+                                          pend_counts_per_rev=section.pend_counts_per_rev)
 
 
 class Encoders:
     """Both encoders of the rig: cart = the actuated coordinate, pendulum = the unactuated one."""
 
     def __init__(self, plant: Plant, section: EncoderSection) -> None:
-        actuated, unactuated = plant.actuated_index[0], plant.unactuated_index[0]
-        unit = lambda i: plant.state_units.get(plant.q_names[i], "rad")  # noqa: E731 - tiny lookup
-        self.cart = Channel(actuated, counts_per_unit(unit(actuated), section), section.cart_offset_counts)
-        self.pend = Channel(unactuated, counts_per_unit(unit(unactuated), section), section.pend_offset_counts)
+        (actuated, a_unit), (unactuated, u_unit) = plant.encoder_channels
+        self.cart = Channel(actuated, counts_per_unit(a_unit, section), section.cart_offset_counts)
+        self.pend = Channel(unactuated, counts_per_unit(u_unit, section), section.pend_offset_counts)
 
     def read(self, x) -> tuple[int, int]:
         """Accumulated (cart, pendulum) counts of state ``x``."""

@@ -157,6 +157,15 @@ class Plant:
     def actuated_index(self) -> tuple[int, ...]:
         return tuple(self.q_names.index(n) for n in self.actuated)
 
+    @property
+    def encoder_channels(self) -> tuple[tuple[int, str], tuple[int, str]]:
+        """What a rig of two encoders and one motor reads, as (coordinate index, unit): the
+        first encoder the actuated coordinate, the second the unactuated one (the rule the
+        runtime and the HIL rig both follow; a coordinate without a declared unit is an angle)."""
+        def channel(i: int) -> tuple[int, str]:
+            return i, self.state_units.get(self.q_names[i], "rad")
+        return channel(self.actuated_index[0]), channel(self.unactuated_index[0])
+
     def param_vector(self, overrides: Mapping[str, float] | None = None) -> list[float]:
         """Parameter values in declaration order, with overrides applied and checked."""
         values = dict(self.params)

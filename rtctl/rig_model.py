@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import plants
 from firmware_protocol.driver_rules import MOTOR_FORCE_LIMIT_N
+from firmware_protocol.encoder_scales import units_per_count
 from firmware_protocol.unwrap import CART_COUNT_BITS, PEND_COUNT_BITS
 from plants.base import Plant
 
@@ -67,12 +68,11 @@ class RigModel:
 
 
 def _per_count(unit: str, cfg: RigConfig, sign: int) -> float:
-    enc = cfg.encoders
-    if unit == "m":
-        return sign / enc.cart_counts_per_m
-    if unit == "rad":
-        return sign * 2.0 * math.pi / enc.pend_counts_per_rev
-    raise ConfigError(f"rig.plant: no encoder reads a coordinate in {unit!r}")
+    try:
+        return sign * units_per_count(unit, cart_counts_per_m=cfg.encoders.cart_counts_per_m,
+                                      pend_counts_per_rev=cfg.encoders.pend_counts_per_rev)
+    except ValueError as exc:
+        raise ConfigError(f"rig.plant: {exc}") from None
 
 
 def rig_model(cfg: RigConfig) -> RigModel:
@@ -82,12 +82,10 @@ def rig_model(cfg: RigConfig) -> RigModel:
         raise ConfigError(f"rig.plant: {cfg.rig.plant!r} cannot run on a rig of two encoders and one motor "
                           f"(choose {', '.join(RUNTIME_PLANTS)})")
     plant = plants.get(cfg.rig.plant)
-    act, un = plant.actuated_index[0], plant.unactuated_index[0]
-    unit = lambda i: plant.state_units.get(plant.q_names[i], "rad")  # noqa: E731 - tiny lookup
+    (act, a_unit), (un, u_unit) = plant.encoder_channels
     enc = cfg.encoders
-    actuated = Channel(act, plant.q_names[act], unit(act), _per_count(unit(act), cfg, enc.cart_sign), 0,
-                       CART_COUNT_BITS)
-    unactuated = Channel(un, plant.q_names[un], unit(un), _per_count(unit(un), cfg, enc.pend_sign),
+    actuated = Channel(act, plant.q_names[act], a_unit, _per_count(a_unit, cfg, enc.cart_sign), 0, CART_COUNT_BITS)
+    unactuated = Channel(un, plant.q_names[un], u_unit, _per_count(u_unit, cfg, enc.pend_sign),
                          enc.pend_offset_counts, PEND_COUNT_BITS)
     declared = plant.state_limits.get(actuated.name)
     travel = math.inf
