@@ -10,8 +10,9 @@ ENABLE, each cycle) checks.
 from __future__ import annotations
 
 import signal
+import sys
 import threading
-from typing import Any
+from typing import Any, Callable
 
 
 class StartupInterrupted(Exception):
@@ -27,11 +28,23 @@ class StopSignals:
         self.signal_name = ""
         self.on_wire = False
         self.previous: dict[int, Any] = {}
+        self._unraisable: Callable[[Any], object] = sys.unraisablehook
 
     def install(self) -> "StopSignals":
         for s in (signal.SIGTERM, signal.SIGINT):
             self.previous[s] = signal.signal(s, self._handle)
+        self._unraisable = sys.unraisablehook
+        sys.unraisablehook = self._unraisable_hook
         return self
+
+    def _unraisable_hook(self, info: Any) -> None:
+        # A signal that lands in a callback from C (Numba compiling: llvmlite's object-cache
+        # notify) raises where Python can only print "Exception ignored" and a traceback.
+        # Nothing is lost: the request stays set and start-up stops at its next check, so
+        # this one is dropped silently; every other unraisable goes to the previous hook.
+        if isinstance(info.exc_value, StartupInterrupted):
+            return
+        self._unraisable(info)
 
     def _handle(self, signum: int, frame: object) -> None:  # noqa: ARG002 - signal handler signature
         first = not self.requested.is_set()
@@ -45,6 +58,8 @@ class StopSignals:
     def restore(self) -> None:
         for s, handler in self.previous.items():
             signal.signal(s, handler)
+        if self.previous:
+            sys.unraisablehook = self._unraisable
 
 
 def install_stop_signals() -> StopSignals:
