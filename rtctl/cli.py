@@ -323,7 +323,8 @@ def _format_run(summary: dict) -> str:
     if c:
         lines.append(f"cycles {c['cycles']}, overruns {c['overruns']}, skipped deadlines {c['skipped_deadlines']}, "
                      f"SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, stale {c['sensors_stale']}, "
-                     f"CRC errors {c['crc_errors']}, malformed frames {c['malformed_frames']}")
+                     f"CRC errors {c['crc_errors']}, malformed frames {c['malformed_frames']}, "
+                     f"estimator pushes {c.get('estimator_pushes', 0)}")
     perf = summary.get("performance", {})
     if "settling_s" in perf:
         lines.append(f"balanced {perf['balanced_s']:.2f} s; settling (|theta| < 0.005 rad) "
@@ -351,7 +352,7 @@ def _format_status(reply: dict) -> str:
     c = reply["counters"]
     lines.append(f"counters     cycles {c['cycles']}, SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, "
                  f"stale {c['sensors_stale']}, CRC errors {c['crc_errors']}, malformed {c['malformed_frames']}, "
-                 f"overruns {c['overruns']}")
+                 f"overruns {c['overruns']}, estimator pushes {c.get('estimator_pushes', 0)}")
     if reply.get("telemetry"):
         lines.append(f"telemetry    {reply['telemetry']}")
     for event in reply.get("events", [])[-5:]:

@@ -6,8 +6,9 @@ busy machine, a slow link, an injected delay), or never (a lost frame). The loop
 acts at cycle k on whatever it has, so the estimator keeps two things apart:
 
 * the filtered state ``xm`` at the cycle ``jm`` of the newest measurement folded in
-  (steady-state Kalman filter on the linearisation, :mod:`rtctl.estimate`, and beside
-  it a filtered difference of the counts);
+  (Kalman filter on the linearisation, :mod:`rtctl.estimate`: its steady gain, or the
+  time-varying gains that re-learn the velocities after a restart or a push, an
+  innovation beyond a few counts; beside it a filtered difference of the counts);
 * the forces commanded in the last ``H`` cycles (``record_force``), the input each
   period really had.
 
@@ -35,12 +36,15 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .estimate import KalmanDesign
+from .estimate import KalmanDesign, estimator_mats
 
 # -- the header: named slots (the blocks after it are placed by EstimatorLayout) --------
 N, M, DIFF_ALPHA, RATE, USE_KALMAN, HIST, LAST_CYCLE, HAVE = range(8)
 O_XM, O_XDIFF, O_XCTL, O_Y, O_YPREV, O_PRED, O_WORK, O_HIST, O_ENC = range(8, 17)
-HEADER = 17
+# the gain schedule: its length S, the step of it the next update uses (>= S: the steady
+# gain), and how many pushes it has seen since the buffer was made
+SCHED_LEN, SCHED_AT, PUSHES = range(17, 20)
+HEADER = 20
 
 CHANNEL = 8  # slots per encoder channel
 _IDX, _SCALE, _OFFSET, _MODULUS, _VALUE, _LAST, _SEEN, _RAW = range(CHANNEL)
@@ -115,6 +119,7 @@ def _start(s, j):
         s[o_yp + i] = s[o_y + i]
     s[LAST_CYCLE] = j
     s[HAVE] = 1.0
+    s[SCHED_AT] = 0.0  # the velocities are unknown: the time-varying gains from here
 
 
 @njit(cache=True, nogil=True)
@@ -138,7 +143,19 @@ def fold(s, mats, j):
     # the period that ended at the measurement, then the update
     _predict(s, mats, o_xm, o_pred, j - 1)
     nx = 2 * n
-    o_l = nx * nx + nx * int(s[M])
+    m = int(s[M])
+    o_l = nx * nx + nx * m
+    o_push = o_l + nx * n + m
+    at, steps = int(s[SCHED_AT]), int(s[SCHED_LEN])
+    if at >= steps and steps > 0:  # settled: is this innovation a push the model did not predict?
+        for r in range(n):
+            if mats[o_push + r] > 0.0 and abs(s[o_y + r] - s[o_pred + r]) > mats[o_push + r]:
+                at = 0
+                s[PUSHES] += 1.0
+                break
+    if at < steps:
+        o_l = o_push + n + at * nx * n
+        s[SCHED_AT] = at + 1
     for i in range(nx):  # xm is always the Kalman estimate; USE_KALMAN picks what xctl carries
         acc = s[o_pred + i]
         for r in range(n):
@@ -189,6 +206,13 @@ def adopt_model_free(s):
     o_xm, o_xd = int(s[O_XM]), int(s[O_XDIFF])
     for i in range(2 * int(s[N])):
         s[o_xm + i] = s[o_xd + i]
+    settle(s)
+
+
+@njit(cache=True, nogil=True)
+def settle(s):
+    """The estimate is taken as settled: the steady gain from here, until a push."""
+    s[SCHED_AT] = s[SCHED_LEN]
 
 
 @njit(cache=True, nogil=True)
@@ -262,6 +286,7 @@ class CycleEstimator:
         self.state = s = np.zeros(L.size)
         s[N], s[M], s[DIFF_ALPHA], s[RATE] = n, m, diff_alpha, rate_hz
         s[USE_KALMAN], s[HIST] = (1.0 if use_kalman else 0.0), history
+        s[SCHED_LEN] = s[SCHED_AT] = kf.gain_schedule().shape[0]
         for slot, name in zip((O_XM, O_XDIFF, O_XCTL, O_Y, O_YPREV, O_PRED, O_WORK, O_HIST, O_ENC),
                               ("xm", "xdiff", "xctl", "y", "y_prev", "pred", "work", "hist", "enc")):
             s[slot] = L.offset(name)
@@ -271,8 +296,7 @@ class CycleEstimator:
             o = o_enc + 2 + CHANNEL * c
             s[o + _IDX], s[o + _SCALE], s[o + _OFFSET] = index, scale, offset
             s[o + _MODULUS] = 1 << bits
-        self.mats = np.ascontiguousarray(np.concatenate([kf.Ad.ravel(), kf.Bd.ravel(), kf.L.ravel(), kf.tau_eq]),
-                                         dtype=np.float64)
+        self.mats = estimator_mats(kf)
         for name, size in L.blocks:
             setattr(self, name, s[L.offset(name):L.offset(name) + size])
         self.xhat = self.xm  # the filtered estimate at the last measurement (telemetry's name)
@@ -280,6 +304,11 @@ class CycleEstimator:
     @property
     def have(self) -> bool:
         return self.state[HAVE] != 0.0
+
+    @property
+    def pushes(self) -> int:
+        """How many innovations beyond the push threshold restarted the gain schedule."""
+        return int(self.state[PUSHES])
 
     @property
     def last_cycle(self) -> int:

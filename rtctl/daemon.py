@@ -182,7 +182,7 @@ class Daemon:
                        "state_age_s": None if not heard_ns else round((now - heard_ns) * 1e-9, 3),
                        "faults": driver.fault_names, "fault_cycles": dict(driver.fault_cycles),
                        "version": driver.version},
-            "counters": {**loop.counters.__dict__, **loop.link_counters()},
+            "counters": loop.all_counters(),
             "reference_m": float(loop.buf[loop.o_ref]),
             "telemetry": None if self.run_dir is None else str(self.run_dir),
             "events": [f"{e['time']} {e['text']}" for e in self.events[-10:]],
@@ -376,7 +376,7 @@ class Daemon:
             problems.append(f"lock: {exc}")
         summary: dict[str, Any] = {
             "files": files, "run_dir": None if self.run_dir is None else str(self.run_dir),
-            "counters": {} if loop is None else {**loop.counters.__dict__, **loop.link_counters()},
+            "counters": {} if loop is None else loop.all_counters(),
             "mode": "IDLE" if loop is None else loop.mode.name, "fault": fault,
             "problems": problems,
             "realtime": None if self.realtime is None else {"granted": self.realtime.granted,

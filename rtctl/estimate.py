@@ -40,6 +40,34 @@ class KalmanDesign:
     tau_eq: np.ndarray
     resolution: np.ndarray  # n, quantisation step of each coordinate (0: exact)
     dt: float
+    # after a restart or a detected push: the time-varying gains L_0 .. L_{S-1} (S x 2n x n),
+    # then L again; a push is an innovation beyond ``push`` (n, coordinate units; 0: never)
+    schedule: np.ndarray | None = None
+    push: np.ndarray | None = None
+
+    def gain_schedule(self) -> np.ndarray:
+        n = self.L.shape[1]
+        return np.zeros((0, self.L.shape[0], n)) if self.schedule is None else self.schedule
+
+    def push_thresholds(self) -> np.ndarray:
+        return np.zeros(self.L.shape[1]) if self.push is None else self.push
+
+
+# The re-convergence after a restart or a push (see design_kalman). A steady-state gain
+# tuned for little force at rest is slow (0.09 1/s^2 on the cart-pole: 133 ms for the
+# velocities), and a push it has not seen meets a filter that believes the pendulum is at
+# rest: the digital region lost a third of what exact states recover that way.
+PUSH_COUNTS = 2.0            # an innovation beyond this many counts on any encoder is a push
+RESTART_VELOCITY_SIGMA = 2.0  # what the filter assumes it knows of a velocity then (units/s)
+SCHEDULE_SECONDS = 0.25       # how long the time-varying gains run before the steady one
+
+
+def estimator_mats(kf: KalmanDesign) -> np.ndarray:
+    """The matrices the compiled estimator takes, packed in the order it reads them:
+    Ad, Bd, L, tau_eq, push thresholds, the gain schedule (:mod:`rtctl.cycle_estimator`)."""
+    return np.ascontiguousarray(np.concatenate([kf.Ad.ravel(), kf.Bd.ravel(), kf.L.ravel(), kf.tau_eq,
+                                                kf.push_thresholds(), kf.gain_schedule().ravel()]),
+                                dtype=np.float64)
 
 
 def discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -54,11 +82,20 @@ def discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.
 
 
 def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
-                  accel_noise: float = 0.1, params: list[float] | None = None) -> KalmanDesign:
+                  accel_noise: float = 0.1, params: list[float] | None = None,
+                  push_counts: float = PUSH_COUNTS) -> KalmanDesign:
     """Steady-state filter for encoders of the given resolution on every coordinate.
 
     ``accel_noise`` (1/s^2 units of the coordinate) is the standard deviation of
     the unmodelled acceleration per step: larger trusts the encoders more.
+
+    Beside the steady gain, the Kalman gains of the first ``SCHEDULE_SECONDS`` after the
+    filter knows the positions to a count and the velocities only to
+    ``RESTART_VELOCITY_SIGMA``: what it runs after a restart (arming) and after a push, an
+    innovation beyond ``push_counts`` counts on any encoder (0: never; exact sensors are
+    never pushed). The filter then re-learns the velocities in tens of milliseconds
+    instead of the steady gain's hundreds, and at rest, where innovations stay within a
+    count, it is the quiet steady filter.
 
     The design is kept in the generated-code cache (keyed like the kernels, by the
     plants' source and every input here): the linearisation needs sympy and the
@@ -66,26 +103,26 @@ def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
     """
     values = tuple(plant.param_vector() if params is None else params)
     res = tuple(float(r) for r in np.asarray(resolution, dtype=float))
-    key = codegen.cache_key("kalman", plant.name, plant.source_fingerprint(), values, float(dt), res,
-                            float(accel_noise))
+    key = codegen.cache_key("kalman-scheduled", plant.name, plant.source_fingerprint(), values, float(dt), res,
+                            float(accel_noise), float(push_counts), RESTART_VELOCITY_SIGMA, SCHEDULE_SECONDS)
     path = codegen.cache_dir() / f"rtctl_kalman_{key}.npz"
     try:
         with np.load(path) as f:
             return KalmanDesign(Ad=f["Ad"], Bd=f["Bd"], L=f["L"], tau_eq=f["tau_eq"], resolution=f["resolution"],
-                                dt=float(f["dt"]))
+                                dt=float(f["dt"]), schedule=f["schedule"], push=f["push"])
     except (OSError, KeyError, ValueError):
         pass
-    design = _design_kalman(plant, dt, np.asarray(resolution, dtype=float), accel_noise, list(values))
+    design = _design_kalman(plant, dt, np.asarray(resolution, dtype=float), accel_noise, list(values), push_counts)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
     with os.fdopen(fd, "wb") as fh:
         np.savez(fh, Ad=design.Ad, Bd=design.Bd, L=design.L, tau_eq=design.tau_eq, resolution=design.resolution,
-                 dt=design.dt)
+                 dt=design.dt, schedule=design.gain_schedule(), push=design.push_thresholds())
     os.replace(tmp, path)  # atomic: a concurrent reader sees all of it or nothing
     return design
 
 
 def _design_kalman(plant: Plant, dt: float, resolution: np.ndarray, accel_noise: float,
-                   params: list[float]) -> KalmanDesign:
+                   params: list[float], push_counts: float = PUSH_COUNTS) -> KalmanDesign:
     import scipy.linalg
 
     from .design.linear import linearise
@@ -101,7 +138,19 @@ def _design_kalman(plant: Plant, dt: float, resolution: np.ndarray, accel_noise:
     Qw = G @ (accel_noise**2 * np.eye(n)) @ G.T + 1e-12 * np.eye(2 * n)
     P = scipy.linalg.solve_discrete_are(Ad.T, C.T, Qw, Rv)
     L = P @ C.T @ np.linalg.inv(C @ P @ C.T + Rv)
-    return KalmanDesign(Ad=Ad, Bd=Bd, L=L, tau_eq=lin.tau_eq.copy(), resolution=res, dt=dt)
+    # the time-varying gains from "positions to a count, velocities unknown" (the posterior
+    # at a restart); a push re-runs them from wherever the estimate is
+    Pk = np.diag(np.concatenate([np.diag(Rv), np.full(n, RESTART_VELOCITY_SIGMA**2)]))
+    steps = int(round(SCHEDULE_SECONDS / dt))
+    schedule = np.zeros((steps, 2 * n, n))
+    for k in range(steps):
+        Pm = Ad @ Pk @ Ad.T + Qw
+        Lk = Pm @ C.T @ np.linalg.inv(C @ Pm @ C.T + Rv)
+        schedule[k] = Lk
+        Pk = (np.eye(2 * n) - Lk @ C) @ Pm
+    push = np.where(res > 0.0, float(push_counts) * res, 0.0)
+    return KalmanDesign(Ad=Ad, Bd=Bd, L=L, tau_eq=lin.tau_eq.copy(), resolution=res, dt=dt, schedule=schedule,
+                        push=push)
 
 
 @njit(cache=True, nogil=True)

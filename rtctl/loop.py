@@ -225,6 +225,11 @@ class ControlLoop:
         except LinkLost as exc:
             self.link_lost(exc)
 
+    def all_counters(self) -> dict[str, int]:
+        """The loop's counters, the wire's, and the pushes the estimator found (a push
+        restarts its gain schedule: a disturbance the model did not predict)."""
+        return {**self.counters.__dict__, **self.link_counters(), "estimator_pushes": self.estimator.pushes}
+
     def link_counters(self) -> dict[str, int]:
         """The wire's error counters: CRC errors, malformed and foreign frames."""
         stats = self.link.stats if self.link is not None else None

@@ -45,11 +45,10 @@ if TYPE_CHECKING:  # pragma: no cover
     from .kernel import Kernel
 
 
-def estimator_arrays(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz: float, delay_steps: int,
-                     filter_gain: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def estimator_arrays(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz: float,
+                     delay_steps: int) -> tuple[np.ndarray, np.ndarray]:
     """The runtime estimator's packed state (a template each run copies) and matrices for
-    the compiled loops (:mod:`rtctl.cycle_estimator`); placeholders for exact states.
-    ``filter_gain``: another Kalman gain L than the design's (the tuner's candidates)."""
+    the compiled loops (:mod:`rtctl.cycle_estimator`); placeholders for exact states."""
     from .cycle_estimator import CycleEstimator, history_length
     from .estimate import no_estimator
 
@@ -58,11 +57,7 @@ def estimator_arrays(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz
         raise ValueError(f"the estimator was designed for {1 / estimator.dt:g} Hz, the loop runs at {rate_hz:g} Hz")
     ce = CycleEstimator(est, kernel.plant.n, diff_alpha=1.0, rate_hz=rate_hz, use_kalman=True,
                         history=history_length(int(delay_steps) + 1))
-    mats = ce.mats
-    if filter_gain is not None:
-        L = np.asarray(filter_gain, dtype=np.float64)
-        mats = np.ascontiguousarray(np.concatenate([est.Ad.ravel(), est.Bd.ravel(), L.ravel(), est.tau_eq]))
-    return ce.state.copy(), mats
+    return ce.state.copy(), ce.mats
 
 
 def _measurement_args(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz: float,
@@ -115,38 +110,40 @@ def _buffers(kernel: "Kernel", bufs: np.ndarray, rate_hz: float) -> np.ndarray:
 
 
 def _per_buffer(kernel: "Kernel", spec: LoopSpec, B: int, tolv: np.ndarray, tols: np.ndarray | None,
-                gains: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                filters: "list[KalmanDesign] | None") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Tolerances (B, 2n), the estimator's template and matrices (B, .): the spec's, or
-    one tolerance and Kalman gain per controller."""
+    one tolerance and Kalman filter per controller (of the spec's rate and schedule length)."""
     t = np.broadcast_to(tolv, (B, len(tolv))) if tols is None else np.asarray(tols, dtype=np.float64)
     if t.shape[0] != B:
         raise ValueError("tols need one row per controller")
     est0, mats = estimator_arrays(kernel, spec.estimator, spec.rate_hz, spec.delay_steps)
-    if gains is None:
+    if filters is None or spec.estimator is None:
         M = np.broadcast_to(mats, (B, len(mats)))
     else:
-        g = np.asarray(gains, dtype=np.float64)
-        if g.shape[0] != B:
-            raise ValueError("filter gains need one per controller")
-        M = np.stack([estimator_arrays(kernel, spec.estimator, spec.rate_hz, spec.delay_steps, gi)[1]
-                      if spec.estimator is not None else mats for gi in g])
+        from .estimate import estimator_mats
+
+        if len(filters) != B:
+            raise ValueError("filters need one per controller")
+        M = np.stack([estimator_mats(f) for f in filters])
+        if M.shape[1] != len(mats):
+            raise ValueError("every controller's filter must have the spec's gain schedule length")
     return np.ascontiguousarray(t), est0, np.ascontiguousarray(M)
 
 
 def batch_runs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, spec: LoopSpec,
                params: np.ndarray | None = None, tols: np.ndarray | None = None,
-               filter_gains: np.ndarray | None = None) -> np.ndarray:
+               filters: "list[KalmanDesign] | None" = None) -> np.ndarray:
     """Every controller buffer (rows of ``bufs``) from every initial state, in parallel:
     an array (B, S, COL_FINAL + 4n) of each run's figures (``COL_*``; settle times in steps).
-    ``tols`` (B, 2n) and ``filter_gains`` (B, 2n, n) give each controller its own
-    tolerance and Kalman gain (the estimator is part of a design)."""
+    ``tols`` (B, 2n) and ``filters`` (B Kalman designs) give each controller its own
+    tolerance and filter (the estimator is part of a design)."""
     bufs = _buffers(kernel, bufs, spec.rate_hz)
     x0s = np.ascontiguousarray(np.atleast_2d(x0s), dtype=np.float64)
     nx = 2 * kernel.layout.n
     out = np.zeros((len(bufs), len(x0s), COL_FINAL + 2 * nx))
     P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
     h, substeps, delay, n_ctrl, bound, tolv, meas, res, tau_eq = spec.args(kernel)
-    T, est0, M = _per_buffer(kernel, spec, len(bufs), tolv, tols, filter_gains)
+    T, est0, M = _per_buffer(kernel, spec, len(bufs), tolv, tols, filters)
     kernel.module.batch_runs(bufs, x0s, P, h, substeps, delay, n_ctrl, bound, T, meas, res, est0, M, tau_eq,
                              int(spec.swing_index), float(spec.swing_tol), out)
     return out
@@ -154,7 +151,7 @@ def batch_runs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, spec: LoopSp
 
 def batch_pairs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, which: np.ndarray, spec: LoopSpec,
                 params: np.ndarray | None = None, tols: np.ndarray | None = None,
-                filter_gains: np.ndarray | None = None) -> np.ndarray:
+                filters: "list[KalmanDesign] | None" = None) -> np.ndarray:
     """Run s from x0s[s] under the controller bufs[which[s]], all in parallel: (S, columns)."""
     bufs = _buffers(kernel, bufs, spec.rate_hz)
     x0s = np.ascontiguousarray(np.atleast_2d(x0s), dtype=np.float64)
@@ -162,7 +159,7 @@ def batch_pairs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, which: np.n
     out = np.zeros((len(x0s), COL_FINAL + 2 * nx))
     P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
     h, substeps, delay, n_ctrl, bound, tolv, meas, res, tau_eq = spec.args(kernel)
-    T, est0, M = _per_buffer(kernel, spec, len(bufs), tolv, tols, filter_gains)
+    T, est0, M = _per_buffer(kernel, spec, len(bufs), tolv, tols, filters)
     kernel.module.batch_pairs(bufs, x0s, np.ascontiguousarray(which, dtype=np.int64), P, h, substeps, delay,
                               n_ctrl, bound, T, meas, res, est0, M, tau_eq, int(spec.swing_index),
                               float(spec.swing_tol), out)
@@ -171,7 +168,7 @@ def batch_pairs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, which: np.n
 
 def batch_bisect(kernel: "Kernel", bufs: np.ndarray, dirs: np.ndarray, spec: LoopSpec, *, lo: float, hi: float,
                  iters: int, params: np.ndarray | None = None, tols: np.ndarray | None = None,
-                 filter_gains: np.ndarray | None = None) -> np.ndarray:
+                 filters: "list[KalmanDesign] | None" = None) -> np.ndarray:
     """Largest recovered scale of every direction for every controller, by bisection in
     [lo, hi] (assumes the recovered scales of a direction are an interval from 0):
     (B, D, 2) = (scale, settle seconds at it; -1 when lo fails)."""
@@ -180,7 +177,7 @@ def batch_bisect(kernel: "Kernel", bufs: np.ndarray, dirs: np.ndarray, spec: Loo
     out = np.zeros((len(bufs), len(dirs), 2))
     P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
     h, substeps, delay, n_ctrl, bound, tolv, meas, res, tau_eq = spec.args(kernel)
-    T, est0, M = _per_buffer(kernel, spec, len(bufs), tolv, tols, filter_gains)
+    T, est0, M = _per_buffer(kernel, spec, len(bufs), tolv, tols, filters)
     kernel.module.batch_bisect(bufs, dirs, float(lo), float(hi), int(iters), P, h, substeps, delay, n_ctrl, bound,
                                T, meas, res, est0, M, tau_eq, out)
     ok = out[:, :, 1] >= 0

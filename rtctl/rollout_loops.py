@@ -51,6 +51,7 @@ ESTIMATOR_WARM = 2   # Kalman filter started on the true state (it has been watc
 ROLLOUT_SOURCE = '''
 from rtctl.cycle_estimator import HAVE as EST_HAVE, HIST as EST_HIST, O_HIST as EST_O_HIST, O_XCTL as EST_O_XCTL
 from rtctl.cycle_estimator import O_XM as EST_O_XM, O_Y as EST_O_Y, fold as est_fold, predict_to as est_predict_to
+from rtctl.cycle_estimator import settle as est_settle
 ''' + _OUTCOME_LINES + '''
 ''' + _COL_LINES + '''
 
@@ -106,10 +107,14 @@ def _controller_view(k, x, buf, meas_on, res, delay, est, mats, ring):
             est[o_y + i] = ring[js, i]
         first = est[EST_HAVE] == 0.0
         est_fold(est, mats, j)
-        if first and meas_on == 2:
-            o_xm = int(est[EST_O_XM])
-            for i in range(N):
-                est[o_xm + N + i] = ring[js, N + i]
+        if first:
+            # the filter had been running at rest (the push is one it has not seen: it must
+            # find it in the innovations), or had watched the motion (meas_on 2)
+            est_settle(est)
+            if meas_on == 2:
+                o_xm = int(est[EST_O_XM])
+                for i in range(N):
+                    est[o_xm + N + i] = ring[js, N + i]
     if est_predict_to(est, mats, k, False) < 0:
         return False
     o_c = int(est[EST_O_XCTL])

@@ -78,7 +78,9 @@ def test_a_rotary_rig_is_caught_balanced_and_rides_an_impulse(tmp_path, plant, s
     assert (log["mode"] == 3).any()  # caught: RUNNING
     unactuated = truth["sync_x"][:, 1]
     assert float(np.max(np.abs(unactuated[_window(truth, 3.0, 5.0)]))) < 0.02   # balanced
-    assert float(np.max(np.abs(unactuated[_window(truth, 5.0, 6.0)]))) > 0.02   # the impulse hit
+    # the impulse hit (the rate jumped) and the estimator found it in its innovations
+    assert float(np.max(np.abs(truth["sync_x"][_window(truth, 5.0, 6.0), 3]))) > 0.5 * impulse
+    assert summary["counters"]["estimator_pushes"] >= 1
     assert float(np.max(np.abs(unactuated[_window(truth, 8.5, 10.0)]))) < 0.05  # and it recovered
     assert float(np.max(np.abs(log["force_cmd"]))) <= 16.5
 

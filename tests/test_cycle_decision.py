@@ -199,13 +199,16 @@ def test_a_rehearsal_runs_the_whole_decision_and_changes_nothing_the_loop_sees()
 
 def test_a_pendulum_held_still_by_hand_is_caught_and_the_kalman_filter_starts_there():
     """Held at 33 counts (0.101 rad) for two seconds, the model says it must fall: the
-    Kalman estimate alone drifts out of the 0.12 rad catch window. The catch is judged on
-    the model-free estimate, and the filter starts from it."""
+    Kalman estimate alone believes the pendulum is falling (before the push detection it
+    drifted to 0.138 rad, out of the 0.12 rad catch window; with it, it is pushed back
+    again and again and still sees a falling rate). The catch is judged on the model-free
+    estimate, and the filter starts from it."""
     loop = _loop()
     for k in range(1000):  # ARMED at 500 Hz: 2 s held
         _prepare(loop, Mode.ARMED, k)
         loop.decision.offer_values(sensor_values(_sensor(k, pend=33)))
-    assert loop.estimator.xm[1] > 0.12  # the model-based estimate left the window
+    # the model-based estimate does not describe a held pendulum: falling, and pushed back
+    assert loop.estimator.xm[1] > 0.104 and loop.estimator.xm[3] > 0.1 and loop.estimator.pushes >= 3
     assert abs(loop.xctl[1] - 33 * 2 * np.pi / 2048) < 1e-9 and loop.xctl[3] == 0.0  # what the loop sees
     _prepare(loop, Mode.CATCHING, 1000)
     loop.decision.offer_values(sensor_values(_sensor(1000, pend=33)))

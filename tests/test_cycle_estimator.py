@@ -7,7 +7,7 @@ import pytest
 
 import firmware_protocol as fp
 import plants
-from rtctl.cycle_estimator import CycleEstimator, history_length
+from rtctl.cycle_estimator import CycleEstimator, history_length, settle
 from rtctl.estimate import design_kalman
 
 DT = 1e-3
@@ -25,11 +25,24 @@ def _estimator(kf, use_kalman=True, history=16, encoders=()):
 
 class Reference:
     """The filter written out with numpy: predict with the force of each period, update
-    with a measurement when there is one, carry to the cycle asked for."""
+    with a measurement when there is one (the i-th update after the start with the
+    schedule's gain i, then the steady gain; a settled filter whose innovation passes the
+    push threshold on any coordinate starts the schedule again), carry to the cycle asked for."""
 
     def __init__(self, kf, forces):
         self.Ad, self.Bd, self.L, self.tau_eq = kf.Ad, kf.Bd, kf.L, kf.tau_eq
+        self.schedule, self.push = kf.schedule, kf.push
         self.forces = forces
+        self.pushes = 0
+
+    def gain(self, at, innovation):
+        """(gain, next index) of the update number ``at`` since the schedule last started."""
+        if at >= len(self.schedule) and np.any((self.push > 0) & (np.abs(innovation) > self.push)):
+            at = 0
+            self.pushes += 1
+        if at < len(self.schedule):
+            return self.schedule[at], at + 1
+        return self.L, at
 
     def step(self, x, c):
         return self.Ad @ x + self.Bd @ (np.array([self.forces[c]]) - self.tau_eq)
@@ -38,11 +51,14 @@ class Reference:
         """x at the last measured cycle, every measured cycle folded in order."""
         first = measured_at[0]
         x = np.concatenate([ys[first], np.zeros(2)])
+        at = 0
+        self.pushes = 0
         for prev, j in zip(measured_at, measured_at[1:]):
             for c in range(prev, j - 1):
                 x = self.step(x, c)
             pred = self.step(x, j - 1)
-            x = pred + self.L @ (ys[j] - pred[:2])
+            gain, at = self.gain(at, ys[j] - pred[:2])
+            x = pred + gain @ (ys[j] - pred[:2])
         return x
 
     def carried(self, x, j, k):
@@ -52,8 +68,10 @@ class Reference:
 
 
 def test_folding_every_sensor_in_its_cycle_is_the_written_out_filter(kf):
+    """Through the gain schedule, the steady gain after it, and the pushes that restart it
+    (the random walk here moves far more than the model predicts)."""
     rng = np.random.default_rng(3)
-    steps = 300
+    steps = 400
     ys = np.cumsum(rng.normal(0, 1e-3, (steps, 2)), axis=0)
     forces = rng.normal(0, 2.0, steps)
     ref = Reference(kf, forces)
@@ -68,6 +86,7 @@ def test_folding_every_sensor_in_its_cycle_is_the_written_out_filter(kf):
         np.testing.assert_array_equal(est.xctl, est.xm)
         est.record_force(k, forces[k])
     assert np.any(est.xm[2:] != 0.0)
+    assert est.pushes == ref.pushes > 0
 
 
 @pytest.mark.parametrize("delay", [1, 3])
@@ -190,3 +209,51 @@ def test_counts_unwrap_and_scale_like_the_python_unwrapper(kf):
             np.testing.assert_array_equal(fast.xm[:2], fast.y)  # restarted there, at rest
             np.testing.assert_array_equal(fast.xm[2:], 0.0)
     assert cart_u.value == true[-1, 0] - true[0, 0] + wire[0, 0]
+
+
+def _quantised(kf, q):
+    return kf.resolution * np.floor(q / kf.resolution + 0.5)
+
+
+def _track_a_push(kf, speed, steps=60):
+    """A settled filter at rest; the pendulum is pushed to ``speed`` rad/s at cycle 0 and
+    moves as the model says from there (no force). The velocity error at the end."""
+    est = _estimator(kf)
+    x = np.zeros(4)
+    est.y[:] = 0.0
+    est.fold_y(-1)
+    settle(est.state)  # the filter has been running at rest
+    x[3] = speed
+    for k in range(steps):
+        est.y[:] = _quantised(kf, x[:2])
+        est.fold_y(k)
+        est.record_force(k, 0.0)
+        x = kf.Ad @ x + kf.Bd @ (np.zeros(1) - kf.tau_eq)
+    return abs(est.xm[3] - x[3]), est.pushes
+
+
+def test_a_push_the_filter_did_not_see_is_found_and_its_velocity_relearned_in_tens_of_ms():
+    """The steady gain of a quiet filter takes ~130 ms for the velocities; after a push it
+    finds in the innovations the schedule re-learns one within 60 ms."""
+    plant, res = plants.get("cartpole"), np.array([1 / 51200, 2 * np.pi / 2048])
+    with_push = design_kalman(plant, DT, res, accel_noise=0.03)
+    without = design_kalman(plant, DT, res, accel_noise=0.03, push_counts=0.0)
+    error, pushes = _track_a_push(with_push, 1.0)
+    slow_error, slow_pushes = _track_a_push(without, 1.0)
+    assert pushes == 1 and slow_pushes == 0
+    assert error < 0.1 < 0.3 < slow_error
+
+
+def test_at_rest_within_a_count_no_push_is_seen(kf):
+    """A limit cycle of a count on the pendulum and a few on the cart, for 5 s: the quiet
+    steady filter all along."""
+    est = _estimator(kf)
+    est.y[:] = 0.0
+    est.fold_y(0)
+    for k in range(1, 5000):
+        t = k * DT
+        q = np.array([4 * kf.resolution[0] * np.sin(2 * np.pi * 1.3 * t), 0.9 * kf.resolution[1] * np.sin(2 * np.pi * t)])
+        est.y[:] = _quantised(kf, q)
+        est.fold_y(k)
+        est.record_force(k, 0.0)
+    assert est.pushes == 0

@@ -9,7 +9,7 @@ import pytest
 
 import plants
 from rtctl.config import config_from_mapping
-from rtctl.cycle_estimator import CycleEstimator, history_length
+from rtctl.cycle_estimator import CycleEstimator, history_length, settle
 from rtctl.estimate import design_kalman
 from rtctl.gains import load_controller
 from rtctl.kernel import load_kernel
@@ -47,6 +47,8 @@ def test_the_simulated_controller_sees_exactly_the_loops_estimate(delay):
             counts = [int(np.floor(states[j, ch.coordinate] / ch.per_count + 0.5)) + ch.offset
                       for ch in (rig.actuated, rig.unactuated)]
             assert loop_estimator.fold_counts(_wire(counts[0]), _wire(counts[1]), j)
+            if j == 0:
+                settle(loop_estimator.state)  # the simulation's filter had been running (an unseen push)
             assert loop_estimator.predict_to(k) == delay
             np.testing.assert_array_equal(loop_estimator.xctl, seen[k], err_msg=f"step {k}")
             compared += 1

@@ -125,17 +125,16 @@ class Certified:
 
 def certify_level(kernel: Kernel, chain_buf: np.ndarray, P: np.ndarray, scenario: Scenario, *,
                   rho_hi: float, iters: int = 8, count: int = 48, seed: int = 0,
-                  tol: np.ndarray | None = None, filter_gain: np.ndarray | None = None) -> Certified:
+                  tol: np.ndarray | None = None) -> Certified:
     """Largest rho (bisection, starting from rho_hi) with every sample of {V <= rho} brought
     to the equilibrium by the controller in ``chain_buf``."""
     spec = spec_of(scenario, internal_hz=min(scenario.internal_hz, 2000.0))
     tols = None if tol is None else np.asarray(tol)[None, :]
-    gains = None if filter_gain is None else np.asarray(filter_gain)[None, :, :]
 
     def ok(rho: float) -> bool:
         X = ellipsoid_samples(P, rho, count, seed)
         X = X[np.all(np.abs(X) <= scenario.state_bound, axis=1)] if np.isfinite(scenario.state_bound).any() else X
-        out = batch_runs(kernel, chain_buf, X, spec, tols=tols, filter_gains=gains)[0]
+        out = batch_runs(kernel, chain_buf, X, spec, tols=tols)[0]
         return bool(np.all(out[:, COL_OUTCOME] == OUTCOME_CONVERGED))
 
     lo, hi = 0.0, float(rho_hi)

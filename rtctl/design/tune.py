@@ -534,8 +534,8 @@ class Evaluator:
     def _kalman(self, accel: float | None):
         sc = self.config.objective.scenario
         if sc.estimator is None:
-            return np.zeros((self.nx, self.plant.n))
-        return kalman_for(self.plant, sc, accel).L
+            return None
+        return kalman_for(self.plant, sc, accel)
 
     def evaluate(self, thetas: np.ndarray) -> list[Evaluation]:
         """Figures of each row of thetas (one compiled batch per pass)."""
@@ -552,12 +552,13 @@ class Evaluator:
             return results  # type: ignore[return-value]
         obj, sc = self.config.objective, self.config.objective.scenario
         bufs = np.stack([self.kernel.new_buffer(cands[i].gains, input_limit=self.config.input_limit) for i in live])
-        Ls = np.stack([self._kalman(cands[i].accel_noise) for i in live])
+        filters = [self._kalman(cands[i].accel_noise) for i in live]
+        Ls = None if any(f is None for f in filters) else filters
         # pass 1 (digital): the floor, the residual motion at rest from 3 counts off, and the RMS input there
         tols = np.tile(sc.tol, (len(live), 1))
         rms = np.zeros(len(live))
         if self.floor_x0 is not None:
-            first = batch_runs(self.kernel, bufs, self.floor_x0[None, :], self.spec, filter_gains=Ls)[:, 0]
+            first = batch_runs(self.kernel, bufs, self.floor_x0[None, :], self.spec, filters=Ls)[:, 0]
             self.runs += len(live)
             for b in range(len(live)):
                 row = first[b]
@@ -566,10 +567,10 @@ class Evaluator:
                 if math.isfinite(rms[b]) and floor_within_caps(floor):
                     tols[b] = np.maximum(sc.tol, FLOOR_MARGIN * floor)
         # the probe, judged against each candidate's own floor
-        probe = batch_runs(self.kernel, bufs, obj.probe[None, :], self.spec, tols=tols, filter_gains=Ls)[:, 0]
+        probe = batch_runs(self.kernel, bufs, obj.probe[None, :], self.spec, tols=tols, filters=Ls)[:, 0]
         self.runs += len(live)
         if obj.kind == "region":
-            out = batch_runs(self.kernel, bufs, self.grid, self.spec, tols=tols, filter_gains=Ls)
+            out = batch_runs(self.kernel, bufs, self.grid, self.spec, tols=tols, filters=Ls)
             self.runs += out.shape[0] * out.shape[1]
             ok = out[:, :, COL_OUTCOME] == OUTCOME_CONVERGED
             scores = (ok * self.weights).sum(axis=1) / self.weights.sum()
@@ -577,7 +578,7 @@ class Evaluator:
             # the walk of the certificate: the largest scale with every smaller one recovered
             scales = obj.walk_scales()
             out = batch_runs(self.kernel, bufs, np.outer(scales, obj.direction), self.spec, tols=tols,
-                             filter_gains=Ls)
+                             filters=Ls)
             self.runs += out.shape[0] * out.shape[1]
             ok = out[:, :, COL_OUTCOME] == OUTCOME_CONVERGED
             first_bad = np.where(ok.all(axis=1), len(scales), np.argmin(ok, axis=1))
