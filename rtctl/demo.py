@@ -379,7 +379,7 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
 
     exp = EXPERIMENTS[plant]
     controllers = list(CONTROLLERS) if controller == "both" else [controller]
-    out = Path(out)
+    out = Path(out).resolve()  # the processes' configs name absolute paths
     out.mkdir(parents=True, exist_ok=True)
     plan = machine_plan()
     _say(f"{plant}: {exp.book}")

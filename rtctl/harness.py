@@ -56,7 +56,8 @@ class RigProcess:
 
     def __init__(self, workdir: Path, doc: dict[str, Any], *, duration_s: float, netns: bool = False,
                  preexec: Callable[[], None] | None = None, name: str = "hil") -> None:
-        self.workdir = workdir
+        # absolute: the rig reads its config's paths relative to the config file
+        self.workdir = workdir = Path(workdir).resolve()
         self.truth_path = workdir / f"{name}-truth.npz"
         self.summary_path = workdir / f"{name}-summary.json"
         doc = {**doc, "output": {**doc.get("output", {}), "truth": str(self.truth_path),
@@ -190,7 +191,11 @@ class DaemonProcess:
 
 def daemon_config(workdir: Path, info: dict[str, Any], sections: dict[str, dict[str, Any]],
                   name: str = "rig") -> Path:
-    """A rig config for the daemon against the rig of ``info``, with ``sections`` merged in."""
+    """A rig config for the daemon against the rig of ``info``, with ``sections`` merged in.
+    Its paths are absolute: the daemon resolves relative ones against the config file's
+    directory, which is ``workdir`` itself (``demo-out/x/rig.sock`` would become
+    ``demo-out/x/demo-out/x/rig.sock``)."""
+    workdir = Path(workdir).resolve()
     doc: dict[str, dict[str, Any]] = {
         "transport": transport_section(info), "telemetry": {"path": str(workdir / f"{name}-runs")},
         "daemon": {"socket": str(workdir / f"{name}.sock")},
