@@ -57,7 +57,7 @@ class KalmanDesign:
 # tuned for little force at rest is slow (0.09 1/s^2 on the cart-pole: 133 ms for the
 # velocities), and a push it has not seen meets a filter that believes the pendulum is at
 # rest: the digital region lost a third of what exact states recover that way.
-PUSH_COUNTS = 2.0            # an innovation beyond this many counts on any encoder is a push
+PUSH_COUNTS = 2.0            # an innovation beyond this many counts on an unactuated encoder is a push
 RESTART_VELOCITY_SIGMA = 2.0  # what the filter assumes it knows of a velocity then (units/s)
 SCHEDULE_SECONDS = 0.25       # how long the time-varying gains run before the steady one
 
@@ -92,8 +92,8 @@ def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
     Beside the steady gain, the Kalman gains of the first ``SCHEDULE_SECONDS`` after the
     filter knows the positions to a count and the velocities only to
     ``RESTART_VELOCITY_SIGMA``: what it runs after a restart (arming) and after a push, an
-    innovation beyond ``push_counts`` counts on any encoder (0: never; exact sensors are
-    never pushed). The filter then re-learns the velocities in tens of milliseconds
+    innovation beyond ``push_counts`` counts on an unactuated coordinate's encoder (0:
+    never; exact sensors are never pushed). The filter then re-learns the velocities in tens of milliseconds
     instead of the steady gain's hundreds, and at rest, where innovations stay within a
     count, it is the quiet steady filter.
 
@@ -103,7 +103,7 @@ def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
     """
     values = tuple(plant.param_vector() if params is None else params)
     res = tuple(float(r) for r in np.asarray(resolution, dtype=float))
-    key = codegen.cache_key("kalman-scheduled", plant.name, plant.source_fingerprint(), values, float(dt), res,
+    key = codegen.cache_key("kalman-scheduled-unactuated", plant.name, plant.source_fingerprint(), values, float(dt), res,
                             float(accel_noise), float(push_counts), RESTART_VELOCITY_SIGMA, SCHEDULE_SECONDS)
     path = codegen.cache_dir() / f"rtctl_kalman_{key}.npz"
     try:
@@ -148,7 +148,14 @@ def _design_kalman(plant: Plant, dt: float, resolution: np.ndarray, accel_noise:
         Lk = Pm @ C.T @ np.linalg.inv(C @ Pm @ C.T + Rv)
         schedule[k] = Lk
         Pk = (np.eye(2 * n) - Lk @ C) @ Pm
-    push = np.where(res > 0.0, float(push_counts) * res, 0.0)
+    # pushes are looked for on the unactuated coordinates, where a disturbance shows and the
+    # estimate is slowest; on an actuated one the model's own misses (friction, the motor,
+    # the moment a force lands) pass a few counts of a fine encoder in normal motion: on the
+    # HIL cart (0.02 mm a count) they restarted the schedule 26 times in a demo run, each a
+    # force spike to the limit
+    push = np.zeros(n)
+    for i in plant.unactuated_index:
+        push[i] = float(push_counts) * res[i] if res[i] > 0.0 else 0.0
     return KalmanDesign(Ad=Ad, Bd=Bd, L=L, tau_eq=lin.tau_eq.copy(), resolution=res, dt=dt, schedule=schedule,
                         push=push)
 
