@@ -114,13 +114,26 @@ class EncoderSection:
     pend_sign: int = _key(1, choices=(1, -1), doc="-1 if the pendulum encoder counts clockwise")
 
 
+DEFAULT_ACCEL_NOISE = 0.03  # the Kalman filter's, for a controller file that names none (the book's gains)
+
+
 @dataclass(frozen=True)
 class EstimatorSection:
     kind: str = _key("kalman", choices=("kalman", "difference"), doc="what the law sees: the Kalman filter, or "
                                                                      "filtered differences of the counts")
-    accel_noise: float = _key(0.03, lo=1e-4, hi=1e4, unit="units/s^2", doc="Kalman process noise: larger trusts the "
-                                                                           "encoders more")
+    accel_noise: float = _key(0.0, lo=0.0, hi=1e4, unit="units/s^2",
+                              doc="Kalman process noise: larger trusts the encoders more; 0: the controller "
+                                  "file's own [estimator] (what its certificate was computed with), else "
+                                  f"{DEFAULT_ACCEL_NOISE:g}")
     difference_filter_ms: float = _key(10.0, lo=0.0, hi=1000.0, unit="ms", doc="kind = difference: the velocity filter")
+
+
+def accel_noise_for(cfg: "RigConfig", controller_accel: float | None) -> float:
+    """The acceleration noise the loop's Kalman filter runs with: the configuration's when
+    it names one, else the controller file's, else the default."""
+    if cfg.estimator.accel_noise > 0.0:
+        return float(cfg.estimator.accel_noise)
+    return float(controller_accel) if controller_accel else DEFAULT_ACCEL_NOISE
 
 
 @dataclass(frozen=True)

@@ -27,8 +27,8 @@ A controller file (written by ``rtctl tune``, or by hand)::
     [lqr]                   # for kind = "lqr": tau = tau_eq - K (x - x_ref)
     K = [[...]]             # m rows of 2n values (state order: q then p)
 
-    [estimator]             # optional: the Kalman filter the design assumed (the rig's
-    accel_noise = 0.03      # estimator.accel_noise should match it; informative for the runtime)
+    [estimator]             # optional: the Kalman filter the design assumed; the runtime
+    accel_noise = 0.03      # runs it unless the rig configuration sets estimator.accel_noise
 
     [certificate]           # what rtctl tune found; informative, not read back
 

@@ -26,7 +26,7 @@ import numpy as np
 import firmware_protocol as fp
 import plants
 
-from .config import RigConfig
+from .config import RigConfig, accel_noise_for
 from .cycle_decision import (AGE, CAUGHT, DECIDED, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND,
                              LAST_STATE, LAST_TIME, LATE, SEND, STALE, TRIP, TRIPPED, CycleDecision)
 from .cycle_estimator import CycleEstimator, history_length
@@ -123,7 +123,8 @@ class ControlLoop:
         n = self.plant.n
         self.n = n
         resolution = np.array(rig.resolution)
-        kf = design_kalman(self.plant, cfg.dt, resolution, accel_noise=cfg.estimator.accel_noise)
+        self.accel_noise = accel_noise_for(cfg, getattr(gains, "accel_noise", None))
+        kf = design_kalman(self.plant, cfg.dt, resolution, accel_noise=self.accel_noise)
         tau_f = cfg.estimator.difference_filter_ms * 1e-3
         self.delay = cfg.loop.sensor_delay_cycles
         # The oldest SENSOR worth acting on: the one the loop waits for, and the cycles the

@@ -25,10 +25,10 @@ def _wire(count: int) -> int:
 
 @pytest.mark.parametrize("delay", [1, 3])
 def test_the_simulated_controller_sees_exactly_the_loops_estimate(delay):
-    cfg = config_from_mapping({"loop": {"sensor_delay_cycles": delay}})
+    cfg = config_from_mapping({"loop": {"sensor_delay_cycles": delay}, "estimator": {"accel_noise": 0.03}})
     rig = rig_model(cfg)
     plant = plants.get("cartpole")
-    kf = design_kalman(plant, cfg.dt, np.array(rig.resolution), accel_noise=cfg.estimator.accel_noise)
+    kf = design_kalman(plant, cfg.dt, np.array(rig.resolution), accel_noise=0.03)
     kind, gains = load_controller("tuned", plant)
     kernel = load_kernel(plant, kind=kind)
     buf = kernel.new_buffer(gains, input_limit=(rig.input_limit,))

@@ -82,10 +82,10 @@ def exact_scenario(plant: Plant, duration_s: float | None = None) -> Scenario:
 
 
 def rig_accel_noise() -> float:
-    """The rig's default Kalman acceleration noise (the runtime configuration's default)."""
-    from ..config import EstimatorSection
+    """The rig's default Kalman acceleration noise (for a controller file that names none)."""
+    from ..config import DEFAULT_ACCEL_NOISE
 
-    return float(EstimatorSection().accel_noise)
+    return float(DEFAULT_ACCEL_NOISE)
 
 
 @functools.lru_cache(maxsize=512)

@@ -457,7 +457,7 @@ def format_certificate(cert: dict[str, Any]) -> str:
         lines.append(f"zero dynamics    {eigs(cert['zero_dynamics_eigs'])}")
     if cert.get("estimator"):
         lines.append(f"estimator        Kalman filter, acceleration noise {cert['estimator']['accel_noise']:.3g} "
-                     f"(set estimator.accel_noise in the rig configuration to match)")
+                     f"(the runtime runs it unless the rig configuration sets estimator.accel_noise)")
     lines.append(f"closed loop      {eigs(cert['closed_loop_eigs'])}")
     pm = cert.get("psi_margin")
     if pm:
