@@ -237,3 +237,36 @@ def test_a_residual_motion_over_the_caps_is_not_a_floor():
     judged, floor = judged_scenario(kernel, buf, fixed)
     assert floor is not None and not floor_within_caps(floor)
     np.testing.assert_array_equal(judged.tol, fixed.tol)
+
+
+@pytest.mark.parametrize("name", ["cartpole", "crane"])
+def test_the_peers_best_seeds_the_law_at_the_peers_own_linear_closed_loop(name):
+    """The law is searched on the peer's weights; the peer's best point, mapped into the
+    law's coordinates (no integral action, no saturation), is the LQR's closed loop, and
+    the law's search evaluates it in its first population."""
+    from rtctl.design.tune import LqrFamily, WeightedLawFamily, law_start
+
+    plant = plants.get(name)
+    dt = 1e-3
+    peer_family = LqrFamily(plant, plant.input_limit, dt, digital=True)
+    law_family = WeightedLawFamily(plant, plant.input_limit, dt, law_start(plant, plant.input_limit, dt),
+                                   digital=True)
+    rng = np.random.default_rng(0)
+    matched = 0
+    for _ in range(30):  # weights about Bryson's: where the law's pole split is realisable, the LQR's loop
+        theta = peer_family.start() + rng.normal(0.0, 1.0, len(peer_family.start()))
+        lqr, law = peer_family.candidate(theta), law_family.candidate(law_family.from_peer(theta))
+        if law.gains is None:
+            continue  # (z1, z2)'s pair not realisable by c1, c2: refused, never a wrong controller
+        assert law.gains.lam == 0.0 and not law.gains.sat and law.accel_noise == lqr.accel_noise
+        def ordered(poles):
+            return sorted(poles, key=lambda z: (round(z.real, 6), round(z.imag, 6)))
+
+        np.testing.assert_allclose(ordered(law.poles), ordered(lqr.poles), rtol=1e-6, atol=1e-9)
+        matched += 1
+    assert matched >= 3
+
+    config = small_config(plant, 1, budget=30)
+    peer = tune_lqr(plant, config)
+    seeded = tune(plant, config, peer=peer)
+    assert peer.theta is not None and seeded.evaluations == peer.evaluations

@@ -281,18 +281,21 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
         limit_grid, limit_summary = compute_limit(plan, progress)
     designs: list[tuple[str, str, Any, dict]] = []  # (label, kind, gains, search note)
     if searchable or request.lqr:
+        peer = None
         if request.lqr or request.peer:
-            r = tune_lqr(plant, config, progress, accel0=rig_accel_noise())
+            r = peer = tune_lqr(plant, config, progress, accel0=rig_accel_noise())
             designs.append(("LQR", "lqr", _with_accel(r),
                             _search_note(r, request, "differential evolution over log diag(Q) of a discrete LQR"
                                          + (" and the Kalman filter's acceleration noise"
                                             if plan.objective.scenario.estimator is not None else ""))))
         if not request.lqr:
-            r = tune(plant, config, progress, accel0=rig_accel_noise())
+            r = tune(plant, config, progress, accel0=rig_accel_noise(), peer=peer)
             note = _search_note(r, request, "differential evolution on the LQR peer's weights (the law's "
                                 "linearisation placed on the LQR(Q)'s poles) with the law's own lambda and "
                                 "saturation" + (" and the Kalman filter's acceleration noise"
-                                                if plan.objective.scenario.estimator is not None else ""))
+                                                if plan.objective.scenario.estimator is not None else "")
+                                + ("; its first population holds Bryson's weights and the peer's best"
+                                   if peer is not None and plant.n1 == 1 and plant.n2 == 1 else ""))
             gains = _with_accel(r)
             stages = request.stages or (MAX_AUTO_STAGES if plan.objective.kind == "book" else 1)
             if stages > 1 and (request.stages or r.score < request.chain_target):

@@ -316,6 +316,16 @@ class WeightedLawFamily(LawFamily):
             t.append(math.log(self._accel0))
         return np.array(t)
 
+    def from_peer(self, peer_theta: np.ndarray) -> np.ndarray:
+        """The point of this family with the LQR peer's weights (and filter), no integral
+        action and no saturation: the peer's linear closed loop (LqrFamily's coordinates)."""
+        t = list(peer_theta[:self._nq]) + [math.log(LAMBDA_OFF / math.e)]
+        if self.saturation:
+            t += [math.log(MAX_WIDTH)] * self.plant.n2
+        if self.digital:
+            t.append(float(peer_theta[-1]))
+        return np.array(t)
+
     def gains(self, theta: np.ndarray) -> Gains | None:
         p = self.plant
         try:
@@ -639,6 +649,7 @@ class TuneResult:
     population: int
     generations: int
     history: list[float] = field(default_factory=list)
+    theta: np.ndarray | None = None  # the best point in the family's own coordinates
 
     @property
     def score(self) -> float:
@@ -649,8 +660,9 @@ Progress = Callable[[str, int, int, str], None]   # (phase, done, total, note)
 
 
 def search(kernel: Kernel, family: Family, config: TuneConfig, progress: Progress | None = None,
-           phase: str = "search") -> TuneResult:
-    """Differential evolution over the family on the objective, within the budget."""
+           phase: str = "search", seeds: tuple[np.ndarray, ...] = ()) -> TuneResult:
+    """Differential evolution over the family on the objective, within the budget;
+    ``seeds`` join the first population after the start (members 1, 2, ...)."""
     t0 = time.perf_counter()
     ev = Evaluator(kernel, family, config)
     bounds = family.bounds()
@@ -668,6 +680,8 @@ def search(kernel: Kernel, family: Family, config: TuneConfig, progress: Progres
         half = (hi[j] - lo[j]) / 6.0
         init[:, j] = np.clip(start[j] + (2.0 * u - 1.0) * half, lo[j], hi[j])
     init[0] = start
+    for i, seed in enumerate(seeds[:pop - 1]):
+        init[1 + i] = np.clip(seed, lo, hi)
     best = {"value": math.inf, "theta": start, "eval": None}
     first = {"theta": None, "eval": None}
     history: list[float] = []
@@ -704,7 +718,7 @@ def search(kernel: Kernel, family: Family, config: TuneConfig, progress: Progres
     return TuneResult(kind=family.kind, gains=cand.gains, accel_noise=cand.accel_noise, evaluation=best["eval"],
                       start=start_cand.gains, start_evaluation=first["eval"], evaluations=ev.evaluations,
                       runs=ev.runs, seconds=time.perf_counter() - t0, population=pop, generations=generations,
-                      history=history)
+                      history=history, theta=np.array(best["theta"]))
 
 
 # -- starts -------------------------------------------------------------------------------
@@ -807,17 +821,22 @@ def closed_loop_eigs(plant: Plant, gains: Gains) -> np.ndarray:
 
 
 def tune(plant: Plant, config: TuneConfig, progress: Progress | None = None, *, start: Gains | None = None,
-         saturation: bool = True, accel0: float = 0.03) -> TuneResult:
-    """The law's search (from ``start`` or a pole-placement start)."""
+         saturation: bool = True, accel0: float = 0.03, peer: TuneResult | None = None) -> TuneResult:
+    """The law's search (from ``start`` or a pole-placement start). ``peer``: the LQR peer's
+    search, whose best weights (and filter) seed the law's first population where the law
+    is searched on the same weights: the law's family holds the LQR's linear closed loop
+    (lambda 0, no saturation) wherever the pole split is realisable, so the law's search
+    starts from where the peer's ended as well as from where the peer's began."""
     kernel = load_kernel(plant)
     sc = config.objective.scenario
     start = start or law_start(plant, config.input_limit, 1.0 / sc.rate_hz, seed=config.seed)
     digital = sc.estimator is not None
     if plant.n1 == 1 and plant.n2 == 1:
-        family: Family = WeightedLawFamily(plant, config.input_limit, 1.0 / sc.rate_hz, start, digital=digital,
-                                           saturation=saturation, accel0=accel0)
-    else:
-        family = LawFamily(plant, start, digital=digital, saturation=saturation, accel0=accel0)
+        weighted = WeightedLawFamily(plant, config.input_limit, 1.0 / sc.rate_hz, start, digital=digital,
+                                     saturation=saturation, accel0=accel0)
+        seeds = () if peer is None or peer.theta is None else (weighted.from_peer(peer.theta),)
+        return search(kernel, weighted, config, progress, phase="search (law)", seeds=seeds)
+    family = LawFamily(plant, start, digital=digital, saturation=saturation, accel0=accel0)
     return search(kernel, family, config, progress, phase="search (law)")
 
 
