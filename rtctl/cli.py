@@ -220,7 +220,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
                           no_state_limits=args.no_state_limits, limit=not args.no_limit,
                           max_settle_s=args.max_settle, max_rms_input=args.max_rms_input,
                           max_slowest_pole=args.max_slowest_pole, max_offset=args.max_offset,
-                          max_peak_input=args.max_peak_input, stages=args.stages)
+                          max_peak_input=args.max_peak_input, stages=args.stages, reach=args.reach)
     progress = ProgressPrinter(sys.stderr, estimate=estimate_for(request))
     try:
         cert = run_tune(request, progress=progress)
@@ -605,6 +605,9 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--stages", type=int, choices=range(1, 5), metavar="N",
                       help="a chain of N laws (1-4; default: 1, and for the book objective up to 4 while the "
                            "chain falls short of the book's condition)")
+    tune.add_argument("--reach", action="store_true",
+                      help="region objective: put laws designed for the largest angle from rest in front of the "
+                           "law found (a chain; the law keeps its certified region), kept if it recovers more")
     tune.add_argument("--lqr", action="store_true", help="design only the LQR peer")
     tune.add_argument("--no-peer", action="store_true", help="design only the law (no LQR peer to compare with)")
     tune.add_argument("--no-limit", action="store_true", help="skip the physical limit (trajectory optimisation)")

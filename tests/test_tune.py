@@ -270,3 +270,28 @@ def test_the_peers_best_seeds_the_law_at_the_peers_own_linear_closed_loop(name):
     peer = tune_lqr(plant, config)
     seeded = tune(plant, config, peer=peer)
     assert peer.theta is not None and seeded.evaluations == peer.evaluations
+
+
+def test_reach_puts_the_axis_laws_in_front_only_when_the_chain_recovers_more():
+    """`rtctl tune --reach`: the law found keeps its certified region at the end of a chain
+    whose front is the axis objective's design; the composition is kept only when it
+    recovers more of the 2-D grid and reaches at least as far from rest, and the note
+    gives both sides' figures."""
+    from rtctl.design.run import TuneRequest, make_plan, reach_in_front
+    from rtctl.gains import ChainGains
+
+    plant = plants.get("cartpole")
+    request = TuneRequest(plant="cartpole", budget=24, limit=False, reach=True)
+    plan = make_plan(request)
+    _, shipped = load_controller("tuned", plant)
+    final = shipped.stages[-1].gains if isinstance(shipped, ChainGains) else shipped
+    gains, note = reach_in_front(plan, request, final)
+    fig = note["figures"]
+    better = (fig["chain"]["region_share"] > fig["law"]["region_share"]
+              and fig["chain"]["largest_from_rest"] >= fig["law"]["largest_from_rest"])
+    assert note["kept"] == better and note["law_rho"] > 0
+    if note["kept"]:
+        assert isinstance(gains, ChainGains) and gains.stages[-1].gains == final
+        assert gains.stages[-1].rho == pytest.approx(note["law_rho"])
+    else:
+        assert gains is final

@@ -103,6 +103,14 @@ def _walk(kernel, buf, direction: np.ndarray, scenario: Scenario, scales: np.nda
     return scale, settle, failure, float(scales[first])
 
 
+def largest_along_axis(kernel, buf, plant: Plant, scenario: Scenario) -> float:
+    """The largest initial value of the first unactuated coordinate alone recovered (every
+    smaller one too, refined by bisection): the certificate's ``largest_<q>0``."""
+    axis = np.zeros(2 * plant.n)
+    axis[plant.unactuated_index[0]] = 1.0
+    return _walk(kernel, buf, axis, scenario, AXIS_VALUES, refine=True)[0]
+
+
 def roa_estimate(plant: Plant, kind: str, gains, scenarios: list[Scenario],
                  input_limit: tuple[float, ...] | None) -> dict[str, Any]:
     """Largest recovered multiple of the book's initial condition, and the largest initial

@@ -61,6 +61,7 @@ class TuneRequest:
     max_peak_input: float | None = None
     stages: int | None = None       # a chain of this many stages (None: book objectives add stages in
     chain_target: float = 1.0       # front, up to 4, while the chain falls short of this multiple)
+    reach: bool = False             # region objective: laws designed for reach put in front of the law
 
 
 @dataclass
@@ -302,6 +303,8 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
                 gains, chain_note = design_chain(plan, config, r, request, progress, max_stages=stages)
                 gains = _with_accel_value(gains, r.accel_noise)
                 note["chain"] = chain_note
+            if request.reach and plan.objective.kind == "region" and isinstance(gains, Gains):
+                gains, note["reach"] = reach_in_front(plan, request, gains, progress)
             designs.append(("law", "backstepping", gains, note))
     else:
         designs.append(("law", "backstepping", Gains.book(plant),
@@ -393,6 +396,60 @@ def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: Tun
             break
     return best_gains, {"history": history, "stages": len(getattr(best_gains, "stages", ())) or 1,
                         "score": best_score}
+
+
+def reach_in_front(plan: Plan, request: TuneRequest, law: Gains,
+                   progress: Progress | None = None) -> tuple[Any, dict]:
+    """Sequential composition for the region objective: the law found (quiet at rest, fast
+    to settle, under the constraints) keeps the neighbourhood of the equilibrium it is
+    certified for, and in front of it go the laws of the axis objective (the largest angle
+    from rest, no constraints: they let the cart run and recentre it slowly), designed as
+    their own chain. The composition is kept only when it recovers more of the 2-D grid in
+    the scored scenario and reaches at least as far along the axis from rest; the note says
+    what it found either way."""
+    from ..kernel import load_kernel
+    from ..layout import MAX_STAGES
+    from .certificate import largest_along_axis, regions_2d
+    from .chain import certify_level, chain_of, region_matrix
+    from .lqr import default_state_scales
+    from .region import judged_scenario
+
+    t0 = time.perf_counter()
+    plant = plan.plant
+    axis_request = replace(request, objective="axis", stages=None, reach=False, out=None, peer_out=None)
+    axis_plan = make_plan(axis_request)
+    axis_config = _config(axis_plan, axis_request)
+    first = tune(plant, axis_config, progress, accel0=rig_accel_noise())
+    front, _ = design_chain(axis_plan, axis_config, first, axis_request, progress, max_stages=MAX_STAGES - 1)
+    front_stages = ([(st.gains, st.rho, np.asarray(st.P)) for st in front.stages] if hasattr(front, "stages")
+                    else [(front, math.inf, np.zeros((2 * plant.n, 2 * plant.n)))])[:MAX_STAGES - 1]
+    kernel = load_kernel(plant)
+    sc = plan.objective.scenario if law.accel_noise is None else scenario_for(plant, plan.objective.scenario,
+                                                                            law.accel_noise)
+    P = region_matrix(kernel, law, default_state_scales(plant))
+    alone = kernel.new_buffer(chain_of(kernel, [(law, math.inf, P)]), input_limit=plan.input_limit)
+    level = certify_level(kernel, alone, P, sc, rho_hi=1.0)
+    note: dict[str, Any] = {"method": "the axis objective's laws (their own chain) in front of the law, which "
+                                      "keeps its certified region V <= rho", "front_stages": len(front_stages),
+                            "law_rho": level.rho}
+    if level.rho <= 0:
+        note.update(kept=False, why="no sampled level of the law's region is certified")
+        return law, note
+    chain = replace(chain_of(kernel, front_stages + [(law, level.rho, P)]), accel_noise=law.accel_noise)
+    scored = next(s for s in plan.scenarios if (s.estimator is None) == (sc.estimator is None))
+    scored = scored if law.accel_noise is None else scenario_for(plant, scored, law.accel_noise)
+    figures = {}
+    for name, g in (("law", law), ("chain", chain)):
+        buf = kernel.new_buffer(g, input_limit=plan.input_limit)
+        judged, _ = judged_scenario(kernel, buf, scored)
+        share = regions_2d(plant, "backstepping", g, [judged], plan.input_limit, plan.grid)[judged.name]["share"] \
+            if plan.grid is not None else 0.0
+        reach = largest_along_axis(kernel, buf, plant, judged)
+        figures[name] = {"region_share": float(share), "largest_from_rest": float(reach)}
+    kept = (figures["chain"]["region_share"] > figures["law"]["region_share"]
+            and figures["chain"]["largest_from_rest"] >= figures["law"]["largest_from_rest"])
+    note.update(kept=kept, figures=figures, seconds=round(time.perf_counter() - t0, 1))
+    return (chain if kept else law), note
 
 
 def _public(cert: dict, drop: tuple[str, ...] = ()) -> dict:
