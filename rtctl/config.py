@@ -115,6 +115,7 @@ class EncoderSection:
 
 
 DEFAULT_ACCEL_NOISE = 0.03  # the Kalman filter's, for a controller file that names none (the book's gains)
+MIN_ACCEL_NOISE = 1e-4      # the smallest a configuration may set
 
 
 @dataclass(frozen=True)
@@ -254,6 +255,9 @@ def config_from_mapping(data: dict[str, Any]) -> RigConfig:
     if cfg.loop.pacing == "lockstep" and not bench_transport(cfg.transport):
         raise ConfigError("loop.pacing = 'lockstep' is for the lockstep HIL bench only (a pty, udp_multicast, "
                           "virtual or vcan transport): a real driver needs realtime pacing")
+    if 0.0 < cfg.estimator.accel_noise < MIN_ACCEL_NOISE:
+        raise ConfigError(f"estimator.accel_noise = {cfg.estimator.accel_noise!r}: 0 (the controller file's own) or "
+                          f"at least {MIN_ACCEL_NOISE:g} (below it the filter ignores its encoders)")
     cpus = os.cpu_count() or 1
     missing = [c for c in cfg.realtime.cpu_affinity if not 0 <= c < cpus]
     if missing:

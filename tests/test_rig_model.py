@@ -47,3 +47,21 @@ def test_a_set_point_names_the_actuated_coordinate_and_stays_inside_the_rail():
 def test_a_soft_limit_outside_the_plants_rail_is_refused():
     with pytest.raises(ConfigError, match="inside cartpole's travel limit"):
         rig_model(config_from_mapping({"safety": {"cart_soft_limit_m": 0.6}}))
+
+
+def test_the_loop_runs_the_controller_files_filter_unless_the_config_names_one():
+    """The certificate of a shipped controller is computed with its own [estimator]
+    accel_noise; the loop runs that one (the config's 0), a configured value instead, and
+    refuses a value so small the filter would ignore its encoders."""
+    from rtctl.config import ConfigError, DEFAULT_ACCEL_NOISE, accel_noise_for, config_from_mapping
+    from rtctl.gains import load_controller
+
+    import plants
+
+    _, gains = load_controller("tuned", plants.get("cartpole"))
+    assert gains.accel_noise and gains.accel_noise != DEFAULT_ACCEL_NOISE
+    assert accel_noise_for(config_from_mapping({}), gains.accel_noise) == gains.accel_noise
+    assert accel_noise_for(config_from_mapping({}), None) == DEFAULT_ACCEL_NOISE  # the book's gains name none
+    assert accel_noise_for(config_from_mapping({"estimator": {"accel_noise": 0.5}}), gains.accel_noise) == 0.5
+    with pytest.raises(ConfigError, match="estimator.accel_noise"):
+        config_from_mapping({"estimator": {"accel_noise": 1e-6}})
