@@ -84,7 +84,7 @@ def discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.
 def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
                   accel_noise: float = 0.1, params: list[float] | None = None,
                   push_counts: float = PUSH_COUNTS) -> KalmanDesign:
-    """Steady-state filter for encoders of the given resolution on every coordinate.
+    """The Kalman filter for encoders of the given resolution on every coordinate.
 
     ``accel_noise`` (1/s^2 units of the coordinate) is the standard deviation of
     the unmodelled acceleration per step: larger trusts the encoders more.
@@ -93,9 +93,9 @@ def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
     filter knows the positions to a count and the velocities only to
     ``RESTART_VELOCITY_SIGMA``: what it runs after a restart (arming) and after a push, an
     innovation beyond ``push_counts`` counts on an unactuated coordinate's encoder (0:
-    never; exact sensors are never pushed). The filter then re-learns the velocities in tens of milliseconds
-    instead of the steady gain's hundreds, and at rest, where innovations stay within a
-    count, it is the quiet steady filter.
+    never; exact sensors are never pushed). The filter then re-learns the velocities in
+    tens of milliseconds instead of the steady gain's hundreds, and at rest, where
+    innovations stay within a count, it is the quiet steady filter.
 
     The design is kept in the generated-code cache (keyed like the kernels, by the
     plants' source and every input here): the linearisation needs sympy and the
@@ -103,8 +103,9 @@ def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
     """
     values = tuple(plant.param_vector() if params is None else params)
     res = tuple(float(r) for r in np.asarray(resolution, dtype=float))
-    key = codegen.cache_key("kalman-scheduled-unactuated", plant.name, plant.source_fingerprint(), values, float(dt), res,
-                            float(accel_noise), float(push_counts), RESTART_VELOCITY_SIGMA, SCHEDULE_SECONDS)
+    key = codegen.cache_key("kalman-scheduled-unactuated", plant.name, plant.source_fingerprint(), values,
+                            float(dt), res, float(accel_noise), float(push_counts), RESTART_VELOCITY_SIGMA,
+                            SCHEDULE_SECONDS)
     path = codegen.cache_dir() / f"rtctl_kalman_{key}.npz"
     try:
         with np.load(path) as f:

@@ -252,7 +252,8 @@ def test_at_rest_within_a_count_no_push_is_seen(kf):
     est.fold_y(0)
     for k in range(1, 5000):
         t = k * DT
-        q = np.array([4 * kf.resolution[0] * np.sin(2 * np.pi * 1.3 * t), 0.9 * kf.resolution[1] * np.sin(2 * np.pi * t)])
+        q = np.array([4 * kf.resolution[0] * np.sin(2 * np.pi * 1.3 * t),
+                      0.9 * kf.resolution[1] * np.sin(2 * np.pi * t)])
         est.y[:] = _quantised(kf, q)
         est.fold_y(k)
         est.record_force(k, 0.0)

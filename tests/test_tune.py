@@ -295,3 +295,8 @@ def test_reach_puts_the_axis_laws_in_front_only_when_the_chain_recovers_more():
         assert gains.stages[-1].rho == pytest.approx(note["law_rho"])
     else:
         assert gains is final
+
+
+def test_reach_outside_the_region_objective_is_refused_with_why(capsys):
+    assert main(["tune", "crane", "--reach", "--no-limit"]) == 2
+    assert "--reach puts laws in front of a region design" in capsys.readouterr().err

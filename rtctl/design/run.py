@@ -268,6 +268,9 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
                 raise KeyError(f"{plant.name} has no state {k!r} for --box; states: {', '.join(plant.state_names)}")
             full[k] = abs(float(v))
         box = np.array([full[n] for n in plant.state_names])
+    if request.reach and plan.objective.kind != "region":
+        raise ValueError(f"--reach puts laws in front of a region design; {plant.name}'s objective here is "
+                         f"{plan.objective.kind!r} (use --objective region)")
     structure = analyse_structure(plant)
     config = _config(plan, request)
     from .tune import population_plan
@@ -419,7 +422,7 @@ def reach_in_front(plan: Plan, request: TuneRequest, law: Gains,
     axis_request = replace(request, objective="axis", stages=None, reach=False, out=None, peer_out=None)
     axis_plan = make_plan(axis_request)
     axis_config = _config(axis_plan, axis_request)
-    first = tune(plant, axis_config, progress, accel0=rig_accel_noise())
+    first = tune(plant, axis_config, progress, accel0=rig_accel_noise(), phase="search (reach: the axis law)")
     front, _ = design_chain(axis_plan, axis_config, first, axis_request, progress, max_stages=MAX_STAGES - 1)
     front_stages = ([(st.gains, st.rho, np.asarray(st.P)) for st in front.stages] if hasattr(front, "stages")
                     else [(front, math.inf, np.zeros((2 * plant.n, 2 * plant.n)))])[:MAX_STAGES - 1]

@@ -821,7 +821,8 @@ def closed_loop_eigs(plant: Plant, gains: Gains) -> np.ndarray:
 
 
 def tune(plant: Plant, config: TuneConfig, progress: Progress | None = None, *, start: Gains | None = None,
-         saturation: bool = True, accel0: float = 0.03, peer: TuneResult | None = None) -> TuneResult:
+         saturation: bool = True, accel0: float = 0.03, peer: TuneResult | None = None,
+         phase: str = "search (law)") -> TuneResult:
     """The law's search (from ``start`` or a pole-placement start). ``peer``: the LQR peer's
     search, whose best weights (and filter) seed the law's first population where the law
     is searched on the same weights: the law's family holds the LQR's linear closed loop
@@ -835,9 +836,9 @@ def tune(plant: Plant, config: TuneConfig, progress: Progress | None = None, *, 
         weighted = WeightedLawFamily(plant, config.input_limit, 1.0 / sc.rate_hz, start, digital=digital,
                                      saturation=saturation, accel0=accel0)
         seeds = () if peer is None or peer.theta is None else (weighted.from_peer(peer.theta),)
-        return search(kernel, weighted, config, progress, phase="search (law)", seeds=seeds)
+        return search(kernel, weighted, config, progress, phase=phase, seeds=seeds)
     family = LawFamily(plant, start, digital=digital, saturation=saturation, accel0=accel0)
-    return search(kernel, family, config, progress, phase="search (law)")
+    return search(kernel, family, config, progress, phase=phase)
 
 
 def tune_lqr(plant: Plant, config: TuneConfig, progress: Progress | None = None, accel0: float = 0.03) -> TuneResult:
