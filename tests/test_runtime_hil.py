@@ -307,7 +307,18 @@ def test_a_flood_of_control_connections_does_not_disturb_the_loop(tmp_path):
             thread.start()
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as big:
             big.settimeout(10.0)
-            big.connect(sock)
+            # under the flood the listen backlog can be full: a Unix socket with a timeout is
+            # non-blocking, and its connect is then refused (EAGAIN) instead of waiting; the
+            # OS refusing a connection of a flood is not the daemon's failure, so try again
+            deadline = time.monotonic() + 10.0
+            while True:
+                try:
+                    big.connect(sock)
+                    break
+                except BlockingIOError:
+                    if time.monotonic() > deadline:
+                        raise
+                    time.sleep(0.01)
             try:
                 big.sendall(b"x" * (10 << 20) + b"\n")
             except OSError:
