@@ -302,33 +302,37 @@ def test_a_flood_of_control_connections_does_not_disturb_the_loop(tmp_path):
                 idle.append(s)
             except OSError:
                 s.close()
-        threads = [threading.Thread(target=client) for _ in range(8)]
+        # daemon threads, stopped in finally: a failure here must not leave them flooding
+        # (non-daemon ones kept a failed run's pytest alive, and the machine busy, for good)
+        threads = [threading.Thread(target=client, daemon=True) for _ in range(8)]
         for thread in threads:
             thread.start()
-        with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as big:
-            big.settimeout(10.0)
-            # under the flood the listen backlog can be full: a Unix socket with a timeout is
-            # non-blocking, and its connect is then refused (EAGAIN) instead of waiting; the
-            # OS refusing a connection of a flood is not the daemon's failure, so try again
-            deadline = time.monotonic() + 10.0
-            while True:
+        try:
+            with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as big:
+                big.settimeout(10.0)
+                # under the flood the listen backlog can be full: a Unix socket with a timeout
+                # is non-blocking, and its connect is then refused (EAGAIN) instead of waiting;
+                # the OS refusing a connection of a flood is not the daemon's failure: again
+                deadline = time.monotonic() + 10.0
+                while True:
+                    try:
+                        big.connect(sock)
+                        break
+                    except BlockingIOError:
+                        if time.monotonic() > deadline:
+                            raise
+                        time.sleep(0.01)
                 try:
-                    big.connect(sock)
-                    break
-                except BlockingIOError:
-                    if time.monotonic() > deadline:
-                        raise
-                    time.sleep(0.01)
-            try:
-                big.sendall(b"x" * (10 << 20) + b"\n")
-            except OSError:
-                pass  # the daemon closed it after the limit: that is the point
-        time.sleep(3.0)
-        stop.set()
-        for thread in threads:
-            thread.join()
-        for s in idle:
-            s.close()
+                    big.sendall(b"x" * (10 << 20) + b"\n")
+                except OSError:
+                    pass  # the daemon closed it after the limit: that is the point
+            time.sleep(3.0)
+        finally:
+            stop.set()
+            for thread in threads:
+                thread.join()
+            for s in idle:
+                s.close()
         after = cycling_for(sock, begun + 4000)
         daemon.signal()
         rc, _, stderr = daemon.wait()
