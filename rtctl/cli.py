@@ -393,7 +393,11 @@ def _cmd_ctl(args: argparse.Namespace) -> int:
         print(f"rtctl: refused: {reply.get('error', 'no reason given')}", file=sys.stderr)
         return EXIT_REFUSED
     if not args.json:
-        print(_format_status(reply) if args.command == "status" else f"ok: {args.command}; mode {reply.get('mode')}")
+        try:
+            print(_format_status(reply) if args.command == "status" else f"ok: {args.command}; mode {reply.get('mode')}",
+                  flush=True)
+        except BrokenPipeError:  # `rtctl ctl status | head -3`: the reader has what it wanted
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
     return 0
 
 

@@ -1,6 +1,7 @@
 """The command line as a user meets it."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -79,3 +80,38 @@ def test_gains_file_is_used(tmp_path, capsys):
 def test_console_script_runs():
     out = subprocess.run([sys.executable, "-m", "rtctl.cli", "sim", "--list"], capture_output=True, text=True)
     assert out.returncode == 0 and "cartpole" in out.stdout
+
+
+def test_ctl_status_into_a_closed_pipe_prints_no_traceback(tmp_path):
+    """`rtctl ctl status | head -3`: the reader closes the pipe early; no BrokenPipeError."""
+    import socket as socketlib
+    import subprocess
+    import sys
+    import threading
+
+    path = tmp_path / "fake.sock"
+    server = socketlib.socket(socketlib.AF_UNIX, socketlib.SOCK_STREAM)
+    server.bind(str(path))
+    server.listen(1)
+    reply = json.dumps({"ok": True, "mode": "IDLE", "cycle": 0, "plant": "cartpole", "controller": "x",
+                        "driver": {"state": "IDLE", "state_age_s": 0.1, "faults": []}, "fault": None,
+                        "reference_m": 0.0, "counters": {k: 0 for k in (
+                            "cycles", "sensors_missing", "sensors_late", "sensors_stale", "crc_errors",
+                            "malformed_frames", "overruns")}, "events": ["e"] * 2000}) + "\n"
+
+    def serve():
+        conn, _ = server.accept()
+        conn.recv(4096)
+        conn.sendall(reply.encode())
+        conn.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    read_end, write_end = os.pipe()
+    proc = subprocess.Popen([sys.executable, "-m", "rtctl.cli", "ctl", "--socket", str(path), "status"],
+                            stdout=write_end, stderr=subprocess.PIPE)
+    os.close(write_end)
+    os.close(read_end)  # the reader is gone before the reply is printed (head has what it wanted)
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=30) == 0
+    assert "Traceback" not in err and "BrokenPipe" not in err
+    server.close()
