@@ -32,8 +32,8 @@ import numpy as np
 
 import plants
 
-from .gains import Gains
-from .kernel import Kernel, load_kernel
+from .controller.gains import Gains
+from .controller.kernel import Kernel, load_kernel
 
 
 def _ns_per_call(fn: Callable[[], Any], calls: int, repeats: int) -> float:
@@ -50,7 +50,7 @@ def lambdify_law(kernel: Kernel) -> Callable[[np.ndarray], np.ndarray]:
     """The baseline: the same law as a sympy-lambdify numpy function of the buffer."""
     import sympy as sp
 
-    from .design.backstepping import derive_law
+    from .controller.backstepping import derive_law
 
     plant = kernel.plant
     law = derive_law(plant)
@@ -158,7 +158,7 @@ def _ready_seconds(name: str, env: dict[str, str]) -> float:
     """A fresh process importing and calling the cached kernel once (what a daemon start waits for)."""
     code = (
         "import time; t0 = time.perf_counter()\n"
-        "import plants; from rtctl.kernel import load_kernel; from rtctl.gains import Gains\n"
+        "import plants; from rtctl.controller.kernel import load_kernel; from rtctl.controller.gains import Gains\n"
         f"p = plants.get({name!r}); k = load_kernel(p); b = k.new_buffer(Gains.book(p)); k.fast_step()(b)\n"
         "import sys; assert 'sympy' not in sys.modules, 'sympy was imported'\n"
         "print(time.perf_counter() - t0)\n"

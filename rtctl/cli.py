@@ -25,7 +25,7 @@ EXAMPLE_RIG_CONFIG = Path(__file__).parent / "examples" / "rig-cartpole.toml"
 EXIT_REFUSED = 1
 EXIT_USAGE = 2
 
-# rtctl.sim's DEFAULT_TOLERANCE and DEFAULT_VELOCITY_TOLERANCE, restated so that --help
+# rtctl.sim.command's DEFAULT_TOLERANCE and DEFAULT_VELOCITY_TOLERANCE, restated so that --help
 # shows them without importing numpy and Numba (a test keeps the two equal).
 DEFAULT_POSITION_TOL = 0.01
 DEFAULT_VELOCITY_TOL = 0.05
@@ -130,7 +130,7 @@ def _progress_bar(total: int, desc: str):
 
 # -- sim ----------------------------------------------------------------------------------
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from .sim import SimRequest, format_summary, parse_assignments, parse_ic, plot, run, summarize
+    from .sim.command import SimRequest, format_summary, parse_assignments, parse_ic, plot, run, summarize
 
     if args.list:
         for name in plants.NAMES:
@@ -206,7 +206,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 # -- tune ---------------------------------------------------------------------------------
 def _cmd_tune(args: argparse.Namespace) -> int:
     from .design.run import ProgressPrinter, TuneRequest, estimate_for, format_certificate, run_tune
-    from .sim import parse_ic
+    from .sim.command import parse_ic
 
     if args.plant not in plants.NAMES:
         raise CliError(f"unknown plant {args.plant!r}; choose one of: {', '.join(plants.NAMES)}")
@@ -231,7 +231,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     cert.pop("_certs", None)
     cert.pop("_region_maps", None)
     if args.json:
-        from .gains import jsonable
+        from .controller.gains import jsonable
 
         print(json.dumps(jsonable(cert), indent=1))
     else:
@@ -269,7 +269,7 @@ EXIT_REFUSED = 1
 
 
 def _cmd_daemon(args: argparse.Namespace) -> int:
-    from .daemon_signals import StartupInterrupted
+    from .runtime.daemon_signals import StartupInterrupted
 
     try:
         return _daemon(args)
@@ -289,9 +289,9 @@ def _daemon(args: argparse.Namespace) -> int:
     signals = getattr(args, "stop_signals", None)
     cfg = _load_config(args.config)
     from .config import ConfigError
-    from .daemon import Daemon, DaemonRefused
-    from .gains import GainsError
-    from .loop import HandshakeError
+    from .runtime.daemon import Daemon, DaemonRefused
+    from .controller.gains import GainsError
+    from .runtime.loop import HandshakeError
 
     daemon = Daemon(cfg, signals=signals)
     try:
@@ -363,7 +363,7 @@ def _format_status(reply: dict) -> str:
 def _cmd_ctl(args: argparse.Namespace) -> int:
     import os
 
-    from .ctl import parse_setpoint, send_command
+    from .runtime.ctl import parse_setpoint, send_command
 
     path = args.socket or (_load_config(args.config).daemon.socket if args.config else "/run/rtctl/rtctl.sock")
     arg = None
@@ -720,14 +720,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from .daemon_signals import StartupInterrupted  # light: the signal handling, nothing else
+    from .runtime.daemon_signals import StartupInterrupted  # light: the signal handling, nothing else
 
     argv = list(sys.argv[1:] if argv is None else argv)
     stop_signals = None
     if argv[:1] == ["daemon"] and argv is not None and threading_main():
         # Before anything else: a SIGTERM during start-up must end it cleanly, never
-        # by the default action half-way through (rtctl.daemon.StopSignals).
-        from .daemon_signals import install_stop_signals
+        # by the default action half-way through (rtctl.runtime.daemon.StopSignals).
+        from .runtime.daemon_signals import install_stop_signals
 
         stop_signals = install_stop_signals()
         print(f"rtctl daemon: starting (pid {os.getpid()})", file=sys.stderr, flush=True)

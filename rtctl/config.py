@@ -18,7 +18,7 @@ import plants
 from firmware_protocol.driver_rules import MOTOR_FORCE_LIMIT_N
 
 # The plants a rig of two encoders and one motor can run (the wire's SENSOR has two counts,
-# COMMAND one input): rtctl.rig_model maps their coordinates onto the channels.
+# COMMAND one input): rtctl.runtime.rig_model maps their coordinates onto the channels.
 RUNTIME_PLANTS: tuple[str, ...] = tuple(
     name for name in plants.NAMES if plants.get(name).n == 2 and len(plants.get(name).input_names) == 1)
 
@@ -280,7 +280,7 @@ def bench_transport(transport: TransportSection) -> bool:
         transport.interface == "socketcan" and transport.channel.startswith("vcan"))
 
 
-# Controller names that are not files (rtctl/gains.py)
+# Controller names that are not files (rtctl/controller/gains.py)
 CONTROLLER_NAMES = ("book", "tuned", "tuned-lqr")
 
 

@@ -108,7 +108,7 @@ def warm_caches(exp: Experiment, controllers: list[str], plan: MachinePlan, rate
     """Derive and compile what the daemon loads (kernel, estimator, cycle decision), in this
     process, so that a first run's compiling is not mistaken for a slow start; seconds taken."""
     from .config import config_from_mapping
-    from .loop import ControlLoop
+    from .runtime.loop import ControlLoop
 
     t0 = time.monotonic()
     for name in controllers:
@@ -154,7 +154,7 @@ def run_one(exp: Experiment, controller: str, workdir: Path, plan: MachinePlan, 
         result.ready_s = daemon.wait_ready()
         _say(f"{controller}: daemon ready in {result.ready_s:.2f} s; arm")
         sock = str(workdir / "rig.sock")
-        from .ctl import send_command
+        from .runtime.ctl import send_command
 
         _check(send_command(sock, "arm"), "arm")
         time.sleep(pause_s)  # at human speed: the hand still holds the pendulum
@@ -212,7 +212,7 @@ def _check(reply: dict[str, Any], what: str) -> None:
 
 
 def _judge(exp: Experiment, result: RunResult, summary: dict[str, Any], rig: RigProcess, rate_hz: float) -> None:
-    from .telemetry import load
+    from .runtime.telemetry import load
 
     counters = summary.get("counters", {})
     result.overruns = int(counters.get("overruns", 0))
@@ -375,7 +375,7 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
     """The whole demo: every controller's run, its figures, the table; (results, report)."""
     import json
 
-    from .telemetry import load
+    from .runtime.telemetry import load
 
     exp = EXPERIMENTS[plant]
     controllers = list(CONTROLLERS) if controller == "both" else [controller]

@@ -72,7 +72,7 @@ def run_case(case: FaultCase, duration_s: float, workdir: Path, seed: int = 1) -
     steady = t > 5.0
     theta = np.abs(sync_x[steady, 1]) if steady.any() else np.array([math.nan])
     c = summary["counters"]
-    from .telemetry import load
+    from .runtime.telemetry import load
 
     log = load(summary["files"]["npz"])
     lat = log["sensor_latency_us"][np.isfinite(log["sensor_latency_us"])]

@@ -17,8 +17,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from .modes import Mode
-from .telemetry import load
+from .runtime.modes import Mode
+from .runtime.telemetry import load
 
 REQUIRED = ("cycle", "deadline_ns", "force_cmd", "lateness_us")
 

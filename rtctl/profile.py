@@ -52,7 +52,7 @@ from hdrh.histogram import HdrHistogram
 import firmware_protocol as fp
 
 from .config import RigConfig, config_from_mapping
-from .realtime import GcGuard, apply_realtime, monotonic_ns, restore_scheduler, sleep_until_ns, spin_until_ns
+from .runtime.realtime import GcGuard, apply_realtime, monotonic_ns, restore_scheduler, sleep_until_ns, spin_until_ns
 
 PERCENTILES = (("p50", 50.0), ("p90", 90.0), ("p99", 99.0), ("p99.9", 99.9))
 MAX_NS = 10_000_000_000
@@ -107,10 +107,10 @@ def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[s
     loop calls it; and the kernel alone called from compiled code (the floor)."""
     from numba import njit
 
-    from .cycle_decision import SEND
-    from .cycle_estimator import LAST_CYCLE
-    from .link import OFFER_DECIDED
-    from .loop import ControlLoop, Mode
+    from .runtime.cycle_decision import SEND
+    from .controller.cycle_estimator import LAST_CYCLE
+    from .runtime.link import OFFER_DECIDED
+    from .runtime.loop import ControlLoop, Mode
 
     loop = ControlLoop(cfg, link=None)  # the loop's own decision and kernel; no cycle runs
     decision = loop.decision
@@ -333,7 +333,7 @@ def raw_ping_pong_serial(fd: int, rate_hz: float, cycles: int,
 
 def raw_ping_pong(link: Any, rate_hz: float, cycles: int,
                   wait: Callable[[int], None] = sleep_until_ns) -> np.ndarray:
-    """The raw ping-pong on whichever wire ``link`` (a :class:`rtctl.link.DriverLink`) uses."""
+    """The raw ping-pong on whichever wire ``link`` (a :class:`rtctl.runtime.link.DriverLink`) uses."""
     if hasattr(link, "bus"):
         return raw_ping_pong_can(link.bus, rate_hz, cycles, wait)
     return raw_ping_pong_serial(link.port.fileno(), rate_hz, cycles, wait)
@@ -355,8 +355,8 @@ def interleaved_io(cfg: RigConfig, duration_s: float, blocks: int = 4,
     while only SYNCs arrive. Against the HIL rig that lets the pendulum fall after the
     first loop block, so the law runs in that block only (``law_cycles`` says how many
     cycles ran it); the minimal responder holds the rig still and upright throughout."""
-    from .link import open_link
-    from .loop import ControlLoop, Mode
+    from .runtime.link import open_link
+    from .runtime.loop import ControlLoop, Mode
 
     rate = cfg.loop.rate_hz
     block_s = duration_s / (2 * blocks)

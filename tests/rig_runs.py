@@ -15,7 +15,7 @@ import numpy as np
 
 from rtctl.harness import DaemonProcess, RigProcess, daemon_config
 from rtctl.placement import machine_plan
-from rtctl.telemetry import TIMING_COLUMNS, load
+from rtctl.runtime.telemetry import TIMING_COLUMNS, load
 
 PLAN = machine_plan()  # where the loop and the rig run on this machine (rtctl.placement)
 

@@ -59,7 +59,7 @@ def test_crane_moves_the_cart_and_damps_the_swing(tmp_path):
     assert float(np.max(np.abs(truth["sync_x"][last, 1]))) < 0.01
 
 
-# The runtime is generic in the plant (rtctl.rig_model): the rotary rigs run through the same
+# The runtime is generic in the plant (rtctl.runtime.rig_model): the rotary rigs run through the same
 # daemon, wire and HIL with their tuned controllers, nothing in rtctl naming them. The
 # inertia wheel is not among them: its wheel spins tens of revolutions while balancing and
 # the driver's SET_LIMITS window (16-bit counts, compared with the 32-bit accumulated count)

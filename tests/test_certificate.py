@@ -6,10 +6,10 @@ import numpy as np
 import plants
 from rtctl.design.certificate import Grid2D, regions_2d
 from rtctl.design.limit import LimitGrid
-from rtctl.design.region import exact_scenario
-from rtctl.gains import load_controller
-from rtctl.kernel import load_kernel
-from rtctl.rollout import simulate
+from rtctl.sim.region import exact_scenario
+from rtctl.controller.gains import load_controller
+from rtctl.controller.kernel import load_kernel
+from rtctl.sim.rollout import simulate
 
 GRID = Grid2D(1, np.linspace(-0.3, 0.3, 5), np.linspace(-1.5, 1.5, 5))
 

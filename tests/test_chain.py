@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 import plants
-from rtctl.gains import ChainGains, Gains, GainsError, Stage, load_controller, write_controller_file
-from rtctl.kernel import load_kernel
-from rtctl.layout import STATUS_NON_FINITE, STATUS_OK
+from rtctl.controller.gains import ChainGains, Gains, GainsError, Stage, load_controller, write_controller_file
+from rtctl.controller.kernel import load_kernel
+from rtctl.controller.layout import STATUS_NON_FINITE, STATUS_OK
 
 OUTER = Gains(K1=((4.0,),), K2=((0.8,),), c1=3.0, c2=6.0, lam=0.0)
 FINAL = Gains(K1=((2.2,),), K2=((0.5,),), c1=3.4, c2=5.4, lam=0.2, sat=(0.5,))
@@ -93,7 +93,7 @@ def test_a_chain_file_loads_as_the_runtime_loads_a_controller(tmp_path):
 
 def test_a_chain_runs_in_the_loops_compiled_decision():
     """The loop's cycle decision calls the kernel's step: a chain needs nothing of it."""
-    from rtctl.cycle_decision import load_decision_module
+    from rtctl.runtime.cycle_decision import load_decision_module
 
     plant = plants.get("cartpole")
     kernel = load_kernel(plant)

@@ -1,4 +1,4 @@
-"""The compiled cycle decision (rtctl.cycle_decision): both entries decide alike, the
+"""The compiled cycle decision (rtctl.runtime.cycle_decision): both entries decide alike, the
 frame entry declines without changing anything, older SENSORs are folded without a
 decision and stale ones ignored, the law's force is the kernel's, and every check trips
 with its code and the supervisor's wording."""
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 import firmware_protocol as fp
-from rtctl import cycle_decision as cd
+from rtctl.runtime import cycle_decision as cd
 from rtctl.config import config_from_mapping
-from rtctl.link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, sensor_values
-from rtctl.loop import ControlLoop, Mode
+from rtctl.runtime.link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, sensor_values
+from rtctl.runtime.loop import ControlLoop, Mode
 
 NODE = 0
 

@@ -1,4 +1,4 @@
-"""The loop's estimator (rtctl.cycle_estimator): measurements folded when they come, the
+"""The loop's estimator (rtctl.controller.cycle_estimator): measurements folded when they come, the
 estimate carried to now with the forces applied, equal to the filter written out with
 numpy; late, lost and stale SENSORs; unwrapping of the 16-bit counts."""
 
@@ -7,8 +7,8 @@ import pytest
 
 import firmware_protocol as fp
 import plants
-from rtctl.cycle_estimator import CycleEstimator, history_length, settle
-from rtctl.estimate import design_kalman
+from rtctl.controller.cycle_estimator import CycleEstimator, history_length, settle
+from rtctl.controller.estimate import design_kalman
 
 DT = 1e-3
 

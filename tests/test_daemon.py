@@ -20,10 +20,10 @@ import pytest
 
 import firmware_protocol as fp
 from rtctl.config import ConfigError, config_from_mapping, load_config
-from rtctl.daemon import Daemon, DaemonRefused
-from rtctl.link import CanLink
-from rtctl.loop import ControlLoop, Mode
-from rtctl.modes import COMMANDS, CommandRefused, allowed_modes
+from rtctl.runtime.daemon import Daemon, DaemonRefused
+from rtctl.runtime.link import CanLink
+from rtctl.runtime.loop import ControlLoop, Mode
+from rtctl.runtime.modes import COMMANDS, CommandRefused, allowed_modes
 from rtctl.responder import MinimalResponder
 
 
@@ -145,7 +145,7 @@ def test_a_telemetry_write_error_trips_within_two_cycles_and_shutdown_still_comp
     cfg = _daemon_config(tmp_path, channel)
     lines: list[str] = []
     daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lines.append)
-    from rtctl import telemetry
+    from rtctl.runtime import telemetry
 
     real_drain = telemetry.TelemetryWriter._drain
     failed_at: list[int] = []
@@ -193,7 +193,7 @@ def test_a_lost_link_is_a_trip_with_its_reason(tmp_path):
 
     import serial
 
-    from rtctl.link import SerialLink
+    from rtctl.runtime.link import SerialLink
 
     master, slave = os.openpty()
     tty.setraw(master)
@@ -271,7 +271,7 @@ def test_socket_directories_that_cannot_be_made_are_one_line_exit_2(tmp_path):
                          text=True, timeout=120)
     assert out.returncode == 2 and "Traceback" not in out.stderr
     assert f"cannot create the socket directory {blocker}: a file of that name is in the way" in out.stderr
-    from rtctl import control_socket
+    from rtctl.runtime import control_socket
 
     # a user who may not write /run (root may write anything: the refusal is simulated)
     cfg = config_from_mapping({"transport": {"interface": "virtual"}, "telemetry": {"path": str(tmp_path / "runs")}})

@@ -6,7 +6,7 @@ from __future__ import annotations
 import gc
 import sys
 
-from rtctl.daemon_signals import StartupInterrupted, StopSignals
+from rtctl.runtime.daemon_signals import StartupInterrupted, StopSignals
 
 
 class _RaisesWhenCollected:

@@ -3,9 +3,9 @@
 import numpy as np
 
 import plants
-from rtctl.cycle_estimator import CycleEstimator
-from rtctl.estimate import design_kalman, discretise, quantise
-from rtctl.design.linear import linearise
+from rtctl.controller.cycle_estimator import CycleEstimator
+from rtctl.controller.estimate import design_kalman, discretise, quantise
+from rtctl.controller.linear import linearise
 
 
 def test_quantise_rounds_to_the_nearest_count_and_zero_resolution_is_exact():

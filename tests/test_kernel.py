@@ -6,9 +6,9 @@ import sys
 import numpy as np
 
 import plants
-from rtctl.gains import Gains
-from rtctl.kernel import load_kernel
-from rtctl.layout import STATUS_NON_FINITE, STATUS_OK, STATUS_PSI_SINGULAR
+from rtctl.controller.gains import Gains
+from rtctl.controller.kernel import load_kernel
+from rtctl.controller.layout import STATUS_NON_FINITE, STATUS_OK, STATUS_PSI_SINGULAR
 
 
 def cartpole():
@@ -79,8 +79,8 @@ def test_cached_kernel_loads_in_a_new_process_without_sympy():
     load_kernel(plants.get("cartpole"))  # ensure it is on disk
     code = (
         "import sys, numpy as np, plants\n"
-        "from rtctl.kernel import load_kernel\n"
-        "from rtctl.gains import Gains\n"
+        "from rtctl.controller.kernel import load_kernel\n"
+        "from rtctl.controller.gains import Gains\n"
         "p = plants.get('cartpole'); k = load_kernel(p)\n"
         "b = k.new_buffer(Gains.book(p)); b[k.layout.slice('x')] = [0, 0.01, 0, 0]\n"
         "print(k.step(b), 'sympy' in sys.modules, b[k.layout.slice('tau')][0])\n"

@@ -13,10 +13,10 @@ import sympy as sp
 
 import plants
 from plants.numeric import compiled_plant
-from rtctl.design.backstepping import derive_law
-from rtctl.gains import Gains
-from rtctl.kernel import load_kernel
-from rtctl.layout import STATUS_OK
+from rtctl.controller.backstepping import derive_law
+from rtctl.controller.gains import Gains
+from rtctl.controller.kernel import load_kernel
+from rtctl.controller.layout import STATUS_OK
 
 from .helpers import rel_err
 

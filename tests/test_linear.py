@@ -7,9 +7,9 @@ import pytest
 
 import plants
 from plants.numeric import compiled_plant
-from rtctl.design.linear import error_subsystem_eigs, linearise, zero_dynamics_eigs, controllability_rank
-from rtctl.gains import Gains
-from rtctl.kernel import load_kernel
+from rtctl.controller.linear import error_subsystem_eigs, linearise, zero_dynamics_eigs, controllability_rank
+from rtctl.controller.gains import Gains
+from rtctl.controller.kernel import load_kernel
 
 
 def closed_loop_jacobian(plant, gains):

@@ -13,7 +13,7 @@ import pytest
 
 import firmware_protocol as fp
 from rtctl.config import TransportSection
-from rtctl.link import (HANDLED, OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, SENSOR_FIELDS, CanLink, SerialLink,
+from rtctl.runtime.link import (HANDLED, OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, SENSOR_FIELDS, CanLink, SerialLink,
                         sensor_values)
 
 NODE = 3

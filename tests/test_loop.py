@@ -15,10 +15,10 @@ import pytest
 
 import firmware_protocol as fp
 from rtctl.config import ConfigError, config_from_mapping, load_config
-from rtctl.link import CanLink, SerialLink
-from rtctl.loop import ControlLoop, Mode
+from rtctl.runtime.link import CanLink, SerialLink
+from rtctl.runtime.loop import ControlLoop, Mode
 from rtctl.responder import MinimalResponder
-from rtctl.telemetry import TelemetryWriter, load
+from rtctl.runtime.telemetry import TelemetryWriter, load
 
 
 @pytest.fixture(params=["can", "serial"])
@@ -162,7 +162,7 @@ def pty_loop(tmp_path):
         "telemetry": {"path": str(tmp_path / "run"), "ring_rows": 8192},
         "loop": {"rate_hz": 500.0, "max_missed_sensors": 50},
     })
-    from rtctl.link import open_link
+    from rtctl.runtime.link import open_link
 
     link = open_link(cfg.transport, 0)
     loop = ControlLoop(cfg, link)

@@ -9,12 +9,12 @@ import pytest
 
 import plants
 from rtctl.config import config_from_mapping
-from rtctl.cycle_estimator import CycleEstimator, history_length, settle
-from rtctl.estimate import design_kalman
-from rtctl.gains import load_controller
-from rtctl.kernel import load_kernel
-from rtctl.rig_model import rig_model
-from rtctl.rollout import simulate
+from rtctl.controller.cycle_estimator import CycleEstimator, history_length, settle
+from rtctl.controller.estimate import design_kalman
+from rtctl.controller.gains import load_controller
+from rtctl.controller.kernel import load_kernel
+from rtctl.runtime.rig_model import rig_model
+from rtctl.sim.rollout import simulate
 
 
 def _wire(count: int) -> int:

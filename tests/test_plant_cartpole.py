@@ -63,7 +63,7 @@ def test_the_rail_is_a_state_limit_of_both_cart_plants_and_bad_limits_are_refuse
     import dataclasses
 
     import plants
-    from rtctl.design.region import default_state_bound
+    from rtctl.sim.region import default_state_bound
 
     for name in ("cartpole", "crane"):
         plant = plants.get(name)

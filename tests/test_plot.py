@@ -1,4 +1,4 @@
-"""``rtctl plot``: a synthetic telemetry log (the format of rtctl/telemetry.py, sidecar written here)."""
+"""``rtctl plot``: a synthetic telemetry log (the format of rtctl/runtime/telemetry.py, sidecar written here)."""
 
 import json
 
@@ -7,9 +7,9 @@ import pytest
 
 import plants
 from rtctl.cli import main
-from rtctl.modes import Mode
+from rtctl.runtime.modes import Mode
 from rtctl.plot import fault_moment, log_figure
-from rtctl.telemetry import columns_for, export
+from rtctl.runtime.telemetry import columns_for, export
 
 RATE_HZ = 1000.0
 FAULT_ROW = 1500

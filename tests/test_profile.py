@@ -127,8 +127,8 @@ def test_interleaving_gives_every_block_its_share(monkeypatch):
         def close(self):
             calls.append("close")
 
-    monkeypatch.setattr("rtctl.loop.ControlLoop", FakeLoop)
-    monkeypatch.setattr("rtctl.link.open_link", lambda transport, node: FakeLink())
+    monkeypatch.setattr("rtctl.runtime.loop.ControlLoop", FakeLoop)
+    monkeypatch.setattr("rtctl.runtime.link.open_link", lambda transport, node: FakeLink())
     monkeypatch.setattr(prof, "raw_ping_pong", lambda link, rate, cycles, wait: (calls.append(("raw", cycles)),
                                                                            np.full(cycles, 1000))[1])
     from rtctl.config import RigConfig

@@ -6,7 +6,7 @@ import os
 import pytest
 
 from rtctl.config import RealtimeSection
-from rtctl.realtime import PR_GET_TIMERSLACK, _libc, apply_realtime, restore_scheduler
+from rtctl.runtime.realtime import PR_GET_TIMERSLACK, _libc, apply_realtime, restore_scheduler
 
 
 def _state():
@@ -38,7 +38,7 @@ def test_restore_without_apply_changes_nothing_it_did_not_set():
 
 
 def test_the_spin_wait_calls_its_hook_once_when_the_spinning_starts():
-    from rtctl.realtime import monotonic_ns, spin_until_ns
+    from rtctl.runtime.realtime import monotonic_ns, spin_until_ns
 
     calls = []
     start = monotonic_ns()

@@ -3,7 +3,7 @@
 import pytest
 
 from rtctl.config import ReferenceSection
-from rtctl.reference import Reference
+from rtctl.runtime.reference import Reference
 
 
 def test_peek_is_rate_limited_and_moves_nothing_until_committed():

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from rtctl.config import RUNTIME_PLANTS, ConfigError, config_from_mapping
-from rtctl.rig_model import check_setpoint, rig_model
+from rtctl.runtime.rig_model import check_setpoint, rig_model
 
 
 def test_the_cartpole_reads_the_cart_in_metres_and_has_its_rail():
@@ -54,7 +54,7 @@ def test_the_loop_runs_the_controller_files_filter_unless_the_config_names_one()
     accel_noise; the loop runs that one (the config's 0), a configured value instead, and
     refuses a value so small the filter would ignore its encoders."""
     from rtctl.config import ConfigError, DEFAULT_ACCEL_NOISE, accel_noise_for, config_from_mapping
-    from rtctl.gains import load_controller
+    from rtctl.controller.gains import load_controller
 
     import plants
 

@@ -26,10 +26,10 @@ import numpy as np
 import pytest
 import tomli_w
 
-from rtctl.ctl import send_command
+from rtctl.runtime.ctl import send_command
 from rtctl.harness import DaemonProcess, RigProcess, daemon_config
 from rtctl.placement import machine_plan
-from rtctl.telemetry import load
+from rtctl.runtime.telemetry import load
 from tests.rig_runs import batch_run, daemon_sections, motor_driven_after, rig_doc, since_release, start_rig
 
 pytestmark = pytest.mark.realtime

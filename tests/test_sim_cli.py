@@ -5,9 +5,10 @@ import json
 import pytest
 
 import plants
-from rtctl import cli, sim
+from rtctl import cli
+from rtctl.sim import command as sim
 from rtctl.cli import main
-from rtctl.gains import tuned_path
+from rtctl.controller.gains import tuned_path
 
 
 def run_json(capsys, *argv):

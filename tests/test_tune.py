@@ -7,14 +7,14 @@ import pytest
 
 import plants
 from rtctl.cli import main
-from rtctl.design.linear import linearise, zero_dynamics_eigs
-from rtctl.design.lqr import design_lqr
-from rtctl.design.region import exact_scenario, psi_margin
-from rtctl.design.structure import analyse_structure
+from rtctl.controller.linear import linearise, zero_dynamics_eigs
+from rtctl.controller.lqr import design_lqr
+from rtctl.sim.region import exact_scenario, psi_margin
+from rtctl.controller.structure import analyse_structure
 from rtctl.design.tune import Objective, TuneConfig, book_direction, tune, tune_lqr
-from rtctl.gains import Gains, GainsError, load_controller, write_controller_file
-from rtctl.kernel import load_kernel
-from rtctl.layout import STATUS_OK
+from rtctl.controller.gains import Gains, GainsError, load_controller, write_controller_file
+from rtctl.controller.kernel import load_kernel
+from rtctl.controller.layout import STATUS_OK
 
 
 def test_brockett_flags_exactly_the_usv_and_the_manipulator():
@@ -167,8 +167,8 @@ def test_digital_runs_are_judged_against_the_controllers_quantisation_floor():
     """With encoders a loop never comes to rest: the Furuta LQR ends a few counts from
     upright with ~0.1 rad/s of ripple, over the fixed 0.05 rad/s tolerance. Judged against
     its own floor the small initial condition converges; exact states are judged as before."""
-    from rtctl.design.region import FLOOR_MARGIN, digital_scenario, judged_scenario, outcomes
-    from rtctl.rollout import OUTCOME_CONVERGED
+    from rtctl.sim.region import FLOOR_MARGIN, digital_scenario, judged_scenario, outcomes
+    from rtctl.sim.rollout import OUTCOME_CONVERGED
 
     plant = plants.get("furuta")
     kind, gains = load_controller("tuned-lqr", plant)
@@ -198,8 +198,8 @@ def test_digital_runs_are_judged_against_the_controllers_quantisation_floor():
 ])
 def test_every_failure_of_the_books_gains_comes_with_its_why(name, expected_failure, phrase):
     from rtctl.design.certificate import BOOK_SCALES
-    from rtctl.design.diagnosis import diagnose
-    from rtctl.design.region import recovery
+    from rtctl.sim.diagnosis import diagnose
+    from rtctl.sim.region import recovery
     from rtctl.design.tune import book_direction
 
     plant = plants.get(name)
@@ -213,7 +213,7 @@ def test_every_failure_of_the_books_gains_comes_with_its_why(name, expected_fail
 
 
 def test_a_slow_loop_is_told_apart_from_one_that_never_settles():
-    from rtctl.design.diagnosis import diagnose
+    from rtctl.sim.diagnosis import diagnose
 
     plant = plants.get("cartpole")
     kind, gains = load_controller("tuned-lqr", plant)
@@ -227,7 +227,7 @@ def test_a_slow_loop_is_told_apart_from_one_that_never_settles():
 def test_a_residual_motion_over_the_caps_is_not_a_floor():
     """The book's inertia-wheel gains let the pendulum fall and the wheel race even from
     3 counts off upright: that motion must not widen the tolerance into 'converged'."""
-    from rtctl.design.region import digital_scenario, floor_within_caps, judged_scenario
+    from rtctl.sim.region import digital_scenario, floor_within_caps, judged_scenario
 
     plant = plants.get("iwp")
     kind, gains = load_controller("book", plant)
@@ -278,7 +278,7 @@ def test_reach_puts_the_axis_laws_in_front_only_when_the_chain_recovers_more():
     recovers more of the 2-D grid and reaches at least as far from rest, and the note
     gives both sides' figures."""
     from rtctl.design.run import TuneRequest, make_plan, reach_in_front
-    from rtctl.gains import ChainGains
+    from rtctl.controller.gains import ChainGains
 
     plant = plants.get("cartpole")
     request = TuneRequest(plant="cartpole", budget=24, limit=False, reach=True)

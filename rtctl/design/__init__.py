@@ -1,1 +1,3 @@
-"""Offline design: the symbolic law, kernel code generation, tuning (sympy allowed here)."""
+"""Offline design: the physical limit (trajectory optimisation), the tuner's searches,
+chains of certified laws, certificates and ``rtctl tune`` end to end (sympy, scipy and
+casadi allowed here)."""

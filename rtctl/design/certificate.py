@@ -11,7 +11,7 @@ controller recovers, the physical limit's share on the same grid and their ratio
 Eigenvalues are ``[re, im]`` pairs. ``quantisation_floor`` gives, per scenario with
 encoders, the residual motion of each state at rest (None: the controller fails even
 there); those scenarios' tolerances are widened to twice it when it is within the caps
-(``rtctl.design.region.judged_scenario``).
+(``rtctl.sim.region.judged_scenario``).
 
 Every region figure is a closed-loop simulation in the scenario named beside it (the
 search's coarse, faster runs are never reported): the walk along a direction runs every
@@ -28,14 +28,14 @@ import numpy as np
 
 from plants.base import Plant
 
-from ..gains import ChainGains
-from ..kernel import load_kernel
-from ..rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_SWING, OUTCOME_CONVERGED,
+from ..controller.gains import ChainGains
+from ..controller.kernel import load_kernel
+from ..sim.rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_SWING, OUTCOME_CONVERGED,
                        OUTCOME_NAMES, batch_bisect, batch_runs, rollout_batch)
-from .diagnosis import diagnose
-from .linear import linearise, zero_dynamics_eigs
-from .region import (FLOOR_COUNTS, Scenario, judged_scenario, psi_margin, scenario_for, spec_of)
-from .structure import StructureReport, analyse_structure
+from ..sim.diagnosis import diagnose
+from ..controller.linear import linearise, zero_dynamics_eigs
+from ..sim.region import (FLOOR_COUNTS, Scenario, judged_scenario, psi_margin, scenario_for, spec_of)
+from ..controller.structure import StructureReport, analyse_structure
 from .tune import book_direction, closed_loop_eigs
 
 # Where the region is probed: multiples of the book's initial condition (fine near 0,
@@ -137,7 +137,7 @@ def roa_estimate(plant: Plant, kind: str, gains, scenarios: list[Scenario],
 def what_it_achieves(plant: Plant, kind: str, gains, scenario: Scenario,
                      input_limit: tuple[float, ...] | None) -> dict[str, Any]:
     """From the book's initial condition: the outcome and, per state, where it ends up."""
-    from ..rollout import simulate
+    from ..sim.rollout import simulate
 
     kernel = load_kernel(plant, kind=kind)
     buf = kernel.new_buffer(gains, input_limit=input_limit)

@@ -3,7 +3,7 @@
 Burridge, Rizzi & Koditschek's funnels (IJRR 1999): each law has a region it is
 certified to bring to the goal; a chain orders them so that each earlier law brings
 the state into a later one's region, and the switch (inside the kernel's ``step``:
-:mod:`rtctl.design.codegen`) hands over to the last law whose region holds the state.
+:mod:`rtctl.controller.codegen`) hands over to the last law whose region holds the state.
 The chain's region is then the union of what the earlier laws bring in, which can
 reach where no single law does (a law that recovers the pendulum from a large angle
 and lets the cart run, then one that holds everything near the equilibrium).
@@ -24,11 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from ..gains import ChainGains, Gains, Stage
-from ..kernel import Kernel
-from ..rollout import COL_OUTCOME, OUTCOME_CONVERGED, batch_runs
-from .linear import linearise
-from .region import Scenario, spec_of
+from ..controller.gains import ChainGains, Gains, Stage
+from ..controller.kernel import Kernel
+from ..sim.rollout import COL_OUTCOME, OUTCOME_CONVERGED, batch_runs
+from ..controller.linear import linearise
+from ..sim.region import Scenario, spec_of
 
 PSI_RELATIVE = 0.01
 

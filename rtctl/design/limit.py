@@ -297,9 +297,9 @@ def plant_problem(plant: Plant, *, input_limit: tuple[float, ...] | None, state_
     the LQR at the end."""
     from plants.numeric import compiled_plant
 
-    from .linear import linearise
-    from .lqr import design_lqr
-    from .region import default_tolerance
+    from ..controller.linear import linearise
+    from ..controller.lqr import design_lqr
+    from ..sim.region import default_tolerance
 
     lin = linearise(plant)
     m = len(plant.input_names)

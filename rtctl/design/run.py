@@ -26,11 +26,11 @@ import numpy as np
 import plants
 from plants.base import Plant
 
-from ..gains import Gains, write_controller_file
+from ..controller.gains import Gains, write_controller_file
 from .certificate import Grid2D, certificate, default_grid
 from .choices import DEFAULT_BUDGET, OBJECTIVES  # noqa: F401 - re-exported for the tuner's callers
-from .region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
-from .structure import analyse_structure
+from ..sim.region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
+from ..controller.structure import analyse_structure
 from .tune import Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
 
 SEARCH_POINTS = 9          # the search's 2-D grid (the certificate's has 25 x 25)
@@ -145,7 +145,7 @@ def _is_odd(plant: Plant) -> bool:
     """Whether the dynamics are odd (x -> -x, u -> -u maps solutions to solutions) at random states."""
     from plants.numeric import compiled_plant
 
-    from .linear import linearise
+    from ..controller.linear import linearise
 
     cp = compiled_plant(plant)
     if np.any(linearise(plant).tau_eq != 0):
@@ -356,10 +356,10 @@ def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: Tun
     """Sequential composition: certify the law's region, search a law in front of it that
     brings the state there from further out, and repeat while the chain falls short of the
     target (at most MAX_STAGES stages). Each stage is the same search, on the chain's score."""
-    from ..kernel import load_kernel
-    from ..layout import MAX_STAGES
+    from ..controller.kernel import load_kernel
+    from ..controller.layout import MAX_STAGES
     from .chain import certify_level, chain_of, region_matrix
-    from .lqr import default_state_scales
+    from ..controller.lqr import default_state_scales
     from .tune import ChainFamily, LawFamily, search
 
     plant = plan.plant
@@ -410,12 +410,12 @@ def reach_in_front(plan: Plan, request: TuneRequest, law: Gains,
     their own chain. The composition is kept only when it recovers more of the 2-D grid in
     the scored scenario and reaches at least as far along the axis from rest; the note says
     what it found either way."""
-    from ..kernel import load_kernel
-    from ..layout import MAX_STAGES
+    from ..controller.kernel import load_kernel
+    from ..controller.layout import MAX_STAGES
     from .certificate import largest_along_axis, regions_2d
     from .chain import certify_level, chain_of, region_matrix
-    from .lqr import default_state_scales
-    from .region import judged_scenario
+    from ..controller.lqr import default_state_scales
+    from ..sim.region import judged_scenario
 
     t0 = time.perf_counter()
     plant = plan.plant

@@ -3,7 +3,7 @@ its LQR peer, on the objective users care about.
 
 The optimiser is scipy's differential evolution (seeded: a seed reproduces the run),
 vectorised: each generation is one batch of compiled closed-loop runs, all candidates
-from all initial states in parallel (:func:`rtctl.rollout.batch_runs`), handed over in
+from all initial states in parallel (:func:`rtctl.sim.rollout.batch_runs`), handed over in
 chunks so that progress shows from the first evaluation. The budget is the number of
 candidates evaluated, honoured exactly (population x generations).
 
@@ -46,13 +46,13 @@ import scipy.optimize
 
 from plants.base import Plant
 
-from ..gains import ChainGains, Gains, LqrGains, Stage
-from ..kernel import Kernel, load_kernel
-from ..rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_SWING, OUTCOME_CONVERGED,
+from ..controller.gains import ChainGains, Gains, LqrGains, Stage
+from ..controller.kernel import Kernel, load_kernel
+from ..sim.rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_SWING, OUTCOME_CONVERGED,
                        LoopSpec, batch_runs)
-from .linear import error_subsystem_eigs, linearise, zero_dynamics_eigs
-from .lqr import design_lqr, lqr_from_weights
-from .region import (FLOOR_COUNTS, FLOOR_MARGIN, Scenario, floor_within_caps, kalman_for, snap_accel)
+from ..controller.linear import error_subsystem_eigs, linearise, zero_dynamics_eigs
+from ..controller.lqr import design_lqr, lqr_from_weights
+from ..sim.region import (FLOOR_COUNTS, FLOOR_MARGIN, Scenario, floor_within_caps, kalman_for, snap_accel)
 
 ZERO_DYNAMICS_MARGIN = 0.05  # 1/s: candidates with slower (or unstable) zero dynamics are rejected
 CHUNK = 8                    # candidates per compiled batch (progress is reported after each)
@@ -286,7 +286,7 @@ class WeightedLawFamily(LawFamily):
     def __init__(self, plant: Plant, input_limit: tuple[float, ...] | None, dt: float, start: Gains, *,
                  digital: bool, saturation: bool = True, accel0: float = 0.03) -> None:
         super().__init__(plant, start, digital=digital, saturation=saturation, accel0=accel0, poles=True)
-        from .lqr import default_state_scales
+        from ..controller.lqr import default_state_scales
 
         self.input_limit, self.dt = input_limit, dt
         self.scales = default_state_scales(plant)
@@ -445,7 +445,7 @@ class LqrFamily(Family):
 
     def __init__(self, plant: Plant, input_limit: tuple[float, ...] | None, dt: float, *, digital: bool,
                  start_rho: float = 1.0, accel0: float = 0.03) -> None:
-        from .lqr import default_state_scales
+        from ..controller.lqr import default_state_scales
 
         self.plant, self.input_limit, self.dt, self.digital = plant, input_limit, dt, digital
         self.scales = default_state_scales(plant)

@@ -3,13 +3,13 @@
 It owns the loop, the driver link, the telemetry writer and a local control socket
 (Unix domain, mode 0660 by default, no network listener). Commands from the socket
 (``rtctl ctl``) are queued and carried out by the loop's thread between cycles,
-checked against the mode table (:mod:`rtctl.modes`).
+checked against the mode table (:mod:`rtctl.runtime.modes`).
 
 Start-up, in the order that keeps the driver safe (nothing reaches the wire before the
 daemon owns the rig):
 
 1. SIGTERM/SIGINT handlers (installed by the CLI before anything heavy is imported:
-   :func:`rtctl.daemon_signals.install_stop_signals`); until the link is open a signal ends start-up at
+   :func:`rtctl.runtime.daemon_signals.install_stop_signals`); until the link is open a signal ends start-up at
    once, after that it requests a safe stop that every step checks;
 2. every path checked (telemetry directory, socket directory, trajectory directory);
 3. the rig's lock (``<socket>.lock``, flock): a second daemon on the same config is
@@ -42,7 +42,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config import ConfigError, ReferenceSection, RigConfig, config_from_mapping
+from ..config import ConfigError, ReferenceSection, RigConfig, config_from_mapping
 from .control_socket import ControlServer, SocketPathError, SocketTaken, prepare_socket_path
 from .daemon_signals import StartupInterrupted, StopSignals
 from .modes import COMMANDS, CommandRefused, Mode

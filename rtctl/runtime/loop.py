@@ -26,13 +26,13 @@ import numpy as np
 import firmware_protocol as fp
 import plants
 
-from .config import RigConfig, accel_noise_for
+from ..config import RigConfig, accel_noise_for
 from .cycle_decision import (AGE, CAUGHT, DECIDED, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND,
                              LAST_STATE, LAST_TIME, LATE, SEND, STALE, TRIP, TRIPPED, CycleDecision)
-from .cycle_estimator import CycleEstimator, history_length
-from .estimate import design_kalman
-from .gains import load_controller
-from .kernel import load_kernel
+from ..controller.cycle_estimator import CycleEstimator, history_length
+from ..controller.estimate import design_kalman
+from ..controller.gains import load_controller
+from ..controller.kernel import load_kernel
 from .link import HANDLED, DriverLink, LinkLost
 from .modes import CommandRefused, Mode, check_command
 from .realtime import monotonic_ns, sleep_until_ns, spin_until_ns
@@ -263,7 +263,7 @@ class ControlLoop:
     # -- modes ----------------------------------------------------------------------------
     def command(self, name: str, arg: Any = None) -> None:
         """Carry out an operator command if the mode table allows it in this mode
-        (:data:`rtctl.modes.COMMANDS`), else raise :class:`CommandRefused` naming the mode.
+        (:data:`rtctl.runtime.modes.COMMANDS`), else raise :class:`CommandRefused` naming the mode.
         Run by the loop's own thread, between cycles."""
         check_command(name, self.mode, self.supervisor.fault.reason if self.supervisor.fault else None)
         try:

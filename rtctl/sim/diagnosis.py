@@ -24,8 +24,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..kernel import Kernel
-from ..rollout import OUTCOME_CONVERGED, OUTCOME_NAMES, simulate
+from ..controller.kernel import Kernel
+from .rollout import OUTCOME_CONVERGED, OUTCOME_NAMES, simulate
 from .region import Scenario, outcomes
 
 PATH_SAMPLES = 400

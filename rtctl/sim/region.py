@@ -23,9 +23,9 @@ import numpy as np
 
 from plants.base import Plant
 
-from ..estimate import KalmanDesign, design_kalman
-from ..kernel import Kernel
-from ..rollout import OUTCOME_CONVERGED, OUTCOME_NAMES, LoopSpec, rollout_batch
+from ..controller.estimate import KalmanDesign, design_kalman
+from ..controller.kernel import Kernel
+from .rollout import OUTCOME_CONVERGED, OUTCOME_NAMES, LoopSpec, rollout_batch
 
 PENDULUM_COUNTS_PER_REV = 2048
 CART_COUNTS_PER_METRE = 51200.0  # 2048-count motor encoder on a 40 mm-per-turn belt pulley (firmware_protocol)
@@ -144,7 +144,7 @@ def quantisation_floor(kernel: Kernel, buf: np.ndarray, scenario: Scenario) -> n
 
     None for a scenario with exact states, or when that run itself fails (leaves the
     state limits, diverges, psi): then there is no floor to settle into."""
-    from ..rollout import simulate
+    from .rollout import simulate
 
     if scenario.estimator is None:
         return None
@@ -233,7 +233,7 @@ def region_2d(kernel: Kernel, buf: np.ndarray, scenario: Scenario, index: int,
     qq, pp = np.meshgrid(q_values, p_values, indexing="ij")
     grid[:, index] = qq.ravel()
     grid[:, n + index] = pp.ravel()
-    from ..rollout import COL_OUTCOME, batch_runs
+    from .rollout import COL_OUTCOME, batch_runs
 
     out = batch_runs(kernel, buf, grid, spec_of(scenario))[0]
     return (out[:, COL_OUTCOME] == OUTCOME_CONVERGED).reshape(len(q_values), len(p_values))

@@ -24,7 +24,7 @@ from firmware_protocol.fast_codec import encode_payload, field_names, values_dec
 from firmware_protocol.njit_frames import CommandFrameWriter, SensorFrameReader
 from firmware_protocol.schema import SCHEMA_BY_TYPE
 
-from .config import TransportSection
+from ..config import TransportSection
 
 # Messages the driver sends: read from the DBC's transmitter field, never kept by hand.
 DRIVER_MESSAGES: tuple[type, ...] = tuple(
@@ -71,7 +71,7 @@ OFFER_DECLINED, OFFER_TAKEN, OFFER_DECIDED = 0, 1, 2
 
 class SensorHandler(Protocol):
     """Acts on SENSOR bytes as they are read (the control loop's compiled decision,
-    :class:`rtctl.cycle_decision.CycleDecision`)."""
+    :class:`rtctl.runtime.cycle_decision.CycleDecision`)."""
 
     reply: memoryview | bytes | None  # the frame to write back at once, if any
 

@@ -16,14 +16,14 @@ import plants
 from plants import codegen
 from plants.base import Plant
 
-from .gains import Gains, LqrGains, load_controller, tuned_path
-from .kernel import Kernel, load_kernel
-from .layout import STATUS_NON_FINITE, STATUS_PSI_SINGULAR
+from ..controller.gains import Gains, LqrGains, load_controller, tuned_path
+from ..controller.kernel import Kernel, load_kernel
+from ..controller.layout import STATUS_NON_FINITE, STATUS_PSI_SINGULAR
 from .rollout import SimResult, simulate
 
 # Convergence: every position within DEFAULT_TOLERANCE (m or rad) and every velocity within
 # DEFAULT_VELOCITY_TOLERANCE (m/s or rad/s) to the end of the run (the tuner's tolerances,
-# rtctl.design.region.default_tolerance). With encoders the estimated velocities ripple by a
+# rtctl.sim.region.default_tolerance). With encoders the estimated velocities ripple by a
 # few hundredths long after the positions have settled, so one tolerance of 0.01 on every
 # state called a settled digital run unsettled for seconds.
 DEFAULT_TOLERANCE = 1e-2
@@ -129,8 +129,8 @@ def run(request: SimRequest, progress: Callable[[int, int], None] | None = None,
     duration = request.duration_s if request.duration_s is not None else plant.book_duration_s
     estimator = None
     if request.digital:
-        from .design.region import encoder_resolution
-        from .estimate import design_kalman
+        from .region import encoder_resolution
+        from ..controller.estimate import design_kalman
 
         # The filter is the controller's: designed on its model, not on the mismatched plant.
         estimator = design_kalman(plant, 1.0 / request.rate_hz, encoder_resolution(plant))
@@ -174,12 +174,12 @@ def _peak_abs(column: np.ndarray) -> float | None:
 
 
 def _diagnosis(sim: SimRun, request: SimRequest, failure: str) -> str | None:
-    """Why the run failed (rtctl.design.diagnosis), where that diagnosis applies: a zoh run
+    """Why the run failed (rtctl.sim.diagnosis), where that diagnosis applies: a zoh run
     of the controller's own model (it simulates the nominal plant, not a mismatched one)."""
     if request.mode != "zoh" or request.plant_params:
         return None
-    from .design.diagnosis import diagnose
-    from .design.region import Scenario, default_state_bound
+    from .diagnosis import diagnose
+    from .region import Scenario, default_state_bound
 
     duration = request.duration_s if request.duration_s is not None else sim.plant.book_duration_s
     scenario = Scenario(name="sim", duration_s=duration, state_bound=default_state_bound(sim.plant),

@@ -13,7 +13,7 @@ Model, discretised with a zero-order hold at the control period ``dt``::
 with ``C`` picking the measured coordinates, ``v`` the quantisation noise
 (variance ``res^2 / 12``) and ``w`` a process noise for what the linear model
 misses. The gain ``L`` solves the discrete Riccati equation once; the filter itself
-runs in one place, the loop's compiled estimator (:mod:`rtctl.cycle_estimator`), which
+runs in one place, the loop's compiled estimator (:mod:`rtctl.controller.cycle_estimator`), which
 the digital simulations call too.
 """
 
@@ -64,7 +64,7 @@ SCHEDULE_SECONDS = 0.25       # how long the time-varying gains run before the s
 
 def estimator_mats(kf: KalmanDesign) -> np.ndarray:
     """The matrices the compiled estimator takes, packed in the order it reads them:
-    Ad, Bd, L, tau_eq, push thresholds, the gain schedule (:mod:`rtctl.cycle_estimator`)."""
+    Ad, Bd, L, tau_eq, push thresholds, the gain schedule (:mod:`rtctl.controller.cycle_estimator`)."""
     return np.ascontiguousarray(np.concatenate([kf.Ad.ravel(), kf.Bd.ravel(), kf.L.ravel(), kf.tau_eq,
                                                 kf.push_thresholds(), kf.gain_schedule().ravel()]),
                                 dtype=np.float64)
@@ -126,7 +126,7 @@ def _design_kalman(plant: Plant, dt: float, resolution: np.ndarray, accel_noise:
                    params: list[float], push_counts: float = PUSH_COUNTS) -> KalmanDesign:
     import scipy.linalg
 
-    from .design.linear import linearise
+    from .linear import linearise
 
     lin = linearise(plant, params)
     n = plant.n

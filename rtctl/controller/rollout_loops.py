@@ -1,8 +1,8 @@
 """The closed-loop simulation loops as Numba source, compiled inside each generated kernel
-module (``ROLLOUT_SOURCE`` is appended to it by :mod:`rtctl.design.codegen` and
-:mod:`rtctl.design.lqr`), and the constants both sides read: outcome codes, summary
+module (``ROLLOUT_SOURCE`` is appended to it by :mod:`rtctl.controller.codegen` and
+:mod:`rtctl.controller.lqr`), and the constants both sides read: outcome codes, summary
 columns, estimator starts, the log's columns. The Python side that allocates and calls
-these loops is :mod:`rtctl.rollout`; this module imports nothing of the kernel's, so the
+these loops is :mod:`rtctl.sim.rollout`; this module imports nothing of the kernel's, so the
 code generators can take the source from it without an import circle.
 """
 
@@ -49,9 +49,9 @@ ESTIMATOR_COLD = 1   # Kalman filter started at the first reading at rest (as th
 ESTIMATOR_WARM = 2   # Kalman filter started on the true state (it has been watching the motion)
 
 ROLLOUT_SOURCE = '''
-from rtctl.cycle_estimator import HAVE as EST_HAVE, HIST as EST_HIST, O_HIST as EST_O_HIST, O_XCTL as EST_O_XCTL
-from rtctl.cycle_estimator import O_XM as EST_O_XM, O_Y as EST_O_Y, fold as est_fold, predict_to as est_predict_to
-from rtctl.cycle_estimator import settle as est_settle
+from rtctl.controller.cycle_estimator import HAVE as EST_HAVE, HIST as EST_HIST, O_HIST as EST_O_HIST, O_XCTL as EST_O_XCTL
+from rtctl.controller.cycle_estimator import O_XM as EST_O_XM, O_Y as EST_O_Y, fold as est_fold, predict_to as est_predict_to
+from rtctl.controller.cycle_estimator import settle as est_settle
 ''' + _OUTCOME_LINES + '''
 ''' + _COL_LINES + '''
 
@@ -85,7 +85,7 @@ def _controller_view(k, x, buf, meas_on, res, delay, est, mats, ring):
     \"\"\"Write into buf the state the controller sees at step k; False when it has none yet.
 
     Exact states (meas_on 0): the true state. Digital: the runtime's own estimator
-    (rtctl.cycle_estimator): the quantised positions latched at step k reach it ``delay``
+    (rtctl.controller.cycle_estimator): the quantised positions latched at step k reach it ``delay``
     periods later (the SENSOR's latency); each is folded in when it comes and the estimate
     is carried to now with the forces commanded since (predict_to). The first reading
     starts it at rest (meas_on 1: a push the estimator has not seen) or, meas_on 2, on the

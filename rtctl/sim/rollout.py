@@ -2,7 +2,7 @@
 the tuner and the certificates).
 
 The loops themselves are Numba code compiled *inside* each generated kernel
-module (``ROLLOUT_SOURCE`` is appended to it by :mod:`rtctl.design.codegen`), so
+module (``ROLLOUT_SOURCE`` is appended to it by :mod:`rtctl.controller.codegen`), so
 that they call that module's ``step`` (one law, or a chain's switch and its law) and
 the plant's ``rhs`` directly and are cached on disk with them. Two modes:
 
@@ -10,7 +10,7 @@ the plant's ``rhs`` directly and are cached on disk with them. Two modes:
   is held (zero-order hold) over ``substeps`` RK4 steps of the plant; chi is
   advanced by the kernel (forward Euler, frozen while the input saturates). With
   exact states an optional delay of whole periods holds back the command; with
-  encoders the controller sees the runtime's own estimator (:mod:`rtctl.cycle_estimator`,
+  encoders the controller sees the runtime's own estimator (:mod:`rtctl.controller.cycle_estimator`,
   its compiled ``fold`` and ``predict_to``): quantised readings reach it ``delay``
   periods late, are folded in when they come and carried to now with the forces
   commanded since, as in the loop;
@@ -32,25 +32,25 @@ from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from .layout import KernelLayout
+from ..controller.layout import KernelLayout
 # the loops' source and their constants live beside (rollout_loops); they are read through here too
-from .rollout_loops import (  # noqa: F401
+from ..controller.rollout_loops import (  # noqa: F401
     log_columns, OUTCOME_NOT_RUN, OUTCOME_CONVERGED, OUTCOME_NOT_CONVERGED, OUTCOME_PSI_SINGULAR,
     OUTCOME_NON_FINITE, OUTCOME_STATE_LIMIT, DIVERGENCE_GUARD, COL_OUTCOME, COL_SETTLE, COL_PEAK,
     COL_RMS_REST, COL_SWING, COL_STEPS, COL_FINAL, ESTIMATOR_EXACT, ESTIMATOR_COLD, ESTIMATOR_WARM,
     ROLLOUT_SOURCE, OUTCOME_NAMES)
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .estimate import KalmanDesign
-    from .kernel import Kernel
+    from ..controller.estimate import KalmanDesign
+    from ..controller.kernel import Kernel
 
 
 def estimator_arrays(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz: float,
                      delay_steps: int) -> tuple[np.ndarray, np.ndarray]:
     """The runtime estimator's packed state (a template each run copies) and matrices for
-    the compiled loops (:mod:`rtctl.cycle_estimator`); placeholders for exact states."""
-    from .cycle_estimator import CycleEstimator, history_length
-    from .estimate import no_estimator
+    the compiled loops (:mod:`rtctl.controller.cycle_estimator`); placeholders for exact states."""
+    from ..controller.cycle_estimator import CycleEstimator, history_length
+    from ..controller.estimate import no_estimator
 
     est = estimator or no_estimator(kernel.plant)
     if estimator is not None and abs(estimator.dt - 1.0 / rate_hz) > 1e-12:
@@ -63,7 +63,7 @@ def estimator_arrays(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz
 def _measurement_args(kernel: "Kernel", estimator: "KalmanDesign | None", rate_hz: float,
                       start: str = "cold") -> tuple[int, np.ndarray, np.ndarray]:
     """(meas_on, resolution, tau_eq) of the compiled loops."""
-    from .estimate import no_estimator
+    from ..controller.estimate import no_estimator
 
     if start not in ("cold", "warm"):
         raise ValueError(f"the estimator starts 'cold' or 'warm', not {start!r}")
@@ -120,7 +120,7 @@ def _per_buffer(kernel: "Kernel", spec: LoopSpec, B: int, tolv: np.ndarray, tols
     if filters is None or spec.estimator is None:
         M = np.broadcast_to(mats, (B, len(mats)))
     else:
-        from .estimate import estimator_mats
+        from ..controller.estimate import estimator_mats
 
         if len(filters) != B:
             raise ValueError("filters need one per controller")
@@ -281,7 +281,7 @@ def simulate(
     integrated with RK4 at ``internal_hz`` (default: 10 x ``rate_hz``, at least
     10 kHz). ``progress(done_rows, total_rows)`` is called between chunks. With
     ``estimator`` (zoh only) the controller sees the runtime estimator's view
-    (:mod:`rtctl.cycle_estimator`) of quantised positions that reach it ``delay_steps``
+    (:mod:`rtctl.controller.cycle_estimator`) of quantised positions that reach it ``delay_steps``
     periods late (started at rest, or ``estimator_start="warm"`` on the true velocity);
     the log keeps both the true state and what the controller saw.
     """

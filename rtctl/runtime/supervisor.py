@@ -5,7 +5,7 @@ disabled, a latched FAULT with the reason and the cycle it happened on -- and
 only an explicit reset clears it. The loop tells it each cycle whether the
 SENSOR came and whether the cycle overran; the supervisor allocates nothing on
 the good path. The per-cycle state and driver checks run in compiled code
-(:mod:`rtctl.cycle_decision`), which reports a trip by its code; the reason is
+(:mod:`rtctl.runtime.cycle_decision`), which reports a trip by its code; the reason is
 worded here.
 """
 
@@ -15,11 +15,11 @@ from dataclasses import dataclass
 
 from firmware_protocol import DriverState
 
-from .config import RigConfig
+from ..config import RigConfig
 from .rig_model import RigModel
 from .cycle_decision import (TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED,
                              TRIP_KERNEL_STATUS, TRIP_NON_FINITE)
-from .layout import STATUS_NAMES
+from ..controller.layout import STATUS_NAMES
 
 
 @dataclass(frozen=True)
@@ -67,7 +67,7 @@ class Supervisor:
     def decision_trip(self, code: int, cycle: int, *, x: float, theta: float, kernel_status: int,
                       driver_state: int, driver_faults: str) -> Fault:
         """Latch the check the compiled cycle decision reports as tripped (its ``TRIP_*``
-        code, :mod:`rtctl.cycle_decision`), worded with the figures it tripped on."""
+        code, :mod:`rtctl.runtime.cycle_decision`), worded with the figures it tripped on."""
         if code == TRIP_DRIVER_FAULT:
             reason = f"driver fault: {driver_faults or 'unspecified'}"
         elif code == TRIP_DRIVER_NOT_ENABLED:

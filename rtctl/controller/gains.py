@@ -277,7 +277,7 @@ def chain_from_mapping(data: Mapping[str, Any], plant: Plant, source: str = "") 
     return ChainGains(stages=tuple(stages), hysteresis=hysteresis, source=source).check(plant)
 
 
-TUNED_DIR = Path(__file__).parent / "tuned"
+TUNED_DIR = Path(__file__).parent.parent / "tuned"
 
 
 def tuned_path(plant: Plant) -> Path:

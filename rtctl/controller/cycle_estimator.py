@@ -6,7 +6,7 @@ busy machine, a slow link, an injected delay), or never (a lost frame). The loop
 acts at cycle k on whatever it has, so the estimator keeps two things apart:
 
 * the filtered state ``xm`` at the cycle ``jm`` of the newest measurement folded in
-  (Kalman filter on the linearisation, :mod:`rtctl.estimate`: its steady gain, or the
+  (Kalman filter on the linearisation, :mod:`rtctl.controller.estimate`: its steady gain, or the
   time-varying gains that re-learn the velocities after a restart or a push, an
   innovation beyond a few counts; beside it a filtered difference of the counts);
 * the forces commanded in the last ``H`` cycles (``record_force``), the input each
@@ -22,7 +22,7 @@ SENSOR older than ``jm`` (duplicated, reordered, or overtaken) is stale and
 ignored.
 
 Why one packed buffer and module-level compiled functions: the cycle's compiled
-decision (:mod:`rtctl.cycle_decision`) calls them from inside its own compiled
+decision (:mod:`rtctl.runtime.cycle_decision`) calls them from inside its own compiled
 call (Numba calls a compiled function from another only as a global), and one
 array argument is the cheapest call from Python (MEASURED.md). The buffer's
 layout is :class:`EstimatorLayout`.

@@ -22,7 +22,7 @@ from firmware_protocol.encoder_scales import units_per_count
 from firmware_protocol.unwrap import CART_COUNT_BITS, PEND_COUNT_BITS
 from plants.base import Plant
 
-from .config import RUNTIME_PLANTS, ConfigError, RigConfig
+from ..config import RUNTIME_PLANTS, ConfigError, RigConfig
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ import sys
 from dataclasses import dataclass, field
 from typing import Any, Callable
 
-from .config import RealtimeSection
+from ..config import RealtimeSection
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1

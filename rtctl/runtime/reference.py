@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 
-from .config import ReferenceSection
+from ..config import ReferenceSection
 
 
 class Reference:

@@ -1,9 +1,9 @@
-"""Template of the generated decision module (see :mod:`rtctl.cycle_decision`).
+"""Template of the generated decision module (see :mod:`rtctl.runtime.cycle_decision`).
 
 This file is not imported to be run: ``load_decision_module`` copies its text with the
 placeholder line below replaced by an import of one kernel's ``step``. It is a valid
 module so that linters and readers see ordinary code. The io block's slots, the
-return codes and the trip codes are the constants of :mod:`rtctl.cycle_decision`.
+return codes and the trip codes are the constants of :mod:`rtctl.runtime.cycle_decision`.
 
 Every SENSOR the link reads is offered (``offer``): a stale one (not newer than the
 last folded, or older than the force history) is ignored; a newer one is folded into
@@ -23,7 +23,7 @@ import math
 from numba import njit
 
 from firmware_protocol.njit_frames import command_frame_of, sensor_from_frame, sensor_value
-from rtctl.cycle_decision import (
+from rtctl.runtime.cycle_decision import (
     AGE, ANGLE_WINDOW, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE,
     DECLINED, DELAY, DRIVER_STATE, DRIVER_TIME, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND, FIELD_STATE,
     FIELD_TIME, FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HAVE, ITH, IX, KERNEL_OK, KERNEL_STATUS, LAST_CART,
@@ -32,7 +32,7 @@ from rtctl.cycle_decision import (
     STATE_FAULT, TRIP, TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED,
     TRIP_KERNEL_STATUS, TRIP_NON_FINITE, TRIP_NONE, TRIPPED, WIRE_MASK,
 )
-from rtctl.cycle_estimator import adopt_model_free, measure_counts, predict_to, record_force, xctl_offset
+from rtctl.controller.cycle_estimator import adopt_model_free, measure_counts, predict_to, record_force, xctl_offset
 
 kernel_step = None  # rtctl: replaced by the kernel's import
 

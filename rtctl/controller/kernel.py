@@ -1,7 +1,7 @@
 """Load the compiled control kernel of a plant: from the disk cache, or derive it.
 
 ``load_kernel(plant)`` returns a :class:`Kernel` whose ``step(buf)`` is the
-Numba function of :mod:`rtctl.design.codegen`. The cache key is computed
+Numba function of :mod:`rtctl.controller.codegen`. The cache key is computed
 without sympy (plant name, the source of its physics, the parameter values, the
 gain structure and the generator's own source), so a process that finds the
 kernel on disk never imports sympy: it imports the generated module and Numba
@@ -27,7 +27,11 @@ from plants.numeric import compiled_plant, plant_module_key, plant_module_name
 from .layout import KernelLayout
 
 _PREFIX = "rtctl_kernel"
-_GENERATOR_FILES = ("design/backstepping.py", "design/codegen.py", "design/lqr.py", "layout.py", "rollout_loops.py", "kernel.py")
+# Every file whose text decides a generated kernel's code. cycle_estimator is among them:
+# the simulation loops call its compiled fold/predict_to, and Numba does not recompile a
+# cached caller when a compiled callee in another file changes.
+_GENERATOR_FILES = ("backstepping.py", "codegen.py", "lqr.py", "layout.py", "rollout_loops.py", "kernel.py",
+                    "cycle_estimator.py")
 KINDS = ("backstepping", "lqr")
 
 
@@ -126,12 +130,12 @@ def kernel_key(plant: Plant, params: list[float], kind: str = "backstepping") ->
 def _generate(plant: Plant, values: list[float], kind: str) -> str:
     """Kernel source on a cache miss (the only place sympy is needed)."""
     if kind == "lqr":
-        from .design.linear import linearise
-        from .design.lqr import lqr_kernel_source
+        from .linear import linearise
+        from .lqr import lqr_kernel_source
 
         return lqr_kernel_source(plant, linearise(plant, values).tau_eq)
-    from .design.backstepping import derive_law
-    from .design.codegen import kernel_source
+    from .backstepping import derive_law
+    from .codegen import kernel_source
 
     return kernel_source(plant, derive_law(plant), values)
 
