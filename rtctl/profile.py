@@ -107,7 +107,7 @@ def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[s
     loop calls it; and the kernel alone called from compiled code (the floor)."""
     from numba import njit
 
-    from .runtime.cycle_decision import SEND
+    from .runtime.decision_io import SEND
     from .controller.cycle_estimator import LAST_CYCLE
     from .runtime.link import OFFER_DECIDED
     from .runtime.loop import ControlLoop, Mode

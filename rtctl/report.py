@@ -23,12 +23,12 @@ import numpy as np
 import plants
 from plants.base import Plant
 
+from .controller.gains import Gains, load_controller
+from .controller.kernel import load_kernel
+from .controller.structure import analyse_structure
 from .design.certificate import certificate
 from .sim.region import (FLOOR_CAP_POSITION, FLOOR_CAP_VELOCITY, FLOOR_MARGIN, digital_scenario, exact_scenario,
                             floor_within_caps)
-from .controller.structure import analyse_structure
-from .controller.gains import Gains, load_controller
-from .controller.kernel import load_kernel
 from .sim.rollout import simulate
 
 

@@ -10,6 +10,7 @@ import pytest
 
 import firmware_protocol as fp
 from rtctl.runtime import cycle_decision as cd
+from rtctl.runtime import decision_io as dio
 from rtctl.config import config_from_mapping
 from rtctl.runtime.link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, sensor_values
 from rtctl.runtime.loop import ControlLoop, Mode
@@ -49,10 +50,10 @@ def test_the_frame_and_the_values_entries_decide_alike_and_the_reply_is_the_comm
         for loop in (by_frame, by_values):
             _prepare(loop, Mode.RUNNING, k, ref=0.01)
         assert by_frame.decision.handle(fp.encode_serial(sensor, NODE)) == OFFER_DECIDED
-        assert by_values.decision.offer_values(sensor_values(sensor)) == by_frame.decision.code == cd.SEND
+        assert by_values.decision.offer_values(sensor_values(sensor)) == by_frame.decision.code == dio.SEND
         for a, b in zip(_snapshot(by_frame), _snapshot(by_values)):
-            np.testing.assert_array_equal(a[:cd.FRAME_LENGTH], b[:cd.FRAME_LENGTH])
-        force = by_frame.decision.io[cd.FORCE]
+            np.testing.assert_array_equal(a[:dio.FRAME_LENGTH], b[:dio.FRAME_LENGTH])
+        force = by_frame.decision.io[dio.FORCE]
         assert bytes(by_frame.decision.reply) == fp.encode_serial(fp.Command(cycle=k, force=force), NODE)
     assert abs(force) > 0.0  # the law acted (the wrap is a metre-scale jump if unwrapped wrongly)
 
@@ -67,8 +68,8 @@ def test_the_force_is_the_kernels_at_the_estimate():
     work = before.copy()
     work[loop.o_ref] = 0.05
     status, after = loop.kernel.evaluate(work, loop.xctl)
-    assert status == loop.decision.io[cd.KERNEL_STATUS] == 0
-    assert loop.decision.io[cd.FORCE] == after[loop.o_tau] != 0.0
+    assert status == loop.decision.io[dio.KERNEL_STATUS] == 0
+    assert loop.decision.io[dio.FORCE] == after[loop.o_tau] != 0.0
     np.testing.assert_array_equal(loop.buf, after)
 
 
@@ -84,7 +85,7 @@ def test_the_frame_entry_declines_anything_else_and_changes_nothing(frame):
     _prepare(loop, Mode.RUNNING, 9)
     before = _snapshot(loop)
     assert loop.decision.handle(frame) == OFFER_DECLINED
-    assert loop.decision.reply is None and loop.decision.code == cd.DECLINED
+    assert loop.decision.reply is None and loop.decision.code == dio.DECLINED
     for a, b in zip(before, _snapshot(loop)):
         np.testing.assert_array_equal(a, b)
 
@@ -94,25 +95,25 @@ def test_an_older_sensor_is_folded_without_deciding_and_a_stale_one_changes_noth
     _prepare(loop, Mode.ARMED, 10)
     assert loop.decision.handle(fp.encode_serial(_sensor(7, cart=10), NODE)) == OFFER_TAKEN  # 3 cycles old: late
     io = loop.decision.io
-    assert io[cd.FOLDED] == 1 and io[cd.LATE] == 1 and loop.decision.reply is None
+    assert io[dio.FOLDED] == 1 and io[dio.LATE] == 1 and loop.decision.reply is None
     assert loop.estimator.last_cycle == 7
     before = _snapshot(loop)
     assert loop.decision.handle(fp.encode_serial(_sensor(6, cart=99), NODE)) == OFFER_TAKEN  # older still: stale
     after = _snapshot(loop)
-    assert after[0][cd.STALE] == 1
+    assert after[0][dio.STALE] == 1
     for a, b in zip(before[1:], after[1:]):
         np.testing.assert_array_equal(a, b)
     assert loop.decision.handle(fp.encode_serial(_sensor(9, cart=12), NODE)) == OFFER_DECIDED  # the one it waits for
-    assert loop.decision.code == cd.SEND and io[cd.AGE] == 1 and loop.estimator.last_cycle == 9
+    assert loop.decision.code == dio.SEND and io[dio.AGE] == 1 and loop.estimator.last_cycle == 9
     assert bytes(loop.decision.reply) == fp.encode_serial(fp.Command(cycle=10, force=0.0), NODE)
 
 
 @pytest.mark.parametrize(("mode", "sensor", "expect_enabled", "trip", "words"), [
-    (Mode.ARMED, _sensor(0, state=fp.DriverState.FAULT), False, cd.TRIP_DRIVER_FAULT, "driver fault: unspecified"),
-    (Mode.RUNNING, _sensor(0, state=fp.DriverState.IDLE), True, cd.TRIP_DRIVER_NOT_ENABLED,
+    (Mode.ARMED, _sensor(0, state=fp.DriverState.FAULT), False, dio.TRIP_DRIVER_FAULT, "driver fault: unspecified"),
+    (Mode.RUNNING, _sensor(0, state=fp.DriverState.IDLE), True, dio.TRIP_DRIVER_NOT_ENABLED,
      "driver left ENABLED (now IDLE)"),
-    (Mode.ARMED, _sensor(0, cart=25600), False, cd.TRIP_CART_LIMIT, "x at +0.500 m beyond the soft limit"),
-    (Mode.RUNNING, _sensor(0, pend=250), False, cd.TRIP_ANGLE_WINDOW, "theta at +0.767 rad outside the window"),
+    (Mode.ARMED, _sensor(0, cart=25600), False, dio.TRIP_CART_LIMIT, "x at +0.500 m beyond the soft limit"),
+    (Mode.RUNNING, _sensor(0, pend=250), False, dio.TRIP_ANGLE_WINDOW, "theta at +0.767 rad outside the window"),
 ])
 def test_each_check_trips_with_its_code_no_command_and_the_supervisors_words(mode, sensor, expect_enabled, trip,
                                                                             words):
@@ -120,49 +121,49 @@ def test_each_check_trips_with_its_code_no_command_and_the_supervisors_words(mod
     _prepare(loop, mode, 0, expect_enabled=expect_enabled)
     assert loop.decision.handle(fp.encode_serial(sensor, NODE)) == OFFER_DECIDED
     io = loop.decision.io
-    assert loop.decision.code == cd.TRIPPED and io[cd.TRIP] == trip
-    assert io[cd.FORCE] == 0.0 and loop.decision.reply is None
-    fault = loop.supervisor.decision_trip(int(io[cd.TRIP]), 0, x=loop.xctl[loop.ix], theta=loop.xctl[loop.ith],
-                                          kernel_status=int(io[cd.KERNEL_STATUS]),
-                                          driver_state=int(io[cd.LAST_STATE]), driver_faults="")
+    assert loop.decision.code == dio.TRIPPED and io[dio.TRIP] == trip
+    assert io[dio.FORCE] == 0.0 and loop.decision.reply is None
+    fault = loop.supervisor.decision_trip(int(io[dio.TRIP]), 0, x=loop.xctl[loop.ix], theta=loop.xctl[loop.ith],
+                                          kernel_status=int(io[dio.KERNEL_STATUS]),
+                                          driver_state=int(io[dio.LAST_STATE]), driver_faults="")
     assert fault.reason.startswith(words)
 
 
 def test_armed_does_not_check_the_pendulum_window():
     loop = _loop()
     _prepare(loop, Mode.ARMED, 0)
-    assert loop.decision.offer_values(sensor_values(_sensor(0, pend=250))) == cd.SEND
-    assert loop.decision.io[cd.FORCE] == 0.0
+    assert loop.decision.offer_values(sensor_values(_sensor(0, pend=250))) == dio.SEND
+    assert loop.decision.io[dio.FORCE] == 0.0
 
 
 def test_the_catch_starts_the_law_from_zero_integrators_at_the_catch_reference():
     loop = _loop()
     loop.buf[loop.o_chi:loop.o_chi + loop.plant.n2] = 7.0
     _prepare(loop, Mode.CATCHING, 0, ref=0.3, ref_caught=0.02)
-    assert loop.decision.offer_values(sensor_values(_sensor(0, pend=200))) == cd.SEND  # 0.61 rad: not yet
-    assert loop.decision.io[cd.CAUGHT] == 0.0 and loop.decision.io[cd.MODE] == Mode.CATCHING
+    assert loop.decision.offer_values(sensor_values(_sensor(0, pend=200))) == dio.SEND  # 0.61 rad: not yet
+    assert loop.decision.io[dio.CAUGHT] == 0.0 and loop.decision.io[dio.MODE] == Mode.CATCHING
     loop.estimator.restart()  # the next SENSOR starts the estimate at rest, upright
     _prepare(loop, Mode.CATCHING, 1, ref=0.3, ref_caught=0.02)
     loop.decision.offer_values(sensor_values(_sensor(1, pend=0)))
     io = loop.decision.io
-    assert io[cd.CAUGHT] == 1.0 and io[cd.MODE] == Mode.RUNNING
+    assert io[dio.CAUGHT] == 1.0 and io[dio.MODE] == Mode.RUNNING
     assert loop.buf[loop.o_ref] == 0.02
     expected = loop.buf.copy()
     expected[loop.o_chi:loop.o_chi + loop.plant.n2] = 0.0
     expected[loop.o_ref] = 0.02
     status, after = loop.kernel.evaluate(expected, loop.xctl)  # the law from zero integrators
-    assert io[cd.FORCE] == after[loop.o_tau]
+    assert io[dio.FORCE] == after[loop.o_tau]
 
 
 @pytest.mark.parametrize("delay", [0, 1])
 def test_without_a_new_sensor_the_estimate_is_carried_on_and_a_command_goes_only_with_one(delay):
     loop = _loop(sensor_delay_cycles=delay)
     _prepare(loop, Mode.ARMED, 0)
-    assert loop.decision.decide_now() == cd.NO_SEND  # no estimate yet: nothing to act on
+    assert loop.decision.decide_now() == dio.NO_SEND  # no estimate yet: nothing to act on
     loop.decision.offer_values(sensor_values(_sensor(0, cart=100)))
     _prepare(loop, Mode.ARMED, 3)
-    assert loop.decision.decide_now() == cd.SEND
-    assert loop.decision.io[cd.AGE] == 3 and loop.decision.io[cd.FOLDED] == 0
+    assert loop.decision.decide_now() == dio.SEND
+    assert loop.decision.io[dio.AGE] == 3 and loop.decision.io[dio.FOLDED] == 0
 
 
 def test_an_unknown_trip_code_is_an_error_not_a_reason():
@@ -194,7 +195,7 @@ def test_a_rehearsal_runs_the_whole_decision_and_changes_nothing_the_loop_sees()
         np.testing.assert_array_equal(a, b)
     assert bytes(loop.decision.reply) == reply  # the frame the link would write is untouched
     scratch_io = loop.decision._rehearsal[0]
-    assert scratch_io[cd.FRAME_LENGTH] > 0 and scratch_io[cd.MODE] == Mode.RUNNING  # decoded, decided, framed
+    assert scratch_io[dio.FRAME_LENGTH] > 0 and scratch_io[dio.MODE] == Mode.RUNNING  # decoded, decided, framed
 
 
 def test_a_pendulum_held_still_by_hand_is_caught_and_the_kalman_filter_starts_there():
@@ -213,5 +214,5 @@ def test_a_pendulum_held_still_by_hand_is_caught_and_the_kalman_filter_starts_th
     _prepare(loop, Mode.CATCHING, 1000)
     loop.decision.offer_values(sensor_values(_sensor(1000, pend=33)))
     io = loop.decision.io
-    assert io[cd.CAUGHT] == 1.0 and io[cd.FORCE] != 0.0
+    assert io[dio.CAUGHT] == 1.0 and io[dio.FORCE] != 0.0
     np.testing.assert_allclose(loop.estimator.xm[:2], [0.0, 33 * 2 * np.pi / 2048])

@@ -47,3 +47,22 @@ def test_filter_tracks_the_linear_plant_from_quantised_positions():
         est.record_force(k, force)
         x = Ad @ x + Bd @ np.array([force])
     assert np.mean(errs[-300:]) < 0.02  # rad/s; one count per ms would be 3 rad/s
+
+
+def test_the_matrices_are_packed_by_their_table_and_the_compiled_estimator_reads_it_there():
+    import pytest
+
+    from rtctl.controller import cycle_estimator as ce
+    from rtctl.controller.estimate import MatsLayout, estimator_mats
+
+    kf = design_kalman(plants.get("cartpole"), 1e-3, np.array([0.5 / 25600, 2 * np.pi / 2048]), accel_noise=0.05)
+    layout, mats = MatsLayout.of(kf), estimator_mats(kf)
+    assert layout.size == len(mats)
+    np.testing.assert_array_equal(mats[layout.slice("L")], kf.L.ravel())
+    np.testing.assert_array_equal(mats[layout.slice("schedule")], kf.gain_schedule().ravel())
+    est = CycleEstimator(kf, 2, diff_alpha=1.0, rate_hz=1000.0, use_kalman=True, history=8)
+    for slot, name in ((ce.M_BD, "Bd"), (ce.M_L, "L"), (ce.M_TAU, "tau_eq"), (ce.M_PUSH, "push"),
+                       (ce.M_SCHED, "schedule")):
+        assert est.state[slot] == layout.offset(name)
+    with pytest.raises(KeyError, match="MatsLayout has no block 'C'"):
+        layout.offset("C")

@@ -24,9 +24,9 @@ from plants import codegen as emit
 from plants.base import Plant
 from plants.numeric import plant_module_name
 
+from .backstepping import LawExpressions
 from .layout import STATUS_NON_FINITE, STATUS_OK, STATUS_PSI_SINGULAR, KernelLayout
 from .rollout_loops import ROLLOUT_SOURCE, log_columns
-from .backstepping import LawExpressions
 
 
 def _solve_lines(n2: int, indent: str) -> list[str]:

@@ -36,7 +36,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .estimate import KalmanDesign, estimator_mats
+from .estimate import KalmanDesign, MatsLayout, estimator_mats
+from .layout import PackedBlocks
 
 # -- the header: named slots (the blocks after it are placed by EstimatorLayout) --------
 N, M, DIFF_ALPHA, RATE, USE_KALMAN, HIST, LAST_CYCLE, HAVE = range(8)
@@ -44,17 +45,21 @@ O_XM, O_XDIFF, O_XCTL, O_Y, O_YPREV, O_PRED, O_WORK, O_HIST, O_ENC = range(8, 17
 # the gain schedule: its length S, the step of it the next update uses (>= S: the steady
 # gain), and how many pushes it has seen since the buffer was made
 SCHED_LEN, SCHED_AT, PUSHES = range(17, 20)
-HEADER = 20
+# where each matrix starts in the matrices' array (estimate.MatsLayout, written at creation)
+M_AD, M_BD, M_L, M_TAU, M_PUSH, M_SCHED = range(20, 26)
+HEADER = 26
 
 CHANNEL = 8  # slots per encoder channel
 _IDX, _SCALE, _OFFSET, _MODULUS, _VALUE, _LAST, _SEEN, _RAW = range(CHANNEL)
 
 
 @dataclass(frozen=True)
-class EstimatorLayout:
-    """Where each block of the state buffer starts, for an n-DOF, m-input plant with a
-    force history of ``history`` cycles and ``channels`` encoder channels."""
+class EstimatorLayout(PackedBlocks):
+    """Where each block of the state buffer starts (after the header's named slots), for
+    an n-DOF, m-input plant with a force history of ``history`` cycles and ``channels``
+    encoder channels."""
 
+    START = HEADER
     n: int
     m: int
     history: int
@@ -66,18 +71,6 @@ class EstimatorLayout:
         return (("xm", nx), ("xdiff", nx), ("xctl", nx), ("y", self.n), ("y_prev", self.n), ("pred", nx),
                 ("work", nx), ("hist", self.history * self.m), ("enc", 2 + CHANNEL * self.channels))
 
-    def offset(self, name: str) -> int:
-        at = HEADER
-        for block, size in self.blocks:
-            if block == name:
-                return at
-            at += size
-        raise KeyError(name)
-
-    @property
-    def size(self) -> int:
-        return HEADER + sum(size for _, size in self.blocks)
-
 
 def history_length(cycles: int) -> int:
     """The force history's length: a power of two above ``cycles`` (the oldest
@@ -88,17 +81,15 @@ def history_length(cycles: int) -> int:
 @njit(cache=True, nogil=True)
 def _predict(s, mats, o_from, o_to, u_cycle):
     """s[o_to] <- Ad s[o_from] + Bd (u(u_cycle) - tau_eq); o_from may equal o_to."""
-    n = int(s[N])
+    nx = 2 * int(s[N])
     m = int(s[M])
-    nx = 2 * n
-    o_bd = nx * nx
-    o_tau = o_bd + nx * m + nx * n
+    o_ad, o_bd, o_tau = int(s[M_AD]), int(s[M_BD]), int(s[M_TAU])
     o_u = int(s[O_HIST]) + (u_cycle % int(s[HIST])) * m
     o_w = int(s[O_WORK])
     for i in range(nx):
         acc = 0.0
         for j in range(nx):
-            acc += mats[i * nx + j] * s[o_from + j]
+            acc += mats[o_ad + i * nx + j] * s[o_from + j]
         for j in range(m):
             acc += mats[o_bd + i * m + j] * (s[o_u + j] - mats[o_tau + j])
         s[o_w + i] = acc
@@ -143,9 +134,7 @@ def fold(s, mats, j):
     # the period that ended at the measurement, then the update
     _predict(s, mats, o_xm, o_pred, j - 1)
     nx = 2 * n
-    m = int(s[M])
-    o_l = nx * nx + nx * m
-    o_push = o_l + nx * n + m
+    o_l, o_push = int(s[M_L]), int(s[M_PUSH])
     at, steps = int(s[SCHED_AT]), int(s[SCHED_LEN])
     if at >= steps and steps > 0:  # settled: is this innovation a push the model did not predict?
         for r in range(n):
@@ -154,7 +143,7 @@ def fold(s, mats, j):
                 s[PUSHES] += 1.0
                 break
     if at < steps:
-        o_l = o_push + n + at * nx * n
+        o_l = int(s[M_SCHED]) + at * nx * n  # step ``at`` of the schedule's S gains
         s[SCHED_AT] = at + 1
     for i in range(nx):  # xm is always the Kalman estimate; USE_KALMAN picks what xctl carries
         acc = s[o_pred + i]
@@ -287,6 +276,9 @@ class CycleEstimator:
         s[N], s[M], s[DIFF_ALPHA], s[RATE] = n, m, diff_alpha, rate_hz
         s[USE_KALMAN], s[HIST] = (1.0 if use_kalman else 0.0), history
         s[SCHED_LEN] = s[SCHED_AT] = kf.gain_schedule().shape[0]
+        self.mats_layout = ML = MatsLayout.of(kf)
+        for slot, name in zip((M_AD, M_BD, M_L, M_TAU, M_PUSH, M_SCHED), ("Ad", "Bd", "L", "tau_eq", "push", "schedule")):
+            s[slot] = ML.offset(name)
         for slot, name in zip((O_XM, O_XDIFF, O_XCTL, O_Y, O_YPREV, O_PRED, O_WORK, O_HIST, O_ENC),
                               ("xm", "xdiff", "xctl", "y", "y_prev", "pred", "work", "hist", "enc")):
             s[slot] = L.offset(name)

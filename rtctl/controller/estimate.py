@@ -29,6 +29,8 @@ from numba import njit
 from plants import codegen
 from plants.base import Plant
 
+from .layout import PackedBlocks
+
 
 @dataclass(frozen=True)
 class KalmanDesign:
@@ -62,12 +64,36 @@ RESTART_VELOCITY_SIGMA = 2.0  # what the filter assumes it knows of a velocity t
 SCHEDULE_SECONDS = 0.25       # how long the time-varying gains run before the steady one
 
 
+@dataclass(frozen=True)
+class MatsLayout(PackedBlocks):
+    """The estimator's matrices in one float64 array, each row-major: for n coordinates, m
+    inputs and a gain schedule of ``steps`` gains. The compiled estimator
+    (:mod:`rtctl.controller.cycle_estimator`) reads each block at the offset this table
+    gives, kept in its state buffer's header."""
+
+    n: int
+    m: int
+    steps: int
+
+    @classmethod
+    def of(cls, kf: KalmanDesign) -> "MatsLayout":
+        return cls(n=kf.L.shape[1], m=kf.Bd.shape[1], steps=kf.gain_schedule().shape[0])
+
+    @property
+    def blocks(self) -> tuple[tuple[str, int], ...]:
+        n, nx, m = self.n, 2 * self.n, self.m
+        return (("Ad", nx * nx), ("Bd", nx * m), ("L", nx * n), ("tau_eq", m), ("push", n),
+                ("schedule", self.steps * nx * n))
+
+
 def estimator_mats(kf: KalmanDesign) -> np.ndarray:
-    """The matrices the compiled estimator takes, packed in the order it reads them:
-    Ad, Bd, L, tau_eq, push thresholds, the gain schedule (:mod:`rtctl.controller.cycle_estimator`)."""
-    return np.ascontiguousarray(np.concatenate([kf.Ad.ravel(), kf.Bd.ravel(), kf.L.ravel(), kf.tau_eq,
-                                                kf.push_thresholds(), kf.gain_schedule().ravel()]),
-                                dtype=np.float64)
+    """The matrices the compiled estimator takes, packed by :class:`MatsLayout`."""
+    layout = MatsLayout.of(kf)
+    mats = np.empty(layout.size, dtype=np.float64)
+    for name, value in (("Ad", kf.Ad), ("Bd", kf.Bd), ("L", kf.L), ("tau_eq", kf.tau_eq),
+                        ("push", kf.push_thresholds()), ("schedule", kf.gain_schedule())):
+        mats[layout.slice(name)] = np.asarray(value, dtype=np.float64).ravel()
+    return mats
 
 
 def discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

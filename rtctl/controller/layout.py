@@ -52,8 +52,36 @@ STATUS_NON_FINITE = 2
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_PSI_SINGULAR: "psi near-singular", STATUS_NON_FINITE: "non-finite"}
 
 
+class PackedBlocks:
+    """Named blocks packed one after another in a float64 buffer: ``offset``, ``slice`` and
+    ``size`` by name. A subclass declares its blocks once (``blocks``: (name, size) in
+    order) and where the first starts (``START``, after a header of named slots)."""
+
+    START = 0
+
+    @property
+    def blocks(self) -> tuple[tuple[str, int], ...]:
+        raise NotImplementedError
+
+    def offset(self, name: str) -> int:
+        at = self.START
+        for block, size in self.blocks:
+            if block == name:
+                return at
+            at += size
+        raise KeyError(f"{type(self).__name__} has no block {name!r}")
+
+    def slice(self, name: str) -> slice:
+        start = self.offset(name)
+        return slice(start, start + dict(self.blocks)[name])
+
+    @property
+    def size(self) -> int:
+        return self.START + sum(size for _, size in self.blocks)
+
+
 @dataclass(frozen=True)
-class KernelLayout:
+class KernelLayout(PackedBlocks):
     """Offsets of every field of the packed kernel buffer for given sizes."""
 
     n: int
@@ -79,37 +107,21 @@ class KernelLayout:
             at += size
         raise KeyError(name)
 
-    def _fields(self) -> list[tuple[str, int]]:
+    @property
+    def blocks(self) -> tuple[tuple[str, int], ...]:
         n, n1, n2, m = self.n, self.n1, self.n2, self.m
         if self.lqr:
             extra = [("K_lqr", m * 2 * n)]
         else:
             extra = [("sat", n2), ("stages", 1), ("active", 1), ("hysteresis", 1),
                      ("stage_blocks", MAX_STAGES * self.stage_size)]
-        return [
+        return tuple([
             ("x", 2 * n), ("chi", n2), ("ref", n2), ("dt", 1),
             ("K1", n2 * n1), ("K2", n2 * n1), ("c1", 1), ("c2", 1), ("lam", 1),
             ("tau_max", m), ("psi_min", 1),
             ("u", n2), ("tau", m), ("tau_raw", m), ("z1", n2), ("z2", n2),
             ("psi_det", 1), ("saturated", 1),
-        ] + extra
-
-    def offset(self, name: str) -> int:
-        at = 0
-        for field, size in self._fields():
-            if field == name:
-                return at
-            at += size
-        raise KeyError(name)
-
-    def slice(self, name: str) -> slice:
-        size = dict(self._fields())[name]
-        start = self.offset(name)
-        return slice(start, start + size)
-
-    @property
-    def size(self) -> int:
-        return sum(size for _, size in self._fields())
+        ] + extra)
 
     def new_buffer(self) -> np.ndarray:
         buf = np.zeros(self.size, dtype=np.float64)

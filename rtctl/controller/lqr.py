@@ -21,8 +21,8 @@ from plants.numeric import plant_module_name
 
 from .gains import LqrGains
 from .layout import STATUS_NON_FINITE, STATUS_OK, KernelLayout
-from .rollout_loops import ROLLOUT_SOURCE, log_columns
 from .linear import linearise
+from .rollout_loops import ROLLOUT_SOURCE, log_columns
 
 
 def default_state_scales(plant: Plant) -> np.ndarray:

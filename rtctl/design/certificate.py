@@ -30,12 +30,12 @@ from plants.base import Plant
 
 from ..controller.gains import ChainGains
 from ..controller.kernel import load_kernel
+from ..controller.linear import linearise, zero_dynamics_eigs
+from ..controller.structure import StructureReport, analyse_structure
+from ..sim.diagnosis import diagnose
+from ..sim.region import (FLOOR_COUNTS, Scenario, judged_scenario, psi_margin, scenario_for, spec_of)
 from ..sim.rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_SWING, OUTCOME_CONVERGED,
                        OUTCOME_NAMES, batch_bisect, batch_runs, rollout_batch)
-from ..sim.diagnosis import diagnose
-from ..controller.linear import linearise, zero_dynamics_eigs
-from ..sim.region import (FLOOR_COUNTS, Scenario, judged_scenario, psi_margin, scenario_for, spec_of)
-from ..controller.structure import StructureReport, analyse_structure
 from .tune import book_direction, closed_loop_eigs
 
 # Where the region is probed: multiples of the book's initial condition (fine near 0,

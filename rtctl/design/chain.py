@@ -26,9 +26,9 @@ import scipy.linalg
 
 from ..controller.gains import ChainGains, Gains, Stage
 from ..controller.kernel import Kernel
-from ..sim.rollout import COL_OUTCOME, OUTCOME_CONVERGED, batch_runs
 from ..controller.linear import linearise
 from ..sim.region import Scenario, spec_of
+from ..sim.rollout import COL_OUTCOME, OUTCOME_CONVERGED, batch_runs
 
 PSI_RELATIVE = 0.01
 

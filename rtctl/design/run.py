@@ -27,10 +27,10 @@ import plants
 from plants.base import Plant
 
 from ..controller.gains import Gains, write_controller_file
+from ..controller.structure import analyse_structure
+from ..sim.region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
 from .certificate import Grid2D, certificate, default_grid
 from .choices import DEFAULT_BUDGET, OBJECTIVES  # noqa: F401 - re-exported for the tuner's callers
-from ..sim.region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
-from ..controller.structure import analyse_structure
 from .tune import Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
 
 SEARCH_POINTS = 9          # the search's 2-D grid (the certificate's has 25 x 25)

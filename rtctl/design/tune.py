@@ -48,11 +48,11 @@ from plants.base import Plant
 
 from ..controller.gains import ChainGains, Gains, LqrGains, Stage
 from ..controller.kernel import Kernel, load_kernel
-from ..sim.rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_SWING, OUTCOME_CONVERGED,
-                       LoopSpec, batch_runs)
 from ..controller.linear import error_subsystem_eigs, linearise, zero_dynamics_eigs
 from ..controller.lqr import design_lqr, lqr_from_weights
 from ..sim.region import (FLOOR_COUNTS, FLOOR_MARGIN, Scenario, floor_within_caps, kalman_for, snap_accel)
+from ..sim.rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_SWING, OUTCOME_CONVERGED,
+                       LoopSpec, batch_runs)
 
 ZERO_DYNAMICS_MARGIN = 0.05  # 1/s: candidates with slower (or unstable) zero dynamics are rejected
 CHUNK = 8                    # candidates per compiled batch (progress is reported after each)

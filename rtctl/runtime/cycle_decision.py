@@ -47,46 +47,20 @@ from firmware_protocol import njit_frames, serial_framing
 from firmware_protocol.njit_frames import CRC_TABLE, MAX_WIRE_FRAME, command_plan, entry_point, sensor_plan
 from plants import codegen
 
-from ..controller.layout import STATUS_OK
 from ..controller import cycle_estimator
-from .link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, SENSOR_FIELDS, SensorValues
-from .modes import Mode
+from .decision_io import (
+    CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE, DECIDED, DECLINED, DELAY,
+    DRIVER_STATE, DRIVER_TIME, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND, FIELD_STATE, FIELD_TIME,
+    FOLDED, FOLDED_ONLY, FRAME_LENGTH, IO_SIZE, ITH, IX, LAST_STATE, LATE, MAX_AGE, MODE, N, N2, O_CHI,
+    O_REF, O_TAU, O_X, PEND_COUNTS, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED,
+    STATE_FAULT, ANGLE_WINDOW,
+)
+from .link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, SensorValues
 from .realtime import monotonic_ns
 
 if TYPE_CHECKING:
     from ..controller.cycle_estimator import CycleEstimator
     from ..controller.kernel import Kernel
-
-# -- the io block: the loop writes the inputs, the decision the outputs ----------------
-# inputs, per cycle
-MODE, CYCLE, COMMAND_CYCLE, EXPECT_ENABLED, REF, REF_CAUGHT = range(6)
-# the SENSOR on offer (written by the loop for offer_values, by the frame entry otherwise)
-SENSOR_CYCLE, CART_COUNTS, PEND_COUNTS, DRIVER_TIME, DRIVER_STATE = range(6, 11)
-# constants, written once
-# IX, ITH: the actuated and the unactuated coordinate (the travel limit's, the window's)
-N, IX, ITH, O_X, O_CHI, O_REF, O_TAU, N2 = range(11, 19)
-CATCH_ANGLE, CATCH_RATE, CART_LIMIT, ANGLE_WINDOW, DELAY, STATE_FAULT, STATE_ENABLED, MAX_AGE = range(19, 27)
-# outputs: the decision
-FORCE, KERNEL_STATUS, TRIP, CAUGHT, FRAME_LENGTH, AGE, HAVE = range(27, 34)
-# outputs: this cycle's SENSORs (counted since prepare) and the newest one folded
-FOLDED, LATE, STALE, LAST_STATE, LAST_CART, LAST_PEND, LAST_TIME = range(34, 41)
-IO_SIZE = 41
-
-# What the entries return: DECLINED (frame entry: not a SENSOR of ours), the cycle's
-# decision (SEND, NO_SEND, TRIPPED), or a SENSOR taken without deciding yet.
-DECLINED, SEND, NO_SEND, TRIPPED, FOLDED_ONLY, STALE_ONLY = range(6)
-DECIDED = frozenset((SEND, NO_SEND, TRIPPED))
-
-# Why a check tripped (io[TRIP]); the supervisor words the reason
-TRIP_NONE, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_NON_FINITE, TRIP_CART_LIMIT, TRIP_ANGLE_WINDOW, \
-    TRIP_KERNEL_STATUS = range(7)
-
-# Plain ints for the compiled code (Numba freezes module-level ints as constants)
-MODE_CATCHING, MODE_RUNNING = int(Mode.CATCHING), int(Mode.RUNNING)
-KERNEL_OK = STATUS_OK
-WIRE_MASK = (1 << 16) - 1  # the wire's cycle counter is the host's modulo 65536
-FIELD_CYCLE, FIELD_CART, FIELD_PEND, FIELD_TIME, FIELD_STATE = (
-    SENSOR_FIELDS.index(name) for name in ("cycle", "cart_counts", "pend_counts", "driver_time_us", "state"))
 
 _PREFIX = "rtctl_decision"
 _TEMPLATE = Path(__file__).with_name("cycle_decision_template.py")
@@ -97,6 +71,7 @@ _PLACEHOLDER = "kernel_step = None  # rtctl: replaced by the kernel's import"
 _SOURCES = (
     _TEMPLATE,
     Path(__file__),
+    Path(__file__).with_name("decision_io.py"),
     Path(cycle_estimator.__file__),
     Path(njit_frames.__file__),
     Path(serial_framing.__file__),

@@ -3,7 +3,7 @@
 This file is not imported to be run: ``load_decision_module`` copies its text with the
 placeholder line below replaced by an import of one kernel's ``step``. It is a valid
 module so that linters and readers see ordinary code. The io block's slots, the
-return codes and the trip codes are the constants of :mod:`rtctl.runtime.cycle_decision`.
+return codes and the trip codes are the constants of :mod:`rtctl.runtime.decision_io`.
 
 Every SENSOR the link reads is offered (``offer``): a stale one (not newer than the
 last folded, or older than the force history) is ignored; a newer one is folded into
@@ -23,7 +23,7 @@ import math
 from numba import njit
 
 from firmware_protocol.njit_frames import command_frame_of, sensor_from_frame, sensor_value
-from rtctl.runtime.cycle_decision import (
+from rtctl.runtime.decision_io import (
     AGE, ANGLE_WINDOW, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE,
     DECLINED, DELAY, DRIVER_STATE, DRIVER_TIME, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND, FIELD_STATE,
     FIELD_TIME, FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HAVE, ITH, IX, KERNEL_OK, KERNEL_STATUS, LAST_CART,

@@ -27,12 +27,13 @@ import firmware_protocol as fp
 import plants
 
 from ..config import RigConfig, accel_noise_for
-from .cycle_decision import (AGE, CAUGHT, DECIDED, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND,
-                             LAST_STATE, LAST_TIME, LATE, SEND, STALE, TRIP, TRIPPED, CycleDecision)
 from ..controller.cycle_estimator import CycleEstimator, history_length
 from ..controller.estimate import design_kalman
 from ..controller.gains import load_controller
 from ..controller.kernel import load_kernel
+from .cycle_decision import CycleDecision
+from .decision_io import (AGE, CAUGHT, DECIDED, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND, LAST_STATE,
+                          LAST_TIME, LATE, SEND, STALE, TRIP, TRIPPED)
 from .link import HANDLED, DriverLink, LinkLost
 from .modes import CommandRefused, Mode, check_command
 from .realtime import monotonic_ns, sleep_until_ns, spin_until_ns

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 from firmware_protocol import DriverState
 
 from ..config import RigConfig
-from .rig_model import RigModel
-from .cycle_decision import (TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED,
-                             TRIP_KERNEL_STATUS, TRIP_NON_FINITE)
 from ..controller.layout import STATUS_NAMES
+from .decision_io import (TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED,
+                          TRIP_KERNEL_STATUS, TRIP_NON_FINITE)
+from .rig_model import RigModel
 
 
 @dataclass(frozen=True)

@@ -25,8 +25,8 @@ from dataclasses import replace
 import numpy as np
 
 from ..controller.kernel import Kernel
-from .rollout import OUTCOME_CONVERGED, OUTCOME_NAMES, simulate
 from .region import Scenario, outcomes
+from .rollout import OUTCOME_CONVERGED, OUTCOME_NAMES, simulate
 
 PATH_SAMPLES = 400
 LONGER = 4.0  # the slow-or-never check runs this many times the scenario's window

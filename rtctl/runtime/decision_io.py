@@ -1,0 +1,77 @@
+"""The cycle decision's io block and its codes: the one table both sides read.
+
+The loop (:class:`rtctl.runtime.cycle_decision.CycleDecision`, in Python) writes the
+inputs and reads the outputs; the generated decision
+(:mod:`rtctl.runtime.cycle_decision_template`, compiled) reads the inputs and writes
+the outputs. Each slot is declared once, in :data:`IO_BLOCKS`; the upper-case
+constants are its offsets (Numba freezes a module-level int as a constant, so the
+compiled code reads a slot as cheaply as a literal index), and a test checks that
+every slot has its constant and every constant its slot.
+
+This module sits below both sides, so neither imports the other for a name.
+"""
+
+from __future__ import annotations
+
+from ..controller.layout import STATUS_OK
+from .link import SENSOR_FIELDS
+from .modes import Mode
+
+IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("inputs, per cycle",
+     ("mode", "cycle", "command_cycle", "expect_enabled", "ref", "ref_caught")),
+    ("the SENSOR on offer (written by the loop for offer_values, by the frame entry otherwise)",
+     ("sensor_cycle", "cart_counts", "pend_counts", "driver_time", "driver_state")),
+    ("constants, written once: sizes, the actuated (ix) and unactuated (ith) coordinate, kernel offsets",
+     ("n", "ix", "ith", "o_x", "o_chi", "o_ref", "o_tau", "n2")),
+    ("constants, written once: the catch window, the limits, the wait",
+     ("catch_angle", "catch_rate", "cart_limit", "angle_window", "delay", "state_fault", "state_enabled",
+      "max_age")),
+    ("outputs: the decision",
+     ("force", "kernel_status", "trip", "caught", "frame_length", "age", "have")),
+    ("outputs: this cycle's SENSORs (counted since prepare) and the newest one folded",
+     ("folded", "late", "stale", "last_state", "last_cart", "last_pend", "last_time")),
+)
+IO_NAMES: tuple[str, ...] = tuple(name for _, names in IO_BLOCKS for name in names)
+IO_SIZE = len(IO_NAMES)
+
+
+def io_slot(name: str) -> int:
+    """The offset of slot ``name`` in the io block (KeyError naming it if there is none)."""
+    try:
+        return IO_NAMES.index(name)
+    except ValueError:
+        raise KeyError(f"the decision's io block has no slot {name!r}") from None
+
+
+MODE, CYCLE, COMMAND_CYCLE = io_slot("mode"), io_slot("cycle"), io_slot("command_cycle")
+EXPECT_ENABLED, REF, REF_CAUGHT = io_slot("expect_enabled"), io_slot("ref"), io_slot("ref_caught")
+SENSOR_CYCLE, CART_COUNTS, PEND_COUNTS = io_slot("sensor_cycle"), io_slot("cart_counts"), io_slot("pend_counts")
+DRIVER_TIME, DRIVER_STATE = io_slot("driver_time"), io_slot("driver_state")
+N, IX, ITH, N2 = io_slot("n"), io_slot("ix"), io_slot("ith"), io_slot("n2")
+O_X, O_CHI, O_REF, O_TAU = io_slot("o_x"), io_slot("o_chi"), io_slot("o_ref"), io_slot("o_tau")
+CATCH_ANGLE, CATCH_RATE = io_slot("catch_angle"), io_slot("catch_rate")
+CART_LIMIT, ANGLE_WINDOW, DELAY, MAX_AGE = io_slot("cart_limit"), io_slot("angle_window"), io_slot("delay"), \
+    io_slot("max_age")
+STATE_FAULT, STATE_ENABLED = io_slot("state_fault"), io_slot("state_enabled")
+FORCE, KERNEL_STATUS, TRIP, CAUGHT = io_slot("force"), io_slot("kernel_status"), io_slot("trip"), io_slot("caught")
+FRAME_LENGTH, AGE, HAVE = io_slot("frame_length"), io_slot("age"), io_slot("have")
+FOLDED, LATE, STALE = io_slot("folded"), io_slot("late"), io_slot("stale")
+LAST_STATE, LAST_CART, LAST_PEND, LAST_TIME = io_slot("last_state"), io_slot("last_cart"), io_slot("last_pend"), \
+    io_slot("last_time")
+
+# What the entries return: DECLINED (frame entry: not a SENSOR of ours), the cycle's
+# decision (SEND, NO_SEND, TRIPPED), or a SENSOR taken without deciding yet.
+DECLINED, SEND, NO_SEND, TRIPPED, FOLDED_ONLY, STALE_ONLY = range(6)
+DECIDED = frozenset((SEND, NO_SEND, TRIPPED))
+
+# Why a check tripped (io[TRIP]); the supervisor words the reason
+TRIP_NONE, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_NON_FINITE, TRIP_CART_LIMIT, TRIP_ANGLE_WINDOW, \
+    TRIP_KERNEL_STATUS = range(7)
+
+# Plain ints for the compiled code (Numba freezes module-level ints as constants)
+MODE_CATCHING, MODE_RUNNING = int(Mode.CATCHING), int(Mode.RUNNING)
+KERNEL_OK = STATUS_OK
+WIRE_MASK = (1 << 16) - 1  # the wire's cycle counter is the host's modulo 65536
+FIELD_CYCLE, FIELD_CART, FIELD_PEND, FIELD_TIME, FIELD_STATE = (
+    SENSOR_FIELDS.index(name) for name in ("cycle", "cart_counts", "pend_counts", "driver_time_us", "state"))
