@@ -383,66 +383,30 @@ class ControlLoop:
         return decision.decide_now()
 
     def cycle(self, deadline_ns: int, wake_ns: int, period_ns: int) -> tuple[bool, int]:
-        """One control cycle (the loop has already waited for ``deadline_ns``).
+        """One control cycle (the loop has already waited for ``deadline_ns``): SYNC, read
+        and decide, the Python-side checks, write the COMMAND, one telemetry row.
 
         Returns (overran, deadlines to skip): it overran when it ended after the
         next deadline; with the ``skip`` policy the missed deadlines are skipped."""
-        cfg = self.cfg
         k = self.k
         k_wire = fp.wire_cycle(k)
         self.link.send_sync(k_wire)
         sync_ns = monotonic_ns()
-        # While the SENSOR is on its way: the decision's inputs, the reference included
-        # (peeked; it moves only if the law runs). The reference's clock is the cycle count
-        # since the catch (k dt): the same on a lockstep bench as on the rig.
-        decision = self.decision
-        io = decision.io
-        mode = self.mode
-        t_run = (k - self.run_start_k) * cfg.dt
-        decision.prepare(mode, k, k_wire, mode in _ENGAGED and k - self.armed_k > 50,
-                         self.reference.peek(t_run) if mode == _RUNNING else 0.0,
-                         self.reference.peek(0.0) if mode == _CATCHING else 0.0)
-        # The decision may act on the SENSOR's bytes at once (and the link write its
-        # COMMAND) only when no Python-side check can stop this cycle first.
-        handler = decision if self.supervisor.fault is None and not self.ring.overflowed else None
+        # read -> decide: the decision's inputs while the SENSOR is on its way, then every
+        # SENSOR offered until one decides (on serial the COMMAND may go out in that read)
+        self._prepare_decision(k, k_wire)
+        handler = self.decision if self.supervisor.fault is None and not self.ring.overflowed else None
         until_ns = sync_ns + (self.sensor_timeout_ns if not self.lockstep else self.lockstep_timeout_ns)
         code = self._sense_and_decide(until_ns, handler)
         got_ns = monotonic_ns()
         command_ns = math.nan
-        if decision.sent_frame:
+        if self.decision.sent_frame:
             command_ns = got_ns  # written by the link right after the decision
-            got_ns = decision.read_ns  # SYNC -> SENSOR ends at the read
-        folded = io[FOLDED]
-        measured = folded > 0.0
-        if measured:
-            driver = self.driver
-            driver.sensor_state = int(io[LAST_STATE])
-            driver.sensor_heard_ns = got_ns
-        counters = self.counters
-        if not measured:
-            counters.sensors_missing += 1
-        counters.sensors_late += int(io[LATE])
-        counters.sensors_stale += int(io[STALE])
-        self.supervisor.sensor(measured, k)  # before the decision's checks: its reason comes first
-        x = self.xctl
-        buf = self.buf
-        if io[CAUGHT] != 0.0:
-            self.mode = _RUNNING
-            self.run_start_k = k
-            self.on_event(f"caught at cycle {k}: {self.rig.unactuated.name} = {x[self.ith]:+.4f} rad")
-        if self.mode == _RUNNING:
-            self.reference.commit(buf[self.o_ref])  # the law ran with it
-        elif self.mode == _CATCHING and k - self.catching_since_k > self.catch_timeout_cycles:
-            self.supervisor.trip(f"not caught within {cfg.safety.catch_timeout_s:g} s of start", k)
-        status = int(io[KERNEL_STATUS])
-        if code == TRIPPED:
-            self.supervisor.decision_trip(int(io[TRIP]), k, x=x[self.ix], theta=x[self.ith], kernel_status=status,
-                                          driver_state=int(io[LAST_STATE]), driver_faults=self.driver.faults)
-        if self.ring.overflowed:
-            self.supervisor.trip("telemetry writer a full ring behind: stopping rather than losing rows", k)
-        if self.telemetry_error is not None:
-            self.supervisor.trip(f"telemetry: {self.telemetry_error}", k)
-        force = io[FORCE]
+            got_ns = self.decision.read_ns  # SYNC -> SENSOR ends at the read
+        measured = self._account_sensors(k, got_ns)
+        self._after_decision(k, code)
+        # write: zero after a trip (the safe stop has sent it), else the decision's force
+        force = self.decision.io[FORCE]
         if self.supervisor.fault is not None and self.mode != _FAULT:
             self._trip(self.supervisor.fault.reason)
             force = 0.0
@@ -454,8 +418,64 @@ class ControlLoop:
         next_deadline = deadline_ns + period_ns
         overran = end_ns > next_deadline and not self.lockstep
         skip = 0
-        if overran and cfg.loop.overrun_policy == "skip":
+        if overran and self.cfg.loop.overrun_policy == "skip":
             skip = int((end_ns - next_deadline) // period_ns) + 1
+        self._record(k, (deadline_ns, wake_ns, sync_ns, got_ns, command_ns, end_ns), measured, force, overran, skip)
+        self.counters.cycles += 1
+        self.k += 1
+        return overran, skip
+
+    def _prepare_decision(self, k: int, k_wire: int) -> None:
+        """The decision's inputs for cycle ``k``, the reference included (peeked; it moves
+        only if the law runs). The reference's clock is the cycle count since the catch
+        (k dt): the same on a lockstep bench as on the rig."""
+        mode = self.mode
+        t_run = (k - self.run_start_k) * self.cfg.dt
+        self.decision.prepare(mode, k, k_wire, mode in _ENGAGED and k - self.armed_k > 50,
+                              self.reference.peek(t_run) if mode == _RUNNING else 0.0,
+                              self.reference.peek(0.0) if mode == _CATCHING else 0.0)
+
+    def _account_sensors(self, k: int, got_ns: int) -> bool:
+        """This cycle's SENSORs in the counters, the driver view and the supervisor's
+        missing-SENSOR count; whether one was folded in."""
+        io = self.decision.io
+        measured = io[FOLDED] > 0.0
+        if measured:
+            self.driver.sensor_state = int(io[LAST_STATE])
+            self.driver.sensor_heard_ns = got_ns
+        else:
+            self.counters.sensors_missing += 1
+        self.counters.sensors_late += int(io[LATE])
+        self.counters.sensors_stale += int(io[STALE])
+        self.supervisor.sensor(measured, k)  # before the decision's checks: its reason comes first
+        return measured
+
+    def _after_decision(self, k: int, code: int) -> None:
+        """What the decision reported, in Python: the catch, the reference's commit, the
+        catch timeout, the decision's trip worded, and the telemetry checks."""
+        io, x = self.decision.io, self.xctl
+        if io[CAUGHT] != 0.0:
+            self.mode = _RUNNING
+            self.run_start_k = k
+            self.on_event(f"caught at cycle {k}: {self.rig.unactuated.name} = {x[self.ith]:+.4f} rad")
+        if self.mode == _RUNNING:
+            self.reference.commit(self.buf[self.o_ref])  # the law ran with it
+        elif self.mode == _CATCHING and k - self.catching_since_k > self.catch_timeout_cycles:
+            self.supervisor.trip(f"not caught within {self.cfg.safety.catch_timeout_s:g} s of start", k)
+        if code == TRIPPED:
+            self.supervisor.decision_trip(int(io[TRIP]), k, x=x[self.ix], theta=x[self.ith],
+                                          kernel_status=int(io[KERNEL_STATUS]), driver_state=int(io[LAST_STATE]),
+                                          driver_faults=self.driver.faults)
+        if self.ring.overflowed:
+            self.supervisor.trip("telemetry writer a full ring behind: stopping rather than losing rows", k)
+        if self.telemetry_error is not None:
+            self.supervisor.trip(f"telemetry: {self.telemetry_error}", k)
+
+    def _record(self, k: int, times_ns: tuple, measured: bool, force: float, overran: bool, skip: int) -> None:
+        """Cycle ``k``'s telemetry row: its times (deadline, wake, SYNC, SENSOR, COMMAND,
+        end), the SENSOR's counts, what the law saw and did, and the cycle's flags."""
+        deadline_ns, wake_ns, sync_ns, got_ns, command_ns, end_ns = times_ns
+        io, buf, x = self.decision.io, self.buf, self.xctl
         row = self.ring.row()
         c = self.col
         row[c["cycle"]] = k
@@ -484,7 +504,7 @@ class ControlLoop:
         row[c["force_cmd"]] = force
         row[c["ref"]] = buf[self.o_ref]
         row[c["mode"]] = int(self.mode)
-        row[c["kernel_status"]] = status
+        row[c["kernel_status"]] = int(io[KERNEL_STATUS])
         row[c["sensor_ok"]] = 1.0 if measured else 0.0
         row[c["sensor_age"]] = io[AGE] if valid else math.nan
         row[c["sensors_late"]] = io[LATE]
@@ -493,9 +513,6 @@ class ControlLoop:
         row[c["overrun"]] = 1.0 if overran else 0.0
         row[c["skipped"]] = skip
         self.ring.commit()
-        counters.cycles += 1
-        self.k += 1
-        return overran, skip
 
     # -- the loop ------------------------------------------------------------------------------
     def run(self, *, duration_s: float | None = None, should_stop: Callable[[], bool] = lambda: False,
