@@ -6,8 +6,8 @@ Paths measured:
 
 * ``can``: ``encode_can`` + ``decode_can`` (python-can frames, fast codec);
 * ``serial``: ``encode_serial`` + ``SerialStreamDecoder.feed`` (CRC + COBS);
-* ``can_cycle``: the loop's own per-cycle CAN path: the value encoder into a
-  python-can frame, the value decoder on the SENSOR data (no message objects);
+* ``can_cycle``: the loop's own per-cycle CAN path: ``njit_frames``' payload
+  coders (signals in one compiled call each way) and the python-can frame;
 * ``serial_cycle``: the loop's own per-cycle serial path: ``njit_frames``
   (CRC + COBS + signals in one compiled call each way);
 * ``can_cantools_codec``: the same CAN path with cantools doing the payload
@@ -65,17 +65,28 @@ def _serial_cycle() -> Callable[[int], Any]:
     return cycle
 
 
-def _can_values_cycle() -> Callable[[int], Any]:
+def _can_compiled_cycle() -> Callable[[int], Any]:
+    """The control loop's CAN route: the SENSOR's data bytes and the COMMAND's, each in one
+    compiled call (the decision makes both inside its own call)."""
+    import numpy as np
+    from numba import types
+
     from .can_codec import can_frame
-    from .fast_codec import values_decoder, values_encoder
+    from .njit_frames import command_payload_of, command_plan, entry_point, sensor_from_payload, sensor_plan
 
     frame = encode_can(_SENSOR)
     command_id = encode_can(Command(cycle=0, force=0.0)).arbitration_id
-    encode_command, decode_sensor = values_encoder(Command), values_decoder(Sensor)
+    swork, cwork = sensor_plan(0), command_plan(0)
+    out = np.zeros(8, dtype=np.uint8)
+    view = memoryview(out)
+    i64, f64, u8 = (types.Array(t, 1, "C") for t in (types.int64, types.float64, types.uint8))
+    decode = entry_point(sensor_from_payload, (types.ByteArray(types.uint8, 1, "C"), i64))
+    encode = entry_point(command_payload_of, (f64, types.int64, types.float64, u8))
 
     def cycle(k: int) -> Any:
-        can_frame(command_id, encode_command(k & 0xFFFF, 1.234))
-        return decode_sensor(frame.data)
+        n = encode(cwork, k & 0xFFFF, 1.234, out)
+        can_frame(command_id, view[:n])
+        return decode(frame.data, swork)
 
     return cycle
 
@@ -119,7 +130,7 @@ def _cantools_direct_cycle() -> Callable[[int], Any]:
 _PATHS: dict[str, Callable[[], Callable[[int], Any]]] = {
     "can": _can_cycle,
     "serial": _serial_cycle,
-    "can_cycle": _can_values_cycle,
+    "can_cycle": _can_compiled_cycle,
     "serial_cycle": _serial_compiled_cycle,
     "can_cantools_codec": _can_cantools_codec_cycle,
     BASELINE: _cantools_direct_cycle,

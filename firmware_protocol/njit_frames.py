@@ -104,6 +104,26 @@ _SIG = 5
 
 
 @njit(cache=True, nogil=True)
+def _sensor_signals(data, start, work):
+    """The SENSOR's signals from its data bytes ``data[start:start + data bytes]`` into the
+    work array's tail; the signal count, or 0 when a value is outside its signal's range."""
+    v = np.uint64(0)
+    for i in range(work[2]):
+        v |= np.uint64(data[start + i]) << np.uint64(8 * i)
+    signals = work[3]
+    out = 4 + _SIG * signals
+    for s in range(signals):
+        p = 4 + _SIG * s
+        x = np.int64((v >> np.uint64(work[p])) & np.uint64(work[p + 1]))
+        if work[p + 2] != 0 and x & work[p + 2]:
+            x -= work[p + 1] + 1
+        if x < work[p + 3] or x > work[p + 4]:
+            return 0
+        work[out + s] = x
+    return signals
+
+
+@njit(cache=True, nogil=True)
 def sensor_from_frame(chunk, work, tmp, table):
     """Decode ``chunk`` if it is exactly one intact SENSOR frame for the work array's id:
     the values into the work array's tail, and the signal count returned; else 0."""
@@ -119,20 +139,17 @@ def sensor_from_frame(chunk, work, tmp, table):
         return 0
     if tmp[0] != work[0] or tmp[1] != work[1]:
         return 0
-    v = np.uint64(0)
-    for i in range(data_len):
-        v |= np.uint64(tmp[ID_BYTES + i]) << np.uint64(8 * i)
-    signals = work[3]
-    out = 4 + _SIG * signals
-    for s in range(signals):
-        p = 4 + _SIG * s
-        x = np.int64((v >> np.uint64(work[p])) & np.uint64(work[p + 1]))
-        if work[p + 2] != 0 and x & work[p + 2]:
-            x -= work[p + 1] + 1
-        if x < work[p + 3] or x > work[p + 4]:
-            return 0
-        work[out + s] = x
-    return signals
+    return _sensor_signals(tmp, ID_BYTES, work)
+
+
+@njit(cache=True, nogil=True)
+def sensor_from_payload(data, work):
+    """Decode a CAN frame's data bytes as a SENSOR (the caller has matched its id): the
+    values into the work array's tail, and the signal count returned; 0 for a wrong
+    length or a value outside its signal's range."""
+    if len(data) != work[2]:
+        return 0
+    return _sensor_signals(data, 0, work)
 
 
 @njit(cache=True, nogil=True)
@@ -193,9 +210,10 @@ _CSIG = 8
 
 
 @njit(cache=True, nogil=True)
-def command_frame(work, out, table, body):
-    """Encode the work array's values as one whole wire frame into ``out``; its length,
-    or 0 when a value is not finite or outside its signal (the library path raises)."""
+def command_payload(work, out, start):
+    """Encode the work array's values as the COMMAND's data bytes into ``out[start:]``;
+    their count, or 0 when a value is not finite or outside its signal (the library
+    path raises)."""
     signals = int(work[0])
     head = 1 + signals
     data_len = int(work[head + 2])
@@ -209,10 +227,21 @@ def command_frame(work, out, table, body):
         if raw < work[p + 6] or raw > work[p + 7]:
             return 0
         v |= (np.uint64(raw) & np.uint64(work[p + 1])) << np.uint64(work[p])
+    for i in range(data_len):
+        out[start + i] = np.uint8((v >> np.uint64(8 * i)) & np.uint64(0xFF))
+    return data_len
+
+
+@njit(cache=True, nogil=True)
+def command_frame(work, out, table, body):
+    """Encode the work array's values as one whole wire frame into ``out``; its length,
+    or 0 when a value is not finite or outside its signal (the library path raises)."""
+    head = 1 + int(work[0])
+    data_len = command_payload(work, body, ID_BYTES)
+    if data_len == 0:
+        return 0
     body[0] = np.uint8(work[head])
     body[1] = np.uint8(work[head + 1])
-    for i in range(data_len):
-        body[ID_BYTES + i] = np.uint8((v >> np.uint64(8 * i)) & np.uint64(0xFF))
     n = ID_BYTES + data_len
     crc = crc16(body, 0, n, table)
     body[n] = np.uint8(crc >> 8)
@@ -230,6 +259,14 @@ def command_frame_of(work, cycle, force, out, table, body):
     work[1] = cycle
     work[2] = force
     return command_frame(work, out, table, body)
+
+
+@njit(cache=True, nogil=True)
+def command_payload_of(work, cycle, force, out):
+    """``command_payload`` for COMMAND(cycle, force): the CAN frame's data bytes."""
+    work[1] = cycle
+    work[2] = force
+    return command_payload(work, out, 0)
 
 
 def command_plan(node_id: int) -> np.ndarray:

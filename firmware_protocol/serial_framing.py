@@ -143,14 +143,19 @@ class SerialStreamDecoder:
         return not self._pending and not self._discarding
 
     def count_fast_frame(self) -> None:
-        """Count a frame its reader decoded itself (``njit_frames.SensorFrameReader``)."""
+        """Count a frame its reader decoded itself (the loop's compiled decision)."""
         self.stats.frames += 1
 
     def feed(self, chunk: bytes | bytearray | memoryview) -> list[tuple[int, Message]]:
         """Consume ``chunk`` and return the ``(node_id, message)`` pairs completed by it, in order."""
+        return [(node, msg) for node, msg, _ in self.feed_frames(chunk)]
+
+    def feed_frames(self, chunk: bytes | bytearray | memoryview) -> list[tuple[int, Message, bytes]]:
+        """``feed``, each message with its whole wire frame (delimiters included): a reader
+        that decodes frames in compiled code can be handed the very bytes that came."""
         parts = (self._pending + bytes(chunk)).split(DELIMITER)
         tail = parts.pop()  # after the last delimiter: incomplete
-        decoded: list[tuple[int, Message]] = []
+        decoded: list[tuple[int, Message, bytes]] = []
         stats = self.stats
         for index, part in enumerate(parts):
             if index == 0 and self._discarding:
@@ -166,10 +171,11 @@ class SerialStreamDecoder:
                 stats.bytes_discarded += len(part)
                 continue
             try:
-                decoded.append(decode_serial_frame(part))
+                node, msg = decode_serial_frame(part)
             except ProtocolError as exc:
                 self._count_rejected(exc, len(part))
             else:
+                decoded.append((node, msg, DELIMITER + part + DELIMITER))
                 stats.frames += 1
         if self._discarding or len(tail) > MAX_ENCODED_FRAME:
             self._discarding = True

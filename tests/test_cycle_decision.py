@@ -1,5 +1,6 @@
-"""The compiled cycle decision (rtctl.runtime.cycle_decision): both entries decide alike, the
-frame entry declines without changing anything, older SENSORs are folded without a
+"""The compiled cycle decision (rtctl.runtime.cycle_decision): the serial frame entry and the
+CAN payload entry decide alike, each builds its transport's COMMAND, an entry declines without
+changing anything, older SENSORs are folded without a
 decision and stale ones ignored, the law's force is the kernel's, and every check trips
 with its code and the supervisor's wording."""
 
@@ -12,7 +13,7 @@ import firmware_protocol as fp
 from rtctl.runtime import cycle_decision as cd
 from rtctl.runtime import decision_io as dio
 from rtctl.config import config_from_mapping
-from rtctl.runtime.link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, sensor_values
+from rtctl.runtime.link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN
 from rtctl.runtime.loop import ControlLoop, Mode
 
 NODE = 0
@@ -34,37 +35,45 @@ def _prepare(loop: ControlLoop, mode: Mode, cycle: int, *, expect_enabled: bool 
     loop.decision.prepare(int(mode), cycle, cycle % 65536, expect_enabled, ref, ref_caught)
 
 
+def _offer(loop: ControlLoop, sensor: fp.Sensor) -> int:
+    """``sensor`` offered as it comes over CAN (its data bytes); the compiled entry's code."""
+    loop.decision.handle_payload(fp.encode_can(sensor, NODE).data)
+    return loop.decision.last_offer
+
+
 def _snapshot(loop: ControlLoop) -> tuple[np.ndarray, ...]:
     return loop.decision.io.copy(), loop.estimator.state.copy(), loop.buf.copy()
 
 
-def test_the_frame_and_the_values_entries_decide_alike_and_the_reply_is_the_command_frame():
+def test_the_frame_and_the_payload_entries_decide_alike_and_each_reply_is_its_transports_command():
     # a fine cart encoder (32768 counts = 0.16 m), so its 16-bit count wraps inside the soft limit
-    by_frame, by_values = _loop(cart_counts_per_m=200_000.0), _loop(cart_counts_per_m=200_000.0)
+    by_frame, by_payload = _loop(cart_counts_per_m=200_000.0), _loop(cart_counts_per_m=200_000.0)
     rng = np.random.default_rng(7)
     cart, pend = 32000, 3
     for k in range(60):
         cart = (cart + int(rng.integers(-40, 120)) + 32768) % 65536 - 32768
         pend = int(np.clip(pend + rng.integers(-3, 4), -30, 30))
         sensor = _sensor(k, cart, pend)
-        for loop in (by_frame, by_values):
+        for loop in (by_frame, by_payload):
             _prepare(loop, Mode.RUNNING, k, ref=0.01)
         assert by_frame.decision.handle(fp.encode_serial(sensor, NODE)) == OFFER_DECIDED
-        assert by_values.decision.offer_values(sensor_values(sensor)) == by_frame.decision.code == dio.SEND
-        for a, b in zip(_snapshot(by_frame), _snapshot(by_values)):
+        assert by_payload.decision.handle_payload(fp.encode_can(sensor, NODE).data) == OFFER_DECIDED
+        assert by_payload.decision.code == by_frame.decision.code == dio.SEND
+        for a, b in zip(_snapshot(by_frame), _snapshot(by_payload)):
             np.testing.assert_array_equal(a[:dio.FRAME_LENGTH], b[:dio.FRAME_LENGTH])
         force = by_frame.decision.io[dio.FORCE]
         assert bytes(by_frame.decision.reply) == fp.encode_serial(fp.Command(cycle=k, force=force), NODE)
+        assert bytes(by_payload.decision.reply) == bytes(fp.encode_can(fp.Command(cycle=k, force=force), NODE).data)
     assert abs(force) > 0.0  # the law acted (the wrap is a metre-scale jump if unwrapped wrongly)
 
 
 def test_the_force_is_the_kernels_at_the_estimate():
     loop = _loop()
     _prepare(loop, Mode.RUNNING, 0)
-    loop.decision.offer_values(sensor_values(_sensor(0, 0, 0)))
+    _offer(loop, _sensor(0, 0, 0))
     _prepare(loop, Mode.RUNNING, 1, ref=0.05)
     before = loop.buf.copy()
-    loop.decision.offer_values(sensor_values(_sensor(1, 512, 6)))
+    _offer(loop, _sensor(1, 512, 6))
     work = before.copy()
     work[loop.o_ref] = 0.05
     status, after = loop.kernel.evaluate(work, loop.xctl)
@@ -88,6 +97,35 @@ def test_the_frame_entry_declines_anything_else_and_changes_nothing(frame):
     assert loop.decision.reply is None and loop.decision.code == dio.DECLINED
     for a, b in zip(before, _snapshot(loop)):
         np.testing.assert_array_equal(a, b)
+
+
+_SENSOR_DATA = bytes(fp.encode_can(_sensor(9), NODE).data)
+
+
+@pytest.mark.parametrize("data", [
+    _SENSOR_DATA[:4],                                   # too short
+    _SENSOR_DATA + b"\x00",                             # too long
+    _SENSOR_DATA[:7] + b"\xf0",                         # state = 3: outside the DBC's range
+    bytearray(),
+], ids=["short", "long", "state-out-of-range", "empty"])
+def test_the_payload_entry_declines_what_is_not_a_sensor_and_changes_nothing(data):
+    loop = _loop()
+    _prepare(loop, Mode.RUNNING, 9)
+    before = _snapshot(loop)
+    assert loop.decision.handle_payload(data) == OFFER_DECLINED
+    assert loop.decision.reply is None and loop.decision.code == dio.DECLINED
+    for a, b in zip(before, _snapshot(loop)):
+        np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("wire", ["serial", "can"])
+def test_a_decision_held_back_for_the_loops_checks_decides_but_leaves_the_command_to_the_loop(wire):
+    loop = _loop()
+    loop.decision.prepare(int(Mode.RUNNING), 9, 9, False, 0.0, 0.0, may_reply=False)
+    offered = (loop.decision.handle(fp.encode_serial(_sensor(9), NODE)) if wire == "serial"
+               else loop.decision.handle_payload(_SENSOR_DATA))
+    assert offered == OFFER_DECIDED and loop.decision.code == dio.SEND
+    assert loop.decision.reply is None and not loop.decision.sent_frame
 
 
 def test_an_older_sensor_is_folded_without_deciding_and_a_stale_one_changes_nothing():
@@ -132,7 +170,7 @@ def test_each_check_trips_with_its_code_no_command_and_the_supervisors_words(mod
 def test_armed_does_not_check_the_pendulum_window():
     loop = _loop()
     _prepare(loop, Mode.ARMED, 0)
-    assert loop.decision.offer_values(sensor_values(_sensor(0, pend=250))) == dio.SEND
+    assert _offer(loop, _sensor(0, pend=250)) == dio.SEND
     assert loop.decision.io[dio.FORCE] == 0.0
 
 
@@ -140,11 +178,11 @@ def test_the_catch_starts_the_law_from_zero_integrators_at_the_catch_reference()
     loop = _loop()
     loop.buf[loop.o_chi:loop.o_chi + loop.plant.n2] = 7.0
     _prepare(loop, Mode.CATCHING, 0, ref=0.3, ref_caught=0.02)
-    assert loop.decision.offer_values(sensor_values(_sensor(0, pend=200))) == dio.SEND  # 0.61 rad: not yet
+    assert _offer(loop, _sensor(0, pend=200)) == dio.SEND  # 0.61 rad: not yet
     assert loop.decision.io[dio.CAUGHT] == 0.0 and loop.decision.io[dio.MODE] == Mode.CATCHING
     loop.estimator.restart()  # the next SENSOR starts the estimate at rest, upright
     _prepare(loop, Mode.CATCHING, 1, ref=0.3, ref_caught=0.02)
-    loop.decision.offer_values(sensor_values(_sensor(1, pend=0)))
+    _offer(loop, _sensor(1, pend=0))
     io = loop.decision.io
     assert io[dio.CAUGHT] == 1.0 and io[dio.MODE] == Mode.RUNNING
     assert loop.buf[loop.o_ref] == 0.02
@@ -160,7 +198,7 @@ def test_without_a_new_sensor_the_estimate_is_carried_on_and_a_command_goes_only
     loop = _loop(sensor_delay_cycles=delay)
     _prepare(loop, Mode.ARMED, 0)
     assert loop.decision.decide_now() == dio.NO_SEND  # no estimate yet: nothing to act on
-    loop.decision.offer_values(sensor_values(_sensor(0, cart=100)))
+    _offer(loop, _sensor(0, cart=100))
     _prepare(loop, Mode.ARMED, 3)
     assert loop.decision.decide_now() == dio.SEND
     assert loop.decision.io[dio.AGE] == 3 and loop.decision.io[dio.FOLDED] == 0
@@ -207,12 +245,12 @@ def test_a_pendulum_held_still_by_hand_is_caught_and_the_kalman_filter_starts_th
     loop = _loop()
     for k in range(1000):  # ARMED at 500 Hz: 2 s held
         _prepare(loop, Mode.ARMED, k)
-        loop.decision.offer_values(sensor_values(_sensor(k, pend=33)))
+        _offer(loop, _sensor(k, pend=33))
     # the model-based estimate does not describe a held pendulum: falling, and pushed back
     assert loop.estimator.xm[1] > 0.104 and loop.estimator.xm[3] > 0.1 and loop.estimator.pushes >= 3
     assert abs(loop.xctl[1] - 33 * 2 * np.pi / 2048) < 1e-9 and loop.xctl[3] == 0.0  # what the loop sees
     _prepare(loop, Mode.CATCHING, 1000)
-    loop.decision.offer_values(sensor_values(_sensor(1000, pend=33)))
+    _offer(loop, _sensor(1000, pend=33))
     io = loop.decision.io
     assert io[dio.CAUGHT] == 1.0 and io[dio.FORCE] != 0.0
     np.testing.assert_allclose(loop.estimator.xm[:2], [0.0, 33 * 2 * np.pi / 2048])

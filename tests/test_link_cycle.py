@@ -1,6 +1,7 @@
 """The link's per-cycle calls (send_sync, recv_cycle, send_command) put the same bytes on
-the wire and read the same values as the message path, over a real pty and a real
-python-can bus, and leave everything else to the message path."""
+the wire as the message path and hand every SENSOR of ours to the decision as its bytes
+(a serial frame, a CAN frame's data), over a real pty and a real python-can bus, and
+leave everything else to the message path."""
 
 from __future__ import annotations
 
@@ -13,8 +14,7 @@ import pytest
 
 import firmware_protocol as fp
 from rtctl.config import TransportSection
-from rtctl.runtime.link import (HANDLED, OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, SENSOR_FIELDS, CanLink, SerialLink,
-                        sensor_values)
+from rtctl.runtime.link import HANDLED, OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, CanLink, SerialLink
 
 NODE = 3
 SENSOR = fp.Sensor(cycle=65535, cart_counts=-32768, pend_counts=1234, driver_time_us=4095,
@@ -24,11 +24,35 @@ STATUS = fp.Status(state=fp.DriverState.IDLE, watchdog_armed=False, watchdog_act
                    stale_commands=0)
 
 
-def test_sensor_values_follow_the_field_order():
-    values = sensor_values(SENSOR)
-    assert dict(zip(SENSOR_FIELDS, values)) == {
-        "cycle": 65535, "cart_counts": -32768, "pend_counts": 1234, "driver_time_us": 4095,
-        "state": int(fp.DriverState.ENABLED), "command_missed": 1, "watchdog_armed": 1}
+class _DecidesOnEverySensor:
+    """A SensorHandler that checks what it is offered with the library codec (the oracle)
+    and decides on every valid SENSOR of ours, answering with ``answer`` (None: nothing
+    to write); it declines anything else, as the compiled decision does."""
+
+    def __init__(self, answer: bytes | None = None) -> None:
+        self.answer, self.reply, self.sensors, self.offers = answer, None, [], 0
+
+    def _decide(self, decode) -> int:
+        self.offers += 1
+        try:
+            node, msg = decode()
+        except fp.ProtocolError:
+            return OFFER_DECLINED
+        if node != NODE or not isinstance(msg, fp.Sensor):
+            return OFFER_DECLINED
+        self.sensors.append(msg)
+        self.reply = self.answer
+        return OFFER_DECIDED
+
+    def handle(self, chunk: bytes) -> int:
+        if len(chunk) < 3 or chunk[:1] != b"\0" or chunk[-1:] != b"\0" or b"\0" in chunk[1:-1]:
+            return OFFER_DECLINED  # not exactly one frame
+        return self._decide(lambda: fp.decode_serial_frame(chunk[1:-1]))
+
+    def handle_payload(self, data: bytes | bytearray) -> int:
+        sensor_id = fp.encode_can(SENSOR, NODE).arbitration_id
+        return self._decide(lambda: fp.decode_can(can.Message(arbitration_id=sensor_id, data=data,
+                                                              is_extended_id=False)))
 
 
 @pytest.fixture
@@ -66,26 +90,36 @@ def test_serial_sync_and_command_bytes_equal_the_message_encoder(pty_link):
         link.send_command(1, 99.0)  # outside the DBC's range: the codec's own error
 
 
-def test_serial_recv_cycle_gives_sensor_values_on_both_paths_and_messages_otherwise(pty_link):
+def test_serial_recv_cycle_hands_every_sensor_frame_to_the_decision_and_messages_otherwise(pty_link):
     link, master = pty_link
+    decision = _DecidesOnEverySensor()
     frame = fp.encode_serial(SENSOR, NODE)
-    os.write(master, frame)  # one whole frame: the single-frame path
-    assert link.recv_cycle(0.5) == sensor_values(SENSOR)
+    os.write(master, frame)  # one whole frame: the read itself is offered
+    assert link.recv_cycle(0.5, decision) is HANDLED
+    assert decision.sensors == [SENSOR] and decision.offers == 1
     assert link.decoder.stats.frames == 1 and link.stats.received == 1
-    os.write(master, frame + fp.encode_serial(STATUS, NODE) + frame)  # several: the stream decoder's path
-    got = [link.recv_cycle(0.5) for _ in range(3)]
-    assert got == [sensor_values(SENSOR), STATUS, sensor_values(SENSOR)]
+    os.write(master, frame + fp.encode_serial(STATUS, NODE) + frame)  # several: the stream decoder cuts them
+    got = [link.recv_cycle(0.5, decision) for _ in range(3)]
+    assert got == [HANDLED, STATUS, HANDLED] and decision.sensors == [SENSOR] * 3
     os.write(master, fp.encode_serial(SENSOR, NODE + 1))  # another node's
     bad = bytearray(frame)
     bad[4] ^= 0x01
     os.write(master, bytes(bad))  # CRC wrong
-    assert link.recv_cycle(0.1) is None
+    assert link.recv_cycle(0.1, decision) is None
     assert link.stats.foreign == 1 and link.stats.malformed == 1 and link.decoder.stats.crc_errors == 1
-    os.write(master, frame[:6])  # a frame split across two reads
-    assert link.recv_cycle(0.05) is None
+    os.write(master, frame[:6])  # a frame split across two reads: the whole frame is offered
+    assert link.recv_cycle(0.05, decision) is None
     os.write(master, frame[6:])
-    assert link.recv_cycle(0.5) == sensor_values(SENSOR)
+    assert link.recv_cycle(0.5, decision) is HANDLED and decision.sensors[-1] == SENSOR
     assert link.recv(0.05) is None
+
+
+def test_serial_recv_gives_a_sensor_a_cycle_left_behind_as_its_message(pty_link):
+    link, master = pty_link
+    frame = fp.encode_serial(SENSOR, NODE)
+    os.write(master, frame + frame)  # the stream path keeps the second frame's bytes
+    assert link.recv_cycle(0.5, _DecidesOnEverySensor()) is HANDLED
+    assert link.recv(0.5) == SENSOR
 
 
 class _TakesOnlyCycle:
@@ -161,30 +195,44 @@ def test_can_sync_and_command_frames_equal_the_message_encoder(can_links):
             (want.arbitration_id, bytes(want.data), want.is_extended_id)
 
 
-def test_can_recv_cycle_gives_sensor_values_and_rejects_what_decode_can_rejects(can_links):
+def test_can_recv_cycle_hands_sensor_data_to_the_decision_and_writes_its_reply(can_links):
     link, driver = can_links
+    answer = fp.encode_can(fp.Command(cycle=65535, force=1.5), NODE)
+    decision = _DecidesOnEverySensor(answer=bytes(answer.data))
     driver.send(fp.encode_can(SENSOR, NODE))
-    assert link.recv_cycle(1.0) == sensor_values(SENSOR)
+    assert link.recv_cycle(1.0, decision) is HANDLED and decision.sensors == [SENSOR]
+    reply = driver.recv(1.0)  # the COMMAND, written before recv_cycle returned
+    assert (reply.arbitration_id, bytes(reply.data), reply.is_extended_id) == \
+        (answer.arbitration_id, bytes(answer.data), False)
+    assert link.stats.sent == 1
+
+
+def test_can_recv_cycle_counts_what_the_decision_and_decode_can_reject(can_links):
+    link, driver = can_links
+    decision = _DecidesOnEverySensor()
+    driver.send(fp.encode_can(SENSOR, NODE))
+    assert link.recv_cycle(1.0, decision) is HANDLED
     driver.send(fp.encode_can(STATUS, NODE))
-    assert link.recv_cycle(1.0) == STATUS
+    assert link.recv_cycle(1.0, decision) == STATUS
     sensor_id = fp.encode_can(SENSOR, NODE).arbitration_id
     data = bytearray(fp.encode_can(SENSOR, NODE).data)
     data[7] = 0xF0  # state = 3: outside the DBC's range
     driver.send(can.Message(arbitration_id=sensor_id, data=data, is_extended_id=False))
     driver.send(can.Message(arbitration_id=sensor_id, data=bytes(8), is_extended_id=True))  # extended id
     driver.send(can.Message(arbitration_id=sensor_id, data=bytes(4), is_extended_id=False))  # too short
-    assert link.recv_cycle(0.2) is None
-    assert link.stats.malformed == 3 and link.stats.received == 2
+    assert link.recv_cycle(0.2, decision) is None
+    assert link.stats.malformed == 3 and link.stats.received == 2 and decision.sensors == [SENSOR]
 
 
 def test_can_frames_with_host_ids_are_foreign_without_a_decode(can_links):
     """Our own SYNC and COMMAND come back on udp_multicast every cycle; any host-to-driver id
     (any node's) is dropped by its id alone, even a frame that would not decode."""
     link, driver = can_links
+    decision = _DecidesOnEverySensor()
     driver.send(fp.encode_can(fp.Sync(cycle=1), NODE))
     driver.send(fp.encode_can(fp.Command(cycle=1, force=0.5), NODE + 1))
     driver.send(can.Message(arbitration_id=fp.encode_can(fp.Sync(cycle=1), NODE).arbitration_id, data=b"\x01",
                             is_extended_id=False))  # wrong length: still only an echo-like id
     driver.send(fp.encode_can(SENSOR, NODE))
-    assert link.recv_cycle(1.0) == sensor_values(SENSOR)
+    assert link.recv_cycle(1.0, decision) is HANDLED and decision.offers == 1
     assert link.stats.foreign == 3 and link.stats.malformed == 0

@@ -60,12 +60,10 @@ def rig(request, tmp_path):
 
 
 def _decided_as_the_transport_allows(loop: ControlLoop) -> None:
-    """Over serial nearly every SENSOR is decided on straight from the read; CAN never is."""
+    """On either transport nearly every SENSOR is decided on straight from the read, the
+    COMMAND written by the link in the same call."""
     counters = loop.counters
-    if isinstance(loop.link, SerialLink):
-        assert counters.decided_on_read >= 0.8 * (counters.cycles - counters.sensors_missing)
-    else:
-        assert counters.decided_on_read == 0
+    assert counters.decided_on_read >= 0.8 * (counters.cycles - counters.sensors_missing)
 
 
 def test_handshake_then_armed_cycles_with_zero_force(rig):

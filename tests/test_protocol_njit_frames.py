@@ -1,6 +1,7 @@
 """The compiled per-cycle frames equal the library path byte for byte: COBS against the
 ``cobs`` library, the CRC against ``binascii``, whole SENSOR and COMMAND frames against
-encode_serial and the stream decoder, on random and corrupted input."""
+encode_serial and the stream decoder, the CAN payloads against the fast codec, on random and
+corrupted input."""
 
 from __future__ import annotations
 
@@ -28,7 +29,11 @@ from firmware_protocol.njit_frames import (
     SensorFrameReader,
     cobs_decode,
     cobs_encode,
+    command_payload_of,
+    command_plan,
     crc16,
+    sensor_from_payload,
+    sensor_plan,
 )
 from firmware_protocol.serial_framing import frame_crc
 from tests.strategies import messages_of
@@ -151,6 +156,49 @@ def test_the_writer_rounds_like_the_codec_and_declines_what_the_codec_rejects(cy
 def test_rounding_at_half_steps_is_the_codecs():
     for force in (0.0005, 0.0015, -0.0025, 16.4995, math.nextafter(0.0005, 1.0)):
         assert bytes(_writer.frame(9, force)) == encode_serial(Command(cycle=9, force=force), NODE), force
+
+
+_sensor_work = sensor_plan(NODE)
+
+
+def _payload_values(data: bytes) -> tuple[int, ...] | None:
+    signals = sensor_from_payload(np.frombuffer(data, dtype=np.uint8), _sensor_work)
+    return tuple(_sensor_work[len(_sensor_work) - signals:].tolist()) if signals else None
+
+
+@MANY
+@given(data=st.one_of(st.binary(min_size=8, max_size=8), st.binary(max_size=12),
+                      messages_of(Sensor).map(lambda m: encode_payload_of(m))))
+def test_the_payload_decoder_gives_the_codecs_values_and_declines_what_it_rejects(data):
+    try:
+        expected = values_decoder(Sensor)(data)
+    except ProtocolError:
+        assert _payload_values(data) is None
+    else:
+        assert _payload_values(data) == expected
+
+
+def encode_payload_of(msg) -> bytes:
+    from firmware_protocol.fast_codec import encode_payload
+
+    return encode_payload(msg)[1]
+
+
+_command_work = command_plan(NODE)
+
+
+@MANY
+@given(cycle=st.integers(-5, 70000), force=st.one_of(st.floats(allow_nan=True, allow_infinity=True),
+                                                       st.floats(-16.6, 16.6)))
+def test_the_command_payload_equals_the_codecs_and_is_declined_where_the_codec_rejects(cycle, force):
+    out = np.zeros(8, dtype=np.uint8)
+    n = command_payload_of(_command_work, cycle, force, out)
+    try:
+        expected = encode_payload_of(Command(cycle=cycle, force=force))
+    except ProtocolError:
+        assert n == 0
+    else:
+        assert bytes(out[:n]) == expected
 
 
 CAMPAIGN = settings(max_examples=100_000, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])

@@ -18,14 +18,21 @@ SENSOR -> COMMAND path -- the mode changes the operator asks for, the reference'
 (worked out while the SENSOR is on its way), the trip's reason text, the fault's safe
 stop, telemetry. The decision only says what happened, in the ``io`` block below.
 
-Two entries, one body:
+One compiled route per transport, one body behind them:
 
-* ``offer_frame``: the serial link's read, when it is exactly one intact SENSOR frame
-  for this node (else DECLINED, with nothing changed, and the link's library path takes
-  the bytes); when that decides to SEND, the COMMAND frame is built in the same call;
-* ``offer_values``: a SENSOR already decoded (CAN, or the serial library path);
+* ``offer_frame`` (serial): a wire frame the link read, when it is exactly one intact
+  SENSOR frame for this node (else DECLINED, with nothing changed); when that decides
+  to SEND, the COMMAND frame is built in the same call. The link offers every SENSOR
+  frame this way: the usual read that is exactly one frame, and each SENSOR frame its
+  stream decoder cut out of any other read;
+* ``offer_payload`` (CAN): the data bytes of a frame with this node's SENSOR id; when
+  that decides to SEND, the COMMAND's data bytes are built in the same call;
 * ``decide_now``: the SENSOR wait is over (or a fresh enough SENSOR was folded in an
   earlier cycle): decide on the estimate carried to this cycle.
+
+Whether the link may write the COMMAND the decision built is the loop's to say
+(``prepare(..., may_reply)``): not when a Python-side check (a latched fault, a full
+telemetry ring) could stop the cycle first; then the loop writes it after those checks.
 
 A SENSOR older than the loop waits for (``loop.sensor_delay_cycles``) is folded into
 the estimate and the wait goes on (FOLDED_ONLY); one not newer than the last folded is
@@ -48,14 +55,11 @@ from firmware_protocol.njit_frames import CRC_TABLE, MAX_WIRE_FRAME, command_pla
 from plants import codegen
 
 from ..controller import cycle_estimator
-from .decision_io import (
-    CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE, DECIDED, DECLINED, DELAY,
-    DRIVER_STATE, DRIVER_TIME, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND, FIELD_STATE, FIELD_TIME,
-    FOLDED, FOLDED_ONLY, FRAME_LENGTH, IO_SIZE, ITH, IX, LAST_STATE, LATE, MAX_AGE, MODE, N, N2, O_CHI,
-    O_REF, O_TAU, O_X, PEND_COUNTS, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED,
-    STATE_FAULT, ANGLE_WINDOW,
-)
-from .link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, SensorValues
+from .decision_io import (ANGLE_WINDOW, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE, DECLINED, DELAY,
+                          EXPECT_ENABLED, FOLDED, FOLDED_ONLY, FRAME_LENGTH, IO_SIZE, ITH, IX, LAST_STATE, LATE,
+                          MAX_AGE, MODE, N, N2, O_CHI, O_REF, O_TAU, O_X, REF, REF_CAUGHT, SEND, STALE, STALE_ONLY,
+                          STATE_ENABLED, STATE_FAULT)
+from .link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN
 from .realtime import monotonic_ns
 
 if TYPE_CHECKING:
@@ -101,6 +105,7 @@ _F64 = types.Array(types.float64, 1, "C")
 _I64 = types.Array(types.int64, 1, "C")
 _U8 = types.Array(types.uint8, 1, "C")
 _CHUNK = types.Bytes(types.uint8, 1, "C", readonly=True)
+_PAYLOAD = types.ByteArray(types.uint8, 1, "C")
 
 
 class CycleDecision:
@@ -110,7 +115,9 @@ class CycleDecision:
     def __init__(self, kernel: "Kernel", kernel_buffer: np.ndarray, estimator: "CycleEstimator", *,
                  node_id: int, actuated: int, unactuated: int, delay_cycles: int, max_age_cycles: int,
                  catch_angle: float, catch_rate: float, travel_limit: float, angle_window: float,
-                 driver_fault_state: int, driver_enabled_state: int) -> None:
+                 driver_fault_state: int, driver_enabled_state: int, wire: str = "serial") -> None:
+        """``wire``: the transport's kind ("serial" or "can"), which entry the loop's
+        rehearsal runs."""
         module = load_decision_module(kernel)
         L = kernel.layout
         self.io = io = np.zeros(IO_SIZE)
@@ -123,7 +130,6 @@ class CycleDecision:
         self._kbuf = kernel_buffer
         self._estimator = estimator
         self._est, self._mats = estimator.state, estimator.mats
-        self._offer_values = entry_point(module.offer_values, (_F64, _F64, _F64, _F64))
         self._decide_now = entry_point(module.decide_now, (_F64, _F64, _F64, _F64))
         self._sensor_work = sensor_plan(node_id)
         if self._sensor_work is None:  # a DBC edit the compiled frames cannot follow
@@ -136,22 +142,33 @@ class CycleDecision:
         self._view = memoryview(self._out)
         self._offer_frame = entry_point(module.offer_frame,
                                         (_CHUNK, _I64, _U8, _I64, _F64, _F64, _F64, _F64, _F64, _U8, _U8))
+        # python-can hands over a frame's data as a bytearray; tools and tests may pass bytes
+        self._offer_payload = {kind: entry_point(module.offer_payload, (kind, _I64, _F64, _F64, _F64, _F64, _F64, _U8))
+                               for kind in (_PAYLOAD, _CHUNK)}
+        self.may_reply = True
+        self.wire = wire
         self.reply: memoryview | None = None
         self.code = DECLINED
+        self.last_offer = DECLINED  # what the compiled entry returned for the last offer
         self.read_ns = 0
         # rehearse(): a whole decision on scratch copies, on a SENSOR frame built for it
         self._rehearsal = tuple(np.zeros_like(a) for a in (self.io, self._est, self._kbuf))
-        self._rehearsal_frame = fp.encode_serial(fp.Sensor(
-            cycle=0, cart_counts=0, pend_counts=0, driver_time_us=0, state=fp.DriverState(driver_enabled_state),
-            command_missed=False, watchdog_armed=True), node_id)
+        rehearsal_sensor = fp.Sensor(cycle=0, cart_counts=0, pend_counts=0, driver_time_us=0,
+                                     state=fp.DriverState(driver_enabled_state), command_missed=False,
+                                     watchdog_armed=True)
+        self._rehearsal_frame = fp.encode_serial(rehearsal_sensor, node_id)
+        self._rehearsal_payload = bytearray(fp.encode_can(rehearsal_sensor, node_id).data)
         self._warm_up()
 
     def _warm_up(self) -> None:
         """Every entry once on scratch copies: loaded from the cache now, not in a cycle."""
-        for call in (self._offer_values, self._decide_now):
-            call(self.io.copy(), self._est.copy(), self._mats, self._kbuf.copy())
+        self._decide_now(self.io.copy(), self._est.copy(), self._mats, self._kbuf.copy())
         self._offer_frame(b"", self._sensor_work.copy(), self._tmp, CRC_TABLE, self.io.copy(), self._est.copy(),
                           self._mats, self._kbuf.copy(), self._command_work.copy(), self._out, self._body)
+        for data in (bytearray(), b""):
+            self._offer_payload[_PAYLOAD if type(data) is bytearray else _CHUNK](
+                data, self._sensor_work.copy(), self.io.copy(), self._est.copy(), self._mats, self._kbuf.copy(),
+                self._command_work.copy(), self._rehearsal_out)
 
     def rehearse(self) -> None:
         """Run a whole decision (frame decoded, estimate, law in the loop's current mode,
@@ -168,12 +185,18 @@ class CycleDecision:
         io[FOLDED] = io[LATE] = io[STALE] = 0.0
         est[cycle_estimator.HAVE] = 1.0
         est[cycle_estimator.LAST_CYCLE] = io[CYCLE] - self.delay - 1
-        self._offer_frame(self._rehearsal_frame, self._sensor_work, self._tmp, CRC_TABLE, io, est, self._mats,
-                          kbuf, self._command_work, self._rehearsal_out, self._body)
+        if self.wire == "can":
+            self._offer_payload[_PAYLOAD](self._rehearsal_payload, self._sensor_work, io, est, self._mats, kbuf,
+                                          self._command_work, self._rehearsal_out)
+        else:
+            self._offer_frame(self._rehearsal_frame, self._sensor_work, self._tmp, CRC_TABLE, io, est, self._mats,
+                              kbuf, self._command_work, self._rehearsal_out, self._body)
 
     def prepare(self, mode: int, cycle: int, command_cycle: int, expect_enabled: bool, ref: float,
-                ref_caught: float) -> None:
-        """This cycle's inputs (the loop writes them while the SENSOR is on its way)."""
+                ref_caught: float, may_reply: bool = True) -> None:
+        """This cycle's inputs (the loop writes them while the SENSOR is on its way);
+        ``may_reply``: the link may write the COMMAND the decision builds on a read."""
+        self.may_reply = may_reply
         io = self.io
         io[MODE] = mode
         io[CYCLE] = cycle
@@ -199,28 +222,26 @@ class CycleDecision:
         self.read_ns = monotonic_ns()  # a SENSOR is in: the loop's SYNC -> SENSOR ends here
         code = self._offer_frame(chunk, self._sensor_work, self._tmp, CRC_TABLE, self.io, self._est, self._mats,
                                  self._kbuf, self._command_work, self._out, self._body)
+        return self._offered(code)
+
+    def handle_payload(self, data: bytes | bytearray) -> int:
+        """The CAN link's hook: the data bytes of a frame with our SENSOR id, offered as
+        ``handle`` offers a frame (``reply``: the COMMAND's data bytes, or None)."""
+        self.read_ns = monotonic_ns()
+        code = self._offer_payload[_PAYLOAD if type(data) is bytearray else _CHUNK](
+            data, self._sensor_work, self.io, self._est, self._mats, self._kbuf, self._command_work, self._out)
+        return self._offered(code)
+
+    def _offered(self, code: int) -> int:
+        self.last_offer = code
         if code == DECLINED:
             return OFFER_DECLINED
         if code == FOLDED_ONLY or code == STALE_ONLY:
             return OFFER_TAKEN
         self.code = code
         n = int(self.io[FRAME_LENGTH])
-        self.reply = self._view[:n] if code == SEND and n else None
+        self.reply = self._view[:n] if code == SEND and n and self.may_reply else None
         return OFFER_DECIDED
-
-    def offer_values(self, sensor: SensorValues) -> int:
-        """Offer a decoded SENSOR (its ``recv_cycle`` values): a code of DECIDED, or
-        FOLDED_ONLY / STALE_ONLY (not decided yet)."""
-        io = self.io
-        io[SENSOR_CYCLE] = sensor[FIELD_CYCLE]
-        io[CART_COUNTS] = sensor[FIELD_CART]
-        io[PEND_COUNTS] = sensor[FIELD_PEND]
-        io[DRIVER_TIME] = sensor[FIELD_TIME]
-        io[DRIVER_STATE] = sensor[FIELD_STATE]
-        code = self._offer_values(io, self._est, self._mats, self._kbuf)
-        if code in DECIDED:
-            self.code = code
-        return code
 
     def decide_now(self) -> int:
         """Decide the cycle on the estimate carried to it (no fresher SENSOR is coming)."""

@@ -22,7 +22,8 @@ import math
 
 from numba import njit
 
-from firmware_protocol.njit_frames import command_frame_of, sensor_from_frame, sensor_value
+from firmware_protocol.njit_frames import (command_frame_of, command_payload_of, sensor_from_frame,
+                                           sensor_from_payload, sensor_value)
 from rtctl.runtime.decision_io import (
     AGE, ANGLE_WINDOW, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE,
     DECLINED, DELAY, DRIVER_STATE, DRIVER_TIME, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND, FIELD_STATE,
@@ -128,30 +129,43 @@ def offer(io, est, mats, kbuf):
 
 
 @njit(cache=True, nogil=True)
-def offer_values(io, est, mats, kbuf):
-    """``offer`` on the SENSOR values the loop wrote into io."""
-    return offer(io, est, mats, kbuf)
-
-
-@njit(cache=True, nogil=True)
 def decide_now(io, est, mats, kbuf):
     """The cycle's decision on what the estimator has (the SENSOR wait is over)."""
     return decide(io, est, mats, kbuf)
 
 
 @njit(cache=True, nogil=True)
-def offer_frame(chunk, swork, tmp, table, io, est, mats, kbuf, cwork, out, body):
-    """``chunk`` if it is exactly one intact SENSOR frame for this node: offered, and when
-    that decides to SEND, the COMMAND frame built into ``out`` (its length in
-    io[FRAME_LENGTH]; 0 when the force cannot be framed). Else DECLINED, nothing changed."""
-    if sensor_from_frame(chunk, swork, tmp, table) == 0:
-        return DECLINED
+def _offer_decoded(swork, io, est, mats, kbuf):
+    """``offer`` on the SENSOR the frame decoder left in ``swork``."""
     io[SENSOR_CYCLE] = sensor_value(swork, FIELD_CYCLE)
     io[CART_COUNTS] = sensor_value(swork, FIELD_CART)
     io[PEND_COUNTS] = sensor_value(swork, FIELD_PEND)
     io[DRIVER_TIME] = sensor_value(swork, FIELD_TIME)
     io[DRIVER_STATE] = sensor_value(swork, FIELD_STATE)
-    code = offer(io, est, mats, kbuf)
+    return offer(io, est, mats, kbuf)
+
+
+@njit(cache=True, nogil=True)
+def offer_frame(chunk, swork, tmp, table, io, est, mats, kbuf, cwork, out, body):
+    """Serial: ``chunk`` if it is exactly one intact SENSOR frame for this node: offered,
+    and when that decides to SEND, the COMMAND frame built into ``out`` (its length in
+    io[FRAME_LENGTH]; 0 when the force cannot be framed). Else DECLINED, nothing changed."""
+    if sensor_from_frame(chunk, swork, tmp, table) == 0:
+        return DECLINED
+    code = _offer_decoded(swork, io, est, mats, kbuf)
     if code == SEND:
         io[FRAME_LENGTH] = command_frame_of(cwork, int(io[COMMAND_CYCLE]), io[FORCE], out, table, body)
+    return code
+
+
+@njit(cache=True, nogil=True)
+def offer_payload(data, swork, io, est, mats, kbuf, cwork, out):
+    """CAN: the data bytes of a frame with this node's SENSOR id, if they are a valid
+    SENSOR: offered, and when that decides to SEND, the COMMAND's data bytes built into
+    ``out`` (their count in io[FRAME_LENGTH]). Else DECLINED, nothing changed."""
+    if sensor_from_payload(data, swork) == 0:
+        return DECLINED
+    code = _offer_decoded(swork, io, est, mats, kbuf)
+    if code == SEND:
+        io[FRAME_LENGTH] = command_payload_of(cwork, int(io[COMMAND_CYCLE]), io[FORCE], out)
     return code

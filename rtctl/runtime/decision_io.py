@@ -13,14 +13,16 @@ This module sits below both sides, so neither imports the other for a name.
 
 from __future__ import annotations
 
+import firmware_protocol as fp
+from firmware_protocol.fast_codec import field_names
+
 from ..controller.layout import STATUS_OK
-from .link import SENSOR_FIELDS
 from .modes import Mode
 
 IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("inputs, per cycle",
      ("mode", "cycle", "command_cycle", "expect_enabled", "ref", "ref_caught")),
-    ("the SENSOR on offer (written by the loop for offer_values, by the frame entry otherwise)",
+    ("the SENSOR on offer (written by the frame or payload entry from the bytes it decoded)",
      ("sensor_cycle", "cart_counts", "pend_counts", "driver_time", "driver_state")),
     ("constants, written once: sizes, the actuated (ix) and unactuated (ith) coordinate, kernel offsets",
      ("n", "ix", "ith", "o_x", "o_chi", "o_ref", "o_tau", "n2")),
@@ -73,5 +75,7 @@ TRIP_NONE, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_NON_FINITE, TRIP_CAR
 MODE_CATCHING, MODE_RUNNING = int(Mode.CATCHING), int(Mode.RUNNING)
 KERNEL_OK = STATUS_OK
 WIRE_MASK = (1 << 16) - 1  # the wire's cycle counter is the host's modulo 65536
+# where each SENSOR signal the decision reads sits among the decoded signals (field order)
+SENSOR_FIELDS: tuple[str, ...] = field_names(fp.Sensor)
 FIELD_CYCLE, FIELD_CART, FIELD_PEND, FIELD_TIME, FIELD_STATE = (
     SENSOR_FIELDS.index(name) for name in ("cycle", "cart_counts", "pend_counts", "driver_time_us", "state"))

@@ -4,8 +4,14 @@ Both transports carry the same messages (``firmware_protocol``); the link hides
 which one, filters what is not for this host (other nodes; on
 ``udp_multicast`` our own frames come back to us) and counts what it dropped.
 The control loop calls ``send``/``recv`` for messages and, every cycle,
-``send_sync``, ``recv_cycle`` (which on serial offers each read to the loop's
-compiled decision) and ``send_command``.
+``send_sync``, ``recv_cycle`` and ``send_command``.
+
+One compiled route per transport from a SENSOR on the wire to the decision: ``recv_cycle``
+hands the loop's compiled decision (its ``SensorHandler``) the very bytes of every
+SENSOR of ours, a serial frame (the read itself when it is exactly one frame, else each
+SENSOR frame the stream decoder cuts out of it) or a CAN frame's data bytes, and writes
+the COMMAND the decision built in the same call. The library codecs (cantools' tables
+through :mod:`firmware_protocol.fast_codec`) decode everything else: the cold path.
 """
 
 from __future__ import annotations
@@ -20,8 +26,8 @@ from typing import Protocol
 import firmware_protocol as fp
 from firmware_protocol.bus import open_bus
 from firmware_protocol.dbc import dbc_message
-from firmware_protocol.fast_codec import encode_payload, field_names, values_decoder, values_encoder
-from firmware_protocol.njit_frames import CommandFrameWriter, SensorFrameReader
+from firmware_protocol.fast_codec import values_encoder
+from firmware_protocol.njit_frames import CommandFrameWriter
 from firmware_protocol.schema import SCHEMA_BY_TYPE
 
 from ..config import TransportSection
@@ -34,22 +40,12 @@ HOST_MESSAGES: tuple[type, ...] = tuple(cls for cls in fp.ALL_MESSAGE_TYPES if c
 
 # The per-cycle messages without message objects (send_sync, recv_cycle, send_command):
 # ~2 us of dataclasses and generic dispatch each, inside the SYNC -> COMMAND window. A
-# SENSOR is the tuple of its field values in this order; SYNC and COMMAND are built
-# from their values.
-SENSOR_FIELDS: tuple[str, ...] = field_names(fp.Sensor)
-SensorValues = tuple
-_decode_sensor = values_decoder(fp.Sensor)
+# SENSOR goes to the decision as its bytes; SYNC and COMMAND are built from their values.
 _encode_command = values_encoder(fp.Command)
 _encode_sync = values_encoder(fp.Sync)
 _SENSOR_CMD_ID = SCHEMA_BY_TYPE[fp.Sensor].cmd_id
 _COMMAND_CMD_ID = SCHEMA_BY_TYPE[fp.Command].cmd_id
 _SYNC_CMD_ID = SCHEMA_BY_TYPE[fp.Sync].cmd_id
-
-
-def sensor_values(msg: fp.Sensor) -> SensorValues:
-    """A decoded SENSOR as the tuple ``recv_cycle`` gives (through its own data bytes, so
-    both paths give the same values)."""
-    return _decode_sensor(encode_payload(msg)[1])
 
 
 class LinkLost(OSError):
@@ -73,13 +69,18 @@ class SensorHandler(Protocol):
     """Acts on SENSOR bytes as they are read (the control loop's compiled decision,
     :class:`rtctl.runtime.cycle_decision.CycleDecision`)."""
 
-    reply: memoryview | bytes | None  # the frame to write back at once, if any
+    reply: memoryview | bytes | None  # what to write back at once, if any
 
     def handle(self, chunk: bytes) -> int:
-        """OFFER_DECIDED when ``chunk`` was exactly one SENSOR of ours and it decided the
-        cycle (``reply`` is then written at once); OFFER_TAKEN when it took the SENSOR
-        without deciding (an older one, folded or ignored: keep reading); OFFER_DECLINED
-        (nothing changed) for anything else, which the link decodes as usual."""
+        """Serial: OFFER_DECIDED when ``chunk`` was exactly one SENSOR frame of ours and it
+        decided the cycle (``reply``, a COMMAND frame, is then written at once);
+        OFFER_TAKEN when it took the SENSOR without deciding (an older one, folded or
+        ignored: keep reading); OFFER_DECLINED (nothing changed) for anything else, which
+        the link decodes as usual."""
+
+    def handle_payload(self, data: bytes | bytearray) -> int:
+        """CAN: ``handle`` for the data bytes of a frame with our SENSOR id (``reply``: the
+        COMMAND's data bytes); OFFER_DECLINED when they are not a valid SENSOR."""
 
 
 class Handled:
@@ -99,11 +100,10 @@ class DriverLink(Protocol):
 
     def recv(self, timeout_s: float) -> fp.Message | None: ...
 
-    def recv_cycle(self, timeout_s: float,
-                   handler: SensorHandler | None = None) -> SensorValues | fp.Message | Handled | None:
-        """As ``recv``, but a SENSOR comes as its field values (``SENSOR_FIELDS`` order);
-        a link that reads bytes first offers each read to ``handler`` (then HANDLED, with
-        the handler's reply written)."""
+    def recv_cycle(self, timeout_s: float, handler: SensorHandler) -> fp.Message | Handled | None:
+        """As ``recv``, but every SENSOR of ours goes to ``handler`` as its bytes: HANDLED
+        once one decided the cycle (the handler's reply written), the next other message,
+        or None at the timeout."""
 
     def send_command(self, cycle: int, force: float) -> None:
         """Send COMMAND(cycle, force), as ``send(fp.Command(cycle=cycle, force=force))``."""
@@ -157,15 +157,12 @@ class CanLink:
             self._logger.on_message_received(frame)
 
     def recv(self, timeout_s: float) -> fp.Message | None:
-        return self._receive(timeout_s, False)
+        return self._receive(timeout_s, None)
 
-    def recv_cycle(self, timeout_s: float,
-                   handler: SensorHandler | None = None) -> SensorValues | fp.Message | Handled | None:
-        # python-can hands over frames, not bytes: the value decoder is already one call,
-        # so the handler is not used; the loop decides on the values.
-        return self._receive(timeout_s, True)
+    def recv_cycle(self, timeout_s: float, handler: SensorHandler) -> fp.Message | Handled | None:
+        return self._receive(timeout_s, handler)
 
-    def _receive(self, timeout_s: float, sensor_as_values: bool) -> SensorValues | fp.Message | None:
+    def _receive(self, timeout_s: float, handler: SensorHandler | None) -> fp.Message | Handled | None:
         import can
 
         deadline = time.monotonic() + max(timeout_s, 0.0)
@@ -179,14 +176,17 @@ class CanLink:
                 return None
             if self._logger is not None:
                 self._logger.on_message_received(frame)
-            if sensor_as_values and frame.arbitration_id == self._sensor_id and fp.is_classical_data_frame(frame):
-                try:
-                    values = _decode_sensor(frame.data)
-                except fp.ProtocolError:
-                    self.stats.malformed += 1
+            if handler is not None and frame.arbitration_id == self._sensor_id and fp.is_classical_data_frame(frame):
+                offered = handler.handle_payload(frame.data)
+                if offered == OFFER_DECLINED:
+                    self.stats.malformed += 1  # a wrong length or a value outside its signal
                 else:
                     self.stats.received += 1
-                    return values
+                    if offered == OFFER_DECIDED:
+                        reply = handler.reply
+                        if reply is not None:
+                            self._send_frame(fp.can_frame(self._command_id, reply))
+                        return HANDLED
             elif frame.arbitration_id in self._host_ids and not frame.is_extended_id:
                 self.stats.foreign += 1  # an echo of ours, or another host's: never for us
             else:
@@ -197,7 +197,7 @@ class CanLink:
                 else:
                     if node == self.node_id and isinstance(msg, DRIVER_MESSAGES):
                         self.stats.received += 1
-                        return sensor_values(msg) if sensor_as_values and isinstance(msg, fp.Sensor) else msg
+                        return msg
                     self.stats.foreign += 1
             if remaining <= 0:
                 return None
@@ -222,9 +222,12 @@ class SerialLink:
         self.device = transport.device if port is None else getattr(port, "port", transport.device)
         self._fd = self.port.fileno()
         self.decoder = fp.SerialStreamDecoder()
-        self.pending: deque[fp.Message] = deque()
-        # the cycle's SENSOR and COMMAND frames in compiled code; the library path is the fallback
-        self._sensor_reader = SensorFrameReader(node_id)
+        # what the stream decoder completed and nobody took yet: messages, and SENSOR frames
+        # of ours as their wire bytes (for the decision's compiled route)
+        self.pending: deque[fp.Message | bytes] = deque()
+        # a COMMAND the decision did not write on the read (decided at the SENSOR timeout,
+        # or held back for the loop's checks), in compiled code; the library encoder is the
+        # cold path that raises the codec's error for a value the frame cannot carry
         self._command_writer = CommandFrameWriter(node_id)
         self._command_id = fp.arbitration_id(node_id, _COMMAND_CMD_ID).to_bytes(2, "little")
         self._sync_id = fp.arbitration_id(node_id, _SYNC_CMD_ID).to_bytes(2, "little")
@@ -264,63 +267,70 @@ class SerialLink:
         self.stats.sent += 1
 
     def _feed(self, data: bytes) -> None:
-        for node, msg in self.decoder.feed(data):
+        for node, msg, frame in self.decoder.feed_frames(data):
             if node == self.node_id and isinstance(msg, DRIVER_MESSAGES):
-                self.pending.append(msg)
+                self.pending.append(frame if isinstance(msg, fp.Sensor) else msg)
                 self.stats.received += 1
             else:
                 self.stats.foreign += 1
         self.stats.malformed = self.decoder.stats.rejected
 
     def recv(self, timeout_s: float) -> fp.Message | None:
-        return self._receive(timeout_s, False, None)
+        got = self._receive(timeout_s, None)
+        if type(got) is bytes:  # a SENSOR frame a cycle left: decoded by the library here
+            return fp.decode_serial_frame(got[1:-1])[1]
+        return got
 
-    def recv_cycle(self, timeout_s: float,
-                   handler: SensorHandler | None = None) -> SensorValues | fp.Message | Handled | None:
-        return self._receive(timeout_s, True, handler)
+    def recv_cycle(self, timeout_s: float, handler: SensorHandler) -> fp.Message | Handled | None:
+        return self._receive(timeout_s, handler)
 
-    def _receive(self, timeout_s: float, sensor_as_values: bool,
-                 handler: SensorHandler | None) -> SensorValues | fp.Message | Handled | None:
+    def _offer(self, handler: SensorHandler, frame: bytes) -> int:
+        """``frame`` offered to the decision; its reply written at once when it decided."""
+        offered = handler.handle(frame)
+        if offered == OFFER_DECIDED:
+            reply = handler.reply
+            if reply is not None:
+                self._write(reply)
+        return offered
+
+    def _receive(self, timeout_s: float, handler: SensorHandler | None) -> fp.Message | bytes | Handled | None:
         # select() on the descriptor rather than pyserial's timeout: setting
         # ``port.timeout`` reconfigures the tty (a tcsetattr) on every call.
         deadline = time.monotonic() + max(timeout_s, 0.0)
         fd = self._fd
-        while not self.pending:
+        pending = self.pending
+        while True:
+            while pending:
+                item = pending.popleft()
+                if handler is None or type(item) is not bytes:
+                    return item
+                # a SENSOR frame the stream decoder cut out (already counted, checked)
+                if self._offer(handler, item) == OFFER_DECIDED:
+                    return HANDLED
             remaining = max(deadline - time.monotonic(), 0.0)
             ready, _, _ = select.select([fd], [], [], remaining)
-            if ready:
-                try:
-                    chunk = os.read(fd, 4096)
-                except OSError as exc:
-                    raise LinkLost(f"{self.device}: read failed: {exc.strerror} (the other side closed?)") from None
-                if not chunk:
-                    raise LinkLost(f"{self.device}: end of file (the other side closed)")
-                if sensor_as_values and self.decoder.between_frames:
-                    # The cycle's read is nearly always exactly our SENSOR frame: the
-                    # handler acts on it, or it is decoded straight to values. Anything
-                    # else takes the stream decoder's path, which also counts what was wrong.
-                    offered = handler.handle(chunk) if handler is not None else OFFER_DECLINED
-                    if offered != OFFER_DECLINED:
-                        self.decoder.count_fast_frame()
-                        self.stats.received += 1
-                        if offered == OFFER_TAKEN:
-                            continue
-                        reply = handler.reply
-                        if reply is not None:
-                            self._write(reply)
+            if not ready:
+                if remaining <= 0.0:
+                    return None
+                continue
+            try:
+                chunk = os.read(fd, 4096)
+            except OSError as exc:
+                raise LinkLost(f"{self.device}: read failed: {exc.strerror} (the other side closed?)") from None
+            if not chunk:
+                raise LinkLost(f"{self.device}: end of file (the other side closed)")
+            if handler is not None and self.decoder.between_frames:
+                # The cycle's read is nearly always exactly our SENSOR frame: the decision
+                # takes it as it came. Anything else goes through the stream decoder, which
+                # also counts what was wrong and cuts out each SENSOR frame for the decision.
+                offered = self._offer(handler, chunk)
+                if offered != OFFER_DECLINED:
+                    self.decoder.count_fast_frame()
+                    self.stats.received += 1
+                    if offered == OFFER_DECIDED:
                         return HANDLED
-                    values = self._sensor_reader.read(chunk)
-                    if values is not None:
-                        self.decoder.count_fast_frame()
-                        self.stats.received += 1
-                        return values
-                self._feed(chunk)
-            elif remaining <= 0.0:
-                break
-        if not self.pending:
-            return None
-        msg = self.pending.popleft()
-        return sensor_values(msg) if sensor_as_values and isinstance(msg, fp.Sensor) else msg
+                    continue
+            self._feed(chunk)
 
     def close(self) -> None:
         self.port.close()

@@ -32,7 +32,7 @@ from ..controller.estimate import design_kalman
 from ..controller.gains import load_controller
 from ..controller.kernel import load_kernel
 from .cycle_decision import CycleDecision
-from .decision_io import (AGE, CAUGHT, DECIDED, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND, LAST_STATE,
+from .decision_io import (AGE, CAUGHT, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND, LAST_STATE,
                           LAST_TIME, LATE, SEND, STALE, TRIP, TRIPPED)
 from .link import HANDLED, DriverLink, LinkLost
 from .modes import CommandRefused, Mode, check_command
@@ -66,7 +66,7 @@ class LoopCounters:
     overruns: int = 0
     skipped_deadlines: int = 0
     status_messages: int = 0
-    decided_on_read: int = 0  # SENSORs the compiled decision took straight from the link's read
+    decided_on_read: int = 0  # cycles whose COMMAND the link wrote in the very read that brought the SENSOR
 
 
 @dataclass
@@ -147,7 +147,7 @@ class ControlLoop:
                                       catch_angle=cfg.safety.catch_angle_rad, catch_rate=cfg.safety.catch_rate_rad_s,
                                       travel_limit=rig.travel_limit, angle_window=rig.angle_window,
                                       driver_fault_state=int(fp.DriverState.FAULT),
-                                      driver_enabled_state=int(fp.DriverState.ENABLED))
+                                      driver_enabled_state=int(fp.DriverState.ENABLED), wire=cfg.transport.kind)
         self.ring = TelemetryRing(columns_for(self.plant.state_names, self.plant.n2), cfg.telemetry.ring_rows)
         self.col = self.ring.index
         # first column of each estimate block, looked up once (the names are built strings)
@@ -356,7 +356,7 @@ class ControlLoop:
         return self.mode in _CYCLING
 
     # -- one cycle --------------------------------------------------------------------------
-    def _sense_and_decide(self, until_ns: int, handler: CycleDecision | None) -> int:
+    def _sense_and_decide(self, until_ns: int) -> int:
         """Offer every SENSOR that comes until one is as fresh as the loop waits for (the
         decision then decides the cycle) or ``until_ns``; then decide on what there is.
         Returns the decision's code."""
@@ -368,18 +368,14 @@ class ControlLoop:
             remaining = (until_ns - monotonic_ns()) * 1e-9
             if remaining <= 0:
                 break
-            got = link.recv_cycle(remaining, handler)
+            got = link.recv_cycle(remaining, decision)
             if got is None:
                 break
             if got is HANDLED:
-                self.counters.decided_on_read += 1
+                if decision.sent_frame:
+                    self.counters.decided_on_read += 1
                 return decision.code
-            if type(got) is tuple:  # a SENSOR's values
-                code = decision.offer_values(got)
-                if code in DECIDED:
-                    return code
-            else:
-                self._absorb(got)
+            self._absorb(got)
         return decision.decide_now()
 
     def cycle(self, deadline_ns: int, wake_ns: int, period_ns: int) -> tuple[bool, int]:
@@ -393,11 +389,10 @@ class ControlLoop:
         self.link.send_sync(k_wire)
         sync_ns = monotonic_ns()
         # read -> decide: the decision's inputs while the SENSOR is on its way, then every
-        # SENSOR offered until one decides (on serial the COMMAND may go out in that read)
+        # SENSOR offered until one decides (its COMMAND may go out in that read)
         self._prepare_decision(k, k_wire)
-        handler = self.decision if self.supervisor.fault is None and not self.ring.overflowed else None
         until_ns = sync_ns + (self.sensor_timeout_ns if not self.lockstep else self.lockstep_timeout_ns)
-        code = self._sense_and_decide(until_ns, handler)
+        code = self._sense_and_decide(until_ns)
         got_ns = monotonic_ns()
         command_ns = math.nan
         if self.decision.sent_frame:
@@ -428,12 +423,15 @@ class ControlLoop:
     def _prepare_decision(self, k: int, k_wire: int) -> None:
         """The decision's inputs for cycle ``k``, the reference included (peeked; it moves
         only if the law runs). The reference's clock is the cycle count since the catch
-        (k dt): the same on a lockstep bench as on the rig."""
+        (k dt): the same on a lockstep bench as on the rig. The link may write the
+        decision's COMMAND on the read only when no Python-side check can stop this
+        cycle first (a latched fault, a full telemetry ring)."""
         mode = self.mode
         t_run = (k - self.run_start_k) * self.cfg.dt
         self.decision.prepare(mode, k, k_wire, mode in _ENGAGED and k - self.armed_k > 50,
                               self.reference.peek(t_run) if mode == _RUNNING else 0.0,
-                              self.reference.peek(0.0) if mode == _CATCHING else 0.0)
+                              self.reference.peek(0.0) if mode == _CATCHING else 0.0,
+                              self.supervisor.fault is None and not self.ring.overflowed)
 
     def _account_sensors(self, k: int, got_ns: int) -> bool:
         """This cycle's SENSORs in the counters, the driver view and the supervisor's
