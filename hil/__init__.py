@@ -8,7 +8,7 @@ only ``plants`` and ``firmware_protocol``; the controller meets it on the wire.
   part the tests drive directly;
 * :mod:`hil.server` - the rig paced to wall-clock time on an endpoint;
 * :mod:`hil.transport` - python-can bus or pty master;
-* :mod:`hil.netns` - private network namespaces for ``udp_multicast``;
+* :mod:`hil.netns` - `python -m hil.netns`: run a command in a private network namespace (the namespaces are :mod:`firmware_protocol.netns`);
 * :mod:`hil.probe` - a minimal host-side client (tests, bench, poking);
 * :mod:`hil.bench` - CPU use and real-time factor of the rig process.
 

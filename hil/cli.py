@@ -142,7 +142,7 @@ def serve(config: HilConfig, args: argparse.Namespace) -> int:
     """Run the rig until duration, idle exit or a signal; write the results."""
     netns_pid = None
     if config.transport.netns:
-        from .netns import NetnsError, enter_private_netns
+        from firmware_protocol.netns import NetnsError, enter_private_netns
 
         try:
             enter_private_netns()  # before any socket exists, so the bus lives in the namespace

@@ -70,7 +70,7 @@ class Probe:
 
     @staticmethod
     def _open_bus(info: dict):
-        from .netns import joined
+        from firmware_protocol.netns import joined
 
         def open_here():
             # The guard runs in whatever namespace we joined: never multicast on one with a

@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from hil.netns import private_netns_available
+from firmware_protocol.netns import private_netns_available
 
 pytestmark = pytest.mark.realtime
 

@@ -35,7 +35,7 @@ from firmware_protocol import (
     Sync,
     wire_cycle,
 )
-from hil.netns import private_netns_available
+from firmware_protocol.netns import private_netns_available
 from hil.probe import Probe, wait_ready
 from hil.truth import read_truth
 

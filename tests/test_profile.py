@@ -90,7 +90,7 @@ def test_profile_against_the_hil_rig(tmp_path):
 
 def test_interleaving_gives_every_block_its_share(monkeypatch):
     """The raw ping-pong and the loop alternate over the same link, block by block."""
-    from rtctl import profile as prof
+    from rtctl.profile import roundtrip
 
     calls = []
 
@@ -129,17 +129,17 @@ def test_interleaving_gives_every_block_its_share(monkeypatch):
 
     monkeypatch.setattr("rtctl.runtime.loop.ControlLoop", FakeLoop)
     monkeypatch.setattr("rtctl.runtime.link.open_link", lambda transport, node: FakeLink())
-    monkeypatch.setattr(prof, "raw_ping_pong", lambda link, rate, cycles, wait: (calls.append(("raw", cycles)),
+    monkeypatch.setattr(roundtrip, "raw_ping_pong", lambda link, rate, cycles, wait: (calls.append(("raw", cycles)),
                                                                            np.full(cycles, 1000))[1])
     from rtctl.config import RigConfig
 
-    io = prof.interleaved_io(RigConfig(), duration_s=0.8, blocks=4)
+    io = roundtrip.interleaved_io(RigConfig(), duration_s=0.8, blocks=4)
     assert calls[0] == "hello" and calls[-1] == "close"
     body = calls[1:-1]
     assert body == [("raw", 100), "arm", "start", ("loop", 0.1), "stop"] * 4
     assert io["law_cycles"] == 4 * 3 and io["decided_on_read"] == 33 and io["cycles"] == 40
     # the first WARMUP_CYCLES of every block, raw and loop, are kept apart
-    w = prof.WARMUP_CYCLES
+    w = roundtrip.WARMUP_CYCLES
     assert len(io["raw_ns"]) == 4 * (100 - w) and len(io["raw_warmup_ns"]) == 4 * w
     assert sorted(set(io["sync_to_command_warmup_ns"] / 1e3)) == list(range(w))
     assert sorted(set(io["sync_to_command_ns"] / 1e3)) == list(range(w, 10))
@@ -155,7 +155,7 @@ def test_raw_ping_pong_counts_only_the_reply_to_its_own_sync():
     import tty
 
     import firmware_protocol as fp
-    from rtctl.profile import raw_ping_pong_serial
+    from rtctl.profile.roundtrip import raw_ping_pong_serial
 
     master, slave = os.openpty()
     tty.setraw(master)
@@ -176,7 +176,7 @@ def test_raw_ping_pong_counts_only_the_reply_to_its_own_sync():
 def test_a_stall_is_one_late_wake_up_as_in_cyclictest(monkeypatch):
     """After a wake-up past the next deadlines, those deadlines are skipped (cyclictest's
     rule), not each woken for at once: a 10 ms stall at 1 kHz is one late sample, not ten."""
-    from rtctl import profile as prof
+    from rtctl.profile import wakeup
 
     clock = {"now": 0, "sleeps": 0}
 
@@ -185,9 +185,9 @@ def test_a_stall_is_one_late_wake_up_as_in_cyclictest(monkeypatch):
         late = 10_000_000 if clock["sleeps"] == 3 else 10_000  # the third wake-up comes 10 ms late
         clock["now"] = max(clock["now"], deadline_ns + late)
 
-    monkeypatch.setattr(prof, "sleep_until_ns", fake_sleep)
-    monkeypatch.setattr(prof, "monotonic_ns", lambda: clock["now"])
-    out = prof.wakeup_lateness(1000.0, 0.02)
+    monkeypatch.setattr(wakeup, "sleep_until_ns", fake_sleep)
+    monkeypatch.setattr(wakeup, "monotonic_ns", lambda: clock["now"])
+    out = wakeup.wakeup_lateness(1000.0, 0.02)
     assert len(out) == 20
     assert sorted(out)[-2:] == [10_000, 10_000_000]  # one stall sample; every other wake-up 10 us late
     assert np.count_nonzero(out > 1_000_000) == 1

@@ -1,4 +1,5 @@
-"""One place opens a CAN bus (firmware_protocol.bus), and its udp_multicast guard holds."""
+"""One place opens a CAN bus (firmware_protocol.bus), one makes or joins a network namespace
+(firmware_protocol.netns), and the udp_multicast guard holds."""
 
 from __future__ import annotations
 
@@ -23,6 +24,22 @@ def test_no_bus_is_opened_anywhere_but_the_wire_endpoint():
                 if OPENER.search(line):
                     where.append(f"{path.relative_to(ROOT)}:{number}: {line.strip()}")
     assert not where, "a bus opened outside firmware_protocol/bus.py:\n" + "\n".join(where)
+
+
+NAMESPACE_CALL = re.compile(r"\b(unshare|setns)\(|CLONE_NEWNET\s*=")
+
+
+def test_no_namespace_is_made_or_joined_anywhere_but_the_namespace_module():
+    where = []
+    for package in ("rtctl", "hil", "firmware_protocol"):
+        for path in (ROOT / package).rglob("*.py"):
+            if path == ROOT / "firmware_protocol" / "netns.py":
+                continue
+            for number, line in enumerate(path.read_text().splitlines(), 1):
+                if NAMESPACE_CALL.search(line):
+                    where.append(f"{path.relative_to(ROOT)}:{number}: {line.strip()}")
+    assert not where, "a namespace made outside firmware_protocol/netns.py:\n" + "\n".join(where)
+    assert NAMESPACE_CALL.search('    if ctypes.CDLL(None).unshare(0x40000000) != 0:')
 
 
 def test_the_scan_would_see_an_opener():
