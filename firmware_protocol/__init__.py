@@ -57,10 +57,11 @@ from .serial_framing import (
     encode_serial,
     serial_frame,
 )
+from .schema import DRIVER_MESSAGES, HOST_MESSAGES
 from .unwrap import CountUnwrapper, DriverClockUnwrapper
 
 __all__ = [
-    "ALL_MESSAGE_TYPES", "CYCLE_MODULUS", "DBC_PATH", "MAX_NODE_ID", "MAX_WIRE_FRAME", "PROTOCOL_VERSION",
+    "ALL_MESSAGE_TYPES", "CYCLE_MODULUS", "DBC_PATH", "DRIVER_MESSAGES", "HOST_MESSAGES", "MAX_NODE_ID", "MAX_WIRE_FRAME", "PROTOCOL_VERSION",
     "ChecksumError", "Command", "Control", "ControlRequest", "CountUnwrapper", "DriverClockUnwrapper",
     "DriverState", "EStop", "EstopReason", "FaultFlags", "FramingError", "Hello", "LengthError", "LimitsConfig", "Message", "Power",
     "ProtocolError", "Sensor", "SequenceEvent", "SequenceKind", "SequenceTracker", "SerialStreamDecoder",

@@ -9,7 +9,27 @@ hop limit of 1. A test scans the tree for any other ``can.Bus(`` call.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Iterable
+
+# Interfaces whose driver filters by id below Python (in the kernel for socketcan): there a
+# receive filter costs nothing and spares the receiver a wake-up for every frame it would
+# drop (on a real bus: the other nodes' traffic; on vcan, our own echoes). On the others
+# (udp_multicast, virtual) python-can filters in Python after the receive, which costs more
+# per frame than the receivers' own check by id, so there they keep that check alone.
+NATIVE_FILTER_INTERFACES = frozenset({"socketcan"})
+STANDARD_ID_MASK = 0x7FF
+
+
+def receive_filters(arbitration_ids: Iterable[int]) -> list[dict[str, Any]]:
+    """python-can ``can_filters`` that pass exactly these standard (11-bit) ids."""
+    return [{"can_id": arb_id, "can_mask": STANDARD_ID_MASK, "extended": False} for arb_id in sorted(set(arbitration_ids))]
+
+
+def native_filters(interface: str, arbitration_ids: Iterable[int]) -> list[dict[str, Any]] | None:
+    """The receive filters to give ``interface``'s bus: those of the ids where the interface
+    filters natively, else None (no filter: the receiver checks ids itself)."""
+    ids = list(arbitration_ids)
+    return receive_filters(ids) if ids and interface in NATIVE_FILTER_INTERFACES else None
 
 
 class MulticastOutsideNamespace(OSError):
@@ -33,9 +53,10 @@ def in_private_network_namespace() -> bool:
 
 
 def open_bus(interface: str, channel: str, *, port: int | None = None, bitrate: int | None = None,
-             hint: str = "", **extra: Any) -> Any:
+             hint: str = "", receive_ids: Iterable[int] = (), **extra: Any) -> Any:
     """A python-can bus on ``interface``/``channel`` (``port`` for udp_multicast, ``bitrate``
-    for hardware interfaces; ``extra`` passed on, e.g. ``receive_own_messages``).
+    for hardware interfaces; ``receive_ids``: the ids this side takes, a receive filter where
+    the interface filters natively; ``extra`` passed on, e.g. ``receive_own_messages``).
 
     Raises MulticastOutsideNamespace (an OSError, with ``hint`` appended: how to start the
     bench in a namespace) before any socket exists when udp_multicast is asked for outside a
@@ -44,6 +65,9 @@ def open_bus(interface: str, channel: str, *, port: int | None = None, bitrate: 
     import can
 
     kwargs: dict[str, Any] = {"interface": interface, "channel": channel, **extra}
+    filters = native_filters(interface, receive_ids)
+    if filters is not None:
+        kwargs["can_filters"] = filters
     if interface == "udp_multicast":
         if not in_private_network_namespace():
             # On the host's own interfaces the multicast group would carry the rig's traffic

@@ -103,6 +103,16 @@ def _build_schema(cls: type) -> MessageSchema:
 
 SCHEMA_BY_TYPE: dict[type, MessageSchema] = {cls: _build_schema(cls) for cls in ALL_MESSAGE_TYPES}
 
+
+def _sent_by(node: str) -> tuple[type, ...]:
+    return tuple(cls for cls in ALL_MESSAGE_TYPES if node in (SCHEMA_BY_TYPE[cls].dbc.senders or []))
+
+
+# Who sends what, from the DBC's transmitter field (never kept by hand): each side's
+# receiver takes only the other side's messages for its node.
+DRIVER_MESSAGES: tuple[type, ...] = _sent_by("DRIVER")
+HOST_MESSAGES: tuple[type, ...] = _sent_by("HOST")
+
 # Indexed by cmd_id (0..31) so the decoders find a schema with one list index.
 SCHEMA_BY_CMD_ID: tuple[MessageSchema | None, ...] = tuple(
     next((s for s in SCHEMA_BY_TYPE.values() if s.cmd_id == cmd_id), None) for cmd_id in range(MAX_CMD_ID + 1)

@@ -150,6 +150,20 @@ class SerialStreamDecoder:
         """Consume ``chunk`` and return the ``(node_id, message)`` pairs completed by it, in order."""
         return [(node, msg) for node, msg, _ in self.feed_frames(chunk)]
 
+    def feed_for(self, chunk: bytes | bytearray | memoryview, node_id: int,
+                 wanted: tuple[type, ...]) -> tuple[list[tuple[Message, bytes]], int]:
+        """``feed_frames`` sorted for one receiver: the messages of the ``wanted`` types for
+        (or from) ``node_id``, each with its frame, and how many decoded frames were not
+        (another node's, or the receiver's own side's messages)."""
+        mine: list[tuple[Message, bytes]] = []
+        foreign = 0
+        for node, msg, frame in self.feed_frames(chunk):
+            if node == node_id and isinstance(msg, wanted):
+                mine.append((msg, frame))
+            else:
+                foreign += 1
+        return mine, foreign
+
     def feed_frames(self, chunk: bytes | bytearray | memoryview) -> list[tuple[int, Message, bytes]]:
         """``feed``, each message with its whole wire frame (delimiters included): a reader
         that decodes frames in compiled code can be handed the very bytes that came."""

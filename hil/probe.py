@@ -24,11 +24,6 @@ from subprocess import Popen
 
 import firmware_protocol as fp
 from firmware_protocol.bus import MulticastOutsideNamespace, open_bus
-from firmware_protocol.dbc import dbc_message
-
-DRIVER_MESSAGE_TYPES: tuple[type, ...] = tuple(
-    cls for cls in fp.ALL_MESSAGE_TYPES if "DRIVER" in (dbc_message(cls.DBC_NAME).senders or [])
-)
 
 
 class ProbeError(RuntimeError):
@@ -102,16 +97,16 @@ class Probe:
                     node, msg = fp.decode_can(frame)
                 except fp.ProtocolError:
                     node, msg = -1, None
-                if node == self.node_id and type(msg) in DRIVER_MESSAGE_TYPES:
+                if node == self.node_id and type(msg) in fp.DRIVER_MESSAGES:
                     self._pending.append(msg)
                 frame = self.bus.recv(timeout=0.0)
             return
         self.port.timeout = max(timeout_s, 0.0)
         first = self.port.read(1)
         if first:
-            for node, msg in self.decoder.feed(first + self.port.read(self.port.in_waiting)):
-                if node == self.node_id and type(msg) in DRIVER_MESSAGE_TYPES:
-                    self._pending.append(msg)
+            mine, _ = self.decoder.feed_for(first + self.port.read(self.port.in_waiting), self.node_id,
+                                            fp.DRIVER_MESSAGES)
+            self._pending.extend(msg for msg, _ in mine)
 
     def recv(self, timeout_s: float, kind: type | tuple[type, ...] | None = None) -> fp.Message | None:
         """The next driver message (of ``kind``, if given) within ``timeout_s``; others go to :attr:`seen`."""

@@ -17,7 +17,6 @@ import numpy as np
 
 import plants
 from firmware_protocol import (
-    ALL_MESSAGE_TYPES,
     Command,
     DriverState,
     FaultFlags,
@@ -27,7 +26,6 @@ from firmware_protocol import (
     Sensor,
     Sync,
 )
-from firmware_protocol.dbc import dbc_message
 from firmware_protocol.driver_rules import BOOT_LIMITS_CONFIG, POWER_PERIOD_MS, STATUS_PERIOD_MS
 
 from . import stepper as st
@@ -304,7 +302,3 @@ class Rig:
         return arrays
 
 
-# Read from the DBC's transmitter field, never kept by hand.
-HOST_MESSAGE_TYPES: tuple[type, ...] = tuple(
-    cls for cls in ALL_MESSAGE_TYPES if "HOST" in (dbc_message(cls.DBC_NAME).senders or [])
-)

@@ -24,7 +24,6 @@ from firmware_protocol.schema import SCHEMA_BY_TYPE
 
 from .config import TransportSection
 from .faults import TxDecision, corrupt_frame
-from .rig import HOST_MESSAGE_TYPES
 
 _READ_CHUNK = 4096
 
@@ -58,11 +57,12 @@ class CanEndpoint:
         self.node_id = node_id
         self.stats = EndpointStats()
         extra = {"receive_own_messages": False} if section.interface == "virtual" else {}
-        self.bus = open_bus(section.interface, section.channel, port=section.port,
+        # Ids worth decoding: the host's messages to this node (checked before the codec runs,
+        # and filtered below Python where the interface can)
+        self._host_ids = frozenset(arbitration_id(node_id, SCHEMA_BY_TYPE[cls].cmd_id) for cls in fp.HOST_MESSAGES)
+        self.bus = open_bus(section.interface, section.channel, port=section.port, receive_ids=self._host_ids,
                             hint="start the rig with --netns (or transport.netns = true), or use a pty "
                                  "(transport.kind = 'serial')", **extra)
-        # Ids worth decoding: the host's messages to this node (checked before the codec runs).
-        self._host_ids = frozenset(arbitration_id(node_id, SCHEMA_BY_TYPE[cls].cmd_id) for cls in HOST_MESSAGE_TYPES)
 
     def recv(self, timeout_s: float) -> fp.Message | None:
         frame = self.bus.recv(timeout=max(timeout_s, 0.0))
@@ -121,12 +121,10 @@ class PtyEndpoint:
         self.pending: collections.deque[fp.Message] = collections.deque()
 
     def _feed(self, data: bytes) -> None:
-        for node, msg in self.decoder.feed(data):
-            if node == self.node_id and type(msg) in HOST_MESSAGE_TYPES:
-                self.pending.append(msg)
-                self.stats.received += 1
-            else:
-                self.stats.foreign += 1
+        mine, foreign = self.decoder.feed_for(data, self.node_id, fp.HOST_MESSAGES)
+        self.pending.extend(msg for msg, _ in mine)
+        self.stats.received += len(mine)
+        self.stats.foreign += foreign
         self.stats.malformed = self.decoder.stats.rejected
 
     def recv(self, timeout_s: float) -> fp.Message | None:

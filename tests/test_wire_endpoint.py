@@ -66,3 +66,40 @@ def test_a_virtual_bus_opens_and_carries_a_frame():
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_the_receive_filters_pass_exactly_this_sides_messages_for_its_node():
+    """The filter data open_bus gives a natively filtering interface, applied by python-can
+    itself on a real (virtual) bus: the host of node 3 gets node 3's driver messages only."""
+    import can
+
+    import firmware_protocol as fp
+    from firmware_protocol.bus import receive_filters
+    from firmware_protocol.schema import SCHEMA_BY_TYPE
+
+    ids = [fp.arbitration_id(3, SCHEMA_BY_TYPE[cls].cmd_id) for cls in fp.DRIVER_MESSAGES]
+    sensor = fp.Sensor(cycle=1, cart_counts=0, pend_counts=0, driver_time_us=0, state=fp.DriverState.ENABLED,
+                       command_missed=False, watchdog_armed=True)
+    driver = open_bus("virtual", "filter-test", receive_own_messages=False)
+    host = open_bus("virtual", "filter-test", can_filters=receive_filters(ids))
+    try:
+        driver.send(fp.encode_can(fp.Sync(cycle=1), 3))         # a host message (an echo of ours)
+        driver.send(fp.encode_can(sensor, 4))                  # another node's
+        extended = fp.encode_can(sensor, 3)
+        extended.is_extended_id = True                         # our id, but extended
+        driver.send(extended)
+        driver.send(fp.encode_can(sensor, 3))                  # ours
+        got = [host.recv(timeout=0.3) for _ in range(2)]
+        assert [fp.decode_can(m) for m in got if m is not None] == [(3, sensor)]
+    finally:
+        driver.shutdown()
+        host.shutdown()
+
+
+def test_filters_go_only_to_interfaces_that_filter_below_python():
+    from firmware_protocol.bus import native_filters
+
+    assert native_filters("socketcan", [0x65, 0x64]) == [
+        {"can_id": 0x64, "can_mask": 0x7FF, "extended": False}, {"can_id": 0x65, "can_mask": 0x7FF, "extended": False}]
+    assert native_filters("udp_multicast", [0x65]) is None and native_filters("virtual", [0x65]) is None
+    assert native_filters("socketcan", []) is None

@@ -25,18 +25,13 @@ from typing import Protocol
 
 import firmware_protocol as fp
 from firmware_protocol.bus import open_bus
-from firmware_protocol.dbc import dbc_message
 from firmware_protocol.fast_codec import values_encoder
 from firmware_protocol.njit_frames import CommandFrameWriter
 from firmware_protocol.schema import SCHEMA_BY_TYPE
 
 from ..config import TransportSection
 
-# Messages the driver sends: read from the DBC's transmitter field, never kept by hand.
-DRIVER_MESSAGES: tuple[type, ...] = tuple(
-    cls for cls in fp.ALL_MESSAGE_TYPES if "DRIVER" in (dbc_message(cls.DBC_NAME).senders or [])
-)
-HOST_MESSAGES: tuple[type, ...] = tuple(cls for cls in fp.ALL_MESSAGE_TYPES if cls not in DRIVER_MESSAGES)
+DRIVER_MESSAGES, HOST_MESSAGES = fp.DRIVER_MESSAGES, fp.HOST_MESSAGES  # from the DBC's transmitters
 
 # The per-cycle messages without message objects (send_sync, recv_cycle, send_command):
 # ~2 us of dataclasses and generic dispatch each, inside the SYNC -> COMMAND window. A
@@ -125,6 +120,7 @@ class CanLink:
         self.channel = transport.channel
         if bus is None:
             bus = open_bus(transport.interface, transport.channel, port=transport.port, bitrate=transport.bitrate,
+                           receive_ids=[fp.arbitration_id(node_id, SCHEMA_BY_TYPE[cls].cmd_id) for cls in DRIVER_MESSAGES],
                            hint="run both sides under `rtctl hil --netns` / `python -m hil.netns --join PID -- ...`")
         self.bus = bus
         self._logger = can.Logger(transport.can_log) if transport.can_log else None
@@ -267,12 +263,11 @@ class SerialLink:
         self.stats.sent += 1
 
     def _feed(self, data: bytes) -> None:
-        for node, msg, frame in self.decoder.feed_frames(data):
-            if node == self.node_id and isinstance(msg, DRIVER_MESSAGES):
-                self.pending.append(frame if isinstance(msg, fp.Sensor) else msg)
-                self.stats.received += 1
-            else:
-                self.stats.foreign += 1
+        mine, foreign = self.decoder.feed_for(data, self.node_id, DRIVER_MESSAGES)
+        for msg, frame in mine:
+            self.pending.append(frame if isinstance(msg, fp.Sensor) else msg)
+        self.stats.received += len(mine)
+        self.stats.foreign += foreign
         self.stats.malformed = self.decoder.stats.rejected
 
     def recv(self, timeout_s: float) -> fp.Message | None:
