@@ -88,3 +88,15 @@ def test_cached_kernel_loads_in_a_new_process_without_sympy():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     status, sympy_loaded, tau = out.stdout.split()
     assert status == "0" and sympy_loaded == "False" and np.isfinite(float(tau))
+
+
+def test_the_simulation_loops_come_from_their_template_without_its_placeholders():
+    from rtctl.controller.rollout_loops import rollout_source
+
+    source = rollout_source()
+    assert "def batch_runs(" in source and "def simulate_zoh(" in source
+    assert "placeholders begin" not in source and "step = rhs = rk4_step = None" not in source
+    kernel = load_kernel(plants.get("cartpole"))
+    # the generated module's own preamble values stand, not the template's placeholders
+    assert kernel.module.BUF_PSI_DET == kernel.layout.offset("psi_det") != 0
+    assert kernel.module.step is not None and kernel.module.rhs is not None

@@ -26,7 +26,7 @@ from plants.numeric import plant_module_name
 
 from .backstepping import LawExpressions
 from .layout import STATUS_NON_FINITE, STATUS_OK, STATUS_PSI_SINGULAR, KernelLayout
-from .rollout_loops import ROLLOUT_SOURCE, log_columns
+from .rollout_loops import log_columns, rollout_source
 
 
 def _solve_lines(n2: int, indent: str) -> list[str]:
@@ -160,7 +160,7 @@ def kernel_source(plant: Plant, law: LawExpressions, params: list[float]) -> str
         '    """The law with the gains in the buffer\'s own slots."""',
     ]
     return emit.join_lines([header, body, tail, ["", ""], _chain_source(L).splitlines(), ["", ""],
-                            ROLLOUT_SOURCE.splitlines()])
+                            rollout_source().splitlines()])
 
 
 def _chain_source(L: KernelLayout) -> str:

@@ -22,7 +22,7 @@ from plants.numeric import plant_module_name
 from .gains import LqrGains
 from .layout import STATUS_NON_FINITE, STATUS_OK, KernelLayout
 from .linear import linearise
-from .rollout_loops import ROLLOUT_SOURCE, log_columns
+from .rollout_loops import log_columns, rollout_source
 
 
 def default_state_scales(plant: Plant) -> np.ndarray:
@@ -133,4 +133,4 @@ def step(buf):
     buf[{o["saturated"]}] = 1.0 if saturated else 0.0
     return {STATUS_OK}
 
-''' + ROLLOUT_SOURCE
+''' + rollout_source()

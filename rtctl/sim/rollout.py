@@ -2,7 +2,7 @@
 the tuner and the certificates).
 
 The loops themselves are Numba code compiled *inside* each generated kernel
-module (``ROLLOUT_SOURCE`` is appended to it by :mod:`rtctl.controller.codegen`), so
+module (``rollout_template.py``'s text, appended by :mod:`rtctl.controller.codegen`), so
 that they call that module's ``step`` (one law, or a chain's switch and its law) and
 the plant's ``rhs`` directly and are cached on disk with them. Two modes:
 
@@ -33,12 +33,12 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from ..controller.layout import KernelLayout
-# the loops' source and their constants live beside (rollout_loops); they are read through here too
+# the loops' constants live beside their source (rollout_loops); they are read through here too
 from ..controller.rollout_loops import (  # noqa: F401
     log_columns, OUTCOME_NOT_RUN, OUTCOME_CONVERGED, OUTCOME_NOT_CONVERGED, OUTCOME_PSI_SINGULAR,
     OUTCOME_NON_FINITE, OUTCOME_STATE_LIMIT, DIVERGENCE_GUARD, COL_OUTCOME, COL_SETTLE, COL_PEAK,
     COL_RMS_REST, COL_SWING, COL_STEPS, COL_FINAL, ESTIMATOR_EXACT, ESTIMATOR_COLD, ESTIMATOR_WARM,
-    ROLLOUT_SOURCE, OUTCOME_NAMES)
+    OUTCOME_NAMES)
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..controller.estimate import KalmanDesign
