@@ -22,7 +22,8 @@ STANDARD_ID_MASK = 0x7FF
 
 def receive_filters(arbitration_ids: Iterable[int]) -> list[dict[str, Any]]:
     """python-can ``can_filters`` that pass exactly these standard (11-bit) ids."""
-    return [{"can_id": arb_id, "can_mask": STANDARD_ID_MASK, "extended": False} for arb_id in sorted(set(arbitration_ids))]
+    return [{"can_id": arb_id, "can_mask": STANDARD_ID_MASK, "extended": False}
+            for arb_id in sorted(set(arbitration_ids))]
 
 
 def native_filters(interface: str, arbitration_ids: Iterable[int]) -> list[dict[str, Any]] | None:

@@ -36,9 +36,10 @@ def _prepare(loop: ControlLoop, mode: Mode, cycle: int, *, expect_enabled: bool 
 
 
 def _offer(loop: ControlLoop, sensor: fp.Sensor) -> int:
-    """``sensor`` offered as it comes over CAN (its data bytes); the compiled entry's code."""
-    loop.decision.handle_payload(fp.encode_can(sensor, NODE).data)
-    return loop.decision.last_offer
+    """``sensor`` offered as it comes over CAN (its data bytes): the decision's code when it
+    decided the cycle, else DECLINED."""
+    offered = loop.decision.handle_payload(fp.encode_can(sensor, NODE).data)
+    return loop.decision.code if offered == OFFER_DECIDED else dio.DECLINED
 
 
 def _snapshot(loop: ControlLoop) -> tuple[np.ndarray, ...]:

@@ -277,7 +277,8 @@ class CycleEstimator:
         s[USE_KALMAN], s[HIST] = (1.0 if use_kalman else 0.0), history
         s[SCHED_LEN] = s[SCHED_AT] = kf.gain_schedule().shape[0]
         self.mats_layout = ML = MatsLayout.of(kf)
-        for slot, name in zip((M_AD, M_BD, M_L, M_TAU, M_PUSH, M_SCHED), ("Ad", "Bd", "L", "tau_eq", "push", "schedule")):
+        for slot, name in zip((M_AD, M_BD, M_L, M_TAU, M_PUSH, M_SCHED),
+                              ("Ad", "Bd", "L", "tau_eq", "push", "schedule")):
             s[slot] = ML.offset(name)
         for slot, name in zip((O_XM, O_XDIFF, O_XCTL, O_Y, O_YPREV, O_PRED, O_WORK, O_HIST, O_ENC),
                               ("xm", "xdiff", "xctl", "y", "y_prev", "pred", "work", "hist", "enc")):

@@ -1,9 +1,10 @@
 """The closed-loop simulation loops' source for each generated kernel module
 (:func:`rollout_source`, the template module ``rollout_template.py``, appended by
 :mod:`rtctl.controller.codegen` and :mod:`rtctl.controller.lqr`), and the constants both
-sides read: outcome codes, summary columns, estimator starts, the log's columns. The Python side that allocates and calls
-these loops is :mod:`rtctl.sim.rollout`; this module imports nothing of the kernel's, so the
-code generators can take the source from it without an import circle.
+sides read: outcome codes, summary columns, estimator starts, the log's columns. The Python
+side that allocates and calls these loops is :mod:`rtctl.sim.rollout`; this module imports
+nothing of the kernel's, so the code generators can take the source from it without an
+import circle.
 """
 
 from __future__ import annotations

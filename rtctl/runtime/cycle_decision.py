@@ -57,8 +57,8 @@ from plants import codegen
 from ..controller import cycle_estimator
 from .decision_io import (ANGLE_WINDOW, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE, DECLINED, DELAY,
                           EXPECT_ENABLED, FOLDED, FOLDED_ONLY, FRAME_LENGTH, IO_SIZE, ITH, IX, LAST_STATE, LATE,
-                          MAX_AGE, MODE, N, N2, O_CHI, O_REF, O_TAU, O_X, REF, REF_CAUGHT, SEND, STALE, STALE_ONLY,
-                          STATE_ENABLED, STATE_FAULT)
+                          MAX_AGE, MAY_REPLY, MODE, N, N2, O_CHI, O_REF, O_TAU, O_X, REF, REF_CAUGHT, SEND, STALE,
+                          STALE_ONLY, STATE_ENABLED, STATE_FAULT)
 from .link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN
 from .realtime import monotonic_ns
 
@@ -145,11 +145,9 @@ class CycleDecision:
         # python-can hands over a frame's data as a bytearray; tools and tests may pass bytes
         self._offer_payload = {kind: entry_point(module.offer_payload, (kind, _I64, _F64, _F64, _F64, _F64, _F64, _U8))
                                for kind in (_PAYLOAD, _CHUNK)}
-        self.may_reply = True
         self.wire = wire
         self.reply: memoryview | None = None
         self.code = DECLINED
-        self.last_offer = DECLINED  # what the compiled entry returned for the last offer
         self.read_ns = 0
         # rehearse(): a whole decision on scratch copies, on a SENSOR frame built for it
         self._rehearsal = tuple(np.zeros_like(a) for a in (self.io, self._est, self._kbuf))
@@ -182,6 +180,7 @@ class CycleDecision:
         np.copyto(kbuf, self._kbuf)
         # the prepared frame is SENSOR(0): make it exactly as fresh as the loop waits for
         io[COMMAND_CYCLE] = self.delay
+        io[MAY_REPLY] = 1.0  # the whole path, COMMAND frame included (into a buffer the link never writes)
         io[FOLDED] = io[LATE] = io[STALE] = 0.0
         est[cycle_estimator.HAVE] = 1.0
         est[cycle_estimator.LAST_CYCLE] = io[CYCLE] - self.delay - 1
@@ -196,8 +195,8 @@ class CycleDecision:
                 ref_caught: float, may_reply: bool = True) -> None:
         """This cycle's inputs (the loop writes them while the SENSOR is on its way);
         ``may_reply``: the link may write the COMMAND the decision builds on a read."""
-        self.may_reply = may_reply
         io = self.io
+        io[MAY_REPLY] = 1.0 if may_reply else 0.0
         io[MODE] = mode
         io[CYCLE] = cycle
         io[COMMAND_CYCLE] = command_cycle
@@ -222,7 +221,16 @@ class CycleDecision:
         self.read_ns = monotonic_ns()  # a SENSOR is in: the loop's SYNC -> SENSOR ends here
         code = self._offer_frame(chunk, self._sensor_work, self._tmp, CRC_TABLE, self.io, self._est, self._mats,
                                  self._kbuf, self._command_work, self._out, self._body)
-        return self._offered(code)
+        # what follows is handle_payload's too, written out in each: a method call more
+        # is ~0.1 us of the ~2 us this hook costs a cycle (rtctl profile's kernel figure)
+        if code == DECLINED:
+            return OFFER_DECLINED
+        if code == FOLDED_ONLY or code == STALE_ONLY:
+            return OFFER_TAKEN
+        self.code = code
+        n = int(self.io[FRAME_LENGTH])
+        self.reply = self._view[:n] if code == SEND and n else None
+        return OFFER_DECIDED
 
     def handle_payload(self, data: bytes | bytearray) -> int:
         """The CAN link's hook: the data bytes of a frame with our SENSOR id, offered as
@@ -230,17 +238,13 @@ class CycleDecision:
         self.read_ns = monotonic_ns()
         code = self._offer_payload[_PAYLOAD if type(data) is bytearray else _CHUNK](
             data, self._sensor_work, self.io, self._est, self._mats, self._kbuf, self._command_work, self._out)
-        return self._offered(code)
-
-    def _offered(self, code: int) -> int:
-        self.last_offer = code
         if code == DECLINED:
             return OFFER_DECLINED
         if code == FOLDED_ONLY or code == STALE_ONLY:
             return OFFER_TAKEN
         self.code = code
         n = int(self.io[FRAME_LENGTH])
-        self.reply = self._view[:n] if code == SEND and n and self.may_reply else None
+        self.reply = self._view[:n] if code == SEND and n else None
         return OFFER_DECIDED
 
     def decide_now(self) -> int:

@@ -25,13 +25,13 @@ from numba import njit
 from firmware_protocol.njit_frames import (command_frame_of, command_payload_of, sensor_from_frame,
                                            sensor_from_payload, sensor_value)
 from rtctl.runtime.decision_io import (
-    AGE, ANGLE_WINDOW, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE,
-    DECLINED, DELAY, DRIVER_STATE, DRIVER_TIME, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND, FIELD_STATE,
-    FIELD_TIME, FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HAVE, ITH, IX, KERNEL_OK, KERNEL_STATUS, LAST_CART,
-    LAST_PEND, LAST_STATE, LAST_TIME, LATE, MAX_AGE, MODE, MODE_CATCHING, MODE_RUNNING, N, N2, NO_SEND, O_CHI,
-    O_REF, O_TAU, O_X, PEND_COUNTS, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED,
-    STATE_FAULT, TRIP, TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED,
-    TRIP_KERNEL_STATUS, TRIP_NON_FINITE, TRIP_NONE, TRIPPED, WIRE_MASK,
+    AGE, ANGLE_WINDOW, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE, DECLINED,
+    DELAY, DRIVER_STATE, DRIVER_TIME, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND, FIELD_STATE, FIELD_TIME,
+    FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HAVE, ITH, IX, KERNEL_OK, KERNEL_STATUS, LAST_CART, LAST_PEND,
+    LAST_STATE, LAST_TIME, LATE, MAX_AGE, MAY_REPLY, MODE, MODE_CATCHING, MODE_RUNNING, N, N2, NO_SEND, O_CHI, O_REF,
+    O_TAU, O_X, PEND_COUNTS, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED, STATE_FAULT, TRIP,
+    TRIPPED, TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_KERNEL_STATUS,
+    TRIP_NONE, TRIP_NON_FINITE, WIRE_MASK,
 )
 from rtctl.controller.cycle_estimator import adopt_model_free, measure_counts, predict_to, record_force, xctl_offset
 
@@ -134,7 +134,7 @@ def decide_now(io, est, mats, kbuf):
     return decide(io, est, mats, kbuf)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")  # in each entry: no call between them
 def _offer_decoded(swork, io, est, mats, kbuf):
     """``offer`` on the SENSOR the frame decoder left in ``swork``."""
     io[SENSOR_CYCLE] = sensor_value(swork, FIELD_CYCLE)
@@ -149,11 +149,12 @@ def _offer_decoded(swork, io, est, mats, kbuf):
 def offer_frame(chunk, swork, tmp, table, io, est, mats, kbuf, cwork, out, body):
     """Serial: ``chunk`` if it is exactly one intact SENSOR frame for this node: offered,
     and when that decides to SEND, the COMMAND frame built into ``out`` (its length in
-    io[FRAME_LENGTH]; 0 when the force cannot be framed). Else DECLINED, nothing changed."""
+    io[FRAME_LENGTH]; 0 when the force cannot be framed, or the loop holds the COMMAND back:
+    io[MAY_REPLY] = 0). Else DECLINED, nothing changed."""
     if sensor_from_frame(chunk, swork, tmp, table) == 0:
         return DECLINED
     code = _offer_decoded(swork, io, est, mats, kbuf)
-    if code == SEND:
+    if code == SEND and io[MAY_REPLY] != 0.0:
         io[FRAME_LENGTH] = command_frame_of(cwork, int(io[COMMAND_CYCLE]), io[FORCE], out, table, body)
     return code
 
@@ -166,6 +167,6 @@ def offer_payload(data, swork, io, est, mats, kbuf, cwork, out):
     if sensor_from_payload(data, swork) == 0:
         return DECLINED
     code = _offer_decoded(swork, io, est, mats, kbuf)
-    if code == SEND:
+    if code == SEND and io[MAY_REPLY] != 0.0:
         io[FRAME_LENGTH] = command_payload_of(cwork, int(io[COMMAND_CYCLE]), io[FORCE], out)
     return code

@@ -20,8 +20,8 @@ from ..controller.layout import STATUS_OK
 from .modes import Mode
 
 IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("inputs, per cycle",
-     ("mode", "cycle", "command_cycle", "expect_enabled", "ref", "ref_caught")),
+    ("inputs, per cycle (may_reply: the entry builds the COMMAND for the link to write at once)",
+     ("mode", "cycle", "command_cycle", "expect_enabled", "ref", "ref_caught", "may_reply")),
     ("the SENSOR on offer (written by the frame or payload entry from the bytes it decoded)",
      ("sensor_cycle", "cart_counts", "pend_counts", "driver_time", "driver_state")),
     ("constants, written once: sizes, the actuated (ix) and unactuated (ith) coordinate, kernel offsets",
@@ -48,6 +48,7 @@ def io_slot(name: str) -> int:
 
 MODE, CYCLE, COMMAND_CYCLE = io_slot("mode"), io_slot("cycle"), io_slot("command_cycle")
 EXPECT_ENABLED, REF, REF_CAUGHT = io_slot("expect_enabled"), io_slot("ref"), io_slot("ref_caught")
+MAY_REPLY = io_slot("may_reply")
 SENSOR_CYCLE, CART_COUNTS, PEND_COUNTS = io_slot("sensor_cycle"), io_slot("cart_counts"), io_slot("pend_counts")
 DRIVER_TIME, DRIVER_STATE = io_slot("driver_time"), io_slot("driver_state")
 N, IX, ITH, N2 = io_slot("n"), io_slot("ix"), io_slot("ith"), io_slot("n2")

@@ -120,7 +120,8 @@ class CanLink:
         self.channel = transport.channel
         if bus is None:
             bus = open_bus(transport.interface, transport.channel, port=transport.port, bitrate=transport.bitrate,
-                           receive_ids=[fp.arbitration_id(node_id, SCHEMA_BY_TYPE[cls].cmd_id) for cls in DRIVER_MESSAGES],
+                           receive_ids=[fp.arbitration_id(node_id, SCHEMA_BY_TYPE[cls].cmd_id)
+                                        for cls in DRIVER_MESSAGES],
                            hint="run both sides under `rtctl hil --netns` / `python -m hil.netns --join PID -- ...`")
         self.bus = bus
         self._logger = can.Logger(transport.can_log) if transport.can_log else None
