@@ -14,15 +14,21 @@ ROOT = Path(__file__).resolve().parent.parent
 OPENER = re.compile(r"\bcan\.(interface\.)?Bus\(|\bBus\(\s*interface\s*=|udp_multicast\.UdpMulticastBus\(")
 
 
-def test_no_bus_is_opened_anywhere_but_the_wire_endpoint():
+def _lines_matching(pattern: re.Pattern, except_in: Path) -> list[str]:
+    """Every line of the shipped packages that ``pattern`` matches, outside ``except_in``."""
     where = []
     for package in ("rtctl", "hil", "firmware_protocol"):
         for path in (ROOT / package).rglob("*.py"):
-            if path == ROOT / "firmware_protocol" / "bus.py":
+            if path == except_in:
                 continue
             for number, line in enumerate(path.read_text().splitlines(), 1):
-                if OPENER.search(line):
+                if pattern.search(line):
                     where.append(f"{path.relative_to(ROOT)}:{number}: {line.strip()}")
+    return where
+
+
+def test_no_bus_is_opened_anywhere_but_the_wire_endpoint():
+    where = _lines_matching(OPENER, ROOT / "firmware_protocol" / "bus.py")
     assert not where, "a bus opened outside firmware_protocol/bus.py:\n" + "\n".join(where)
 
 
@@ -30,14 +36,7 @@ NAMESPACE_CALL = re.compile(r"\b(unshare|setns)\(|CLONE_NEWNET\s*=")
 
 
 def test_no_namespace_is_made_or_joined_anywhere_but_the_namespace_module():
-    where = []
-    for package in ("rtctl", "hil", "firmware_protocol"):
-        for path in (ROOT / package).rglob("*.py"):
-            if path == ROOT / "firmware_protocol" / "netns.py":
-                continue
-            for number, line in enumerate(path.read_text().splitlines(), 1):
-                if NAMESPACE_CALL.search(line):
-                    where.append(f"{path.relative_to(ROOT)}:{number}: {line.strip()}")
+    where = _lines_matching(NAMESPACE_CALL, ROOT / "firmware_protocol" / "netns.py")
     assert not where, "a namespace made outside firmware_protocol/netns.py:\n" + "\n".join(where)
     assert NAMESPACE_CALL.search('    if ctypes.CDLL(None).unshare(0x40000000) != 0:')
 
