@@ -83,7 +83,7 @@ def _bench_config(config_path: str | None, transport: str, work: Path) -> Path:
 def run_bench(seconds: float = 10.0, transport: str = "auto", config_path: str | None = None,
               rate_hz: float = 1000.0) -> dict:
     """Run the three-process bench; return the figures (see :func:`format_bench`)."""
-    from .netns import private_netns_available
+    from firmware_protocol.netns import private_netns_available
 
     if transport == "auto":
         available, _ = private_netns_available()
