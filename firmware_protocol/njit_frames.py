@@ -1,4 +1,5 @@
-"""The host's per-cycle serial frames in Numba-compiled code: SENSOR in, COMMAND out.
+"""The host's per-cycle frames in Numba-compiled code: SENSOR in, COMMAND out, as whole
+serial frames or as a CAN frame's data bytes.
 
 Why it exists: ``rtctl profile`` measured the control loop's SYNC -> COMMAND on a pty
 at 1.3-1.6x the raw ping-pong's p99, and the Python between SENSOR read and COMMAND
@@ -18,9 +19,11 @@ What is and is not hand-written:
   whole frames against :func:`encode_serial` / :class:`SerialStreamDecoder` on
   random input. The libraries stay the reference and every other path's code.
 
-Both functions decline rather than raise: a frame that is not exactly one intact
-SENSOR, or a value a COMMAND cannot carry, returns None, and the caller takes the
-library path, which counts the frame or raises the codec's own error.
+Every function declines rather than raises: a frame that is not exactly one intact
+SENSOR (or data bytes that are not a valid one), or a value a COMMAND cannot carry,
+returns 0 (the classes: None), and the caller takes the library path, which counts the
+frame or raises the codec's own error. The control loop's compiled decision calls them
+inside its own call (:mod:`rtctl.runtime.cycle_decision`).
 """
 
 from __future__ import annotations

@@ -2,10 +2,11 @@
 
 Each cycle (DESIGN.md): SYNC(k) -> wait for SENSOR(k) (bounded) -> counts to
 positions -> state estimate -> kernel -> clamp (in the kernel) -> COMMAND(k),
-plus the supervisor's checks and one telemetry row. Everything the cycle
-touches is preallocated: the kernel buffer, the estimator's arrays, the
-telemetry row. What Python cannot avoid (python-can's frame objects, the
-decoded message dataclasses) is freed within the cycle; ``tests/test_loop.py``
+plus the supervisor's checks and one telemetry row; from the SENSOR's bytes to the
+COMMAND's it is one compiled call (:mod:`rtctl.runtime.cycle_decision`). Everything the
+cycle touches is preallocated: the kernel buffer, the estimator's arrays, the
+telemetry row. What Python cannot avoid (python-can's frame objects, a message
+other than SENSOR decoded by the library) is freed within the cycle; ``tests/test_loop.py``
 shows the memory does not grow over thousands of cycles.
 
 Modes: IDLE (no traffic) -> ARMED (cycling, force 0: the estimator runs and the
