@@ -8,8 +8,10 @@ from __future__ import annotations
 import errno
 import json
 import os
+import signal
 import socket
 import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -229,6 +231,45 @@ def test_a_second_daemon_on_the_same_config_is_refused_before_it_opens_the_link(
         assert not opened  # nothing was opened, nothing reached the wire
     finally:
         first.shutdown()
+
+
+@pytest.mark.parametrize("which", ["telemetry writer", "control socket"])
+def test_sigterm_while_a_helper_thread_starts_ends_start_up_cleanly_with_the_thread_whole(
+        tmp_path, bus_channel, monkeypatch, which):
+    """The CI failure of 2026-12-18, made deterministic: SIGTERM just after the daemon's
+    helper thread was launched, inside Thread.start. Start-up ends, the link is never
+    opened, and the helper does not die with a traceback beside it."""
+    from rtctl.runtime.daemon_signals import StopSignals
+
+    channel, _ = bus_channel
+    cfg = _daemon_config(tmp_path, channel)
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda info: unraisable.append(info.exc_value))
+    launch = threading._start_new_thread
+    launches = []
+    target = ["telemetry writer", "control socket"].index(which)
+
+    def launch_and_maybe_signal(*args, **kwargs):
+        ident = launch(*args, **kwargs)
+        launches.append(ident)
+        if len(launches) == target + 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return ident
+
+    monkeypatch.setattr(threading, "_start_new_thread", launch_and_maybe_signal)
+    opened = []
+    lines: list[str] = []
+    signals = StopSignals().install()
+    try:
+        daemon = Daemon(cfg, signals=signals, link_factory=lambda *a: opened.append(a), say=lines.append)
+        summary = daemon.serve(autostart=True, with_socket=True)
+    finally:
+        signals.restore()
+    time.sleep(0.2)  # an orphaned thread's KeyError comes at its own start
+    assert not opened
+    assert any("SIGTERM during start-up" in line for line in lines), lines
+    assert unraisable == []
+    assert summary["problems"] == []
 
 
 @pytest.mark.parametrize(("section", "value", "words"), [

@@ -3,8 +3,15 @@ a callback from C, e.g. while Numba compiles) is dropped silently, the request k
 
 from __future__ import annotations
 
+import contextlib
 import gc
+import os
+import signal
 import sys
+import threading
+import time
+
+import pytest
 
 from rtctl.runtime.daemon_signals import StartupInterrupted, StopSignals
 
@@ -37,3 +44,91 @@ def test_an_unraisable_startup_interrupt_prints_nothing_and_others_still_reach_t
         restored = sys.unraisablehook
         sys.unraisablehook = previous
     assert restored is hook  # restore() puts the previous hook back
+
+
+def _signal_self_after(launch):
+    """Wrap threading's thread launcher so SIGTERM arrives just after the new thread exists,
+    while Thread.start is still inside its try block: the moment CI hit once in 20."""
+    def launch_then_signal(*args, **kwargs):
+        ident = launch(*args, **kwargs)
+        os.kill(os.getpid(), signal.SIGTERM)  # handled at this function's next bytecode
+        return ident
+
+    return launch_then_signal
+
+
+def _start_a_thread_under_sigterm(monkeypatch, signals: StopSignals, *, deferred: bool):
+    launcher = "_start_new_thread"
+    if not hasattr(threading, launcher):
+        pytest.skip(f"this Python's threading has no {launcher} to time the signal against")
+    original = getattr(threading, launcher)
+    monkeypatch.setattr(threading, launcher, _signal_self_after(original))
+    thread = threading.Thread(target=lambda: None, name="probe", daemon=True)
+    guard = signals.deferred() if deferred else contextlib.nullcontext()
+    with pytest.raises(StartupInterrupted):
+        with guard:
+            thread.start()
+    monkeypatch.setattr(threading, launcher, original)  # only the next thread start: one signal
+    deadline = time.monotonic() + 2.0
+    while thread.ident is None or (thread.is_alive() and time.monotonic() < deadline):
+        time.sleep(0.01)
+    time.sleep(0.1)  # the thread's own end, where an orphaned _limbo entry raises
+    return thread
+
+
+def _unraisables(monkeypatch):
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda info: seen.append(info.exc_value))
+    return seen
+
+
+def test_sigterm_inside_thread_start_without_deferral_orphans_the_thread(monkeypatch):
+    """The failure the deferral exists for, reproduced: the handler's raise inside
+    Thread.start makes the started thread die with a KeyError traceback."""
+    seen = _unraisables(monkeypatch)
+    signals = StopSignals().install()
+    try:
+        _start_a_thread_under_sigterm(monkeypatch, signals, deferred=False)
+    finally:
+        signals.restore()
+    assert any(isinstance(e, KeyError) for e in seen), seen
+
+
+def test_sigterm_inside_a_deferred_thread_start_ends_start_up_after_it_cleanly(monkeypatch):
+    seen = _unraisables(monkeypatch)
+    signals = StopSignals().install()
+    try:
+        thread = _start_a_thread_under_sigterm(monkeypatch, signals, deferred=True)
+    finally:
+        signals.restore()
+    assert seen == []
+    assert not thread.is_alive()
+    assert signals.requested.is_set() and signals.signal_name == "SIGTERM"
+
+
+def test_a_deferred_step_runs_to_its_end_and_the_interrupt_comes_at_the_outermost_end():
+    signals = StopSignals().install()
+    reached = []
+    try:
+        with pytest.raises(StartupInterrupted):
+            with signals.deferred():
+                with signals.deferred():
+                    os.kill(os.getpid(), signal.SIGTERM)
+                    reached.append("inner")
+                reached.append("outer")  # the inner end does not raise: the outer step is not done
+            reached.append("after")
+    finally:
+        signals.restore()
+    assert reached == ["inner", "outer"]
+
+
+def test_after_the_wire_a_deferred_step_does_not_raise_the_request_stays():
+    signals = StopSignals().install()
+    try:
+        signals.on_wire = True
+        with signals.deferred():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.01)
+    finally:
+        signals.restore()
+    assert signals.requested.is_set()

@@ -253,7 +253,8 @@ class Daemon:
             raise ConfigError(f"daemon.socket: {exc}") from None
         except SocketTaken as exc:
             raise DaemonRefused(str(exc)) from None
-        self.lock.acquire()
+        with self.signals.deferred():
+            self.lock.acquire()
         from .loop import ControlLoop
 
         self.loop = ControlLoop(cfg, link=None)
@@ -264,13 +265,15 @@ class Daemon:
                                       meta={"plant": self.loop.plant.name, "rate_hz": cfg.loop.rate_hz,
                                             "controller": self.loop.controller_kind},
                                       on_error=self._helper_failed, on_start=self._demote)
-        self.writer.start()
+        with self.signals.deferred():
+            self.writer.start()
         self._event(f"telemetry: {self.run_dir}")
         if with_socket:
             self.server = ControlServer(socket_path, self.handle_request, mode=cfg.daemon.socket_mode,
                                         max_clients=cfg.daemon.max_clients, on_thread_start=self._demote,
                                         on_failure=self._helper_failed)
-            self.server.start()
+            with self.signals.deferred():
+                self.server.start()
 
     def _open_link(self) -> None:
         from .link import open_link

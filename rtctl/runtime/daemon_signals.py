@@ -9,10 +9,11 @@ ENABLE, each cycle) checks.
 
 from __future__ import annotations
 
+import contextlib
 import signal
 import sys
 import threading
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 
 class StartupInterrupted(Exception):
@@ -28,6 +29,7 @@ class StopSignals:
         self.signal_name = ""
         self.on_wire = False
         self.previous: dict[int, Any] = {}
+        self._deferring = 0
         self._unraisable: Callable[[Any], object] = sys.unraisablehook
 
     def install(self) -> "StopSignals":
@@ -50,8 +52,26 @@ class StopSignals:
         first = not self.requested.is_set()
         self.requested.set()
         self.signal_name = self.signal_name or signal.Signals(signum).name
-        if first and not self.on_wire:
+        if first and not self.on_wire and not self._deferring:
             # Only the first: a second signal must not interrupt the shutdown the first began.
+            self.on_wire = True
+            raise StartupInterrupted(self.signal_name)
+
+    @contextlib.contextmanager
+    def deferred(self) -> Iterator[None]:
+        """A step a raise must not cut in half (starting a thread, taking the lock): a signal
+        inside only sets the request, and start-up ends at the step's end instead.
+
+        Why: an exception raised by the handler inside ``threading.Thread.start`` lands in its
+        ``except Exception`` clean-up, which drops the new thread from ``threading._limbo``
+        while the thread is already running; that thread then dies with a ``KeyError``
+        traceback (seen once in 20 random SIGTERMs in CI)."""
+        self._deferring += 1
+        try:
+            yield
+        finally:
+            self._deferring -= 1
+        if self.requested.is_set() and not self.on_wire and not self._deferring:
             self.on_wire = True
             raise StartupInterrupted(self.signal_name)
 
