@@ -8,11 +8,12 @@ and by ``python -m hil --help-config``; example files are in hil/examples/.
 
 from __future__ import annotations
 
-import math
 import tomllib
-from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Annotated, Any, Literal, Mapping, get_args, get_origin
+
+from pydantic import Field, ValidationError
+from pydantic.dataclasses import dataclass
 
 from firmware_protocol import FaultFlags
 from firmware_protocol.driver_rules import BOOT_LIMITS_CONFIG, MOTOR_FORCE_LIMIT_N
@@ -23,8 +24,9 @@ class ConfigError(ValueError):
     """A configuration value that is unknown, mistyped or out of range; the message names the key."""
 
 
-def _spec(lo: float | None = None, hi: float | None = None, choices: tuple | None = None, doc: str = "") -> dict:
-    return {"lo": lo, "hi": hi, "choices": choices, "doc": doc}
+# pydantic validates every key, strictly (TOML has real types: "3" is not a number, true
+# is not 1); unknown keys are errors (a typo must never silently fall back to a default).
+_TOML = {"strict": True, "extra": "forbid", "allow_inf_nan": False}
 
 
 # Faults the scenario may raise in the driver at a given time (the rest are the
@@ -34,184 +36,156 @@ INJECTABLE_FAULTS: tuple[str, ...] = (
 )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class RigSection:
-    plant: str = field(default="cartpole", metadata=_spec(doc="plants name with one input and two coordinates"))
-    node_id: int = field(default=0, metadata=_spec(0, 63, doc="driver node id on the bus"))
-    internal_hz: float = field(default=10_000.0, metadata=_spec(10_000.0, 200_000.0, doc="fixed RK4 rate"))
-    pace_chunk_ms: float = field(default=1.0, metadata=_spec(0.1, 50.0,
-                                 doc="longest stretch of plant time integrated in one go without bus traffic"))
-    initial: Mapping[str, float] = field(default_factory=dict, metadata=_spec(doc="initial state by state name"))
-    params: Mapping[str, float] = field(default_factory=dict, metadata=_spec(doc="plant parameter overrides"))
-    hold: str = field(default="none", metadata=_spec(
-        choices=("none", "until_driven", "until_enabled"),
-        doc="a hand holds the plant at `initial` until the controller first drives the motor (a COMMAND with "
-            "a force), or until the driver is first ENABLED; SIGUSR1 to the rig releases it at once"))
-    clock: str = field(default="wall", metadata=_spec(
-        choices=("wall", "lockstep"),
-        doc="wall: rig time follows the wall clock; lockstep: it advances one control period per SYNC"))
-    lockstep_rate_hz: float = field(default=1000.0, metadata=_spec(10.0, 10_000.0,
-                                    doc="clock = lockstep: the host's control rate (one period per SYNC)"))
-    scenario_clock: str = field(default="rig", metadata=_spec(
-        choices=("rig", "release"), doc="scenario times (at_s) count from the rig's start, or from the hand's release"))
+    plant: str = Field("cartpole", description="plants name with one input and two coordinates")
+    node_id: int = Field(0, ge=0, le=63, description="driver node id on the bus")
+    internal_hz: float = Field(10_000.0, ge=10_000.0, le=200_000.0, description="fixed RK4 rate")
+    pace_chunk_ms: float = Field(
+        1.0, ge=0.1, le=50.0, description="longest stretch of plant time integrated in one go without bus traffic")
+    initial: Mapping[str, float] = Field(default_factory=dict, description="initial state by state name")
+    params: Mapping[str, float] = Field(default_factory=dict, description="plant parameter overrides")
+    hold: Literal["none", "until_driven", "until_enabled"] = Field(
+        "none",
+        description="a hand holds the plant at `initial` until the controller first drives the motor (a COMMAND with "
+            "a force), or until the driver is first ENABLED; SIGUSR1 to the rig releases it at once")
+    clock: Literal["wall", "lockstep"] = Field(
+        "wall",
+        description="wall: rig time follows the wall clock; lockstep: it advances one control period per SYNC")
+    lockstep_rate_hz: float = Field(
+        1000.0, ge=10.0, le=10_000.0,
+        description="clock = lockstep: the host's control rate (one period per SYNC)")
+    scenario_clock: Literal["rig", "release"] = Field(
+        "rig", description="scenario times (at_s) count from the rig's start, or from the hand's release")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class DriverSection:
-    hard_limit_n: float = field(default=MOTOR_FORCE_LIMIT_N, metadata=_spec(0.1, MOTOR_FORCE_LIMIT_N,
-                                doc="what the motor can give at most, whatever is commanded"))
-    force_limit_n: float = field(default=BOOT_LIMITS_CONFIG.force_limit, metadata=_spec(0.0, MOTOR_FORCE_LIMIT_N,
-                                 doc="boot value of the SET_LIMITS clamp (reported in LIMITS_CONFIG)"))
-    lag_ms: float = field(default=1.0, metadata=_spec(0.0, 1000.0, doc="first-order lag time constant, 0 = none"))
-    deadband_n: float = field(default=0.0, metadata=_spec(0.0, 5.0, doc="dead zone: |F| below it gives 0, above it F - sign(F) d"))
-    brake_damping_n_s_per_m: float = field(default=30.0, metadata=_spec(0.0, 1000.0,
-                                           doc="BRAKE stop action: force -c v of the shorted windings"))
-    supply_voltage_v: float = field(default=24.0, metadata=_spec(1.0, 600.0, doc="DC bus voltage at no load"))
-    supply_resistance_ohm: float = field(default=0.1, metadata=_spec(0.0, 100.0, doc="supply sag per ampere"))
-    force_constant_n_per_a: float = field(default=7.85, metadata=_spec(0.01, 1000.0,
-                                          doc="force per motor ampere (Kt / pulley radius)"))
-    undervoltage_v: float = field(default=18.0, metadata=_spec(0.0, 600.0,
-                                  doc="bus voltage reported while an injected UNDERVOLTAGE lasts"))
-    firmware_version: tuple[int, ...] = field(default=(1, 0, 0), metadata=_spec(0, 255, doc="major, minor, patch"))
+    hard_limit_n: float = Field(
+        MOTOR_FORCE_LIMIT_N, ge=0.1, le=MOTOR_FORCE_LIMIT_N,
+        description="what the motor can give at most, whatever is commanded")
+    force_limit_n: float = Field(
+        BOOT_LIMITS_CONFIG.force_limit, ge=0.0, le=MOTOR_FORCE_LIMIT_N,
+        description="boot value of the SET_LIMITS clamp (reported in LIMITS_CONFIG)")
+    lag_ms: float = Field(1.0, ge=0.0, le=1000.0, description="first-order lag time constant, 0 = none")
+    deadband_n: float = Field(
+        0.0, ge=0.0, le=5.0, description="dead zone: |F| below it gives 0, above it F - sign(F) d")
+    brake_damping_n_s_per_m: float = Field(
+        30.0, ge=0.0, le=1000.0, description="BRAKE stop action: force -c v of the shorted windings")
+    supply_voltage_v: float = Field(24.0, ge=1.0, le=600.0, description="DC bus voltage at no load")
+    supply_resistance_ohm: float = Field(0.1, ge=0.0, le=100.0, description="supply sag per ampere")
+    force_constant_n_per_a: float = Field(
+        7.85, ge=0.01, le=1000.0, description="force per motor ampere (Kt / pulley radius)")
+    undervoltage_v: float = Field(
+        18.0, ge=0.0, le=600.0, description="bus voltage reported while an injected UNDERVOLTAGE lasts")
+    firmware_version: tuple[Annotated[int, Field(ge=0, le=255)], ...] = Field(
+        (1, 0, 0), strict=False, min_length=3, max_length=3, description="major, minor, patch")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class EncoderSection:
-    cart_counts_per_m: float = field(default=DEFAULT_CART_COUNTS_PER_METRE, metadata=_spec(100.0, 1e7,
-                                     doc="linear coordinate counts per metre"))
-    pend_counts_per_rev: int = field(default=DEFAULT_PEND_COUNTS_PER_REV, metadata=_spec(64, 1 << 20,
-                                     doc="angular coordinate counts per revolution"))
-    cart_offset_counts: int = field(default=0, metadata=_spec(-(1 << 30), 1 << 30, doc="counts at the plant's zero"))
-    pend_offset_counts: int = field(default=0, metadata=_spec(-(1 << 30), 1 << 30,
-                                    doc="counts at the plant's zero (1024: a rig zeroed hanging, cart-pole)"))
+    cart_counts_per_m: float = Field(
+        DEFAULT_CART_COUNTS_PER_METRE, ge=100.0, le=1e7, description="linear coordinate counts per metre")
+    pend_counts_per_rev: int = Field(
+        DEFAULT_PEND_COUNTS_PER_REV, ge=64, le=1 << 20, description="angular coordinate counts per revolution")
+    cart_offset_counts: int = Field(0, ge=-(1 << 30), le=1 << 30, description="counts at the plant's zero")
+    pend_offset_counts: int = Field(
+        0, ge=-(1 << 30), le=1 << 30,
+        description="counts at the plant's zero (1024: a rig zeroed hanging, cart-pole)")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class TransportSection:
-    kind: str = field(default="can", metadata=_spec(choices=("can", "serial")))
-    interface: str = field(default="udp_multicast", metadata=_spec(choices=("udp_multicast", "socketcan", "virtual")))
-    channel: str = field(default="239.74.163.2", metadata=_spec(doc="multicast group, or socketcan interface"))
-    port: int = field(default=43113, metadata=_spec(1, 65535, doc="udp_multicast port"))
-    netns: bool = field(default=False, metadata=_spec(doc="udp_multicast: unshare a private network namespace first"))
-    serial_link: str = field(default="", metadata=_spec(doc="serial: also make this symlink to the pty slave"))
+    kind: Literal["can", "serial"] = Field("can")
+    interface: Literal["udp_multicast", "socketcan", "virtual"] = Field("udp_multicast")
+    channel: str = Field("239.74.163.2", description="multicast group, or socketcan interface")
+    port: int = Field(43113, ge=1, le=65535, description="udp_multicast port")
+    netns: bool = Field(False, description="udp_multicast: unshare a private network namespace first")
+    serial_link: str = Field("", description="serial: also make this symlink to the pty slave")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class DriverFaultEvent:
-    at_s: float = field(default=0.0, metadata=_spec(0.0, 1e7))
-    fault: str = field(default="OVERCURRENT", metadata=_spec(choices=INJECTABLE_FAULTS))
-    duration_s: float = field(default=0.0, metadata=_spec(0.0, 1e7, doc="how long the cause persists"))
+    at_s: float = Field(0.0, ge=0.0, le=1e7)
+    fault: Literal[INJECTABLE_FAULTS] = Field("OVERCURRENT")
+    duration_s: float = Field(0.0, ge=0.0, le=1e7, description="how long the cause persists")
 
     @property
     def flag(self) -> FaultFlags:
         return FaultFlags[self.fault]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class FaultSection:
-    seed: int = field(default=1, metadata=_spec(0, 2**63 - 1))
-    latency_fixed_us: float = field(default=0.0, metadata=_spec(0.0, 1e6, doc="added to every reply"))
-    latency_jitter: str = field(default="none", metadata=_spec(choices=("none", "uniform", "normal")))
-    latency_jitter_us: float = field(default=0.0, metadata=_spec(0.0, 1e6,
-                                     doc="uniform: width of [0, w); normal: sigma (negative draws clip to 0)"))
-    tx_loss_rate: float = field(default=0.0, metadata=_spec(0.0, 1.0, doc="rig -> host frames dropped"))
-    rx_loss_rate: float = field(default=0.0, metadata=_spec(0.0, 1.0, doc="host -> rig frames dropped"))
-    duplicate_rate: float = field(default=0.0, metadata=_spec(0.0, 1.0, doc="rig -> host frames sent twice"))
-    reorder_rate: float = field(default=0.0, metadata=_spec(0.0, 1.0, doc="rig -> host frames held back behind the next"))
-    corrupt_rate: float = field(default=0.0, metadata=_spec(0.0, 1.0, doc="serial only: frames with one byte flipped"))
-    glitch_rate: float = field(default=0.0, metadata=_spec(0.0, 1.0, doc="per SENSOR: chance an encoder glitch burst starts"))
-    glitch_samples: int = field(default=3, metadata=_spec(1, 10_000, doc="SENSORs per burst"))
-    glitch_counts: int = field(default=50, metadata=_spec(1, 32767, doc="largest wrong-count offset in a burst"))
-    glitch_channel: str = field(default="pend", metadata=_spec(choices=("pend", "cart", "both")))
-    driver_fault: tuple[DriverFaultEvent, ...] = field(default=(), metadata=_spec(doc="array of tables"))
+    seed: int = Field(1, ge=0, le=2**63 - 1)
+    latency_fixed_us: float = Field(0.0, ge=0.0, le=1e6, description="added to every reply")
+    latency_jitter: Literal["none", "uniform", "normal"] = Field("none")
+    latency_jitter_us: float = Field(
+        0.0, ge=0.0, le=1e6, description="uniform: width of [0, w); normal: sigma (negative draws clip to 0)")
+    tx_loss_rate: float = Field(0.0, ge=0.0, le=1.0, description="rig -> host frames dropped")
+    rx_loss_rate: float = Field(0.0, ge=0.0, le=1.0, description="host -> rig frames dropped")
+    duplicate_rate: float = Field(0.0, ge=0.0, le=1.0, description="rig -> host frames sent twice")
+    reorder_rate: float = Field(0.0, ge=0.0, le=1.0, description="rig -> host frames held back behind the next")
+    corrupt_rate: float = Field(0.0, ge=0.0, le=1.0, description="serial only: frames with one byte flipped")
+    glitch_rate: float = Field(0.0, ge=0.0, le=1.0, description="per SENSOR: chance an encoder glitch burst starts")
+    glitch_samples: int = Field(3, ge=1, le=10_000, description="SENSORs per burst")
+    glitch_counts: int = Field(50, ge=1, le=32767, description="largest wrong-count offset in a burst")
+    glitch_channel: Literal["pend", "cart", "both"] = Field("pend")
+    driver_fault: tuple[DriverFaultEvent, ...] = Field((), description="array of tables ([[faults.driver_fault]])")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class ScenarioEvent:
-    at_s: float = field(default=0.0, metadata=_spec(0.0, 1e7))
-    kind: str = field(default="impulse", metadata=_spec(choices=("impulse", "push", "param")))
-    coordinate: str = field(default="", metadata=_spec(doc="impulse: coordinate name, default the unactuated one"))
-    delta_rate: float = field(default=0.0, metadata=_spec(-1e3, 1e3, doc="impulse: added to the coordinate's rate"))
-    force_n: float = field(default=0.0, metadata=_spec(-1e3, 1e3, doc="push: external force on the actuated coordinate"))
-    duration_s: float = field(default=0.0, metadata=_spec(0.0, 1e7, doc="push: how long"))
-    name: str = field(default="", metadata=_spec(doc="param: parameter name"))
-    value: float = field(default=0.0, metadata=_spec(doc="param: new value"))
+    at_s: float = Field(0.0, ge=0.0, le=1e7)
+    kind: Literal["impulse", "push", "param"] = Field("impulse")
+    coordinate: str = Field("", description="impulse: coordinate name, default the unactuated one")
+    delta_rate: float = Field(0.0, ge=-1e3, le=1e3, description="impulse: added to the coordinate's rate")
+    force_n: float = Field(0.0, ge=-1e3, le=1e3, description="push: external force on the actuated coordinate")
+    duration_s: float = Field(0.0, ge=0.0, le=1e7, description="push: how long")
+    name: str = Field("", description="param: parameter name")
+    value: float = Field(0.0, description="param: new value")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class OutputSection:
-    truth: str = field(default="", metadata=_spec(doc="ground-truth .npz path, '' = none"))
-    record_steps: bool = field(default=False, metadata=_spec(doc="also record every internal step"))
-    summary: str = field(default="", metadata=_spec(doc="summary JSON path, '' = none"))
+    truth: str = Field("", description="ground-truth .npz path, '' = none")
+    record_steps: bool = Field(False, description="also record every internal step")
+    summary: str = Field("", description="summary JSON path, '' = none")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class HilConfig:
-    rig: RigSection = field(default_factory=RigSection)
-    driver: DriverSection = field(default_factory=DriverSection)
-    encoders: EncoderSection = field(default_factory=EncoderSection)
-    transport: TransportSection = field(default_factory=TransportSection)
-    faults: FaultSection = field(default_factory=FaultSection)
+    rig: RigSection = Field(default_factory=RigSection)
+    driver: DriverSection = Field(default_factory=DriverSection)
+    encoders: EncoderSection = Field(default_factory=EncoderSection)
+    transport: TransportSection = Field(default_factory=TransportSection)
+    faults: FaultSection = Field(default_factory=FaultSection)
     scenario: tuple[ScenarioEvent, ...] = ()
-    output: OutputSection = field(default_factory=OutputSection)
+    output: OutputSection = Field(default_factory=OutputSection)
 
 
 _SECTIONS = {"rig": RigSection, "driver": DriverSection, "encoders": EncoderSection,
              "transport": TransportSection, "faults": FaultSection, "output": OutputSection}
 
 
-def _check_number(key: str, value: Any, spec: dict, integer: bool) -> float | int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or (integer and not isinstance(value, int)):
-        raise ConfigError(f"{key}: expected {'an integer' if integer else 'a number'}, got {value!r}")
-    if not math.isfinite(value):
-        raise ConfigError(f"{key}: must be finite, got {value!r}")
-    lo, hi = spec.get("lo"), spec.get("hi")
-    if (lo is not None and value < lo) or (hi is not None and value > hi):
-        raise ConfigError(f"{key}: {value!r} outside the allowed range [{lo}, {hi}]")
-    return value if integer else float(value)
-
-
-def _check_value(key: str, value: Any, default: Any, spec: dict) -> Any:
-    choices = spec.get("choices")
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
-        return value
-    if isinstance(default, str):
-        if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
-        if choices and value not in choices:
-            raise ConfigError(f"{key}: {value!r} is not one of {', '.join(choices)}")
-        return value
-    if isinstance(default, (int, float)):
-        return _check_number(key, value, spec, integer=isinstance(default, int))
-    if isinstance(default, tuple):  # tuple of ints (firmware_version)
-        if not isinstance(value, list) or len(value) != len(default):
-            raise ConfigError(f"{key}: expected a list of {len(default)} integers, got {value!r}")
-        return tuple(_check_number(f"{key}[{i}]", v, spec, integer=True) for i, v in enumerate(value))
-    if isinstance(default, Mapping):
-        if not isinstance(value, Mapping):
-            raise ConfigError(f"{key}: expected a table of numbers, got {value!r}")
-        return {str(k): _check_number(f"{key}.{k}", v, {}, integer=False) for k, v in value.items()}
-    raise TypeError(f"no validator for {key}")  # a programming error, not a config error
-
-
 def _build(cls: type, table: Any, where: str) -> Any:
+    """One table (a section, or an item of an array of tables); ConfigError names the key."""
     if not isinstance(table, Mapping):
         raise ConfigError(f"{where}: expected a table, got {table!r}")
-    known = {f.name: f for f in fields(cls)}
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; known: {', '.join(known)}")
-    instance = cls()
-    values = {}
-    for name, value in table.items():
-        key = f"{where}.{name}"
-        if cls is FaultSection and name == "driver_fault":
-            values[name] = tuple(_build(DriverFaultEvent, item, f"{key}[{i}]") for i, item in enumerate(_array(key, value)))
-            continue
-        values[name] = _check_value(key, value, getattr(instance, name), known[name].metadata)
-    return replace(instance, **values)
+    values = dict(table)
+    if cls is FaultSection and "driver_fault" in values:  # strict pydantic takes instances, not tables
+        key = f"{where}.driver_fault"
+        values["driver_fault"] = tuple(_build(DriverFaultEvent, item, f"{key}[{i}]")
+                                       for i, item in enumerate(_array(key, values["driver_fault"])))
+    try:
+        return cls(**values)
+    except ValidationError as exc:
+        error = exc.errors(include_url=False)[0]
+        head, *rest = error["loc"]
+        key = f"{where}.{head}" + "".join(f"[{part}]" for part in rest)
+        if error["type"] == "unexpected_keyword_argument":
+            raise ConfigError(f"{where}: unknown key {head}; known: {', '.join(cls.__pydantic_fields__)}") from None
+        raise ConfigError(f"{key}: {error['msg']}, got {error.get('input')!r}") from None
 
 
 def _array(key: str, value: Any) -> list:
@@ -300,16 +274,15 @@ def describe_keys() -> str:
     for name, cls in sections:
         lines.append(f"[{name}]")
         instance = cls()
-        for f in fields(cls):
-            if f.name == "driver_fault":
+        for key, info in cls.__pydantic_fields__.items():
+            if key == "driver_fault":
                 continue
-            spec = f.metadata
+            bounds = {type(rule).__name__: rule for rule in info.metadata}
             allowed = ""
-            if spec.get("choices"):
-                allowed = f"one of {', '.join(spec['choices'])}"
-            elif spec.get("lo") is not None:
-                allowed = f"{spec['lo']} .. {spec['hi']}"
-            default = getattr(instance, f.name)
-            text = f"  {f.name} = {default!r}"
-            lines.append(f"{text:<44} {allowed:<32} {spec.get('doc', '')}".rstrip())
+            if get_origin(info.annotation) is Literal:
+                allowed = f"one of {', '.join(map(str, get_args(info.annotation)))}"
+            elif "Ge" in bounds:
+                allowed = f"{bounds['Ge'].ge} .. {bounds['Le'].le}"
+            text = f"  {key} = {getattr(instance, key)!r}"
+            lines.append(f"{text:<44} {allowed:<32} {info.description or ''}".rstrip())
     return "\n".join(lines)

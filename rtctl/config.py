@@ -10,9 +10,13 @@ from __future__ import annotations
 import math
 import os
 import tomllib
-from dataclasses import dataclass, field, fields, is_dataclass, replace
+from dataclasses import fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Iterator, Literal, get_args, get_origin
+
+from pydantic import Field, Strict, ValidationError
+from pydantic.dataclasses import dataclass
+from pydantic.fields import FieldInfo
 
 import plants
 from firmware_protocol.driver_rules import MOTOR_FORCE_LIMIT_N
@@ -27,28 +31,31 @@ class ConfigError(ValueError):
     """A configuration value that is missing, mistyped or out of range; names the key."""
 
 
-def _key(default: Any = None, *, lo: float | None = None, hi: float | None = None, choices: tuple | None = None,
-         doc: str = "", unit: str = "", octal: bool = False, default_factory: Any = None) -> Any:
-    """A config key: its default, range or choices, one-line description and unit."""
-    meta = {"lo": lo, "hi": hi, "choices": choices, "doc": doc, "unit": unit, "octal": octal}
-    if default_factory is not None:
-        return field(default_factory=default_factory, metadata=meta)
-    return field(default=default, metadata=meta)
+# pydantic validates every key. Strict: TOML has real types, so "3" is not a number and
+# true is not 1 (an int key still takes no float, a float key takes an int). Unknown keys
+# are errors (a typo must not silently fall back to a default); inf/nan are refused.
+_TOML = {"strict": True, "extra": "forbid", "allow_inf_nan": False}
 
 
-@dataclass(frozen=True)
+def _key(default: Any = None, *, lo: float | None = None, hi: float | None = None, doc: str = "", unit: str = "",
+         octal: bool = False, lax_list: bool = False) -> Any:
+    """A config key: its default, range, one-line description and unit (choices are the
+    annotation's Literal). ``lax_list``: a TOML array for a tuple key (strict wants a tuple)."""
+    return Field(default, ge=lo, le=hi, description=doc, strict=False if lax_list else None,
+                 json_schema_extra={"unit": unit, "octal": octal})
+
+
+@dataclass(frozen=True, config=_TOML)
 class RigSection:
-    plant: str = _key("cartpole", choices=RUNTIME_PLANTS,
-                      doc="the plant the rig runs (plants/): two coordinates, one input")
+    plant: Literal[RUNTIME_PLANTS] = _key("cartpole", doc="the plant the rig runs (plants/): two coordinates, one input")
     node_id: int = _key(0, lo=0, hi=63, doc="the motor driver's node id on the bus")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class TransportSection:
-    kind: str = _key("can", choices=("can", "serial"), doc="CAN (python-can) or serial (pyserial)")
-    interface: str = _key("udp_multicast", choices=("udp_multicast", "socketcan", "virtual", "serial", "slcan", "pcan",
-                                                    "kvaser", "vector"),
-                          doc="python-can interface; udp_multicast only inside a private network namespace")
+    kind: Literal["can", "serial"] = _key("can", doc="CAN (python-can) or serial (pyserial)")
+    interface: Literal["udp_multicast", "socketcan", "virtual", "serial", "slcan", "pcan", "kvaser", "vector"] = _key(
+        "udp_multicast", doc="python-can interface; udp_multicast only inside a private network namespace")
     channel: str = _key("239.74.163.2", doc="python-can channel: can0 / vcan0 for socketcan, the multicast group")
     port: int = _key(43113, lo=1, hi=65535, doc="udp_multicast port")
     bitrate: int = _key(1_000_000, lo=10_000, hi=8_000_000, unit="bit/s", doc="CAN bit rate (1 Mbit/s at 2 kHz)")
@@ -57,23 +64,23 @@ class TransportSection:
     can_log: str = _key("", doc="python-can Logger file of every frame (.asc, .blf, .log = candump); '' = off")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class LoopSection:
     rate_hz: float = _key(1000.0, lo=10.0, hi=5000.0, unit="Hz", doc="control rate")
-    pacing: str = _key("realtime", choices=("realtime", "lockstep"),
-                       doc="realtime: a cycle per deadline; lockstep: cycles back to back, for a lockstep HIL bench "
-                           "only (its rig time advances one period per SYNC)")
+    pacing: Literal["realtime", "lockstep"] = _key(
+        "realtime", doc="realtime: a cycle per deadline; lockstep: cycles back to back, for a lockstep HIL bench "
+                        "only (its rig time advances one period per SYNC)")
     sensor_timeout_fraction: float = _key(0.8, lo=0.05, hi=0.95, unit="periods",
                                           doc="how long after SYNC the loop waits for the SENSOR it needs")
     lockstep_timeout_s: float = _key(0.5, lo=0.001, hi=10.0, unit="s",
                                      doc="lockstep pacing: the SENSOR wait (longer than any stall of the machine)")
-    overrun_policy: str = _key("skip", choices=("skip", "late"),
-                               doc="a cycle that ended after the next deadline: skip the missed deadlines, or run late")
+    overrun_policy: Literal["skip", "late"] = _key(
+        "skip", doc="a cycle that ended after the next deadline: skip the missed deadlines, or run late")
     overrun_bucket_capacity: float = _key(50.0, lo=1.0, hi=1e6, unit="overruns",
                                           doc="leaky bucket of overruns: full = the loop cannot hold its rate (trip)")
     overrun_bucket_leak: float = _key(0.05, lo=0.0, hi=1.0, unit="per cycle", doc="what leaks out of the bucket")
-    wake: str = _key("sleep", choices=("sleep", "spin"),
-                     doc="sleep: clock_nanosleep to the deadline; spin: sleep until spin_us before it, then spin")
+    wake: Literal["sleep", "spin"] = _key(
+        "sleep", doc="sleep: clock_nanosleep to the deadline; spin: sleep until spin_us before it, then spin")
     spin_us: float = _key(200.0, lo=0.0, hi=5000.0, unit="us", doc="wake = spin: how long before the deadline to spin")
     rehearse: bool = _key(True, doc="wake = spin: run the cycle's compiled call on scratch copies while spinning, "
                                     "so it is cache-warm when the SENSOR comes")
@@ -84,19 +91,19 @@ class LoopSection:
                                         "(reply latency about a period), predicted to now by the estimator")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class RealtimeSection:
     sched_fifo_priority: int = _key(0, lo=0, hi=99, doc="SCHED_FIFO priority of the loop thread; 0 = leave the scheduler")
-    cpu_affinity: tuple[int, ...] = _key((), doc="CPUs of the loop thread, e.g. [1]; [] = leave it")
+    cpu_affinity: tuple[Annotated[int, Strict()], ...] = _key(
+        (), lax_list=True, doc="CPUs of the loop thread, e.g. [1]; [] = leave it")
     mlockall: bool = _key(False, doc="lock the process's memory (no page fault in a cycle)")
     timer_slack_ns: int = _key(0, lo=0, hi=1_000_000, unit="ns", doc="the loop thread's timer slack; 0 = leave it")
-    gc: str = _key("freeze", choices=("on", "freeze", "disable"),
-                   doc="the garbage collector while the loop runs")
+    gc: Literal["on", "freeze", "disable"] = _key("freeze", doc="the garbage collector while the loop runs")
     cpu_dma_latency_us: int = _key(-1, lo=-1, hi=100_000, unit="us",
                                    doc="PM QoS: forbid idle states slower to leave than this (0 = stay awake); -1 = leave it")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class ControllerSection:
     gains: str = _key("tuned", doc="book | tuned | tuned-lqr | path of a controller file from rtctl tune "
                                    "(relative to this config file)")
@@ -105,22 +112,22 @@ class ControllerSection:
                                     "own (the book's rig: 6 N), else the motor's")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class EncoderSection:
     cart_counts_per_m: float = _key(51200.0, lo=100.0, hi=1e7, unit="counts/m", doc="cart encoder scale")
     pend_counts_per_rev: int = _key(2048, lo=64, hi=1 << 20, unit="counts/rev", doc="pendulum encoder scale")
     pend_offset_counts: int = _key(0, doc="pendulum counts at the plant's theta = 0 (0: the driver zeroes there)")
-    cart_sign: int = _key(1, choices=(1, -1), doc="-1 if the cart encoder counts against positive force")
-    pend_sign: int = _key(1, choices=(1, -1), doc="-1 if the pendulum encoder counts clockwise")
+    cart_sign: Literal[1, -1] = _key(1, doc="-1 if the cart encoder counts against positive force")
+    pend_sign: Literal[1, -1] = _key(1, doc="-1 if the pendulum encoder counts clockwise")
 
 
 DEFAULT_ACCEL_NOISE = 0.03  # the Kalman filter's, for a controller file that names none (the book's gains)
 MIN_ACCEL_NOISE = 1e-4      # the smallest a configuration may set
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class EstimatorSection:
-    kind: str = _key("kalman", choices=("kalman", "difference"), doc="what the law sees: the Kalman filter, or "
+    kind: Literal["kalman", "difference"] = _key("kalman", doc="what the law sees: the Kalman filter, or "
                                                                      "filtered differences of the counts")
     accel_noise: float = _key(0.0, lo=0.0, hi=1e4, unit="units/s^2",
                               doc="Kalman process noise: larger trusts the encoders more; 0: the controller "
@@ -137,7 +144,7 @@ def accel_noise_for(cfg: "RigConfig", controller_accel: float | None) -> float:
     return float(controller_accel) if controller_accel else DEFAULT_ACCEL_NOISE
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class SafetySection:
     cart_soft_limit_m: float = _key(0.42, lo=0.01, hi=2.0, unit="m",
                                     doc="the actuated coordinate beyond this trips, where the plant has a travel "
@@ -150,9 +157,9 @@ class SafetySection:
     catch_timeout_s: float = _key(120.0, lo=0.1, hi=1e6, unit="s", doc="not caught this long after start: trip")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class ReferenceSection:
-    kind: str = _key("setpoint", choices=("setpoint", "step", "square", "smooth"), doc="the cart reference")
+    kind: Literal["setpoint", "step", "square", "smooth"] = _key("setpoint", doc="the cart reference")
     setpoint_m: float = _key(0.0, lo=-1.0, hi=1.0, unit="m", doc="the set point (and the trajectories' centre)")
     amplitude_m: float = _key(0.1, lo=0.0, hi=1.0, unit="m", doc="step / square / smooth amplitude")
     period_s: float = _key(10.0, lo=0.01, hi=1e6, unit="s", doc="square / smooth period")
@@ -160,7 +167,7 @@ class ReferenceSection:
     rate_limit_m_s: float = _key(0.3, lo=0.001, hi=10.0, unit="m/s", doc="the reference moves at most this fast")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class TelemetrySection:
     path: str = _key("telemetry", doc="directory of the run logs (relative to this config file); each run writes "
                                       "<path>/<stamp>-<n>/ and <path>/latest points at it")
@@ -168,7 +175,7 @@ class TelemetrySection:
     mat: bool = _key(False, doc="also write a MATLAB .mat at the end of a run")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class DaemonSection:
     socket: str = _key("/run/rtctl/rtctl.sock", doc="the control socket (Unix domain; a lock file beside it)")
     socket_mode: int = _key(0o660, lo=0, hi=0o777, octal=True, doc="the socket's permission bits")
@@ -179,7 +186,7 @@ class DaemonSection:
     max_clients: int = _key(8, lo=1, hi=256, doc="control socket connections served at once; more are refused")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, config=_TOML)
 class RigConfig:
     rig: RigSection = RigSection()
     transport: TransportSection = TransportSection()
@@ -198,46 +205,62 @@ class RigConfig:
         return 1.0 / self.loop.rate_hz
 
 
-def _coerce(key: str, value: Any, annotation: Any, meta: dict) -> Any:
-    """``value`` checked against the key's type and range; ConfigError names the key."""
-    # annotations are strings here (from __future__ import annotations)
-    if annotation is bool or annotation == "bool":
-        if not isinstance(value, bool):
-            raise ConfigError(f"{key} must be true or false, got {value!r}")
-        return value
-    if annotation in (int, "int"):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{key} must be an integer, got {value!r}")
-    elif annotation in (float, "float"):
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key} must be a number, got {value!r}")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(f"{key} must be finite")
-    elif annotation in (str, "str"):
-        if not isinstance(value, str):
-            raise ConfigError(f"{key} must be a string, got {value!r}")
-    elif annotation == "tuple[int, ...]":
-        if not isinstance(value, list) or not all(isinstance(v, int) and not isinstance(v, bool) for v in value):
-            raise ConfigError(f"{key} must be a list of integers, got {value!r}")
-        return tuple(value)
-    lo, hi, choices = meta.get("lo"), meta.get("hi"), meta.get("choices")
-    if choices is not None and value not in choices:
-        raise ConfigError(f"{key} must be one of {', '.join(map(repr, choices))}, got {value!r}")
-    if lo is not None and value < lo or hi is not None and value > hi:
-        raise ConfigError(f"{key} = {value!r} is out of range [{lo}, {hi}]")
-    return value
-
-
 def _section(cls: type, name: str, table: Any) -> Any:
+    """One [section] from its TOML table; ConfigError names the key."""
     if not isinstance(table, dict):
         raise ConfigError(f"[{name}] must be a table")
-    known = {f.name: f for f in fields(cls)}
-    unknown = sorted(set(table) - set(known))
-    if unknown:
-        raise ConfigError(f"unknown key {name}.{unknown[0]} (known: {', '.join(known)})")
-    values = {k: _coerce(f"{name}.{k}", v, known[k].type, dict(known[k].metadata)) for k, v in table.items()}
-    return cls(**values)
+    try:
+        return cls(**table)
+    except ValidationError as exc:
+        raise ConfigError(_explain(exc.errors(include_url=False)[0], cls, name)) from None
+
+
+_EXPECTED = {"int_type": "an integer", "float_type": "a number", "bool_type": "true or false",
+             "string_type": "a string", "tuple_type": "a list of integers", "list_type": "a list"}
+
+
+def _explain(error: dict, cls: type, name: str) -> str:
+    """pydantic's first complaint about a section, as one line in this file's words."""
+    head, *rest = error["loc"]
+    key = f"{name}.{head}" + "".join(f"[{part}]" for part in rest)
+    kind, got = error["type"], error.get("input")
+    info = cls.__pydantic_fields__.get(head)
+    if kind == "unexpected_keyword_argument":
+        return f"unknown key {name}.{head} (known: {', '.join(cls.__pydantic_fields__)})"
+    if kind == "literal_error":
+        return f"{key} must be one of {', '.join(map(repr, choices_of(info)))}, got {got!r}"
+    if kind in ("greater_than_equal", "less_than_equal", "greater_than", "less_than"):
+        lo, hi = bounds_of(info)
+        return f"{key} = {got!r} is out of range [{lo}, {hi}]"
+    if kind == "finite_number":
+        return f"{key} must be finite"
+    if kind in _EXPECTED:
+        return f"{key} must be {_EXPECTED[kind]}, got {got!r}"
+    return f"{key}: {error['msg']}, got {got!r}"
+
+
+def choices_of(info: FieldInfo | None) -> tuple:
+    """The values a Literal key allows (empty for any other key)."""
+    if info is None or get_origin(info.annotation) is not Literal:
+        return ()
+    return get_args(info.annotation)
+
+
+def bounds_of(info: FieldInfo | None) -> tuple[float | None, float | None]:
+    """A key's [lo, hi] range (None where open)."""
+    lo = hi = None
+    for rule in () if info is None else info.metadata:
+        lo = getattr(rule, "ge", lo)
+        hi = getattr(rule, "le", hi)
+    return lo, hi
+
+
+def config_keys() -> Iterator[tuple[str, str, Any, FieldInfo]]:
+    """Every key: (section, key, default, pydantic's FieldInfo), in file order."""
+    for section in fields(RigConfig):
+        cls = type(section.default)
+        for key, info in cls.__pydantic_fields__.items():
+            yield section.name, key, getattr(section.default, key), info
 
 
 def config_from_mapping(data: dict[str, Any]) -> RigConfig:
@@ -246,11 +269,7 @@ def config_from_mapping(data: dict[str, Any]) -> RigConfig:
     unknown = sorted(set(data) - set(sections))
     if unknown:
         raise ConfigError(f"unknown section [{unknown[0]}] (known: {', '.join(sections)})")
-    built = {}
-    for name, f in sections.items():
-        cls = type(f.default)
-        assert is_dataclass(cls)
-        built[name] = _section(cls, name, data.get(name, {}))
+    built = {name: _section(type(f.default), name, data.get(name, {})) for name, f in sections.items()}
     cfg = RigConfig(**built)
     if cfg.loop.pacing == "lockstep" and not bench_transport(cfg.transport):
         raise ConfigError("loop.pacing = 'lockstep' is for the lockstep HIL bench only (a pty, udp_multicast, "
@@ -328,8 +347,8 @@ def load_config(path: str | Path) -> RigConfig:
     return resolve_paths(config_from_mapping(data), p.parent)
 
 
-def _shown(value: Any, meta: dict) -> str:
-    if meta.get("octal"):
+def _shown(value: Any, octal: bool) -> str:
+    if octal:
         return f"0o{value:o}"
     if isinstance(value, tuple):
         return repr(list(value))
@@ -341,15 +360,20 @@ def _shown(value: Any, meta: dict) -> str:
 def describe_defaults() -> str:
     """Every key with its default, range, unit and one-line description: for
     ``rtctl daemon --help-config`` and the docs."""
-    lines = []
-    for f in fields(RigConfig):
-        lines.append(f"[{f.name}]")
-        for g in fields(type(f.default)):
-            meta = dict(g.metadata)
-            fmt = (lambda v: f"0o{v:o}") if meta.get("octal") else (lambda v: f"{v:g}" if isinstance(v, float) else str(v))
-            allowed = (f"one of {', '.join(map(str, meta['choices']))}" if meta.get("choices") else
-                       f"{fmt(meta['lo'])} .. {fmt(meta['hi'])}" if meta.get("lo") is not None else "")
-            unit = f" [{meta['unit']}]" if meta.get("unit") else ""
-            text = f"  {g.name} = {_shown(getattr(f.default, g.name), meta)}{unit}"
-            lines.append(f"{text:<46} {allowed:<28} {meta.get('doc', '')}".rstrip())
+    lines: list[str] = []
+    current = ""
+    for section, key, default, info in config_keys():
+        if section != current:
+            current = section
+            lines.append(f"[{section}]")
+        extra = info.json_schema_extra or {}
+        octal = bool(extra.get("octal"))
+        fmt = (lambda v: f"0o{v:o}") if octal else (lambda v: f"{v:g}" if isinstance(v, float) else str(v))
+        lo, hi = bounds_of(info)
+        choices = choices_of(info)
+        allowed = (f"one of {', '.join(map(str, choices))}" if choices else
+                   f"{fmt(lo)} .. {fmt(hi)}" if lo is not None else "")
+        unit = f" [{extra['unit']}]" if extra.get("unit") else ""
+        text = f"  {key} = {_shown(default, octal)}{unit}"
+        lines.append(f"{text:<46} {allowed:<28} {info.description or ''}".rstrip())
     return "\n".join(lines)

@@ -455,17 +455,15 @@ def test_ctl_refusals_exit_1_with_the_reason_on_stderr_and_the_reply_as_json(tmp
 
 
 def test_help_config_describes_every_key_with_its_unit_and_modes_in_octal():
-    from dataclasses import fields
-
-    from rtctl.config import RigConfig, describe_defaults
+    from rtctl.config import config_keys, describe_defaults
 
     text = describe_defaults()
     blocks = {block.lstrip("[").split("]")[0]: block for block in text.split("\n[")}
-    for section in fields(RigConfig):
-        block = blocks[section.name].splitlines()
-        for key in fields(type(section.default)):
-            line = next(line for line in block if line.strip().startswith(f"{key.name} ="))
-            assert key.metadata.get("doc"), f"{section.name}.{key.name} has no description"
-            assert key.metadata["doc"] in line
+    keys = list(config_keys())
+    assert len(keys) > 50
+    for section, key, _default, info in keys:
+        line = next(line for line in blocks[section].splitlines() if line.strip().startswith(f"{key} ="))
+        assert info.description, f"{section}.{key} has no description"
+        assert info.description in line
     assert "socket_mode = 0o660" in text and "432" not in text
     assert "rate_hz = 1000.0 [Hz]" in text

@@ -25,8 +25,8 @@ def test_defaults_are_the_book_rig():
 
 
 @pytest.mark.parametrize(("document", "names"), [
-    ({"rig": {"internal_hz": 5000.0}}, ["rig.internal_hz", "10000.0", "200000.0"]),
-    ({"rig": {"node_id": 64}}, ["rig.node_id", "0, 63"]),
+    ({"rig": {"internal_hz": 5000.0}}, ["rig.internal_hz", "greater than or equal to 10000", "5000.0"]),
+    ({"rig": {"node_id": 64}}, ["rig.node_id", "less than or equal to 63", "64"]),
     ({"rig": {"plant": "vtol"}}, ["rig.plant", "vtol", "cartpole"]),
     ({"rig": {"plant": "nope"}}, ["rig.plant", "nope"]),
     ({"rig": {"params": {"mass": 1.0}}}, ["rig.params", "mass"]),
@@ -35,9 +35,9 @@ def test_defaults_are_the_book_rig():
     ({"driver": {"force_limit_n": 10.0, "hard_limit_n": 8.0}}, ["driver.force_limit_n", "driver.hard_limit_n"]),
     ({"driver": {"lag_ms": "fast"}}, ["driver.lag_ms", "number"]),
     ({"driver": {"speed": 1}}, ["driver", "speed"]),
-    ({"transport": {"kind": "usb"}}, ["transport.kind", "can, serial"]),
+    ({"transport": {"kind": "usb"}}, ["transport.kind", "'can' or 'serial'", "usb"]),
     ({"transport": {"interface": "socketcan", "netns": True}}, ["transport.netns"]),
-    ({"faults": {"tx_loss_rate": 1.5}}, ["faults.tx_loss_rate", "0.0, 1.0"]),
+    ({"faults": {"tx_loss_rate": 1.5}}, ["faults.tx_loss_rate", "less than or equal to 1", "1.5"]),
     ({"faults": {"corrupt_rate": 0.1}}, ["faults.corrupt_rate", "serial"]),
     ({"faults": {"latency_jitter": "normal"}}, ["faults.latency_jitter_us"]),
     ({"faults": {"driver_fault": [{"at_s": 1.0, "fault": "WATCHDOG"}]}}, ["faults.driver_fault[0].fault"]),
