@@ -146,9 +146,9 @@ def accel_noise_for(cfg: "RigConfig", controller_accel: float | None) -> float:
 
 @dataclass(frozen=True, config=_TOML)
 class SafetySection:
-    cart_soft_limit_m: float = _key(0.42, lo=0.01, hi=2.0, unit="m",
-                                    doc="the actuated coordinate beyond this trips, where the plant has a travel "
-                                        "limit (the cart's rail ends at 0.5 m)")
+    travel_soft_limit: float = _key(0.42, lo=0.01, hi=2.0, unit="m",
+                                    doc="the actuated coordinate beyond this trips, where the plant declares a "
+                                        "travel limit (the cart's rail ends at 0.5 m)")
     angle_window_rad: float = _key(0.6, lo=0.01, hi=math.pi, unit="rad",
                                    doc="while balancing, the unactuated angle beyond this trips")
     catch_angle_rad: float = _key(0.12, lo=0.0, hi=math.pi, unit="rad",
@@ -159,12 +159,13 @@ class SafetySection:
 
 @dataclass(frozen=True, config=_TOML)
 class ReferenceSection:
-    kind: Literal["setpoint", "step", "square", "smooth"] = _key("setpoint", doc="the cart reference")
-    setpoint_m: float = _key(0.0, lo=-1.0, hi=1.0, unit="m", doc="the set point (and the trajectories' centre)")
-    amplitude_m: float = _key(0.1, lo=0.0, hi=1.0, unit="m", doc="step / square / smooth amplitude")
+    kind: Literal["setpoint", "step", "square", "smooth"] = _key(
+        "setpoint", doc="the reference of the actuated coordinate (the cart; the Furuta arm), in its unit")
+    setpoint: float = _key(0.0, lo=-10.0, hi=10.0, unit="m | rad", doc="the set point (and the trajectories' centre)")
+    amplitude: float = _key(0.1, lo=0.0, hi=10.0, unit="m | rad", doc="step / square / smooth amplitude")
     period_s: float = _key(10.0, lo=0.01, hi=1e6, unit="s", doc="square / smooth period")
     start_s: float = _key(0.0, lo=0.0, hi=1e6, unit="s", doc="when the trajectory starts, after the catch")
-    rate_limit_m_s: float = _key(0.3, lo=0.001, hi=10.0, unit="m/s", doc="the reference moves at most this fast")
+    rate_limit: float = _key(0.3, lo=0.001, hi=10.0, unit="m/s | rad/s", doc="the reference moves at most this fast")
 
 
 @dataclass(frozen=True, config=_TOML)
@@ -205,10 +206,24 @@ class RigConfig:
         return 1.0 / self.loop.rate_hz
 
 
+# Keys that were named after the cart while the runtime ran only the cart-pole: a file that
+# still uses one is told the new name (its value means the same: the actuated coordinate's).
+RENAMED_KEYS: dict[tuple[str, str], str] = {
+    ("safety", "cart_soft_limit_m"): "travel_soft_limit",
+    ("reference", "setpoint_m"): "setpoint",
+    ("reference", "amplitude_m"): "amplitude",
+    ("reference", "rate_limit_m_s"): "rate_limit",
+}
+
+
 def _section(cls: type, name: str, table: Any) -> Any:
     """One [section] from its TOML table; ConfigError names the key."""
     if not isinstance(table, dict):
         raise ConfigError(f"[{name}] must be a table")
+    for key in table:
+        if (name, key) in RENAMED_KEYS:
+            raise ConfigError(f"{name}.{key} is now {name}.{RENAMED_KEYS[name, key]} (the same value: the actuated "
+                              f"coordinate's, in its unit)")
     try:
         return cls(**table)
     except ValidationError as exc:
@@ -283,10 +298,10 @@ def config_from_mapping(data: dict[str, Any]) -> RigConfig:
         raise ConfigError(f"realtime.cpu_affinity: CPU {missing[0]} does not exist (this machine has CPUs 0-{cpus - 1})")
     plant = plants.get(cfg.rig.plant)
     if plant.actuated[0] in plant.state_limits:  # a travel limit: the reference must stay inside it
-        if cfg.safety.cart_soft_limit_m <= cfg.reference.amplitude_m and cfg.reference.kind != "setpoint":
-            raise ConfigError("reference.amplitude_m must be inside safety.cart_soft_limit_m")
-        if abs(cfg.reference.setpoint_m) >= cfg.safety.cart_soft_limit_m:
-            raise ConfigError("reference.setpoint_m must be inside safety.cart_soft_limit_m")
+        if cfg.safety.travel_soft_limit <= cfg.reference.amplitude and cfg.reference.kind != "setpoint":
+            raise ConfigError("reference.amplitude must be inside safety.travel_soft_limit")
+        if abs(cfg.reference.setpoint) >= cfg.safety.travel_soft_limit:
+            raise ConfigError("reference.setpoint must be inside safety.travel_soft_limit")
     return cfg
 
 

@@ -53,7 +53,7 @@ EXPERIMENTS: dict[str, Experiment] = {
     "cartpole": Experiment(
         plant="cartpole", initial={"theta": 0.1},
         scenario=({"kind": "impulse", "at_s": 8.0, "delta_rate": 0.3},),
-        reference={"kind": "square", "amplitude_m": 0.1, "period_s": 8.0, "start_s": 12.0},
+        reference={"kind": "square", "amplitude": 0.1, "period_s": 8.0, "start_s": 12.0},
         safety={},
         duration_s=28.0, impulse_s=8.0, settle_window=(4.0, 8.0), tracking_switches=(16.0, 20.0, 24.0, 28.0),
         book="section 4.6.2 (Fig. 4.34-4.36): held at 0.1 rad, released at start; impulse at 8 s; "
@@ -62,7 +62,7 @@ EXPERIMENTS: dict[str, Experiment] = {
     "crane": Experiment(
         plant="crane", initial={"theta": 0.0},
         scenario=({"kind": "impulse", "at_s": 10.0, "delta_rate": 0.8},),
-        reference={"kind": "step", "amplitude_m": 0.2, "start_s": 1.0, "rate_limit_m_s": 0.3},
+        reference={"kind": "step", "amplitude": 0.2, "start_s": 1.0, "rate_limit": 0.3},
         safety={"angle_window_rad": 1.2, "catch_angle_rad": 0.05, "catch_rate_rad_s": 0.1},
         duration_s=18.0, impulse_s=10.0, settle_window=(6.0, 10.0), tracking_switches=(10.0, 18.0),
         book="section 4.7 (Fig. 4.38-4.40), time-compressed: 0.2 m cart move at 1 s; impulse on the payload at "

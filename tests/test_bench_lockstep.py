@@ -25,7 +25,7 @@ def test_cartpole_catches_balances_rides_the_impulse_and_tracks_the_square_wave(
     doc = rig_doc(lockstep=True, initial={"theta": 0.1},
                   scenario=[{"kind": "impulse", "at_s": 8.0, "delta_rate": 0.3}])
     sections = daemon_sections(lockstep=True,
-                               reference={"kind": "square", "amplitude_m": 0.1, "period_s": 8.0, "start_s": 12.0})
+                               reference={"kind": "square", "amplitude": 0.1, "period_s": 8.0, "start_s": 12.0})
     summary, log, truth = batch_run(tmp_path, doc, sections, 28.0)
     assert summary["fault"] is None and summary["mode"] == "STOPPED"
     theta = truth["sync_x"][:, 1]
@@ -51,7 +51,7 @@ def test_crane_moves_the_cart_and_damps_the_swing(tmp_path):
     doc = rig_doc("crane", lockstep=True, initial={"theta": 0.0}, hold="none")
     sections = daemon_sections(lockstep=True,
                                safety={"angle_window_rad": 1.2, "catch_angle_rad": 0.05, "catch_rate_rad_s": 0.1},
-                               reference={"kind": "step", "amplitude_m": 0.3, "start_s": 1.0, "rate_limit_m_s": 0.3})
+                               reference={"kind": "step", "amplitude": 0.3, "start_s": 1.0, "rate_limit": 0.3})
     summary, log, truth = batch_run(tmp_path, doc, sections, 12.0)
     assert summary["fault"] is None
     last = _window(truth, 9.0, 12.1)

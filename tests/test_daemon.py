@@ -388,7 +388,7 @@ def _request(path: str, payload: bytes) -> list[dict]:
 def test_the_control_socket_answers_every_request_and_status_tells_the_truth(tmp_path, bus_channel):
     channel, responder = bus_channel
     cfg = _daemon_config(tmp_path, channel, daemon={"trajectory_dir": str(tmp_path)})
-    (tmp_path / "square.toml").write_text('[reference]\nkind = "square"\namplitude_m = 0.05\n')
+    (tmp_path / "square.toml").write_text('[reference]\nkind = "square"\namplitude = 0.05\n')
     daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
     runner, sock = _serving(daemon)
     try:

@@ -201,8 +201,8 @@ def test_config_errors_name_the_key(tmp_path):
         config_from_mapping({"rig": {"plant": "vtol"}})  # three coordinates, two inputs: not this rig
     with pytest.raises(ConfigError, match="unknown section"):
         config_from_mapping({"lop": {}})
-    with pytest.raises(ConfigError, match="setpoint_m must be inside"):
-        config_from_mapping({"reference": {"setpoint_m": 0.5}})
+    with pytest.raises(ConfigError, match="setpoint must be inside"):
+        config_from_mapping({"reference": {"setpoint": 0.5}})
     bad = tmp_path / "bad.toml"
     bad.write_text("[loop\nrate_hz = 1")
     with pytest.raises(ConfigError, match="not valid TOML"):

@@ -7,8 +7,8 @@ from rtctl.runtime.reference import Reference
 
 
 def test_peek_is_rate_limited_and_moves_nothing_until_committed():
-    ref = Reference(ReferenceSection(kind="step", setpoint_m=0.0, amplitude_m=0.1, start_s=1.0,
-                                     rate_limit_m_s=0.05), dt=0.01)
+    ref = Reference(ReferenceSection(kind="step", setpoint=0.0, amplitude=0.1, start_s=1.0,
+                                     rate_limit=0.05), dt=0.01)
     assert ref.peek(0.5) == 0.0  # before the step
     first = ref.peek(2.0)
     assert first == pytest.approx(0.0005)  # 0.05 m/s x 10 ms toward the 0.1 m step
@@ -21,6 +21,6 @@ def test_peek_is_rate_limited_and_moves_nothing_until_committed():
 
 
 def test_a_new_set_point_is_approached_at_the_rate_limit():
-    ref = Reference(ReferenceSection(kind="setpoint", setpoint_m=0.0, rate_limit_m_s=0.1), dt=0.001)
+    ref = Reference(ReferenceSection(kind="setpoint", setpoint=0.0, rate_limit=0.1), dt=0.001)
     ref.set_point(-0.2)
     assert ref.peek(0.0) == pytest.approx(-0.0001)

@@ -46,7 +46,7 @@ def test_a_set_point_names_the_actuated_coordinate_and_stays_inside_the_rail():
 
 def test_a_soft_limit_outside_the_plants_rail_is_refused():
     with pytest.raises(ConfigError, match="inside cartpole's travel limit"):
-        rig_model(config_from_mapping({"safety": {"cart_soft_limit_m": 0.6}}))
+        rig_model(config_from_mapping({"safety": {"travel_soft_limit": 0.6}}))
 
 
 def test_the_loop_runs_the_controller_files_filter_unless_the_config_names_one():
@@ -65,3 +65,21 @@ def test_the_loop_runs_the_controller_files_filter_unless_the_config_names_one()
     assert accel_noise_for(config_from_mapping({"estimator": {"accel_noise": 0.5}}), gains.accel_noise) == 0.5
     with pytest.raises(ConfigError, match="estimator.accel_noise"):
         config_from_mapping({"estimator": {"accel_noise": 1e-6}})
+
+
+@pytest.mark.parametrize(("section", "old", "new"), [
+    ("safety", "cart_soft_limit_m", "travel_soft_limit"),
+    ("reference", "setpoint_m", "setpoint"),
+    ("reference", "amplitude_m", "amplitude"),
+    ("reference", "rate_limit_m_s", "rate_limit"),
+])
+def test_a_config_with_a_cart_named_key_is_told_its_new_name(section, old, new):
+    with pytest.raises(ConfigError, match=f"{section}.{old} is now {section}.{new}"):
+        config_from_mapping({section: {old: 0.1}})
+
+
+def test_the_furuta_arm_takes_a_set_point_in_radians_beyond_a_metre():
+    cfg = config_from_mapping({"rig": {"plant": "furuta"}, "reference": {"setpoint": 1.5}})
+    assert cfg.reference.setpoint == 1.5  # no travel limit on the arm: only the key's own range applies
+    with pytest.raises(ConfigError, match="reference.setpoint must be inside safety.travel_soft_limit"):
+        config_from_mapping({"reference": {"setpoint": 1.5}})  # the cart-pole's rail

@@ -403,7 +403,7 @@ class Daemon:
 
 
 def reference_from_file(cfg: RigConfig, path: Any):
-    """A trajectory file: a TOML [reference] table (kind, amplitude_m, period_s, ...),
+    """A trajectory file: a TOML [reference] table (kind, amplitude, period_s, ...),
     inside ``daemon.trajectory_dir``; ValueError/ConfigError with one line otherwise."""
     import tomllib
 

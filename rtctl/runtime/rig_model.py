@@ -90,9 +90,9 @@ def rig_model(cfg: RigConfig) -> RigModel:
     declared = plant.state_limits.get(actuated.name)
     travel = math.inf
     if declared is not None:
-        travel = cfg.safety.cart_soft_limit_m
+        travel = cfg.safety.travel_soft_limit
         if travel >= declared:
-            raise ConfigError(f"safety.cart_soft_limit_m = {travel} must be inside {plant.name}'s travel limit "
+            raise ConfigError(f"safety.travel_soft_limit = {travel} must be inside {plant.name}'s travel limit "
                               f"+-{declared} {actuated.unit}")
     limit = cfg.controller.force_limit_n or (plant.input_limit[0] if plant.input_limit else MOTOR_FORCE_LIMIT_N)
     return RigModel(plant=plant, actuated=actuated, unactuated=unactuated, travel_limit=travel,
