@@ -100,10 +100,29 @@ def cobs_encode(src, n, dst, start):
     return o
 
 
+# -- the work arrays' layouts -------------------------------------------------------------
+# Each plan is one flat array (what a compiled function takes without boxing): a header,
+# then one row per DBC signal; the names below are the slots, the only place they are
+# written down (sensor_plan / command_plan build by them, the compiled code reads by them).
+# Numba freezes module-level ints into the compiled code as constants.
+
+# SENSOR plan, int64: header, rows, then the decoded values (one per signal).
+S_ID_LO, S_ID_HI, S_DATA_BYTES, S_SIGNALS = range(4)
+S_HEADER = 4
+R_SHIFT, R_MASK, R_SIGN_BIT, R_RAW_LO, R_RAW_HI = range(5)
+S_ROW = 5
+
+# COMMAND plan, float64: the values to send first (C_SIGNALS, then one per signal, written
+# by the caller each cycle), then a header at ``1 + signals`` and the rows after it.
+C_SIGNALS = 0
+C_VALUES = 1
+H_ID_LO, H_ID_HI, H_DATA_BYTES, H_SIGNALS = range(4)
+C_HEADER = 4
+W_SHIFT, W_MASK, W_SCALE, W_OFFSET, W_LOWEST, W_HIGHEST, W_RAW_LO, W_RAW_HI = range(8)
+C_ROW = 8
+
+
 # -- SENSOR in -------------------------------------------------------------------------
-# int64 work array: [id lo, id hi, data bytes, signals, then per signal
-# (shift, mask, sign bit, raw lo, raw hi)], then the decoded values, one per signal.
-_SIG = 5
 
 
 @njit(cache=True, nogil=True)
@@ -111,16 +130,17 @@ def _sensor_signals(data, start, work):
     """The SENSOR's signals from its data bytes ``data[start:start + data bytes]`` into the
     work array's tail; the signal count, or 0 when a value is outside its signal's range."""
     v = np.uint64(0)
-    for i in range(work[2]):
+    for i in range(work[S_DATA_BYTES]):
         v |= np.uint64(data[start + i]) << np.uint64(8 * i)
-    signals = work[3]
-    out = 4 + _SIG * signals
+    signals = work[S_SIGNALS]
+    out = S_HEADER + S_ROW * signals
     for s in range(signals):
-        p = 4 + _SIG * s
-        x = np.int64((v >> np.uint64(work[p])) & np.uint64(work[p + 1]))
-        if work[p + 2] != 0 and x & work[p + 2]:
-            x -= work[p + 1] + 1
-        if x < work[p + 3] or x > work[p + 4]:
+        p = S_HEADER + S_ROW * s
+        x = np.int64((v >> np.uint64(work[p + R_SHIFT])) & np.uint64(work[p + R_MASK]))
+        sign_bit = work[p + R_SIGN_BIT]
+        if sign_bit != 0 and x & sign_bit:
+            x -= work[p + R_MASK] + 1
+        if x < work[p + R_RAW_LO] or x > work[p + R_RAW_HI]:
             return 0
         work[out + s] = x
     return signals
@@ -134,13 +154,13 @@ def sensor_from_frame(chunk, work, tmp, table):
     if n < 4 or n > tmp.size + 2 or chunk[0] != 0 or chunk[n - 1] != 0:
         return 0
     m = cobs_decode(chunk, 1, n - 1, tmp)
-    data_len = work[2]
+    data_len = work[S_DATA_BYTES]
     if m != ID_BYTES + data_len + 2:
         return 0
     body = m - 2
     if crc16(tmp, 0, body, table) != (tmp[body] << 8 | tmp[body + 1]):
         return 0
-    if tmp[0] != work[0] or tmp[1] != work[1]:
+    if tmp[0] != work[S_ID_LO] or tmp[1] != work[S_ID_HI]:
         return 0
     return _sensor_signals(tmp, ID_BYTES, work)
 
@@ -150,7 +170,7 @@ def sensor_from_payload(data, work):
     """Decode a CAN frame's data bytes as a SENSOR (the caller has matched its id): the
     values into the work array's tail, and the signal count returned; 0 for a wrong
     length or a value outside its signal's range."""
-    if len(data) != work[2]:
+    if len(data) != work[S_DATA_BYTES]:
         return 0
     return _sensor_signals(data, 0, work)
 
@@ -158,7 +178,7 @@ def sensor_from_payload(data, work):
 @njit(cache=True, nogil=True)
 def sensor_value(work, index):
     """The decoded value of SENSOR signal ``index`` (field order) after ``sensor_from_frame``."""
-    return work[4 + _SIG * work[3] + index]
+    return work[S_HEADER + S_ROW * work[S_SIGNALS] + index]
 
 
 def sensor_plan(node_id: int) -> np.ndarray | None:
@@ -179,11 +199,19 @@ def sensor_plan(node_id: int) -> np.ndarray | None:
                     spec.to_field(raw)
             except (KeyError, ValueError):
                 return None
-        rows.append((signal.start, (1 << signal.length) - 1,
-                     (1 << (signal.length - 1)) if signal.is_signed else 0, lo, hi))
+        rows.append(_slots(S_ROW, {R_SHIFT: signal.start, R_MASK: (1 << signal.length) - 1,
+                                   R_SIGN_BIT: (1 << (signal.length - 1)) if signal.is_signed else 0,
+                                   R_RAW_LO: lo, R_RAW_HI: hi}))
     arb = arbitration_id(node_id, schema.cmd_id).to_bytes(ID_BYTES, "little")
-    head = [arb[0], arb[1], schema.length, len(rows)]
+    head = _slots(S_HEADER, {S_ID_LO: arb[0], S_ID_HI: arb[1], S_DATA_BYTES: schema.length, S_SIGNALS: len(rows)})
     return np.array(head + [x for row in rows for x in row] + [0] * len(rows), dtype=np.int64)
+
+
+def _slots(size: int, values: dict[int, Any]) -> list:
+    """A header or row of ``size`` slots from {slot: value}; every slot must be given."""
+    if sorted(values) != list(range(size)):
+        raise ValueError(f"a plan row needs slots 0..{size - 1}, got {sorted(values)}")
+    return [values[i] for i in range(size)]
 
 
 class SensorFrameReader:
@@ -192,8 +220,8 @@ class SensorFrameReader:
     def __init__(self, node_id: int) -> None:
         plan = sensor_plan(node_id)
         self.available = plan is not None
-        self._work = plan if plan is not None else np.zeros(4, dtype=np.int64)
-        self._values = self._work[len(self._work) - int(self._work[3]):] if plan is not None else self._work[:0]
+        self._work = plan if plan is not None else np.zeros(S_HEADER, dtype=np.int64)
+        self._values = self._work[len(self._work) - int(self._work[S_SIGNALS]):] if plan is not None else self._work[:0]
         self._tmp = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._call = entry_point(sensor_from_frame, (types.Bytes(types.uint8, 1, "C", readonly=True), _I64, _U8, _I64))
         self._call(b"", self._work, self._tmp, CRC_TABLE)  # loaded from the cache now, not in a cycle
@@ -207,9 +235,6 @@ class SensorFrameReader:
 
 
 # -- COMMAND out ------------------------------------------------------------------------
-# float64 work array: [signals, values (one per signal), id lo, id hi, data bytes, signals, then
-# per signal (shift, mask, scale, offset, lowest, highest, raw lo, raw hi)].
-_CSIG = 8
 
 
 @njit(cache=True, nogil=True)
@@ -217,19 +242,19 @@ def command_payload(work, out, start):
     """Encode the work array's values as the COMMAND's data bytes into ``out[start:]``;
     their count, or 0 when a value is not finite or outside its signal (the library
     path raises)."""
-    signals = int(work[0])
-    head = 1 + signals
-    data_len = int(work[head + 2])
+    signals = int(work[C_SIGNALS])
+    head = C_VALUES + signals
+    data_len = int(work[head + H_DATA_BYTES])
     v = np.uint64(0)
     for s in range(signals):
-        p = head + 4 + _CSIG * s
-        value = work[1 + s]
-        if not (work[p + 4] <= value <= work[p + 5]):  # NaN fails too
+        p = head + C_HEADER + C_ROW * s
+        value = work[C_VALUES + s]
+        if not (work[p + W_LOWEST] <= value <= work[p + W_HIGHEST]):  # NaN fails too
             return 0
-        raw = np.int64(round((value - work[p + 3]) / work[p + 2]))
-        if raw < work[p + 6] or raw > work[p + 7]:
+        raw = np.int64(round((value - work[p + W_OFFSET]) / work[p + W_SCALE]))
+        if raw < work[p + W_RAW_LO] or raw > work[p + W_RAW_HI]:
             return 0
-        v |= (np.uint64(raw) & np.uint64(work[p + 1])) << np.uint64(work[p])
+        v |= (np.uint64(raw) & np.uint64(work[p + W_MASK])) << np.uint64(work[p + W_SHIFT])
     for i in range(data_len):
         out[start + i] = np.uint8((v >> np.uint64(8 * i)) & np.uint64(0xFF))
     return data_len
@@ -239,12 +264,12 @@ def command_payload(work, out, start):
 def command_frame(work, out, table, body):
     """Encode the work array's values as one whole wire frame into ``out``; its length,
     or 0 when a value is not finite or outside its signal (the library path raises)."""
-    head = 1 + int(work[0])
+    head = C_VALUES + int(work[C_SIGNALS])
     data_len = command_payload(work, body, ID_BYTES)
     if data_len == 0:
         return 0
-    body[0] = np.uint8(work[head])
-    body[1] = np.uint8(work[head + 1])
+    body[0] = np.uint8(work[head + H_ID_LO])
+    body[1] = np.uint8(work[head + H_ID_HI])
     n = ID_BYTES + data_len
     crc = crc16(body, 0, n, table)
     body[n] = np.uint8(crc >> 8)
@@ -259,16 +284,16 @@ def command_frame(work, out, table, body):
 def command_frame_of(work, cycle, force, out, table, body):
     """``command_frame`` for COMMAND(cycle, force) (``command_plan`` checks that these
     are COMMAND's fields, in this order)."""
-    work[1] = cycle
-    work[2] = force
+    work[C_VALUES] = cycle
+    work[C_VALUES + 1] = force
     return command_frame(work, out, table, body)
 
 
 @njit(cache=True, nogil=True)
 def command_payload_of(work, cycle, force, out):
     """``command_payload`` for COMMAND(cycle, force): the CAN frame's data bytes."""
-    work[1] = cycle
-    work[2] = force
+    work[C_VALUES] = cycle
+    work[C_VALUES + 1] = force
     return command_payload(work, out, 0)
 
 
@@ -285,11 +310,13 @@ def command_plan(node_id: int) -> np.ndarray:
             raise ValueError(f"COMMAND.{spec.name} is not a plain linear integer signal")
         raw_lo, raw_hi = (-(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1) if signal.is_signed \
             else (0, (1 << signal.length) - 1)
-        rows.append((signal.start, (1 << signal.length) - 1, conv.scale, conv.offset,
-                     spec.lowest, spec.highest, raw_lo, raw_hi))
+        rows.append(_slots(C_ROW, {W_SHIFT: signal.start, W_MASK: (1 << signal.length) - 1, W_SCALE: conv.scale,
+                                   W_OFFSET: conv.offset, W_LOWEST: spec.lowest, W_HIGHEST: spec.highest,
+                                   W_RAW_LO: raw_lo, W_RAW_HI: raw_hi}))
     arb = arbitration_id(node_id, schema.cmd_id).to_bytes(ID_BYTES, "little")
-    return np.array([len(rows)] + [0.0] * len(rows) + [arb[0], arb[1], schema.length, len(rows)]
-                    + [x for row in rows for x in row], dtype=np.float64)
+    head = _slots(C_HEADER, {H_ID_LO: arb[0], H_ID_HI: arb[1], H_DATA_BYTES: schema.length, H_SIGNALS: len(rows)})
+    values = [len(rows)] + [0.0] * len(rows)  # C_SIGNALS, then C_VALUES: one slot per signal
+    return np.array(values + head + [x for row in rows for x in row], dtype=np.float64)
 
 
 class CommandFrameWriter:

@@ -216,3 +216,38 @@ def test_fuzz_campaign_compiled_reader_agrees_with_the_library_decoder(chunk):
     """The campaign of 10^5 mutated serial reads: the compiled reader and the library's
     stream decoder never disagree, and neither raises anything (run by .ci/run)."""
     test_the_reader_accepts_exactly_one_intact_sensor_frame_and_declines_the_rest.hypothesis.inner_test(chunk)
+
+
+def test_the_plans_are_laid_out_by_their_named_slots():
+    """Each work array is its header, one row per DBC signal (and the SENSOR's decoded values
+    after them): the lengths and the header slots the compiled code reads agree with the DBC."""
+    from firmware_protocol import njit_frames as nf
+    from firmware_protocol.schema import SCHEMA_BY_TYPE
+
+    sensor = SCHEMA_BY_TYPE[Sensor]
+    plan = sensor_plan(NODE)
+    n = len(sensor.fields)
+    assert len(plan) == nf.S_HEADER + nf.S_ROW * n + n
+    assert (plan[nf.S_DATA_BYTES], plan[nf.S_SIGNALS]) == (sensor.length, n)
+    assert bytes([plan[nf.S_ID_LO], plan[nf.S_ID_HI]]) == arbitration_id(NODE, sensor.cmd_id).to_bytes(2, "little")
+    cart = [spec.name for spec in sensor.fields].index("cart_counts")
+    row = plan[nf.S_HEADER + nf.S_ROW * cart:][:nf.S_ROW]
+    signal = sensor.dbc.get_signal_by_name("cart_counts")
+    assert (row[nf.R_SHIFT], row[nf.R_MASK]) == (signal.start, (1 << signal.length) - 1)
+
+    command = SCHEMA_BY_TYPE[Command]
+    work = command_plan(NODE)
+    m = len(command.fields)
+    head = nf.C_VALUES + m
+    assert len(work) == head + nf.C_HEADER + nf.C_ROW * m
+    assert (work[nf.C_SIGNALS], work[head + nf.H_DATA_BYTES], work[head + nf.H_SIGNALS]) == (m, command.length, m)
+    force = command.dbc.get_signal_by_name("force")
+    row = work[head + nf.C_HEADER + nf.C_ROW * 1:][:nf.C_ROW]
+    assert row[nf.W_SCALE] == force.conversion.scale and row[nf.W_SHIFT] == force.start
+
+
+def test_a_plan_row_missing_a_slot_is_refused():
+    from firmware_protocol import njit_frames as nf
+
+    with pytest.raises(ValueError, match="slots 0..4"):
+        nf._slots(nf.S_ROW, {nf.R_SHIFT: 0, nf.R_MASK: 1})
