@@ -219,7 +219,7 @@ def test_the_generated_module_imports_the_kernel_and_the_template_must_have_its_
     broken = tmp_path / "template.py"
     broken.write_text("kernel_step = something_else\n")
     monkeypatch.setattr(cd, "_TEMPLATE", broken)
-    with pytest.raises(RuntimeError, match="exactly once"):
+    with pytest.raises(RuntimeError, match="placeholder block"):
         cd.decision_source("anything")
 
 

@@ -2,8 +2,10 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
+import pytest
 
 import plants
 from rtctl.controller.gains import Gains
@@ -91,7 +93,7 @@ def test_cached_kernel_loads_in_a_new_process_without_sympy():
 
 
 def test_the_simulation_loops_come_from_their_template_without_its_placeholders():
-    from rtctl.controller.rollout_loops import rollout_source
+    from rtctl.controller.templates import rollout_source
 
     source = rollout_source()
     assert "def batch_runs(" in source and "def simulate_zoh(" in source
@@ -100,3 +102,29 @@ def test_the_simulation_loops_come_from_their_template_without_its_placeholders(
     # the generated module's own preamble values stand, not the template's placeholders
     assert kernel.module.BUF_PSI_DET == kernel.layout.offset("psi_det") != 0
     assert kernel.module.step is not None and kernel.module.rhs is not None
+
+
+@pytest.mark.parametrize("name", ["chain_template.py", "lqr_template.py", "rollout_template.py"])
+def test_every_template_is_a_module_and_reaches_the_kernels_without_its_placeholders(name):
+    import importlib
+
+    from rtctl.controller.templates import PLACEHOLDERS, TEMPLATE_FILES, template_body
+
+    assert name in TEMPLATE_FILES
+    importlib.import_module(f"rtctl.controller.{name[:-3]}")  # valid Python: linters and readers see code
+    body = template_body(name)
+    assert PLACEHOLDERS[0] not in body and PLACEHOLDERS[1] not in body
+    kind = "lqr" if name == "lqr_template.py" else "backstepping"
+    source = Path(load_kernel(plants.get("cartpole"), kind=kind).module.__file__).read_text()
+    assert "# rtctl: placeholders" not in source
+    first_def = body[body.index("@njit"):body.index("\n", body.index("def "))]
+    assert first_def in source  # the template's own code is in the generated module
+
+
+def test_a_template_without_its_placeholder_block_is_refused(tmp_path, monkeypatch):
+    from rtctl.controller import templates
+
+    (tmp_path / "broken.py").write_text("x = 1\n")
+    monkeypatch.setattr(templates, "_HERE", tmp_path)
+    with pytest.raises(RuntimeError, match="placeholder block"):
+        templates.template_body("broken.py")

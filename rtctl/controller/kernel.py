@@ -30,8 +30,8 @@ _PREFIX = "rtctl_kernel"
 # Every file whose text decides a generated kernel's code. cycle_estimator is among them:
 # the simulation loops call its compiled fold/predict_to, and Numba does not recompile a
 # cached caller when a compiled callee in another file changes.
-_GENERATOR_FILES = ("backstepping.py", "codegen.py", "lqr.py", "layout.py", "rollout_loops.py", "rollout_template.py",
-                    "kernel.py", "cycle_estimator.py")
+_GENERATOR_FILES = ("backstepping.py", "codegen.py", "lqr.py", "layout.py", "rollout_loops.py", "templates.py",
+                    "chain_template.py", "lqr_template.py", "rollout_template.py", "kernel.py", "cycle_estimator.py")
 KINDS = ("backstepping", "lqr")
 
 

@@ -1,15 +1,12 @@
-"""The closed-loop simulation loops' source for each generated kernel module
-(:func:`rollout_source`, the template module ``rollout_template.py``, appended by
-:mod:`rtctl.controller.codegen` and :mod:`rtctl.controller.lqr`), and the constants both
-sides read: outcome codes, summary columns, estimator starts, the log's columns. The Python
-side that allocates and calls these loops is :mod:`rtctl.sim.rollout`; this module imports
-nothing of the kernel's, so the code generators can take the source from it without an
-import circle.
+"""The constants both sides of the closed-loop simulation loops read: outcome codes,
+summary columns, estimator starts, the log's columns. The loops themselves are the
+template ``rollout_template.py`` (appended to each generated kernel module by
+:mod:`rtctl.controller.templates`); the Python side that allocates and calls them is
+:mod:`rtctl.sim.rollout`. This module imports nothing of the kernel's, so the template
+and the generators take the constants from it without an import circle.
 """
 
 from __future__ import annotations
-
-from pathlib import Path
 
 from .layout import KernelLayout
 
@@ -47,18 +44,5 @@ COL_FINAL = 6        # then the final state (2n), then max |x_i| over the second
 ESTIMATOR_EXACT = 0  # the controller sees the true state
 ESTIMATOR_COLD = 1   # Kalman filter started at the first reading at rest (as the runtime restarts it at arming)
 ESTIMATOR_WARM = 2   # Kalman filter started on the true state (it has been watching the motion)
-
-_TEMPLATE = Path(__file__).with_name("rollout_template.py")
-_PLACEHOLDERS = ("# rtctl: placeholders begin", "# rtctl: placeholders end")
-
-
-def rollout_source() -> str:
-    """The loops' source for a generated kernel module: ``rollout_template.py`` without its
-    placeholder block (the kernel module's preamble defines those names)."""
-    text = _TEMPLATE.read_text()
-    begin, end = (text.find(marker) for marker in _PLACEHOLDERS)
-    if begin < 0 or end < begin:
-        raise RuntimeError(f"{_TEMPLATE.name} must hold the placeholder block {_PLACEHOLDERS}")
-    return text[:begin] + text[text.index("\n", end) + 1:]
 
 OUTCOME_NAMES = {-1: "not run", 0: "converged", 1: "not converged", 2: "psi near-singular", 3: "non-finite", 4: "state limit"}

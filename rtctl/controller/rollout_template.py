@@ -1,6 +1,6 @@
 """Template of the closed-loop simulation loops compiled inside each generated kernel module.
 
-This file is not imported to be run: :func:`rtctl.controller.rollout_loops.rollout_source`
+This file is not imported to be run: :func:`rtctl.controller.templates.rollout_source`
 appends its text, without the placeholder block below, to each generated kernel module
 (:mod:`rtctl.controller.codegen`, :mod:`rtctl.controller.lqr`). That module's preamble
 defines the sizes (``N``, ``NX``, ``N2``, ``M_IN``), the kernel buffer's and the log's

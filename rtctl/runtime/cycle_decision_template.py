@@ -1,7 +1,8 @@
 """Template of the generated decision module (see :mod:`rtctl.runtime.cycle_decision`).
 
 This file is not imported to be run: ``load_decision_module`` copies its text with the
-placeholder line below replaced by an import of one kernel's ``step``. It is a valid
+placeholder block below replaced by an import of one kernel's ``step``
+(:func:`rtctl.controller.templates.template_body`). It is a valid
 module so that linters and readers see ordinary code. The io block's slots, the
 return codes and the trip codes are the constants of :mod:`rtctl.runtime.decision_io`.
 
@@ -35,7 +36,9 @@ from rtctl.runtime.decision_io import (
 )
 from rtctl.controller.cycle_estimator import adopt_model_free, measure_counts, predict_to, record_force, xctl_offset
 
-kernel_step = None  # rtctl: replaced by the kernel's import
+# rtctl: placeholders begin (the generated module imports one kernel's step here)
+kernel_step = None
+# rtctl: placeholders end
 
 
 @njit(cache=True, nogil=True)
