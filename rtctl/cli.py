@@ -724,7 +724,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     stop_signals = None
-    if argv[:1] == ["daemon"] and argv is not None and threading_main():
+    asks_help = bool({"-h", "--help", "--help-config"} & set(argv))  # prints and exits: nothing starts
+    if argv[:1] == ["daemon"] and not asks_help and threading_main():
         # Before anything else: a SIGTERM during start-up must end it cleanly, never
         # by the default action half-way through (rtctl.runtime.daemon.StopSignals).
         from .runtime.daemon_signals import install_stop_signals

@@ -467,3 +467,11 @@ def test_help_config_describes_every_key_with_its_unit_and_modes_in_octal():
         assert info.description in line
     assert "socket_mode = 0o660" in text and "432" not in text
     assert "rate_hz = 1000.0 [Hz]" in text
+
+
+@pytest.mark.parametrize("flag", ["--help", "--help-config"])
+def test_daemon_help_prints_and_exits_without_starting_anything(flag):
+    out = subprocess.run([sys.executable, "-m", "rtctl.cli", "daemon", flag], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0 and out.stdout.strip()
+    assert "starting (pid" not in out.stderr  # no signal handlers, no start-up: it only prints
