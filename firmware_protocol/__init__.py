@@ -48,7 +48,7 @@ from .messages import (
     WatchdogAction,
     WatchdogConfig,
 )
-from .sequence import CYCLE_MODULUS, SequenceEvent, SequenceKind, SequenceTracker, cycle_delta, wire_cycle
+from .sequence import CYCLE_MODULUS, cycle_delta, wire_cycle
 from .serial_framing import (
     MAX_WIRE_FRAME,
     SerialStreamDecoder,
@@ -58,13 +58,12 @@ from .serial_framing import (
     serial_frame,
 )
 from .schema import DRIVER_MESSAGES, HOST_MESSAGES
-from .unwrap import CountUnwrapper, DriverClockUnwrapper
 
 __all__ = [
     "ALL_MESSAGE_TYPES", "CYCLE_MODULUS", "DBC_PATH", "DRIVER_MESSAGES", "HOST_MESSAGES", "MAX_NODE_ID", "MAX_WIRE_FRAME", "PROTOCOL_VERSION",
-    "ChecksumError", "Command", "Control", "ControlRequest", "CountUnwrapper", "DriverClockUnwrapper",
+    "ChecksumError", "Command", "Control", "ControlRequest",
     "DriverState", "EStop", "EstopReason", "FaultFlags", "FramingError", "Hello", "LengthError", "LimitsConfig", "Message", "Power",
-    "ProtocolError", "Sensor", "SequenceEvent", "SequenceKind", "SequenceTracker", "SerialStreamDecoder",
+    "ProtocolError", "Sensor", "SerialStreamDecoder",
     "SerialStreamStats", "SetLimits", "SetWatchdog", "SignalValueError", "Status", "Sync", "UnknownMessageError",
     "VersionMismatchError", "VersionReport", "WatchdogAction", "WatchdogConfig",
     "arbitration_id", "can_frame", "check_driver_version", "cycle_delta", "decode_can", "decode_serial_frame",

@@ -12,6 +12,9 @@ difference recovers it exactly:
 * driver clock: the 12-bit field wraps every 4.096 ms, so it is unwrapped
   relative to the *expected* elapsed time (cycles elapsed x nominal period);
   unambiguous while the real interval differs from that by less than 2.048 ms.
+
+The runtime unwraps the counts in compiled code (``rtctl.controller.cycle_estimator``);
+the plain-Python reference it is tested against is tests/protocol_reference.py.
 """
 
 from __future__ import annotations
@@ -29,57 +32,3 @@ def wrapped_delta(new: int, old: int, bits: int) -> int:
     modulus = 1 << bits
     half = modulus >> 1
     return (new - old + half) % modulus - half
-
-
-class CountUnwrapper:
-    """Accumulate wrapped encoder counts into an unbounded count.
-
-    The first sample is taken at face value (the wire field is signed, so a
-    first sample within +-32767 counts of the driver's zero is exact); every
-    later sample adds the shortest difference to the previous one.
-    """
-
-    __slots__ = ("bits", "value", "_last_raw")
-
-    def __init__(self, bits: int = CART_COUNT_BITS) -> None:
-        self.bits = bits
-        self.value: int | None = None
-        self._last_raw = 0
-
-    def update(self, raw: int) -> int:
-        """Feed the next received wire value; return the unbounded count."""
-        if self.value is None:
-            self.value = raw
-        else:
-            self.value += wrapped_delta(raw, self._last_raw, self.bits)
-        self._last_raw = raw
-        return self.value
-
-
-class DriverClockUnwrapper:
-    """Unwrap SENSOR.driver_time_us into microseconds since the first sample.
-
-    Feed samples in cycle order with the number of cycles since the previous
-    one (from the cycle counters: 1 normally, more after lost frames).
-    """
-
-    __slots__ = ("nominal_period_us", "bits", "elapsed_us", "_last_raw")
-
-    def __init__(self, nominal_period_us: float, bits: int = DRIVER_TIME_BITS) -> None:
-        if nominal_period_us <= 0:
-            raise ValueError("nominal_period_us must be positive")
-        self.nominal_period_us = nominal_period_us
-        self.bits = bits
-        self.elapsed_us: int | None = None
-        self._last_raw = 0
-
-    def update(self, raw: int, cycles_elapsed: int = 1) -> int:
-        """Feed the next received ``driver_time_us``; return microseconds since the first."""
-        if self.elapsed_us is None:
-            self.elapsed_us = 0
-        else:
-            expected = round(cycles_elapsed * self.nominal_period_us)
-            mask = (1 << self.bits) - 1
-            self.elapsed_us += expected + wrapped_delta(raw, (self._last_raw + expected) & mask, self.bits)
-        self._last_raw = raw
-        return self.elapsed_us

@@ -5,7 +5,6 @@ numpy; late, lost and stale SENSORs; unwrapping of the 16-bit counts."""
 import numpy as np
 import pytest
 
-import firmware_protocol as fp
 import plants
 from rtctl.controller.cycle_estimator import CycleEstimator, history_length, settle
 from rtctl.controller.estimate import design_kalman
@@ -194,7 +193,9 @@ def test_counts_unwrap_and_scale_like_the_python_unwrapper(kf):
     (the unwrappers carry on through it)."""
     scales, offset = (1 / 51200, -2 * np.pi / 2048), 1024
     fast = _estimator(kf, encoders=((0, scales[0], 0, 16), (1, scales[1], offset, 16)))
-    cart_u, pend_u = fp.CountUnwrapper(16), fp.CountUnwrapper(16)
+    from tests.protocol_reference import CountUnwrapper
+
+    cart_u, pend_u = CountUnwrapper(16), CountUnwrapper(16)
     rng = np.random.default_rng(7)
     true = np.cumsum(rng.integers(-9000, 9000, (600, 2)), axis=0) + [32000, -32000]  # wraps many times
     wire = (true + 32768) % 65536 - 32768

@@ -115,7 +115,7 @@ def test_a_reordered_frame_swaps_with_its_successor_even_after_a_burst():
     next one: held back before its latency, it used to overtake every frame queued ahead."""
     from types import SimpleNamespace
 
-    from firmware_protocol.sequence import SequenceTracker
+    from tests.protocol_reference import SequenceTracker
     from hil.faults import TxDecision
     from hil.server import RigServer
 

@@ -29,7 +29,6 @@ from firmware_protocol import (
     ControlRequest,
     DriverState,
     FaultFlags,
-    SequenceTracker,
     Sensor,
     Status,
     Sync,
@@ -38,6 +37,7 @@ from firmware_protocol import (
 from firmware_protocol.netns import private_netns_available
 from hil.probe import Probe, wait_ready
 from hil.truth import read_truth
+from tests.protocol_reference import SequenceTracker
 
 pytestmark = pytest.mark.realtime
 

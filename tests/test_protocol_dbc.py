@@ -192,7 +192,7 @@ def test_firmware_protocol_imports_nothing_from_the_rest_of_the_project():
 
 def test_public_api_is_exported():
     for name in ("ProtocolError", "encode_can", "decode_can", "encode_serial", "SerialStreamDecoder",
-                 "SequenceTracker", "Sensor", "Command"):
+                 "wire_cycle", "cycle_delta", "Sensor", "Command"):
         assert name in firmware_protocol.__all__
         assert hasattr(firmware_protocol, name)
 

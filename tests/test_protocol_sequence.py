@@ -8,16 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from firmware_protocol import (
-    CYCLE_MODULUS,
-    CountUnwrapper,
-    DriverClockUnwrapper,
-    SequenceKind,
-    SequenceTracker,
-    cycle_delta,
-    wire_cycle,
-)
+from firmware_protocol import CYCLE_MODULUS, cycle_delta, wire_cycle
 from firmware_protocol.unwrap import CART_COUNT_BITS, DRIVER_TIME_BITS, PEND_COUNT_BITS, wrapped_delta
+from tests.protocol_reference import CountUnwrapper, DriverClockUnwrapper, SequenceKind, SequenceTracker
 
 K = SequenceKind
 

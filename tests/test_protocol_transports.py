@@ -17,13 +17,12 @@ from firmware_protocol import (
     DriverState,
     Sensor,
     SerialStreamDecoder,
-    SequenceKind,
-    SequenceTracker,
     Sync,
     decode_can,
     encode_can,
     encode_serial,
 )
+from tests.protocol_reference import SequenceKind, SequenceTracker
 from tests.strategies import random_message
 
 RECV_TIMEOUT_S = 5.0  # generous: only bounds a hang, never asserted on
