@@ -103,6 +103,9 @@ class Plant:
     book_section: str
     input_limit: tuple[float, ...] | None = None
     book_duration_s: float = 10.0
+    # The physical limit's horizon where the default (3 s with unlimited inputs, 4 s with a
+    # limit) is too short for the plant to come to rest at all (the TORA's platform).
+    limit_horizon_s: float | None = None
     notes: str = ""
     state_units: Mapping[str, str] = field(default_factory=dict)
     # Physical limits of the rig on coordinates, |q| <= limit (e.g. the cart's rail): a run

@@ -63,11 +63,19 @@ PLANT = Plant(
     book_initial_condition={"x": 1.0, "theta": 3.141592653589793 / 3},
     book_section="4.2, A.2",
     input_limit=None,
-    book_duration_s=10.0,
+    # The platform's swing can only be damped as fast as the rotor's bounded reaction allows:
+    # with |theta| < pi/2 (where the coupling m r cos(theta), and psi, keep their sign) the
+    # proof mass moves at most r = 0.18 m against the platform, a force on the centre of mass
+    # of at most K m r / (M + m) = 3.7 N, which takes an amplitude of 1 m down by at most
+    # (2/pi) 3.7 / ((M + m) omega) = 0.08 m/s (omega = 10.2 rad/s): 12 s or more from the
+    # book's condition. 30 s is this project's span, 20 s the physical limit's horizon.
+    book_duration_s=30.0,
+    limit_horizon_s=20.0,
     state_units={"x": "m", "theta": "rad", "x_dot": "m/s", "theta_dot": "rad/s"},
     notes=(
         "Initial condition of section 4.2.2 (q1 = 1, q2 = pi/3): a 1 m platform displacement, "
         "large for a 0.18 m rotor. Horizontal plane: no gravity. The book's figures carry no "
-        "time axis in the text: 10 s is this project's span."
+        "time axis in the text: 30 s is this project's span (the swing needs 12 s or more to die "
+        "out with the rotor's bounded reaction)."
     ),
 )

@@ -1,5 +1,7 @@
 """Sequential composition: a chain of laws in one kernel, switched inside ``step``."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -8,7 +10,8 @@ from rtctl.controller.gains import ChainGains, Gains, GainsError, Stage, load_co
 from rtctl.controller.kernel import load_kernel
 from rtctl.controller.layout import STATUS_NON_FINITE, STATUS_OK
 
-OUTER = Gains(K1=((4.0,),), K2=((0.8,),), c1=3.0, c2=6.0, lam=0.0)
+# the outer law's h is bounded (hsat), the final's is not: a switch must carry both saturations
+OUTER = Gains(K1=((4.0,),), K2=((0.8,),), c1=3.0, c2=6.0, lam=0.0, hsat=(1.0,))
 FINAL = Gains(K1=((2.2,),), K2=((0.5,),), c1=3.4, c2=5.4, lam=0.2, sat=(0.5,))
 P = tuple(tuple(float(v) for v in row) for row in np.diag([1.0, 4.0, 0.25, 0.25]))
 
@@ -40,6 +43,7 @@ def test_the_stage_in_control_is_the_last_whose_region_holds_the_state():
     status, tau, active = step_at(kernel, buf, far)
     assert status == STATUS_OK and active == 0
     assert tau == pytest.approx(alone(kernel, OUTER, far), rel=1e-12)
+    assert tau != pytest.approx(alone(kernel, replace(OUTER, hsat=()), far), rel=1e-3)  # the bound matters here
     status, tau, active = step_at(kernel, buf, near, chi=[0.3])  # chi restarts at the switch
     assert status == STATUS_OK and active == 1
     assert tau == pytest.approx(alone(kernel, FINAL, near), rel=1e-12)
@@ -81,13 +85,17 @@ def test_a_chain_file_loads_as_the_runtime_loads_a_controller(tmp_path):
     kind, gains = load_controller(str(path), plant)
     assert kind == "backstepping" and isinstance(gains, ChainGains)   # the runtime's load_kernel(kind) serves it
     assert gains.stages[1].gains.sat == (0.5,) and gains.stages[1].rho == 0.01 and gains.hysteresis == 1.5
+    assert gains.stages[0].gains.hsat == (1.0,) and gains.stages[1].gains.hsat == ()
     kernel = load_kernel(plant, kind=kind)
     buf = kernel.new_buffer(gains, input_limit=(6.0,))
     buf[kernel.layout.slice("x")] = [0.0, 0.2, 0.0, 0.0]
     assert kernel.fast_step()(buf) == STATUS_OK and abs(buf[kernel.layout.slice("tau")][0]) <= 6.0
-    text = path.read_text().replace("hysteresis = 1.5", "hysteresis = 0.5")
-    path.write_text(text)
+    good = path.read_text()
+    path.write_text(good.replace("hysteresis = 1.5", "hysteresis = 0.5"))
     with pytest.raises(GainsError, match="hysteresis"):
+        load_controller(str(path), plant)
+    path.write_text(good.replace("hsat = [\n    1.0,\n]", "hsat = [\n    -1.0,\n]"))
+    with pytest.raises(GainsError, match="stage 1: hsat must be 1 finite values >= 0"):
         load_controller(str(path), plant)
 
 

@@ -31,10 +31,13 @@ def gain_sets(plant):
     # the generalised output: the actuated error saturated in z1 (widths 0.5 and 2)
     saturated = Gains(K1=other.K1, K2=other.K2, c1=2.0, c2=3.0, lam=0.5, source="test",
                       sat=tuple([2.0, 0.5][:plant.n2]))
-    return {"book": book, "other": other, "saturated": saturated}
+    # and h = K1 q1 + K2 (p1 - g p2) saturated too (bounds 0.8 and 4)
+    bounded = Gains(K1=other.K1, K2=other.K2, c1=2.0, c2=3.0, lam=0.5, source="test",
+                    sat=tuple([2.0, 0.5][:plant.n2]), hsat=tuple([1.25, 0.25][:plant.n2]))
+    return {"book": book, "other": other, "saturated": saturated, "bounded": bounded}
 
 
-CASES = [(name, which) for name in plants.NAMES for which in ("book", "other", "saturated")]
+CASES = [(name, which) for name in plants.NAMES for which in ("book", "other", "saturated", "bounded")]
 
 
 @pytest.fixture(scope="module")
@@ -114,6 +117,7 @@ def test_kernel_equals_sympy(name, which, kernels):
                 gain_values[Ksym[i, j]] = Kval[i][j]
     gain_values.update({s.c1: gains.c1, s.c2: gains.c2, s.lam: gains.lam})
     gain_values.update(dict(zip(s.sat, gains.sat_values(plant.n2))))
+    gain_values.update(dict(zip(s.hsat, gains.hsat_values(plant.n2))))
     args = list(s.q) + list(s.p) + list(s.chi) + list(s.ref)
     fixed = {**numeric, **gain_values}
     exprs = [m.xreplace(fixed) for m in (law.z1, law.z2, law.psi, law.rhs, law.input_offset, law.input_gain)]

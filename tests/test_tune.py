@@ -191,10 +191,13 @@ def test_digital_runs_are_judged_against_the_controllers_quantisation_floor():
 
 
 @pytest.mark.parametrize("name, expected_failure, phrase", [
-    ("tora", "not converged", "does not settle even in 40 s"),
+    ("tora", "not converged", "does not settle even in 120 s"),  # 4 x the TORA's 30 s span
     ("furuta", "psi near-singular", "the trajectory meets psi = 0 at t ="),
     ("acrobot", "non-finite", "the law itself diverges (in continuous time too)"),
-    ("vtol", "psi near-singular", "the trajectory meets psi = 0 at t ="),
+    # the book's VTOL zero dynamics have a pole at +89 1/s: rounding grows 1e7-fold by
+    # t = 0.19 s, so whether psi vanishes or the run blows up first is the last bit's call
+    # (it was psi = 0 at 0.191 s before the law's z1 gained its bounded h)
+    ("vtol", "non-finite", "the law itself diverges (in continuous time too)"),
 ])
 def test_every_failure_of_the_books_gains_comes_with_its_why(name, expected_failure, phrase):
     from rtctl.design.certificate import BOOK_SCALES
@@ -300,3 +303,29 @@ def test_reach_puts_the_axis_laws_in_front_only_when_the_chain_recovers_more():
 def test_reach_outside_the_region_objective_is_refused_with_why(capsys):
     assert main(["tune", "crane", "--reach", "--no-limit"]) == 2
     assert "--reach puts laws in front of a region design" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["vtol", "cartpole"])
+def test_the_book_objectives_search_has_the_bound_of_h_and_maps_it_both_ways(name):
+    """With ``output_bound`` the law's family has one more knob per actuated coordinate,
+    ``log bound_i``: its widest value is the linear h (no hsat), anything narrower is the
+    bound 1/hsat, and a design packs back to the coordinates it came from."""
+    from rtctl.design.run import TuneRequest, make_plan
+    from rtctl.design.tune import MAX_WIDTH, MIN_BOUND, LawFamily, law_start, output_bound_searched
+
+    plant = plants.get(name)
+    assert output_bound_searched(make_plan(TuneRequest(plant=name, objective="book")).objective)
+    assert not output_bound_searched(make_plan(TuneRequest(plant=name, objective="region")).objective)
+    start = law_start(plant, plant.input_limit, 1e-3)
+    plain = LawFamily(plant, start, digital=False, poles=False)
+    bounded = LawFamily(plant, start, digital=False, poles=False, output_bound=True)
+    assert [n for n in bounded.names if n not in plain.names] == [f"log bound_{i}" for i in range(plant.n2)]
+    t = bounded.start()
+    assert not bounded.gains(t).hsat                       # the start is the linear h
+    at = bounded.names.index("log bound_0")
+    t[at] = np.log(0.5)
+    g = bounded.gains(t)
+    assert g.hsat[0] == pytest.approx(2.0)                  # bound 0.5: hsat = 1/0.5
+    np.testing.assert_allclose(bounded._pack(g, 0.03), t)   # and back
+    lo, hi = bounded.bounds()[at]
+    assert (lo, hi) == pytest.approx((np.log(MIN_BOUND), np.log(MAX_WIDTH)))

@@ -4,8 +4,9 @@ For the collocated normal form ``q1'' = f(q, p) + g(q) u``, ``q2'' = u`` (n1
 unactuated, n2 actuated coordinates), gains ``K1, K2`` (n2 x n1), ``c1, c2, lambda``
 and the saturation ``b`` (n2, the generalised output of Remark 3.1):
 
-    z1    = sigma_b(q2 - r) - K1 q1 - K2 (p1 - g p2)      the book has K1 = K2 = K, b = 0
+    z1    = sigma_b(q2 - r) - s_a(h),  h = K1 q1 + K2 (p1 - g p2)   the book: K1 = K2 = K, a = b = 0
     sigma_b(e) = e / sqrt(1 + b^2 e^2)                    (linear for b = 0, bounded by 1/b)
+    s_a(h)     = h / sqrt(1 + a^2 h^2)                    (linear for a = 0, bounded by 1/a)
     z1'   = L1(q, p)                                      no u: z1 has relative degree 2
     alpha = -c1 z1 - lambda chi,   chi' = z1              the virtual control for z1'
     z2    = z1' - alpha = L1 + c1 z1 + lambda chi         so z1' = z2 - c1 z1 - lambda chi
@@ -19,7 +20,13 @@ which gives ``z2' = -z1 - c2 z2`` and ``V = (lambda chi^2 + z1^2 + z2^2) / 2`` w
 L2 = Phi = -((dh/dq) p + (dh/dp1) f), u = psi^-1 [-(1 - c1^2 + lambda) z1 - (c1 + c2) z2
 + lambda c1 chi - Phi]); the saturation lets the actuated coordinate's error pull on z1
 with a bounded weight (a cart far from its set point does not ask for the pendulum's
-whole input), and its derivative enters the law by the same differentiation.
+whole input), and its derivative enters the law by the same differentiation. The
+saturation ``a`` of h bounds what the unactuated state asks of the actuated coordinate
+(z1 = 0 puts it within 1/a of its set point): the TORA's rotor then stays inside the
+half-turn where its coupling ``m r cos(theta)`` (and psi) keeps its sign, and a large
+platform swing is damped at the rate that bounded reaction allows instead of spinning the
+rotor into psi = 0. Since ``(p1 - g p2)'`` has no u, neither saturation changes z1's
+relative degree, and where s_a saturates (s_a' -> 0) psi tends to I.
 ``D(g)`` is the time derivative of ``g`` along the flow, ``sum_k dg/dq_k p_k``.
 ``r`` is a constant set point of the actuated coordinates.
 
@@ -66,6 +73,7 @@ class LawSymbols:
     c2: sp.Symbol
     lam: sp.Symbol
     sat: sp.Matrix
+    hsat: sp.Matrix
     params: Mapping[str, sp.Symbol]
 
 
@@ -122,7 +130,9 @@ def derive_law(plant: Plant, structure: GainStructure | None = None) -> LawExpre
     sat = sp.Matrix([sp.Symbol(f"sat{i}", real=True) for i in range(n2)])
     err = q2 - ref
     sigma = sp.Matrix([err[i] / sp.sqrt(1 + sat[i] ** 2 * err[i] ** 2) for i in range(n2)])
-    z1 = sigma - K1 * q1 - K2 * (p1 - g * p2)
+    hsat = sp.Matrix([sp.Symbol(f"hsat{i}", real=True) for i in range(n2)])
+    h = K1 * q1 + K2 * (p1 - g * p2)
+    z1 = sigma - sp.Matrix([h[i] / sp.sqrt(1 + hsat[i] ** 2 * h[i] ** 2) for i in range(n2)])
     # z1 has relative degree 2: its p-dependence is through p1 - g p2, so u drops out of z1'
     L1 = z1.jacobian(q) * p + z1.jacobian(p1) * f
     alpha = -c1 * z1 - lam * chi
@@ -132,7 +142,7 @@ def derive_law(plant: Plant, structure: GainStructure | None = None) -> LawExpre
     L2 = L1.jacobian(q) * p + dL1_dp1 * f
     rhs = -(1 + lam) * z1 - c2 * z2 - c1 * L1 - L2
     return LawExpressions(
-        symbols=LawSymbols(q=q, p=p, chi=chi, ref=ref, K1=K1, K2=K2, c1=c1, c2=c2, lam=lam, sat=sat,
+        symbols=LawSymbols(q=q, p=p, chi=chi, ref=ref, K1=K1, K2=K2, c1=c1, c2=c2, lam=lam, sat=sat, hsat=hsat,
                            params=model.params),
         normal_form=nf,
         z1=z1, L1=L1, alpha=alpha, z2=z2, psi=psi, L2=L2, rhs=rhs,

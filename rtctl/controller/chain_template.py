@@ -23,8 +23,8 @@ from rtctl.controller.layout import STATUS_NON_FINITE
 # rtctl: placeholders begin (the generated kernel module defines these)
 NX = N2 = 1
 BUF_X = BUF_CHI = BUF_REF = 0
-STAGE0 = STAGE_SIZE = O_STAGES = O_ACTIVE = O_HYST = O_GAINS = N_GAINS = O_SAT = O_PSI_MIN = 0
-S_GAINS = S_SAT = S_PSI_MIN = S_RHO = S_P = 0
+STAGE0 = STAGE_SIZE = O_STAGES = O_ACTIVE = O_HYST = O_GAINS = N_GAINS = O_SAT = O_HSAT = O_PSI_MIN = 0
+S_GAINS = S_SAT = S_HSAT = S_PSI_MIN = S_RHO = S_P = 0
 ACTUATED_REF = None
 _law = _zero_outputs = _finite = None
 # rtctl: placeholders end
@@ -70,6 +70,7 @@ def _select_stage(buf):
             buf[O_GAINS + i] = buf[base + S_GAINS + i]
         for i in range(N2):
             buf[O_SAT + i] = buf[base + S_SAT + i]
+            buf[O_HSAT + i] = buf[base + S_HSAT + i]
             buf[BUF_CHI + i] = 0.0
         pm = buf[base + S_PSI_MIN]
         if pm > 0.0:

@@ -70,6 +70,7 @@ def kernel_source(plant: Plant, law: LawExpressions, params: list[float]) -> str
         names[sym] = f"buf[{L.offset(key)}]"
     for i in range(n2):
         names[s.sat[i]] = f"buf[{L.offset('sat') + i}]"
+        names[s.hsat[i]] = f"buf[{L.offset('hsat') + i}]"
 
     targets: list[tuple[str, sp.Expr]] = []
     targets += [(f"z1_{i}", law.z1[i]) for i in range(n2)]
@@ -151,9 +152,10 @@ def kernel_source(plant: Plant, law: LawExpressions, params: list[float]) -> str
 def chain_offsets(L: KernelLayout) -> dict[str, int]:
     """The offsets ``chain_template.py`` reads: the chain's blocks in the buffer (``O_*``),
     one stage's block (``STAGE0``, ``STAGE_SIZE``) and the slots inside it (``S_*``)."""
-    stage = {name: L.stage_offset(0, name) - L.offset("stage_blocks") for name in ("K1", "sat", "psi_min", "rho", "P")}
+    stage = {name: L.stage_offset(0, name) - L.offset("stage_blocks")
+             for name in ("K1", "sat", "hsat", "psi_min", "rho", "P")}
     return {"STAGE0": L.offset("stage_blocks"), "STAGE_SIZE": L.stage_size, "O_STAGES": L.offset("stages"),
             "O_ACTIVE": L.offset("active"), "O_HYST": L.offset("hysteresis"), "O_GAINS": L.offset("K1"),
-            "N_GAINS": 2 * L.n2 * L.n1 + 3, "O_SAT": L.offset("sat"), "O_PSI_MIN": L.offset("psi_min"),
-            "S_GAINS": stage["K1"], "S_SAT": stage["sat"], "S_PSI_MIN": stage["psi_min"], "S_RHO": stage["rho"],
-            "S_P": stage["P"]}
+            "N_GAINS": 2 * L.n2 * L.n1 + 3, "O_SAT": L.offset("sat"), "O_HSAT": L.offset("hsat"),
+            "O_PSI_MIN": L.offset("psi_min"), "S_GAINS": stage["K1"], "S_SAT": stage["sat"],
+            "S_HSAT": stage["hsat"], "S_PSI_MIN": stage["psi_min"], "S_RHO": stage["rho"], "S_P": stage["P"]}

@@ -15,6 +15,8 @@ A controller file (written by ``rtctl tune``, or by hand)::
     c2 = 10.0
     lambda = 0.001
     sat = [0.0]             # optional: 1/width of the saturation of q2 - r in z1 (0: linear)
+    hsat = [0.0]            # optional: 1/bound of the saturation of h = K1 q1 + K2 (p1 - g p2) in
+                            # z1 (0: linear): the actuated coordinate is asked at most 1/hsat
 
     [[stage]]               # for kind = "chain": two or more, the last holds the equilibrium;
     K1 = [[...]]            # each as [gains] plus its certified region V = e^T P e <= rho
@@ -65,10 +67,14 @@ class Gains:
     lam: float
     source: str = ""
     sat: tuple[float, ...] = ()   # 1/width of sigma(q2 - r) per actuated coordinate; () = all 0
+    hsat: tuple[float, ...] = ()  # 1/bound of s(h), h = K1 q1 + K2 (p1 - g p2), per actuated coordinate
     accel_noise: float | None = None  # the Kalman filter's acceleration noise the design assumed
 
     def sat_values(self, n2: int) -> tuple[float, ...]:
         return tuple(self.sat) if self.sat else (0.0,) * n2
+
+    def hsat_values(self, n2: int) -> tuple[float, ...]:
+        return tuple(self.hsat) if self.hsat else (0.0,) * n2
 
     @staticmethod
     def book(plant: Plant) -> "Gains":
@@ -86,8 +92,9 @@ class Gains:
         for key, v in (("c1", self.c1), ("c2", self.c2), ("lambda", self.lam)):
             if not math.isfinite(v):
                 raise GainsError(f"{key} must be finite, got {v!r}")
-        if self.sat and (len(self.sat) != plant.n2 or not all(math.isfinite(v) and v >= 0 for v in self.sat)):
-            raise GainsError(f"sat must be {plant.n2} finite values >= 0")
+        for key, values in (("sat", self.sat), ("hsat", self.hsat)):
+            if values and (len(values) != plant.n2 or not all(math.isfinite(v) and v >= 0 for v in values)):
+                raise GainsError(f"{key} must be {plant.n2} finite values >= 0")
         return self
 
     def write_into(self, layout: KernelLayout, buf: np.ndarray) -> None:
@@ -97,6 +104,7 @@ class Gains:
         buf[layout.offset("c2")] = self.c2
         buf[layout.offset("lam")] = self.lam
         buf[layout.slice("sat")] = self.sat_values(layout.n2)
+        buf[layout.slice("hsat")] = self.hsat_values(layout.n2)
         buf[layout.offset("stages")] = 0.0
 
     def as_dict(self) -> dict[str, Any]:
@@ -104,6 +112,8 @@ class Gains:
              "c1": self.c1, "c2": self.c2, "lambda": self.lam, "source": self.source}
         if any(self.sat):
             d["sat"] = list(self.sat)
+        if any(self.hsat):
+            d["hsat"] = list(self.hsat)
         return d
 
 
@@ -163,6 +173,7 @@ class ChainGains:
             buf[o(i, "K2"):o(i, "K2") + k] = np.asarray(g.K2, dtype=np.float64).ravel()
             buf[o(i, "c1")], buf[o(i, "c2")], buf[o(i, "lam")] = g.c1, g.c2, g.lam
             buf[o(i, "sat"):o(i, "sat") + layout.n2] = g.sat_values(layout.n2)
+            buf[o(i, "hsat"):o(i, "hsat") + layout.n2] = g.hsat_values(layout.n2)
             buf[o(i, "psi_min")] = st.psi_min
             buf[o(i, "rho")] = np.inf if i == 0 else st.rho
             buf[o(i, "P"):o(i, "P") + 4 * layout.n ** 2] = np.asarray(st.P, dtype=np.float64).ravel()
@@ -239,16 +250,20 @@ def gains_from_mapping(table: Mapping[str, Any], plant: Plant, source: str = "")
             scalars[key] = float(table[key])
         except (TypeError, ValueError):
             raise GainsError(f"gains.{key} must be a number, got {table[key]!r}") from None
-    sat: tuple[float, ...] = ()
-    if "sat" in table:
-        value = table["sat"]
-        value = [value] if isinstance(value, (int, float)) else value
-        try:
-            sat = tuple(float(v) for v in value)
-        except (TypeError, ValueError):
-            raise GainsError(f"gains.sat must be a list of numbers, got {table['sat']!r}") from None
     return Gains(K1=K1, K2=K2, c1=scalars["c1"], c2=scalars["c2"], lam=scalars["lambda"], source=source,
-                 sat=sat).check(plant)
+                 sat=_vector(table, "sat"), hsat=_vector(table, "hsat")).check(plant)
+
+
+def _vector(table: Mapping[str, Any], key: str) -> tuple[float, ...]:
+    """An optional per-actuated-coordinate list (a single number for one); () when absent."""
+    if key not in table:
+        return ()
+    value = table[key]
+    value = [value] if isinstance(value, (int, float)) else value
+    try:
+        return tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        raise GainsError(f"gains.{key} must be a list of numbers, got {table[key]!r}") from None
 
 
 def chain_from_mapping(data: Mapping[str, Any], plant: Plant, source: str = "") -> ChainGains:
@@ -364,8 +379,9 @@ def jsonable(value: Any) -> Any:
 def _gains_table(g: Gains) -> dict[str, Any]:
     d = g.as_dict()
     table = {"K1": d["K1"], "K2": d["K2"], "c1": d["c1"], "c2": d["c2"], "lambda": d["lambda"]}
-    if "sat" in d:
-        table["sat"] = d["sat"]
+    for key in ("sat", "hsat"):
+        if key in d:
+            table[key] = d[key]
     return table
 
 

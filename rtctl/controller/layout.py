@@ -23,12 +23,13 @@ Outputs (written by the kernel):
     saturated 1   1.0 when any input was clamped (chi then is not advanced: anti-windup)
 Block backstepping kernels append (the generalised output and the chain):
     sat      n2   1/width of the saturation of each actuated error in z1:
-                  z1 = sigma(q2 - r) - K1 q1 - K2 (p1 - g p2), sigma(e) = e / sqrt(1 + (sat e)^2)
+                  z1 = sigma(q2 - r) - s(h), h = K1 q1 + K2 (p1 - g p2), sigma(e) = e / sqrt(1 + (sat e)^2)
                   (0: the book's linear z1)
+    hsat     n2   1/bound of the saturation of h in z1: s(h) = h / sqrt(1 + (hsat h)^2) (0: s(h) = h)
     stages   1    number of stages of a chain (0: one law, the gains above)
     active   1    the stage in control (written by the kernel; -1 before the first step)
     hysteresis 1  a stage keeps control while V <= hysteresis * rho (>= 1)
-    then MAX_STAGES blocks of STAGE_SIZE: the stage's K1, K2, c1, c2, lam, sat, psi_min
+    then MAX_STAGES blocks of STAGE_SIZE: the stage's K1, K2, c1, c2, lam, sat, hsat, psi_min
     (0: the buffer's), rho (its region V(x - x_ref) <= rho; inf: everywhere) and P
     (2n x 2n, row-major, V(e) = e^T P e)
 LQR kernels append instead:
@@ -92,16 +93,16 @@ class KernelLayout(PackedBlocks):
 
     @property
     def stage_size(self) -> int:
-        """Floats of one stage block of a chain: K1, K2, c1, c2, lam, sat, psi_min, rho, P."""
+        """Floats of one stage block of a chain: K1, K2, c1, c2, lam, sat, hsat, psi_min, rho, P."""
         n, n1, n2 = self.n, self.n1, self.n2
-        return 2 * n2 * n1 + 3 + n2 + 2 + 4 * n * n
+        return 2 * n2 * n1 + 3 + 2 * n2 + 2 + 4 * n * n
 
     def stage_offset(self, stage: int, name: str) -> int:
         """Offset of ``name`` inside stage block ``stage`` of a chain."""
         n, n1, n2 = self.n, self.n1, self.n2
         at = self.offset("stage_blocks") + stage * self.stage_size
         for field, size in (("K1", n2 * n1), ("K2", n2 * n1), ("c1", 1), ("c2", 1), ("lam", 1), ("sat", n2),
-                            ("psi_min", 1), ("rho", 1), ("P", 4 * n * n)):
+                            ("hsat", n2), ("psi_min", 1), ("rho", 1), ("P", 4 * n * n)):
             if field == name:
                 return at
             at += size
@@ -113,7 +114,7 @@ class KernelLayout(PackedBlocks):
         if self.lqr:
             extra = [("K_lqr", m * 2 * n)]
         else:
-            extra = [("sat", n2), ("stages", 1), ("active", 1), ("hysteresis", 1),
+            extra = [("sat", n2), ("hsat", n2), ("stages", 1), ("active", 1), ("hysteresis", 1),
                      ("stage_blocks", MAX_STAGES * self.stage_size)]
         return tuple([
             ("x", 2 * n), ("chi", n2), ("ref", n2), ("dt", 1),

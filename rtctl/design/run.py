@@ -113,7 +113,10 @@ def make_plan(request: TuneRequest) -> Plan:
                 bound[i] = window
         exact, digital = replace(exact, state_bound=bound), replace(digital, state_bound=bound)
     scored = digital if scen == "digital" else exact
-    search_sc = replace(scored, duration_s=min(scored.duration_s, 6.0 if kind == "region" else 10.0))
+    # the search's runs are shorter than the certificate's; the book's condition's are never
+    # shorter than the plant's own span (the TORA needs 30 s)
+    search_s = {"region": 6.0, "book": max(10.0, plant.book_duration_s)}.get(kind, 10.0)
+    search_sc = replace(scored, duration_s=min(scored.duration_s, search_s))
     base = _default_constraints(plant, kind)
     over = {k: v for k, v in (("settle_s", request.max_settle_s), ("rms_input", request.max_rms_input),
                               ("slowest_pole", request.max_slowest_pole), ("final_offset", request.max_offset),
@@ -160,6 +163,9 @@ def _is_odd(plant: Plant) -> bool:
 
 
 # -- the limit ------------------------------------------------------------------------------
+MAX_LIMIT_INTERVALS = 400  # a long horizon (the TORA's 20 s) gets coarser intervals, not a larger program
+
+
 def compute_limit(plan: Plan, progress: Progress | None = None) -> tuple[Any, dict | None]:
     """The physical limit on the plan's grid and along the first unactuated axis (and the
     book's direction), cached on disk: (LimitGrid or None, summary)."""
@@ -175,10 +181,12 @@ def compute_limit(plan: Plan, progress: Progress | None = None) -> tuple[Any, di
     dropped = any(name in plant.state_limits and not plan.state_bound[i] < 1e3 for i, name in enumerate(plant.q_names))
     # without the rail the cart may take its time (0.434 rad at 4 s, 0.457 at 6 s, 0.461 at 10 s)
     horizon = 8.0 if dropped else (4.0 if plan.input_limit else 3.0)
+    horizon = max(horizon, plant.limit_horizon_s or 0.0)
     per_second = 20 if plan.input_limit else 60  # unlimited inputs make fast plans
+    intervals = min(int(per_second * horizon), MAX_LIMIT_INTERVALS)
     try:
         problem = plant_problem(plant, input_limit=plan.input_limit, state_bound=bound, horizon_s=horizon,
-                                intervals=int(per_second * horizon))
+                                intervals=intervals)
     except ValueError as exc:  # no LQR to hold the end: not controllable
         return None, {"error": str(exc)}
     summary: dict[str, Any] = {"method": problem.describe()}
@@ -360,7 +368,7 @@ def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: Tun
     from ..controller.layout import MAX_STAGES
     from .chain import certify_level, chain_of, region_matrix
     from ..controller.lqr import default_state_scales
-    from .tune import ChainFamily, LawFamily, search
+    from .tune import ChainFamily, LawFamily, output_bound_searched, search
 
     plant = plan.plant
     kernel = load_kernel(plant)
@@ -387,7 +395,8 @@ def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: Tun
             break
         stages[0] = (head, cert.rho, P)
         later = chain_of(kernel, stages)
-        family = ChainFamily(LawFamily(plant, head, digital=False, poles=False, zero_dynamics_margin=-1.0),
+        family = ChainFamily(LawFamily(plant, head, digital=False, poles=False, zero_dynamics_margin=-1.0,
+                                       output_bound=output_bound_searched(plan.objective)),
                              later, kernel, accel_noise=first.accel_noise)
         r = search(kernel, family, config, progress, phase=f"search (chain, stage {count})")
         history.append({"stages": count, "score": r.score, "region_rho": cert.rho, "seconds": round(r.seconds, 2)})
@@ -511,7 +520,7 @@ def format_certificate(cert: dict[str, Any]) -> str:
     if cert["controller"] == "lqr":
         lines.append(f"gains            K = {[[round(v, 4) for v in r] for r in g['K']]}")
     else:
-        sat = f"  sat = {g['sat']}" if g.get("sat") else ""
+        sat = "".join(f"  {key} = {[round(v, 4) for v in g[key]]}" for key in ("sat", "hsat") if g.get(key))
         lines.append(f"gains            K1 = {[[round(v, 4) for v in r] for r in g['K1']]}  "
                      f"K2 = {[[round(v, 4) for v in r] for r in g['K2']]}  c1 = {g['c1']:.4g}  c2 = {g['c2']:.4g}  "
                      f"lambda = {g['lambda']:.4g}{sat}")

@@ -159,15 +159,17 @@ class LawFamily(Family):
     law's linearised closed loop, the way the LQR peer's runs on its weights: the zero
     dynamics' characteristic polynomial s^2 + a1 s + a0 (log a0, log a1: always stable),
     solved for (K1, K2) by least squares from the start's gains, then c1, c2, lambda
-    (the (chi, z1, z2) poles), the saturation's width and the filter's noise. Otherwise it
-    runs on the entries of K1, K2 directly."""
+    (the (chi, z1, z2) poles), the saturation's width, with ``output_bound`` the bound of
+    the saturated h (what the unactuated state may ask of the actuated coordinate) and the
+    filter's noise. Otherwise it runs on the entries of K1, K2 directly."""
 
     kind = "backstepping"
 
     def __init__(self, plant: Plant, start: Gains, *, digital: bool, saturation: bool = True,
                  accel0: float = 0.03, zero_dynamics_margin: float = ZERO_DYNAMICS_MARGIN,
-                 poles: bool | None = None) -> None:
+                 poles: bool | None = None, output_bound: bool = False) -> None:
         self.plant, self.digital, self.saturation = plant, digital, saturation
+        self.output_bound = output_bound
         self.margin = zero_dynamics_margin
         self.k = plant.n2 * plant.n1
         self.poles = (plant.n1 == 1 and plant.n2 == 1) if poles is None else poles
@@ -175,10 +177,42 @@ class LawFamily(Family):
         self._accel0 = accel0
         shape = ["log a0", "log a1"] if self.poles else \
             [f"K1_{i}" for i in range(self.k)] + [f"K2_{i}" for i in range(self.k)]
-        self.names = (shape + ["log c1", "log c2", "log lambda"]
-                      + ([f"log width_{i}" for i in range(plant.n2)] if saturation else [])
-                      + (["log accel_noise"] if digital else []))
+        self.names = shape + ["log c1", "log c2", "log lambda"] + self._knob_names()
         self._solved: dict[tuple, np.ndarray | None] = {}
+
+    def _knob_names(self) -> list[str]:
+        """The saturations' and the filter's coordinates, after the loop's own."""
+        n2 = self.plant.n2
+        return ([f"log width_{i}" for i in range(n2)] if self.saturation else []) \
+            + ([f"log bound_{i}" for i in range(n2)] if self.output_bound else []) \
+            + (["log accel_noise"] if self.digital else [])
+
+    def _knob_bounds(self) -> list[tuple[float, float]]:
+        n2 = self.plant.n2
+        return ([(math.log(MIN_WIDTH), math.log(MAX_WIDTH))] * n2 if self.saturation else []) \
+            + ([(math.log(MIN_BOUND), math.log(MAX_WIDTH))] * n2 if self.output_bound else []) \
+            + ([LOG_ACCEL] if self.digital else [])
+
+    def _knobs_of(self, g: Gains | None, accel: float) -> list[float]:
+        """The knob coordinates of ``g`` (None: linear, no saturation) and the filter's noise."""
+        n2 = self.plant.n2
+        t: list[float] = []
+        if self.saturation:
+            t += _log_widths(g.sat_values(n2) if g is not None else (0.0,) * n2)
+        if self.output_bound:
+            t += _log_widths(g.hsat_values(n2) if g is not None else (0.0,) * n2)
+        if self.digital:
+            t.append(math.log(accel))
+        return t
+
+    def _saturations(self, knobs: np.ndarray) -> dict[str, tuple[float, ...]]:
+        """``sat`` and ``hsat`` of Gains from the knob coordinates (after the loop's own)."""
+        n2, at, out = self.plant.n2, 0, {}
+        for key, on in (("sat", self.saturation), ("hsat", self.output_bound)):
+            if on:
+                out[key] = _inverse_widths(knobs[at:at + n2])
+                at += n2
+        return out
 
     @property
     def _nshape(self) -> int:
@@ -193,12 +227,8 @@ class LawFamily(Family):
 
     def _pack(self, g: Gains, accel: float) -> np.ndarray:
         parts = [self._shape_of(g),
-                 np.log([max(g.c1, 1e-6), max(g.c2, 1e-6), max(g.lam, LAMBDA_OFF / math.e)])]
-        if self.saturation:
-            sat = np.array(g.sat_values(self.plant.n2))
-            parts.append(np.log(np.where(sat > 1.0 / MAX_WIDTH, 1.0 / np.maximum(sat, 1e-12), MAX_WIDTH)))
-        if self.digital:
-            parts.append([math.log(accel)])
+                 np.log([max(g.c1, 1e-6), max(g.c2, 1e-6), max(g.lam, LAMBDA_OFF / math.e)]),
+                 self._knobs_of(g, accel)]
         return np.concatenate(parts)
 
     def bounds(self) -> list[tuple[float, float]]:
@@ -209,11 +239,7 @@ class LawFamily(Family):
             spread = np.maximum(2.0 * np.abs(t0[: 2 * self.k]), 2.0)
             b = [(t - s, t + s) for t, s in zip(t0[: 2 * self.k], spread)]
         b += [(math.log(0.3), math.log(60.0))] * 2 + [(math.log(LAMBDA_OFF) - 1.0, math.log(30.0))]
-        if self.saturation:
-            b += [(math.log(MIN_WIDTH), math.log(MAX_WIDTH))] * self.plant.n2
-        if self.digital:
-            b.append(LOG_ACCEL)
-        return b
+        return b + self._knob_bounds()
 
     def start(self) -> np.ndarray:
         t0 = self._pack(self._start, self._accel0)
@@ -242,7 +268,7 @@ class LawFamily(Family):
         return None if x is None else (x[:1].reshape(1, 1), x[1:].reshape(1, 1))
 
     def gains(self, theta: np.ndarray) -> Gains | None:
-        p, s = self.plant, self._nshape
+        s = self._nshape
         K = self._gains_K(theta[:s])
         if K is None:
             return None
@@ -250,18 +276,12 @@ class LawFamily(Family):
         c1, c2, lam = np.exp(theta[s:s + 3])
         if lam < LAMBDA_OFF:
             lam = 0.0  # no integral action: chi leaves the law
-        sat: tuple[float, ...] = ()
-        if self.saturation:
-            widths = np.exp(theta[s + 3:s + 3 + p.n2])
-            sat = tuple(0.0 if w >= MAX_WIDTH * 0.999 else float(1.0 / w) for w in widths)
-            if not any(sat):
-                sat = ()
 
         def rows(M: np.ndarray) -> tuple[tuple[float, ...], ...]:
             return tuple(tuple(float(v) for v in row) for row in M)
 
         return Gains(K1=rows(K1), K2=rows(K2), c1=float(c1), c2=float(c2), lam=float(lam), source="rtctl tune",
-                     sat=sat)
+                     **self._saturations(theta[s + 3:]))
 
     def candidate(self, theta: np.ndarray) -> Candidate:
         g = self.gains(theta)
@@ -284,47 +304,33 @@ class WeightedLawFamily(LawFamily):
     from Bryson's weights, as the peer's does. One unactuated and one actuated coordinate."""
 
     def __init__(self, plant: Plant, input_limit: tuple[float, ...] | None, dt: float, start: Gains, *,
-                 digital: bool, saturation: bool = True, accel0: float = 0.03) -> None:
-        super().__init__(plant, start, digital=digital, saturation=saturation, accel0=accel0, poles=True)
+                 digital: bool, saturation: bool = True, accel0: float = 0.03, output_bound: bool = False) -> None:
+        super().__init__(plant, start, digital=digital, saturation=saturation, accel0=accel0, poles=True,
+                         output_bound=output_bound)
         from ..controller.lqr import default_state_scales
 
         self.input_limit, self.dt = input_limit, dt
         self.scales = default_state_scales(plant)
         self._lin = linearise(plant)
         n = plant.n
-        self.names = ([f"log q_{s}" for s in plant.state_names] + ["log p3 (chi's pole)"]
-                      + ([f"log width_{i}" for i in range(plant.n2)] if saturation else [])
-                      + (["log accel_noise"] if digital else []))
+        self.names = [f"log q_{s}" for s in plant.state_names] + ["log p3 (chi's pole)"] + self._knob_names()
         self._nq = 2 * n
 
     def bounds(self) -> list[tuple[float, float]]:
         b = [(math.log(1e-4), math.log(1e4))] * self._nq + [(math.log(LAMBDA_OFF) - 1.0, math.log(30.0))]
-        if self.saturation:
-            b += [(math.log(MIN_WIDTH), math.log(MAX_WIDTH))] * self.plant.n2
-        if self.digital:
-            b.append(LOG_ACCEL)
-        return b
+        return b + self._knob_bounds()
 
     def start(self) -> np.ndarray:
         poles = np.linalg.eigvals(self._lin.A - self._lin.B @ np.asarray(
             lqr_from_weights(self.plant, 1.0 / self.scales ** 2, input_limit=self.input_limit, dt=self.dt).K))
         p3 = LAMBDA_OFF / math.e if _split_poles(poles) is not None else float(np.min(np.abs(poles)))
-        t = [0.0] * self._nq + [math.log(p3)]
-        if self.saturation:
-            t += [math.log(MAX_WIDTH)] * self.plant.n2
-        if self.digital:
-            t.append(math.log(self._accel0))
-        return np.array(t)
+        return np.array([0.0] * self._nq + [math.log(p3)] + self._knobs_of(None, self._accel0))
 
     def from_peer(self, peer_theta: np.ndarray) -> np.ndarray:
         """The point of this family with the LQR peer's weights (and filter), no integral
         action and no saturation: the peer's linear closed loop (LqrFamily's coordinates)."""
-        t = list(peer_theta[:self._nq]) + [math.log(LAMBDA_OFF / math.e)]
-        if self.saturation:
-            t += [math.log(MAX_WIDTH)] * self.plant.n2
-        if self.digital:
-            t.append(float(peer_theta[-1]))
-        return np.array(t)
+        accel = math.exp(float(peer_theta[-1])) if self.digital else self._accel0
+        return np.array(list(peer_theta[:self._nq]) + [math.log(LAMBDA_OFF / math.e)] + self._knobs_of(None, accel))
 
     def gains(self, theta: np.ndarray) -> Gains | None:
         p = self.plant
@@ -344,15 +350,9 @@ class WeightedLawFamily(LawFamily):
         K = self._gains_K(shape)
         if K is None:
             return None
-        sat: tuple[float, ...] = ()
-        if self.saturation:
-            widths = np.exp(theta[s + 1:s + 1 + p.n2])
-            sat = tuple(0.0 if w >= MAX_WIDTH * 0.999 else float(1.0 / w) for w in widths)
-            if not any(sat):
-                sat = ()
         K1, K2 = K
         return Gains(K1=((float(K1[0, 0]),),), K2=((float(K2[0, 0]),),), c1=float(c1), c2=float(c2), lam=lam,
-                     source="rtctl tune", sat=sat)
+                     source="rtctl tune", **self._saturations(theta[s + 1:]))
 
 
 def _error_gains(err: np.ndarray, p3: float | None) -> tuple[float, float, float] | None:
@@ -438,6 +438,18 @@ class ChainFamily(Family):
 
 LAMBDA_OFF = 1e-3  # below this the search's lambda is 0 (no integral action)
 MIN_WIDTH, MAX_WIDTH = 0.02, 20.0  # the saturation's width (units of the actuated coordinate); MAX: linear
+MIN_BOUND = 0.1  # the smallest bound of the saturated h searched (same units; MAX_WIDTH: linear)
+
+
+def _log_widths(inverse: tuple[float, ...]) -> list[float]:
+    """Search coordinates of saturations given as 1/width (0: linear, the widest searched)."""
+    return [math.log(1.0 / v) if v > 1.0 / MAX_WIDTH else math.log(MAX_WIDTH) for v in inverse]
+
+
+def _inverse_widths(log_widths: np.ndarray) -> tuple[float, ...]:
+    """1/width of each saturation (0 at the widest: linear); () when all are linear."""
+    inv = tuple(0.0 if w >= MAX_WIDTH * 0.999 else float(1.0 / w) for w in np.exp(log_widths))
+    return inv if any(inv) else ()
 
 
 class LqrFamily(Family):
@@ -832,13 +844,23 @@ def tune(plant: Plant, config: TuneConfig, progress: Progress | None = None, *, 
     sc = config.objective.scenario
     start = start or law_start(plant, config.input_limit, 1.0 / sc.rate_hz, seed=config.seed)
     digital = sc.estimator is not None
+    bound = output_bound_searched(config.objective)
     if plant.n1 == 1 and plant.n2 == 1:
         weighted = WeightedLawFamily(plant, config.input_limit, 1.0 / sc.rate_hz, start, digital=digital,
-                                     saturation=saturation, accel0=accel0)
+                                     saturation=saturation, accel0=accel0, output_bound=bound)
         seeds = () if peer is None or peer.theta is None else (weighted.from_peer(peer.theta),)
         return search(kernel, weighted, config, progress, phase=phase, seeds=seeds)
-    family = LawFamily(plant, start, digital=digital, saturation=saturation, accel0=accel0)
+    family = LawFamily(plant, start, digital=digital, saturation=saturation, accel0=accel0, output_bound=bound)
     return search(kernel, family, config, progress, phase=phase)
+
+
+def output_bound_searched(objective: Objective) -> bool:
+    """Whether the law's search has the bound of the saturated h among its knobs: for the
+    book's initial conditions, far from the equilibrium, where an unbounded h asks the
+    actuated coordinates for more than the coupling allows (the VTOL from a 2 rad roll: with
+    h linear psi vanishes on the way, bounded it converges). The rig's region objectives
+    keep the searches (and the shipped files they made) as they were."""
+    return objective.kind == "book"
 
 
 def tune_lqr(plant: Plant, config: TuneConfig, progress: Progress | None = None, accel0: float = 0.03) -> TuneResult:
