@@ -11,6 +11,7 @@ plants/tora.py). The shipped VTOL law converges from its book condition only wit
 (The shipped TORA law does not need the bound: given its 30 s, the search found a linear h
 whose psi does not vanish on the way.)"""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -47,8 +48,6 @@ def test_linear_h_drives_the_rotor_into_psi_zero_from_the_books_condition(tora):
 
 @pytest.mark.parametrize("bound", [1.0, 1.4])
 def test_bounded_h_keeps_the_rotor_within_its_bound_and_converges(tora, bound):
-    import dataclasses
-
     r = run(tora, dataclasses.replace(LINEAR, hsat=(1.0 / bound,)))
     assert np.all(r.status == STATUS_OK)
     x = r.states
@@ -79,8 +78,6 @@ def test_the_shipped_tora_law_converges_from_the_books_condition_within_its_span
 
 
 def test_the_shipped_vtol_law_converges_from_the_books_condition_because_its_h_is_bounded():
-    import dataclasses
-
     plant = plants.get("vtol")
     kernel = load_kernel(plant)
     _, gains = load_controller("tuned", plant)

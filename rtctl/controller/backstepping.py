@@ -22,10 +22,10 @@ L2 = Phi = -((dh/dq) p + (dh/dp1) f), u = psi^-1 [-(1 - c1^2 + lambda) z1 - (c1 
 with a bounded weight (a cart far from its set point does not ask for the pendulum's
 whole input), and its derivative enters the law by the same differentiation. The
 saturation ``a`` of h bounds what the unactuated state asks of the actuated coordinate
-(z1 = 0 puts it within 1/a of its set point): the TORA's rotor then stays inside the
-half-turn where its coupling ``m r cos(theta)`` (and psi) keeps its sign, and a large
-platform swing is damped at the rate that bounded reaction allows instead of spinning the
-rotor into psi = 0. Since ``(p1 - g p2)'`` has no u, neither saturation changes z1's
+(z1 = 0 puts it within 1/a of its set point): from the VTOL's 2 rad roll the position is
+then not asked to follow the roll into psi = 0, and the TORA's rotor stays inside the
+half-turn where its coupling ``m r cos(theta)`` (and psi) keeps its sign
+(tests/test_output_bound.py). Since ``(p1 - g p2)'`` has no u, neither saturation changes z1's
 relative degree, and where s_a saturates (s_a' -> 0) psi tends to I.
 ``D(g)`` is the time derivative of ``g`` along the flow, ``sum_k dg/dq_k p_k``.
 ``r`` is a constant set point of the actuated coordinates.
