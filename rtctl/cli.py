@@ -43,6 +43,14 @@ class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
+def user_message(exc: Exception) -> str:
+    """The one-line text of a bad-input error: a KeyError's own message, without the quotes
+    its str() adds (every other error as it is, so a message ending in a quote keeps it)."""
+    if isinstance(exc, KeyError) and len(exc.args) == 1 and isinstance(exc.args[0], str):
+        return exc.args[0]
+    return str(exc)
+
+
 class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Every sub-command's ``--help``: the defaults shown, unless the help already says its
     default or there is none to show (None, a flag's False)."""
@@ -147,7 +155,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
         plant_params = parse_assignments(args.plant_param or "", "--plant-param")
         plants.get(args.plant).param_vector(plant_params)  # names and values, before any work
     except (KeyError, ValueError) as exc:
-        raise CliError(str(exc).strip("'\"")) from None
+        raise CliError(user_message(exc)) from None
     if args.plot:
         check_output_path(args.plot, "--plot", image=True)
     request = SimRequest(
@@ -177,7 +185,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
     try:
         sim = run(request, progress=progress, stage=stage)
     except (KeyError, ValueError) as exc:
-        raise CliError(str(exc).strip("'\"")) from None
+        raise CliError(user_message(exc)) from None
     finally:
         if bar is not None:
             bar.close()
@@ -225,7 +233,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     try:
         cert = run_tune(request, progress=progress)
     except (KeyError, ValueError) as exc:
-        raise CliError(str(exc).strip("'\"")) from None
+        raise CliError(user_message(exc)) from None
     finally:
         progress.close()
     cert.pop("_certs", None)
@@ -435,7 +443,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     try:
         print(plot_log(args.log, args.out))
     except (FileNotFoundError, ValueError, KeyError) as exc:
-        raise CliError(str(exc).strip("'\"")) from None
+        raise CliError(user_message(exc)) from None
     except OSError as exc:
         raise CliError(f"{args.log}: cannot read or write: {exc.strerror or exc}") from None
     return 0

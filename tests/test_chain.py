@@ -95,7 +95,7 @@ def test_a_chain_file_loads_as_the_runtime_loads_a_controller(tmp_path):
     with pytest.raises(GainsError, match="hysteresis"):
         load_controller(str(path), plant)
     path.write_text(good.replace("hsat = [\n    1.0,\n]", "hsat = [\n    -1.0,\n]"))
-    with pytest.raises(GainsError, match="stage 1: hsat must be 1 finite values >= 0"):
+    with pytest.raises(GainsError, match=r"stage 1: hsat must be one finite value >= 0 \(one per actuated coordinate of cartpole\), got \[-1.0\]"):
         load_controller(str(path), plant)
 
 

@@ -114,6 +114,42 @@ def test_bad_plant_param_is_one_line_and_exit_2(capsys, value, needle):
     assert needle in err and err.count("\n") == 1
 
 
+GAINS_FILE = """[controller]
+kind = "backstepping"
+plant = "cartpole"
+
+[gains]
+K1 = [[1.7]]
+K2 = [[0.39]]
+c1 = 3.0
+c2 = 8.6
+lambda = 0.0
+"""
+
+
+@pytest.mark.parametrize("extra,message", [
+    ("hsat = [-1.0]", "gains.hsat must be one finite value >= 0 (one per actuated coordinate of cartpole), got [-1.0]"),
+    ("sat = [0.1, 0.2]", "gains.sat must be one finite value >= 0 (one per actuated coordinate of cartpole), got [0.1, 0.2]"),
+    ("hsat = 'a'", "gains.hsat must be a list of numbers, got 'a'"),
+    ("hsta = [1.0]", "gains: unknown key 'hsta' (known: K, K1, K2, c1, c2, hsat, lambda, plant, sat, source)"),
+])
+def test_a_bad_gains_key_names_the_file_the_table_and_the_key(tmp_path, capsys, extra, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(GAINS_FILE + extra + "\n")
+    assert main(["sim", "cartpole", "--gains", str(path)]) == 2
+    # the whole message, its closing quote too (the CLI once stripped quotes off every error)
+    assert capsys.readouterr().err == f"rtctl: error: {path}: {message}\n"
+
+
+def test_a_chain_stages_bad_key_is_named_by_its_stage(tmp_path, capsys):
+    path = tmp_path / "chain.toml"
+    stage = GAINS_FILE.split("[gains]\n")[1]
+    path.write_text('[controller]\nkind = "chain"\nplant = "cartpole"\n\n[[stage]]\n' + stage +
+                    "\n[[stage]]\n" + stage.replace("c1 = 3.0", "c1 = 'x'"))
+    assert main(["sim", "cartpole", "--gains", str(path)]) == 2
+    assert capsys.readouterr().err == f"rtctl: error: {path}: stage 2: c1 must be a number, got 'x'\n"
+
+
 def test_json_keeps_its_keys(capsys):
     _, summary, _ = run_json(capsys, "cartpole", "--duration", "4")
     for key in ("plant", "controller", "gains", "mode", "digital", "delay_steps", "rate_hz", "duration_s",

@@ -94,7 +94,9 @@ class Gains:
                 raise GainsError(f"{key} must be finite, got {v!r}")
         for key, values in (("sat", self.sat), ("hsat", self.hsat)):
             if values and (len(values) != plant.n2 or not all(math.isfinite(v) and v >= 0 for v in values)):
-                raise GainsError(f"{key} must be {plant.n2} finite values >= 0")
+                count = "one finite value" if plant.n2 == 1 else f"{plant.n2} finite values"
+                raise GainsError(f"{key} must be {count} >= 0 (one per actuated coordinate of {plant.name}),"
+                                 f" got {list(values)}")
         return self
 
     def write_into(self, layout: KernelLayout, buf: np.ndarray) -> None:
@@ -217,44 +219,58 @@ class LqrGains:
 ControllerSpec = tuple[str, "Gains | LqrGains | ChainGains"]
 
 
-def _matrix(table: Mapping[str, Any], key: str) -> tuple[tuple[float, ...], ...]:
+def _matrix(table: Mapping[str, Any], key: str, where: str = "gains.") -> tuple[tuple[float, ...], ...]:
     value = table[key]
     if isinstance(value, (int, float)):
         value = [[value]]
     if not isinstance(value, list) or not all(isinstance(r, list) for r in value):
-        raise GainsError(f"gains.{key} must be a list of rows, e.g. [[1.0]]")
+        raise GainsError(f"{where}{key} must be a list of rows, e.g. [[1.0]]")
     try:
         return tuple(tuple(float(v) for v in row) for row in value)
     except (TypeError, ValueError) as exc:
-        raise GainsError(f"gains.{key} must hold numbers: {exc}") from None
+        raise GainsError(f"{where}{key} must hold numbers: {exc}") from None
 
 
-def gains_from_mapping(table: Mapping[str, Any], plant: Plant, source: str = "") -> Gains:
-    """Gains from the ``[gains]`` table of a file (already parsed)."""
+GAINS_KEYS = frozenset({"K", "K1", "K2", "c1", "c2", "lambda", "sat", "hsat", "source", "plant"})
+STAGE_KEYS = GAINS_KEYS | {"rho", "P", "psi_min"}
+
+
+def gains_from_mapping(table: Mapping[str, Any], plant: Plant, source: str = "", where: str = "gains.",
+                       known_keys: frozenset[str] = GAINS_KEYS) -> Gains:
+    """Gains from the ``[gains]`` table of a file (already parsed); ``where`` prefixes the keys
+    an error names (``"gains."``; a chain's stage tables pass ``""``, their caller names the stage)."""
+    unknown = sorted(set(table) - known_keys)
+    if unknown:  # a misspelt key would otherwise be a default silently (hsta: a linear h)
+        table_name = f"{where.rstrip('.')}: " if where else ""
+        raise GainsError(f"{table_name}unknown key {unknown[0]!r} (known: {', '.join(sorted(known_keys))})")
     if "plant" in table and table["plant"] != plant.name:
-        raise GainsError(f"gains.plant is {table['plant']!r} but the plant is {plant.name!r}")
+        raise GainsError(f"{where}plant is {table['plant']!r} but the plant is {plant.name!r}")
     if "K" in table and ("K1" in table or "K2" in table):
-        raise GainsError("give either gains.K or gains.K1 and gains.K2, not both")
+        raise GainsError(f"give either {where}K or {where}K1 and {where}K2, not both")
     if "K" in table:
-        K1 = K2 = _matrix(table, "K")
+        K1 = K2 = _matrix(table, "K", where)
     else:
         missing = [k for k in ("K1", "K2") if k not in table]
         if missing:
-            raise GainsError(f"missing gains.{missing[0]} (or give gains.K for K1 = K2)")
-        K1, K2 = _matrix(table, "K1"), _matrix(table, "K2")
+            raise GainsError(f"missing {where}{missing[0]} (or give {where}K for K1 = K2)")
+        K1, K2 = _matrix(table, "K1", where), _matrix(table, "K2", where)
     scalars = {}
     for key in ("c1", "c2", "lambda"):
         if key not in table:
-            raise GainsError(f"missing gains.{key}")
+            raise GainsError(f"missing {where}{key}")
         try:
             scalars[key] = float(table[key])
         except (TypeError, ValueError):
-            raise GainsError(f"gains.{key} must be a number, got {table[key]!r}") from None
-    return Gains(K1=K1, K2=K2, c1=scalars["c1"], c2=scalars["c2"], lam=scalars["lambda"], source=source,
-                 sat=_vector(table, "sat"), hsat=_vector(table, "hsat")).check(plant)
+            raise GainsError(f"{where}{key} must be a number, got {table[key]!r}") from None
+    gains = Gains(K1=K1, K2=K2, c1=scalars["c1"], c2=scalars["c2"], lam=scalars["lambda"], source=source,
+                  sat=_vector(table, "sat", where), hsat=_vector(table, "hsat", where))
+    try:
+        return gains.check(plant)
+    except GainsError as exc:  # check() names the bare key: say which table it is in
+        raise GainsError(f"{where}{exc}") from None
 
 
-def _vector(table: Mapping[str, Any], key: str) -> tuple[float, ...]:
+def _vector(table: Mapping[str, Any], key: str, where: str = "gains.") -> tuple[float, ...]:
     """An optional per-actuated-coordinate list (a single number for one); () when absent."""
     if key not in table:
         return ()
@@ -263,7 +279,7 @@ def _vector(table: Mapping[str, Any], key: str) -> tuple[float, ...]:
     try:
         return tuple(float(v) for v in value)
     except (TypeError, ValueError):
-        raise GainsError(f"gains.{key} must be a list of numbers, got {table[key]!r}") from None
+        raise GainsError(f"{where}{key} must be a list of numbers, got {table[key]!r}") from None
 
 
 def chain_from_mapping(data: Mapping[str, Any], plant: Plant, source: str = "") -> ChainGains:
@@ -274,13 +290,13 @@ def chain_from_mapping(data: Mapping[str, Any], plant: Plant, source: str = "") 
     stages = []
     for i, table in enumerate(stages_data):
         try:
-            gains = gains_from_mapping(table, plant, source=source)
+            gains = gains_from_mapping(table, plant, source=source, where="", known_keys=STAGE_KEYS)
         except GainsError as exc:
             raise GainsError(f"{source}: stage {i + 1}: {exc}") from None
         try:
             rho = float(table.get("rho", math.inf))
-            P = _matrix(table, "P") if "P" in table else tuple(tuple(0.0 for _ in range(2 * plant.n))
-                                                              for _ in range(2 * plant.n))
+            P = _matrix(table, "P", "") if "P" in table else tuple(tuple(0.0 for _ in range(2 * plant.n))
+                                                                  for _ in range(2 * plant.n))
             psi_min = float(table.get("psi_min", 0.0))
         except (TypeError, ValueError, GainsError) as exc:
             raise GainsError(f"{source}: stage {i + 1}: {exc}") from None
@@ -360,7 +376,10 @@ def _controller_from(data: Mapping[str, Any], controller: Mapping[str, Any], spe
         raise GainsError(f"{spec}: controller.kind must be 'backstepping', 'chain' or 'lqr', not {kind!r}")
     if "gains" not in data or not isinstance(data["gains"], dict):
         raise GainsError(f"{spec}: no [gains] table")
-    return "backstepping", gains_from_mapping(data["gains"], plant, source=str(path))
+    try:
+        return "backstepping", gains_from_mapping(data["gains"], plant, source=str(path))
+    except GainsError as exc:
+        raise GainsError(f"{spec}: {exc}") from None
 
 
 def jsonable(value: Any) -> Any:
