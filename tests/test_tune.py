@@ -329,3 +329,37 @@ def test_the_book_objectives_search_has_the_bound_of_h_and_maps_it_both_ways(nam
     np.testing.assert_allclose(bounded._pack(g, 0.03), t)   # and back
     lo, hi = bounded.bounds()[at]
     assert (lo, hi) == pytest.approx((np.log(MIN_BOUND), np.log(MAX_WIDTH)))
+
+
+def test_peer_excess_is_zero_when_no_worse_and_sums_each_figure_relative_to_the_peer():
+    from rtctl.design.tune import Evaluation, peer_excess
+
+    peer = Evaluation(score=0.45, value=0.0, settle_s=2.0, rms_input=0.07, slowest_pole=-2.0, final_offset=1e-3,
+                      peak_input=6.0, swing_s=None, violations={})
+    assert peer_excess(peer, settle=1.9, rms=0.06, pole=-2.5, offset=5e-4) == 0.0
+    # 10% slower, 20% noisier, a pole 25% nearer the axis, twice the offset
+    assert peer_excess(peer, settle=2.2, rms=0.084, pole=-1.5, offset=2e-3) == pytest.approx(0.1 + 0.2 + 0.25 + 1.0)
+    blind = Evaluation(score=0.45, value=0.0, settle_s=None, rms_input=float("inf"), slowest_pole=0.1,
+                       final_offset=0.0, peak_input=6.0, swing_s=None, violations={})
+    assert peer_excess(blind, settle=9.0, rms=1.0, pole=0.5, offset=1.0) == 0.0  # nothing of the peer's to compare
+
+
+def test_among_equal_scores_the_law_prefers_a_design_no_worse_than_its_peer():
+    """The tie-break: with the peer's best as the reference, a design that is quieter and
+    settles sooner than the peer beats one that settles a little sooner still but is 20%
+    noisier; the term never outweighs one point of the region's grid."""
+    from rtctl.design.tune import PEER_EXCESS_CAP, PEER_TIE, Evaluator, LqrFamily
+
+    plant = plants.get("cartpole")
+    config = small_config(plant, 0)
+    family = LqrFamily(plant, plant.input_limit, 1e-3, digital=False)
+    peer = Evaluator(load_kernel(plant, kind="lqr"), family, config)._value(0.45, 2.0, 0.07, -2.0, 1e-3, 6.0, None)
+    ev = Evaluator(load_kernel(plant, kind="lqr"), family, config, reference=peer)
+    dominating = ev._value(0.45, 1.95, 0.069, -2.1, 9e-4, 6.0, None)
+    noisier = ev._value(0.45, 1.5, 0.084, -2.1, 9e-4, 6.0, None)
+    assert dominating.value < noisier.value
+    unreferenced = Evaluator(load_kernel(plant, kind="lqr"), family, config)
+    assert unreferenced._value(0.45, 1.5, 0.084, -2.1, 9e-4, 6.0, None).value < \
+        unreferenced._value(0.45, 1.95, 0.069, -2.1, 9e-4, 6.0, None).value  # without it, the other way round
+    assert PEER_TIE * PEER_EXCESS_CAP < 0.25 / 81
+

@@ -30,7 +30,8 @@ Constraints (penalties, each scaled by its threshold): settling from the probe (
 book's condition), RMS input at rest (the run from 3 counts off the equilibrium, second
 half), the slowest closed-loop pole, the actuated coordinate's offset at the end of the
 probe, the peak input from the probe. A small tie-break prefers faster, quieter designs
-among those with the same score.
+among those with the same score, and the law's search designs no worse than its LQR peer
+on those figures (:func:`peer_excess`).
 """
 
 from __future__ import annotations
@@ -515,8 +516,9 @@ def population_plan(budget: int, dim: int) -> tuple[int, int]:
 class Evaluator:
     """Scores candidates of a family on an objective, in compiled batches."""
 
-    def __init__(self, kernel: Kernel, family: Family, config: TuneConfig) -> None:
+    def __init__(self, kernel: Kernel, family: Family, config: TuneConfig, reference: Evaluation | None = None) -> None:
         self.kernel, self.family, self.config = kernel, family, config
+        self.reference = reference  # the peer's best: ties are broken towards designs no worse than it
         self.plant = kernel.plant
         obj = config.objective
         sc = obj.scenario
@@ -642,9 +644,37 @@ class Evaluator:
         kind = self.config.objective.kind
         span = 1.0 if kind == "region" else (self.config.objective.scale_hi if kind == "book" else dur)
         tie = 1e-3 * ((settle if settle is not None else dur) / dur + (min(rms, 10.0) if math.isfinite(rms) else 10.0))
+        if self.reference is not None:
+            tie += PEER_TIE * min(peer_excess(self.reference, settle if settle is not None else dur * 1.5, rms, pole,
+                                              offset), PEER_EXCESS_CAP)
         value = -score / span + sum(min(v, 10.0) for v in viol.values()) + tie
         return Evaluation(score=score, value=value, settle_s=settle, rms_input=rms, slowest_pole=pole,
                           final_offset=offset, peak_input=peak, swing_s=swing, violations=viol)
+
+
+# Among designs of the same score (the region's coarse grid ties many), the law's search
+# prefers one no worse than its LQR peer on the figures the comparison reports beside the
+# region: settling, RMS input at rest, the slowest pole, the final offset. The term is a
+# tie-break, never a constraint: capped at PEER_TIE * PEER_EXCESS_CAP = 0.003, a quarter of
+# one point of a 9 x 9 grid (a constraint on the peer's RMS made the region worse: see
+# docs/tuning.md, "Ties and the peer").
+PEER_TIE = 1.5e-3
+PEER_EXCESS_CAP = 2.0
+
+
+def peer_excess(peer: Evaluation, settle: float, rms: float, pole: float, offset: float) -> float:
+    """How much worse than ``peer`` a design is, summed over settling, RMS input at rest,
+    the slowest pole and the final offset, each relative to the peer's figure (0: no worse
+    on any). A figure the peer itself lacks (not finite, or 0) is not compared."""
+    excess = 0.0
+    if peer.settle_s is not None and peer.settle_s > 0:
+        excess += max(0.0, settle / peer.settle_s - 1.0)
+    for mine, theirs in ((rms, peer.rms_input), (offset, peer.final_offset)):
+        if math.isfinite(theirs) and theirs > 0:
+            excess += max(0.0, mine / theirs - 1.0) if math.isfinite(mine) else PEER_EXCESS_CAP
+    if math.isfinite(peer.slowest_pole) and peer.slowest_pole < 0:
+        excess += max(0.0, (pole - peer.slowest_pole) / abs(peer.slowest_pole))
+    return excess
 
 
 @dataclass
@@ -672,11 +702,12 @@ Progress = Callable[[str, int, int, str], None]   # (phase, done, total, note)
 
 
 def search(kernel: Kernel, family: Family, config: TuneConfig, progress: Progress | None = None,
-           phase: str = "search", seeds: tuple[np.ndarray, ...] = ()) -> TuneResult:
+           phase: str = "search", seeds: tuple[np.ndarray, ...] = (), reference: Evaluation | None = None) -> TuneResult:
     """Differential evolution over the family on the objective, within the budget;
-    ``seeds`` join the first population after the start (members 1, 2, ...)."""
+    ``seeds`` join the first population after the start (members 1, 2, ...); ties are
+    broken towards designs no worse than ``reference`` (the peer's best), if given."""
     t0 = time.perf_counter()
-    ev = Evaluator(kernel, family, config)
+    ev = Evaluator(kernel, family, config, reference=reference)
     bounds = family.bounds()
     dim = len(bounds)
     pop, generations = population_plan(config.budget, dim)
@@ -842,6 +873,7 @@ def tune(plant: Plant, config: TuneConfig, progress: Progress | None = None, *, 
     starts from where the peer's ended as well as from where the peer's began."""
     kernel = load_kernel(plant)
     sc = config.objective.scenario
+    reference = peer.evaluation if peer is not None else None
     start = start or law_start(plant, config.input_limit, 1.0 / sc.rate_hz, seed=config.seed)
     digital = sc.estimator is not None
     bound = output_bound_searched(config.objective)
@@ -849,9 +881,9 @@ def tune(plant: Plant, config: TuneConfig, progress: Progress | None = None, *, 
         weighted = WeightedLawFamily(plant, config.input_limit, 1.0 / sc.rate_hz, start, digital=digital,
                                      saturation=saturation, accel0=accel0, output_bound=bound)
         seeds = () if peer is None or peer.theta is None else (weighted.from_peer(peer.theta),)
-        return search(kernel, weighted, config, progress, phase=phase, seeds=seeds)
+        return search(kernel, weighted, config, progress, phase=phase, seeds=seeds, reference=reference)
     family = LawFamily(plant, start, digital=digital, saturation=saturation, accel0=accel0, output_bound=bound)
-    return search(kernel, family, config, progress, phase=phase)
+    return search(kernel, family, config, progress, phase=phase, reference=reference)
 
 
 def output_bound_searched(objective: Objective) -> bool:
