@@ -632,7 +632,8 @@ def build_parser() -> argparse.ArgumentParser:
                  description="Run the book's gains, the shipped controllers and their LQR peers on every "
                              "plant against the physical limit, and write the case studies with plots.")
     report.add_argument("--out", default="docs", help="directory for case-studies.md")
-    report.add_argument("--plants", help="comma-separated plants (default: all)")
+    report.add_argument("--plants", help="comma-separated plants (default: all); in an existing "
+                        "case-studies.md only their sections are replaced")
     report.add_argument("--no-limit", action="store_true", help="skip the physical limit (trajectory optimisation)")
     report.set_defaults(func=_cmd_report)
 

@@ -297,5 +297,25 @@ def build_report(out_dir: Path, progress: Callable[[str], None] | None = None,
         if name in all_certs:
             lines += rig_comparison(plants.get(name), fig_dir, rel, all_certs[name])
     path = out_dir / "case-studies.md"
-    path.write_text("\n".join(lines) + "\n")
+    text = "\n".join(lines) + "\n"
+    if names is not None and set(names) != set(plants.NAMES) and path.is_file():
+        text = merge_sections(path.read_text(), text)  # the other plants' sections stay as they were
+    path.write_text(text)
     return path
+
+
+def _sections(text: str) -> tuple[str, list[tuple[str, str]]]:
+    """(the part before the first ``## `` heading, [(heading, the section's text), ...])."""
+    parts = text.split("\n## ")
+    return parts[0], [(part.split("\n", 1)[0], "## " + part) for part in parts[1:]]
+
+
+def merge_sections(old: str, new: str) -> str:
+    """``old`` with each section ``new`` has (by its ``## `` heading) replaced, the others
+    kept in place, sections new to ``old`` appended; the header is ``new``'s."""
+    header, fresh = _sections(new)
+    _, kept = _sections(old)
+    fresh_by_heading = dict(fresh)
+    merged = [fresh_by_heading.pop(heading, body) for heading, body in kept]
+    merged += [body for heading, body in fresh if heading in fresh_by_heading]
+    return "\n".join([header.rstrip("\n") + "\n"] + [body.rstrip("\n") + "\n" for body in merged])

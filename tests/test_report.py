@@ -19,3 +19,24 @@ def test_report_plots_what_it_can_run(tmp_path):
     assert (tmp_path / "case-studies" / "cartpole.png").read_bytes()[:4] == b"\x89PNG"
     assert (tmp_path / "case-studies" / "cartpole-regions.png").read_bytes()[:4] == b"\x89PNG"
     assert "| 2-D region share (digital) |" in text and "| RMS input at rest (digital) |" in text
+
+
+def test_a_report_on_some_plants_replaces_their_sections_and_keeps_the_others(tmp_path):
+    """`rtctl report --plants X` into an existing case-studies.md: X's section is new, every
+    other plant's stays where it was (it once wrote a file with X alone)."""
+    path = tmp_path / "case-studies.md"
+    path.write_text("# Case studies\n\nold header\n\n## Planar VTOL aircraft (section 5.1, A.7)\n\nvtol, kept\n\n"
+                    f"## {plants.get('manipulator').title}\n\nmanipulator, stale\n\n## Last\n\nlast, kept\n")
+    build_report(tmp_path, names=("manipulator",), limit=False)
+    text = path.read_text()
+    assert "vtol, kept" in text and "last, kept" in text and "manipulator, stale" not in text
+    assert "Brockett's necessary condition fails" in text and "old header" not in text
+    headings = [line for line in text.splitlines() if line.startswith("## ")]
+    assert headings == ["## Planar VTOL aircraft (section 5.1, A.7)", f"## {plants.get('manipulator').title}", "## Last"]
+
+
+def test_merging_appends_a_section_the_old_file_lacks():
+    from rtctl.report import merge_sections
+
+    merged = merge_sections("# H\n\nold\n\n## A\n\na\n", "# H\n\nnew\n\n## B\n\nb\n\n## A\n\na2\n")
+    assert merged == "# H\n\nnew\n\n## A\n\na2\n\n## B\n\nb\n"
