@@ -36,6 +36,9 @@ PLANT = Plant(
     book_section="4.5, A.5",
     input_limit=None,
     book_duration_s=10.0,
+    # With the elbow held within +-pi/2 the book's condition is 0.996 x of what 3 s of any
+    # input reaches, and 1.23 x of what 6 s does: the default 3 s called it infeasible.
+    limit_horizon_s=6.0,
     state_units=TWO_LINK_STATE_UNITS,
     notes=(
         "Initial condition of section 4.5.2 (q1 = pi/4, q2 = pi/3), read in this module's "

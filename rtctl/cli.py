@@ -228,7 +228,10 @@ def _cmd_tune(args: argparse.Namespace) -> int:
                           no_state_limits=args.no_state_limits, limit=not args.no_limit,
                           max_settle_s=args.max_settle, max_rms_input=args.max_rms_input,
                           max_slowest_pole=args.max_slowest_pole, max_offset=args.max_offset,
-                          max_peak_input=args.max_peak_input, stages=args.stages, reach=args.reach)
+                          max_peak_input=args.max_peak_input, stages=args.stages, reach=args.reach,
+                          certify=tuple(args.certify or ()))
+    if request.certify and (args.reach or args.stages or args.lqr):
+        raise CliError("--certify certifies the files as they are: --reach, --stages and --lqr are for a search")
     progress = ProgressPrinter(sys.stderr, estimate=estimate_for(request))
     try:
         cert = run_tune(request, progress=progress)
@@ -626,6 +629,9 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--out", metavar="TOML", help="write the controller and its certificate to this file")
     tune.add_argument("--peer-out", metavar="TOML", help="write the LQR peer and its certificate to this file")
     tune.add_argument("--json", action="store_true", help="print the certificate as JSON")
+    tune.add_argument("--certify", nargs="+", metavar="TOML",
+                      help="no search: certify these controller files (the law's, then optionally its LQR "
+                           "peer's) with today's code and limit; with --out/--peer-out, write them back")
     tune.set_defaults(func=_cmd_tune)
 
     report = add("report", help="regenerate docs/case-studies.md and its plots",

@@ -219,3 +219,44 @@ def test_book_partial_derivatives_4_99_4_105_are_the_acrobots():
     assert same(sp.diff(g, q2), Ml * sp.sin(q2) / m22)
     assert same(sp.diff(f, q1), B["phi_pp"] * sp.sin(q1 + q2) / m22)                 # (4.103) has phi' and m11
     assert same(sp.diff(g, q2, 2), Ml * sp.cos(q2) / m22)                            # (4.105) differs
+
+
+def _coupling() -> float:
+    """a in g = -(1 + a cos theta2): the elbow's inertial coupling to the shoulder, m2 l1 lc2 / (I2 + m2 lc2^2)."""
+    return P["m2"] * P["l1"] * P["lc2"] / (P["I2"] + P["m2"] * P["lc2"] ** 2)
+
+
+@pytest.mark.parametrize("K1,K2,hsat", [(-0.86, -0.036, 0.0), (-0.95, -0.2, 0.0), (-0.86, -0.036, 0.5)])
+def test_psi_at_rest_is_one_plus_the_bounded_K1_times_the_coupling(K1, K2, hsat):
+    """What stops the law from the book's condition (docs/book-errata.md): at rest psi is
+    1 + s'(h) K1 (1 + a cos theta2), whatever theta1 and K2, so it vanishes where
+    s'(h) |K1| (1 + a cos theta2) = 1; a bound on h (s' < 1) brings that zero nearer."""
+    from rtctl.controller.backstepping import derive_law
+
+    law = derive_law(PLANT)
+    s = law.symbols
+    values = dict(zip(s.params.values(), PLANT.param_vector({})))
+    values.update({s.K1[0]: K1, s.K2[0]: K2, s.hsat[0]: hsat, s.sat[0]: 0.0, s.p[0]: 0.0, s.p[1]: 0.0})
+    psi = sp.lambdify(tuple(s.q), law.psi[0].subs(values))
+    a = _coupling()
+    for theta1, theta2 in ((0.0, 0.0), (0.7854, 1.047), (-1.0, 1.35), (2.0, -2.0)):
+        s_prime = (1 + hsat ** 2 * (K1 * theta2) ** 2) ** -1.5
+        assert float(psi(theta1, theta2)) == pytest.approx(1 + s_prime * K1 * (1 + a * math.cos(theta2)), abs=1e-9)
+
+
+def test_the_zero_dynamics_are_stable_only_for_K1_between_minus_one_and_minus_one_over_1_plus_a():
+    """Where psi at rest keeps its sign: K1 in (-1, -1/(1 + a)) = (-1, -0.571), the only
+    window of K1 (any K2 in [-3, 3]) with stable zero dynamics, keeps psi from vanishing at rest only
+    while |theta2| < arccos((1/|K1| - 1)/a) < pi/2 (1.35 rad for the shipped K1 = -0.86)."""
+    from rtctl.controller.linear import zero_dynamics_eigs
+
+    a = _coupling()
+    assert -1 / (1 + a) == pytest.approx(-0.571, abs=1e-3)
+
+    def stable_somewhere(K1: float) -> bool:
+        return any(np.max(zero_dynamics_eigs(PLANT, np.array([[K1]]), np.array([[K2]])).real) < -0.05
+                   for K2 in np.linspace(-3.0, 3.0, 121))
+
+    assert [stable_somewhere(K1) for K1 in (-0.5, -0.56, -0.6, -0.8, -0.95, -1.05, -1.5, -3.0)] == \
+        [False, False, True, True, True, False, False, False]
+    assert math.acos((1 / 0.86 - 1) / a) == pytest.approx(1.35, abs=0.01)

@@ -363,3 +363,52 @@ def test_among_equal_scores_the_law_prefers_a_design_no_worse_than_its_peer():
         unreferenced._value(0.45, 1.95, 0.069, -2.1, 9e-4, 6.0, None).value  # without it, the other way round
     assert PEER_TIE * PEER_EXCESS_CAP < 0.25 / 81
 
+
+
+def test_certify_recomputes_a_files_certificate_and_keeps_its_controller_and_search_note(tmp_path, capsys):
+    """`rtctl tune PLANT --certify LAW PEER`: no search; the same controllers written back
+    with today's certificate (and the comparison), the search note of the file kept."""
+    import tomllib
+
+    from rtctl.controller.gains import tuned_path
+
+    plant = plants.get("vtol")
+    law_file, peer_file = tuned_path(plant), tuned_path(plant).with_name("vtol-lqr.toml")
+    out, peer_out = tmp_path / "law.toml", tmp_path / "peer.toml"
+    assert main(["tune", "vtol", "--certify", str(law_file), str(peer_file), "--no-limit",
+                 "--out", str(out), "--peer-out", str(peer_out)]) == 0
+    assert "the law beside its LQR peer" in capsys.readouterr().out
+    old, new = (tomllib.loads(p.read_text()) for p in (law_file, out))
+    assert new["gains"] == old["gains"] and new.get("estimator") == old.get("estimator")
+    old_peer, new_peer = (tomllib.loads(p.read_text()) for p in (peer_file, peer_out))
+    assert new_peer["lqr"]["K"] == old_peer["lqr"]["K"]
+    search = new["certificate"]["search"]
+    assert search["seed"] == old["certificate"]["search"]["seed"] and search["recertified"].endswith(str(law_file))
+    assert any(row["figure"].startswith("settling") for row in new["certificate"]["comparison"])
+
+
+@pytest.mark.parametrize("extra,words", [
+    (["--reach"], "--certify certifies the files as they are"),
+    (["rtctl/tuned/vtol.toml"], "two law files"),
+])
+def test_certify_refuses_a_search_option_or_two_laws(capsys, extra, words):
+    assert main(["tune", "vtol", "--no-limit", "--certify", "rtctl/tuned/vtol.toml", *extra]) == 2
+    assert words in capsys.readouterr().err
+
+
+def test_certify_names_a_bad_file(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[controller]\nkind = 'backstepping'\n[gains]\nK = [[1.0]]\nc1 = 1\nc2 = 1\n")
+    assert main(["tune", "cartpole", "--no-limit", "--certify", str(bad)]) == 2
+    assert capsys.readouterr().err == f"rtctl: error: {bad}: missing gains.lambda\n"
+
+
+def test_certify_an_lqr_file_alone_writes_an_lqr_file_and_order_does_not_matter(tmp_path, capsys):
+    plant = plants.get("vtol")
+    alone = tmp_path / "alone.toml"
+    assert main(["tune", "vtol", "--no-limit", "--certify", "rtctl/tuned/vtol-lqr.toml", "--out", str(alone)]) == 0
+    assert load_controller(str(alone), plant)[0] == "lqr"
+    law = tmp_path / "law.toml"
+    assert main(["tune", "vtol", "--no-limit", "--certify", "rtctl/tuned/vtol-lqr.toml", "rtctl/tuned/vtol.toml",
+                 "--out", str(law)]) == 0
+    assert load_controller(str(law), plant)[0] == "backstepping"

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -62,6 +63,7 @@ class TuneRequest:
     stages: int | None = None       # a chain of this many stages (None: book objectives add stages in
     chain_target: float = 1.0       # front, up to 4, while the chain falls short of this multiple)
     reach: bool = False             # region objective: laws designed for reach put in front of the law
+    certify: tuple[str, ...] = ()   # no search: certify these files (the law's, then its LQR peer's)
 
 
 @dataclass
@@ -292,7 +294,9 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
     if request.limit and structure.controllable:
         limit_grid, limit_summary = compute_limit(plan, progress)
     designs: list[tuple[str, str, Any, dict]] = []  # (label, kind, gains, search note)
-    if searchable or request.lqr:
+    if request.certify:
+        designs = certified_designs(plant, request.certify)
+    elif searchable or request.lqr:
         peer = None
         if request.lqr or request.peer:
             r = peer = tune_lqr(plant, config, progress, accel0=rig_accel_noise())
@@ -332,14 +336,16 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
         cert["search"] = {**note, "objective": plan.objective.describe(),
                           "constraints": plan.objective.constraints.as_dict(),
                           "scenario": plan.objective.scenario.describe()}
+        # a recertified file keeps what its own search was scored on
+        cert["search"].update({k: note[k] for k in ("objective", "constraints", "scenario") if k in note})
         certs[label] = cert
-    main_label = "LQR" if request.lqr else "law"
+    main_label = "LQR" if request.lqr or all(label == "LQR" for label, *_ in designs) else "law"
     cert = certs[main_label]
     if "LQR" in certs and "law" in certs:
         cert["peer"] = {k: v for k, v in certs["LQR"].items() if not k.startswith("_")}
         cert["comparison"] = comparison(certs["law"], certs["LQR"])
     if request.out:
-        kind = "lqr" if request.lqr else "backstepping"
+        kind = "lqr" if main_label == "LQR" else "backstepping"
         gains = next(g for label, _, g, _ in designs if label == main_label)
         write_controller_file(request.out, plant, kind, gains, _public(cert, drop=("peer",)))
         cert["written_to"] = request.out
@@ -353,6 +359,30 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
 
 
 MAX_AUTO_STAGES = 4
+
+
+def certified_designs(plant: Plant, paths: tuple[str, ...]) -> list[tuple[str, str, Any, dict]]:
+    """``rtctl tune --certify``: the designs of controller files, no search; each keeps the
+    search note its file's certificate holds (how it was found), marked recertified."""
+    import datetime
+    import tomllib
+
+    from ..controller.gains import load_controller
+
+    if not 1 <= len(paths) <= 2:
+        raise ValueError("--certify takes the law's file and, optionally, its LQR peer's")
+    designs = []
+    for path in paths:
+        kind, gains = load_controller(path, plant)  # GainsError (a ValueError) names the file
+        label = "LQR" if kind == "lqr" else "law"
+        if any(label == d[0] for d in designs):
+            raise ValueError(f"--certify {path}: two {label} files; give the law's, then its LQR peer's")
+        search = tomllib.loads(Path(path).read_text()).get("certificate", {}).get("search", {})
+        note = dict(search)
+        note.setdefault("method", f"none: {path} as it was given")
+        note["recertified"] = f"{datetime.date.today().isoformat()}, from {path}"
+        designs.append((label, kind, gains, note))
+    return designs
 
 
 def _with_accel_value(gains, accel: float | None):
