@@ -168,6 +168,40 @@ def test_a_telemetry_write_error_trips_within_two_cycles_and_shutdown_still_comp
     assert (Path(summary["run_dir"]) / "summary.json").exists()  # the summary was written
 
 
+@pytest.mark.parametrize("replace", [False, True])
+def test_a_removed_or_replaced_control_socket_trips_the_rig(tmp_path, bus_channel, replace):
+    """The socket file deleted (or another put in its place) while the loop drives the motor:
+    ctl, and so the operator's stop, cannot reach the daemon any more. That is a trip with
+    its reason; the file put in its place is not removed at shutdown."""
+    channel, responder = bus_channel
+    cfg = _daemon_config(tmp_path, channel)
+    daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
+    path = Path(cfg.daemon.socket)
+    removed_at: list[int] = []
+
+    def remove_when_cycling() -> None:
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and not (daemon.loop is not None and daemon.loop.k > 200 and path.exists()):
+            time.sleep(0.01)
+        removed_at.append(daemon.loop.k)
+        path.unlink()
+        if replace:
+            other = socket.socket(socket.AF_UNIX)
+            other.bind(str(path))
+            other.close()
+
+    helper = threading.Thread(target=remove_when_cycling)
+    helper.start()
+    summary = daemon.serve(autostart=True, duration_s=4.0, with_socket=True)
+    helper.join()
+    reason = summary["fault"]["reason"]
+    assert "control socket" in reason and "removed or replaced" in reason, summary["fault"]
+    # checked every 0.5 s: the trip comes well before the run's end (500 Hz: 2000 cycles)
+    assert summary["fault"]["cycle"] - removed_at[0] < 400
+    assert responder.state != fp.DriverState.ENABLED
+    assert path.exists() == replace  # someone else's file stays
+
+
 def test_a_full_disk_trips_the_rig(tmp_path, bus_channel):
     """A real ENOSPC: telemetry on a 64 KiB tmpfs (root can mount one; skipped otherwise)."""
     mount = tmp_path / "small"

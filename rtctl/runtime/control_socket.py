@@ -36,6 +36,7 @@ FIRST_LINE_TIMEOUT_S = 2.0    # a new connection must say something soon (idle o
 IDLE_TIMEOUT_S = 30.0         # between requests of a connection
 REQUESTS_PER_S = 200.0        # every connection together
 BURST = 50
+PATH_CHECK_S = 0.5            # how often the socket thread checks its file is still there
 
 
 class SocketPathError(RuntimeError):
@@ -124,6 +125,8 @@ class ControlServer:
         self._closing = False
         self._error: BaseException | None = None
         self._limit = _RateLimit(REQUESTS_PER_S, BURST)
+        self._identity: tuple[int, int] | None = None  # (st_dev, st_ino) of the file we bound
+        self._path_lost = False
 
     # -- life cycle ----------------------------------------------------------------------
     def start(self) -> None:
@@ -145,6 +148,8 @@ class ControlServer:
         try:
             self._server = loop.run_until_complete(
                 asyncio.start_unix_server(self._serve, path=str(self.path), limit=MAX_LINE, backlog=64))
+            st = self.path.lstat()
+            self._identity = (st.st_dev, st.st_ino)  # before chmod: a failed chmod still removes it
             os.chmod(self.path, self.mode)
         except BaseException as exc:  # noqa: BLE001 - handed to start()'s caller
             self._error = exc
@@ -152,6 +157,7 @@ class ControlServer:
             loop.close()
             return
         self._ready.set()
+        loop.call_later(PATH_CHECK_S, self._check_path)
         try:
             loop.run_forever()
         except BaseException as exc:  # noqa: BLE001 - a dead socket thread must be a trip, not silence
@@ -164,17 +170,37 @@ class ControlServer:
         if not self._closing and self.on_failure is not None:
             self.on_failure("control socket thread stopped")
 
+    def _is_ours(self) -> bool:
+        """Whether the socket path is still the file this server bound (not removed, not replaced)."""
+        try:
+            st = self.path.lstat()
+        except OSError:
+            return False
+        return stat.S_ISSOCK(st.st_mode) and (st.st_dev, st.st_ino) == self._identity
+
+    def _check_path(self) -> None:
+        """A removed (or replaced) socket file leaves ctl, and so the operator's stop, unable to
+        reach the daemon while the loop would go on driving: that is a trip."""
+        if self._closing or self._path_lost:
+            return
+        if not self._is_ours():
+            self._path_lost = True
+            if self.on_failure is not None:
+                self.on_failure(f"the control socket {self.path} was removed or replaced: ctl can no longer "
+                                f"reach the daemon")
+            return
+        assert self._loop is not None
+        self._loop.call_later(PATH_CHECK_S, self._check_path)
+
     def close(self) -> None:
-        """Stop serving, close every connection, remove the socket file."""
+        """Stop serving, close every connection, remove the socket file (only if it is still ours:
+        a file put in its place is someone else's)."""
         self._closing = True
         if self._loop is not None and self._thread is not None and self._thread.is_alive():
             self._loop.call_soon_threadsafe(self._loop.stop)
             self._thread.join(5.0)
-        try:
-            if stat.S_ISSOCK(self.path.lstat().st_mode):
-                self.path.unlink()
-        except FileNotFoundError:
-            pass
+        if self._identity is not None and self._is_ours():
+            self.path.unlink(missing_ok=True)
 
     # -- one connection -------------------------------------------------------------------
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
