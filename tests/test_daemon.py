@@ -161,6 +161,7 @@ def test_a_telemetry_write_error_trips_within_two_cycles_and_shutdown_still_comp
     monkeypatch.setattr(telemetry.TelemetryWriter, "_drain", drain)
     summary = daemon.serve(autostart=True, duration_s=5.0, with_socket=True)
     assert summary["fault"] is not None and "No space left on device" in summary["fault"]["reason"]
+    assert summary["fault"]["reason"].startswith("telemetry: ")  # named by its part
     assert summary["fault"]["cycle"] - failed_at[0] <= 2  # the safe stop came within two cycles
     assert summary["mode"] == "FAULT" and responder.state != fp.DriverState.ENABLED
     assert any("telemetry" in p for p in summary["problems"])
@@ -195,7 +196,7 @@ def test_a_removed_or_replaced_control_socket_trips_the_rig(tmp_path, bus_channe
     summary = daemon.serve(autostart=True, duration_s=4.0, with_socket=True)
     helper.join()
     reason = summary["fault"]["reason"]
-    assert "control socket" in reason and "removed or replaced" in reason, summary["fault"]
+    assert reason.startswith("the control socket") and "removed or replaced" in reason, summary["fault"]
     # checked every 0.5 s: the trip comes well before the run's end (500 Hz: 2000 cycles)
     assert summary["fault"]["cycle"] - removed_at[0] < 400
     assert responder.state != fp.DriverState.ENABLED

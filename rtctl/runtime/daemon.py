@@ -160,7 +160,7 @@ class Daemon:
         """From a helper thread: the loop trips with this reason at its next cycle."""
         self.failure = reason
         if self.loop is not None:
-            self.loop.telemetry_error = reason
+            self.loop.helper_failure = reason
 
     def _demote(self) -> None:
         demote_current_thread(self.cfg.realtime.cpu_affinity)
@@ -265,7 +265,8 @@ class Daemon:
         self.writer = TelemetryWriter(self.loop.ring, self.run_dir / STEM, mat=cfg.telemetry.mat,
                                       meta={"plant": self.loop.plant.name, "rate_hz": cfg.loop.rate_hz,
                                             "controller": self.loop.controller_kind},
-                                      on_error=self._helper_failed, on_start=self._demote)
+                                      on_error=lambda text: self._helper_failed(f"telemetry: {text}"),
+                                      on_start=self._demote)
         with self.signals.deferred():
             self.writer.start()
         self._event(f"telemetry: {self.run_dir}")

@@ -169,8 +169,9 @@ class ControlLoop:
         self.lockstep = cfg.loop.pacing == "lockstep"
         self.sensor_timeout_ns = int(cfg.loop.sensor_timeout_fraction * cfg.dt * 1e9)
         self.lockstep_timeout_ns = int(cfg.loop.lockstep_timeout_s * 1e9)
-        # Set by the daemon when the telemetry writer fails (disk full, I/O error): a trip.
-        self.telemetry_error: str | None = None
+        # Set by the daemon when a helper the loop relies on fails (the telemetry writer: disk
+        # full, I/O error; the control socket): a trip with this reason at the next cycle.
+        self.helper_failure: str | None = None
         self.on_event: Callable[[str], None] = lambda text: None
 
     # -- driver set-up ------------------------------------------------------------------
@@ -467,8 +468,8 @@ class ControlLoop:
                                           driver_faults=self.driver.faults)
         if self.ring.overflowed:
             self.supervisor.trip("telemetry writer a full ring behind: stopping rather than losing rows", k)
-        if self.telemetry_error is not None:
-            self.supervisor.trip(f"telemetry: {self.telemetry_error}", k)
+        if self.helper_failure is not None:
+            self.supervisor.trip(self.helper_failure, k)
 
     def _record(self, k: int, times_ns: tuple, measured: bool, force: float, overran: bool, skip: int) -> None:
         """Cycle ``k``'s telemetry row: its times (deadline, wake, SYNC, SENSOR, COMMAND,
