@@ -203,6 +203,34 @@ def test_a_removed_or_replaced_control_socket_trips_the_rig(tmp_path, bus_channe
     assert path.exists() == replace  # someone else's file stays
 
 
+def test_a_removed_run_directory_trips_the_rig(tmp_path, bus_channel):
+    """The run's telemetry directory deleted while the motor is driven: the rows would go to
+    a file no longer on disk, lost unseen until the stop's export failed. A trip instead."""
+    import shutil
+
+    channel, responder = bus_channel
+    cfg = _daemon_config(tmp_path, channel)
+    daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
+    removed_at: list[int] = []
+
+    def remove_when_cycling() -> None:
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and not (daemon.loop is not None and daemon.loop.k > 200
+                                                   and daemon.run_dir is not None):
+            time.sleep(0.01)
+        removed_at.append(daemon.loop.k)
+        shutil.rmtree(daemon.run_dir)
+
+    helper = threading.Thread(target=remove_when_cycling)
+    helper.start()
+    summary = daemon.serve(autostart=True, duration_s=3.0, with_socket=True)
+    helper.join()
+    reason = summary["fault"]["reason"]
+    assert reason.startswith("telemetry: cannot write") and "removed while being written" in reason, reason
+    assert summary["fault"]["cycle"] - removed_at[0] < 100  # the writer looks every 50 ms
+    assert responder.state != fp.DriverState.ENABLED
+
+
 def test_a_full_disk_trips_the_rig(tmp_path, bus_channel):
     """A real ENOSPC: telemetry on a 64 KiB tmpfs (root can mount one; skipped otherwise)."""
     mount = tmp_path / "small"

@@ -21,7 +21,7 @@ daemon owns the rig):
    thread pets systemd's watchdog (``WatchdogSec``) while it runs.
 
 Any failure of a part the loop relies on is a trip with its reason: telemetry
-(disk full), the control socket (its thread, or its file removed or replaced: ctl could
+(disk full, its run directory removed), the control socket (its thread, or its file removed or replaced: ctl could
 no longer reach it), the link. Shutdown always completes:
 force 0 and driver disabled, telemetry drained and exported, socket and lock removed,
 the summary written.

@@ -20,6 +20,7 @@ supervisor stops the rig with that reason.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import threading
@@ -134,6 +135,18 @@ class TelemetryWriter(threading.Thread):
             ring.tail += count
         self._raw.flush()
         os.fsync(self._raw.fileno())
+        self._check_file()
+
+    def _check_file(self) -> None:
+        """The stream is still on disk under its name: a removed run directory (or file) would
+        take every row written since with it, unseen until the stop's export fails."""
+        st = os.fstat(self._raw.fileno())
+        try:
+            same = st.st_nlink > 0 and os.stat(self.stem.with_suffix(".f64")).st_ino == st.st_ino
+        except FileNotFoundError:
+            same = False
+        if not same:
+            raise OSError(errno.ENOENT, "it was removed while being written (the rows since would be lost)")
 
     def _failed(self, exc: OSError) -> None:
         self.error = f"cannot write {self.stem.with_suffix('.f64')}: {exc.strerror or exc}"
