@@ -20,11 +20,11 @@ daemon owns the rig):
 6. ready: ``READY=1`` to systemd (sd_notify), a ``ready`` line on stderr; the loop
    thread pets systemd's watchdog (``WatchdogSec``) while it runs.
 
-Any failure of a part the loop relies on is a trip with its reason: telemetry
-(disk full, its run directory removed), the control socket (its thread, or its file removed or replaced: ctl could
-no longer reach it), the link. Shutdown always completes:
-force 0 and driver disabled, telemetry drained and exported, socket and lock removed,
-the summary written.
+Any failure of a part the loop relies on is a trip with its reason: telemetry (disk
+full, its run directory removed), the control socket (its thread, or its file removed or
+replaced: ctl could no longer reach it), the link. Shutdown always completes: force 0 and
+driver disabled, telemetry drained and exported, socket and lock removed, the summary
+written.
 """
 
 from __future__ import annotations
