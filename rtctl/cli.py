@@ -327,6 +327,10 @@ def _daemon(args: argparse.Namespace) -> int:
     return 0 if summary.get("fault") is None and not summary.get("problems") else 1
 
 
+def _figure(value: float | None, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
 def _format_run(summary: dict) -> str:
     c = summary["counters"]
     lines = [f"stopped in {summary['mode']}" + (f": {summary['fault']['reason']} (cycle {summary['fault']['cycle']})"
@@ -338,9 +342,11 @@ def _format_run(summary: dict) -> str:
                      f"estimator pushes {c.get('estimator_pushes', 0)}")
     perf = summary.get("performance", {})
     if "settling_s" in perf:
-        lines.append(f"balanced {perf['balanced_s']:.2f} s; settling (|theta| < 0.005 rad) "
-                     f"{'-' if perf['settling_s'] is None else format(perf['settling_s'], '.2f')} s; "
-                     f"steady RMS theta {perf['rms_theta_steady']:.2e} rad; steady force RMS {perf['force_rms_steady']:.3f} N")
+        # a run stopped a cycle or two after the catch has no steady half to measure: "-"
+        lines.append(f"balanced {_figure(perf['balanced_s'], '.2f')} s; settling (|theta| < 0.005 rad) "
+                     f"{_figure(perf['settling_s'], '.2f')} s; "
+                     f"steady RMS theta {_figure(perf['rms_theta_steady'], '.2e')} rad; "
+                     f"steady force RMS {_figure(perf['force_rms_steady'], '.3f')} N")
     if "lateness_us" in perf:
         la = perf["lateness_us"]
         lines.append(f"wake-up lateness p50 {la['p50']:.1f} us, p99 {la['p99']:.1f} us, max {la['max']:.0f} us")

@@ -18,6 +18,7 @@ import uuid
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 import firmware_protocol as fp
@@ -538,3 +539,22 @@ def test_daemon_help_prints_and_exits_without_starting_anything(flag):
                          timeout=120)
     assert out.returncode == 0 and out.stdout.strip()
     assert "starting (pid" not in out.stderr  # no signal handlers, no start-up: it only prints
+
+
+@pytest.mark.parametrize("running_rows", [1, 2])
+def test_the_summary_of_a_run_stopped_just_after_the_catch_prints(running_rows):
+    """SIGTERM a cycle after the catch: one or two RUNNING rows, no steady half to measure.
+    The summary says "-" for those figures (it raised a TypeError at the end of the run)."""
+    from rtctl.cli import _format_run
+    from rtctl.runtime.daemon import performance
+
+    n = 5
+    mode = np.array([int(Mode.CATCHING)] * (n - running_rows) + [int(Mode.RUNNING)] * running_rows)
+    log = {"mode": mode, "overrun": np.zeros(n), "skipped": np.zeros(n), "sensor_ok": np.ones(n),
+           "lateness_us": np.full(n, 3.0), "est_theta": np.full(n, 0.02), "force_cmd": np.full(n, 0.5),
+           "cycle": np.arange(n, dtype=float)}
+    perf = performance(log, 1000.0)
+    text = _format_run({"mode": "STOPPED", "counters": {}, "performance": perf})
+    assert "balanced" in text and "steady RMS theta" in text
+    if running_rows == 1:
+        assert "steady RMS theta - rad; steady force RMS - N" in text
