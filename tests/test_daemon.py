@@ -170,6 +170,25 @@ def test_a_telemetry_write_error_trips_within_two_cycles_and_shutdown_still_comp
     assert (Path(summary["run_dir"]) / "summary.json").exists()  # the summary was written
 
 
+def _once_cycling(daemon: Daemon, action) -> tuple[threading.Thread, list[int]]:
+    """A started thread that runs ``action`` once the daemon's loop is past cycle 200 with its
+    run directory and socket made; the list gets the cycle it ran at."""
+    at: list[int] = []
+
+    def wait_then_act() -> None:
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline and not (daemon.loop is not None and daemon.loop.k > 200
+                                                   and daemon.run_dir is not None
+                                                   and Path(daemon.cfg.daemon.socket).exists()):
+            time.sleep(0.01)
+        at.append(daemon.loop.k)
+        action()
+
+    thread = threading.Thread(target=wait_then_act)
+    thread.start()
+    return thread, at
+
+
 @pytest.mark.parametrize("replace", [False, True])
 def test_a_removed_or_replaced_control_socket_trips_the_rig(tmp_path, bus_channel, replace):
     """The socket file deleted (or another put in its place) while the loop drives the motor:
@@ -179,21 +198,15 @@ def test_a_removed_or_replaced_control_socket_trips_the_rig(tmp_path, bus_channe
     cfg = _daemon_config(tmp_path, channel)
     daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
     path = Path(cfg.daemon.socket)
-    removed_at: list[int] = []
 
-    def remove_when_cycling() -> None:
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and not (daemon.loop is not None and daemon.loop.k > 200 and path.exists()):
-            time.sleep(0.01)
-        removed_at.append(daemon.loop.k)
+    def remove() -> None:
         path.unlink()
         if replace:
             other = socket.socket(socket.AF_UNIX)
             other.bind(str(path))
             other.close()
 
-    helper = threading.Thread(target=remove_when_cycling)
-    helper.start()
+    helper, removed_at = _once_cycling(daemon, remove)
     summary = daemon.serve(autostart=True, duration_s=4.0, with_socket=True)
     helper.join()
     reason = summary["fault"]["reason"]
@@ -212,18 +225,7 @@ def test_a_removed_run_directory_trips_the_rig(tmp_path, bus_channel):
     channel, responder = bus_channel
     cfg = _daemon_config(tmp_path, channel)
     daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
-    removed_at: list[int] = []
-
-    def remove_when_cycling() -> None:
-        deadline = time.monotonic() + 5.0
-        while time.monotonic() < deadline and not (daemon.loop is not None and daemon.loop.k > 200
-                                                   and daemon.run_dir is not None):
-            time.sleep(0.01)
-        removed_at.append(daemon.loop.k)
-        shutil.rmtree(daemon.run_dir)
-
-    helper = threading.Thread(target=remove_when_cycling)
-    helper.start()
+    helper, removed_at = _once_cycling(daemon, lambda: shutil.rmtree(daemon.run_dir))
     summary = daemon.serve(autostart=True, duration_s=3.0, with_socket=True)
     helper.join()
     reason = summary["fault"]["reason"]
