@@ -58,7 +58,7 @@ def lambdify_law(kernel: Kernel) -> Callable[[np.ndarray], np.ndarray]:
     numeric = {s.params[k]: v for k, v in zip(plant.params, kernel.params)}
     K1 = [e for e in s.K1 if isinstance(e, sp.Symbol)]
     K2 = [e for e in s.K2 if isinstance(e, sp.Symbol)]
-    args = list(s.q) + list(s.p) + list(s.chi) + list(s.ref) + K1 + K2 + [s.c1, s.c2, s.lam] \
+    args = list(s.q) + list(s.p) + list(s.chi) + list(s.ref) + K1 + K2 + [s.c1, s.c2, s.lam, s.gam] \
         + list(s.sat) + list(s.hsat)
     exprs = [e.xreplace(numeric) for e in (law.psi, law.rhs, law.input_offset, law.input_gain)]
     f = sp.lambdify(args, exprs, modules="numpy")
@@ -66,7 +66,7 @@ def lambdify_law(kernel: Kernel) -> Callable[[np.ndarray], np.ndarray]:
 
     def evaluate(buf: np.ndarray) -> np.ndarray:
         values = np.concatenate([buf[L.slice("x")], buf[L.slice("chi")], buf[L.slice("ref")],
-                                 buf[L.slice("K1")], buf[L.slice("K2")], buf[L.offset("c1"):L.offset("lam") + 1],
+                                 buf[L.slice("K1")], buf[L.slice("K2")], buf[L.offset("c1"):L.offset("gam") + 1],
                                  buf[L.slice("sat")], buf[L.slice("hsat")]])
         psi, rhs, off, gain = (np.asarray(v, dtype=float) for v in f(*values))
         u = np.linalg.solve(psi, rhs.reshape(-1))

@@ -34,10 +34,13 @@ def gain_sets(plant):
     # and h = K1 q1 + K2 (p1 - g p2) saturated too (bounds 0.8 and 4)
     bounded = Gains(K1=other.K1, K2=other.K2, c1=2.0, c2=3.0, lam=0.5, source="test",
                     sat=tuple([2.0, 0.5][:plant.n2]), hsat=tuple([1.25, 0.25][:plant.n2]))
-    return {"book": book, "other": other, "saturated": saturated, "bounded": bounded}
+    # and z1 weighted in V: z2' = -gamma z1 - c2 z2 (the book: gamma = 1)
+    coupled = Gains(K1=other.K1, K2=other.K2, c1=2.0, c2=3.0, lam=0.5, source="test",
+                    sat=tuple([2.0, 0.5][:plant.n2]), gamma=6.0)
+    return {"book": book, "other": other, "saturated": saturated, "bounded": bounded, "coupled": coupled}
 
 
-CASES = [(name, which) for name in plants.NAMES for which in ("book", "other", "saturated", "bounded")]
+CASES = [(name, which) for name in plants.NAMES for which in ("book", "other", "saturated", "bounded", "coupled")]
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +103,7 @@ def test_error_dynamics_along_the_flow(name, which, kernels):
         dz1 = (8 * (samples[1][0] - samples[-1][0]) - (samples[2][0] - samples[-2][0])) / (12 * h)
         dz2 = (8 * (samples[1][1] - samples[-1][1]) - (samples[2][1] - samples[-2][1])) / (12 * h)
         assert rel_err(dz1, z2 - gains.c1 * z1 - gains.lam * chi) <= 1e-6
-        assert rel_err(dz2, -z1 - gains.c2 * z2) <= 1e-6
+        assert rel_err(dz2, -gains.gamma * z1 - gains.c2 * z2) <= 1e-6
 
 
 @pytest.mark.parametrize("name,which", CASES)
@@ -115,7 +118,7 @@ def test_kernel_equals_sympy(name, which, kernels):
         for i in range(plant.n2):
             for j in range(plant.n1):
                 gain_values[Ksym[i, j]] = Kval[i][j]
-    gain_values.update({s.c1: gains.c1, s.c2: gains.c2, s.lam: gains.lam})
+    gain_values.update({s.c1: gains.c1, s.c2: gains.c2, s.lam: gains.lam, s.gam: gains.gamma})
     gain_values.update(dict(zip(s.sat, gains.sat_values(plant.n2))))
     gain_values.update(dict(zip(s.hsat, gains.hsat_values(plant.n2))))
     args = list(s.q) + list(s.p) + list(s.chi) + list(s.ref)

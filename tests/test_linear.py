@@ -54,8 +54,10 @@ def test_closed_loop_poles_are_zero_dynamics_plus_error_poles(name):
         K1 = rng.uniform(-2, 2, (plant.n2, plant.n1))
         K2 = rng.uniform(-2, 2, (plant.n2, plant.n1))
         c1, c2, lam = rng.uniform(1, 6), rng.uniform(1, 6), rng.uniform(0.05, 1.0)
-        gains = Gains(K1=tuple(map(tuple, K1)), K2=tuple(map(tuple, K2)), c1=c1, c2=c2, lam=lam)
-        predicted = np.concatenate([zero_dynamics_eigs(plant, K1, K2), error_subsystem_eigs(c1, c2, lam, plant.n2)])
+        gamma = rng.choice([1.0, rng.uniform(0.2, 30.0)])  # the book's coupling, and others
+        gains = Gains(K1=tuple(map(tuple, K1)), K2=tuple(map(tuple, K2)), c1=c1, c2=c2, lam=lam, gamma=gamma)
+        predicted = np.concatenate([zero_dynamics_eigs(plant, K1, K2),
+                                    error_subsystem_eigs(c1, c2, lam, plant.n2, gamma)])
         actual = np.linalg.eigvals(closed_loop_jacobian(plant, gains))
         assert matched(predicted, actual, 1e-4), (predicted, actual)
 

@@ -131,7 +131,7 @@ lambda = 0.0
     ("hsat = [-1.0]", "gains.hsat must be one finite value >= 0 (one per actuated coordinate of cartpole), got [-1.0]"),
     ("sat = [0.1, 0.2]", "gains.sat must be one finite value >= 0 (one per actuated coordinate of cartpole), got [0.1, 0.2]"),
     ("hsat = 'a'", "gains.hsat must be a list of numbers, got 'a'"),
-    ("hsta = [1.0]", "gains: unknown key 'hsta' (known: K, K1, K2, c1, c2, hsat, lambda, plant, sat, source)"),
+    ("hsta = [1.0]", "gains: unknown key 'hsta' (known: K, K1, K2, c1, c2, gamma, hsat, lambda, plant, sat, source)"),
 ])
 def test_a_bad_gains_key_names_the_file_the_table_and_the_key(tmp_path, capsys, extra, message):
     path = tmp_path / "bad.toml"

@@ -1,8 +1,9 @@
 """The block backstepping law of the book's chapter 3, derived by sympy for any plant.
 
 For the collocated normal form ``q1'' = f(q, p) + g(q) u``, ``q2'' = u`` (n1
-unactuated, n2 actuated coordinates), gains ``K1, K2`` (n2 x n1), ``c1, c2, lambda``
-and the saturation ``b`` (n2, the generalised output of Remark 3.1):
+unactuated, n2 actuated coordinates), gains ``K1, K2`` (n2 x n1), ``c1, c2, lambda``,
+the coupling ``gamma`` (the book: 1) and the saturation ``b`` (n2, the generalised output
+of Remark 3.1):
 
     z1    = sigma_b(q2 - r) - s_a(h),  h = K1 q1 + K2 (p1 - g p2)   the book: K1 = K2 = K, a = b = 0
     sigma_b(e) = e / sqrt(1 + b^2 e^2)                    (linear for b = 0, bounded by 1/b)
@@ -12,10 +13,14 @@ and the saturation ``b`` (n2, the generalised output of Remark 3.1):
     z2    = z1' - alpha = L1 + c1 z1 + lambda chi         so z1' = z2 - c1 z1 - lambda chi
     z2'   = L2 + psi u + c1 L1 + lambda z1,   L2 = (dL1/dq) p + (dL1/dp1) f,
             psi = (dL1/dp1) g + dL1/dp2
-    u     = psi^-1 [ -(1 + lambda) z1 - c2 z2 - c1 L1 - L2 ]
+    u     = psi^-1 [ -(gamma + lambda) z1 - c2 z2 - c1 L1 - L2 ]
 
-which gives ``z2' = -z1 - c2 z2`` and ``V = (lambda chi^2 + z1^2 + z2^2) / 2`` with
-``V' = -c1 z1^2 - c2 z2^2``. For b = 0 this is exactly the book's
+which gives ``z2' = -gamma z1 - c2 z2`` and ``V = (gamma lambda chi^2 + gamma z1^2 + z2^2) / 2``
+with ``V' = -gamma c1 z1^2 - c2 z2^2``. The book's ``V`` weighs z1 and z2 alike (gamma = 1):
+its (z1, z2) poles, ``s^2 + (c1 + c2) s + gamma + c1 c2``, then have an imaginary part of at
+most 1, which keeps every linear loop with faster oscillating poles (the cart-pole's LQR's,
+-5.2 +- 3.9j, -1.7 +- 1.2j) out of the law's reach; a weight gamma > 0 on z1 places any
+pair (docs/book-errata.md). For b = 0 and gamma = 1 this is exactly the book's
 ``h = K1 p1 + K2 (f - D(g) p2)`` form (L1 = p2 - h, psi = I - (dh/dp1) g - dh/dp2,
 L2 = Phi = -((dh/dq) p + (dh/dp1) f), u = psi^-1 [-(1 - c1^2 + lambda) z1 - (c1 + c2) z2
 + lambda c1 chi - Phi]); the saturation lets the actuated coordinate's error pull on z1
@@ -72,6 +77,7 @@ class LawSymbols:
     c1: sp.Symbol
     c2: sp.Symbol
     lam: sp.Symbol
+    gam: sp.Symbol         # the weight of z1 in V (the book: 1)
     sat: sp.Matrix
     hsat: sp.Matrix
     params: Mapping[str, sp.Symbol]
@@ -120,7 +126,7 @@ def derive_law(plant: Plant, structure: GainStructure | None = None) -> LawExpre
     K2 = _gain_matrix("K2", structure.K2)
     if K1.shape != (n2, n1) or K2.shape != (n2, n1):
         raise ValueError(f"{plant.name}: gain structure must be {n2} x {n1}")
-    c1, c2, lam = sp.symbols("c1 c2 lam", real=True)
+    c1, c2, lam, gam = sp.symbols("c1 c2 lam gam", real=True)
     chi = sp.Matrix([sp.Symbol(f"chi{i}", real=True) for i in range(n2)])
     ref = sp.Matrix([sp.Symbol(f"ref{i}", real=True) for i in range(n2)])
     model = plant.physical_model()
@@ -140,9 +146,10 @@ def derive_law(plant: Plant, structure: GainStructure | None = None) -> LawExpre
     dL1_dp1 = L1.jacobian(p1)
     psi = dL1_dp1 * g + L1.jacobian(p2)
     L2 = L1.jacobian(q) * p + dL1_dp1 * f
-    rhs = -(1 + lam) * z1 - c2 * z2 - c1 * L1 - L2
+    rhs = -(gam + lam) * z1 - c2 * z2 - c1 * L1 - L2
     return LawExpressions(
-        symbols=LawSymbols(q=q, p=p, chi=chi, ref=ref, K1=K1, K2=K2, c1=c1, c2=c2, lam=lam, sat=sat, hsat=hsat,
+        symbols=LawSymbols(q=q, p=p, chi=chi, ref=ref, K1=K1, K2=K2, c1=c1, c2=c2, lam=lam, gam=gam, sat=sat,
+                           hsat=hsat,
                            params=model.params),
         normal_form=nf,
         z1=z1, L1=L1, alpha=alpha, z2=z2, psi=psi, L2=L2, rhs=rhs,

@@ -66,7 +66,7 @@ def kernel_source(plant: Plant, law: LawExpressions, params: list[float]) -> str
             for j in range(n1):
                 if isinstance(K[i, j], sp.Symbol):
                     names[K[i, j]] = f"buf[{base + i * n1 + j}]"
-    for sym, key in ((s.c1, "c1"), (s.c2, "c2"), (s.lam, "lam")):
+    for sym, key in ((s.c1, "c1"), (s.c2, "c2"), (s.lam, "lam"), (s.gam, "gam")):
         names[sym] = f"buf[{L.offset(key)}]"
     for i in range(n2):
         names[s.sat[i]] = f"buf[{L.offset('sat') + i}]"
@@ -156,6 +156,6 @@ def chain_offsets(L: KernelLayout) -> dict[str, int]:
              for name in ("K1", "sat", "hsat", "psi_min", "rho", "P")}
     return {"STAGE0": L.offset("stage_blocks"), "STAGE_SIZE": L.stage_size, "O_STAGES": L.offset("stages"),
             "O_ACTIVE": L.offset("active"), "O_HYST": L.offset("hysteresis"), "O_GAINS": L.offset("K1"),
-            "N_GAINS": 2 * L.n2 * L.n1 + 3, "O_SAT": L.offset("sat"), "O_HSAT": L.offset("hsat"),
+            "N_GAINS": 2 * L.n2 * L.n1 + 4, "O_SAT": L.offset("sat"), "O_HSAT": L.offset("hsat"),
             "O_PSI_MIN": L.offset("psi_min"), "S_GAINS": stage["K1"], "S_SAT": stage["sat"],
             "S_HSAT": stage["hsat"], "S_PSI_MIN": stage["psi_min"], "S_RHO": stage["rho"], "S_P": stage["P"]}

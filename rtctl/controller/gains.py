@@ -68,6 +68,7 @@ class Gains:
     source: str = ""
     sat: tuple[float, ...] = ()   # 1/width of sigma(q2 - r) per actuated coordinate; () = all 0
     hsat: tuple[float, ...] = ()  # 1/bound of s(h), h = K1 q1 + K2 (p1 - g p2), per actuated coordinate
+    gamma: float = 1.0            # the weight of z1 in V: z2' = -gamma z1 - c2 z2 (the book: 1)
     accel_noise: float | None = None  # the Kalman filter's acceleration noise the design assumed
 
     def sat_values(self, n2: int) -> tuple[float, ...]:
@@ -92,6 +93,8 @@ class Gains:
         for key, v in (("c1", self.c1), ("c2", self.c2), ("lambda", self.lam)):
             if not math.isfinite(v):
                 raise GainsError(f"{key} must be finite, got {v!r}")
+        if not (math.isfinite(self.gamma) and self.gamma > 0):
+            raise GainsError(f"gamma must be a finite number > 0 (the book's law: 1), got {self.gamma!r}")
         for key, values in (("sat", self.sat), ("hsat", self.hsat)):
             if values and (len(values) != plant.n2 or not all(math.isfinite(v) and v >= 0 for v in values)):
                 count = "one finite value" if plant.n2 == 1 else f"{plant.n2} finite values"
@@ -105,6 +108,7 @@ class Gains:
         buf[layout.offset("c1")] = self.c1
         buf[layout.offset("c2")] = self.c2
         buf[layout.offset("lam")] = self.lam
+        buf[layout.offset("gam")] = self.gamma
         buf[layout.slice("sat")] = self.sat_values(layout.n2)
         buf[layout.slice("hsat")] = self.hsat_values(layout.n2)
         buf[layout.offset("stages")] = 0.0
@@ -116,6 +120,8 @@ class Gains:
             d["sat"] = list(self.sat)
         if any(self.hsat):
             d["hsat"] = list(self.hsat)
+        if self.gamma != 1.0:
+            d["gamma"] = self.gamma
         return d
 
 
@@ -173,7 +179,7 @@ class ChainGains:
             k = layout.n2 * layout.n1
             buf[o(i, "K1"):o(i, "K1") + k] = np.asarray(g.K1, dtype=np.float64).ravel()
             buf[o(i, "K2"):o(i, "K2") + k] = np.asarray(g.K2, dtype=np.float64).ravel()
-            buf[o(i, "c1")], buf[o(i, "c2")], buf[o(i, "lam")] = g.c1, g.c2, g.lam
+            buf[o(i, "c1")], buf[o(i, "c2")], buf[o(i, "lam")], buf[o(i, "gam")] = g.c1, g.c2, g.lam, g.gamma
             buf[o(i, "sat"):o(i, "sat") + layout.n2] = g.sat_values(layout.n2)
             buf[o(i, "hsat"):o(i, "hsat") + layout.n2] = g.hsat_values(layout.n2)
             buf[o(i, "psi_min")] = st.psi_min
@@ -231,7 +237,7 @@ def _matrix(table: Mapping[str, Any], key: str, where: str = "gains.") -> tuple[
         raise GainsError(f"{where}{key} must hold numbers: {exc}") from None
 
 
-GAINS_KEYS = frozenset({"K", "K1", "K2", "c1", "c2", "lambda", "sat", "hsat", "source", "plant"})
+GAINS_KEYS = frozenset({"K", "K1", "K2", "c1", "c2", "lambda", "gamma", "sat", "hsat", "source", "plant"})
 STAGE_KEYS = GAINS_KEYS | {"rho", "P", "psi_min"}
 
 
@@ -262,8 +268,12 @@ def gains_from_mapping(table: Mapping[str, Any], plant: Plant, source: str = "",
             scalars[key] = float(table[key])
         except (TypeError, ValueError):
             raise GainsError(f"{where}{key} must be a number, got {table[key]!r}") from None
+    try:
+        gamma = float(table.get("gamma", 1.0))
+    except (TypeError, ValueError):
+        raise GainsError(f"{where}gamma must be a number, got {table['gamma']!r}") from None
     gains = Gains(K1=K1, K2=K2, c1=scalars["c1"], c2=scalars["c2"], lam=scalars["lambda"], source=source,
-                  sat=_vector(table, "sat", where), hsat=_vector(table, "hsat", where))
+                  sat=_vector(table, "sat", where), hsat=_vector(table, "hsat", where), gamma=gamma)
     try:
         return gains.check(plant)
     except GainsError as exc:  # check() names the bare key: say which table it is in
@@ -398,7 +408,7 @@ def jsonable(value: Any) -> Any:
 def _gains_table(g: Gains) -> dict[str, Any]:
     d = g.as_dict()
     table = {"K1": d["K1"], "K2": d["K2"], "c1": d["c1"], "c2": d["c2"], "lambda": d["lambda"]}
-    for key in ("sat", "hsat"):
+    for key in ("gamma", "sat", "hsat"):
         if key in d:
             table[key] = d[key]
     return table

@@ -12,6 +12,7 @@ Inputs (written by the caller):
     dt       1    integration step for chi; 0 = the caller integrates chi itself
     K1, K2   n2*n1 each, row-major
     c1, c2, lam
+    gam      1    the weight of z1 in the law's V, z2' = -gam z1 - c2 z2 (the book: 1)
     tau_max  m    symmetric clamp of each physical input (inf = none)
     psi_min  1    |det psi| below this is reported as PSI_SINGULAR
 Outputs (written by the kernel):
@@ -29,7 +30,7 @@ Block backstepping kernels append (the generalised output and the chain):
     stages   1    number of stages of a chain (0: one law, the gains above)
     active   1    the stage in control (written by the kernel; -1 before the first step)
     hysteresis 1  a stage keeps control while V <= hysteresis * rho (>= 1)
-    then MAX_STAGES blocks of STAGE_SIZE: the stage's K1, K2, c1, c2, lam, sat, hsat, psi_min
+    then MAX_STAGES blocks of STAGE_SIZE: the stage's K1, K2, c1, c2, lam, gam, sat, hsat, psi_min
     (0: the buffer's), rho (its region V(x - x_ref) <= rho; inf: everywhere) and P
     (2n x 2n, row-major, V(e) = e^T P e)
 LQR kernels append instead:
@@ -93,16 +94,16 @@ class KernelLayout(PackedBlocks):
 
     @property
     def stage_size(self) -> int:
-        """Floats of one stage block of a chain: K1, K2, c1, c2, lam, sat, hsat, psi_min, rho, P."""
+        """Floats of one stage block of a chain: K1, K2, c1, c2, lam, gam, sat, hsat, psi_min, rho, P."""
         n, n1, n2 = self.n, self.n1, self.n2
-        return 2 * n2 * n1 + 3 + 2 * n2 + 2 + 4 * n * n
+        return 2 * n2 * n1 + 4 + 2 * n2 + 2 + 4 * n * n
 
     def stage_offset(self, stage: int, name: str) -> int:
         """Offset of ``name`` inside stage block ``stage`` of a chain."""
         n, n1, n2 = self.n, self.n1, self.n2
         at = self.offset("stage_blocks") + stage * self.stage_size
-        for field, size in (("K1", n2 * n1), ("K2", n2 * n1), ("c1", 1), ("c2", 1), ("lam", 1), ("sat", n2),
-                            ("hsat", n2), ("psi_min", 1), ("rho", 1), ("P", 4 * n * n)):
+        for field, size in (("K1", n2 * n1), ("K2", n2 * n1), ("c1", 1), ("c2", 1), ("lam", 1), ("gam", 1),
+                            ("sat", n2), ("hsat", n2), ("psi_min", 1), ("rho", 1), ("P", 4 * n * n)):
             if field == name:
                 return at
             at += size
@@ -118,7 +119,7 @@ class KernelLayout(PackedBlocks):
                      ("stage_blocks", MAX_STAGES * self.stage_size)]
         return tuple([
             ("x", 2 * n), ("chi", n2), ("ref", n2), ("dt", 1),
-            ("K1", n2 * n1), ("K2", n2 * n1), ("c1", 1), ("c2", 1), ("lam", 1),
+            ("K1", n2 * n1), ("K2", n2 * n1), ("c1", 1), ("c2", 1), ("lam", 1), ("gam", 1),
             ("tau_max", m), ("psi_min", 1),
             ("u", n2), ("tau", m), ("tau_raw", m), ("z1", n2), ("z2", n2),
             ("psi_det", 1), ("saturated", 1),
@@ -127,7 +128,10 @@ class KernelLayout(PackedBlocks):
     def new_buffer(self) -> np.ndarray:
         buf = np.zeros(self.size, dtype=np.float64)
         buf[self.slice("tau_max")] = np.inf
+        buf[self.offset("gam")] = 1.0  # the book's law until gains say otherwise
         if not self.lqr:
+            for stage in range(MAX_STAGES):
+                buf[self.stage_offset(stage, "gam")] = 1.0
             buf[self.offset("active")] = -1.0
             buf[self.offset("hysteresis")] = 1.0
         return buf

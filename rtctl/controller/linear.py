@@ -11,7 +11,7 @@ symbolic model, so it can be evaluated for thousands of gain sets by the tuner.
   (``D(g) p2`` is second order);
 - the zero dynamics of the law are the invariant zeros of ``(An, Bn, C)``;
 - the (chi, z1, z2) subsystem has, per actuated channel, the characteristic
-  polynomial ``s^3 + (c1 + c2) s^2 + (1 + c1 c2 + lambda) s + lambda c2``.
+  polynomial ``s^3 + (c1 + c2) s^2 + (gamma + c1 c2 + lambda) s + lambda c2``.
 """
 
 from __future__ import annotations
@@ -133,7 +133,7 @@ def zero_dynamics_eigs(plant: Plant, K1, K2, params: list[float] | None = None) 
     return np.sort_complex(invariant_zeros(lin.An, lin.Bn, C))
 
 
-def error_subsystem_eigs(c1: float, c2: float, lam: float, n2: int = 1) -> np.ndarray:
-    """Poles of chi' = z1, z1' = z2 - c1 z1 - lambda chi, z2' = -z1 - c2 z2 (per channel)."""
-    roots = np.roots([1.0, c1 + c2, 1.0 + c1 * c2 + lam, lam * c2])
+def error_subsystem_eigs(c1: float, c2: float, lam: float, n2: int = 1, gamma: float = 1.0) -> np.ndarray:
+    """Poles of chi' = z1, z1' = z2 - c1 z1 - lambda chi, z2' = -gamma z1 - c2 z2 (per channel)."""
+    roots = np.roots([1.0, c1 + c2, gamma + c1 * c2 + lam, lam * c2])
     return np.sort_complex(np.tile(roots, n2))

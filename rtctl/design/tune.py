@@ -855,9 +855,9 @@ def law_start(plant: Plant, input_limit: tuple[float, ...] | None, dt: float, se
 def closed_loop_eigs(plant: Plant, gains: Gains) -> np.ndarray:
     """Linearised closed loop: the zero dynamics and the (chi, z1, z2) poles (without chi's
     pole at 0 when lambda = 0: chi then does not enter the law)."""
-    err = error_subsystem_eigs(gains.c1, gains.c2, gains.lam, plant.n2)
+    err = error_subsystem_eigs(gains.c1, gains.c2, gains.lam, plant.n2, gains.gamma)
     if gains.lam == 0.0:
-        err = np.sort_complex(np.concatenate([np.roots([1.0, gains.c1 + gains.c2, 1.0 + gains.c1 * gains.c2])]
+        err = np.sort_complex(np.concatenate([np.roots([1.0, gains.c1 + gains.c2, gains.gamma + gains.c1 * gains.c2])]
                                              * plant.n2))
     return np.sort_complex(np.concatenate([
         zero_dynamics_eigs(plant, np.asarray(gains.K1), np.asarray(gains.K2)), err]))
