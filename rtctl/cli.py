@@ -229,7 +229,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
                           max_settle_s=args.max_settle, max_rms_input=args.max_rms_input,
                           max_slowest_pole=args.max_slowest_pole, max_offset=args.max_offset,
                           max_peak_input=args.max_peak_input, stages=args.stages, reach=args.reach,
-                          certify=tuple(args.certify or ()))
+                          certify=tuple(args.certify or ()), polish=args.polish)
     if request.certify and (args.reach or args.stages or args.lqr):
         raise CliError("--certify certifies the files as they are: --reach, --stages and --lqr are for a search")
     progress = ProgressPrinter(sys.stderr, estimate=estimate_for(request))
@@ -629,6 +629,10 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--reach", action="store_true",
                       help="region objective: put laws designed for the largest angle from rest in front of the "
                            "law found (a chain; the law keeps its certified region), kept if it recovers more")
+    tune.add_argument("--polish", action="store_true",
+                      help="then search each design (the law's last stage and the peer alike) along its loop at "
+                           "rest and its filter for the lowest RMS input at rest, no slower to settle and no "
+                           "smaller in region; with --certify, the files given")
     tune.add_argument("--lqr", action="store_true", help="design only the LQR peer")
     tune.add_argument("--no-peer", action="store_true", help="design only the law (no LQR peer to compare with)")
     tune.add_argument("--no-limit", action="store_true", help="skip the physical limit (trajectory optimisation)")

@@ -57,9 +57,10 @@ def _plot_responses(plant: Plant, runs: list[tuple[str, Any]], path: Path, title
     i1 = plant.unactuated_index[0]
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for label, res in runs:
-        axes[0].plot(res.t, res.states[:, i1], label=label)
-        axes[1].plot(res.t, res.states[:, plant.actuated_index[0]], label=label)
-        axes[2].plot(res.t, res.tau[:, 0], label=label, lw=0.8)
+        style = "--" if label.startswith("LQR") else "-"  # the peer dashed: where it and the law coincide, both show
+        axes[0].plot(res.t, res.states[:, i1], style, label=label)
+        axes[1].plot(res.t, res.states[:, plant.actuated_index[0]], style, label=label)
+        axes[2].plot(res.t, res.tau[:, 0], style, label=label, lw=0.8)
     axes[0].set_ylabel(f"{plant.q_names[i1]} [{plant.state_units.get(plant.q_names[i1], '')}]")
     a2 = plant.q_names[plant.actuated_index[0]]
     axes[1].set_ylabel(f"{a2} [{plant.state_units.get(a2, '')}]")
@@ -284,8 +285,8 @@ def build_report(out_dir: Path, progress: Callable[[str], None] | None = None,
         "by IPOPT, every point re-simulated; `docs/tuning.md`). The psi margin is the smallest fraction of the "
         "operating box (+-pi/2 rad or +-0.5 m, +-3 per s) at which |det psi| falls to 1% of its nominal value. "
         "Shipped controllers: `rtctl/tuned/`, from `rtctl tune PLANT --out rtctl/tuned/PLANT.toml "
-        "--peer-out rtctl/tuned/PLANT-lqr.toml`, the cart-pole's with `--reach` (the certificate in each file "
-        "says how).",
+        "--peer-out rtctl/tuned/PLANT-lqr.toml`, the cart-pole's with `--reach` and then `--polish` (the "
+        "certificate in each file says how).",
         "",
     ]
     all_certs: dict[str, dict] = {}

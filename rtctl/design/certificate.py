@@ -160,12 +160,37 @@ def what_it_achieves(plant: Plant, kind: str, gains, scenario: Scenario,
     }
 
 
+REST_STARTS = 32   # where the RMS input at rest is measured from (random, within FLOOR_COUNTS counts)
+REST_S = 30.0      # and for how long (the RMS is over the second half)
+
+
+def rest_starts(plant: Plant, scenario: Scenario, count: int = REST_STARTS) -> np.ndarray:
+    """Where the RMS input at rest is measured from: ``count`` states with every position
+    within FLOOR_COUNTS counts of the equilibrium (uniform, the same every time), at rest
+    (one start, the equilibrium, for exact states).
+
+    With encoders the input at rest is a quantisation limit cycle, and which one a run
+    falls into depends on where it starts and for how long it runs: from the single start 3
+    counts off, over 5 s, the cart-pole's figure moved 5-7% with the start, more than the
+    law and its LQR peer differed, and ranked them the wrong way round. The mean over
+    these starts, over 15 s each, is within about 2% from one set of starts to another."""
+    n = plant.n
+    if scenario.estimator is None:
+        return np.zeros((1, 2 * n))
+    res = np.asarray(scenario.estimator.resolution, dtype=float)
+    rng = np.random.default_rng(0)
+    x = np.zeros((count, 2 * n))
+    x[:, :n] = rng.uniform(-FLOOR_COUNTS, FLOOR_COUNTS, size=(count, n)) * res
+    return x
+
+
 def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit: tuple[float, ...] | None,
                 probe: np.ndarray | None = None, probe_s: float = 10.0, swing_tol: float = 0.01) -> dict[str, Any]:
     """From the probe (the book's condition) in the scenario: settling, peak input, the actuated
     coordinate's offset at ``probe_s``, the swing's settling within ``swing_tol``; at rest
-    (3 counts off the equilibrium, the scenario's estimator): the RMS input about its
-    equilibrium value over the second half; the slowest pole of the linearised closed loop."""
+    (the scenario's estimator, from each of :func:`rest_starts`): the RMS input about its
+    equilibrium value over the second half, its mean (and range) over the starts; the
+    slowest pole of the linearised closed loop."""
     kernel = load_kernel(plant, kind=kind)
     buf = kernel.new_buffer(gains, input_limit=input_limit)
     x0 = book_direction(plant) if probe is None else np.asarray(probe, dtype=float)
@@ -174,10 +199,8 @@ def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit:
                                                      swing_index=i1, swing_tol=swing_tol))[0, 0]
     short = batch_runs(kernel, buf, x0[None, :], spec_of(scenario, duration_s=probe_s))[0, 0]
     conv = row[COL_OUTCOME] == OUTCOME_CONVERGED
-    rest = np.zeros(2 * plant.n)
-    if scenario.estimator is not None:
-        rest[:plant.n] = FLOOR_COUNTS * scenario.estimator.resolution
-    rrow = batch_runs(kernel, buf, rest[None, :], spec_of(scenario))[0, 0]
+    rest_rms = batch_runs(kernel, buf, rest_starts(plant, scenario),
+                          spec_of(scenario, duration_s=max(REST_S, scenario.duration_s)))[0, :, COL_RMS_REST]
     lin = linearise(plant)
     if kind == "lqr":
         poles = np.linalg.eigvals(lin.A - lin.B @ np.asarray(gains.K))
@@ -190,7 +213,8 @@ def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit:
         "peak_input": float(row[COL_PEAK]),
         f"{plant.q_names[i1]}_stays_below_{swing_tol:g}_after_s": float(row[COL_SWING] / scenario.rate_hz) if conv else None,
         f"{plant.q_names[ia]}_offset_at_{probe_s:g}_s": float(abs(short[COL_FINAL + ia])),
-        "rms_input_at_rest": float(rrow[COL_RMS_REST]),
+        "rms_input_at_rest": float(np.mean(rest_rms)),
+        "rms_input_at_rest_range": [float(np.min(rest_rms)), float(np.max(rest_rms))],
         "slowest_pole": float(np.max(np.real(poles))),
         "scenario": scenario.describe(),
     }

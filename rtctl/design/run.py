@@ -32,7 +32,7 @@ from ..controller.structure import analyse_structure
 from ..sim.region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
 from .certificate import Grid2D, certificate, default_grid
 from .choices import DEFAULT_BUDGET, OBJECTIVES  # noqa: F401 - re-exported for the tuner's callers
-from .tune import Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
+from .tune import LOG_ACCEL, Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
 
 SEARCH_POINTS = 9          # the search's 2-D grid (the certificate's has 25 x 25)
 
@@ -64,6 +64,8 @@ class TuneRequest:
     chain_target: float = 1.0       # front, up to 4, while the chain falls short of this multiple)
     reach: bool = False             # region objective: laws designed for reach put in front of the law
     certify: tuple[str, ...] = ()   # no search: certify these files (the law's, then its LQR peer's)
+    polish: bool = False            # then search each design's loop at rest for the lowest RMS input there
+    polish_budget: int = 64         # candidates each polish evaluates (the law's and the peer's: the same)
 
 
 @dataclass
@@ -325,6 +327,8 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
         designs.append(("law", "backstepping", Gains.book(plant),
                         {"method": "none: " + structure.verdict + "; the book's gains are certified as they are",
                          "score": None, "settle_s": None}))
+    if request.polish:
+        designs = polish_designs(plan, request, designs, progress)
     certs: dict[str, dict] = {}
     for label, kind, gains, note in designs:
         def cprog(phase: str, done: int, total: int, what: str, _label=label) -> None:
@@ -383,6 +387,53 @@ def certified_designs(plant: Plant, paths: tuple[str, ...]) -> list[tuple[str, s
         note["recertified"] = f"{datetime.date.today().isoformat()}, from {path}"
         designs.append((label, kind, gains, note))
     return designs
+
+
+def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, str, Any, dict]],
+                   progress: Progress | None = None) -> list[tuple[str, str, Any, dict]]:
+    """``--polish``: each design, the law's and the peer's alike, searched once more along its
+    loop at rest for the lowest RMS input there (:mod:`rtctl.design.polish`). Both search the
+    same coordinates (the closed loop's characteristic polynomial and the filter's noise) in
+    the same box from the same first population (around both loops), under the same settling bound: the
+    slower of the two designs' settling (a faster one may trade its lead for quiet; neither
+    becomes slower than both were). The search note of each says what it found."""
+    from .polish import SPAN, judged_figures, law_loop, lqr_loop, polish
+
+    plant = plan.plant
+    digital = next((s for s in plan.scenarios if s.estimator is not None), None)
+    loops: dict[str, Any] = {}
+    whys: dict[str, str] = {}
+    for label, kind, gains, _ in designs:
+        if plant.n1 != 1 or plant.n2 != 1:
+            whys[label] = f"{plant.name} has more than one actuated or unactuated coordinate"
+        elif getattr(gains, "accel_noise", None) is None or digital is None:
+            whys[label] = "a design without a filter of its own has no RMS input at rest to polish"
+        else:
+            loop = lqr_loop(plant, gains) if kind == "lqr" else \
+                law_loop(plant, gains, plan.objective.scenario, plan.input_limit)
+            if loop is None:
+                whys[label] = "a law with integral action (lambda > 0) has a fifth pole the polish does not place"
+            else:
+                loops[label] = loop
+    settles = [judged_figures(plant, kind, gains, digital, plan.input_limit)["settle_s"]
+               for label, kind, gains, _ in designs if label in loops]
+    settle_max = max(settles) if settles and None not in settles else None
+    if loops:
+        lo = np.min([lp.x0 for lp in loops.values()], axis=0) - SPAN
+        hi = np.max([lp.x0 for lp in loops.values()], axis=0) + SPAN
+        lo[-1], hi[-1] = np.clip([lo[-1], hi[-1]], *LOG_ACCEL)
+    out = []
+    for label, kind, gains, note in designs:
+        if label not in loops:
+            out.append((label, kind, gains, {**note, "polish": {"kept": False, "why": whys[label]}}))
+            continue
+        centres = tuple(lp.x0 for lp in loops.values())
+        polished, pnote = polish(plant, loops[label], gains, digital, plan.input_limit, plan.grid,
+                                 constraints=plan.objective.constraints, settle_max=settle_max, centres=centres,
+                                 box=(lo, hi), budget=request.polish_budget, seed=request.seed, label=label,
+                                 progress=progress)
+        out.append((label, kind, polished, {**note, "polish": pnote}))
+    return out
 
 
 def _with_accel_value(gains, accel: float | None):
@@ -622,6 +673,15 @@ def format_certificate(cert: dict[str, Any]) -> str:
                                                     if "evaluations" in s else ""))
     if s.get("objective"):
         lines.append(f"  objective      {s['objective']}; constraints {s.get('constraints') or 'none'}")
+    pol = s.get("polish")
+    if pol:
+        if pol.get("kept"):
+            b, a = pol["before"], pol["after"]
+            lines.append(f"  polish         RMS input at rest {b['rms_input_at_rest']:.4g} -> {a['rms_input_at_rest']:.4g}, "
+                         f"settling {num(b['settle_s'], '.3g')} -> {num(a['settle_s'], '.3g')} s, filter's noise "
+                         f"{a['accel_noise']:.3g} ({pol['evaluations']} evaluations, {pol['seconds']:.0f} s)")
+        else:
+            lines.append(f"  polish         not kept: {pol.get('why')}")
     comp = cert.get("comparison")
     if comp:
         lines.append("")
@@ -691,11 +751,14 @@ def estimate_for(request: TuneRequest) -> Callable[[float], float]:
     """Seconds left after the first search step, from its pace (seconds per candidate)."""
     searches = 1 if request.lqr or not request.peer else 2
 
+    polish = POLISH_CANDIDATE * request.polish_budget * searches if request.polish else 0
+
     def eta(pace: float) -> float:
-        return pace * (searches * request.budget + CERTIFICATE_CANDIDATES * searches)
+        return pace * (searches * request.budget + CERTIFICATE_CANDIDATES * searches + polish)
 
     return eta
 
 
 CERTIFICATE_CANDIDATES = 120  # a certificate costs about as much as this many search candidates
+POLISH_CANDIDATE = 13         # and a polish's candidate as this many (0.65 s against 0.05 s)
 

@@ -1,0 +1,301 @@
+"""Polish for the rest: the same second stage for the law and its LQR peer.
+
+The region search scores designs on a coarse grid, where many tie; the RMS input at rest
+is then whatever the tie-break left. ``rtctl tune --polish`` gives each design, the law's
+and the peer's alike, one more search: over its linear closed loop at rest and its
+Kalman filter's noise, for the lowest RMS input at rest, without becoming worse on what it
+had:
+
+- settling from the book's condition no slower than before, and within the objective's
+  constraints (slowest pole, offset at 10 s, RMS);
+- the 2-D region in the scored scenario no smaller than before;
+- a chain's last stage still brings every sample of the set the front hands it,
+  ``{V <= rho}`` at the same ``P`` and ``rho``, to the equilibrium (the stage's certificate).
+
+What is searched is each family's own loop: for the law, the last stage's coordinates in
+its family (the zero dynamics' polynomial, c1, c2, lambda; the saturations stay), for the
+LQR the coefficients of its closed loop's characteristic polynomial (any linear feedback,
+by Ackermann's formula). Every figure is the certificate's own
+(:func:`rtctl.design.certificate.performance` in the controller's judged scenario), so what
+the polish chooses on is what is reported. A design is replaced only by a quieter one.
+One actuated and one unactuated coordinate (the rig's plants); others are left as they are.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, replace
+from typing import Any, Callable
+
+import numpy as np
+import scipy.optimize
+
+from plants.base import Plant
+
+from ..controller.gains import ChainGains, Gains, LqrGains
+from ..controller.kernel import load_kernel
+from ..controller.linear import linearise
+from ..sim.region import Scenario, judged_scenario, scenario_for, snap_accel
+from .certificate import Grid2D, performance, regions_2d
+from .chain import certify_level, chain_of
+from .tune import LOG_ACCEL, Constraints, LawFamily, closed_loop_eigs
+
+SPAN = 1.0        # the loop's coordinates are searched within +- this of the design's (natural log)
+ACCEPT_TRIES = 8  # the quietest candidates checked for region, in order, before giving up
+Progress = Callable[[str, int, int, str], None]
+
+
+def judged_figures(plant: Plant, kind: str, gains, scenario: Scenario,
+                   input_limit: tuple[float, ...] | None) -> dict[str, Any]:
+    """The certificate's performance figures of a controller in ``scenario`` (run with the
+    controller's own filter), judged against its own quantisation floor as the certificate
+    judges it."""
+    scenario = scenario_for(plant, scenario, getattr(gains, "accel_noise", None))
+    kernel = load_kernel(plant, kind=kind)
+    judged, _ = judged_scenario(kernel, kernel.new_buffer(gains, input_limit=input_limit), scenario)
+    return performance(plant, kind, gains, judged, input_limit)
+
+
+def region_share(plant: Plant, kind: str, gains, scenario: Scenario, input_limit: tuple[float, ...] | None,
+                 grid: Grid2D) -> float:
+    """The share of the certificate's 2-D grid the controller recovers in ``scenario``."""
+    scenario = scenario_for(plant, scenario, getattr(gains, "accel_noise", None))
+    kernel = load_kernel(plant, kind=kind)
+    judged, _ = judged_scenario(kernel, kernel.new_buffer(gains, input_limit=input_limit), scenario)
+    return float(regions_2d(plant, kind, gains, [judged], input_limit, grid)[judged.name]["share"])
+
+
+def ackermann(A: np.ndarray, B: np.ndarray, coeffs: np.ndarray) -> np.ndarray:
+    """K (1 x n) with det(sI - (A - B K)) = s^n + coeffs[n-1] s^(n-1) + ... + coeffs[0]
+    (Ackermann's formula, one input)."""
+    n = len(A)
+    ctrb = np.hstack([np.linalg.matrix_power(A, i) @ B for i in range(n)])
+    phi = np.linalg.matrix_power(A, n) + sum(c * np.linalg.matrix_power(A, i) for i, c in enumerate(coeffs))
+    return (np.eye(n)[-1] @ np.linalg.solve(ctrb, phi))[None, :]
+
+
+@dataclass
+class Loop:
+    """How one design's loop is searched: its coordinates now, their box, and the design
+    at given coordinates (None where there is none)."""
+
+    kind: str
+    x0: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    make: Callable[[np.ndarray], Any]
+    certified: Callable[[Any], bool] = lambda design: True
+
+
+def _box(x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = x0 - SPAN, x0 + SPAN
+    lo[-1], hi[-1] = max(lo[-1], LOG_ACCEL[0]), min(hi[-1], LOG_ACCEL[1])  # the filter's noise: its own range
+    return lo, hi
+
+
+def lqr_loop(plant: Plant, gains: LqrGains) -> Loop:
+    """The LQR's closed loop by its characteristic polynomial (log of each coefficient) and
+    the filter's noise."""
+    lin = linearise(plant)
+    coeffs = np.real(np.poly(np.linalg.eigvals(lin.A - lin.B @ np.asarray(gains.K))))[1:][::-1]
+    x0 = np.concatenate([np.log(np.maximum(coeffs, 1e-9)), [math.log(gains.accel_noise)]])
+
+    def make(x: np.ndarray) -> LqrGains | None:
+        K = ackermann(lin.A, lin.B, np.exp(x[:-1]))
+        if not np.all(np.isfinite(K)) or np.max(np.linalg.eigvals(lin.A - lin.B @ K).real) >= 0:
+            return None
+        return replace(gains, K=tuple(tuple(float(v) for v in row) for row in K),
+                       accel_noise=snap_accel(math.exp(x[-1])))
+
+    return Loop("lqr", x0, *_box(x0), make)
+
+
+def coupled_error_gains(err: np.ndarray) -> tuple[float, float, float] | None:
+    """(c1, c2, gamma) putting the (z1, z2) poles (lambda = 0) on the stable pair ``err``:
+    s^2 + (c1 + c2) s + gamma + c1 c2. The book's gamma = 1 where it can; else c1 = c2 for a
+    complex pair (gamma its imaginary part squared), or gamma half the product for a real one."""
+    s, prod = float(-np.sum(err).real), float(np.prod(err).real)
+    if not (s > 0 and prod > 0):
+        return None
+    disc = s * s - 4.0 * (prod - 1.0)
+    if prod > 1.0 and disc >= 0 and s > math.sqrt(disc):
+        return 0.5 * (s - math.sqrt(disc)), 0.5 * (s + math.sqrt(disc)), 1.0
+    if s * s < 4.0 * prod:
+        return 0.5 * s, 0.5 * s, prod - 0.25 * s * s
+    d = math.sqrt(s * s - 2.0 * prod)  # c1 c2 = prod / 2: real and positive
+    return 0.5 * (s - d), 0.5 * (s + d), 0.5 * prod
+
+
+def law_with_poles(family: LawFamily, template: Gains, poles: np.ndarray) -> Gains | None:
+    """The law (lambda = 0, ``template``'s saturations) whose linearised closed loop has the
+    four ``poles``: the slowest conjugate-closed pair on the zero dynamics, the other on
+    (z1, z2) with the coupling gamma free (:func:`coupled_error_gains`). None if none."""
+    p = np.sort_complex(np.asarray(poles, dtype=complex))
+    best = None
+    for a in range(4):
+        for b in range(a + 1, 4):
+            zd = p[[a, b]]
+            err = p[[i for i in range(4) if i not in (a, b)]]
+            if abs(np.sum(zd).imag) > 1e-9 or abs(np.sum(err).imag) > 1e-9:
+                continue
+            gains = coupled_error_gains(err)
+            key = float(np.max(np.abs(zd)))
+            if gains is not None and (best is None or key < best[0]):
+                best = (key, zd, gains)
+    if best is None:
+        return None
+    _, zd, (c1, c2, gamma) = best
+    K = family._gains_K(np.log(np.maximum(np.real(np.poly(zd))[1:][::-1], 1e-12)))
+    if K is None:
+        return None
+    return replace(template, K1=((float(K[0][0, 0]),),), K2=((float(K[1][0, 0]),),), c1=float(c1), c2=float(c2),
+                   lam=0.0, gamma=float(gamma))
+
+
+def law_loop(plant: Plant, gains: Gains | ChainGains, certified_in: Scenario,
+             input_limit: tuple[float, ...] | None) -> Loop | None:
+    """The law's (a chain's: its last stage's) linearised closed loop by its characteristic
+    polynomial, as the LQR's, and the filter's noise: any four stable poles, placed by the
+    law's own gains (the zero dynamics by K1, K2; the (z1, z2) pair by c1, c2 and the
+    coupling gamma); its saturations stay. A chain's stage must keep its certified set
+    (``certified_in``: the scenario it was certified in). None for a law with integral
+    action (lambda > 0: a fifth pole)."""
+    kernel = load_kernel(plant)
+    chain = gains if isinstance(gains, ChainGains) else None
+    law = chain.stages[-1].gains if chain else gains
+    if law.lam != 0.0:
+        return None
+    family = LawFamily(plant, law, digital=False, poles=True)
+    coeffs = np.real(np.poly(closed_loop_eigs(plant, law)))[1:][::-1]
+    x0 = np.concatenate([np.log(np.maximum(coeffs, 1e-9)), [math.log(gains.accel_noise)]])
+
+    def make(x: np.ndarray) -> Gains | ChainGains | None:
+        poles = np.roots(np.concatenate([[1.0], np.exp(x[:-1])[::-1]]))
+        if np.max(poles.real) >= 0:
+            return None
+        g = law_with_poles(family, law, poles)
+        if g is None:
+            return None
+        accel = snap_accel(math.exp(x[-1]))
+        if chain is None:
+            return replace(g, accel_noise=accel)
+        stages = [(s.gains, s.rho, np.asarray(s.P)) for s in chain.stages]
+        stages[-1] = (g, stages[-1][1], stages[-1][2])
+        return replace(chain_of(kernel, stages, hysteresis=chain.hysteresis, source=chain.source),
+                       accel_noise=accel)
+
+    def certified(design) -> bool:
+        if chain is None:
+            return True
+        last = design.stages[-1]
+        P = np.asarray(last.P)
+        alone = kernel.new_buffer(chain_of(kernel, [(last.gains, math.inf, P)]), input_limit=input_limit)
+        sc = scenario_for(plant, certified_in, design.accel_noise)
+        return certify_level(kernel, alone, P, sc, rho_hi=last.rho, iters=0).rho >= last.rho
+
+    return Loop("backstepping", x0, *_box(x0), make, certified)
+
+
+def _violations(perf: dict[str, Any], settle_max: float | None, con: Constraints, offset_key: str) -> dict[str, float]:
+    """How far figures are outside the bounds (relative; empty: within all)."""
+    out: dict[str, float] = {}
+    settle = perf["settle_s"]
+    bound = min(b for b in (settle_max, con.settle_s, math.inf) if b is not None)
+    if settle is None:
+        out["settle_s"] = 10.0
+    elif settle > bound:
+        out["settle_s"] = (settle - bound) / bound
+    for key, value, limit in (("rms_input", perf["rms_input_at_rest"], con.rms_input),
+                              ("final_offset", perf[offset_key], con.final_offset)):
+        if limit is not None and not value <= limit:
+            out[key] = min((value - limit) / limit, 10.0) if math.isfinite(value) else 10.0
+    if con.slowest_pole is not None and perf["slowest_pole"] > con.slowest_pole:
+        out["slowest_pole"] = (perf["slowest_pole"] - con.slowest_pole) / abs(con.slowest_pole)
+    return out
+
+
+def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tuple[float, ...] | None,
+           grid: Grid2D | None, *, constraints: Constraints, settle_max: float | None = None,
+           centres: tuple[np.ndarray, ...] = (), box: tuple[np.ndarray, np.ndarray] | None = None,
+           budget: int = 96, seed: int = 0, label: str = "",
+           progress: Progress | None = None) -> tuple[Any, dict[str, Any]]:
+    """``design`` searched along ``loop`` for the lowest RMS input at rest in ``scored``
+    (module docstring): the quieter design, or ``design`` itself; and what was found.
+    ``settle_max``: the settling bound (default: the design's own); ``centres``: the points
+    the first population is drawn around, its first members (default: the design's loop;
+    two designs given the same centres, box and seed start from the same population);
+    ``box``: the search's (default the loop's)."""
+    t0 = time.perf_counter()
+    kind = loop.kind
+    offset_key = f"{plant.q_names[plant.actuated_index[0]]}_offset_at_10_s"
+    before = judged_figures(plant, kind, design, scored, input_limit)
+    settle_max = before["settle_s"] if settle_max is None else settle_max
+    lo, hi = box if box is not None else (loop.lo, loop.hi)
+    feasible: list[tuple[float, int, Any, dict]] = []
+    count = [0]
+    pop = max(6, min(4 * len(loop.x0), budget // 4))
+    generations = max(1, budget // pop - 1)
+    total = pop * (generations + 1)
+    phase = f"polish ({label or kind}, at rest)"
+
+    def value(x: np.ndarray) -> float:
+        count[0] += 1
+        cand = loop.make(x)
+        v = 11.0
+        if cand is not None:
+            perf = judged_figures(plant, kind, cand, scored, input_limit)
+            viol = _violations(perf, settle_max, constraints, offset_key)
+            v = perf["rms_input_at_rest"] + sum(min(e, 10.0) for e in viol.values())
+            if not viol:
+                feasible.append((v, count[0], cand, perf))
+        if progress:
+            best = min(feasible, key=lambda f: f[0])[3]["rms_input_at_rest"] if feasible else None
+            progress(phase, min(count[0], total), total,
+                     f"RMS at rest {best:.4g} (was {before['rms_input_at_rest']:.4g})" if best is not None
+                     else "none within the bounds yet")
+        return v
+
+    # a polish is local: the first population is a Latin hypercube close around the centres
+    # (a sixteenth of the box either side), taken in turn, the centres themselves its first members
+    centres = tuple(np.clip(c, lo, hi) for c in (centres or (loop.x0,)))[:pop]
+    rng = np.random.default_rng(seed)
+    init = np.empty((pop, len(lo)))
+    for j in range(len(lo)):
+        u = (rng.permutation(pop) + rng.uniform(size=pop)) / pop
+        around = np.array([centres[i % len(centres)][j] for i in range(pop)])
+        init[:, j] = np.clip(around + (2.0 * u - 1.0) * (hi[j] - lo[j]) / 16.0, lo[j], hi[j])
+    init[:len(centres)] = centres
+    scipy.optimize.differential_evolution(value, list(zip(lo, hi)), init=init, rng=seed,
+                                          maxiter=generations, tol=0.0, atol=0.0, mutation=(0.5, 1.0),
+                                          recombination=0.7, polish=False, updating="deferred")
+    note: dict[str, Any] = {
+        "method": "differential evolution over the loop at rest and the filter's noise for the lowest RMS input "
+                  f"at rest, settling within {settle_max:.3g} s and the constraints, the 2-D region no smaller"
+                  + (", the last stage's certified set held" if isinstance(design, ChainGains) else ""),
+        "evaluations": count[0],
+        "before": {"rms_input_at_rest": before["rms_input_at_rest"], "settle_s": before["settle_s"]},
+        "settle_max": settle_max,
+    }
+    chosen, why = None, "no design within the bounds was quieter"
+    share_before = region_share(plant, kind, design, scored, input_limit, grid) if grid is not None else None
+    quieter = sorted((f for f in feasible if f[3]["rms_input_at_rest"] < before["rms_input_at_rest"]),
+                     key=lambda f: (f[0], f[1]))
+    for _, _, cand, perf in quieter[:ACCEPT_TRIES]:
+        if not loop.certified(cand):
+            why = "the quieter stages do not hold the set the front hands them"
+            continue
+        share = region_share(plant, kind, cand, scored, input_limit, grid) if grid is not None else None
+        if share is not None and share < share_before:
+            why = "the quieter designs recover less of the 2-D grid"
+            continue
+        chosen = cand
+        note["after"] = {"rms_input_at_rest": perf["rms_input_at_rest"], "settle_s": perf["settle_s"],
+                         "accel_noise": cand.accel_noise}
+        if share is not None:
+            note["region_share"] = {"before": share_before, "after": share}
+        break
+    note.update(kept=chosen is not None, seconds=round(time.perf_counter() - t0, 1))
+    if chosen is None:
+        note["why"] = why
+    return (chosen if chosen is not None else design), note

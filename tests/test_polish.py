@@ -1,0 +1,122 @@
+"""The polish for the rest (rtctl.design.polish), the law's coupling gamma that lets the law
+place any linear loop, and the RMS input at rest measured over many starts."""
+
+
+import numpy as np
+import pytest
+
+import plants
+from rtctl.controller.gains import Gains, GainsError, load_controller, write_controller_file
+from rtctl.controller.kernel import load_kernel
+from rtctl.controller.linear import linearise
+from rtctl.design.certificate import FLOOR_COUNTS, rest_starts
+from rtctl.design.chain import law_jacobian
+from rtctl.design.polish import (ackermann, coupled_error_gains, judged_figures, law_with_poles, lqr_loop,
+                                 polish, region_share)
+from rtctl.design.run import TuneRequest, make_plan
+from rtctl.design.tune import LawFamily, _split_poles
+from rtctl.sim.region import digital_scenario, exact_scenario
+
+SHIPPED = "rtctl/tuned/cartpole.toml"
+SHIPPED_PEER = "rtctl/tuned/cartpole-lqr.toml"
+
+
+@pytest.mark.parametrize("pair", [(-5.2 + 3.9j, -5.2 - 3.9j), (-0.3 + 2.0j, -0.3 - 2.0j), (-0.5, -1.0),
+                                  (-2.0, -8.0), (-1.0 + 0.5j, -1.0 - 0.5j)])
+def test_the_coupling_places_any_stable_pair_on_z1_z2(pair):
+    c1, c2, gamma = coupled_error_gains(np.array(pair))
+    assert c1 > 0 and c2 > 0 and gamma > 0
+    placed = np.sort_complex(np.roots([1.0, c1 + c2, gamma + c1 * c2]))
+    assert np.allclose(placed, np.sort_complex(np.array(pair)), atol=1e-9)
+
+
+def test_the_book_coupling_is_kept_where_it_can_place_the_pair():
+    c1, c2, gamma = coupled_error_gains(np.array([-2.0, -8.0]))  # product 16 > 1, real: the book can
+    assert gamma == 1.0
+
+
+def test_the_law_reproduces_the_lqr_peer_loop_only_with_the_coupling():
+    """The shipped LQR peer's poles (-5.2 +- 3.9j, -1.7 +- 1.2j) have no realisation in the
+    book's law (gamma = 1: the (z1, z2) pair's imaginary part is at most 1); with gamma free
+    the law's linearisation is the peer's K to 1e-6."""
+    plant = plants.get("cartpole")
+    _, law = load_controller(SHIPPED, plant)
+    _, lqr = load_controller(SHIPPED_PEER, plant)
+    lin = linearise(plant)
+    poles = np.linalg.eigvals(lin.A - lin.B @ np.asarray(lqr.K))
+    assert _split_poles(poles) is None  # the book's law cannot
+    twin = law_with_poles(LawFamily(plant, law.final, digital=False, poles=True), law.final, poles)
+    assert twin is not None and twin.gamma != 1.0
+    Kx, _ = law_jacobian(load_kernel(plant), twin)
+    assert np.allclose(Kx, -np.asarray(lqr.K), rtol=1e-6)
+
+
+def test_ackermann_places_the_closed_loop_polynomial():
+    plant = plants.get("cartpole")
+    lin = linearise(plant)
+    target = np.array([-1.0 + 1.0j, -1.0 - 1.0j, -3.0, -6.0])
+    K = ackermann(lin.A, lin.B, np.real(np.poly(target))[1:][::-1])
+    assert np.allclose(np.sort_complex(np.linalg.eigvals(lin.A - lin.B @ K)), np.sort_complex(target), atol=1e-8)
+
+
+def test_gamma_round_trips_through_a_controller_file_and_bad_values_are_refused(tmp_path):
+    plant = plants.get("cartpole")
+    g = Gains(K1=((2.9,),), K2=((0.59,),), c1=5.2, c2=5.2, lam=0.0, gamma=15.4)
+    write_controller_file(tmp_path / "a.toml", plant, "backstepping", g)
+    assert "gamma = 15.4" in (tmp_path / "a.toml").read_text()
+    assert load_controller(str(tmp_path / "a.toml"), plant)[1].gamma == 15.4
+    book = Gains(K1=((2.9,),), K2=((0.59,),), c1=5.2, c2=5.2, lam=0.0)
+    write_controller_file(tmp_path / "b.toml", plant, "backstepping", book)
+    assert "gamma" not in (tmp_path / "b.toml").read_text()  # the book's law: files stay as they were
+    (tmp_path / "c.toml").write_text('[controller]\nkind = "backstepping"\nplant = "cartpole"\n[gains]\n'
+                                     'K = [[1.0]]\nc1 = 1.0\nc2 = 1.0\nlambda = 0.0\ngamma = -2.0\n')
+    with pytest.raises(GainsError, match="gamma must be a finite number > 0"):
+        load_controller(str(tmp_path / "c.toml"), plant)
+
+
+def test_rest_starts_lie_within_the_floor_counts_and_do_not_change_between_calls():
+    plant = plants.get("cartpole")
+    sc = digital_scenario(plant)
+    a, b = rest_starts(plant, sc), rest_starts(plant, sc)
+    assert np.array_equal(a, b) and len(a) >= 16
+    res = np.asarray(sc.estimator.resolution)
+    assert np.all(np.abs(a[:, :plant.n]) <= FLOOR_COUNTS * res + 1e-15)
+    assert np.all(a[:, plant.n:] == 0.0)
+    assert len({tuple(r) for r in a}) == len(a)  # distinct starts, not one repeated
+    assert np.array_equal(rest_starts(plant, exact_scenario(plant)), np.zeros((1, 2 * plant.n)))
+
+
+def test_the_polish_returns_a_quieter_design_no_worse_on_settling_and_region_or_the_design_itself():
+    plant = plants.get("cartpole")
+    plan = make_plan(TuneRequest(plant="cartpole"))
+    digital = next(s for s in plan.scenarios if s.estimator is not None)
+    _, lqr = load_controller(SHIPPED_PEER, plant)
+    before = judged_figures(plant, "lqr", lqr, digital, plan.input_limit)
+    got, note = polish(plant, lqr_loop(plant, lqr), lqr, digital, plan.input_limit, plan.grid,
+                       constraints=plan.objective.constraints, budget=12, seed=0)
+    assert note["evaluations"] == 12
+    if note["kept"]:
+        after = judged_figures(plant, "lqr", got, digital, plan.input_limit)
+        assert after["rms_input_at_rest"] < before["rms_input_at_rest"]
+        assert after["settle_s"] <= before["settle_s"]
+        assert after["rms_input_at_rest"] == pytest.approx(note["after"]["rms_input_at_rest"])
+        assert region_share(plant, "lqr", got, digital, plan.input_limit, plan.grid) >= \
+            region_share(plant, "lqr", lqr, digital, plan.input_limit, plan.grid)
+    else:
+        assert got is lqr and note["why"]
+
+
+def test_polish_leaves_plants_with_more_than_one_actuated_coordinate_and_filterless_designs_as_they_are():
+    from rtctl.design.run import polish_designs
+
+    vtol = make_plan(TuneRequest(plant="vtol"))
+    book = Gains.book(plants.get("vtol"))
+    (label, kind, got, note), = polish_designs(vtol, TuneRequest(plant="vtol", polish=True),
+                                               [("law", "backstepping", book, {"method": "m"})])
+    assert got is book and note["method"] == "m"
+    assert not note["polish"]["kept"] and "more than one actuated" in note["polish"]["why"]
+    cart = make_plan(TuneRequest(plant="cartpole"))
+    book = Gains.book(plants.get("cartpole"))  # no filter of its own
+    (_, _, got, note), = polish_designs(cart, TuneRequest(plant="cartpole", polish=True),
+                                        [("law", "backstepping", book, {})])
+    assert got is book and "without a filter" in note["polish"]["why"]
