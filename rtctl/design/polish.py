@@ -3,19 +3,21 @@
 The region search scores designs on a coarse grid, where many tie; the RMS input at rest
 is then whatever the tie-break left. ``rtctl tune --polish`` gives each design, the law's
 and the peer's alike, one more search: over its linear closed loop at rest and its
-Kalman filter's noise, for the lowest RMS input at rest, without becoming worse on what it
-had:
+Kalman filter's noise, for the lowest RMS input at rest, subject to:
 
-- settling from the book's condition no slower than before, and within the objective's
-  constraints (slowest pole, offset at 10 s, RMS);
+- settling from the book's condition within a bound (alone: its own settling; in
+  ``rtctl tune --polish`` the same for both, the slower of the two designs'), and within
+  the objective's constraints (slowest pole, offset at 10 s, RMS);
 - the 2-D region in the scored scenario no smaller than before;
 - a chain's last stage still brings every sample of the set the front hands it,
   ``{V <= rho}`` at the same ``P`` and ``rho``, to the equilibrium (the stage's certificate).
 
-What is searched is each family's own loop: for the law, the last stage's coordinates in
-its family (the zero dynamics' polynomial, c1, c2, lambda; the saturations stay), for the
-LQR the coefficients of its closed loop's characteristic polynomial (any linear feedback,
-by Ackermann's formula). Every figure is the certificate's own
+Both are searched on the same coordinates: the coefficients of the linearised closed
+loop's characteristic polynomial (and the filter's noise). The LQR places them by
+Ackermann's formula; the law by its own gains, the zero dynamics by K1, K2 and the (z1, z2)
+pair by c1, c2 and the coupling gamma (which is what lets it place any pair: with the
+book's gamma = 1 the pair's imaginary part is at most 1), its saturations kept. Every
+figure is the certificate's own
 (:func:`rtctl.design.certificate.performance` in the controller's judged scenario), so what
 the polish chooses on is what is reported. A design is replaced only by a quieter one.
 One actuated and one unactuated coordinate (the rig's plants); others are left as they are.
@@ -197,6 +199,10 @@ def law_loop(plant: Plant, gains: Gains | ChainGains, certified_in: Scenario,
     return Loop("backstepping", x0, *_box(x0), make, certified)
 
 
+def _seconds(value: float | None) -> str:
+    return "the constraint's" if value is None else f"{value:.3g} s"
+
+
 def _violations(perf: dict[str, Any], settle_max: float | None, con: Constraints, offset_key: str) -> dict[str, float]:
     """How far figures are outside the bounds (relative; empty: within all)."""
     out: dict[str, float] = {}
@@ -271,7 +277,7 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
                                           recombination=0.7, polish=False, updating="deferred")
     note: dict[str, Any] = {
         "method": "differential evolution over the loop at rest and the filter's noise for the lowest RMS input "
-                  f"at rest, settling within {settle_max:.3g} s and the constraints, the 2-D region no smaller"
+                  f"at rest, settling within {_seconds(settle_max)} and the constraints, the 2-D region no smaller"
                   + (", the last stage's certified set held" if isinstance(design, ChainGains) else ""),
         "evaluations": count[0],
         "before": {"rms_input_at_rest": before["rms_input_at_rest"], "settle_s": before["settle_s"]},
