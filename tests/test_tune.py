@@ -83,6 +83,30 @@ def test_progress_shows_from_the_first_evaluation_and_for_each_phase():
     assert text.index("estimated") < text.index("search (law)")
 
 
+def test_the_estimate_is_measured_from_the_search_s_pace_not_from_its_first_report(monkeypatch):
+    """A phase's first report arrives after its first batch: timed from it alone the pace was 0
+    and the estimate the time so far (it printed 'estimated 2 s in all' for a 305 s run)."""
+    import io
+
+    from rtctl.design import run as run_module
+    from rtctl.design.run import ProgressPrinter, TuneRequest, estimate_for
+
+    clock = [0.0]
+    monkeypatch.setattr(run_module.time, "perf_counter", lambda: clock[0])
+    request = TuneRequest(plant="cartpole", budget=320)
+    stream = io.StringIO()
+    printer = ProgressPrinter(stream, tty=False, estimate=estimate_for(request))  # t0 = 0
+    clock[0] = 1.0
+    printer("limit", 3, 3, "done")                 # a cached limit
+    clock[0] = 1.8
+    printer("search (LQR)", 8, 320, "best 0.4")    # the search's first report
+    assert "estimated" not in stream.getvalue() and "per step" not in stream.getvalue()
+    clock[0] = 9.0
+    printer("search (LQR)", 16, 320, "best 0.45")  # 8 more steps in 7.2 s: 0.9 s per step
+    expected = 9.0 + estimate_for(request)(0.9)
+    assert f"estimated {expected:.0f} s in all" in stream.getvalue()
+
+
 def test_help_shows_the_defaults():
     from rtctl.cli import build_parser
 

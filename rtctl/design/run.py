@@ -699,13 +699,16 @@ def format_certificate(cert: dict[str, Any]) -> str:
 
 class ProgressPrinter:
     """Progress of ``rtctl tune`` on stderr, by phase: a bar on a terminal (tqdm), else a
-    line when a phase starts, at its first step (with the pace) and every ~10 s. After the
-    first step of the first search it prints an estimate of the whole run."""
+    line when a phase starts, at its first step and every ~10 s (with the pace). Once the
+    first search has reported twice it prints an estimate of the whole run. A phase's first
+    report comes after its first batch of work, so the pace is measured from that report
+    on (from the first alone it would be zero)."""
 
     def __init__(self, stream, *, tty: bool | None = None, estimate: Callable[[float], float] | None = None) -> None:
         self.stream = stream
         self.tty = stream.isatty() if tty is None else tty
         self.phase: str | None = None
+        self.first_done = 0
         self.bar = None
         self.t_phase = self.t_line = time.perf_counter()
         self.t0 = time.perf_counter()
@@ -716,7 +719,7 @@ class ProgressPrinter:
         now = time.perf_counter()
         if phase != self.phase:
             self.close()
-            self.phase, self.t_phase, self.t_line = phase, now, now
+            self.phase, self.t_phase, self.t_line, self.first_done = phase, now, now, done
             if self.tty:
                 from tqdm import tqdm
 
@@ -728,18 +731,24 @@ class ProgressPrinter:
             self.bar.n = done
             self.bar.set_postfix_str(note)
             self.bar.refresh()
-        elif done and (done == 1 or now - self.t_line >= 10.0 or done == total):
-            pace = (now - self.t_phase) / done
-            print(f"rtctl tune: {phase}: {done}/{total} {note} ({pace:.2g} s per step)", file=self.stream, flush=True)
+        elif done and (now == self.t_phase or now - self.t_line >= 10.0 or done == total):
+            pace = self._pace(now, done)
+            print(f"rtctl tune: {phase}: {done}/{total} {note}" + (f" ({pace:.2g} s per step)" if pace else ""),
+                  file=self.stream, flush=True)
             self.t_line = now
-        if not self.estimated and self.estimate is not None and phase.startswith("search") and done:
+        pace = self._pace(now, done)
+        if not self.estimated and self.estimate is not None and phase.startswith("search") and pace:
             self.estimated = True
-            eta = self.estimate((now - self.t_phase) / done)
+            eta = self.estimate(pace)
             msg = f"rtctl tune: estimated {now - self.t0 + eta:.0f} s in all at this pace"
             if self.bar is not None:
                 self.bar.write(msg, file=self.stream)
             else:
                 print(msg, file=self.stream, flush=True)
+
+    def _pace(self, now: float, done: int) -> float | None:
+        """Seconds per step of the current phase since its first report (None before a second)."""
+        return (now - self.t_phase) / (done - self.first_done) if done > self.first_done else None
 
     def close(self) -> None:
         if self.bar is not None:
