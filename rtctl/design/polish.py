@@ -203,21 +203,34 @@ def _seconds(value: float | None) -> str:
     return "the constraint's" if value is None else f"{value:.3g} s"
 
 
-def _violations(perf: dict[str, Any], settle_max: float | None, con: Constraints, offset_key: str) -> dict[str, float]:
-    """How far figures are outside the bounds (relative; empty: within all)."""
+def bounds_of(before: dict[str, Any], settle_max: float | None, con: Constraints,
+              offset_key: str) -> dict[str, float]:
+    """The polish's bounds on a design's figures: settling within ``settle_max`` (else the
+    objective's constraint), the objective's other constraints, each widened to the design's
+    own figure where the design already exceeds it (a chain kept for its reach may settle
+    slower than the region search's constraint: the polish asks it to be quieter, not to
+    become another design)."""
     out: dict[str, float] = {}
-    settle = perf["settle_s"]
-    bound = min(b for b in (settle_max, con.settle_s, math.inf) if b is not None)
-    if settle is None:
-        out["settle_s"] = 10.0
-    elif settle > bound:
-        out["settle_s"] = (settle - bound) / bound
-    for key, value, limit in (("rms_input", perf["rms_input_at_rest"], con.rms_input),
-                              ("final_offset", perf[offset_key], con.final_offset)):
-        if limit is not None and not value <= limit:
-            out[key] = min((value - limit) / limit, 10.0) if math.isfinite(value) else 10.0
-    if con.slowest_pole is not None and perf["slowest_pole"] > con.slowest_pole:
-        out["slowest_pole"] = (perf["slowest_pole"] - con.slowest_pole) / abs(con.slowest_pole)
+    for key, limit, own in (("settle_s", settle_max if settle_max is not None else con.settle_s, before["settle_s"]),
+                            ("rms_input", con.rms_input, before["rms_input_at_rest"]),
+                            ("final_offset", con.final_offset, before[offset_key]),
+                            ("slowest_pole", con.slowest_pole, before["slowest_pole"])):
+        if limit is not None:
+            out[key] = max(limit, own) if own is not None and math.isfinite(own) else limit
+    return out
+
+
+def _violations(perf: dict[str, Any], bounds: dict[str, float], offset_key: str) -> dict[str, float]:
+    """How far figures are outside ``bounds`` (relative; empty: within all)."""
+    out: dict[str, float] = {}
+    values = {"settle_s": perf["settle_s"], "rms_input": perf["rms_input_at_rest"],
+              "final_offset": perf[offset_key], "slowest_pole": perf["slowest_pole"]}
+    for key, limit in bounds.items():
+        value = values[key]
+        if value is None or not math.isfinite(value):
+            out[key] = 10.0
+        elif value > limit:
+            out[key] = min((value - limit) / max(abs(limit), 1e-12), 10.0)
     return out
 
 
@@ -237,6 +250,7 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
     offset_key = f"{plant.q_names[plant.actuated_index[0]]}_offset_at_10_s"
     before = judged_figures(plant, kind, design, scored, input_limit)
     settle_max = before["settle_s"] if settle_max is None else settle_max
+    bounds = bounds_of(before, settle_max, constraints, offset_key)
     lo, hi = box if box is not None else (loop.lo, loop.hi)
     feasible: list[tuple[float, int, Any, dict]] = []
     count = [0]
@@ -251,7 +265,7 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
         v = 11.0
         if cand is not None:
             perf = judged_figures(plant, kind, cand, scored, input_limit)
-            viol = _violations(perf, settle_max, constraints, offset_key)
+            viol = _violations(perf, bounds, offset_key)
             v = perf["rms_input_at_rest"] + sum(min(e, 10.0) for e in viol.values())
             if not viol:
                 feasible.append((v, count[0], cand, perf))
@@ -282,6 +296,7 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
         "evaluations": count[0],
         "before": {"rms_input_at_rest": before["rms_input_at_rest"], "settle_s": before["settle_s"]},
         "settle_max": settle_max,
+        "bounds": bounds,
     }
     chosen, why = None, "no design within the bounds was quieter"
     share_before = region_share(plant, kind, design, scored, input_limit, grid) if grid is not None else None
