@@ -10,9 +10,10 @@ from rtctl.controller.gains import ChainGains, Gains, GainsError, Stage, load_co
 from rtctl.controller.kernel import load_kernel
 from rtctl.controller.layout import STATUS_NON_FINITE, STATUS_OK
 
-# the outer law's h is bounded (hsat), the final's is not: a switch must carry both saturations
+# the outer law's h is bounded (hsat), the final's is not, and the final weighs z1 (gamma):
+# a switch must carry both saturations and the coupling
 OUTER = Gains(K1=((4.0,),), K2=((0.8,),), c1=3.0, c2=6.0, lam=0.0, hsat=(1.0,))
-FINAL = Gains(K1=((2.2,),), K2=((0.5,),), c1=3.4, c2=5.4, lam=0.2, sat=(0.5,))
+FINAL = Gains(K1=((2.2,),), K2=((0.5,),), c1=3.4, c2=5.4, lam=0.2, sat=(0.5,), gamma=4.0)
 P = tuple(tuple(float(v) for v in row) for row in np.diag([1.0, 4.0, 0.25, 0.25]))
 
 
@@ -47,7 +48,10 @@ def test_the_stage_in_control_is_the_last_whose_region_holds_the_state():
     status, tau, active = step_at(kernel, buf, near, chi=[0.3])  # chi restarts at the switch
     assert status == STATUS_OK and active == 1
     assert tau == pytest.approx(alone(kernel, FINAL, near), rel=1e-12)
+    assert tau != pytest.approx(alone(kernel, replace(FINAL, gamma=1.0), near), rel=1e-3)  # gamma matters here
     assert buf[kernel.layout.offset("psi_min")] > 0
+    status, tau, active = step_at(kernel, buf, far)  # and back: the outer law's own coupling (1)
+    assert active == 0 and tau == pytest.approx(alone(kernel, OUTER, far), rel=1e-12)
 
 
 def test_hysteresis_keeps_the_stage_on_its_regions_edge():
