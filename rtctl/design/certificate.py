@@ -170,10 +170,11 @@ def rest_starts(plant: Plant, scenario: Scenario, count: int = REST_STARTS) -> n
     (one start, the equilibrium, for exact states).
 
     With encoders the input at rest is a quantisation limit cycle, and which one a run
-    falls into depends on where it starts and for how long it runs: from the single start 3
-    counts off, over 5 s, the cart-pole's figure moved 5-7% with the start, more than the
-    law and its LQR peer differed, and ranked them the wrong way round. The mean over
-    these starts, over 15 s each, is within about 2% from one set of starts to another."""
+    falls into depends on where it starts and for how long it runs. Measured over 5 s, the
+    cart-pole's figure moved by 5-7% from one start to another. From the one start this
+    used to use (3 counts off in every position) the shipped law and its LQR peer differed
+    by 0.4%, while over many starts the law was 13% above the peer. The mean over these
+    starts, over 15 s each, is within about 2% from one set of starts to another."""
     n = plant.n
     if scenario.estimator is None:
         return np.zeros((1, 2 * n))
