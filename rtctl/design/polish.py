@@ -237,18 +237,19 @@ def _violations(perf: dict[str, Any], bounds: dict[str, float], offset_key: str)
 def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tuple[float, ...] | None,
            grid: Grid2D | None, *, constraints: Constraints, settle_max: float | None = None,
            centres: tuple[np.ndarray, ...] = (), box: tuple[np.ndarray, np.ndarray] | None = None,
-           budget: int = 96, seed: int = 0, label: str = "",
+           budget: int = 96, seed: int = 0, label: str = "", before: dict[str, Any] | None = None,
            progress: Progress | None = None) -> tuple[Any, dict[str, Any]]:
     """``design`` searched along ``loop`` for the lowest RMS input at rest in ``scored``
     (module docstring): the quieter design, or ``design`` itself; and what was found.
     ``settle_max``: the settling bound (default: the design's own); ``centres``: the points
     the first population is drawn around, its first members (default: the design's loop;
     two designs given the same centres, box and seed start from the same population);
-    ``box``: the search's (default the loop's)."""
+    ``box``: the search's (default the loop's); ``before``: the design's own figures in
+    ``scored`` (:func:`judged_figures`), when the caller has them already."""
     t0 = time.perf_counter()
     kind = loop.kind
     offset_key = f"{plant.q_names[plant.actuated_index[0]]}_offset_at_10_s"
-    before = judged_figures(plant, kind, design, scored, input_limit)
+    before = before or judged_figures(plant, kind, design, scored, input_limit)
     settle_max = before["settle_s"] if settle_max is None else settle_max
     bounds = bounds_of(before, settle_max, constraints, offset_key)
     lo, hi = box if box is not None else (loop.lo, loop.hi)
@@ -299,7 +300,7 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
         "bounds": bounds,
     }
     chosen, why = None, "no design within the bounds was quieter"
-    share_before = region_share(plant, kind, design, scored, input_limit, grid) if grid is not None else None
+    share_before = None  # measured once, and only if a quieter design is there to compare
     quieter = sorted((f for f in feasible if f[3]["rms_input_at_rest"] < before["rms_input_at_rest"]),
                      key=lambda f: (f[0], f[1]))
     for _, _, cand, perf in quieter[:ACCEPT_TRIES]:
@@ -307,6 +308,8 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
             why = "the quieter stages do not hold the set the front hands them"
             continue
         share = region_share(plant, kind, cand, scored, input_limit, grid) if grid is not None else None
+        if share is not None and share_before is None:
+            share_before = region_share(plant, kind, design, scored, input_limit, grid)
         if share is not None and share < share_before:
             why = "the quieter designs recover less of the 2-D grid"
             continue

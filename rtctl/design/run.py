@@ -415,8 +415,9 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
                 whys[label] = "a law with integral action (lambda > 0) has a fifth pole the polish does not place"
             else:
                 loops[label] = loop
-    settles = [judged_figures(plant, kind, gains, digital, plan.input_limit)["settle_s"]
-               for label, kind, gains, _ in designs if label in loops]
+    figures = {label: judged_figures(plant, kind, gains, digital, plan.input_limit)
+               for label, kind, gains, _ in designs if label in loops}
+    settles = [f["settle_s"] for f in figures.values()]
     settle_max = max(settles) if settles and None not in settles else None
     if loops:
         lo = np.min([lp.x0 for lp in loops.values()], axis=0) - SPAN
@@ -431,7 +432,7 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
         polished, pnote = polish(plant, loops[label], gains, digital, plan.input_limit, plan.grid,
                                  constraints=plan.objective.constraints, settle_max=settle_max, centres=centres,
                                  box=(lo, hi), budget=request.polish_budget, seed=request.seed, label=label,
-                                 progress=progress)
+                                 before=figures[label], progress=progress)
         out.append((label, kind, polished, {**note, "polish": pnote}))
     return out
 
