@@ -92,3 +92,48 @@ def test_cartpole_grid_rows_are_intervals():
             full[i, j] = solver.point(np.array([0.0, a, 0.0, b]))[0].feasible
     assert np.array_equal(walked.feasible, full)
     assert 0.48 < walked.share < 0.54
+
+
+def _canned_limit(monkeypatch, solve: bool) -> list:
+    """compute_limit with the limit module's disk cache replaced: on a hit (``solve`` False)
+    nothing builds the solver; on a miss the grid builds it (a stand-in: no IPOPT)."""
+    import types
+
+    from rtctl.design import limit as limit_module
+
+    built: list = []
+
+    class FakeSolver:
+        def __init__(self, problem):
+            built.append(problem)
+
+    along = {"scale": 0.228, "infeasible_above": 0.229, "solves": 9, "note": ""}
+    point = {"feasible": True, "resimulated": True, "program_error": 0.0, "note": "re-simulated"}
+    grid = types.SimpleNamespace(share=0.51, solves=79, program_only=0)
+
+    def kept(value):
+        return lambda key, what, compute: value
+
+    def kept_grid(problem, n, index, q, p, progress=None, solver=None):
+        if solve:
+            solver()
+        return grid
+
+    monkeypatch.setattr(limit_module, "LimitSolver", FakeSolver)
+    monkeypatch.setattr(limit_module, "cached", kept(along))
+    monkeypatch.setattr(limit_module, "cached_point", kept(point))
+    monkeypatch.setattr(limit_module, "cached_limit_grid", kept_grid)
+    return built
+
+
+@pytest.mark.parametrize("solve", [False, True])
+def test_the_limit_summary_says_whether_it_came_from_the_cache(monkeypatch, solve):
+    """A recertified file's limit is read from the disk cache in a fraction of a second: its
+    summary must say so, not pass the read off as the trajectory optimisation's cost."""
+    from rtctl.design.run import TuneRequest, compute_limit, make_plan
+
+    built = _canned_limit(monkeypatch, solve)
+    _, summary = compute_limit(make_plan(TuneRequest(plant="cartpole")))
+    assert summary["from_cache"] is (not solve)
+    assert len(built) == (1 if solve else 0)
+    assert summary["grid_share"] == 0.51 and summary["largest_theta0"] == 0.228

@@ -236,6 +236,9 @@ def compute_limit(plan: Plan, progress: Progress | None = None) -> tuple[Any, di
         summary["grid_program_only"] = grid.program_only
     if progress:
         progress("limit", 3, 3, "done")
+    # A cached limit costs a file read: say so, or a recertified file's "seconds" reads as the
+    # cost of the trajectory optimisation (0.1 s for the cart-pole's 79 solves).
+    summary["from_cache"] = not solver
     summary["seconds"] = round(time.perf_counter() - t0, 2)
     return grid, summary
 
