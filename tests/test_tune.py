@@ -107,6 +107,20 @@ def test_the_estimate_is_measured_from_the_search_s_pace_not_from_its_first_repo
     assert f"estimated {expected:.0f} s in all" in stream.getvalue()
 
 
+def test_the_estimate_counts_what_reach_and_polish_add():
+    """`rtctl tune cartpole --reach` estimated 47 s and took 99 s: the axis law's search and the
+    chain's stage in front (each as long as the law's) were not counted."""
+    from dataclasses import replace
+
+    from rtctl.design.run import TuneRequest, estimate_for
+
+    plain = TuneRequest(plant="cartpole", budget=320)
+    base = estimate_for(plain)(1.0)
+    assert estimate_for(replace(plain, reach=True))(1.0) >= base + 2 * plain.budget
+    assert estimate_for(replace(plain, polish=True))(1.0) > base + 2 * plain.polish_budget  # two designs
+    assert estimate_for(replace(plain, lqr=True))(1.0) < base  # one search, one certificate
+
+
 def test_help_shows_the_defaults():
     from rtctl.cli import build_parser
 

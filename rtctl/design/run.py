@@ -765,13 +765,19 @@ def estimate_for(request: TuneRequest) -> Callable[[float], float]:
     searches = 1 if request.lqr or not request.peer else 2
 
     polish = POLISH_CANDIDATE * request.polish_budget * searches if request.polish else 0
+    # --reach: the axis law's search, at least one chain stage's (as many candidates each) and
+    # the comparison of the law with the chain (about one certificate's worth of regions)
+    reach = REACH_SEARCHES * request.budget + CERTIFICATE_CANDIDATES if request.reach else 0
 
     def eta(pace: float) -> float:
-        return pace * (searches * request.budget + CERTIFICATE_CANDIDATES * searches + polish)
+        return pace * (searches * request.budget + CERTIFICATE_CANDIDATES * searches + polish + reach)
 
     return eta
 
 
-CERTIFICATE_CANDIDATES = 120  # a certificate costs about as much as this many search candidates
+# Measured on the cart-pole (rtctl tune cartpole [--reach], 0.052 s per candidate): a digital
+# certificate with its 32 rest runs takes 9-10 s.
+CERTIFICATE_CANDIDATES = 180  # a certificate costs about as much as this many search candidates
 POLISH_CANDIDATE = 13         # and a polish's candidate as this many (0.65 s against 0.05 s)
+REACH_SEARCHES = 2            # --reach: the axis law and one stage in front (a chain may add more)
 
