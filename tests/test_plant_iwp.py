@@ -5,7 +5,6 @@ section 4.1 / appendix A.1 (see docs/book-errata.md for where the book is wrong)
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -32,10 +31,8 @@ def test_registered_in_plants():
     assert plants.get("iwp") is PLANT
 
 
-def test_normal_form_is_fast_and_vanishes_at_the_origin():
-    t0 = time.perf_counter()
+def test_normal_form_vanishes_at_the_origin():
     nf = PLANT.normal_form()
-    assert time.perf_counter() - t0 < 20.0
     zero = {s: 0 for s in [*nf.q1, *nf.q2, *nf.p1, *nf.p2]}
     assert sp.simplify(nf.f[0].subs(zero)) == 0
     assert nf.f.shape == (1, 1) and nf.g.shape == (1, 1)

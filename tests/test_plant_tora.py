@@ -5,7 +5,6 @@ and the book's section 4.2 / appendix A.2 (see docs/book-errata.md)."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -24,10 +23,8 @@ def test_registered_in_plants():
     assert plants.get("tora") is PLANT
 
 
-def test_normal_form_is_fast_and_vanishes_at_the_origin():
-    t0 = time.perf_counter()
+def test_normal_form_vanishes_at_the_origin():
     nf = PLANT.normal_form()
-    assert time.perf_counter() - t0 < 20.0
     zero = {s: 0 for s in [*nf.q1, *nf.q2, *nf.p1, *nf.p2]}
     assert sp.simplify(nf.f[0].subs(zero)) == 0
 

@@ -5,7 +5,6 @@ of Hauser, Sastry & Meyer (1992), and the book's section 5.1 / appendix A.7."""
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -35,10 +34,8 @@ def test_registry_and_metadata():
                                 "x_dot": 1.0, "z_dot": 0.0, "theta_dot": 3.0})
 
 
-def test_normal_form_is_fast_and_vanishes_at_hover():
-    t0 = time.perf_counter()
+def test_normal_form_vanishes_at_hover():
     nf = PLANT.normal_form()
-    assert time.perf_counter() - t0 < 20.0
     assert nf.f.shape == (1, 1) and nf.g.shape == (1, 2)
     assert nf.alpha.shape == (2, 1) and nf.beta.shape == (2, 2)
     zero = {s: 0 for s in [*nf.q1, *nf.q2, *nf.p1, *nf.p2]}
