@@ -137,3 +137,69 @@ def test_the_bounds_are_the_constraints_widened_to_what_the_design_already_has()
     assert set(_violations({**before, "settle_s": 2.8, "slowest_pole": -0.4}, b, "x_offset_at_10_s")) == \
         {"settle_s", "slowest_pole"}
     assert bounds_of({**before, "settle_s": 1.8}, None, con, "x_offset_at_10_s")["settle_s"] == 2.5
+
+
+def test_a_design_at_the_other_s_loop_has_that_loop_and_is_judged_as_its_own_candidates():
+    """The polish's coordinates are the same for both kinds: the law moved to the peer's
+    loop coordinates has the peer's linear gain (and filter), and try_loop refuses it with
+    the reason when it is outside the bounds or not quieter."""
+    from rtctl.design.polish import law_loop, try_loop
+    from rtctl.sim.region import snap_accel
+
+    plant = plants.get("cartpole")
+    plan = make_plan(TuneRequest(plant="cartpole"))
+    digital = next(s for s in plan.scenarios if s.estimator is not None)
+    _, law = load_controller(SHIPPED, plant)
+    _, lqr = load_controller(SHIPPED_PEER, plant)
+    loop = law_loop(plant, law, plan.objective.scenario, plan.input_limit)
+    x = lqr_loop(plant, lqr).x0
+    moved = loop.make(x)
+    Kx, _ = law_jacobian(load_kernel(plant), moved.final)
+    assert np.allclose(Kx, -np.asarray(lqr.K), rtol=1e-6)
+    assert moved.accel_noise == snap_accel(lqr.accel_noise)
+    assert moved.stages[0] == law.stages[0]  # the front is the chain's own
+    cand, found = try_loop(plant, loop, law, x, digital, plan.input_limit, plan.grid,
+                           bounds={"settle_s": 0.5}, rms_to_beat=1.0)
+    assert cand is None and "settle_s" in found["why"]
+    cand, found = try_loop(plant, loop, law, x, digital, plan.input_limit, plan.grid,
+                           bounds={}, rms_to_beat=0.0)
+    assert cand is None and found["why"] == "not quieter" and found["rms_input_at_rest"] > 0
+
+
+def test_each_design_tries_the_loop_the_other_s_polish_found(monkeypatch):
+    """Whatever loop either polish finds, both designs get: here the peer's search 'finds'
+    its own loop (a stand-in for the search), and the law, left as it was by its own, is
+    offered that loop and judged on it."""
+    from rtctl.design import polish as polish_module
+    from rtctl.design.run import polish_designs
+
+    plant = plants.get("cartpole")
+    plan = make_plan(TuneRequest(plant="cartpole"))
+    _, law = load_controller(SHIPPED, plant)
+    _, lqr = load_controller(SHIPPED_PEER, plant)
+    calls = []
+
+    def fake_polish(plant, loop, design, scored, input_limit, grid, *, constraints, settle_max=None, label="",
+                    before=None, **kw):
+        calls.append(label)
+        note = {"before": {"rms_input_at_rest": 0.09, "settle_s": 1.95}, "bounds": {"settle_s": 1.96},
+                "evaluations": 0, "seconds": 0.0}
+        if label == "LQR":
+            return design, {**note, "kept": True, "after": {"rms_input_at_rest": 0.085, "settle_s": 1.95,
+                                                            "accel_noise": design.accel_noise}}
+        return design, {**note, "kept": False, "why": "no design within the bounds was quieter"}
+
+    monkeypatch.setattr(polish_module, "polish", fake_polish)
+    out = polish_designs(plan, TuneRequest(plant="cartpole", polish=True),
+                         [("law", "backstepping", law, {}), ("LQR", "lqr", lqr, {})])
+    assert calls == ["law", "LQR"]
+    (_, _, got_law, law_note), (_, _, got_lqr, lqr_note) = out
+    other = law_note["polish"]["other_loop"]
+    assert other["from"] == "LQR" and "rms_input_at_rest" in other
+    assert "other_loop" not in lqr_note["polish"]  # the law's polish kept nothing to offer
+    if other["kept"]:
+        Kx, _ = law_jacobian(load_kernel(plant), got_law.final)
+        assert np.allclose(Kx, -np.asarray(lqr.K), rtol=1e-6) and law_note["polish"]["kept"]
+        assert law_note["polish"]["after"]["rms_input_at_rest"] == other["rms_input_at_rest"] < 0.09
+    else:
+        assert got_law is law and other["why"]

@@ -20,6 +20,9 @@ book's gamma = 1 the pair's imaginary part is at most 1), its saturations kept. 
 figure is the certificate's own
 (:func:`rtctl.design.certificate.performance` in the controller's judged scenario), so what
 the polish chooses on is what is reported. A design is replaced only by a quieter one.
+Since the coordinates are shared, ``rtctl tune --polish`` then offers each design the loop
+the other's polish found (:func:`try_loop`, judged as its own candidates are): a search that
+happens to find a quieter loop for one kind finds it for both.
 One actuated and one unactuated coordinate (the rig's plants); others are left as they are.
 """
 
@@ -234,6 +237,49 @@ def _violations(perf: dict[str, Any], bounds: dict[str, float], offset_key: str)
     return out
 
 
+def _accepted(plant: Plant, loop: Loop, design, cand, scored: Scenario, input_limit: tuple[float, ...] | None,
+              grid: Grid2D | None, share_before: list[float]) -> tuple[bool, str, float | None]:
+    """Whether ``cand`` (within the bounds, quieter) may replace ``design``: a chain's stage
+    still holds the set the front hands it, and the 2-D region is no smaller. ``share_before``
+    holds ``design``'s region share once measured (filled here: measured once per polish).
+    (accepted, why not, the candidate's share)."""
+    if not loop.certified(cand):
+        return False, "the quieter stages do not hold the set the front hands them", None
+    if grid is None:
+        return True, "", None
+    share = region_share(plant, loop.kind, cand, scored, input_limit, grid)
+    if not share_before:
+        share_before.append(region_share(plant, loop.kind, design, scored, input_limit, grid))
+    if share < share_before[0]:
+        return False, "the quieter designs recover less of the 2-D grid", share
+    return True, "", share
+
+
+def try_loop(plant: Plant, loop: Loop, design, x: np.ndarray, scored: Scenario,
+             input_limit: tuple[float, ...] | None, grid: Grid2D | None, *, bounds: dict[str, float],
+             rms_to_beat: float) -> tuple[Any | None, dict[str, Any]]:
+    """``design`` moved to the loop coordinates ``x`` (another design's polished loop: the
+    coordinates are the same for the law and the LQR), judged as the polish judges its own
+    candidates: within ``bounds``, quieter than ``rms_to_beat``, a chain's set held, the
+    2-D region no smaller than ``design``'s. (the design there or None, what was found)."""
+    offset_key = f"{plant.q_names[plant.actuated_index[0]]}_offset_at_10_s"
+    cand = loop.make(x)
+    if cand is None:
+        return None, {"why": "no design of this kind has that loop"}
+    perf = judged_figures(plant, loop.kind, cand, scored, input_limit)
+    found: dict[str, Any] = {"rms_input_at_rest": perf["rms_input_at_rest"], "settle_s": perf["settle_s"]}
+    viol = _violations(perf, bounds, offset_key)
+    if viol:
+        return None, {**found, "why": f"outside the bounds: {', '.join(sorted(viol))}"}
+    if not perf["rms_input_at_rest"] < rms_to_beat:
+        return None, {**found, "why": "not quieter"}
+    share_before: list[float] = []
+    ok, why, share = _accepted(plant, loop, design, cand, scored, input_limit, grid, share_before)
+    if share is not None:
+        found["region_share"] = {"before": share_before[0], "after": share}
+    return (cand, found) if ok else (None, {**found, "why": why})
+
+
 def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tuple[float, ...] | None,
            grid: Grid2D | None, *, constraints: Constraints, settle_max: float | None = None,
            centres: tuple[np.ndarray, ...] = (), box: tuple[np.ndarray, np.ndarray] | None = None,
@@ -300,24 +346,18 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
         "bounds": bounds,
     }
     chosen, why = None, "no design within the bounds was quieter"
-    share_before = None  # measured once, and only if a quieter design is there to compare
+    share_before: list[float] = []  # measured once, and only if a quieter design is there to compare
     quieter = sorted((f for f in feasible if f[3]["rms_input_at_rest"] < before["rms_input_at_rest"]),
                      key=lambda f: (f[0], f[1]))
     for _, _, cand, perf in quieter[:ACCEPT_TRIES]:
-        if not loop.certified(cand):
-            why = "the quieter stages do not hold the set the front hands them"
-            continue
-        share = region_share(plant, kind, cand, scored, input_limit, grid) if grid is not None else None
-        if share is not None and share_before is None:
-            share_before = region_share(plant, kind, design, scored, input_limit, grid)
-        if share is not None and share < share_before:
-            why = "the quieter designs recover less of the 2-D grid"
+        ok, why, share = _accepted(plant, loop, design, cand, scored, input_limit, grid, share_before)
+        if not ok:
             continue
         chosen = cand
         note["after"] = {"rms_input_at_rest": perf["rms_input_at_rest"], "settle_s": perf["settle_s"],
                          "accel_noise": cand.accel_noise}
         if share is not None:
-            note["region_share"] = {"before": share_before, "after": share}
+            note["region_share"] = {"before": share_before[0], "after": share}
         break
     note.update(kept=chosen is not None, seconds=round(time.perf_counter() - t0, 1))
     if chosen is None:

@@ -32,7 +32,7 @@ from ..controller.structure import analyse_structure
 from ..sim.region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
 from .certificate import Grid2D, certificate, default_grid
 from .choices import DEFAULT_BUDGET, OBJECTIVES  # noqa: F401 - re-exported for the tuner's callers
-from .tune import LOG_ACCEL, Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
+from .tune import Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
 
 SEARCH_POINTS = 9          # the search's 2-D grid (the certificate's has 25 x 25)
 
@@ -396,14 +396,21 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
                    progress: Progress | None = None) -> list[tuple[str, str, Any, dict]]:
     """``--polish``: each design, the law's and the peer's alike, searched once more along its
     loop at rest for the lowest RMS input there (:mod:`rtctl.design.polish`). Both search the
-    same coordinates (the closed loop's characteristic polynomial and the filter's noise) in
-    the same box from the same first population (around both loops), under the same settling bound: the
-    slower of the two designs' settling (a faster one may trade its lead for quiet; neither
-    becomes slower than both were). The search note of each says what it found."""
-    from .polish import SPAN, judged_figures, law_loop, lqr_loop, polish
+    same coordinates (the closed loop's characteristic polynomial and the filter's noise),
+    each around its own loop with the same budget and seed, under the same settling bound:
+    the slower of the two designs' settling (a faster one may trade its lead for quiet;
+    neither becomes slower than both were). Then each tries the loop the other's polish
+    found, judged as its own candidates are: whatever loop either search finds, both
+    designs get. The search note of each says what it found."""
+    from .polish import judged_figures, law_loop, lqr_loop, polish, try_loop
 
     plant = plan.plant
     digital = next((s for s in plan.scenarios if s.estimator is not None), None)
+
+    def loop_of(kind: str, gains):
+        return lqr_loop(plant, gains) if kind == "lqr" else \
+            law_loop(plant, gains, plan.objective.scenario, plan.input_limit)
+
     loops: dict[str, Any] = {}
     whys: dict[str, str] = {}
     for label, kind, gains, _ in designs:
@@ -412,8 +419,7 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
         elif getattr(gains, "accel_noise", None) is None or digital is None:
             whys[label] = "a design without a filter of its own has no RMS input at rest to polish"
         else:
-            loop = lqr_loop(plant, gains) if kind == "lqr" else \
-                law_loop(plant, gains, plan.objective.scenario, plan.input_limit)
+            loop = loop_of(kind, gains)
             if loop is None:
                 whys[label] = "a law with integral action (lambda > 0) has a fifth pole the polish does not place"
             else:
@@ -422,21 +428,40 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
                for label, kind, gains, _ in designs if label in loops}
     settles = [f["settle_s"] for f in figures.values()]
     settle_max = max(settles) if settles and None not in settles else None
-    if loops:
-        lo = np.min([lp.x0 for lp in loops.values()], axis=0) - SPAN
-        hi = np.max([lp.x0 for lp in loops.values()], axis=0) + SPAN
-        lo[-1], hi[-1] = np.clip([lo[-1], hi[-1]], *LOG_ACCEL)
+    polished: dict[str, tuple[Any, dict]] = {}
+    for label, kind, gains, _ in designs:
+        if label in loops:
+            polished[label] = polish(plant, loops[label], gains, digital, plan.input_limit, plan.grid,
+                                     constraints=plan.objective.constraints, settle_max=settle_max,
+                                     budget=request.polish_budget, seed=request.seed, label=label,
+                                     before=figures[label], progress=progress)
+    found = {label: loop_of(kind, polished[label][0]).x0 for label, kind, _, _ in designs
+             if label in polished and polished[label][1]["kept"]}
     out = []
     for label, kind, gains, note in designs:
         if label not in loops:
             out.append((label, kind, gains, {**note, "polish": {"kept": False, "why": whys[label]}}))
             continue
-        centres = tuple(lp.x0 for lp in loops.values())
-        polished, pnote = polish(plant, loops[label], gains, digital, plan.input_limit, plan.grid,
-                                 constraints=plan.objective.constraints, settle_max=settle_max, centres=centres,
-                                 box=(lo, hi), budget=request.polish_budget, seed=request.seed, label=label,
-                                 before=figures[label], progress=progress)
-        out.append((label, kind, polished, {**note, "polish": pnote}))
+        design, pnote = polished[label]
+        for other, x in found.items():
+            if other == label:
+                continue
+            rms = (pnote["after"] if pnote["kept"] else pnote["before"])["rms_input_at_rest"]
+            if progress:
+                progress(f"polish ({label}, the {other}'s loop)", 0, 1, "")
+            cand, tried = try_loop(plant, loops[label], gains, x, digital, plan.input_limit, plan.grid,
+                                   bounds=pnote["bounds"], rms_to_beat=rms)
+            pnote = {**pnote, "other_loop": {"from": other, "kept": cand is not None, **tried}}
+            if cand is not None:
+                design = cand
+                pnote.update(kept=True, after={"rms_input_at_rest": tried["rms_input_at_rest"],
+                                               "settle_s": tried["settle_s"], "accel_noise": cand.accel_noise})
+                pnote.pop("why", None)
+                if "region_share" in tried:
+                    pnote["region_share"] = tried["region_share"]
+            if progress:
+                progress(f"polish ({label}, the {other}'s loop)", 1, 1, "kept" if cand is not None else tried["why"])
+        out.append((label, kind, design, {**note, "polish": pnote}))
     return out
 
 
@@ -686,6 +711,12 @@ def format_certificate(cert: dict[str, Any]) -> str:
                          f"{a['accel_noise']:.3g} ({pol['evaluations']} evaluations, {pol['seconds']:.0f} s)")
         else:
             lines.append(f"  polish         not kept: {pol.get('why')}")
+        other = pol.get("other_loop")
+        if other:
+            lines.append(f"  polish         the {other['from']}'s polished loop: "
+                         + ("taken" if other["kept"] else f"not taken ({other.get('why')})")
+                         + (f", RMS input at rest {other['rms_input_at_rest']:.4g}" if "rms_input_at_rest" in other
+                            else ""))
     comp = cert.get("comparison")
     if comp:
         lines.append("")
