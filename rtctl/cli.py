@@ -632,7 +632,7 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--polish", action="store_true",
                       help="then search each design (the law's last stage and the peer alike) along its loop at "
                            "rest and its filter for the lowest RMS input at rest, no slower to settle and no "
-                           "smaller in region, then offer each the loop the other's polish found; with --certify, the files "
+                           "smaller in region, then offer each the loop the other ends with; with --certify, the files "
                            "given")
     tune.add_argument("--lqr", action="store_true", help="design only the LQR peer")
     tune.add_argument("--no-peer", action="store_true", help="design only the law (no LQR peer to compare with)")

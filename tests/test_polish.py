@@ -167,9 +167,9 @@ def test_a_design_at_the_other_s_loop_has_that_loop_and_is_judged_as_its_own_can
 
 
 def test_each_design_tries_the_loop_the_other_s_polish_found(monkeypatch):
-    """Whatever loop either polish finds, both designs get: here the peer's search 'finds'
-    its own loop (a stand-in for the search), and the law, left as it was by its own, is
-    offered that loop and judged on it."""
+    """Whatever loop either design has or its polish finds, both get: here the peer's search
+    'finds' its own loop (a stand-in for the search), and the law, left as it was by its own,
+    is offered that loop and judged on it; the peer is offered the law's loop as it was."""
     from rtctl.design import polish as polish_module
     from rtctl.design.run import polish_designs
 
@@ -196,7 +196,9 @@ def test_each_design_tries_the_loop_the_other_s_polish_found(monkeypatch):
     (_, _, got_law, law_note), (_, _, got_lqr, lqr_note) = out
     other = law_note["polish"]["other_loop"]
     assert other["from"] == "LQR" and "rms_input_at_rest" in other
-    assert "other_loop" not in lqr_note["polish"]  # the law's polish kept nothing to offer
+    # the shipped law's last stage saturates the cart's error: offered with it and without it
+    assert [a["saturated"] for a in other["attempts"]] == [True, False]
+    assert lqr_note["polish"]["other_loop"]["from"] == "law"  # its loop as it was: offered too
     if other["kept"]:
         Kx, _ = law_jacobian(load_kernel(plant), got_law.final)
         assert np.allclose(Kx, -np.asarray(lqr.K), rtol=1e-6) and law_note["polish"]["kept"]

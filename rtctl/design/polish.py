@@ -21,8 +21,8 @@ figure is the certificate's own
 (:func:`rtctl.design.certificate.performance` in the controller's judged scenario), so what
 the polish chooses on is what is reported. A design is replaced only by a quieter one.
 Since the coordinates are shared, ``rtctl tune --polish`` then offers each design the loop
-the other's polish found (:func:`try_loop`, judged as its own candidates are): a search that
-happens to find a quieter loop for one kind finds it for both.
+the other ends with (:func:`try_loop`, judged as its own candidates are): a quieter loop
+that one kind has, or that its search happens to find, both get.
 One actuated and one unactuated coordinate (the rig's plants); others are left as they are.
 """
 
@@ -159,11 +159,12 @@ def law_with_poles(family: LawFamily, template: Gains, poles: np.ndarray) -> Gai
 
 
 def law_loop(plant: Plant, gains: Gains | ChainGains, certified_in: Scenario,
-             input_limit: tuple[float, ...] | None) -> Loop | None:
+             input_limit: tuple[float, ...] | None, *, saturated: bool = True) -> Loop | None:
     """The law's (a chain's: its last stage's) linearised closed loop by its characteristic
     polynomial, as the LQR's, and the filter's noise: any four stable poles, placed by the
     law's own gains (the zero dynamics by K1, K2; the (z1, z2) pair by c1, c2 and the
-    coupling gamma); its saturations stay. A chain's stage must keep its certified set
+    coupling gamma); its saturations stay (``saturated=False``: the same law without them,
+    the book's linear output). A chain's stage must keep its certified set
     (``certified_in``: the scenario it was certified in). None for a law with integral
     action (lambda > 0: a fifth pole)."""
     kernel = load_kernel(plant)
@@ -171,6 +172,8 @@ def law_loop(plant: Plant, gains: Gains | ChainGains, certified_in: Scenario,
     law = chain.stages[-1].gains if chain else gains
     if law.lam != 0.0:
         return None
+    if not saturated:
+        law = replace(law, sat=(), hsat=())
     family = LawFamily(plant, law, digital=False, poles=True)
     coeffs = np.real(np.poly(closed_loop_eigs(plant, law)))[1:][::-1]
     x0 = np.concatenate([np.log(np.maximum(coeffs, 1e-9)), [math.log(gains.accel_noise)]])

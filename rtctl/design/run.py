@@ -399,9 +399,9 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
     same coordinates (the closed loop's characteristic polynomial and the filter's noise),
     each around its own loop with the same budget and seed, under the same settling bound:
     the slower of the two designs' settling (a faster one may trade its lead for quiet;
-    neither becomes slower than both were). Then each tries the loop the other's polish
-    found, judged as its own candidates are: whatever loop either search finds, both
-    designs get. The search note of each says what it found."""
+    neither becomes slower than both were). Then each tries the loop the other ends with
+    (polished or not), judged as its own candidates are: whatever loop either has or finds,
+    both designs get. The search note of each says what it found."""
     from .polish import judged_figures, law_loop, lqr_loop, polish, try_loop
 
     plant = plan.plant
@@ -435,23 +435,37 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
                                      constraints=plan.objective.constraints, settle_max=settle_max,
                                      budget=request.polish_budget, seed=request.seed, label=label,
                                      before=figures[label], progress=progress)
-    found = {label: loop_of(kind, polished[label][0]).x0 for label, kind, _, _ in designs
-             if label in polished and polished[label][1]["kept"]}
+    # each design's loop after its own polish (polished or as it was): the other may take it
+    found = {label: loop_of(kind, polished[label][0]).x0 for label, kind, _, _ in designs if label in polished}
     out = []
     for label, kind, gains, note in designs:
         if label not in loops:
             out.append((label, kind, gains, {**note, "polish": {"kept": False, "why": whys[label]}}))
             continue
         design, pnote = polished[label]
+        # the law may take the other's loop with its saturations or without (then at rest it is
+        # the LQR's linear loop exactly, recentring included)
+        variants = [loops[label]]
+        if kind != "lqr" and (any(_last_law(gains).sat) or any(_last_law(gains).hsat)):
+            variants.append(law_loop(plant, gains, plan.objective.scenario, plan.input_limit, saturated=False))
         for other, x in found.items():
             if other == label:
                 continue
             rms = (pnote["after"] if pnote["kept"] else pnote["before"])["rms_input_at_rest"]
             if progress:
-                progress(f"polish ({label}, the {other}'s loop)", 0, 1, "")
-            cand, tried = try_loop(plant, loops[label], gains, x, digital, plan.input_limit, plan.grid,
-                                   bounds=pnote["bounds"], rms_to_beat=rms)
-            pnote = {**pnote, "other_loop": {"from": other, "kept": cand is not None, **tried}}
+                progress(f"polish ({label}, the {other}'s loop)", 0, len(variants), "")
+            cand, attempts = None, []
+            for i, variant in enumerate(variants):
+                c, t = try_loop(plant, variant, gains, x, digital, plan.input_limit, plan.grid,
+                                bounds=pnote["bounds"], rms_to_beat=rms)
+                attempts.append({"saturated": i == 0, "kept": c is not None, **t})
+                if c is not None:  # a later variant must be quieter still
+                    cand, rms = c, t["rms_input_at_rest"]
+                if progress:
+                    progress(f"polish ({label}, the {other}'s loop)", i + 1, len(variants),
+                             "kept" if c is not None else t["why"])
+            tried = next((a for a in reversed(attempts) if a["kept"]), attempts[0])
+            pnote = {**pnote, "other_loop": {"from": other, **tried, "attempts": attempts}}
             if cand is not None:
                 design = cand
                 pnote.update(kept=True, after={"rms_input_at_rest": tried["rms_input_at_rest"],
@@ -459,10 +473,13 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
                 pnote.pop("why", None)
                 if "region_share" in tried:
                     pnote["region_share"] = tried["region_share"]
-            if progress:
-                progress(f"polish ({label}, the {other}'s loop)", 1, 1, "kept" if cand is not None else tried["why"])
         out.append((label, kind, design, {**note, "polish": pnote}))
     return out
+
+
+def _last_law(gains) -> Gains:
+    """A chain's last stage's law (the one that holds the equilibrium), or the law itself."""
+    return gains.stages[-1].gains if hasattr(gains, "stages") else gains
 
 
 def _with_accel_value(gains, accel: float | None):
@@ -713,10 +730,12 @@ def format_certificate(cert: dict[str, Any]) -> str:
             lines.append(f"  polish         not kept: {pol.get('why')}")
         other = pol.get("other_loop")
         if other:
-            lines.append(f"  polish         the {other['from']}'s polished loop: "
-                         + ("taken" if other["kept"] else f"not taken ({other.get('why')})")
-                         + (f", RMS input at rest {other['rms_input_at_rest']:.4g}" if "rms_input_at_rest" in other
-                            else ""))
+            for a in other.get("attempts", [other]):
+                how = "" if a.get("saturated", True) else " without the law's saturation"
+                lines.append(f"  polish         the {other['from']}'s loop{how}: "
+                             + ("taken" if a["kept"] else f"not taken ({a.get('why')})")
+                             + (f", RMS input at rest {a['rms_input_at_rest']:.4g}" if "rms_input_at_rest" in a
+                                else ""))
     comp = cert.get("comparison")
     if comp:
         lines.append("")
