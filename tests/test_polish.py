@@ -35,20 +35,20 @@ def test_the_book_coupling_is_kept_where_it_can_place_the_pair():
     assert gamma == 1.0
 
 
-def test_the_law_reproduces_the_lqr_peer_loop_only_with_the_coupling():
-    """The shipped LQR peer's poles (-5.2 +- 3.9j, -1.7 +- 1.2j) have no realisation in the
-    book's law (gamma = 1: the (z1, z2) pair's imaginary part is at most 1); with gamma free
-    the law's linearisation is the peer's K to 1e-6."""
+def test_the_law_reproduces_an_lqr_loop_only_with_the_coupling():
+    """The cart-pole peer shipped before 2026-12-20 had the poles -5.23 +- 3.92j, -1.74 +- 1.24j:
+    no realisation in the book's law (gamma = 1: the (z1, z2) pair's imaginary part is at
+    most 1); with gamma free the law's linearisation is that loop's gain to 1e-6."""
     plant = plants.get("cartpole")
     _, law = load_controller(SHIPPED, plant)
-    _, lqr = load_controller(SHIPPED_PEER, plant)
     lin = linearise(plant)
-    poles = np.linalg.eigvals(lin.A - lin.B @ np.asarray(lqr.K))
+    poles = np.array([-5.23 + 3.92j, -5.23 - 3.92j, -1.74 + 1.24j, -1.74 - 1.24j])
+    K = ackermann(lin.A, lin.B, np.real(np.poly(poles))[1:][::-1])
     assert _split_poles(poles) is None  # the book's law cannot
     twin = law_with_poles(LawFamily(plant, law.final, digital=False, poles=True), law.final, poles)
     assert twin is not None and twin.gamma != 1.0
     Kx, _ = law_jacobian(load_kernel(plant), twin)
-    assert np.allclose(Kx, -np.asarray(lqr.K), rtol=1e-6)
+    assert np.allclose(Kx, -K, rtol=1e-6)
 
 
 def test_ackermann_places_the_closed_loop_polynomial():

@@ -18,7 +18,7 @@ of Remark 3.1):
 which gives ``z2' = -gamma z1 - c2 z2`` and ``V = (gamma lambda chi^2 + gamma z1^2 + z2^2) / 2``
 with ``V' = -gamma c1 z1^2 - c2 z2^2``. The book's ``V`` weighs z1 and z2 alike (gamma = 1):
 its (z1, z2) poles, ``s^2 + (c1 + c2) s + gamma + c1 c2``, then have an imaginary part of at
-most 1, which keeps every linear loop with faster oscillating poles (the cart-pole's LQR's,
+most 1, which keeps every linear loop with faster oscillating poles (a cart-pole LQR peer's,
 -5.2 +- 3.9j, -1.7 +- 1.2j) out of the law's reach; a weight gamma > 0 on z1 places any
 pair (docs/book-errata.md). For b = 0 and gamma = 1 this is exactly the book's
 ``h = K1 p1 + K2 (f - D(g) p2)`` form (L1 = p2 - h, psi = I - (dh/dp1) g - dh/dp2,
