@@ -261,7 +261,7 @@ def _accepted(plant: Plant, loop: Loop, design, cand, scored: Scenario, input_li
 def try_loop(plant: Plant, loop: Loop, design, x: np.ndarray, scored: Scenario,
              input_limit: tuple[float, ...] | None, grid: Grid2D | None, *, bounds: dict[str, float],
              rms_to_beat: float) -> tuple[Any | None, dict[str, Any]]:
-    """``design`` moved to the loop coordinates ``x`` (another design's polished loop: the
+    """``design`` moved to the loop coordinates ``x`` (the loop another design ends with: the
     coordinates are the same for the law and the LQR), judged as the polish judges its own
     candidates: within ``bounds``, quieter than ``rms_to_beat``, a chain's set held, the
     2-D region no smaller than ``design``'s. (the design there or None, what was found)."""
