@@ -205,3 +205,24 @@ def test_each_design_tries_the_loop_the_other_s_polish_found(monkeypatch):
         assert law_note["polish"]["after"]["rms_input_at_rest"] == other["rms_input_at_rest"] < 0.09
     else:
         assert got_law is law and other["why"]
+
+
+def test_a_stage_holds_its_set_as_the_certificate_judges_convergence():
+    """The shipped peer's loop in the law's last stage, linear, settles into a limit cycle of
+    6 mm in x: more than half of the fixed 0.01 m tolerance, less than the certificate's
+    twice-the-floor. Held to the fixed tolerance it failed from every sample of the set the
+    front hands over; judged as the certificate judges, it holds that set."""
+    from rtctl.design.polish import law_loop
+    from rtctl.sim.region import judged_scenario, scenario_for
+
+    plant = plants.get("cartpole")
+    plan = make_plan(TuneRequest(plant="cartpole"))
+    _, law = load_controller(SHIPPED, plant)
+    _, lqr = load_controller(SHIPPED_PEER, plant)
+    loop = law_loop(plant, law, plan.objective.scenario, plan.input_limit, saturated=False)
+    cand = loop.make(lqr_loop(plant, lqr).x0)
+    kernel = load_kernel(plant)
+    buf = kernel.new_buffer(cand.final, input_limit=plan.input_limit)
+    judged, floor = judged_scenario(kernel, buf, scenario_for(plant, plan.objective.scenario, cand.accel_noise))
+    assert floor is not None and 2 * floor[0] > 0.01 and judged.tol[0] > 0.01  # the widened x tolerance
+    assert loop.certified(cand)

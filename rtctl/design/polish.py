@@ -199,7 +199,11 @@ def law_loop(plant: Plant, gains: Gains | ChainGains, certified_in: Scenario,
         last = design.stages[-1]
         P = np.asarray(last.P)
         alone = kernel.new_buffer(chain_of(kernel, [(last.gains, math.inf, P)]), input_limit=input_limit)
-        sc = scenario_for(plant, certified_in, design.accel_noise)
+        # "brought to the equilibrium" as the certificate judges it: with encoders, within twice
+        # the stage's own quantisation floor where that is wider than the fixed tolerance (a quiet
+        # loop's limit cycle in x, 6 mm, is more than half of 0.01 m: held to the fixed tolerance
+        # it failed from every sample of any level)
+        sc, _ = judged_scenario(kernel, alone, scenario_for(plant, certified_in, design.accel_noise))
         return certify_level(kernel, alone, P, sc, rho_hi=last.rho, iters=0).rho >= last.rho
 
     return Loop("backstepping", x0, *_box(x0), make, certified)
