@@ -289,23 +289,20 @@ def try_loop(plant: Plant, loop: Loop, design, x: np.ndarray, scored: Scenario,
 
 def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tuple[float, ...] | None,
            grid: Grid2D | None, *, constraints: Constraints, settle_max: float | None = None,
-           centres: tuple[np.ndarray, ...] = (), box: tuple[np.ndarray, np.ndarray] | None = None,
            budget: int = 96, seed: int = 0, label: str = "", before: dict[str, Any] | None = None,
            progress: Progress | None = None) -> tuple[Any, dict[str, Any]]:
     """``design`` searched along ``loop`` for the lowest RMS input at rest in ``scored``
     (module docstring): the quieter design, or ``design`` itself; and what was found.
-    ``settle_max``: the settling bound (default: the design's own); ``centres``: the points
-    the first population is drawn around, its first members (default: the design's loop;
-    two designs given the same centres, box and seed start from the same population);
-    ``box``: the search's (default the loop's); ``before``: the design's own figures in
-    ``scored`` (:func:`judged_figures`), when the caller has them already."""
+    ``settle_max``: the settling bound (default: the design's own); ``before``: the design's
+    own figures in ``scored`` (:func:`judged_figures`), when the caller has them already.
+    The search runs in the loop's box, from a first population around the loop's point."""
     t0 = time.perf_counter()
     kind = loop.kind
     offset_key = f"{plant.q_names[plant.actuated_index[0]]}_offset_at_10_s"
     before = before or judged_figures(plant, kind, design, scored, input_limit)
     settle_max = before["settle_s"] if settle_max is None else settle_max
     bounds = bounds_of(before, settle_max, constraints, offset_key)
-    lo, hi = box if box is not None else (loop.lo, loop.hi)
+    lo, hi = loop.lo, loop.hi
     feasible: list[tuple[float, int, Any, dict]] = []
     count = [0]
     pop = max(6, min(4 * len(loop.x0), budget // 4))
@@ -330,16 +327,15 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
                      else "none within the bounds yet")
         return v
 
-    # a polish is local: the first population is a Latin hypercube close around the centres
-    # (a sixteenth of the box either side), taken in turn, the centres themselves its first members
-    centres = tuple(np.clip(c, lo, hi) for c in (centres or (loop.x0,)))[:pop]
+    # a polish is local: the first population is a Latin hypercube close around the loop's
+    # point (a sixteenth of the box either side), the point itself its first member
+    centre = np.clip(loop.x0, lo, hi)
     rng = np.random.default_rng(seed)
     init = np.empty((pop, len(lo)))
     for j in range(len(lo)):
         u = (rng.permutation(pop) + rng.uniform(size=pop)) / pop
-        around = np.array([centres[i % len(centres)][j] for i in range(pop)])
-        init[:, j] = np.clip(around + (2.0 * u - 1.0) * (hi[j] - lo[j]) / 16.0, lo[j], hi[j])
-    init[:len(centres)] = centres
+        init[:, j] = np.clip(centre[j] + (2.0 * u - 1.0) * (hi[j] - lo[j]) / 16.0, lo[j], hi[j])
+    init[0] = centre
     scipy.optimize.differential_evolution(value, list(zip(lo, hi)), init=init, rng=seed,
                                           maxiter=generations, tol=0.0, atol=0.0, mutation=(0.5, 1.0),
                                           recombination=0.7, polish=False, updating="deferred")
