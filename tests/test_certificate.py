@@ -2,6 +2,7 @@
 controller's own run witnesses."""
 
 import numpy as np
+import pytest
 
 import plants
 from rtctl.design.certificate import Grid2D, regions_2d
@@ -47,3 +48,35 @@ def test_points_a_controller_recovers_count_in_the_limit():
     e = r["exact"]
     assert e["limit_missed_points"] == round(25 * e["share"]) > 0
     assert e["limit_share"] == e["share"] and e["ratio_to_limit"] == 1.0
+
+
+def test_the_offset_about_the_probe_and_the_wander_at_rest_are_what_independent_runs_find():
+    """The median offset at 10 s over the probes about the book's condition, and the cart's
+    wander at rest (the median over the rest starts of the largest |x| over the second half),
+    against the logs of runs of the reference simulator."""
+    from rtctl.design.certificate import REST_S, performance, probes_about, rest_starts
+    from rtctl.sim.region import digital_scenario, scenario_for
+
+    plant = plants.get("cartpole")
+    kind, gains = load_controller("tuned-lqr", plant)
+    scenario = scenario_for(plant, digital_scenario(plant), gains.accel_noise)
+    perf = performance(plant, kind, gains, scenario, plant.input_limit)
+    kernel = load_kernel(plant, kind=kind)
+    buf = kernel.new_buffer(gains, input_limit=plant.input_limit)
+
+    def run(x0, duration):
+        return simulate(kernel, buf, x0, duration_s=duration, rate_hz=scenario.rate_hz,
+                        internal_hz=scenario.internal_hz, delay_steps=scenario.delay_steps,
+                        estimator=scenario.estimator, estimator_start=scenario.estimator_start).states
+
+    probes = probes_about(plant, np.array([0.0, 0.1, 0.0, 0.0]))
+    assert len(probes) == 15 and np.allclose(probes[7], [0.0, 0.1, 0.0, 0.0])
+    offsets = [abs(run(x0, 10.0)[-1, 0]) for x0 in probes]
+    assert perf["x_offset_at_10_s_median"] == pytest.approx(np.median(offsets), rel=1e-6, abs=1e-9)
+    assert perf["x_offset_at_10_s"] == pytest.approx(offsets[7], rel=1e-6, abs=1e-9)
+    wander = []
+    for x0 in rest_starts(plant, scenario):
+        states = run(x0, REST_S)
+        wander.append(np.max(np.abs(states[len(states) // 2:, 0])))
+    assert perf["x_wander_at_rest"] == pytest.approx(np.median(wander), rel=1e-3)
+    assert perf["x_wander_at_rest_range"] == pytest.approx([min(wander), max(wander)], rel=1e-3)

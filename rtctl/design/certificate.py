@@ -185,13 +185,32 @@ def rest_starts(plant: Plant, scenario: Scenario, count: int = REST_STARTS) -> n
     return x
 
 
+PROBE_SCALES = (0.8, 0.9, 1.0, 1.1, 1.2)   # the probes about the book's condition: its multiples,
+PROBE_RATES = (-0.1, 0.0, 0.1)             # with the unactuated coordinate's rate nudged by these
+
+
+def probes_about(plant: Plant, x0: np.ndarray) -> np.ndarray:
+    """States about ``x0``: each multiple in PROBE_SCALES with each nudge in PROBE_RATES added
+    to the first unactuated coordinate's rate (rad/s or m/s)."""
+    i1 = plant.n + plant.unactuated_index[0]
+    out = []
+    for s in PROBE_SCALES:
+        for w in PROBE_RATES:
+            x = s * np.asarray(x0, dtype=float)
+            x[i1] += w
+            out.append(x)
+    return np.array(out)
+
+
 def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit: tuple[float, ...] | None,
                 probe: np.ndarray | None = None, probe_s: float = 10.0, swing_tol: float = 0.01) -> dict[str, Any]:
     """From the probe (the book's condition) in the scenario: settling, peak input, the actuated
-    coordinate's offset at ``probe_s``, the swing's settling within ``swing_tol``; at rest
+    coordinate's offset at ``probe_s`` (and its median over :func:`probes_about` the probe),
+    the swing's settling within ``swing_tol``; at rest
     (the scenario's estimator, from each of :func:`rest_starts`): the RMS input about its
-    equilibrium value over the second half, its mean (and range) over the starts; the
-    slowest pole of the linearised closed loop."""
+    equilibrium value over the second half, its mean (and range) over the starts, and how far
+    the actuated coordinate wanders there (the largest |q| over the second half, the median
+    and range over the starts); the slowest pole of the linearised closed loop."""
     kernel = load_kernel(plant, kind=kind)
     buf = kernel.new_buffer(gains, input_limit=input_limit)
     x0 = book_direction(plant) if probe is None else np.asarray(probe, dtype=float)
@@ -199,9 +218,16 @@ def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit:
     row = batch_runs(kernel, buf, x0[None, :], spec_of(scenario, duration_s=max(probe_s, scenario.duration_s),
                                                      swing_index=i1, swing_tol=swing_tol))[0, 0]
     short = batch_runs(kernel, buf, x0[None, :], spec_of(scenario, duration_s=probe_s))[0, 0]
+    # with encoders the offset at one instant is a sample of the limit cycle; about the probe
+    # (its scale and the unactuated rate nudged) the median is the cart's offset a user sees
+    near = batch_runs(kernel, buf, probes_about(plant, x0), spec_of(scenario, duration_s=probe_s))[0]
     conv = row[COL_OUTCOME] == OUTCOME_CONVERGED
-    rest_rms = batch_runs(kernel, buf, rest_starts(plant, scenario),
-                          spec_of(scenario, duration_s=max(REST_S, scenario.duration_s)))[0, :, COL_RMS_REST]
+    rest = batch_runs(kernel, buf, rest_starts(plant, scenario),
+                      spec_of(scenario, duration_s=max(REST_S, scenario.duration_s)))[0]
+    rest_rms = rest[:, COL_RMS_REST]
+    # how far the actuated coordinate wanders in the limit cycle at rest (the largest |q| over the
+    # second half, the median over the starts): a quieter loop may hold the cart less tightly
+    wander = rest[:, COL_FINAL + 2 * plant.n + ia]
     lin = linearise(plant)
     if kind == "lqr":
         poles = np.linalg.eigvals(lin.A - lin.B @ np.asarray(gains.K))
@@ -214,8 +240,11 @@ def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit:
         "peak_input": float(row[COL_PEAK]),
         f"{plant.q_names[i1]}_stays_below_{swing_tol:g}_after_s": float(row[COL_SWING] / scenario.rate_hz) if conv else None,
         f"{plant.q_names[ia]}_offset_at_{probe_s:g}_s": float(abs(short[COL_FINAL + ia])),
+        f"{plant.q_names[ia]}_offset_at_{probe_s:g}_s_median": float(np.median(np.abs(near[:, COL_FINAL + ia]))),
         "rms_input_at_rest": float(np.mean(rest_rms)),
         "rms_input_at_rest_range": [float(np.min(rest_rms)), float(np.max(rest_rms))],
+        f"{plant.q_names[ia]}_wander_at_rest": float(np.median(wander)),
+        f"{plant.q_names[ia]}_wander_at_rest_range": [float(np.min(wander)), float(np.max(wander))],
         "slowest_pole": float(np.max(np.real(poles))),
         "scenario": scenario.describe(),
     }

@@ -620,8 +620,15 @@ def comparison(law: dict, lqr: dict) -> list[dict]:
         row(f"settling from the book's condition ({sc}) [s]", pa["settle_s"], pb["settle_s"], "lower")
         if sc == "digital":
             row("RMS input at rest (digital)", pa["rms_input_at_rest"], pb["rms_input_at_rest"], "lower")
+            wander = next((k for k in pa if k.endswith("_wander_at_rest")), None)
+            if wander and wander in pb:
+                row(f"{wander.replace('_', ' ')}, median of the starts (digital) [m or rad]", pa[wander],
+                    pb[wander], "lower")
         off = next(k for k in pa if k.endswith("_s") and "_offset_at_" in k)
         row(f"{off.replace('_', ' ')} ({sc}) [m or rad]", pa[off], pb[off], "lower")
+        if f"{off}_median" in pa and f"{off}_median" in pb:
+            row(f"{off.replace('_', ' ')}, median of 15 probes about it ({sc}) [m or rad]", pa[f"{off}_median"],
+                pb[f"{off}_median"], "lower")
         row(f"peak input from the book's condition ({sc})", pa["peak_input"], pb["peak_input"], "lower")
         sw = next(k for k in pa if "_stays_below_" in k)
         row(f"{sw.replace('_', ' ')} ({sc}) [s]", pa[sw], pb[sw], "lower")
