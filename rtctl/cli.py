@@ -213,6 +213,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 # -- tune ---------------------------------------------------------------------------------
 def _cmd_tune(args: argparse.Namespace) -> int:
+    from .design.choices import MIN_POLISH_BUDGET, POLISH_BUDGET, REST_BUDGET
     from .design.run import ProgressPrinter, TuneRequest, estimate_for, format_certificate, run_tune
     from .sim.command import parse_ic
 
@@ -229,9 +230,18 @@ def _cmd_tune(args: argparse.Namespace) -> int:
                           max_settle_s=args.max_settle, max_rms_input=args.max_rms_input,
                           max_slowest_pole=args.max_slowest_pole, max_offset=args.max_offset,
                           max_peak_input=args.max_peak_input, stages=args.stages, reach=args.reach,
-                          certify=tuple(args.certify or ()), polish=args.polish)
+                          certify=tuple(args.certify or ()), polish=args.polish,
+                          rest_stage=args.rest_stage,
+                          polish_budget=args.polish_budget if args.polish_budget is not None else POLISH_BUDGET,
+                          rest_budget=args.polish_budget if args.polish_budget is not None else REST_BUDGET)
     if request.certify and (args.reach or args.stages or args.lqr):
         raise CliError("--certify certifies the files as they are: --reach, --stages and --lqr are for a search")
+    if args.polish_budget is not None and not (args.polish or args.rest_stage):
+        raise CliError("--polish-budget is the budget of --polish and --rest-stage: give one of them")
+    if args.polish_budget is not None and args.polish_budget < MIN_POLISH_BUDGET:
+        raise CliError(f"--polish-budget must be at least {MIN_POLISH_BUDGET} (a population of 6 and one generation)")
+    if args.rest_stage and args.lqr:
+        raise CliError("--rest-stage puts a stage behind the law's chain: --lqr designs only the peer, which has none")
     progress = ProgressPrinter(sys.stderr, estimate=estimate_for(request))
     try:
         cert = run_tune(request, progress=progress)
@@ -634,6 +644,13 @@ def build_parser() -> argparse.ArgumentParser:
                            "rest and its filter for the lowest RMS input at rest, no slower to settle and no "
                            "smaller in region, then offer each the loop the other ends with; with --certify, the files "
                            "given")
+    tune.add_argument("--rest-stage", action="store_true",
+                      help="then put a quieter law behind the law's last stage, taking over inside a small set "
+                           "near rest that it is certified to hold (a chain one stage longer): the lowest RMS input "
+                           "at rest, settling no slower than the slower design, the region no smaller, the cart held as "
+                           "tightly (kept only then)")
+    tune.add_argument("--polish-budget", type=int, default=None, metavar="N",
+                      help="candidates --polish evaluates per design (default 64) and --rest-stage evaluates (default 160)")
     tune.add_argument("--lqr", action="store_true", help="design only the LQR peer")
     tune.add_argument("--no-peer", action="store_true", help="design only the law (no LQR peer to compare with)")
     tune.add_argument("--no-limit", action="store_true", help="skip the physical limit (trajectory optimisation)")

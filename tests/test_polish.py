@@ -126,16 +126,19 @@ def test_the_bounds_are_the_constraints_widened_to_what_the_design_already_has()
     """A chain kept for its reach settled in 2.69 s against the region search's 2.5 s
     constraint: bounded by the constraint, no candidate near it could be kept, the design
     itself not either."""
-    from rtctl.design.polish import _violations, bounds_of
+    from rtctl.design.polish import _violations, bounds_of, figure_keys
     from rtctl.design.tune import Constraints
 
+    keys = figure_keys(plants.get("cartpole"))
     con = Constraints(settle_s=2.5, rms_input=0.25, slowest_pole=-0.5, final_offset=1e-3)
     before = {"settle_s": 2.69, "rms_input_at_rest": 0.08, "x_offset_at_10_s": 2e-3, "slowest_pole": -2.3}
     b = bounds_of(before, 2.69, con, "x_offset_at_10_s")
     assert b == {"settle_s": 2.69, "rms_input": 0.25, "final_offset": 2e-3, "slowest_pole": -0.5}
-    assert _violations({**before, "rms_input_at_rest": 0.07}, b, "x_offset_at_10_s") == {}
-    assert set(_violations({**before, "settle_s": 2.8, "slowest_pole": -0.4}, b, "x_offset_at_10_s")) == \
+    assert _violations({**before, "rms_input_at_rest": 0.07}, b, keys) == {}
+    assert set(_violations({**before, "settle_s": 2.8, "slowest_pole": -0.4}, b, keys)) == \
         {"settle_s", "slowest_pole"}
+    # a bound on a figure the candidate lacks is a violation, not a pass
+    assert set(_violations(before, {**b, "wander_at_rest": 0.01}, keys)) == {"wander_at_rest"}
     assert bounds_of({**before, "settle_s": 1.8}, None, con, "x_offset_at_10_s")["settle_s"] == 2.5
 
 

@@ -91,6 +91,10 @@ class Loop:
     hi: np.ndarray
     make: Callable[[np.ndarray], Any]
     certified: Callable[[Any], bool] = lambda design: True
+    refused: Callable[[Any], str | None] = lambda design: None  # why else a candidate may not replace it
+    # check both for every candidate within the bounds, inside the search (which then steers by
+    # them), not only for the quietest few at the end: where few candidates pass them
+    screen: bool = False
 
 
 def _box(x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -230,13 +234,21 @@ def bounds_of(before: dict[str, Any], settle_max: float | None, con: Constraints
     return out
 
 
-def _violations(perf: dict[str, Any], bounds: dict[str, float], offset_key: str) -> dict[str, float]:
+def figure_keys(plant: Plant) -> dict[str, str]:
+    """The performance figure each bound of the polish limits (:func:`bounds_of`, and
+    ``wander_at_rest``: how far the actuated coordinate wanders in the limit cycle at rest;
+    ``offset_median``: its offset at 10 s, the median over the probes about the book's condition)."""
+    q = plant.q_names[plant.actuated_index[0]]
+    return {"settle_s": "settle_s", "rms_input": "rms_input_at_rest", "final_offset": f"{q}_offset_at_10_s",
+            "slowest_pole": "slowest_pole", "wander_at_rest": f"{q}_wander_at_rest",
+            "offset_median": f"{q}_offset_at_10_s_median"}
+
+
+def _violations(perf: dict[str, Any], bounds: dict[str, float], keys: dict[str, str]) -> dict[str, float]:
     """How far figures are outside ``bounds`` (relative; empty: within all)."""
     out: dict[str, float] = {}
-    values = {"settle_s": perf["settle_s"], "rms_input": perf["rms_input_at_rest"],
-              "final_offset": perf[offset_key], "slowest_pole": perf["slowest_pole"]}
     for key, limit in bounds.items():
-        value = values[key]
+        value = perf.get(keys[key])
         if value is None or not math.isfinite(value):
             out[key] = 10.0
         elif value > limit:
@@ -252,6 +264,9 @@ def _accepted(plant: Plant, loop: Loop, design, cand, scored: Scenario, input_li
     (accepted, why not, the candidate's share)."""
     if not loop.certified(cand):
         return False, "the quieter stages do not hold the set the front hands them", None
+    why = loop.refused(cand)
+    if why:
+        return False, why, None
     if grid is None:
         return True, "", None
     share = region_share(plant, loop.kind, cand, scored, input_limit, grid)
@@ -269,13 +284,12 @@ def try_loop(plant: Plant, loop: Loop, design, x: np.ndarray, scored: Scenario,
     coordinates are the same for the law and the LQR), judged as the polish judges its own
     candidates: within ``bounds``, quieter than ``rms_to_beat``, a chain's set held, the
     2-D region no smaller than ``design``'s. (the design there or None, what was found)."""
-    offset_key = f"{plant.q_names[plant.actuated_index[0]]}_offset_at_10_s"
     cand = loop.make(x)
     if cand is None:
         return None, {"why": "no design of this kind has that loop"}
     perf = judged_figures(plant, loop.kind, cand, scored, input_limit)
     found: dict[str, Any] = {"rms_input_at_rest": perf["rms_input_at_rest"], "settle_s": perf["settle_s"]}
-    viol = _violations(perf, bounds, offset_key)
+    viol = _violations(perf, bounds, figure_keys(plant))
     if viol:
         return None, {**found, "why": f"outside the bounds: {', '.join(sorted(viol))}"}
     if not perf["rms_input_at_rest"] < rms_to_beat:
@@ -290,18 +304,20 @@ def try_loop(plant: Plant, loop: Loop, design, x: np.ndarray, scored: Scenario,
 def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tuple[float, ...] | None,
            grid: Grid2D | None, *, constraints: Constraints, settle_max: float | None = None,
            budget: int = 96, seed: int = 0, label: str = "", before: dict[str, Any] | None = None,
+           extra_bounds: dict[str, float] | None = None,
            progress: Progress | None = None) -> tuple[Any, dict[str, Any]]:
     """``design`` searched along ``loop`` for the lowest RMS input at rest in ``scored``
     (module docstring): the quieter design, or ``design`` itself; and what was found.
     ``settle_max``: the settling bound (default: the design's own); ``before``: the design's
-    own figures in ``scored`` (:func:`judged_figures`), when the caller has them already.
+    own figures in ``scored`` (:func:`judged_figures`), when the caller has them already;
+    ``extra_bounds``: more bounds, by the names of :func:`figure_keys`.
     The search runs in the loop's box, from a first population around the loop's point."""
     t0 = time.perf_counter()
     kind = loop.kind
-    offset_key = f"{plant.q_names[plant.actuated_index[0]]}_offset_at_10_s"
+    keys = figure_keys(plant)
     before = before or judged_figures(plant, kind, design, scored, input_limit)
     settle_max = before["settle_s"] if settle_max is None else settle_max
-    bounds = bounds_of(before, settle_max, constraints, offset_key)
+    bounds = {**bounds_of(before, settle_max, constraints, keys["final_offset"]), **(extra_bounds or {})}
     lo, hi = loop.lo, loop.hi
     feasible: list[tuple[float, int, Any, dict]] = []
     count = [0]
@@ -316,9 +332,11 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
         v = 11.0
         if cand is not None:
             perf = judged_figures(plant, kind, cand, scored, input_limit)
-            viol = _violations(perf, bounds, offset_key)
+            viol = _violations(perf, bounds, keys)
             v = perf["rms_input_at_rest"] + sum(min(e, 10.0) for e in viol.values())
-            if not viol:
+            if not viol and loop.screen and (not loop.certified(cand) or loop.refused(cand)):
+                v += 1.0
+            elif not viol:
                 feasible.append((v, count[0], cand, perf))
         if progress:
             best = min(feasible, key=lambda f: f[0])[3]["rms_input_at_rest"] if feasible else None

@@ -31,7 +31,7 @@ from ..controller.gains import Gains, write_controller_file
 from ..controller.structure import analyse_structure
 from ..sim.region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
 from .certificate import Grid2D, certificate, default_grid
-from .choices import DEFAULT_BUDGET, OBJECTIVES  # noqa: F401 - re-exported for the tuner's callers
+from .choices import DEFAULT_BUDGET, OBJECTIVES, POLISH_BUDGET, REST_BUDGET  # noqa: F401 - re-exported for the tuner's callers
 from .tune import Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
 
 SEARCH_POINTS = 9          # the search's 2-D grid (the certificate's has 25 x 25)
@@ -65,7 +65,9 @@ class TuneRequest:
     reach: bool = False             # region objective: laws designed for reach put in front of the law
     certify: tuple[str, ...] = ()   # no search: certify these files (the law's, then its LQR peer's)
     polish: bool = False            # then search each design's loop at rest for the lowest RMS input there
-    polish_budget: int = 64         # candidates each polish evaluates (the law's and the peer's: the same)
+    polish_budget: int = POLISH_BUDGET  # candidates each polish evaluates (the law's and the peer's: the same)
+    rest_stage: bool = False        # then search a quieter stage behind the law's chain, for rest
+    rest_budget: int = REST_BUDGET  # candidates that search evaluates
 
 
 @dataclass
@@ -332,6 +334,8 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
                          "score": None, "settle_s": None}))
     if request.polish:
         designs = polish_designs(plan, request, designs, progress)
+    if request.rest_stage:
+        designs = rest_stage_designs(plan, request, designs, progress)
     certs: dict[str, dict] = {}
     for label, kind, gains, note in designs:
         def cprog(phase: str, done: int, total: int, what: str, _label=label) -> None:
@@ -474,6 +478,43 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
                 if "region_share" in tried:
                     pnote["region_share"] = tried["region_share"]
         out.append((label, kind, design, {**note, "polish": pnote}))
+    return out
+
+
+def rest_stage_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, str, Any, dict]],
+                       progress: Progress | None = None) -> list[tuple[str, str, Any, dict]]:
+    """``--rest-stage``: the law's chain one stage longer, a quieter law behind its last one
+    that takes over near rest (:mod:`rtctl.design.rest_stage`), searched with the polish's
+    seed and bounds (its own budget: few candidates pass all its bounds): settling within the slower of the designs' (the peer's, when it
+    is the slower), the region no smaller. The peer is left as it is (one LQR has no stages)."""
+    from .polish import judged_figures
+    from .rest_stage import add_rest_stage
+
+    plant = plan.plant
+    digital = next((s for s in plan.scenarios if s.estimator is not None), None)
+    if digital is None or plant.n1 != 1 or plant.n2 != 1:
+        why = ("a scenario without encoders has no RMS input at rest to lower" if digital is None
+               else f"{plant.name} has more than one actuated or unactuated coordinate")
+        return [(label, kind, gains, {**note, "rest_stage": {"kept": False, "why": why}} if kind != "lqr" else note)
+                for label, kind, gains, note in designs]
+    figures = {label: judged_figures(plant, kind, gains, digital, plan.input_limit)
+               for label, kind, gains, _ in designs if getattr(gains, "accel_noise", None) is not None}
+    settles = [f["settle_s"] for f in figures.values()]
+    settle_max = max(settles) if settles and None not in settles else None
+    out = []
+    for label, kind, gains, note in designs:
+        if kind == "lqr":
+            out.append((label, kind, gains, note))
+            continue
+        if label not in figures:
+            out.append((label, kind, gains, {**note, "rest_stage": {
+                "kept": False, "why": "a design without a filter of its own has no RMS input at rest to lower"}}))
+            continue
+        design, rnote = add_rest_stage(plant, gains, digital, plan.objective.scenario, plan.input_limit, plan.grid,
+                                       constraints=plan.objective.constraints, settle_max=settle_max,
+                                       budget=request.rest_budget, seed=request.seed, label=label,
+                                       before=figures[label], progress=progress)
+        out.append((label, kind, design, {**note, "rest_stage": rnote}))
     return out
 
 
@@ -743,6 +784,22 @@ def format_certificate(cert: dict[str, Any]) -> str:
                              + ("taken" if a["kept"] else f"not taken ({a.get('why')})")
                              + (f", RMS input at rest {a['rms_input_at_rest']:.4g}" if "rms_input_at_rest" in a
                                 else ""))
+    rest = s.get("rest_stage")
+    if rest:
+        if rest.get("kept"):
+            b, a = rest["before"], rest["after"]
+            lines.append(f"  rest stage     RMS input at rest {b['rms_input_at_rest']:.4g} -> {a['rms_input_at_rest']:.4g}, "
+                         f"settling {num(b['settle_s'], '.3g')} -> {num(a['settle_s'], '.3g')} s, stage {a['stages']} "
+                         f"takes over inside V <= {a['rho']:.3g} ({rest['evaluations']} evaluations, "
+                         f"{rest['seconds']:.0f} s)")
+            step, wander, off = (rest.get(k, {}) for k in ("step_overshoot", "wander_at_rest", "offset_median"))
+            if "after" in step and "after" in wander and "after" in off:
+                lines.append(f"  rest stage     wander at rest {wander['before']:.3g} -> {wander['after']:.3g}, offset at "
+                             f"10 s about the book's condition {off['before']:.3g} -> {off['after']:.3g}, a step of the "
+                             f"set point overshoots {step['before']:.3g} -> {step['after']:.3g} (none may grow by more "
+                             "than a count)")
+        else:
+            lines.append(f"  rest stage     not kept: {rest.get('why')}")
     comp = cert.get("comparison")
     if comp:
         lines.append("")
@@ -822,6 +879,7 @@ def estimate_for(request: TuneRequest) -> Callable[[float], float]:
     searches = 1 if request.lqr or not request.peer else 2
 
     polish = POLISH_CANDIDATE * request.polish_budget * searches if request.polish else 0
+    polish += REST_CANDIDATE * request.rest_budget if request.rest_stage and not request.lqr else 0
     # --reach: the axis law's search, at least one chain stage's (as many candidates each) and
     # the comparison of the law with the chain (about one certificate's worth of regions)
     reach = REACH_SEARCHES * request.budget + CERTIFICATE_CANDIDATES if request.reach else 0
@@ -836,5 +894,6 @@ def estimate_for(request: TuneRequest) -> Callable[[float], float]:
 # certificate with its 32 rest runs takes 9-10 s.
 CERTIFICATE_CANDIDATES = 180  # a certificate costs about as much as this many search candidates
 POLISH_CANDIDATE = 13         # and a polish's candidate as this many (0.65 s against 0.05 s)
+REST_CANDIDATE = 17          # a rest stage's candidate (with its two sets held: 0.86 s)
 REACH_SEARCHES = 2            # --reach: the axis law and one stage in front (a chain may add more)
 

@@ -1,0 +1,206 @@
+"""A rest stage: one more law at the end of a chain, quieter than the one it takes over from.
+
+With encoders, the input at rest is the quantisation limit cycle through the loop's gains:
+a slower loop at rest is quieter (on the cart-pole, the shipped law's last stage with its
+poles at 0.7x gives 0.053 N against 0.075 N), but a single loop that slow settles slower
+too. In a chain it need not: the stage that settles stays in front, and the rest stage
+takes over only inside a small set ``{V <= rho}`` around the equilibrium, which it is
+certified to hold (Burridge, Rizzi & Koditschek's funnels, as every stage: :mod:`.chain`).
+
+``rtctl tune --rest-stage`` searches it as the polish searches a loop
+(:func:`rtctl.design.polish.polish`, the same bounds and judging): its coordinates are the
+rest stage's characteristic polynomial (placed by the law's own gains, without saturation:
+it acts only near rest) and the log of its level rho; the chain's filter stays (the
+chain has one). A candidate is kept when it is quieter, within the bounds (settling, offset,
+slowest pole: the rest stage's are the chain's at rest), the 2-D region no smaller, and
+both sets hold: the rest stage brings every sample of its own set to the equilibrium, and
+the stage before it, with the rest stage behind, still brings in every sample of the set
+it was certified for. Two more bounds keep it from trading what it was not asked to trade
+(both were traded by a search without them: ``docs/tuning.md``): the actuated coordinate's
+wander in the limit cycle at rest (the certificate's median over its starts) and its offset
+at 10 s about the book's condition (the median over the probes about it) may not grow
+by more than one encoder count, and a step of the set point may not overshoot by more than a
+count beyond what it does without the rest stage (one that takes over while the cart still
+moves lets it run past).
+
+On the cart-pole every rest stage found quiets the motor at rest by 17-23% and about doubles
+the cart's offset about the book's condition; within these bounds none was found, and the
+shipped law has none (``docs/tuning.md``, "A rest stage").
+
+The LQR peer gets no rest stage: a chain of LQRs is not the peer's family (one discrete
+LQR). An LQR with the rest stage's loop alone is as quiet and settles slower, which is
+what the chain is for.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+
+from plants.base import Plant
+
+from ..controller.gains import ChainGains, Gains
+from ..controller.kernel import load_kernel
+from ..controller.layout import MAX_STAGES
+from ..controller.lqr import default_state_scales
+from ..sim.region import Scenario, judged_scenario, scenario_for
+from .certificate import Grid2D
+from .chain import certify_level, chain_of, region_matrix
+from .polish import SPAN, Loop, Progress, figure_keys, judged_figures, law_with_poles, polish
+from .tune import Constraints, LawFamily, closed_loop_eigs
+
+STEP = 0.1           # the set-point step of the actuated coordinate it may not worsen (the demo's square wave)
+STEP_S = 4.0         # over this long (the demo's plateau)
+REST_SCALE = 0.8     # the search's centre: the last stage's poles times this (slower: quieter)
+REST_LEVEL = 1.0 / 12.0   # and its level: this fraction of the last stage's (a set well inside it)
+LEVEL_SPAN = 2.5     # the level is searched within +- this of its centre (natural log)
+
+
+def step_overshoot(plant: Plant, design: Gains | ChainGains, scenario: Scenario,
+                   input_limit: tuple[float, ...] | None) -> float:
+    """How far past its set point the actuated coordinate goes after a step of the set point by
+    +-STEP from rest, in ``scenario`` (with the design's filter): the largest |q - r| once q
+    has first reached r, over STEP_S, the worse direction. A rest stage that takes over too
+    early, still moving, lets the cart run past and come back slowly."""
+    from ..sim.rollout import simulate
+
+    kernel = load_kernel(plant)
+    buf = kernel.new_buffer(design, input_limit=input_limit)
+    sc = scenario_for(plant, scenario, design.accel_noise)
+    ia = plant.actuated_index[0]
+    worst = 0.0
+    for sign in (1.0, -1.0):
+        x0 = np.zeros(2 * plant.n)
+        x0[ia] = -sign * STEP  # the set point a step ahead: the same as the state a step behind
+        run = simulate(kernel, buf, x0, duration_s=STEP_S, rate_hz=sc.rate_hz, internal_hz=sc.internal_hz,
+                       delay_steps=sc.delay_steps, estimator=sc.estimator, estimator_start=sc.estimator_start)
+        q = sign * run.states[:, ia]
+        reached = np.nonzero(q >= 0.0)[0]
+        if len(reached) == 0 or len(run.states) < int(STEP_S * sc.rate_hz):
+            return math.inf  # never there, or the run stopped (a limit, a fault)
+        worst = max(worst, float(np.max(np.abs(q[reached[0]:]))))
+    return worst
+
+
+def rest_stage_loop(plant: Plant, design: Gains | ChainGains, certified_in: Scenario,
+                    input_limit: tuple[float, ...] | None, scored: Scenario | None = None) -> tuple[Loop | None, str]:
+    """The rest stage's search (module docstring) behind ``design`` (a chain, or a single law
+    that becomes the chain's first stage), or None and why there is none. With ``scored``
+    (the scenario with encoders), a candidate is also refused when a set-point step overshoots
+    more than ``design``'s (:func:`step_overshoot`, within one count of the encoder)."""
+    kernel = load_kernel(plant)
+    nx = 2 * plant.n
+    stages = ([(s.gains, s.rho, np.asarray(s.P)) for s in design.stages] if isinstance(design, ChainGains)
+              else [(design, math.inf, np.zeros((nx, nx)))])
+    if len(stages) >= MAX_STAGES:
+        return None, f"the chain has {len(stages)} stages already, as many as the kernel holds"
+    last, last_rho, last_P = stages[-1]
+    if last.lam != 0.0:
+        return None, "the last stage has integral action (lambda > 0): a fifth pole the search does not place"
+    template = replace(last, sat=(), hsat=())
+    family = LawFamily(plant, template, digital=False, poles=True)
+    coeffs = np.real(np.poly(closed_loop_eigs(plant, last) * REST_SCALE))[1:][::-1]
+    level0 = math.log((last_rho if math.isfinite(last_rho) else 1.0) * REST_LEVEL)
+    x0 = np.concatenate([np.log(np.maximum(coeffs, 1e-9)), [level0]])
+    lo, hi = x0 - SPAN, x0 + SPAN
+    lo[-1], hi[-1] = level0 - LEVEL_SPAN, min(level0 + LEVEL_SPAN,
+                                              math.log(last_rho) if math.isfinite(last_rho) else math.inf)
+    scales = default_state_scales(plant)
+
+    def make(x: np.ndarray) -> ChainGains | None:
+        poles = np.roots(np.concatenate([[1.0], np.exp(x[:-1])[::-1]]))
+        if np.max(poles.real) >= 0:
+            return None
+        rest = law_with_poles(family, template, poles)
+        if rest is None:
+            return None
+        try:
+            P = region_matrix(kernel, rest, scales)
+        except ValueError:
+            return None
+        chain = chain_of(kernel, stages + [(rest, math.exp(x[-1]), P)],
+                         hysteresis=getattr(design, "hysteresis", 1.2),
+                         source=getattr(design, "source", "rtctl tune (chain)"))
+        return replace(chain, accel_noise=design.accel_noise)
+
+    def holds(sub: list[tuple[Gains, float, np.ndarray]], P: np.ndarray, rho: float, accel: float | None) -> bool:
+        """The chain ``sub`` (its first stage alone in front, everywhere) brings every sample of
+        {V <= rho} in, judged as the certificate judges it (within twice its own floor)."""
+        alone = kernel.new_buffer(chain_of(kernel, [(sub[0][0], math.inf, P)] + sub[1:]), input_limit=input_limit)
+        sc, _ = judged_scenario(kernel, alone, scenario_for(plant, certified_in, accel))
+        return certify_level(kernel, alone, P, sc, rho_hi=rho, iters=0).rho >= rho
+
+    def certified(cand: ChainGains) -> bool:
+        rest = cand.stages[-1]
+        if not holds([(rest.gains, math.inf, np.asarray(rest.P))], np.asarray(rest.P), rest.rho, cand.accel_noise):
+            return False
+        if not math.isfinite(last_rho):  # a single law in front: everywhere, nothing to re-certify
+            return True
+        tail = [(s.gains, s.rho, np.asarray(s.P)) for s in cand.stages[-2:]]
+        return holds(tail, last_P, last_rho, cand.accel_noise)
+
+    ia = plant.actuated_index[0]
+    count = (float(np.asarray(scored.estimator.resolution)[ia])
+             if scored is not None and scored.estimator is not None else 0.0)
+    before = step_overshoot(plant, design, scored, input_limit) if scored is not None else None
+
+    def refused(cand: ChainGains) -> str | None:
+        if before is None:
+            return None
+        after = step_overshoot(plant, cand, scored, input_limit)
+        if after > before + count:
+            return (f"a {STEP:g} step of the set point overshoots by {after:.4g} against {before:.4g} "
+                    "without the rest stage")
+        return None
+
+    return Loop("backstepping", x0, lo, hi, make, certified, refused, screen=True), ""
+
+
+HELD = ("wander_at_rest", "offset_median")  # how well the cart is held: what a rest stage may not give up
+
+
+def held_bounds(plant: Plant, before: dict[str, Any], scored: Scenario) -> dict[str, float]:
+    """The bounds (:func:`rtctl.design.polish.figure_keys`) that keep a rest stage from holding
+    the cart less tightly than ``before`` (the design's figures): its wander at rest and its
+    offset at 10 s about the book's condition (the median) grow by at most one encoder count."""
+    keys = figure_keys(plant)
+    ia = plant.actuated_index[0]
+    count = float(np.asarray(scored.estimator.resolution)[ia]) if scored.estimator is not None else 0.0
+    return {k: before[keys[k]] + count for k in HELD}
+
+
+def add_rest_stage(plant: Plant, design: Gains | ChainGains, scored: Scenario, certified_in: Scenario,
+                   input_limit: tuple[float, ...] | None, grid: Grid2D | None, *, constraints: Constraints,
+                   settle_max: float | None, budget: int, seed: int, label: str = "law",
+                   before: dict[str, Any] | None = None,
+                   progress: Progress | None = None) -> tuple[Gains | ChainGains, dict[str, Any]]:
+    """``design`` with the quietest rest stage found behind it (the chain one stage longer), or
+    ``design`` itself; and the search's note (``kept``, what it found, why not)."""
+    loop, why = rest_stage_loop(plant, design, certified_in, input_limit, scored)
+    if loop is None:
+        return design, {"kept": False, "why": why}
+    keys = figure_keys(plant)
+    before = before or judged_figures(plant, "backstepping", design, scored, input_limit)
+    out, note = polish(plant, loop, design, scored, input_limit, grid, constraints=constraints,
+                       settle_max=settle_max, budget=budget, seed=seed, label=f"{label}, rest stage", before=before,
+                       extra_bounds=held_bounds(plant, before, scored), progress=progress)
+    for k in HELD:
+        note[k] = {"before": before[keys[k]]}
+    settle = "the constraint's" if note["settle_max"] is None else f"{note['settle_max']:.3g} s"
+    note["method"] = ("differential evolution over a rest stage behind the chain (its loop at rest, placed by the "
+                      "law's gains without saturation, and its level) for the lowest RMS input at rest, settling "
+                      f"within {settle} and the constraints, the 2-D region no smaller; the rest stage holds its "
+                      "set and the stage before it still brings its own set in")
+    note["step_overshoot"] = {"before": step_overshoot(plant, design, scored, input_limit)}
+    if note.get("kept"):
+        rest = out.stages[-1]
+        note["step_overshoot"]["after"] = step_overshoot(plant, out, scored, input_limit)
+        after = judged_figures(plant, "backstepping", out, scored, input_limit)
+        for k in HELD:
+            note[k]["after"] = after[keys[k]]
+        note["after"].update(stages=len(out.stages), rho=rest.rho,
+                             poles=[[float(p.real), float(p.imag)] for p in closed_loop_eigs(plant, rest.gains)])
+    return out, note

@@ -1,0 +1,172 @@
+"""The rest stage (rtctl.design.rest_stage): a quieter law behind a chain's last stage,
+taking over inside a small set it is certified to hold, and not allowed to hold the cart
+less tightly."""
+
+import math
+import tomllib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+import plants
+from rtctl.cli import main
+from rtctl.controller.gains import ChainGains, Gains, load_controller
+from rtctl.controller.kernel import load_kernel
+from rtctl.controller.layout import MAX_STAGES
+from rtctl.design.chain import chain_of
+from rtctl.design.polish import _violations, bounds_of, figure_keys, judged_figures
+from rtctl.design.rest_stage import (HELD, REST_SCALE, add_rest_stage, held_bounds, rest_stage_loop,
+                                     step_overshoot)
+from rtctl.design.run import TuneRequest, estimate_for, format_certificate, make_plan, rest_stage_designs
+from rtctl.design.tune import closed_loop_eigs
+
+SHIPPED = "rtctl/tuned/cartpole.toml"
+# the rest stage a search without the bounds on holding the cart found behind the shipped chain
+# (rtctl tune cartpole --certify ... --rest-stage, 160 candidates, before those bounds)
+QUIET_POLES = np.array([-5.027874799495773, -1.6731710739183716 + 2.630309229335127j,
+                        -1.6731710739183716 - 2.630309229335127j, -1.611045563148676])
+QUIET_RHO = 0.001387926479216155
+
+
+def setting():
+    plant = plants.get("cartpole")
+    _, law = load_controller(SHIPPED, plant)
+    plan = make_plan(TuneRequest(plant="cartpole"))
+    digital = next(s for s in plan.scenarios if s.estimator is not None)
+    loop, why = rest_stage_loop(plant, law, plan.objective.scenario, plan.input_limit, digital)
+    return plant, law, plan, digital, loop, why
+
+
+def at(loop, poles: np.ndarray, rho: float) -> ChainGains:
+    return loop.make(np.concatenate([np.log(np.real(np.poly(poles))[1:][::-1]), [math.log(rho)]]))
+
+
+def test_the_search_starts_behind_the_last_stage_at_its_poles_slowed_and_inside_its_set():
+    plant, law, _, _, loop, why = setting()
+    assert loop is not None and why == "" and loop.screen
+    cand = loop.make(loop.x0)
+    assert isinstance(cand, ChainGains) and len(cand.stages) == len(law.stages) + 1
+    assert cand.stages[:-1] == law.stages and cand.accel_noise == law.accel_noise
+    rest = cand.stages[-1]
+    assert rest.gains.sat == () and rest.gains.hsat == ()  # it acts only near rest
+    slowed = np.real(np.poly(closed_loop_eigs(plant, law.final) * REST_SCALE))
+    assert np.allclose(np.real(np.poly(closed_loop_eigs(plant, rest.gains))), slowed, rtol=1e-6)
+    assert 0 < rest.rho < law.stages[-1].rho
+    assert loop.hi[-1] <= math.log(law.stages[-1].rho)  # never wider than the set it takes over in
+
+
+def test_a_rest_stage_holds_its_set_and_the_stage_before_still_brings_its_own_in_or_is_refused():
+    """Both sets, judged as the certificate judges; a rest set far wider is refused."""
+    _, _, _, _, loop, _ = setting()
+    assert loop.certified(at(loop, QUIET_POLES, QUIET_RHO))
+    assert not loop.certified(at(loop, QUIET_POLES, 1.0))
+
+
+def test_a_quieter_rest_stage_that_holds_the_cart_less_tightly_is_outside_its_bounds():
+    """The rest stage found without the bounds on holding the cart: 18% quieter at rest and no
+    slower to settle, but its offset at 10 s about the book's condition is 2.3 mm (median
+    of 15 probes) against 1.2 mm without it. (Its offset from the book's condition alone, the
+    figure the polish bounds, is a sample of the limit cycle: 0.95 mm as found, 1.7 mm here,
+    where the gains differ from the found ones by rounding.)"""
+    plant, law, plan, digital, loop, _ = setting()
+    quiet = at(loop, QUIET_POLES, QUIET_RHO)
+    keys = figure_keys(plant)
+    before = judged_figures(plant, "backstepping", law, digital, plan.input_limit)
+    after = judged_figures(plant, "backstepping", quiet, digital, plan.input_limit)
+    assert after["rms_input_at_rest"] < 0.85 * before["rms_input_at_rest"]
+    bounds = bounds_of(before, 2.011, plan.objective.constraints, keys["final_offset"])
+    assert "settle_s" not in _violations(after, bounds, keys)
+    held = held_bounds(plant, before, digital)
+    assert set(held) == set(HELD) and held["offset_median"] >= before[keys["offset_median"]]
+    assert "offset_median" in _violations(after, {**bounds, **held}, keys)
+    assert after[keys["offset_median"]] > 1.5 * before[keys["offset_median"]]
+
+
+def test_a_rest_stage_that_lets_a_set_point_step_overshoot_more_is_refused_with_the_figures():
+    """The chain's last stage's poles at 0.7x, behind it at its own level: quieter at rest, but
+    a 0.1 m step of the cart's set point overshoots by 9.7 mm against 5.8 without it."""
+    plant, law, plan, digital, loop, _ = setting()
+    assert loop.refused(at(loop, QUIET_POLES, QUIET_RHO)) is None
+    slow = at(loop, closed_loop_eigs(plant, law.final) * 0.7, law.stages[-1].rho)
+    assert step_overshoot(plant, slow, digital, plan.input_limit) > step_overshoot(plant, law, digital,
+                                                                                   plan.input_limit) + 0.002
+    why = loop.refused(slow)
+    assert why is not None and why.startswith("a 0.1 step of the set point overshoots by")
+
+
+def test_the_search_end_to_end_keeps_only_a_candidate_within_all_its_bounds():
+    """A short search (12 candidates) behind the shipped chain: whatever it returns is within
+    the polish's bounds and the bounds on holding the cart, or the chain as it was, with why."""
+    plant, law, plan, digital, _, _ = setting()
+    out, note = add_rest_stage(plant, law, digital, plan.objective.scenario, plan.input_limit, plan.grid,
+                               constraints=plan.objective.constraints, settle_max=2.011, budget=12, seed=0)
+    assert note["evaluations"] == 12 and set(HELD) <= set(note["bounds"])
+    if note["kept"]:
+        perf = judged_figures(plant, "backstepping", out, digital, plan.input_limit)
+        assert len(out.stages) == len(law.stages) + 1
+        assert _violations(perf, note["bounds"], figure_keys(plant)) == {}
+        assert perf["rms_input_at_rest"] < note["before"]["rms_input_at_rest"]
+    else:
+        assert out is law and note["why"]
+
+
+def test_a_full_chain_and_a_law_with_integral_action_get_no_rest_stage_and_say_why():
+    plant, law, plan, digital, _, _ = setting()
+    kernel = load_kernel(plant)
+    stages = [(s.gains, s.rho, np.asarray(s.P)) for s in law.stages]
+    while len(stages) < MAX_STAGES:
+        stages.append(stages[-1])
+    full = replace(chain_of(kernel, stages), accel_noise=law.accel_noise)
+    out, note = add_rest_stage(plant, full, digital, plan.objective.scenario, plan.input_limit, plan.grid,
+                               constraints=plan.objective.constraints, settle_max=None, budget=12, seed=0)
+    assert out is full and not note["kept"] and "as many as the kernel holds" in note["why"]
+    integral = replace(law.final, lam=1.0, accel_noise=law.accel_noise)
+    out, note = add_rest_stage(plant, integral, digital, plan.objective.scenario, plan.input_limit, plan.grid,
+                               constraints=plan.objective.constraints, settle_max=None, budget=12, seed=0)
+    assert out is integral and not note["kept"] and "integral action" in note["why"]
+
+
+def test_the_rest_stage_and_its_budget_are_refused_where_they_do_not_apply(capsys):
+    assert main(["tune", "cartpole", "--lqr", "--rest-stage", "--no-limit"]) == 2
+    assert "--rest-stage puts a stage behind the law's chain" in capsys.readouterr().err
+    assert main(["tune", "cartpole", "--polish-budget", "100", "--no-limit"]) == 2
+    assert "--polish-budget is the budget of --polish and --rest-stage" in capsys.readouterr().err
+    assert main(["tune", "cartpole", "--rest-stage", "--polish-budget", "5", "--no-limit"]) == 2
+    assert "--polish-budget must be at least 12" in capsys.readouterr().err
+
+
+def test_the_estimate_counts_the_rest_stage_for_the_law_only():
+    base = estimate_for(TuneRequest(plant="cartpole"))(1.0)
+    rest = estimate_for(TuneRequest(plant="cartpole", rest_stage=True))(1.0)
+    lqr = estimate_for(TuneRequest(plant="cartpole", lqr=True))(1.0)
+    assert rest > base
+    assert estimate_for(TuneRequest(plant="cartpole", rest_stage=True, rest_budget=320))(1.0) > rest
+    assert estimate_for(TuneRequest(plant="cartpole", lqr=True, rest_stage=True))(1.0) == lqr
+
+
+def test_a_design_without_a_filter_of_its_own_is_left_as_it_is_with_why():
+    """The book's gains carry no Kalman filter: no RMS input at rest of their own to lower."""
+    plant = plants.get("cartpole")
+    plan = make_plan(TuneRequest(plant="cartpole", limit=False))
+    book = Gains.book(plant)
+    (_, _, got, note), = rest_stage_designs(plan, TuneRequest(plant="cartpole", rest_stage=True),
+                                            [("law", "backstepping", book, {})])
+    assert got is book and not note["rest_stage"]["kept"] and "filter" in note["rest_stage"]["why"]
+
+
+def test_the_summary_says_what_the_rest_stage_search_found_or_why_not():
+    cert = tomllib.loads(Path(SHIPPED).read_text())["certificate"]
+    cert["search"]["rest_stage"] = {
+        "kept": True, "evaluations": 160, "seconds": 123.0,
+        "before": {"rms_input_at_rest": 0.0747, "settle_s": 1.78},
+        "after": {"rms_input_at_rest": 0.0616, "settle_s": 1.9, "stages": 3, "rho": 0.00139},
+        "wander_at_rest": {"before": 0.00598, "after": 0.00473},
+        "offset_median": {"before": 0.0012, "after": 0.0011},
+        "step_overshoot": {"before": 0.0058, "after": 0.00505}}
+    lines = [ln for ln in format_certificate(cert).splitlines() if ln.strip().startswith("rest stage")]
+    assert "0.0747 -> 0.0616" in lines[0] and "stage 3 takes over inside V <= 0.00139" in lines[0]
+    assert "wander at rest 0.00598 -> 0.00473" in lines[1] and "offset at 10 s about" in lines[1]
+    assert "overshoots 0.0058 -> 0.00505" in lines[1]
+    cert["search"]["rest_stage"] = {"kept": False, "why": "no design within the bounds was quieter"}
+    assert "rest stage     not kept: no design within the bounds was quieter" in format_certificate(cert)
