@@ -102,6 +102,9 @@ def test_the_search_end_to_end_keeps_only_a_candidate_within_all_its_bounds():
     out, note = add_rest_stage(plant, law, digital, plan.objective.scenario, plan.input_limit, plan.grid,
                                constraints=plan.objective.constraints, settle_max=2.011, budget=12, seed=0)
     assert note["evaluations"] == 12 and set(HELD) <= set(note["bounds"])
+    # what turned candidates away, by bound (or the screen: the sets or the step)
+    assert all(k in note["bounds"] or k == "screen" for k in note["outside"])
+    assert sum(note["outside"].values()) >= 1
     if note["kept"]:
         perf = judged_figures(plant, "backstepping", out, digital, plan.input_limit)
         assert len(out.stages) == len(law.stages) + 1
@@ -168,5 +171,7 @@ def test_the_summary_says_what_the_rest_stage_search_found_or_why_not():
     assert "0.0747 -> 0.0616" in lines[0] and "stage 3 takes over inside V <= 0.00139" in lines[0]
     assert "wander at rest 0.00598 -> 0.00473" in lines[1] and "offset at 10 s about" in lines[1]
     assert "overshoots 0.0058 -> 0.00505" in lines[1]
-    cert["search"]["rest_stage"] = {"kept": False, "why": "no design within the bounds was quieter"}
-    assert "rest stage     not kept: no design within the bounds was quieter" in format_certificate(cert)
+    cert["search"]["rest_stage"] = {"kept": False, "why": "no design within the bounds was quieter",
+                                    "evaluations": 160, "outside": {"settle_s": 40, "offset_median": 90, "screen": 7}}
+    assert ("rest stage     not kept: no design within the bounds was quieter (of 160 candidates, outside: "
+            "offset_median 90, settle_s 40, sets or step 7)") in format_certificate(cert)

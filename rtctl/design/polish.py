@@ -320,6 +320,7 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
     bounds = {**bounds_of(before, settle_max, constraints, keys["final_offset"]), **(extra_bounds or {})}
     lo, hi = loop.lo, loop.hi
     feasible: list[tuple[float, int, Any, dict]] = []
+    outside: dict[str, int] = {}  # how many candidates each bound (or the screen) turned away
     count = [0]
     pop = max(6, min(4 * len(loop.x0), budget // 4))
     generations = max(1, budget // pop - 1)
@@ -334,8 +335,11 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
             perf = judged_figures(plant, kind, cand, scored, input_limit)
             viol = _violations(perf, bounds, keys)
             v = perf["rms_input_at_rest"] + sum(min(e, 10.0) for e in viol.values())
+            for key in viol:
+                outside[key] = outside.get(key, 0) + 1
             if not viol and loop.screen and (not loop.certified(cand) or loop.refused(cand)):
                 v += 1.0
+                outside["screen"] = outside.get("screen", 0) + 1
             elif not viol:
                 feasible.append((v, count[0], cand, perf))
         if progress:
@@ -365,6 +369,7 @@ def polish(plant: Plant, loop: Loop, design, scored: Scenario, input_limit: tupl
         "before": {"rms_input_at_rest": before["rms_input_at_rest"], "settle_s": before["settle_s"]},
         "settle_max": settle_max,
         "bounds": bounds,
+        "outside": outside,
     }
     chosen, why = None, "no design within the bounds was quieter"
     share_before: list[float] = []  # measured once, and only if a quieter design is there to compare

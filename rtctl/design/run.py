@@ -799,7 +799,11 @@ def format_certificate(cert: dict[str, Any]) -> str:
                              f"set point overshoots {step['before']:.3g} -> {step['after']:.3g} (none may grow by more "
                              "than a count)")
         else:
-            lines.append(f"  rest stage     not kept: {rest.get('why')}")
+            out = sorted((rest.get("outside") or {}).items(), key=lambda kv: -kv[1])
+            names = {"screen": "sets or step"}
+            lines.append(f"  rest stage     not kept: {rest.get('why')}"
+                         + (f" (of {rest['evaluations']} candidates, outside: "
+                            + ", ".join(f"{names.get(k, k)} {n}" for k, n in out) + ")" if out else ""))
     comp = cert.get("comparison")
     if comp:
         lines.append("")
