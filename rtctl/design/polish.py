@@ -162,6 +162,16 @@ def law_with_poles(family: LawFamily, template: Gains, poles: np.ndarray) -> Gai
                    lam=0.0, gamma=float(gamma))
 
 
+def law_at(family: LawFamily, template: Gains, log_coeffs: np.ndarray) -> Gains | None:
+    """The law (``template``'s form, :func:`law_with_poles`) whose linearised closed loop has
+    the characteristic polynomial s^n + ... with these log coefficients (lowest first); None
+    if that loop is unstable or no such law exists."""
+    poles = np.roots(np.concatenate([[1.0], np.exp(log_coeffs)[::-1]]))
+    if np.max(poles.real) >= 0:
+        return None
+    return law_with_poles(family, template, poles)
+
+
 def law_loop(plant: Plant, gains: Gains | ChainGains, certified_in: Scenario,
              input_limit: tuple[float, ...] | None, *, saturated: bool = True) -> Loop | None:
     """The law's (a chain's: its last stage's) linearised closed loop by its characteristic
@@ -183,10 +193,7 @@ def law_loop(plant: Plant, gains: Gains | ChainGains, certified_in: Scenario,
     x0 = np.concatenate([np.log(np.maximum(coeffs, 1e-9)), [math.log(gains.accel_noise)]])
 
     def make(x: np.ndarray) -> Gains | ChainGains | None:
-        poles = np.roots(np.concatenate([[1.0], np.exp(x[:-1])[::-1]]))
-        if np.max(poles.real) >= 0:
-            return None
-        g = law_with_poles(family, law, poles)
+        g = law_at(family, law, x[:-1])
         if g is None:
             return None
         accel = snap_accel(math.exp(x[-1]))

@@ -49,7 +49,7 @@ from ..controller.lqr import default_state_scales
 from ..sim.region import Scenario, judged_scenario, scenario_for
 from .certificate import Grid2D
 from .chain import certify_level, chain_of, region_matrix
-from .polish import SPAN, Loop, Progress, figure_keys, judged_figures, law_with_poles, polish
+from .polish import SPAN, Loop, Progress, figure_keys, judged_figures, law_at, polish
 from .tune import Constraints, LawFamily, closed_loop_eigs
 
 STEP = 0.1           # the set-point step of the actuated coordinate it may not worsen (the demo's square wave)
@@ -111,10 +111,7 @@ def rest_stage_loop(plant: Plant, design: Gains | ChainGains, certified_in: Scen
     scales = default_state_scales(plant)
 
     def make(x: np.ndarray) -> ChainGains | None:
-        poles = np.roots(np.concatenate([[1.0], np.exp(x[:-1])[::-1]]))
-        if np.max(poles.real) >= 0:
-            return None
-        rest = law_with_poles(family, template, poles)
+        rest = law_at(family, template, x[:-1])
         if rest is None:
             return None
         try:
