@@ -59,6 +59,13 @@ REST_LEVEL = 1.0 / 12.0   # and its level: this fraction of the last stage's (a 
 LEVEL_SPAN = 2.5     # the level is searched within +- this of its centre (natural log)
 
 
+def one_count(plant: Plant, scenario: Scenario) -> float:
+    """One encoder count of the actuated coordinate in ``scenario`` (0 with exact states)."""
+    if scenario.estimator is None:
+        return 0.0
+    return float(np.asarray(scenario.estimator.resolution)[plant.actuated_index[0]])
+
+
 def step_overshoot(plant: Plant, design: Gains | ChainGains, scenario: Scenario,
                    input_limit: tuple[float, ...] | None) -> float:
     """How far past its set point the actuated coordinate goes after a step of the set point by
@@ -139,17 +146,14 @@ def rest_stage_loop(plant: Plant, design: Gains | ChainGains, certified_in: Scen
         tail = [(s.gains, s.rho, np.asarray(s.P)) for s in cand.stages[-2:]]
         return holds(tail, last_P, last_rho, cand.accel_noise)
 
-    ia = plant.actuated_index[0]
-    count = (float(np.asarray(scored.estimator.resolution)[ia])
-             if scored is not None and scored.estimator is not None else 0.0)
-    before = step_overshoot(plant, design, scored, input_limit) if scored is not None else None
+    step_before = step_overshoot(plant, design, scored, input_limit) if scored is not None else None
 
     def refused(cand: ChainGains) -> str | None:
-        if before is None:
+        if step_before is None:
             return None
         after = step_overshoot(plant, cand, scored, input_limit)
-        if after > before + count:
-            return (f"a {STEP:g} step of the set point overshoots by {after:.4g} against {before:.4g} "
+        if after > step_before + one_count(plant, scored):
+            return (f"a {STEP:g} step of the set point overshoots by {after:.4g} against {step_before:.4g} "
                     "without the rest stage")
         return None
 
@@ -164,9 +168,7 @@ def held_bounds(plant: Plant, before: dict[str, Any], scored: Scenario) -> dict[
     the cart less tightly than ``before`` (the design's figures): its wander at rest and its
     offset at 10 s about the book's condition (the median) grow by at most one encoder count."""
     keys = figure_keys(plant)
-    ia = plant.actuated_index[0]
-    count = float(np.asarray(scored.estimator.resolution)[ia]) if scored.estimator is not None else 0.0
-    return {k: before[keys[k]] + count for k in HELD}
+    return {k: before[keys[k]] + one_count(plant, scored) for k in HELD}
 
 
 def add_rest_stage(plant: Plant, design: Gains | ChainGains, scored: Scenario, certified_in: Scenario,
@@ -190,7 +192,8 @@ def add_rest_stage(plant: Plant, design: Gains | ChainGains, scored: Scenario, c
     note["method"] = ("differential evolution over a rest stage behind the chain (its loop at rest, placed by the "
                       "law's gains without saturation, and its level) for the lowest RMS input at rest, settling "
                       f"within {settle} and the constraints, the 2-D region no smaller; the rest stage holds its "
-                      "set and the stage before it still brings its own set in")
+                      "set and the stage before it still brings its own set in; the cart held as tightly (its "
+                      "wander at rest, its offset about the book's condition, a set-point step's overshoot)")
     note["step_overshoot"] = {"before": step_overshoot(plant, design, scored, input_limit)}
     if note.get("kept"):
         rest = out.stages[-1]
