@@ -82,16 +82,66 @@ def _unraisables(monkeypatch):
     return seen
 
 
-def test_sigterm_inside_thread_start_without_deferral_orphans_the_thread(monkeypatch):
-    """The failure the deferral exists for, reproduced: the handler's raise inside
-    Thread.start makes the started thread die with a KeyError traceback."""
+def test_sigterm_inside_thread_start_without_deferral_no_longer_orphans_the_thread(monkeypatch, capsys):
+    """The failure the deferral was made for: when StartupInterrupted was an Exception, the
+    handler's raise inside Thread.start ran its ``except Exception`` clean-up, and the started
+    thread died with a KeyError traceback. As a BaseException it passes that clean-up by."""
     seen = _unraisables(monkeypatch)
     signals = StopSignals().install()
     try:
-        _start_a_thread_under_sigterm(monkeypatch, signals, deferred=False)
+        thread = _start_a_thread_under_sigterm(monkeypatch, signals, deferred=False)
     finally:
         signals.restore()
-    assert any(isinstance(e, KeyError) for e in seen), seen
+    assert seen == [] and not thread.is_alive()
+    assert "ignored after the interrupted start-up" not in capsys.readouterr().err  # nothing failed at all
+
+
+def test_an_interrupt_inside_a_library_s_except_exception_is_not_swallowed_or_converted(monkeypatch):
+    """cantools' loader tries each format under ``except Exception`` and raises its own error:
+    a SIGTERM while it parsed the rig's DBC ended the daemon with
+    ``UnsupportedDatabaseFormatError: DBC: "SIGTERM"`` and a traceback (once in 20 in CI)."""
+    from pathlib import Path
+
+    import cantools
+    from cantools.database.can.formats import dbc
+
+    parse = dbc.load_string
+
+    def parse_under_sigterm(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)  # handled at this function's next bytecode
+        return parse(*args, **kwargs)
+
+    monkeypatch.setattr(dbc, "load_string", parse_under_sigterm)
+    text = (Path(__file__).parent.parent / "firmware_protocol" / "rig.dbc").read_text()
+    signals = StopSignals().install()
+    try:
+        with pytest.raises(StartupInterrupted):
+            cantools.database.load_string(text, database_format="dbc")
+    finally:
+        signals.restore()
+    assert signals.interrupted and signals.signal_name == "SIGTERM"
+
+
+def test_after_an_interrupted_start_up_a_destructor_s_failure_is_one_line_without_traceback(capsys):
+    """An object the interrupt cut in half may fail in its destructor later (llvmlite's, once
+    in CI): after the interrupt, one line names it; before, it goes to the previous hook."""
+    seen = []
+    previous = sys.unraisablehook
+    sys.unraisablehook = lambda info: seen.append(type(info.exc_value))
+    signals = StopSignals().install()
+    try:
+        with pytest.raises(StartupInterrupted):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.5)  # the handler raises at the next bytecode
+        _RaisesWhenCollected(ValueError("half-built"))
+        gc.collect()
+    finally:
+        signals.restore()
+        sys.unraisablehook = previous
+    assert seen == []
+    err = capsys.readouterr().err
+    assert "ignored after the interrupted start-up: ValueError in _RaisesWhenCollected.__del__" in err
+    assert "Traceback" not in err
 
 
 def test_sigterm_inside_a_deferred_thread_start_ends_start_up_after_it_cleanly(monkeypatch):

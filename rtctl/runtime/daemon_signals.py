@@ -16,8 +16,13 @@ import threading
 from typing import Any, Callable, Iterator
 
 
-class StartupInterrupted(Exception):
-    """SIGTERM/SIGINT before the daemon touched the driver: start-up ends here, cleanly."""
+class StartupInterrupted(BaseException):
+    """SIGTERM/SIGINT before the daemon touched the driver: start-up ends here, cleanly.
+
+    A BaseException, as KeyboardInterrupt is: the handler raises it wherever start-up is,
+    inside libraries too, and an ``except Exception`` there must not swallow or convert it
+    (cantools' DBC loader turned one into ``UnsupportedDatabaseFormatError: DBC: "SIGTERM"``,
+    and the daemon exited 1 with a traceback; seen once in 20 random SIGTERMs in CI)."""
 
 
 class StopSignals:
@@ -30,6 +35,7 @@ class StopSignals:
         self.on_wire = False
         self.previous: dict[int, Any] = {}
         self._deferring = 0
+        self.interrupted = False  # a StartupInterrupted was raised: start-up is being abandoned
         self._unraisable: Callable[[Any], object] = sys.unraisablehook
 
     def install(self) -> "StopSignals":
@@ -46,6 +52,14 @@ class StopSignals:
         # this one is dropped silently; every other unraisable goes to the previous hook.
         if isinstance(info.exc_value, StartupInterrupted):
             return
+        if self.interrupted:
+            # A library object the interrupt cut in half fails later in its destructor (llvmlite's
+            # ObjectRef.__del__: "ArgumentError ... _as_parameter_", seen once in CI). Start-up is
+            # over and nothing was sent: one line says so, without the traceback.
+            where = getattr(info.object, "__qualname__", type(info.object).__name__)
+            print(f"rtctl daemon: ignored after the interrupted start-up: {type(info.exc_value).__name__} in "
+                  f"{where}", file=sys.stderr)
+            return
         self._unraisable(info)
 
     def _handle(self, signum: int, frame: object) -> None:  # noqa: ARG002 - signal handler signature
@@ -55,6 +69,7 @@ class StopSignals:
         if first and not self.on_wire and not self._deferring:
             # Only the first: a second signal must not interrupt the shutdown the first began.
             self.on_wire = True
+            self.interrupted = True
             raise StartupInterrupted(self.signal_name)
 
     @contextlib.contextmanager
@@ -62,10 +77,10 @@ class StopSignals:
         """A step a raise must not cut in half (starting a thread, taking the lock): a signal
         inside only sets the request, and start-up ends at the step's end instead.
 
-        Why: an exception raised by the handler inside ``threading.Thread.start`` lands in its
-        ``except Exception`` clean-up, which drops the new thread from ``threading._limbo``
-        while the thread is already running; that thread then dies with a ``KeyError``
-        traceback (seen once in 20 random SIGTERMs in CI)."""
+        Why: a raise inside a step leaves it half done (a thread started but not recorded, a
+        lock half taken). When StartupInterrupted was an Exception, ``threading.Thread.start``'s
+        ``except Exception`` clean-up then dropped the running thread from ``threading._limbo``,
+        and the thread died with a ``KeyError`` traceback (once in 20 random SIGTERMs in CI)."""
         self._deferring += 1
         try:
             yield
@@ -73,6 +88,7 @@ class StopSignals:
             self._deferring -= 1
         if self.requested.is_set() and not self.on_wire and not self._deferring:
             self.on_wire = True
+            self.interrupted = True
             raise StartupInterrupted(self.signal_name)
 
     def restore(self) -> None:
