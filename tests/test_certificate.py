@@ -50,10 +50,11 @@ def test_points_a_controller_recovers_count_in_the_limit():
     assert e["limit_share"] == e["share"] and e["ratio_to_limit"] == 1.0
 
 
-def test_the_offset_about_the_probe_and_the_wander_at_rest_are_what_independent_runs_find():
-    """The median offset at 10 s over the probes about the book's condition, and the cart's
-    wander at rest (the median over the rest starts of the largest |x| over the second half),
-    against the logs of runs of the reference simulator."""
+def test_the_offset_and_centre_about_the_probe_and_the_wander_at_rest_are_what_independent_runs_find():
+    """The median offset at 10 s over the probes about the book's condition, where the cart is
+    centred at 10 s (|its mean over 6.7-13.3 s|, the median and range over the probes), and the
+    cart's wander at rest (the median over the rest starts of the largest |x| over the second
+    half), against the logs of runs of the reference simulator."""
     from rtctl.design.certificate import REST_S, performance, probes_about, rest_starts
     from rtctl.sim.region import digital_scenario, scenario_for
 
@@ -74,6 +75,12 @@ def test_the_offset_about_the_probe_and_the_wander_at_rest_are_what_independent_
     offsets = [abs(run(x0, 10.0)[-1, 0]) for x0 in probes]
     assert perf["x_offset_at_10_s_median"] == pytest.approx(np.median(offsets), rel=1e-6, abs=1e-9)
     assert perf["x_offset_at_10_s"] == pytest.approx(offsets[7], rel=1e-6, abs=1e-9)
+    steps = int(round(40.0 / 3.0 * scenario.rate_hz))  # the window 6.7-13.3 s, centred on 10 s
+    centres = [abs(np.mean(run(x0, 40.0 / 3.0)[steps // 2:steps, 0])) for x0 in probes]
+    assert perf["x_centre_at_10_s"] == pytest.approx(np.median(centres), rel=1e-6, abs=1e-9)
+    assert perf["x_centre_at_10_s_range"] == pytest.approx([min(centres), max(centres)], rel=1e-6, abs=1e-9)
+    # the centre is not the sample at 10 s: most probes are, at 10 s, away from the centre of their cycle
+    assert np.median(np.abs(np.array(offsets) - np.array(centres))) > 2 * 1.0 / 51200
     wander = []
     for x0 in rest_starts(plant, scenario):
         states = run(x0, REST_S)

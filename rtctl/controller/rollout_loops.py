@@ -39,7 +39,13 @@ COL_PEAK = 2         # largest |tau| applied
 COL_RMS_REST = 3     # RMS of tau - tau_eq over the second half of the run
 COL_SWING = 4        # control steps until the swing coordinate stays within swing_tol
 COL_STEPS = 5        # control steps run
-COL_FINAL = 6        # then the final state (2n), then max |x_i| over the second half (2n)
+COL_FINAL = 6        # then ROW_BLOCKS blocks of 2n: the final state, max |x_i| over the second half, and the
+ROW_BLOCKS = 3       # mean of x_i over it (where a limit cycle at rest is centred: a slow pole moves it)
+
+
+def row_width(nx: int) -> int:
+    """Columns of one run's figures for a state of ``nx`` entries."""
+    return COL_FINAL + ROW_BLOCKS * nx
 
 ESTIMATOR_EXACT = 0  # the controller sees the true state
 ESTIMATOR_COLD = 1   # Kalman filter started at the first reading at rest (as the runtime restarts it at arming)

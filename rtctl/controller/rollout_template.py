@@ -23,7 +23,7 @@ from rtctl.controller.cycle_estimator import fold as est_fold, predict_to as est
 from rtctl.controller.rollout_loops import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_STEPS,
                                             COL_SWING, DIVERGENCE_GUARD, OUTCOME_CONVERGED, OUTCOME_NON_FINITE,
                                             OUTCOME_NOT_CONVERGED, OUTCOME_NOT_RUN, OUTCOME_PSI_SINGULAR,
-                                            OUTCOME_STATE_LIMIT)
+                                            OUTCOME_STATE_LIMIT, ROW_BLOCKS)
 
 # rtctl: placeholders begin (the generated kernel module's preamble defines these)
 N = NX = N2 = M_IN = 1
@@ -229,6 +229,7 @@ def _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, re
     half = n_ctrl // 2
     for i in range(NX):
         row[COL_FINAL + NX + i] = 0.0
+        row[COL_FINAL + 2 * NX + i] = 0.0
     k = 0
     for k in range(n_ctrl):
         inside = True
@@ -260,6 +261,7 @@ def _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, re
             count += 1
             for i in range(NX):
                 row[COL_FINAL + NX + i] = max(row[COL_FINAL + NX + i], abs(x[i]))
+                row[COL_FINAL + 2 * NX + i] += x[i]
         _apply_and_integrate(k, bb, x, P, h, substeps, delay, pending, applied, work, meas_on, est)
         if not _finite(x, NX):
             outcome = OUTCOME_NON_FINITE
@@ -274,6 +276,7 @@ def _one_run(bb, x, P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on, re
     row[COL_STEPS] = k + 1
     for i in range(NX):
         row[COL_FINAL + i] = x[i]
+        row[COL_FINAL + 2 * NX + i] = row[COL_FINAL + 2 * NX + i] / count if count > 0 else math.nan
     return outcome
 
 
@@ -319,7 +322,7 @@ def batch_bisect(bufs, dirs, lo, hi, iters, P, h, substeps, delay, n_ctrl, state
         d = t % D
         tol = tols[b]
         mats = matss[b]
-        row = np.zeros(COL_FINAL + 2 * NX)
+        row = np.zeros(COL_FINAL + ROW_BLOCKS * NX)
         x = np.zeros(NX)
         a = lo
         c = hi
@@ -358,7 +361,7 @@ def rollout_outcomes(buf, x0s, P, h, substeps, delay, n_ctrl, state_bound, tol, 
     """Digital closed loop from each row of x0s, one after the other; out[b] = (outcome,
     settle_steps, peak |tau|). With ``stop_on_failure`` the rows after the first failed
     one are not run (outcome -1): a region search that walks outwards needs no more."""
-    row = np.zeros(COL_FINAL + 2 * NX)
+    row = np.zeros(COL_FINAL + ROW_BLOCKS * NX)
     for b in range(x0s.shape[0]):
         outcome = _one_run(buf.copy(), x0s[b].copy(), P, h, substeps, delay, n_ctrl, state_bound, tol, meas_on,
                            res, est0, mats, tau_eq, -1, 0.0, row)

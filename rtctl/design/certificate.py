@@ -187,6 +187,8 @@ def rest_starts(plant: Plant, scenario: Scenario, count: int = REST_STARTS) -> n
 
 PROBE_SCALES = (0.8, 0.9, 1.0, 1.1, 1.2)   # the probes about the book's condition: its multiples,
 PROBE_RATES = (-0.1, 0.0, 0.1)             # with the unactuated coordinate's rate nudged by these
+PROBES = len(PROBE_SCALES) * len(PROBE_RATES)
+CENTRE_SPAN = 4.0 / 3.0   # the centre at t is the mean over the second half of a run of this times t
 
 
 def probes_about(plant: Plant, x0: np.ndarray) -> np.ndarray:
@@ -205,7 +207,9 @@ def probes_about(plant: Plant, x0: np.ndarray) -> np.ndarray:
 def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit: tuple[float, ...] | None,
                 probe: np.ndarray | None = None, probe_s: float = 10.0, swing_tol: float = 0.01) -> dict[str, Any]:
     """From the probe (the book's condition) in the scenario: settling, peak input, the actuated
-    coordinate's offset at ``probe_s`` (and its median over :func:`probes_about` the probe),
+    coordinate's offset at ``probe_s`` (and its median over :func:`probes_about` the probe), where
+    it is centred at ``probe_s`` (|its mean over 2/3 to 4/3 of probe_s|: the median and range over
+    the probes about it; with encoders the offset at one instant is a sample of the limit cycle),
     the swing's settling within ``swing_tol``; at rest
     (the scenario's estimator, from each of :func:`rest_starts`): the RMS input about its
     equilibrium value over the second half, its mean (and range) over the starts, and how far
@@ -221,6 +225,13 @@ def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit:
     # with encoders the offset at one instant is a sample of the limit cycle; about the probe
     # (its scale and the unactuated rate nudged) the median is the cart's offset a user sees
     near = batch_runs(kernel, buf, probes_about(plant, x0), spec_of(scenario, duration_s=probe_s))[0]
+    # where that limit cycle is centred at probe_s: the mean over a window centred on it, 2/3 to 4/3
+    # of probe_s (the second half of a run of 4/3 probe_s; for a decaying offset, no less than the
+    # offset at probe_s). A sample at one instant moves by a millimetre when a gain moves by 1e-6
+    # (which point of the cycle it catches); the centre is what a slow pole leaves off
+    centred = batch_runs(kernel, buf, probes_about(plant, x0),
+                         spec_of(scenario, duration_s=CENTRE_SPAN * probe_s))[0]
+    centre = np.abs(centred[:, COL_FINAL + 4 * plant.n + ia])
     conv = row[COL_OUTCOME] == OUTCOME_CONVERGED
     rest = batch_runs(kernel, buf, rest_starts(plant, scenario),
                       spec_of(scenario, duration_s=max(REST_S, scenario.duration_s)))[0]
@@ -241,6 +252,8 @@ def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit:
         f"{plant.q_names[i1]}_stays_below_{swing_tol:g}_after_s": float(row[COL_SWING] / scenario.rate_hz) if conv else None,
         f"{plant.q_names[ia]}_offset_at_{probe_s:g}_s": float(abs(short[COL_FINAL + ia])),
         f"{plant.q_names[ia]}_offset_at_{probe_s:g}_s_median": float(np.median(np.abs(near[:, COL_FINAL + ia]))),
+        f"{plant.q_names[ia]}_centre_at_{probe_s:g}_s": float(np.median(centre)),
+        f"{plant.q_names[ia]}_centre_at_{probe_s:g}_s_range": [float(np.min(centre)), float(np.max(centre))],
         "rms_input_at_rest": float(np.mean(rest_rms)),
         "rms_input_at_rest_range": [float(np.min(rest_rms)), float(np.max(rest_rms))],
         f"{plant.q_names[ia]}_wander_at_rest": float(np.median(wander)),

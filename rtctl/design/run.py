@@ -30,7 +30,7 @@ from plants.base import Plant
 from ..controller.gains import Gains, write_controller_file
 from ..controller.structure import analyse_structure
 from ..sim.region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
-from .certificate import Grid2D, certificate, default_grid
+from .certificate import PROBES, Grid2D, certificate, default_grid
 from .choices import DEFAULT_BUDGET, OBJECTIVES, POLISH_BUDGET, REST_BUDGET  # noqa: F401 - re-exported for the tuner's callers
 from .tune import Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
 
@@ -668,8 +668,12 @@ def comparison(law: dict, lqr: dict) -> list[dict]:
         off = next(k for k in pa if k.endswith("_s") and "_offset_at_" in k)
         row(f"{off.replace('_', ' ')} ({sc}) [m or rad]", pa[off], pb[off], "lower")
         if f"{off}_median" in pa and f"{off}_median" in pb:
-            row(f"{off.replace('_', ' ')}, median of 15 probes about it ({sc}) [m or rad]", pa[f"{off}_median"],
+            row(f"{off.replace('_', ' ')}, median of {PROBES} probes about it ({sc}) [m or rad]", pa[f"{off}_median"],
                 pb[f"{off}_median"], "lower")
+        centre = next((k for k in pa if k.endswith("_s") and "_centre_at_" in k), None)
+        if centre and centre in pb:
+            row(f"{centre.replace('_', ' ')} (the mean about then), median of {PROBES} probes ({sc}) [m or rad]",
+                pa[centre], pb[centre], "lower")
         row(f"peak input from the book's condition ({sc})", pa["peak_input"], pb["peak_input"], "lower")
         sw = next(k for k in pa if "_stays_below_" in k)
         row(f"{sw.replace('_', ' ')} ({sc}) [s]", pa[sw], pb[sw], "lower")
@@ -758,8 +762,11 @@ def format_certificate(cert: dict[str, Any]) -> str:
     if perf:
         off = next(k for k in perf if "_offset_at_" in k)
         sw = next(k for k in perf if "_stays_below_" in k)
+        centre = next((k for k in perf if k.endswith("_s") and "_centre_at_" in k), None)
+        centred = f" ({centre.replace('_', ' ')} {num(perf[centre], '.2g')})" if centre else ""
         lines.append(f"performance      settle {num(perf['settle_s'], '.2f')} s, {sw.replace('_', ' ')} "
-                     f"{num(perf[sw], '.2f')} s, {off.replace('_', ' ')} {num(perf[off], '.2g')}, RMS input at rest "
+                     f"{num(perf[sw], '.2f')} s, {off.replace('_', ' ')} {num(perf[off], '.2g')}{centred}, "
+                     "RMS input at rest "
                      f"{num(perf['rms_input_at_rest'], '.3g')}, slowest pole {perf['slowest_pole']:.3g}  "
                      f"[{'digital' if 'digital' in cert.get('performance', {}) else 'exact'}]")
     s = cert["search"]

@@ -38,7 +38,7 @@ from ..controller.rollout_loops import (  # noqa: F401
     log_columns, OUTCOME_NOT_RUN, OUTCOME_CONVERGED, OUTCOME_NOT_CONVERGED, OUTCOME_PSI_SINGULAR,
     OUTCOME_NON_FINITE, OUTCOME_STATE_LIMIT, DIVERGENCE_GUARD, COL_OUTCOME, COL_SETTLE, COL_PEAK,
     COL_RMS_REST, COL_SWING, COL_STEPS, COL_FINAL, ESTIMATOR_EXACT, ESTIMATOR_COLD, ESTIMATOR_WARM,
-    OUTCOME_NAMES)
+    OUTCOME_NAMES, row_width)
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..controller.estimate import KalmanDesign
@@ -134,13 +134,13 @@ def batch_runs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, spec: LoopSp
                params: np.ndarray | None = None, tols: np.ndarray | None = None,
                filters: "list[KalmanDesign] | None" = None) -> np.ndarray:
     """Every controller buffer (rows of ``bufs``) from every initial state, in parallel:
-    an array (B, S, COL_FINAL + 4n) of each run's figures (``COL_*``; settle times in steps).
+    an array (B, S, row_width(2n)) of each run's figures (``COL_*``; settle times in steps).
     ``tols`` (B, 2n) and ``filters`` (B Kalman designs) give each controller its own
     tolerance and filter (the estimator is part of a design)."""
     bufs = _buffers(kernel, bufs, spec.rate_hz)
     x0s = np.ascontiguousarray(np.atleast_2d(x0s), dtype=np.float64)
     nx = 2 * kernel.layout.n
-    out = np.zeros((len(bufs), len(x0s), COL_FINAL + 2 * nx))
+    out = np.zeros((len(bufs), len(x0s), row_width(nx)))
     P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
     h, substeps, delay, n_ctrl, bound, tolv, meas, res, tau_eq = spec.args(kernel)
     T, est0, M = _per_buffer(kernel, spec, len(bufs), tolv, tols, filters)
@@ -156,7 +156,7 @@ def batch_pairs(kernel: "Kernel", bufs: np.ndarray, x0s: np.ndarray, which: np.n
     bufs = _buffers(kernel, bufs, spec.rate_hz)
     x0s = np.ascontiguousarray(np.atleast_2d(x0s), dtype=np.float64)
     nx = 2 * kernel.layout.n
-    out = np.zeros((len(x0s), COL_FINAL + 2 * nx))
+    out = np.zeros((len(x0s), row_width(nx)))
     P = kernel.params if params is None else np.asarray(params, dtype=np.float64)
     h, substeps, delay, n_ctrl, bound, tolv, meas, res, tau_eq = spec.args(kernel)
     T, est0, M = _per_buffer(kernel, spec, len(bufs), tolv, tols, filters)
