@@ -161,7 +161,10 @@ def what_it_achieves(plant: Plant, kind: str, gains, scenario: Scenario,
 
 
 REST_STARTS = 32   # where the RMS input at rest is measured from (random, within FLOOR_COUNTS counts)
-REST_S = 30.0      # and for how long (the RMS is over the second half)
+REST_S = 60.0      # and for how long (the RMS is over the second half): the limit cycle takes that long
+# to settle. The cart-pole's LQR peer (mean over the 32 starts): 0.0710 N over 7.5-15 s, 0.0731 over
+# 15-30 s, 0.0738 over 30-60 s, 0.0737 over 60-120 s; its cart's wander 5.8, 4.8, 4.0, 3.8 mm. The
+# law's cycle is there sooner: 0.0748 N and 5.4, 6.0, 5.9, 5.9 mm.
 
 
 def rest_starts(plant: Plant, scenario: Scenario, count: int = REST_STARTS) -> np.ndarray:
@@ -174,7 +177,8 @@ def rest_starts(plant: Plant, scenario: Scenario, count: int = REST_STARTS) -> n
     cart-pole's figure moved by 5-7% from one start to another. From the one start this
     used to use (3 counts off in every position) the shipped law and its LQR peer differed
     by 0.4%, while over many starts the law was 13% above the peer. The mean over these
-    starts, over 15 s each, is within about 2% from one set of starts to another."""
+    starts, over the last 30 s of REST_S each, moves by 0.3-0.8% when a gain moves by 1e-6 to
+    1e-4 (which limit cycle each run falls into); the median wander by 0.1-1 mm."""
     n = plant.n
     if scenario.estimator is None:
         return np.zeros((1, 2 * n))
