@@ -131,15 +131,18 @@ def test_the_bounds_are_the_constraints_widened_to_what_the_design_already_has()
 
     keys = figure_keys(plants.get("cartpole"))
     con = Constraints(settle_s=2.5, rms_input=0.25, slowest_pole=-0.5, final_offset=1e-3)
-    before = {"settle_s": 2.69, "rms_input_at_rest": 0.08, "x_offset_at_10_s": 2e-3, "slowest_pole": -2.3}
-    b = bounds_of(before, 2.69, con, "x_offset_at_10_s")
+    before = {"settle_s": 2.69, "rms_input_at_rest": 0.08, "x_centre_at_10_s": 2e-3, "slowest_pole": -2.3}
+    b = bounds_of(before, 2.69, con, keys["final_offset"])
     assert b == {"settle_s": 2.69, "rms_input": 0.25, "final_offset": 2e-3, "slowest_pole": -0.5}
     assert _violations({**before, "rms_input_at_rest": 0.07}, b, keys) == {}
     assert set(_violations({**before, "settle_s": 2.8, "slowest_pole": -0.4}, b, keys)) == \
         {"settle_s", "slowest_pole"}
     # a bound on a figure the candidate lacks is a violation, not a pass
     assert set(_violations(before, {**b, "wander_at_rest": 0.01}, keys)) == {"wander_at_rest"}
-    assert bounds_of({**before, "settle_s": 1.8}, None, con, "x_offset_at_10_s")["settle_s"] == 2.5
+    assert bounds_of({**before, "settle_s": 1.8}, None, con, keys["final_offset"])["settle_s"] == 2.5
+    # the offset bound is on where the cart is centred at 10 s, not where it is then (a sample of its cycle)
+    assert set(_violations({**before, "x_offset_at_10_s": 5e-3}, b, keys)) == set()
+    assert set(_violations({**before, "x_centre_at_10_s": 3e-3}, b, keys)) == {"final_offset"}
 
 
 def test_a_design_at_the_other_s_loop_has_that_loop_and_is_judged_as_its_own_candidates():

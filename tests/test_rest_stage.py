@@ -63,24 +63,26 @@ def test_a_rest_stage_holds_its_set_and_the_stage_before_still_brings_its_own_in
     assert not loop.certified(at(loop, QUIET_POLES, 1.0))
 
 
-def test_a_quieter_rest_stage_that_holds_the_cart_less_tightly_is_outside_its_bounds():
-    """The rest stage found without the bounds on holding the cart: 18% quieter at rest and no
-    slower to settle, but its offset at 10 s about the book's condition is 2.3 mm (median
-    of 15 probes) against 1.2 mm without it. (Its offset from the book's condition alone, the
-    figure the polish bounds, is a sample of the limit cycle: 0.95 mm as found, 1.7 mm here,
-    where the gains differ from the found ones by rounding.)"""
+def test_a_quieter_rest_stage_that_leaves_the_cart_off_centre_at_10_s_is_outside_its_bounds():
+    """The rest stage found without the bounds on holding the cart: 17% quieter at rest, no
+    slower to settle, and its cart wanders less at rest (3.7 mm against 5.9), but it recentres
+    slower: at 10 s after the book's condition the cart is centred 1.35 mm off (the median of
+    15 probes), over the constraint's 1 mm (0.7 mm without it). The bound is on where the cart
+    is centred, not where it is at 10 s: that is a sample of the limit cycle (1.9 mm from the
+    book's condition alone, 0.95 mm where the gains differ from these by rounding)."""
     plant, law, plan, digital, loop, _ = setting()
     quiet = at(loop, QUIET_POLES, QUIET_RHO)
     keys = figure_keys(plant)
+    assert keys["final_offset"] == "x_centre_at_10_s"
     before = judged_figures(plant, "backstepping", law, digital, plan.input_limit)
     after = judged_figures(plant, "backstepping", quiet, digital, plan.input_limit)
     assert after["rms_input_at_rest"] < 0.85 * before["rms_input_at_rest"]
     bounds = bounds_of(before, 2.011, plan.objective.constraints, keys["final_offset"])
-    assert "settle_s" not in _violations(after, bounds, keys)
+    assert bounds["final_offset"] == plan.objective.constraints.final_offset > before["x_centre_at_10_s"]
     held = held_bounds(plant, before, digital)
-    assert set(held) == set(HELD) and held["offset_median"] >= before[keys["offset_median"]]
-    assert "offset_median" in _violations(after, {**bounds, **held}, keys)
-    assert after[keys["offset_median"]] > 1.5 * before[keys["offset_median"]]
+    assert set(held) == set(HELD) and held["wander_at_rest"] >= 1.05 * before[keys["wander_at_rest"]]
+    assert set(_violations(after, {**bounds, **held}, keys)) == {"final_offset"}
+    assert after["x_centre_at_10_s"] > 1.2 * plan.objective.constraints.final_offset
 
 
 def test_a_rest_stage_that_lets_a_set_point_step_overshoot_more_is_refused_with_the_figures():
@@ -165,13 +167,14 @@ def test_the_summary_says_what_the_rest_stage_search_found_or_why_not():
         "before": {"rms_input_at_rest": 0.0747, "settle_s": 1.78},
         "after": {"rms_input_at_rest": 0.0616, "settle_s": 1.9, "stages": 3, "rho": 0.00139},
         "wander_at_rest": {"before": 0.00598, "after": 0.00473},
-        "offset_median": {"before": 0.0012, "after": 0.0011},
+        "final_offset": {"before": 0.00072, "after": 0.00081},
         "step_overshoot": {"before": 0.0058, "after": 0.00505}}
     lines = [ln for ln in format_certificate(cert).splitlines() if ln.strip().startswith("rest stage")]
     assert "0.0747 -> 0.0616" in lines[0] and "stage 3 takes over inside V <= 0.00139" in lines[0]
-    assert "wander at rest 0.00598 -> 0.00473" in lines[1] and "offset at 10 s about" in lines[1]
+    assert "wander at rest 0.00598 -> 0.00473" in lines[1] and "centred at 10 s about the book's condition " \
+        "0.00072 -> 0.00081" in lines[1]
     assert "overshoots 0.0058 -> 0.00505" in lines[1]
     cert["search"]["rest_stage"] = {"kept": False, "why": "no design within the bounds was quieter",
-                                    "evaluations": 160, "outside": {"settle_s": 40, "offset_median": 90, "screen": 7}}
+                                    "evaluations": 160, "outside": {"settle_s": 40, "final_offset": 90, "screen": 7}}
     assert ("rest stage     not kept: no design within the bounds was quieter (of 160 candidates, outside: "
-            "offset_median 90, settle_s 40, sets or step 7)") in format_certificate(cert)
+            "final_offset 90, settle_s 40, sets or step 7)") in format_certificate(cert)

@@ -242,13 +242,14 @@ def bounds_of(before: dict[str, Any], settle_max: float | None, con: Constraints
 
 
 def figure_keys(plant: Plant) -> dict[str, str]:
-    """The performance figure each bound of the polish limits (:func:`bounds_of`, and
-    ``wander_at_rest``: how far the actuated coordinate wanders in the limit cycle at rest;
-    ``offset_median``: its offset at 10 s, the median over the probes about the book's condition)."""
+    """The performance figure each bound of the polish limits (:func:`bounds_of`: ``final_offset``
+    is where the actuated coordinate is centred at 10 s about the book's condition, the median over
+    the probes; with encoders its position at one instant is a sample of the limit cycle, which a
+    1e-6 change of a gain moves by a millimetre; and ``wander_at_rest``: how far it wanders in the
+    limit cycle at rest)."""
     q = plant.q_names[plant.actuated_index[0]]
-    return {"settle_s": "settle_s", "rms_input": "rms_input_at_rest", "final_offset": f"{q}_offset_at_10_s",
-            "slowest_pole": "slowest_pole", "wander_at_rest": f"{q}_wander_at_rest",
-            "offset_median": f"{q}_offset_at_10_s_median"}
+    return {"settle_s": "settle_s", "rms_input": "rms_input_at_rest", "final_offset": f"{q}_centre_at_10_s",
+            "slowest_pole": "slowest_pole", "wander_at_rest": f"{q}_wander_at_rest"}
 
 
 def _violations(perf: dict[str, Any], bounds: dict[str, float], keys: dict[str, str]) -> dict[str, float]:

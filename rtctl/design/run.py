@@ -799,12 +799,11 @@ def format_certificate(cert: dict[str, Any]) -> str:
                          f"settling {num(b['settle_s'], '.3g')} -> {num(a['settle_s'], '.3g')} s, stage {a['stages']} "
                          f"takes over inside V <= {a['rho']:.3g} ({rest['evaluations']} evaluations, "
                          f"{rest['seconds']:.0f} s)")
-            step, wander, off = (rest.get(k, {}) for k in ("step_overshoot", "wander_at_rest", "offset_median"))
+            step, wander, off = (rest.get(k, {}) for k in ("step_overshoot", "wander_at_rest", "final_offset"))
             if "after" in step and "after" in wander and "after" in off:
-                lines.append(f"  rest stage     wander at rest {wander['before']:.3g} -> {wander['after']:.3g}, offset at "
+                lines.append(f"  rest stage     wander at rest {wander['before']:.3g} -> {wander['after']:.3g}, centred at "
                              f"10 s about the book's condition {off['before']:.3g} -> {off['after']:.3g}, a step of the "
-                             f"set point overshoots {step['before']:.3g} -> {step['after']:.3g} (none may grow by more "
-                             "than a count)")
+                             f"set point overshoots {step['before']:.3g} -> {step['after']:.3g}")
         else:
             out = sorted((rest.get("outside") or {}).items(), key=lambda kv: -kv[1])
             names = {"screen": "sets or step"}
