@@ -285,8 +285,8 @@ def build_report(out_dir: Path, progress: Callable[[str], None] | None = None,
         "by IPOPT, every point re-simulated; `docs/tuning.md`). The psi margin is the smallest fraction of the "
         "operating box (+-pi/2 rad or +-0.5 m, +-3 per s) at which |det psi| falls to 1% of its nominal value. "
         "Shipped controllers: `rtctl/tuned/`, from `rtctl tune PLANT --out rtctl/tuned/PLANT.toml "
-        "--peer-out rtctl/tuned/PLANT-lqr.toml`, the cart-pole's with `--reach` and then `--polish` (the "
-        "certificate in each file says how).",
+        "--peer-out rtctl/tuned/PLANT-lqr.toml`, the cart-pole's with `--reach`, then `--polish` and "
+        "`--rest-stage` (the certificate in each file says how).",
         "",
     ]
     all_certs: dict[str, dict] = {}

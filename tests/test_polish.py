@@ -2,6 +2,8 @@
 place any linear loop, and the RMS input at rest measured over many starts."""
 
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -17,8 +19,9 @@ from rtctl.design.run import TuneRequest, make_plan
 from rtctl.design.tune import LawFamily, _split_poles
 from rtctl.sim.region import digital_scenario, exact_scenario
 
-SHIPPED = "rtctl/tuned/cartpole.toml"
 SHIPPED_PEER = "rtctl/tuned/cartpole-lqr.toml"
+# the law's chain of 2 (shipped until its rest stage was): its last stage saturates the cart's error
+CHAIN_OF_2 = str(Path(__file__).parent / "data" / "cartpole-chain-of-2.toml")
 
 
 @pytest.mark.parametrize("pair", [(-5.2 + 3.9j, -5.2 - 3.9j), (-0.3 + 2.0j, -0.3 - 2.0j), (-0.5, -1.0),
@@ -40,7 +43,7 @@ def test_the_law_reproduces_an_lqr_loop_only_with_the_coupling():
     no realisation in the book's law (gamma = 1: the (z1, z2) pair's imaginary part is at
     most 1); with gamma free the law's linearisation is that loop's gain to 1e-6."""
     plant = plants.get("cartpole")
-    _, law = load_controller(SHIPPED, plant)
+    _, law = load_controller(CHAIN_OF_2, plant)
     lin = linearise(plant)
     poles = np.array([-5.23 + 3.92j, -5.23 - 3.92j, -1.74 + 1.24j, -1.74 - 1.24j])
     K = ackermann(lin.A, lin.B, np.real(np.poly(poles))[1:][::-1])
@@ -155,7 +158,7 @@ def test_a_design_at_the_other_s_loop_has_that_loop_and_is_judged_as_its_own_can
     plant = plants.get("cartpole")
     plan = make_plan(TuneRequest(plant="cartpole"))
     digital = next(s for s in plan.scenarios if s.estimator is not None)
-    _, law = load_controller(SHIPPED, plant)
+    _, law = load_controller(CHAIN_OF_2, plant)
     _, lqr = load_controller(SHIPPED_PEER, plant)
     loop = law_loop(plant, law, plan.objective.scenario, plan.input_limit)
     x = lqr_loop(plant, lqr).x0
@@ -181,7 +184,7 @@ def test_each_design_tries_the_loop_the_other_s_polish_found(monkeypatch):
 
     plant = plants.get("cartpole")
     plan = make_plan(TuneRequest(plant="cartpole"))
-    _, law = load_controller(SHIPPED, plant)
+    _, law = load_controller(CHAIN_OF_2, plant)
     _, lqr = load_controller(SHIPPED_PEER, plant)
     calls = []
 
@@ -202,7 +205,7 @@ def test_each_design_tries_the_loop_the_other_s_polish_found(monkeypatch):
     (_, _, got_law, law_note), (_, _, got_lqr, lqr_note) = out
     other = law_note["polish"]["other_loop"]
     assert other["from"] == "LQR" and "rms_input_at_rest" in other
-    # the shipped law's last stage saturates the cart's error: offered with it and without it
+    # the chain of 2's last stage saturates the cart's error: offered with it and without it
     assert [a["saturated"] for a in other["attempts"]] == [True, False]
     assert lqr_note["polish"]["other_loop"]["from"] == "law"  # its loop as it was: offered too
     if other["kept"]:
@@ -223,7 +226,7 @@ def test_a_stage_holds_its_set_as_the_certificate_judges_convergence():
 
     plant = plants.get("cartpole")
     plan = make_plan(TuneRequest(plant="cartpole"))
-    _, law = load_controller(SHIPPED, plant)
+    _, law = load_controller(CHAIN_OF_2, plant)
     _, lqr = load_controller(SHIPPED_PEER, plant)
     loop = law_loop(plant, law, plan.objective.scenario, plan.input_limit, saturated=False)
     cand = loop.make(lqr_loop(plant, lqr).x0)

@@ -22,7 +22,9 @@ from rtctl.design.run import TuneRequest, estimate_for, format_certificate, make
 from rtctl.design.tune import closed_loop_eigs
 
 SHIPPED = "rtctl/tuned/cartpole.toml"
-# the rest stage a search without the bounds on holding the cart found behind the shipped chain
+# the chain the rest-stage searches ran behind (shipped until the rest stage was; without its certificate)
+CHAIN_OF_2 = str(Path(__file__).parent / "data" / "cartpole-chain-of-2.toml")
+# the rest stage a search without the bounds on holding the cart found behind that chain
 # (rtctl tune cartpole --certify ... --rest-stage, 160 candidates, before those bounds)
 QUIET_POLES = np.array([-5.027874799495773, -1.6731710739183716 + 2.630309229335127j,
                         -1.6731710739183716 - 2.630309229335127j, -1.611045563148676])
@@ -31,7 +33,7 @@ QUIET_RHO = 0.001387926479216155
 
 def setting():
     plant = plants.get("cartpole")
-    _, law = load_controller(SHIPPED, plant)
+    _, law = load_controller(CHAIN_OF_2, plant)
     plan = make_plan(TuneRequest(plant="cartpole"))
     digital = next(s for s in plan.scenarios if s.estimator is not None)
     loop, why = rest_stage_loop(plant, law, plan.objective.scenario, plan.input_limit, digital)
@@ -178,3 +180,24 @@ def test_the_summary_says_what_the_rest_stage_search_found_or_why_not():
                                     "evaluations": 160, "outside": {"settle_s": 40, "final_offset": 90, "screen": 7}}
     assert ("rest stage     not kept: no design within the bounds was quieter (of 160 candidates, outside: "
             "final_offset 90, settle_s 40, sets or step 7)") in format_certificate(cert)
+
+
+def test_the_shipped_law_ends_with_a_rest_stage_quieter_and_within_every_bound():
+    """The shipped cart-pole law is its chain with a rest stage behind (`rtctl tune cartpole
+    --certify ... --polish --rest-stage`): against the same chain without it, quieter at rest by
+    a fifth, within the polish's bounds and the bounds on holding the cart, its set held and a
+    step of the set point overshooting no more."""
+    plant = plants.get("cartpole")
+    _, law = load_controller(SHIPPED, plant)
+    plan = make_plan(TuneRequest(plant="cartpole"))
+    digital = next(s for s in plan.scenarios if s.estimator is not None)
+    chain = replace(law, stages=law.stages[:-1])
+    loop, why = rest_stage_loop(plant, chain, plan.objective.scenario, plan.input_limit, digital)
+    assert why == "" and loop.certified(law) and loop.refused(law) is None
+    keys = figure_keys(plant)
+    before = judged_figures(plant, "backstepping", chain, digital, plan.input_limit)
+    after = judged_figures(plant, "backstepping", law, digital, plan.input_limit)
+    assert after["rms_input_at_rest"] < 0.85 * before["rms_input_at_rest"]
+    bounds = {**bounds_of(before, 2.011, plan.objective.constraints, keys["final_offset"]),
+              **held_bounds(plant, before, digital)}
+    assert _violations(after, bounds, keys) == {}
