@@ -164,7 +164,7 @@ REST_STARTS = 32   # where the RMS input at rest is measured from (random, withi
 REST_S = 60.0      # and for how long (the RMS is over the second half): the limit cycle takes that long
 # to settle. The cart-pole's LQR peer (mean over the 32 starts): 0.0710 N over 7.5-15 s, 0.0731 over
 # 15-30 s, 0.0738 over 30-60 s, 0.0737 over 60-120 s; its cart's wander 5.8, 4.8, 4.0, 3.8 mm. The
-# law's cycle is there sooner: 0.0748 N and 5.4, 6.0, 5.9, 5.9 mm.
+# law's chain of 2 (before its rest stage) is there sooner: 0.0748 N and 5.4, 6.0, 5.9, 5.9 mm.
 
 
 def rest_starts(plant: Plant, scenario: Scenario, count: int = REST_STARTS) -> np.ndarray:

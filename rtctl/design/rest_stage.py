@@ -163,7 +163,7 @@ def rest_stage_loop(plant: Plant, design: Gains | ChainGains, certified_in: Scen
 
 
 HELD = ("wander_at_rest",)  # how well the cart is held at rest: what a rest stage may not give up
-WANDER_MARGIN = 0.05         # by more than this (relative): a 1e-6 to 1e-4 change of the law's gains moves it 2-3%
+WANDER_MARGIN = 0.05         # by more than this (relative): a 1e-6 to 1e-4 change of the law's gains moves it 2-4%
 
 
 def held_bounds(plant: Plant, before: dict[str, Any], scored: Scenario) -> dict[str, float]:
