@@ -225,10 +225,10 @@ def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit:
     i1, ia = plant.unactuated_index[0], plant.actuated_index[0]
     row = batch_runs(kernel, buf, x0[None, :], spec_of(scenario, duration_s=max(probe_s, scenario.duration_s),
                                                      swing_index=i1, swing_tol=swing_tol))[0, 0]
-    short = batch_runs(kernel, buf, x0[None, :], spec_of(scenario, duration_s=probe_s))[0, 0]
     # with encoders the offset at one instant is a sample of the limit cycle; about the probe
     # (its scale and the unactuated rate nudged) the median is the cart's offset a user sees
     near = batch_runs(kernel, buf, probes_about(plant, x0), spec_of(scenario, duration_s=probe_s))[0]
+    short = near[PROBE_SCALES.index(1.0) * len(PROBE_RATES) + PROBE_RATES.index(0.0)]  # the probe itself
     # where that limit cycle is centred at probe_s: the mean over a window centred on it, 2/3 to 4/3
     # of probe_s (the second half of a run of 4/3 probe_s; for a decaying offset, no less than the
     # offset at probe_s). A sample at one instant moves by a millimetre when a gain moves by 1e-6
