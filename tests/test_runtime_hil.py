@@ -92,26 +92,39 @@ def start_daemon(tmp_path: Path, info: dict, sections: dict, *args: str) -> tupl
     return daemon, config, str(tmp_path / "rig.sock")
 
 
-# -- the shipped example, by hand ------------------------------------------------------------
+# -- the shipped examples, by hand ------------------------------------------------------------
+SHIPPED_EXAMPLES = {  # transport: (the HIL rig's example, the daemon's)
+    "serial": ("hil/examples/cartpole-serial.toml", "rtctl/examples/rig-cartpole-serial.toml"),
+    "udp_multicast": ("hil/examples/cartpole-udp.toml", "rtctl/examples/rig-cartpole.toml"),
+}
+
+
+@pytest.mark.parametrize("transport", sorted(SHIPPED_EXAMPLES))
 @retried()
-def test_the_shipped_serial_example_started_by_hand_catches_and_balances(tmp_path):
-    """As docs/rig-bring-up.md says: the rig on its CPU, the daemon on its own, `ctl arm`,
-    a pause, `ctl start`. Only the machine-local paths of the shipped files are moved into
-    the test's directory; every other setting is as shipped."""
+def test_the_shipped_example_started_by_hand_catches_and_balances(tmp_path, transport):
+    """As docs/rig-bring-up.md and the examples' headers say: the rig on its CPU, the daemon
+    on its own (on CAN in the rig's network namespace), `ctl arm`, a pause, `ctl start`.
+    Only the machine-local paths of the shipped files are moved into the test's directory;
+    every other setting is as shipped. (The CAN example once let the pendulum fall before
+    the daemon was up: the catch never came.)"""
     import tomllib
 
-    hil_doc = tomllib.loads((REPO / "hil/examples/cartpole-serial.toml").read_text())
-    hil_doc["transport"]["serial_link"] = str(tmp_path / "ttyHIL0")
-    rig_cfg = tomllib.loads((REPO / "rtctl/examples/rig-cartpole-serial.toml").read_text())
-    rig_cfg["transport"]["device"] = str(tmp_path / "ttyHIL0")
+    if transport == "udp_multicast" and os.geteuid() != 0:
+        pytest.skip("udp_multicast needs a private network namespace, which needs root")
+    hil_example, rig_example = SHIPPED_EXAMPLES[transport]
+    hil_doc = tomllib.loads((REPO / hil_example).read_text())
+    rig_cfg = tomllib.loads((REPO / rig_example).read_text())
+    if transport == "serial":
+        hil_doc["transport"]["serial_link"] = str(tmp_path / "ttyHIL0")
+        rig_cfg["transport"]["device"] = str(tmp_path / "ttyHIL0")
     rig_cfg["daemon"]["socket"] = str(tmp_path / "ctl" / "rtctl.sock")
     rig_cfg["telemetry"]["path"] = str(tmp_path / "runs")
     config = tmp_path / "rig.toml"
     config.write_text(tomli_w.dumps(rig_cfg))
     rig = RigProcess(tmp_path, hil_doc, duration_s=120, preexec=machine_plan().rig_preexec())
     try:
-        rig.wait_ready()
-        daemon = DaemonProcess(tmp_path, config)
+        info = rig.wait_ready()
+        daemon = DaemonProcess(tmp_path, config, netns_pid=info.get("netns_pid"))
         daemon.wait_ready()
         assert ctl(config, "arm").returncode == 0
         time.sleep(1.0)  # at human speed: the hand still holds the pendulum
