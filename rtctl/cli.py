@@ -376,6 +376,14 @@ def _format_status(reply: dict) -> str:
              f"driver       {driver['state']}" + ("" if age is None else f", reported {age:.2f} s ago")
              + (f"; faults {', '.join(driver['faults'])}" if driver["faults"] else ""),
              f"reference    x = {reply['reference_m']:+.3f} m"]
+    state = reply.get("state")
+    if state:
+        lines.append("state        " + ", ".join(f"{name} = {v['value']:+.4f} {v['unit']}" for name, v in state.items())
+                     + ("" if reply["mode"] in ("ARMED", "CATCHING", "RUNNING") else " (as last estimated)"))
+    window = reply.get("catch_window")
+    if reply["mode"] == "CATCHING" and window:
+        lines.append(f"catching     waits for |{window['coordinate']}| < {window['angle_rad']:g} rad and its rate "
+                     f"< {window['rate_rad_s']:g} rad/s; trips {window['timeout_s']:g} s after start if it never comes")
     c = reply["counters"]
     lines.append(f"counters     cycles {c['cycles']}, SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, "
                  f"stale {c['sensors_stale']}, CRC errors {c['crc_errors']}, malformed {c['malformed_frames']}, "

@@ -484,6 +484,41 @@ def test_the_control_socket_answers_every_request_and_status_tells_the_truth(tmp
     assert not os.path.exists(sock)
 
 
+def test_status_says_where_the_pendulum_is_and_what_the_catch_waits_for(tmp_path, bus_channel):
+    """A pendulum that fell before `ctl start` is never caught: the status shows the angle
+    the encoders read beside the catch window, not only the mode."""
+    import math
+    import sys
+
+    channel, responder = bus_channel
+    responder.pend_counts = 200  # 200 of 2048 counts per revolution: 0.61 rad, outside the 0.12 rad window
+    cfg = _daemon_config(tmp_path, channel)
+    daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
+    runner, sock = _serving(daemon)
+    try:
+        idle = _request(sock, b'{"cmd": "status"}\n')[0]
+        assert idle["mode"] == "IDLE" and idle["state"] is None  # no SENSOR yet: nothing to show
+        assert _request(sock, b'{"cmd": "arm"}\n')[0]["ok"]
+        assert _request(sock, b'{"cmd": "start"}\n')[0]["ok"]
+        deadline = time.monotonic() + 5
+        while (s := _request(sock, b'{"cmd": "status"}\n')[0])["cycle"] < 100 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert s["mode"] == "CATCHING"
+        assert s["state"]["theta"]["value"] == pytest.approx(200 * 2 * math.pi / 2048, abs=1e-3)
+        assert s["state"]["theta"]["unit"] == "rad" and s["state"]["x_dot"]["unit"] == "m/s"
+        assert s["catch_window"] == {"coordinate": "theta", "angle_rad": cfg.safety.catch_angle_rad,
+                                     "rate_rad_s": cfg.safety.catch_rate_rad_s,
+                                     "timeout_s": cfg.safety.catch_timeout_s}
+        out = subprocess.run([sys.executable, "-m", "rtctl.cli", "ctl", "--socket", sock, "status"],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        assert "theta = +0.6136 rad" in out.stdout
+        assert f"catching     waits for |theta| < {cfg.safety.catch_angle_rad:g} rad" in out.stdout
+    finally:
+        daemon.stop_requested.set()
+        runner.join(30)
+
+
 def test_every_run_gets_its_own_telemetry_directory_and_latest_points_at_the_newest(tmp_path, bus_channel):
     channel, _ = bus_channel
     cfg = _daemon_config(tmp_path, channel)

@@ -93,6 +93,20 @@ def _check_writable_dir(path: Path, what: str, key: str) -> None:
         raise ConfigError(f"{key}: the {what} {path} is not writable by this user")
 
 
+def measured_state(loop: Any) -> dict[str, dict[str, Any]] | None:
+    """The loop's latest estimate of each state, by the plant's state names, with its unit:
+    what the encoders say (None before the loop cycles: no SENSOR, no estimate). Read
+    from the socket's thread while the loop writes it: a display, one cycle old at worst."""
+    if loop.mode == Mode.IDLE or loop.k == 0:
+        return None
+    values = np.array(loop.xctl, dtype=np.float64)  # a copy: the loop goes on writing
+    n = loop.plant.n
+    units = {channel.coordinate: channel.unit for channel in (loop.rig.actuated, loop.rig.unactuated)}
+    names = loop.plant.state_names
+    return {names[i]: {"value": float(values[i]), "unit": units.get(i % n, "") + ("/s" if i >= n else "")}
+            for i in range(2 * n)}
+
+
 class DaemonRefused(RuntimeError):
     """The daemon will not start (the rig is taken, a path is unusable); one line."""
 
@@ -185,6 +199,10 @@ class Daemon:
                        "version": driver.version},
             "counters": loop.all_counters(),
             "reference_m": float(loop.buf[loop.o_ref]),
+            "state": measured_state(loop),
+            "catch_window": {"coordinate": loop.rig.unactuated.name, "angle_rad": self.cfg.safety.catch_angle_rad,
+                             "rate_rad_s": self.cfg.safety.catch_rate_rad_s,
+                             "timeout_s": self.cfg.safety.catch_timeout_s},
             "telemetry": None if self.run_dir is None else str(self.run_dir),
             "events": [f"{e['time']} {e['text']}" for e in self.events[-10:]],
         }
