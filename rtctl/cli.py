@@ -349,7 +349,8 @@ def _format_run(summary: dict) -> str:
         lines.append(f"cycles {c['cycles']}, overruns {c['overruns']}, skipped deadlines {c['skipped_deadlines']}, "
                      f"SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, stale {c['sensors_stale']}, "
                      f"CRC errors {c['crc_errors']}, malformed frames {c['malformed_frames']}, "
-                     f"estimator pushes {c.get('estimator_pushes', 0)}")
+                     f"estimator pushes {c.get('estimator_pushes', 0)}, "
+                     f"outliers held off {c.get('estimator_outliers', 0)}")
     perf = summary.get("performance", {})
     if "settling_s" in perf:
         # a run stopped a cycle or two after the catch has no steady half to measure: "-"
@@ -387,7 +388,8 @@ def _format_status(reply: dict) -> str:
     c = reply["counters"]
     lines.append(f"counters     cycles {c['cycles']}, SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, "
                  f"stale {c['sensors_stale']}, CRC errors {c['crc_errors']}, malformed {c['malformed_frames']}, "
-                 f"overruns {c['overruns']}, estimator pushes {c.get('estimator_pushes', 0)}")
+                 f"overruns {c['overruns']}, estimator pushes {c.get('estimator_pushes', 0)}, "
+                 f"outliers held off {c.get('estimator_outliers', 0)}")
     if reply.get("telemetry"):
         lines.append(f"telemetry    {reply['telemetry']}")
     for event in reply.get("events", [])[-5:]:

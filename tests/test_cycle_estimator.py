@@ -25,23 +25,52 @@ def _estimator(kf, use_kalman=True, history=16, encoders=()):
 class Reference:
     """The filter written out with numpy: predict with the force of each period, update
     with a measurement when there is one (the i-th update after the start with the
-    schedule's gain i, then the steady gain; a settled filter whose innovation passes the
-    push threshold on any coordinate starts the schedule again), carry to the cycle asked for."""
+    schedule's gain i, then the steady gain; a settled filter's innovation beyond the push
+    threshold on any coordinate starts the schedule again; where the gate is open (settled
+    for a schedule's length without a push, with every gated velocity and its change within
+    the push threshold a period) an innovation that differs
+    from the residual the last update let through left by more than the gate per period
+    since the previous reading keeps the prediction, up to the hold's number of readings in
+    a row, and then starts the schedule again from the reading's positions), carry to the
+    cycle asked for."""
 
     def __init__(self, kf, forces):
         self.Ad, self.Bd, self.L, self.tau_eq = kf.Ad, kf.Bd, kf.L, kf.tau_eq
-        self.schedule, self.push = kf.schedule, kf.push
+        self.schedule, self.push, self.gate, self.hold = kf.schedule, kf.push, kf.gate, kf.gate_hold
+        self.dt = kf.dt
         self.forces = forces
-        self.pushes = 0
+        self.pushes = self.outliers = self.run = self.quiet = 0
 
-    def gain(self, at, innovation):
-        """(gain, next index) of the update number ``at`` since the schedule last started."""
-        if at >= len(self.schedule) and np.any((self.push > 0) & (np.abs(innovation) > self.push)):
-            at = 0
+    def update(self, at, pred, y, gap):
+        """(x, next index) after the update number ``at`` since the schedule last started,
+        for the reading ``y`` ``gap`` cycles after the previous one."""
+        innovation = y - pred[:2]
+        settled = at >= len(self.schedule)
+        quiet = settled and self.quiet >= len(self.schedule)
+        bound = self.push / self.dt
+        calm = np.all((self.gate <= 0) | ((np.abs(pred[2:]) <= bound) & (np.abs(pred[2:] - self.x[2:]) <= bound)))
+        if quiet and calm and np.any((self.gate > 0) & (np.abs(innovation - self.resid) > self.gate * gap)):
+            if self.run < self.hold:  # held off: the prediction stands
+                self.run += 1
+                self.outliers += 1
+                return pred, at
+            self.run = self.quiet = 0  # believed: the gated positions jump to the reading
             self.pushes += 1
-        if at < len(self.schedule):
-            return self.schedule[at], at + 1
-        return self.L, at
+            at = 0
+            pred = pred.copy()
+            pred[:2] = np.where(self.gate > 0, y, pred[:2])
+            innovation = y - pred[:2]
+        else:
+            self.run = 0
+            self.quiet += settled
+            if settled and np.any((self.push > 0) & (np.abs(innovation) > self.push)):
+                at = 0
+                self.pushes += 1
+                self.quiet = 0
+        gain, at = (self.schedule[at], at + 1) if at < len(self.schedule) else (self.L, at)
+        x = pred + gain @ innovation
+        self.resid = y - x[:2]
+        return x, at
 
     def step(self, x, c):
         return self.Ad @ x + self.Bd @ (np.array([self.forces[c]]) - self.tau_eq)
@@ -51,13 +80,14 @@ class Reference:
         first = measured_at[0]
         x = np.concatenate([ys[first], np.zeros(2)])
         at = 0
-        self.pushes = 0
+        self.pushes = self.outliers = self.run = self.quiet = 0
+        self.resid = np.zeros(2)
         for prev, j in zip(measured_at, measured_at[1:]):
             for c in range(prev, j - 1):
                 x = self.step(x, c)
+            self.x = x  # where the prediction started (the calm test's velocity change)
             pred = self.step(x, j - 1)
-            gain, at = self.gain(at, ys[j] - pred[:2])
-            x = pred + gain @ (ys[j] - pred[:2])
+            x, at = self.update(at, pred, ys[j], j - prev)
         return x
 
     def carried(self, x, j, k):
@@ -238,7 +268,7 @@ def test_a_push_the_filter_did_not_see_is_found_and_its_velocity_relearned_in_te
     finds in the innovations the schedule re-learns one within 60 ms."""
     plant, res = plants.get("cartpole"), np.array([1 / 51200, 2 * np.pi / 2048])
     with_push = design_kalman(plant, DT, res, accel_noise=0.03)
-    without = design_kalman(plant, DT, res, accel_noise=0.03, push_counts=0.0)
+    without = design_kalman(plant, DT, res, accel_noise=0.03, push_counts=0.0, gate_counts=0.0)
     error, pushes = _track_a_push(with_push, 1.0)
     slow_error, slow_pushes = _track_a_push(without, 1.0)
     assert pushes == 1 and slow_pushes == 0
@@ -259,3 +289,90 @@ def test_at_rest_within_a_count_no_push_is_seen(kf):
         est.fold_y(k)
         est.record_force(k, 0.0)
     assert est.pushes == 0
+
+
+def _settled_at_rest(kf):
+    est = _estimator(kf)
+    est.y[:] = 0.0
+    est.fold_y(0)
+    settle(est.state)  # the filter has been running at rest, long enough for the gate to open
+    for k in range(1, 300):
+        est.y[:] = 0.0
+        est.fold_y(k)
+        est.record_force(k, 0.0)
+    return est
+
+
+def _glitch(kf, counts, samples, start=300, steps=300):
+    """A settled filter at rest; from cycle ``start`` the pendulum's reading is ``counts``
+    off for ``samples`` SENSORs, then true again. The largest |theta| and |theta_dot| the
+    filter saw, and the filter."""
+    est = _settled_at_rest(kf)
+    worst = np.zeros(2)
+    for k in range(start, start + steps):
+        est.y[:] = [0.0, counts * kf.resolution[1] if k < start + samples else 0.0]
+        est.fold_y(k)
+        est.predict_to(k + 1)
+        worst = np.maximum(worst, np.abs(est.xctl[[1, 3]]))
+        est.record_force(k, 0.0)
+    return worst, est
+
+
+def test_an_encoder_glitch_is_held_off_and_the_estimate_stays_where_the_pendulum_is(kf):
+    """40 counts for 3 SENSORs (the HIL's glitch): the filter keeps its prediction. Taken
+    as a push instead (no gate), the schedule's gains read it as a velocity of tens of rad/s."""
+    worst, est = _glitch(kf, 40, 3)
+    assert est.outliers == 3 and est.pushes == 0
+    assert worst[0] < kf.resolution[1] and worst[1] < 0.01
+    ungated = design_kalman(plants.get("cartpole"), DT, kf.resolution, accel_noise=0.03, gate_counts=0.0)
+    worst_ungated, ungated_est = _glitch(ungated, 40, 3)
+    assert ungated_est.outliers == 0 and ungated_est.pushes == 1
+    assert worst_ungated[1] > 10.0
+
+
+def test_a_reading_that_stays_off_is_believed_after_the_hold_and_relearned_as_a_push(kf):
+    """The encoder really moved (the pendulum was knocked, a belt slipped): after the hold
+    (8 ms at 1 kHz) the reading is the rig's, and the schedule takes the estimate there."""
+    assert kf.gate_hold == 8
+    worst, est = _glitch(kf, 40, 100, steps=100)
+    assert est.outliers == kf.gate_hold and est.pushes == 1
+    # within two counts 90 ms later (a pendulum held off upright is not the model's: it falls)
+    assert abs(est.xm[1] - 40 * kf.resolution[1]) < 2 * kf.resolution[1] and abs(est.xm[3]) < 0.5
+
+
+def test_the_gate_grows_with_the_gap_since_the_last_reading(kf):
+    """After SENSORs were lost the model has had longer to miss: 10 counts after a gap of
+    two periods is within the gate (6 a period), after one it is not."""
+    for gap, held in ((1, 1), (2, 0)):
+        est = _settled_at_rest(kf)
+        est.y[:] = [0.0, 10 * kf.resolution[1]]
+        est.fold_y(299 + gap)
+        assert est.outliers == held, gap
+
+
+def test_glitches_in_and_out_of_the_schedule_are_the_written_out_filter(kf):
+    """Bursts of independent offsets (up to 40 counts) on the pendulum, one of them while
+    the schedule runs after a restart (the gate is shut there), and a jump that stays:
+    compiled and written out agree."""
+    rng = np.random.default_rng(11)
+    steps = 1200
+    ys = np.cumsum(rng.normal(0, 2e-5, (steps, 2)), axis=0)
+    count = kf.resolution[1]
+    for start in (40, 700, 850):  # 40: in the schedule after the start; 700, 850: quiet
+        for k in range(start, start + 3):
+            ys[k, 1] += rng.integers(1, 41) * rng.choice((-1, 1)) * count
+    ys[1000:, 1] += 30 * count  # stays: believed after the hold
+    forces = rng.normal(0, 0.05, steps)
+    ref = Reference(kf, forces)
+    est = _estimator(kf)
+    for k in range(steps):
+        est.y[:] = ys[k]
+        assert est.fold_y(k)
+        if k % 20 == 0 or k >= 995:  # the written-out filter runs from the start each time
+            np.testing.assert_allclose(est.xm, ref.filtered(ys, list(range(k + 1))), rtol=1e-9, atol=1e-11)
+        est.record_force(k, forces[k])
+        if k == 100:
+            assert est.outliers == 0  # the burst at 40 came in the start's schedule
+    ref.filtered(ys, list(range(steps)))
+    assert est.outliers == ref.outliers >= 3 + kf.gate_hold
+    assert est.pushes == ref.pushes >= 1

@@ -8,7 +8,8 @@ acts at cycle k on whatever it has, so the estimator keeps two things apart:
 * the filtered state ``xm`` at the cycle ``jm`` of the newest measurement folded in
   (Kalman filter on the linearisation, :mod:`rtctl.controller.estimate`: its steady gain, or the
   time-varying gains that re-learn the velocities after a restart or a push, an
-  innovation beyond a few counts; beside it a filtered difference of the counts);
+  innovation beyond a few counts; a reading no motion of the rig can give, an encoder
+  glitch, is held off for a few periods; beside it a filtered difference of the counts);
 * the forces commanded in the last ``H`` cycles (``record_force``), the input each
   period really had.
 
@@ -47,7 +48,12 @@ O_XM, O_XDIFF, O_XCTL, O_Y, O_YPREV, O_PRED, O_WORK, O_HIST, O_ENC = range(8, 17
 SCHED_LEN, SCHED_AT, PUSHES = range(17, 20)
 # where each matrix starts in the matrices' array (estimate.MatsLayout, written at creation)
 M_AD, M_BD, M_L, M_TAU, M_PUSH, M_SCHED = range(20, 26)
-HEADER = 26
+# the glitch gate (estimate.GATE_COUNTS): where its thresholds start, how many readings in a
+# row it has held off now, how many since the buffer was made, where the residual the last
+# reading it let through left starts (the ``resid`` block), and how many settled readings
+# in a row have come without a push (it opens after a schedule's length of them)
+M_GATE, GATED_RUN, GATED, O_RESID, QUIET = range(26, 31)
+HEADER = 31
 
 CHANNEL = 8  # slots per encoder channel
 _IDX, _SCALE, _OFFSET, _MODULUS, _VALUE, _LAST, _SEEN, _RAW = range(CHANNEL)
@@ -69,7 +75,8 @@ class EstimatorLayout(PackedBlocks):
     def blocks(self) -> tuple[tuple[str, int], ...]:
         nx = 2 * self.n
         return (("xm", nx), ("xdiff", nx), ("xctl", nx), ("y", self.n), ("y_prev", self.n), ("pred", nx),
-                ("work", nx), ("hist", self.history * self.m), ("enc", 2 + CHANNEL * self.channels))
+                ("work", nx), ("hist", self.history * self.m), ("resid", self.n),
+                ("enc", 2 + CHANNEL * self.channels))
 
 
 def history_length(cycles: int) -> int:
@@ -111,6 +118,46 @@ def _start(s, j):
     s[LAST_CYCLE] = j
     s[HAVE] = 1.0
     s[SCHED_AT] = 0.0  # the velocities are unknown: the time-varying gains from here
+    s[GATED_RUN] = 0.0
+    s[QUIET] = 0.0  # and no gate until quiet: the model's misses are the filter's to learn
+    o_r = int(s[O_RESID])
+    for i in range(n):
+        s[o_r + i] = 0.0
+
+
+@njit(cache=True, nogil=True)
+def _beyond_gate(s, mats, gap):
+    """Whether the reading moved on some gated coordinate by more than its gate beyond what
+    the estimate predicted, since the last reading let through: (y - pred) - (y_t - xm_t),
+    the innovation less the residual the update left then. What the model misses grows
+    slowly, however large the estimate's error has grown (a law far from its linearisation,
+    a filter still learning the velocities); a glitch jumps. The gate grows with the ``gap``
+    periods since the previous reading (lost SENSORs: the model has had longer to miss), not
+    with the readings held off: a glitch that stays is believed by the hold, not let in
+    by a gate grown wide."""
+    n = int(s[N])
+    o_y, o_pred, o_r, o_gate = int(s[O_Y]), int(s[O_PRED]), int(s[O_RESID]), int(s[M_GATE])
+    for r in range(n):
+        if mats[o_gate + r] > 0.0 and abs(s[o_y + r] - s[o_pred + r] - s[o_r + r]) > mats[o_gate + r] * gap:
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _calm(s, mats):
+    """Whether every gated coordinate is predicted to move, and to change its velocity, by
+    no more than its push threshold in a period (the pendulum: 2 counts, 6 rad/s and 6000
+    rad/s^2 at 1 kHz; balancing, the cart-pole's stays under 1 rad/s and 30 rad/s^2): a
+    balancing rig, not a violent transient. ``xm`` still holds the estimate the
+    prediction started from."""
+    n = int(s[N])
+    o_pred, o_xm, o_gate, o_push = int(s[O_PRED]), int(s[O_XM]), int(s[M_GATE]), int(s[M_PUSH])
+    for r in range(n):
+        if mats[o_gate + r] > 0.0:
+            bound = mats[o_push + r] * s[RATE]
+            if abs(s[o_pred + n + r]) > bound or abs(s[o_pred + n + r] - s[o_xm + n + r]) > bound:
+                return False
+    return True
 
 
 @njit(cache=True, nogil=True)
@@ -136,20 +183,57 @@ def fold(s, mats, j):
     nx = 2 * n
     o_l, o_push = int(s[M_L]), int(s[M_PUSH])
     at, steps = int(s[SCHED_AT]), int(s[SCHED_LEN])
-    if at >= steps and steps > 0:  # settled: is this innovation a push the model did not predict?
-        for r in range(n):
-            if mats[o_push + r] > 0.0 and abs(s[o_y + r] - s[o_pred + r]) > mats[o_push + r]:
-                at = 0
-                s[PUSHES] += 1.0
-                break
-    if at < steps:
+    gated = False
+    settled = at >= steps and steps > 0
+    quiet = settled and s[QUIET] >= steps
+    # A glitch? Only where the filter predicts the rig to a fraction of a count: quiet (the
+    # steady gain, and a schedule's length of readings since it settled without a push)
+    # while the gated coordinates are calm (their motion and its change within the push
+    # threshold a period). Not while a schedule re-learns the velocities of a start or of a
+    # push, nor through a violent transient, pushed again and again: there the linear model
+    # misses by more than the gate, and a gate open there held off the rig's own motion (the
+    # VTOL's LQR lost its digital book start, the acrobot's LQR half its digital reach). A
+    # glitch whose first sample is small enough to pass for a push (2-6 counts) therefore
+    # goes through: the schedule's first gain reads 4 counts as 9 rad/s, and the readings
+    # after it, true or not, no longer look like the prediction.
+    if quiet and _calm(s, mats) and _beyond_gate(s, mats, j - jm):
+        if s[GATED_RUN] < mats[int(s[M_GATE]) + n]:  # the hold, after the thresholds
+            gated = True  # keep the prediction; the counts still feed the difference below
+            s[GATED_RUN] += 1.0
+            s[GATED] += 1.0
+        else:  # held off for as long as a glitch lasts: the rig did move. The positions
+            # jump to the reading (else the schedule's next innovations are held off in turn)
+            # and the schedule re-learns the velocities from there, as after a push
+            for r in range(n):
+                if mats[int(s[M_GATE]) + r] > 0.0:
+                    s[o_pred + r] = s[o_y + r]
+            at = 0
+            s[PUSHES] += 1.0
+            s[GATED_RUN] = 0.0
+            s[QUIET] = 0.0
+    else:
+        s[GATED_RUN] = 0.0
+        if settled:  # is this innovation a push the model did not predict?
+            s[QUIET] += 1.0
+            for r in range(n):
+                if mats[o_push + r] > 0.0 and abs(s[o_y + r] - s[o_pred + r]) > mats[o_push + r]:
+                    at = 0
+                    s[PUSHES] += 1.0
+                    s[QUIET] = 0.0
+                    break
+    if at < steps and not gated:
         o_l = int(s[M_SCHED]) + at * nx * n  # step ``at`` of the schedule's S gains
         s[SCHED_AT] = at + 1
     for i in range(nx):  # xm is always the Kalman estimate; USE_KALMAN picks what xctl carries
         acc = s[o_pred + i]
-        for r in range(n):
-            acc += mats[o_l + i * n + r] * (s[o_y + r] - s[o_pred + r])
+        if not gated:
+            for r in range(n):
+                acc += mats[o_l + i * n + r] * (s[o_y + r] - s[o_pred + r])
         s[o_xm + i] = acc
+    if not gated:  # the residual this update leaves: where the next reading is judged from
+        o_r = int(s[O_RESID])
+        for r in range(n):
+            s[o_r + r] = s[o_y + r] - s[o_xm + r]
     # the filtered difference, over the cycles since the previous measurement
     o_xd, o_yp = int(s[O_XDIFF]), int(s[O_YPREV])
     gap = j - jm
@@ -202,6 +286,8 @@ def adopt_model_free(s):
 def settle(s):
     """The estimate is taken as settled: the steady gain from here, until a push."""
     s[SCHED_AT] = s[SCHED_LEN]
+    s[GATED_RUN] = 0.0
+    s[QUIET] = 0.0  # the gate opens once it has stayed settled a while
 
 
 @njit(cache=True, nogil=True)
@@ -277,11 +363,11 @@ class CycleEstimator:
         s[USE_KALMAN], s[HIST] = (1.0 if use_kalman else 0.0), history
         s[SCHED_LEN] = s[SCHED_AT] = kf.gain_schedule().shape[0]
         self.mats_layout = ML = MatsLayout.of(kf)
-        for slot, name in zip((M_AD, M_BD, M_L, M_TAU, M_PUSH, M_SCHED),
-                              ("Ad", "Bd", "L", "tau_eq", "push", "schedule")):
+        for slot, name in zip((M_AD, M_BD, M_L, M_TAU, M_PUSH, M_GATE, M_SCHED),
+                              ("Ad", "Bd", "L", "tau_eq", "push", "gate", "schedule")):
             s[slot] = ML.offset(name)
-        for slot, name in zip((O_XM, O_XDIFF, O_XCTL, O_Y, O_YPREV, O_PRED, O_WORK, O_HIST, O_ENC),
-                              ("xm", "xdiff", "xctl", "y", "y_prev", "pred", "work", "hist", "enc")):
+        for slot, name in zip((O_XM, O_XDIFF, O_XCTL, O_Y, O_YPREV, O_PRED, O_WORK, O_HIST, O_RESID, O_ENC),
+                              ("xm", "xdiff", "xctl", "y", "y_prev", "pred", "work", "hist", "resid", "enc")):
             s[slot] = L.offset(name)
         o_enc = L.offset("enc")
         s[o_enc] = len(encoders)
@@ -302,6 +388,11 @@ class CycleEstimator:
     def pushes(self) -> int:
         """How many innovations beyond the push threshold restarted the gain schedule."""
         return int(self.state[PUSHES])
+
+    @property
+    def outliers(self) -> int:
+        """How many readings the glitch gate held off (the prediction kept instead)."""
+        return int(self.state[GATED])
 
     @property
     def last_cycle(self) -> int:

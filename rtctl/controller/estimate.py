@@ -46,6 +46,11 @@ class KalmanDesign:
     # then L again; a push is an innovation beyond ``push`` (n, coordinate units; 0: never)
     schedule: np.ndarray | None = None
     push: np.ndarray | None = None
+    # a reading that moved ``gate`` per period more than predicted (n, coordinate units; 0:
+    # never) is an encoder glitch: the prediction is kept instead, for at most ``gate_hold``
+    # measurements in a row, after which the reading is the rig's (a push)
+    gate: np.ndarray | None = None
+    gate_hold: int = 0
 
     def gain_schedule(self) -> np.ndarray:
         n = self.L.shape[1]
@@ -53,6 +58,9 @@ class KalmanDesign:
 
     def push_thresholds(self) -> np.ndarray:
         return np.zeros(self.L.shape[1]) if self.push is None else self.push
+
+    def gate_thresholds(self) -> np.ndarray:
+        return np.zeros(self.L.shape[1]) if self.gate is None else self.gate
 
 
 # The re-convergence after a restart or a push (see design_kalman). A steady-state gain
@@ -62,6 +70,15 @@ class KalmanDesign:
 PUSH_COUNTS = 2.0            # an innovation beyond this many counts on an unactuated encoder is a push
 RESTART_VELOCITY_SIGMA = 2.0  # what the filter assumes it knows of a velocity then (units/s)
 SCHEDULE_SECONDS = 0.25       # how long the time-varying gains run before the steady one
+# Encoder glitches (a corrupted read: many counts for a few samples, then the true count
+# again; the HIL's [faults] glitch_*). The filter predicts the pendulum to a fraction of a
+# count per period (a 0.5 rad/s hit moves it 0.5 mrad, a sixth of a count, in the first
+# millisecond; a velocity the restart's schedule has still to learn, 2 rad/s, two thirds of
+# one), so a reading that moved 6 counts more than predicted in one period is no motion of
+# the rig. Taken as a push it ran the schedule's gains on a 40-count glitch: a velocity of a
+# hundred rad/s, the law asking for kilonewtons, the clamp's 6 N for the glitch's length.
+GATE_COUNTS = 6.0             # a reading that moved this many counts per period beyond the prediction
+GATE_HOLD_S = 0.008           # ... is held off for at most this long in a row, then believed
 
 
 @dataclass(frozen=True)
@@ -83,15 +100,16 @@ class MatsLayout(PackedBlocks):
     def blocks(self) -> tuple[tuple[str, int], ...]:
         n, nx, m = self.n, 2 * self.n, self.m
         return (("Ad", nx * nx), ("Bd", nx * m), ("L", nx * n), ("tau_eq", m), ("push", n),
-                ("schedule", self.steps * nx * n))
+                ("gate", n + 1), ("schedule", self.steps * nx * n))
 
 
 def estimator_mats(kf: KalmanDesign) -> np.ndarray:
     """The matrices the compiled estimator takes, packed by :class:`MatsLayout`."""
     layout = MatsLayout.of(kf)
     mats = np.empty(layout.size, dtype=np.float64)
+    gate = np.append(kf.gate_thresholds(), float(kf.gate_hold))  # the thresholds, then the hold
     for name, value in (("Ad", kf.Ad), ("Bd", kf.Bd), ("L", kf.L), ("tau_eq", kf.tau_eq),
-                        ("push", kf.push_thresholds()), ("schedule", kf.gain_schedule())):
+                        ("push", kf.push_thresholds()), ("gate", gate), ("schedule", kf.gain_schedule())):
         mats[layout.slice(name)] = np.asarray(value, dtype=np.float64).ravel()
     return mats
 
@@ -109,7 +127,7 @@ def discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.
 
 def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
                   accel_noise: float = 0.1, params: list[float] | None = None,
-                  push_counts: float = PUSH_COUNTS) -> KalmanDesign:
+                  push_counts: float = PUSH_COUNTS, gate_counts: float = GATE_COUNTS) -> KalmanDesign:
     """The Kalman filter for encoders of the given resolution on every coordinate.
 
     ``accel_noise`` (1/s^2 units of the coordinate) is the standard deviation of
@@ -121,7 +139,9 @@ def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
     innovation beyond ``push_counts`` counts on an unactuated coordinate's encoder (0:
     never; exact sensors are never pushed). The filter then re-learns the velocities in
     tens of milliseconds instead of the steady gain's hundreds, and at rest, where
-    innovations stay within a count, it is the quiet steady filter.
+    innovations stay within a count, it is the quiet steady filter. A reading on such an
+    encoder that moved ``gate_counts`` counts per period more than predicted (0: never) is a
+    glitch, held off for up to ``GATE_HOLD_S``.
 
     The design is kept in the generated-code cache (keyed like the kernels, by the
     plants' source and every input here): the linearisation needs sympy and the
@@ -129,27 +149,31 @@ def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
     """
     values = tuple(plant.param_vector() if params is None else params)
     res = tuple(float(r) for r in np.asarray(resolution, dtype=float))
-    key = codegen.cache_key("kalman-scheduled-unactuated", plant.name, plant.source_fingerprint(), values,
+    key = codegen.cache_key("kalman-scheduled-gated", plant.name, plant.source_fingerprint(), values,
                             float(dt), res, float(accel_noise), float(push_counts), RESTART_VELOCITY_SIGMA,
-                            SCHEDULE_SECONDS)
+                            SCHEDULE_SECONDS, float(gate_counts), GATE_HOLD_S)
     path = codegen.cache_dir() / f"rtctl_kalman_{key}.npz"
     try:
         with np.load(path) as f:
             return KalmanDesign(Ad=f["Ad"], Bd=f["Bd"], L=f["L"], tau_eq=f["tau_eq"], resolution=f["resolution"],
-                                dt=float(f["dt"]), schedule=f["schedule"], push=f["push"])
+                                dt=float(f["dt"]), schedule=f["schedule"], push=f["push"], gate=f["gate"],
+                                gate_hold=int(f["gate_hold"]))
     except (OSError, KeyError, ValueError):
         pass
-    design = _design_kalman(plant, dt, np.asarray(resolution, dtype=float), accel_noise, list(values), push_counts)
+    design = _design_kalman(plant, dt, np.asarray(resolution, dtype=float), accel_noise, list(values), push_counts,
+                            gate_counts)
     fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
     with os.fdopen(fd, "wb") as fh:
         np.savez(fh, Ad=design.Ad, Bd=design.Bd, L=design.L, tau_eq=design.tau_eq, resolution=design.resolution,
-                 dt=design.dt, schedule=design.gain_schedule(), push=design.push_thresholds())
+                 dt=design.dt, schedule=design.gain_schedule(), push=design.push_thresholds(),
+                 gate=design.gate_thresholds(), gate_hold=design.gate_hold)
     os.replace(tmp, path)  # atomic: a concurrent reader sees all of it or nothing
     return design
 
 
 def _design_kalman(plant: Plant, dt: float, resolution: np.ndarray, accel_noise: float,
-                   params: list[float], push_counts: float = PUSH_COUNTS) -> KalmanDesign:
+                   params: list[float], push_counts: float = PUSH_COUNTS,
+                   gate_counts: float = GATE_COUNTS) -> KalmanDesign:
     import scipy.linalg
 
     from .linear import linearise
@@ -180,11 +204,12 @@ def _design_kalman(plant: Plant, dt: float, resolution: np.ndarray, accel_noise:
     # the moment a force lands) pass a few counts of a fine encoder in normal motion: on the
     # HIL cart (0.02 mm a count) they restarted the schedule 26 times in a demo run, each a
     # force spike to the limit
-    push = np.zeros(n)
+    push, gate = np.zeros(n), np.zeros(n)
     for i in plant.unactuated_index:
         push[i] = float(push_counts) * res[i] if res[i] > 0.0 else 0.0
+        gate[i] = float(gate_counts) * res[i] if res[i] > 0.0 else 0.0
     return KalmanDesign(Ad=Ad, Bd=Bd, L=L, tau_eq=lin.tau_eq.copy(), resolution=res, dt=dt, schedule=schedule,
-                        push=push)
+                        push=push, gate=gate, gate_hold=int(round(GATE_HOLD_S / dt)))
 
 
 @njit(cache=True, nogil=True)

@@ -230,9 +230,11 @@ class ControlLoop:
             self.link_lost(exc)
 
     def all_counters(self) -> dict[str, int]:
-        """The loop's counters, the wire's, and the pushes the estimator found (a push
-        restarts its gain schedule: a disturbance the model did not predict)."""
-        return {**self.counters.__dict__, **self.link_counters(), "estimator_pushes": self.estimator.pushes}
+        """The loop's counters, the wire's, the pushes the estimator found (a push restarts
+        its gain schedule: a disturbance the model did not predict) and the readings its
+        glitch gate held off (no motion of the rig gives them)."""
+        return {**self.counters.__dict__, **self.link_counters(), "estimator_pushes": self.estimator.pushes,
+                "estimator_outliers": self.estimator.outliers}
 
     def link_counters(self) -> dict[str, int]:
         """The wire's error counters: CRC errors, malformed and foreign frames."""
