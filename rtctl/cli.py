@@ -602,7 +602,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="zoh: digital loop with zero-order hold; continuous: ideal continuous-time law")
     sim.add_argument("--delay-steps", type=int, help="transport delay in control periods (zoh; default 0, 1 with --digital)")
     sim.add_argument("--digital", action="store_true",
-                     help="the controller sees 2048-count encoders through a Kalman filter (with 1 period of delay)")
+                     help="the controller sees 2048-count encoders through the daemon's Kalman filter (the "
+                          "controller file's [estimator] accel_noise, else 0.03; with 1 period of delay)")
     sim.add_argument("--input-limit", type=_limits, help="clamp of each physical input (default: the plant's)")
     sim.add_argument("--no-limit", action="store_true", help="no input clamp at all")
     sim.add_argument("--plant-param", metavar="NAME=VALUE,...",

@@ -187,3 +187,21 @@ def test_a_bad_plot_path_is_refused_before_the_run(tmp_path, monkeypatch, capsys
     assert main(["sim", "cartpole", "--plot", plot.format(tmp=tmp_path)]) == 2
     err = capsys.readouterr().err
     assert needle.format(tmp=tmp_path) in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_digital_runs_the_controller_file_s_filter_as_the_daemon_does(capsys):
+    """The crane's file names its own bandwidth ([estimator] accel_noise 0.237): the daemon
+    and the certificate run it, and so does `rtctl sim --digital` (it ran 0.1, design_kalman's
+    default, which neither does); the book's gains name none and get the daemon's 0.03."""
+    import tomllib
+
+    from rtctl.config import DEFAULT_ACCEL_NOISE
+    from rtctl.controller.gains import TUNED_DIR
+
+    shipped = tomllib.loads((TUNED_DIR / "crane.toml").read_text())["estimator"]["accel_noise"]
+    _, summary, _ = run_json(capsys, "crane", "--gains", "tuned", "--digital", "--duration", "2")
+    assert summary["accel_noise"] == shipped != 0.1
+    _, book, _ = run_json(capsys, "crane", "--gains", "book", "--digital", "--duration", "2")
+    assert book["accel_noise"] == DEFAULT_ACCEL_NOISE
+    _, exact, _ = run_json(capsys, "crane", "--gains", "tuned", "--duration", "2")
+    assert exact["accel_noise"] is None

@@ -101,6 +101,7 @@ class SimRun:
     x0: np.ndarray
     result: SimResult
     estimator: Any = None     # the KalmanDesign of a digital run
+    accel_noise: float | None = None  # its acceleration noise (the controller file's, else the default)
     cold: bool = False        # the kernel was derived and compiled in this process
 
 
@@ -127,18 +128,22 @@ def run(request: SimRequest, progress: Callable[[int, int], None] | None = None,
         on_stage(f"compiling the kernel and the simulation loop with Numba (once: cached in {codegen.cache_dir()})")
     buf = kernel.new_buffer(gains, input_limit=request.input_limit_for(plant))
     duration = request.duration_s if request.duration_s is not None else plant.book_duration_s
-    estimator = None
+    estimator, accel = None, None
     if request.digital:
         from .region import encoder_resolution
+        from ..config import DEFAULT_ACCEL_NOISE
         from ..controller.estimate import design_kalman
 
-        # The filter is the controller's: designed on its model, not on the mismatched plant.
-        estimator = design_kalman(plant, 1.0 / request.rate_hz, encoder_resolution(plant))
+        # The filter is the controller's: designed on its model, not on the mismatched plant,
+        # with the controller file's bandwidth, as the daemon and the certificate run it (it
+        # ran design_kalman's own default, 0.1, which neither does)
+        accel = getattr(gains, "accel_noise", None) or DEFAULT_ACCEL_NOISE
+        estimator = design_kalman(plant, 1.0 / request.rate_hz, encoder_resolution(plant), accel_noise=accel)
     result = simulate(kernel, buf, x0, duration_s=duration, rate_hz=request.rate_hz, mode=request.mode,
                       delay_steps=request.delay_steps, progress=progress, estimator=estimator,
                       params=true_params if request.plant_params else None)
     return SimRun(plant=plant, spec=spec, gains=gains, kernel=kernel, buf=buf, x0=x0, result=result,
-                  estimator=estimator, cold=bool(cold))
+                  estimator=estimator, accel_noise=accel, cold=bool(cold))
 
 
 def time_to_converge(t: np.ndarray, states: np.ndarray, tol: "float | np.ndarray") -> float | None:
@@ -236,6 +241,7 @@ def summarize(sim: SimRun, request: SimRequest, explain: bool = True) -> dict[st
         "gains": gains.as_dict(),
         "mode": request.mode,
         "digital": request.digital,
+        "accel_noise": sim.accel_noise,
         "delay_steps": request.delay_steps,
         "rate_hz": request.rate_hz,
         "duration_s": duration,
@@ -303,7 +309,8 @@ def format_summary(summary: Mapping[str, Any], plant: Plant) -> str:
                      + ")")
     lines.append(
         f"run          {summary['mode']} at {summary['rate_hz']:g} Hz, {summary['simulated_s']:.3f} of {summary['duration_s']:g} s simulated"
-        + (", 2048-count encoders + Kalman filter" if summary.get("digital") else "")
+        + (f", 2048-count encoders + Kalman filter (acceleration noise {summary['accel_noise']:g})"
+           if summary.get("digital") else "")
         + (f", {summary['delay_steps']} period(s) delay" if summary.get("delay_steps") else ""))
     lines.append("from         " + _state_text(summary["initial_state"])
                  + (" (the book's initial condition)" if summary.get("book_initial_state") else ""))
