@@ -71,12 +71,12 @@ PUSH_COUNTS = 2.0            # an innovation beyond this many counts on an unact
 RESTART_VELOCITY_SIGMA = 2.0  # what the filter assumes it knows of a velocity then (units/s)
 SCHEDULE_SECONDS = 0.25       # how long the time-varying gains run before the steady one
 # Encoder glitches (a corrupted read: many counts for a few samples, then the true count
-# again; the HIL's [faults] glitch_*). The filter predicts the pendulum to a fraction of a
-# count per period (a 0.5 rad/s hit moves it 0.5 mrad, a sixth of a count, in the first
-# millisecond; a velocity the restart's schedule has still to learn, 2 rad/s, two thirds of
-# one), so a reading that moved 6 counts more than predicted in one period is no motion of
-# the rig. Taken as a push it ran the schedule's gains on a 40-count glitch: a velocity of a
-# hundred rad/s, the law asking for kilonewtons, the clamp's 6 N for the glitch's length.
+# again; the HIL's [faults] glitch_*). A filter that has run quietly predicts the balancing
+# pendulum to a fraction of a count per period (a 0.5 rad/s hit moves it 0.5 mrad, a sixth
+# of a count, in the first millisecond), so there a reading that moved 6 counts more than
+# predicted in one period is no motion of the rig. Taken as a push it ran the schedule's
+# gains on a 40-count glitch: tens of rad/s, the law asking for kilonewtons, the clamp's 6 N
+# for the glitch's length. Where the gate is open: cycle_estimator.fold.
 GATE_COUNTS = 6.0             # a reading that moved this many counts per period beyond the prediction
 GATE_HOLD_S = 0.008           # ... is held off for at most this long in a row, then believed
 
