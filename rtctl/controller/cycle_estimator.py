@@ -221,17 +221,20 @@ def fold(s, mats, j):
                     s[PUSHES] += 1.0
                     s[QUIET] = 0.0
                     break
-    if at < steps and not gated:
-        o_l = int(s[M_SCHED]) + at * nx * n  # step ``at`` of the schedule's S gains
-        s[SCHED_AT] = at + 1
-    for i in range(nx):  # xm is always the Kalman estimate; USE_KALMAN picks what xctl carries
-        acc = s[o_pred + i]
-        if not gated:
+    # xm is always the Kalman estimate; USE_KALMAN picks what xctl carries
+    if gated:  # the prediction stands; the schedule and the residual wait for a reading let in
+        for i in range(nx):
+            s[o_xm + i] = s[o_pred + i]
+    else:
+        if at < steps:
+            o_l = int(s[M_SCHED]) + at * nx * n  # step ``at`` of the schedule's S gains
+            s[SCHED_AT] = at + 1
+        for i in range(nx):
+            acc = s[o_pred + i]
             for r in range(n):
                 acc += mats[o_l + i * n + r] * (s[o_y + r] - s[o_pred + r])
-        s[o_xm + i] = acc
-    if not gated:  # the residual this update leaves: where the next reading is judged from
-        o_r = int(s[O_RESID])
+            s[o_xm + i] = acc
+        o_r = int(s[O_RESID])  # the residual this update leaves: where the next reading is judged from
         for r in range(n):
             s[o_r + r] = s[o_y + r] - s[o_xm + r]
     # the filtered difference, over the cycles since the previous measurement
