@@ -7,7 +7,7 @@ The operator's part is played through the control socket: ``arm``, a pause, ``st
 Cart-pole (section 4.6.2, Fig. 4.34-4.36, time-compressed): the pendulum is held at
 0.1 rad and let go when the controller first drives the cart; balance; an impulse
 on the pendulum; then the cart tracks a +-0.1 m square wave. Crane (section 4.7,
-Fig. 4.38-4.40): a 0.3 m cart move, then an impulse on the payload. Each controller
+Fig. 4.38-4.40): a 0.2 m cart move, then an impulse on the payload. Each controller
 (the tuned law, then the tuned LQR peer) runs the same experiment; the table puts
 them side by side, the figures are written to ``--out``.
 """
@@ -42,6 +42,8 @@ class Experiment:
     impulse_s: float
     settle_window: tuple[float, float]    # the steady window before the impulse, from the catch
     tracking_switches: tuple[float, ...]  # reference switch times (from the catch) to judge tracking before
+    steps: tuple[tuple[float, float], ...]  # (the reference starts to move, the next event): step settling
+    recover_until: float  # the next event after the impulse: the recovery is judged up to it
     book: str
     # The payload hangs at rest: no hand to wait for, it is let go at `start` (SIGUSR1 to the
     # rig), so the scenario's clock starts with the run. The cart-pole's hand lets go when the
@@ -56,6 +58,7 @@ EXPERIMENTS: dict[str, Experiment] = {
         reference={"kind": "square", "amplitude": 0.1, "period_s": 8.0, "start_s": 12.0},
         safety={},
         duration_s=28.0, impulse_s=8.0, settle_window=(4.0, 8.0), tracking_switches=(16.0, 20.0, 24.0, 28.0),
+        steps=((12.0, 16.0), (16.0, 20.0), (20.0, 24.0), (24.0, 28.0)), recover_until=12.0,
         book="section 4.6.2 (Fig. 4.34-4.36): held at 0.1 rad, released at start; impulse at 8 s; "
              "+-0.1 m square wave from 12 s",
     ),
@@ -65,6 +68,7 @@ EXPERIMENTS: dict[str, Experiment] = {
         reference={"kind": "step", "amplitude": 0.2, "start_s": 1.0, "rate_limit": 0.3},
         safety={"angle_window_rad": 1.2, "catch_angle_rad": 0.05, "catch_rate_rad_s": 0.1},
         duration_s=18.0, impulse_s=10.0, settle_window=(6.0, 10.0), tracking_switches=(10.0, 18.0),
+        steps=((1.0, 10.0),), recover_until=18.0,
         book="section 4.7 (Fig. 4.38-4.40), time-compressed: 0.2 m cart move at 1 s; impulse on the payload at "
              "10 s (the book's 40 s)",
         release_at_start=True,
@@ -84,7 +88,11 @@ class RunResult:
     caught_s: float | None = None
     rms_theta: float = math.nan
     peak_theta_after_impulse: float = math.nan
+    recovery_s: float = math.nan
     rms_force: float = math.nan
+    rms_force_at_rest: float = math.nan
+    step_settling_s: float = math.nan
+    tracking_rms_m: float = math.nan
     tracking_error_m: float = math.nan
     overruns: int = 0
     missed_sensors: int = 0
@@ -243,14 +251,10 @@ def _judge(exp: Experiment, result: RunResult, summary: dict[str, Any], rig: Rig
     after = (t >= exp.impulse_s) & (t < exp.impulse_s + 4.0)
     result.rms_theta = float(np.sqrt(np.mean(theta[steady] ** 2))) if steady.any() else math.nan
     result.peak_theta_after_impulse = float(np.max(np.abs(theta[after]))) if after.any() else math.nan
-    run_rows = running & (t_log >= 0) & (t_log <= exp.duration_s)
-    result.rms_force = float(np.sqrt(np.mean(log["force_cmd"][run_rows] ** 2)))
-    errors = []
-    for switch in exp.tracking_switches:
-        window = running & (t_log > switch - 1.0) & (t_log < switch - 0.05)
-        if window.any():
-            errors.append(float(np.max(np.abs(log["est_x"][window] - log["ref"][window]))))
-    result.tracking_error_m = max(errors) if errors else math.nan
+    figures = run_figures(exp, t_log[running], {k: log[k][running] for k in ("est_x", "est_theta", "ref", "force_cmd")})
+    result.extra["step_settling_each_s"] = figures.pop("step_settling_each_s")
+    for name, value in figures.items():
+        setattr(result, name, value)
     ran_s = float(t_log[running][-1]) if running.any() else 0.0
     window = float(exp.safety.get("angle_window_rad", 0.6))
     upright = bool(np.all(np.abs(theta[t >= 0]) < window)) if (t >= 0).any() else False
@@ -262,6 +266,75 @@ def _judge(exp: Experiment, result: RunResult, summary: dict[str, Any], rig: Rig
         result.verdict = f"FAULT: {result.fault}" + _timing_hint(result)
     else:
         result.verdict = f"stopped after {ran_s:.1f} s of {exp.duration_s:g} s" + _timing_hint(result)
+
+
+# "Settled" in the demo's figures: the report's convergence tolerance on positions and angles.
+SETTLED_M = 0.01
+SETTLED_RAD = 0.01
+
+
+def settling_time(t: np.ndarray, error: np.ndarray, start: float, end: float, tol: float) -> float:
+    """Seconds from ``start`` until ``|error|`` is below ``tol`` and stays there up to ``end``
+    (the samples with start <= t < end); NaN when the samples stop more than 0.1 s before
+    ``end`` (the run ended first: "stays" is unknown) or the error is not below ``tol`` by
+    the last one (never settled)."""
+    inside = (t >= start) & (t < end)
+    if not inside.any() or t[inside][-1] < end - 0.1:
+        return math.nan
+    above = np.flatnonzero(np.abs(error[inside]) >= tol)
+    if len(above) == 0:
+        return 0.0
+    if above[-1] == np.count_nonzero(inside) - 1:
+        return math.nan
+    return float(t[inside][above[-1] + 1] - start)
+
+
+def _rms(values: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(values ** 2))) if len(values) else math.nan
+
+
+def run_figures(exp: Experiment, t: np.ndarray, log: dict[str, np.ndarray]) -> dict[str, Any]:
+    """The figures the daemon's telemetry gives, from its rows while RUNNING: ``t`` is each
+    row's time since the catch, ``log`` holds ``est_x``, ``est_theta``, ``ref`` and
+    ``force_cmd`` on those rows.
+
+    - ``rms_force``: over the whole experiment; ``rms_force_at_rest``: over the steady
+      window before the impulse (what the rest costs the motor, the certificate's figure);
+    - ``recovery_s``: from the impulse until the cart is within 1 cm of its reference and
+      theta within 0.01 rad, and stays so up to the next event;
+    - ``step_settling_s``: from each reference change until the cart is within 1 cm of the
+      plateau it moves to, and stays so (the mean over the steps; each in
+      ``step_settling_each_s``); NaN if one never settles;
+    - ``tracking_rms_m`` / ``tracking_error_m``: the RMS and the largest |x - ref| in the
+      last second of each plateau, the worst plateau (the largest is one sample of the
+      limit cycle at rest, so it spreads from run to run more than the RMS does)."""
+    x_err = log["est_x"] - log["ref"]
+    whole = (t >= 0) & (t <= exp.duration_s)
+    steady = (t >= exp.settle_window[0]) & (t < exp.settle_window[1])
+    recovery_err = np.maximum(np.abs(x_err) / SETTLED_M, np.abs(log["est_theta"]) / SETTLED_RAD)
+    steps = []
+    for start, end in exp.steps:
+        end_of_plateau = (t > end - 1.0) & (t < end - 0.05)
+        if not end_of_plateau.any():
+            steps.append(math.nan)
+            continue
+        plateau = float(np.median(log["ref"][end_of_plateau]))
+        steps.append(settling_time(t, log["est_x"] - plateau, start, end - 0.05, SETTLED_M))
+    rms_errors, largest_errors = [], []
+    for switch in exp.tracking_switches:
+        window = (t > switch - 1.0) & (t < switch - 0.05)
+        if window.any():
+            rms_errors.append(_rms(x_err[window]))
+            largest_errors.append(float(np.max(np.abs(x_err[window]))))
+    return {
+        "rms_force": _rms(log["force_cmd"][whole]),
+        "rms_force_at_rest": _rms(log["force_cmd"][steady]),
+        "recovery_s": settling_time(t, recovery_err, exp.impulse_s, exp.recover_until, 1.0),
+        "step_settling_s": float(np.mean(steps)) if steps else math.nan,
+        "step_settling_each_s": steps,
+        "tracking_rms_m": max(rms_errors) if rms_errors else math.nan,
+        "tracking_error_m": max(largest_errors) if largest_errors else math.nan,
+    }
 
 
 def _timing_hint(result: RunResult) -> str:
@@ -348,9 +421,13 @@ def comparison_figure(exp: Experiment, runs: list[tuple[RunResult, dict, dict]],
 TABLE_ROWS = (
     ("caught", lambda r: "-" if r.caught_s is None else f"at {r.caught_s:.2f} s"),
     ("RMS theta, steady [rad]", lambda r: f"{r.rms_theta:.2e}"),
+    ("RMS force at rest [N]", lambda r: f"{r.rms_force_at_rest:.4f}"),
     ("peak |theta| after the impulse [rad]", lambda r: f"{r.peak_theta_after_impulse:.4f}"),
-    ("RMS force [N]", lambda r: f"{r.rms_force:.3f}"),
-    ("tracking error [mm]", lambda r: f"{1000 * r.tracking_error_m:.1f}"),
+    ("recovered from the impulse [s]", lambda r: f"{r.recovery_s:.2f}"),
+    ("step settling, to 1 cm [s]", lambda r: f"{r.step_settling_s:.2f}"),
+    ("tracking error, RMS / largest [mm]",
+     lambda r: f"{1000 * r.tracking_rms_m:.1f} / {1000 * r.tracking_error_m:.1f}"),
+    ("RMS force, whole run [N]", lambda r: f"{r.rms_force:.3f}"),
     ("overruns", lambda r: str(r.overruns)),
     ("missed SENSORs (late)", lambda r: f"{r.missed_sensors} ({r.late_sensors})"),
     ("SENSOR latency p99 [us]", lambda r: f"{r.sensor_latency_p99_us:.0f}"),
