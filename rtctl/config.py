@@ -110,6 +110,13 @@ class ControllerSection:
     force_limit_n: float = _key(0.0, lo=0.0, hi=MOTOR_FORCE_LIMIT_N, unit="N or N m",
                                 doc="the input clamp (the law's and the driver's SET_LIMITS); 0 = the plant's "
                                     "own (the book's rig: 6 N), else the motor's")
+    deadband_n: float = _key(0.0, lo=0.0, hi=MOTOR_FORCE_LIMIT_N, unit="N or N m",
+                             doc="the motor's dead zone (a command F gives sign(F) max(|F| - d, 0)): each COMMAND "
+                                 "steps over it, F + sign(F) d; 0 = none. Measure it: the smallest command that "
+                                 "moves the cart. The estimator still models the law's F")
+    deadband_ramp_n: float = _key(0.0, lo=0.0, hi=MOTOR_FORCE_LIMIT_N, unit="N or N m",
+                                  doc="the step over the dead zone ramps in over |F| < this (a dead zone known "
+                                      "roughly dithers less at rest); 0 = half the dead zone")
 
 
 @dataclass(frozen=True, config=_TOML)

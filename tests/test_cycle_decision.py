@@ -255,3 +255,68 @@ def test_a_pendulum_held_still_by_hand_is_caught_and_the_kalman_filter_starts_th
     io = loop.decision.io
     assert io[dio.CAUGHT] == 1.0 and io[dio.FORCE] != 0.0
     np.testing.assert_allclose(loop.estimator.xm[:2], [0.0, 33 * 2 * np.pi / 2048])
+
+
+def _dead_zone(command: float, deadband: float) -> float:
+    """What a motor with a dead zone gives for ``command`` (the HIL rig's DRIVE model)."""
+    return float(np.sign(command) * max(abs(command) - deadband, 0.0))
+
+
+def _history_force(loop: ControlLoop, k: int) -> float:
+    from rtctl.controller import cycle_estimator as ce
+    s = loop.estimator.state
+    return float(s[int(s[ce.O_HIST]) + (k % int(s[ce.HIST])) * int(s[ce.M])])
+
+
+def test_through_the_dead_zone_the_motor_gives_the_law_s_force_and_zero_stays_zero():
+    through = cd_template_through_deadband()
+    d, ramp, limit = 0.05, 0.025, 6.0
+    for force in (-5.0, -0.3, -0.026, 0.026, 0.1, 1.0, 5.9):
+        wire = through(force, d, ramp, limit)
+        assert _dead_zone(wire, d) == pytest.approx(force, abs=1e-12), force
+    assert through(0.0, d, ramp, limit) == 0.0
+    assert through(6.0, d, ramp, limit) == 6.0 and through(-6.0, d, ramp, limit) == -6.0  # within the limit
+    # the ramp is continuous at its ends, and odd
+    assert through(ramp, d, ramp, limit) == pytest.approx(ramp + d)
+    assert through(-0.01, d, ramp, limit) == -through(0.01, d, ramp, limit)
+    assert all(through(f, 0.0, 0.0, limit) == f for f in (-1.0, 0.0, 0.3))  # none: the law's force
+
+
+def cd_template_through_deadband():
+    """The compiled decision's own function (the generated module copies the template)."""
+    loop = _loop()
+    return cd.load_decision_module(loop.kernel).through_deadband
+
+
+def test_with_a_dead_zone_the_command_steps_over_it_and_the_estimator_models_the_law_s_force():
+    plain = _loop()
+    cfg = config_from_mapping({"controller": {"gains": "tuned", "deadband_n": 0.05}, "loop": {"rate_hz": 500.0}})
+    comp = ControlLoop(cfg, link=None)
+    for loop in (plain, comp):
+        _prepare(loop, Mode.RUNNING, 0)
+        _offer(loop, _sensor(0, 0, 0))
+        _prepare(loop, Mode.RUNNING, 1, ref=0.01)
+        assert _offer(loop, _sensor(1, 20, 0)) == dio.SEND
+    law = plain.decision.io[dio.FORCE]
+    assert 0.025 < abs(law) < 5.0  # beyond the ramp (the whole dead zone is added), inside the limit
+    assert comp.decision.io[dio.FORCE] == pytest.approx(law + np.sign(law) * 0.05, abs=1e-12)
+    assert _dead_zone(comp.decision.io[dio.FORCE], 0.05) == pytest.approx(law, abs=1e-12)
+    assert _history_force(comp, 1) == _history_force(plain, 1) == law  # the model's input: what the motor gives
+
+
+def test_with_a_dead_zone_a_trip_and_a_loop_not_balancing_still_command_zero():
+    cfg = config_from_mapping({"controller": {"gains": "tuned", "deadband_n": 0.2}, "loop": {"rate_hz": 500.0}})
+    loop = ControlLoop(cfg, link=None)
+    _prepare(loop, Mode.ARMED, 0)
+    assert _offer(loop, _sensor(0, 512, 6)) == dio.SEND
+    assert loop.decision.io[dio.FORCE] == 0.0  # armed: no law, and no dead zone stepped over
+    _prepare(loop, Mode.RUNNING, 1)
+    assert _offer(loop, _sensor(1, 0, 250)) == dio.TRIPPED  # outside the pendulum window
+    assert loop.decision.io[dio.FORCE] == 0.0 and loop.decision.reply is None
+
+
+def test_a_dead_zone_as_wide_as_the_input_limit_is_refused_by_name():
+    from rtctl.config import ConfigError
+    cfg = config_from_mapping({"controller": {"gains": "tuned", "deadband_n": 6.0}, "loop": {"rate_hz": 500.0}})
+    with pytest.raises(ConfigError, match="controller.deadband_n = 6 must be below the input limit 6 N"):
+        ControlLoop(cfg, link=None)

@@ -42,6 +42,7 @@ ignored (STALE_ONLY); see :mod:`rtctl.controller.cycle_estimator`.
 from __future__ import annotations
 
 import hashlib
+import math
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING
@@ -56,8 +57,9 @@ from plants import codegen
 
 from ..controller import cycle_estimator
 from ..controller.templates import template_body
-from .decision_io import (ANGLE_WINDOW, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE, DECLINED, DELAY,
-                          EXPECT_ENABLED, FOLDED, FOLDED_ONLY, FRAME_LENGTH, IO_SIZE, ITH, IX, LAST_STATE, LATE,
+from .decision_io import (ANGLE_WINDOW, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE, DEADBAND,
+                          DEADBAND_RAMP, DECLINED, DELAY, EXPECT_ENABLED, FOLDED, FOLDED_ONLY, FRAME_LENGTH,
+                          INPUT_LIMIT, IO_SIZE, ITH, IX, LAST_STATE, LATE,
                           MAX_AGE, MAY_REPLY, MODE, N, N2, O_CHI, O_REF, O_TAU, O_X, REF, REF_CAUGHT, SEND, STALE,
                           STALE_ONLY, STATE_ENABLED, STATE_FAULT)
 from .link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN
@@ -112,9 +114,13 @@ class CycleDecision:
     def __init__(self, kernel: "Kernel", kernel_buffer: np.ndarray, estimator: "CycleEstimator", *,
                  node_id: int, actuated: int, unactuated: int, delay_cycles: int, max_age_cycles: int,
                  catch_angle: float, catch_rate: float, travel_limit: float, angle_window: float,
-                 driver_fault_state: int, driver_enabled_state: int, wire: str = "serial") -> None:
+                 driver_fault_state: int, driver_enabled_state: int, wire: str = "serial",
+                 input_limit: float = math.inf, deadband: float = 0.0, deadband_ramp: float = 0.0) -> None:
         """``wire``: the transport's kind ("serial" or "can"), which entry the loop's
-        rehearsal runs."""
+        rehearsal runs. ``deadband``: the motor's dead zone the COMMAND steps over (0: none),
+        with a ramp over ``|F| < deadband_ramp`` and the COMMAND within ``input_limit``."""
+        if deadband > 0.0 and not 0.0 < deadband_ramp:
+            raise ValueError(f"a dead zone of {deadband:g} needs a ramp width > 0, not {deadband_ramp:g}")
         module = load_decision_module(kernel)
         L = kernel.layout
         self.io = io = np.zeros(IO_SIZE)
@@ -123,6 +129,7 @@ class CycleDecision:
         io[CATCH_ANGLE], io[CATCH_RATE] = catch_angle, catch_rate
         io[CART_LIMIT], io[ANGLE_WINDOW], io[DELAY], io[MAX_AGE] = travel_limit, angle_window, delay_cycles, max_age_cycles
         io[STATE_FAULT], io[STATE_ENABLED] = driver_fault_state, driver_enabled_state
+        io[INPUT_LIMIT], io[DEADBAND], io[DEADBAND_RAMP] = input_limit, deadband, deadband_ramp
         self.delay = delay_cycles
         self._kbuf = kernel_buffer
         self._estimator = estimator

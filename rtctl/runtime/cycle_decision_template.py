@@ -26,9 +26,10 @@ from numba import njit
 from firmware_protocol.njit_frames import (command_frame_of, command_payload_of, sensor_from_frame,
                                            sensor_from_payload, sensor_value)
 from rtctl.runtime.decision_io import (
-    AGE, ANGLE_WINDOW, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE, DECLINED,
-    DELAY, DRIVER_STATE, DRIVER_TIME, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND, FIELD_STATE, FIELD_TIME,
-    FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HAVE, ITH, IX, KERNEL_OK, KERNEL_STATUS, LAST_CART, LAST_PEND,
+    AGE, ANGLE_WINDOW, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE, DEADBAND,
+    DEADBAND_RAMP, DECLINED, DELAY, DRIVER_STATE, DRIVER_TIME, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND,
+    FIELD_STATE, FIELD_TIME, FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HAVE, INPUT_LIMIT, ITH, IX, KERNEL_OK,
+    KERNEL_STATUS, LAST_CART, LAST_PEND,
     LAST_STATE, LAST_TIME, LATE, MAX_AGE, MAY_REPLY, MODE, MODE_CATCHING, MODE_RUNNING, N, N2, NO_SEND, O_CHI, O_REF,
     O_TAU, O_X, PEND_COUNTS, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED, STATE_FAULT, TRIP,
     TRIPPED, TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_KERNEL_STATUS,
@@ -41,10 +42,29 @@ kernel_step = None
 # rtctl: placeholders end
 
 
+@njit(cache=True, nogil=True, inline="always")
+def through_deadband(force, deadband, ramp, limit):
+    """The COMMAND that makes a motor with a dead zone of ``deadband`` (it gives
+    sign(F) max(|F| - deadband, 0) for a command F) give ``force``: ``force + sign(force)
+    deadband``, within the input limit. Near zero the step is a ramp, over ``|force| <
+    ramp``: a dead zone known only roughly then dithers no more than the law's own force
+    does, and zero stays zero (no force while not balancing, or after a trip)."""
+    if deadband <= 0.0:
+        return force
+    if force > ramp:
+        wire = force + deadband
+    elif force < -ramp:
+        wire = force - deadband
+    else:
+        wire = force * (1.0 + deadband / ramp)
+    return min(max(wire, -limit), limit)
+
+
 @njit(cache=True, nogil=True)
 def decide(io, est, mats, kbuf):
-    """Estimate carried to this cycle, catch, law, checks; the force into io[FORCE] (and
-    into the estimator's force history); SEND, NO_SEND (no estimate yet) or TRIPPED."""
+    """Estimate carried to this cycle, catch, law, checks; the force into the estimator's
+    force history and, through the motor's dead zone, into io[FORCE] (the COMMAND's);
+    SEND, NO_SEND (no estimate yet) or TRIPPED."""
     k = int(io[CYCLE])
     mode = int(io[MODE])
     # until the catch the model-free estimate (a hand may be holding the pendulum)
@@ -100,8 +120,8 @@ def decide(io, est, mats, kbuf):
     io[FRAME_LENGTH] = 0.0
     if trip != TRIP_NONE:
         force = 0.0
-    io[FORCE] = force
-    record_force(est, k, force)
+    record_force(est, k, force)  # what the motor gives: the model's input
+    io[FORCE] = through_deadband(force, io[DEADBAND], io[DEADBAND_RAMP], io[INPUT_LIMIT])  # what the wire carries
     if trip != TRIP_NONE:
         return TRIPPED
     # A COMMAND goes out whenever there is an estimate to act on (this cycle's SENSOR,

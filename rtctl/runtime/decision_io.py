@@ -26,9 +26,9 @@ IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
      ("sensor_cycle", "cart_counts", "pend_counts", "driver_time", "driver_state")),
     ("constants, written once: sizes, the actuated (ix) and unactuated (ith) coordinate, kernel offsets",
      ("n", "ix", "ith", "o_x", "o_chi", "o_ref", "o_tau", "n2")),
-    ("constants, written once: the catch window, the limits, the wait",
+    ("constants, written once: the catch window, the limits, the wait, the motor's dead zone",
      ("catch_angle", "catch_rate", "cart_limit", "angle_window", "delay", "state_fault", "state_enabled",
-      "max_age")),
+      "max_age", "input_limit", "deadband", "deadband_ramp")),
     ("outputs: the decision",
      ("force", "kernel_status", "trip", "caught", "frame_length", "age", "have")),
     ("outputs: this cycle's SENSORs (counted since prepare) and the newest one folded",
@@ -57,6 +57,7 @@ CATCH_ANGLE, CATCH_RATE = io_slot("catch_angle"), io_slot("catch_rate")
 CART_LIMIT, ANGLE_WINDOW, DELAY, MAX_AGE = io_slot("cart_limit"), io_slot("angle_window"), io_slot("delay"), \
     io_slot("max_age")
 STATE_FAULT, STATE_ENABLED = io_slot("state_fault"), io_slot("state_enabled")
+INPUT_LIMIT, DEADBAND, DEADBAND_RAMP = io_slot("input_limit"), io_slot("deadband"), io_slot("deadband_ramp")
 FORCE, KERNEL_STATUS, TRIP, CAUGHT = io_slot("force"), io_slot("kernel_status"), io_slot("trip"), io_slot("caught")
 FRAME_LENGTH, AGE, HAVE = io_slot("frame_length"), io_slot("age"), io_slot("have")
 FOLDED, LATE, STALE = io_slot("folded"), io_slot("late"), io_slot("stale")

@@ -148,7 +148,9 @@ class ControlLoop:
                                       catch_angle=cfg.safety.catch_angle_rad, catch_rate=cfg.safety.catch_rate_rad_s,
                                       travel_limit=rig.travel_limit, angle_window=rig.angle_window,
                                       driver_fault_state=int(fp.DriverState.FAULT),
-                                      driver_enabled_state=int(fp.DriverState.ENABLED), wire=cfg.transport.kind)
+                                      driver_enabled_state=int(fp.DriverState.ENABLED), wire=cfg.transport.kind,
+                                      input_limit=rig.input_limit, deadband=cfg.controller.deadband_n,
+                                      deadband_ramp=cfg.controller.deadband_ramp_n or cfg.controller.deadband_n / 2)
         self.ring = TelemetryRing(columns_for(self.plant.state_names, self.plant.n2), cfg.telemetry.ring_rows)
         self.col = self.ring.index
         # first column of each estimate block, looked up once (the names are built strings)

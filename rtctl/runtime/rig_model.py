@@ -95,6 +95,9 @@ def rig_model(cfg: RigConfig) -> RigModel:
             raise ConfigError(f"safety.travel_soft_limit = {travel} must be inside {plant.name}'s travel limit "
                               f"+-{declared} {actuated.unit}")
     limit = cfg.controller.force_limit_n or (plant.input_limit[0] if plant.input_limit else MOTOR_FORCE_LIMIT_N)
+    if cfg.controller.deadband_n >= limit:
+        raise ConfigError(f"controller.deadband_n = {cfg.controller.deadband_n:g} must be below the input limit "
+                          f"{limit:g} {plant.input_units[0]}: a dead zone that wide leaves the law no force")
     return RigModel(plant=plant, actuated=actuated, unactuated=unactuated, travel_limit=travel,
                     angle_window=cfg.safety.angle_window_rad, input_limit=float(limit),
                     input_unit=plant.input_units[0])
