@@ -115,8 +115,8 @@ class ControllerSection:
                                  "steps over it, F + sign(F) d; 0 = none. Measure it: the smallest command that "
                                  "moves the cart. The estimator still models the law's F")
     deadband_ramp_n: float = _key(0.0, lo=0.0, hi=MOTOR_FORCE_LIMIT_N, unit="N or N m",
-                                  doc="the step over the dead zone ramps in over |F| < this (a dead zone known "
-                                      "roughly dithers less at rest); 0 = half the dead zone")
+                                  doc="the step over the dead zone ramps in over |F| < this (the law's force "
+                                      "crossing zero at rest is not a +-d step each time); 0 = half the dead zone")
 
 
 @dataclass(frozen=True, config=_TOML)
