@@ -519,6 +519,23 @@ def test_status_says_where_the_pendulum_is_and_what_the_catch_waits_for(tmp_path
         runner.join(30)
 
 
+def test_the_ready_event_says_when_the_commands_step_over_a_motor_dead_zone(tmp_path, bus_channel):
+    """An operator reading the events sees that the COMMANDs are not the law's forces."""
+    channel, _ = bus_channel
+    for deadband, said in ((0.0, None), (0.05, "COMMANDs step over a 0.05 N motor dead zone")):
+        cfg = _daemon_config(tmp_path / str(deadband), channel, controller={"deadband_n": deadband})
+        daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
+        runner, sock = _serving(daemon)
+        try:
+            ready = [e for e in _request(sock, b'{"cmd": "status"}\n')[0]["events"] if " ready: " in e]
+            assert len(ready) == 1
+            assert ("dead zone" in ready[0]) == (said is not None)
+            assert said is None or said in ready[0]
+        finally:
+            daemon.stop_requested.set()
+            runner.join(30)
+
+
 def test_every_run_gets_its_own_telemetry_directory_and_latest_points_at_the_newest(tmp_path, bus_channel):
     channel, _ = bus_channel
     cfg = _daemon_config(tmp_path, channel)

@@ -48,8 +48,8 @@ def through_deadband(force, deadband, ramp, limit):
     sign(F) max(|F| - deadband, 0) for a command F) give ``force``: ``force + sign(force)
     deadband``, within the input limit. Near zero the step is a ramp: over ``|force| <
     ramp`` the COMMAND is the force times 1 + deadband / ramp, so the law's force crossing
-    zero at rest does not become a +-deadband step each time (a dead zone measured too wide
-    would push the cart back and forth), and zero stays zero (no force while not
+    zero at rest does not become a +-deadband step each time (which costs force at rest
+    where the dead zone was measured too wide), and zero stays zero (no force while not
     balancing, or after a trip)."""
     if deadband <= 0.0:
         return force

@@ -320,8 +320,12 @@ class Daemon:
                 raise StartupInterrupted(self.signals.signal_name)
             self._event(f"driver answered: {report}")
             self.notifier.notify(f"READY=1\nSTATUS=IDLE, {self.loop.plant.name}")
+            deadband = self.cfg.controller.deadband_n
             self._event(f"ready: {self.loop.plant.name}, {self.loop.controller_kind} controller at "
-                        f"{self.cfg.loop.rate_hz:g} Hz" + (f"; socket {self.cfg.daemon.socket}" if with_socket else ""))
+                        f"{self.cfg.loop.rate_hz:g} Hz"
+                        + (f"; COMMANDs step over a {deadband:g} {self.loop.rig.input_unit} motor dead zone"
+                           if deadband > 0 else "")
+                        + (f"; socket {self.cfg.daemon.socket}" if with_socket else ""))
             if autostart and not self.stop_requested.is_set():
                 self.loop.command("arm")
                 self.loop.command("start")
