@@ -418,20 +418,25 @@ def comparison_figure(exp: Experiment, runs: list[tuple[RunResult, dict, dict]],
     return str(out)
 
 
+def _num(value: float, spec: str) -> str:
+    """A figure of the table; '-' where the run has none (it ended first, or never settled)."""
+    return "-" if math.isnan(value) else format(value, spec)
+
+
 TABLE_ROWS = (
     ("caught", lambda r: "-" if r.caught_s is None else f"at {r.caught_s:.2f} s"),
-    ("RMS theta, steady [rad]", lambda r: f"{r.rms_theta:.2e}"),
-    ("RMS force at rest [N]", lambda r: f"{r.rms_force_at_rest:.4f}"),
-    ("peak |theta| after the impulse [rad]", lambda r: f"{r.peak_theta_after_impulse:.4f}"),
-    ("recovered from the impulse [s]", lambda r: f"{r.recovery_s:.2f}"),
-    ("step settling, to 1 cm [s]", lambda r: f"{r.step_settling_s:.2f}"),
+    ("RMS theta, steady [rad]", lambda r: _num(r.rms_theta, ".2e")),
+    ("RMS force at rest [N]", lambda r: _num(r.rms_force_at_rest, ".4f")),
+    ("peak |theta| after the impulse [rad]", lambda r: _num(r.peak_theta_after_impulse, ".4f")),
+    ("recovered from the impulse [s]", lambda r: _num(r.recovery_s, ".2f")),
+    ("step settling, to 1 cm [s]", lambda r: _num(r.step_settling_s, ".2f")),
     ("tracking error, RMS / largest [mm]",
-     lambda r: f"{1000 * r.tracking_rms_m:.1f} / {1000 * r.tracking_error_m:.1f}"),
-    ("RMS force, whole run [N]", lambda r: f"{r.rms_force:.3f}"),
+     lambda r: f"{_num(1000 * r.tracking_rms_m, '.1f')} / {_num(1000 * r.tracking_error_m, '.1f')}"),
+    ("RMS force, whole run [N]", lambda r: _num(r.rms_force, ".3f")),
     ("overruns", lambda r: str(r.overruns)),
     ("missed SENSORs (late)", lambda r: f"{r.missed_sensors} ({r.late_sensors})"),
-    ("SENSOR latency p99 [us]", lambda r: f"{r.sensor_latency_p99_us:.0f}"),
-    ("daemon ready [s]", lambda r: f"{r.ready_s:.2f}"),
+    ("SENSOR latency p99 [us]", lambda r: _num(r.sensor_latency_p99_us, ".0f")),
+    ("daemon ready [s]", lambda r: _num(r.ready_s, ".2f")),
     ("verdict", lambda r: r.verdict),
 )
 

@@ -95,3 +95,15 @@ def test_a_run_that_stopped_before_the_steps_has_no_step_or_tracking_figure():
     assert math.isnan(figures["tracking_rms_m"]) and math.isnan(figures["tracking_error_m"])
     # settled 0.64 s after the impulse, but the run ended inside the window it must stay for
     assert math.isnan(figures["recovery_s"])
+
+
+def test_the_table_shows_a_dash_where_a_run_has_no_figure():
+    from rtctl.demo import RunResult, format_table
+    stopped = RunResult("tuned", rms_theta=1.2e-3, rms_force_at_rest=0.0535, tracking_rms_m=0.0029,
+                        verdict="stopped after 10.0 s of 28 s")  # no steps, no recovery: NaN
+    table = format_table([stopped]).splitlines()
+    row = {line[:38].strip(): line[38:].strip() for line in table[1:]}
+    assert row["step settling, to 1 cm [s]"] == "-" and row["recovered from the impulse [s]"] == "-"
+    assert row["tracking error, RMS / largest [mm]"] == "2.9 / -"
+    assert row["RMS force at rest [N]"] == "0.0535" and row["RMS theta, steady [rad]"] == "1.20e-03"
+    assert "nan" not in "\n".join(table)
