@@ -341,6 +341,11 @@ def _figure(value: float | None, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
 
+def _estimator_counts(c: dict) -> str:
+    """The estimator's counters as the run summary and the status word them."""
+    return f"estimator pushes {c.get('estimator_pushes', 0)}, outliers held off {c.get('estimator_outliers', 0)}"
+
+
 def _format_run(summary: dict) -> str:
     c = summary["counters"]
     lines = [f"stopped in {summary['mode']}" + (f": {summary['fault']['reason']} (cycle {summary['fault']['cycle']})"
@@ -348,9 +353,7 @@ def _format_run(summary: dict) -> str:
     if c:
         lines.append(f"cycles {c['cycles']}, overruns {c['overruns']}, skipped deadlines {c['skipped_deadlines']}, "
                      f"SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, stale {c['sensors_stale']}, "
-                     f"CRC errors {c['crc_errors']}, malformed frames {c['malformed_frames']}, "
-                     f"estimator pushes {c.get('estimator_pushes', 0)}, "
-                     f"outliers held off {c.get('estimator_outliers', 0)}")
+                     f"CRC errors {c['crc_errors']}, malformed frames {c['malformed_frames']}, " + _estimator_counts(c))
     perf = summary.get("performance", {})
     if "settling_s" in perf:
         # a run stopped a cycle or two after the catch has no steady half to measure: "-"
@@ -388,8 +391,7 @@ def _format_status(reply: dict) -> str:
     c = reply["counters"]
     lines.append(f"counters     cycles {c['cycles']}, SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, "
                  f"stale {c['sensors_stale']}, CRC errors {c['crc_errors']}, malformed {c['malformed_frames']}, "
-                 f"overruns {c['overruns']}, estimator pushes {c.get('estimator_pushes', 0)}, "
-                 f"outliers held off {c.get('estimator_outliers', 0)}")
+                 f"overruns {c['overruns']}, " + _estimator_counts(c))
     if reply.get("telemetry"):
         lines.append(f"telemetry    {reply['telemetry']}")
     for event in reply.get("events", [])[-5:]:
