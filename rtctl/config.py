@@ -143,12 +143,18 @@ class EstimatorSection:
     difference_filter_ms: float = _key(10.0, lo=0.0, hi=1000.0, unit="ms", doc="kind = difference: the velocity filter")
 
 
+def controller_accel_noise(controller_accel: float | None) -> float:
+    """The controller file's acceleration noise (what its certificate was computed with),
+    else the default: what the loop and ``rtctl sim --digital`` run without an override."""
+    return float(controller_accel) if controller_accel else DEFAULT_ACCEL_NOISE
+
+
 def accel_noise_for(cfg: "RigConfig", controller_accel: float | None) -> float:
     """The acceleration noise the loop's Kalman filter runs with: the configuration's when
-    it names one, else the controller file's, else the default."""
+    it names one, else :func:`controller_accel_noise`."""
     if cfg.estimator.accel_noise > 0.0:
         return float(cfg.estimator.accel_noise)
-    return float(controller_accel) if controller_accel else DEFAULT_ACCEL_NOISE
+    return controller_accel_noise(controller_accel)
 
 
 @dataclass(frozen=True, config=_TOML)

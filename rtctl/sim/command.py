@@ -131,13 +131,13 @@ def run(request: SimRequest, progress: Callable[[int, int], None] | None = None,
     estimator, accel = None, None
     if request.digital:
         from .region import encoder_resolution
-        from ..config import DEFAULT_ACCEL_NOISE
+        from ..config import controller_accel_noise
         from ..controller.estimate import design_kalman
 
         # The filter is the controller's: designed on its model, not on the mismatched plant,
         # with the controller file's bandwidth, as the daemon and the certificate run it (it
         # ran design_kalman's own default, 0.1, which neither does)
-        accel = getattr(gains, "accel_noise", None) or DEFAULT_ACCEL_NOISE
+        accel = controller_accel_noise(getattr(gains, "accel_noise", None))
         estimator = design_kalman(plant, 1.0 / request.rate_hz, encoder_resolution(plant), accel_noise=accel)
     result = simulate(kernel, buf, x0, duration_s=duration, rate_hz=request.rate_hz, mode=request.mode,
                       delay_steps=request.delay_steps, progress=progress, estimator=estimator,
