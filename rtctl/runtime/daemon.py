@@ -320,7 +320,7 @@ class Daemon:
                 raise StartupInterrupted(self.signals.signal_name)
             self._event(f"driver answered: {report}")
             self.notifier.notify(f"READY=1\nSTATUS=IDLE, {self.loop.plant.name}")
-            deadband = self.cfg.controller.deadband_n
+            deadband = self.loop.rig.deadband
             self._event(f"ready: {self.loop.plant.name}, {self.loop.controller_kind} controller at "
                         f"{self.cfg.loop.rate_hz:g} Hz"
                         + (f"; COMMANDs step over a {deadband:g} {self.loop.rig.input_unit} motor dead zone"

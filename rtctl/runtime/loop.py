@@ -149,8 +149,8 @@ class ControlLoop:
                                       travel_limit=rig.travel_limit, angle_window=rig.angle_window,
                                       driver_fault_state=int(fp.DriverState.FAULT),
                                       driver_enabled_state=int(fp.DriverState.ENABLED), wire=cfg.transport.kind,
-                                      input_limit=rig.input_limit, deadband=cfg.controller.deadband_n,
-                                      deadband_ramp=cfg.controller.deadband_ramp_n or cfg.controller.deadband_n / 2)
+                                      input_limit=rig.input_limit, deadband=rig.deadband,
+                                      deadband_ramp=rig.deadband_ramp)
         self.ring = TelemetryRing(columns_for(self.plant.state_names, self.plant.n2), cfg.telemetry.ring_rows)
         self.col = self.ring.index
         # first column of each estimate block, looked up once (the names are built strings)

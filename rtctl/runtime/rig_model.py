@@ -49,6 +49,8 @@ class RigModel:
     angle_window: float            # |unactuated| beyond this trips while balancing
     input_limit: float             # the motor's clamp, in the plant's input unit
     input_unit: str
+    deadband: float = 0.0          # the motor's dead zone the COMMANDs step over (0: none)
+    deadband_ramp: float = 0.0     # ... ramped in over |F| below this
 
     @property
     def resolution(self) -> list[float]:
@@ -98,9 +100,11 @@ def rig_model(cfg: RigConfig) -> RigModel:
     if cfg.controller.deadband_n >= limit:
         raise ConfigError(f"controller.deadband_n = {cfg.controller.deadband_n:g} must be below the input limit "
                           f"{limit:g} {plant.input_units[0]}: a dead zone that wide leaves the law no force")
+    deadband = cfg.controller.deadband_n
     return RigModel(plant=plant, actuated=actuated, unactuated=unactuated, travel_limit=travel,
                     angle_window=cfg.safety.angle_window_rad, input_limit=float(limit),
-                    input_unit=plant.input_units[0])
+                    input_unit=plant.input_units[0], deadband=deadband,
+                    deadband_ramp=cfg.controller.deadband_ramp_n or deadband / 2)
 
 
 def check_setpoint(model: RigModel, name: str, value: float) -> float:
