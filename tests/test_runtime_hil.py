@@ -149,9 +149,13 @@ def test_the_shipped_example_started_by_hand_catches_and_balances(tmp_path, tran
 
 
 # -- stopping ----------------------------------------------------------------------------------
-@pytest.mark.parametrize("transport", ["serial", "udp_multicast"])
+@pytest.mark.parametrize(("transport", "signum"), [("serial", signal.SIGTERM), ("udp_multicast", signal.SIGTERM),
+                                                   ("serial", signal.SIGHUP), ("serial", signal.SIGQUIT)],
+                         ids=lambda v: getattr(v, "name", v))
 @retried()
-def test_sigterm_stops_safely_with_every_cycle_logged(tmp_path, transport):
+def test_a_stop_signal_stops_safely_with_every_cycle_logged(tmp_path, transport, signum):
+    """SIGTERM as systemd sends it, SIGHUP as a closing terminal does, SIGQUIT as ^\\ does:
+    each is the safe stop (the in-process test covers every signal in every mode)."""
     if transport == "udp_multicast" and os.geteuid() != 0:
         pytest.skip("udp_multicast needs a private network namespace, which needs root")
     rig = start_rig(tmp_path, rig_doc(initial={"theta": 0.02}, transport=transport), 120,
@@ -160,13 +164,13 @@ def test_sigterm_stops_safely_with_every_cycle_logged(tmp_path, transport):
         info = rig.wait_ready()
         daemon, _, sock = start_daemon(tmp_path, info, daemon_sections(), "--autostart", "--json")
         cycling_for(sock, 1500)
-        daemon.signal(signal.SIGTERM)
+        daemon.signal(signum)
         rc, stdout, stderr = daemon.wait()
     finally:
         rig.stop()
     assert rc == 0, stdout[-2000:] + stderr[-2000:]
     summary = json.loads(stdout)  # the JSON alone: events went to stderr
-    assert summary["mode"] == "STOPPED"
+    assert summary["mode"] == "STOPPED" and summary["stopped_by"] == signum.name
     log = load(summary["files"]["npz"])
     cycles = log["cycle"]
     assert len(cycles) == summary["counters"]["cycles"] > 1000
@@ -179,8 +183,28 @@ def test_sigterm_stops_safely_with_every_cycle_logged(tmp_path, transport):
     last_command = float(truth["cmd_t"][truth["cmd_fresh"] > 0].max())
     off = [float(t) for t, r in zip(truth["transition_t"], reasons) if r in ("disable", "watchdog expired")]
     assert off and off[0] - last_command <= 0.060 + 1e-3, (reasons, last_command, off)
-    print(f"SIGTERM over {transport}: motor off {1000 * (off[0] - last_command):.2f} ms after the last COMMAND "
+    print(f"{signum.name} over {transport}: motor off {1000 * (off[0] - last_command):.2f} ms after the last COMMAND "
           f"({'DISABLE' if 'disable' in reasons else 'watchdog'})")
+
+
+@retried()
+def test_usr1_and_usr2_leave_a_balancing_daemon_balancing(tmp_path):
+    rig = start_rig(tmp_path, rig_doc(initial={"theta": 0.02}), 120)
+    try:
+        info = rig.wait_ready()
+        daemon, _, sock = start_daemon(tmp_path, info, daemon_sections(), "--autostart", "--json")
+        running = wait_for(lambda: (s := status(sock))["mode"] == "RUNNING" and s["cycle"] > 1000 and s, 30.0,
+                           "balancing")
+        daemon.signal(signal.SIGUSR1)
+        daemon.signal(signal.SIGUSR2)
+        later = cycling_for(sock, running["cycle"] + 1000)
+        assert later["mode"] == "RUNNING" and later["fault"] is None, later
+        assert any("SIGUSR1 ignored" in e for e in later["events"]), later["events"]
+        daemon.signal(signal.SIGTERM)
+        rc, stdout, stderr = daemon.wait()
+    finally:
+        rig.stop()
+    assert rc == 0 and json.loads(stdout)["stopped_by"] == "SIGTERM", stderr[-2000:]
 
 
 @retried()

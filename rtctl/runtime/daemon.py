@@ -8,9 +8,10 @@ checked against the mode table (:mod:`rtctl.runtime.modes`).
 Start-up, in the order that keeps the driver safe (nothing reaches the wire before the
 daemon owns the rig):
 
-1. SIGTERM/SIGINT handlers (installed by the CLI before anything heavy is imported:
-   :func:`rtctl.runtime.daemon_signals.install_stop_signals`); until the link is open a signal ends start-up at
-   once, after that it requests a safe stop that every step checks;
+1. the signal handlers (installed by the CLI before anything heavy is imported:
+   :func:`rtctl.runtime.daemon_signals.install_stop_signals`, which states the rule for each
+   signal); until the link is open a stop signal ends start-up at once, after that it
+   requests a safe stop that every step checks;
 2. every path checked (telemetry directory, socket directory, trajectory directory);
 3. the rig's lock (``<socket>.lock``, flock): a second daemon on the same config is
    refused here, before it could talk to the driver;
@@ -256,6 +257,12 @@ class Daemon:
 
     def _after_cycle(self) -> None:
         self.notifier.pet()
+        if self.signals.ignored:
+            self._say_ignored_signals()
+
+    def _say_ignored_signals(self) -> None:
+        for name in self.signals.take_ignored():
+            self._event(f"{name} ignored (the daemon stops safely on SIGTERM, SIGINT, SIGHUP or SIGQUIT)")
 
     # -- life cycle -----------------------------------------------------------------------
     def _prepare_offline(self, with_socket: bool) -> None:
@@ -304,7 +311,7 @@ class Daemon:
 
     def serve(self, *, autostart: bool = False, duration_s: float | None = None,
               with_socket: bool = True) -> dict[str, Any]:
-        """Run until SIGTERM/SIGINT, ``duration_s`` of cycling, or (without a socket) a stop
+        """Run until a stop signal, ``duration_s`` of cycling, or (without a socket) a stop
         or fault; then stop safely. StartupInterrupted/DaemonRefused/ConfigError/OSError
         may end start-up (before the link, nothing to undo on the wire)."""
         try:
@@ -330,6 +337,8 @@ class Daemon:
                 self.loop.command("arm")
                 self.loop.command("start")
             self._run(duration_s, batch=not with_socket)
+            if self.stop_requested.is_set():
+                self._event(f"{self.signals.signal_name or 'a signal'}: the safe stop")
         except StartupInterrupted:
             self._event(f"{self.signals.signal_name or 'a signal'} during start-up: stopped before the driver "
                         f"was enabled")
@@ -364,6 +373,8 @@ class Daemon:
             if loop.link_dead:
                 break  # nothing can reach the driver again: exit, and let systemd restart it
             self.notifier.pet()
+            if self.signals.ignored:
+                self._say_ignored_signals()
             loop.listen(0.02)  # STATUS heartbeats, a rebooted driver: the status stays true while idle
             self.handle_commands()
 
@@ -405,7 +416,7 @@ class Daemon:
             "files": files, "run_dir": None if self.run_dir is None else str(self.run_dir),
             "counters": {} if loop is None else loop.all_counters(),
             "mode": "IDLE" if loop is None else loop.mode.name, "fault": fault,
-            "problems": problems,
+            "stopped_by": self.signals.signal_name or None, "problems": problems,
             "realtime": None if self.realtime is None else {"granted": self.realtime.granted,
                                                             "refused": self.realtime.refused},
         }

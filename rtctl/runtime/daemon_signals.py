@@ -1,9 +1,19 @@
-"""SIGTERM/SIGINT for the daemon's start-up, in a module that imports nothing heavy.
+"""The daemon's signals, in a module that imports nothing heavy.
+
+The rule, for every signal whose default action would end the process:
+
+- SIGTERM, SIGINT, SIGHUP, SIGQUIT: the safe stop (force 0, driver disabled, telemetry
+  and summary written, exit 0). SIGHUP is what a closing terminal sends to a daemon
+  started by hand. The daemon cannot reload its config while it owns a rig, so the unit
+  offers no ``ExecReload`` and systemd refuses ``systemctl reload``; a new config
+  takes ``systemctl restart``.
+- SIGUSR1, SIGUSR2: ignored, and said in the events (nothing in the daemon uses them).
+- SIGPIPE: ignored; a write to a closed peer fails with EPIPE where it is made.
 
 ``rtctl daemon`` installs these handlers before it imports numpy, numba or its config
-(the CLI's first act), so a signal at any moment of start-up ends it cleanly: before
-the link is open the handler raises :class:`StartupInterrupted` where the daemon is;
-after, it only sets :attr:`StopSignals.requested`, which every step (the handshake,
+(the CLI's first act), so a stop signal at any moment of start-up ends it cleanly:
+before the link is open the handler raises :class:`StartupInterrupted` where the daemon
+is; after, it only sets :attr:`StopSignals.requested`, which every step (the handshake,
 ENABLE, each cycle) checks.
 """
 
@@ -14,6 +24,10 @@ import signal
 import sys
 import threading
 from typing import Any, Callable, Iterator
+
+STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
+NOTED_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGUSR1, signal.SIGUSR2)  # ignored, said in the events
+IGNORED_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGPIPE,)
 
 
 class StartupInterrupted(BaseException):
@@ -26,8 +40,9 @@ class StartupInterrupted(BaseException):
 
 
 class StopSignals:
-    """SIGTERM/SIGINT: before the link is open they end start-up at once (raise
-    :class:`StartupInterrupted`), after that they only request a safe stop."""
+    """The stop signals: before the link is open they end start-up at once (raise
+    :class:`StartupInterrupted`), after that they only request a safe stop. The noted
+    ones are counted in :attr:`ignored` for the daemon to say."""
 
     def __init__(self) -> None:
         self.requested = threading.Event()
@@ -37,10 +52,15 @@ class StopSignals:
         self._deferring = 0
         self.interrupted = False  # a StartupInterrupted was raised: start-up is being abandoned
         self._unraisable: Callable[[Any], object] = sys.unraisablehook
+        self.ignored: list[str] = []  # noted signals not yet said (appended by the handler)
 
     def install(self) -> "StopSignals":
-        for s in (signal.SIGTERM, signal.SIGINT):
+        for s in STOP_SIGNALS:
             self.previous[s] = signal.signal(s, self._handle)
+        for s in NOTED_SIGNALS:
+            self.previous[s] = signal.signal(s, self._note)
+        for s in IGNORED_SIGNALS:
+            self.previous[s] = signal.signal(s, signal.SIG_IGN)
         self._unraisable = sys.unraisablehook
         sys.unraisablehook = self._unraisable_hook
         return self
@@ -61,6 +81,16 @@ class StopSignals:
                   f"{where}", file=sys.stderr)
             return
         self._unraisable(info)
+
+    def _note(self, signum: int, frame: object) -> None:  # noqa: ARG002 - signal handler signature
+        self.ignored.append(signal.Signals(signum).name)
+
+    def take_ignored(self) -> list[str]:
+        """The noted signals since the last call (for the daemon's events)."""
+        taken = []
+        while self.ignored:  # pop by pop: a signal handled in between is kept, not lost
+            taken.append(self.ignored.pop(0))
+        return taken
 
     def _handle(self, signum: int, frame: object) -> None:  # noqa: ARG002 - signal handler signature
         first = not self.requested.is_set()
