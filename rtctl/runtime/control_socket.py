@@ -47,9 +47,17 @@ class SocketTaken(RuntimeError):
     """Another daemon is listening on the control socket."""
 
 
+MAX_SOCKET_PATH_BYTES = 107  # sockaddr_un.sun_path is 108 bytes on Linux, its last one the terminating NUL
+
+
 def prepare_socket_path(path: Path) -> None:
     """Make the socket's directory if needed, and remove a stale socket left there by a
-    daemon that died; refuse (SocketPathError, one line) anything else at the path."""
+    daemon that died; refuse (SocketPathError, one line) anything else at the path, and a
+    path longer than a Unix socket's address holds, before anything is made."""
+    length = len(os.fsencode(path))
+    if length > MAX_SOCKET_PATH_BYTES:
+        raise SocketPathError(f"{path} is {length} bytes long; a Unix socket's path holds at most "
+                              f"{MAX_SOCKET_PATH_BYTES} (choose a shorter one, e.g. /run/rtctl/rig.sock)")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
     except FileExistsError:
