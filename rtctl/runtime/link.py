@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import select
+import termios
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -54,6 +55,7 @@ class LinkStats:
     received: int = 0
     foreign: int = 0        # frames for another node or sent by a host (incl. our own echoes)
     malformed: int = 0      # frames the codec rejected (ProtocolError)
+    raced_reads: int = 0    # reads that found nothing after select() said ready: another reader of the tty
 
 
 # What a SensorHandler says of a read it was offered
@@ -311,10 +313,21 @@ class SerialLink:
                 continue
             try:
                 chunk = os.read(fd, 4096)
+            except BlockingIOError:
+                # EAGAIN after select(): another process reads this tty and took the bytes
+                # first. The link is still there (a lost link is EOF or EIO); what this
+                # costs is missing SENSORs, which the supervisor counts and trips on.
+                self.stats.raced_reads += 1
+                continue
             except OSError as exc:
                 raise LinkLost(f"{self.device}: read failed: {exc.strerror} (the other side closed?)") from None
             if not chunk:
-                raise LinkLost(f"{self.device}: end of file (the other side closed)")
+                # Nothing, after select() said ready: a hung-up tty (the adapter unplugged),
+                # or, on a tty read with VMIN = 0, another reader that took the bytes first.
+                if self._hung_up():
+                    raise LinkLost(f"{self.device}: end of file (the other side closed)")
+                self.stats.raced_reads += 1
+                continue
             if handler is not None and self.decoder.between_frames:
                 # The cycle's read is nearly always exactly our SENSOR frame: the decision
                 # takes it as it came. Anything else goes through the stream decoder, which
@@ -327,6 +340,14 @@ class SerialLink:
                         return HANDLED
                     continue
             self._feed(chunk)
+
+    def _hung_up(self) -> bool:
+        """Whether the tty was hung up: its descriptor then fails every ioctl with EIO."""
+        try:
+            termios.tcgetattr(self._fd)
+        except termios.error:
+            return True
+        return False
 
     def close(self) -> None:
         self.port.close()

@@ -241,10 +241,11 @@ class ControlLoop:
     def link_counters(self) -> dict[str, int]:
         """The wire's error counters: CRC errors, malformed and foreign frames."""
         stats = self.link.stats if self.link is not None else None
-        out = {"malformed_frames": 0, "foreign_frames": 0, "crc_errors": 0}
+        out = {"malformed_frames": 0, "foreign_frames": 0, "crc_errors": 0, "raced_reads": 0}
         if stats is not None:
             out["malformed_frames"] = stats.malformed
             out["foreign_frames"] = stats.foreign
+            out["raced_reads"] = stats.raced_reads
             out["crc_errors"] = getattr(self.link, "crc_errors", 0)
         return out
 
