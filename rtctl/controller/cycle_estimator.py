@@ -55,8 +55,8 @@ M_AD, M_BD, M_L, M_TAU, M_PUSH, M_SCHED = range(20, 26)
 M_GATE, GATED_RUN, GATED, O_RESID, QUIET = range(26, 31)
 HEADER = 31
 
-CHANNEL = 8  # slots per encoder channel
-_IDX, _SCALE, _OFFSET, _MODULUS, _VALUE, _LAST, _SEEN, _RAW = range(CHANNEL)
+CHANNEL = 9  # slots per encoder channel
+_IDX, _SCALE, _OFFSET, _MODULUS, _VALUE, _LAST, _SEEN, _RAW, _TURN = range(CHANNEL)
 
 
 @dataclass(frozen=True)
@@ -304,6 +304,27 @@ def record_force(s, k, force):
 
 
 @njit(cache=True, nogil=True)
+def first_count(raw, offset, modulus, turn):
+    """The first count of a channel, reduced as every later one is: the wire's value nearest
+    to ``offset`` modulo the wire's width, then, for an angle (``turn`` counts a revolution,
+    0 for a length), within half a turn of it. Taken at face value, a count whose zero sits
+    near the wire's wrap read a pendulum at +0.1 rad as -6.18 rad."""
+    half = modulus // 2
+    delta = (raw - offset + half) % modulus - half
+    if turn > 0:
+        delta = (delta + turn // 2) % turn - turn // 2
+    return offset + delta
+
+
+def forget_counts(state: np.ndarray) -> None:
+    """The next SENSOR's counts are a first sample again (a driver that rebooted restarted
+    its accumulators: the old wrap tracking no longer applies)."""
+    o_enc = int(state[O_ENC])
+    for c in range(int(state[o_enc])):
+        state[o_enc + 2 + CHANNEL * c + _SEEN] = 0.0
+
+
+@njit(cache=True, nogil=True)
 def unwrap_counts(s, first, second):
     """The two encoder channels' raw wire counts, unwrapped and scaled into ``y``."""
     o_enc = int(s[O_ENC])
@@ -312,12 +333,12 @@ def unwrap_counts(s, first, second):
     for c in range(channels):
         o = o_enc + 2 + CHANNEL * c
         raw = first if c == 0 else second
+        modulus = int(s[o + _MODULUS])
+        half = modulus // 2
         if s[o + _SEEN] == 0.0:
-            value = raw  # the first sample at face value
+            value = first_count(raw, int(s[o + _OFFSET]), modulus, int(s[o + _TURN]))
             s[o + _SEEN] = 1.0
         else:
-            modulus = int(s[o + _MODULUS])
-            half = modulus // 2
             value = int(s[o + _VALUE]) + (raw - int(s[o + _LAST]) + half) % modulus - half
         s[o + _VALUE] = value
         s[o + _LAST] = raw
@@ -356,8 +377,9 @@ class CycleEstimator:
                  use_kalman: bool, history: int,
                  encoders: tuple[tuple[int, float, int, int], ...] = ()) -> None:
         """``history``: how many cycles of commanded force are kept (:func:`history_length`);
-        ``encoders``: one ``(y index, units per count, offset counts, wire bits)`` per
-        channel; y[index] = (unwrapped count - offset) x units."""
+        ``encoders``: one ``(y index, units per count, offset counts, wire bits[, counts a
+        turn])`` per channel (counts a turn: for an angle, 0 or absent for a length);
+        y[index] = (unwrapped count - offset) x units."""
         m = kf.Bd.shape[1]
         self.n, self.m = n, m
         self.layout = L = EstimatorLayout(n, m, history, len(encoders))
@@ -374,10 +396,11 @@ class CycleEstimator:
             s[slot] = L.offset(name)
         o_enc = L.offset("enc")
         s[o_enc] = len(encoders)
-        for c, (index, scale, offset, bits) in enumerate(encoders):
+        for c, (index, scale, offset, bits, *turn) in enumerate(encoders):
             o = o_enc + 2 + CHANNEL * c
             s[o + _IDX], s[o + _SCALE], s[o + _OFFSET] = index, scale, offset
             s[o + _MODULUS] = 1 << bits
+            s[o + _TURN] = turn[0] if turn else 0
         self.mats = estimator_mats(kf)
         for name, size in L.blocks:
             setattr(self, name, s[L.offset(name):L.offset(name) + size])
@@ -407,6 +430,10 @@ class CycleEstimator:
     def fold_y(self, j: int) -> bool:
         """Fold the measurement already written into ``y``, latched at cycle ``j``."""
         return bool(fold(self.state, self.mats, j))
+
+    def forget_counts(self) -> None:
+        """The next SENSOR's counts are a first sample (after a driver's reboot)."""
+        forget_counts(self.state)
 
     def fold_counts(self, first: int, second: int, j: int) -> bool:
         """Fold a SENSOR's raw wire counts latched at cycle ``j`` (in ``encoders`` order)."""

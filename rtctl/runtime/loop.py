@@ -135,8 +135,8 @@ class ControlLoop:
         self.estimator = CycleEstimator(kf, n, diff_alpha=1.0 if tau_f <= 0 else cfg.dt / (tau_f + cfg.dt),
                                         rate_hz=cfg.loop.rate_hz, use_kalman=cfg.estimator.kind == "kalman",
                                         history=history_length(max_age + 1),
-                                        encoders=tuple((ch.coordinate, ch.per_count, ch.offset, ch.bits)
-                                                       for ch in (rig.actuated, rig.unactuated)))
+                                        encoders=(rig.actuated.estimator_channel,
+                                                  rig.unactuated.estimator_channel))
         est = self.estimator
         # views into the estimator's packed buffer
         self.xhat, self.xdiff, self.xctl = est.xhat, est.xdiff, est.xctl

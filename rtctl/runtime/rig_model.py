@@ -37,6 +37,17 @@ class Channel:
     offset: int
     bits: int
 
+    @property
+    def turn_counts(self) -> int:
+        """Counts in one revolution for an angle (the first sample is judged modulo a turn),
+        0 for a length."""
+        return round(2.0 * math.pi / abs(self.per_count)) if self.unit == "rad" else 0
+
+    @property
+    def estimator_channel(self) -> tuple[int, float, int, int, int]:
+        """What the estimator's unwrapper takes of this channel."""
+        return self.coordinate, self.per_count, self.offset, self.bits, self.turn_counts
+
 
 @dataclass(frozen=True)
 class RigModel:
