@@ -17,6 +17,7 @@ from .can_codec import can_frame, decode_can, encode_can, is_classical_data_fram
 from .dbc import DBC_PATH, PROTOCOL_VERSION
 from .errors import (
     ChecksumError,
+    EncoderMismatchError,
     FramingError,
     LengthError,
     ProtocolError,
@@ -24,7 +25,14 @@ from .errors import (
     UnknownMessageError,
     VersionMismatchError,
 )
-from .handshake import check_driver_version, host_hello, is_compatible
+from .handshake import (
+    ENCODER_REPORT_SINCE_MINOR,
+    check_driver_version,
+    check_encoder_report,
+    encoder_report,
+    host_hello,
+    is_compatible,
+)
 from .ids import MAX_NODE_ID, arbitration_id, split_arbitration_id
 from .messages import (
     ALL_MESSAGE_TYPES,
@@ -32,6 +40,7 @@ from .messages import (
     Control,
     ControlRequest,
     DriverState,
+    EncoderReport,
     EStop,
     EstopReason,
     FaultFlags,
@@ -60,13 +69,16 @@ from .serial_framing import (
 from .schema import DRIVER_MESSAGES, HOST_MESSAGES
 
 __all__ = [
-    "ALL_MESSAGE_TYPES", "CYCLE_MODULUS", "DBC_PATH", "DRIVER_MESSAGES", "HOST_MESSAGES", "MAX_NODE_ID", "MAX_WIRE_FRAME", "PROTOCOL_VERSION",
+    "ALL_MESSAGE_TYPES", "CYCLE_MODULUS", "DBC_PATH", "DRIVER_MESSAGES", "ENCODER_REPORT_SINCE_MINOR", "HOST_MESSAGES",
+    "MAX_NODE_ID", "MAX_WIRE_FRAME", "PROTOCOL_VERSION",
     "ChecksumError", "Command", "Control", "ControlRequest",
-    "DriverState", "EStop", "EstopReason", "FaultFlags", "FramingError", "Hello", "LengthError", "LimitsConfig", "Message", "Power",
+    "DriverState", "EStop", "EncoderMismatchError", "EncoderReport", "EstopReason", "FaultFlags", "FramingError",
+    "Hello", "LengthError", "LimitsConfig", "Message", "Power",
     "ProtocolError", "Sensor", "SerialStreamDecoder",
     "SerialStreamStats", "SetLimits", "SetWatchdog", "SignalValueError", "Status", "Sync", "UnknownMessageError",
     "VersionMismatchError", "VersionReport", "WatchdogAction", "WatchdogConfig",
-    "arbitration_id", "can_frame", "check_driver_version", "cycle_delta", "decode_can", "decode_serial_frame",
-    "encode_can", "encode_serial", "host_hello", "is_classical_data_frame", "is_compatible", "serial_frame",
+    "arbitration_id", "can_frame", "check_driver_version", "check_encoder_report", "cycle_delta", "decode_can",
+    "decode_serial_frame", "encode_can", "encode_serial", "encoder_report", "host_hello", "is_classical_data_frame",
+    "is_compatible", "serial_frame",
     "split_arbitration_id", "wire_cycle",
 ]

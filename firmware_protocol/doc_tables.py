@@ -14,7 +14,7 @@ from .dbc import DATABASE
 
 
 def _number(value: float) -> str:
-    return f"{value:g}"
+    return f"{value:.10g}"
 
 
 def _type(signal: Signal) -> str:

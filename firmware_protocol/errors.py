@@ -40,4 +40,14 @@ class SignalValueError(ProtocolError):
 
 
 class VersionMismatchError(ProtocolError):
-    """The peer speaks an incompatible protocol major version."""
+    """The peer cannot run with this side: an incompatible protocol major version, or
+    (the subclass) encoders counted differently from this host's rig config."""
+
+
+class EncoderMismatchError(VersionMismatchError):
+    """The driver counts its encoders differently from the host's rig config, or a driver
+    that must report them did not.
+
+    A subclass of VersionMismatchError: found in the same handshake, with the same
+    consequence (the host must not ENABLE), so a host that refuses a version mismatch
+    refuses this too."""

@@ -195,13 +195,25 @@ class Power:
     motor_current: float  # amperes, signed like the force; mA on the wire
 
 
+@dataclass(frozen=True, slots=True)
+class EncoderReport:
+    """Driver -> host, right after every VERSION_REPORT (protocol 1.2 on): what the driver counts.
+
+    The host checks it against its rig config before ENABLE
+    (:func:`firmware_protocol.handshake.check_encoder_report`)."""
+
+    DBC_NAME: ClassVar[str] = "ENCODER_REPORT"
+    cart_counts_per_m: float  # counts per metre of the linear channel; 0.01 counts/m steps on the wire
+    pend_counts_per_rev: int  # counts per revolution of the angular channel
+
+
 Message = Union[
     EStop, Sync, Sensor, Command, Status, Control, SetWatchdog, Hello, VersionReport, WatchdogConfig,
-    SetLimits, LimitsConfig, Power,
+    SetLimits, LimitsConfig, Power, EncoderReport,
 ]
 """Any protocol message."""
 
 ALL_MESSAGE_TYPES: tuple[type, ...] = (
     EStop, Sync, Sensor, Command, Status, Control, SetWatchdog, Hello, VersionReport, WatchdogConfig,
-    SetLimits, LimitsConfig, Power,
+    SetLimits, LimitsConfig, Power, EncoderReport,
 )

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from firmware_protocol import Command, Power, Sensor, SetLimits, fast_codec
+from firmware_protocol import Command, EncoderReport, Power, Sensor, SetLimits, fast_codec
 from firmware_protocol.c_codegen import C_DIR, GENERATED_FILES, generate_c_sources, normalised
 from firmware_protocol.driver_rules import BOOT_LIMITS_CONFIG, BOOT_WATCHDOG_CONFIG
 from firmware_protocol.dbc import PROTOCOL_VERSION
@@ -105,3 +105,16 @@ def test_c_unpacks_set_limits_and_power_like_python(selftest):
 
 def test_c_unpack_rejects_a_short_buffer(selftest):
     assert _ask(selftest, ["s 0011", "c 00"]) == ["ERR", "ERR"]
+
+
+def test_c_packs_and_unpacks_encoder_report_like_python(selftest):
+    rng = random.Random(5)
+    reports = [random_message(rng, EncoderReport) for _ in range(200)]
+    reports += [EncoderReport(32594.9, 2048), EncoderReport(42949672.95, 16777215), EncoderReport(0.0, 0)]
+    requests, expected = [], []
+    for report in reports:
+        data = fast_codec.encode_payload(report)[1]
+        centicounts = round(report.cart_counts_per_m * 100)
+        requests += [f"E {centicounts} {report.pend_counts_per_rev}", f"e {data.hex()}"]
+        expected += [data.hex(), f"{centicounts} {report.pend_counts_per_rev}"]
+    assert _ask(selftest, requests) == expected

@@ -82,7 +82,7 @@ def test_fast_codec_decodes_random_bytes_exactly_like_cantools(cls):
     check()
 
 
-@pytest.mark.parametrize("cmd_id", [10, 31, -1, 32])
+@pytest.mark.parametrize("cmd_id", [20, 31, -1, 32])
 def test_both_codecs_reject_unknown_cmd_ids(cmd_id):
     assert _outcome(fast_codec.decode_payload, cmd_id, b"") is _outcome(cantools_codec.decode_payload, cmd_id, b"")
     with pytest.raises(ProtocolError):

@@ -13,6 +13,8 @@
  *   L                                          -> boot limits: force_mN cart_min cart_max
  *   l HEX                                      -> unpacked SET_LIMITS: force_mN cart_min cart_max
  *   p HEX                                      -> unpacked POWER: bus_10mV current_mA
+ *   E cart_centicounts pend                    -> packed ENCODER_REPORT as hex
+ *   e HEX                                      -> unpacked ENCODER_REPORT: cart_centicounts pend
  * Any failure prints "ERR".
  */
 #include <stdio.h>
@@ -142,6 +144,39 @@ static void unpack_power(const char *hex)
     printf("%u %d\n", msg.bus_voltage, msg.motor_current);
 }
 
+static void pack_encoder_report(const char *args)
+{
+    unsigned long cart, pend;
+    struct rig_encoder_report_t msg;
+    uint8_t data[RIG_ENCODER_REPORT_LENGTH];
+
+    if (sscanf(args, "%lu %lu", &cart, &pend) != 2) {
+        printf("ERR\n");
+        return;
+    }
+    rig_encoder_report_init(&msg);
+    msg.cart_counts_per_m = (uint32_t)cart;
+    msg.pend_counts_per_rev = (uint32_t)pend;
+    int size = rig_encoder_report_pack(data, &msg, sizeof(data));
+    if (size != RIG_ENCODER_REPORT_LENGTH) {
+        printf("ERR\n");
+        return;
+    }
+    print_hex(data, size);
+}
+
+static void unpack_encoder_report(const char *hex)
+{
+    uint8_t data[8];
+    struct rig_encoder_report_t msg;
+    int size = parse_hex(hex, data, sizeof(data));
+    if (size < 0 || rig_encoder_report_unpack(&msg, data, (size_t)size) != 0) {
+        printf("ERR\n");
+        return;
+    }
+    printf("%lu %lu\n", (unsigned long)msg.cart_counts_per_m, (unsigned long)msg.pend_counts_per_rev);
+}
+
 int main(void)
 {
     char line[256];
@@ -174,6 +209,8 @@ int main(void)
         }
         case 'l': unpack_set_limits(args); break;
         case 'p': unpack_power(args); break;
+        case 'E': pack_encoder_report(args); break;
+        case 'e': unpack_encoder_report(args); break;
         default: printf("ERR\n"); break;
         }
         fflush(stdout);
