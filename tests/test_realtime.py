@@ -15,11 +15,17 @@ def _state():
 
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="pinning needs a second CPU to show")
 def test_restore_undoes_the_affinity_the_timer_slack_and_the_scheduling_class():
+    from rtctl.placement import realtime_holders, realtime_tasks
+
+    tasks = realtime_tasks()
+    free = [cpu for cpu in sorted(os.sched_getaffinity(0)) if not realtime_holders(cpu, 10, tasks)]
+    if not free:  # apply_realtime would refuse every CPU, rightly (CpuTaken): nothing to restore
+        pytest.skip(f"every CPU is held at FIFO 10 or above by another process: {tasks[:3]}")
     before = _state()
-    report = apply_realtime(RealtimeSection(cpu_affinity=(0,), timer_slack_ns=1, sched_fifo_priority=10,
+    report = apply_realtime(RealtimeSection(cpu_affinity=(free[0],), timer_slack_ns=1, sched_fifo_priority=10,
                                             mlockall=False, cpu_dma_latency_us=-1))
     try:
-        assert os.sched_getaffinity(0) == {0}
+        assert os.sched_getaffinity(0) == {free[0]}
         if "sched_fifo_priority" in report.granted:
             assert os.sched_getscheduler(0) == os.SCHED_FIFO
             # Linux gives real-time tasks no timer slack at all, whatever was asked

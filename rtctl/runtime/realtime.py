@@ -2,7 +2,11 @@
 
 Each setting is applied only when configured, and only if the OS permits it; a
 refusal is a warning that names what was refused and what it costs, never an
-error (a lab PC without RT privileges still runs, with more jitter).
+error (a lab PC without RT privileges still runs, with more jitter). One thing is
+an error: a CPU the loop would be pinned to at SCHED_FIFO that another process's
+real-time task can hold at that priority or above (another rig's loop): the two
+would stall each other for tens of milliseconds, so :class:`CpuTaken` is raised
+before anything is applied (docs/several-rigs.md).
 
 ``cpu_dma_latency_us = 0`` keeps the CPU out of deep idle states while the
 process lives (what cyclictest does by default); it costs power, and on this
@@ -28,6 +32,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable
 
 from ..config import RealtimeSection
+from ..placement import RealtimeTask, realtime_holders, realtime_tasks
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
@@ -101,9 +106,38 @@ _pm_qos_fd: int | None = None  # the request holds only while the file stays ope
 _before: dict[str, Any] = {}
 
 
+class CpuTaken(RuntimeError):
+    """A CPU of ``realtime.cpu_affinity`` is held by another process's real-time task at
+    ``realtime.sched_fifo_priority`` or above; the message is one line naming the CPU, the
+    task and what to do."""
+
+    def __init__(self, cpu: int, priority: int, holder: RealtimeTask) -> None:
+        self.cpu, self.priority, self.holder = cpu, priority, holder
+        super().__init__(
+            f"CPU {cpu} is taken: {holder.describe()} may run there at or above this loop's FIFO {priority} "
+            f"and would stall it; choose another realtime.cpu_affinity, or stop pid {holder.pid}")
+
+
+def refuse_taken_cpus(rt: RealtimeSection) -> None:
+    """Raise CpuTaken if another process's real-time task can hold one of the loop's CPUs
+    at its SCHED_FIFO priority or above (a spinning one would starve the loop). Only when
+    both are configured: a loop that asks for no priority, or no CPU, claims none. A task
+    below that priority (a HIL rig at FIFO 70 on the same CPU) is no holder: the loop
+    preempts it."""
+    if not (rt.cpu_affinity and rt.sched_fifo_priority):
+        return
+    tasks = realtime_tasks()
+    for cpu in sorted(set(rt.cpu_affinity)):
+        holders = realtime_holders(cpu, rt.sched_fifo_priority, tasks)
+        if holders:
+            raise CpuTaken(cpu, rt.sched_fifo_priority, holders[0])
+
+
 def apply_realtime(rt: RealtimeSection) -> RealtimeReport:
     """Apply the configured settings to this process; never raises for a refusal.
-    ``restore_scheduler`` undoes them (the daemon never needs to; a measurement does)."""
+    ``restore_scheduler`` undoes them (the daemon never needs to; a measurement does).
+    CpuTaken (see :func:`refuse_taken_cpus`) is raised before any setting is applied."""
+    refuse_taken_cpus(rt)
     if not _before:
         _before.update(affinity=os.sched_getaffinity(0), slack=_libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0),
                        policy=os.sched_getscheduler(0), param=os.sched_getparam(0))
@@ -145,8 +179,37 @@ def apply_realtime(rt: RealtimeSection) -> RealtimeReport:
     return report
 
 
+def collect_as_ordinary() -> None:
+    """``gc.collect()`` with the calling thread at SCHED_OTHER for its duration, then back.
+
+    A full collection of the daemon's heap takes tens of milliseconds: at the loop's
+    SCHED_FIFO it would hold the loop's CPU against every lower real-time task there (a
+    HIL rig at FIFO 70, another rig's) for all that time (docs/several-rigs.md)."""
+    try:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    except OSError:
+        policy, param = os.SCHED_OTHER, None
+    demoted = False
+    if policy in (os.SCHED_FIFO, os.SCHED_RR):
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            demoted = True
+        except OSError:
+            pass
+    try:
+        gc.collect()
+    finally:
+        if demoted:
+            try:
+                os.sched_setscheduler(0, policy, param)
+            except OSError as exc:  # RLIMIT_RTPRIO lowered from outside meanwhile: never run on unnoticed
+                raise RuntimeError(f"could not restore SCHED_FIFO {param.sched_priority} after the garbage "
+                                   f"collection: {exc.strerror}") from None
+
+
 class GcGuard:
-    """While the loop runs: collector frozen (existing objects never scanned) or disabled."""
+    """While the loop runs: collector frozen (existing objects never scanned) or disabled.
+    The collection before the freeze runs at SCHED_OTHER (:func:`collect_as_ordinary`)."""
 
     def __init__(self, mode: str) -> None:
         self.mode = mode
@@ -154,7 +217,7 @@ class GcGuard:
 
     def __enter__(self) -> "GcGuard":
         if self.mode in ("freeze", "disable"):
-            gc.collect()
+            collect_as_ordinary()
             gc.freeze()
         if self.mode == "disable":
             gc.disable()
