@@ -76,12 +76,60 @@ def build_parser(prog: str = DEFAULT_PROG) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, help="fault-injection seed (overrides faults.seed)")
     parser.add_argument("--quiet", action="store_true", help="print only the ready line and errors")
     parser.add_argument("--help-config", action="store_true", help="list every config key with its default and range")
+    parser.add_argument("--cpu", type=_cpu_list, metavar="LIST",
+                        help="run on these CPUs (e.g. 0 or 0,2-3; as taskset -c): off the controller loop's CPU")
+    parser.add_argument("--fifo", type=_fifo_priority, metavar="PRIO",
+                        help="serve under SCHED_FIFO at PRIO (1-99; as chrt -f), below the loop's (the shipped "
+                             "placement: 70 under the loop's 80); set once the rig is built, just before serving")
     parser.add_argument("--bench", action="store_true",
                         help="measure the rig's CPU use and real-time factor at 1 kHz SYNC, 10 kHz internal steps")
     parser.add_argument("--bench-seconds", type=float, default=10.0, metavar="S", help="length of the bench run")
     parser.add_argument("--bench-transport", choices=("auto", "udp_multicast", "serial"), default="auto",
                         help="bench transport (auto: udp_multicast in a netns if possible, else serial)")
     return parser
+
+
+def _cpu_list(text: str) -> frozenset[int]:
+    """``--cpu``: the kernel's CPU list format (``1``, ``0,2-3``), CPUs this process may use."""
+    cpus: set[int] = set()
+    for part in text.split(","):
+        low, dash, high = part.strip().partition("-")
+        if not low.isdigit() or (dash and not high.isdigit()) or (dash and int(high) < int(low)):
+            raise argparse.ArgumentTypeError(f"not a CPU list: {text!r} (e.g. 0 or 0,2-3)")
+        cpus.update(range(int(low), int(high if dash else low) + 1))
+    allowed = os.sched_getaffinity(0)
+    if not cpus <= allowed:
+        raise argparse.ArgumentTypeError(f"CPU {min(cpus - allowed)} is not one this process may use "
+                                         f"({','.join(map(str, sorted(allowed)))})")
+    return frozenset(cpus)
+
+
+def _fifo_priority(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"a SCHED_FIFO priority is 1-99, not {text!r}")
+    return value
+
+
+def place_process(cpus: frozenset[int] | None, fifo: int | None) -> list[str]:
+    """Pin this process to ``cpus`` and put it under SCHED_FIFO ``fifo`` (either may be None);
+    the warnings for what the OS refused (the rig still serves, with more jitter)."""
+    warnings = []
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus)
+        except OSError as exc:
+            warnings.append(f"--cpu {','.join(map(str, sorted(cpus)))} refused: {exc.strerror}")
+    if fifo:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+        except OSError as exc:
+            warnings.append(f"--fifo {fifo} refused: {exc.strerror} (root or LimitRTPRIO needed); the rig "
+                            f"runs at SCHED_OTHER, and a busy machine delays its SENSORs")
+    return warnings
 
 
 def _apply_overrides(config: HilConfig, args: argparse.Namespace) -> HilConfig:
@@ -140,6 +188,7 @@ def _format_summary(summary: dict) -> str:
 
 def serve(config: HilConfig, args: argparse.Namespace) -> int:
     """Run the rig until duration, idle exit or a signal; write the results."""
+    _warn(args, place_process(args.cpu, None))  # off the loop's CPU from the start
     netns_pid = None
     if config.transport.netns:
         from firmware_protocol.netns import NetnsError, enter_private_netns
@@ -192,6 +241,8 @@ def serve(config: HilConfig, args: argparse.Namespace) -> int:
     gc.collect()
     gc.freeze()  # everything built so far is permanent: collections stay short while serving
     server = RigServer(rig, endpoint)
+    # real-time only now: building the rig (a second of loading) at SCHED_FIFO would hold its CPU
+    _warn(args, place_process(None, args.fifo))
     try:
         stats = server.run(duration_s=args.duration, should_stop=lambda: stop["flag"],
                            idle_exit_s=args.idle_exit, on_ready=on_ready, should_release=lambda: stop["release"])
@@ -208,6 +259,11 @@ def serve(config: HilConfig, args: argparse.Namespace) -> int:
     if not args.quiet:
         print(_format_summary(summary), flush=True)
     return 0
+
+
+def _warn(args: argparse.Namespace, warnings: list[str]) -> None:
+    for warning in warnings:
+        print(f"{_prog(args)}: warning: {warning}", file=sys.stderr, flush=True)
 
 
 def _prog(args: argparse.Namespace) -> str:

@@ -52,10 +52,17 @@ def _write_toml(path: Path, doc: dict[str, Any]) -> Path:
 
 
 class RigProcess:
-    """``python -m hil`` on a config written from ``doc``; ``wait_ready`` gives its connect info."""
+    """``python -m hil`` on a config written from ``doc``; ``wait_ready`` gives its connect info.
+
+    ``netns``: the rig makes its own private network namespace (``--netns``);
+    ``join_netns_pid``: it runs in the namespace of that process instead (a second rig, node
+    1, on the first one's udp_multicast bus). ``args``: more options (``--cpu 0``)."""
 
     def __init__(self, workdir: Path, doc: dict[str, Any], *, duration_s: float, netns: bool = False,
-                 preexec: Callable[[], None] | None = None, name: str = "hil") -> None:
+                 preexec: Callable[[], None] | None = None, name: str = "hil",
+                 join_netns_pid: int | None = None, args: tuple[str, ...] = ()) -> None:
+        if netns and join_netns_pid:
+            raise ValueError("a rig either makes its own network namespace or joins one, not both")
         # absolute: the rig reads its config's paths relative to the config file
         self.workdir = workdir = Path(workdir).resolve()
         self.truth_path = workdir / f"{name}-truth.npz"
@@ -67,8 +74,11 @@ class RigProcess:
         self.log_path = workdir / f"{name}.log"
         cmd = [sys.executable, "-m", "hil", "-c", str(self.config_path), "--ready-file", str(self.ready_file),
                "--duration", str(duration_s), "--quiet"]
+        cmd += list(args)
         if netns:
             cmd.append("--netns")
+        if join_netns_pid:
+            cmd = [sys.executable, "-m", "hil.netns", "--join", str(join_netns_pid), "--", *cmd]
         self._log = open(self.log_path, "w")
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT, preexec_fn=preexec)
         LIVE.add(self.proc)

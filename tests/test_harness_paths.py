@@ -19,3 +19,14 @@ def test_a_relative_workdir_gives_the_daemon_the_paths_the_caller_means(tmp_path
     cfg = load_config(daemon_config(workdir, info, {}))
     assert Path(cfg.daemon.socket) == tmp_path / "demo-out" / "cartpole-tuned" / "rig.sock"
     assert Path(cfg.telemetry.path) == tmp_path / "demo-out" / "cartpole-tuned" / "rig-runs"
+
+
+def test_a_rig_either_makes_its_own_namespace_or_joins_one(tmp_path):
+    import pytest
+
+    from rtctl.harness import LIVE, RigProcess
+
+    before = set(LIVE)
+    with pytest.raises(ValueError, match="not both"):
+        RigProcess(tmp_path, {"rig": {"plant": "cartpole"}}, duration_s=1, netns=True, join_netns_pid=1)
+    assert set(LIVE) == before  # refused before anything started

@@ -60,3 +60,51 @@ def test_a_refusal_exits_1_with_the_reason(capsys):
     assert main(["--duration", "0.5", "--quiet"], prog="rtctl hil") == 1
     err = capsys.readouterr().err
     assert err.startswith("rtctl hil: error: cannot open the can transport") and "--netns" in err
+
+
+@pytest.mark.parametrize("text,cpus", [("0", {0}), ("0-0", {0}), (" 0 ", {0})])
+def test_cpu_takes_the_kernels_list_format(text, cpus):
+    assert build_parser().parse_args(["--cpu", text]).cpu == cpus
+
+
+@pytest.mark.parametrize("argv,needle", [(["--cpu", "x"], "not a CPU list"), (["--cpu", "1-0"], "not a CPU list"),
+                                         (["--cpu", "4096"], "is not one this process may use"),
+                                         (["--fifo", "0"], "1-99"), (["--fifo", "100"], "1-99"),
+                                         (["--fifo", "high"], "1-99")])
+def test_a_bad_cpu_or_priority_is_a_usage_error(argv, needle, capsys):
+    with pytest.raises(SystemExit) as exited:
+        main(argv, prog="rtctl hil")
+    assert exited.value.code == 2 and needle in capsys.readouterr().err
+
+
+def test_the_rig_serves_on_its_cpus_under_sched_fifo(tmp_path):
+    """``--cpu 0 --fifo 5``: the running rig's main thread is pinned there at FIFO 5 (a low
+    priority: nothing beside the test is delayed by it)."""
+    import json
+    import os
+    import signal
+    import time
+
+    probe = subprocess.run(["chrt", "-f", "1", "true"], capture_output=True, text=True)
+    if probe.returncode != 0:
+        pytest.skip(f"SCHED_FIFO is not permitted here ({probe.stderr.strip()})")
+    cpu = min(os.sched_getaffinity(0))
+    config = tmp_path / "hil.toml"
+    config.write_text(f'[transport]\nkind = "serial"\nserial_link = "{tmp_path}/tty"\n')
+    ready = tmp_path / "ready.json"
+    rig = subprocess.Popen([sys.executable, "-m", "hil", "-c", str(config), "--ready-file", str(ready), "--quiet",
+                            "--duration", "60", "--cpu", str(cpu), "--fifo", "5"],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not ready.exists():
+            assert rig.poll() is None, rig.stderr.read()
+            assert time.monotonic() < deadline, "the rig was not ready in 60 s"
+            time.sleep(0.05)
+        assert json.loads(ready.read_text())["pid"] == rig.pid
+        assert os.sched_getaffinity(rig.pid) == {cpu}
+        assert os.sched_getscheduler(rig.pid) == os.SCHED_FIFO and os.sched_getparam(rig.pid).sched_priority == 5
+    finally:
+        rig.send_signal(signal.SIGTERM)
+        _, err = rig.communicate(timeout=60)
+    assert rig.returncode == 0 and "warning" not in err, err
