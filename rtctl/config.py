@@ -181,12 +181,26 @@ class ReferenceSection:
     rate_limit: float = _key(0.3, lo=0.001, hi=10.0, unit="m/s | rad/s", doc="the reference moves at most this fast")
 
 
+MIN_ROTATE_S = 60.0  # a segment a minute at most: a week is 10,080 of them
+
+
 @dataclass(frozen=True, config=_TOML)
 class TelemetrySection:
     path: str = _key("telemetry", doc="directory of the run logs (relative to this config file); each run writes "
                                       "<path>/<stamp>-<n>/ and <path>/latest points at it")
     ring_rows: int = _key(1 << 16, lo=1024, hi=1 << 24, unit="rows", doc="rows the writer may fall behind before a trip")
-    mat: bool = _key(False, doc="also write a MATLAB .mat at the end of a run")
+    mat: bool = _key(False, doc="also write a MATLAB .mat of each segment")
+    rotate_mb: int = _key(256, lo=1, hi=4000, unit="MB",
+                          doc="a new segment (its own .f64, .json, .npz) once the open one holds this many "
+                              "10^6 bytes of rows: 16 min at 1 kHz (docs/telemetry.md)")
+    rotate_s: float = _key(0.0, lo=0.0, hi=604800.0, unit="s",
+                           doc=f"also a new segment once the open one is this old; 0 = off, else at least "
+                               f"{MIN_ROTATE_S:g}")
+
+    @property
+    def rotate_bytes(self) -> int:
+        """``rotate_mb`` in bytes, as TelemetryWriter takes it."""
+        return self.rotate_mb * 1_000_000
 
 
 @dataclass(frozen=True, config=_TOML)
@@ -305,6 +319,8 @@ def config_from_mapping(data: dict[str, Any]) -> RigConfig:
     if 0.0 < cfg.estimator.accel_noise < MIN_ACCEL_NOISE:
         raise ConfigError(f"estimator.accel_noise = {cfg.estimator.accel_noise!r}: 0 (the controller file's own) or "
                           f"at least {MIN_ACCEL_NOISE:g} (below it the filter ignores its encoders)")
+    if 0.0 < cfg.telemetry.rotate_s < MIN_ROTATE_S:
+        raise ConfigError(f"telemetry.rotate_s = {cfg.telemetry.rotate_s!r}: 0 (off) or at least {MIN_ROTATE_S:g} s")
     cpus = os.cpu_count() or 1
     missing = [c for c in cfg.realtime.cpu_affinity if not 0 <= c < cpus]
     if missing:
