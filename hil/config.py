@@ -132,6 +132,9 @@ class FaultSection:
     glitch_counts: int = Field(50, ge=1, le=32767, description="largest wrong-count offset in a burst")
     glitch_channel: Literal["pend", "cart", "both"] = Field("pend")
     driver_fault: tuple[DriverFaultEvent, ...] = Field((), description="array of tables ([[faults.driver_fault]])")
+    driver_reboot_at_s: tuple[Annotated[float, Field(ge=0.0, le=1e7)], ...] = Field(
+        (), strict=False,
+        description="rig times (s, from the rig's start) at which the driver reboots: as at power-up, announced again")
 
 
 @dataclass(frozen=True, config=_TOML)

@@ -4,7 +4,8 @@ Pure logic on a simulated clock (seconds of rig time): no plant, no wire.
 The rig feeds it the messages from the host and the time; it keeps the
 state (IDLE / ENABLED / FAULT), the latched faults, the watchdog, the limits
 and the counters, tells the power stage what to do (:attr:`motor_mode`,
-:attr:`setpoint`), and queues its replies in :attr:`outbox`.
+:attr:`setpoint`), and queues its replies in :attr:`outbox`. It can also
+reboot (:meth:`Firmware.reboot`): everything as at power-up, announced again.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from firmware_protocol import (
     Control,
     ControlRequest,
     DriverState,
+    EncoderReport,
     EStop,
     FaultFlags,
     Hello,
@@ -40,7 +42,8 @@ from firmware_protocol.driver_rules import (
     clamp_force,
     limits_acceptable,
 )
-from firmware_protocol.handshake import is_compatible
+from firmware_protocol.encoder_scales import DEFAULT_CART_COUNTS_PER_METRE, DEFAULT_PEND_COUNTS_PER_REV
+from firmware_protocol.handshake import encoder_report, is_compatible
 
 from .stepper import BRAKE, COAST, DRIVE
 
@@ -48,6 +51,8 @@ from .stepper import BRAKE, COAST, DRIVE
 _ALWAYS_COAST = FaultFlags.OVERCURRENT | FaultFlags.UNDERVOLTAGE | FaultFlags.OVERTEMPERATURE
 # Event faults: their cause is gone as soon as they are latched.
 _EVENT_FAULTS = FaultFlags.WATCHDOG | FaultFlags.ESTOP_COMMAND | FaultFlags.OVERCURRENT | FaultFlags.ENCODER
+# Level faults whose cause a driver sees again at once when it boots while the cause lasts.
+_SEEN_AT_BOOT = FaultFlags.ESTOP_INPUT | FaultFlags.UNDERVOLTAGE | FaultFlags.OVERTEMPERATURE | FaultFlags.CAN_BUS
 _TIME_EPS = 1e-9  # float slack when comparing rig times against deadlines
 
 
@@ -67,7 +72,8 @@ class Firmware:
     ``cart_counts`` returns the driver's accumulated cart count now (for the
     travel window); ``cause_active(flag)`` says whether the cause of an
     injected fault (ESTOP_INPUT, CAN_BUS, UNDERVOLTAGE, ...) persists;
-    ``zero_encoders`` zeroes both accumulators (ZERO_ENCODERS). SYNC is not
+    ``zero_encoders`` zeroes both accumulators (ZERO_ENCODERS, and a reboot).
+    ``encoders`` is what ENCODER_REPORT says the driver counts. SYNC is not
     a message here: the rig latches the encoders and calls :meth:`sync`.
     """
 
@@ -75,13 +81,30 @@ class Firmware:
                  zero_encoders: Callable[[], None],
                  firmware_version: tuple[int, int, int] = (1, 0, 0),
                  watchdog: WatchdogConfig = BOOT_WATCHDOG_CONFIG,
-                 limits: LimitsConfig = BOOT_LIMITS_CONFIG) -> None:
+                 limits: LimitsConfig = BOOT_LIMITS_CONFIG,
+                 encoders: EncoderReport = encoder_report(DEFAULT_CART_COUNTS_PER_METRE,
+                                                          DEFAULT_PEND_COUNTS_PER_REV)) -> None:
         self._cart_counts = cart_counts
         self._cause_active = cause_active
         self._zero_encoders = zero_encoders
         self.firmware_version = firmware_version
-        self.watchdog = watchdog
-        self.limits = limits
+        self.encoders = encoders
+        self._boot_watchdog = watchdog
+        self._boot_limits = limits
+        self.outbox: list[Message] = []
+        self.transitions: list[Transition] = []
+        # The rig's statistics over the whole run (the summary's), not the driver's wire
+        # counters: a reboot does not reset them.
+        self.counters = {"fresh_commands": 0, "stale_commands": 0, "ignored_commands": 0, "watchdog_trips": 0,
+                         "sync": 0, "estops": 0, "rejected_set_watchdog": 0, "rejected_set_limits": 0,
+                         "reboots": 0}
+        self._power_up()
+
+    def _power_up(self) -> None:
+        """The state after power-up: IDLE, no fault, no handshake, boot watchdog config and
+        limits, bridge off, the wire's counters at zero."""
+        self.watchdog = self._boot_watchdog
+        self.limits = self._boot_limits
         self.state = DriverState.IDLE
         self.faults = FaultFlags.NONE
         self.handshake_ok = False
@@ -94,10 +117,6 @@ class Firmware:
         self.command_for_last_sync = False
         self.enabled_at = 0.0
         self.last_fresh_at = 0.0
-        self.outbox: list[Message] = []
-        self.transitions: list[Transition] = []
-        self.counters = {"fresh_commands": 0, "stale_commands": 0, "ignored_commands": 0, "watchdog_trips": 0,
-                         "sync": 0, "estops": 0, "rejected_set_watchdog": 0, "rejected_set_limits": 0}
 
     # -- outputs ------------------------------------------------------------------------
     def status(self) -> Status:
@@ -117,9 +136,34 @@ class Firmware:
         return VersionReport(PROTOCOL_VERSION[0], PROTOCOL_VERSION[1], major, minor, patch)
 
     def boot(self, now: float) -> None:
-        """Power-up announcements: VERSION_REPORT, WATCHDOG_CONFIG, LIMITS_CONFIG, STATUS."""
-        self.outbox += [self.version_report(), self.watchdog, self.limits, self.status()]
+        """Power-up announcements: VERSION_REPORT, ENCODER_REPORT, WATCHDOG_CONFIG, LIMITS_CONFIG, STATUS."""
+        self.outbox += self._boot_announcements()
         self.transitions.append(Transition(now, self.state, self.faults, "boot"))
+
+    def _boot_announcements(self) -> list[Message]:
+        return [self.version_report(), self.encoders, self.watchdog, self.limits, self.status()]
+
+    def reboot(self, now: float) -> None:
+        """The driver resets (brown-out, reset line, its own watchdog) and boots again.
+
+        Frames queued and not yet sent are lost; the state is as at power-up (IDLE, faults
+        cleared, handshake lost: ENABLE is ignored until a HELLO, boot watchdog config and
+        limits, motor coasting, counters at zero); both encoder accumulators restart at 0 at
+        the present pose, as an incremental encoder's counter does; a level fault whose
+        cause lasts (e-stop input, under-voltage, over-temperature, a bad bus) is seen
+        again at once (FAULT). Then the boot announcements, as at power-up."""
+        self.outbox.clear()
+        self._power_up()
+        self._zero_encoders()
+        self.counters["reboots"] += 1
+        still = FaultFlags.NONE
+        for flag in FaultFlags:
+            if flag and flag & _SEEN_AT_BOOT and self._cause_active(flag):
+                still |= flag
+        if still:
+            self.faults, self.state = still, DriverState.FAULT
+        self.outbox += self._boot_announcements()
+        self.transitions.append(Transition(now, self.state, self.faults, "reboot"))
 
     def next_deadline(self) -> float | None:
         """Rig time at which the watchdog (or the arm timeout) expires, if it is running."""
@@ -251,7 +295,7 @@ class Firmware:
             self.handshake_ok = True
         else:
             self.latch(FaultFlags.VERSION_MISMATCH, now, f"hello with protocol {msg.protocol_major}")
-        self.outbox.append(self.version_report())
+        self.outbox += [self.version_report(), self.encoders]  # ENCODER_REPORT follows every VERSION_REPORT
 
     def _on_set_watchdog(self, msg: SetWatchdog, now: float) -> None:
         if self.state is DriverState.IDLE:

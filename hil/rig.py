@@ -3,7 +3,7 @@
 :class:`Rig` knows nothing about buses or wall-clock time. Its clock is the
 internal step counter (``t = step / internal_hz``); :meth:`Rig.advance_to`
 integrates up to a step, stopping on the way exactly at every scheduled
-event (scenario disturbances, injected driver faults, the watchdog's expiry,
+event (scenario disturbances, injected driver faults and reboots, the watchdog's expiry,
 STATUS and POWER heartbeats); :meth:`Rig.handle` applies one host message at
 the present step; replies accumulate in :meth:`Rig.drain`. ``hil.server``
 puts it on a wire and paces it to wall-clock time; tests drive it directly.
@@ -27,6 +27,7 @@ from firmware_protocol import (
     Sync,
 )
 from firmware_protocol.driver_rules import BOOT_LIMITS_CONFIG, POWER_PERIOD_MS, STATUS_PERIOD_MS
+from firmware_protocol.handshake import encoder_report
 
 from . import stepper as st
 from .config import HilConfig
@@ -63,6 +64,7 @@ class Rig:
             zero_encoders=lambda: self.encoders.zero_here(self.stepper.x),
             firmware_version=config.driver.firmware_version,
             limits=boot_limits,
+            encoders=encoder_report(config.encoders.cart_counts_per_m, config.encoders.pend_counts_per_rev),
         )
         self.truth = TruthRecorder(self.plant.state_names, record_truth, config.output.record_steps,
                                    self.stepper.log_columns)
@@ -138,6 +140,8 @@ class Rig:
                 self._cause_until[flag] = max(self._cause_until.get(flag, 0.0), until)
                 self.firmware.latch(flag, self.t, f"injected {flag.name}")
             self.timeline.add(self._steps(event.at_s), fire, f"fault {event.fault}")
+        for at_s in self.config.faults.driver_reboot_at_s:
+            self.timeline.add(self._steps(at_s), lambda: self.firmware.reboot(self.t), "driver reboot")
 
     def _cause_active(self, flag: FaultFlags) -> bool:
         return self.t < self._cause_until.get(flag, -1.0)

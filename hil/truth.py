@@ -14,7 +14,8 @@ it holds and rig time ``t`` is seconds since the rig became ready:
 * per host COMMAND: ``cmd_t``, ``cmd_cycle``, ``cmd_force`` (as sent),
   ``cmd_fresh`` (1 if applied);
 * per state/fault change: ``transition_t``, ``transition_state``,
-  ``transition_faults``, ``transition_reason``;
+  ``transition_faults``, ``transition_reason`` (``boot``, ``reboot``: the driver
+  rebooted there, its accumulated counts restarting at 0);
 * with ``record_steps``, per internal step: ``step_t``, ``step_x`` (state
   after the step), ``step_motor_force`` and ``step_mode`` (0 coast, 1 drive,
   2 brake) used during the step;

@@ -28,10 +28,15 @@ import tomli_w
 from firmware_protocol import (
     ControlRequest,
     DriverState,
+    EncoderReport,
     FaultFlags,
+    LimitsConfig,
+    Power,
     Sensor,
     Status,
     Sync,
+    VersionReport,
+    WatchdogConfig,
     wire_cycle,
 )
 from firmware_protocol.netns import private_netns_available
@@ -354,3 +359,46 @@ def test_sigterm_stops_cleanly_and_writes_the_ground_truth(tmp_path, rigs):
     assert list(truth["sync_cycle"]) == list(range(20))
     assert list(truth["state_names"]) == ["x", "theta", "x_dot", "theta_dot"]
     assert not (tmp_path / "rig-ready.json").exists()  # the ready file goes when the rig stops serving
+
+
+@pytest.mark.parametrize("transport", ["serial", "udp_multicast"])
+def test_a_driver_reboot_reaches_the_host_with_its_announcements(tmp_path, rigs, transport):
+    """On a real wire: the announcements arrive unasked, the counts restart, ENABLE waits for a HELLO."""
+    reboot_s = 3.0  # rig time from "ready": the probe has connected and enabled well before
+    rig = run(tmp_path, rigs, transport, {"rig": {"initial": {"x": 0.05, "theta": 0.0}, "hold": "until_driven"},
+                                          "encoders": {"cart_counts_per_m": 32594.9, "pend_counts_per_rev": 4096},
+                                          "faults": {"driver_reboot_at_s": [reboot_s]}})
+    with Probe(rig.info) as probe:
+        probe.enable()  # HELLO -> VERSION_REPORT, ENCODER_REPORT (taken on the way to ENABLE's STATUS)
+        assert [m for m in probe.seen if isinstance(m, EncoderReport)] == [EncoderReport(32594.9, 4096)]
+        probe.seen.clear()
+        sensors: list[Sensor] = []
+
+        def one_cycle() -> None:
+            sensor = probe.cycle(len(sensors), 0.0, REPLY_TIMEOUT_S)[0]
+            assert sensor is not None
+            sensors.append(sensor)
+            time.sleep(0.001)
+
+        deadline = time.monotonic() + 30.0  # bounds a hang only: the rig's clock says when it rebooted
+        while not any(isinstance(m, VersionReport) for m in probe.seen):
+            assert time.monotonic() < deadline, "no VERSION_REPORT from the reboot"
+            one_cycle()
+        for _ in range(5):  # SENSORs latched after the reboot
+            one_cycle()
+        announced = [type(m) for m in probe.seen if not isinstance(m, (Sensor, Power))]
+        start = announced.index(VersionReport)
+        assert announced[start:start + 5] == [VersionReport, EncoderReport, WatchdogConfig, LimitsConfig, Status]
+        states = [s.state for s in sensors]
+        rebooted = states.index(DriverState.IDLE)
+        assert set(states[:rebooted]) == {DriverState.ENABLED} and set(states[rebooted:]) == {DriverState.IDLE}
+        assert {(s.cart_counts, s.pend_counts) for s in sensors[:rebooted]} == {(round(0.05 * 32594.9), 0)}  # held
+        assert {(s.cart_counts, s.pend_counts) for s in sensors[rebooted:]} == {(0, 0)}  # restarted where it was
+        refused = probe.control(ControlRequest.ENABLE)
+        assert refused.state is DriverState.IDLE and not refused.handshake_ok
+        probe.enable()  # HELLO again, then ENABLE works
+    truth, summary = rig.stop()
+    index = list(truth["transition_reason"]).index("reboot")
+    assert truth["transition_t"][index] == pytest.approx(reboot_s, abs=1e-4)
+    assert truth["cmd_t"][truth["cmd_fresh"]][0] < reboot_s  # enabled and commanding before it
+    assert summary["rig"]["firmware"]["reboots"] == 1

@@ -16,6 +16,7 @@ from firmware_protocol import (
     Control,
     ControlRequest,
     DriverState,
+    EncoderReport,
     EStop,
     FaultFlags,
     Hello,
@@ -80,11 +81,12 @@ def cycle(rig: Rig, k: int, force: float | None = None, ms: int = 1) -> Sensor:
 
 # -- boot, handshake, enable ---------------------------------------------------------------
 
-def test_boot_announces_version_watchdog_limits_and_status():
+def test_boot_announces_version_encoders_watchdog_limits_and_status():
     rig = Rig(config_from_mapping({}))
     rig.boot()
-    version, watchdog, limits, status = rig.drain()
+    version, encoders, watchdog, limits, status = rig.drain()
     assert isinstance(version, VersionReport) and (version.protocol_major, version.protocol_minor) == PROTOCOL_VERSION
+    assert encoders == EncoderReport(51200.0, 2048)  # the config's defaults
     assert watchdog == WatchdogConfig(20_000, WatchdogAction.BRAKE)  # the HIL issue's 20 ms default
     assert limits == LimitsConfig(16.5, -32768, 32767)
     assert status.state is DriverState.IDLE and not status.handshake_ok and status.faults == FaultFlags.NONE
