@@ -132,6 +132,16 @@ def place_process(cpus: frozenset[int] | None, fifo: int | None) -> list[str]:
     return warnings
 
 
+def leave_realtime() -> None:
+    """Back to SCHED_OTHER once serving is over: the ground truth's file is written in tens of
+    milliseconds, which at SCHED_FIFO would hold the CPU against another rig at the same
+    priority there (docs/several-rigs.md)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass  # it only ever lowers: nothing can refuse it but a vanished thread
+
+
 def _apply_overrides(config: HilConfig, args: argparse.Namespace) -> HilConfig:
     output, faults, transport = config.output, config.faults, config.transport
     if args.truth is not None:
@@ -250,6 +260,8 @@ def serve(config: HilConfig, args: argparse.Namespace) -> int:
         endpoint.close()
         if args.ready_file:
             Path(args.ready_file).unlink(missing_ok=True)  # not serving any more
+        if args.fifo:
+            leave_realtime()  # writing the results takes tens of ms: never at FIFO, beside another rig
     summary = {"connect": info, "run": stats.as_dict(rig.t), "rig": rig.summary(),
                "wire": dataclasses.asdict(endpoint.stats)}
     if config.output.truth:

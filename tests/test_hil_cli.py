@@ -108,3 +108,21 @@ def test_the_rig_serves_on_its_cpus_under_sched_fifo(tmp_path):
         rig.send_signal(signal.SIGTERM)
         _, err = rig.communicate(timeout=60)
     assert rig.returncode == 0 and "warning" not in err, err
+
+
+def test_the_rig_leaves_sched_fifo_before_it_writes_its_results():
+    """Writing the ground truth takes tens of ms: at FIFO it would hold a CPU another rig shares."""
+    import os
+
+    from hil.cli import leave_realtime
+
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(3))
+    except PermissionError:
+        pytest.skip("SCHED_FIFO is not permitted here")
+    try:
+        leave_realtime()
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    finally:
+        os.sched_setscheduler(0, *before)
