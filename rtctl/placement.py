@@ -1,19 +1,18 @@
 """Where the loop and the simulated rig run on this machine, and what the loop may ask for.
 
-Measured on the 2-CPU machines this project runs on (../shared/MEASURED.md): with the
-loop pinned to CPU 1 under SCHED_FIFO with a spinning wait and the HIL rig left to the
-scheduler, the rig landed on the loop's CPU and its SYNC -> SENSOR p99 was 951 us;
-with the rig under SCHED_FIFO 70 on the other CPU the faults of a fault-free run went
-away. So: the loop on a CPU of its own, the rig on the others, both real-time when the
-OS grants it, and the loop's settings chosen for what was granted.
+One CPU per rig: the loop on a CPU no other real-time loop holds, at SCHED_FIFO 80 with
+the spinning wait, and its HIL rig (when one is simulated) on the same CPU at SCHED_FIFO
+70, below it. Left to the scheduler at SCHED_OTHER the rig was starved by the spinning
+loop on that CPU (../shared/MEASURED.md); under it at FIFO 70 it runs whenever the loop
+waits, as well as on a CPU of its own, and a second rig's pair on another CPU then shares
+nothing with this one: a neighbour's start-up or shutdown, which runs at its loop's
+priority, can only delay what is on its own CPU (docs/several-rigs.md has the figures).
+Without real-time rights the rig goes on the other CPUs, as the scheduler shares them.
 
-A second loop (another rig's daemon, a test beside one) at the same priority on the same
-CPU stalls ours for tens of milliseconds: :func:`realtime_tasks` reads every real-time
-task on the machine, and :func:`machine_plan` puts the loop where none of them can hold
-it (docs/several-rigs.md has the figures).
-
-``rtctl demo`` applies :func:`machine_plan`; docs/rig-bring-up.md gives the same
-placement for starting the two by hand (``taskset``/``chrt``).
+:func:`realtime_tasks` reads every real-time task on the machine, and
+:func:`machine_plan` puts the loop where none of them can hold it. ``rtctl demo``
+applies the plan; docs/rig-bring-up.md and docs/several-rigs.md give the same placement
+for starting rigs by hand (``rtctl hil --cpu --fifo``).
 """
 
 from __future__ import annotations
@@ -218,7 +217,7 @@ def machine_plan(loop_cpu: int | None = None, tasks: Sequence[RealtimeTask] | No
                  loop_priority: int = LOOP_PRIORITY) -> MachinePlan:
     """The placement for this machine: the loop on a CPU no other process's real-time task
     can hold at ``loop_priority`` (the last such CPU, one with no real-time task at all
-    first), the rig on the rest, below the loop.
+    first) and the HIL rig beside it, below it (on the other CPUs without real-time rights).
 
     ``loop_cpu`` chooses the loop's CPU instead (``rtctl demo --cpu``; ValueError if this
     process may not use it). ``tasks``: a reading of :func:`realtime_tasks` (taken now if
@@ -255,7 +254,8 @@ def machine_plan(loop_cpu: int | None = None, tasks: Sequence[RealtimeTask] | No
                        + "): beside one the loop can be stalled past the driver's watchdog "
                          "(docs/several-rigs.md); stop one, or run this rig from another PC")
     if len(cpus) >= 2:
-        loop_cpus, rig_cpus = (chosen,), tuple(cpu for cpu in cpus if cpu != chosen)
+        loop_cpus = (chosen,)
+        rig_cpus = loop_cpus if realtime else tuple(cpu for cpu in cpus if cpu != chosen)
     else:
         loop_cpus = rig_cpus = cpus
         notes.append("one CPU: loop and rig share it (the loop sleeps rather than spins)")

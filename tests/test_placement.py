@@ -144,6 +144,12 @@ def task(pid: int, cpus: set[int], priority: int = 80, comm: str = "python3") ->
 two_cpus = pytest.mark.skipif(len(CPUS) < 2, reason="placement needs a second CPU to show")
 
 
+def beside(plan) -> tuple[int, ...]:
+    """Where the plan's HIL rig goes: on the loop's CPU under it when real-time (one CPU per
+    rig), else on the others, which the scheduler shares."""
+    return plan.loop_cpus if plan.realtime else tuple(cpu for cpu in plan.cpus if cpu not in plan.loop_cpus)
+
+
 @two_cpus
 def test_the_plan_avoids_a_cpu_a_real_fifo_child_holds():
     with fifo_child(CPUS[-1], PRIO) as child:
@@ -152,7 +158,7 @@ def test_the_plan_avoids_a_cpu_a_real_fifo_child_holds():
     if all(realtime_holders(cpu, PRIO, tasks) for cpu in CPUS):
         assert plan.refused  # other work holds the rest: nothing is free, and the plan says so
         return
-    assert CPUS[-1] not in plan.loop_cpus and CPUS[-1] in plan.rig_cpus
+    assert CPUS[-1] not in plan.loop_cpus and plan.rig_cpus == beside(plan)
     assert f"pid {child.pid} (sleep, FIFO {PRIO})" in plan.describe() and plan.refused is None
     assert plan.loop_sections()["realtime"].get("sched_fifo_priority", PRIO) == PRIO
 
@@ -160,21 +166,25 @@ def test_the_plan_avoids_a_cpu_a_real_fifo_child_holds():
 @two_cpus
 def test_on_a_quiet_machine_the_loop_takes_the_last_cpu():
     plan = machine_plan(tasks=[])
-    assert plan.loop_cpus == (CPUS[-1],) and plan.rig_cpus == tuple(CPUS[:-1])
+    assert plan.loop_cpus == (CPUS[-1],) and plan.rig_cpus == beside(plan)
     assert plan.refused is None
 
 
 @two_cpus
-def test_a_cpu_without_any_real_time_task_comes_before_one_with_a_rig_below():
-    """Node 1 beside node 0 (loop on the last CPU at 80, rig on the first at 70), on more CPUs
-    than two: the loop goes where no rig is preempted by it."""
+def test_node_1_beside_node_0_takes_the_other_cpu_for_its_loop_and_rig():
+    tasks = [task(100, {CPUS[-1]}, 80), task(101, {CPUS[-1]}, 70)]  # node 0: loop and rig on the last CPU
+    plan = machine_plan(tasks=tasks)
+    assert plan.loop_cpus == (CPUS[-2],) and plan.rig_cpus == beside(plan) and plan.refused is None
+    assert "CPU %d is held by pid 100 (python3, FIFO 80)" % CPUS[-1] in plan.describe()
+
+
+@two_cpus
+def test_a_cpu_without_any_real_time_task_comes_before_one_with_a_task_below():
+    """A rig below the loop's priority does not hold a CPU, but the loop would preempt it:
+    a CPU without any real-time task comes first, and the one with it still before none."""
     tasks = [task(100, {CPUS[-1]}, 80), task(101, {CPUS[0]}, 70)]
     plan = machine_plan(tasks=tasks)
-    if len(CPUS) == 2:
-        assert plan.loop_cpus == (CPUS[0],) and plan.rig_cpus == (CPUS[1],)  # the rig below is preempted
-    else:
-        assert plan.loop_cpus == (CPUS[-2],)
-    assert "pid 100 (python3, FIFO 80)" in plan.describe()
+    assert plan.loop_cpus == ((CPUS[0],) if len(CPUS) == 2 else (CPUS[-2],)) and plan.refused is None
 
 
 @two_cpus
@@ -194,7 +204,7 @@ def test_a_task_allowed_everywhere_holds_every_cpu():
 @two_cpus
 def test_the_loop_cpu_asked_for_is_taken_and_a_holder_there_is_named():
     plan = machine_plan(loop_cpu=CPUS[0], tasks=[task(400, {CPUS[0]})])
-    assert plan.loop_cpus == (CPUS[0],) and CPUS[0] not in plan.rig_cpus
+    assert plan.loop_cpus == (CPUS[0],) and plan.rig_cpus == beside(plan)
     assert "as asked" in plan.describe() and "pid 400" in plan.describe() and "CpuTaken" in plan.describe()
     with pytest.raises(ValueError):
         machine_plan(loop_cpu=max(CPUS) + 1, tasks=[])
