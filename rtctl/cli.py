@@ -100,6 +100,13 @@ def _positive_float(text: str) -> float:
     return value
 
 
+def _cpu(text: str) -> int:
+    """A CPU number (``--cpu``): a whole number from 0."""
+    if not text.strip().isdigit():
+        raise argparse.ArgumentTypeError(f"a CPU is a number from 0, not {text!r}")
+    return int(text)
+
+
 def _limits(text: str) -> tuple[float, ...]:
     try:
         values = tuple(float(v) for v in text.split(","))
@@ -346,6 +353,27 @@ def _estimator_counts(c: dict) -> str:
     return f"estimator pushes {c.get('estimator_pushes', 0)}, outliers held off {c.get('estimator_outliers', 0)}"
 
 
+def _stall_lines(reply: dict) -> list[str]:
+    """The daemon's ``stall`` (its longest loop stall and SENSOR gap, and a sentence when one
+    outlasted the driver's watchdog), as the status and the run summary show it; none if absent."""
+    stall = reply.get("stall")
+    if not isinstance(stall, dict):
+        return []
+
+    def ms(key: str) -> str:
+        value = stall.get(key)
+        return "-" if value is None else f"{value:.1f} ms"
+
+    def cycle(key: str) -> str:
+        return "" if stall.get(key) is None else f" at cycle {stall[key]}"
+
+    lines = [f"stall        longest loop stall {ms('loop_ms')}{cycle('loop_cycle')}, SENSOR gap "
+             f"{ms('sensor_gap_ms')}{cycle('sensor_gap_cycle')}; driver watchdog {ms('watchdog_ms')}"]
+    if stall.get("text"):
+        lines.append(f"stall        {stall['text']}")
+    return lines
+
+
 def _format_run(summary: dict) -> str:
     c = summary["counters"]
     lines = [f"stopped in {summary['mode']}" + (f": {summary['fault']['reason']} (cycle {summary['fault']['cycle']})"
@@ -364,6 +392,7 @@ def _format_run(summary: dict) -> str:
     if "lateness_us" in perf:
         la = perf["lateness_us"]
         lines.append(f"wake-up lateness p50 {la['p50']:.1f} us, p99 {la['p99']:.1f} us, max {la['max']:.0f} us")
+    lines += _stall_lines(summary)
     if summary.get("run_dir"):
         lines.append(f"telemetry    {summary['run_dir']}")
     for problem in summary.get("problems", []):
@@ -392,6 +421,7 @@ def _format_status(reply: dict) -> str:
     lines.append(f"counters     cycles {c['cycles']}, SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, "
                  f"stale {c['sensors_stale']}, CRC errors {c['crc_errors']}, malformed {c['malformed_frames']}, "
                  f"overruns {c['overruns']}, " + _estimator_counts(c))
+    lines += _stall_lines(reply)
     if reply.get("telemetry"):
         lines.append(f"telemetry    {reply['telemetry']}")
     for event in reply.get("events", [])[-5:]:
@@ -443,6 +473,9 @@ def _cmd_ctl(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from .demo import format_table, run_demo
 
+    if args.cpu is not None and args.cpu not in os.sched_getaffinity(0):
+        raise CliError(f"--cpu {args.cpu}: not a CPU this process may use "
+                       f"({', '.join(map(str, sorted(os.sched_getaffinity(0))))})")
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise CliError(f"--out {out}: a file is in the way; give a directory")
@@ -453,7 +486,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.transport == "udp_multicast" and os.geteuid() != 0:
         raise CliError("--transport udp_multicast needs a private network namespace, which needs root; "
                        "use --transport serial (a pty)")
-    results, report = run_demo(args.plant, args.controller, args.transport, args.rate, out)
+    results, report = run_demo(args.plant, args.controller, args.transport, args.rate, out, loop_cpu=args.cpu)
     if args.json:
         print(json.dumps(report, indent=1, default=str))
     else:
@@ -718,6 +751,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="a pty, or python-can udp_multicast in a private network namespace (root)")
     demo.add_argument("--rate", type=_positive_float, default=1000.0, help="control rate [Hz]")
     demo.add_argument("--out", default="demo-out", help="directory for telemetry, figures and the report")
+    demo.add_argument("--cpu", type=_cpu, metavar="N",
+                      help="the loop's CPU, where its HIL rig runs too, below it; default: one no other "
+                           "real-time loop holds (rtctl/placement.py, docs/several-rigs.md)")
     demo.add_argument("--json", action="store_true", help="print the report as JSON")
     demo.set_defaults(func=_cmd_demo)
 

@@ -102,6 +102,7 @@ class RunResult:
     run_dir: str = ""
     figure: str = ""
     fault: str | None = None
+    stall: str | None = None  # the daemon's sentence on a stall longer than the driver's watchdog
     extra: dict[str, Any] = field(default_factory=dict)
 
     def row(self) -> dict[str, Any]:
@@ -152,8 +153,7 @@ def run_one(exp: Experiment, controller: str, workdir: Path, plan: MachinePlan, 
     workdir.mkdir(parents=True, exist_ok=True)
     netns = transport == "udp_multicast"
     total = exp.duration_s + 30.0
-    rig = RigProcess(workdir, _rig_doc(exp, transport), duration_s=total + 60, netns=netns,
-                     preexec=plan.rig_preexec())
+    rig = RigProcess(workdir, _rig_doc(exp, transport), duration_s=total + 60, netns=netns, args=plan.rig_args())
     daemon = None
     try:
         info = rig.wait_ready()
@@ -178,7 +178,8 @@ def run_one(exp: Experiment, controller: str, workdir: Path, plan: MachinePlan, 
             if time.monotonic() >= next_report:
                 status = send_command(sock, "status")
                 _say(f"{controller}: {time.monotonic() - t_start:4.0f} s  {status.get('mode')}"
-                     + (f" ({status['fault']['reason']})" if status.get("fault") else ""))
+                     + (f" ({status['fault']['reason']})" if status.get("fault") else "")
+                     + (f"; {stall_text(status)}" if stall_text(status) else ""))
                 if status.get("mode") == "FAULT":
                     break
                 next_report += 5.0
@@ -229,6 +230,7 @@ def _judge(exp: Experiment, result: RunResult, summary: dict[str, Any], rig: Rig
     result.run_dir = summary.get("run_dir") or ""
     fault = summary.get("fault")
     result.fault = None if fault is None else fault["reason"]
+    result.stall = stall_text(summary)
     try:
         log = load(summary["files"]["npz"])
         truth, _ = rig.truth()
@@ -240,7 +242,7 @@ def _judge(exp: Experiment, result: RunResult, summary: dict[str, Any], rig: Rig
     result.sensor_latency_p99_us = float(np.percentile(lat, 99)) if len(lat) else math.nan
     t_log, t, caught = _since_catch(log, truth, rate_hz)
     if not caught:
-        result.verdict = "never caught" + (f": {result.fault}" if result.fault else "")
+        result.verdict = "never caught" + (f": {result.fault}" if result.fault else "") + _stall_hint(result)
         return
     first = int(np.flatnonzero(running)[0])
     catching = np.flatnonzero(log["mode"] == 2)
@@ -263,9 +265,10 @@ def _judge(exp: Experiment, result: RunResult, summary: dict[str, Any], rig: Rig
     if result.balanced:
         result.verdict = "balanced to the end"
     elif result.fault:
-        result.verdict = f"FAULT: {result.fault}" + _timing_hint(result)
+        result.verdict = f"FAULT: {result.fault}" + _stall_hint(result) + _timing_hint(result)
     else:
-        result.verdict = f"stopped after {ran_s:.1f} s of {exp.duration_s:g} s" + _timing_hint(result)
+        result.verdict = f"stopped after {ran_s:.1f} s of {exp.duration_s:g} s" + _stall_hint(result) \
+            + _timing_hint(result)
 
 
 # "Settled" in the demo's figures: the report's convergence tolerance on positions and angles.
@@ -335,6 +338,17 @@ def run_figures(exp: Experiment, t: np.ndarray, log: dict[str, np.ndarray]) -> d
         "tracking_rms_m": max(rms_errors) if rms_errors else math.nan,
         "tracking_error_m": max(largest_errors) if largest_errors else math.nan,
     }
+
+
+def stall_text(reply: dict[str, Any]) -> str | None:
+    """The daemon's one sentence on a stall that outlasted the driver's watchdog (the
+    ``stall`` key of its status and summary), if it gave one."""
+    stall = reply.get("stall")
+    return (stall.get("text") or None) if isinstance(stall, dict) else None
+
+
+def _stall_hint(result: RunResult) -> str:
+    return f" ({result.stall})" if result.stall else ""
 
 
 def _timing_hint(result: RunResult) -> str:
@@ -453,8 +467,12 @@ def format_table(results: list[RunResult]) -> str:
 
 
 def run_demo(plant: str = "cartpole", controller: str = "both", transport: str = "serial", rate_hz: float = 1000.0,
-             out: str | Path = "demo", pause_s: float = 1.0) -> tuple[list[RunResult], dict[str, Any]]:
-    """The whole demo: every controller's run, its figures, the table; (results, report)."""
+             out: str | Path = "demo", pause_s: float = 1.0,
+             loop_cpu: int | None = None) -> tuple[list[RunResult], dict[str, Any]]:
+    """The whole demo: every controller's run, its figures, the table; (results, report).
+    ``loop_cpu``: the loop's CPU instead of the plan's choice (the HIL rig's with it).
+    A plan refused (every CPU held by another real-time loop) runs nothing: each result
+    says why."""
     import json
 
     from .runtime.telemetry import load
@@ -463,10 +481,16 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
     controllers = list(CONTROLLERS) if controller == "both" else [controller]
     out = Path(out).resolve()  # the processes' configs name absolute paths
     out.mkdir(parents=True, exist_ok=True)
-    plan = machine_plan()
+    plan = machine_plan(loop_cpu=loop_cpu)
     _say(f"{plant}: {exp.book}")
     _say(f"placement: {plan.describe()}")
     t0 = time.monotonic()
+    if plan.refused:
+        results = [RunResult(name, verdict=f"did not run: {plan.refused}") for name in controllers]
+        report = {"plant": plant, "experiment": exp.book, "placement": plan.describe(), "transport": transport,
+                  "rate_hz": rate_hz, "wall_s": 0.0, "compile_s": 0.0, "runs": [r.row() for r in results]}
+        (out / f"{plant}-demo.json").write_text(json.dumps(report, indent=1, default=str))
+        return results, report
     compiled = warm_caches(exp, controllers, plan, rate_hz)
     if compiled > 2.0:
         _say(f"compiled the controllers in {compiled:.1f} s (first run only: cached for the next)")

@@ -115,3 +115,62 @@ def test_ctl_status_into_a_closed_pipe_prints_no_traceback(tmp_path):
     assert proc.wait(timeout=30) == 0
     assert "Traceback" not in err and "BrokenPipe" not in err
     server.close()
+
+
+def _status_reply(**extra) -> dict:
+    return {"ok": True, "mode": "FAULT", "cycle": 5000, "plant": "cartpole", "controller": "backstepping",
+            "driver": {"state": "FAULT", "state_age_s": 0.1, "faults": ["WATCHDOG"]},
+            "fault": {"reason": "SENSOR missing for 50 cycles in a row", "cycle": 4321}, "reference_m": 0.0,
+            "counters": {k: 0 for k in ("cycles", "sensors_missing", "sensors_late", "sensors_stale", "crc_errors",
+                                        "malformed_frames", "overruns")}, **extra}
+
+
+STALL = {"loop_ms": 190.25, "loop_cycle": 4300, "sensor_gap_ms": 191.0, "sensor_gap_cycle": 4321, "watchdog_ms": 60.0,
+         "text": "the loop stalled 190 ms, more than the 60 ms watchdog: another real-time task ran on CPU 1, "
+                 "pid 4242 (python3, FIFO 80)"}
+
+
+def test_ctl_status_names_a_stall_and_its_cause():
+    from rtctl.cli import _format_status
+
+    lines = _format_status(_status_reply(stall=STALL)).splitlines()
+    assert "stall        longest loop stall 190.2 ms at cycle 4300, SENSOR gap 191.0 ms at cycle 4321; " \
+           "driver watchdog 60.0 ms" in lines
+    assert f"stall        {STALL['text']}" in lines
+
+
+def test_ctl_status_without_a_stall_sentence_or_key():
+    from rtctl.cli import _format_status
+
+    quiet = _format_status(_status_reply(stall={**STALL, "loop_ms": 1.2, "text": None})).splitlines()
+    assert [line for line in quiet if line.startswith("stall")] == [
+        "stall        longest loop stall 1.2 ms at cycle 4300, SENSOR gap 191.0 ms at cycle 4321; driver watchdog 60.0 ms"]
+    assert not [line for line in _format_status(_status_reply()).splitlines() if line.startswith("stall")]
+    assert not [line for line in _format_status(_status_reply(stall=None)).splitlines() if line.startswith("stall")]
+
+
+def test_the_run_summary_shows_the_stall_too():
+    from rtctl.cli import _format_run
+
+    text = _format_run({"mode": "FAULT", "fault": {"reason": "driver watchdog", "cycle": 9}, "counters": {},
+                        "stall": STALL})
+    assert STALL["text"] in text and "longest loop stall 190.2 ms" in text
+
+
+def test_demo_cpu_is_the_loops_cpu_and_a_cpu_not_ours_is_refused_before_any_work(tmp_path, capsys):
+    from rtctl.cli import build_parser, main
+
+    assert build_parser().parse_args(["demo", "--cpu", "1"]).cpu == 1
+    assert build_parser().parse_args(["demo"]).cpu is None
+    for bad in ("x", "-1", "1.5"):
+        with pytest.raises(SystemExit) as exited:
+            build_parser().parse_args(["demo", "--cpu", bad])
+        assert exited.value.code == 2
+    capsys.readouterr()
+    out = tmp_path / "demo-out"
+    not_ours = max(os.sched_getaffinity(0)) + 1
+    assert main(["demo", "--cpu", str(not_ours), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"rtctl: error: --cpu {not_ours}: not a CPU this process may use " \
+                  f"({', '.join(map(str, sorted(os.sched_getaffinity(0))))})\n"
+    assert not out.exists()  # refused before any work
