@@ -1,0 +1,58 @@
+"""Two rigs on one PC and one bus (issue 33): nodes 0 and 1, two HIL rigs and two daemons on
+one python-can udp_multicast bus in one private network namespace, both balancing on the
+wall clock (``realtime``; run under ``flock /tmp/rtctl-wallclock.lock``).
+
+Judged from each rig's ground truth (its pendulum never left the angle window) and each
+daemon's summary (no fault, RUNNING the whole run); no latency is asserted. The VM stalls
+for ~100 ms now and then (../shared/MEASURED.md), which a 60 ms driver watchdog rightly
+stops: a failed attempt is printed and the run tried again, up to three times.
+"""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+
+from tests.two_rigs import SECONDS, format_results, run_shipped_examples, run_two_rigs
+
+pytestmark = pytest.mark.realtime
+
+
+def _need_root_and_two_cpus() -> None:
+    if os.geteuid() != 0:
+        pytest.skip("udp_multicast needs a private network namespace, which needs root")
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("two rigs need two CPUs: each loop its own")
+
+
+def _until_both_balance(run, tmp_path, attempts: int = 3) -> list[dict]:
+    failures = []
+    for attempt in range(attempts):
+        results = run(tmp_path / f"attempt{attempt}")
+        print(format_results(results))
+        if all(r["balanced"] for r in results):
+            return results
+        failures.append(f"attempt {attempt + 1}: " + "; ".join(f"node {r['node']}: {r['verdict']}" for r in results))
+    raise AssertionError("no attempt balanced both rigs:\n" + "\n".join(failures))
+
+
+def test_two_planned_rigs_balance_side_by_side_while_the_second_comes_and_goes(tmp_path):
+    """Node 0 placed by the plan and balancing; 10 s later node 1 comes up, planned with node
+    0's loop in sight (its loop on the other CPU), balances 60 s beside it and stops; node 0
+    balances on through node 1's start-up, arm, start and shutdown."""
+    _need_root_and_two_cpus()
+    results = _until_both_balance(lambda where: run_two_rigs(where, 60.0, SECONDS["plan"], stagger_s=10.0),
+                                  tmp_path)
+    node0, node1 = results
+    assert node0["ran_s"] >= 79.0 and node1["ran_s"] >= 59.0
+    cpus0, cpus1 = (r["placement"].split("loop on ")[1].split("]")[0] for r in results)
+    assert cpus0 != cpus1  # each loop on a CPU of its own
+
+
+def test_the_shipped_node_examples_balance_side_by_side(tmp_path):
+    """rtctl/examples/rig-cartpole{,-node1}.toml with hil/examples/cartpole-udp{,-node1}.toml,
+    started as their headers say, 60 s (node 0's impulse at 47 s included)."""
+    _need_root_and_two_cpus()
+    results = _until_both_balance(lambda where: run_shipped_examples(where, 60.0), tmp_path)
+    assert all(r["ran_s"] >= 59.0 for r in results)
