@@ -524,6 +524,7 @@ def _cmd_hil(args: argparse.Namespace) -> int:
 # -- profile ------------------------------------------------------------------------------
 def _cmd_profile(args: argparse.Namespace) -> int:
     from .profile import format_profile, plot_histograms, profile, write_hgrm
+    from .runtime.realtime import CpuTaken
 
     # Without --config: the shipped cart-pole rig configuration (its plant, controller,
     # RT settings and wait), which is what a lab starts its own from.
@@ -540,6 +541,9 @@ def _cmd_profile(args: argparse.Namespace) -> int:
                          transport=args.transport, target=args.target, progress=progress)
     except PermissionError as exc:
         raise CliError(f"--transport udp_multicast: {exc}") from None
+    except CpuTaken as exc:  # another real-time loop holds the config's CPU: a measurement beside it is of it
+        print(f"rtctl: refused: {exc}", file=sys.stderr)
+        return EXIT_REFUSED
     except RuntimeError as exc:  # the peer process did not come up
         raise CliError(f"--target {args.target}: {exc}") from None
     finally:

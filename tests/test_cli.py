@@ -174,3 +174,31 @@ def test_demo_cpu_is_the_loops_cpu_and_a_cpu_not_ours_is_refused_before_any_work
     assert err == f"rtctl: error: --cpu {not_ours}: not a CPU this process may use " \
                   f"({', '.join(map(str, sorted(os.sched_getaffinity(0))))})\n"
     assert not out.exists()  # refused before any work
+
+
+def test_profile_on_a_cpu_another_real_time_task_holds_is_refused_with_its_pid(tmp_path):
+    """rtctl profile applies the config's real-time settings: a CPU held at that priority by
+    another process is refused (exit 1, the holder named), not measured beside it. FIFO 10:
+    below any loop or rig that may be running beside the test."""
+    if len(os.sched_getaffinity(0)) < 2 or subprocess.run(["chrt", "-f", "1", "true"]).returncode != 0:
+        pytest.skip("needs SCHED_FIFO rights and two CPUs")
+    cpu = max(os.sched_getaffinity(0))
+    config = tmp_path / "rig.toml"
+    config.write_text(f'[rig]\nplant = "cartpole"\n[realtime]\nsched_fifo_priority = 10\ncpu_affinity = [{cpu}]\n')
+
+    def place() -> None:
+        os.sched_setaffinity(0, {cpu})
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+
+    holder = subprocess.Popen(["sleep", "60"], preexec_fn=place)
+    try:
+        run = subprocess.run([sys.executable, "-m", "rtctl.cli", "profile", "--config", str(config), "--duration", "1"],
+                             capture_output=True, text=True, timeout=120)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert run.returncode == 1, run.stderr
+    last = run.stderr.strip().splitlines()[-1]
+    assert last.startswith(f"rtctl: refused: CPU {cpu} is taken: pid ") and "Traceback" not in run.stderr
+    if f"pid {holder.pid} " in last:  # another process may hold it first: then that one is named
+        assert f"stop pid {holder.pid}" in last
