@@ -207,6 +207,78 @@ def test_usr1_and_usr2_leave_a_balancing_daemon_balancing(tmp_path):
     assert rc == 0 and json.loads(stdout)["stopped_by"] == "SIGTERM", stderr[-2000:]
 
 
+SPIN_THEN_SLEEP = "import time\nend = time.monotonic() + 0.3\nwhile time.monotonic() < end: pass\ntime.sleep(30)"
+
+
+def _on_cpu_at_fifo(cpu: int, priority: int):
+    def place() -> None:
+        os.sched_setaffinity(0, {cpu})
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    return place
+
+
+@retried()
+def test_a_real_time_task_that_stalls_the_loop_is_named_in_the_verdict(tmp_path):
+    """Another process's SCHED_FIFO loop at the loop's priority spins 300 ms on the loop's
+    CPU (a second rig's daemon placed alike): the driver's 60 ms watchdog stops the motor,
+    and the daemon says why, naming the pid, instead of only "driver fault: WATCHDOG"."""
+    plan = machine_plan()
+    if not plan.realtime:
+        pytest.skip("needs SCHED_FIFO rights (a loop at FIFO 80 that another task can stall)")
+    cpu = plan.loop_cpus[-1]
+    rig = start_rig(tmp_path, rig_doc(initial={"theta": 0.02}), 120)
+    spinner = None
+    try:
+        info = rig.wait_ready()
+        daemon, _, sock = start_daemon(tmp_path, info, daemon_sections(), "--autostart", "--json")
+        wait_for(lambda: (s := status(sock))["mode"] == "RUNNING" and s["cycle"] > 1000, 30.0, "balancing")
+        spinner = subprocess.Popen([sys.executable, "-c", SPIN_THEN_SLEEP], preexec_fn=_on_cpu_at_fifo(cpu, 80))
+        tripped = wait_for(lambda: (s := status(sock))["mode"] == "FAULT" and s, 30.0, "the trip")
+        daemon.signal(signal.SIGTERM)
+        rc, stdout, stderr = daemon.wait()
+    finally:
+        if spinner is not None:
+            spinner.kill()
+            spinner.wait()
+        rig.stop()
+    stall = tripped["stall"]
+    assert stall["loop_ms"] > 60.0, stall
+    assert f"another real-time task ran on CPU {cpu}, pid {spinner.pid}" in stall["text"], stall
+    summary = json.loads(stdout)
+    assert summary["stall"]["text"] == stall["text"]  # the verdict of the moment, not of the exit
+    print(f"verdict: {tripped['fault']['reason']}; {stall['text']}")
+
+
+@retried()
+def test_after_a_driver_reboot_reset_and_arm_recover_without_restarting_the_daemon(tmp_path):
+    """The lab's CAN rig restarted on the bus: `ctl reset` then `ctl arm` answered "ok: ARMED"
+    while the driver stayed IDLE, and `start` tripped "driver left ENABLED". Now the trip
+    names the reboot, the daemon introduces the driver again by itself, and reset + arm
+    enable the rebooted driver for real (its ground truth shows the ENABLE)."""
+    rig = start_rig(tmp_path, rig_doc(initial={"theta": 0.02}, faults={"driver_reboot_at_s": [12.0]}), 120)
+    try:
+        info = rig.wait_ready()
+        daemon, config, sock = start_daemon(tmp_path, info, daemon_sections(), "--autostart")
+        tripped = wait_for(lambda: (s := status(sock))["mode"] == "FAULT" and s, 40.0, "the trip")
+        assert tripped["fault"]["reason"].startswith("driver rebooted ("), tripped["fault"]
+        wait_for(lambda: status(sock)["driver"]["reintroduce"] is None, 10.0, "the driver introduced again")
+        assert ctl(config, "reset").returncode == 0
+        armed = ctl(config, "arm")
+        assert armed.returncode == 0, armed.stderr
+        state = wait_for(lambda: (s := status(sock))["driver"]["state"] == "ENABLED" and s, 5.0, "ENABLED")
+        assert state["mode"] == "ARMED" and state["fault"] is None, state
+        cycling_for(sock, state["cycle"] + 500)  # cycling, supervised, the driver enabled
+        assert status(sock)["mode"] == "ARMED"
+        daemon.signal(signal.SIGTERM)
+        rc, _, stderr = daemon.wait()
+    finally:
+        rig.stop()
+    assert rc == 0, stderr[-2000:]
+    truth, _ = rig.truth()
+    reasons = [str(r) for r in truth["transition_reason"]]
+    assert "reboot" in reasons and "enable" in reasons[reasons.index("reboot"):], reasons
+
+
 @retried()
 def test_sigkill_leaves_the_watchdog_to_stop_the_motor(tmp_path):
     rig = start_rig(tmp_path, rig_doc(initial={"theta": 0.02}, output={"record_steps": True}), 120)

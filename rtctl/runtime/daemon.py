@@ -48,13 +48,16 @@ from ..config import ConfigError, ReferenceSection, RigConfig, config_from_mappi
 from .control_socket import ControlServer, SocketPathError, SocketTaken, prepare_socket_path
 from .daemon_signals import StartupInterrupted, StopSignals
 from .modes import COMMANDS, CommandRefused, Mode
-from .realtime import GcGuard, apply_realtime, demote_current_thread
+from .realtime import CpuTaken, GcGuard, apply_realtime, demote_current_thread, refuse_taken_cpus
 from .rig_model import check_setpoint
+from .stalls import stall_report
 from .telemetry import STEM, TelemetryWriter, load, new_run_dir
 
 REQUEST_TIMEOUT_S = 2.0   # a queued command the loop has not taken by then is dropped, never run late
 MAX_TRAJECTORY_BYTES = 64 * 1024
 HELPER_STACK_BYTES = 1 << 20  # the helper threads' stacks (under mlockall every byte is locked)
+SUMMARY_WINDOW_S = 600.0      # the summary's performance figures are of the run's newest 10 minutes
+PERFORMANCE_COLUMNS = ("cycle", "mode", "overrun", "skipped", "sensor_ok", "lateness_us", "est_theta", "force_cmd")
 
 
 class Notifier:
@@ -162,6 +165,9 @@ class Daemon:
         self.notifier = Notifier()  # before the first event
         self.failure: str | None = None  # a helper that failed (its reason becomes a trip)
         self.started_ns = time.monotonic_ns()
+        self._stall_at_fault: dict[str, Any] | None = None  # the stall verdict when the loop tripped
+        self.problems: list[str] = []  # what went wrong before shutdown (an autostart refused), for the summary
+        self._summary: dict[str, Any] | None = None
 
     # -- events -------------------------------------------------------------------------
     def _event(self, text: str) -> None:
@@ -180,6 +186,17 @@ class Daemon:
     def _demote(self) -> None:
         demote_current_thread(self.cfg.realtime.cpu_affinity)
 
+    def stall(self) -> dict[str, Any]:
+        """The run's longest stalls against the driver's watchdog, with their verdict; the
+        one worded when the loop tripped, if a stall caused it (its holders are of then)."""
+        if self._stall_at_fault is not None and self._stall_at_fault["text"]:
+            return self._stall_at_fault
+        rt = self.cfg.realtime
+        granted = self.realtime.granted if self.realtime is not None else {}
+        priority = int(granted.get("sched_fifo_priority", 0) or 0)
+        cpus = rt.cpu_affinity or tuple(sorted(os.sched_getaffinity(0)))
+        return stall_report(self.loop.stalls, self.cfg.daemon.driver_watchdog_ms, cpus, priority)
+
     # -- the control socket's side (its own thread) --------------------------------------
     def status(self) -> dict[str, Any]:
         """The loop, the driver and the counters, as the loop last left them."""
@@ -197,7 +214,9 @@ class Daemon:
             "driver": {"state": state,
                        "state_age_s": None if not heard_ns else round((now - heard_ns) * 1e-9, 3),
                        "faults": driver.fault_names, "fault_cycles": dict(driver.fault_cycles),
-                       "version": driver.version},
+                       "version": driver.version, "encoders": driver.encoders,
+                       "reintroduce": driver.reintroduce or None},
+            "stall": self.stall(),
             "counters": loop.all_counters(),
             "reference_m": float(loop.buf[loop.o_ref]),
             "state": measured_state(loop),
@@ -291,7 +310,8 @@ class Daemon:
                                       meta={"plant": self.loop.plant.name, "rate_hz": cfg.loop.rate_hz,
                                             "controller": self.loop.controller_kind},
                                       on_error=lambda text: self._helper_failed(f"telemetry: {text}"),
-                                      on_start=self._demote)
+                                      on_start=self._demote, rotate_bytes=cfg.telemetry.rotate_bytes,
+                                      rotate_s=cfg.telemetry.rotate_s)
         with self.signals.deferred():
             self.writer.start()
         self._event(f"telemetry: {self.run_dir}")
@@ -315,8 +335,12 @@ class Daemon:
         or fault; then stop safely. StartupInterrupted/DaemonRefused/ConfigError/OSError
         may end start-up (before the link, nothing to undo on the wire)."""
         try:
-            self._prepare_offline(with_socket)
-            self.realtime = apply_realtime(self.cfg.realtime)
+            try:
+                refuse_taken_cpus(self.cfg.realtime)  # at once, not after the loop is built
+                self._prepare_offline(with_socket)
+                self.realtime = apply_realtime(self.cfg.realtime)  # checks again, for a task started since
+            except CpuTaken as exc:
+                raise DaemonRefused(f"{exc}; nothing was sent to the driver") from None
             self.realtime.warn(self.say)
             self.signals.on_wire = True  # from here a signal only requests the safe stop
             if self.stop_requested.is_set():
@@ -334,8 +358,14 @@ class Daemon:
                            if deadband > 0 else "")
                         + (f"; socket {self.cfg.daemon.socket}" if with_socket else ""))
             if autostart and not self.stop_requested.is_set():
-                self.loop.command("arm")
-                self.loop.command("start")
+                try:
+                    self.loop.command("arm")
+                    self.loop.command("start")
+                except CommandRefused as exc:
+                    self._event(f"autostart: {exc}")
+                    self.problems.append(f"autostart: {exc}")
+                    if not with_socket:
+                        return self.shutdown_once()  # nobody could arm it by hand
             self._run(duration_s, batch=not with_socket)
             if self.stop_requested.is_set():
                 self._event(f"{self.signals.signal_name or 'a signal'}: the safe stop")
@@ -343,8 +373,14 @@ class Daemon:
             self._event(f"{self.signals.signal_name or 'a signal'} during start-up: stopped before the driver "
                         f"was enabled")
         finally:
-            summary = self.shutdown()
+            summary = self.shutdown_once()
         return summary
+
+    def shutdown_once(self) -> dict[str, Any]:
+        """:meth:`shutdown`, whichever path gets there first; its summary afterwards."""
+        if self._summary is None:
+            self._summary = self.shutdown()
+        return self._summary
 
     def _run(self, duration_s: float | None, *, batch: bool) -> None:
         loop = self.loop
@@ -366,8 +402,14 @@ class Daemon:
                         # before anything (the collector coming back, files) can delay it
                         # past the driver's watchdog
                         loop.stop()
+                if loop.mode == Mode.FAULT and self._stall_at_fault is None:
+                    self._stall_at_fault = self.stall()  # the holders of the moment, not of the summary's
+                    if self._stall_at_fault["text"]:
+                        self._event(f"why: {self._stall_at_fault['text']}")
                 self.notifier.notify(f"STATUS={loop.mode.name}")
                 continue
+            if loop.mode != Mode.FAULT:
+                self._stall_at_fault = None  # reset: the next fault gets its own verdict
             if batch and loop.mode in (Mode.FAULT, Mode.STOPPED):
                 break  # a batch run (no socket): nobody can reset or restart it
             if loop.link_dead:
@@ -381,7 +423,7 @@ class Daemon:
     def shutdown(self) -> dict[str, Any]:
         """Safe stop: force 0 and driver disabled, telemetry drained and exported, socket
         and lock removed. Every step runs whatever the others did."""
-        problems: list[str] = []
+        problems: list[str] = list(self.problems)
         self.notifier.notify("STOPPING=1")
         loop = self.loop
         if loop is not None and self.link is not None and loop.mode not in (Mode.IDLE, Mode.STOPPED):
@@ -389,6 +431,10 @@ class Daemon:
                 loop.stop()
             except OSError as exc:
                 problems.append(f"link: {exc} (the driver's watchdog stops the motor)")
+        if self.realtime is not None and self.realtime.granted:
+            # the motor is off: the files and the summary are ordinary work, which at the loop's
+            # FIFO priority on its CPU stalled a second rig's loop or rig there for 143 ms
+            demote_current_thread(self.cfg.realtime.cpu_affinity)
         if loop is not None and loop.link_dead:
             problems.append("the driver's link was lost (the driver's watchdog stopped the motor)")
         fault = None if loop is None or loop.supervisor.fault is None else loop.supervisor.fault.__dict__
@@ -415,6 +461,7 @@ class Daemon:
         summary: dict[str, Any] = {
             "files": files, "run_dir": None if self.run_dir is None else str(self.run_dir),
             "counters": {} if loop is None else loop.all_counters(),
+            "stall": None if loop is None else self.stall(),
             "mode": "IDLE" if loop is None else loop.mode.name, "fault": fault,
             "stopped_by": self.signals.signal_name or None, "problems": problems,
             "realtime": None if self.realtime is None else {"granted": self.realtime.granted,
@@ -422,7 +469,11 @@ class Daemon:
         }
         if files.get("npz") and loop is not None:
             try:
-                summary["performance"] = performance(load(files["npz"]), self.cfg.loop.rate_hz)
+                # the newest rows only: a week-long run's telemetry does not fit in (locked) memory
+                newest = load(self.run_dir, last_rows=int(SUMMARY_WINDOW_S * self.cfg.loop.rate_hz),
+                              columns=PERFORMANCE_COLUMNS)
+                summary["performance"] = performance(newest, self.cfg.loop.rate_hz)
+                summary["performance"]["from_cycle"] = int(newest["cycle"][0]) if len(newest["cycle"]) else None
             except (OSError, ValueError, KeyError) as exc:
                 problems.append(f"performance: {exc}")
         if self.run_dir is not None:

@@ -40,6 +40,7 @@ from .modes import CommandRefused, Mode, check_command
 from .realtime import monotonic_ns, sleep_until_ns, spin_until_ns
 from .reference import Reference
 from .rig_model import rig_model
+from .stalls import StallRecord
 from .supervisor import Fault, Supervisor
 from .telemetry import TelemetryRing, columns_for
 
@@ -52,10 +53,15 @@ _ENGAGED = frozenset((Mode.CATCHING, Mode.RUNNING))
 
 
 HELLO_ANSWER_NS = 1_000_000_000  # a VERSION_REPORT this long after our last HELLO is a reboot's
+ENCODER_REPORT_WAIT_S = 0.2      # how long after VERSION_REPORT the handshake waits for ENCODER_REPORT
+ARM_CONFIRM_S = 0.5              # how long arm waits for the driver's STATUS saying ENABLED
+ENABLE_RESEND_S = 0.05           # ENABLE again after this long without a STATUS (the frame or its answer lost)
+REINTRODUCE_EVERY_S = 1.0        # a rebooted driver that did not answer HELLO is asked again this often
 
 
 class HandshakeError(RuntimeError):
-    """The driver did not answer HELLO, or speaks another protocol major."""
+    """The driver did not answer HELLO, speaks another protocol major, or counts its
+    encoders otherwise than the rig config says."""
 
 
 @dataclass
@@ -80,6 +86,11 @@ class DriverView:
     fault_cycles: dict[str, int] = field(default_factory=dict)  # each fault's first report, by loop cycle
     applied_force: float = 0.0
     version: str = ""
+    encoders: str = ""                 # what its ENCODER_REPORT said (or why there is none)
+    # why the driver must be introduced again (HELLO, watchdog, limits) before anything is
+    # enabled: it rebooted; "" when the handshake stands
+    reintroduce: str = ""
+    reintroduce_error: str = ""        # what the last attempt to introduce it again met
     extra: dict[str, Any] = field(default_factory=dict)
     sensor_state: int = -1     # the state field of the newest SENSOR folded, and when it came
     sensor_heard_ns: int = 0
@@ -158,6 +169,8 @@ class ControlLoop:
         self.col_diff = self.col["diff_" + self.plant.state_names[0]]
         self.mode = Mode.IDLE
         self.counters = LoopCounters()
+        self.stalls = StallRecord()
+        self._last_sensor_ns = 0    # when the newest SENSOR was folded (0: none since arming)
         self.driver = DriverView()
         self.k = 0
         self.slot = 0
@@ -167,6 +180,9 @@ class ControlLoop:
         self.catch_timeout_cycles = int(cfg.safety.catch_timeout_s * cfg.loop.rate_hz)
         self.armed_k = 0
         self.hello_ns = 0
+        self.hellos_unanswered = 0  # HELLOs sent that no VERSION_REPORT has answered yet
+        self.introduced = False     # the first handshake completed
+        self._next_reintroduce = 0.0
         self.link_dead = False
         self.lockstep = cfg.loop.pacing == "lockstep"
         self.sensor_timeout_ns = int(cfg.loop.sensor_timeout_fraction * cfg.dt * 1e9)
@@ -179,37 +195,89 @@ class ControlLoop:
     # -- driver set-up ------------------------------------------------------------------
     def handshake(self, timeout_s: float = 2.0,
                   should_stop: Callable[[], bool] = lambda: False) -> fp.VersionReport | None:
-        """HELLO until VERSION_REPORT; then the watchdog and limits (IDLE only). None when
-        ``should_stop()`` said so first (a signal during start-up)."""
+        """HELLO until VERSION_REPORT and (from protocol 1.2) the ENCODER_REPORT that follows
+        it, checked against the rig config; then the watchdog and limits (IDLE only). None
+        when ``should_stop()`` said so first (a signal during start-up); HandshakeError, one
+        line, when the driver does not answer, speaks another major or counts otherwise."""
         end = time.monotonic() + timeout_s
-        report = None
-        while report is None and time.monotonic() < end:
+        report: fp.VersionReport | None = None
+        encoders: fp.EncoderReport | None = None
+        while time.monotonic() < end:
             if should_stop():
                 return None
-            self.link.send(fp.host_hello())
+            self.link.send(fp.host_hello())  # again if the answer, or its ENCODER_REPORT, was lost
             self.hello_ns = time.monotonic_ns()
-            wait_end = time.monotonic() + 0.1
+            self.hellos_unanswered += 1
+            wait_end = min(time.monotonic() + (ENCODER_REPORT_WAIT_S if report else 0.1), end)
             while time.monotonic() < wait_end:
                 msg = self.link.recv(wait_end - time.monotonic())
                 if isinstance(msg, fp.VersionReport):
                     report = msg
-                    break
-                if msg is not None:
+                    self.hellos_unanswered -= 1
+                elif isinstance(msg, fp.EncoderReport):
+                    if report is not None:  # one from before our answer is not its
+                        encoders = msg
+                elif msg is not None:
                     self._absorb(msg)
+                if report is not None and (encoders is not None
+                                           or report.protocol_minor < fp.ENCODER_REPORT_SINCE_MINOR):
+                    break
+            if report is not None and (encoders is not None or report.protocol_minor < fp.ENCODER_REPORT_SINCE_MINOR):
+                break
         if report is None:
             raise HandshakeError(f"no VERSION_REPORT from node {self.cfg.rig.node_id} within {timeout_s:g} s "
                                  f"(is the driver or the HIL rig running, on the configured transport?)")
+        enc = self.cfg.encoders
         try:
             fp.check_driver_version(report)
-        except fp.VersionMismatchError as exc:
+            warning = fp.check_encoder_report(encoders, protocol_minor=report.protocol_minor,
+                                              cart_counts_per_m=enc.cart_counts_per_m,
+                                              pend_counts_per_rev=enc.pend_counts_per_rev)
+        except fp.VersionMismatchError as exc:  # EncoderMismatchError included
             raise HandshakeError(str(exc)) from None
         self.driver.version = f"{report}"
+        self.driver.encoders = (warning or "") if encoders is None else \
+            f"{encoders.cart_counts_per_m:g} counts/m, {encoders.pend_counts_per_rev} counts/rev"
+        if warning:
+            self.on_event(f"warning: {warning}")
         self.link.send(fp.SetWatchdog(timeout_us=int(self.cfg.daemon.driver_watchdog_ms * 1000),
                                       action=fp.WatchdogAction.BRAKE))
         window = self.rig.travel_window_counts()
         self.link.send(fp.SetLimits(force_limit=self.rig.input_limit, cart_min_counts=-window,
                                     cart_max_counts=window))
+        self.introduced = True
         return report
+
+    def _driver_rebooted(self, why: str) -> None:
+        """The driver rebooted: it must be introduced again before anything is enabled, and
+        its encoders restarted their counts. Cycling, that is a trip."""
+        if not self.driver.reintroduce:
+            self.driver.reintroduce = why
+            self.driver.reintroduce_error = ""
+            self._next_reintroduce = 0.0
+            self.on_event(f"the driver rebooted ({why}): it is introduced again (HELLO, watchdog, limits) "
+                          f"before anything is enabled")
+        if self.mode in _CYCLING:
+            self._trip(f"driver rebooted ({why})")
+
+    def _reintroduce(self) -> None:
+        """A rebooted driver, while the loop does not cycle: the handshake again (a short
+        one, retried every REINTRODUCE_EVERY_S), and the encoders' next counts a first sample."""
+        now = time.monotonic()
+        if now < self._next_reintroduce:
+            return
+        self._next_reintroduce = now + REINTRODUCE_EVERY_S
+        why = self.driver.reintroduce
+        try:
+            report = self.handshake(timeout_s=0.3)
+        except HandshakeError as exc:
+            if str(exc) != self.driver.reintroduce_error:
+                self.on_event(f"the rebooted driver is not introduced yet: {exc}")
+            self.driver.reintroduce_error = str(exc)
+            return
+        self.estimator.forget_counts()
+        self.driver.reintroduce = self.driver.reintroduce_error = ""
+        self.on_event(f"the driver, rebooted ({why}), introduced again: {report}")
 
     def listen(self, timeout_s: float) -> None:
         """Between runs: take what the driver sends (STATUS heartbeats, a reboot's
@@ -219,6 +287,8 @@ class ControlLoop:
             return
         end = time.monotonic() + timeout_s
         try:
+            if self.driver.reintroduce and not self.cycling:
+                self._reintroduce()
             while True:
                 remaining = end - time.monotonic()
                 if remaining <= 0:
@@ -249,10 +319,25 @@ class ControlLoop:
             out["crc_errors"] = getattr(self.link, "crc_errors", 0)
         return out
 
+    def _unasked(self) -> bool:
+        """Whether a VERSION_REPORT (or a STATUS of a driver nobody introduced) heard now
+        answers none of our HELLOs: none is waiting for its answer, or the last one was sent
+        too long ago. Not before the first handshake (what came before it is not news)."""
+        if not self.introduced:
+            return False
+        if self.hellos_unanswered > 0 and time.monotonic_ns() - self.hello_ns <= HELLO_ANSWER_NS:
+            return False
+        self.hellos_unanswered = 0
+        return True
+
     def _absorb(self, msg: fp.Message) -> None:
-        """Bookkeeping of driver messages other than the cycle's SENSOR."""
+        """Bookkeeping of driver messages other than the cycle's SENSOR; a reboot's
+        announcement (VERSION_REPORT unasked, or a STATUS of a driver nobody introduced)
+        means the handshake again before anything is enabled."""
         if isinstance(msg, fp.Status):
             self.counters.status_messages += 1
+            if not msg.handshake_ok and self._unasked():
+                self._driver_rebooted("its STATUS says no HELLO since it started")
             driver = self.driver
             driver.state = msg.state.name
             driver.heard_ns = time.monotonic_ns()
@@ -261,10 +346,12 @@ class ControlLoop:
                 driver.fault_cycles.setdefault(name, self.k)
             driver.applied_force = msg.applied_force
         elif isinstance(msg, fp.VersionReport):
-            # An answer to one of our HELLOs (a duplicate, a late one) is not a reboot; a
-            # VERSION_REPORT long after the last HELLO is the driver's boot announcement.
-            if self.mode not in (Mode.IDLE,) and time.monotonic_ns() - self.hello_ns > HELLO_ANSWER_NS:
-                self._trip("driver sent VERSION_REPORT unasked: it rebooted")
+            # A late answer to one of our HELLOs is not a reboot; any other VERSION_REPORT
+            # is the driver's boot announcement.
+            if self._unasked():
+                self._driver_rebooted("it sent VERSION_REPORT unasked")
+            else:
+                self.hellos_unanswered -= 1
         else:
             self.driver.extra[type(msg).__name__] = msg
 
@@ -299,13 +386,62 @@ class ControlLoop:
             raise CommandRefused(f"unknown command {name!r}")
 
     def arm(self) -> None:
-        """Enable the driver and start cycling with zero force (IDLE or STOPPED only)."""
+        """Enable the driver and start cycling with zero force (IDLE or STOPPED only), once
+        the driver's STATUS says ENABLED; refused with the driver's reason otherwise."""
         check_command("arm", self.mode, self.supervisor.fault.reason if self.supervisor.fault else None)
-        self.link.send(fp.Control(request=fp.ControlRequest.ENABLE))
+        driver = self.driver
+        if driver.reintroduce:
+            raise CommandRefused(f"arm refused: the driver rebooted ({driver.reintroduce}) and is not introduced "
+                                 f"again yet" + (f": {driver.reintroduce_error}" if driver.reintroduce_error else ""))
+        refusal = self._enable()
+        if refusal is not None:
+            self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))  # whatever it did, it stays off
+            raise CommandRefused(f"arm refused: {refusal}")
         self.mode = Mode.ARMED
+        self._last_sensor_ns = 0  # a gap is measured between SENSORs of one run
+        self.stalls.clear()
         self.estimator.restart()  # the next SENSOR starts the estimate afresh
         self.armed_k = self.k
         self.on_event("armed")
+
+    def _enable(self) -> str | None:
+        """ENABLE, and the driver's answer (every CONTROL is answered with STATUS): None when
+        a STATUS says ENABLED within ARM_CONFIRM_S, else why not, in the driver's words.
+        ENABLE is sent again every ENABLE_RESEND_S until one does (the frame or its answer
+        lost); an enabled driver ignores it, a refusing one refuses again."""
+        end = time.monotonic() + ARM_CONFIRM_S
+        last: fp.Status | None = None
+        resend = 0.0
+        while True:
+            now = time.monotonic()
+            remaining = end - now
+            if remaining <= 0:
+                break
+            if now >= resend:
+                self.link.send(fp.Control(request=fp.ControlRequest.ENABLE))
+                resend = now + ENABLE_RESEND_S
+            msg = self.link.recv(min(remaining, max(resend - now, 0.0)))
+            if msg is None:
+                continue
+            self._absorb(msg)
+            if isinstance(msg, fp.Status):
+                last = msg
+                if msg.state == fp.DriverState.ENABLED:
+                    return None
+                if msg.state == fp.DriverState.FAULT:
+                    break  # a heartbeat from before the ENABLE says IDLE; FAULT is its answer
+            if self.driver.reintroduce:
+                return f"the driver rebooted ({self.driver.reintroduce}); it is introduced again before arming"
+        if last is None:
+            return f"the driver did not answer ENABLE within {ARM_CONFIRM_S:g} s"
+        why = f"the driver reports {last.state.name}, not ENABLED"
+        names = fault_names(last.faults)
+        if names:
+            why += f" with {', '.join(names)} latched"
+        if not last.handshake_ok:
+            why += " and says it has had no HELLO since it started (rebooted?)"
+            self._driver_rebooted("it ignored ENABLE: no HELLO since it started")
+        return why
 
     def start(self) -> None:
         """From ARMED: wait for the catch window, then balance."""
@@ -445,9 +581,14 @@ class ControlLoop:
         missing-SENSOR count; whether one was folded in."""
         io = self.decision.io
         measured = io[FOLDED] > 0.0
+        # the longest time without a SENSOR, the one still open included (a run the
+        # missing SENSORs tripped never hears the one that would close it)
+        if self._last_sensor_ns and got_ns - self._last_sensor_ns > self.stalls.sensor_gap_ns and not self.lockstep:
+            self.stalls.sensor_gap_ns, self.stalls.sensor_gap_cycle = got_ns - self._last_sensor_ns, k
         if measured:
             self.driver.sensor_state = int(io[LAST_STATE])
             self.driver.sensor_heard_ns = got_ns
+            self._last_sensor_ns = got_ns
         else:
             self.counters.sensors_missing += 1
         self.counters.sensors_late += int(io[LATE])
@@ -541,6 +682,8 @@ class ControlLoop:
         cycles = None if duration_s is None else int(round(duration_s * cfg.loop.rate_hz))
         end_ns = None if duration_s is None else self.t0_ns + int(duration_s * 1e9)
         first_k = self.k
+        stalls = self.stalls
+        last_wake = 0  # the previous cycle's wake-up: the loop's stall is the longest gap beyond a period
         while self.cycling and not should_stop():
             deadline = self.t0_ns + self.slot * period_ns
             if self.lockstep:
@@ -551,6 +694,9 @@ class ControlLoop:
             if wait is not None:
                 wait(deadline)
             wake = monotonic_ns()
+            if wait is not None and last_wake and wake - last_wake - period_ns > stalls.loop_ns:
+                stalls.loop_ns, stalls.loop_cycle = wake - last_wake - period_ns, self.k
+            last_wake = wake
             if handle_commands is not None:
                 handle_commands()
                 if not self.cycling:
