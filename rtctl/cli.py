@@ -723,7 +723,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     daemon = add("daemon", help="the lab daemon: run the rig's control loop",
                             description="Run the control loop against the driver (or the HIL rig) with a local "
-                                        "control socket; SIGTERM/SIGINT stop safely.")
+                                        "control socket; SIGTERM, SIGINT, SIGHUP and SIGQUIT stop safely, "
+                                        "SIGUSR1/2 are ignored.")
     daemon.add_argument("--config", help="rig configuration (TOML; examples in rtctl/examples/)")
     daemon.add_argument("--help-config", action="store_true", help="list every configuration key with its default and range")
     daemon.add_argument("--autostart", action="store_true", help="arm and start at once (catch, then balance)")
