@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import gc
-import json
 import os
 import signal
 import sys
@@ -25,6 +24,7 @@ from pathlib import Path
 from firmware_protocol import PROTOCOL_VERSION
 
 from .config import ConfigError, HilConfig, check_config, describe_keys, load_config
+from .strict_json import strict_dumps
 
 _DESCRIPTION = """\
 The simulated cart-pendulum rig as its own process: the plant (fixed-step RK4,
@@ -175,7 +175,7 @@ def _write_json(path: str, payload: dict) -> None:
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(target.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2) + "\n")
+    tmp.write_text(strict_dumps(payload, indent=2) + "\n")
     os.replace(tmp, target)  # a reader polling for the file never sees half of it
 
 

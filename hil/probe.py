@@ -25,6 +25,8 @@ from subprocess import Popen
 import firmware_protocol as fp
 from firmware_protocol.bus import MulticastOutsideNamespace, open_bus
 
+from .strict_json import strict_dumps
+
 
 class ProbeError(RuntimeError):
     """The rig did not answer as the protocol says it must."""
@@ -227,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", help="write the JSON here instead of stdout")
     args = parser.parse_args(argv)
     result = run_sync_generator(wait_ready(args.ready_file), args.rate, args.seconds, args.force)
-    text = json.dumps(result, indent=2)
+    text = strict_dumps(result, indent=2)
     if args.out:
         Path(args.out).write_text(text + "\n")
     else:

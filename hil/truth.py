@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .strict_json import strict_dumps
+
 _BLOCK_ROWS = 1 << 16
 
 
@@ -138,7 +140,7 @@ def write_npz(path: str | Path, arrays: dict[str, np.ndarray], summary: dict) ->
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, summary_json=np.array(json.dumps(summary)), **arrays)
+    np.savez(tmp, summary_json=np.array(strict_dumps(summary)), **arrays)
     os.replace(tmp, path)
 
 

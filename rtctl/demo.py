@@ -473,8 +473,7 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
     ``loop_cpu``: the loop's CPU instead of the plan's choice (the HIL rig's with it).
     A plan refused (every CPU held by another real-time loop) runs nothing: each result
     says why."""
-    import json
-
+    from .jsonout import strict_dumps
     from .runtime.telemetry import load
 
     exp = EXPERIMENTS[plant]
@@ -489,7 +488,7 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
         results = [RunResult(name, verdict=f"did not run: {plan.refused}") for name in controllers]
         report = {"plant": plant, "experiment": exp.book, "placement": plan.describe(), "transport": transport,
                   "rate_hz": rate_hz, "wall_s": 0.0, "compile_s": 0.0, "runs": [r.row() for r in results]}
-        (out / f"{plant}-demo.json").write_text(json.dumps(report, indent=1, default=str))
+        (out / f"{plant}-demo.json").write_text(strict_dumps(report, indent=1, default=str))
         return results, report
     compiled = warm_caches(exp, controllers, plan, rate_hz)
     if compiled > 2.0:
@@ -513,5 +512,5 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
               "runs": [r.row() for r in results]}
     if len(runs) > 1:
         report["comparison_figure"] = comparison_figure(exp, runs, rate_hz, out / f"{plant}-comparison.png")
-    (out / f"{plant}-demo.json").write_text(json.dumps(report, indent=1, default=str))
+    (out / f"{plant}-demo.json").write_text(strict_dumps(report, indent=1, default=str))
     return results, report

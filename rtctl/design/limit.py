@@ -35,6 +35,8 @@ import numpy as np
 
 from plants.base import Plant
 
+from ..jsonout import strict_dumps
+
 TERMINAL_TOL = 1e-6      # scaled terminal error of the program counted as "reached"
 MARGIN = 0.998            # the program's input and state limits, as a fraction of the physical ones
 FORMULATION = "radau3-minmax-terminal-v1"  # part of the cache key
@@ -531,7 +533,7 @@ def _cache_path(problem_key: str, what) -> Path:
 
 def _store(path: Path, data: dict) -> None:
     tmp = path.with_suffix(f".{id(data)}.tmp")
-    tmp.write_text(json.dumps(data))
+    tmp.write_text(strict_dumps(data))
     tmp.replace(path)
 
 

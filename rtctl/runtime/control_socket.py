@@ -31,6 +31,8 @@ import time
 from pathlib import Path
 from typing import Any, Awaitable, Callable
 
+from ..jsonout import strict_dumps
+
 MAX_LINE = 64 * 1024          # bytes in one request line
 FIRST_LINE_TIMEOUT_S = 2.0    # a new connection must say something soon (idle ones would hold the slots)
 IDLE_TIMEOUT_S = 30.0         # between requests of a connection
@@ -108,7 +110,7 @@ class _RateLimit:
 
 
 def _reply_bytes(reply: dict[str, Any]) -> bytes:
-    return (json.dumps(reply, default=str) + "\n").encode()
+    return (strict_dumps(reply, default=str) + "\n").encode()
 
 
 class ControlServer:

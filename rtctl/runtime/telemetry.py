@@ -35,6 +35,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from ..jsonout import strict_dumps
 from .column_export import ExportBuffer, export_columns
 from .telemetry_files import STEM, file_of, load, load_meta, read_raw, segment_stem, segment_stems
 
@@ -231,7 +232,7 @@ class TelemetryWriter(threading.Thread):
         path = file_of(self._segment(index), ".json")
         tmp = file_of(self._segment(index), ".json.tmp")
         try:
-            tmp.write_text(json.dumps(meta, indent=1, default=str))
+            tmp.write_text(strict_dumps(meta, indent=1, default=str))
             os.replace(tmp, path)
         except OSError:
             try:
