@@ -10,7 +10,6 @@ stderr, and its result still on stdout (JSON with ``--json``). Never a traceback
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import threading
@@ -18,12 +17,18 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-import plants
+from .jsonout import strict_dumps
+
+# ``plants`` is imported where it is used, not here: ``rtctl ctl`` (a status call under
+# ``watch``) needs neither it nor the full parser (main's short way to _ctl_parser).
 
 EXAMPLE_RIG_CONFIG = Path(__file__).parent / "examples" / "rig-cartpole.toml"
 
 EXIT_REFUSED = 1
 EXIT_USAGE = 2
+
+KERNEL_CALLS = 20000  # rtctl bench kernel and protocol: calls per timing repeat
+CTL_BENCH_CALLS = 30  # rtctl.ctl_bench.DEFAULT_CALLS, restated for --help (a test keeps the two equal)
 
 # rtctl.sim.command's DEFAULT_TOLERANCE and DEFAULT_VELOCITY_TOLERANCE, restated so that --help
 # shows them without importing numpy and Numba (a test keeps the two equal).
@@ -72,6 +77,19 @@ def _version() -> str:
         return "unknown (not installed)"
 
 
+class _VersionAction(argparse.Action):
+    """``--version``: the installed version, looked up only when asked (importlib.metadata
+    is not free, and every other command, ``rtctl ctl status`` among them, would pay it)."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str = argparse.SUPPRESS, **kwargs) -> None:
+        super().__init__(option_strings, dest=dest, default=argparse.SUPPRESS, nargs=0,
+                         help="show program's version number and exit", **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values, option_string=None):
+        print(f"{parser.prog} {_version()}")  # on stdout, as argparse's own version action
+        parser.exit()
+
+
 def check_output_path(path: str, option: str, *, image: bool = False) -> None:
     """Raise :class:`CliError` unless ``path`` can be written as a file: run before the work
     it is the output of, so a typo costs nothing."""
@@ -98,6 +116,13 @@ def _positive_float(text: str) -> float:
     if not value > 0:
         raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
     return value
+
+
+def _positive_int(text: str) -> int:
+    """A count (``--calls``): a whole number from 1."""
+    if not text.strip().isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number from 1")
+    return int(text)
 
 
 def _cpu(text: str) -> int:
@@ -145,6 +170,8 @@ def _progress_bar(total: int, desc: str):
 
 # -- sim ----------------------------------------------------------------------------------
 def _cmd_sim(args: argparse.Namespace) -> int:
+    import plants
+
     from .sim.command import SimRequest, format_summary, parse_assignments, parse_ic, plot, run, summarize
 
     if args.list:
@@ -207,7 +234,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
             raise CliError(f"--plot {args.plot}: cannot write it: {exc.strerror or exc}") from None
         summary["plot"] = args.plot
     if args.json:
-        print(json.dumps(summary, indent=2))
+        print(strict_dumps(summary, indent=2))
     else:
         print(format_summary(summary, sim.plant))
         if args.plot:
@@ -220,6 +247,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 # -- tune ---------------------------------------------------------------------------------
 def _cmd_tune(args: argparse.Namespace) -> int:
+    import plants
+
     from .design.choices import MIN_POLISH_BUDGET, POLISH_BUDGET, REST_BUDGET
     from .design.run import ProgressPrinter, TuneRequest, estimate_for, format_certificate, run_tune
     from .sim.command import parse_ic
@@ -261,7 +290,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     if args.json:
         from .controller.gains import jsonable
 
-        print(json.dumps(jsonable(cert), indent=1))
+        print(strict_dumps(jsonable(cert), indent=1))
     else:
         print(format_certificate(cert))
     return 0
@@ -270,6 +299,8 @@ def _cmd_tune(args: argparse.Namespace) -> int:
 # -- report -------------------------------------------------------------------------------
 def _cmd_report(args: argparse.Namespace) -> int:
     from pathlib import Path
+
+    import plants
 
     from .report import build_report
 
@@ -338,7 +369,7 @@ def _daemon(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return EXIT_REFUSED
     if args.json:
-        print(json.dumps(summary, indent=1, default=str))
+        print(strict_dumps(summary, indent=1, default=str))
     else:
         print(_format_run(summary))
     return 0 if summary.get("fault") is None and not summary.get("problems") else 1
@@ -408,10 +439,11 @@ def _format_status(reply: dict) -> str:
              "fault        " + ("none" if fault is None else f"{fault['reason']} (cycle {fault['cycle']})"),
              f"driver       {driver['state']}" + ("" if age is None else f", reported {age:.2f} s ago")
              + (f"; faults {', '.join(driver['faults'])}" if driver["faults"] else ""),
-             f"reference    x = {reply['reference_m']:+.3f} m"]
+             f"reference    x = {_figure(reply['reference_m'], '+.3f')} m"]
     state = reply.get("state")
-    if state:
-        lines.append("state        " + ", ".join(f"{name} = {v['value']:+.4f} {v['unit']}" for name, v in state.items())
+    if state:  # a figure the daemon has not (a NaN estimate) comes as null: "-"
+        lines.append("state        " + ", ".join(f"{name} = {_figure(v['value'], '+.4f')} {v['unit']}"
+                                                 for name, v in state.items())
                      + ("" if reply["mode"] in ("ARMED", "CATCHING", "RUNNING") else " (as last estimated)"))
     window = reply.get("catch_window")
     if reply["mode"] == "CATCHING" and window:
@@ -432,9 +464,14 @@ def _format_status(reply: dict) -> str:
 def _cmd_ctl(args: argparse.Namespace) -> int:
     import os
 
-    from .runtime.ctl import parse_setpoint, send_command
+    # The socket from the config by tomllib alone: rtctl.config (pydantic, the codecs,
+    # python-can) would cost a status call many times its answer (rtctl.runtime.ctl).
+    from .runtime.ctl import DEFAULT_SOCKET, CtlConfigError, parse_setpoint, send_command, socket_from_config
 
-    path = args.socket or (_load_config(args.config).daemon.socket if args.config else "/run/rtctl/rtctl.sock")
+    try:
+        path = args.socket or (socket_from_config(args.config) if args.config else DEFAULT_SOCKET)
+    except CtlConfigError as exc:
+        raise CliError(str(exc)) from None
     arg = None
     extra: dict = {}
     if args.command in ("setpoint", "trajectory"):
@@ -457,7 +494,7 @@ def _cmd_ctl(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(f"the daemon on {path} did not answer in JSON: {exc}") from None
     if args.json:
-        print(json.dumps(reply, indent=1))
+        print(strict_dumps(reply, indent=1))
     if not reply.get("ok"):
         print(f"rtctl: refused: {reply.get('error', 'no reason given')}", file=sys.stderr)
         return EXIT_REFUSED
@@ -488,7 +525,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                        "use --transport serial (a pty)")
     results, report = run_demo(args.plant, args.controller, args.transport, args.rate, out, loop_cpu=args.cpu)
     if args.json:
-        print(json.dumps(report, indent=1, default=str))
+        print(strict_dumps(report, indent=1, default=str))
     else:
         print(format_table(results))
         for result in results:
@@ -555,12 +592,14 @@ def _cmd_profile(args: argparse.Namespace) -> int:
     if args.plot:
         plot_histograms({**result, "_histograms": histograms}, args.plot)
         result["plot"] = args.plot
-    print(json.dumps(result, indent=1, default=str) if args.json else format_profile(result))
+    print(strict_dumps(result, indent=1, default=str) if args.json else format_profile(result))
     return 0
 
 
 # -- bench --------------------------------------------------------------------------------
 def _cmd_bench(args: argparse.Namespace) -> int:
+    import plants
+
     if args.what == "kernel":
         from .bench import format_kernel_bench, run_kernel_bench
 
@@ -568,9 +607,9 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         unknown = [n for n in names if n not in plants.NAMES]
         if unknown:
             raise CliError(f"unknown plant {unknown[0]!r}; choose from: {', '.join(plants.NAMES)}")
-        result = run_kernel_bench(names, calls=args.calls,
+        result = run_kernel_bench(names, calls=args.calls or KERNEL_CALLS,
                                   progress=None if args.json else lambda n: print(f"  timing {n} ...", file=sys.stderr))
-        print(json.dumps(result, indent=2) if args.json else format_kernel_bench(result))
+        print(strict_dumps(result, indent=2) if args.json else format_kernel_bench(result))
         return 0
     if args.what == "startup":
         from .bench import format_startup_bench, run_startup_bench
@@ -587,7 +626,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         except RuntimeError as exc:
             print(f"rtctl: bench startup: {exc}", file=sys.stderr)
             return EXIT_REFUSED
-        print(json.dumps(result, indent=2) if args.json else format_startup_bench(result))
+        print(strict_dumps(result, indent=2) if args.json else format_startup_bench(result))
         return 0
     if args.what == "faults":
         from .fault_bench import CASES, format_fault_bench, run_fault_bench
@@ -597,20 +636,53 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         if unknown:
             raise CliError(f"unknown case {unknown[0]!r}; cases: {', '.join(c.name for c in CASES)}")
         result = run_fault_bench(args.duration, names, progress=lambda what: print(f"  {what} ...", file=sys.stderr))
-        print(json.dumps(result, indent=2) if args.json else format_fault_bench(result))
+        print(strict_dumps(result, indent=2) if args.json else format_fault_bench(result))
         return 0 if all(r["balanced"] for r in result["rows"]) else EXIT_REFUSED
     if args.what == "protocol":
         try:
             from firmware_protocol.bench import format_protocol_bench, run_protocol_bench
         except ImportError:
             raise CliError("the protocol benchmark is not available in this build") from None
-        result = run_protocol_bench(cycles=args.calls)
-        print(json.dumps(result, indent=2) if args.json else format_protocol_bench(result))
+        result = run_protocol_bench(cycles=args.calls or KERNEL_CALLS)
+        print(strict_dumps(result, indent=2) if args.json else format_protocol_bench(result))
+        return 0
+    if args.what == "ctl":
+        from .ctl_bench import format_ctl_bench, run_ctl_bench
+
+        try:
+            result = run_ctl_bench(calls=args.calls or CTL_BENCH_CALLS)
+        except RuntimeError as exc:  # a status call failed: no figure to print
+            print(f"rtctl: bench ctl: {exc}", file=sys.stderr)
+            return EXIT_REFUSED
+        print(strict_dumps(result, indent=2) if args.json else format_ctl_bench(result))
         return 0
     raise CliError(f"unknown benchmark {args.what!r}")  # pragma: no cover - argparse restricts it
 
 
+CTL_DESCRIPTION = "status | arm | start | stop | estop | reset | setpoint x=0.1 | trajectory FILE"
+
+
+def _ctl_arguments(ctl: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """``rtctl ctl``'s arguments, on its sub-parser and on :func:`_ctl_parser` alike."""
+    ctl.add_argument("command", choices=("status", "arm", "start", "stop", "estop", "reset", "setpoint", "trajectory"))
+    ctl.add_argument("arg", nargs="?", help="x=METRES for setpoint, a TOML [reference] file for trajectory")
+    ctl.add_argument("--socket", help="the daemon's socket (default: from --config, else /run/rtctl/rtctl.sock)")
+    ctl.add_argument("--config", help="rig configuration, to find the socket (only daemon.socket is read)")
+    ctl.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
+    ctl.set_defaults(func=_cmd_ctl)
+    return ctl
+
+
+def _ctl_parser() -> argparse.ArgumentParser:
+    """``rtctl ctl`` alone: the same arguments, help and errors as its sub-parser, without
+    building every other command's (which imports ``plants`` for their help)."""
+    return _ctl_arguments(argparse.ArgumentParser(prog="rtctl ctl", description=CTL_DESCRIPTION,
+                                                  formatter_class=HelpFormatter))
+
+
 def build_parser() -> argparse.ArgumentParser:
+    import plants
+
     parser = argparse.ArgumentParser(
         prog="rtctl",
         description="Real-time block backstepping controller for underactuated lab rigs.",
@@ -618,7 +690,7 @@ def build_parser() -> argparse.ArgumentParser:
                "2 usage or configuration error.",
         formatter_class=HelpFormatter,
     )
-    parser.add_argument("--version", action="version", version=f"%(prog)s {_version()}")
+    parser.add_argument("--version", action=_VersionAction)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
     def add(name: str, **kwargs) -> argparse.ArgumentParser:
@@ -734,14 +806,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="print the run summary as JSON on stdout (events go to stderr)")
     daemon.set_defaults(func=_cmd_daemon)
 
-    ctl = add("ctl", help="talk to a running daemon",
-                         description="status | arm | start | stop | estop | reset | setpoint x=0.1 | trajectory FILE")
-    ctl.add_argument("command", choices=("status", "arm", "start", "stop", "estop", "reset", "setpoint", "trajectory"))
-    ctl.add_argument("arg", nargs="?", help="x=METRES for setpoint, a TOML [reference] file for trajectory")
-    ctl.add_argument("--socket", help="the daemon's socket (default: from --config, else /run/rtctl/rtctl.sock)")
-    ctl.add_argument("--config", help="rig configuration, to find the socket")
-    ctl.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
-    ctl.set_defaults(func=_cmd_ctl)
+    _ctl_arguments(add("ctl", help="talk to a running daemon", description=CTL_DESCRIPTION))
 
     demo = add("demo", help="the book's rig experiment on the simulated rig, end to end",
                           description="Start the HIL rig and the lab daemon as processes placed for this machine, "
@@ -802,10 +867,13 @@ def build_parser() -> argparse.ArgumentParser:
                             "the kernel cached; startup: the cold start (empty caches: derive and compile) and "
                             "the warm start of 'rtctl sim PLANT', as a user meets them, and the daemon's; protocol: "
                             "codec cost; faults: balancing on the HIL rig through loss, delay, jitter and "
-                            "corruption, one at a time and all together.")
-    bench.add_argument("what", choices=("kernel", "startup", "protocol", "faults"), help="which benchmark")
+                            "corruption, one at a time and all together; ctl: 'rtctl ctl --config RIG status' in "
+                            "fresh processes against a live control socket, beside 'python -c pass'.")
+    bench.add_argument("what", choices=("kernel", "startup", "protocol", "faults", "ctl"), help="which benchmark")
     bench.add_argument("--plants", help="comma-separated plants (kernel: default all; startup: default cartpole)")
-    bench.add_argument("--calls", type=int, default=20000, help="calls per timing repeat (kernel, protocol)")
+    bench.add_argument("--calls", type=_positive_int, metavar="N",
+                       help=f"calls per timing repeat (kernel, protocol; default {KERNEL_CALLS}); status calls "
+                            f"(ctl; default {CTL_BENCH_CALLS})")
     bench.add_argument("--repeats", type=int, default=3, help="warm starts timed per plant (startup)")
     bench.add_argument("--duration", type=_positive_float, default=60.0,
                        help="faults: seconds of balancing per case")
@@ -835,8 +903,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = argparse.Namespace(hil_args=argv[1:])
     else:
         try:
-            parser = build_parser()
-            args = parser.parse_args(argv)
+            if argv[:1] == ["ctl"]:  # the short way: a status call under `watch` pays for nothing else
+                parser = _ctl_parser()
+                args = parser.parse_args(argv[1:])
+            else:
+                parser = build_parser()
+                args = parser.parse_args(argv)
         except StartupInterrupted:  # a signal while the arguments were read: nothing was sent yet
             print("rtctl daemon: stopped by a signal during start-up; nothing was sent to the driver", file=sys.stderr)
             return 0
