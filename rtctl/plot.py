@@ -1,85 +1,44 @@
-"""``rtctl plot LOG``: states, force and loop lateness of a telemetry log.
+"""``rtctl plot RUN``: a run of the lab daemon drawn for the person at the rig.
 
-One panel per estimated coordinate (the cart's set point drawn under x), the
-commanded force, and the wake-up lateness; every axis in its unit. The moment
-the loop's mode turns FAULT is a red line through every panel, labelled with
-the trip's reason from the log's sidecar (``<stem>.json``: ``"fault": {"reason",
-"cycle"}``, written at the end of a run) or "FAULT" when it has none; the
-sidecar's ``"events"`` (``{"cycle", "text"}``) are thin grey lines with their text.
+RUN is a run directory (or its ``latest`` link), one segment, or a ``.npz``. The
+sidecar (``telemetry_files.load_meta``) names the plant and controller in the title
+and gives the events and the faults. Panels: each estimated position in its unit (the
+reference under x; the rail and the soft limit dashed), the force (the clamp dashed),
+and the timing (wake-up lateness, SYNC -> COMMAND; on a second axis the running counts
+of cycles without a SENSOR and of overruns). Behind every panel the loop's modes are
+coloured bands; each arming is drawn after the last on one cycling-time axis with a
+hatched gap for the time the loop idled (:mod:`rtctl.plot_layout`); a FAULT is a red
+line with its reason, each event a grey line with its text. Long runs are decimated,
+min/max per bin, a segment at a time (:mod:`rtctl.plot_decimate`).
 """
 
 from __future__ import annotations
 
-import json
+import math
 import textwrap
 from pathlib import Path
 from typing import Any, Mapping
 
-import numpy as np
-
+from .plot_decimate import Trace, decimate
+from .plot_layout import Layout, scan
 from .runtime.modes import Mode
-from .runtime.telemetry import load
+from .runtime.telemetry_files import load_meta, segment_stems
 
-REQUIRED = ("cycle", "deadline_ns", "force_cmd", "lateness_us")
-
-
-def read_sidecar(path: str | Path) -> dict[str, Any]:
-    """The log's ``<stem>.json`` (columns, plant, rate, fault, events), or {} when absent or unreadable."""
-    p = Path(path)
-    stem = p.with_suffix("") if p.suffix in (".f64", ".json", ".npz", ".mat") else p
-    try:
-        data = json.loads(stem.with_suffix(".json").read_text())
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
-
-
-def _units(meta: Mapping[str, Any]) -> dict[str, str]:
-    """State units of the log's plant (its sidecar names it), else by the name's look."""
-    try:
-        import plants
-
-        return dict(plants.get(str(meta.get("plant"))).state_units)
-    except (KeyError, ImportError):
-        return {}
-
-
-def _unit_of(name: str, units: Mapping[str, str]) -> str:
-    if name in units:
-        return units[name]
-    return "m" if name in ("x", "y", "z") else "rad"  # the rigs' coordinates: a cart, or angles
-
-
-def fault_moment(log: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> tuple[int, str] | None:
-    """(row, label) where the loop went to FAULT: the first row whose mode is FAULT, else the
-    row of the sidecar's fault cycle; None when the run had no fault."""
-    fault = meta.get("fault") if isinstance(meta.get("fault"), dict) else None
-    label = str(fault.get("reason") or "FAULT") if fault else "FAULT"
-    if "mode" in log:
-        rows = np.flatnonzero(log["mode"] == int(Mode.FAULT))
-        if len(rows):
-            return int(rows[0]), label
-    if fault and isinstance(fault.get("cycle"), (int, float)):
-        rows = np.flatnonzero(log["cycle"] >= fault["cycle"])
-        if len(rows):
-            return int(rows[0]), label
-    return None
-
-
-def _events(log: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> list[tuple[int, str]]:
-    out = []
-    events = meta.get("events")
-    for event in events if isinstance(events, list) else []:
-        if not isinstance(event, dict) or not isinstance(event.get("cycle"), (int, float)):
-            continue  # the daemon's summary keeps its events as strings: nothing to place
-        rows = np.flatnonzero(log["cycle"] >= event["cycle"])
-        if len(rows) and event["cycle"] <= log["cycle"][-1]:
-            out.append((int(rows[0]), str(event.get("text", ""))))
-    return out
+MODE_COLOURS = {Mode.IDLE: "0.75", Mode.ARMED: "tab:cyan", Mode.CATCHING: "gold", Mode.RUNNING: "tab:green",
+                Mode.STOPPED: "tab:purple", Mode.FAULT: "tab:red"}
+MODE_ALPHA = 0.13
+CLAMP_COLOUR = "tab:brown"
+RAIL_COLOUR = "0.25"
+SOFT_COLOUR = "tab:orange"
+# sidecar meta keys the daemon may carry (docs/telemetry.md); the plant's own values otherwise
+META_INPUT_LIMIT = "input_limit"
+META_TRAVEL_SOFT_LIMIT = "travel_soft_limit"
+META_ANGLE_WINDOW = "angle_window_rad"
 
 
 def plot_log(path: str, out: str) -> str:
-    """Write the figure of the telemetry log at ``path`` to ``out``; ValueError for a log it cannot plot."""
+    """Write the figure of the run, segment or log at ``path`` to ``out``; FileNotFoundError
+    where there is no telemetry, ValueError for a log it cannot plot."""
     import matplotlib.pyplot as plt
 
     fig = log_figure(path)
@@ -90,70 +49,200 @@ def plot_log(path: str, out: str) -> str:
     return out
 
 
+def _plant(meta: Mapping[str, Any]):
+    try:
+        import plants
+
+        return plants.get(str(meta.get("plant")))
+    except (KeyError, ImportError):
+        return None
+
+
+def _unit(name: str, meta: Mapping[str, Any], plant) -> str:
+    units = meta.get("units") if isinstance(meta.get("units"), dict) else {}
+    if f"est_{name}" in units:
+        return str(units[f"est_{name}"])
+    if plant is not None and name in plant.state_units:
+        return str(plant.state_units[name])
+    return "m" if name in ("x", "y", "z") else "rad"
+
+
+def _number(meta: Mapping[str, Any], key: str) -> float | None:
+    value = meta.get(key)
+    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) and value > 0 else None
+
+
+def force_limit(meta: Mapping[str, Any]) -> tuple[float, str] | None:
+    """The clamp and where it comes from: the sidecar's ``input_limit`` (the config's),
+    else the plant's input limit; None when neither is known."""
+    limit = _number(meta, META_INPUT_LIMIT)
+    if limit is not None:
+        return limit, "clamp"
+    plant = _plant(meta)
+    if plant is not None and plant.input_limit:
+        return float(plant.input_limit[0]), "the plant's input limit"
+    return None
+
+
+def _hline_pair(ax, value: float, colour: str, label: str) -> None:
+    for sign in (1, -1):
+        ax.axhline(sign * value, color=colour, lw=0.9, ls="--", zorder=1, label=label if sign > 0 else None,
+                   gid=f"limit:{label}")
+
+
+def _draw(ax, trace: Trace | None, **kw) -> None:
+    if trace is not None:
+        ax.plot(trace.x, trace.y, **kw)
+
+
 def log_figure(path: str):
-    """The matplotlib figure of the telemetry log at ``path`` (the caller closes it)."""
+    """The matplotlib figure of the run at ``path`` (the caller closes it)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
+    from matplotlib.ticker import FuncFormatter
 
-    log = load(path)
-    missing = [c for c in REQUIRED if c not in log]
-    if missing:
-        raise ValueError(f"{path}: not a telemetry log of rtctl daemon: no column {missing[0]!r}")
-    if not len(log["cycle"]):
-        raise ValueError(f"{path}: the log has no cycles")
-    meta = read_sidecar(path)
-    units = _units(meta)
-    t = (log["deadline_ns"] - log["deadline_ns"][0]) * 1e-9
-    positions = [k for k in log if k.startswith("est_") and not k.endswith("_dot")]
+    stems = segment_stems(path)
+    if not stems:
+        raise FileNotFoundError(f"no telemetry at {str(path)!r} (expected a run directory, a .npz, "
+                                f"or a .f64 with its .json)")
+    meta = load_meta(path)
+    layout = scan(stems, meta)
+    columns = list(meta.get("columns") or [])
+    positions = [c[4:] for c in columns if c.startswith("est_") and not c.endswith("_dot")]
+    if not columns:  # a bare .npz: its own members
+        from .runtime.telemetry_files import load
+
+        columns = list(load(stems[-1], last_rows=1))
+        positions = [c[4:] for c in columns if c.startswith("est_") and not c.endswith("_dot")]
+    wanted = [f"est_{p}" for p in positions] + ["ref", "force_cmd", "force_raw", "lateness_us",
+                                                 "sync_to_command_us", "missing_sensors", "overruns"]
+    traces = decimate(stems, layout, wanted)
+    if "force_cmd" not in traces:
+        raise ValueError(f"{path}: not a telemetry log of rtctl daemon: no column 'force_cmd'")
+    plant = _plant(meta)
+
     panels = len(positions) + 2
-    fig, axes = plt.subplots(panels, 1, figsize=(9, 2.1 * panels), sharex=True, squeeze=False)
-    axes = axes[:, 0]
-    for ax, key in zip(axes, positions):
-        name = key[4:]
-        unit = _unit_of(name, units)
-        if name == "x" and "ref" in log:
-            ax.plot(t, log["ref"], lw=1.2, ls="--", color="0.55", zorder=1, label=f"reference [{unit}]")
-        ax.plot(t, log[key], lw=0.8, color="tab:blue", zorder=2, label=f"{name} (estimate) [{unit}]")
+    fig, axes = plt.subplots(panels, 1, figsize=(10, 2.2 * panels + 0.9), sharex=True, squeeze=False)
+    axes = list(axes[:, 0])
+    actuated = plant.actuated[0] if plant is not None else "x"
+    for ax, name in zip(axes, positions):
+        unit = _unit(name, meta, plant)
+        if name == actuated:
+            _draw(ax, traces.get("ref"), lw=1.6, color="0.6", zorder=2, label=f"reference [{unit}]")
+        _draw(ax, traces.get(f"est_{name}"), lw=0.8, color="tab:blue", zorder=3, label=f"{name} (estimate) [{unit}]")
+        if plant is not None and name in plant.state_limits:
+            _hline_pair(ax, float(plant.state_limits[name]), RAIL_COLOUR, f"rail +-{plant.state_limits[name]:g} {unit}")
+        soft = _number(meta, META_TRAVEL_SOFT_LIMIT) if name == actuated else _number(meta, META_ANGLE_WINDOW)
+        if soft is not None:
+            _hline_pair(ax, soft, SOFT_COLOUR, f"soft limit +-{soft:g} {unit}")
         ax.set_ylabel(f"{name} [{unit}]")
     force = axes[-2]
-    if "force_raw" in log:
-        force.plot(t, log["force_raw"], lw=0.5, color="0.6", label="law's force before the clamp [N]")
-    force.plot(t, log["force_cmd"], lw=0.6, color="tab:orange", label="commanded force F [N]")
-    force.set_ylabel("F [N]")
-    late = axes[-1]
-    late.plot(t, log["lateness_us"], lw=0.5, color="tab:green", label="wake-up lateness [us]")
-    lateness = log["lateness_us"][np.isfinite(log["lateness_us"])]
-    if len(lateness) and np.max(np.abs(lateness)) > 20 * max(abs(float(np.median(lateness))), 10.0):
-        late.set_yscale("symlog", linthresh=10)  # the VM's 100 ms stalls beside 20 us wake-ups
-    late.set_ylabel("lateness [us]")
-    late.set_xlabel("time since the first cycle [s]")
-    for row, text in _events(log, meta):
+    input_unit = "N"
+    _draw(force, traces.get("force_raw"), lw=0.5, color="0.6", zorder=2, label="law's force before the clamp")
+    _draw(force, traces["force_cmd"], lw=0.7, color="tab:orange", zorder=3, label="commanded force F")
+    clamp = force_limit(meta)
+    if clamp is not None:
+        _hline_pair(force, clamp[0], CLAMP_COLOUR, f"{clamp[1]} +-{clamp[0]:g} {input_unit}")
+    force.set_ylabel(f"F [{input_unit}]")
+    _timing_panel(axes[-1], traces)
+
+    for span in layout.modes:
         for ax in axes:
-            ax.axvline(t[row], color="0.5", lw=0.6, ls=":", zorder=0)
-        axes[0].annotate(textwrap.shorten(text, 40), (t[row], 1.0), xycoords=("data", "axes fraction"),
-                         xytext=(2, -2), textcoords="offset points", fontsize=7, color="0.35", va="top",
-                         rotation=90)
-    fault = fault_moment(log, meta)
-    if fault is not None:
-        row, label = fault
+            ax.axvspan(span.start, span.end, color=MODE_COLOURS[span.mode], alpha=MODE_ALPHA * (1.6 if span.idle else 1),
+                       lw=0, zorder=0, hatch="//" if span.idle else None, gid=f"mode:{span.mode.name}")
+    for start, end, label in layout.gaps:
+        axes[-1].annotate(label.replace("not cycling", "idle"), ((start + end) / 2, 0.5), xycoords=("data", "axes fraction"), rotation=90,
+                          ha="center", va="center", fontsize=7, color="0.3")
+    for x, texts in _grouped(layout.events):
         for ax in axes:
-            ax.axvline(t[row], color="tab:red", lw=1.2, zorder=3)
-        right = t[row] > 0.6 * t[-1]  # keep the label inside the figure
-        axes[0].annotate("\n".join(textwrap.wrap(f"FAULT at {t[row]:.3f} s: {label}" if label != "FAULT" else
-                                                 f"FAULT at {t[row]:.3f} s", 60)),
-                         (t[row], 1.0), xycoords=("data", "axes fraction"), xytext=(-4 if right else 4, -4),
-                         textcoords="offset points", fontsize=8, color="tab:red", va="top",
-                         ha="right" if right else "left",
-                         bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "tab:red", "alpha": 0.9}, zorder=5)
+            ax.axvline(x, color="0.45", lw=0.6, ls=":", zorder=1)
+        axes[0].annotate("\n".join(textwrap.shorten(t, 34, placeholder="...") for t in texts), (x, 1.0),
+                         xycoords=("data", "axes fraction"), xytext=(2, -3), textcoords="offset points",
+                         fontsize=6.5, color="0.3", va="top", ha="left", rotation=90, annotation_clip=True)
+    for n, mark in enumerate(layout.faults):
+        for ax in axes:
+            ax.axvline(mark.x, color="tab:red", lw=1.3, zorder=4)
+        t = layout.cycling_time(mark.x)
+        when = f"cycle {mark.cycle}" + (f", {t:.3f} s" if t is not None else "")
+        label = f"FAULT ({when}): {mark.text}" if mark.text else f"FAULT ({when})"
+        right = mark.x > 0.6 * layout.end
+        axes[min(n % 2, len(axes) - 1) if len(positions) > 1 else 0].annotate(
+            "\n".join(textwrap.wrap(label, 56)), (mark.x, 0.04), xycoords=("data", "axes fraction"),
+            xytext=(-4 if right else 4, 0), textcoords="offset points", fontsize=7.5, color="tab:red", va="bottom",
+            ha="right" if right else "left", zorder=6,
+            bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "tab:red", "alpha": 0.92})
     for ax in axes:
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="lower right", fontsize=7)
-    overruns = int(np.sum(log["overrun"])) if "overrun" in log else 0
-    title = f"{Path(path).name}: {len(t)} cycles, {overruns} overruns"
-    if meta.get("plant"):
-        title = f"{meta['plant']} " + title
-    fig.suptitle(title)
-    fig.tight_layout()
+        ax.legend(loc="lower left", fontsize=6.5, framealpha=0.8)
+    axes[-1].set_xlim(0.0, layout.end)
+    axes[-1].xaxis.set_major_formatter(FuncFormatter(lambda x, _: "" if (t := layout.cycling_time(x)) is None
+                                                     else f"{t:g}"))
+    axes[-1].set_xlabel("cycling time [s] (cycle / rate); hatched: the loop idled between armings (not to scale)"
+                        + (f"; min/max per {layout.end / 1600 * 1e3:.3g} ms" if traces["force_cmd"].decimated else ""))
+    fig.legend(handles=[Patch(color=MODE_COLOURS[m], alpha=0.45, label=m.name) for m in Mode], loc="upper center",
+               ncol=len(Mode), fontsize=7.5, bbox_to_anchor=(0.5, 1.0 - 0.62 / fig.get_figheight()), frameon=False)
+    fig.suptitle(_title(path, meta, layout, traces), fontsize=9.5)
+    fig.tight_layout(rect=(0, 0, 1, 1.0 - 0.75 / fig.get_figheight()))
     return fig
+
+
+def _grouped(marks) -> list[tuple[float, list[str]]]:
+    """Events at the same place (a command and what it did in one cycle) as one label."""
+    out: list[tuple[float, list[str]]] = []
+    for mark in marks:
+        if out and abs(out[-1][0] - mark.x) < 1e-12:
+            out[-1][1].append(mark.text)
+        else:
+            out.append((mark.x, [mark.text]))
+    return out
+
+
+def _timing_panel(ax, traces: Mapping[str, Trace]) -> None:
+    """Lateness and SYNC -> COMMAND in us (symlog when stalls dwarf the rest), and the
+    running counts of cycles without a SENSOR and of overruns on a second axis."""
+    import numpy as np
+
+    _draw(ax, traces.get("lateness_us"), lw=0.5, color="tab:green", label="wake-up lateness [us]")
+    _draw(ax, traces.get("sync_to_command_us"), lw=0.5, color="tab:olive", label="SYNC -> COMMAND [us]")
+    values = np.concatenate([traces[c].y for c in ("lateness_us", "sync_to_command_us") if c in traces] or [[]])
+    values = values[np.isfinite(values)]
+    if len(values) and np.max(np.abs(values)) > 20 * max(abs(float(np.median(values))), 10.0):
+        ax.set_yscale("symlog", linthresh=10)  # the VM's 100 ms stalls beside 20 us wake-ups
+    ax.set_ylabel("[us]")
+    counts = ax.twinx()
+    counts.set_gid("counts")
+    for name, colour, label in (("missing_sensors", "tab:gray", "cycles without a SENSOR"),
+                                ("overruns", "tab:red", "overruns")):
+        if name in traces:
+            tr = traces[name]
+            last = tr.y[np.isfinite(tr.y)]
+            total = int(last[-1]) if len(last) else 0
+            counts.step(tr.x, tr.y, where="post", lw=1.0, color=colour, ls="-.", label=f"{label} ({total})",
+                        gid=f"count:{name}")
+    counts.set_ylabel("count")
+    counts.set_ylim(0, 1.15 * max([1] + [int(np.nanmax(traces[n].y)) for n in ("missing_sensors", "overruns")
+                                         if n in traces and np.isfinite(traces[n].y).any()]))
+    counts.yaxis.get_major_locator().set_params(integer=True)
+    counts.legend(loc="upper right", fontsize=6.5, framealpha=0.8)
+
+
+def _title(path: str, meta: Mapping[str, Any], layout: Layout, traces: Mapping[str, Trace]) -> str:
+    import numpy as np
+
+    def total(name: str) -> int:
+        y = traces[name].y[np.isfinite(traces[name].y)] if name in traces else np.empty(0)
+        return int(y[-1]) if len(y) else 0
+
+    p = Path(path)
+    name = p.resolve().name if p.is_dir() else p.name
+    head = ", ".join(str(v) for v in (meta.get("plant"), meta.get("controller") and f"{meta['controller']} controller")
+                     if v)
+    head = f"{head} at {layout.rate_hz:g} Hz: {name}" if head else f"{name} ({layout.rate_hz:g} Hz)"
+    armings = len(layout.parts)
+    return (f"{head}\n{layout.rows} cycles in {armings} arming{'s' if armings != 1 else ''}, "
+            f"{len(layout.faults)} FAULT{'s' if len(layout.faults) != 1 else ''}, "
+            f"{total('overruns')} overrun{'s' if total('overruns') != 1 else ''}, "
+            f"{total('missing_sensors')} cycles without a SENSOR")

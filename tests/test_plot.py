@@ -1,4 +1,6 @@
-"""``rtctl plot``: a synthetic telemetry log (the format of rtctl/runtime/telemetry.py, sidecar written here)."""
+"""``rtctl plot``: a synthetic telemetry log (the format of rtctl/runtime/telemetry.py, sidecar written here).
+
+Runs of the daemon itself (re-armed, rotated, decimated) are in tests/test_plot_run.py."""
 
 import json
 
@@ -8,7 +10,7 @@ import pytest
 import plants
 from rtctl.cli import main
 from rtctl.runtime.modes import Mode
-from rtctl.plot import fault_moment, log_figure
+from rtctl.plot import log_figure
 from rtctl.runtime.telemetry import columns_for, export
 
 RATE_HZ = 1000.0
@@ -54,9 +56,9 @@ def texts(fig):
 def test_every_axis_has_its_unit_and_time_starts_at_zero(tmp_path):
     fig = log_figure(str(write_log(tmp_path).with_suffix(".npz")))
     labels = [ax.get_ylabel() for ax in fig.axes]
-    assert labels == ["x [m]", "theta [rad]", "F [N]", "lateness [us]"]
-    assert fig.axes[-1].get_xlabel().endswith("[s]")
-    x_line = fig.axes[0].lines[1]
+    assert labels == ["x [m]", "theta [rad]", "F [N]", "[us]", "count"]  # the counts on the timing panel's twin
+    assert "cycling time [s]" in fig.axes[-2].get_xlabel()
+    x_line = [line for line in fig.axes[0].lines if line.get_label() == "x (estimate) [m]"][0]
     assert x_line.get_xdata()[0] == 0.0 and x_line.get_xdata()[-1] == pytest.approx(1.999)
 
 
@@ -71,7 +73,7 @@ def test_reference_is_drawn_under_x(tmp_path):
 def test_fault_is_marked_with_its_reason_where_the_mode_turns_fault(tmp_path):
     fig = log_figure(str(write_log(tmp_path).with_suffix(".npz")))
     t_fault = FAULT_ROW / RATE_HZ
-    for ax in fig.axes:  # a red vertical line through every panel at the FAULT
+    for ax in fig.axes[:-1]:  # a red vertical line through every panel at the FAULT (not the counts twin)
         assert any(line.get_color() == "tab:red" and list(line.get_xdata()) == [t_fault, t_fault]
                    for line in ax.lines)
     label = [t for t in texts(fig) if t.startswith("FAULT")]
@@ -82,14 +84,14 @@ def test_fault_is_marked_with_its_reason_where_the_mode_turns_fault(tmp_path):
 def test_fault_without_a_reason_in_the_sidecar_says_fault(tmp_path):
     stem = write_log(tmp_path, sidecar_fault=False, events=False)
     fig = log_figure(str(stem.with_suffix(".f64")))  # an unfinished run: the raw stream
-    assert [t for t in texts(fig) if t.startswith("FAULT")] == [f"FAULT at {FAULT_ROW / RATE_HZ:.3f} s"]
+    assert [t for t in texts(fig) if t.startswith("FAULT")] == [f"FAULT (cycle {100 + FAULT_ROW}, "
+                                                                 f"{FAULT_ROW / RATE_HZ:.3f} s)"]
 
 
 def test_no_fault_no_mark(tmp_path):
     stem = write_log(tmp_path, fault=False)
     fig = log_figure(str(stem.with_suffix(".npz")))
     assert not [t for t in texts(fig) if t.startswith("FAULT")]
-    assert fault_moment({"cycle": np.arange(3.0), "mode": np.full(3, 3.0)}, {"fault": None}) is None
 
 
 def test_cli_writes_the_png(tmp_path, capsys):
