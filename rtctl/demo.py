@@ -362,9 +362,67 @@ def _timing_hint(result: RunResult) -> str:
     return f" ({'; '.join(hints)}: this machine did not hold the loop's timing)" if hints else ""
 
 
+def _fault_time(t_log: np.ndarray, log: dict[str, np.ndarray]) -> float | None:
+    """Seconds (since the catch) of the first FAULT row, else of the last row: a trip the
+    loop took between cycles (an e-stop, a lost link) has no FAULT row of its own."""
+    rows = np.flatnonzero(log["mode"] == 5) if "mode" in log else np.empty(0, int)
+    if len(rows):
+        return float(t_log[rows[0]])
+    return float(t_log[-1]) if len(t_log) else None
+
+
+def _mark_experiment(axes, exp: Experiment, fault: str | None, t_log: np.ndarray,
+                     log: dict[str, np.ndarray], *, moments_too: bool = True) -> None:
+    """The experiment's moments on every panel: the impulse and the start of the
+    reference's move (labelled on the top panel), and a FAULT in red with its reason."""
+    import textwrap
+
+    moments = []
+    for event in exp.scenario if moments_too else ():
+        if event.get("kind") == "impulse":
+            moments.append((float(event["at_s"]), f"impulse {float(event['delta_rate']):+g} rad/s",
+                            "tab:red"))
+    ref = exp.reference
+    if moments_too and ref.get("kind") in ("square", "step", "smooth") and "start_s" in ref:
+        what = {"square": f"square wave +-{ref['amplitude']:g} m starts", "step": f"{ref['amplitude']:g} m step",
+                "smooth": f"smooth move of {ref['amplitude']:g} m"}[ref["kind"]]
+        moments.append((float(ref["start_s"]), what, "tab:purple"))
+    for n, (at, text, colour) in enumerate(moments):
+        for ax in axes:
+            ax.axvline(at, color=colour, lw=0.7, ls=":")
+        axes[0].annotate(text, (at, 1.0 - 0.09 * n), xycoords=("data", "axes fraction"), xytext=(3, -3),
+                         textcoords="offset points", fontsize=7.5, color=colour, va="top")
+    if fault:
+        at = _fault_time(t_log, log)
+        if at is not None:
+            for ax in axes:
+                ax.axvline(at, color="tab:red", lw=1.3)
+            right = at > 0.6 * exp.duration_s
+            axes[0].annotate("\n".join(textwrap.wrap(f"FAULT at {at:.2f} s: {fault}", 56)), (at, 0.05),
+                             xycoords=("data", "axes fraction"), xytext=(-4 if right else 4, 0),
+                             textcoords="offset points", fontsize=8, color="tab:red", va="bottom",
+                             ha="right" if right else "left",
+                             bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "tab:red", "alpha": 0.92})
+
+
 def figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray], log: dict[str, np.ndarray],
            rate_hz: float, out: Path) -> str:
-    """The book's figures for one run: theta, x against its reference, force, loop lateness."""
+    """Write :func:`run_figure` to ``out``."""
+    import matplotlib.pyplot as plt
+
+    fig = run_figure(exp, result, truth, log, rate_hz)
+    try:
+        fig.savefig(out, dpi=100)
+    finally:
+        plt.close(fig)
+    return str(out)
+
+
+def run_figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray], log: dict[str, np.ndarray],
+               rate_hz: float):
+    """The book's figures for one run: theta and x of the rig's truth with the loop's
+    estimate over them (x against its reference), force, loop timing; the impulse, the
+    reference's start and a FAULT (with its reason) marked. The caller closes it."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -374,11 +432,13 @@ def figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray], log
     shown = (t >= -0.5) & (t <= exp.duration_s)
     shown_log = (t_log >= -0.5) & (t_log <= exp.duration_s)
     fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
-    axes[0].plot(t[shown], truth["sync_x"][shown, 1], lw=0.8, label="theta (rig)")
-    axes[0].set_ylabel("theta [rad]")
-    axes[1].plot(t[shown], truth["sync_x"][shown, 0], lw=0.8, label="x (rig)")
-    axes[1].plot(t_log[shown_log], log["ref"][shown_log], lw=0.8, ls="--", color="k", label="reference")
-    axes[1].set_ylabel("x [m]")
+    for ax, i, name, unit in ((axes[0], 1, "theta", "rad"), (axes[1], 0, "x", "m")):
+        ax.plot(t[shown], truth["sync_x"][shown, i], lw=2.4, color="tab:cyan", alpha=0.6, label=f"{name} (rig's truth)")
+        if f"est_{name}" in log:
+            ax.plot(t_log[shown_log], log[f"est_{name}"][shown_log], lw=0.6, color="k",
+                    label=f"{name} (the loop's estimate)")
+        ax.set_ylabel(f"{name} [{unit}]")
+    axes[1].plot(t_log[shown_log], log["ref"][shown_log], lw=0.8, ls="--", color="tab:purple", label="reference")
     axes[2].plot(t_log[shown_log], log["force_cmd"][shown_log], lw=0.5, label="commanded force")
     axes[2].set_ylabel("F [N]")
     axes[3].plot(t_log[shown_log], log["sync_to_command_us"][shown_log], lw=0.4, label="SYNC -> COMMAND")
@@ -386,20 +446,19 @@ def figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray], log
     axes[3].set_yscale("symlog", linthresh=10)
     axes[3].set_ylabel("[us]")
     axes[3].set_xlabel("time since the catch [s]")
+    _mark_experiment(axes, exp, result.fault, t_log, log)
     for ax in axes:
-        ax.axvline(exp.impulse_s, color="r", lw=0.6, ls=":")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
+        ax.legend(loc="upper right", fontsize=7)
     fig.suptitle(f"{exp.plant}, {CONTROLLERS.get(result.controller, result.controller)}: {result.verdict}\n"
                  f"{exp.book}", fontsize=9)
     fig.tight_layout()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return str(out)
+    return fig
 
 
 def comparison_figure(exp: Experiment, runs: list[tuple[RunResult, dict, dict]], rate_hz: float, out: Path) -> str:
-    """Both controllers on the same axes: theta, and x against the reference."""
+    """Both controllers on the same axes: theta and x of the rig's truth (x against the
+    reference), force; the impulse, the reference's start and each run's FAULT marked."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -419,12 +478,16 @@ def comparison_figure(exp: Experiment, runs: list[tuple[RunResult, dict, dict]],
         t_log, _, _ = _since_catch(log, truth, rate_hz)
         shown_log = (t_log >= -0.5) & (t_log <= exp.duration_s)
         axes[1].plot(t_log[shown_log], log["ref"][shown_log], lw=0.8, ls="--", color="k", label="reference")
+    for n, (result, truth, log) in enumerate(runs):
+        t_log, _, _ = _since_catch(log, truth, rate_hz)
+        label = CONTROLLERS.get(result.controller, result.controller)
+        _mark_experiment(axes, exp, f"{label}: {result.fault}" if result.fault else None, t_log, log,
+                         moments_too=n == 0)
     for ax, unit in zip(axes, ("theta [rad]", "x [m]", "F [N]")):
         ax.set_ylabel(unit)
-        ax.axvline(exp.impulse_s, color="r", lw=0.6, ls=":")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="best", fontsize=8)
-    axes[-1].set_xlabel("time since the catch [s]")
+        ax.legend(loc="upper right", fontsize=7)
+    axes[-1].set_xlabel("time since the catch [s] (the rig's truth)")
     fig.suptitle(f"{exp.plant}: the tuned law and the LQR peer on the same experiment\n{exp.book}", fontsize=9)
     fig.tight_layout()
     fig.savefig(out, dpi=100)
