@@ -827,10 +827,11 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--json", action="store_true", help="print the report as JSON")
     demo.set_defaults(func=_cmd_demo)
 
-    plot = add("plot", help="plot a telemetry log",
-               description="States (with the reference under x), force and wake-up lateness of a daemon run, "
-                           "in SI units, with the moment of a FAULT marked with its reason.")
-    plot.add_argument("log", help="telemetry .npz (or the .f64 / .json / stem of an unfinished run)")
+    plot = add("plot", help="plot a run of the daemon",
+               description="States (with the reference under x), force and timing of a daemon run, in SI units: "
+                           "each arming after the last on one time axis, modes as bands, the clamp and the "
+                           "limits dashed, every FAULT with its reason and every event at its cycle.")
+    plot.add_argument("log", metavar="RUN", help="a run directory (or its latest link), a segment, or a .npz")
     plot.add_argument("--out", required=True, metavar="PNG", help="the image to write")
     plot.set_defaults(func=_cmd_plot)
 

@@ -162,12 +162,14 @@ def test_a_rearmed_run_is_drawn_forwards_with_its_fault_modes_and_clamp(rearmed_
         between = {m for lo, hi, m in bands if lo >= rows_x[0] and not np.any((rows_x >= lo) & (rows_x < hi))}
         assert {"FAULT", "IDLE", "STOPPED"} <= between
         assert {p.get_label() for p in fig.legends[0].get_patches()} >= {m.name for m in Mode}
-        # the clamp: the sidecar has no limit, so the plant's own input limit
-        limit = float(PLANT.input_limit[0])
+        # the clamp and the soft limit as the daemon's sidecar gives them, the rail as the plant declares it
+        meta = load_meta(rearmed_run)
+        limit = float(meta["input_limit"])
         clamp = [line.get_ydata()[0] for line in fig.axes[2].lines if (line.get_gid() or "").startswith("limit:")]
         assert sorted(clamp) == [-limit, limit]
-        rail = [line.get_ydata()[0] for line in fig.axes[0].lines if (line.get_gid() or "").startswith("limit:")]
-        assert sorted(rail) == [-PLANT.state_limits["x"], PLANT.state_limits["x"]]
+        rail, soft = PLANT.state_limits["x"], float(meta["travel_soft_limit"])
+        lines = [line.get_ydata()[0] for line in fig.axes[0].lines if (line.get_gid() or "").startswith("limit:")]
+        assert sorted(lines) == [-rail, -soft, soft, rail]
         assert "cartpole, backstepping controller at 200 Hz" in fig._suptitle.get_text()
         assert "3 armings" in fig._suptitle.get_text()
     finally:

@@ -45,6 +45,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..config import ConfigError, ReferenceSection, RigConfig, config_from_mapping
+from ..jsonout import strict_dumps
 from .control_socket import ControlServer, SocketPathError, SocketTaken, prepare_socket_path
 from .daemon_signals import StartupInterrupted, StopSignals
 from .modes import COMMANDS, CommandRefused, Mode
@@ -303,12 +304,17 @@ class Daemon:
         from .loop import ControlLoop
 
         self.loop = ControlLoop(cfg, link=None)
+        rig = self.loop.rig
         self.loop.on_event = self._event
         self.run_dir = new_run_dir(telemetry_root)
         threading.stack_size(HELPER_STACK_BYTES)
         self.writer = TelemetryWriter(self.loop.ring, self.run_dir / STEM, mat=cfg.telemetry.mat,
                                       meta={"plant": self.loop.plant.name, "rate_hz": cfg.loop.rate_hz,
-                                            "controller": self.loop.controller_kind},
+                                            "controller": self.loop.controller_kind,
+                                            "input_limit": rig.input_limit,
+                                            "travel_soft_limit": rig.travel_limit
+                                            if math.isfinite(rig.travel_limit) else None,
+                                            "angle_window_rad": rig.angle_window},
                                       on_error=lambda text: self._helper_failed(f"telemetry: {text}"),
                                       on_start=self._demote, rotate_bytes=cfg.telemetry.rotate_bytes,
                                       rotate_s=cfg.telemetry.rotate_s)
@@ -478,9 +484,7 @@ class Daemon:
                 problems.append(f"performance: {exc}")
         if self.run_dir is not None:
             try:
-                import json
-
-                (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+                (self.run_dir / "summary.json").write_text(strict_dumps(summary, indent=1, default=str))
             except OSError as exc:
                 problems.append(f"summary: {exc.strerror}")
         for text in problems:
