@@ -62,13 +62,21 @@ PERFORMANCE_COLUMNS = ("cycle", "mode", "overrun", "skipped", "sensor_ok", "late
 
 
 class Notifier:
-    """systemd's notify protocol (the ``sdnotify`` library): READY, STATUS, STOPPING and
-    the watchdog, petted from the loop's thread at half of ``WatchdogSec``."""
+    """systemd's notify protocol (the ``sdnotify`` library's socket): READY, STATUS,
+    STOPPING and the watchdog, petted from the loop's thread at half of ``WatchdogSec``.
+
+    Never blocking: a datagram socket whose reader does not read (systemd busy, a test
+    harness done with READY=1) holds only a few messages (net.unix.max_dgram_qlen, 10 by
+    default), and a blocking send then froze the loop's thread mid-run. A message that
+    does not fit is dropped and counted (:attr:`dropped`)."""
 
     def __init__(self) -> None:
         import sdnotify
 
-        self._notifier = sdnotify.SystemdNotifier()
+        self._socket = sdnotify.SystemdNotifier().socket  # None without NOTIFY_SOCKET
+        if self._socket is not None:
+            self._socket.setblocking(False)
+        self.dropped = 0
         usec = os.environ.get("WATCHDOG_USEC", "")
         pid = os.environ.get("WATCHDOG_PID", "")
         mine = not pid or pid == str(os.getpid())
@@ -76,7 +84,12 @@ class Notifier:
         self._next_ns = 0
 
     def notify(self, state: str) -> None:
-        self._notifier.notify(state)
+        if self._socket is None:
+            return
+        try:
+            self._socket.send(state.encode("utf-8", "replace"))
+        except OSError:  # full (EAGAIN), or the reader gone: systemd's watchdog judges a loop that stopped
+            self.dropped += 1
 
     def pet(self) -> None:
         """WATCHDOG=1 when due (cheap to call every cycle)."""
@@ -84,7 +97,7 @@ class Notifier:
             now = time.monotonic_ns()
             if now >= self._next_ns:
                 self._next_ns = now + self.interval_ns
-                self._notifier.notify("WATCHDOG=1")
+                self.notify("WATCHDOG=1")
 
 
 def _check_writable_dir(path: Path, what: str, key: str) -> None:
