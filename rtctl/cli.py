@@ -414,6 +414,9 @@ def _format_run(summary: dict) -> str:
                      f"SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, stale {c['sensors_stale']}, "
                      f"CRC errors {c['crc_errors']}, malformed frames {c['malformed_frames']}, " + _estimator_counts(c))
     perf = summary.get("performance", {})
+    if perf.get("from_cycle"):  # a long run: the figures below are of its newest rows only
+        lines.append(f"the figures below are of the newest {perf.get('cycles', 0)} cycles (from cycle "
+                     f"{perf['from_cycle']})")
     if "settling_s" in perf:
         # a run stopped a cycle or two after the catch has no steady half to measure: "-"
         lines.append(f"balanced {_figure(perf['balanced_s'], '.2f')} s; settling (|theta| < 0.005 rad) "

@@ -202,3 +202,14 @@ def test_profile_on_a_cpu_another_real_time_task_holds_is_refused_with_its_pid(t
     assert last.startswith(f"rtctl: refused: CPU {cpu} is taken: pid ") and "Traceback" not in run.stderr
     if f"pid {holder.pid} " in last:  # another process may hold it first: then that one is named
         assert f"stop pid {holder.pid}" in last
+
+
+def test_a_long_run_s_summary_says_its_figures_are_of_the_newest_rows():
+    from rtctl.cli import _format_run
+
+    perf = {"cycles": 600000, "from_cycle": 3014951, "balanced_s": 600.0, "settling_s": None,
+            "rms_theta_steady": 0.0118, "force_rms_steady": 0.267}
+    text = _format_run({"mode": "STOPPED", "counters": {}, "performance": perf})
+    assert "the figures below are of the newest 600000 cycles (from cycle 3014951)" in text
+    short = _format_run({"mode": "STOPPED", "counters": {}, "performance": {**perf, "from_cycle": 0}})
+    assert "newest" not in short
