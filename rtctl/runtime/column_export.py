@@ -188,12 +188,14 @@ def _pwrite_all(fd: int, data: memoryview | bytes, offset: int) -> None:
         view, offset = view[done:], offset + done
 
 
-def _read_rows(f, out: np.ndarray) -> None:
+def read_exactly(f, out: np.ndarray, short: str) -> None:
+    """Fill ``out`` from the binary file ``f`` (readinto, no copy); ValueError(``short``)
+    if the file ends first."""
     view = memoryview(out).cast("B")
     while view.nbytes:
         got = f.readinto(view)
         if not got:
-            raise ValueError(f"{f.name} ended early (it shrank while being exported)")
+            raise ValueError(short)
         view = view[got:]
 
 
@@ -229,7 +231,7 @@ def export_columns(raw: str | Path, names: Sequence[str], targets: Mapping[str |
             for start in range(0, rows, len(buffer.rows)):
                 count = min(len(buffer.rows), rows - start)
                 chunk, column = buffer.rows[:count], buffer.column[:count]
-                _read_rows(f, chunk)
+                read_exactly(f, chunk, f"{f.name} ended early (it shrank while being exported)")
                 for i in range(len(names)):
                     np.copyto(column, chunk[:, i])
                     data = memoryview(column).cast("B")

@@ -22,6 +22,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from .column_export import read_exactly
+
 STEM = "telemetry"  # file stem inside a run directory
 SUFFIXES = (".f64", ".json", ".npz", ".mat")
 ITEM = 8  # bytes of a float64
@@ -166,12 +168,7 @@ class _Npz:
                         target[...] = npz[name][start:stop]
                     continue
                 f.seek(offset + start * dtype.itemsize)
-                view = memoryview(target).cast("B")
-                while view.nbytes:
-                    got = f.readinto(view)
-                    if not got:
-                        raise ValueError(f"{self.path}: {name} is shorter than its header says")
-                    view = view[got:]
+                read_exactly(f, target, f"{self.path}: {name} is shorter than its header says")
 
 
 def _source(stem: Path) -> _Raw | _Npz:
