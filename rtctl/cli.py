@@ -352,7 +352,7 @@ def _daemon(args: argparse.Namespace) -> int:
     from .controller.gains import GainsError
     from .runtime.loop import HandshakeError
 
-    daemon = Daemon(cfg, signals=signals)
+    daemon = Daemon(cfg, signals=signals, config_path=args.config)
     try:
         summary = daemon.serve(autostart=args.autostart, duration_s=args.duration, with_socket=not args.no_socket)
     except (ConfigError, GainsError) as exc:
@@ -477,6 +477,18 @@ def _cmd_ctl(args: argparse.Namespace) -> int:
         raise CliError(str(exc)) from None
     arg = None
     extra: dict = {}
+    if args.command == "encoders":
+        from .runtime.ctl import watch_encoders
+
+        try:
+            seconds = float(args.arg) if args.arg else None
+        except ValueError:
+            raise CliError(f"encoders takes the seconds to watch (or none: until Ctrl-C), not {args.arg!r}") from None
+        try:
+            return watch_encoders(path, seconds, lambda line: print(line, flush=True))
+        except OSError as exc:
+            raise CliError(f"no daemon on {path}: {exc.strerror or exc} (is `rtctl daemon` running with this "
+                           f"socket?)") from None
     if args.command in ("setpoint", "trajectory"):
         if not args.arg:
             raise CliError(f"{args.command} needs an argument ({'x=0.1' if args.command == 'setpoint' else 'FILE'})")
@@ -503,7 +515,8 @@ def _cmd_ctl(args: argparse.Namespace) -> int:
         return EXIT_REFUSED
     if not args.json:
         try:
-            print(_format_status(reply) if args.command == "status" else f"ok: {args.command}; mode {reply.get('mode')}",
+            print(_format_status(reply) if args.command == "status" else
+                  f"ok: {args.command}: {reply.get('did') or ''}; mode {reply.get('mode')}",
                   flush=True)
         except BrokenPipeError:  # `rtctl ctl status | head -3`: the reader has what it wanted
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
@@ -526,7 +539,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.transport == "udp_multicast" and os.geteuid() != 0:
         raise CliError("--transport udp_multicast needs a private network namespace, which needs root; "
                        "use --transport serial (a pty)")
-    results, report = run_demo(args.plant, args.controller, args.transport, args.rate, out, loop_cpu=args.cpu)
+    results, report = run_demo(args.plant, args.controller, args.transport, args.rate, out, loop_cpu=args.cpu,
+                               driver=args.driver)
     if args.json:
         print(strict_dumps(report, indent=1, default=str))
     else:
@@ -662,13 +676,16 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     raise CliError(f"unknown benchmark {args.what!r}")  # pragma: no cover - argparse restricts it
 
 
-CTL_DESCRIPTION = "status | arm | start | stop | estop | reset | setpoint x=0.1 | trajectory FILE"
+CTL_DESCRIPTION = ("status | arm | start | stop | estop | reset | setpoint x=0.1 | trajectory FILE | "
+                   "encoders [SECONDS] (the encoder check: the loop cycles with the driver IDLE)")
 
 
 def _ctl_arguments(ctl: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """``rtctl ctl``'s arguments, on its sub-parser and on :func:`_ctl_parser` alike."""
-    ctl.add_argument("command", choices=("status", "arm", "start", "stop", "estop", "reset", "setpoint", "trajectory"))
-    ctl.add_argument("arg", nargs="?", help="x=METRES for setpoint, a TOML [reference] file for trajectory")
+    ctl.add_argument("command", choices=("status", "arm", "start", "stop", "estop", "reset", "setpoint", "trajectory",
+                                            "encoders"))
+    ctl.add_argument("arg", nargs="?", help="x=METRES for setpoint, a TOML [reference] file for trajectory, "
+                                            "SECONDS for encoders (default: until Ctrl-C)")
     ctl.add_argument("--socket", help="the daemon's socket (default: from --config, else /run/rtctl/rtctl.sock)")
     ctl.add_argument("--config", help="rig configuration, to find the socket (only daemon.socket is read)")
     ctl.add_argument("--json", action="store_true", help="print the daemon's reply as JSON")
@@ -827,6 +844,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--cpu", type=_cpu, metavar="N",
                       help="the loop's CPU, where its HIL rig runs too, below it; default: one no other "
                            "real-time loop holds (rtctl/placement.py, docs/several-rigs.md)")
+    demo.add_argument("--driver", choices=("python", "c"), default="python",
+                      help="the HIL rig's driver firmware: the Python reference or the C firmware built for "
+                           "this host (docs/firmware.md)")
     demo.add_argument("--json", action="store_true", help="print the report as JSON")
     demo.set_defaults(func=_cmd_demo)
 

@@ -53,7 +53,7 @@ def status_server(path: str | Path, reply: Callable[[dict[str, Any]], dict[str, 
     answer = reply or (lambda request: status_reply() if request.get("cmd") == "status"
                        else {"ok": True, "mode": "RUNNING"})
 
-    async def handler(request: dict[str, Any]) -> dict[str, Any]:
+    async def handler(request: dict[str, Any], peer: dict[str, int] | None = None) -> dict[str, Any]:
         return answer(request)
 
     server = ControlServer(path, handler)

@@ -531,7 +531,7 @@ def format_table(results: list[RunResult]) -> str:
 
 def run_demo(plant: str = "cartpole", controller: str = "both", transport: str = "serial", rate_hz: float = 1000.0,
              out: str | Path = "demo", pause_s: float = 1.0,
-             loop_cpu: int | None = None) -> tuple[list[RunResult], dict[str, Any]]:
+             loop_cpu: int | None = None, driver: str = "python") -> tuple[list[RunResult], dict[str, Any]]:
     """The whole demo: every controller's run, its figures, the table; (results, report).
     ``loop_cpu``: the loop's CPU instead of the plan's choice (the HIL rig's with it).
     A plan refused (every CPU held by another real-time loop) runs nothing: each result
@@ -539,6 +539,8 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
     from .jsonout import strict_dumps
     from .runtime.telemetry import load
 
+    if driver != "python":
+        raise ValueError(f"driver {driver!r}: only the Python reference driver is built so far")
     exp = EXPERIMENTS[plant]
     controllers = list(CONTROLLERS) if controller == "both" else [controller]
     out = Path(out).resolve()  # the processes' configs name absolute paths

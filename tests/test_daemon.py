@@ -55,6 +55,10 @@ def _into(loop: ControlLoop, responder: MinimalResponder, mode: Mode) -> None:
     responder.pend_counts = 200 if mode == Mode.CATCHING else 3
     if mode == Mode.IDLE:
         return
+    if mode == Mode.CHECKING:
+        loop.command("encoders")
+        loop.run(duration_s=0.05)
+        return
     loop.command("arm")
     loop.run(duration_s=0.05)
     if mode == Mode.ARMED:
@@ -75,7 +79,7 @@ def _driver_state_soon(responder, loop) -> fp.DriverState:
     return responder.state
 
 
-@pytest.mark.parametrize("mode", [Mode.IDLE, Mode.ARMED, Mode.CATCHING, Mode.RUNNING, Mode.STOPPED, Mode.FAULT])
+@pytest.mark.parametrize("mode", list(Mode))
 @pytest.mark.parametrize("command", sorted(set(COMMANDS) - {"status"}))
 def test_every_command_in_every_mode_is_carried_out_or_refused_by_the_table(rig, mode, command):
     loop, responder = rig
@@ -91,10 +95,14 @@ def test_every_command_in_every_mode_is_carried_out_or_refused_by_the_table(rig,
             assert loop.mode == mode and len(responder.commands) > forces_before  # still cycling, supervised
             if mode == Mode.RUNNING:
                 assert any(f != 0.0 for f in responder.commands[forces_before:])  # the law still acts
+        if mode == Mode.CHECKING:
+            loop.run(duration_s=0.1)
+            assert loop.mode == mode and len(responder.commands) == forces_before  # cycling, never a COMMAND
+            assert _driver_state_soon(responder, loop) == fp.DriverState.IDLE
         return
     loop.command(command, arg)
     expected = {"arm": Mode.ARMED, "start": Mode.CATCHING, "stop": Mode.FAULT if mode == Mode.FAULT else Mode.STOPPED,
-                "estop": Mode.FAULT, "reset": Mode.IDLE}.get(command, mode)
+                "estop": Mode.FAULT, "reset": Mode.IDLE, "encoders": Mode.CHECKING}.get(command, mode)
     assert loop.mode == expected
     state = _driver_state_soon(responder, loop)
     if command in ("stop", "estop"):
@@ -103,6 +111,12 @@ def test_every_command_in_every_mode_is_carried_out_or_refused_by_the_table(rig,
         assert state == fp.DriverState.ENABLED
     if command == "setpoint":
         assert loop.reference.target == 0.05
+    if command == "encoders":
+        assert state == fp.DriverState.IDLE
+        before = len(responder.commands)  # after the listen: a stop's COMMAND 0 has arrived
+        loop.run(duration_s=0.1)
+        assert loop.mode == Mode.CHECKING and len(responder.commands) == before  # never a COMMAND
+        assert _driver_state_soon(responder, loop) == fp.DriverState.IDLE
 
 
 def test_arm_while_running_is_refused_and_the_pendulum_stays_balanced(rig):

@@ -15,8 +15,9 @@ tripped the driver's watchdog, a 10 MB request line made a 20-28 ms cycle):
 * every request gets a reply, errors included: a line that is not JSON, JSON that is
   not an object, an unknown command.
 
-The replies are worked out by the daemon (``handler(request) -> reply``), called from
-this thread: it reads the loop's state and queues commands for the loop's thread.
+The replies are worked out by the daemon (``handler(request, peer) -> reply``, the peer
+the kernel's credentials of the client: pid, uid, gid), called from this thread: it
+reads the loop's state and queues commands for the loop's thread.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import json
 import os
 import socket
 import stat
+import struct
 import threading
 import time
 from pathlib import Path
@@ -50,6 +52,16 @@ class SocketTaken(RuntimeError):
 
 
 MAX_SOCKET_PATH_BYTES = 107  # sockaddr_un.sun_path is 108 bytes on Linux, its last one the terminating NUL
+
+
+def peer_credentials(sock: Any) -> dict[str, int] | None:
+    """The connected client's pid, uid and gid (SO_PEERCRED), None where the kernel gives none."""
+    try:
+        pid, uid, gid = struct.unpack("3i", sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED,
+                                                            struct.calcsize("3i")))
+    except (AttributeError, OSError):
+        return None
+    return {"pid": pid, "uid": uid, "gid": gid}
 
 
 def prepare_socket_path(path: Path) -> None:
@@ -116,7 +128,8 @@ def _reply_bytes(reply: dict[str, Any]) -> bytes:
 class ControlServer:
     """Serves ``handler`` on a Unix socket from a thread of its own (``start``/``close``)."""
 
-    def __init__(self, path: str | Path, handler: Callable[[dict[str, Any]], Awaitable[dict[str, Any]]], *,
+    def __init__(self, path: str | Path,
+                 handler: Callable[[dict[str, Any], dict[str, int] | None], Awaitable[dict[str, Any]]], *,
                  mode: int = 0o660, max_clients: int = 8, on_thread_start: Callable[[], None] | None = None,
                  on_failure: Callable[[str], None] | None = None) -> None:
         self.path = Path(path)
@@ -221,6 +234,7 @@ class ControlServer:
             await self._close(writer)
             return
         self.clients += 1
+        peer = peer_credentials(writer.get_extra_info("socket"))
         timeout = FIRST_LINE_TIMEOUT_S
         try:
             while True:
@@ -235,7 +249,7 @@ class ControlServer:
                     break
                 await self._limit.take()
                 self.requests += 1
-                await self._send(writer, await self._answer(line))
+                await self._send(writer, await self._answer(line, peer))
                 timeout = IDLE_TIMEOUT_S
         except (ConnectionError, OSError):
             pass
@@ -243,7 +257,7 @@ class ControlServer:
             self.clients -= 1
             await self._close(writer)
 
-    async def _answer(self, line: bytes) -> dict[str, Any]:
+    async def _answer(self, line: bytes, peer: dict[str, int] | None) -> dict[str, Any]:
         try:
             request = json.loads(line)
         except (ValueError, RecursionError) as exc:
@@ -252,7 +266,7 @@ class ControlServer:
             return {"ok": False, "error": f"a request is a JSON object like {{\"cmd\": \"status\"}}, "
                                           f"not {type(request).__name__}"}
         try:
-            return await self.handler(request)
+            return await self.handler(request, peer)
         except Exception as exc:  # noqa: BLE001 - a request must never take the socket down
             return {"ok": False, "error": f"internal error: {exc!r}"}
 

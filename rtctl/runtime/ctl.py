@@ -83,3 +83,58 @@ def parse_setpoint(text: str) -> tuple[str | None, float]:
     if not math.isfinite(number):
         raise ValueError(f"set point {text!r} is not a finite number")
     return (name.strip() if sep else None), number
+
+
+def encoder_line(status: dict[str, Any]) -> str:
+    """One line of the encoder check: each coordinate in SI (angles also in degrees),
+    the raw counts of the last SENSOR, the driver's state."""
+    parts = []
+    for name, entry in (status.get("state") or {}).items():
+        unit = entry.get("unit", "")
+        if unit.endswith("/s"):
+            continue
+        value = entry.get("value")
+        if value is None:
+            parts.append(f"{name} = ?")
+        elif unit == "rad":
+            parts.append(f"{name} = {value:+.4f} rad ({math.degrees(value):+7.2f} deg)")
+        else:
+            parts.append(f"{name} = {value:+.4f} {unit}")
+    counts = status.get("counts") or {}
+    if counts:
+        parts.append(f"counts cart {counts.get('cart')} pend {counts.get('pend')}")
+    driver = (status.get("driver") or {}).get("state")
+    parts.append(f"driver {driver}  cycle {status.get('cycle')}  mode {status.get('mode')}")
+    return "   ".join(parts)
+
+
+def watch_encoders(path: str, seconds: float | None, say: Any, period_s: float = 0.2) -> int:
+    """``rtctl ctl encoders``: the encoder check (the loop cycles with the driver IDLE),
+    one line every ``period_s`` until ``seconds`` or Ctrl-C, then ``stop``. Returns the
+    exit status: 0, or 1 when the daemon refused or tripped."""
+    import time
+
+    reply = send_command(path, "encoders")
+    if not reply.get("ok"):
+        say(f"rtctl: refused: {reply.get('error', 'no reason given')}")
+        return 1
+    say(f"encoder check: {reply.get('did', '')}; push the cart and tilt the pendulum by hand (Ctrl-C ends it)")
+    end = None if seconds is None else time.monotonic() + seconds
+    code = 0
+    try:
+        while end is None or time.monotonic() < end:
+            status = send_command(path, "status")
+            say(encoder_line(status))
+            if status.get("mode") != "CHECKING":
+                fault = status.get("fault") or {}
+                say(f"the check ended: the loop is {status.get('mode')}"
+                    + (f" ({fault.get('reason')})" if fault else ""))
+                return 1
+            time.sleep(period_s)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stopped = send_command(path, "stop")
+        if not stopped.get("ok"):
+            code = 1
+    return code

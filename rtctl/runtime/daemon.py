@@ -33,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import fcntl
+import logging
 import math
 import os
 import queue
@@ -48,7 +49,9 @@ from ..config import ConfigError, ReferenceSection, RigConfig, config_from_mappi
 from ..jsonout import strict_dumps
 from .control_socket import ControlServer, SocketPathError, SocketTaken, prepare_socket_path
 from .daemon_signals import StartupInterrupted, StopSignals
+from .journal import EVENTS_FILE, DaemonLog
 from .modes import COMMANDS, CommandRefused, Mode
+from .provenance import write_provenance
 from .realtime import CpuTaken, GcGuard, apply_realtime, demote_current_thread, refuse_taken_cpus
 from .rig_model import check_setpoint
 from .stalls import stall_report
@@ -125,6 +128,16 @@ def measured_state(loop: Any) -> dict[str, dict[str, Any]] | None:
             for i in range(2 * n)}
 
 
+def last_counts(loop: Any) -> dict[str, int] | None:
+    """The raw counts of the newest SENSOR (its low 16 bits, as on the wire), None before one."""
+    from .decision_io import LAST_CART, LAST_PEND
+
+    io = loop.decision.io
+    if loop.mode == Mode.IDLE or loop.k == 0 or not np.isfinite(io[LAST_CART]):
+        return None
+    return {"cart": int(io[LAST_CART]), "pend": int(io[LAST_PEND])}
+
+
 class DaemonRefused(RuntimeError):
     """The daemon will not start (the rig is taken, a path is unusable); one line."""
 
@@ -161,12 +174,15 @@ class Daemon:
 
     def __init__(self, cfg: RigConfig, *, signals: StopSignals | None = None,
                  link_factory: Callable[..., Any] | None = None,
-                 say: Callable[[str], None] | None = None) -> None:
+                 say: Callable[[str], None] | None = None, config_path: str | Path | None = None) -> None:
+        """``config_path``: the rig config file ``cfg`` was read from (copied into the run)."""
         self.cfg = cfg
+        self.config_path = config_path
         self.signals = signals or StopSignals()
         self.stop_requested = self.signals.requested
         self._link_factory = link_factory
-        self.say = say or (lambda text: print(text, file=sys.stderr, flush=True))
+        # every line and event, written by a thread of its own (stderr or journald, events.jsonl)
+        self.log = DaemonLog(say, on_error=self._helper_failed, on_start=self._demote)
         self.loop = None
         self.link = None
         self.events: list[dict[str, Any]] = []
@@ -184,12 +200,41 @@ class Daemon:
         self._summary: dict[str, Any] | None = None
 
     # -- events -------------------------------------------------------------------------
-    def _event(self, text: str) -> None:
+    def say(self, line: str, level: int = logging.INFO) -> None:
+        """One line to the log (stderr, or journald at its priority), never waiting."""
+        self.log.log(level, line)
+
+    def _event(self, text: str, kind: str = "note", level: int | None = None, **fields: Any) -> None:
+        """An event: in the status (the last 200), the log at its level and events.jsonl.
+        kind: note, mode, fault, command or signal (docs/telemetry.md)."""
         cycle = self.loop.k if self.loop is not None else 0
-        self.events.append({"cycle": cycle, "time": time.strftime("%H:%M:%S"), "text": text})
+        now = time.time()
+        event = {"t_unix": now, "cycle": cycle, "kind": kind, "text": text, **fields}
+        self.events.append({**event, "time": time.strftime("%H:%M:%S", time.localtime(now))})
         del self.events[:-200]
-        self.say(f"rtctl daemon: {text}")
+        if level is None:
+            level = (logging.ERROR if kind == "fault" else
+                     logging.WARNING if text.startswith("warning") else logging.INFO)
+        self.log.log(level, f"rtctl daemon: {text}", event)
         self.notifier.notify(f"STATUS={text}")  # systemctl status shows the latest
+
+    def _clock_started(self, k: int, start_unix_ns: int) -> None:
+        """From the loop: a run's deadline clock starts at cycle ``k`` (deadline_ns 0 is
+        ``start_unix_ns`` of wall-clock time), for readers that want each cycle's wall time."""
+        if self.writer is not None:
+            starts = [*self.writer.meta.get("clock_starts", []), {"cycle": k, "start_unix_ns": start_unix_ns}]
+            self.writer.meta["clock_starts"] = starts  # a new list: the writer copies the dict
+            if self.writer.meta.get("start_unix_ns") is None:
+                self.writer.meta["start_unix_ns"] = start_unix_ns
+        self._event(f"deadline clock starts at cycle {k}", "clock", logging.DEBUG, start_unix_ns=start_unix_ns)
+
+    def _mode_changed(self, old: Mode, new: Mode, text: str) -> None:
+        """From the loop (its thread): a mode change, a fault with its reason."""
+        fields: dict[str, Any] = {"from": old.name, "to": new.name}
+        if new == Mode.FAULT and self.loop is not None and self.loop.supervisor.fault is not None:
+            self._event(text, "fault", reason=self.loop.supervisor.fault.reason, **fields)
+        else:
+            self._event(text, "mode", **fields)
 
     def _helper_failed(self, reason: str) -> None:
         """From a helper thread: the loop trips with this reason at its next cycle."""
@@ -234,6 +279,7 @@ class Daemon:
             "counters": loop.all_counters(),
             "reference_m": float(loop.buf[loop.o_ref]),
             "state": measured_state(loop),
+            "counts": last_counts(loop),
             "catch_window": {"coordinate": loop.rig.unactuated.name, "angle_rad": self.cfg.safety.catch_angle_rad,
                              "rate_rad_s": self.cfg.safety.catch_rate_rad_s,
                              "timeout_s": self.cfg.safety.catch_timeout_s},
@@ -241,13 +287,23 @@ class Daemon:
             "events": [f"{e['time']} {e['text']}" for e in self.events[-10:]],
         }
 
-    async def handle_request(self, request: dict[str, Any]) -> dict[str, Any]:
-        """One request from the control socket: validated here, carried out by the loop."""
+    async def handle_request(self, request: dict[str, Any], peer: dict[str, int] | None = None) -> dict[str, Any]:
+        """One request from the control socket: validated here, carried out by the loop;
+        every command but status is recorded with its peer (pid, uid, gid) and its answer."""
         cmd = request.get("cmd")
-        if cmd not in COMMANDS:
-            return {"ok": False, "error": f"unknown command {cmd!r}; commands: {', '.join(COMMANDS)}"}
         if cmd == "status":
             return self.status()
+        reply = await self._handle_command(cmd, request)
+        who = "?" if peer is None else f"pid {peer.get('pid')} uid {peer.get('uid')}"
+        answer = reply.get("did") or reply.get("error") or f"mode {reply.get('mode')}"
+        self._event(f"operator {cmd!s:.40} from {who}: {'done' if reply.get('ok') else 'refused'}: {answer}",
+                    "command", logging.INFO if reply.get("ok") else logging.WARNING,
+                    cmd=str(cmd)[:40], arg=request.get("arg"), peer=peer, ok=bool(reply.get("ok")), reply=answer)
+        return reply
+
+    async def _handle_command(self, cmd: Any, request: dict[str, Any]) -> dict[str, Any]:
+        if cmd not in COMMANDS:
+            return {"ok": False, "error": f"unknown command {cmd!r}; commands: {', '.join(COMMANDS)}"}
         arg = request.get("arg")
         try:
             if cmd == "setpoint":
@@ -270,11 +326,12 @@ class Daemon:
     # -- the loop's side ----------------------------------------------------------------
     def _execute(self, cmd: str, arg: Any) -> dict[str, Any]:
         loop = self.loop
+        before = loop.mode
         try:
             loop.command(cmd, arg)
         except CommandRefused as exc:
             return {"ok": False, "error": str(exc), "mode": loop.mode.name}
-        return {"ok": True, "mode": loop.mode.name}
+        return {"ok": True, "mode": loop.mode.name, "did": what_it_did(cmd, arg, before, loop)}
 
     def handle_commands(self) -> None:
         """Run queued commands (in the loop thread, at a cycle boundary)."""
@@ -295,7 +352,8 @@ class Daemon:
 
     def _say_ignored_signals(self) -> None:
         for name in self.signals.take_ignored():
-            self._event(f"{name} ignored (the daemon stops safely on SIGTERM, SIGINT, SIGHUP or SIGQUIT)")
+            self._event(f"{name} ignored (the daemon stops safely on SIGTERM, SIGINT, SIGHUP or SIGQUIT)",
+                        "signal", logging.WARNING, signal=name)
 
     # -- life cycle -----------------------------------------------------------------------
     def _prepare_offline(self, with_socket: bool) -> None:
@@ -319,15 +377,22 @@ class Daemon:
         self.loop = ControlLoop(cfg, link=None)
         rig = self.loop.rig
         self.loop.on_event = self._event
+        self.loop.on_mode = self._mode_changed
         self.run_dir = new_run_dir(telemetry_root)
         threading.stack_size(HELPER_STACK_BYTES)
+        self.log.open_events(self.run_dir / EVENTS_FILE)
+        with self.signals.deferred():
+            self.log.start()
+        provenance = write_provenance(self.run_dir, cfg, self.config_path)
+        self.loop.on_clock_start = self._clock_started
         self.writer = TelemetryWriter(self.loop.ring, self.run_dir / STEM, mat=cfg.telemetry.mat,
                                       meta={"plant": self.loop.plant.name, "rate_hz": cfg.loop.rate_hz,
                                             "controller": self.loop.controller_kind,
                                             "input_limit": rig.input_limit,
                                             "travel_soft_limit": rig.travel_limit
                                             if math.isfinite(rig.travel_limit) else None,
-                                            "angle_window_rad": rig.angle_window},
+                                            "angle_window_rad": rig.angle_window,
+                                            "start_unix_ns": None, "provenance": provenance},
                                       on_error=lambda text: self._helper_failed(f"telemetry: {text}"),
                                       on_start=self._demote, rotate_bytes=cfg.telemetry.rotate_bytes,
                                       rotate_s=cfg.telemetry.rotate_s)
@@ -360,7 +425,7 @@ class Daemon:
                 self.realtime = apply_realtime(self.cfg.realtime)  # checks again, for a task started since
             except CpuTaken as exc:
                 raise DaemonRefused(f"{exc}; nothing was sent to the driver") from None
-            self.realtime.warn(self.say)
+            self.realtime.warn(lambda line: self.say(line, logging.WARNING))
             self.signals.on_wire = True  # from here a signal only requests the safe stop
             if self.stop_requested.is_set():
                 raise StartupInterrupted(self.signals.signal_name)
@@ -501,8 +566,30 @@ class Daemon:
             except OSError as exc:
                 problems.append(f"summary: {exc.strerror}")
         for text in problems:
-            self.say(f"rtctl daemon: {text}")
+            self.say(f"rtctl daemon: {text}", logging.ERROR)
+        self.log.close()
         return summary
+
+
+def what_it_did(cmd: str, arg: Any, before: Mode, loop: Any) -> str:
+    """One sentence on what a command that was carried out did, in the mode it found:
+    a set point taken while the law does not run says when it will act."""
+    mode = loop.mode
+    if cmd == "stop":
+        if before == Mode.FAULT:
+            return "force 0 and the driver disabled; the FAULT stays latched (reset clears it)"
+        return f"force 0 and the driver disabled ({before.name} -> {mode.name})"
+    if cmd in ("setpoint", "trajectory"):
+        what = (f"set point {loop.rig.actuated.name} = {arg:g} {loop.rig.actuated.unit}" if cmd == "setpoint"
+                else "trajectory loaded")
+        if mode == Mode.RUNNING:
+            return f"{what}: the reference moves there now, rate-limited"
+        if mode == Mode.FAULT:
+            return f"{what}, kept for the next run: the loop is in FAULT, nothing moves (reset, arm, start)"
+        return f"{what}, kept: it acts once the law runs (now {mode.name})"
+    if cmd == "encoders":
+        return "the loop cycles with the driver IDLE: x and theta are live in status; stop ends the check"
+    return f"{before.name} -> {mode.name}"
 
 
 def reference_from_file(cfg: RigConfig, path: Any):

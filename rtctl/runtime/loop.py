@@ -47,8 +47,8 @@ from .telemetry import TelemetryRing, columns_for
 
 # The members the cycle compares against, as module globals: an enum member looked up on
 # its class costs ~110 ns in Python 3.11 (a global, ~20), and the cycle made a dozen.
-_CATCHING, _RUNNING, _FAULT = Mode.CATCHING, Mode.RUNNING, Mode.FAULT
-_CYCLING = frozenset((Mode.ARMED, Mode.CATCHING, Mode.RUNNING))
+_CATCHING, _RUNNING, _FAULT, _CHECKING = Mode.CATCHING, Mode.RUNNING, Mode.FAULT, Mode.CHECKING
+_CYCLING = frozenset((Mode.ARMED, Mode.CATCHING, Mode.RUNNING, Mode.CHECKING))
 _ENGAGED = frozenset((Mode.CATCHING, Mode.RUNNING))
 
 
@@ -191,6 +191,11 @@ class ControlLoop:
         # full, I/O error; the control socket): a trip with this reason at the next cycle.
         self.helper_failure: str | None = None
         self.on_event: Callable[[str], None] = lambda text: None
+        # a mode change (old, new, what happened); the daemon records it with its kind
+        self.on_mode: Callable[[Mode, Mode, str], None] = lambda old, new, text: self.on_event(text)
+        # where each run's deadline clock starts: (cycle, wall-clock ns of its first deadline)
+        self.clock_starts: list[tuple[int, int]] = []
+        self.on_clock_start: Callable[[int, int], None] = lambda k, unix_ns: None
 
     # -- driver set-up ------------------------------------------------------------------
     def handshake(self, timeout_s: float = 2.0,
@@ -378,6 +383,8 @@ class ControlLoop:
             self.estop()
         elif name == "reset":
             self.reset()
+        elif name == "encoders":
+            self.check_encoders()
         elif name == "setpoint":
             self.reference.set_point(arg)
         elif name == "trajectory":
@@ -397,12 +404,29 @@ class ControlLoop:
         if refusal is not None:
             self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))  # whatever it did, it stays off
             raise CommandRefused(f"arm refused: {refusal}")
-        self.mode = Mode.ARMED
         self._last_sensor_ns = 0  # a gap is measured between SENSORs of one run
         self.stalls.clear()
         self.estimator.restart()  # the next SENSOR starts the estimate afresh
         self.armed_k = self.k
-        self.on_event("armed")
+        self._enter(Mode.ARMED, "armed")
+
+    def _enter(self, mode: Mode, text: str) -> None:
+        """The one place the mode changes (after construction): set it, then say so."""
+        old, self.mode = self.mode, mode
+        self.on_mode(old, mode, text)
+
+    def check_encoders(self) -> None:
+        """Cycle with the driver left IDLE (bridge off): SYNC, SENSOR, the estimate and the
+        checks, never a COMMAND or an ENABLE, so x and theta can be checked by hand."""
+        check_command("encoders", self.mode, None)
+        if self.driver.reintroduce:
+            raise CommandRefused(f"encoders refused: the driver rebooted ({self.driver.reintroduce}) and is not "
+                                 f"introduced again yet")
+        self._last_sensor_ns = 0
+        self.stalls.clear()
+        self.estimator.restart()
+        self.armed_k = self.k
+        self._enter(Mode.CHECKING, "encoder check: cycling with the driver IDLE, no COMMAND is sent")
 
     def _enable(self) -> str | None:
         """ENABLE, and the driver's answer (every CONTROL is answered with STATUS): None when
@@ -446,9 +470,8 @@ class ControlLoop:
     def start(self) -> None:
         """From ARMED: wait for the catch window, then balance."""
         check_command("start", self.mode, None)
-        self.mode = Mode.CATCHING
         self.catching_since_k = self.k
-        self.on_event("catching")
+        self._enter(Mode.CATCHING, "catching")
 
     def stop(self) -> None:
         """Force 0, driver disabled: allowed in every mode (it only ever makes the rig safer)."""
@@ -456,8 +479,9 @@ class ControlLoop:
             self.link.send(fp.Command(cycle=fp.wire_cycle(self.k), force=0.0))
             self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))
         if self.mode != Mode.FAULT:
-            self.mode = Mode.STOPPED
-        self.on_event("stopped")
+            self._enter(Mode.STOPPED, "stopped")
+        else:
+            self.on_event("stopped: force 0 and the driver disabled; the FAULT stays latched (reset clears it)")
 
     def estop(self) -> None:
         self.link.send(fp.EStop(reason=fp.EstopReason.OPERATOR))
@@ -469,8 +493,7 @@ class ControlLoop:
         self.link.send(fp.Control(request=fp.ControlRequest.RESET_FAULT))
         self.supervisor.reset()
         self.driver.fault_cycles.clear()
-        self.mode = Mode.IDLE
-        self.on_event("reset")
+        self._enter(Mode.IDLE, "reset")
 
     def trip_now(self, reason: str) -> Fault:
         """Trip from outside a cycle (a helper of the daemon failed while the loop idled)."""
@@ -479,13 +502,13 @@ class ControlLoop:
     def _trip(self, reason: str) -> Fault:
         fault = self.supervisor.trip(reason, self.k)
         if self.mode != Mode.FAULT:
-            self.mode = Mode.FAULT
+            old, self.mode = self.mode, Mode.FAULT  # at once: nothing below may drive the motor
             try:
                 self.link.send(fp.Command(cycle=fp.wire_cycle(self.k), force=0.0))
                 self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))
             except LinkLost:
                 pass  # nothing reaches the driver any more: its watchdog stops the motor
-            self.on_event(f"FAULT at cycle {fault.cycle}: {fault.reason}")
+            self.on_mode(old, Mode.FAULT, f"FAULT at cycle {fault.cycle}: {fault.reason}")
         return fault
 
     def link_lost(self, exc: LinkLost) -> None:
@@ -549,7 +572,7 @@ class ControlLoop:
             self._trip(self.supervisor.fault.reason)
             force = 0.0
             self.estimator.record_force(k, 0.0)
-        elif code == SEND and self.mode != _FAULT and math.isnan(command_ns):
+        elif code == SEND and self.mode != _FAULT and self.mode != _CHECKING and math.isnan(command_ns):
             self.link.send_command(k_wire, force)
             command_ns = monotonic_ns()
         end_ns = monotonic_ns()
@@ -574,7 +597,7 @@ class ControlLoop:
         self.decision.prepare(mode, k, k_wire, mode in _ENGAGED and k - self.armed_k > 50,
                               self.reference.peek(t_run) if mode == _RUNNING else 0.0,
                               self.reference.peek(0.0) if mode == _CATCHING else 0.0,
-                              self.supervisor.fault is None and not self.ring.overflowed)
+                              self.supervisor.fault is None and not self.ring.overflowed and mode != _CHECKING)
 
     def _account_sensors(self, k: int, got_ns: int) -> bool:
         """This cycle's SENSORs in the counters, the driver view and the supervisor's
@@ -601,9 +624,8 @@ class ControlLoop:
         catch timeout, the decision's trip worded, and the telemetry checks."""
         io, x = self.decision.io, self.xctl
         if io[CAUGHT] != 0.0:
-            self.mode = _RUNNING
             self.run_start_k = k
-            self.on_event(f"caught at cycle {k}: {self.rig.unactuated.name} = {x[self.ith]:+.4f} rad")
+            self._enter(_RUNNING, f"caught at cycle {k}: {self.rig.unactuated.name} = {x[self.ith]:+.4f} rad")
         if self.mode == _RUNNING:
             self.reference.commit(self.buf[self.o_ref])  # the law ran with it
         elif self.mode == _CATCHING and k - self.catching_since_k > self.catch_timeout_cycles:
@@ -677,7 +699,11 @@ class ControlLoop:
             wait = lambda d: spin_until_ns(d, spin_ns, rehearse)  # noqa: E731
         else:
             wait = sleep_until_ns
-        self.t0_ns = monotonic_ns() + period_ns
+        now_ns = monotonic_ns()
+        self.t0_ns = now_ns + period_ns
+        start_unix_ns = time.time_ns() + period_ns
+        self.clock_starts.append((self.k, start_unix_ns))
+        self.on_clock_start(self.k, start_unix_ns)
         self.slot = 0
         cycles = None if duration_s is None else int(round(duration_s * cfg.loop.rate_hz))
         end_ns = None if duration_s is None else self.t0_ns + int(duration_s * 1e9)

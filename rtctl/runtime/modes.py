@@ -16,7 +16,8 @@ import enum
 class Mode(enum.IntEnum):
     """IDLE (no traffic) -> ARMED (cycling, force 0) -> CATCHING (waiting for the
     pendulum to enter the catch window) -> RUNNING (the law balances) -> STOPPED; any
-    check that trips -> FAULT."""
+    check that trips -> FAULT. CHECKING: the encoder check, cycling with the driver
+    IDLE (no ENABLE, no COMMAND), from IDLE or STOPPED."""
 
     IDLE = 0
     ARMED = 1
@@ -24,6 +25,7 @@ class Mode(enum.IntEnum):
     RUNNING = 3
     STOPPED = 4
     FAULT = 5
+    CHECKING = 6
 
 
 class CommandRefused(RuntimeError):
@@ -35,11 +37,14 @@ _ALL = frozenset(Mode)
 # command -> (the modes it is allowed in, what it does to the driver and the loop)
 COMMANDS: dict[str, tuple[frozenset[Mode], str]] = {
     "status": (_ALL, "nothing: reports the loop, the driver and the counters"),
-    "arm": (frozenset({Mode.IDLE, Mode.STOPPED}),
+    "arm": (frozenset({Mode.IDLE, Mode.STOPPED, Mode.CHECKING}),
             "driver ENABLED, force 0; the loop cycles and checks the cart (ARMED)"),
     "start": (frozenset({Mode.ARMED}), "waits for the catch window, then the law balances (CATCHING)"),
     "stop": (_ALL, "force 0, driver disabled (STOPPED; a FAULT stays latched)"),
     "estop": (_ALL, "ESTOP to the driver, force 0, latched FAULT"),
+    "encoders": (frozenset({Mode.IDLE, Mode.STOPPED}),
+                 "the encoder check: the loop cycles with the driver IDLE (never ENABLE, never a COMMAND) "
+                 "so x and theta can be checked by hand (CHECKING; stop ends it)"),
     "reset": (frozenset({Mode.FAULT}), "clears the latched fault, here and in the driver if its cause is gone (IDLE)"),
     "setpoint": (_ALL, "a new cart set point inside the soft limits (acts while RUNNING, rate-limited)"),
     "trajectory": (_ALL, "a new cart reference from a trajectory file (acts while RUNNING, rate-limited)"),
