@@ -215,6 +215,17 @@ class DaemonSection:
 
 
 @dataclass(frozen=True, config=_TOML)
+class LiveSection:
+    enabled: bool = _key(False, doc="serve the live view while the daemon runs (rtctl scope as a child process: "
+                                    "a web page and a Foxglove WebSocket on localhost; docs/live-view.md)")
+    host: str = _key("127.0.0.1", doc="address the live view serves on (127.0.0.1: this PC only)")
+    http_port: int = _key(8080, lo=0, hi=65535, doc="the scope page's port (0: any free one)")
+    foxglove_port: int = _key(8765, lo=-1, hi=65535, doc="the Foxglove WebSocket's port (0: any free one; -1: none)")
+    rate_hz: float = _key(100.0, lo=1.0, hi=1000.0, unit="Hz", doc="samples per second sent to the screens")
+    max_clients: int = _key(4, lo=1, hi=64, doc="live clients served at once; more are refused")
+
+
+@dataclass(frozen=True, config=_TOML)
 class RigConfig:
     rig: RigSection = RigSection()
     transport: TransportSection = TransportSection()
@@ -227,6 +238,7 @@ class RigConfig:
     reference: ReferenceSection = ReferenceSection()
     telemetry: TelemetrySection = TelemetrySection()
     daemon: DaemonSection = DaemonSection()
+    live: LiveSection = LiveSection()
 
     @property
     def dt(self) -> float:

@@ -50,6 +50,7 @@ from ..jsonout import strict_dumps
 from .control_socket import ControlServer, SocketPathError, SocketTaken, prepare_socket_path
 from .daemon_signals import StartupInterrupted, StopSignals
 from .journal import EVENTS_FILE, DaemonLog
+from .live_child import LiveView
 from .modes import COMMANDS, CommandRefused, Mode
 from .provenance import write_provenance
 from .realtime import CpuTaken, GcGuard, apply_realtime, demote_current_thread, refuse_taken_cpus
@@ -189,6 +190,7 @@ class Daemon:
         self.requests: queue.SimpleQueue = queue.SimpleQueue()
         self.writer: TelemetryWriter | None = None
         self.server: ControlServer | None = None
+        self.live: LiveView | None = None
         self.lock = RigLock(Path(cfg.daemon.socket + ".lock"))
         self.run_dir: Path | None = None
         self.realtime = None
@@ -284,6 +286,7 @@ class Daemon:
                              "rate_rad_s": self.cfg.safety.catch_rate_rad_s,
                              "timeout_s": self.cfg.safety.catch_timeout_s},
             "telemetry": None if self.run_dir is None else str(self.run_dir),
+            "live": None if self.live is None else self.live.status(),
             "events": [f"{e['time']} {e['text']}" for e in self.events[-10:]],
         }
 
@@ -405,6 +408,23 @@ class Daemon:
                                         on_failure=self._helper_failed)
             with self.signals.deferred():
                 self.server.start()
+        if cfg.live.enabled:
+            self._start_live()
+
+    def _start_live(self) -> None:
+        """The live view, before the wire; a failure is said, never a trip (the loop does
+        not rely on it)."""
+        try:
+            with self.signals.deferred():
+                self.live = LiveView(self.run_dir, self.cfg.live, self.config_path)
+        except OSError as exc:
+            self._event(f"warning: the live view did not start: {exc}")
+            return
+        problem = self.live.wait_started()
+        if problem:
+            self._event(f"warning: {problem}")
+        else:
+            self._event(f"live view: {'  '.join(self.live.urls)}")
 
     def _open_link(self) -> None:
         from .link import open_link
@@ -528,6 +548,11 @@ class Daemon:
                                       "faults": [] if loop is None else [f.__dict__ for f in loop.supervisor.history]})
             if self.writer.error:
                 problems.append(f"telemetry: {self.writer.error}")
+        if self.live is not None:
+            try:
+                self.live.stop()
+            except OSError as exc:
+                problems.append(f"live view: {exc}")
         if self.server is not None:
             try:
                 self.server.close()
