@@ -198,7 +198,8 @@ class Firmware:
         self.faults |= flag
         if flag == FaultFlags.VERSION_MISMATCH:
             self.handshake_ok = False
-        coast = bool(flag & _ALWAYS_COAST) or self.watchdog.action is WatchdogAction.COAST
+        # any latched power-stage fault coasts, not only the one latching now (docs/protocol.md)
+        coast = bool(self.faults & _ALWAYS_COAST) or self.watchdog.action is WatchdogAction.COAST
         self._stop(COAST if coast else BRAKE)
         self.state = DriverState.FAULT
         if (self.state, self.faults) != before:

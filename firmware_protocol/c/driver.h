@@ -115,6 +115,7 @@ struct driver {
     uint16_t last_command_cycle;
     uint8_t stale_commands; /* STATUS.stale_commands: since ENABLE, saturating */
     /* time */
+    uint32_t now_us; /* the time of the last call: the reference for comparing wrapped times */
     uint32_t enabled_at_us;
     uint32_t last_fresh_us;
     uint32_t next_status_us;
