@@ -5,7 +5,8 @@ Routes: ``/`` the page, ``/scope.js`` and ``/scope.css`` (files of ``rtctl/scope
 nothing else on disk is served), ``/stream`` the live stream, ``/status.json`` the
 scope's state. Bounds: at most ``max_clients`` streams (the next one is answered 503
 with the reason), at most ``max_clients + 8`` connections at once (beyond, closed at
-once), every request read within 10 s; a stream whose client takes more than
+once), every request read within 10 s, a stream's socket buffer 64 KiB; a stream
+whose client takes more than
 ``send_timeout_s`` to accept a write (stuck) or has gone (reset, closed) is dropped, its
 thread ends, and nobody else waits for it (:mod:`rtctl.scope.hub`).
 """
@@ -28,6 +29,7 @@ PAGE_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
               "/scope.css": ("scope.css", "text/css; charset=utf-8")}
 EXTRA_CONNECTIONS = 8     # page loads and status requests beside the streams
 REQUEST_TIMEOUT_S = 10.0  # to send a request's head
+STREAM_SNDBUF = 64 * 1024  # bytes the kernel may hold for one stream (it doubles it)
 HEARTBEAT_S = 2.0         # an SSE comment when there is nothing to send: a vanished client shows
 
 
@@ -121,6 +123,8 @@ class ScopeRequestHandler(BaseHTTPRequestHandler):
         self.close_connection = True
         try:
             self.connection.settimeout(self.server.send_timeout_s)
+            # the kernel's share of a stuck client's backlog is bounded too
+            self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, STREAM_SNDBUF)
             self.send_response(HTTPStatus.OK)
             self.send_header("Content-Type", "text/event-stream")
             self.send_header("Cache-Control", "no-store")
