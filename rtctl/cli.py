@@ -567,6 +567,23 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export(args: argparse.Namespace) -> int:
+    from .export import ExportError, export_run
+
+    try:
+        for path in export_run(Path(args.run), args.format, Path(args.out) if args.out else None):
+            print(path)
+    except ExportError as exc:
+        raise CliError(str(exc)) from None
+    return 0
+
+
+def _cmd_scope(args: argparse.Namespace) -> int:
+    from .scope import run_scope
+
+    return run_scope(args)
+
+
 def _cmd_hil(args: argparse.Namespace) -> int:
     try:
         from hil.cli import main as hil_main
@@ -857,6 +874,36 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("log", metavar="RUN", help="a run directory (or its latest link), a segment, or a .npz")
     plot.add_argument("--out", required=True, metavar="PNG", help="the image to write")
     plot.set_defaults(func=_cmd_plot)
+
+    export = add("export", help="convert a run to MCAP, CSV or MATLAB for other tools",
+                 description="Write a run directory's telemetry and events in a format other tools open: MCAP "
+                             "(Foxglove, PlotJuggler) with a JSON schema per channel, CSV with a header of names "
+                             "and units, or a MATLAB .mat. Streams the segments; nothing is loaded whole.")
+    export.add_argument("run", metavar="RUN", help="a run directory (or its latest link) or one segment stem")
+    fmt = export.add_mutually_exclusive_group(required=True)
+    fmt.add_argument("--mcap", dest="format", action="store_const", const="mcap", help="one .mcap file")
+    fmt.add_argument("--csv", dest="format", action="store_const", const="csv",
+                     help="a telemetry .csv and an events .csv")
+    fmt.add_argument("--mat", dest="format", action="store_const", const="mat", help="a MATLAB v5 .mat per segment")
+    export.add_argument("--out", metavar="PATH", help="the file (or, for --csv, the stem) to write; default: beside "
+                                                      "the run, named after it")
+    export.set_defaults(func=_cmd_export)
+
+    scope = add("scope", help="watch the running rig live in a browser (and Foxglove)",
+                description="Serve a live scope of a run on localhost: a web page (x with its reference, theta, "
+                            "force with its clamp, lateness, the mode as bands, faults marked) and a Foxglove "
+                            "WebSocket that Foxglove and PlotJuggler open. It reads what the daemon records (the "
+                            "telemetry segments and the event log) and never touches the loop.")
+    scope.add_argument("run", metavar="RUN", nargs="?",
+                       help="a run directory (default: the latest run under --config's telemetry.path)")
+    scope.add_argument("--config", help="rig configuration, to find the run directory")
+    scope.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this PC only)")
+    scope.add_argument("--port", type=int, default=8080, help="the web page's port (default 8080; 0 picks one)")
+    scope.add_argument("--foxglove-port", type=int, default=8765,
+                       help="the Foxglove WebSocket's port (default 8765; 0 picks one; -1 none)")
+    scope.add_argument("--rate", type=_positive_float, default=100.0, help="samples per second sent (default 100)")
+    scope.add_argument("--max-clients", type=int, default=4, help="clients served at once (default 4)")
+    scope.set_defaults(func=_cmd_scope)
 
     hil = add("hil", help="the simulated rig (hardware in the loop)", add_help=False,
               description="Everything after 'hil' goes to the HIL rig (rtctl hil --help).")
