@@ -287,7 +287,7 @@ class Daemon:
                              "timeout_s": self.cfg.safety.catch_timeout_s},
             "telemetry": None if self.run_dir is None else str(self.run_dir),
             "live": None if self.live is None else self.live.status(),
-            "events": [f"{e['time']} {e['text']}" for e in self.events[-10:]],
+            "events": [f"{e['time']} {e['text']}" for e in self.events if e["kind"] != "clock"][-10:],
         }
 
     async def handle_request(self, request: dict[str, Any], peer: dict[str, int] | None = None) -> dict[str, Any]:
