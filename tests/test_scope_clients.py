@@ -19,7 +19,7 @@ import pytest
 from rtctl.runtime.telemetry import STEM, TelemetryRing, TelemetryWriter, columns_for, new_run_dir
 from rtctl.scope.service import ScopeService
 from tests.rig_runs import batch_run, control_columns, daemon_sections, rig_doc
-from tests.test_scope_live import FoxgloveClient, ScopeProcess, SseReader
+from tests.test_scope_live import FoxgloveClient, ScopeProcess, SseReader, sample_cycles
 
 
 def stuck_stream(port: int) -> socket.socket:
@@ -109,7 +109,7 @@ def test_stuck_and_vanished_clients_change_no_figure_of_the_loop(tmp_path):
 
     # the other clients' streams went on to the run's end
     at = {f: i for i, f in enumerate(page.runs[-1]["fields"])}
-    assert [int(s[at["cycle"]]) for s in page.samples] == [int(c) for c in log_watched["cycle"] if int(c) % 10 == 0]
+    assert [int(s[at["cycle"]]) for s in page.samples] == sample_cycles(log_watched, 10)
     assert fox.error is None and fox.messages["/rtctl/state"][-1][1]["cycle"] >= int(log_watched["cycle"][-1]) - 10
     assert status["foxglove"]["refused"] == 1 and status["refused"] == 1
 

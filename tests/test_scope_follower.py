@@ -170,17 +170,22 @@ def test_decimation_keeps_every_tenth_cycle_and_what_the_others_hide():
     data[7, index["lateness_us"]] = 400.0   # cycle 12: between the samples of 10 and 20
     data[8, index["overrun"]] = 1.0         # cycle 13
     data[9, index["sensor_ok"]] = 0.0       # cycle 14
+    data[:, index["mode"]] = 3.0
+    data[28:, index["mode"]] = 5.0          # cycle 33: the trip, between two samples
+    data[-1, index["overrun"]] = 1.0        # cycle 39, the run's last
     decimator = Decimator(view, list(COLUMNS), rate=100.0)
     fields = view.fields()
     first, second = decimator.feed(data[:12]), decimator.feed(data[12:])  # split mid-interval
-    samples = np.concatenate([first, second])
+    samples = np.concatenate([first, second, decimator.final(), decimator.final()])
     at = {f: i for i, f in enumerate(fields)}
-    assert list(samples[:, at["cycle"]]) == [10, 20, 30]
-    assert np.allclose(samples[:, at["x"]], [0.10, 0.20, 0.30])
-    assert np.allclose(samples[:, at["t"]], [0.010, 0.020, 0.030])
-    assert list(samples[:, at["lateness_max_us"]]) == [3.0, 400.0, 3.0]
-    assert list(samples[:, at["overruns"]]) == [0, 1, 0]
-    assert list(samples[:, at["missed_sensors"]]) == [0, 1, 0]
+    # the first row, every 10th cycle, the change of mode, and (the run ended) its last row
+    assert list(samples[:, at["cycle"]]) == [5, 10, 20, 30, 33, 39]
+    assert list(samples[:, at["mode"]]) == [3, 3, 3, 3, 5, 5]
+    assert np.allclose(samples[:, at["x"]], [0.05, 0.10, 0.20, 0.30, 0.33, 0.39])
+    assert np.allclose(samples[:, at["t"]], [0.005, 0.010, 0.020, 0.030, 0.033, 0.039])
+    assert list(samples[:, at["lateness_max_us"]]) == [3.0, 3.0, 400.0, 3.0, 3.0, 3.0]
+    assert list(samples[:, at["overruns"]]) == [0, 0, 1, 0, 0, 1]
+    assert list(samples[:, at["missed_sensors"]]) == [0, 0, 1, 0, 0, 0]
 
 
 def test_the_run_and_the_loop_cpus_come_from_the_rig_config(tmp_path):

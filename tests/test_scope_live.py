@@ -169,6 +169,15 @@ def same(a: Any, b: Any) -> bool:
     return float(a) == float(b)
 
 
+def sample_cycles(log: dict[str, np.ndarray], step: int) -> list[int]:
+    """The cycles the scope sends of a whole run: every ``step``-th, the first, each whose
+    mode differs from the cycle before, the last."""
+    cycle, mode = log["cycle"].astype(int), log["mode"]
+    take = (cycle % step == 0) | np.concatenate(([True], mode[1:] != mode[:-1]))
+    take[-1] = True
+    return [int(c) for c in cycle[take]]
+
+
 def rows_by_cycle(log: dict[str, np.ndarray]) -> dict[int, int]:
     return {int(c): i for i, c in enumerate(log["cycle"])}
 
@@ -201,9 +210,10 @@ def test_the_page_stream_and_foxglove_carry_the_telemetry_of_a_daemon_run(tmp_pa
     fields = page.runs[-1]["fields"]
     at = {f: i for i, f in enumerate(fields)}
 
-    # the page: every 10th cycle of the run (rate 100 of 1000 Hz), each as written
+    # the page: every 10th cycle of the run (rate 100 of 1000 Hz), each change of mode and
+    # the last cycle, each as written
     cycles = [int(s[at["cycle"]]) for s in page.samples]
-    assert cycles == [int(c) for c in log["cycle"] if int(c) % 10 == 0]
+    assert cycles == sample_cycles(log, 10)
     columns = {"x": "est_x", "theta": "est_theta", "x_dot": "est_x_dot", "theta_dot": "est_theta_dot",
                "ref": "ref", "force_cmd": "force_cmd", "mode": "mode", "lateness_us": "lateness_us",
                "sync_to_command_us": "sync_to_command_us"}

@@ -1,10 +1,12 @@
 """What the scope shows of a run: its description for the clients, and the rows cut to
 the screen's rate.
 
-A sample is the telemetry row of one cycle (every ``step``-th: ``cycle % step == 0``,
-so two scopes on one run send the same cycles), its values as recorded, plus what the
-rows between two samples would otherwise hide: the largest wake-up lateness, and how
-many of them overran or had no SENSOR. Fields, in order: :meth:`RunView.fields`.
+A sample is the telemetry row of one cycle, its values as recorded: every ``step``-th
+cycle (``cycle % step == 0``, so two scopes on one run send the same cycles), every row
+whose mode differs from the row before (the run's first row, a trip's row: the mode is
+never late or hidden on the screen) and, once the run ended, its last row. Beside the
+values, what the rows since the last sample would otherwise hide: the largest wake-up
+lateness, and how many overran or had no SENSOR. Fields, in order: :meth:`RunView.fields`.
 """
 
 from __future__ import annotations
@@ -106,6 +108,9 @@ class Decimator:
         self._take = [(name, index.get(column)) for name, column in wanted.items()]
         self._cycle = index["cycle"]
         self._deadline = index.get("deadline_ns")
+        self._mode = index.get("mode")
+        self._last_mode = math.nan
+        self._unsent: np.ndarray | None = None  # the last row fed, when it was not a sample
         self.deadline_ns = np.empty(0)  # the deadlines of the last feed's samples (ns since the loop's start)
         self._lateness = index.get("lateness_us")
         self._overrun = index.get("overrun")
@@ -126,7 +131,14 @@ class Decimator:
         late = self._column(data, self._lateness, math.nan)
         over = self._column(data, self._overrun, 0.0)
         missed = 1.0 - self._column(data, self._sensor_ok, 1.0)
-        pick = np.flatnonzero(np.mod(data[:, self._cycle], self.step) == 0)
+        on_grid = np.mod(data[:, self._cycle], self.step) == 0
+        if self._mode is not None:  # every change of mode too, and the run's first row
+            mode = data[:, self._mode]
+            before = np.concatenate(([self._last_mode], mode[:-1]))
+            on_grid |= mode != before
+            self._last_mode = float(mode[-1])
+        pick = np.flatnonzero(on_grid)
+        self._unsent = data[-1].copy() if not on_grid[-1] else None
         if len(pick) == 0:
             self.deadline_ns = np.empty(0)
             self._carry(late, over, missed)
@@ -143,7 +155,26 @@ class Decimator:
         self._carry(late[stop:], over[stop:], missed[stop:])
         rows = data[pick]
         self.deadline_ns = rows[:, self._deadline] if self._deadline is not None else np.full(len(rows), math.nan)
-        out = np.empty((len(pick), len(fields)))
+        out = self._values(rows)
+        out[:, -3], out[:, -2], out[:, -1] = late_max, overruns, misses
+        return out
+
+    def final(self) -> np.ndarray:
+        """The run ended: its last row as a sample too (its cycle, its mode), if it was not
+        one, with the aggregates of the rows since the last sample; else no sample."""
+        last, self._unsent = self._unsent, None
+        if last is None:
+            return np.empty((0, len(self.view.fields())))
+        rows = last[None, :]
+        self.deadline_ns = rows[:, self._deadline] if self._deadline is not None else np.full(1, math.nan)
+        out = self._values(rows)
+        out[0, -3:] = self._late_max, self._overruns, self._missed
+        self._late_max, self._overruns, self._missed = math.nan, 0.0, 0.0
+        return out
+
+    def _values(self, rows: np.ndarray) -> np.ndarray:
+        """The samples of ``rows``, their aggregate fields left for the caller."""
+        out = np.empty((len(rows), len(self.view.fields())))
         col = 0
         for name, i in self._take:
             out[:, col] = rows[:, i] if i is not None else math.nan
@@ -151,7 +182,6 @@ class Decimator:
             if name == "cycle":
                 out[:, col] = rows[:, self._cycle] / self.view.rate_hz  # t: cycling time, s
                 col += 1
-        out[:, col], out[:, col + 1], out[:, col + 2] = late_max, overruns, misses
         return out
 
     def _carry(self, late: np.ndarray, over: np.ndarray, missed: np.ndarray) -> None:

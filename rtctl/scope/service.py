@@ -126,10 +126,7 @@ class ScopeService:
             samples = self._decimator.feed(update.data)
             self._last_rows = time.monotonic()
             self._last_cycle = int(update.data[-1, update.columns.index("cycle")])
-            if len(samples):
-                self.hub.samples(samples.tolist())
-                if self.foxglove is not None:
-                    self.foxglove.samples(samples, self._decimator.deadline_ns)
+            self._publish(samples)
         elif isinstance(update, Event):
             self._has_event_log = True
             self._fault_seen |= update.record.get("kind") == "fault"
@@ -137,6 +134,8 @@ class ScopeService:
             if self.foxglove is not None:
                 self.foxglove.event(update.record)
         elif isinstance(update, RunEnded):
+            if self._decimator is not None:
+                self._publish(self._decimator.final())  # the last cycle, whatever its number
             fault = update.fault
             if fault and not self._fault_seen:
                 # no events.jsonl (an older daemon): the sidecar's fault, with its reason and cycle
@@ -147,6 +146,12 @@ class ScopeService:
                     self.foxglove.event(record)
             reason = f" (FAULT: {fault.get('reason')})" if fault else ""
             self.hub.set_status("ended", f"run ended{reason}", cycle=self._last_cycle)
+
+    def _publish(self, samples: Any) -> None:
+        if len(samples):
+            self.hub.samples(samples.tolist())
+            if self.foxglove is not None and self._decimator is not None:
+                self.foxglove.samples(samples, self._decimator.deadline_ns)
 
     def _update_status(self) -> None:
         if self.failure or self.follower.ended:

@@ -54,7 +54,7 @@ function onRun(run) {
   $("run-name").textContent = run.name;
   $("run-plant").textContent = run.plant;
   $("run-controller").textContent = run.controller;
-  $("run-rate").textContent = `${fmt(run.rate_hz, 0)} Hz (shown at ${fmt(run.sample_rate_hz, 0)}/s)`;
+  $("run-rate").textContent = `${fmt(run.rate_hz, 0)} Hz · shown ${fmt(run.sample_rate_hz, 0)}/s`;
   $("run-clamp").textContent = run.input_limit == null ? "–" : `±${fmt(run.input_limit, 2)} ${run.units.force_cmd || ""}`;
   $("label-actuated").textContent = `${run.actuated} (${run.units[run.actuated] || ""})`;
   $("label-unactuated").textContent = `${run.unactuated} (${run.units[run.unactuated] || ""})`;
@@ -106,6 +106,7 @@ function renderStatus() {
     text = "disconnected from the scope · retrying";
   }
   el.dataset.state = shown;
+  el.title = text;
   $("status-text").textContent = text;
 }
 
@@ -162,14 +163,12 @@ function renderReadout() {
   $("readout").dataset.cycle = String(last[F.cycle]);
   setValue("readout-cycle", last[F.cycle], String(last[F.cycle]));
   const a = last[F[run.actuated]], b = last[F[run.unactuated]], ref = last[F.ref], force = last[F.force_cmd];
-  setValue("readout-actuated", a, `${fmt(a, 4, true)} ${u[run.actuated] || ""}`);
+  const withUnit = (v, digits, unit) => (v == null || !Number.isFinite(v) ? "no estimate" : `${fmt(v, digits, true)} ${unit || ""}`);
+  setValue("readout-actuated", a, withUnit(a, 4, u[run.actuated]));
   setValue("readout-ref", ref, `${fmt(ref, 4, true)} ${u.ref || ""}`);
-  setValue("readout-unactuated", b, `${fmt(b, 4, true)} ${u[run.unactuated] || ""}`);
-  if (u[run.unactuated] === "rad" && Number.isFinite(b)) {  // degrees beside, for the eye
-    const small = document.createElement("small");
-    small.textContent = ` ${fmt(b * 180 / Math.PI, 1, true)}°`;
-    $("readout-unactuated").appendChild(small);
-  }
+  setValue("readout-unactuated", b, withUnit(b, 4, u[run.unactuated]));
+  const degrees = u[run.unactuated] === "rad" && Number.isFinite(b) ? ` · ${fmt(b * 180 / Math.PI, 1, true)}°` : "";
+  $("label-unactuated").textContent = `${run.unactuated} (${u[run.unactuated] || ""})${degrees}`;
   setValue("readout-force", force, `${fmt(force, 2, true)} ${u.force_cmd || ""}`);
   const mode = run.modes[String(last[F.mode])] || "?";
   const chip = $("readout-mode");
@@ -225,7 +224,7 @@ function panelsFor(run) {
       scale: { minSpan: 0.02 } },
     { title: `${run.unactuated} (${u[run.unactuated] || ""})`, weight: 1,
       series: [{ field: run.unactuated, color: COLORS.unactuated }], scale: { minSpan: 0.01, symmetric: true } },
-    { title: `force sent (${u.force_cmd || ""})${limit == null ? "" : `, clamp ±${fmt(limit, 2)}`}`, weight: 1,
+    { title: `force sent (${u.force_cmd || ""})${limit == null ? "" : `, clamp ±${fmt(limit, 2)} ${u.force_cmd || ""}`}`, weight: 1,
       series: [{ field: "force_cmd", color: COLORS.force }],
       scale: limit == null ? { minSpan: 1, symmetric: true } : { fixed: [-limit * 1.15, limit * 1.15] },
       lines: limit == null ? [] : [limit, -limit] },
@@ -262,7 +261,8 @@ function draw() {
   }
   const F = state.F;
   const tEnd = s[s.length - 1][F.t];
-  const t0 = tEnd - WINDOW_S, tSpan = WINDOW_S;  // a scrolling window: now at the right edge
+  // a young run grows from the left edge; then the window scrolls, now at the right edge
+  const t0 = tEnd - s[0][F.t] < WINDOW_S ? s[0][F.t] : tEnd - WINDOW_S, tSpan = WINDOW_S;
   const x0 = MARGIN.left, x1 = w - MARGIN.right;
   const X = (t) => x0 + ((t - t0) / tSpan) * (x1 - x0);
   let first = 0;
