@@ -57,6 +57,10 @@ class RigSection:
         description="clock = lockstep: the host's control rate (one period per SYNC)")
     scenario_clock: Literal["rig", "release"] = Field(
         "rig", description="scenario times (at_s) count from the rig's start, or from the hand's release")
+    driver: Literal["python", "c"] = Field(
+        "python",
+        description="the driver firmware: python, the reference (hil/firmware.py); c, the C firmware "
+            "(firmware_protocol/c/driver.c) built for this host with cc at first use (docs/firmware.md)")
 
 
 @dataclass(frozen=True, config=_TOML)

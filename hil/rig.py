@@ -56,22 +56,41 @@ class Rig:
         self.encoders = Encoders(self.plant, config.encoders)
         self.injector = FaultInjector(config.faults, serial=config.transport.kind == "serial")
         self._cause_until: dict[FaultFlags, float] = {}
+        self.step = 0
         boot_limits = LimitsConfig(config.driver.force_limit_n, BOOT_LIMITS_CONFIG.cart_min_counts,
                                    BOOT_LIMITS_CONFIG.cart_max_counts)
-        self.firmware = Firmware(
-            cart_counts=lambda: self.encoders.read(self.stepper.x)[0],
-            cause_active=self._cause_active,
-            zero_encoders=lambda: self.encoders.zero_here(self.stepper.x),
-            firmware_version=config.driver.firmware_version,
-            limits=boot_limits,
-            encoders=encoder_report(config.encoders.cart_counts_per_m, config.encoders.pend_counts_per_rev),
-        )
+        reported = encoder_report(config.encoders.cart_counts_per_m, config.encoders.pend_counts_per_rev)
+        if config.rig.driver == "c":
+            from .c_firmware import CFirmware  # builds the C firmware at first use
+
+            self.firmware = CFirmware(
+                node_id=config.rig.node_id,
+                counts=lambda: self.encoders.read(self.stepper.x),
+                cause_active=self._cause_active,
+                zero_encoders=lambda: self.encoders.zero_here(self.stepper.x),
+                power=self.power,
+                firmware_version=config.driver.firmware_version,
+                limits=boot_limits,
+                encoders=reported,
+            )
+        else:
+            self.firmware = Firmware(
+                cart_counts=lambda: self.encoders.read(self.stepper.x)[0],
+                cause_active=self._cause_active,
+                zero_encoders=lambda: self.encoders.zero_here(self.stepper.x),
+                firmware_version=config.driver.firmware_version,
+                limits=boot_limits,
+                encoders=reported,
+            )
+        # The C core builds SENSOR and sends its heartbeats itself; for the Python reference the rig does.
+        self._rig_builds_sensor = not getattr(self.firmware, "builds_sensor", False)
+        self._heartbeat_epoch = 0
         self.truth = TruthRecorder(self.plant.state_names, record_truth, config.output.record_steps,
                                    self.stepper.log_columns)
-        self.step = 0
         self.timeline = Timeline()
         self._pushes = 0.0
-        self._schedule_heartbeats()
+        if self._rig_builds_sensor:
+            self._schedule_heartbeats(0)
         # A person holds the pendulum at the initial state until the controller takes over
         # (rig.hold); the scenario's clock may start at that release.
         self.holding = config.rig.hold != "none"
@@ -93,20 +112,33 @@ class Rig:
         """First internal step at or after rig time ``t``."""
         return max(0, math.ceil(t / self.h - 1e-9))
 
-    def _schedule_heartbeats(self) -> None:
+    def _schedule_heartbeats(self, origin_step: int) -> None:
+        """STATUS and POWER every period from ``origin_step`` (power-up); a reboot starts them
+        again from its own step, as a driver's timers restart at power-up."""
         status_steps = self._steps(STATUS_PERIOD_MS * 1e-3)
         power_steps = self._steps(POWER_PERIOD_MS * 1e-3)
+        epoch = self._heartbeat_epoch
 
         def status() -> None:
+            if epoch != self._heartbeat_epoch:
+                return  # the driver rebooted since: its new timers run
             self.firmware.outbox.append(self.firmware.status())
             self.timeline.add(self.step + status_steps, status, "status")
 
         def power() -> None:
+            if epoch != self._heartbeat_epoch:
+                return
             self.firmware.outbox.append(self.power())
             self.timeline.add(self.step + power_steps, power, "power")
 
-        self.timeline.add(status_steps, status, "status")
-        self.timeline.add(power_steps, power, "power")
+        self.timeline.add(origin_step + status_steps, status, "status")
+        self.timeline.add(origin_step + power_steps, power, "power")
+
+    def _reboot_driver(self) -> None:
+        self.firmware.reboot(self.t)
+        if self._rig_builds_sensor:
+            self._heartbeat_epoch += 1
+            self._schedule_heartbeats(self.step)
 
     def _schedule_scenario(self, origin_s: float) -> None:
         """The scenario's events, their times counted from ``origin_s`` of rig time."""
@@ -141,7 +173,7 @@ class Rig:
                 self.firmware.latch(flag, self.t, f"injected {flag.name}")
             self.timeline.add(self._steps(event.at_s), fire, f"fault {event.fault}")
         for at_s in self.config.faults.driver_reboot_at_s:
-            self.timeline.add(self._steps(at_s), lambda: self.firmware.reboot(self.t), "driver reboot")
+            self.timeline.add(self._steps(at_s), self._reboot_driver, "driver reboot")
 
     def _cause_active(self, flag: FaultFlags) -> bool:
         return self.t < self._cause_until.get(flag, -1.0)
@@ -245,15 +277,19 @@ class Rig:
 
     def _latch(self, msg: Sync) -> None:
         fw, x = self.firmware, self.stepper.x
-        missed = fw.sync(msg, self.t)
         counts = self.encoders.read(x)
         glitch = self.injector.glitch()
-        wire = (wire_counts(counts[0] + glitch[0]), wire_counts(counts[1] + glitch[1]))
-        fw.outbox.append(Sensor(
-            cycle=msg.cycle, cart_counts=wire[0], pend_counts=wire[1],
-            driver_time_us=round(self.t * 1e6) & _CLOCK_BITS_MASK, state=fw.state,
-            command_missed=missed, watchdog_armed=fw.armed,
-        ))
+        if self._rig_builds_sensor:
+            missed = fw.sync(msg, self.t)
+            wire = (wire_counts(counts[0] + glitch[0]), wire_counts(counts[1] + glitch[1]))
+            fw.outbox.append(Sensor(
+                cycle=msg.cycle, cart_counts=wire[0], pend_counts=wire[1],
+                driver_time_us=round(self.t * 1e6) & _CLOCK_BITS_MASK, state=fw.state,
+                command_missed=missed, watchdog_armed=fw.armed,
+            ))
+        else:  # the C core latches the encoders as read (glitches included) and answers SENSOR
+            sensor = fw.sense(msg, self.t, (counts[0] + glitch[0], counts[1] + glitch[1]))
+            missed, wire = sensor.command_missed, (sensor.cart_counts, sensor.pend_counts)
         self.sensors_sent += 1
         self.truth.sync(self.t, msg.cycle, x.tolist(), self.stepper.drive[st.MOTOR], fw.applied_force, counts, wire,
                         int(fw.state), missed)

@@ -127,9 +127,10 @@ def warm_caches(exp: Experiment, controllers: list[str], plan: MachinePlan, rate
     return time.monotonic() - t0
 
 
-def _rig_doc(exp: Experiment, transport: str) -> dict[str, Any]:
+def _rig_doc(exp: Experiment, transport: str, driver: str = "python") -> dict[str, Any]:
     doc: dict[str, Any] = {
-        "rig": {"plant": exp.plant, "initial": dict(exp.initial), "hold": "until_driven", "scenario_clock": "release"},
+        "rig": {"plant": exp.plant, "initial": dict(exp.initial), "hold": "until_driven", "scenario_clock": "release",
+                "driver": driver},
         "scenario": [dict(event) for event in exp.scenario],
     }
     doc["transport"] = {"kind": "serial"} if transport == "serial" else {"kind": "can", "interface": "udp_multicast"}
@@ -147,13 +148,13 @@ def _daemon_sections(exp: Experiment, controller: str, plan: MachinePlan, rate_h
 
 
 def run_one(exp: Experiment, controller: str, workdir: Path, plan: MachinePlan, *, transport: str,
-            rate_hz: float, pause_s: float = 1.0) -> RunResult:
+            rate_hz: float, pause_s: float = 1.0, driver: str = "python") -> RunResult:
     """The experiment with one controller: rig + daemon processes, arm, pause, start, run, stop."""
     result = RunResult(controller)
     workdir.mkdir(parents=True, exist_ok=True)
     netns = transport == "udp_multicast"
     total = exp.duration_s + 30.0
-    rig = RigProcess(workdir, _rig_doc(exp, transport), duration_s=total + 60, netns=netns, args=plan.rig_args())
+    rig = RigProcess(workdir, _rig_doc(exp, transport, driver), duration_s=total + 60, netns=netns, args=plan.rig_args())
     daemon = None
     try:
         info = rig.wait_ready()
@@ -529,6 +530,10 @@ def format_table(results: list[RunResult]) -> str:
     return "\n".join(line.rstrip() for line in lines)
 
 
+DRIVERS = ("python", "c")
+"""The HIL rig's driver firmware: the Python reference (hil/firmware.py) or the C firmware (docs/firmware.md)."""
+
+
 def run_demo(plant: str = "cartpole", controller: str = "both", transport: str = "serial", rate_hz: float = 1000.0,
              out: str | Path = "demo", pause_s: float = 1.0,
              loop_cpu: int | None = None, driver: str = "python") -> tuple[list[RunResult], dict[str, Any]]:
@@ -539,8 +544,12 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
     from .jsonout import strict_dumps
     from .runtime.telemetry import load
 
-    if driver != "python":
-        raise ValueError(f"driver {driver!r}: only the Python reference driver is built so far")
+    if driver not in DRIVERS:
+        raise ValueError(f"driver {driver!r}: not one of {', '.join(DRIVERS)}")
+    if driver == "c":  # built here, once, so that no rig process starts without it (CBuildError: one line)
+        from firmware_protocol.c_build import build_library
+
+        build_library()
     exp = EXPERIMENTS[plant]
     controllers = list(CONTROLLERS) if controller == "both" else [controller]
     out = Path(out).resolve()  # the processes' configs name absolute paths
@@ -563,7 +572,7 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
         work = out / f"{plant}-{name}"
         shutil.rmtree(work, ignore_errors=True)
         _say(f"{name}: starting the HIL rig ({transport}) and the daemon")
-        result = run_one(exp, name, work, plan, transport=transport, rate_hz=rate_hz, pause_s=pause_s)
+        result = run_one(exp, name, work, plan, transport=transport, rate_hz=rate_hz, pause_s=pause_s, driver=driver)
         if "log" in result.extra:
             log = load(result.extra["log"])
             with np.load(result.extra["truth"]) as f:
@@ -573,7 +582,7 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
         _say(f"{name}: {result.verdict}")
         results.append(result)
     report = {"plant": plant, "experiment": exp.book, "placement": plan.describe(), "transport": transport,
-              "rate_hz": rate_hz, "wall_s": time.monotonic() - t0, "compile_s": compiled,
+              "driver": driver, "rate_hz": rate_hz, "wall_s": time.monotonic() - t0, "compile_s": compiled,
               "runs": [r.row() for r in results]}
     if len(runs) > 1:
         report["comparison_figure"] = comparison_figure(exp, runs, rate_hz, out / f"{plant}-comparison.png")

@@ -101,3 +101,12 @@ def test_hil_imports_only_plants_firmware_protocol_and_libraries():
             else:
                 continue
             assert "rtctl" not in {n.split(".")[0] for n in names}, f"{path.name} imports {names}"
+
+
+def test_rig_driver_chooses_the_firmware_and_names_a_bad_choice():
+    from hil.config import ConfigError, config_from_mapping
+
+    assert config_from_mapping({}).rig.driver == "python"
+    assert config_from_mapping({"rig": {"driver": "c"}}).rig.driver == "c"
+    with pytest.raises(ConfigError, match="rig.driver"):
+        config_from_mapping({"rig": {"driver": "rust"}})
