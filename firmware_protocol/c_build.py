@@ -70,7 +70,7 @@ def _build(sources: tuple[Path, ...], flags: tuple[str, ...], stem: str, suffix:
         return target
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    cmd = [cc, *flags, "-I", str(C_DIR), "-I", str(HOST_DIR), *map(str, sources), "-o", str(tmp)]
+    cmd = [cc, *flags, "-I", str(C_DIR), "-I", str(HOST_DIR), *map(str, sources), "-o", str(tmp), "-lm"]
     try:
         result = subprocess.run(cmd, capture_output=True, text=True)
         if result.returncode != 0:
