@@ -4,7 +4,6 @@ clients beyond --max-clients are refused with a clear answer."""
 
 from __future__ import annotations
 
-import json
 import socket
 import struct
 import threading

@@ -12,7 +12,6 @@ import contextlib
 import json
 import math
 import signal
-import socket
 import struct
 import subprocess
 import sys
@@ -24,7 +23,6 @@ from typing import Any
 
 import numpy as np
 
-from rtctl.runtime.telemetry import load
 from tests.rig_runs import batch_run, daemon_sections, rig_doc
 
 

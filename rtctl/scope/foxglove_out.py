@@ -18,13 +18,13 @@ arming), else the time it was read.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from typing import Any
 
 import numpy as np
 
+from ..jsonout import strict_dumps
 from .foxglove_gate import FoxgloveGate
 from .samples import MODE_NAMES, RunView
 
@@ -134,12 +134,10 @@ class FoxglovePublisher:
             log_time = now
             if self._start_unix_ns is not None and deadline_ns is not None and math.isfinite(deadline_ns[n]):
                 log_time = self._start_unix_ns + int(deadline_ns[n])
-            self.state.log(json.dumps(message, allow_nan=False).encode(), log_time=log_time)
+            self.state.log(strict_dumps(message).encode(), log_time=log_time)
             self.published += 1
 
     def event(self, record: dict[str, Any]) -> None:
-        from ..jsonout import strict_dumps
-
         start = record.get("start_unix_ns")
         if record.get("kind") == "clock" and isinstance(start, int):
             self._start_unix_ns = start  # the deadline clock restarted (an arming): wall time of the cycles on
