@@ -680,6 +680,11 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         result = run_protocol_bench(cycles=args.calls or KERNEL_CALLS)
         print(strict_dumps(result, indent=2) if args.json else format_protocol_bench(result))
         return 0
+    if args.what == "live":
+        from .scope.bench import main as live_bench
+
+        # --duration's default is the faults bench's 60 s; the live bench alternates 10 s windows
+        return live_bench(["--duration", f"{args.duration:g}"] + (["--json"] if args.json else []))
     if args.what == "ctl":
         from .ctl_bench import format_ctl_bench, run_ctl_bench
 
@@ -939,15 +944,18 @@ def build_parser() -> argparse.ArgumentParser:
                             "the warm start of 'rtctl sim PLANT', as a user meets them, and the daemon's; protocol: "
                             "codec cost; faults: balancing on the HIL rig through loss, delay, jitter and "
                             "corruption, one at a time and all together; ctl: 'rtctl ctl --config RIG status' in "
-                            "fresh processes against a live control socket, beside 'python -c pass'.")
-    bench.add_argument("what", choices=("kernel", "startup", "protocol", "faults", "ctl"), help="which benchmark")
+                            "fresh processes against a live control socket, beside 'python -c pass'; live: the "
+                            "loop's wake-up and SYNC->COMMAND with two live-view clients against none, "
+                            "alternating windows of one wall-clock HIL run.")
+    bench.add_argument("what", choices=("kernel", "startup", "protocol", "faults", "ctl", "live"),
+                       help="which benchmark")
     bench.add_argument("--plants", help="comma-separated plants (kernel: default all; startup: default cartpole)")
     bench.add_argument("--calls", type=_positive_int, metavar="N",
                        help=f"calls per timing repeat (kernel, protocol; default {KERNEL_CALLS}); status calls "
                             f"(ctl; default {CTL_BENCH_CALLS})")
     bench.add_argument("--repeats", type=int, default=3, help="warm starts timed per plant (startup)")
     bench.add_argument("--duration", type=_positive_float, default=60.0,
-                       help="faults: seconds of balancing per case")
+                       help="faults: seconds of balancing per case; live: seconds of the run (80 s suits it)")
     bench.add_argument("--cases", help="faults: comma-separated cases (default all: none, loss 5%%, delay 3 ms, "
                                        "jitter 0-400 us, corruption 1%%, all together)")
     bench.add_argument("--json", action="store_true", help="print JSON")
