@@ -300,7 +300,7 @@ function draw() {
     ctx.fillStyle = COLORS.axis;
     ctx.textAlign = "right";
     ctx.textBaseline = "middle";
-    const vStep = niceStep(hi - lo, 4);
+    const vStep = niceStep(hi - lo, Math.max(2, Math.min(5, ph / 30)));  // a label every 30 px or more
     const digits = Math.max(0, -Math.floor(Math.log10(vStep)));
     for (let v = Math.ceil(lo / vStep) * vStep; v <= hi; v += vStep) {
       ctx.beginPath(); ctx.moveTo(x0, Y(v)); ctx.lineTo(x1, Y(v)); ctx.stroke();
