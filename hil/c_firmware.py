@@ -109,6 +109,8 @@ _REASONS: dict[int, Callable[[int], str]] = {
     10: lambda detail: f"hello with protocol {detail}",
 }
 
+_LEVEL_CAUSES = (FaultFlags.UNDERVOLTAGE, FaultFlags.OVERTEMPERATURE, FaultFlags.CAN_BUS, FaultFlags.CART_LIMIT)
+
 # HAL_POWER_* -> the stepper's power-stage modes
 _MODES = {0: COAST, 1: BRAKE, 2: DRIVE}
 
@@ -253,7 +255,7 @@ class CFirmware:
         hal.cart_counts, hal.pend_counts = self._counts()
         hal.estop_input = bool(self._cause_active(FaultFlags.ESTOP_INPUT))
         causes = 0
-        for flag in (FaultFlags.UNDERVOLTAGE, FaultFlags.OVERTEMPERATURE, FaultFlags.CAN_BUS, FaultFlags.CART_LIMIT):
+        for flag in _LEVEL_CAUSES:
             if self._cause_active(flag):
                 causes |= int(flag)
         hal.fault_causes = causes
