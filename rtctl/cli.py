@@ -539,8 +539,13 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     if args.transport == "udp_multicast" and os.geteuid() != 0:
         raise CliError("--transport udp_multicast needs a private network namespace, which needs root; "
                        "use --transport serial (a pty)")
-    results, report = run_demo(args.plant, args.controller, args.transport, args.rate, out, loop_cpu=args.cpu,
-                               driver=args.driver)
+    from firmware_protocol.c_build import CBuildError
+
+    try:
+        results, report = run_demo(args.plant, args.controller, args.transport, args.rate, out, loop_cpu=args.cpu,
+                                   driver=args.driver)
+    except CBuildError as exc:  # --driver c without a C compiler: one line, not a traceback
+        raise CliError(str(exc)) from None
     if args.json:
         print(strict_dumps(report, indent=1, default=str))
     else:
