@@ -109,7 +109,8 @@ def test_stuck_and_vanished_clients_change_no_figure_of_the_loop(tmp_path):
     # the other clients' streams went on to the run's end
     at = {f: i for i, f in enumerate(page.runs[-1]["fields"])}
     assert [int(s[at["cycle"]]) for s in page.samples] == sample_cycles(log_watched, 10)
-    assert fox.error is None and fox.messages["/rtctl/state"][-1][1]["cycle"] >= int(log_watched["cycle"][-1]) - 10
+    assert fox.error is None and "/rtctl/state" in fox.messages, (fox.topics, fox.controls)
+    assert fox.messages["/rtctl/state"][-1][1]["cycle"] >= int(log_watched["cycle"][-1]) - 10
     assert status["foxglove"]["refused"] == 1 and status["refused"] == 1
 
 

@@ -51,11 +51,13 @@ def _say(text: str) -> None:
 def run_scope(args: argparse.Namespace) -> int:
     """Serve the live view until SIGTERM or SIGINT (then 0); 2 for bad arguments or config,
     1 when a port cannot be had."""
-    from .offcpu import ScopeConfigError, loop_cpus, place_off_loop
+    from .offcpu import ScopeConfigError, loop_cpus, place_off_loop, plant_from_config
 
+    config = getattr(args, "config", None)
     try:
-        run = resolve_run(getattr(args, "run", None), getattr(args, "config", None))
-        cpus, source = loop_cpus(getattr(args, "config", None))
+        run = resolve_run(getattr(args, "run", None), config)
+        cpus, source = loop_cpus(config)
+        plant = plant_from_config(config) if config else None
     except ScopeConfigError as exc:
         _say(str(exc))
         return 2
@@ -64,7 +66,7 @@ def run_scope(args: argparse.Namespace) -> int:
 
     try:
         service = ScopeService(run, host=args.host, port=args.port, foxglove_port=args.foxglove_port,
-                               rate=args.rate, max_clients=args.max_clients)
+                               rate=args.rate, max_clients=args.max_clients, plant=plant)
     except ValueError as exc:
         _say(str(exc))
         return 2

@@ -35,15 +35,16 @@ BACKLOG_MESSAGES = 256  # per client: 2.5 s of samples at 100/s
 _NUMBER = {"type": ["number", "null"]}
 
 
-def state_schema(view: RunView) -> dict[str, Any]:
-    """The JSON schema of ``/rtctl/state`` for the run's plant."""
+def state_schema(states: list[str] | None) -> dict[str, Any]:
+    """The JSON schema of ``/rtctl/state``: the plant's states by name when known (the
+    cart-pole's x, theta, x_dot, theta_dot), any other plant's as further numbers."""
     props: dict[str, Any] = {"cycle": {"type": "integer", "description": "control cycle k"},
                              "t": {**_NUMBER, "description": "cycling time, cycle / rate (s)"}}
-    for name in view.states:
-        props[name] = {**_NUMBER, "description": f"the loop's estimate ({view.units.get(name, '')})"}
+    for name in states or []:
+        props[name] = {**_NUMBER, "description": "the loop's estimate (the plant's unit)"}
     props.update({
-        "ref": {**_NUMBER, "description": f"the set point of {view.actuated} ({view.units.get('ref', '')})"},
-        "force_cmd": {**_NUMBER, "description": f"the force sent, clamped ({view.units.get('force_cmd', '')})"},
+        "ref": {**_NUMBER, "description": "the set point of the actuated coordinate"},
+        "force_cmd": {**_NUMBER, "description": "the force sent, clamped (N or N m)"},
         "force_limit": {**_NUMBER, "description": "the clamp: |force_cmd| <= force_limit"},
         "mode": {"type": "integer", "description": "rtctl.runtime.modes.Mode"},
         "mode_name": {"type": "string", "enum": sorted(MODE_NAMES.values())},
@@ -53,7 +54,8 @@ def state_schema(view: RunView) -> dict[str, Any]:
         "overruns": {"type": "integer", "description": "overran cycles since the last sample"},
         "missed_sensors": {"type": "integer", "description": "cycles without a SENSOR since the last sample"},
     })
-    return {"type": "object", "title": f"rtctl state ({view.plant})", "properties": props}
+    return {"type": "object", "title": "rtctl state", "properties": props,
+            "additionalProperties": {**_NUMBER, "description": "a state of the run's plant, by name"}}
 
 
 EVENT_SCHEMA: dict[str, Any] = {
@@ -74,7 +76,8 @@ class FoxglovePublisher:
     """The SDK's server and the gate in front of it; :meth:`new_run`, :meth:`samples`,
     :meth:`event` from the follower's thread."""
 
-    def __init__(self, host: str, port: int, max_clients: int, backlog: int = BACKLOG_MESSAGES) -> None:
+    def __init__(self, host: str, port: int, max_clients: int, backlog: int = BACKLOG_MESSAGES,
+                 states: list[str] | None = None) -> None:
         import foxglove
 
         self._foxglove = foxglove
@@ -89,7 +92,12 @@ class FoxglovePublisher:
             raise
         self.events = foxglove.Channel(EVENTS_TOPIC, schema=EVENT_SCHEMA, message_encoding="json",
                                        context=self.context)
-        self.state: Any = None
+        # both channels exist before any client connects and live as long as the scope: a
+        # channel advertised to a connected client can be unknown to the SDK's server for a
+        # moment, and a client that subscribes in that moment gets nothing, ever ("attempted
+        # to subscribe to unknown channel", seen under load)
+        self.state = foxglove.Channel(STATE_TOPIC, schema=state_schema(states or ["x", "theta", "x_dot", "theta_dot"]),
+                                      message_encoding="json", context=self.context)
         self._view: RunView | None = None
         self._start_unix_ns: int | None = None
         self._fields: list[str] = []
@@ -100,13 +108,8 @@ class FoxglovePublisher:
         return self.gate.port
 
     def new_run(self, view: RunView, meta: dict[str, Any]) -> None:
-        """A run is followed: ``/rtctl/state`` with its plant's schema (re-advertised when
-        the plant's states differ from the last run's)."""
-        if self.state is None or self._view is None or self._view.states != view.states:
-            if self.state is not None:
-                self.state.close()
-            self.state = self._foxglove.Channel(STATE_TOPIC, schema=state_schema(view), message_encoding="json",
-                                                context=self.context)
+        """A run is followed (its states go out by name whatever the plant: the schema
+        allows them)."""
         self._view = view
         self._fields = view.fields()
         start = meta.get("start_unix_ns")

@@ -64,6 +64,13 @@ def run_from_config(path: str | Path) -> Path:
     return (root if root.is_absolute() else (p.parent / root).resolve()) / "latest"
 
 
+def plant_from_config(path: str | Path) -> str | None:
+    """``rig.plant`` of the rig configuration, if it names one."""
+    p = Path(path)
+    plant = _table(read_config(p), "rig", p).get("plant")
+    return plant if isinstance(plant, str) and plant else None
+
+
 def cpus_from_config(path: str | Path) -> frozenset[int]:
     """``realtime.cpu_affinity`` of the rig configuration (empty when not set)."""
     p = Path(path)

@@ -23,12 +23,21 @@ WINDOW_S = 10.0   # the page's time window
 IDLE_S = 2.0
 
 
+def _state_names(plant: str | None) -> list[str] | None:
+    try:
+        import plants
+
+        return list(plants.get(str(plant)).state_names) if plant else None
+    except (KeyError, ValueError, ImportError):
+        return None
+
+
 class ScopeService:
     """``start()`` binds both servers and starts following; ``stop()`` ends it all."""
 
     def __init__(self, run: str | Path, *, host: str = "127.0.0.1", port: int = 8080, foxglove_port: int = 8765,
                  rate: float = 100.0, max_clients: int = 4, poll_s: float = 0.05,
-                 send_timeout_s: float = 5.0) -> None:
+                 send_timeout_s: float = 5.0, plant: str | None = None) -> None:
         if not rate > 0:
             raise ValueError(f"--rate must be a positive number of samples per second, got {rate}")
         if max_clients < 1:
@@ -40,6 +49,7 @@ class ScopeService:
         self.host, self.port, self.foxglove_port = host, port, foxglove_port
         self.rate, self.max_clients, self.poll_s = rate, max_clients, poll_s
         self.send_timeout_s = send_timeout_s
+        self.plant = plant  # the rig's plant when known before its run (Foxglove's schema names its states)
         self.hub = Hub(max_clients, history_samples=int(WINDOW_S * rate * 1.2) + 10)
         # attaching to a run in progress: its last window (at up to 4 kHz), not its whole history
         self.follower = RunFollower(self.run_path, backfill_rows=int(WINDOW_S * 4000))
@@ -64,7 +74,8 @@ class ScopeService:
             if self.foxglove_port >= 0:
                 from .foxglove_out import FoxglovePublisher
 
-                self.foxglove = FoxglovePublisher(self.host, self.foxglove_port, self.max_clients)
+                self.foxglove = FoxglovePublisher(self.host, self.foxglove_port, self.max_clients,
+                                                  states=_state_names(self.plant))
         except BaseException:
             self.web.shutdown()
             self.web.server_close()
