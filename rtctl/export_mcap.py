@@ -16,7 +16,6 @@ nested values as JSON text); the files provenance.json lists are attached.
 from __future__ import annotations
 
 import bisect
-import json
 from typing import Any, BinaryIO, Callable
 
 import numpy as np
@@ -73,7 +72,7 @@ class RowJson:
     string per group, so a block costs one %-format a row."""
 
     def __init__(self, columns: list[str]) -> None:
-        self.keys = [json.dumps(c) for c in columns]
+        self.keys = [strict_dumps(c) for c in columns]
         self.formats: dict[bytes, str] = {}
 
     def _format(self, finite: np.ndarray) -> str:
@@ -131,9 +130,9 @@ def write_mcap(f: BinaryIO, run: Any, timeline: Any, attachments: list[tuple[str
     writer = Writer(f, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
     writer.start(profile=PROFILE, library=LIBRARY)
     telemetry = writer.register_channel(TELEMETRY_TOPIC, "json", writer.register_schema(
-        "rtctl.Telemetry", "jsonschema", json.dumps(telemetry_schema(run.columns, run.units)).encode()))
+        "rtctl.Telemetry", "jsonschema", strict_dumps(telemetry_schema(run.columns, run.units)).encode()))
     event_channel = writer.register_channel(EVENTS_TOPIC, "json", writer.register_schema(
-        "rtctl.Event", "jsonschema", json.dumps(events_schema()).encode()))
+        "rtctl.Event", "jsonschema", strict_dumps(events_schema()).encode()))
 
     def emit_events(until_ns: int | None) -> None:
         while pending and (until_ns is None or pending[0][0] <= until_ns):
