@@ -904,15 +904,9 @@ def build_parser() -> argparse.ArgumentParser:
                             "force with its clamp, lateness, the mode as bands, faults marked) and a Foxglove "
                             "WebSocket that Foxglove and PlotJuggler open. It reads what the daemon records (the "
                             "telemetry segments and the event log) and never touches the loop.")
-    scope.add_argument("run", metavar="RUN", nargs="?",
-                       help="a run directory (default: the latest run under --config's telemetry.path)")
-    scope.add_argument("--config", help="rig configuration, to find the run directory")
-    scope.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1: this PC only)")
-    scope.add_argument("--port", type=int, default=8080, help="the web page's port (default 8080; 0 picks one)")
-    scope.add_argument("--foxglove-port", type=int, default=8765,
-                       help="the Foxglove WebSocket's port (default 8765; 0 picks one; -1 none)")
-    scope.add_argument("--rate", type=_positive_float, default=100.0, help="samples per second sent (default 100)")
-    scope.add_argument("--max-clients", type=int, default=4, help="clients served at once (default 4)")
+    from .scope import add_arguments as scope_arguments  # argparse only: the scope's own, once
+
+    scope_arguments(scope)
     scope.set_defaults(func=_cmd_scope)
 
     hil = add("hil", help="the simulated rig (hardware in the loop)", add_help=False,
