@@ -2,8 +2,9 @@
 
 Cheap to start on purpose (``watch -n0.2 rtctl ctl status``): the standard library and
 :mod:`rtctl.jsonout` only. The socket's path is read from the rig's TOML with ``tomllib``
-alone (:func:`socket_from_config`), not through :mod:`rtctl.config`, whose validation
-imports pydantic, the codecs and python-can: many times what the socket's answer costs.
+alone (:func:`socket_from_config`, :mod:`rtctl.rig_toml`), not through :mod:`rtctl.config`,
+whose validation imports pydantic, the codecs and python-can: many times what the socket's
+answer costs.
 """
 
 from __future__ import annotations
@@ -11,49 +12,30 @@ from __future__ import annotations
 import json
 import math
 import socket
-import tomllib
 from pathlib import Path
 from typing import Any
 
 from ..jsonout import strict_dumps
+from ..rig_toml import RigTomlError, read_rig_toml, resolve_rig_path, rig_table
 
 # rtctl.config.DaemonSection's default socket, restated so that ctl does not import the
 # validated configuration (a test keeps the two equal).
 DEFAULT_SOCKET = "/run/rtctl/rtctl.sock"
 
 
-class CtlConfigError(ValueError):
-    """The rig configuration cannot give the socket: one line naming the file."""
+CtlConfigError = RigTomlError  # what ctl raises for a config it cannot read
 
 
 def socket_from_config(path: str | Path) -> str:
     """``daemon.socket`` of the rig configuration at ``path``, resolved as
-    :func:`rtctl.config.load_config` resolves it (``~`` expanded, a relative path against the
-    config file's directory; :data:`DEFAULT_SOCKET` when the key is absent). Only this key is
-    read and checked; the daemon validates the rest when it starts."""
-    p = Path(path)
-    if p.is_dir():
-        raise CtlConfigError(f"config {str(p)!r} is a directory: give the rig's .toml file")
-    if not p.exists():
-        raise CtlConfigError(f"config file {str(p)!r} not found")
-    try:
-        data = tomllib.loads(p.read_bytes().decode("utf-8"))
-    except UnicodeDecodeError as exc:
-        raise CtlConfigError(f"{p}: not UTF-8 text (byte {exc.start}): a TOML file must be UTF-8") from None
-    except OSError as exc:
-        raise CtlConfigError(f"{p}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CtlConfigError(f"{p}: not valid TOML: {exc}") from None
-    daemon = data.get("daemon", {})
-    if not isinstance(daemon, dict):
-        raise CtlConfigError(f"{p}: [daemon] must be a table, not {type(daemon).__name__}")
-    text = daemon.get("socket", DEFAULT_SOCKET)
+    :func:`rtctl.config.load_config` resolves it; :data:`DEFAULT_SOCKET` when the key is
+    absent. Only this key is read and checked; the daemon validates the rest when it starts."""
+    text = rig_table(read_rig_toml(path), "daemon", path).get("socket", DEFAULT_SOCKET)
     if not isinstance(text, str):
-        raise CtlConfigError(f"{p}: daemon.socket must be a string (a path), not {type(text).__name__}")
+        raise CtlConfigError(f"{path}: daemon.socket must be a string (a path), not {type(text).__name__}")
     if not text:
-        raise CtlConfigError(f"{p}: daemon.socket is empty: name the daemon's socket")
-    socket_path = Path(text).expanduser()
-    return str(socket_path) if socket_path.is_absolute() else str((p.parent / socket_path).resolve())
+        raise CtlConfigError(f"{path}: daemon.socket is empty: name the daemon's socket")
+    return str(resolve_rig_path(text, path))
 
 
 def send_command(path: str, cmd: str, arg: Any = None, timeout_s: float = 5.0, **extra: Any) -> dict[str, Any]:

@@ -16,65 +16,40 @@ a browser asking for more than the PC has then waits for the scope, never the lo
 from __future__ import annotations
 
 import os
-import tomllib
 from pathlib import Path
 from typing import Any
+
+from ..rig_toml import RigTomlError, read_rig_toml, resolve_rig_path, rig_table
 
 DEFAULT_RUN = Path("runs") / "latest"
 DEFAULT_TELEMETRY = "telemetry"  # rtctl.config.TelemetrySection's default path, restated
 NICE = 10
 
 
-class ScopeConfigError(ValueError):
-    """The rig configuration cannot give what the scope needs: one line naming the file."""
-
-
-def read_config(path: str | Path) -> dict[str, Any]:
-    """The rig TOML as a mapping, unvalidated (only what the scope reads is checked)."""
-    p = Path(path)
-    if p.is_dir():
-        raise ScopeConfigError(f"config {str(p)!r} is a directory: give the rig's .toml file")
-    try:
-        return tomllib.loads(p.read_bytes().decode("utf-8"))
-    except FileNotFoundError:
-        raise ScopeConfigError(f"config file {str(p)!r} not found") from None
-    except UnicodeDecodeError as exc:
-        raise ScopeConfigError(f"{p}: not UTF-8 text (byte {exc.start}): a TOML file must be UTF-8") from None
-    except OSError as exc:
-        raise ScopeConfigError(f"{p}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScopeConfigError(f"{p}: not valid TOML: {exc}") from None
-
-
-def _table(doc: dict[str, Any], name: str, path: Path) -> dict[str, Any]:
-    table = doc.get(name, {})
-    if not isinstance(table, dict):
-        raise ScopeConfigError(f"{path}: [{name}] must be a table, not {type(table).__name__}")
-    return table
+ScopeConfigError = RigTomlError  # what the scope raises for a config it cannot use
 
 
 def run_from_config(path: str | Path) -> Path:
     """``<telemetry.path>/latest`` of the rig configuration at ``path`` (a relative
     ``telemetry.path`` against the config file's directory)."""
     p = Path(path)
-    text = _table(read_config(p), "telemetry", p).get("path", DEFAULT_TELEMETRY)
+    text = rig_table(read_rig_toml(p), "telemetry", p).get("path", DEFAULT_TELEMETRY)
     if not isinstance(text, str) or not text:
         raise ScopeConfigError(f"{p}: telemetry.path must be a directory (a non-empty string), got {text!r}")
-    root = Path(text).expanduser()
-    return (root if root.is_absolute() else (p.parent / root).resolve()) / "latest"
+    return resolve_rig_path(text, p) / "latest"
 
 
 def plant_from_config(path: str | Path) -> str | None:
     """``rig.plant`` of the rig configuration, if it names one."""
     p = Path(path)
-    plant = _table(read_config(p), "rig", p).get("plant")
+    plant = rig_table(read_rig_toml(p), "rig", p).get("plant")
     return plant if isinstance(plant, str) and plant else None
 
 
 def cpus_from_config(path: str | Path) -> frozenset[int]:
     """``realtime.cpu_affinity`` of the rig configuration (empty when not set)."""
     p = Path(path)
-    cpus = _table(read_config(p), "realtime", p).get("cpu_affinity", [])
+    cpus = rig_table(read_rig_toml(p), "realtime", p).get("cpu_affinity", [])
     if isinstance(cpus, int) and not isinstance(cpus, bool):
         cpus = [cpus]
     if not isinstance(cpus, list) or not all(isinstance(c, int) and not isinstance(c, bool) and c >= 0
