@@ -162,10 +162,17 @@ def nice(value: float) -> float:
     return next(m * power for m in (1.0, 2.0, 5.0, 10.0) if m * power >= value * (1 - 1e-9))
 
 
+# operator commands whose mode change is an event of its own (drawn once, not twice)
+_SHOWN_BY_THEIR_MODE = frozenset({"arm", "start", "stop", "estop", "reset", "encoders"})
+
+
 def _events_of(meta: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The events worth a mark: not the deadline clock's starts, nor a command carried out
+    whose mode change is marked already (a set point, a refusal stay)."""
     events = meta.get("events")
     return [e for e in (events if isinstance(events, list) else [])
-            if isinstance(e, dict) and isinstance(e.get("cycle"), (int, float))]
+            if isinstance(e, dict) and isinstance(e.get("cycle"), (int, float)) and e.get("kind") != "clock"
+            and not (e.get("kind") == "command" and e.get("ok") and e.get("cmd") in _SHOWN_BY_THEIR_MODE)]
 
 
 def _gap_mode(text: str, mode: Mode) -> Mode:
