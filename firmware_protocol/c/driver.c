@@ -569,14 +569,14 @@ uint32_t driver_next_deadline(const struct driver *d)
 
 /* ---- serial framing ---------------------------------------------------------------- */
 
+/* A table a byte (512 B of flash): on the Cortex-M4 the bitwise loop was most of a serial cycle. */
+static const uint16_t crc16_table[256] = DRIVER_CRC16_TABLE_INIT;
+
 uint16_t serial_crc16(const uint8_t *bytes, size_t n)
 {
     uint16_t crc = 0xFFFFu;
     for (size_t i = 0; i < n; i++) {
-        crc = (uint16_t)(crc ^ ((uint16_t)bytes[i] << 8));
-        for (int bit = 0; bit < 8; bit++) {
-            crc = (crc & 0x8000u) ? (uint16_t)((crc << 1) ^ 0x1021u) : (uint16_t)(crc << 1);
-        }
+        crc = (uint16_t)((crc << 8) ^ crc16_table[((crc >> 8) ^ bytes[i]) & 0xFFu]);
     }
     return crc;
 }
