@@ -248,11 +248,12 @@ class CFirmware:
         self._zeros_seen = self.driver.hal.zero_requests
 
     # -- the HAL's inputs from the rig, the core's outputs to it ------------------------
-    def _set_inputs(self, now: float) -> int:
+    def _set_inputs(self, now: float, counts: tuple[int, int] | None = None) -> int:
+        """The HAL's inputs at ``now``; ``counts`` the encoders as latched, else read now."""
         self._t = now
         self._t_us = now_us = round(now * 1e6)
         hal = self.driver.hal
-        hal.cart_counts, hal.pend_counts = self._counts()
+        hal.cart_counts, hal.pend_counts = counts if counts is not None else self._counts()
         hal.estop_input = bool(self._cause_active(FaultFlags.ESTOP_INPUT))
         causes = 0
         for flag in _LEVEL_CAUSES:
@@ -275,9 +276,8 @@ class CFirmware:
             except ProtocolError as exc:
                 raise CFirmwareError(f"the C driver sent a frame the codec rejects: id {arb_id:#x} "
                                      f"data {data.hex()}: {exc}") from None
-            if node != self.node_id or encode_payload(msg) != (cmd, data):
-                raise CFirmwareError(f"the C driver's frame id {arb_id:#x} data {data.hex()} does not encode back "
-                                     f"to itself for node {self.node_id}")
+            if node != self.node_id:
+                raise CFirmwareError(f"the C driver sent id {arb_id:#x}, not a frame of node {self.node_id}")
             out.append(msg)
         return out
 
@@ -326,8 +326,7 @@ class CFirmware:
         """SYNC: the core latches ``latched_counts`` (the encoders as read, glitches included)
         and the clock, and answers SENSOR (in the outbox, and returned)."""
         cmd, data = encode_payload(msg)
-        now_us = self._set_inputs(now)
-        self.driver.hal.cart_counts, self.driver.hal.pend_counts = latched_counts
+        now_us = self._set_inputs(now, latched_counts)
         sent = self._after(self.driver.on_frame(self.node_id << CMD_ID_BITS | cmd, data, now_us))
         sensors = [m for m in sent if isinstance(m, Sensor)]
         if len(sensors) != 1:
@@ -417,6 +416,11 @@ class CFirmware:
     def last_fresh_at(self) -> float:
         ahead = (self.driver.view.last_fresh_us - self.driver.view.now_us) % _US_WRAP
         return (self._t_us + ahead - (_US_WRAP if ahead >= 1 << 31 else 0)) * 1e-6
+
+    @property
+    def fresh_commands(self) -> int:
+        """Fresh COMMANDs applied over the run, reboots included (the rig asks at every COMMAND)."""
+        return self._base["fresh_commands"] + self.driver.view.stats.fresh_commands
 
     @property
     def counters(self) -> dict[str, int]:

@@ -127,6 +127,11 @@ class Firmware:
         )
 
     @property
+    def fresh_commands(self) -> int:
+        """Fresh COMMANDs applied over the run (the rig asks at every COMMAND)."""
+        return self.counters["fresh_commands"]
+
+    @property
     def applied_force(self) -> float:
         """The clamped set-point the power stage follows (0 unless ENABLED)."""
         return self.setpoint if self.motor_mode == DRIVE else 0.0

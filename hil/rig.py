@@ -265,9 +265,9 @@ class Rig:
         if isinstance(msg, Sync):
             self._latch(msg)
         elif isinstance(msg, Command):
-            fresh_before = fw.counters["fresh_commands"]
+            fresh_before = fw.fresh_commands
             fw.on_message(msg, self.t)
-            fresh = fw.counters["fresh_commands"] > fresh_before
+            fresh = fw.fresh_commands > fresh_before
             self.truth.command(self.t, msg.cycle, msg.force, fresh)
             if fresh and self.holding and self.config.rig.hold == "until_driven" and fw.setpoint != 0.0:
                 self.release("driven")
