@@ -356,10 +356,10 @@ def test_a_half_written_last_event_line_is_left_out(run_dir, tmp_path):
 
 def test_the_cli_prints_the_paths_and_exits_0(run_dir, tmp_path):
     out = tmp_path / "cli.mcap"
-    done = subprocess.run([str(REPO / ".venv/bin/python"), "-m", "rtctl.cli", "export", str(run_dir), "--mcap",
+    done = subprocess.run([sys.executable, "-m", "rtctl.cli", "export", str(run_dir), "--mcap",
                            "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split() == [str(out)] and out.stat().st_size > 0
-    done = subprocess.run([str(REPO / ".venv/bin/python"), "-m", "rtctl.cli", "export", str(tmp_path / "nope"),
+    done = subprocess.run([sys.executable, "-m", "rtctl.cli", "export", str(tmp_path / "nope"),
                            "--csv"], capture_output=True, text=True, timeout=300, cwd=REPO)
     assert done.returncode == 2 and "no such run" in done.stderr and str(tmp_path / "nope") in done.stderr
