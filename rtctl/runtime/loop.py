@@ -193,8 +193,7 @@ class ControlLoop:
         self.on_event: Callable[[str], None] = lambda text: None
         # a mode change (old, new, what happened); the daemon records it with its kind
         self.on_mode: Callable[[Mode, Mode, str], None] = lambda old, new, text: self.on_event(text)
-        # where each run's deadline clock starts: (cycle, wall-clock ns of its first deadline)
-        self.clock_starts: list[tuple[int, int]] = []
+        # a run's deadline clock starts: (cycle, wall-clock ns of its first deadline)
         self.on_clock_start: Callable[[int, int], None] = lambda k, unix_ns: None
 
     # -- driver set-up ------------------------------------------------------------------
@@ -404,11 +403,16 @@ class ControlLoop:
         if refusal is not None:
             self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))  # whatever it did, it stays off
             raise CommandRefused(f"arm refused: {refusal}")
-        self._last_sensor_ns = 0  # a gap is measured between SENSORs of one run
+        self._begin_cycling(Mode.ARMED, "armed")
+
+    def _begin_cycling(self, mode: Mode, text: str) -> None:
+        """A run begins: its stalls and SENSOR gaps measured afresh, the estimate restarted
+        (the next SENSOR starts it), then ``mode``."""
+        self._last_sensor_ns = 0
         self.stalls.clear()
-        self.estimator.restart()  # the next SENSOR starts the estimate afresh
+        self.estimator.restart()
         self.armed_k = self.k
-        self._enter(Mode.ARMED, "armed")
+        self._enter(mode, text)
 
     def _enter(self, mode: Mode, text: str) -> None:
         """The one place the mode changes (after construction): set it, then say so."""
@@ -422,11 +426,7 @@ class ControlLoop:
         if self.driver.reintroduce:
             raise CommandRefused(f"encoders refused: the driver rebooted ({self.driver.reintroduce}) and is not "
                                  f"introduced again yet")
-        self._last_sensor_ns = 0
-        self.stalls.clear()
-        self.estimator.restart()
-        self.armed_k = self.k
-        self._enter(Mode.CHECKING, "encoder check: cycling with the driver IDLE, no COMMAND is sent")
+        self._begin_cycling(Mode.CHECKING, "encoder check: cycling with the driver IDLE, no COMMAND is sent")
 
     def _enable(self) -> str | None:
         """ENABLE, and the driver's answer (every CONTROL is answered with STATUS): None when
@@ -699,11 +699,8 @@ class ControlLoop:
             wait = lambda d: spin_until_ns(d, spin_ns, rehearse)  # noqa: E731
         else:
             wait = sleep_until_ns
-        now_ns = monotonic_ns()
-        self.t0_ns = now_ns + period_ns
-        start_unix_ns = time.time_ns() + period_ns
-        self.clock_starts.append((self.k, start_unix_ns))
-        self.on_clock_start(self.k, start_unix_ns)
+        self.t0_ns = monotonic_ns() + period_ns
+        self.on_clock_start(self.k, time.time_ns() + period_ns)
         self.slot = 0
         cycles = None if duration_s is None else int(round(duration_s * cfg.loop.rate_hz))
         end_ns = None if duration_s is None else self.t0_ns + int(duration_s * 1e9)
