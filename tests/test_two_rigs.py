@@ -5,7 +5,8 @@ wall clock (``realtime``; run under ``flock /tmp/rtctl-wallclock.lock``).
 Judged from each rig's ground truth (its pendulum never left the angle window) and each
 daemon's summary (no fault, RUNNING the whole run); no latency is asserted. The VM stalls
 for ~100 ms now and then (../shared/MEASURED.md), which a 60 ms driver watchdog rightly
-stops: a failed attempt is printed and the run tried again, up to three times.
+stops: an attempt that tripped on missing SENSORs is printed and the run tried again, up to
+five times; any other failure fails at once.
 """
 
 from __future__ import annotations
@@ -26,7 +27,12 @@ def _need_root_and_two_cpus() -> None:
         pytest.skip("two rigs need two CPUs: each loop its own")
 
 
-def _until_both_balance(run, tmp_path, attempts: int = 3) -> list[dict]:
+# A trip of this kind is the loop's safety doing its job through a stall of the machine
+# (a stalled rig or loop); any other failure is the software's and is not tried again.
+MACHINE_STALL_TRIPS = ("SENSOR missing", "watchdog")
+
+
+def _until_both_balance(run, tmp_path, attempts: int = 5) -> list[dict]:
     failures = []
     for attempt in range(attempts):
         results = run(tmp_path / f"attempt{attempt}")
@@ -34,6 +40,9 @@ def _until_both_balance(run, tmp_path, attempts: int = 3) -> list[dict]:
         if all(r["balanced"] for r in results):
             return results
         failures.append(f"attempt {attempt + 1}: " + "; ".join(f"node {r['node']}: {r['verdict']}" for r in results))
+        if not all(r["balanced"] or any(trip in (r.get("fault") or "") for trip in MACHINE_STALL_TRIPS)
+                   for r in results):
+            break
     raise AssertionError("no attempt balanced both rigs:\n" + "\n".join(failures))
 
 
