@@ -28,6 +28,7 @@ from rtctl.runtime.link import CanLink
 from rtctl.runtime.loop import ControlLoop, Mode
 from rtctl.runtime.modes import COMMANDS, CommandRefused, allowed_modes
 from rtctl.responder import MinimalResponder
+from tests.wall_clock import LOGIC_NOT_TIMING
 
 
 # -- the mode table ----------------------------------------------------------------------------
@@ -35,7 +36,7 @@ from rtctl.responder import MinimalResponder
 def rig(tmp_path):
     channel = f"test-{uuid.uuid4().hex}"
     cfg = config_from_mapping({"transport": {"interface": "virtual", "channel": channel},
-                               "controller": {"gains": "tuned"}, "loop": {"rate_hz": 500.0, "max_missed_sensors": 20},
+                               "controller": {"gains": "tuned"}, "loop": {"rate_hz": 500.0, **LOGIC_NOT_TIMING},
                                "telemetry": {"path": str(tmp_path / "runs"), "ring_rows": 4096}})
     responder = MinimalResponder(can.Bus(interface="virtual", channel=channel))
     link = CanLink(cfg.transport, 0, bus=can.Bus(interface="virtual", channel=channel))
@@ -133,7 +134,7 @@ def test_arm_while_running_is_refused_and_the_pendulum_stays_balanced(rig):
 # -- the daemon around the loop ------------------------------------------------------------------
 def _daemon_config(tmp_path: Path, channel: str, **sections) -> object:
     doc = {"transport": {"interface": "virtual", "channel": channel}, "controller": {"gains": "tuned"},
-           "loop": {"rate_hz": 500.0, "max_missed_sensors": 20},
+           "loop": {"rate_hz": 500.0, **LOGIC_NOT_TIMING},
            "telemetry": {"path": str(tmp_path / "runs"), "ring_rows": 4096},
            "daemon": {"socket": str(tmp_path / "ctl" / "rtctl.sock")}}
     for key, table in sections.items():
@@ -281,7 +282,7 @@ def test_a_lost_link_is_a_trip_with_its_reason(tmp_path):
     tty.setraw(master)
     tty.setraw(slave)
     cfg = config_from_mapping({"transport": {"kind": "serial", "interface": "serial", "device": os.ttyname(slave)},
-                               "controller": {"gains": "tuned"}, "loop": {"rate_hz": 500.0},
+                               "controller": {"gains": "tuned"}, "loop": {"rate_hz": 500.0, **LOGIC_NOT_TIMING},
                                "telemetry": {"path": str(tmp_path / "runs")},
                                "daemon": {"socket": str(tmp_path / "rtctl.sock")}})
     responder = MinimalResponder(fd=master)

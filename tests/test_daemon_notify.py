@@ -16,6 +16,7 @@ from rtctl.config import config_from_mapping
 from rtctl.responder import MinimalResponder
 from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.link import CanLink
+from tests.wall_clock import LOGIC_NOT_TIMING
 
 
 def test_a_notify_socket_nobody_reads_does_not_stop_the_loop(tmp_path, monkeypatch):
@@ -27,7 +28,7 @@ def test_a_notify_socket_nobody_reads_does_not_stop_the_loop(tmp_path, monkeypat
     responder = MinimalResponder(can.Bus(interface="virtual", channel=channel), pend_counts=3)
     serving = responder.start_thread()
     cfg = config_from_mapping({"transport": {"interface": "virtual", "channel": channel},
-                               "loop": {"rate_hz": 200.0, "max_missed_sensors": 1000, "overrun_bucket_capacity": 1e6},
+                               "loop": {"rate_hz": 200.0, **LOGIC_NOT_TIMING},
                                "telemetry": {"path": str(tmp_path / "runs")},
                                "daemon": {"socket": str(tmp_path / "rtctl.sock")}})
     daemon = Daemon(cfg, say=lambda text: None,

@@ -26,6 +26,7 @@ from rtctl.runtime.journal import DaemonLog
 from rtctl.runtime.link import CanLink
 from rtctl.runtime.telemetry_files import load_meta
 from rtctl.responder import MinimalResponder
+from tests.wall_clock import LOGIC_NOT_TIMING
 
 
 @pytest.fixture
@@ -42,7 +43,7 @@ def bus_channel():
 def _config(tmp_path: Path, channel: str):
     return config_from_mapping({
         "transport": {"interface": "virtual", "channel": channel}, "controller": {"gains": "tuned"},
-        "loop": {"rate_hz": 500.0, "max_missed_sensors": 20},
+        "loop": {"rate_hz": 500.0, **LOGIC_NOT_TIMING},
         "telemetry": {"path": str(tmp_path / "runs"), "ring_rows": 4096},
         "daemon": {"socket": str(tmp_path / "ctl" / "rtctl.sock")}})
 

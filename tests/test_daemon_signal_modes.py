@@ -29,6 +29,7 @@ from rtctl.runtime.daemon import Daemon
 from rtctl.runtime.daemon_signals import NOTED_SIGNALS, STOP_SIGNALS, StopSignals
 from rtctl.runtime.link import CanLink
 from rtctl.runtime.modes import Mode
+from tests.wall_clock import LOGIC_NOT_TIMING
 
 MODES = [Mode.IDLE, Mode.ARMED, Mode.CATCHING, Mode.RUNNING, Mode.STOPPED, Mode.FAULT]
 _STEPS = {  # the operator's commands that lead from IDLE into each mode
@@ -44,7 +45,7 @@ def rig(tmp_path):
     serving = responder.start_thread()
     cfg = config_from_mapping({
         "transport": {"interface": "virtual", "channel": channel}, "controller": {"gains": "tuned"},
-        "loop": {"rate_hz": 200.0, "max_missed_sensors": 1000, "overrun_bucket_capacity": 1e6},
+        "loop": {"rate_hz": 200.0, **LOGIC_NOT_TIMING},
         "safety": {"catch_timeout_s": 120.0},
         "telemetry": {"path": str(tmp_path / "runs"), "ring_rows": 4096},
         "daemon": {"socket": str(tmp_path / "ctl" / "rtctl.sock")}})

@@ -19,6 +19,7 @@ from rtctl.runtime.link import CanLink, SerialLink
 from rtctl.runtime.loop import ControlLoop, Mode
 from rtctl.responder import MinimalResponder
 from rtctl.runtime.telemetry import TelemetryWriter, load
+from tests.wall_clock import LOGIC_NOT_TIMING
 
 
 @pytest.fixture(params=["can", "serial"])
@@ -158,7 +159,7 @@ def pty_loop(tmp_path):
     cfg = config_from_mapping({
         "transport": {"kind": "serial", "interface": "serial", "device": path, "baudrate": 1_000_000},
         "telemetry": {"path": str(tmp_path / "run"), "ring_rows": 8192},
-        "loop": {"rate_hz": 500.0, "max_missed_sensors": 50},
+        "loop": {"rate_hz": 500.0, **LOGIC_NOT_TIMING},
     })
     from rtctl.runtime.link import open_link
 
@@ -182,7 +183,8 @@ def test_the_cycle_does_not_grow_memory(pty_loop):
     gc.collect()
     early = tracemalloc.take_snapshot()
     cycles_before = loop.counters.cycles
-    loop.run(duration_s=3.0)
+    # counted in cycles, not seconds: a loaded machine (and tracemalloc) slows the wall-clock loop
+    loop.run(duration_s=60.0, should_stop=lambda: loop.counters.cycles - cycles_before >= 1500)
     gc.collect()
     late = tracemalloc.take_snapshot()
     tracemalloc.stop()
