@@ -18,3 +18,24 @@ def _no_process_outlives_its_test():
     from rtctl.harness import kill_leftovers
 
     kill_leftovers()
+
+
+# Modules with a test over 1 s, or over 3 s in all (`pytest -n auto --durations=0`): the rest
+# is the edit loop's `-m quick` set, under a minute with a core busy.
+NOT_QUICK = frozenset("""
+test_bench_first_sample test_bench_kernel_baseline test_bench_lockstep test_bench_reboot test_bench_startup
+test_board_build test_c_driver_differential test_c_driver_lockstep test_certificate test_cli test_cli_conventions
+test_cycle_estimator test_daemon test_daemon_notify test_daemon_paths test_daemon_record test_daemon_signal_modes
+test_driver_reboot test_encoder_check test_estimate test_export test_hil_cli test_hil_rig test_imports_resolve
+test_kernel test_law test_limit test_live_child test_loop test_plot_run test_polish test_profile
+test_protocol_fast_codec test_protocol_fuzz test_protocol_njit_frames test_protocol_roundtrip test_report
+test_rest_stage test_scope_browser test_scope_cli test_scope_clients test_scope_live test_sim_cli test_strict_json
+test_telemetry_rotation test_tune test_two_rigs
+""".split())
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.stem not in NOT_QUICK and item.get_closest_marker("slow") is None \
+                and item.get_closest_marker("realtime") is None:
+            item.add_marker(pytest.mark.quick)

@@ -473,8 +473,14 @@ def _trace(case: Case) -> PythonDriver:
     return py
 
 
+CAMPAIGN_CASES, CAMPAIGN_SHARDS = 100_000, 4
+
+
 @pytest.mark.slow
-def test_the_c_core_answers_a_hundred_thousand_sequences_as_the_python_reference():
+@pytest.mark.parametrize("shard", range(CAMPAIGN_SHARDS))
+def test_the_c_core_answers_a_hundred_thousand_sequences_as_the_python_reference(shard):
+    """The 10^5 seeds in shards that the test workers (``-n auto``) run side by side."""
     started = time.perf_counter()
-    calls = sum(run_case(random_case(seed)) for seed in range(100_000))
-    print(f"10^5 sequences, {calls} C calls, {time.perf_counter() - started:.1f} s")
+    seeds = range(shard, CAMPAIGN_CASES, CAMPAIGN_SHARDS)
+    calls = sum(run_case(random_case(seed)) for seed in seeds)
+    print(f"shard {shard}: {len(seeds)} of 10^5 sequences, {calls} C calls, {time.perf_counter() - started:.1f} s")
