@@ -60,7 +60,12 @@ def _operator(daemon: Daemon, script: list[tuple[str, object]], replies: list[di
             reply = send_command(path, cmd, arg)
             replies.append(reply)
             time.sleep(0.25)
-            states.append((cmd, send_command(path, "status")))
+            status = send_command(path, "status")
+            settle = time.monotonic() + 5.0  # a loaded machine: the first SENSOR may come later
+            while cmd == "encoders" and status["driver"]["state"] == "unknown" and time.monotonic() < settle:
+                time.sleep(0.05)
+                status = send_command(path, "status")
+            states.append((cmd, status))
         daemon.signals.requested.set()  # the operator's SIGTERM, without a signal
 
     thread = threading.Thread(target=run)

@@ -152,6 +152,22 @@ def test_arm_is_refused_naming_the_driver_s_state_when_it_does_not_enable(rig):
     assert loop.mode == Mode.IDLE and not loop.cycling  # nothing cycles, nothing is commanded
 
 
+def test_a_fault_status_sent_before_the_enable_is_not_taken_for_its_answer(rig):
+    """reset then arm at once on a loaded machine: a STATUS the driver sent while still in
+    FAULT (a heartbeat, its answer to the e-stop) can reach the loop after arm's ENABLE went
+    out. The loop waits for the answer to ENABLE instead of refusing on the stale one."""
+    loop, responder, events = rig
+    loop.command("estop")
+    _idle_until(loop, lambda: responder.state == fp.DriverState.FAULT)
+    stale = responder.status()
+    assert stale.state == fp.DriverState.FAULT
+    loop.command("reset")
+    _idle_until(loop, lambda: responder.state == fp.DriverState.IDLE)
+    responder.bus.send(fp.encode_can(stale, 0))  # queued ahead of the answer to ENABLE
+    loop.command("arm")
+    assert loop.mode == Mode.ARMED and responder.state == fp.DriverState.ENABLED
+
+
 def test_an_autostart_the_driver_refuses_ends_a_batch_run_with_the_reason(tmp_path):
     """--autostart --no-socket with a driver that will not enable: nobody can arm it by
     hand, so the run ends at once, its summary saying why (exit 1), with no traceback."""

@@ -430,7 +430,8 @@ class ControlLoop:
 
     def _enable(self) -> str | None:
         """ENABLE, and the driver's answer (every CONTROL is answered with STATUS): None when
-        a STATUS says ENABLED within ARM_CONFIRM_S, else why not, in the driver's words.
+        a STATUS says ENABLED within ARM_CONFIRM_S, else why not, in the driver's words (its
+        last STATUS of the wait).
         ENABLE is sent again every ENABLE_RESEND_S until one does (the frame or its answer
         lost); an enabled driver ignores it, a refusing one refuses again."""
         end = time.monotonic() + ARM_CONFIRM_S
@@ -452,8 +453,9 @@ class ControlLoop:
                 last = msg
                 if msg.state == fp.DriverState.ENABLED:
                     return None
-                if msg.state == fp.DriverState.FAULT:
-                    break  # a heartbeat from before the ENABLE says IDLE; FAULT is its answer
+                # FAULT is not taken as the answer at once: a STATUS sent before the driver
+                # saw our ENABLE (its answer to the reset just before, a heartbeat) can
+                # arrive after it on a loaded machine; a refusing driver refuses every resend
             if self.driver.reintroduce:
                 return f"the driver rebooted ({self.driver.reintroduce}); it is introduced again before arming"
         if last is None:
