@@ -10,6 +10,7 @@ stderr, and its result still on stdout (JSON with ``--json``). Never a traceback
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import threading
@@ -255,6 +256,8 @@ def _cmd_tune(args: argparse.Namespace) -> int:
 
     if args.plant not in plants.NAMES:
         raise CliError(f"unknown plant {args.plant!r}; choose one of: {', '.join(plants.NAMES)}")
+    if args.swingup:
+        return _tune_swingup(args, plants.get(args.plant))
     try:
         box = parse_ic(args.box) if args.box else None
     except ValueError as exc:
@@ -293,6 +296,32 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         print(strict_dumps(jsonable(cert), indent=1))
     else:
         print(format_certificate(cert))
+    return 0
+
+
+def _tune_swingup(args: argparse.Namespace, plant) -> int:
+    from .design.swingup import (SwingupSettings, format_swingup, plot_swingup, swingup_document, tune_swingup,
+                                 write_swingup)
+
+    if args.lqr or args.certify or args.reach or args.polish or args.rest_stage:
+        raise CliError("--swingup designs the swing-up for the shipped chain: --lqr, --certify, --reach, --polish "
+                       "and --rest-stage are for the chain's own search")
+    force = args.input_limit[0] if args.input_limit else plant.input_limit[0]
+    settings = SwingupSettings(travel_limit_m=args.travel_limit, force_limit_n=force, seed=args.seed)
+    say = lambda text: print(f"rtctl tune --swingup: {text}", file=sys.stderr, flush=True)  # noqa: E731
+    try:
+        design = tune_swingup(plant, chain=args.chain, settings=settings, budget=args.budget, progress=say)
+    except (KeyError, ValueError) as exc:
+        raise CliError(user_message(exc)) from None
+    print(format_swingup(design))
+    if args.out:
+        command = " ".join(["rtctl", "tune", plant.name, "--swingup", "--budget", str(args.budget), "--seed",
+                            str(args.seed), "--travel-limit", f"{args.travel_limit:g}", "--chain", args.chain])
+        write_swingup(args.out, swingup_document(design, plant, args.chain, command))
+        figure = str(Path(args.out).with_suffix(".png"))
+        worst = max(design.runs, key=lambda run: run.caught_s if run.caught else math.inf)
+        plot_swingup(worst, figure, settings)
+        print(f"wrote {args.out} and {figure} (the latest catch of the starts)")
     return 0
 
 
@@ -826,6 +855,12 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--out", metavar="TOML", help="write the controller and its certificate to this file")
     tune.add_argument("--peer-out", metavar="TOML", help="write the LQR peer and its certificate to this file")
     tune.add_argument("--json", action="store_true", help="print the certificate as JSON")
+    tune.add_argument("--swingup", action="store_true",
+                      help="design the swing-up from hanging that hands over to the chain (cart-pole; --budget "
+                           "evaluations, each four swing-ups; --out writes the file and a figure beside it)")
+    tune.add_argument("--chain", default="tuned", help="with --swingup: the chain it hands over to (default: tuned)")
+    tune.add_argument("--travel-limit", type=_positive_float, default=0.42, metavar="M",
+                      help="with --swingup: the cart's travel soft limit (default 0.42 m, the rig config's)")
     tune.add_argument("--certify", nargs="+", metavar="TOML",
                       help="no search: certify these controller files (the law's, then optionally its LQR "
                            "peer's) with today's code and limit; with --out/--peer-out, write them back")

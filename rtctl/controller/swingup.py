@@ -1,0 +1,176 @@
+"""Energy-pumping swing-up of the cart-pole, handing over to the certified chain.
+
+The pendulum's energy about the pivot, zero upright at rest,
+``E = (J + m l^2) w^2 / 2 + m g l (cos(theta) - 1)``, changes only through the cart's
+acceleration: ``dE/dt = m l cos(theta) w a`` (theta from upright, ``w`` its rate).
+Asking for ``a = sat(k_e (E* - E) sign(w cos(theta)), a_max) - k_x x - k_v v`` pumps
+the energy to the target ``E*`` (Astrom and Furuta) while a spring and damper keep the
+cart under the rail; the force that gives ``a`` is the cart's row of the model
+solved for ``F`` (partial feedback linearisation), then clamped to the rig's limit.
+The chain takes over when the angle, modulo a turn, is inside ``handover_rad``;
+a catch that fails goes back to swinging.
+
+This is the study of the law on the model (``swing_up``); the runtime mode uses the
+same force function.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+import numpy as np
+from numba import njit
+
+from plants.base import Plant
+
+# The law's parameters, in this order in the compiled function's array
+GAIN_NAMES = ("k_energy", "accel_max", "k_x", "k_v", "energy_target", "handover_rad")
+
+
+@dataclass(frozen=True)
+class SwingupGains:
+    """``k_energy`` [m/s^2 per J], ``accel_max`` [m/s^2], ``k_x`` [1/s^2], ``k_v`` [1/s],
+    ``energy_target`` as a fraction of the hanging pendulum's deficit ``2 m g l`` (a little
+    above zero, so that the pendulum passes upright slowly rather than stopping short),
+    ``handover_rad``: the angle modulo a turn inside which the chain takes over."""
+
+    k_energy: float = 40.0
+    accel_max: float = 3.0
+    k_x: float = 6.0
+    k_v: float = 3.0
+    energy_target: float = 0.02
+    handover_rad: float = 0.25
+
+    def vector(self) -> np.ndarray:
+        return np.array([getattr(self, name) for name in GAIN_NAMES], dtype=np.float64)
+
+    def as_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def wrap_angle(theta: float) -> float:
+    """``theta`` into [-pi, pi): the angle modulo a turn, zero upright."""
+    return (theta + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True, nogil=True)
+def swingup_force(x, v, theta, w, gains, params, force_limit):
+    """The clamped force of the energy law at the state ``(x, theta, v, w)``.
+
+    ``params`` = (M, m, l, J, b, b_theta, g) of plants/cartpole.py."""
+    M, m, l, J, b, b_theta, g = params[0], params[1], params[2], params[3], params[4], params[5], params[6]
+    k_e, a_max, k_x, k_v, e_frac = gains[0], gains[1], gains[2], gains[3], gains[4]
+    jp = J + m * l * l
+    c, s = math.cos(theta), math.sin(theta)
+    energy = 0.5 * jp * w * w + m * g * l * (c - 1.0)
+    target = e_frac * 2.0 * m * g * l
+    pump = w * c
+    direction = 1.0 if pump >= 0.0 else -1.0  # at rest: a first push (nothing pumps a still pendulum)
+    a = k_e * (target - energy) * direction
+    if a > a_max:
+        a = a_max
+    elif a < -a_max:
+        a = -a_max
+    a -= k_x * x + k_v * v
+    # cart row with the pendulum's row eliminated: jp w' = m l c a + m g l s - b_theta w
+    force = (M + m - (m * l * c) ** 2 / jp) * a - m * l * c * (m * g * l * s - b_theta * w) / jp \
+        + m * l * s * w * w + b * v
+    if force > force_limit:
+        force = force_limit
+    elif force < -force_limit:
+        force = -force_limit
+    return force
+
+
+@dataclass(frozen=True)
+class SwingupRun:
+    """A swing-up from one start: the handover (if any), the catch and the peaks."""
+
+    caught: bool
+    handover_s: float        # first handover (nan if none)
+    caught_s: float          # when the final catch began (nan if none)
+    settled_s: float         # from then on upright within settle_rad, the cart within 5 cm (nan if never)
+    handovers: int           # the chain took over this many times
+    peak_abs_x: float
+    peak_abs_force: float
+    t: np.ndarray
+    states: np.ndarray       # (rows, 4): x, theta (unwrapped), v, w
+    force: np.ndarray
+    phase: np.ndarray        # 0 swinging, 1 the chain
+
+
+def swing_up(plant: Plant, gains: SwingupGains, x0: np.ndarray, *, chain_step, chain_buffer: np.ndarray,
+             chain_layout, duration_s: float = 20.0, rate_hz: float = 1000.0, substeps: int = 10,
+             travel_limit_m: float = 0.42, force_limit_n: float = 6.0, max_handovers: int = 3,
+             settle_rad: float = 0.05, hold_s: float = 4.0,
+             swing_force: Callable[[int, np.ndarray], float] | None = None) -> SwingupRun:
+    """Simulate the swing and the chain on the plant's own compiled model (zero-order hold
+    at ``rate_hz``). The chain sees the angle modulo a turn; it hands back to swinging if
+    the wrapped angle leaves twice the handover window. The run ends ``hold_s`` after a
+    handover that held, or at ``duration_s``. Caught: the chain holds to the end with the
+    angle inside ``settle_rad`` over the last second and the cart inside the travel limit
+    throughout. ``swing_force(k, x)`` replaces the energy law while swinging (step ``k``,
+    the true state ``x``; the result is clamped), for other swing-up methods."""
+    from plants.numeric import compiled_plant
+
+    cp = compiled_plant(plant)
+    P = cp.params()
+    work = cp.work()
+    h = 1.0 / (rate_hz * substeps)
+    rows = int(round(duration_s * rate_hz))
+    x = np.array(x0, dtype=np.float64)
+    tau = np.zeros(1)
+    g = gains.vector()
+    L = chain_layout
+    xs, ch = L.slice("x"), L.slice("chi")
+    tau_slice = L.slice("tau")
+    chi0 = chain_buffer[ch].copy()
+    buf = chain_buffer.copy()
+    states = np.empty((rows, 4))
+    force = np.empty(rows)
+    phase = np.zeros(rows, dtype=np.int8)
+    chain, handovers, first, caught_at = False, 0, math.nan, math.nan
+    for k in range(rows):
+        states[k] = x
+        wrapped = wrap_angle(x[1])
+        if not chain and abs(wrapped) < gains.handover_rad and handovers < max_handovers:
+            chain, handovers = True, handovers + 1
+            buf[ch] = chi0
+            first = k / rate_hz if math.isnan(first) else first
+            caught_at = k / rate_hz
+        elif chain and abs(wrapped) > 2.0 * gains.handover_rad:
+            chain = False
+        if chain:
+            buf[xs] = (x[0], wrapped, x[2], x[3])
+            chain_step(buf)
+            tau[0] = max(-force_limit_n, min(force_limit_n, buf[tau_slice][0]))
+        elif swing_force is not None:
+            tau[0] = max(-force_limit_n, min(force_limit_n, swing_force(k, x)))
+        else:
+            tau[0] = swingup_force(x[0], x[2], x[1], x[3], g, P, force_limit_n)
+        force[k], phase[k] = tau[0], chain
+        cp.rk4_hold(x, tau, P, h, substeps, work)
+        if not np.all(np.isfinite(x)) or (chain and k / rate_hz - caught_at >= hold_s):
+            states, force, phase = states[:k + 1], force[:k + 1], phase[:k + 1]
+            break
+    t = np.arange(len(force)) / rate_hz
+    last = t >= t[-1] - 1.0
+    settled = bool(chain and np.all(np.abs([wrap_angle(a) for a in states[last, 1]]) < settle_rad))
+    within = bool(np.max(np.abs(states[:, 0])) <= travel_limit_m)
+    return SwingupRun(caught=settled and within, handover_s=first, caught_s=caught_at if settled else math.nan,
+                      settled_s=_settled_from(t, states, settle_rad) if settled else math.nan,
+                      handovers=handovers, peak_abs_x=float(np.max(np.abs(states[:, 0]))),
+                      peak_abs_force=float(np.max(np.abs(force))), t=t, states=states, force=force, phase=phase)
+
+
+def _settled_from(t: np.ndarray, states: np.ndarray, settle_rad: float, cart_m: float = 0.05) -> float:
+    """The time from which the angle (modulo a turn) stays within ``settle_rad`` and the
+    cart within ``cart_m`` of the centre to the end of the run (nan if it never does)."""
+    wrapped = (states[:, 1] + math.pi) % (2.0 * math.pi) - math.pi
+    inside = (np.abs(wrapped) < settle_rad) & (np.abs(states[:, 0]) < cart_m)
+    if not inside[-1]:
+        return math.nan
+    outside = np.flatnonzero(~inside)
+    return float(t[outside[-1] + 1]) if len(outside) else float(t[0])

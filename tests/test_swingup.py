@@ -1,0 +1,121 @@
+"""The energy swing-up of the cart-pole: the law pumps energy, respects the clamp, and the
+shipped design swings the model up from hanging and hands it to the chain, which holds it."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import plants
+from plants.numeric import compiled_plant
+from rtctl.controller.gains import TUNED_DIR
+from rtctl.controller.swingup import SwingupGains, swing_up, swingup_force, wrap_angle
+from rtctl.design.swingup import (SwingupSettings, chain_for, design_swingup, hanging_starts, load_swingup)
+
+PLANT = plants.get("cartpole")
+SHIPPED = TUNED_DIR / "cartpole-swingup.toml"
+
+
+def _energy_rate(x: np.ndarray, force: float) -> float:
+    """dE/dt of the pendulum (about the pivot, zero upright) on the model at ``x`` under ``force``."""
+    cp = compiled_plant(PLANT)
+    P = cp.params()
+    d = cp.derivative(x, [force], P)
+    M, m, l, J = (PLANT.params[k] for k in ("M", "m", "l", "J"))
+    g = PLANT.params["g"]
+    jp = J + m * l * l
+    return jp * x[3] * d[3] - m * g * l * math.sin(x[1]) * x[3]
+
+
+def test_the_energy_term_alone_never_takes_energy_out_below_the_target():
+    rng = np.random.default_rng(3)
+    pump_only = SwingupGains(k_energy=30.0, accel_max=1e9, k_x=0.0, k_v=0.0, energy_target=0.0).vector()
+    P = compiled_plant(PLANT).params()
+    checked = 0
+    for _ in range(2000):
+        x = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-math.pi, math.pi), rng.uniform(-1, 1), rng.uniform(-3, 3)])
+        m, l, J, g = (PLANT.params[k] for k in ("m", "l", "J", "g"))
+        energy = 0.5 * (J + m * l * l) * x[3] ** 2 + m * g * l * (math.cos(x[1]) - 1.0)
+        if energy >= 0.0:
+            continue
+        force = swingup_force(x[0], x[2], x[1], x[3], pump_only, P, 1e9)
+        # the cart's rail friction is compensated in the force: the pendulum sees only the pump
+        assert _energy_rate(x, force) >= -1e-9, x
+        checked += 1
+    assert checked > 1000
+
+
+def test_the_force_never_leaves_the_clamp():
+    rng = np.random.default_rng(4)
+    gains = SwingupGains(k_energy=300.0, accel_max=50.0).vector()
+    P = compiled_plant(PLANT).params()
+    forces = [swingup_force(*rng.uniform(-5, 5, 4), gains, P, 6.0) for _ in range(500)]
+    assert max(abs(f) for f in forces) <= 6.0
+    assert max(abs(f) for f in forces) == 6.0  # the strong gains do reach it
+
+
+def test_wrap_angle_is_modulo_a_turn():
+    assert wrap_angle(2 * math.pi + 0.1) == pytest.approx(0.1)
+    assert wrap_angle(-2 * math.pi - 0.1) == pytest.approx(-0.1)
+    assert abs(wrap_angle(math.pi)) == pytest.approx(math.pi)
+
+
+def test_the_shipped_swingup_is_caught_from_every_hanging_start_as_its_certificate_says():
+    import tomllib
+
+    gains = load_swingup(str(SHIPPED))
+    cert = tomllib.loads(SHIPPED.read_text())["swingup"]["certificate"]
+    settings = SwingupSettings(travel_limit_m=cert["travel_limit_m"], force_limit_n=cert["force_limit_n"],
+                               starts=cert["starts"], seed=cert["seed"])
+    step, buf, layout = chain_for(PLANT, "tuned", settings.force_limit_n)
+    for x0, catch_s in zip(hanging_starts(settings), cert["catch_s"]):
+        run = swing_up(PLANT, gains, x0, chain_step=step, chain_buffer=buf, chain_layout=layout,
+                       travel_limit_m=settings.travel_limit_m, force_limit_n=settings.force_limit_n)
+        assert run.caught, (x0, run.peak_abs_x)
+        assert run.caught_s == pytest.approx(catch_s, abs=2e-3)  # the figure in the file is this run's
+        assert run.peak_abs_x <= settings.travel_limit_m and run.peak_abs_force <= settings.force_limit_n
+        assert abs(wrap_angle(run.states[-1, 1])) < 0.05 and abs(run.states[-1, 0]) < 0.05
+        assert np.max(np.abs(run.states[:, 1])) > math.pi  # it swung: started at pi and went beyond
+
+
+def test_a_law_that_cannot_keep_the_cart_on_the_rail_is_not_caught():
+    step, buf, layout = chain_for(PLANT, "tuned", 6.0)
+    loose = SwingupGains(k_x=0.0, k_v=0.0, accel_max=5.0)  # nothing brings the cart back
+    run = swing_up(PLANT, loose, np.array([0.0, math.pi, 0.0, 0.0]), chain_step=step, chain_buffer=buf,
+                   chain_layout=layout, duration_s=12.0)
+    assert not run.caught and run.peak_abs_x > 0.42
+
+
+def test_the_search_never_returns_worse_than_its_start():
+    step, buf, layout = chain_for(PLANT, "tuned", 6.0)
+    settings = SwingupSettings(starts=2, duration_s=15.0)
+    start = SwingupGains()
+    design = design_swingup(PLANT, step, buf, layout, settings=settings, samples=3, polish=8, start=start)
+    assert design.history == sorted(design.history, reverse=True)  # best so far only improves
+    assert design.worst_catch_s <= design.history[0]
+    assert design.evaluations == 1 + 3 + 8 or design.evaluations <= 1 + 3 + 8
+
+
+def test_tune_swingup_writes_a_file_it_reads_back_and_a_figure(tmp_path):
+    out = tmp_path / "swing.toml"
+    proc = subprocess.run([sys.executable, "-m", "rtctl.cli", "tune", "cartpole", "--swingup", "--budget", "8",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert "worst catch" in proc.stdout and "rtctl tune --swingup:" in proc.stderr
+    gains = load_swingup(str(out))
+    assert gains.k_energy > 0
+    assert (tmp_path / "swing.png").stat().st_size > 10_000
+
+
+def test_tune_swingup_says_why_for_another_plant_or_a_bad_file(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "rtctl.cli", "tune", "crane", "--swingup"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "cart-pole" in proc.stderr
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[swingup]\nkind = 'energy'\nk_energy = 1.0\n")
+    with pytest.raises(ValueError, match="lacks"):
+        load_swingup(str(bad))
