@@ -43,7 +43,13 @@ class RigSection:
     internal_hz: float = Field(10_000.0, ge=10_000.0, le=200_000.0, description="fixed RK4 rate")
     pace_chunk_ms: float = Field(
         1.0, ge=0.1, le=50.0, description="longest stretch of plant time integrated in one go without bus traffic")
-    initial: Mapping[str, float] = Field(default_factory=dict, description="initial state by state name")
+    initial: Mapping[str, float] | Literal["hanging"] = Field(
+        default_factory=dict,
+        description="initial state by state name, or \"hanging\": the pendulum down (the plant's hanging state) "
+            "with a small random swing (hanging_swing_rad, hanging_rate_rad_s, drawn from initial_seed)")
+    hanging_swing_rad: float = Field(0.05, ge=0.0, le=0.5, description="initial = hanging: the swing's angle, uniform +-")
+    hanging_rate_rad_s: float = Field(0.1, ge=0.0, le=2.0, description="initial = hanging: its rate, uniform +-")
+    initial_seed: int = Field(0, ge=0, le=2**63 - 1, description="initial = hanging: the seed of the random swing")
     params: Mapping[str, float] = Field(default_factory=dict, description="plant parameter overrides")
     hold: Literal["none", "until_driven", "until_enabled"] = Field(
         "none",
@@ -216,10 +222,16 @@ def check_config(config: HilConfig) -> None:
         plant.param_vector(config.rig.params)
     except (KeyError, ValueError) as exc:
         raise ConfigError(f"rig.params: {exc.args[0]}") from None
-    try:
-        plant.initial_state(config.rig.initial)
-    except KeyError as exc:
-        raise ConfigError(f"rig.initial: {exc.args[0]}") from None
+    if config.rig.initial == "hanging":
+        if not plant.hanging:
+            able = [n for n in plants.NAMES if plants.get(n).hanging]
+            raise ConfigError(f"rig.initial: {config.rig.plant!r} has no hanging start (it has one: "
+                              f"{', '.join(able)})")
+    else:
+        try:
+            plant.initial_state(config.rig.initial)
+        except KeyError as exc:
+            raise ConfigError(f"rig.initial: {exc.args[0]}") from None
     if config.driver.force_limit_n > config.driver.hard_limit_n:
         raise ConfigError(f"driver.force_limit_n: {config.driver.force_limit_n} exceeds driver.hard_limit_n "
                           f"{config.driver.hard_limit_n}")
@@ -293,3 +305,18 @@ def describe_keys() -> str:
             text = f"  {key} = {getattr(instance, key)!r}"
             lines.append(f"{text:<44} {allowed:<32} {info.description or ''}".rstrip())
     return "\n".join(lines)
+
+
+def initial_state(rig: RigSection, plant) -> list[float]:
+    """The plant's state at the rig's start: ``rig.initial`` by name, or hanging with a
+    small random swing of every hanging coordinate (its angle and its rate)."""
+    if rig.initial != "hanging":
+        return list(plant.initial_state(rig.initial))
+    import random
+
+    draw = random.Random(rig.initial_seed)
+    state = dict(plant.hanging)
+    for name, angle in plant.hanging.items():
+        state[name] = angle + draw.uniform(-rig.hanging_swing_rad, rig.hanging_swing_rad)
+        state[f"{name}_dot"] = draw.uniform(-rig.hanging_rate_rad_s, rig.hanging_rate_rad_s)
+    return list(plant.initial_state(state))

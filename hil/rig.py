@@ -30,7 +30,7 @@ from firmware_protocol.driver_rules import BOOT_LIMITS_CONFIG, POWER_PERIOD_MS, 
 from firmware_protocol.handshake import encoder_report
 
 from . import stepper as st
-from .config import HilConfig
+from .config import HilConfig, initial_state
 from .encoders import Encoders, wire_counts
 from .faults import FaultInjector
 from .firmware import Firmware
@@ -49,7 +49,7 @@ class Rig:
         self.config = config
         self.plant = plants.get(config.rig.plant)
         self.h = 1.0 / config.rig.internal_hz
-        x0 = np.array(self.plant.initial_state(config.rig.initial), dtype=np.float64)
+        x0 = np.array(initial_state(config.rig, self.plant), dtype=np.float64)
         params = np.array(self.plant.param_vector(config.rig.params), dtype=np.float64)
         self.stepper = st.PlantStepper(self.plant, params, x0, config.rig.internal_hz)
         self._configure_power_stage()

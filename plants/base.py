@@ -112,6 +112,9 @@ class Plant:
     # that leaves them did not converge, whatever it does afterwards. Coordinates not named
     # here have none (a wheel or an arm may turn many times on its way to rest).
     state_limits: Mapping[str, float] = field(default_factory=dict)
+    # The state in which the pendulum hangs at rest, where a swing-up starts (empty: the
+    # plant has no such start, e.g. the crane, whose zero already hangs)
+    hanging: Mapping[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if set(self.unactuated) | set(self.actuated) != set(self.q_names):
@@ -126,6 +129,8 @@ class Plant:
         unknown = set(self.book_initial_condition) - set(self.state_names)
         if unknown:
             raise ValueError(f"{self.name}: initial condition names unknown states {sorted(unknown)}")
+        if set(self.hanging) - set(self.state_names):
+            raise ValueError(f"{self.name}: the hanging state names unknown states {sorted(set(self.hanging))}")
         unknown = set(self.state_limits) - set(self.q_names)
         if unknown or not all(v > 0 for v in self.state_limits.values()):
             raise ValueError(f"{self.name}: state limits must be > 0 and name coordinates, got {dict(self.state_limits)}")

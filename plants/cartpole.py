@@ -16,6 +16,8 @@ equation (A.71). The force ``F`` acts on the cart along the rail.
 
 from __future__ import annotations
 
+import math
+
 from .base import BookGains, Plant, lagrangian_dynamics
 
 # The rig of section 4.6.2 (Rudra et al.): SI units.
@@ -80,4 +82,5 @@ PLANT = Plant(
     state_units={"x": "m", "theta": "rad", "x_dot": "m/s", "theta_dot": "rad/s"},
     state_limits={"x": RAIL_HALF_LENGTH_M},
     notes="The book gives no initial condition for the real-time run: 0.1 rad is this project's.",
+    hanging={"theta": math.pi},  # the pendulum down, at rest: where a swing-up starts
 )

@@ -21,6 +21,8 @@ pendulum" (J. Control Sci. Eng., 2011).
 
 from __future__ import annotations
 
+import math
+
 from .base import BookGains, Plant, lagrangian_dynamics
 
 # Table 4.5 (SI units), read as: J1 arm inertia about the vertical axis, l1 = 0.150 the arm
@@ -83,4 +85,5 @@ PLANT = Plant(
         "collocated g, so the same k gives a different closed loop. The book's figures carry no "
         "time axis in the text: 10 s is this project's span."
     ),
+    hanging={"theta": math.pi},  # the pendulum down, at rest: where a swing-up starts
 )
