@@ -176,13 +176,14 @@ def _number(v) -> float:
     return math.nan if v is None else float(v)  # strict JSON keeps NaN as null
 
 
-class _Tracker:
+class PlanTracker:
     """Re-simulation of a swing-up plan on the plant's compiled RHS: the plan's inputs with a
     time-varying LQR around it (gains by the backward Riccati recursion along the plan's
-    linearisation at the replay rate), then the upright LQR for ``hold_s``."""
+    linearisation at the replay rate, ending on the upright LQR's Riccati solution), then the
+    upright LQR for ``hold_s``. :mod:`rtctl.design.swingup_track` uses its reference and gains."""
 
     def __init__(self, plant: Plant, *, force_limit_n: float, travel_limit_m: float, rate_hz: float,
-                 hold_s: float = 3.0) -> None:
+                 hold_s: float = 3.0, scales: Sequence[float] = TRACKING_SCALES) -> None:
         import casadi as ca
         import scipy.linalg
 
@@ -203,7 +204,7 @@ class _Tracker:
         xs, us = ca.SX.sym("x", self.nx), ca.SX.sym("u", 1)
         f = _casadi_dynamics(plant)(xs, us)
         self._jac = ca.Function("linearisation", [xs, us], [ca.jacobian(f, xs), ca.jacobian(f, us)])
-        self.Q = np.diag(1.0 / np.asarray(TRACKING_SCALES) ** 2) * self.dt
+        self.Q = np.diag(1.0 / np.asarray(scales, dtype=float) ** 2) * self.dt
         self.R = np.array([[1.0 / self.u_max**2]]) * self.dt
         lin = linearise(plant)
         Ad = np.eye(self.nx) + np.asarray(lin.A) * self.dt
@@ -233,7 +234,41 @@ class _Tracker:
         X[-1] = xplan[-1]
         return X, U
 
+    def sample(self, horizon_s: float, u: np.ndarray, xplan: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The plan at the times ``k dt`` (``horizon_s`` a whole number of steps): the state of
+        each time integrated on the compiled RHS from the plan's own state at the start of its
+        interval, the input of each step ((n + 1) x nx states with the plan's end, n inputs)."""
+        N = len(u)
+        n = int(round(horizon_s / dt))
+        if abs(n * dt - horizon_s) > 1e-9 * max(1.0, horizon_s):
+            raise ValueError(f"the horizon {horizon_s!r} s is not a whole number of {dt!r} s steps")
+        h_int = horizon_s / N
+        X = np.zeros((n + 1, self.nx))
+        U = np.zeros(n)
+        work = self.cp.work()
+        tau = np.zeros(1)
+        x = np.zeros(self.nx)
+        t_x, interval = 0.0, -1
+        for k in range(n):
+            t = k * dt
+            i = min(int((t + 1e-12) / h_int), N - 1)
+            if i != interval:  # a new interval: restart from the plan's state at its start
+                interval, x, t_x = i, xplan[i].astype(float).copy(), i * h_int
+                tau[0] = u[i][0]
+            if t > t_x:
+                sub = max(1, int(math.ceil((t - t_x) / dt * 5 - 1e-9)))
+                for _ in range(sub):
+                    self.cp.rk4_step(x, tau, self.P, (t - t_x) / sub, work)
+                t_x = t
+            X[k] = x
+            U[k] = tau[0]
+        X[n] = xplan[-1]
+        return X, U
+
     def gains(self, X: np.ndarray, U: np.ndarray, h: float) -> np.ndarray:
+        """The time-varying LQR's gains (n x nx) along the states ``X`` ((n + 1) x nx) and
+        inputs ``U`` (n) sampled every ``h``: the backward Riccati recursion on the Euler
+        discretisation of the linearisation, from the upright LQR's solution at the end."""
         n = len(U)
         A, B = self._jac.map(n)(X[:-1].T, U.reshape(1, -1))
         A = np.array(A).reshape(self.nx, n, self.nx).transpose(1, 0, 2)  # casadi's map: blocks side by side
@@ -310,7 +345,7 @@ def swingup_min_time(plant: Plant, *, force_limit_n: float, travel_limit_m: floa
     def compute() -> dict:
         computed["yes"] = True
         t0 = time.perf_counter()
-        tracker = _Tracker(plant, force_limit_n=force_limit_n, travel_limit_m=travel_limit_m, rate_hz=rate_hz)
+        tracker = PlanTracker(plant, force_limit_n=force_limit_n, travel_limit_m=travel_limit_m, rate_hz=rate_hz)
         bound = np.array([travel_limit_m, np.inf, np.inf, np.inf])
         x0 = np.array([0.0, math.pi, 0.0, 0.0])
 
