@@ -404,7 +404,7 @@ def format_outcome(out: TrackOutcome, limit_s: float, limit_lo_s: float | None =
     if out.caught:
         lines.append(f"  worst catch {out.worst_catch_s:.3f} s ({out.worst_catch_s / limit_s:.3f} x the limit), "
                      f"worst settled {out.worst_settled_s:.3f} s ({out.worst_settled_s / limit_s:.3f} x); "
-                     f"the energy law's worst catch {ENERGY_LAW_WORST_CATCH_S:.2f} s")
+                     f"the energy law's worst catch {ENERGY_LAW_WORST_CATCH_S:.2f} s (0.42 m, 6 N)")
     return "\n".join(lines)
 
 
