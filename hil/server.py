@@ -35,7 +35,6 @@ from .rig import Rig
 from .transport import Endpoint
 
 _TURNAROUND_RING = 1 << 17  # SYNC -> SENSOR turnaround samples kept (the most recent ones)
-_BACKLOG_READ_MAX = 256     # frames taken at once behind a SYNC (a stall's backlog)
 
 
 @dataclass
@@ -48,7 +47,6 @@ class RunStats:
     loop_wakeups: int = 0
     turnaround_ns: np.ndarray = field(default_factory=lambda: np.zeros(_TURNAROUND_RING, dtype=np.int64))
     turnarounds: int = 0
-    superseded_sensors: int = 0  # SENSORs not sent: a newer SYNC already waited behind theirs
     stop_reason: str = ""
 
     def add_turnaround(self, ns: int) -> None:
@@ -62,7 +60,6 @@ class RunStats:
             "cpu_percent_of_one_core": 100.0 * self.cpu_s / self.wall_s if self.wall_s > 0 else 0.0,
             "real_time_factor": rig_time_s / self.wall_s if self.wall_s > 0 else 0.0,
             "catch_up_max_steps": self.catch_up_max_steps, "loop_wakeups": self.loop_wakeups,
-            "superseded_sensors": self.superseded_sensors,
             "stop_reason": self.stop_reason,
         }
         if len(kept):
@@ -189,38 +186,15 @@ class RigServer:
                 continue
             arrived = clock()
             last_host = arrived
-            self._serve(self._queued_behind(msg), arrived)
-        return self._finish(cpu0)
-
-    def _queued_behind(self, first: Message) -> list[Message]:
-        """``first`` and, after a SYNC, what already waits behind it (a stall's backlog),
-        each message through the injected receive loss once, in arrival order."""
-        batch = [first]
-        if isinstance(first, Sync):
-            while len(batch) < _BACKLOG_READ_MAX:
-                more = self.endpoint.recv(0.0)
-                if more is None:
-                    break
-                batch.append(more)
-        return [msg for msg in batch if not self.injector.rx_lost(type(msg).DBC_NAME)]
-
-    def _serve(self, batch: list[Message], arrived: int) -> None:
-        """Every message through the driver in order; the SENSOR of a SYNC that a newer one
-        already waits behind is not sent: the host would only discard it as late, and
-        answering a backlog one stale SYNC at a time kept a starved rig behind for good."""
-        rig = self.rig
-        last_sync = max((i for i, msg in enumerate(batch) if isinstance(msg, Sync)), default=-1)
-        for i, msg in enumerate(batch):
+            if self.injector.rx_lost(type(msg).DBC_NAME):
+                continue
             self._catch_up(arrived)
             rig.handle(msg)
             replies = rig.drain()
-            if i < last_sync and isinstance(msg, Sync):
-                kept = [reply for reply in replies if not isinstance(reply, Sensor)]
-                self.stats.superseded_sensors += len(replies) - len(kept)
-                replies = kept
             self._queue(replies, arrived)
             if replies and isinstance(replies[-1], Sensor):
-                self.stats.add_turnaround(self.clock() - arrived)
+                self.stats.add_turnaround(clock() - arrived)
+        return self._finish(cpu0)
 
     @staticmethod
     def _end_reason(now: int, end: int | None, idle_ns: int | None, last_host: int,

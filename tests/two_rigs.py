@@ -205,7 +205,6 @@ def judge(node: Node, rc: int, stdout: str, stderr: str, run_s: float) -> dict[s
         "overruns": counters.get("overruns"),
         "rig_turnaround_p99_us": rig_summary.get("run", {}).get("sync_turnaround_p99_us"),
         "rig_cpu_percent": rig_summary.get("run", {}).get("cpu_percent_of_one_core"),
-        "rig_superseded_sensors": rig_summary.get("run", {}).get("superseded_sensors"),
     })
     out["balanced"] = (fault is None and ran_s >= run_s - 1.0 and len(theta) > 0
                        and out["largest_abs_theta"] < ANGLE_WINDOW_RAD)
@@ -322,8 +321,7 @@ def format_results(results: list[dict[str, Any]]) -> str:
             ("longest SYNC gap at the rig [ms]", "longest_sync_gap_ms", "{:.1f}"),
             ("SENSOR missing (late)", None, None), ("overruns", "overruns", "{}"),
             ("rig SYNC->SENSOR p99 [us]", "rig_turnaround_p99_us", "{:.0f}"),
-            ("rig CPU [% of a core]", "rig_cpu_percent", "{:.0f}"),
-            ("rig SENSORs superseded (not sent)", "rig_superseded_sensors", "{}")]
+            ("rig CPU [% of a core]", "rig_cpu_percent", "{:.0f}")]
     lines = []
     for label, key, spec in rows:
         cells = []
