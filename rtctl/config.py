@@ -20,6 +20,7 @@ from pydantic.fields import FieldInfo
 
 import plants
 from firmware_protocol.driver_rules import MOTOR_FORCE_LIMIT_N
+from firmware_protocol.encoder_scales import DEFAULT_CART_COUNTS_PER_METRE, DEFAULT_PEND_COUNTS_PER_REV
 
 # The plants a rig of two encoders and one motor can run (the wire's SENSOR has two counts,
 # COMMAND one input): rtctl.runtime.rig_model maps their coordinates onto the channels.
@@ -121,8 +122,10 @@ class ControllerSection:
 
 @dataclass(frozen=True, config=_TOML)
 class EncoderSection:
-    cart_counts_per_m: float = _key(51200.0, lo=100.0, hi=1e7, unit="counts/m", doc="cart encoder scale")
-    pend_counts_per_rev: int = _key(2048, lo=64, hi=1 << 20, unit="counts/rev", doc="pendulum encoder scale")
+    cart_counts_per_m: float = _key(DEFAULT_CART_COUNTS_PER_METRE, lo=100.0, hi=1e7, unit="counts/m",
+                                    doc="cart encoder scale")
+    pend_counts_per_rev: int = _key(DEFAULT_PEND_COUNTS_PER_REV, lo=64, hi=1 << 20, unit="counts/rev",
+                                    doc="pendulum encoder scale")
     pend_offset_counts: int = _key(0, doc="pendulum counts at the plant's theta = 0 (0: the driver zeroes there)")
     cart_sign: Literal[1, -1] = _key(1, doc="-1 if the cart encoder counts against positive force")
     pend_sign: Literal[1, -1] = _key(1, doc="-1 if the pendulum encoder counts clockwise")

@@ -21,14 +21,16 @@ import functools
 
 import numpy as np
 
+from firmware_protocol.encoder_scales import DEFAULT_CART_COUNTS_PER_METRE, DEFAULT_PEND_COUNTS_PER_REV
 from plants.base import Plant
 
 from ..controller.estimate import KalmanDesign, design_kalman
 from ..controller.kernel import Kernel
 from .rollout import OUTCOME_CONVERGED, OUTCOME_NAMES, LoopSpec, rollout_batch
 
-PENDULUM_COUNTS_PER_REV = 2048
-CART_COUNTS_PER_METRE = 51200.0  # 2048-count motor encoder on a 40 mm-per-turn belt pulley (firmware_protocol)
+# the lab rig's encoders (firmware_protocol/encoder_scales.py says how they count)
+PENDULUM_COUNTS_PER_REV = DEFAULT_PEND_COUNTS_PER_REV
+CART_COUNTS_PER_METRE = DEFAULT_CART_COUNTS_PER_METRE
 
 
 @dataclass(frozen=True)
