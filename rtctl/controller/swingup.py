@@ -50,8 +50,8 @@ class SwingupGains:
         return asdict(self)
 
 
-def wrap_angle(theta: float) -> float:
-    """``theta`` into [-pi, pi): the angle modulo a turn, zero upright."""
+def wrap_angle(theta):
+    """``theta`` (a number or an array) into [-pi, pi): the angle modulo a turn, zero upright."""
     return (theta + math.pi) % (2.0 * math.pi) - math.pi
 
 
@@ -157,7 +157,7 @@ def swing_up(plant: Plant, gains: SwingupGains, x0: np.ndarray, *, chain_step, c
             break
     t = np.arange(len(force)) / rate_hz
     last = t >= t[-1] - 1.0
-    settled = bool(chain and np.all(np.abs([wrap_angle(a) for a in states[last, 1]]) < settle_rad))
+    settled = bool(chain and np.all(np.abs(wrap_angle(states[last, 1])) < settle_rad))
     within = bool(np.max(np.abs(states[:, 0])) <= travel_limit_m)
     return SwingupRun(caught=settled and within, handover_s=first, caught_s=caught_at if settled else math.nan,
                       settled_s=_settled_from(t, states, settle_rad) if settled else math.nan,
@@ -168,8 +168,7 @@ def swing_up(plant: Plant, gains: SwingupGains, x0: np.ndarray, *, chain_step, c
 def _settled_from(t: np.ndarray, states: np.ndarray, settle_rad: float, cart_m: float = 0.05) -> float:
     """The time from which the angle (modulo a turn) stays within ``settle_rad`` and the
     cart within ``cart_m`` of the centre to the end of the run (nan if it never does)."""
-    wrapped = (states[:, 1] + math.pi) % (2.0 * math.pi) - math.pi
-    inside = (np.abs(wrapped) < settle_rad) & (np.abs(states[:, 0]) < cart_m)
+    inside = (np.abs(wrap_angle(states[:, 1])) < settle_rad) & (np.abs(states[:, 0]) < cart_m)
     if not inside[-1]:
         return math.nan
     outside = np.flatnonzero(~inside)

@@ -240,34 +240,48 @@ def format_swingup(design: SwingupDesign) -> str:
     return "\n".join(lines)
 
 
-def plot_swingup(run: SwingupRun, path: str, settings: SwingupSettings, title: str = "") -> None:
-    """x, theta (degrees, unwrapped) and F against time; the chain's part shaded."""
+def swingup_figure(run: SwingupRun, travel_limit_m: float, force_limit_n: float):
+    """The figure of one swing-up: x, theta (degrees, unwrapped) and F against time, the
+    travel limit and the clamp dashed, the chain's part shaded. Returns (fig, axes)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(9, 7))
+    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(9, 7.5))
     t = run.t
     chain = run.phase.astype(bool)
     for ax in axes:
         if chain.any():
             ax.axvspan(t[np.argmax(chain)], t[-1], color="tab:green", alpha=0.12, label="chain (block backstepping)")
+        ax.grid(alpha=0.3)
     axes[0].plot(t, run.states[:, 0], color="tab:blue", label="x")
-    for sign in (-1, 1):
-        axes[0].axhline(sign * settings.travel_limit_m, color="tab:red", ls="--", lw=1)
-    axes[0].set_ylabel("cart x [m]")
     axes[1].plot(t, np.degrees(run.states[:, 1]), color="tab:purple", label="theta")
+    axes[2].plot(t, run.force, color="tab:orange", lw=0.9, label="F")
+    for sign in (-1, 1):
+        axes[0].axhline(sign * travel_limit_m, color="tab:red", ls="--", lw=1)
+        axes[2].axhline(sign * force_limit_n, color="tab:red", ls="--", lw=1)
     for level in (-360, -180, 0, 180, 360):
         axes[1].axhline(level, color="0.7", lw=0.6)
+    axes[0].set_ylabel("cart x [m]")
     axes[1].set_ylabel("theta [deg] (0 upright)")
-    axes[2].plot(t, run.force, color="tab:orange", lw=0.8, label="F")
-    for sign in (-1, 1):
-        axes[2].axhline(sign * settings.force_limit_n, color="tab:red", ls="--", lw=1)
     axes[2].set_ylabel("force [N]")
     axes[2].set_xlabel("time [s]")
-    axes[0].legend(loc="upper right", fontsize=8)
-    axes[0].set_title(title or f"swing-up: caught at {run.caught_s:.2f} s" if run.caught else "swing-up: not caught")
+    return fig, axes
+
+
+def save_figure(fig, path: str) -> None:
+    import matplotlib.pyplot as plt
+
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_swingup(run: SwingupRun, path: str, settings: SwingupSettings, title: str = "") -> None:
+    """The swing-up's figure (:func:`swingup_figure`) with its catch in the title."""
+    fig, axes = swingup_figure(run, settings.travel_limit_m, settings.force_limit_n)
+    axes[0].legend(loc="upper right", fontsize=8)
+    default = f"swing-up: caught at {run.caught_s:.2f} s" if run.caught else "swing-up: not caught"
+    axes[0].set_title(title or default)
+    save_figure(fig, path)

@@ -128,7 +128,7 @@ def min_horizon(build: Callable[[float], LimitProblem], x0: np.ndarray, *, lo_s:
 
 # -- the cart-pole from hanging ----------------------------------------------------------
 @dataclass(frozen=True)
-class SwingupSettings:
+class SwingupLimitSettings:
     plant: str
     force_limit_n: float
     travel_limit_m: float
@@ -152,7 +152,7 @@ class SwingupLimit:
     peak_travel_m: float
     solves: int
     steps: tuple[HorizonStep, ...]
-    settings: SwingupSettings
+    settings: SwingupLimitSettings
     seconds: float                # the computation's wall-clock time (when it was computed)
     from_cache: bool = False
 
@@ -168,7 +168,7 @@ class SwingupLimit:
         return SwingupLimit(d["infeasible_s"], d["feasible_s"], np.array(d["time_s"], dtype=float),
                             np.array(d["states"], dtype=float).reshape(-1, 4), np.array(d["force_n"], dtype=float),
                             _number(d["peak_force_n"]), _number(d["peak_travel_m"]), int(d["solves"]),
-                            tuple(HorizonStep(**s) for s in d["steps"]), SwingupSettings(**d["settings"]),
+                            tuple(HorizonStep(**s) for s in d["steps"]), SwingupLimitSettings(**d["settings"]),
                             float(d["seconds"]), from_cache)
 
 
@@ -320,7 +320,7 @@ class PlanTracker:
         return ok, err, note, np.arange(n + 1) * h, states, forces
 
 
-def _cache_key(plant: Plant, settings: SwingupSettings) -> str:
+def _cache_key(plant: Plant, settings: SwingupLimitSettings) -> str:
     from plants.numeric import plant_module_key
 
     text = repr((plant.name, plant_module_key(plant), tuple(plant.param_vector()), dataclasses.astuple(settings),
@@ -338,7 +338,7 @@ def swingup_min_time(plant: Plant, *, force_limit_n: float, travel_limit_m: floa
 
     if plant.q_names != ("x", "theta") or len(plant.input_names) != 1:
         raise ValueError(f"{plant.name}: the swing-up limit is for a cart with a pendulum (x, theta; one force)")
-    settings = SwingupSettings(plant.name, float(force_limit_n), float(travel_limit_m), int(intervals), float(tol_s),
+    settings = SwingupLimitSettings(plant.name, float(force_limit_n), float(travel_limit_m), int(intervals), float(tol_s),
                                float(lo_s), float(hi_s), float(rate_hz))
     computed = {"yes": False}
 

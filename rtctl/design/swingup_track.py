@@ -425,48 +425,25 @@ def worst_run(out: TrackOutcome):
 
 
 def plot(out: TrackOutcome, path: str, *, travel_limit_m: float, force_limit_n: float, limit_s: float) -> None:
-    """x, theta (degrees) and F of the worst start against time: the plan's reference dotted,
-    the travel limit and the clamp dashed, the chain's part shaded."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    """The worst start's swing-up figure (design.swingup.swingup_figure) with the plan's
+    reference dotted and the limit's time marked."""
+    from .swingup import save_figure, swingup_figure
 
     run, plan = worst_run(out), out.plan
-    t = run.t
-    chain = run.phase.astype(bool)
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(9, 7.5))
+    fig, axes = swingup_figure(run, travel_limit_m, force_limit_n)
     for ax in axes:
-        if chain.any():
-            ax.axvspan(t[np.argmax(chain)], t[-1], color="tab:green", alpha=0.12, label="chain (block backstepping)")
         ax.axvline(limit_s, color="0.4", lw=0.8, ls="-.", label=f"the limit {limit_s:.3f} s")
-        ax.grid(alpha=0.3)
-    axes[0].plot(t, run.states[:, 0], color="tab:blue", label="x")
     axes[0].plot(plan.t, plan.x_ref[:, 0], color="k", ls=":", lw=1.2, label="plan")
-    for sign in (-1, 1):
-        axes[0].axhline(sign * travel_limit_m, color="tab:red", ls="--", lw=1)
-    axes[0].set_ylabel("cart x [m]")
-    axes[1].plot(t, np.degrees(run.states[:, 1]), color="tab:purple", label="theta")
     axes[1].plot(plan.t, np.degrees(plan.x_ref[:, 1]), color="k", ls=":", lw=1.2, label="plan")
-    for level in (-180, 0, 180, 360):
-        axes[1].axhline(level, color="0.7", lw=0.6)
-    axes[1].set_ylabel("theta [deg] (0 upright)")
-    axes[2].plot(t, run.force, color="tab:orange", lw=0.9, label="F")
     axes[2].plot(plan.t, plan.u_ff, color="k", ls=":", lw=1.2, label="plan's feed-forward")
-    for sign in (-1, 1):
-        axes[2].axhline(sign * force_limit_n, color="tab:red", ls="--", lw=1)
-    axes[2].set_ylabel("force [N]")
-    axes[2].set_xlabel("time [s]")
     end = max(plan.horizon_s, run.settled_s if run.caught else 0.0) + 1.5
-    axes[2].set_xlim(0.0, min(t[-1], end))
+    axes[2].set_xlim(0.0, min(run.t[-1], end))
     axes[0].legend(loc="upper left", fontsize=8, ncol=2)
     s = out.settings
     state = (f"caught {run.caught_s:.3f} s, settled {run.settled_s:.3f} s" if run.caught else "NOT caught")
     axes[0].set_title(f"swing-up tracking the plan (T = {plan.horizon_s:.3f} s, force margin {s.force_margin:g}, "
                       f"handover {s.handover_rad:g} rad)\nworst start: {state}; the minimum time {limit_s:.3f} s")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
