@@ -134,9 +134,13 @@ def _bands(fig) -> list[tuple[float, float, str]]:
 def test_a_rearmed_run_is_drawn_forwards_with_its_fault_modes_and_clamp(rearmed_run):
     log = load(rearmed_run)
     # the run as the loop wrote it: the cycle runs on across the armings; the deadline clock
-    # restarts where the loop left cycling between two commands (not when the loop took a
-    # stop and an arm at one cycle boundary: only the events say so then)
-    assert np.all(np.diff(log["cycle"]) == 1) and np.any(np.diff(log["deadline_ns"]) <= 0)
+    # restarts exactly where the sidecar says a clock started (where the loop left cycling
+    # between two commands; a loaded loop thread can take e-stop, reset and arm, or stop
+    # and arm, at one cycle boundary: no restart then, and only the events say so)
+    assert np.all(np.diff(log["cycle"]) == 1)
+    restarts = log["cycle"][1:][np.diff(log["deadline_ns"]) <= 0].astype(int).tolist()
+    starts = [int(s["cycle"]) for s in load_meta(rearmed_run)["clock_starts"]]
+    assert starts[0] == int(log["cycle"][0]) and restarts == starts[1:]
     assert [e["text"] for e in load_meta(rearmed_run)["events"]].count("armed") == 3
     fig = log_figure(str(rearmed_run))
     try:
@@ -279,5 +283,33 @@ def test_limits_from_the_sidecar_when_the_daemon_gives_them(tmp_path):
         assert limits(fig.axes[2]) == [-4.5, 4.5]
         assert limits(fig.axes[0]) == [-0.5, -0.42, 0.42, 0.5]  # the rail and the soft limit
         assert limits(fig.axes[1]) == [-0.6, 0.6]
+    finally:
+        plt.close(fig)
+
+
+def test_a_restarted_deadline_clock_starts_a_new_part_drawn_after_the_first(tmp_path):
+    # the rows of two armings whose deadline clock restarts at row 1200, as when the loop left
+    # cycling between them (the rearmed run shows it only when its commands were taken apart)
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = _synthetic_rows(2_000)
+    col = {c: i for i, c in enumerate(COLUMNS)}
+    rows[1200:, col["deadline_ns"]] -= rows[1200, col["deadline_ns"]]
+    assert np.sum(np.diff(rows[:, col["deadline_ns"]]) <= 0) == 1
+    ring = TelemetryRing(COLUMNS, len(rows) + 16)
+    writer = TelemetryWriter(ring, run / STEM, flush_s=0.005,
+                             meta={"plant": "cartpole", "rate_hz": 1000.0, "controller": "backstepping"})
+    writer.start()
+    for values in rows:
+        ring.row()[:] = values
+        ring.commit()
+    writer.stop({"events": [{"cycle": 0, "text": "armed"}], "fault": None, "faults": []})
+    assert writer.error is None
+    fig = log_figure(str(run))
+    try:
+        x = np.asarray(_line(fig, "commanded force F").get_xdata(), dtype=float)
+        assert int(np.sum(np.isnan(x))) == 1  # two parts, the line broken once between them
+        assert np.all(np.diff(x[np.isfinite(x)]) > 0)  # the second part after the first
+        assert "2 armings" in fig._suptitle.get_text()
     finally:
         plt.close(fig)
