@@ -174,6 +174,23 @@ class SafetySection:
 
 
 @dataclass(frozen=True, config=_TOML)
+class SwingupSection:
+    gains: str = _key("", doc="'' = no swing-up; tuned = the shipped swing-up of the plant (rtctl/tuned/"
+                              "<plant>-swingup.toml); else the path of a file from rtctl tune --swingup "
+                              "(relative to this config file)")
+    budget_s: float = _key(15.0, lo=1.0, hi=600.0, unit="s",
+                           doc="swingup: not caught (and held) this long after the command: trip")
+    retries: int = _key(3, lo=0, hi=20, doc="catches that fail (the angle leaves twice the handover window) "
+                                             "and swing again before the next failure trips")
+    hanging_window_rad: float = _key(0.3, lo=0.01, hi=math.pi, unit="rad",
+                                     doc="swingup is allowed with the pendulum this close to hanging ...")
+    hanging_rate_rad_s: float = _key(1.0, lo=0.01, hi=100.0, unit="rad/s", doc="... and swinging slower than this")
+    rate_limit_rad_s: float = _key(0.0, lo=0.0, hi=1000.0, unit="rad/s",
+                                   doc="while swinging, the pendulum faster than this trips; 0 = 1.5 x the "
+                                       "rate the swing's target energy gives at the bottom")
+
+
+@dataclass(frozen=True, config=_TOML)
 class ReferenceSection:
     kind: Literal["setpoint", "step", "square", "smooth"] = _key(
         "setpoint", doc="the reference of the actuated coordinate (the cart; the Furuta arm), in its unit")
@@ -238,6 +255,7 @@ class RigConfig:
     encoders: EncoderSection = EncoderSection()
     estimator: EstimatorSection = EstimatorSection()
     safety: SafetySection = SafetySection()
+    swingup: SwingupSection = SwingupSection()
     reference: ReferenceSection = ReferenceSection()
     telemetry: TelemetrySection = TelemetrySection()
     daemon: DaemonSection = DaemonSection()
@@ -341,6 +359,9 @@ def config_from_mapping(data: dict[str, Any]) -> RigConfig:
     if missing:
         raise ConfigError(f"realtime.cpu_affinity: CPU {missing[0]} does not exist (this machine has CPUs 0-{cpus - 1})")
     plant = plants.get(cfg.rig.plant)
+    if cfg.swingup.gains and plant.name != "cartpole":
+        raise ConfigError(f"swingup.gains: the swing-up is written for the cart-pole, not {plant.name}; "
+                          f"leave it '' for this rig")
     if plant.actuated[0] in plant.state_limits:  # a travel limit: the reference must stay inside it
         if cfg.safety.travel_soft_limit <= cfg.reference.amplitude and cfg.reference.kind != "setpoint":
             raise ConfigError("reference.amplitude must be inside safety.travel_soft_limit")
@@ -375,9 +396,13 @@ def resolve_paths(cfg: RigConfig, base: Path) -> RigConfig:
     gains = cfg.controller.gains
     if gains not in CONTROLLER_NAMES:
         gains = under(gains)
+    swing = cfg.swingup.gains
+    if swing != "tuned":
+        swing = under(swing)
     return replace(
         cfg,
         controller=replace(cfg.controller, gains=gains),
+        swingup=replace(cfg.swingup, gains=swing),
         telemetry=replace(cfg.telemetry, path=under(cfg.telemetry.path)),
         transport=replace(cfg.transport, can_log=under(cfg.transport.can_log)),
         daemon=replace(cfg.daemon, socket=under(cfg.daemon.socket),

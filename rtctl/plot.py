@@ -25,7 +25,8 @@ from .runtime.modes import Mode
 from .runtime.telemetry_files import load_meta, segment_stems
 
 MODE_COLOURS = {Mode.IDLE: "0.75", Mode.ARMED: "tab:cyan", Mode.CATCHING: "gold", Mode.RUNNING: "tab:green",
-                Mode.STOPPED: "tab:purple", Mode.FAULT: "tab:red", Mode.CHECKING: "tab:brown"}
+                Mode.STOPPED: "tab:purple", Mode.FAULT: "tab:red", Mode.CHECKING: "tab:brown",
+                Mode.SWINGING: "tab:orange"}
 MODE_ALPHA = 0.13
 CLAMP_COLOUR = "tab:brown"
 RAIL_COLOUR = "0.25"

@@ -37,7 +37,8 @@ def rig(tmp_path):
     channel = f"test-{uuid.uuid4().hex}"
     cfg = config_from_mapping({"transport": {"interface": "virtual", "channel": channel},
                                "controller": {"gains": "tuned"}, "loop": {"rate_hz": 500.0, **LOGIC_NOT_TIMING},
-                               "telemetry": {"path": str(tmp_path / "runs"), "ring_rows": 4096}})
+                               "telemetry": {"path": str(tmp_path / "runs"), "ring_rows": 4096},
+                               "swingup": {"gains": "tuned"}})
     responder = MinimalResponder(can.Bus(interface="virtual", channel=channel))
     link = CanLink(cfg.transport, 0, bus=can.Bus(interface="virtual", channel=channel))
     serving = responder.start_thread()
@@ -50,10 +51,12 @@ def rig(tmp_path):
     responder.bus.shutdown()
 
 
-def _into(loop: ControlLoop, responder: MinimalResponder, mode: Mode) -> None:
-    """Bring the loop into ``mode`` through the operator's own commands."""
-    # 0.61 rad: never caught; else a few counts off upright, so the law has something to do
-    responder.pend_counts = 200 if mode == Mode.CATCHING else 3
+def _into(loop: ControlLoop, responder: MinimalResponder, mode: Mode, hanging: bool = False) -> None:
+    """Bring the loop into ``mode`` through the operator's own commands (``hanging``: the
+    pendulum down, where ``swingup`` is allowed from ARMED)."""
+    # 0.61 rad: never caught; hanging (half a turn of 2048 counts) to swing up from; else a
+    # few counts off upright, so the law has something to do
+    responder.pend_counts = 1024 if hanging else {Mode.CATCHING: 200, Mode.SWINGING: 1024}.get(mode, 3)
     if mode == Mode.IDLE:
         return
     if mode == Mode.CHECKING:
@@ -70,6 +73,11 @@ def _into(loop: ControlLoop, responder: MinimalResponder, mode: Mode) -> None:
     if mode == Mode.FAULT:
         loop.command("estop")
         return
+    if mode == Mode.SWINGING:  # the responder's pendulum stays down: the swing goes on
+        loop.command("swingup")
+        loop.run(duration_s=0.05)
+        assert loop.mode == mode
+        return
     loop.command("start")
     loop.run(duration_s=0.3, should_stop=lambda: loop.mode == Mode.RUNNING)
     assert loop.mode == mode
@@ -84,17 +92,17 @@ def _driver_state_soon(responder, loop) -> fp.DriverState:
 @pytest.mark.parametrize("command", sorted(set(COMMANDS) - {"status"}))
 def test_every_command_in_every_mode_is_carried_out_or_refused_by_the_table(rig, mode, command):
     loop, responder = rig
-    _into(loop, responder, mode)
+    _into(loop, responder, mode, hanging=command == "swingup" and mode == Mode.ARMED)
     arg = {"setpoint": 0.05, "trajectory": loop.reference}.get(command)
     forces_before = len(responder.commands)
     if mode not in allowed_modes(command):
         with pytest.raises(CommandRefused, match=mode.name):
             loop.command(command, arg)
         assert loop.mode == mode  # nothing changed
-        if mode in (Mode.ARMED, Mode.CATCHING, Mode.RUNNING):
+        if mode in (Mode.ARMED, Mode.CATCHING, Mode.RUNNING, Mode.SWINGING):
             loop.run(duration_s=0.1)
             assert loop.mode == mode and len(responder.commands) > forces_before  # still cycling, supervised
-            if mode == Mode.RUNNING:
+            if mode in (Mode.RUNNING, Mode.SWINGING):
                 assert any(f != 0.0 for f in responder.commands[forces_before:])  # the law still acts
         if mode == Mode.CHECKING:
             loop.run(duration_s=0.1)
@@ -102,7 +110,7 @@ def test_every_command_in_every_mode_is_carried_out_or_refused_by_the_table(rig,
             assert _driver_state_soon(responder, loop) == fp.DriverState.IDLE
         return
     loop.command(command, arg)
-    expected = {"arm": Mode.ARMED, "start": Mode.CATCHING, "stop": Mode.FAULT if mode == Mode.FAULT else Mode.STOPPED,
+    expected = {"arm": Mode.ARMED, "start": Mode.CATCHING, "swingup": Mode.SWINGING, "stop": Mode.FAULT if mode == Mode.FAULT else Mode.STOPPED,
                 "estop": Mode.FAULT, "reset": Mode.IDLE, "encoders": Mode.CHECKING}.get(command, mode)
     assert loop.mode == expected
     state = _driver_state_soon(responder, loop)

@@ -358,6 +358,26 @@ def measure_counts(s, mats, first, second, j):
 
 
 @njit(cache=True, nogil=True)
+def rebase_turns(s, index, turns):
+    """The angle ``y[index]``, every estimate of it and its channel's count, less ``turns``
+    whole turns: at a catch from a swing-up the law balances about upright, not 2 pi k
+    from it, and the Kalman filter's linear model must see the same. False (nothing
+    changed) when no channel of that index counts turns."""
+    o_enc = int(s[O_ENC])
+    for c in range(int(s[o_enc])):
+        o = o_enc + 2 + CHANNEL * c
+        if int(s[o + _IDX]) != index or s[o + _TURN] <= 0.0:
+            continue
+        counts = turns * s[o + _TURN] * (1.0 if s[o + _SCALE] > 0.0 else -1.0)
+        s[o + _VALUE] -= counts
+        shift = counts * s[o + _SCALE]  # turns x 2 pi, in the channel's own scale
+        for block in (O_XM, O_XDIFF, O_XCTL, O_PRED, O_Y, O_YPREV):
+            s[int(s[block]) + index] -= shift
+        return True
+    return False
+
+
+@njit(cache=True, nogil=True)
 def restart(s):
     """The next measurement starts the estimates afresh (after arming)."""
     s[HAVE] = 0.0

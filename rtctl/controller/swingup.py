@@ -84,6 +84,33 @@ def swingup_force(x, v, theta, w, gains, params, force_limit):
     return force
 
 
+def load_swingup(path: str) -> SwingupGains:
+    """The gains of a file ``rtctl tune --swingup`` wrote; ValueError names what is wrong."""
+    import tomllib
+
+    try:
+        with open(path, "rb") as f:
+            table = tomllib.load(f).get("swingup")
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the swing-up file: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    if not isinstance(table, dict) or table.get("kind") != "energy":
+        raise ValueError(f"{path}: no [swingup] table of kind 'energy'")
+    missing = [name for name in GAIN_NAMES if name not in table]
+    if missing:
+        raise ValueError(f"{path}: [swingup] lacks {', '.join(missing)}")
+    values = {name: table[name] for name in GAIN_NAMES}
+    bad = [name for name, value in values.items()
+           if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+           or value < 0.0]
+    if bad:
+        raise ValueError(f"{path}: [swingup] {bad[0]} must be a finite number >= 0, got {values[bad[0]]!r}")
+    if not 0.0 < values["handover_rad"] < math.pi / 2:
+        raise ValueError(f"{path}: [swingup] handover_rad must be in (0, pi/2), got {values['handover_rad']!r}")
+    return SwingupGains(**{name: float(value) for name, value in values.items()})
+
+
 @dataclass(frozen=True)
 class SwingupRun:
     """A swing-up from one start: the handover (if any), the catch and the peaks."""

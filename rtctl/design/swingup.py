@@ -19,7 +19,7 @@ import numpy as np
 
 from plants.base import Plant
 
-from ..controller.swingup import GAIN_NAMES, SwingupGains, SwingupRun, swing_up
+from ..controller.swingup import GAIN_NAMES, SwingupGains, SwingupRun, load_swingup, swing_up  # noqa: F401
 
 MISS_COST = 100.0  # s: a start the chain does not catch and hold
 POLISH_STARTS = 3  # local searches, from the best candidates of the sampling
@@ -210,20 +210,6 @@ def write_swingup(path: str, doc: dict) -> None:
 
     with open(path, "wb") as f:
         tomli_w.dump(doc, f)
-
-
-def load_swingup(path: str) -> SwingupGains:
-    """The gains of a file ``write_swingup`` wrote; ValueError names what is wrong."""
-    import tomllib
-
-    with open(path, "rb") as f:
-        table = tomllib.load(f).get("swingup")
-    if not isinstance(table, dict) or table.get("kind") != "energy":
-        raise ValueError(f"{path}: no [swingup] table of kind 'energy'")
-    missing = [name for name in GAIN_NAMES if name not in table]
-    if missing:
-        raise ValueError(f"{path}: [swingup] lacks {', '.join(missing)}")
-    return SwingupGains(**{name: float(table[name]) for name in GAIN_NAMES})
 
 
 def format_swingup(design: SwingupDesign) -> str:

@@ -56,12 +56,14 @@ from firmware_protocol.njit_frames import CRC_TABLE, MAX_WIRE_FRAME, command_pla
 from plants import codegen
 
 from ..controller import cycle_estimator
+from ..controller import swingup as swingup_law
 from ..controller.templates import template_body
-from .decision_io import (ANGLE_WINDOW, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE, DEADBAND,
-                          DEADBAND_RAMP, DECLINED, DELAY, EXPECT_ENABLED, FOLDED, FOLDED_ONLY, FRAME_LENGTH,
-                          INPUT_LIMIT, IO_SIZE, ITH, IX, LAST_STATE, LATE,
-                          MAX_AGE, MAY_REPLY, MODE, N, N2, O_CHI, O_REF, O_TAU, O_X, REF, REF_CAUGHT, SEND, STALE,
-                          STALE_ONLY, STATE_ENABLED, STATE_FAULT)
+from .decision_io import (ANGLE_WINDOW, BACK_ANGLE, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE,
+                          DEADBAND, DEADBAND_RAMP, DECLINED, DELAY, EXPECT_ENABLED, FOLDED, FOLDED_ONLY, FRAME_LENGTH,
+                          HANDOVER_ANGLE, INPUT_LIMIT, IO_SIZE, ITH, IX, LAST_STATE, LATE, MAX_AGE, MAY_REPLY, MODE,
+                          N, N2, N_SWING_GAINS, N_SWING_PARAMS, O_CHI, O_REF, O_TAU, O_X, REF, REF_CAUGHT, SEND,
+                          STALE, STALE_ONLY, STATE_ENABLED, STATE_FAULT, SWING_ANGLE_LIMIT, SWING_GAINS, SWING_LIMIT,
+                          SWING_PARAMS, SWING_RATE_LIMIT, SWING_RETRIES)
 from .link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN
 from .realtime import monotonic_ns
 
@@ -81,6 +83,7 @@ _SOURCES = (
     Path(cycle_estimator.__file__),
     Path(njit_frames.__file__),
     Path(serial_framing.__file__),
+    Path(swingup_law.__file__),
 )
 
 
@@ -161,6 +164,29 @@ class CycleDecision:
         self._rehearsal_frame = fp.encode_serial(rehearsal_sensor, node_id)
         self._rehearsal_payload = bytearray(fp.encode_can(rehearsal_sensor, node_id).data)
         self._warm_up()
+
+    def configure_swingup(self, gains: np.ndarray, params: np.ndarray, *, force_limit: float, handover_rad: float,
+                          rate_limit: float, angle_limit: float) -> None:
+        """The swing-up's constants: the energy law's gains and the cart-pole's parameters
+        (:func:`rtctl.controller.swingup.swingup_force`'s arrays), its clamp, the handover
+        window (a catch that leaves twice it swings again), the bounds while swinging."""
+        io = self.io
+        if len(gains) != N_SWING_GAINS or len(params) != N_SWING_PARAMS:
+            raise ValueError(f"the swing-up takes {N_SWING_GAINS} gains and {N_SWING_PARAMS} parameters, "
+                             f"not {len(gains)} and {len(params)}")
+        io[SWING_GAINS:SWING_GAINS + N_SWING_GAINS] = gains
+        io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS] = params
+        io[SWING_LIMIT], io[HANDOVER_ANGLE], io[BACK_ANGLE] = force_limit, handover_rad, 2.0 * handover_rad
+        io[SWING_RATE_LIMIT], io[SWING_ANGLE_LIMIT] = rate_limit, angle_limit
+
+    @property
+    def swing_retries(self) -> int:
+        """Failed catches from the swing that may still swing again (0: a failure trips)."""
+        return int(self.io[SWING_RETRIES])
+
+    @swing_retries.setter
+    def swing_retries(self, retries: int) -> None:
+        self.io[SWING_RETRIES] = retries
 
     def _warm_up(self) -> None:
         """Every entry once on scratch copies: loaded from the cache now, not in a cycle."""

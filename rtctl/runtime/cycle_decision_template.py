@@ -14,7 +14,8 @@ the cycle is decided at once. At the SENSOR timeout the loop decides on what it 
 
 The order of the checks is the supervisor's: a driver fault or a driver that left
 ENABLED first (from the newest SENSOR folded this cycle), then the state (non-finite,
-cart limit, pendulum window, kernel status); the first that trips is the reason, and
+cart limit, pendulum window, kernel status; while swinging the pendulum's rate and
+angle bounds instead of the window); the first that trips is the reason, and
 the decision still finishes the cycle's estimate and law so telemetry shows what the
 law would have done.
 """
@@ -26,16 +27,21 @@ from numba import njit
 from firmware_protocol.njit_frames import (command_frame_of, command_payload_of, sensor_from_frame,
                                            sensor_from_payload, sensor_value)
 from rtctl.runtime.decision_io import (
-    AGE, ANGLE_WINDOW, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE, DEADBAND,
-    DEADBAND_RAMP, DECLINED, DELAY, DRIVER_STATE, DRIVER_TIME, EXPECT_ENABLED, FIELD_CART, FIELD_CYCLE, FIELD_PEND,
-    FIELD_STATE, FIELD_TIME, FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HAVE, INPUT_LIMIT, ITH, IX, KERNEL_OK,
-    KERNEL_STATUS, LAST_CART, LAST_PEND,
-    LAST_STATE, LAST_TIME, LATE, MAX_AGE, MAY_REPLY, MODE, MODE_CATCHING, MODE_RUNNING, N, N2, NO_SEND, O_CHI, O_REF,
-    O_TAU, O_X, PEND_COUNTS, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED, STATE_FAULT, TRIP,
+    AGE, ANGLE_WINDOW, BACK_ANGLE, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE,
+    DEADBAND, DEADBAND_RAMP, DECLINED, DELAY, DRIVER_STATE, DRIVER_TIME, DROPPED, EXPECT_ENABLED, FIELD_CART,
+    FIELD_CYCLE, FIELD_PEND, FIELD_STATE, FIELD_TIME, FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HANDOVER_ANGLE, HAVE,
+    INPUT_LIMIT, ITH, IX, KERNEL_OK, KERNEL_STATUS, LAST_CART, LAST_PEND, LAST_STATE, LAST_TIME, LATE, MAX_AGE,
+    MAY_REPLY, MODE, MODE_CATCHING, MODE_RUNNING, MODE_SWINGING, N, N2, N_SWING_GAINS, N_SWING_PARAMS, NO_SEND, O_CHI,
+    O_REF, O_TAU, O_X, PEND_COUNTS, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED,
+    STATE_FAULT, SWING_ANGLE_LIMIT, SWING_GAINS, SWING_LIMIT, SWING_PARAMS, SWING_RATE_LIMIT, SWING_RETRIES, TRIP,
     TRIPPED, TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_KERNEL_STATUS,
-    TRIP_NONE, TRIP_NON_FINITE, WIRE_MASK,
+    TRIP_NONE, TRIP_NON_FINITE, TRIP_SWING_ANGLE, TRIP_SWING_RATE, TURNS, WIRE_MASK,
 )
-from rtctl.controller.cycle_estimator import adopt_model_free, measure_counts, predict_to, record_force, xctl_offset
+from rtctl.controller.cycle_estimator import (adopt_model_free, measure_counts, predict_to, rebase_turns,
+                                              record_force, xctl_offset)
+from rtctl.controller.swingup import swingup_force
+
+TWO_PI = 2.0 * math.pi
 
 # rtctl: placeholders begin (the generated module imports one kernel's step here)
 kernel_step = None
@@ -62,14 +68,27 @@ def through_deadband(force, deadband, ramp, limit):
     return min(max(wire, -limit), limit)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _engage(io, est, mats, kbuf, k):
+    """The law takes over (a catch): its integrators from zero, the Kalman filter from the
+    model-free estimate (a hand, or the swing, brought the pendulum here)."""
+    o_chi = int(io[O_CHI])
+    for i in range(int(io[N2])):
+        kbuf[o_chi + i] = 0.0
+    adopt_model_free(est)
+    predict_to(est, mats, k, False)
+
+
 @njit(cache=True, nogil=True)
 def decide(io, est, mats, kbuf):
-    """Estimate carried to this cycle, catch, law, checks; the force into the estimator's
-    force history and, through the motor's dead zone, into io[FORCE] (the COMMAND's);
-    SEND, NO_SEND (no estimate yet) or TRIPPED."""
+    """Estimate carried to this cycle; the catch, the swing's handover or a failed catch's
+    return to swinging; the law (or the swing-up law); the checks; the force into the
+    estimator's force history and, through the motor's dead zone, into io[FORCE] (the
+    COMMAND's). SEND, NO_SEND (no estimate yet) or TRIPPED."""
     k = int(io[CYCLE])
     mode = int(io[MODE])
-    # until the catch the model-free estimate (a hand may be holding the pendulum)
+    # until the catch the model-free estimate (a hand may be holding the pendulum; the
+    # swing is far from the linear model)
     age = predict_to(est, mats, k, mode != MODE_RUNNING)
     have = 0 <= age <= io[MAX_AGE]
     io[AGE] = age
@@ -82,19 +101,39 @@ def decide(io, est, mats, kbuf):
         elif io[EXPECT_ENABLED] != 0.0 and state != int(io[STATE_ENABLED]):
             trip = TRIP_DRIVER_NOT_ENABLED
     n = int(io[N])
+    ith = int(io[ITH])
     o_x = xctl_offset(est)
-    x = est[o_x + int(io[IX])]
-    theta = est[o_x + int(io[ITH])]
-    theta_rate = est[o_x + n + int(io[ITH])]
+    theta = est[o_x + ith]
+    theta_rate = est[o_x + n + ith]
     caught = False
-    if mode == MODE_CATCHING and have and abs(theta) < io[CATCH_ANGLE] and abs(theta_rate) < io[CATCH_RATE]:
+    dropped = False
+    turns = 0.0
+    if have and mode == MODE_CATCHING:
+        caught = abs(theta) < io[CATCH_ANGLE] and abs(theta_rate) < io[CATCH_RATE]
+    elif have and mode == MODE_SWINGING:
+        # the handover: the angle modulo a turn inside the window; the estimate rebased by
+        # the whole turns the swing went round, so the law sees the angle from upright
+        turns = float(round(theta / TWO_PI))
+        if abs(theta - turns * TWO_PI) < io[HANDOVER_ANGLE]:
+            caught = True
+            if turns != 0.0:
+                rebase_turns(est, ith, turns)
+        else:
+            turns = 0.0
+    elif have and mode == MODE_RUNNING and io[SWING_RETRIES] > 0.0 and abs(theta) > io[BACK_ANGLE]:
+        # a catch from the swing that failed: swing again (the retries are bounded; once
+        # none is left the angle window trips as in any run)
+        io[SWING_RETRIES] -= 1.0
+        mode = MODE_SWINGING
+        dropped = True
+        predict_to(est, mats, k, True)
+    if caught:
         mode = MODE_RUNNING
-        caught = True
-        o_chi = int(io[O_CHI])
-        for i in range(int(io[N2])):
-            kbuf[o_chi + i] = 0.0  # the integrators start from zero at the catch
-        adopt_model_free(est)  # the Kalman filter starts where the hand let go
-        predict_to(est, mats, k, False)
+        _engage(io, est, mats, kbuf, k)
+    x = est[o_x + int(io[IX])]
+    v = est[o_x + n + int(io[IX])]
+    theta = est[o_x + ith]
+    theta_rate = est[o_x + n + ith]
     status = KERNEL_OK
     force = 0.0
     if mode == MODE_RUNNING and have:
@@ -105,8 +144,12 @@ def decide(io, est, mats, kbuf):
         status = kernel_step(kbuf)
         if status == KERNEL_OK:
             force = kbuf[int(io[O_TAU])]
+    elif mode == MODE_SWINGING and have:
+        force = swingup_force(x, v, theta, theta_rate, io[SWING_GAINS:SWING_GAINS + N_SWING_GAINS],
+                              io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS], io[SWING_LIMIT])
     if have and trip == TRIP_NONE:
         balancing = mode == MODE_RUNNING
+        swinging = mode == MODE_SWINGING
         if not (math.isfinite(x) and math.isfinite(theta)):
             trip = TRIP_NON_FINITE
         elif abs(x) > io[CART_LIMIT]:
@@ -115,8 +158,14 @@ def decide(io, est, mats, kbuf):
             trip = TRIP_ANGLE_WINDOW
         elif balancing and status != KERNEL_OK:
             trip = TRIP_KERNEL_STATUS
+        elif swinging and abs(theta_rate) > io[SWING_RATE_LIMIT]:
+            trip = TRIP_SWING_RATE
+        elif swinging and abs(theta) > io[SWING_ANGLE_LIMIT]:
+            trip = TRIP_SWING_ANGLE
     io[MODE] = mode
     io[CAUGHT] = 1.0 if caught else 0.0
+    io[DROPPED] = 1.0 if dropped else 0.0
+    io[TURNS] = turns
     io[KERNEL_STATUS] = status
     io[TRIP] = trip
     io[FRAME_LENGTH] = 0.0

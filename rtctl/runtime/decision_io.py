@@ -29,8 +29,17 @@ IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("constants, written once: the catch window, the limits, the wait, the motor's dead zone",
      ("catch_angle", "catch_rate", "cart_limit", "angle_window", "delay", "state_fault", "state_enabled",
       "max_age", "input_limit", "deadband", "deadband_ramp")),
-    ("outputs: the decision",
-     ("force", "kernel_status", "trip", "caught", "frame_length", "age", "have")),
+    ("constants, written at a swing-up: the energy law's gains (rtctl.controller.swingup's order), the "
+     "cart-pole's parameters, the force clamp, the handover window and where a catch has failed, the "
+     "pendulum's rate and angle bounds while swinging",
+     ("swing_k_energy", "swing_accel_max", "swing_k_x", "swing_k_v", "swing_energy_target",
+      "cart_mass", "pend_mass", "pend_com", "pend_inertia", "rail_friction", "pivot_friction", "gravity",
+      "swing_limit", "handover_angle", "back_angle", "swing_rate_limit", "swing_angle_limit")),
+    ("state, set at a command and counted down by the decision: failed catches that may swing again",
+     ("swing_retries",)),
+    ("outputs: the decision (dropped: a catch from the swing failed, swinging again; turns: the "
+     "whole turns the angle was rebased by at a catch from the swing)",
+     ("force", "kernel_status", "trip", "caught", "dropped", "turns", "frame_length", "age", "have")),
     ("outputs: this cycle's SENSORs (counted since prepare) and the newest one folded",
      ("folded", "late", "stale", "last_state", "last_cart", "last_pend", "last_time")),
 )
@@ -58,7 +67,19 @@ CART_LIMIT, ANGLE_WINDOW, DELAY, MAX_AGE = io_slot("cart_limit"), io_slot("angle
     io_slot("max_age")
 STATE_FAULT, STATE_ENABLED = io_slot("state_fault"), io_slot("state_enabled")
 INPUT_LIMIT, DEADBAND, DEADBAND_RAMP = io_slot("input_limit"), io_slot("deadband"), io_slot("deadband_ramp")
+SWING_K_ENERGY, SWING_ACCEL_MAX, SWING_K_X, SWING_K_V = (io_slot("swing_k_energy"), io_slot("swing_accel_max"),
+                                                         io_slot("swing_k_x"), io_slot("swing_k_v"))
+SWING_ENERGY_TARGET = io_slot("swing_energy_target")
+CART_MASS, PEND_MASS, PEND_COM, PEND_INERTIA = (io_slot("cart_mass"), io_slot("pend_mass"), io_slot("pend_com"),
+                                                io_slot("pend_inertia"))
+RAIL_FRICTION, PIVOT_FRICTION, GRAVITY = io_slot("rail_friction"), io_slot("pivot_friction"), io_slot("gravity")
+SWING_GAINS, SWING_PARAMS = SWING_K_ENERGY, CART_MASS  # where the law's two arrays start
+SWING_LIMIT, HANDOVER_ANGLE, BACK_ANGLE = io_slot("swing_limit"), io_slot("handover_angle"), io_slot("back_angle")
+SWING_RATE_LIMIT, SWING_ANGLE_LIMIT = io_slot("swing_rate_limit"), io_slot("swing_angle_limit")
+SWING_RETRIES = io_slot("swing_retries")
+N_SWING_GAINS, N_SWING_PARAMS = SWING_PARAMS - SWING_GAINS, SWING_LIMIT - SWING_PARAMS
 FORCE, KERNEL_STATUS, TRIP, CAUGHT = io_slot("force"), io_slot("kernel_status"), io_slot("trip"), io_slot("caught")
+DROPPED, TURNS = io_slot("dropped"), io_slot("turns")
 FRAME_LENGTH, AGE, HAVE = io_slot("frame_length"), io_slot("age"), io_slot("have")
 FOLDED, LATE, STALE = io_slot("folded"), io_slot("late"), io_slot("stale")
 LAST_STATE, LAST_CART, LAST_PEND, LAST_TIME = io_slot("last_state"), io_slot("last_cart"), io_slot("last_pend"), \
@@ -71,10 +92,10 @@ DECIDED = frozenset((SEND, NO_SEND, TRIPPED))
 
 # Why a check tripped (io[TRIP]); the supervisor words the reason
 TRIP_NONE, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_NON_FINITE, TRIP_CART_LIMIT, TRIP_ANGLE_WINDOW, \
-    TRIP_KERNEL_STATUS = range(7)
+    TRIP_KERNEL_STATUS, TRIP_SWING_RATE, TRIP_SWING_ANGLE = range(9)
 
 # Plain ints for the compiled code (Numba freezes module-level ints as constants)
-MODE_CATCHING, MODE_RUNNING = int(Mode.CATCHING), int(Mode.RUNNING)
+MODE_CATCHING, MODE_RUNNING, MODE_SWINGING = int(Mode.CATCHING), int(Mode.RUNNING), int(Mode.SWINGING)
 KERNEL_OK = STATUS_OK
 WIRE_MASK = (1 << 16) - 1  # the wire's cycle counter is the host's modulo 65536
 # where each SENSOR signal the decision reads sits among the decoded signals (field order)

@@ -11,8 +11,9 @@ shows the memory does not grow over thousands of cycles.
 
 Modes: IDLE (no traffic) -> ARMED (cycling, force 0: the estimator runs and the
 driver's watchdog is fed) -> CATCHING (waiting for the pendulum to enter the
-catch window) -> RUNNING (the law balances) -> STOPPED; any check that trips
--> FAULT (force 0, driver disabled, reason and cycle latched).
+catch window) or SWINGING (the swing-up law, from hanging) -> RUNNING (the law
+balances) -> STOPPED; any check that trips -> FAULT (force 0, driver disabled,
+reason and cycle latched).
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ from ..controller.estimate import design_kalman
 from ..controller.gains import load_controller
 from ..controller.kernel import load_kernel
 from .cycle_decision import CycleDecision
-from .decision_io import (AGE, CAUGHT, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND, LAST_STATE,
-                          LAST_TIME, LATE, SEND, STALE, TRIP, TRIPPED)
+from .decision_io import (AGE, CAUGHT, DROPPED, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND,
+                          LAST_STATE, LAST_TIME, LATE, SEND, STALE, TRIP, TRIPPED, TURNS)
 from .link import HANDLED, DriverLink, LinkLost
 from .modes import CommandRefused, Mode, check_command
 from .realtime import monotonic_ns, sleep_until_ns, spin_until_ns
@@ -42,14 +43,17 @@ from .reference import Reference
 from .rig_model import rig_model
 from .stalls import StallRecord
 from .supervisor import Fault, Supervisor
+from .swing import not_hanging, swing_plan
 from .telemetry import TelemetryRing, columns_for
 
 
 # The members the cycle compares against, as module globals: an enum member looked up on
 # its class costs ~110 ns in Python 3.11 (a global, ~20), and the cycle made a dozen.
 _CATCHING, _RUNNING, _FAULT, _CHECKING = Mode.CATCHING, Mode.RUNNING, Mode.FAULT, Mode.CHECKING
-_CYCLING = frozenset((Mode.ARMED, Mode.CATCHING, Mode.RUNNING, Mode.CHECKING))
-_ENGAGED = frozenset((Mode.CATCHING, Mode.RUNNING))
+_SWINGING = Mode.SWINGING
+_CYCLING = frozenset((Mode.ARMED, Mode.CATCHING, Mode.RUNNING, Mode.CHECKING, Mode.SWINGING))
+_ENGAGED = frozenset((Mode.CATCHING, Mode.RUNNING, Mode.SWINGING))
+_AWAITING_CATCH = frozenset((Mode.CATCHING, Mode.SWINGING))
 
 
 HELLO_ANSWER_NS = 1_000_000_000  # a VERSION_REPORT this long after our last HELLO is a reboot's
@@ -57,6 +61,7 @@ ENCODER_REPORT_WAIT_S = 0.2      # how long after VERSION_REPORT the handshake w
 ARM_CONFIRM_S = 0.5              # how long arm waits for the driver's STATUS saying ENABLED
 ENABLE_RESEND_S = 0.05           # ENABLE again after this long without a STATUS (the frame or its answer lost)
 REINTRODUCE_EVERY_S = 1.0        # a rebooted driver that did not answer HELLO is asked again this often
+SWING_HOLD_S = 3.0               # a catch from the swing that held this long is a balancing run: a fall trips
 
 
 class HandshakeError(RuntimeError):
@@ -162,6 +167,13 @@ class ControlLoop:
                                       driver_enabled_state=int(fp.DriverState.ENABLED), wire=cfg.transport.kind,
                                       input_limit=rig.input_limit, deadband=rig.deadband,
                                       deadband_ramp=rig.deadband_ramp)
+        # the swing-up, if the rig config names one: its constants in the decision once
+        self.swing = swing_plan(cfg, self.plant, rig.input_limit)
+        if self.swing is not None:
+            sp = self.swing
+            self.decision.configure_swingup(sp.gains.vector()[:5], sp.params, force_limit=sp.force_limit,
+                                            handover_rad=sp.handover_rad, rate_limit=sp.rate_limit,
+                                            angle_limit=sp.angle_limit)
         self.ring = TelemetryRing(columns_for(self.plant.state_names, self.plant.n2), cfg.telemetry.ring_rows)
         self.col = self.ring.index
         # first column of each estimate block, looked up once (the names are built strings)
@@ -178,6 +190,10 @@ class ControlLoop:
         self.run_start_k = 0       # cycle of the catch: the reference's clock starts there
         self.catching_since_k = 0
         self.catch_timeout_cycles = int(cfg.safety.catch_timeout_s * cfg.loop.rate_hz)
+        self.swinging_since_k = 0  # cycle of the swingup command: the swing's time budget counts from there
+        self.swing_budget_cycles = int(cfg.swingup.budget_s * cfg.loop.rate_hz)
+        self.swing_hold_cycles = int(SWING_HOLD_S * cfg.loop.rate_hz)
+        self._swing_holds_at: int | None = None  # the cycle a catch from the swing counts as held
         self.armed_k = 0
         self.hello_ns = 0
         self.hellos_unanswered = 0  # HELLOs sent that no VERSION_REPORT has answered yet
@@ -376,6 +392,8 @@ class ControlLoop:
             self.arm()
         elif name == "start":
             self.start()
+        elif name == "swingup":
+            self.swingup()
         elif name == "stop":
             self.stop()
         elif name == "estop":
@@ -473,7 +491,26 @@ class ControlLoop:
         """From ARMED: wait for the catch window, then balance."""
         check_command("start", self.mode, None)
         self.catching_since_k = self.k
+        self.decision.swing_retries = 0  # a fall from this catch trips
         self._enter(Mode.CATCHING, "catching")
+
+    def swingup(self) -> None:
+        """From ARMED with the pendulum hanging nearly still: the swing-up law swings it up
+        and the law catches it (SWINGING, then RUNNING), within ``swingup.budget_s``."""
+        check_command("swingup", self.mode, None)
+        sp = self.swing
+        if sp is None:
+            raise CommandRefused("swingup refused: this rig config names no swing-up (set [swingup] gains = "
+                                 "\"tuned\" or a file from rtctl tune --swingup)")
+        if not self.estimator.have:
+            raise CommandRefused("swingup refused: no estimate yet (no SENSOR since arming); try again in a moment")
+        why = not_hanging(float(self.xctl[self.ith]), float(self.xctl[self.n + self.ith]), self.cfg)
+        if why is not None:
+            raise CommandRefused(f"swingup refused: {why}")
+        self.swinging_since_k = self.k
+        self.decision.swing_retries = sp.retries
+        self._enter(Mode.SWINGING, f"swinging up (|F| <= {sp.force_limit:g} {self.rig.input_unit}, "
+                                   f"caught within {sp.handover_rad:.2f} rad of upright, {sp.budget_s:g} s budget)")
 
     def stop(self) -> None:
         """Force 0, driver disabled: allowed in every mode (it only ever makes the rig safer)."""
@@ -598,7 +635,7 @@ class ControlLoop:
         t_run = (k - self.run_start_k) * self.cfg.dt
         self.decision.prepare(mode, k, k_wire, mode in _ENGAGED and k - self.armed_k > 50,
                               self.reference.peek(t_run) if mode == _RUNNING else 0.0,
-                              self.reference.peek(0.0) if mode == _CATCHING else 0.0,
+                              self.reference.peek(0.0) if mode in _AWAITING_CATCH else 0.0,
                               self.supervisor.fault is None and not self.ring.overflowed and mode != _CHECKING)
 
     def _account_sensors(self, k: int, got_ns: int) -> bool:
@@ -627,15 +664,37 @@ class ControlLoop:
         io, x = self.decision.io, self.xctl
         if io[CAUGHT] != 0.0:
             self.run_start_k = k
-            self._enter(_RUNNING, f"caught at cycle {k}: {self.rig.unactuated.name} = {x[self.ith]:+.4f} rad")
+            swung = self.mode == _SWINGING
+            text = f"caught at cycle {k}: {self.rig.unactuated.name} = {x[self.ith]:+.4f} rad"
+            if swung:
+                turns = int(io[TURNS])
+                text += (f" from the swing, {(k - self.swinging_since_k) * self.cfg.dt:.2f} s after swingup"
+                         + (f" (the angle counted from upright again: {turns:+d} turn{'s' if abs(turns) != 1 else ''})"
+                            if turns else ""))
+            self._swing_holds_at = k + self.swing_hold_cycles if swung else None
+            self._enter(_RUNNING, text)
+        elif io[DROPPED] != 0.0:
+            self._swing_holds_at = None
+            self._enter(_SWINGING, f"the catch failed at cycle {k} ({self.rig.unactuated.name} = "
+                                   f"{x[self.ith]:+.3f} rad): swinging again, {self.decision.swing_retries} "
+                                   f"more failure{'s' if self.decision.swing_retries != 1 else ''} allowed")
         if self.mode == _RUNNING:
             self.reference.commit(self.buf[self.o_ref])  # the law ran with it
+            if self._swing_holds_at is not None and k >= self._swing_holds_at:
+                self._swing_holds_at = None
+                self.decision.swing_retries = 0
+                self.on_event(f"the catch from the swing held {SWING_HOLD_S:g} s: balancing (a fall now trips)")
         elif self.mode == _CATCHING and k - self.catching_since_k > self.catch_timeout_cycles:
             self.supervisor.trip(f"not caught within {self.cfg.safety.catch_timeout_s:g} s of start", k)
+        elif self.mode == _SWINGING and k - self.swinging_since_k > self.swing_budget_cycles:
+            self.supervisor.trip(f"not swung up and caught within {self.cfg.swingup.budget_s:g} s of swingup "
+                                 f"(swingup.budget_s)", k)
         if code == TRIPPED:
             self.supervisor.decision_trip(int(io[TRIP]), k, x=x[self.ix], theta=x[self.ith],
                                           kernel_status=int(io[KERNEL_STATUS]), driver_state=int(io[LAST_STATE]),
-                                          driver_faults=self.driver.faults)
+                                          driver_faults=self.driver.faults, theta_rate=x[self.n + self.ith],
+                                          swing_bounds=(self.swing.rate_limit, self.swing.angle_limit)
+                                          if self.swing is not None else (math.nan, math.nan))
         if self.ring.overflowed:
             self.supervisor.trip("telemetry writer a full ring behind: stopping rather than losing rows", k)
         if self.helper_failure is not None:

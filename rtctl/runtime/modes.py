@@ -17,7 +17,16 @@ class Mode(enum.IntEnum):
     """IDLE (no traffic) -> ARMED (cycling, force 0) -> CATCHING (waiting for the
     pendulum to enter the catch window) -> RUNNING (the law balances) -> STOPPED; any
     check that trips -> FAULT. CHECKING: the encoder check, cycling with the driver
-    IDLE (no ENABLE, no COMMAND), from IDLE or STOPPED."""
+    IDLE (no ENABLE, no COMMAND), from IDLE or STOPPED. SWINGING: from ARMED with the
+    pendulum hanging, the swing-up law pumps it up and hands over to the law (RUNNING)
+    inside its window; a catch that fails swings again, a bounded number of times.
+
+    The rules while SWINGING (the compiled decision's checks, every cycle): the force
+    within the clamp and the cart within the travel soft limit, as in every mode; the
+    angle window does not apply (the pendulum goes round), replaced by a bound on the
+    pendulum's rate (the swing overshooting its energy) and on its angle (a turn and a
+    half from upright: it must not spin); a time budget from the command to the catch
+    (``swingup.budget_s``); the driver must stay ENABLED."""
 
     IDLE = 0
     ARMED = 1
@@ -26,6 +35,7 @@ class Mode(enum.IntEnum):
     STOPPED = 4
     FAULT = 5
     CHECKING = 6
+    SWINGING = 7
 
 
 class CommandRefused(RuntimeError):
@@ -40,6 +50,9 @@ COMMANDS: dict[str, tuple[frozenset[Mode], str]] = {
     "arm": (frozenset({Mode.IDLE, Mode.STOPPED, Mode.CHECKING}),
             "driver ENABLED, force 0; the loop cycles and checks the cart (ARMED)"),
     "start": (frozenset({Mode.ARMED}), "waits for the catch window, then the law balances (CATCHING)"),
+    "swingup": (frozenset({Mode.ARMED}),
+                "with the pendulum hanging: the swing-up law swings it up and the law catches it "
+                "(SWINGING, then RUNNING); needs [swingup] gains in the rig config"),
     "stop": (_ALL, "force 0, driver disabled (STOPPED; a FAULT stays latched)"),
     "estop": (_ALL, "ESTOP to the driver, force 0, latched FAULT"),
     "encoders": (frozenset({Mode.IDLE, Mode.STOPPED}),
@@ -68,5 +81,5 @@ def check_command(command: str, mode: Mode, fault_reason: str | None = None) -> 
         raise CommandRefused(f"{command} refused: the loop is in FAULT ({fault_reason or 'latched'}); "
                              f"reset the fault first")
     where = ", ".join(m.name for m in Mode if m in modes)
-    advice = " (stop first)" if mode in (Mode.ARMED, Mode.CATCHING, Mode.RUNNING) else ""
+    advice = " (stop first)" if mode in (Mode.ARMED, Mode.CATCHING, Mode.RUNNING, Mode.SWINGING) else ""
     raise CommandRefused(f"{command} refused: the loop is {mode.name}; {command} is allowed in {where}{advice}")

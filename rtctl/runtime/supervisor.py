@@ -18,7 +18,7 @@ from firmware_protocol import DriverState
 from ..config import RigConfig
 from ..controller.layout import STATUS_NAMES
 from .decision_io import (TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED,
-                          TRIP_KERNEL_STATUS, TRIP_NON_FINITE)
+                          TRIP_KERNEL_STATUS, TRIP_NON_FINITE, TRIP_SWING_ANGLE, TRIP_SWING_RATE)
 from .rig_model import RigModel
 
 
@@ -65,7 +65,8 @@ class Supervisor:
         return None
 
     def decision_trip(self, code: int, cycle: int, *, x: float, theta: float, kernel_status: int,
-                      driver_state: int, driver_faults: str) -> Fault:
+                      driver_state: int, driver_faults: str, theta_rate: float = float("nan"),
+                      swing_bounds: tuple[float, float] = (float("nan"), float("nan"))) -> Fault:
         """Latch the check the compiled cycle decision reports as tripped (its ``TRIP_*``
         code, :mod:`rtctl.runtime.cycle_decision`), worded with the figures it tripped on."""
         if code == TRIP_DRIVER_FAULT:
@@ -80,6 +81,14 @@ class Supervisor:
         elif code == TRIP_ANGLE_WINDOW:
             u = self.rig.unactuated
             reason = f"{u.name} at {theta:+.3f} {u.unit} outside the window +-{self.angle_window} {u.unit}"
+        elif code == TRIP_SWING_RATE:
+            u = self.rig.unactuated
+            reason = (f"swinging: {u.name} moving at {theta_rate:+.2f} {u.unit}/s, faster than "
+                      f"{swing_bounds[0]:.2f} {u.unit}/s (the swing overshot its energy)")
+        elif code == TRIP_SWING_ANGLE:
+            u = self.rig.unactuated
+            reason = (f"swinging: {u.name} at {theta:+.2f} {u.unit}, more than {swing_bounds[1]:.2f} {u.unit} from "
+                      f"upright (the pendulum is spinning)")
         elif code == TRIP_KERNEL_STATUS:
             reason = f"control kernel: {STATUS_NAMES.get(kernel_status, kernel_status)}"
         else:

@@ -9,7 +9,7 @@ const KEEP_S = 12;          // samples kept
 const READOUT_MS = 100;     // readout refresh (a number changing at 100 Hz cannot be read)
 const MODE_COLORS = {
   IDLE: "#9aa3ad", ARMED: "#e0a100", CATCHING: "#8e6cd6", RUNNING: "#2e9e48",
-  STOPPED: "#5b7fa6", FAULT: "#d62828", CHECKING: "#2a9d8f",
+  STOPPED: "#5b7fa6", FAULT: "#d62828", CHECKING: "#2a9d8f", SWINGING: "#e76f51",
 };
 const COLORS = { actuated: "#1f5fbf", ref: "#222222", unactuated: "#7b2cbf", force: "#c05600",
   clamp: "#d62828", lateness: "#444444", sync: "#2a9d8f", grid: "#e6e9ee", axis: "#5e6878", fault: "#d62828" };

@@ -1,0 +1,95 @@
+"""The runtime's swing-up: which law the rig config names, and when the command may start it.
+
+The energy law itself (:func:`rtctl.controller.swingup.swingup_force`) runs inside the
+cycle's compiled decision; this module works out its constants once, at the loop's
+construction, and judges the ``swingup`` command's precondition (the pendulum hanging
+nearly still) from the estimate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from plants.base import Plant
+
+from ..config import ConfigError, RigConfig
+from ..controller.gains import TUNED_DIR
+from ..controller.swingup import SwingupGains, load_swingup, wrap_angle
+
+# While swinging the pendulum may go this far from upright (a turn and a half: from
+# hanging at +-pi, over the top once); further, it is spinning, and that trips.
+SWING_ANGLE_LIMIT_RAD = 3.0 * math.pi
+RATE_MARGIN = 1.5  # the default rate bound: this times the bottom rate at the target energy
+
+
+@dataclass(frozen=True)
+class SwingPlan:
+    """What the decision needs of the swing-up, and where it came from."""
+
+    path: str
+    chain: str                 # the law the swing-up was tuned to hand over to
+    gains: SwingupGains
+    params: np.ndarray         # the cart-pole's (M, m, l, J, b, b_theta, g)
+    force_limit: float
+    rate_limit: float
+    angle_limit: float
+    budget_s: float
+    retries: int
+
+    @property
+    def handover_rad(self) -> float:
+        return self.gains.handover_rad
+
+
+def swingup_path(spec: str, plant: Plant) -> Path:
+    """The swing-up file ``swingup.gains`` names (``tuned``: the plant's shipped one)."""
+    return TUNED_DIR / f"{plant.name}-swingup.toml" if spec == "tuned" else Path(spec)
+
+
+def bottom_rate(gains: SwingupGains, params: np.ndarray) -> float:
+    """The pendulum's rate through the bottom with the swing's target energy (rad/s)."""
+    _M, m, l, J, _b, _bt, g = (float(v) for v in params)
+    jp = J + m * l * l
+    deficit = 2.0 * m * g * l
+    return math.sqrt(2.0 * (gains.energy_target * deficit + deficit) / jp)
+
+
+def swing_plan(cfg: RigConfig, plant: Plant, force_limit: float) -> SwingPlan | None:
+    """The swing-up the rig config names, or None; ConfigError names a file that is not one."""
+    spec = cfg.swingup.gains
+    if not spec:
+        return None
+    path = swingup_path(spec, plant)
+    if not path.is_file():
+        raise ConfigError(f"swingup.gains: {path} not found (a file from rtctl tune {plant.name} --swingup, "
+                          f"or 'tuned' for the shipped one)")
+    try:
+        gains = load_swingup(str(path))
+    except ValueError as exc:
+        raise ConfigError(f"swingup.gains: {exc}") from None
+    import tomllib
+
+    with open(path, "rb") as f:
+        chain = str(tomllib.load(f)["swingup"].get("chain", ""))
+    params = np.array(plant.param_vector(), dtype=np.float64)
+    rate = cfg.swingup.rate_limit_rad_s or RATE_MARGIN * bottom_rate(gains, params)
+    return SwingPlan(path=str(path), chain=chain, gains=gains, params=params, force_limit=force_limit,
+                     rate_limit=rate, angle_limit=SWING_ANGLE_LIMIT_RAD, budget_s=cfg.swingup.budget_s,
+                     retries=cfg.swingup.retries)
+
+
+def not_hanging(theta: float, rate: float, cfg: RigConfig) -> str | None:
+    """Why the pendulum at ``theta`` (from upright, unwrapped) moving at ``rate`` is not
+    hanging still enough to swing up from, or None."""
+    off = abs(wrap_angle(theta + math.pi))  # 0 when hanging, whichever turn
+    if off > cfg.swingup.hanging_window_rad:
+        return (f"the pendulum is {off:.2f} rad from hanging (at most {cfg.swingup.hanging_window_rad:g}: "
+                f"swingup.hanging_window_rad)")
+    if abs(rate) > cfg.swingup.hanging_rate_rad_s:
+        return (f"the pendulum swings at {rate:+.2f} rad/s (at most {cfg.swingup.hanging_rate_rad_s:g}: "
+                f"swingup.hanging_rate_rad_s)")
+    return None
