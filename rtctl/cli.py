@@ -553,8 +553,12 @@ def _cmd_ctl(args: argparse.Namespace) -> int:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from .demo import format_table, run_demo
+    from .demo import demo_stem, format_table, run_demo
 
+    start = getattr(args, "start", "upright")
+    if start == "hanging" and args.plant != "cartpole":
+        raise CliError(f"--from hanging: only the cart-pole swings up, not the {args.plant}")
+    controller = args.controller or ("tuned" if start == "hanging" else "both")
     if args.cpu is not None and args.cpu not in os.sched_getaffinity(0):
         raise CliError(f"--cpu {args.cpu}: not a CPU this process may use "
                        f"({', '.join(map(str, sorted(os.sched_getaffinity(0))))})")
@@ -571,8 +575,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     from firmware_protocol.c_build import CBuildError
 
     try:
-        results, report = run_demo(args.plant, args.controller, args.transport, args.rate, out, loop_cpu=args.cpu,
-                                   driver=args.driver)
+        results, report = run_demo(args.plant, controller, args.transport, args.rate, out, loop_cpu=args.cpu,
+                                   driver=args.driver, start=start)
     except CBuildError as exc:  # --driver c without a C compiler: one line, not a traceback
         raise CliError(str(exc)) from None
     if args.json:
@@ -584,7 +588,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 print(f"figure       {result.figure}")
         if report.get("comparison_figure"):
             print(f"figure       {report['comparison_figure']}")
-        print(f"report       {out / (args.plant + '-demo.json')}  ({report['wall_s']:.0f} s)")
+        print(f"report       {out / (demo_stem(args.plant, start) + '-demo.json')}  ({report['wall_s']:.0f} s)")
     return 0 if results and all(r.balanced for r in results) else 1
 
 
@@ -732,14 +736,14 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     raise CliError(f"unknown benchmark {args.what!r}")  # pragma: no cover - argparse restricts it
 
 
-CTL_DESCRIPTION = ("status | arm | start | stop | estop | reset | setpoint x=0.1 | trajectory FILE | "
+CTL_DESCRIPTION = ("status | arm | start | swingup | stop | estop | reset | setpoint x=0.1 | trajectory FILE | "
                    "encoders [SECONDS] (the encoder check: the loop cycles with the driver IDLE)")
 
 
 def _ctl_arguments(ctl: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """``rtctl ctl``'s arguments, on its sub-parser and on :func:`_ctl_parser` alike."""
-    ctl.add_argument("command", choices=("status", "arm", "start", "stop", "estop", "reset", "setpoint", "trajectory",
-                                            "encoders"))
+    ctl.add_argument("command", choices=("status", "arm", "start", "swingup", "stop", "estop", "reset", "setpoint",
+                                            "trajectory", "encoders"))
     ctl.add_argument("arg", nargs="?", help="x=METRES for setpoint, a TOML [reference] file for trajectory, "
                                             "SECONDS for encoders (default: until Ctrl-C)")
     ctl.add_argument("--socket", help="the daemon's socket (default: from --config, else /run/rtctl/rtctl.sock)")
@@ -881,7 +885,9 @@ def build_parser() -> argparse.ArgumentParser:
                                         "SIGUSR1/2 are ignored.")
     daemon.add_argument("--config", help="rig configuration (TOML; examples in rtctl/examples/)")
     daemon.add_argument("--help-config", action="store_true", help="list every configuration key with its default and range")
-    daemon.add_argument("--autostart", action="store_true", help="arm and start at once (catch, then balance)")
+    daemon.add_argument("--autostart", nargs="?", const="start", choices=("start", "swingup"),
+                        help="arm and start at once (catch, then balance); --autostart swingup: arm, then swing "
+                             "the hanging pendulum up (needs [swingup] gains)")
     daemon.add_argument("--duration", type=_positive_float, help="stop after this many seconds of cycling")
     daemon.add_argument("--no-socket", action="store_true", help="no control socket (batch runs)")
     daemon.add_argument("--json", action="store_true",
@@ -894,11 +900,16 @@ def build_parser() -> argparse.ArgumentParser:
                           description="Start the HIL rig and the lab daemon as processes placed for this machine, "
                                       "arm, pause, start, and run the book's real-time experiment (cart-pole: "
                                       "section 4.6.2, crane: 4.7) with the tuned law and then the LQR peer; print "
-                                      "them side by side and write telemetry and figures. Exit 0 only if every run "
-                                      "balanced to the end.")
+                                      "them side by side and write telemetry and figures. --from hanging: the "
+                                      "pendulum starts down and swingup swings it up for the law to catch. Exit 0 "
+                                      "only if every run balanced to the end.")
     demo.add_argument("--plant", choices=("cartpole", "crane"), default="cartpole", help="which experiment")
-    demo.add_argument("--controller", choices=("tuned", "tuned-lqr", "both"), default="both",
-                      help="the tuned law, the LQR peer, or both one after the other")
+    demo.add_argument("--controller", choices=("tuned", "tuned-lqr", "both"),
+                      help="the tuned law, the LQR peer, or both one after the other (default: both; from "
+                           "hanging the tuned law, which the swing-up was tuned to hand over to)")
+    demo.add_argument("--from", dest="start", choices=("upright", "hanging"), default="upright",
+                      help="upright: the book's experiment (held near upright, start); hanging: the pendulum "
+                           "hangs, swingup swings it up (the cart-pole)")
     demo.add_argument("--transport", choices=("serial", "udp_multicast"), default="serial",
                       help="a pty, or python-can udp_multicast in a private network namespace (root)")
     demo.add_argument("--rate", type=_positive_float, default=1000.0, help="control rate [Hz]")

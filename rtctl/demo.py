@@ -9,7 +9,9 @@ Cart-pole (section 4.6.2, Fig. 4.34-4.36, time-compressed): the pendulum is held
 on the pendulum; then the cart tracks a +-0.1 m square wave. Crane (section 4.7,
 Fig. 4.38-4.40): a 0.2 m cart move, then an impulse on the payload. Each controller
 (the tuned law, then the tuned LQR peer) runs the same experiment; the table puts
-them side by side, the figures are written to ``--out``.
+them side by side, the figures are written to ``--out``. From hanging (``--from
+hanging``, the cart-pole): the rig starts with the pendulum down, ``swingup``
+instead of ``start``; the shipped swing-up swings it up and the law catches it.
 """
 
 from __future__ import annotations
@@ -34,7 +36,7 @@ class Experiment:
     the daemon's reference, how long it runs, and what 'balanced' means."""
 
     plant: str
-    initial: dict[str, float]
+    initial: dict[str, float] | str  # a state, or "hanging"
     scenario: tuple[dict[str, Any], ...]
     reference: dict[str, Any]
     safety: dict[str, Any]
@@ -49,6 +51,8 @@ class Experiment:
     # rig), so the scenario's clock starts with the run. The cart-pole's hand lets go when the
     # controller first pushes the cart.
     release_at_start: bool = False
+    start_command: str = "start"  # or "swingup": from hanging, the swing then the catch
+    shown_before_catch_s: float = 0.5  # the figures' time axis starts this long before the catch
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -74,6 +78,22 @@ EXPERIMENTS: dict[str, Experiment] = {
         release_at_start=True,
     ),
 }
+
+# From hanging: the swing-up (rtctl/tuned/cartpole-swingup.toml) and the catch, then the
+# law balances and tracks a square wave; no impulse (the swing is the disturbance).
+FROM_HANGING: dict[str, Experiment] = {
+    "cartpole": Experiment(
+        plant="cartpole", initial="hanging", scenario=(),
+        reference={"kind": "square", "amplitude": 0.1, "period_s": 8.0, "start_s": 6.0},
+        safety={}, duration_s=18.0, impulse_s=math.nan, settle_window=(3.0, 6.0),
+        tracking_switches=(10.0, 14.0, 18.0), steps=((6.0, 10.0), (10.0, 14.0), (14.0, 18.0)),
+        recover_until=math.nan,
+        book="from hanging: swingup (the shipped energy swing-up, 6 N, the cart within 0.42 m), the law catches "
+             "it; +-0.1 m square wave from 6 s after the catch",
+        start_command="swingup", shown_before_catch_s=8.0,
+    ),
+}
+STARTS = ("upright", "hanging")
 
 CONTROLLERS = {"tuned": "the tuned block backstepping law", "tuned-lqr": "the tuned LQR peer"}
 
@@ -128,11 +148,13 @@ def warm_caches(exp: Experiment, controllers: list[str], plan: MachinePlan, rate
 
 
 def _rig_doc(exp: Experiment, transport: str, driver: str = "python") -> dict[str, Any]:
+    initial = exp.initial if isinstance(exp.initial, str) else dict(exp.initial)
     doc: dict[str, Any] = {
-        "rig": {"plant": exp.plant, "initial": dict(exp.initial), "hold": "until_driven", "scenario_clock": "release",
-                "driver": driver},
+        "rig": {"plant": exp.plant, "initial": initial, "hold": "until_driven", "driver": driver},
         "scenario": [dict(event) for event in exp.scenario],
     }
+    if exp.scenario:
+        doc["rig"]["scenario_clock"] = "release"
     doc["transport"] = {"kind": "serial"} if transport == "serial" else {"kind": "can", "interface": "udp_multicast"}
     return doc
 
@@ -142,6 +164,7 @@ def _daemon_sections(exp: Experiment, controller: str, plan: MachinePlan, rate_h
     sections["loop"]["rate_hz"] = rate_hz
     return {**sections, "rig": {"plant": exp.plant}, "controller": {"gains": controller, "force_limit_n": 6.0},
             "reference": dict(exp.reference), "safety": dict(exp.safety),
+            "swingup": {"gains": "tuned"} if exp.start_command == "swingup" else {},
             # a VM stalls for ~100 ms now and then (MEASURED.md): the driver's longest
             # watchdog rides through the shorter stalls; the loop's checks still run
             "daemon": {"driver_watchdog_ms": 60.0}}
@@ -167,10 +190,13 @@ def run_one(exp: Experiment, controller: str, workdir: Path, plan: MachinePlan, 
 
         _check(send_command(sock, "arm"), "arm")
         time.sleep(pause_s)  # at human speed: the hand still holds the pendulum
-        _check(send_command(sock, "start"), "start")
+        _check(send_command(sock, exp.start_command), exp.start_command)
         if exp.release_at_start:
             rig.release()
-        _say(f"{controller}: start; running {exp.duration_s:g} s")
+        if exp.start_command == "swingup":
+            _say(f"{controller}: swingup; waiting for the catch")
+            _wait_for_catch(sock, controller)
+        _say(f"{controller}: {exp.start_command}; running {exp.duration_s:g} s")
         t_start = time.monotonic()
         next_report = t_start + 5.0
         while time.monotonic() - t_start < exp.duration_s + 0.5:
@@ -203,6 +229,20 @@ def run_one(exp: Experiment, controller: str, workdir: Path, plan: MachinePlan, 
     return result
 
 
+def _wait_for_catch(sock: str, controller: str, budget_s: float = 60.0) -> None:
+    """Until the daemon leaves SWINGING (caught, or a fault: the run goes on to be judged)."""
+    from .runtime.ctl import send_command
+
+    end = time.monotonic() + budget_s
+    while time.monotonic() < end:
+        status = send_command(sock, "status")
+        if status.get("mode") != "SWINGING":
+            _say(f"{controller}: {status.get('mode')}"
+                 + (f" ({status['fault']['reason']})" if status.get("fault") else ""))
+            return
+        time.sleep(0.2)
+
+
 def _since_catch(log: dict[str, np.ndarray], truth: dict[str, np.ndarray],
                  rate_hz: float) -> tuple[np.ndarray, np.ndarray, bool]:
     """Time since the catch of each telemetry row and of each SYNC of the rig's truth (row k
@@ -210,10 +250,17 @@ def _since_catch(log: dict[str, np.ndarray], truth: dict[str, np.ndarray],
     running = log["mode"] == 3
     if not running.any():
         return (log["cycle"] - log["cycle"][0]) / rate_hz, truth["sync_t"] - truth["sync_t"][0], False
-    k = int(log["cycle"][np.flatnonzero(running)[0]])
+    row = int(np.flatnonzero(running)[0])
+    k = int(log["cycle"][row])
     rows = np.flatnonzero(truth["sync_cycle"] == k % 65536)
     at = float(truth["sync_t"][rows[np.argmin(np.abs(rows - k))]]) if len(rows) else float(truth["release_t"])
-    return (log["cycle"] - k) / rate_hz, truth["sync_t"] - at, True
+    deadline = log.get("deadline_ns")
+    if deadline is not None and len(deadline) > 1 and np.all(np.diff(deadline) > 0):
+        # one arming: each row at its deadline (a skipped deadline is a period with no row)
+        t_log = (deadline - deadline[row]) * 1e-9
+    else:
+        t_log = (log["cycle"] - k) / rate_hz
+    return t_log, truth["sync_t"] - at, True
 
 
 def _check(reply: dict[str, Any], what: str) -> None:
@@ -246,10 +293,10 @@ def _judge(exp: Experiment, result: RunResult, summary: dict[str, Any], rig: Rig
         result.verdict = "never caught" + (f": {result.fault}" if result.fault else "") + _stall_hint(result)
         return
     first = int(np.flatnonzero(running)[0])
-    catching = np.flatnonzero(log["mode"] == 2)
+    catching = np.flatnonzero((log["mode"] == 2) | (log["mode"] == 7))  # CATCHING, SWINGING
     started = int(catching[0]) if len(catching) else first
     result.caught_s = float((log["cycle"][first] - log["cycle"][started]) / rate_hz)  # from `start`
-    theta = truth["sync_x"][:, 1]
+    theta = _from_upright(truth["sync_x"][:, 1])
     steady = (t >= exp.settle_window[0]) & (t < exp.settle_window[1])
     after = (t >= exp.impulse_s) & (t < exp.impulse_s + 4.0)
     result.rms_theta = float(np.sqrt(np.mean(theta[steady] ** 2))) if steady.any() else math.nan
@@ -270,6 +317,24 @@ def _judge(exp: Experiment, result: RunResult, summary: dict[str, Any], rig: Rig
     else:
         result.verdict = f"stopped after {ran_s:.1f} s of {exp.duration_s:g} s" + _stall_hint(result) \
             + _timing_hint(result)
+
+
+def _from_upright(theta: np.ndarray) -> np.ndarray:
+    """The rig's unwrapped angle less the whole turns it ends on (a swing-up may catch the
+    pendulum a turn from where it started)."""
+    if not len(theta):
+        return theta
+    return theta - 2.0 * math.pi * round(float(theta[-1]) / (2.0 * math.pi))
+
+
+def _estimate_beside_truth(t_log: np.ndarray, est: np.ndarray, t: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """The loop's angle estimate moved by whole turns onto the rig's truth, row by row (the
+    loop counts the angle from upright again at a catch from the swing; its first count
+    is read within half a turn of zero)."""
+    if not len(t) or not len(t_log):
+        return est
+    near = np.interp(t_log, t, truth)
+    return est + 2.0 * math.pi * np.round((near - est) / (2.0 * math.pi))
 
 
 # "Settled" in the demo's figures: the report's convergence tolerance on positions and angles.
@@ -430,15 +495,26 @@ def run_figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray],
     import matplotlib.pyplot as plt
 
     t_log, t, _ = _since_catch(log, truth, rate_hz)
-    shown = (t >= -0.5) & (t <= exp.duration_s)
-    shown_log = (t_log >= -0.5) & (t_log <= exp.duration_s)
+    before = -_shown_before(exp, t_log, log)
+    shown = (t >= before) & (t <= exp.duration_s)
+    shown_log = (t_log >= before) & (t_log <= exp.duration_s)
     fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
     for ax, i, name, unit in ((axes[0], 1, "theta", "rad"), (axes[1], 0, "x", "m")):
-        ax.plot(t[shown], truth["sync_x"][shown, i], lw=2.4, color="tab:cyan", alpha=0.6, label=f"{name} (rig's truth)")
+        rig_truth = _from_upright(truth["sync_x"][:, i]) if name == "theta" else truth["sync_x"][:, i]
+        ax.plot(t[shown], rig_truth[shown], lw=2.4, color="tab:cyan", alpha=0.6, label=f"{name} (rig's truth)")
         if f"est_{name}" in log:
-            ax.plot(t_log[shown_log], log[f"est_{name}"][shown_log], lw=0.6, color="k",
-                    label=f"{name} (the loop's estimate)")
+            est = log[f"est_{name}"]
+            if name == "theta":
+                est = _estimate_beside_truth(t_log, est, t, rig_truth)
+            ax.plot(t_log[shown_log], est[shown_log], lw=0.6, color="k", label=f"{name} (the loop's estimate)")
         ax.set_ylabel(f"{name} [{unit}]")
+    if exp.start_command == "swingup":
+        swinging = log["mode"] == 7
+        if swinging.any():
+            for ax in axes:
+                ax.axvspan(float(t_log[swinging][0]), 0.0, color="tab:orange", alpha=0.08, lw=0)
+            axes[0].annotate("swinging up", (float(t_log[swinging][0]), 0.98), xycoords=("data", "axes fraction"),
+                             xytext=(3, -3), textcoords="offset points", fontsize=7.5, color="tab:orange", va="top")
     axes[1].plot(t_log[shown_log], log["ref"][shown_log], lw=0.8, ls="--", color="tab:purple", label="reference")
     axes[2].plot(t_log[shown_log], log["force_cmd"][shown_log], lw=0.5, label="commanded force")
     axes[2].set_ylabel("F [N]")
@@ -452,9 +528,24 @@ def run_figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray],
         ax.grid(True, alpha=0.3)
         ax.legend(loc="upper right", fontsize=7)
     fig.suptitle(f"{exp.plant}, {CONTROLLERS.get(result.controller, result.controller)}: {result.verdict}\n"
-                 f"{exp.book}", fontsize=9)
+                 + _wrapped(exp.book), fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def _shown_before(exp: Experiment, t_log: np.ndarray, log: dict[str, np.ndarray]) -> float:
+    """How long before the catch the figures start: the experiment's margin, or from half a
+    second before the swing began (its length varies from run to run)."""
+    swinging = log["mode"] == 7
+    if exp.start_command == "swingup" and swinging.any():
+        return max(exp.shown_before_catch_s, 0.5 - float(t_log[swinging][0]))
+    return exp.shown_before_catch_s
+
+
+def _wrapped(text: str, width: int = 110) -> str:
+    import textwrap
+
+    return "\n".join(textwrap.wrap(text, width))
 
 
 def comparison_figure(exp: Experiment, runs: list[tuple[RunResult, dict, dict]], rate_hz: float, out: Path) -> str:
@@ -466,18 +557,20 @@ def comparison_figure(exp: Experiment, runs: list[tuple[RunResult, dict, dict]],
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(3, 1, figsize=(9, 7), sharex=True)
+    before = -max(_shown_before(exp, *_since_catch(log, truth, rate_hz)[:1], log) for _, truth, log in runs) \
+        if runs else 0.0
     for result, truth, log in runs:
         t_log, t, _ = _since_catch(log, truth, rate_hz)
-        shown = (t >= -0.5) & (t <= exp.duration_s)
+        shown = (t >= before) & (t <= exp.duration_s)
         label = CONTROLLERS.get(result.controller, result.controller)
-        axes[0].plot(t[shown], truth["sync_x"][shown, 1], lw=0.8, label=label)
+        axes[0].plot(t[shown], _from_upright(truth["sync_x"][:, 1])[shown], lw=0.8, label=label)
         axes[1].plot(t[shown], truth["sync_x"][shown, 0], lw=0.8, label=label)
-        shown_log = (t_log >= -0.5) & (t_log <= exp.duration_s)
+        shown_log = (t_log >= before) & (t_log <= exp.duration_s)
         axes[2].plot(t_log[shown_log], log["force_cmd"][shown_log], lw=0.5, label=label)
     if runs:
         result, truth, log = runs[0]
         t_log, _, _ = _since_catch(log, truth, rate_hz)
-        shown_log = (t_log >= -0.5) & (t_log <= exp.duration_s)
+        shown_log = (t_log >= before) & (t_log <= exp.duration_s)
         axes[1].plot(t_log[shown_log], log["ref"][shown_log], lw=0.8, ls="--", color="k", label="reference")
     for n, (result, truth, log) in enumerate(runs):
         t_log, _, _ = _since_catch(log, truth, rate_hz)
@@ -489,7 +582,8 @@ def comparison_figure(exp: Experiment, runs: list[tuple[RunResult, dict, dict]],
         ax.grid(True, alpha=0.3)
         ax.legend(loc="upper right", fontsize=7)
     axes[-1].set_xlabel("time since the catch [s] (the rig's truth)")
-    fig.suptitle(f"{exp.plant}: the tuned law and the LQR peer on the same experiment\n{exp.book}", fontsize=9)
+    fig.suptitle(f"{exp.plant}: the tuned law and the LQR peer on the same experiment\n" + _wrapped(exp.book),
+                 fontsize=9)
     fig.tight_layout()
     fig.savefig(out, dpi=100)
     plt.close(fig)
@@ -502,7 +596,7 @@ def _num(value: float, spec: str) -> str:
 
 
 TABLE_ROWS = (
-    ("caught", lambda r: "-" if r.caught_s is None else f"at {r.caught_s:.2f} s"),
+    ("caught (from start or swingup)", lambda r: "-" if r.caught_s is None else f"at {r.caught_s:.2f} s"),
     ("RMS theta, steady [rad]", lambda r: _num(r.rms_theta, ".2e")),
     ("RMS force at rest [N]", lambda r: _num(r.rms_force_at_rest, ".4f")),
     ("peak |theta| after the impulse [rad]", lambda r: _num(r.peak_theta_after_impulse, ".4f")),
@@ -534,13 +628,19 @@ DRIVERS = ("python", "c")
 """The HIL rig's driver firmware: the Python reference (hil/firmware.py) or the C firmware (docs/firmware.md)."""
 
 
+def demo_stem(plant: str, start: str = "upright") -> str:
+    """The name the demo's files start with: the plant's, "-from-hanging" for the swing-up."""
+    return plant if start == "upright" else f"{plant}-from-{start}"
+
+
 def run_demo(plant: str = "cartpole", controller: str = "both", transport: str = "serial", rate_hz: float = 1000.0,
              out: str | Path = "demo", pause_s: float = 1.0,
-             loop_cpu: int | None = None, driver: str = "python") -> tuple[list[RunResult], dict[str, Any]]:
+             loop_cpu: int | None = None, driver: str = "python",
+             start: str = "upright") -> tuple[list[RunResult], dict[str, Any]]:
     """The whole demo: every controller's run, its figures, the table; (results, report).
     ``loop_cpu``: the loop's CPU instead of the plan's choice (the HIL rig's with it).
     A plan refused (every CPU held by another real-time loop) runs nothing: each result
-    says why."""
+    says why. ``start``: "upright" (the book's experiment) or "hanging" (the swing-up)."""
     from .jsonout import strict_dumps
     from .runtime.telemetry import load
 
@@ -550,7 +650,12 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
         from firmware_protocol.c_build import build_library
 
         build_library()
-    exp = EXPERIMENTS[plant]
+    if start not in STARTS:
+        raise ValueError(f"start {start!r}: not one of {', '.join(STARTS)}")
+    if start == "hanging" and plant not in FROM_HANGING:
+        raise ValueError(f"--from hanging: only the {', '.join(FROM_HANGING)} swings up, not the {plant}")
+    exp = FROM_HANGING[plant] if start == "hanging" else EXPERIMENTS[plant]
+    stem = demo_stem(plant, start)
     controllers = list(CONTROLLERS) if controller == "both" else [controller]
     out = Path(out).resolve()  # the processes' configs name absolute paths
     out.mkdir(parents=True, exist_ok=True)
@@ -560,16 +665,16 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
     t0 = time.monotonic()
     if plan.refused:
         results = [RunResult(name, verdict=f"did not run: {plan.refused}") for name in controllers]
-        report = {"plant": plant, "experiment": exp.book, "placement": plan.describe(), "transport": transport,
+        report = {"plant": plant, "start": start, "experiment": exp.book, "placement": plan.describe(), "transport": transport,
                   "rate_hz": rate_hz, "wall_s": 0.0, "compile_s": 0.0, "runs": [r.row() for r in results]}
-        (out / f"{plant}-demo.json").write_text(strict_dumps(report, indent=1, default=str))
+        (out / f"{stem}-demo.json").write_text(strict_dumps(report, indent=1, default=str))
         return results, report
     compiled = warm_caches(exp, controllers, plan, rate_hz)
     if compiled > 2.0:
         _say(f"compiled the controllers in {compiled:.1f} s (first run only: cached for the next)")
     results, runs = [], []
     for name in controllers:
-        work = out / f"{plant}-{name}"
+        work = out / f"{stem}-{name}"
         shutil.rmtree(work, ignore_errors=True)
         _say(f"{name}: starting the HIL rig ({transport}) and the daemon")
         result = run_one(exp, name, work, plan, transport=transport, rate_hz=rate_hz, pause_s=pause_s, driver=driver)
@@ -577,14 +682,14 @@ def run_demo(plant: str = "cartpole", controller: str = "both", transport: str =
             log = load(result.extra["log"])
             with np.load(result.extra["truth"]) as f:
                 truth = {k: f[k] for k in f.files if k != "summary_json"}
-            result.figure = figure(exp, result, truth, log, rate_hz, out / f"{plant}-{name}.png")
+            result.figure = figure(exp, result, truth, log, rate_hz, out / f"{stem}-{name}.png")
             runs.append((result, truth, log))
         _say(f"{name}: {result.verdict}")
         results.append(result)
-    report = {"plant": plant, "experiment": exp.book, "placement": plan.describe(), "transport": transport,
+    report = {"plant": plant, "start": start, "experiment": exp.book, "placement": plan.describe(), "transport": transport,
               "driver": driver, "rate_hz": rate_hz, "wall_s": time.monotonic() - t0, "compile_s": compiled,
               "runs": [r.row() for r in results]}
     if len(runs) > 1:
-        report["comparison_figure"] = comparison_figure(exp, runs, rate_hz, out / f"{plant}-comparison.png")
-    (out / f"{plant}-demo.json").write_text(strict_dumps(report, indent=1, default=str))
+        report["comparison_figure"] = comparison_figure(exp, runs, rate_hz, out / f"{stem}-comparison.png")
+    (out / f"{stem}-demo.json").write_text(strict_dumps(report, indent=1, default=str))
     return results, report

@@ -63,15 +63,17 @@ def start_rig(workdir: Path, doc: dict, duration_s: float, netns: bool = False) 
 
 
 def batch_run(workdir: Path, doc: dict, sections: dict, duration_s: float, *, netns: bool = False,
-              extra_args: tuple[str, ...] = ()) -> tuple[dict, dict, dict]:
-    """Rig + ``rtctl daemon --autostart --duration S --no-socket --json``: (summary, telemetry, truth)."""
+              extra_args: tuple[str, ...] = (), autostart: str = "start") -> tuple[dict, dict, dict]:
+    """Rig + ``rtctl daemon --autostart [swingup] --duration S --no-socket --json``:
+    (summary, telemetry, truth)."""
     workdir.mkdir(parents=True, exist_ok=True)
     rig = start_rig(workdir, doc, duration_s * 10 + 120, netns=netns)
     sections = {**sections, "rig": {"plant": doc["rig"]["plant"], **sections.get("rig", {})}}
     try:
         info = rig.wait_ready()
         config = daemon_config(workdir, info, sections)
-        daemon = DaemonProcess(workdir, config, "--autostart", "--duration", str(duration_s), "--no-socket", "--json",
+        daemon = DaemonProcess(workdir, config, "--autostart", autostart, "--duration", str(duration_s), "--no-socket",
+                               "--json",
                                *extra_args, netns_pid=info.get("netns_pid"))
         daemon.wait_ready()
         rc, stdout, stderr = daemon.wait(timeout_s=duration_s * 10 + 120)

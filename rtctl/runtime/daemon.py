@@ -58,6 +58,7 @@ from .rig_model import check_setpoint
 from .stalls import stall_report
 from .telemetry import STEM, TelemetryWriter, load, new_run_dir
 
+AUTOSTART_SETTLE_CYCLES = 50  # --autostart swingup: cycles armed before the swing (an estimate to judge by)
 REQUEST_TIMEOUT_S = 2.0   # a queued command the loop has not taken by then is dropped, never run late
 MAX_TRAJECTORY_BYTES = 64 * 1024
 HELPER_STACK_BYTES = 1 << 20  # the helper threads' stacks (under mlockall every byte is locked)
@@ -198,6 +199,7 @@ class Daemon:
         self.failure: str | None = None  # a helper that failed (its reason becomes a trip)
         self.started_ns = time.monotonic_ns()
         self._stall_at_fault: dict[str, Any] | None = None  # the stall verdict when the loop tripped
+        self._autostart_at_k: int | None = None  # --autostart swingup: the cycle it is asked at
         self.problems: list[str] = []  # what went wrong before shutdown (an autostart refused), for the summary
         self._summary: dict[str, Any] | None = None
 
@@ -349,9 +351,23 @@ class Daemon:
                 done.set_result(self._execute(cmd, arg))
 
     def _after_cycle(self) -> None:
+        if self._autostart_at_k is not None and self.loop.k >= self._autostart_at_k:
+            self._autostart_at_k = None
+            self._autostart_swingup()
         self.notifier.pet()
         if self.signals.ignored:
             self._say_ignored_signals()
+
+    def _autostart_swingup(self) -> None:
+        """``--autostart swingup``, a few cycles after arming (the loop has an estimate of the
+        pendulum to judge it hanging by); refused, a batch run stops (nobody can start it)."""
+        try:
+            self.loop.command("swingup")
+        except CommandRefused as exc:
+            self._event(f"autostart: {exc}")
+            self.problems.append(f"autostart: {exc}")
+            if self.server is None:
+                self.stop_requested.set()
 
     def _say_ignored_signals(self) -> None:
         for name in self.signals.take_ignored():
@@ -433,11 +449,13 @@ class Daemon:
         self.link = factory(self.cfg.transport, self.cfg.rig.node_id)
         self.loop.link = self.link
 
-    def serve(self, *, autostart: bool = False, duration_s: float | None = None,
+    def serve(self, *, autostart: bool | str = False, duration_s: float | None = None,
               with_socket: bool = True) -> dict[str, Any]:
         """Run until a stop signal, ``duration_s`` of cycling, or (without a socket) a stop
-        or fault; then stop safely. StartupInterrupted/DaemonRefused/ConfigError/OSError
-        may end start-up (before the link, nothing to undo on the wire)."""
+        or fault; then stop safely. ``autostart``: arm, then "start" (True) or "swingup"
+        (once the loop has an estimate to judge the pendulum hanging by).
+        StartupInterrupted/DaemonRefused/ConfigError/OSError may end start-up (before the
+        link, nothing to undo on the wire)."""
         try:
             try:
                 refuse_taken_cpus(self.cfg.realtime)  # at once, not after the loop is built
@@ -464,7 +482,10 @@ class Daemon:
             if autostart and not self.stop_requested.is_set():
                 try:
                     self.loop.command("arm")
-                    self.loop.command("start")
+                    if autostart == "swingup":
+                        self._autostart_at_k = self.loop.k + AUTOSTART_SETTLE_CYCLES
+                    else:
+                        self.loop.command("start")
                 except CommandRefused as exc:
                     self._event(f"autostart: {exc}")
                     self.problems.append(f"autostart: {exc}")

@@ -1,0 +1,92 @@
+"""The rig swings itself up: the HIL rig starts hanging, the daemon's ``swingup`` swings the
+pendulum up and the law catches and balances it, over the wire, as real processes.
+
+The lockstep bench (deterministic, the default set) judges the swing against the shipped
+swing-up's certificate; the wall-clock run (``realtime``) starts from the shipped examples
+by hand, `ctl arm`, a pause, `ctl swingup`, as docs/swing-up.md says."""
+
+from __future__ import annotations
+
+import math
+import time
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import tomli_w
+
+from rtctl.harness import DaemonProcess, RigProcess
+from rtctl.placement import machine_plan
+from rtctl.runtime.swing import SWING_ANGLE_LIMIT_RAD
+from rtctl.runtime.telemetry import load_meta
+from tests.rig_runs import batch_run, daemon_sections, rig_doc
+from tests.test_runtime_hil import REPO, ctl, cycling_for, retried, status, wait_for
+
+SHIPPED = tomllib.loads((REPO / "rtctl/tuned/cartpole-swingup.toml").read_text())["swingup"]
+
+
+def _upright(theta: np.ndarray) -> np.ndarray:
+    """The angle modulo a turn, zero upright."""
+    return (theta + math.pi) % (2 * math.pi) - math.pi
+
+
+def test_the_lockstep_rig_swings_up_from_hanging_and_balances(tmp_path):
+    doc = rig_doc(lockstep=True, initial="hanging", hold="none")
+    sections = daemon_sections(lockstep=True, swingup={"gains": "tuned"})
+    summary, log, truth = batch_run(tmp_path, doc, sections, 12.0, autostart="swingup")
+    assert summary["fault"] is None and summary["mode"] == "STOPPED", summary["fault"]
+    events = [e["text"] for e in load_meta(Path(summary["files"]["npz"]).parent)["events"]]
+    swung = [e for e in events if e.startswith("swinging up")]
+    caught = [e for e in events if e.startswith("caught at cycle") and "from the swing" in e]
+    assert len(swung) == 1 and len(caught) == 1, events
+    assert "the catch from the swing held 3 s: balancing (a fall now trips)" in events
+    # the catch about as soon as the certificate's worst start (5.61 s on the exact state at
+    # 1 kHz): here through the encoders, the estimator and a period's delay
+    after = float(caught[0].split("s after swingup")[0].rsplit(",", 1)[1])
+    assert after < float(SHIPPED["certificate"]["worst_catch_s"]) + 1.0, caught
+    theta, x = truth["sync_x"][:, 1], truth["sync_x"][:, 0]
+    assert abs(float(theta[0]) - math.pi) < 0.1  # it did start hanging
+    last = slice(-2000, None)  # the last 2 s: balanced upright, whichever turn it came up on
+    assert float(np.max(np.abs(_upright(theta[last])))) < 0.01
+    assert float(np.max(np.abs(x))) < 0.42  # the soft limit held all along
+    assert float(np.max(np.abs(theta - theta[0]))) < SWING_ANGLE_LIMIT_RAD
+    forces = log["force_cmd"]
+    assert float(np.max(np.abs(forces))) <= 6.0 + 1e-9
+    swinging = log["mode"] == 7
+    assert swinging.sum() > 4000 and np.any(np.abs(forces[swinging]) > 5.9)  # the swing used the clamp
+
+
+@pytest.mark.realtime
+@retried()
+def test_the_shipped_examples_swing_up_by_hand_on_the_wall_clock(tmp_path):
+    hil_doc = tomllib.loads((REPO / "hil/examples/cartpole-serial-hanging.toml").read_text())
+    rig_cfg = tomllib.loads((REPO / "rtctl/examples/rig-cartpole-serial.toml").read_text())
+    hil_doc["transport"]["serial_link"] = rig_cfg["transport"]["device"] = str(tmp_path / "ttyHIL0")
+    rig_cfg["daemon"]["socket"] = str(tmp_path / "ctl" / "rtctl.sock")
+    rig_cfg["telemetry"]["path"] = str(tmp_path / "runs")
+    config = tmp_path / "rig.toml"
+    config.write_text(tomli_w.dumps(rig_cfg))
+    rig = RigProcess(tmp_path, hil_doc, duration_s=120, preexec=machine_plan().rig_preexec())
+    try:
+        info = rig.wait_ready()
+        daemon = DaemonProcess(tmp_path, config, netns_pid=info.get("netns_pid"))
+        daemon.wait_ready()
+        assert ctl(config, "arm").returncode == 0
+        time.sleep(1.0)  # at human speed
+        started = ctl(config, "swingup")
+        assert started.returncode == 0, started.stderr
+        sock = rig_cfg["daemon"]["socket"]
+        caught = wait_for(lambda: (s := status(sock))["mode"] in ("RUNNING", "FAULT") and s, 20.0, "the catch")
+        assert caught["mode"] == "RUNNING", caught
+        running = cycling_for(sock, caught["cycle"] + 5000)
+        assert running["mode"] == "RUNNING" and running["fault"] is None, running
+        daemon.signal()
+        rc, stdout, stderr = daemon.wait()
+    finally:
+        rig.stop()
+    assert rc == 0, stderr[-2000:]
+    truth, _ = rig.truth()
+    theta = truth["sync_x"][:, 1]
+    assert abs(float(theta[0]) - math.pi) < 0.1
+    assert float(np.max(np.abs(_upright(theta[-1000:])))) < 0.02
