@@ -72,6 +72,11 @@ def _at(loop, responder, counts: int, seconds: float = 0.1) -> None:
     loop.run(duration_s=seconds)
 
 
+# from hanging round towards -2 pi, ending 93 counts (0.285 rad) short of upright: outside the
+# handover window (0.252 rad) by more than a few periods of the jumps' rate estimate carry it
+_APPROACH = (-1300, -1600, -1800, *range(-1850, -1956, -15), -1955)
+
+
 def _swinging(loop, responder) -> None:
     loop.command("arm")
     loop.run(duration_s=0.1)
@@ -150,11 +155,12 @@ def test_the_handover_is_judged_modulo_a_turn_and_a_failed_catch_swings_again_th
     retries = loop.swing.retries
     handover = loop.swing.handover_rad
     assert retries == 3 and 0.2 < handover < 0.3
-    for counts in (-1300, -1600, -1900, -1960):  # round towards -2 pi: 88 counts short is outside
+    for counts in _APPROACH:  # round towards -2 pi, in steps the estimate cannot jump the window with
         _at(loop, responder, counts)
-        assert loop.mode == Mode.SWINGING
-    assert abs(-1960 + TURN) * RAD > handover
-    _at(loop, responder, -1975)  # 73 counts from upright, a turn round: inside the window
+        assert loop.mode == Mode.SWINGING, counts
+    assert abs(_APPROACH[-1] + TURN) * RAD > handover + 0.03
+    _at(loop, responder, -1975)  # 73 counts from upright, a turn round: inside the window, and
+    # the jump's rate estimate (~4 rad/s) is energy enough to reach upright
     assert loop.mode == Mode.RUNNING
     caught = [e for e in events if e.startswith("caught at cycle")]
     assert caught and "from the swing" in caught[-1] and "-1 turn)" in caught[-1], caught
@@ -217,3 +223,18 @@ def test_the_cart_soft_limit_holds_while_swinging(swing):
     responder.cart_counts = int(0.45 * loop.cfg.encoders.cart_counts_per_m)  # beyond the 0.42 m soft limit
     loop.run(duration_s=0.2)
     assert loop.mode == Mode.FAULT and "beyond the soft limit" in loop.supervisor.fault.reason
+
+
+def test_inside_the_window_without_the_energy_to_reach_upright_the_swing_goes_on(swing):
+    """A pendulum that comes into the window too slowly must be lifted by the cart: the law
+    carried the cart past the rail from such a handover (docs/swing-up.md), so it swings on."""
+    loop, responder, events = swing
+    _swinging(loop, responder)
+    for counts in _APPROACH:
+        _at(loop, responder, counts)
+    for counts in range(_APPROACH[-1] - 1, -1990, -1):  # a count at a time: inside the window, slowly
+        _at(loop, responder, counts, 0.05)
+        assert loop.mode == Mode.SWINGING, counts
+    assert abs(loop.xctl[loop.ith] + TURN * RAD) < loop.swing.handover_rad  # inside the window all along
+    _at(loop, responder, -2005)  # a jump: the rate, and with it the energy, to reach upright
+    assert loop.mode == Mode.RUNNING

@@ -7,8 +7,10 @@ Asking for ``a = sat(k_e (E* - E) sign(w cos(theta)), a_max) - k_x x - k_v v`` p
 the energy to the target ``E*`` (Astrom and Furuta) while a spring and damper keep the
 cart under the rail; the force that gives ``a`` is the cart's row of the model
 solved for ``F`` (partial feedback linearisation), then clamped to the rig's limit.
-The chain takes over when the angle, modulo a turn, is inside ``handover_rad``;
-a catch that fails goes back to swinging.
+The chain takes over when the angle, modulo a turn, is inside ``handover_rad`` and
+the pendulum has the energy to reach upright (``E >= 0``: a pendulum below it must be
+lifted by the cart, and the law carried the cart past the rail doing so); a catch that
+fails goes back to swinging.
 
 This is the study of the law on the model (``swing_up``); the runtime mode uses the
 same force function.
@@ -53,6 +55,20 @@ class SwingupGains:
 def wrap_angle(theta):
     """``theta`` (a number or an array) into [-pi, pi): the angle modulo a turn, zero upright."""
     return (theta + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True, nogil=True)
+def pendulum_energy(theta, w, params):
+    """``E`` about the pivot, zero upright at rest (``params`` as :func:`swingup_force`'s)."""
+    m, l, J, g = params[1], params[2], params[3], params[6]
+    return 0.5 * (J + m * l * l) * w * w + m * g * l * (math.cos(theta) - 1.0)
+
+
+@njit(cache=True, nogil=True)
+def handover_ready(wrapped, w, params, handover_rad):
+    """Whether the chain may take over: the angle modulo a turn (``wrapped``) inside the
+    window and the pendulum with the energy to reach upright."""
+    return abs(wrapped) < handover_rad and pendulum_energy(wrapped, w, params) >= 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -162,7 +178,7 @@ def swing_up(plant: Plant, gains: SwingupGains, x0: np.ndarray, *, chain_step, c
     for k in range(rows):
         states[k] = x
         wrapped = wrap_angle(x[1])
-        if not chain and abs(wrapped) < gains.handover_rad and handovers < max_handovers:
+        if not chain and handovers < max_handovers and handover_ready(wrapped, x[3], P, gains.handover_rad):
             chain, handovers = True, handovers + 1
             buf[ch] = chi0
             first = k / rate_hz if math.isnan(first) else first

@@ -39,7 +39,7 @@ from rtctl.runtime.decision_io import (
 )
 from rtctl.controller.cycle_estimator import (adopt_model_free, measure_counts, predict_to, rebase_turns,
                                               record_force, xctl_offset)
-from rtctl.controller.swingup import swingup_force
+from rtctl.controller.swingup import handover_ready, swingup_force
 
 TWO_PI = 2.0 * math.pi
 
@@ -111,10 +111,12 @@ def decide(io, est, mats, kbuf):
     if have and mode == MODE_CATCHING:
         caught = abs(theta) < io[CATCH_ANGLE] and abs(theta_rate) < io[CATCH_RATE]
     elif have and mode == MODE_SWINGING:
-        # the handover: the angle modulo a turn inside the window; the estimate rebased by
-        # the whole turns the swing went round, so the law sees the angle from upright
+        # the handover: the angle modulo a turn inside the window, with the energy to reach
+        # upright; the estimate rebased by the whole turns the swing went round, so the law
+        # sees the angle from upright
         turns = float(round(theta / TWO_PI))
-        if abs(theta - turns * TWO_PI) < io[HANDOVER_ANGLE]:
+        if handover_ready(theta - turns * TWO_PI, theta_rate, io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS],
+                          io[HANDOVER_ANGLE]):
             caught = True
             if turns != 0.0:
                 rebase_turns(est, ith, turns)
