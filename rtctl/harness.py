@@ -13,8 +13,10 @@ as it would under ``Type=notify``.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import tempfile
 import signal
 import socket
 import subprocess
@@ -124,6 +126,20 @@ def transport_section(info: dict[str, Any]) -> dict[str, Any]:
     return {"kind": "can", "interface": info["interface"], "channel": info["channel"], "port": info["port"]}
 
 
+SOCKET_PATH_MAX = 100  # AF_UNIX takes 107 bytes; a margin for the lock file beside it
+
+
+def socket_path(workdir: Path, name: str) -> Path:
+    """``workdir/name``, or, where that is too long for a Unix socket (a deep ``--out``), the
+    same name in a short directory of its own under the temporary directory."""
+    path = Path(workdir).resolve() / name
+    if len(str(path)) <= SOCKET_PATH_MAX:
+        return path
+    short = Path(tempfile.gettempdir()) / f"rtctl-{hashlib.sha256(str(path.parent).encode()).hexdigest()[:12]}"
+    short.mkdir(mode=0o700, exist_ok=True)
+    return short / name
+
+
 class DaemonProcess:
     """``rtctl daemon`` on ``config_path``; readiness through a NOTIFY_SOCKET of ours."""
 
@@ -131,7 +147,7 @@ class DaemonProcess:
                  preexec: Callable[[], None] | None = None, env: dict[str, str] | None = None,
                  name: str = "daemon") -> None:
         self.workdir = workdir
-        self.notify_path = workdir / f"{name}-notify.sock"
+        self.notify_path = socket_path(workdir, f"{name}-notify.sock")
         self.notify_path.unlink(missing_ok=True)
         self._notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
         self._notify.bind(str(self.notify_path))
@@ -208,7 +224,7 @@ def daemon_config(workdir: Path, info: dict[str, Any], sections: dict[str, dict[
     workdir = Path(workdir).resolve()
     doc: dict[str, dict[str, Any]] = {
         "transport": transport_section(info), "telemetry": {"path": str(workdir / f"{name}-runs")},
-        "daemon": {"socket": str(workdir / f"{name}.sock")},
+        "daemon": {"socket": str(socket_path(workdir, f"{name}.sock"))},
     }
     for key, table in sections.items():
         doc[key] = {**doc.get(key, {}), **table}

@@ -30,3 +30,26 @@ def test_a_rig_either_makes_its_own_namespace_or_joins_one(tmp_path):
     with pytest.raises(ValueError, match="not both"):
         RigProcess(tmp_path, {"rig": {"plant": "cartpole"}}, duration_s=1, netns=True, join_netns_pid=1)
     assert set(LIVE) == before  # refused before anything started
+
+
+def test_a_deep_workdir_gets_its_sockets_where_a_unix_socket_fits(tmp_path):
+    """`rtctl demo --out` under a deep directory (pytest's own tmp paths are 110+ characters
+    with the demo's subdirectories) failed with 'AF_UNIX path too long' and a traceback."""
+    import socket
+
+    from rtctl.harness import SOCKET_PATH_MAX, socket_path
+
+    deep = tmp_path / ("d" * 60) / "cartpole-from-hanging-tuned-lqr"
+    deep.mkdir(parents=True)
+    assert len(str(deep / "rig.sock")) > SOCKET_PATH_MAX
+    path = socket_path(deep, "rig.sock")
+    assert len(str(path)) <= SOCKET_PATH_MAX and path.name == "rig.sock"
+    assert socket_path(deep, "rig.sock") == path  # the same every time: the demo finds what the daemon binds
+    other = tmp_path / ("e" * 60) / "cartpole-from-hanging-tuned-lqr"
+    assert socket_path(other, "rig.sock") != path  # another deep directory: its own
+    with socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
+        s.bind(str(path))  # it does fit
+    path.unlink()
+    cfg = load_config(daemon_config(deep, {"transport": "serial", "serial_path": "/dev/null"}, {}))
+    assert Path(cfg.daemon.socket) == path
+    assert socket_path(tmp_path, "rig.sock") == tmp_path.resolve() / "rig.sock"  # short: where it was
