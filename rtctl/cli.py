@@ -558,7 +558,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     start = getattr(args, "start", "upright")
     if start == "hanging" and args.plant != "cartpole":
         raise CliError(f"--from hanging: only the cart-pole swings up, not the {args.plant}")
-    controller = args.controller or ("tuned" if start == "hanging" else "both")
+    controller = args.controller or "both"
     if args.cpu is not None and args.cpu not in os.sched_getaffinity(0):
         raise CliError(f"--cpu {args.cpu}: not a CPU this process may use "
                        f"({', '.join(map(str, sorted(os.sched_getaffinity(0))))})")
@@ -906,7 +906,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--plant", choices=("cartpole", "crane"), default="cartpole", help="which experiment")
     demo.add_argument("--controller", choices=("tuned", "tuned-lqr", "both"),
                       help="the tuned law, the LQR peer, or both one after the other (default: both; from "
-                           "hanging the tuned law, which the swing-up was tuned to hand over to)")
+                           "hanging each catches what the same swing-up brings up)")
     demo.add_argument("--from", dest="start", choices=("upright", "hanging"), default="upright",
                       help="upright: the book's experiment (held near upright, start); hanging: the pendulum "
                            "hangs, swingup swings it up (the cart-pole)")

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from .harness import DaemonProcess, HarnessError, RigProcess, daemon_config
+from .harness import DaemonProcess, HarnessError, RigProcess, daemon_config, socket_path
 from .placement import MachinePlan, machine_plan
 
 
@@ -88,8 +88,8 @@ FROM_HANGING: dict[str, Experiment] = {
         safety={}, duration_s=18.0, impulse_s=math.nan, settle_window=(3.0, 6.0),
         tracking_switches=(10.0, 14.0, 18.0), steps=((6.0, 10.0), (10.0, 14.0), (14.0, 18.0)),
         recover_until=math.nan,
-        book="from hanging: swingup (the shipped energy swing-up, 6 N, the cart within 0.42 m), the law catches "
-             "it; +-0.1 m square wave from 6 s after the catch",
+        book="from hanging: swingup (the shipped energy swing-up, 6 N, the cart within 0.42 m), the law (or the "
+             "peer) catches it; +-0.1 m square wave from 6 s after the catch",
         start_command="swingup", shown_before_catch_s=8.0,
     ),
 }
@@ -185,7 +185,7 @@ def run_one(exp: Experiment, controller: str, workdir: Path, plan: MachinePlan, 
         daemon = DaemonProcess(workdir, config, "--json", netns_pid=info.get("netns_pid"))
         result.ready_s = daemon.wait_ready()
         _say(f"{controller}: daemon ready in {result.ready_s:.2f} s; arm")
-        sock = str(workdir / "rig.sock")
+        sock = str(socket_path(workdir, "rig.sock"))
         from .runtime.ctl import send_command
 
         _check(send_command(sock, "arm"), "arm")
@@ -498,7 +498,8 @@ def run_figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray],
     before = -_shown_before(exp, t_log, log)
     shown = (t >= before) & (t <= exp.duration_s)
     shown_log = (t_log >= before) & (t_log <= exp.duration_s)
-    fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+    swing = exp.start_command == "swingup"
+    fig, axes = plt.subplots(5 if swing else 4, 1, figsize=(9, 11 if swing else 9), sharex=True)
     for ax, i, name, unit in ((axes[0], 1, "theta", "rad"), (axes[1], 0, "x", "m")):
         rig_truth = _from_upright(truth["sync_x"][:, i]) if name == "theta" else truth["sync_x"][:, i]
         ax.plot(t[shown], rig_truth[shown], lw=2.4, color="tab:cyan", alpha=0.6, label=f"{name} (rig's truth)")
@@ -518,11 +519,15 @@ def run_figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray],
     axes[1].plot(t_log[shown_log], log["ref"][shown_log], lw=0.8, ls="--", color="tab:purple", label="reference")
     axes[2].plot(t_log[shown_log], log["force_cmd"][shown_log], lw=0.5, label="commanded force")
     axes[2].set_ylabel("F [N]")
-    axes[3].plot(t_log[shown_log], log["sync_to_command_us"][shown_log], lw=0.4, label="SYNC -> COMMAND")
-    axes[3].plot(t_log[shown_log], log["lateness_us"][shown_log], lw=0.4, label="wake-up lateness")
-    axes[3].set_yscale("symlog", linthresh=10)
-    axes[3].set_ylabel("[us]")
-    axes[3].set_xlabel("time since the catch [s]")
+    _draw_travel_limits(axes[1], exp)
+    if swing:
+        _draw_energy(axes[3], exp, t[shown], truth["sync_x"][shown])
+    timing = axes[-1]
+    timing.plot(t_log[shown_log], log["sync_to_command_us"][shown_log], lw=0.4, label="SYNC -> COMMAND")
+    timing.plot(t_log[shown_log], log["lateness_us"][shown_log], lw=0.4, label="wake-up lateness")
+    timing.set_yscale("symlog", linthresh=10)
+    timing.set_ylabel("[us]")
+    timing.set_xlabel("time since the catch [s]")
     _mark_experiment(axes, exp, result.fault, t_log, log)
     for ax in axes:
         ax.grid(True, alpha=0.3)
@@ -531,6 +536,40 @@ def run_figure(exp: Experiment, result: RunResult, truth: dict[str, np.ndarray],
                  + _wrapped(exp.book), fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def _draw_travel_limits(ax, exp: Experiment) -> None:
+    """The cart's rail and the soft limit the daemon trips at, dashed (where the plant has a rail)."""
+    import plants
+
+    from .config import SafetySection
+
+    rail = plants.get(exp.plant).state_limits.get("x")
+    if rail is None:
+        return
+    soft = float(exp.safety.get("travel_soft_limit", SafetySection().travel_soft_limit))
+    for value, colour, label in ((rail, "0.3", "rail"), (soft, "tab:red", "soft limit (trip)")):
+        for sign in (1, -1):
+            ax.axhline(sign * value, color=colour, lw=0.7, ls="--", label=label if sign > 0 else None)
+
+
+def _draw_energy(ax, exp: Experiment, t: np.ndarray, states: np.ndarray) -> None:
+    """The pendulum's energy about the pivot (zero upright at rest) of the rig's truth, with
+    the swing-up's target and the handover's floor (the energy to reach upright)."""
+    import plants
+
+    from .controller.swingup import load_swingup, pendulum_energy
+    from .runtime.swing import swingup_path
+
+    plant = plants.get(exp.plant)
+    params = np.array(plant.param_vector(), dtype=np.float64)
+    energy = np.array([pendulum_energy(theta, w, params) for theta, w in zip(states[:, 1], states[:, 3])])
+    ax.plot(t, energy, lw=0.8, color="tab:orange", label="pendulum energy E (rig's truth)")
+    gains = load_swingup(str(swingup_path("tuned", plant)))
+    m, l, g = params[1], params[2], params[6]
+    ax.axhline(gains.energy_target * 2.0 * m * g * l, color="k", lw=0.7, ls="--", label="the swing's target")
+    ax.axhline(0.0, color="tab:green", lw=0.7, ls=":", label="upright at rest (the handover needs E >= 0)")
+    ax.set_ylabel("E [J]")
 
 
 def _shown_before(exp: Experiment, t_log: np.ndarray, log: dict[str, np.ndarray]) -> float:

@@ -90,3 +90,24 @@ def test_the_shipped_examples_swing_up_by_hand_on_the_wall_clock(tmp_path):
     theta = truth["sync_x"][:, 1]
     assert abs(float(theta[0]) - math.pi) < 0.1
     assert float(np.max(np.abs(_upright(theta[-1000:])))) < 0.02
+
+
+@pytest.mark.realtime
+@retried(2)
+def test_rtctl_demo_from_hanging_swings_up_and_balances_with_the_law_and_the_peer(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path / "demo"
+    done = subprocess.run([sys.executable, "-m", "rtctl.cli", "demo", "--from", "hanging", "--out", str(out)],
+                          capture_output=True, text=True, timeout=600)
+    made = out / "cartpole-from-hanging-demo.json"
+    assert made.exists(), done.stdout[-2000:] + done.stderr[-2000:]
+    report = json.loads(made.read_text())
+    print(f"rtctl demo --from hanging: {report['wall_s']:.0f} s wall")
+    assert done.returncode == 0, done.stdout[-2000:] + done.stderr[-2000:]
+    assert [run["controller"] for run in report["runs"]] == ["tuned", "tuned-lqr"]
+    assert all(run["balanced"] and run["caught_s"] < 10.0 for run in report["runs"]), report["runs"]
+    for name in ("tuned", "tuned-lqr", "comparison"):
+        assert (out / f"cartpole-from-hanging-{name}.png").stat().st_size > 10_000
