@@ -300,8 +300,9 @@ def _cmd_tune(args: argparse.Namespace) -> int:
 
 
 def _tune_swingup(args: argparse.Namespace, plant) -> int:
-    from .design.swingup import (SwingupSettings, format_swingup, plot_swingup, swingup_document, tune_swingup,
-                                 write_swingup)
+    from .design.swingup import (SwingupSettings, format_limit, format_swingup, plot_swingup, swingup_document,
+                                 tune_swingup, write_swingup)
+    from .design.swingup_limit import swingup_min_time
 
     if args.lqr or args.certify or args.reach or args.polish or args.rest_stage:
         raise CliError("--swingup designs the swing-up for the shipped chain: --lqr, --certify, --reach, --polish "
@@ -313,11 +314,14 @@ def _tune_swingup(args: argparse.Namespace, plant) -> int:
         design = tune_swingup(plant, chain=args.chain, settings=settings, budget=args.budget, progress=say)
     except (KeyError, ValueError) as exc:
         raise CliError(user_message(exc)) from None
+    say("the limit: the minimum time from hanging at rest to upright at rest (trajectory optimisation, cached)")
+    limit = swingup_min_time(plant, force_limit_n=force, travel_limit_m=args.travel_limit, progress=say)
     print(format_swingup(design))
+    print(format_limit(limit, design))
     if args.out:
         command = " ".join(["rtctl", "tune", plant.name, "--swingup", "--budget", str(args.budget), "--seed",
                             str(args.seed), "--travel-limit", f"{args.travel_limit:g}", "--chain", args.chain])
-        write_swingup(args.out, swingup_document(design, plant, args.chain, command))
+        write_swingup(args.out, swingup_document(design, plant, args.chain, command, limit=limit))
         figure = str(Path(args.out).with_suffix(".png"))
         worst = max(design.runs, key=lambda run: run.caught_s if run.caught else math.inf)
         plot_swingup(worst, figure, settings)

@@ -109,6 +109,24 @@ def test_tune_swingup_writes_a_file_it_reads_back_and_a_figure(tmp_path):
     gains = load_swingup(str(out))
     assert gains.k_energy > 0
     assert (tmp_path / "swing.png").stat().st_size > 10_000
+    import tomllib
+
+    certificate = tomllib.loads(out.read_text())["swingup"]["certificate"]
+    assert "x the minimum time from hanging at rest" in proc.stdout
+    assert certificate["limit_infeasible_s"] < certificate["limit_feasible_s"] < 3.5  # the 6 N, 0.42 m bracket
+
+
+def test_the_shipped_certificate_states_the_limit_it_is_measured_against():
+    import tomllib
+
+    from rtctl.design.swingup_limit import swingup_min_time
+
+    certificate = tomllib.loads(SHIPPED.read_text())["swingup"]["certificate"]
+    limit = swingup_min_time(plants.get("cartpole"), force_limit_n=certificate["force_limit_n"],
+                             travel_limit_m=certificate["travel_limit_m"])
+    assert certificate["limit_feasible_s"] == limit.feasible_s
+    assert certificate["limit_infeasible_s"] == limit.infeasible_s
+    assert certificate["settled_over_limit"] == pytest.approx(max(certificate["settled_s"]) / limit.feasible_s)
 
 
 def test_tune_swingup_says_why_for_another_plant_or_a_bad_file(tmp_path):

@@ -186,10 +186,21 @@ def tune_swingup(plant: Plant, *, chain: str = "tuned", settings: SwingupSetting
                           polish=budget - samples - 1, progress=progress)
 
 
-def swingup_document(design: SwingupDesign, plant: Plant, chain: str, command: str = "") -> dict:
-    """The controller file's ``[swingup]`` table and what was measured of it."""
+def limit_fields(limit, worst_settled_s: float) -> dict:
+    """The certificate's lines on the swing-up limit (``swingup_limit.SwingupLimit``): the
+    minimum time's bracket from hanging at rest to upright at rest, and the design's latest
+    settling as a multiple of its feasible end."""
+    return {"limit_feasible_s": limit.feasible_s, "limit_infeasible_s": limit.infeasible_s,
+            "settled_over_limit": worst_settled_s / limit.feasible_s if limit.feasible_s else -1.0}
+
+
+def swingup_document(design: SwingupDesign, plant: Plant, chain: str, command: str = "", limit=None) -> dict:
+    """The controller file's ``[swingup]`` table and what was measured of it; ``limit``:
+    the swing-up limit for the same clamp and travel (``swingup_limit.swingup_min_time``)."""
     s = design.settings
     runs = design.runs
+    settled = [r.settled_s for r in runs if r.caught and math.isfinite(r.settled_s)]
+    extra = limit_fields(limit, max(settled) if settled else math.inf) if limit is not None else {}
     return {"swingup": {
         "kind": "energy", "plant": plant.name, "chain": chain, **design.gains.as_dict(),
         "certificate": {
@@ -201,7 +212,7 @@ def swingup_document(design: SwingupDesign, plant: Plant, chain: str, command: s
             "settled_s": [r.settled_s if r.caught and math.isfinite(r.settled_s) else -1.0 for r in runs],
             "peak_abs_x_m": max(r.peak_abs_x for r in runs),
             "peak_abs_force_n": max(r.peak_abs_force for r in runs),
-            "evaluations": design.evaluations, "seconds": design.seconds,
+            "evaluations": design.evaluations, "seconds": design.seconds, **extra,
         }}}
 
 
@@ -210,6 +221,16 @@ def write_swingup(path: str, doc: dict) -> None:
 
     with open(path, "wb") as f:
         tomli_w.dump(doc, f)
+
+
+def format_limit(limit, design: SwingupDesign) -> str:
+    """One line: the design's latest settling against the minimum time."""
+    settled = [r.settled_s for r in design.runs if r.caught and math.isfinite(r.settled_s)]
+    if limit.feasible_s is None or not settled:
+        return "  the swing-up limit: not found within its horizons"
+    return (f"  against the limit: settled upright at {max(settled):.2f} s at the latest = "
+            f"{max(settled) / limit.feasible_s:.2f} x the minimum time from hanging at rest "
+            f"({limit.infeasible_s} s infeasible, {limit.feasible_s} s feasible)")
 
 
 def format_swingup(design: SwingupDesign) -> str:
