@@ -480,11 +480,16 @@ def _format_status(reply: dict) -> str:
     if state:  # a figure the daemon has not (a NaN estimate) comes as null: "-"
         lines.append("state        " + ", ".join(f"{name} = {_figure(v['value'], '+.4f')} {v['unit']}"
                                                  for name, v in state.items())
-                     + ("" if reply["mode"] in ("ARMED", "CATCHING", "RUNNING") else " (as last estimated)"))
+                     + ("" if reply["mode"] in ("ARMED", "CATCHING", "RUNNING", "SWINGING") else " (as last estimated)"))
     window = reply.get("catch_window")
     if reply["mode"] == "CATCHING" and window:
         lines.append(f"catching     waits for |{window['coordinate']}| < {window['angle_rad']:g} rad and its rate "
                      f"< {window['rate_rad_s']:g} rad/s; trips {window['timeout_s']:g} s after start if it never comes")
+    swing = reply.get("swing")
+    if reply["mode"] == "SWINGING" and swing:
+        lines.append(f"swinging     {swing['since_s']:.1f} s of the {swing['budget_s']:g} s budget; the law takes over "
+                     f"within {swing['handover_rad']:.2f} rad of upright with the energy to reach it; "
+                     f"{swing['retries_left']} failed catch{'es' if swing['retries_left'] != 1 else ''} may swing again")
     c = reply["counters"]
     lines.append(f"counters     cycles {c['cycles']}, SENSOR missing {c['sensors_missing']}, late {c['sensors_late']}, "
                  f"stale {c['sensors_stale']}, CRC errors {c['crc_errors']}, malformed {c['malformed_frames']}, "

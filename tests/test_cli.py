@@ -213,3 +213,14 @@ def test_a_long_run_s_summary_says_its_figures_are_of_the_newest_rows():
     assert "the figures below are of the newest 600000 cycles (from cycle 3014951)" in text
     short = _format_run({"mode": "STOPPED", "counters": {}, "performance": {**perf, "from_cycle": 0}})
     assert "newest" not in short
+
+
+def test_ctl_status_while_swinging_says_the_budget_the_handover_and_the_retries():
+    from rtctl.cli import _format_status
+
+    swing = {"since_s": 2.345, "budget_s": 15.0, "handover_rad": 0.2516, "retries_left": 1}
+    lines = _format_status({**_status_reply(), "mode": "SWINGING", "swing": swing}).splitlines()
+    assert ("swinging     2.3 s of the 15 s budget; the law takes over within 0.25 rad of upright with the energy "
+            "to reach it; 1 failed catch may swing again") in lines
+    running = _format_status({**_status_reply(), "mode": "RUNNING", "swing": swing}).splitlines()
+    assert not [line for line in running if line.startswith("swinging")]

@@ -77,6 +77,9 @@ def test_the_shipped_examples_swing_up_by_hand_on_the_wall_clock(tmp_path):
         started = ctl(config, "swingup")
         assert started.returncode == 0, started.stderr
         sock = rig_cfg["daemon"]["socket"]
+        swinging = status(sock)
+        assert swinging["mode"] == "SWINGING", swinging
+        assert swinging["swing"]["retries_left"] == 3 and 0.0 <= swinging["swing"]["since_s"] < 5.0
         caught = wait_for(lambda: (s := status(sock))["mode"] in ("RUNNING", "FAULT") and s, 20.0, "the catch")
         assert caught["mode"] == "RUNNING", caught
         running = cycling_for(sock, caught["cycle"] + 5000)

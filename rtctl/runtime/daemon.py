@@ -287,6 +287,9 @@ class Daemon:
             "catch_window": {"coordinate": loop.rig.unactuated.name, "angle_rad": self.cfg.safety.catch_angle_rad,
                              "rate_rad_s": self.cfg.safety.catch_rate_rad_s,
                              "timeout_s": self.cfg.safety.catch_timeout_s},
+            "swing": None if loop.swing is None else {
+                "since_s": round((loop.k - loop.swinging_since_k) * self.cfg.dt, 3), "budget_s": loop.swing.budget_s,
+                "handover_rad": loop.swing.handover_rad, "retries_left": loop.decision.swing_retries},
             "telemetry": None if self.run_dir is None else str(self.run_dir),
             "live": None if self.live is None else self.live.status(),
             "events": [f"{e['time']} {e['text']}" for e in self.events if e["kind"] != "clock"][-10:],
