@@ -17,7 +17,11 @@ def test_a_relative_workdir_gives_the_daemon_the_paths_the_caller_means(tmp_path
     workdir.mkdir(parents=True)
     info = {"transport": "serial", "serial_path": "/dev/null"}
     cfg = load_config(daemon_config(workdir, info, {}))
-    assert Path(cfg.daemon.socket) == tmp_path / "demo-out" / "cartpole-tuned" / "rig.sock"
+    from rtctl.harness import socket_path
+
+    # there, or (a deep pytest tmp path) in a short directory of its own: never a relative path
+    assert Path(cfg.daemon.socket) == socket_path(tmp_path / "demo-out" / "cartpole-tuned", "rig.sock")
+    assert Path(cfg.daemon.socket).is_absolute()
     assert Path(cfg.telemetry.path) == tmp_path / "demo-out" / "cartpole-tuned" / "rig-runs"
 
 
