@@ -55,6 +55,28 @@ def daemon_sections(*, lockstep: bool = False, rate_hz: float = 1000.0, delay: i
     return out
 
 
+REPO = Path(__file__).resolve().parent.parent
+
+
+def shipped_examples(workdir: Path, hil_example: str, rig_example: str) -> tuple[dict, dict, Path]:
+    """The shipped HIL rig example and daemon config as a user runs them, with only their
+    machine-local paths (the pty, the socket, the telemetry) moved into ``workdir``:
+    (the rig's document, the daemon's config table, the daemon's config file)."""
+    import tomllib
+
+    import tomli_w
+
+    hil_doc = tomllib.loads((REPO / hil_example).read_text())
+    rig_cfg = tomllib.loads((REPO / rig_example).read_text())
+    if hil_doc["transport"].get("kind") == "serial":
+        hil_doc["transport"]["serial_link"] = rig_cfg["transport"]["device"] = str(workdir / "ttyHIL0")
+    rig_cfg["daemon"]["socket"] = str(workdir / "ctl" / "rtctl.sock")
+    rig_cfg["telemetry"]["path"] = str(workdir / "runs")
+    config = workdir / "rig.toml"
+    config.write_text(tomli_w.dumps(rig_cfg))
+    return hil_doc, rig_cfg, config
+
+
 def start_rig(workdir: Path, doc: dict, duration_s: float, netns: bool = False) -> RigProcess:
     """The rig process; on the wall clock placed on the rig's CPUs (real-time if permitted)."""
     lockstep = doc.get("rig", {}).get("clock") == "lockstep"

@@ -24,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import tomli_w
 
 from rtctl.runtime.ctl import send_command
 from rtctl.harness import DaemonProcess, RigProcess, daemon_config
 from rtctl.placement import machine_plan
 from rtctl.runtime.telemetry import load
-from tests.rig_runs import batch_run, daemon_sections, motor_driven_after, rig_doc, since_release, start_rig
+from tests.rig_runs import (batch_run, daemon_sections, motor_driven_after, rig_doc, shipped_examples, since_release,
+                            start_rig)
 
 pytestmark = pytest.mark.realtime
 REPO = Path(__file__).resolve().parent.parent
@@ -107,20 +107,9 @@ def test_the_shipped_example_started_by_hand_catches_and_balances(tmp_path, tran
     Only the machine-local paths of the shipped files are moved into the test's directory;
     every other setting is as shipped. (The CAN example once let the pendulum fall before
     the daemon was up: the catch never came.)"""
-    import tomllib
-
     if transport == "udp_multicast" and os.geteuid() != 0:
         pytest.skip("udp_multicast needs a private network namespace, which needs root")
-    hil_example, rig_example = SHIPPED_EXAMPLES[transport]
-    hil_doc = tomllib.loads((REPO / hil_example).read_text())
-    rig_cfg = tomllib.loads((REPO / rig_example).read_text())
-    if transport == "serial":
-        hil_doc["transport"]["serial_link"] = str(tmp_path / "ttyHIL0")
-        rig_cfg["transport"]["device"] = str(tmp_path / "ttyHIL0")
-    rig_cfg["daemon"]["socket"] = str(tmp_path / "ctl" / "rtctl.sock")
-    rig_cfg["telemetry"]["path"] = str(tmp_path / "runs")
-    config = tmp_path / "rig.toml"
-    config.write_text(tomli_w.dumps(rig_cfg))
+    hil_doc, rig_cfg, config = shipped_examples(tmp_path, *SHIPPED_EXAMPLES[transport])
     rig = RigProcess(tmp_path, hil_doc, duration_s=120, preexec=machine_plan().rig_preexec())
     try:
         info = rig.wait_ready()

@@ -14,13 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import tomli_w
 
 from rtctl.harness import DaemonProcess, RigProcess
 from rtctl.placement import machine_plan
 from rtctl.runtime.swing import SWING_ANGLE_LIMIT_RAD
 from rtctl.runtime.telemetry import load_meta
-from tests.rig_runs import batch_run, daemon_sections, rig_doc
+from tests.rig_runs import batch_run, daemon_sections, rig_doc, shipped_examples
 from tests.test_runtime_hil import REPO, ctl, cycling_for, retried, status, wait_for
 
 SHIPPED = tomllib.loads((REPO / "rtctl/tuned/cartpole-swingup.toml").read_text())["swingup"]
@@ -60,13 +59,8 @@ def test_the_lockstep_rig_swings_up_from_hanging_and_balances(tmp_path):
 @pytest.mark.realtime
 @retried()
 def test_the_shipped_examples_swing_up_by_hand_on_the_wall_clock(tmp_path):
-    hil_doc = tomllib.loads((REPO / "hil/examples/cartpole-serial-hanging.toml").read_text())
-    rig_cfg = tomllib.loads((REPO / "rtctl/examples/rig-cartpole-serial.toml").read_text())
-    hil_doc["transport"]["serial_link"] = rig_cfg["transport"]["device"] = str(tmp_path / "ttyHIL0")
-    rig_cfg["daemon"]["socket"] = str(tmp_path / "ctl" / "rtctl.sock")
-    rig_cfg["telemetry"]["path"] = str(tmp_path / "runs")
-    config = tmp_path / "rig.toml"
-    config.write_text(tomli_w.dumps(rig_cfg))
+    hil_doc, rig_cfg, config = shipped_examples(tmp_path, "hil/examples/cartpole-serial-hanging.toml",
+                                                "rtctl/examples/rig-cartpole-serial.toml")
     rig = RigProcess(tmp_path, hil_doc, duration_s=120, preexec=machine_plan().rig_preexec())
     try:
         info = rig.wait_ready()
