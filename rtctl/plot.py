@@ -19,6 +19,8 @@ import textwrap
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
+
 from .plot_decimate import Trace, decimate
 from .plot_layout import Layout, scan
 from .runtime.modes import Mode
@@ -71,6 +73,20 @@ def _unit(name: str, meta: Mapping[str, Any], plant) -> str:
 def _number(meta: Mapping[str, Any], key: str) -> float | None:
     value = meta.get(key)
     return float(value) if isinstance(value, (int, float)) and math.isfinite(value) and value > 0 else None
+
+
+def _keep_the_clamp_readable(ax, raw, clamp: float, unit: str) -> None:
+    """A law's force before the clamp far beyond it (a catch with a large rate estimate) would
+    squash the commanded force to a line: the axis stays at twice the clamp, and the peak is
+    said in words."""
+    if raw is None or not len(raw.y) or not np.isfinite(raw.y).any():
+        return
+    peak = float(np.nanmax(np.abs(raw.y)))
+    if peak > 3.0 * clamp:
+        ax.set_ylim(-2.0 * clamp, 2.0 * clamp)
+        ax.annotate(f"the law's force before the clamp reaches {peak:.0f} {unit} (off the axis)", (0.99, 0.96),
+                    xycoords="axes fraction", ha="right", va="top", fontsize=7, color="0.35",
+                    gid="note:raw-off-axis")
 
 
 def force_limit(meta: Mapping[str, Any]) -> tuple[float, str] | None:
@@ -138,7 +154,8 @@ def log_figure(path: str):
             _hline_pair(ax, float(plant.state_limits[name]), RAIL_COLOUR, f"rail +-{plant.state_limits[name]:g} {unit}")
         soft = _number(meta, META_TRAVEL_SOFT_LIMIT) if name == actuated else _number(meta, META_ANGLE_WINDOW)
         if soft is not None:
-            _hline_pair(ax, soft, SOFT_COLOUR, f"soft limit +-{soft:g} {unit}")
+            what = "soft limit" if name == actuated else "angle window (while balancing)"
+            _hline_pair(ax, soft, SOFT_COLOUR, f"{what} +-{soft:g} {unit}")
         ax.set_ylabel(f"{name} [{unit}]")
     force = axes[-2]
     input_unit = "N"
@@ -147,6 +164,7 @@ def log_figure(path: str):
     clamp = force_limit(meta)
     if clamp is not None:
         _hline_pair(force, clamp[0], CLAMP_COLOUR, f"{clamp[1]} +-{clamp[0]:g} {input_unit}")
+        _keep_the_clamp_readable(force, traces.get("force_raw"), clamp[0], input_unit)
     force.set_ylabel(f"F [{input_unit}]")
     _timing_panel(axes[-1], traces)
 

@@ -313,3 +313,34 @@ def test_a_restarted_deadline_clock_starts_a_new_part_drawn_after_the_first(tmp_
         assert "2 armings" in fig._suptitle.get_text()
     finally:
         plt.close(fig)
+
+
+def test_a_law_force_far_beyond_the_clamp_leaves_the_commanded_force_readable(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = _synthetic_rows(3_000)
+    col = {c: i for i, c in enumerate(COLUMNS)}
+    rows[:, col["force_raw"]] = rows[:, col["force_cmd"]]
+    rows[1500, col["force_raw"]] = -662.0  # a catch with a large rate estimate, before the clamp
+    ring = TelemetryRing(COLUMNS, len(rows) + 16)
+    writer = TelemetryWriter(ring, run / STEM, flush_s=0.005,
+                             meta={"plant": "cartpole", "rate_hz": 1000.0, "controller": "backstepping",
+                                   "input_limit": 6.0})
+    writer.start()
+    for values in rows:
+        ring.row()[:] = values
+        ring.commit()
+    writer.stop({"events": [{"cycle": 0, "text": "armed"}], "fault": None, "faults": []})
+    fig = log_figure(str(run))
+    try:
+        force = fig.axes[2]
+        assert force.get_ylim() == (-12.0, 12.0)
+        notes = [t.get_text() for t in force.texts if t.get_gid() == "note:raw-off-axis"]
+        assert notes == ["the law's force before the clamp reaches 662 N (off the axis)"]
+    finally:
+        plt.close(fig)
+    calm = log_figure(str(_rotated_run(tmp_path / "calm", 3_000, segment_rows=3_000)))
+    try:
+        assert not [t for t in calm.axes[2].texts if t.get_gid() == "note:raw-off-axis"]
+    finally:
+        plt.close(calm)
