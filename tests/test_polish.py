@@ -11,7 +11,8 @@ import plants
 from rtctl.controller.gains import Gains, GainsError, load_controller, write_controller_file
 from rtctl.controller.kernel import load_kernel
 from rtctl.controller.linear import linearise
-from rtctl.design.certificate import FLOOR_COUNTS, rest_starts
+from rtctl.design import certificate
+from rtctl.design.certificate import FLOOR_COUNTS, Grid2D, rest_starts
 from rtctl.design.chain import law_jacobian
 from rtctl.design.polish import (ackermann, coupled_error_gains, judged_figures, law_with_poles, lqr_loop,
                                  polish, region_share)
@@ -22,6 +23,23 @@ from rtctl.sim.region import digital_scenario, exact_scenario
 SHIPPED_PEER = "rtctl/tuned/cartpole-lqr.toml"
 # the law's chain of 2 (shipped until its rest stage was): its last stage saturates the cart's error
 CHAIN_OF_2 = str(Path(__file__).parent / "data" / "cartpole-chain-of-2.toml")
+# The searches' tests measure the RMS input at rest over 20 s runs (REST_S is 60: each candidate's
+# 32 rest runs were most of a polish's time) and the 2-D region on a 9 x 9 grid of the same span
+# (25 x 25 in the certificate): the same judging, cheaper figures. The @slow variants run them as
+# `rtctl tune --polish` does.
+SHORT_REST_S = 20.0
+
+
+def coarse(grid: Grid2D, points: int = 9) -> Grid2D:
+    """``grid``'s span on ``points`` x ``points``."""
+    return Grid2D(grid.index, np.linspace(grid.q_values[0], grid.q_values[-1], points),
+                  np.linspace(grid.p_values[0], grid.p_values[-1], points))
+
+
+@pytest.fixture
+def short_rest(monkeypatch):
+    """The rest runs of every performance figure SHORT_REST_S long (certificate.REST_S)."""
+    monkeypatch.setattr(certificate, "REST_S", SHORT_REST_S)
 
 
 @pytest.mark.parametrize("pair", [(-5.2 + 3.9j, -5.2 - 3.9j), (-0.3 + 2.0j, -0.3 - 2.0j), (-0.5, -1.0),
@@ -89,22 +107,28 @@ def test_rest_starts_lie_within_the_floor_counts_and_do_not_change_between_calls
     assert np.array_equal(rest_starts(plant, exact_scenario(plant)), np.zeros((1, 2 * plant.n)))
 
 
-def test_the_polish_returns_a_quieter_design_no_worse_on_settling_and_region_or_the_design_itself():
+@pytest.mark.parametrize("short", [True, pytest.param(False, marks=pytest.mark.slow)], ids=["short", "full"])
+def test_the_polish_returns_a_quieter_design_no_worse_on_settling_and_region_or_the_design_itself(
+        short, monkeypatch):
+    if short:
+        monkeypatch.setattr(certificate, "REST_S", SHORT_REST_S)
     plant = plants.get("cartpole")
     plan = make_plan(TuneRequest(plant="cartpole"))
+    grid = coarse(plan.grid) if short else plan.grid
     digital = next(s for s in plan.scenarios if s.estimator is not None)
     _, lqr = load_controller(SHIPPED_PEER, plant)
     before = judged_figures(plant, "lqr", lqr, digital, plan.input_limit)
-    got, note = polish(plant, lqr_loop(plant, lqr), lqr, digital, plan.input_limit, plan.grid,
+    got, note = polish(plant, lqr_loop(plant, lqr), lqr, digital, plan.input_limit, grid,
                        constraints=plan.objective.constraints, budget=12, seed=0)
     assert note["evaluations"] == 12
+    assert note["before"]["rms_input_at_rest"] == before["rms_input_at_rest"]  # judged as the test judges
     if note["kept"]:
         after = judged_figures(plant, "lqr", got, digital, plan.input_limit)
         assert after["rms_input_at_rest"] < before["rms_input_at_rest"]
         assert after["settle_s"] <= before["settle_s"]
         assert after["rms_input_at_rest"] == pytest.approx(note["after"]["rms_input_at_rest"])
-        assert region_share(plant, "lqr", got, digital, plan.input_limit, plan.grid) >= \
-            region_share(plant, "lqr", lqr, digital, plan.input_limit, plan.grid)
+        assert region_share(plant, "lqr", got, digital, plan.input_limit, grid) >= \
+            region_share(plant, "lqr", lqr, digital, plan.input_limit, grid)
     else:
         assert got is lqr and note["why"]
 
@@ -148,7 +172,7 @@ def test_the_bounds_are_the_constraints_widened_to_what_the_design_already_has()
     assert set(_violations({**before, "x_centre_at_10_s": 3e-3}, b, keys)) == {"final_offset"}
 
 
-def test_a_design_at_the_other_s_loop_has_that_loop_and_is_judged_as_its_own_candidates():
+def test_a_design_at_the_other_s_loop_has_that_loop_and_is_judged_as_its_own_candidates(short_rest):
     """The polish's coordinates are the same for both kinds: the law moved to the peer's
     loop coordinates has the peer's linear gain (and filter), and try_loop refuses it with
     the reason when it is outside the bounds or not quieter."""
@@ -175,15 +199,18 @@ def test_a_design_at_the_other_s_loop_has_that_loop_and_is_judged_as_its_own_can
     assert cand is None and found["why"] == "not quieter" and found["rms_input_at_rest"] > 0
 
 
-def test_each_design_tries_the_loop_the_other_s_polish_found(monkeypatch):
+def test_each_design_tries_the_loop_the_other_s_polish_found(monkeypatch, short_rest):
     """Whatever loop either design has or its polish finds, both get: here the peer's search
     'finds' its own loop (a stand-in for the search), and the law, left as it was by its own,
     is offered that loop and judged on it; the peer is offered the law's loop as it was."""
+    from dataclasses import replace
+
     from rtctl.design import polish as polish_module
     from rtctl.design.run import polish_designs
 
     plant = plants.get("cartpole")
     plan = make_plan(TuneRequest(plant="cartpole"))
+    plan = replace(plan, grid=coarse(plan.grid))
     _, law = load_controller(CHAIN_OF_2, plant)
     _, lqr = load_controller(SHIPPED_PEER, plant)
     calls = []
