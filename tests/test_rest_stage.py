@@ -8,12 +8,15 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import plants
 from rtctl.cli import main
 from rtctl.controller.gains import ChainGains, Gains, load_controller
 from rtctl.controller.kernel import load_kernel
 from rtctl.controller.layout import MAX_STAGES
+from rtctl.design import certificate
+from rtctl.design.certificate import Grid2D
 from rtctl.design.chain import chain_of
 from rtctl.design.polish import _violations, bounds_of, figure_keys, judged_figures
 from rtctl.design.rest_stage import (HELD, REST_SCALE, add_rest_stage, held_bounds, rest_stage_loop,
@@ -31,7 +34,10 @@ QUIET_POLES = np.array([-5.027874799495773, -1.6731710739183716 + 2.630309229335
 QUIET_RHO = 0.001387926479216155
 
 
+@pytest.fixture(scope="module")
 def setting():
+    """The rest stage's search behind the chain of 2 (computed once: its loop measures the
+    chain's own set-point step; nothing here changes it)."""
     plant = plants.get("cartpole")
     _, law = load_controller(CHAIN_OF_2, plant)
     plan = make_plan(TuneRequest(plant="cartpole"))
@@ -44,8 +50,8 @@ def at(loop, poles: np.ndarray, rho: float) -> ChainGains:
     return loop.make(np.concatenate([np.log(np.real(np.poly(poles))[1:][::-1]), [math.log(rho)]]))
 
 
-def test_the_search_starts_behind_the_last_stage_at_its_poles_slowed_and_inside_its_set():
-    plant, law, _, _, loop, why = setting()
+def test_the_search_starts_behind_the_last_stage_at_its_poles_slowed_and_inside_its_set(setting):
+    plant, law, _, _, loop, why = setting
     assert loop is not None and why == "" and loop.screen
     cand = loop.make(loop.x0)
     assert isinstance(cand, ChainGains) and len(cand.stages) == len(law.stages) + 1
@@ -58,21 +64,21 @@ def test_the_search_starts_behind_the_last_stage_at_its_poles_slowed_and_inside_
     assert loop.hi[-1] <= math.log(law.stages[-1].rho)  # never wider than the set it takes over in
 
 
-def test_a_rest_stage_holds_its_set_and_the_stage_before_still_brings_its_own_in_or_is_refused():
+def test_a_rest_stage_holds_its_set_and_the_stage_before_still_brings_its_own_in_or_is_refused(setting):
     """Both sets, judged as the certificate judges; a rest set far wider is refused."""
-    _, _, _, _, loop, _ = setting()
+    _, _, _, _, loop, _ = setting
     assert loop.certified(at(loop, QUIET_POLES, QUIET_RHO))
     assert not loop.certified(at(loop, QUIET_POLES, 1.0))
 
 
-def test_a_quieter_rest_stage_that_leaves_the_cart_off_centre_at_10_s_is_outside_its_bounds():
+def test_a_quieter_rest_stage_that_leaves_the_cart_off_centre_at_10_s_is_outside_its_bounds(setting):
     """The rest stage found without the bounds on holding the cart: 17% quieter at rest, no
     slower to settle, and its cart wanders less at rest (3.7 mm against 5.9), but it recentres
     slower: at 10 s after the book's condition the cart is centred 1.35 mm off (the median of
     15 probes), over the constraint's 1 mm (0.7 mm without it). The bound is on where the cart
     is centred, not where it is at 10 s: that is a sample of the limit cycle (1.9 mm from the
     book's condition alone, 0.95 mm where the gains differ from these by rounding)."""
-    plant, law, plan, digital, loop, _ = setting()
+    plant, law, plan, digital, loop, _ = setting
     quiet = at(loop, QUIET_POLES, QUIET_RHO)
     keys = figure_keys(plant)
     assert keys["final_offset"] == "x_centre_at_10_s"
@@ -87,10 +93,10 @@ def test_a_quieter_rest_stage_that_leaves_the_cart_off_centre_at_10_s_is_outside
     assert after["x_centre_at_10_s"] > 1.2 * plan.objective.constraints.final_offset
 
 
-def test_a_rest_stage_that_lets_a_set_point_step_overshoot_more_is_refused_with_the_figures():
+def test_a_rest_stage_that_lets_a_set_point_step_overshoot_more_is_refused_with_the_figures(setting):
     """The chain's last stage's poles at 0.7x, behind it at its own level: quieter at rest, but
     a 0.1 m step of the cart's set point overshoots by 9.7 mm against 5.8 without it."""
-    plant, law, plan, digital, loop, _ = setting()
+    plant, law, plan, digital, loop, _ = setting
     assert loop.refused(at(loop, QUIET_POLES, QUIET_RHO)) is None
     slow = at(loop, closed_loop_eigs(plant, law.final) * 0.7, law.stages[-1].rho)
     assert step_overshoot(plant, slow, digital, plan.input_limit) > step_overshoot(plant, law, digital,
@@ -99,11 +105,25 @@ def test_a_rest_stage_that_lets_a_set_point_step_overshoot_more_is_refused_with_
     assert why is not None and why.startswith("a 0.1 step of the set point overshoots by")
 
 
-def test_the_search_end_to_end_keeps_only_a_candidate_within_all_its_bounds():
+# The search's default-set run measures the RMS input at rest (and the wander there) over 20 s
+# runs (certificate.REST_S is 60: the 32 rest runs of each candidate were most of the search's
+# time) and the 2-D region on a 9 x 9 grid of the same span (the certificate's is 25 x 25):
+# the same judging, cheaper figures; it keeps a rest stage as the full run does (one candidate
+# within every bound). The @slow run is the search as `rtctl tune --rest-stage` runs it.
+SHORT_REST_S = 20.0
+
+
+@pytest.mark.parametrize("short", [True, pytest.param(False, marks=pytest.mark.slow)], ids=["short", "full"])
+def test_the_search_end_to_end_keeps_only_a_candidate_within_all_its_bounds(setting, short, monkeypatch):
     """A short search (12 candidates) behind the shipped chain: whatever it returns is within
     the polish's bounds and the bounds on holding the cart, or the chain as it was, with why."""
-    plant, law, plan, digital, _, _ = setting()
-    out, note = add_rest_stage(plant, law, digital, plan.objective.scenario, plan.input_limit, plan.grid,
+    plant, law, plan, digital, _, _ = setting
+    grid = plan.grid
+    if short:
+        monkeypatch.setattr(certificate, "REST_S", SHORT_REST_S)
+        grid = Grid2D(grid.index, np.linspace(grid.q_values[0], grid.q_values[-1], 9),
+                      np.linspace(grid.p_values[0], grid.p_values[-1], 9))
+    out, note = add_rest_stage(plant, law, digital, plan.objective.scenario, plan.input_limit, grid,
                                constraints=plan.objective.constraints, settle_max=2.011, budget=12, seed=0)
     assert note["evaluations"] == 12 and set(HELD) <= set(note["bounds"])
     # what turned candidates away, by bound (or the screen: the sets or the step)
@@ -118,8 +138,8 @@ def test_the_search_end_to_end_keeps_only_a_candidate_within_all_its_bounds():
         assert out is law and note["why"]
 
 
-def test_a_full_chain_and_a_law_with_integral_action_get_no_rest_stage_and_say_why():
-    plant, law, plan, digital, _, _ = setting()
+def test_a_full_chain_and_a_law_with_integral_action_get_no_rest_stage_and_say_why(setting):
+    plant, law, plan, digital, _, _ = setting
     kernel = load_kernel(plant)
     stages = [(s.gains, s.rho, np.asarray(s.P)) for s in law.stages]
     while len(stages) < MAX_STAGES:
