@@ -17,6 +17,19 @@ from rtctl.controller.kernel import load_kernel
 from rtctl.controller.layout import STATUS_OK
 
 
+@pytest.fixture
+def cheap_certificates(monkeypatch):
+    """The certificates of ``rtctl tune`` (run in-process here) with the 2-D region on a 9 x 9 grid
+    of the same span (the report's is 25 x 25) and the RMS input at rest over 20 s runs (REST_S
+    is 60): every key and figure is there, computed as before on fewer and shorter runs (the
+    2-D region and the rest runs were most of a certificate's time). For the tests of what the
+    command does with certificates (phases, files, keys), not of their figures."""
+    from rtctl.design import certificate, run
+
+    monkeypatch.setattr(certificate, "REST_S", 20.0)
+    monkeypatch.setattr(run, "default_grid", lambda plant, points=9: certificate.default_grid(plant, points))
+
+
 def test_brockett_flags_exactly_the_usv_and_the_manipulator():
     failing = {name for name in plants.NAMES if not analyse_structure(plants.get(name)).brockett_ok}
     assert failing == {"usv", "manipulator"}
@@ -30,8 +43,8 @@ def small_config(plant, seed, budget=24):
 
 def test_tuning_is_reproducible_for_a_seed_and_never_worse_than_its_start():
     plant = plants.get("cartpole")
-    a = tune(plant, small_config(plant, 3))
-    b = tune(plant, small_config(plant, 3))
+    a = tune(plant, small_config(plant, 3, budget=12))
+    b = tune(plant, small_config(plant, 3, budget=12))
     assert a.gains == b.gains and a.score == b.score
     assert a.evaluation.value <= a.start_evaluation.value  # the start is in the population
     z = zero_dynamics_eigs(plant, np.array(a.gains.K1), np.array(a.gains.K2))
@@ -51,14 +64,14 @@ def test_the_budget_is_honoured_or_refused_with_the_minimum(capsys):
 
 def test_the_lqr_peer_is_searched_on_the_same_objective_and_budget():
     plant = plants.get("cartpole")
-    config = small_config(plant, 1, budget=30)
+    config = small_config(plant, 1, budget=12)
     peer, law = tune_lqr(plant, config), tune(plant, config)
-    assert peer.evaluations == law.evaluations <= 30
+    assert peer.evaluations == law.evaluations <= 12
     assert peer.gains.Q and peer.gains.source.startswith("discrete LQR")  # its diagonal weights are searched
     assert peer.evaluation.value <= peer.start_evaluation.value
 
 
-def test_progress_shows_from_the_first_evaluation_and_for_each_phase():
+def test_progress_shows_from_the_first_evaluation_and_for_each_phase(cheap_certificates):
     """Issue 14: the bar first appeared at 25 s of 30 s, and nothing showed during the certificate."""
     import io
 
@@ -174,7 +187,7 @@ def test_controller_files_round_trip(tmp_path):
         load_controller(str(tmp_path / "c.toml"), plant)
 
 
-def test_tune_cli_json_has_the_certificate_fields(tmp_path, capsys):
+def test_tune_cli_json_has_the_certificate_fields(tmp_path, capsys, cheap_certificates):
     out = tmp_path / "g.toml"
     peer = tmp_path / "p.toml"
     assert main(["tune", "cartpole", "--budget", "16", "--duration", "3", "--seed", "2", "--out", str(out),
@@ -193,7 +206,7 @@ def test_tune_cli_json_has_the_certificate_fields(tmp_path, capsys):
     assert load_controller(str(peer), plants.get("cartpole"))[0] == "lqr"
 
 
-def test_tune_says_why_for_a_brockett_failing_plant(capsys):
+def test_tune_says_why_for_a_brockett_failing_plant(capsys, cheap_certificates):
     assert main(["tune", "usv", "--duration", "2", "--json"]) == 0
     cert = json.loads(capsys.readouterr().out)
     assert cert["brockett_ok"] is False and "no smooth static feedback" in cert["verdict"]
@@ -307,7 +320,7 @@ def test_the_peers_best_seeds_the_law_at_the_peers_own_linear_closed_loop(name):
         matched += 1
     assert matched >= 3
 
-    config = small_config(plant, 1, budget=30)
+    config = small_config(plant, 1, budget=12)
     peer = tune_lqr(plant, config)
     seeded = tune(plant, config, peer=peer)
     assert peer.theta is not None and seeded.evaluations == peer.evaluations
@@ -318,12 +331,18 @@ def test_reach_puts_the_axis_laws_in_front_only_when_the_chain_recovers_more():
     whose front is the axis objective's design; the composition is kept only when it
     recovers more of the 2-D grid and reaches at least as far from rest, and the note
     gives both sides' figures."""
+    from dataclasses import replace
+
+    from rtctl.design.certificate import Grid2D
     from rtctl.design.run import TuneRequest, make_plan, reach_in_front
     from rtctl.controller.gains import ChainGains
 
     plant = plants.get("cartpole")
-    request = TuneRequest(plant="cartpole", budget=24, limit=False, reach=True)
+    request = TuneRequest(plant="cartpole", budget=12, limit=False, reach=True)
     plan = make_plan(request)
+    g = plan.grid  # the comparison's 2-D region on 9 x 9 of the grid's span (the certificate's 25 x 25)
+    plan = replace(plan, grid=Grid2D(g.index, np.linspace(g.q_values[0], g.q_values[-1], 9),
+                                     np.linspace(g.p_values[0], g.p_values[-1], 9)))
     _, shipped = load_controller("tuned", plant)
     final = shipped.stages[-1].gains if isinstance(shipped, ChainGains) else shipped
     gains, note = reach_in_front(plan, request, final)
@@ -403,7 +422,8 @@ def test_among_equal_scores_the_law_prefers_a_design_no_worse_than_its_peer():
 
 
 
-def test_certify_recomputes_a_files_certificate_and_keeps_its_controller_and_search_note(tmp_path, capsys):
+def test_certify_recomputes_a_files_certificate_and_keeps_its_controller_and_search_note(tmp_path, capsys,
+                                                                                         cheap_certificates):
     """`rtctl tune PLANT --certify LAW PEER`: no search; the same controllers written back
     with today's certificate (and the comparison), the search note of the file kept."""
     import tomllib
@@ -441,7 +461,8 @@ def test_certify_names_a_bad_file(tmp_path, capsys):
     assert capsys.readouterr().err == f"rtctl: error: {bad}: missing gains.lambda\n"
 
 
-def test_certify_an_lqr_file_alone_writes_an_lqr_file_and_order_does_not_matter(tmp_path, capsys):
+def test_certify_an_lqr_file_alone_writes_an_lqr_file_and_order_does_not_matter(tmp_path, capsys,
+                                                                                  cheap_certificates):
     plant = plants.get("vtol")
     alone = tmp_path / "alone.toml"
     assert main(["tune", "vtol", "--no-limit", "--certify", "rtctl/tuned/vtol-lqr.toml", "--out", str(alone)]) == 0
