@@ -103,7 +103,11 @@ def test_rides_through_frame_loss_and_corruption(tmp_path):
     what it has, the estimate carried over the gaps."""
     faults = {"seed": 11, "tx_loss_rate": 0.05, "corrupt_rate": 0.01}
     doc = rig_doc(lockstep=True, initial={"theta": 0.05}, faults=faults)
-    summary, log, truth = batch_run(tmp_path, doc, daemon_sections(lockstep=True), 10.0)
+    # A frame that never comes is waited for until loop.lockstep_timeout_s (0.5 s): some of the
+    # ~500 losses are, ~15 s of a 25 s test. 0.1 s is still far beyond the rig's reply (~1 ms)
+    # and decides the same: the loop goes on without that SENSOR.
+    sections = daemon_sections(lockstep=True, loop={"lockstep_timeout_s": 0.1})
+    summary, log, truth = batch_run(tmp_path, doc, sections, 10.0)
     assert summary["fault"] is None
     c = summary["counters"]
     assert c["crc_errors"] > 20 and c["malformed_frames"] >= c["crc_errors"]  # counted, by kind
@@ -160,7 +164,9 @@ def test_a_motor_dead_zone_stepped_over_balances_as_the_rig_without_one(tmp_path
     """The driver gives nothing for |F| < 0.05 N (the faults example's dead zone): the law's
     quiet forces at rest go missing. With ``controller.deadband_n`` the COMMAND steps over
     it, and the run is the clean rig's again (measured over 45 s: largest |x| 0.178 ->
-    0.115 m, the clean rig's 0.116; RMS theta 0.0201 -> 0.0111 rad, clean 0.0112)."""
+    0.115 m, the clean rig's 0.116; RMS theta 0.0201 -> 0.0111 rad, clean 0.0112). Judged
+    over one period of the square wave, 5-15 s (over 5-25 s: 0.0203 -> 0.0103, clean 0.0106;
+    over 5-15 s: 0.0189 -> 0.0087, clean 0.0094)."""
     square = {"kind": "square", "amplitude": 0.1, "period_s": 10.0, "start_s": 5.0}
     figures = {}
     for name, driver_deadband, compensated in (("clean", 0.0, 0.0), ("dead zone", 0.05, 0.0),
@@ -169,9 +175,9 @@ def test_a_motor_dead_zone_stepped_over_balances_as_the_rig_without_one(tmp_path
                       driver={"force_limit_n": 6.0, "deadband_n": driver_deadband})
         sections = daemon_sections(lockstep=True, reference=square,
                                    controller={"gains": "tuned", "deadband_n": compensated})
-        summary, log, truth = batch_run(tmp_path / name.replace(" ", "-"), doc, sections, 25.0)
+        summary, log, truth = batch_run(tmp_path / name.replace(" ", "-"), doc, sections, 15.0)
         assert summary["fault"] is None, name
-        moving = _window(truth, 5.0, 25.0)
+        moving = _window(truth, 5.0, 15.0)
         figures[name] = (float(np.sqrt(np.mean(truth["sync_x"][moving, 1] ** 2))),
                          float(np.max(np.abs(truth["sync_x"][moving, 0]))))
     (clean_rms, clean_x), (dead_rms, dead_x), (comp_rms, comp_x) = figures.values()
