@@ -84,6 +84,10 @@ def test_a_spinning_loop_rehearses_its_cycle_once_a_cycle(rig):
 
     cfg, loop, responder = rig
     loop.cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop, wake="spin", spin_us=100.0))
+    # it judges the rehearsals, not the timing: a loaded machine's missed SENSORs or overruns
+    # must not trip it (CI's did: FAULT instead of RUNNING)
+    loop.supervisor.max_missed = LOGIC_NOT_TIMING["max_missed_sensors"]
+    loop.supervisor.bucket_capacity = LOGIC_NOT_TIMING["overrun_bucket_capacity"]
     rehearsals = []
     real = loop.decision.rehearse
     loop.decision.rehearse = lambda: (rehearsals.append(1), real())
@@ -91,7 +95,8 @@ def test_a_spinning_loop_rehearses_its_cycle_once_a_cycle(rig):
     loop.arm()
     loop.start()
     loop.run(duration_s=0.4)
-    assert loop.mode == Mode.RUNNING  # the rehearsals left the real cycle alone: it caught and balances
+    # the rehearsals left the real cycle alone: it caught and balances
+    assert loop.mode == Mode.RUNNING, loop.supervisor.fault
     assert abs(len(rehearsals) - loop.counters.cycles) <= 1
     _decided_as_the_transport_allows(loop)
 
