@@ -170,6 +170,16 @@ def _check(reply: dict[str, Any], what: str) -> None:
         raise HarnessError(f"{what} refused: {reply.get('error')}")
 
 
+def running_seconds(log: dict[str, np.ndarray], running: np.ndarray, rate_hz: float = 1000.0) -> float:
+    """How long the loop ran RUNNING, by its deadline clock: a deadline the loop skipped after
+    an overrun (``overrun_policy = "skip"``) has no row but was run through all the same
+    (counting rows made a balanced run of 1102 overruns 'ran 58.8 s of 60')."""
+    deadlines = log["deadline_ns"][running] if "deadline_ns" in log else np.zeros(0)
+    if len(deadlines) > 1 and np.all(np.diff(deadlines) > 0):  # one arming: one clock
+        return float(deadlines[-1] - deadlines[0]) * 1e-9 + 1.0 / rate_hz
+    return float(np.count_nonzero(running)) / rate_hz
+
+
 def judge(node: Node, rc: int, stdout: str, stderr: str, run_s: float) -> dict[str, Any]:
     """Balanced: the daemon ran RUNNING for the whole run without a fault, and the rig's own
     pendulum stayed inside the angle window from the release on."""
@@ -183,7 +193,7 @@ def judge(node: Node, rc: int, stdout: str, stderr: str, run_s: float) -> dict[s
     truth, rig_summary = node.rig.truth()
     log = load(summary["files"]["npz"])
     running = log["mode"] == 3
-    ran_s = float(np.count_nonzero(running)) / 1000.0
+    ran_s = running_seconds(log, running)
     t = truth["sync_t"] - float(truth["release_t"]) if np.isfinite(truth["release_t"]) else np.zeros(0)
     theta = truth["sync_x"][t >= 0, 1] if len(t) else np.zeros(0)
     steady = theta[-int(min(len(theta), 20000)):] if len(theta) else theta
