@@ -205,20 +205,28 @@ def _synthetic_rows(total: int, first_cycle: int = 0) -> np.ndarray:
     return table
 
 
-def _rotated_run(directory: Path, total: int, segment_rows: int) -> Path:
-    """A run of ``total`` rows written by the daemon's writer, rotated every ``segment_rows``."""
+def _written_run(directory: Path, rows: np.ndarray, *, events: list[dict], meta: dict | None = None,
+                 rotate_bytes: int | None = None) -> Path:
+    """``rows`` written as a run by the daemon's writer (rotated at ``rotate_bytes``)."""
     directory.mkdir(parents=True, exist_ok=True)
-    ring = TelemetryRing(COLUMNS, total + 16)
+    ring = TelemetryRing(COLUMNS, len(rows) + 16)
     writer = TelemetryWriter(ring, directory / STEM, flush_s=0.005,
-                             meta={"plant": "cartpole", "rate_hz": 1000.0, "controller": "backstepping"},
-                             rotate_bytes=segment_rows * 8 * len(COLUMNS))
+                             meta={"plant": "cartpole", "rate_hz": 1000.0, "controller": "backstepping", **(meta or {})},
+                             **({} if rotate_bytes is None else {"rotate_bytes": rotate_bytes}))
     writer.start()
-    for values in _synthetic_rows(total):
+    for values in rows:
         ring.row()[:] = values
         ring.commit()
-    writer.stop({"events": [{"cycle": 0, "text": "armed"}, {"cycle": total, "text": "stopped"}], "fault": None, "faults": []})
+    writer.stop({"events": events, "fault": None, "faults": []})
     assert writer.error is None
     return directory
+
+
+def _rotated_run(directory: Path, total: int, segment_rows: int) -> Path:
+    """A run of ``total`` rows written by the daemon's writer, rotated every ``segment_rows``."""
+    return _written_run(directory, _synthetic_rows(total),
+                        events=[{"cycle": 0, "text": "armed"}, {"cycle": total, "text": "stopped"}],
+                        rotate_bytes=segment_rows * 8 * len(COLUMNS))
 
 
 def test_a_rotated_run_plots_as_one_and_decimation_keeps_the_spike(tmp_path):
@@ -290,21 +298,11 @@ def test_limits_from_the_sidecar_when_the_daemon_gives_them(tmp_path):
 def test_a_restarted_deadline_clock_starts_a_new_part_drawn_after_the_first(tmp_path):
     # the rows of two armings whose deadline clock restarts at row 1200, as when the loop left
     # cycling between them (the rearmed run shows it only when its commands were taken apart)
-    run = tmp_path / "run"
-    run.mkdir()
     rows = _synthetic_rows(2_000)
     col = {c: i for i, c in enumerate(COLUMNS)}
     rows[1200:, col["deadline_ns"]] -= rows[1200, col["deadline_ns"]]
     assert np.sum(np.diff(rows[:, col["deadline_ns"]]) <= 0) == 1
-    ring = TelemetryRing(COLUMNS, len(rows) + 16)
-    writer = TelemetryWriter(ring, run / STEM, flush_s=0.005,
-                             meta={"plant": "cartpole", "rate_hz": 1000.0, "controller": "backstepping"})
-    writer.start()
-    for values in rows:
-        ring.row()[:] = values
-        ring.commit()
-    writer.stop({"events": [{"cycle": 0, "text": "armed"}], "fault": None, "faults": []})
-    assert writer.error is None
+    run = _written_run(tmp_path / "run", rows, events=[{"cycle": 0, "text": "armed"}])
     fig = log_figure(str(run))
     try:
         x = np.asarray(_line(fig, "commanded force F").get_xdata(), dtype=float)
@@ -316,21 +314,11 @@ def test_a_restarted_deadline_clock_starts_a_new_part_drawn_after_the_first(tmp_
 
 
 def test_a_law_force_far_beyond_the_clamp_leaves_the_commanded_force_readable(tmp_path):
-    run = tmp_path / "run"
-    run.mkdir()
     rows = _synthetic_rows(3_000)
     col = {c: i for i, c in enumerate(COLUMNS)}
     rows[:, col["force_raw"]] = rows[:, col["force_cmd"]]
     rows[1500, col["force_raw"]] = -662.0  # a catch with a large rate estimate, before the clamp
-    ring = TelemetryRing(COLUMNS, len(rows) + 16)
-    writer = TelemetryWriter(ring, run / STEM, flush_s=0.005,
-                             meta={"plant": "cartpole", "rate_hz": 1000.0, "controller": "backstepping",
-                                   "input_limit": 6.0})
-    writer.start()
-    for values in rows:
-        ring.row()[:] = values
-        ring.commit()
-    writer.stop({"events": [{"cycle": 0, "text": "armed"}], "fault": None, "faults": []})
+    run = _written_run(tmp_path / "run", rows, events=[{"cycle": 0, "text": "armed"}], meta={"input_limit": 6.0})
     fig = log_figure(str(run))
     try:
         force = fig.axes[2]
