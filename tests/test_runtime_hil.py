@@ -85,6 +85,16 @@ def cycling_for(sock: str, cycles: int, timeout_s: float = 60.0) -> dict:
     return wait_for(lambda: (s := status(sock))["cycle"] >= cycles and s, timeout_s, f"{cycles} cycles")
 
 
+def caught_and_balancing(sock: str, within_s: float, cycles: int = 5000) -> dict:
+    """Wait for the catch (RUNNING, or a FAULT that fails the test), then ``cycles`` more of
+    RUNNING without a fault; the status then."""
+    caught = wait_for(lambda: (s := status(sock))["mode"] in ("RUNNING", "FAULT") and s, within_s, "the catch")
+    assert caught["mode"] == "RUNNING", caught
+    running = cycling_for(sock, caught["cycle"] + cycles)
+    assert running["mode"] == "RUNNING" and running["fault"] is None, running
+    return running
+
+
 def start_daemon(tmp_path: Path, info: dict, sections: dict, *args: str) -> tuple[DaemonProcess, Path, str]:
     config = daemon_config(tmp_path, info, sections)
     daemon = DaemonProcess(tmp_path, config, *args, netns_pid=info.get("netns_pid"))
@@ -119,12 +129,7 @@ def test_the_shipped_example_started_by_hand_catches_and_balances(tmp_path, tran
         time.sleep(1.0)  # at human speed: the hand still holds the pendulum
         started = ctl(config, "start")
         assert started.returncode == 0, started.stderr
-        sock = rig_cfg["daemon"]["socket"]
-        caught = wait_for(lambda: (s := status(sock))["mode"] in ("RUNNING", "FAULT") and s, 10.0, "the catch")
-        assert caught["mode"] == "RUNNING", caught
-        begun = caught["cycle"]
-        running = cycling_for(sock, begun + 5000)
-        assert running["mode"] == "RUNNING" and running["fault"] is None, running
+        caught_and_balancing(rig_cfg["daemon"]["socket"], 10.0)
         daemon.signal()
         rc, stdout, stderr = daemon.wait()
     finally:

@@ -20,7 +20,7 @@ from rtctl.placement import machine_plan
 from rtctl.runtime.swing import SWING_ANGLE_LIMIT_RAD
 from rtctl.runtime.telemetry import load_meta
 from tests.rig_runs import batch_run, daemon_sections, rig_doc, shipped_examples
-from tests.test_runtime_hil import REPO, ctl, cycling_for, retried, status, wait_for
+from tests.test_runtime_hil import REPO, caught_and_balancing, ctl, retried, status
 
 SHIPPED = tomllib.loads((REPO / "rtctl/tuned/cartpole-swingup.toml").read_text())["swingup"]
 
@@ -74,10 +74,7 @@ def test_the_shipped_examples_swing_up_by_hand_on_the_wall_clock(tmp_path):
         swinging = status(sock)
         assert swinging["mode"] == "SWINGING", swinging
         assert swinging["swing"]["retries_left"] == 3 and 0.0 <= swinging["swing"]["since_s"] < 5.0
-        caught = wait_for(lambda: (s := status(sock))["mode"] in ("RUNNING", "FAULT") and s, 20.0, "the catch")
-        assert caught["mode"] == "RUNNING", caught
-        running = cycling_for(sock, caught["cycle"] + 5000)
-        assert running["mode"] == "RUNNING" and running["fault"] is None, running
+        caught_and_balancing(sock, 20.0)
         daemon.signal()
         rc, stdout, stderr = daemon.wait()
     finally:
