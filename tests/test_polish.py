@@ -14,10 +14,10 @@ from rtctl.controller.linear import linearise
 from rtctl.design import certificate
 from rtctl.design.certificate import FLOOR_COUNTS, Grid2D, rest_starts
 from rtctl.design.chain import law_jacobian
+from rtctl.design.families import LawFamily, _split_poles
 from rtctl.design.polish import (ackermann, coupled_error_gains, judged_figures, law_with_poles, lqr_loop,
                                  polish, region_share)
 from rtctl.design.run import TuneRequest, make_plan
-from rtctl.design.tune import LawFamily, _split_poles
 from rtctl.sim.region import digital_scenario, exact_scenario
 
 SHIPPED_PEER = "rtctl/tuned/cartpole-lqr.toml"

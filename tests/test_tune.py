@@ -298,7 +298,8 @@ def test_the_peers_best_seeds_the_law_at_the_peers_own_linear_closed_loop(name):
     """The law is searched on the peer's weights; the peer's best point, mapped into the
     law's coordinates (no integral action, no saturation), is the LQR's closed loop, and
     the law's search evaluates it in its first population."""
-    from rtctl.design.tune import LqrFamily, WeightedLawFamily, law_start
+    from rtctl.design.families import LqrFamily, WeightedLawFamily
+    from rtctl.design.tune import law_start
 
     plant = plants.get(name)
     dt = 1e-3
@@ -368,7 +369,8 @@ def test_the_book_objectives_search_has_the_bound_of_h_and_maps_it_both_ways(nam
     ``log bound_i``: its widest value is the linear h (no hsat), anything narrower is the
     bound 1/hsat, and a design packs back to the coordinates it came from."""
     from rtctl.design.run import TuneRequest, make_plan
-    from rtctl.design.tune import MAX_WIDTH, MIN_BOUND, LawFamily, law_start, output_bound_searched
+    from rtctl.design.families import MAX_WIDTH, MIN_BOUND, LawFamily
+    from rtctl.design.tune import law_start, output_bound_searched
 
     plant = plants.get(name)
     assert output_bound_searched(make_plan(TuneRequest(plant=name, objective="book")).objective)
@@ -405,7 +407,8 @@ def test_among_equal_scores_the_law_prefers_a_design_no_worse_than_its_peer():
     """The tie-break: with the peer's best as the reference, a design that is quieter and
     settles sooner than the peer beats one that settles a little sooner still but is 20%
     noisier; the term never outweighs one point of the region's grid."""
-    from rtctl.design.tune import PEER_EXCESS_CAP, PEER_TIE, Evaluator, LqrFamily
+    from rtctl.design.families import LqrFamily
+    from rtctl.design.tune import PEER_EXCESS_CAP, PEER_TIE, Evaluator
 
     plant = plants.get("cartpole")
     config = small_config(plant, 0)

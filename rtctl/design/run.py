@@ -536,7 +536,8 @@ def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: Tun
     from ..controller.layout import MAX_STAGES
     from .chain import certify_level, chain_of, region_matrix
     from ..controller.lqr import default_state_scales
-    from .tune import ChainFamily, LawFamily, output_bound_searched, search
+    from .families import ChainFamily, LawFamily
+    from .tune import output_bound_searched, search
 
     plant = plan.plant
     kernel = load_kernel(plant)
