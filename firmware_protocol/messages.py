@@ -12,7 +12,7 @@ the same names as ``#define``s; a test checks the two agree.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import ClassVar, Union
 
 
@@ -217,3 +217,9 @@ ALL_MESSAGE_TYPES: tuple[type, ...] = (
     EStop, Sync, Sensor, Command, Status, Control, SetWatchdog, Hello, VersionReport, WatchdogConfig,
     SetLimits, LimitsConfig, Power, EncoderReport,
 )
+
+
+def field_names(cls: type) -> tuple[str, ...]:
+    """The signal names of message type ``cls`` in field order, the order of its value
+    tuples (``cls(*values)``); :mod:`schema` checks at import that they are rig.dbc's."""
+    return tuple(f.name for f in fields(cls))

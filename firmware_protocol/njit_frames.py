@@ -1,5 +1,7 @@
-"""The host's per-cycle frames in Numba-compiled code: SENSOR in, COMMAND out, as whole
-serial frames or as a CAN frame's data bytes.
+"""The host's per-cycle frames in Numba-compiled code: SENSOR in, SYNC and COMMAND out,
+as whole serial frames or as a CAN frame's data bytes. This is the hot path's codec;
+cantools (:mod:`cantools_codec`) is the oracle these are tested against and the cold
+path for every other message, and the C codec (``c/``) is the firmware's.
 
 Why it exists: ``rtctl profile`` measured the control loop's SYNC -> COMMAND on a pty
 at 1.3-1.6x the raw ping-pong's p99, and the Python between SENSOR read and COMMAND
@@ -10,19 +12,20 @@ each is one call through a compiled entry point.
 
 What is and is not hand-written:
 * the layout (ids, bit positions, widths, signedness, scales, ranges) is read from
-  ``rig.dbc`` through cantools, as in :mod:`fast_codec`; nothing is restated here;
+  ``rig.dbc`` through cantools' signal objects; nothing is restated here;
 * the CRC table is built with the standard library's ``binascii.crc_hqx`` (entry
   ``b`` is the CRC of the single byte ``b`` from 0, which is what the table-driven
   form needs), so only the six-line table walk is ours;
 * COBS is ours (the ``cobs`` library cannot be called from compiled code): ~20
   lines, tested byte for byte against ``cobs.encode``/``cobs.decode`` and the
-  whole frames against :func:`encode_serial` / :class:`SerialStreamDecoder` on
-  random input. The libraries stay the reference and every other path's code.
+  whole frames against :func:`encode_serial` / :class:`SerialStreamDecoder` (cantools
+  underneath) on random input. The libraries stay the reference and every other
+  path's code.
 
 Every function declines rather than raises: a frame that is not exactly one intact
-SENSOR (or data bytes that are not a valid one), or a value a COMMAND cannot carry,
-returns 0 (the classes: None), and the caller takes the library path, which counts the
-frame or raises the codec's own error. The control loop's compiled decision calls them
+SENSOR (or data bytes that are not a valid one), or a value a SYNC or COMMAND cannot
+carry, returns 0 (the classes: None), and the caller takes the library path, which counts
+the frame or raises the codec's own error. The control loop's compiled decision calls them
 inside its own call (:mod:`rtctl.runtime.cycle_decision`).
 """
 
@@ -36,7 +39,7 @@ import numpy as np
 from numba import njit, types
 
 from .ids import arbitration_id
-from .messages import Command, Sensor
+from .messages import Command, Sensor, Sync
 from .schema import SCHEMA_BY_TYPE
 from .serial_framing import CRC_INIT, ID_BYTES, MAX_WIRE_FRAME
 
@@ -103,7 +106,7 @@ def cobs_encode(src, n, dst, start):
 # -- the work arrays' layouts -------------------------------------------------------------
 # Each plan is one flat array (what a compiled function takes without boxing): a header,
 # then one row per DBC signal; the names below are the slots, the only place they are
-# written down (sensor_plan / command_plan build by them, the compiled code reads by them).
+# written down (sensor_plan / host_plan build by them, the compiled code reads by them).
 # Numba freezes module-level ints into the compiled code as constants.
 
 # SENSOR plan, int64: header, rows, then the decoded values (one per signal).
@@ -112,8 +115,8 @@ S_HEADER = 4
 R_SHIFT, R_MASK, R_SIGN_BIT, R_RAW_LO, R_RAW_HI = range(5)
 S_ROW = 5
 
-# COMMAND plan, float64: the values to send first (C_SIGNALS, then one per signal, written
-# by the caller each cycle), then a header at ``1 + signals`` and the rows after it.
+# Host plan (SYNC, COMMAND), float64: the values to send first (C_SIGNALS, then one per
+# signal, written by the caller each cycle), then a header at ``1 + signals``, then rows.
 C_SIGNALS = 0
 C_VALUES = 1
 H_ID_LO, H_ID_HI, H_DATA_BYTES, H_SIGNALS = range(4)
@@ -234,12 +237,13 @@ class SensorFrameReader:
         return tuple(self._values.tolist())
 
 
-# -- COMMAND out ------------------------------------------------------------------------
+# -- SYNC and COMMAND out -----------------------------------------------------------------
+# One layout (the float64 host plan above) for both host messages of the cycle.
 
 
 @njit(cache=True, nogil=True)
-def command_payload(work, out, start):
-    """Encode the work array's values as the COMMAND's data bytes into ``out[start:]``;
+def plan_payload(work, out, start):
+    """Encode the work array's values as its message's data bytes into ``out[start:]``;
     their count, or 0 when a value is not finite or outside its signal (the library
     path raises)."""
     signals = int(work[C_SIGNALS])
@@ -261,11 +265,11 @@ def command_payload(work, out, start):
 
 
 @njit(cache=True, nogil=True)
-def command_frame(work, out, table, body):
+def plan_frame(work, out, table, body):
     """Encode the work array's values as one whole wire frame into ``out``; its length,
     or 0 when a value is not finite or outside its signal (the library path raises)."""
     head = C_VALUES + int(work[C_SIGNALS])
-    data_len = command_payload(work, body, ID_BYTES)
+    data_len = plan_payload(work, body, ID_BYTES)
     if data_len == 0:
         return 0
     body[0] = np.uint8(work[head + H_ID_LO])
@@ -282,32 +286,48 @@ def command_frame(work, out, table, body):
 
 @njit(cache=True, nogil=True)
 def command_frame_of(work, cycle, force, out, table, body):
-    """``command_frame`` for COMMAND(cycle, force) (``command_plan`` checks that these
+    """``plan_frame`` for COMMAND(cycle, force) (``command_plan`` checks that these
     are COMMAND's fields, in this order)."""
     work[C_VALUES] = cycle
     work[C_VALUES + 1] = force
-    return command_frame(work, out, table, body)
+    return plan_frame(work, out, table, body)
 
 
 @njit(cache=True, nogil=True)
 def command_payload_of(work, cycle, force, out):
-    """``command_payload`` for COMMAND(cycle, force): the CAN frame's data bytes."""
+    """``plan_payload`` for COMMAND(cycle, force): the CAN frame's data bytes."""
     work[C_VALUES] = cycle
     work[C_VALUES + 1] = force
-    return command_payload(work, out, 0)
+    return plan_payload(work, out, 0)
 
 
-def command_plan(node_id: int) -> np.ndarray:
-    """The work array of ``command_frame`` for COMMAND frames to ``node_id``."""
-    schema = SCHEMA_BY_TYPE[Command]
-    if tuple(spec.name for spec in schema.fields) != ("cycle", "force"):
-        raise ValueError("COMMAND's fields are no longer (cycle, force): update command_frame_of()")
+@njit(cache=True, nogil=True)
+def sync_frame_of(work, cycle, out, table, body):
+    """``plan_frame`` for SYNC(cycle) (``sync_plan`` checks that this is SYNC's field)."""
+    work[C_VALUES] = cycle
+    return plan_frame(work, out, table, body)
+
+
+@njit(cache=True, nogil=True)
+def sync_payload_of(work, cycle, out):
+    """``plan_payload`` for SYNC(cycle): the CAN frame's data bytes."""
+    work[C_VALUES] = cycle
+    return plan_payload(work, out, 0)
+
+
+def host_plan(cls: type, node_id: int, fields: tuple[str, ...]) -> np.ndarray:
+    """The work array of ``plan_frame`` / ``plan_payload`` for ``cls`` frames to
+    ``node_id``; ``fields`` is the field order its ``*_of`` functions write (checked
+    against the DBC, so a renamed or reordered signal fails here, not on the wire)."""
+    schema = SCHEMA_BY_TYPE[cls]
+    if tuple(spec.name for spec in schema.fields) != fields:
+        raise ValueError(f"{schema.dbc.name}'s fields are no longer {fields}: update its *_of() functions")
     rows = []
     for spec in schema.fields:
         signal = schema.dbc.get_signal_by_name(spec.name)
         conv = signal.conversion
         if signal.byte_order != "little_endian" or signal.is_float or conv.choices:
-            raise ValueError(f"COMMAND.{spec.name} is not a plain linear integer signal")
+            raise ValueError(f"{schema.dbc.name}.{spec.name} is not a plain linear integer signal")
         raw_lo, raw_hi = (-(1 << (signal.length - 1)), (1 << (signal.length - 1)) - 1) if signal.is_signed \
             else (0, (1 << signal.length) - 1)
         rows.append(_slots(C_ROW, {W_SHIFT: signal.start, W_MASK: (1 << signal.length) - 1, W_SCALE: conv.scale,
@@ -319,22 +339,69 @@ def command_plan(node_id: int) -> np.ndarray:
     return np.array(values + head + [x for row in rows for x in row], dtype=np.float64)
 
 
-class CommandFrameWriter:
-    """Build the cycle's COMMAND frame for one node in one compiled call."""
+def command_plan(node_id: int) -> np.ndarray:
+    """The work array of ``command_frame_of`` / ``command_payload_of`` for ``node_id``."""
+    return host_plan(Command, node_id, ("cycle", "force"))
 
-    def __init__(self, node_id: int) -> None:
-        self._work = command_plan(node_id)
+
+def sync_plan(node_id: int) -> np.ndarray:
+    """The work array of ``sync_frame_of`` / ``sync_payload_of`` for ``node_id``."""
+    return host_plan(Sync, node_id, ("cycle",))
+
+
+class _HostFrameWriter:
+    """What the writers share: the plan, the buffers, and the views a frame or data bytes are
+    returned as (valid until the next call). A message's frame and data bytes have one
+    length each (COBS adds exactly one byte to a short frame), so the views are made once."""
+
+    def __init__(self, work: np.ndarray) -> None:
+        self._work = work
         self._out = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._body = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
-        self._view = memoryview(self._out)
-        self._call = entry_point(command_frame_of, (_F64, types.int64, types.float64, _U8, _I64, _U8))
+        data_len = int(work[C_VALUES + int(work[C_SIGNALS]) + H_DATA_BYTES])
+        self._frame_view = memoryview(self._out)[:ID_BYTES + data_len + 2 + 1 + 2]  # id, data, CRC; COBS; delimiters
+        self._payload_view = memoryview(self._out)[:data_len]
+
+
+class CommandFrameWriter(_HostFrameWriter):
+    """Build the cycle's COMMAND for one node in one compiled call: a serial frame or a CAN
+    frame's data bytes."""
+
+    def __init__(self, node_id: int) -> None:
+        super().__init__(command_plan(node_id))
+        self._frame = entry_point(command_frame_of, (_F64, types.int64, types.float64, _U8, _I64, _U8))
+        self._payload = entry_point(command_payload_of, (_F64, types.int64, types.float64, _U8))
         self.frame(0, 0.0)  # loaded from the cache now, not in a cycle
+        self.payload(0, 0.0)
 
     def frame(self, cycle: int, force: float) -> memoryview | None:
         """The wire frame of COMMAND(cycle, force), a view valid until the next call; None
         when the library encoder must handle (and reject) the values."""
-        n = self._call(self._work, cycle, force, self._out, CRC_TABLE, self._body)
-        return self._view[:n] if n else None
+        return self._frame_view if self._frame(self._work, cycle, force, self._out, CRC_TABLE, self._body) else None
+
+    def payload(self, cycle: int, force: float) -> memoryview | None:
+        """The data bytes of COMMAND(cycle, force), as ``frame``."""
+        return self._payload_view if self._payload(self._work, cycle, force, self._out) else None
+
+
+class SyncFrameWriter(_HostFrameWriter):
+    """Build the cycle's SYNC for one node in one compiled call, as ``CommandFrameWriter``."""
+
+    def __init__(self, node_id: int) -> None:
+        super().__init__(sync_plan(node_id))
+        self._frame = entry_point(sync_frame_of, (_F64, types.int64, _U8, _I64, _U8))
+        self._payload = entry_point(sync_payload_of, (_F64, types.int64, _U8))
+        self.frame(0)  # loaded from the cache now, not in a cycle
+        self.payload(0)
+
+    def frame(self, cycle: int) -> memoryview | None:
+        """The wire frame of SYNC(cycle), a view valid until the next call; None when the
+        library encoder must handle (and reject) the value."""
+        return self._frame_view if self._frame(self._work, cycle, self._out, CRC_TABLE, self._body) else None
+
+    def payload(self, cycle: int) -> memoryview | None:
+        """The data bytes of SYNC(cycle), as ``frame``."""
+        return self._payload_view if self._payload(self._work, cycle, self._out) else None
 
 
 _I64 = types.Array(types.int64, 1, "C")

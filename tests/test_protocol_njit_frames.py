@@ -1,7 +1,7 @@
 """The compiled per-cycle frames equal the library path byte for byte: COBS against the
-``cobs`` library, the CRC against ``binascii``, whole SENSOR and COMMAND frames against
-encode_serial and the stream decoder, the CAN payloads against the fast codec, on random and
-corrupted input."""
+``cobs`` library, the CRC against ``binascii``, whole SENSOR, SYNC and COMMAND frames against
+encode_serial and the stream decoder, the CAN payloads against cantools (the oracle), on
+random and corrupted input; and they decline exactly what cantools rejects."""
 
 from __future__ import annotations
 
@@ -22,19 +22,25 @@ from firmware_protocol import (
     arbitration_id,
     encode_serial,
 )
-from firmware_protocol.fast_codec import values_decoder
+from firmware_protocol import cantools_codec
+from firmware_protocol.messages import field_names
 from firmware_protocol.njit_frames import (
     CRC_TABLE,
     CommandFrameWriter,
     SensorFrameReader,
+    SyncFrameWriter,
     cobs_decode,
     cobs_encode,
     command_payload_of,
     command_plan,
     crc16,
+    host_plan,
     sensor_from_payload,
     sensor_plan,
+    sync_payload_of,
+    sync_plan,
 )
+from firmware_protocol.schema import SCHEMA_BY_TYPE
 from firmware_protocol.serial_framing import frame_crc
 from tests.strategies import messages_of
 
@@ -76,6 +82,21 @@ def _one_byte_changed(frame: bytes) -> st.SearchStrategy[bytes]:
 
 
 _reader = SensorFrameReader(NODE)
+_SENSOR_CMD_ID = SCHEMA_BY_TYPE[Sensor].cmd_id
+
+
+def _values(msg) -> tuple[int, ...]:
+    """A SENSOR's field values as the compiled reader gives them (enums and flags as ints)."""
+    return tuple(int(getattr(msg, name)) for name in field_names(Sensor))
+
+
+def _oracle_values(data: bytes) -> tuple[int, ...]:
+    """cantools' decode of SENSOR data bytes, as ``_values``; ProtocolError where it rejects them."""
+    return _values(cantools_codec.decode_payload(_SENSOR_CMD_ID, data))
+
+
+def _data_of(msg) -> bytes:
+    return cantools_codec.encode_payload(msg)[1]
 
 
 @MANY
@@ -83,13 +104,7 @@ _reader = SensorFrameReader(NODE)
 def test_every_sensor_frame_reads_as_the_decoder_reads_it(msg):
     frame = encode_serial(msg, NODE)
     (node, decoded), = SerialStreamDecoder().feed(frame)
-    assert node == NODE and _reader.read(frame) == values_decoder(Sensor)(_data_of(decoded))
-
-
-def _data_of(msg):
-    from firmware_protocol.fast_codec import encode_payload
-
-    return encode_payload(msg)[1]
+    assert node == NODE and decoded == msg and _reader.read(frame) == _values(msg)
 
 
 @MANY
@@ -110,7 +125,7 @@ def test_the_reader_accepts_exactly_one_intact_sensor_frame_and_declines_the_res
                   and chunk[:1] == b"\x00" and chunk[-1:] == b"\x00" and chunk[1:-1].count(0) == 0)
     got = _reader.read(chunk)
     if one_sensor:
-        assert got == values_decoder(Sensor)(_data_of(decoded[0][1]))
+        assert got == _values(decoded[0][1])
     else:
         assert got is None
 
@@ -128,7 +143,7 @@ def test_an_out_of_range_state_is_declined():
                                      state=0, command_missed=False, watchdog_armed=False)))
     data[7] |= 0x30  # state = 3
     with pytest.raises(ProtocolError):
-        values_decoder(Sensor)(bytes(data))
+        _oracle_values(bytes(data))
     assert _reader.read(b"\x00" + cobs.encode(_sensor_body(bytes(data))) + b"\x00") is None
 
 
@@ -168,20 +183,14 @@ def _payload_values(data: bytes) -> tuple[int, ...] | None:
 
 @MANY
 @given(data=st.one_of(st.binary(min_size=8, max_size=8), st.binary(max_size=12),
-                      messages_of(Sensor).map(lambda m: encode_payload_of(m))))
+                      messages_of(Sensor).map(_data_of)))
 def test_the_payload_decoder_gives_the_codecs_values_and_declines_what_it_rejects(data):
     try:
-        expected = values_decoder(Sensor)(data)
+        expected = _oracle_values(data)
     except ProtocolError:
         assert _payload_values(data) is None
     else:
         assert _payload_values(data) == expected
-
-
-def encode_payload_of(msg) -> bytes:
-    from firmware_protocol.fast_codec import encode_payload
-
-    return encode_payload(msg)[1]
 
 
 _command_work = command_plan(NODE)
@@ -194,11 +203,41 @@ def test_the_command_payload_equals_the_codecs_and_is_declined_where_the_codec_r
     out = np.zeros(8, dtype=np.uint8)
     n = command_payload_of(_command_work, cycle, force, out)
     try:
-        expected = encode_payload_of(Command(cycle=cycle, force=force))
+        expected = _data_of(Command(cycle=cycle, force=force))
     except ProtocolError:
-        assert n == 0
+        assert n == 0 and _writer.payload(cycle, force) is None
     else:
-        assert bytes(out[:n]) == expected
+        assert bytes(out[:n]) == expected and bytes(_writer.payload(cycle, force)) == expected
+
+
+_sync_writer = SyncFrameWriter(NODE)
+
+
+@MANY
+@given(msg=messages_of(Sync))
+def test_every_sync_frame_and_payload_equal_the_codecs(msg):
+    assert bytes(_sync_writer.frame(msg.cycle)) == encode_serial(msg, NODE)
+    assert bytes(_sync_writer.payload(msg.cycle)) == _data_of(msg)
+
+
+@MANY
+@given(cycle=st.integers(-70000, 140000))
+def test_the_sync_writer_declines_what_the_codec_rejects(cycle):
+    out = np.zeros(8, dtype=np.uint8)
+    n = sync_payload_of(sync_plan(NODE), cycle, out)
+    try:
+        expected = encode_serial(Sync(cycle=cycle), NODE)
+    except ProtocolError:
+        assert n == 0 and _sync_writer.frame(cycle) is None and _sync_writer.payload(cycle) is None
+    else:
+        assert bytes(out[:n]) == _data_of(Sync(cycle=cycle)) and bytes(_sync_writer.frame(cycle)) == expected
+
+
+def test_a_plan_for_fields_the_dbc_no_longer_has_is_refused():
+    with pytest.raises(ValueError, match="update its"):
+        host_plan(Command, NODE, ("force", "cycle"))
+    with pytest.raises(ValueError, match="update its"):
+        host_plan(Sync, NODE, ("cycle", "extra"))
 
 
 CAMPAIGN = settings(max_examples=100_000, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
@@ -222,7 +261,6 @@ def test_the_plans_are_laid_out_by_their_named_slots():
     """Each work array is its header, one row per DBC signal (and the SENSOR's decoded values
     after them): the lengths and the header slots the compiled code reads agree with the DBC."""
     from firmware_protocol import njit_frames as nf
-    from firmware_protocol.schema import SCHEMA_BY_TYPE
 
     sensor = SCHEMA_BY_TYPE[Sensor]
     plan = sensor_plan(NODE)
@@ -244,6 +282,14 @@ def test_the_plans_are_laid_out_by_their_named_slots():
     force = command.dbc.get_signal_by_name("force")
     row = work[head + nf.C_HEADER + nf.C_ROW * 1:][:nf.C_ROW]
     assert row[nf.W_SCALE] == force.conversion.scale and row[nf.W_SHIFT] == force.start
+
+    sync = SCHEMA_BY_TYPE[Sync]
+    work = sync_plan(NODE)
+    head = nf.C_VALUES + 1
+    assert len(work) == head + nf.C_HEADER + nf.C_ROW
+    assert (work[nf.C_SIGNALS], work[head + nf.H_DATA_BYTES], work[head + nf.H_SIGNALS]) == (1, sync.length, 1)
+    assert bytes([int(work[head + nf.H_ID_LO]), int(work[head + nf.H_ID_HI])]) == \
+        arbitration_id(NODE, sync.cmd_id).to_bytes(2, "little")
 
 
 def test_a_plan_row_missing_a_slot_is_refused():
