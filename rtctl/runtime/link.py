@@ -10,8 +10,9 @@ One compiled route per transport from a SENSOR on the wire to the decision: ``re
 hands the loop's compiled decision (its ``SensorHandler``) the very bytes of every
 SENSOR of ours, a serial frame (the read itself when it is exactly one frame, else each
 SENSOR frame the stream decoder cuts out of it) or a CAN frame's data bytes, and writes
-the COMMAND the decision built in the same call. The library codecs (cantools' tables
-through :mod:`firmware_protocol.fast_codec`) decode everything else: the cold path.
+the COMMAND the decision built in the same call; ``send_sync`` and ``send_command`` build
+theirs in compiled code too (:mod:`firmware_protocol.njit_frames`). The library codecs
+(cantools, :mod:`firmware_protocol.cantools_codec`) do everything else: the cold path.
 """
 
 from __future__ import annotations
@@ -26,19 +27,18 @@ from typing import Protocol
 
 import firmware_protocol as fp
 from firmware_protocol.bus import open_bus
-from firmware_protocol.fast_codec import values_encoder
-from firmware_protocol.njit_frames import CommandFrameWriter
+from firmware_protocol.cantools_codec import encode_payload
+from firmware_protocol.njit_frames import CommandFrameWriter, SyncFrameWriter
 from firmware_protocol.schema import SCHEMA_BY_TYPE
 
 from ..config import TransportSection
 
 DRIVER_MESSAGES, HOST_MESSAGES = fp.DRIVER_MESSAGES, fp.HOST_MESSAGES  # from the DBC's transmitters
 
-# The per-cycle messages without message objects (send_sync, recv_cycle, send_command):
-# ~2 us of dataclasses and generic dispatch each, inside the SYNC -> COMMAND window. A
-# SENSOR goes to the decision as its bytes; SYNC and COMMAND are built from their values.
-_encode_command = values_encoder(fp.Command)
-_encode_sync = values_encoder(fp.Sync)
+# The per-cycle messages without message objects (send_sync, recv_cycle, send_command),
+# inside the SYNC -> COMMAND window: a SENSOR goes to the decision as its bytes; SYNC and
+# COMMAND are built from their values by the compiled writers. Where a writer declines (a
+# value its signal cannot carry), cantools encodes the message, which raises the codec's error.
 _SENSOR_CMD_ID = SCHEMA_BY_TYPE[fp.Sensor].cmd_id
 _COMMAND_CMD_ID = SCHEMA_BY_TYPE[fp.Command].cmd_id
 _SYNC_CMD_ID = SCHEMA_BY_TYPE[fp.Sync].cmd_id
@@ -130,6 +130,8 @@ class CanLink:
         self._sensor_id = fp.arbitration_id(node_id, _SENSOR_CMD_ID)
         self._command_id = fp.arbitration_id(node_id, _COMMAND_CMD_ID)
         self._sync_id = fp.arbitration_id(node_id, _SYNC_CMD_ID)
+        self._command_writer = CommandFrameWriter(node_id)  # data bytes views: can_frame copies them
+        self._sync_writer = SyncFrameWriter(node_id)
         # Ids of what hosts send to any node: on udp_multicast our own SYNC and COMMAND come
         # back every cycle, and decoding each echo only to drop it cost ~3 us of the cycle.
         self._host_ids = frozenset(fp.arbitration_id(node, SCHEMA_BY_TYPE[cls].cmd_id)
@@ -139,10 +141,16 @@ class CanLink:
         self._send_frame(fp.encode_can(msg, self.node_id))
 
     def send_command(self, cycle: int, force: float) -> None:
-        self._send_frame(fp.can_frame(self._command_id, _encode_command(cycle, force)))
+        data = self._command_writer.payload(cycle, force)
+        if data is None:
+            data = encode_payload(fp.Command(cycle=cycle, force=force))[1]
+        self._send_frame(fp.can_frame(self._command_id, data))
 
     def send_sync(self, cycle: int) -> None:
-        self._send_frame(fp.can_frame(self._sync_id, _encode_sync(cycle)))
+        data = self._sync_writer.payload(cycle)
+        if data is None:
+            data = encode_payload(fp.Sync(cycle=cycle))[1]
+        self._send_frame(fp.can_frame(self._sync_id, data))
 
     def _send_frame(self, frame: object) -> None:
         import can
@@ -228,6 +236,7 @@ class SerialLink:
         # or held back for the loop's checks), in compiled code; the library encoder is the
         # cold path that raises the codec's error for a value the frame cannot carry
         self._command_writer = CommandFrameWriter(node_id)
+        self._sync_writer = SyncFrameWriter(node_id)
         self._command_id = fp.arbitration_id(node_id, _COMMAND_CMD_ID).to_bytes(2, "little")
         self._sync_id = fp.arbitration_id(node_id, _SYNC_CMD_ID).to_bytes(2, "little")
 
@@ -241,11 +250,15 @@ class SerialLink:
 
     def send_command(self, cycle: int, force: float) -> None:
         frame = self._command_writer.frame(cycle, force)
-        # None: a value the frame cannot carry; the library encoder raises the codec's error
-        self._write(frame if frame is not None else fp.serial_frame(self._command_id, _encode_command(cycle, force)))
+        if frame is None:  # a value the frame cannot carry: cantools raises the codec's error
+            frame = fp.serial_frame(self._command_id, encode_payload(fp.Command(cycle=cycle, force=force))[1])
+        self._write(frame)
 
     def send_sync(self, cycle: int) -> None:
-        self._write(fp.serial_frame(self._sync_id, _encode_sync(cycle)))
+        frame = self._sync_writer.frame(cycle)
+        if frame is None:  # as send_command
+            frame = fp.serial_frame(self._sync_id, encode_payload(fp.Sync(cycle=cycle))[1])
+        self._write(frame)
 
     def _write(self, frame: bytes | memoryview) -> None:
         # One os.write on the descriptor: pyserial's blocking write follows every write
