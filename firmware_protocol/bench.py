@@ -4,14 +4,13 @@ One "cycle" is what the host does per tick on the wire side: build and
 encode this tick's COMMAND and decode the SENSOR that answered the SYNC.
 Paths measured:
 
-* ``can``: ``encode_can`` + ``decode_can`` (python-can frames, fast codec);
-* ``serial``: ``encode_serial`` + ``SerialStreamDecoder.feed`` (CRC + COBS);
+* ``can``: ``encode_can`` + ``decode_can`` (python-can frames, cantools: the
+  library path every message but the cycle's takes);
+* ``serial``: ``encode_serial`` + ``SerialStreamDecoder.feed`` (CRC + COBS, cantools);
 * ``can_cycle``: the loop's own per-cycle CAN path: ``njit_frames``' payload
   coders (signals in one compiled call each way) and the python-can frame;
 * ``serial_cycle``: the loop's own per-cycle serial path: ``njit_frames``
   (CRC + COBS + signals in one compiled call each way);
-* ``can_cantools_codec``: the same CAN path with cantools doing the payload
-  (why the fast codec exists);
 * ``cantools_direct``: bare ``Message.encode``/``decode`` on dicts and bytes,
   no frames and no dataclasses: the baseline the ratios refer to.
 
@@ -27,12 +26,8 @@ import statistics
 import time
 from typing import Any, Callable
 
-import can
-
-from . import cantools_codec
 from .can_codec import decode_can, encode_can
 from .dbc import dbc_message
-from .ids import CMD_ID_BITS, MAX_CMD_ID, arbitration_id
 from .messages import Command, DriverState, Sensor
 from .serial_framing import SerialStreamDecoder, encode_serial
 
@@ -104,18 +99,6 @@ def _serial_compiled_cycle() -> Callable[[int], Any]:
     return cycle
 
 
-def _can_cantools_codec_cycle() -> Callable[[int], Any]:
-    frame = encode_can(_SENSOR)
-
-    def cycle(k: int) -> Any:
-        cmd_id, data = cantools_codec.encode_payload(Command(cycle=k & 0xFFFF, force=1.234))
-        can.Message(arbitration_id=arbitration_id(0, cmd_id), data=data, is_extended_id=False, check=False)
-        arb_id = frame.arbitration_id
-        return arb_id >> CMD_ID_BITS, cantools_codec.decode_payload(arb_id & MAX_CMD_ID, frame.data)
-
-    return cycle
-
-
 def _cantools_direct_cycle() -> Callable[[int], Any]:
     command, sensor = dbc_message("COMMAND"), dbc_message("SENSOR")
     data = encode_can(_SENSOR).data
@@ -132,7 +115,6 @@ _PATHS: dict[str, Callable[[], Callable[[int], Any]]] = {
     "serial": _serial_cycle,
     "can_cycle": _can_compiled_cycle,
     "serial_cycle": _serial_compiled_cycle,
-    "can_cantools_codec": _can_cantools_codec_cycle,
     BASELINE: _cantools_direct_cycle,
 }
 

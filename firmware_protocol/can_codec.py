@@ -5,7 +5,7 @@ from __future__ import annotations
 import can
 
 from .errors import FramingError, LengthError, UnknownMessageError
-from .fast_codec import decode_payload, encode_payload
+from .cantools_codec import decode_payload, encode_payload
 from .ids import CMD_ID_BITS, MAX_CMD_ID, MAX_STANDARD_ID, arbitration_id
 from .messages import Message
 

@@ -1,8 +1,9 @@
 """Message dataclass <-> CAN data bytes through cantools' own encode/decode.
 
-This is the reference codec: the fast path in :mod:`fast_codec` is tested to
-agree with it, and bench.py uses it as the baseline. It is also what the
-codecs use for any message the fast path cannot compile.
+One of the three codecs, each with one job: this one is the oracle and the
+cold path (every message object the CAN and serial codecs, the HIL and the
+tests encode or decode); the compiled plans (:mod:`njit_frames`) are the hot
+path, tested against this one; the C codec (``c/``) is the firmware's.
 """
 
 from __future__ import annotations

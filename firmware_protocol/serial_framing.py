@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from cobs import cobs
 
 from .errors import ChecksumError, FramingError, LengthError, ProtocolError, SignalValueError, UnknownMessageError
-from .fast_codec import decode_payload, encode_payload
+from .cantools_codec import decode_payload, encode_payload
 from .ids import CMD_ID_BITS, MAX_CMD_ID, MAX_STANDARD_ID, arbitration_id
 from .messages import Message
 from .schema import SCHEMA_BY_TYPE

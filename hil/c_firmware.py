@@ -41,7 +41,7 @@ from firmware_protocol import (
 from firmware_protocol.c_build import build_library
 from firmware_protocol.dbc import dbc_message
 from firmware_protocol.errors import ProtocolError
-from firmware_protocol.fast_codec import decode_payload, encode_payload
+from firmware_protocol.cantools_codec import decode_payload, encode_payload
 from firmware_protocol.ids import CMD_ID_BITS, MAX_CMD_ID
 
 from .stepper import BRAKE, COAST, DRIVE

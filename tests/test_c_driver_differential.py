@@ -30,7 +30,7 @@ from hypothesis import strategies as st
 from firmware_protocol import DriverState, EncoderReport, FaultFlags, LimitsConfig, Message, Power, Sensor, Sync
 from firmware_protocol.driver_rules import POWER_PERIOD_MS, STATUS_PERIOD_MS
 from firmware_protocol.errors import ProtocolError
-from firmware_protocol.fast_codec import decode_payload, encode_payload
+from firmware_protocol.cantools_codec import decode_payload, encode_payload
 from firmware_protocol.handshake import encoder_report
 from hil import stepper
 from hil.firmware import Firmware

@@ -1,4 +1,5 @@
-"""The committed C code is what cantools generates from rig.dbc, compiles cleanly, and agrees with Python."""
+"""The committed C code is what cantools generates from rig.dbc, compiles cleanly, and packs and
+unpacks like cantools_codec, the oracle."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from firmware_protocol import Command, EncoderReport, Power, Sensor, SetLimits, fast_codec
+from firmware_protocol import Command, EncoderReport, Power, Sensor, SetLimits, cantools_codec
 from firmware_protocol.c_codegen import C_DIR, GENERATED_FILES, generate_c_sources, normalised
 from firmware_protocol.driver_rules import BOOT_LIMITS_CONFIG, BOOT_WATCHDOG_CONFIG
 from firmware_protocol.dbc import PROTOCOL_VERSION
@@ -72,11 +73,11 @@ def test_c_packs_and_unpacks_sensor_and_command_like_python(selftest):
     commands = [random_message(rng, Command) for _ in range(300)]
     requests, expected = [], []
     for sensor in sensors:
-        data = fast_codec.encode_payload(sensor)[1]
+        data = cantools_codec.encode_payload(sensor)[1]
         requests += [f"S {_sensor_fields(sensor)}", f"s {data.hex()}"]
         expected += [data.hex(), _sensor_fields(sensor)]
     for command in commands:
-        data = fast_codec.encode_payload(command)[1]
+        data = cantools_codec.encode_payload(command)[1]
         millinewtons = round(command.force * 1000)
         requests += [f"C {command.cycle} {millinewtons}", f"c {data.hex()}"]
         expected += [data.hex(), f"{command.cycle} {millinewtons}"]
@@ -96,8 +97,8 @@ def test_c_unpacks_set_limits_and_power_like_python(selftest):
     rng = random.Random(4)
     limits = [random_message(rng, SetLimits) for _ in range(200)]
     powers = [random_message(rng, Power) for _ in range(200)]
-    requests = [f"l {fast_codec.encode_payload(m)[1].hex()}" for m in limits]
-    requests += [f"p {fast_codec.encode_payload(m)[1].hex()}" for m in powers]
+    requests = [f"l {cantools_codec.encode_payload(m)[1].hex()}" for m in limits]
+    requests += [f"p {cantools_codec.encode_payload(m)[1].hex()}" for m in powers]
     expected = [f"{round(m.force_limit * 1000)} {m.cart_min_counts} {m.cart_max_counts}" for m in limits]
     expected += [f"{round(m.bus_voltage * 100)} {round(m.motor_current * 1000)}" for m in powers]
     assert _ask(selftest, requests) == expected
@@ -113,7 +114,7 @@ def test_c_packs_and_unpacks_encoder_report_like_python(selftest):
     reports += [EncoderReport(32594.9, 2048), EncoderReport(42949672.95, 16777215), EncoderReport(0.0, 0)]
     requests, expected = [], []
     for report in reports:
-        data = fast_codec.encode_payload(report)[1]
+        data = cantools_codec.encode_payload(report)[1]
         centicounts = round(report.cart_counts_per_m * 100)
         requests += [f"E {centicounts} {report.pend_counts_per_rev}", f"e {data.hex()}"]
         expected += [data.hex(), f"{centicounts} {report.pend_counts_per_rev}"]
