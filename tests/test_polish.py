@@ -154,7 +154,7 @@ def test_the_bounds_are_the_constraints_widened_to_what_the_design_already_has()
     constraint: bounded by the constraint, no candidate near it could be kept, the design
     itself not either."""
     from rtctl.design.polish import _violations, bounds_of, figure_keys
-    from rtctl.design.tune import Constraints
+    from rtctl.design.evaluate import Constraints
 
     keys = figure_keys(plants.get("cartpole"))
     con = Constraints(settle_s=2.5, rms_input=0.25, slowest_pole=-0.5, final_offset=1e-3)

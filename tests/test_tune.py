@@ -11,7 +11,8 @@ from rtctl.controller.linear import linearise, zero_dynamics_eigs
 from rtctl.controller.lqr import design_lqr
 from rtctl.sim.region import exact_scenario, psi_margin
 from rtctl.controller.structure import analyse_structure
-from rtctl.design.tune import Objective, TuneConfig, book_direction, tune, tune_lqr
+from rtctl.design.evaluate import Objective, TuneConfig, book_direction
+from rtctl.design.tune import tune, tune_lqr
 from rtctl.controller.gains import Gains, GainsError, load_controller, write_controller_file
 from rtctl.controller.kernel import load_kernel
 from rtctl.controller.layout import STATUS_OK
@@ -254,7 +255,7 @@ def test_every_failure_of_the_books_gains_comes_with_its_why(name, expected_fail
     from rtctl.design.certificate import BOOK_SCALES
     from rtctl.sim.diagnosis import diagnose
     from rtctl.sim.region import recovery
-    from rtctl.design.tune import book_direction
+    from rtctl.design.evaluate import book_direction
 
     plant = plants.get(name)
     kind, gains = load_controller("book", plant)
@@ -391,7 +392,7 @@ def test_the_book_objectives_search_has_the_bound_of_h_and_maps_it_both_ways(nam
 
 
 def test_peer_excess_is_zero_when_no_worse_and_sums_each_figure_relative_to_the_peer():
-    from rtctl.design.tune import Evaluation, peer_excess
+    from rtctl.design.evaluate import Evaluation, peer_excess
 
     peer = Evaluation(score=0.45, value=0.0, settle_s=2.0, rms_input=0.07, slowest_pole=-2.0, final_offset=1e-3,
                       peak_input=6.0, swing_s=None, violations={})
@@ -407,8 +408,8 @@ def test_among_equal_scores_the_law_prefers_a_design_no_worse_than_its_peer():
     """The tie-break: with the peer's best as the reference, a design that is quieter and
     settles sooner than the peer beats one that settles a little sooner still but is 20%
     noisier; the term never outweighs one point of the region's grid."""
+    from rtctl.design.evaluate import PEER_EXCESS_CAP, PEER_TIE, Evaluator
     from rtctl.design.families import LqrFamily
-    from rtctl.design.tune import PEER_EXCESS_CAP, PEER_TIE, Evaluator
 
     plant = plants.get("cartpole")
     config = small_config(plant, 0)

@@ -36,8 +36,8 @@ from ..sim.diagnosis import diagnose
 from ..sim.region import (FLOOR_COUNTS, Scenario, judged_scenario, psi_margin, scenario_for, spec_of)
 from ..sim.rollout import (COL_FINAL, COL_OUTCOME, COL_PEAK, COL_RMS_REST, COL_SETTLE, COL_SWING, OUTCOME_CONVERGED,
                        OUTCOME_NAMES, batch_bisect, batch_runs, rollout_batch)
+from .evaluate import book_direction
 from .families import closed_loop_eigs
-from .tune import book_direction
 
 # Where the region is probed: multiples of the book's initial condition (fine near 0,
 # where the book's conditions are far too large), and the first unactuated coordinate alone.

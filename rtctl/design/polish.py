@@ -44,8 +44,8 @@ from ..controller.linear import linearise
 from ..sim.region import Scenario, judged_scenario, scenario_for, snap_accel
 from .certificate import Grid2D, performance, regions_2d
 from .chain import certify_level, chain_of
+from .evaluate import Constraints
 from .families import LOG_ACCEL, LawFamily, closed_loop_eigs
-from .tune import Constraints
 
 SPAN = 1.0        # the loop's coordinates are searched within +- this of the design's (natural log)
 ACCEPT_TRIES = 8  # the quietest candidates checked for region, in order, before giving up

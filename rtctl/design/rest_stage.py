@@ -51,9 +51,9 @@ from ..controller.lqr import default_state_scales
 from ..sim.region import Scenario, judged_scenario, scenario_for
 from .certificate import Grid2D
 from .chain import certify_level, chain_of, region_matrix
+from .evaluate import Constraints
 from .families import LawFamily, closed_loop_eigs
 from .polish import SPAN, Loop, Progress, figure_keys, judged_figures, law_at, polish
-from .tune import Constraints
 
 STEP = 0.1           # the set-point step of the actuated coordinate it may not worsen (the demo's square wave)
 STEP_S = 4.0         # over this long (the demo's plateau)

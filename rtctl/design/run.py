@@ -32,7 +32,8 @@ from ..controller.structure import analyse_structure
 from ..sim.region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
 from .certificate import PROBES, Grid2D, certificate, default_grid
 from .choices import DEFAULT_BUDGET, OBJECTIVES, POLISH_BUDGET, REST_BUDGET  # noqa: F401 - re-exported for the tuner's callers
-from .tune import Constraints, Objective, TuneConfig, TuneResult, book_direction, tune, tune_lqr
+from .evaluate import Constraints, Objective, TuneConfig, book_direction
+from .tune import TuneResult, tune, tune_lqr
 
 SEARCH_POINTS = 9          # the search's 2-D grid (the certificate's has 25 x 25)
 
