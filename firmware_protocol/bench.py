@@ -1,4 +1,4 @@
-"""Per-cycle cost of the protocol hot path: encode COMMAND + decode SENSOR.
+"""Per-cycle cost of the protocol hot path: encode COMMAND + decode SENSOR (and SYNC apart).
 
 One "cycle" is what the host does per tick on the wire side: build and
 encode this tick's COMMAND and decode the SENSOR that answered the SYNC.
@@ -11,6 +11,8 @@ Paths measured:
   coders (signals in one compiled call each way) and the python-can frame;
 * ``serial_cycle``: the loop's own per-cycle serial path: ``njit_frames``
   (CRC + COBS + signals in one compiled call each way);
+* ``can_sync`` / ``serial_sync``: the cycle's other message, the loop's SYNC
+  (``SyncFrameWriter``: the data bytes and the python-can frame / the wire frame);
 * ``cantools_direct``: bare ``Message.encode``/``decode`` on dicts and bytes,
   no frames and no dataclasses: the baseline the ratios refer to.
 
@@ -28,7 +30,7 @@ from typing import Any, Callable
 
 from .can_codec import decode_can, encode_can
 from .dbc import dbc_message
-from .messages import Command, DriverState, Sensor
+from .messages import Command, DriverState, Sensor, Sync
 from .serial_framing import SerialStreamDecoder, encode_serial
 
 BUDGET_P99_US = 20.0
@@ -110,11 +112,29 @@ def _cantools_direct_cycle() -> Callable[[int], Any]:
     return cycle
 
 
+def _can_sync() -> Callable[[int], Any]:
+    from .can_codec import can_frame
+    from .njit_frames import SyncFrameWriter
+
+    writer = SyncFrameWriter(0)
+    sync_id = encode_can(Sync(cycle=0)).arbitration_id
+    return lambda k: can_frame(sync_id, writer.payload(k & 0xFFFF))
+
+
+def _serial_sync() -> Callable[[int], Any]:
+    from .njit_frames import SyncFrameWriter
+
+    writer = SyncFrameWriter(0)
+    return lambda k: writer.frame(k & 0xFFFF)
+
+
 _PATHS: dict[str, Callable[[], Callable[[int], Any]]] = {
     "can": _can_cycle,
     "serial": _serial_cycle,
     "can_cycle": _can_compiled_cycle,
     "serial_cycle": _serial_compiled_cycle,
+    "can_sync": _can_sync,
+    "serial_sync": _serial_sync,
     BASELINE: _cantools_direct_cycle,
 }
 
@@ -171,7 +191,7 @@ def run_protocol_bench(cycles: int = 20000) -> dict:
 def format_protocol_bench(result: dict) -> str:
     """Human-readable table of a :func:`run_protocol_bench` result."""
     lines = [
-        f"protocol hot path: encode COMMAND + decode SENSOR, {result['cycles']} cycles, "
+        f"protocol hot path: encode COMMAND + decode SENSOR (*_sync: encode SYNC), {result['cycles']} cycles, "
         f"Python {result['python']}, gc disabled",
         f"{'path':<22}{'median us':>10}{'p99 us':>10}{'x ' + result['baseline']:>22}  p99 <= {result['budget_p99_us']:g} us",
     ]

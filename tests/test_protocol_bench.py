@@ -14,7 +14,7 @@ def test_bench_reports_every_path_with_consistent_statistics():
     result = run_protocol_bench(cycles=300)
     assert gc.isenabled() == gc_was_enabled  # restored
     assert result["cycles"] == 300 and result["baseline"] == BASELINE
-    assert set(result["paths"]) == {"can", "serial", "can_cycle", "serial_cycle", BASELINE}
+    assert set(result["paths"]) == {"can", "serial", "can_cycle", "serial_cycle", "can_sync", "serial_sync", BASELINE}
     for stats in result["paths"].values():
         assert 0 < stats["median_us"] <= stats["p99_us"]
         assert stats["within_budget"] == (stats["p99_us"] <= result["budget_p99_us"])
