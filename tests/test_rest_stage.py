@@ -22,7 +22,8 @@ from rtctl.design.families import closed_loop_eigs
 from rtctl.design.polish import _violations, bounds_of, figure_keys, judged_figures
 from rtctl.design.rest_stage import (HELD, REST_SCALE, add_rest_stage, held_bounds, rest_stage_loop,
                                      step_overshoot)
-from rtctl.design.run import TuneRequest, estimate_for, format_certificate, make_plan, rest_stage_designs
+from rtctl.design.progress import estimate_for
+from rtctl.design.run import TuneRequest, format_certificate, make_plan, rest_stage_designs
 
 SHIPPED = "rtctl/tuned/cartpole.toml"
 # the chain the rest-stage searches ran behind (shipped until the rest stage was; without its certificate)

@@ -76,7 +76,8 @@ def test_progress_shows_from_the_first_evaluation_and_for_each_phase(cheap_certi
     """Issue 14: the bar first appeared at 25 s of 30 s, and nothing showed during the certificate."""
     import io
 
-    from rtctl.design.run import ProgressPrinter, TuneRequest, estimate_for, run_tune
+    from rtctl.design.progress import ProgressPrinter, estimate_for
+    from rtctl.design.run import TuneRequest, run_tune
     from rtctl.design.tune import CHUNK
 
     events = []
@@ -102,11 +103,12 @@ def test_the_estimate_is_measured_from_the_search_s_pace_not_from_its_first_repo
     and the estimate the time so far (it printed 'estimated 2 s in all' for a 305 s run)."""
     import io
 
-    from rtctl.design import run as run_module
-    from rtctl.design.run import ProgressPrinter, TuneRequest, estimate_for
+    from rtctl.design import progress as progress_module
+    from rtctl.design.progress import ProgressPrinter, estimate_for
+    from rtctl.design.run import TuneRequest
 
     clock = [0.0]
-    monkeypatch.setattr(run_module.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(progress_module.time, "perf_counter", lambda: clock[0])
     request = TuneRequest(plant="cartpole", budget=320)
     stream = io.StringIO()
     printer = ProgressPrinter(stream, tty=False, estimate=estimate_for(request))  # t0 = 0
@@ -126,7 +128,8 @@ def test_the_estimate_counts_what_reach_and_polish_add():
     chain's stage in front (each as long as the law's) were not counted."""
     from dataclasses import replace
 
-    from rtctl.design.run import TuneRequest, estimate_for
+    from rtctl.design.progress import estimate_for
+    from rtctl.design.run import TuneRequest
 
     plain = TuneRequest(plant="cartpole", budget=320)
     base = estimate_for(plain)(1.0)
