@@ -1,6 +1,7 @@
 """The swing-up that tracks the minimum-time plan: the plan within its tightened bounds from
-hanging to upright, the tracking law, the tracker following the plan and the chain catching
-from hanging at rest and from small random swings, faster than the energy law.
+hanging to upright, the tracking law on the state as the loop measures it, the tracker
+following the plan and the chain catching from hanging at rest and from random swings as the
+rig is let go, faster than the energy law; the plan written for the runtime and read back.
 
 The plan and the swing-up limit it is a multiple of are kept in the rtctl cache (the first
 run solves them: about 7 s)."""
@@ -12,12 +13,15 @@ import pytest
 
 import plants
 from rtctl.design.limit import MARGIN
-from rtctl.design.swingup_track import (ENERGY_LAW_WORST_CATCH_S, PlanInfeasible, TrackEvaluator, TrackSettings,
-                                        check_starts, main, plan_swingup, search_tracking, tracking_force)
+from rtctl.controller.swingup import load_swing_track
+from rtctl.design.swingup_track import (ENERGY_LAW_WORST_CATCH_S, RIG_SWING_RAD, TRAVEL_HEADROOM_M,
+                                        TRAVEL_MARGIN_M, MeasuredDeviation, PlanInfeasible, TrackEvaluator,
+                                        TrackSettings, add_track, check_starts, held_within, main, plan_swingup,
+                                        search_tracking, track_rows, tracking_force)
 
 FORCE, TRAVEL = 6.0, 0.42
 # The search's choice (docs/swingup-limit.md, "Tracking the plan")
-CHOICE = TrackSettings(time_margin=0.03, force_margin=0.01, handover_rad=0.4)
+CHOICE = TrackSettings(time_margin=0.2, force_margin=0.02, handover_rad=0.4)
 # The swing-up limit (rtctl/design/swingup_limit.py, 60 intervals, 0.42 m, 6 N): (3.312, 3.344] s
 LIMIT_S = 3.344
 
@@ -44,8 +48,9 @@ def test_the_limit_is_the_documented_one(evaluator):
 
 
 def test_the_plan_keeps_its_tightened_bounds_from_hanging_to_upright(plan):
-    assert plan.horizon_s == pytest.approx(round(1.03 * plan.min_time_s, 3), abs=1e-12)
-    assert plan.force_bound_n == pytest.approx(0.99 * FORCE) and plan.travel_bound_m == pytest.approx(TRAVEL - 0.02)
+    assert plan.horizon_s == pytest.approx(round(1.2 * plan.min_time_s * 1000) / 1000, abs=1e-12)
+    assert plan.force_bound_n == pytest.approx(0.98 * FORCE)
+    assert plan.travel_bound_m == pytest.approx(TRAVEL - TRAVEL_MARGIN_M)
     n = plan.steps
     assert n == round(plan.horizon_s * 1000) and plan.x_ref.shape == (n + 1, 4) and plan.K.shape == (n + 1, 4)
     assert plan.t[-1] == pytest.approx(plan.horizon_s)
@@ -76,8 +81,43 @@ def test_the_tracking_law(plan):
     dx = np.array([0.01, 0.0, 0.0, 0.0])
     assert f(k, plan.x_ref[k] + dx) == pytest.approx(plan.u_ff[k] - plan.K[k] @ dx)
     # after the plan: the last row held (upright at rest, the equilibrium's force)
-    assert f(plan.steps + 500, np.zeros(4)) == pytest.approx(0.0, abs=1e-12)
+    assert f(plan.steps + 500, np.zeros(4)) == pytest.approx(0.0, abs=1e-9)
     assert f(plan.steps + 500, dx) == pytest.approx(-plan.K[-1] @ dx)
+
+
+def test_the_loop_sees_counted_positions_and_the_plans_rates_plus_the_deviations(plan):
+    seen = MeasuredDeviation(plan.x_ref, 1000.0)
+    k0 = 100
+    first = seen(k0, plan.x_ref[k0])
+    assert first[2:] == pytest.approx(plan.x_ref[k0, 2:])  # it starts from the rates it is given
+    # on the plan: the plan's rates, whatever the counts do
+    for k in range(k0 + 1, k0 + 200):
+        est = seen(k, plan.x_ref[k])
+    assert est[2:] == pytest.approx(plan.x_ref[k, 2:], abs=0.05)
+    assert abs(est[1] - plan.x_ref[k, 1]) <= math.pi / 2048 + 1e-12  # within half a count
+    # a deviation growing at 0.5 rad/s: the filtered rate follows it (30 ms time constant)
+    for i, k in enumerate(range(k0 + 200, k0 + 400)):
+        est = seen(k, plan.x_ref[k] + np.array([0.0, 0.5 * (i + 1) / 1000.0, 0.0, 0.0]))
+    assert est[3] - plan.x_ref[k, 3] == pytest.approx(0.5, abs=0.05)
+    # the measured law at the reference gives the feed-forward
+    f = tracking_force(plan, measured=True)
+    assert f(0, plan.x_ref[0]) == pytest.approx(plan.u_ff[0], abs=1e-9)
+
+
+def test_the_plan_for_the_runtime_reads_back_row_for_row(outcome, tmp_path):
+    import shutil
+
+    from rtctl.controller.gains import TUNED_DIR
+
+    target = tmp_path / "cartpole-swingup.toml"
+    shutil.copy(TUNED_DIR / "cartpole-swingup.toml", target)
+    limit = type("Limit", (), {"feasible_s": LIMIT_S, "infeasible_s": 3.3125})()
+    rows_path = add_track(str(target), outcome, None, limit, "the test")
+    track = load_swing_track(str(target))
+    assert track is not None and track.file == rows_path
+    assert np.array_equal(track.rows, track_rows(outcome.plan))
+    assert track.handover_rad == CHOICE.handover_rad and track.rate_hz == 1000.0
+    assert track.horizon_s == outcome.plan.horizon_s and track.rate_filter_ms == 30.0
 
 
 def test_too_short_a_horizon_has_no_plan():
@@ -96,22 +136,22 @@ def _swing_error(run, plan):
 def test_from_hanging_at_rest_the_tracker_follows_the_plan_and_the_chain_catches(outcome, plan):
     run = outcome.runs[0]
     assert run.caught and run.handovers == 1
-    err = _swing_error(run, plan)
-    assert err[0] < 0.01 and err[1] < 0.01 and err[2] < 0.05 and err[3] < 0.05
-    assert run.peak_abs_x <= TRAVEL and run.peak_abs_force <= FORCE
+    err = _swing_error(run, plan)  # through the counts and the filtered deviation
+    assert err[0] < 0.08 and err[1] < 0.06 and err[2] < 0.4 and err[3] < 0.4
+    assert run.peak_abs_x <= TRAVEL - TRAVEL_HEADROOM_M and run.peak_abs_force <= FORCE
     # the chain takes over as the angle enters the window, before the plan's end
     assert run.caught_s < plan.horizon_s and abs(run.states[int(round(run.caught_s * 1000)), 1]) < CHOICE.handover_rad
-    assert run.settled_s < 1.05 * LIMIT_S
+    assert run.settled_s < 1.25 * LIMIT_S
 
 
 def test_from_small_random_swings_the_tracker_pulls_in_and_the_chain_catches(outcome, plan):
     for run in outcome.runs[1:]:
         assert run.caught and run.handovers == 1
-        assert run.peak_abs_x <= TRAVEL and run.peak_abs_force <= FORCE
+        assert run.peak_abs_x <= TRAVEL - TRAVEL_HEADROOM_M and run.peak_abs_force <= FORCE
         err = _swing_error(run, plan)
-        assert err[0] < 0.07 and err[1] < 0.1          # starts up to 2 cm and 0.1 rad off the plan
-        k = int(round(run.caught_s * 1000))               # by the handover the tracker has pulled it in
-        assert np.all(np.abs(run.states[k] - plan.x_ref[k]) < [0.002, 0.005, 0.02, 0.05])
+        assert err[1] < RIG_SWING_RAD + 0.05          # starts up to 0.2 rad and 0.5 rad/s off the plan
+        k = int(round(run.caught_s * 1000))           # by the handover the tracker has pulled it in
+        assert np.all(np.abs(run.states[k] - plan.x_ref[k]) < [0.08, 0.05, 0.1, 0.05])
 
 
 def test_the_worst_catch_beats_the_energy_law(outcome):
@@ -120,17 +160,17 @@ def test_the_worst_catch_beats_the_energy_law(outcome):
     The catch (entering the 0.4 rad window) may come before the limit: it is not yet at rest;
     the settled time (within 0.05 rad, the cart within 5 cm) is the one to hold to the limit."""
     assert outcome.caught
-    assert outcome.worst_catch_s < ENERGY_LAW_WORST_CATCH_S - 2.0
-    assert outcome.worst_settled_s < 1.05 * LIMIT_S
+    assert outcome.worst_catch_s < ENERGY_LAW_WORST_CATCH_S - 1.5
+    assert outcome.worst_catch_s < 1.1 * LIMIT_S and outcome.worst_settled_s < 1.25 * LIMIT_S
 
 
 def test_the_command_prints_each_start_and_plots(tmp_path, capsys):
     png = tmp_path / "track.png"
-    rc = main(["--time-margin", "0.03", "--force-margin", "0.01", "--handover", "0.4", "--check", "0",
+    rc = main(["--time-margin", "0.2", "--force-margin", "0.02", "--handover", "0.4", "--check", "0",
                "--plot", str(png)])
     out = capsys.readouterr().out
     assert rc == 0
-    for i in range(4):
+    for i in range(8):
         assert f"start {i}: caught" in out
     assert "worst catch" in out and "x the limit" in out and png.stat().st_size > 10_000
     with pytest.raises(SystemExit):
@@ -140,15 +180,17 @@ def test_the_command_prints_each_start_and_plots(tmp_path, capsys):
 def test_the_choice_also_catches_further_random_starts(evaluator):
     out = evaluator.evaluate(CHOICE, starts=check_starts())
     assert all(r.caught for r in out.runs)
-    assert max(r.peak_abs_x for r in out.runs) <= TRAVEL
+    assert max(r.peak_abs_x for r in out.runs) <= TRAVEL - TRAVEL_HEADROOM_M
 
 
 def test_a_small_search_picks_the_earliest_checked_catch(evaluator):
     lines: list[str] = []
-    s = search_tracking(evaluator, time_margins=(0.03, 0.05), force_margins=(0.01, 0.05), handovers_rad=(0.3, 0.4),
+    s = search_tracking(evaluator, time_margins=(0.075, 0.2), force_margins=(0.0, 0.02), handovers_rad=(0.3, 0.4),
                         check=check_starts(6), progress=lines.append, use_cache=False)
-    assert s.best.caught and s.check is not None and all(r.caught for r in s.check.runs)
-    caught = [catch for _, catch, _ in s.table if math.isfinite(catch)]
-    assert s.best.worst_catch_s == pytest.approx(min(caught), abs=0.05)
+    assert s.best.caught and s.check is not None and all(held_within(r, TRAVEL) for r in s.check.runs)
+    # every grid point that caught earlier was tried on the check starts and missed one
+    faster = [st for st, catch, _ in s.table if math.isfinite(catch) and catch < s.best.worst_catch_s - 1e-9]
+    tried = dict(s.checked)
+    assert all(st in tried and tried[st] < 6 for st in faster)
     assert s.best.worst_catch_s < ENERGY_LAW_WORST_CATCH_S
     assert len(lines) >= 4

@@ -127,6 +127,63 @@ def load_swingup(path: str) -> SwingupGains:
     return SwingupGains(**{name: float(value) for name, value in values.items()})
 
 
+# The columns of a tracked plan's row (rtctl.runtime.decision_io.PLAN_WIDTH of them)
+TRACK_COLUMNS = ("x_ref", "theta_ref", "v_ref", "w_ref", "u_ff", "k_x", "k_theta", "k_v", "k_w")
+
+
+@dataclass(frozen=True)
+class SwingTrack:
+    """A minimum-time plan for the runtime to track: one row a cycle at ``rate_hz``
+    (:data:`TRACK_COLUMNS`; theta from the hanging start at pi), the last row upright at
+    rest with the upright LQR's gain; designed within ``force_limit_n`` and
+    ``travel_limit_m``; the chain takes over inside ``handover_rad``."""
+
+    file: str
+    rows: np.ndarray
+    rate_hz: float
+    handover_rad: float
+    force_limit_n: float
+    travel_limit_m: float
+    horizon_s: float
+    min_time_s: float
+    rate_filter_ms: float
+
+    @property
+    def rate_alpha(self) -> float:
+        """The weight of each new difference in the deviation's filtered rates (one a cycle)."""
+        return 1.0 / (1.0 + self.rate_filter_ms * 1e-3 * self.rate_hz)
+
+
+def load_swing_track(path: str) -> SwingTrack | None:
+    """The tracked plan a swing-up file names in its ``[swingup.plan]`` table (its rows in
+    an ``.npz`` beside it), or None when it names none; ValueError names what is wrong."""
+    import tomllib
+    from pathlib import Path
+
+    with open(path, "rb") as f:
+        table = tomllib.load(f).get("swingup", {}).get("plan")
+    if table is None:
+        return None
+    keys = ("file", "rate_hz", "handover_rad", "force_limit_n", "travel_limit_m", "horizon_s", "min_time_s",
+            "rate_filter_ms")
+    missing = [key for key in keys if key not in table]
+    if missing:
+        raise ValueError(f"{path}: [swingup.plan] lacks {', '.join(missing)}")
+    rows_path = Path(path).parent / str(table["file"])
+    try:
+        with np.load(rows_path) as data:
+            rows = np.array(data["rows"], dtype=np.float64)
+    except (OSError, KeyError, ValueError) as exc:
+        raise ValueError(f"{path}: [swingup.plan] file {rows_path}: cannot read its rows ({exc})") from None
+    if rows.ndim != 2 or rows.shape[1] != len(TRACK_COLUMNS) or len(rows) < 2 or not np.all(np.isfinite(rows)):
+        raise ValueError(f"{rows_path}: the plan's rows must be finite, {len(TRACK_COLUMNS)} columns "
+                         f"({', '.join(TRACK_COLUMNS)}), not an array of shape {rows.shape}")
+    numbers = {key: float(table[key]) for key in keys[1:]}
+    if not 0.0 < numbers["handover_rad"] < math.pi / 2:
+        raise ValueError(f"{path}: [swingup.plan] handover_rad must be in (0, pi/2), got {numbers['handover_rad']!r}")
+    return SwingTrack(file=str(rows_path), rows=rows, **numbers)
+
+
 @dataclass(frozen=True)
 class SwingupRun:
     """A swing-up from one start: the handover (if any), the catch and the peaks."""

@@ -13,13 +13,15 @@ start) with the time-varying LQR's gains from the plan's linearisation (backward
 the Euler discretisation, ending on the upright LQR: :class:`PlanTracker`).
 
 :func:`tracking_force` is the swing law for :func:`rtctl.controller.swingup.swing_up`
-(``swing_force``): ``F = u_ff(k) - K(k) (x - x_ref(k))``; the chain takes over when the
-angle modulo a turn enters the handover window, normally before the plan's end. The
-search (:func:`search_tracking`) picks the two margins and the handover angle for the
-earliest worst catch over :func:`rtctl.design.swingup.hanging_starts`, every start caught
-and held by the chain within the travel limit and the clamp; of the grid's best the first
-that also catches ``CHECK_STARTS`` further random starts of the same kind is chosen (the
-four alone pick settings on the edge: the fastest of them misses 3 of the 24).
+(``swing_force``): ``F = u_ff(k) - K(k) (x - x_ref(k))``, the state as the loop measures it
+(:class:`MeasuredDeviation`: counted positions, the plan's rates plus the filtered rate of
+the deviation); the chain takes over when the angle modulo a turn enters the handover
+window with the energy to reach upright, normally before the plan's end. The search
+(:func:`search_tracking`) picks the two margins and the handover angle for the earliest
+worst catch over :func:`search_starts` (hanging at rest, and swinging as the rig is let go),
+every start caught and held with the cart ``TRAVEL_HEADROOM_M`` inside the travel limit;
+of the grid's best the first that also holds ``CHECK_STARTS`` further random starts is
+chosen. :func:`add_track` writes the choice for the runtime (one row a cycle).
 """
 
 from __future__ import annotations
@@ -42,22 +44,33 @@ from .limit import FORMULATION, MARGIN, TERMINAL_TOL, LimitSolver, _kept, plant_
 from .swingup_limit import SEARCH_VERSION, PlanTracker, swingup_min_time
 
 PLAN_VERSION = "swingup-track-plan-v1"      # part of the plan's cache key
-TRACK_SEARCH_VERSION = "swingup-track-search-v1"  # part of the search's cache key
+TRACK_SEARCH_VERSION = "swingup-track-search-v2"  # part of the search's cache key
 MISS_COST = 100.0   # s: the cost of a start that is not caught and held (as rtctl.design.swingup)
 ENERGY_LAW_WORST_CATCH_S = 5.61  # the energy law's searched worst catch (rtctl.design.swingup), for comparison
 # Bryson scales of the swing's tracking LQR (m, rad, m/s, rad/s): the cart held twice as
 # tightly as the swing-up limit's re-simulation does (swingup_limit.TRACKING_SCALES), since the plan runs
 # within 2 cm of the soft limit and the starts are offset up to 2 cm; with the limit's scales
 # 2 to 5 of 24 further random starts leave the travel limit.
-SWING_TRACKING_SCALES = (0.01, 0.02, 0.1, 0.2)
+SWING_TRACKING_SCALES = (0.03, 0.06, 0.3, 0.6)
+# The time constant of the tracked swing's rate estimate (the filtered difference of the
+# measured deviation from the plan: rtctl.runtime's decision does the same)
+RATE_FILTER_S = 0.03
 CHECK_STARTS = 24   # further random hanging starts (seed CHECK_SEED) the chosen settings must also catch
 CHECK_SEED = 7
+# The check starts' box: the rig let go hanging with a swing of up to this angle and rate
+# (the HIL rig's `initial = "hanging"` draws from it), the cart at the centre
+RIG_SWING_RAD, RIG_SWING_RATE_RAD_S = 0.2, 0.5
+# a check start counts only if the cart also kept this far inside the travel limit: the
+# loop's estimate, delay and quantised encoders cost the model's run some of it
+TRAVEL_HEADROOM_M = 0.02
+TRAVEL_MARGIN_M = 0.04  # the plan's travel bound this far inside the soft limit: room for the feedback
 
 # The search grid (time margin, force margin, handover angle); below a time margin of 0.02
 # the program finds no plan even at the full clamp (0.42 m less 2 cm of travel)
-TIME_MARGINS = (0.02, 0.03, 0.04, 0.05, 0.075, 0.1)
-FORCE_MARGINS = (0.0, 0.01, 0.02, 0.035, 0.05, 0.075, 0.1)
-HANDOVERS_RAD = (0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
+TIME_MARGINS = (0.05, 0.075, 0.1, 0.15, 0.2, 0.3)
+FORCE_MARGINS = (0.0, 0.02, 0.05, 0.1)
+HANDOVERS_RAD = (0.2, 0.3, 0.4)
+SEARCH_STARTS = 8   # the search's own starts: hanging at rest, then random ones as the rig is let go (seed 0)
 
 
 @dataclass(frozen=True)
@@ -112,7 +125,8 @@ def _plan_key(plant: Plant, settings: PlanSettings, min_time_s: float) -> str:
 
 
 def plan_swingup(plant: Plant, *, force_limit_n: float, travel_limit_m: float, time_margin: float,
-                 force_margin: float, travel_margin_m: float = 0.02, intervals: int = 60, rate_hz: float = 1000.0,
+                 force_margin: float, travel_margin_m: float = TRAVEL_MARGIN_M, intervals: int = 60,
+                 rate_hz: float = 1000.0,
                  min_time_s: float | None = None, use_cache: bool = True,
                  tracker: PlanTracker | None = None) -> SwingupPlan:
     """The swing-up plan from hanging at rest to upright at rest over ``(1 + time_margin)``
@@ -175,17 +189,48 @@ def plan_swingup(plant: Plant, *, force_limit_n: float, travel_limit_m: float, t
                        seconds=float(data["seconds"]), from_cache=not computed["yes"])
 
 
-def tracking_force(plan: SwingupPlan) -> Callable[[int, np.ndarray], float]:
+class MeasuredDeviation:
+    """What the loop knows of the state while it tracks the plan: the cart and the pendulum
+    as the encoders count them (the rig's default scales), their rates the plan's plus the
+    filtered difference (time constant ``RATE_FILTER_S``) of the measured deviation from the
+    plan. The plan's rates are exact; only the slow deviation is differenced, so the filter's
+    lag and the counts' noise touch the small part of the motion."""
+
+    def __init__(self, x_ref: np.ndarray, rate_hz: float, filter_s: float = RATE_FILTER_S) -> None:
+        from firmware_protocol.encoder_scales import DEFAULT_CART_COUNTS_PER_METRE, DEFAULT_PEND_COUNTS_PER_REV
+
+        self.x_ref, self.rate_hz = x_ref, rate_hz
+        self.alpha = 1.0 if filter_s <= 0.0 else 1.0 / (1.0 + filter_s * rate_hz)
+        self.counts = np.array([DEFAULT_CART_COUNTS_PER_METRE, DEFAULT_PEND_COUNTS_PER_REV / (2.0 * math.pi)])
+        self.previous: np.ndarray | None = None
+        self.rates = np.zeros(2)
+
+    def __call__(self, k: int, x: np.ndarray) -> np.ndarray:
+        ref = self.x_ref[min(max(k, 0), len(self.x_ref) - 1)]
+        q = np.round(np.asarray(x[:2], dtype=float) * self.counts) / self.counts
+        deviation = q - ref[:2]
+        if self.previous is None:  # the loop starts from the rates its difference filter had while armed
+            self.rates = np.asarray(x[2:4], dtype=float) - ref[2:4]
+        else:
+            self.rates += self.alpha * ((deviation - self.previous) * self.rate_hz - self.rates)
+        self.previous = deviation
+        return np.array([q[0], q[1], ref[2] + self.rates[0], ref[3] + self.rates[1]])
+
+
+def tracking_force(plan: SwingupPlan, measured: bool = False) -> Callable[[int, np.ndarray], float]:
     """``swing_force`` for :func:`rtctl.controller.swingup.swing_up`: at step ``k`` (from the
     start, at the plan's rate) and the state ``x`` (theta unwrapped from the start at pi,
     as the plan's), ``u_ff(k) - K(k) (x - x_ref(k))``; after the plan's end its last row
-    (upright at rest, the equilibrium's force, the upright LQR's gain)."""
+    (upright at rest, the equilibrium's force, the upright LQR's gain). ``measured``: the
+    law sees the state as the loop does (:class:`MeasuredDeviation`), not the true one."""
     X, U, K = plan.x_ref, plan.u_ff, plan.K
     last = len(U) - 1
+    seen = MeasuredDeviation(X, plan.settings.rate_hz) if measured else None
 
     def force(k: int, x: np.ndarray) -> float:
         i = k if 0 <= k < last else last
-        return float(U[i] - K[i] @ (np.asarray(x, dtype=float) - X[i]))
+        state = seen(k, x) if seen is not None else np.asarray(x, dtype=float)
+        return float(U[i] - K[i] @ (state - X[i]))
 
     return force
 
@@ -222,10 +267,12 @@ class TrackEvaluator:
     """Swing-ups tracking a plan from every start, the chain catching."""
 
     def __init__(self, plant: Plant, *, force_limit_n: float = 6.0, travel_limit_m: float = 0.42,
-                 travel_margin_m: float = 0.02, intervals: int = 60, rate_hz: float = 1000.0,
+                 travel_margin_m: float = TRAVEL_MARGIN_M, intervals: int = 60, rate_hz: float = 1000.0,
                  starts: Sequence[np.ndarray] | None = None, chain: str = "tuned", duration_s: float = 12.0,
-                 scales: Sequence[float] = SWING_TRACKING_SCALES) -> None:
-        from .swingup import SwingupSettings, chain_for, hanging_starts
+                 scales: Sequence[float] = SWING_TRACKING_SCALES, measured: bool = True) -> None:
+        """``measured``: the tracking law sees the state as the loop measures it
+        (:class:`MeasuredDeviation`), else the true state."""
+        from .swingup import chain_for
 
         self.plant = plant
         self.force_limit_n, self.travel_limit_m, self.travel_margin_m = force_limit_n, travel_limit_m, travel_margin_m
@@ -234,10 +281,10 @@ class TrackEvaluator:
         if lim.feasible_s is None:
             raise PlanInfeasible("the swing-up limit found no feasible horizon")
         self.limit = lim
-        self.starts = list(starts) if starts is not None else hanging_starts(
-            SwingupSettings(travel_limit_m=travel_limit_m, force_limit_n=force_limit_n, rate_hz=rate_hz))
+        self.starts = list(starts) if starts is not None else search_starts()
         self.step, self.buffer, self.layout = chain_for(plant, chain, force_limit_n)
         self.scales = tuple(float(v) for v in scales)
+        self.measured = measured
         self.tracker = PlanTracker(plant, force_limit_n=force_limit_n, travel_limit_m=travel_limit_m, rate_hz=rate_hz,
                                    scales=self.scales)
         self._plans: dict[tuple[float, float], SwingupPlan | None] = {}
@@ -262,7 +309,7 @@ class TrackEvaluator:
         return swing_up(self.plant, SwingupGains(handover_rad=handover_rad), x0, chain_step=self.step,
                         chain_buffer=self.buffer, chain_layout=self.layout, duration_s=self.duration_s,
                         rate_hz=self.rate_hz, travel_limit_m=self.travel_limit_m, force_limit_n=self.force_limit_n,
-                        swing_force=tracking_force(plan))
+                        swing_force=tracking_force(plan, measured=self.measured))
 
     def evaluate(self, s: TrackSettings, starts: Sequence[np.ndarray] | None = None) -> TrackOutcome:
         """The settings from every start (the evaluator's, or ``starts``)."""
@@ -273,7 +320,7 @@ class TrackEvaluator:
         runs = [self.run(plan, s.handover_rad, x0) for x0 in (self.starts if starts is None else starts)]
         worst = 0.0
         for r in runs:
-            if r.caught:
+            if held_within(r, self.travel_limit_m):
                 worst = max(worst, r.caught_s)
             else:
                 worst = max(worst, MISS_COST + max(0.0, r.peak_abs_x - self.travel_limit_m) * 100.0)
@@ -292,12 +339,23 @@ class TrackSearch:
     from_cache: bool = False
 
 
-def check_starts(count: int = CHECK_STARTS, seed: int = CHECK_SEED) -> list[np.ndarray]:
-    """``count`` further random hanging starts of :func:`rtctl.design.swingup.hanging_starts`'s
-    kind (another seed)."""
-    from .swingup import SwingupSettings, hanging_starts
+def search_starts(count: int = SEARCH_STARTS) -> list[np.ndarray]:
+    """The search's starts: hanging at rest, then ``count - 1`` random ones of
+    :func:`check_starts`' kind (seed 0)."""
+    return [np.array([0.0, math.pi, 0.0, 0.0]), *check_starts(count - 1, seed=0)]
 
-    return hanging_starts(SwingupSettings(starts=count + 1, seed=seed))[1:]
+
+def check_starts(count: int = CHECK_STARTS, seed: int = CHECK_SEED) -> list[np.ndarray]:
+    """``count`` further random hanging starts as the rig is let go: the cart at the centre,
+    the pendulum within ``RIG_SWING_RAD`` of hanging, swinging at up to ``RIG_SWING_RATE_RAD_S``."""
+    rng = np.random.default_rng(seed)
+    return [np.array([0.0, math.pi + rng.uniform(-RIG_SWING_RAD, RIG_SWING_RAD), 0.0,
+                      rng.uniform(-RIG_SWING_RATE_RAD_S, RIG_SWING_RATE_RAD_S)]) for _ in range(count)]
+
+
+def held_within(run, travel_limit_m: float) -> bool:
+    """The start was caught and held with the cart ``TRAVEL_HEADROOM_M`` inside the limit."""
+    return bool(run.caught and run.peak_abs_x <= travel_limit_m - TRAVEL_HEADROOM_M)
 
 
 def _search_key(ev: TrackEvaluator, grid, check: Sequence[np.ndarray]) -> str:
@@ -306,7 +364,7 @@ def _search_key(ev: TrackEvaluator, grid, check: Sequence[np.ndarray]) -> str:
     starts = ([np.round(s, 12).tolist() for s in ev.starts], [np.round(s, 12).tolist() for s in check])
     text = repr((ev.plant.name, plant_module_key(ev.plant), tuple(ev.plant.param_vector()), ev.force_limit_n,
                  ev.travel_limit_m, ev.travel_margin_m, ev.intervals, ev.rate_hz, ev.duration_s, starts, grid,
-                 ev.scales, float(ev.limit.feasible_s), FORMULATION, MARGIN, SEARCH_VERSION, PLAN_VERSION, TRACK_SEARCH_VERSION))
+                 ev.scales, ev.measured, RATE_FILTER_S, float(ev.limit.feasible_s), FORMULATION, MARGIN, SEARCH_VERSION, PLAN_VERSION, TRACK_SEARCH_VERSION))
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
@@ -346,9 +404,10 @@ def search_tracking(ev: TrackEvaluator, *, time_margins: Sequence[float] = TIME_
             for ho in grid[2]:
                 out = ev.evaluate(TrackSettings(tm, fm, ho))
                 catch, settled = out.worst_catch_s, out.worst_settled_s
-                rows.append([tm, fm, ho, catch if out.caught else None, settled if out.caught else None])
-                line.append(f"{catch:.3f}" if out.caught else "miss")
-                if out.caught:
+                held = out.cost < MISS_COST  # every start caught, the cart TRAVEL_HEADROOM_M inside the limit
+                rows.append([tm, fm, ho, catch if held else None, settled if held else None])
+                line.append(f"{catch:.3f}" if held else "miss")
+                if held:
                     best = min(best or (math.inf,), (catch, settled, -tm, -fm))
             say(f"time margin {tm:.3f}, force margin {fm:.3f} (T = {plan.horizon_s:.3f} s): worst catch per "
                 f"handover {', '.join(line)}; best so far " + (f"{best[0]:.3f} s" if best else "none"))
@@ -361,10 +420,11 @@ def search_tracking(ev: TrackEvaluator, *, time_margins: Sequence[float] = TIME_
         if check:
             for row in caught[:max_checked]:
                 out = ev.evaluate(TrackSettings(*row[:3]), starts=check)
-                n = sum(r.caught for r in out.runs)
+                n = sum(held_within(r, ev.travel_limit_m) for r in out.runs)
                 checked.append([*row[:3], n])
                 say(f"check: time margin {row[0]:.3f}, force margin {row[1]:.3f}, handover {row[2]:.2f} rad "
-                    f"(worst catch {row[3]:.3f} s): {n}/{len(check)} further starts caught")
+                    f"(worst catch {row[3]:.3f} s): {n}/{len(check)} further starts caught {TRAVEL_HEADROOM_M:g} m "
+                    f"inside the travel limit")
                 if n == len(check):
                     break
             top = max(checked, key=lambda c: c[3])  # the first with the most (max keeps the first of equals)
@@ -383,6 +443,66 @@ def search_tracking(ev: TrackEvaluator, *, time_margins: Sequence[float] = TIME_
     return TrackSearch(best, checked_out, TrackSettings(*data["fastest"]), table,
                        [(TrackSettings(*c[:3]), int(c[3])) for c in data["checked"]], int(data["evaluations"]),
                        float(data["seconds"]), not computed["yes"])
+
+
+# -- the plan for the runtime ------------------------------------------------------------
+def track_rows(plan: SwingupPlan) -> np.ndarray:
+    """The plan as the runtime tracks it: a row a cycle (rtctl.controller.swingup.TRACK_COLUMNS)."""
+    return np.column_stack([plan.x_ref, plan.u_ff, plan.K])
+
+
+def track_table(out: TrackOutcome, check: TrackOutcome | None, file: str, limit, command: str = "") -> dict:
+    """The swing-up file's ``[swingup.plan]`` table: where the rows are, what the runtime
+    checks against the rig config, and what was measured of it on the model."""
+    plan, s = out.plan, out.settings
+    table = {
+        "file": file, "rate_hz": plan.settings.rate_hz, "handover_rad": s.handover_rad,
+        "rate_filter_ms": RATE_FILTER_S * 1e3,
+        "force_limit_n": plan.settings.force_limit_n, "travel_limit_m": plan.settings.travel_limit_m,
+        "horizon_s": plan.horizon_s, "min_time_s": plan.min_time_s, "time_margin": s.time_margin,
+        "force_margin": s.force_margin, "travel_margin_m": plan.settings.travel_margin_m,
+        "certificate": {
+            "command": command, "starts": len(out.runs), "worst_catch_s": out.worst_catch_s,
+            "worst_settled_s": out.worst_settled_s, "peak_abs_x_m": max(r.peak_abs_x for r in out.runs),
+            "limit_feasible_s": limit.feasible_s, "limit_infeasible_s": limit.infeasible_s,
+            "catch_over_limit": out.worst_catch_s / limit.feasible_s,
+        }}
+    if check is not None:
+        caught = [r for r in check.runs if r.caught]
+        table["certificate"].update({
+            "check_starts": len(check.runs), "check_seed": CHECK_SEED, "check_swing_rad": RIG_SWING_RAD,
+            "check_swing_rate_rad_s": RIG_SWING_RATE_RAD_S, "check_caught": len(caught),
+            "check_worst_catch_s": max((r.caught_s for r in caught), default=-1.0),
+            "check_peak_abs_x_m": max(r.peak_abs_x for r in check.runs)})
+    return table
+
+
+def add_track(path: str, out: TrackOutcome, check: TrackOutcome | None, limit, command: str = "") -> str:
+    """Write the plan's rows beside the swing-up file at ``path`` (``<stem>-plan.npz``) and its
+    ``[swingup.plan]`` table into the file; the rows' path."""
+    import tomllib
+    from pathlib import Path
+
+    import tomli_w
+
+    target = Path(path)
+    rows_path = target.with_name(target.stem + "-plan.npz")
+    np.savez_compressed(rows_path, rows=track_rows(out.plan))
+    with open(target, "rb") as f:
+        doc = tomllib.load(f)
+    doc["swingup"]["plan"] = track_table(out, check, rows_path.name, limit, command)
+    with open(target, "wb") as f:
+        tomli_w.dump(doc, f)
+    return str(rows_path)
+
+
+def design_track(plant: Plant, *, force_limit_n: float, travel_limit_m: float,
+                 progress: Callable[[str], None] | None = None,
+                 use_cache: bool = True) -> tuple[TrackEvaluator, TrackSearch]:
+    """The searched plan for the rig's clamp and soft limit (what ``rtctl tune --swingup``
+    ships): the grid over :func:`search_starts`, the choice checked on :func:`check_starts`."""
+    ev = TrackEvaluator(plant, force_limit_n=force_limit_n, travel_limit_m=travel_limit_m)
+    return ev, search_tracking(ev, check=check_starts(), progress=progress, use_cache=use_cache)
 
 
 # -- command line ------------------------------------------------------------------------
@@ -457,8 +577,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--travel", type=float, default=0.42, help="cart travel limit |x| in m (default 0.42, the rig's "
                                                                 "safety.travel_soft_limit)")
     ap.add_argument("--force", type=float, default=None, help="force clamp |F| in N (default the plant's, 6)")
-    ap.add_argument("--travel-margin", type=float, default=0.02, help="the plan's travel bound this far inside the "
-                                                                      "limit, in m (default 0.02)")
+    ap.add_argument("--travel-margin", type=float, default=TRAVEL_MARGIN_M,
+                    help=f"the plan's travel bound this far inside the limit, in m (default {TRAVEL_MARGIN_M:g})")
     ap.add_argument("--time-margin", type=float, default=None, help="skip the search: this time margin (with "
                                                                     "--force-margin and --handover)")
     ap.add_argument("--force-margin", type=float, default=None, help="skip the search: this force margin")
@@ -466,6 +586,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--check", type=int, default=CHECK_STARTS, help="further random hanging starts the choice must "
                                                                    f"also catch (default {CHECK_STARTS}; 0: none)")
     ap.add_argument("--plot", metavar="PATH", help="write a figure of the worst start (PNG)")
+    ap.add_argument("--write", metavar="SWINGUP_TOML", help="add the chosen plan to this swing-up file (from rtctl "
+                                                            "tune --swingup): its [swingup.plan] table and the rows "
+                                                            "in <stem>-plan.npz beside it, for the runtime to track")
     ap.add_argument("--no-cache", action="store_true", help="solve the plans and search again even if cached")
     args = ap.parse_args(argv)
     fixed = [args.time_margin, args.force_margin, args.handover]
@@ -508,6 +631,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.plot:
         plot(out, args.plot, travel_limit_m=args.travel, force_limit_n=force, limit_s=ev.limit.feasible_s)
         print(f"wrote {args.plot}")
+    if args.write and out.caught:
+        argv_text = " ".join(sys.argv[1:] if argv is None else argv)
+        rows = add_track(args.write, out, checked, ev.limit, f"python -m rtctl.design.swingup_track {argv_text}")
+        print(f"wrote {rows} and the [swingup.plan] table of {args.write}")
     return 0 if out.caught else 1
 
 
