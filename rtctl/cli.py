@@ -326,6 +326,29 @@ def _tune_swingup(args: argparse.Namespace, plant) -> int:
         worst = max(design.runs, key=lambda run: run.caught_s if run.caught else math.inf)
         plot_swingup(worst, figure, settings)
         print(f"wrote {args.out} and {figure} (the latest catch of the starts)")
+    return 0 if args.no_plan else _tune_track(args, plant, force, command if args.out else "")
+
+
+def _tune_track(args: argparse.Namespace, plant, force: float, command: str) -> int:
+    """The minimum-time plan tracked by a time-varying LQR, beside the energy law: searched,
+    printed against the limit, and added to the swing-up file (the runtime tracks it)."""
+    from .design.swingup_track import PlanInfeasible, add_track, design_track, format_check, format_outcome, plot
+
+    say = lambda text: print(f"rtctl tune --swingup: {text}", file=sys.stderr, flush=True)  # noqa: E731
+    say("the tracked plan: the minimum-time plan with margins, its margins and handover searched (cached)")
+    try:
+        ev, search = design_track(plant, force_limit_n=force, travel_limit_m=args.travel_limit, progress=say)
+    except PlanInfeasible as exc:
+        print(f"  no tracked plan: {exc} (the energy law alone swings up)")
+        return 0
+    print(format_outcome(search.best, ev.limit.feasible_s, ev.limit.infeasible_s))
+    if search.check is not None:
+        print(format_check(search.check, ev.limit.feasible_s))
+    if args.out:
+        rows = add_track(args.out, search.best, search.check, ev.limit, command)
+        figure = str(Path(args.out).with_name(Path(args.out).stem + "-plan.png"))
+        plot(search.best, figure, travel_limit_m=args.travel_limit, force_limit_n=force, limit_s=ev.limit.feasible_s)
+        print(f"wrote {rows}, {figure} and the [swingup.plan] table of {args.out}")
     return 0
 
 
@@ -869,8 +892,12 @@ def build_parser() -> argparse.ArgumentParser:
     tune.add_argument("--peer-out", metavar="TOML", help="write the LQR peer and its certificate to this file")
     tune.add_argument("--json", action="store_true", help="print the certificate as JSON")
     tune.add_argument("--swingup", action="store_true",
-                      help="design the swing-up from hanging that hands over to the chain (cart-pole; --budget "
-                           "evaluations, each four swing-ups; --out writes the file and a figure beside it)")
+                      help="design the swing-up from hanging that hands over to the chain (cart-pole): the energy "
+                           "law (--budget evaluations, each four swing-ups), then the minimum-time plan tracked "
+                           "by a time-varying LQR (a grid of margins, about 2 min, cached); --out writes the file, "
+                           "the plan's rows and a figure of each beside it")
+    tune.add_argument("--no-plan", action="store_true",
+                      help="with --swingup: the energy law only (the runtime swings up on it)")
     tune.add_argument("--chain", default="tuned", help="with --swingup: the chain it hands over to (default: tuned)")
     tune.add_argument("--travel-limit", type=_positive_float, default=0.42, metavar="M",
                       help="with --swingup: the cart's travel soft limit (default 0.42 m, the rig config's)")

@@ -178,6 +178,10 @@ class SwingupSection:
     gains: str = _key("", doc="'' = no swing-up; tuned = the shipped swing-up of the plant (rtctl/tuned/"
                               "<plant>-swingup.toml); else the path of a file from rtctl tune --swingup "
                               "(relative to this config file)")
+    method: Literal["auto", "plan", "energy"] = _key(
+        "auto", doc="auto = track the file's minimum-time plan if it fits this rig (rate, clamp, travel), "
+                    "else the energy law; plan = the plan or a config error; energy = the energy law (a "
+                    "failed catch always swings again on it)")
     budget_s: float = _key(15.0, lo=1.0, hi=600.0, unit="s",
                            doc="swingup: not caught (and held) this long after the command: trip")
     retries: int = _key(3, lo=0, hi=20, doc="catches that fail (the angle leaves twice the handover window) "

@@ -22,10 +22,11 @@ from rtctl.runtime.telemetry import load_meta
 from tests.rig_runs import batch_run, daemon_sections, rig_doc
 
 
-def one_start(workdir: Path, seed: int, swing_rad: float, rate_rad_s: float, seconds: float) -> dict:
+def one_start(workdir: Path, seed: int, swing_rad: float, rate_rad_s: float, seconds: float,
+              swingup: dict | None = None) -> dict:
     doc = rig_doc(lockstep=True, initial="hanging", hold="none")
     doc["rig"].update(initial_seed=seed, hanging_swing_rad=swing_rad, hanging_rate_rad_s=rate_rad_s)
-    summary, log, truth = batch_run(workdir, doc, daemon_sections(lockstep=True, swingup={"gains": "tuned"}),
+    summary, log, truth = batch_run(workdir, doc, daemon_sections(lockstep=True, swingup=swingup or {"gains": "tuned"}),
                                     seconds, autostart="swingup")
     events = [e["text"] for e in load_meta(Path(summary["files"]["npz"]).parent)["events"]]
     caught = [e for e in events if e.startswith("caught at cycle") and "from the swing" in e]
@@ -44,11 +45,15 @@ def main() -> None:
     parser.add_argument("--swing", type=float, default=0.2, help="largest initial swing about hanging [rad]")
     parser.add_argument("--rate", type=float, default=0.5, help="largest initial rate [rad/s]")
     parser.add_argument("--seconds", type=float, default=40.0, help="each run's length (the swing included)")
+    parser.add_argument("--gains", default="tuned", help="the swing-up file (default: the shipped one)")
+    parser.add_argument("--method", default="auto", choices=("auto", "plan", "energy"),
+                        help="swingup.method: the file's plan if it has one (auto), or the energy law")
     args = parser.parse_args()
+    swingup = {"gains": args.gains, "method": args.method}
     rows = []
     with tempfile.TemporaryDirectory(prefix="rtctl-swingup-starts-") as tmp:
         for seed in range(1, args.starts + 1):
-            row = one_start(Path(tmp) / str(seed), seed, args.swing, args.rate, args.seconds)
+            row = one_start(Path(tmp) / str(seed), seed, args.swing, args.rate, args.seconds, swingup)
             rows.append(row)
             print(f"start {seed:2d}: {row['fault'] or 'no fault'}; caught {row['caught_s']:.2f} s after swingup, "
                   f"{row['failed_catches']} failed catches, peak |x| {row['peak_abs_x_m']:.3f} m, "

@@ -103,7 +103,7 @@ def test_the_search_never_returns_worse_than_its_start():
 def test_tune_swingup_writes_a_file_it_reads_back_and_a_figure(tmp_path):
     out = tmp_path / "swing.toml"
     proc = subprocess.run([sys.executable, "-m", "rtctl.cli", "tune", "cartpole", "--swingup", "--budget", "8",
-                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+                           "--no-plan", "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert "worst catch" in proc.stdout and "rtctl tune --swingup:" in proc.stderr
     gains = load_swingup(str(out))
@@ -114,6 +114,23 @@ def test_tune_swingup_writes_a_file_it_reads_back_and_a_figure(tmp_path):
     certificate = tomllib.loads(out.read_text())["swingup"]["certificate"]
     assert "x the minimum time from hanging at rest" in proc.stdout
     assert certificate["limit_infeasible_s"] < certificate["limit_feasible_s"] < 3.5  # the 6 N, 0.42 m bracket
+    assert "plan" not in tomllib.loads(out.read_text())["swingup"]  # --no-plan: the energy law alone
+
+
+@pytest.mark.slow
+def test_tune_swingup_adds_the_tracked_plan_the_runtime_reads(tmp_path):
+    """The whole design as shipped (the plan's grid: about 2 min cold, seconds cached)."""
+    from rtctl.controller.swingup import load_swing_track
+
+    out = tmp_path / "swing.toml"
+    proc = subprocess.run([sys.executable, "-m", "rtctl.cli", "tune", "cartpole", "--swingup", "--budget", "8",
+                           "--out", str(out)], capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr
+    assert "tracking the plan" in proc.stdout and "check: 24/24" in proc.stdout
+    track = load_swing_track(str(out))
+    shipped = load_swing_track(str(SHIPPED))
+    assert track is not None and np.array_equal(track.rows, shipped.rows)  # the shipped plan is what tune makes
+    assert (tmp_path / "swing-plan.png").stat().st_size > 10_000
 
 
 def test_the_shipped_certificate_states_the_limit_it_is_measured_against():

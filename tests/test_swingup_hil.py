@@ -30,22 +30,32 @@ def _upright(theta: np.ndarray) -> np.ndarray:
     return (theta + math.pi) % (2 * math.pi) - math.pi
 
 
-def test_the_lockstep_rig_swings_up_from_hanging_and_balances(tmp_path):
+# the issue's target: caught within 1.3x the minimum time from hanging at rest to upright
+TRACK_TARGET = 1.3
+
+
+@pytest.mark.parametrize("method, swing", [("auto", 0.0), ("auto", 0.2), ("energy", 0.0)])
+def test_the_lockstep_rig_swings_up_from_hanging_and_balances(tmp_path, method, swing):
+    """The shipped swing-up tracks its plan (auto), from hanging at rest and from a random swing in the
+    box it was designed for (up to 0.2 rad, 0.5 rad/s); the energy law (method energy) as before."""
     doc = rig_doc(lockstep=True, initial="hanging", hold="none")
-    sections = daemon_sections(lockstep=True, swingup={"gains": "tuned"})
+    doc["rig"].update(initial_seed=3, hanging_swing_rad=swing, hanging_rate_rad_s=2.5 * swing)
+    sections = daemon_sections(lockstep=True, swingup={"gains": "tuned", "method": method})
     summary, log, truth = batch_run(tmp_path, doc, sections, 12.0, autostart="swingup")
     assert summary["fault"] is None and summary["mode"] == "STOPPED", summary["fault"]
     events = [e["text"] for e in load_meta(Path(summary["files"]["npz"]).parent)["events"]]
     swung = [e for e in events if e.startswith("swinging up")]
     caught = [e for e in events if e.startswith("caught at cycle") and "from the swing" in e]
     assert len(swung) == 1 and len(caught) == 1, events
+    assert ("tracking the" in swung[0]) == (method == "auto"), swung
     assert "the catch from the swing held 3 s: balancing (a fall now trips)" in events
-    # the catch about as soon as the certificate's worst start (5.61 s on the exact state at
-    # 1 kHz): here through the encoders, the estimator and a period's delay
     after = float(caught[0].split("s after swingup")[0].rsplit(",", 1)[1])
-    assert after < float(SHIPPED["certificate"]["worst_catch_s"]) + 1.0, caught
+    if method == "auto":  # within the target of the certificate's limit, through the encoders and the wire
+        assert after < TRACK_TARGET * float(SHIPPED["plan"]["certificate"]["limit_feasible_s"]), caught
+    else:  # about as soon as the certificate's worst start (on the exact state at 1 kHz)
+        assert after < float(SHIPPED["certificate"]["worst_catch_s"]) + 1.0, caught
     theta, x = truth["sync_x"][:, 1], truth["sync_x"][:, 0]
-    assert abs(float(theta[0]) - math.pi) < 0.1  # it did start hanging
+    assert abs(float(_upright(theta[0] - math.pi))) < swing + 0.1  # it did start hanging
     last = slice(-2000, None)  # the last 2 s: balanced upright, whichever turn it came up on
     assert float(np.max(np.abs(_upright(theta[last])))) < 0.01
     assert float(np.max(np.abs(x))) < 0.42  # the soft limit held all along
@@ -53,7 +63,7 @@ def test_the_lockstep_rig_swings_up_from_hanging_and_balances(tmp_path):
     forces = log["force_cmd"]
     assert float(np.max(np.abs(forces))) <= 6.0 + 1e-9
     swinging = log["mode"] == 7
-    assert swinging.sum() > 4000 and np.any(np.abs(forces[swinging]) > 5.9)  # the swing used the clamp
+    assert swinging.sum() > 3000 and np.any(np.abs(forces[swinging]) > 5.9)  # the swing used the clamp
 
 
 @pytest.mark.realtime

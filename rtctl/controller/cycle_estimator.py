@@ -384,6 +384,12 @@ def restart(s):
 
 
 @njit(cache=True, nogil=True)
+def measurement(s, i):
+    """Coordinate ``i`` of the newest measurement folded, and the cycle it was taken in."""
+    return s[int(s[O_Y]) + i], int(s[LAST_CYCLE])
+
+
+@njit(cache=True, nogil=True)
 def xctl_offset(s):
     """Where ``xctl`` (the state the controller sees) starts in the state buffer."""
     return int(s[O_XCTL])

@@ -61,7 +61,9 @@ from ..controller.templates import template_body
 from .decision_io import (ANGLE_WINDOW, BACK_ANGLE, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE,
                           DEADBAND, DEADBAND_RAMP, DECLINED, DELAY, EXPECT_ENABLED, FOLDED, FOLDED_ONLY, FRAME_LENGTH,
                           HANDOVER_ANGLE, INPUT_LIMIT, IO_SIZE, ITH, IX, LAST_STATE, LATE, MAX_AGE, MAY_REPLY, MODE,
-                          N, N2, N_SWING_GAINS, N_SWING_PARAMS, O_CHI, O_REF, O_TAU, O_X, REF, REF_CAUGHT, SEND,
+                          N, N2, N_SWING_GAINS, N_SWING_PARAMS, O_CHI, O_REF, O_TAU, O_X, PLAN_HANDOVER_ANGLE,
+                          PLAN_ALPHA, PLAN_ON, PLAN_OFFSET, PLAN_ROWS, PLAN_SEEN, PLAN_START, PLAN_WIDTH, REF,
+                          REF_CAUGHT, SEND,
                           STALE, STALE_ONLY, STATE_ENABLED, STATE_FAULT, SWING_ANGLE_LIMIT, SWING_GAINS, SWING_LIMIT,
                           SWING_PARAMS, SWING_RATE_LIMIT, SWING_RETRIES)
 from .link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN
@@ -104,6 +106,7 @@ def load_decision_module(kernel: "Kernel") -> ModuleType:
 
 
 _F64 = types.Array(types.float64, 1, "C")
+_F64_2D = types.Array(types.float64, 2, "C")
 _I64 = types.Array(types.int64, 1, "C")
 _U8 = types.Array(types.uint8, 1, "C")
 _CHUNK = types.Bytes(types.uint8, 1, "C", readonly=True)
@@ -137,7 +140,8 @@ class CycleDecision:
         self._kbuf = kernel_buffer
         self._estimator = estimator
         self._est, self._mats = estimator.state, estimator.mats
-        self._decide_now = entry_point(module.decide_now, (_F64, _F64, _F64, _F64))
+        self._swing_plan = np.zeros((1, PLAN_WIDTH))  # no tracked plan until configure_swingup gives one
+        self._decide_now = entry_point(module.decide_now, (_F64, _F64, _F64, _F64, _F64_2D))
         self._sensor_work = sensor_plan(node_id)
         if self._sensor_work is None:  # a DBC edit the compiled frames cannot follow
             raise RuntimeError("rig.dbc's SENSOR has a signal the compiled frame decoder cannot check")
@@ -148,9 +152,11 @@ class CycleDecision:
         self._body = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._view = memoryview(self._out)
         self._offer_frame = entry_point(module.offer_frame,
-                                        (_CHUNK, _I64, _U8, _I64, _F64, _F64, _F64, _F64, _F64, _U8, _U8))
+                                        (_CHUNK, _I64, _U8, _I64, _F64, _F64, _F64, _F64, _F64_2D, _F64, _U8,
+                                         _U8))
         # python-can hands over a frame's data as a bytearray; tools and tests may pass bytes
-        self._offer_payload = {kind: entry_point(module.offer_payload, (kind, _I64, _F64, _F64, _F64, _F64, _F64, _U8))
+        self._offer_payload = {kind: entry_point(module.offer_payload,
+                                                 (kind, _I64, _F64, _F64, _F64, _F64, _F64_2D, _F64, _U8))
                                for kind in (_PAYLOAD, _CHUNK)}
         self.wire = wire
         self.reply: memoryview | None = None
@@ -166,18 +172,50 @@ class CycleDecision:
         self._warm_up()
 
     def configure_swingup(self, gains: np.ndarray, params: np.ndarray, *, force_limit: float, handover_rad: float,
-                          rate_limit: float, angle_limit: float) -> None:
+                          rate_limit: float, angle_limit: float, plan: np.ndarray | None = None,
+                          plan_handover_rad: float = 0.0, plan_alpha: float = 1.0) -> None:
         """The swing-up's constants: the energy law's gains and the cart-pole's parameters
         (:func:`rtctl.controller.swingup.swingup_force`'s arrays), its clamp, the handover
-        window (a catch that leaves twice it swings again), the bounds while swinging."""
+        window (a catch that leaves twice it swings again), the bounds while swinging; the
+        tracked plan (rows of ``PLAN_WIDTH``, one a cycle) with its handover window and the
+        weight of each new difference in its deviation's rates (``plan_alpha``), if any."""
         io = self.io
         if len(gains) != N_SWING_GAINS or len(params) != N_SWING_PARAMS:
             raise ValueError(f"the swing-up takes {N_SWING_GAINS} gains and {N_SWING_PARAMS} parameters, "
                              f"not {len(gains)} and {len(params)}")
+        if plan is not None:
+            if plan.ndim != 2 or plan.shape[1] != PLAN_WIDTH or len(plan) < 2 or not np.all(np.isfinite(plan)):
+                raise ValueError(f"a tracked plan is finite rows of {PLAN_WIDTH} values, not {plan.shape}")
+            if not 0.0 < plan_handover_rad < math.pi / 2:
+                raise ValueError(f"the plan's handover window must be in (0, pi/2), not {plan_handover_rad!r}")
+            self._swing_plan = np.ascontiguousarray(plan, dtype=np.float64)
+        io[PLAN_ROWS] = 0.0 if plan is None else len(plan)
+        io[PLAN_HANDOVER_ANGLE] = plan_handover_rad if plan is not None else 0.0
+        if not 0.0 < plan_alpha <= 1.0:
+            raise ValueError(f"the plan's rate filter weight must be in (0, 1], not {plan_alpha!r}")
+        io[PLAN_ALPHA] = plan_alpha
         io[SWING_GAINS:SWING_GAINS + N_SWING_GAINS] = gains
         io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS] = params
         io[SWING_LIMIT], io[HANDOVER_ANGLE], io[BACK_ANGLE] = force_limit, handover_rad, 2.0 * handover_rad
         io[SWING_RATE_LIMIT], io[SWING_ANGLE_LIMIT] = rate_limit, angle_limit
+        if plan is not None:  # a catch that fails swings again on the energy law: its window too
+            io[BACK_ANGLE] = 2.0 * max(handover_rad, plan_handover_rad)
+
+    def start_swing(self, cycle: int, theta: float) -> bool:
+        """A swing-up begins at ``cycle`` with the pendulum at ``theta`` (unwrapped, hanging):
+        the plan, if there is one, is tracked from its first row, its angle offset by the
+        whole turns the pendulum hangs at. Whether a plan is tracked."""
+        io = self.io
+        io[PLAN_START] = cycle
+        io[PLAN_OFFSET] = 2.0 * math.pi * round((theta - math.pi) / (2.0 * math.pi))
+        io[PLAN_ON] = 1.0 if io[PLAN_ROWS] > 0.0 else 0.0
+        io[PLAN_SEEN] = -1.0  # the deviation's rates start from the difference filter's
+        return io[PLAN_ON] != 0.0
+
+    @property
+    def tracking(self) -> bool:
+        """The swing is tracking the plan (not the energy law)."""
+        return self.io[PLAN_ON] != 0.0
 
     @property
     def swing_retries(self) -> int:
@@ -190,13 +228,13 @@ class CycleDecision:
 
     def _warm_up(self) -> None:
         """Every entry once on scratch copies: loaded from the cache now, not in a cycle."""
-        self._decide_now(self.io.copy(), self._est.copy(), self._mats, self._kbuf.copy())
+        self._decide_now(self.io.copy(), self._est.copy(), self._mats, self._kbuf.copy(), self._swing_plan)
         self._offer_frame(b"", self._sensor_work.copy(), self._tmp, CRC_TABLE, self.io.copy(), self._est.copy(),
-                          self._mats, self._kbuf.copy(), self._command_work.copy(), self._out, self._body)
+                          self._mats, self._kbuf.copy(), self._swing_plan, self._command_work.copy(), self._out, self._body)
         for data in (bytearray(), b""):
             self._offer_payload[_PAYLOAD if type(data) is bytearray else _CHUNK](
                 data, self._sensor_work.copy(), self.io.copy(), self._est.copy(), self._mats, self._kbuf.copy(),
-                self._command_work.copy(), self._rehearsal_out)
+                self._swing_plan, self._command_work.copy(), self._rehearsal_out)
 
     def rehearse(self) -> None:
         """Run a whole decision (frame decoded, estimate, law in the loop's current mode,
@@ -216,10 +254,10 @@ class CycleDecision:
         est[cycle_estimator.LAST_CYCLE] = io[CYCLE] - self.delay - 1
         if self.wire == "can":
             self._offer_payload[_PAYLOAD](self._rehearsal_payload, self._sensor_work, io, est, self._mats, kbuf,
-                                          self._command_work, self._rehearsal_out)
+                                          self._swing_plan, self._command_work, self._rehearsal_out)
         else:
             self._offer_frame(self._rehearsal_frame, self._sensor_work, self._tmp, CRC_TABLE, io, est, self._mats,
-                              kbuf, self._command_work, self._rehearsal_out, self._body)
+                              kbuf, self._swing_plan, self._command_work, self._rehearsal_out, self._body)
 
     def prepare(self, mode: int, cycle: int, command_cycle: int, expect_enabled: bool, ref: float,
                 ref_caught: float, may_reply: bool = True) -> None:
@@ -250,7 +288,7 @@ class CycleDecision:
         reading), OFFER_DECLINED (nothing changed) for anything else."""
         self.read_ns = monotonic_ns()  # a SENSOR is in: the loop's SYNC -> SENSOR ends here
         code = self._offer_frame(chunk, self._sensor_work, self._tmp, CRC_TABLE, self.io, self._est, self._mats,
-                                 self._kbuf, self._command_work, self._out, self._body)
+                                 self._kbuf, self._swing_plan, self._command_work, self._out, self._body)
         # what follows is handle_payload's too, written out in each: a method call more
         # is ~0.1 us of the ~2 us this hook costs a cycle (rtctl profile's kernel figure)
         if code == DECLINED:
@@ -267,7 +305,8 @@ class CycleDecision:
         ``handle`` offers a frame (``reply``: the COMMAND's data bytes, or None)."""
         self.read_ns = monotonic_ns()
         code = self._offer_payload[_PAYLOAD if type(data) is bytearray else _CHUNK](
-            data, self._sensor_work, self.io, self._est, self._mats, self._kbuf, self._command_work, self._out)
+            data, self._sensor_work, self.io, self._est, self._mats, self._kbuf, self._swing_plan, self._command_work,
+            self._out)
         if code == DECLINED:
             return OFFER_DECLINED
         if code == FOLDED_ONLY or code == STALE_ONLY:
@@ -279,7 +318,7 @@ class CycleDecision:
 
     def decide_now(self) -> int:
         """Decide the cycle on the estimate carried to it (no fresher SENSOR is coming)."""
-        self.code = self._decide_now(self.io, self._est, self._mats, self._kbuf)
+        self.code = self._decide_now(self.io, self._est, self._mats, self._kbuf, self._swing_plan)
         return self.code
 
     @property

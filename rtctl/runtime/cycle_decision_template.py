@@ -32,13 +32,14 @@ from rtctl.runtime.decision_io import (
     FIELD_CYCLE, FIELD_PEND, FIELD_STATE, FIELD_TIME, FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HANDOVER_ANGLE, HAVE,
     INPUT_LIMIT, ITH, IX, KERNEL_OK, KERNEL_STATUS, LAST_CART, LAST_PEND, LAST_STATE, LAST_TIME, LATE, MAX_AGE,
     MAY_REPLY, MODE, MODE_CATCHING, MODE_RUNNING, MODE_SWINGING, N, N2, N_SWING_GAINS, N_SWING_PARAMS, NO_SEND, O_CHI,
-    O_REF, O_TAU, O_X, PEND_COUNTS, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED,
+    O_REF, O_TAU, O_X, PEND_COUNTS, PLAN_ALPHA, PLAN_DEV_THETA, PLAN_DEV_X, PLAN_HANDOVER_ANGLE, PLAN_OFFSET,
+    PLAN_ON, PLAN_RATE_THETA, PLAN_RATE_X, PLAN_ROWS, PLAN_SEEN, PLAN_START, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED,
     STATE_FAULT, SWING_ANGLE_LIMIT, SWING_GAINS, SWING_LIMIT, SWING_PARAMS, SWING_RATE_LIMIT, SWING_RETRIES, TRIP,
     TRIPPED, TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_KERNEL_STATUS,
     TRIP_NONE, TRIP_NON_FINITE, TRIP_SWING_ANGLE, TRIP_SWING_RATE, TURNS, WIRE_MASK,
 )
-from rtctl.controller.cycle_estimator import (adopt_model_free, measure_counts, predict_to, rebase_turns,
-                                              record_force, xctl_offset)
+from rtctl.controller.cycle_estimator import (RATE, adopt_model_free, measure_counts, measurement, predict_to,
+                                              rebase_turns, record_force, xctl_offset)
 from rtctl.controller.swingup import handover_ready, swingup_force
 
 TWO_PI = 2.0 * math.pi
@@ -69,6 +70,48 @@ def through_deadband(force, deadband, ramp, limit):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _plan_row(io, cycle):
+    """The plan's row for ``cycle``: its first before the start, its last (upright at
+    rest) after its end."""
+    i = cycle - int(io[PLAN_START])
+    last = int(io[PLAN_ROWS]) - 1
+    return last if i > last else (0 if i < 0 else i)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def track_deviation(io, plan, est, ix, ith, v, w):
+    """The measured deviation from the plan and its filtered rates, from the newest
+    measurement (once per measurement): the plan's rates are exact, only the slow
+    deviation is differenced. The first takes the rates the difference filter had."""
+    xm, j = measurement(est, ix)
+    thm, _ = measurement(est, ith)
+    if j == int(io[PLAN_SEEN]):
+        return
+    r = _plan_row(io, j)
+    dx, dth = xm - plan[r, 0], thm - io[PLAN_OFFSET] - plan[r, 1]
+    if io[PLAN_SEEN] < 0.0:
+        io[PLAN_RATE_X], io[PLAN_RATE_THETA] = v - plan[r, 2], w - plan[r, 3]
+    else:
+        per_s = est[RATE] / (j - io[PLAN_SEEN])
+        a = io[PLAN_ALPHA]
+        io[PLAN_RATE_X] += a * ((dx - io[PLAN_DEV_X]) * per_s - io[PLAN_RATE_X])
+        io[PLAN_RATE_THETA] += a * ((dth - io[PLAN_DEV_THETA]) * per_s - io[PLAN_RATE_THETA])
+    io[PLAN_DEV_X], io[PLAN_DEV_THETA], io[PLAN_SEEN] = dx, dth, float(j)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def tracking_force(io, plan, k, x, theta):
+    """The tracked plan's force at cycle ``k``: ``u_ff(i) - K(i) (state - ref(i))`` with
+    ``i`` the cycles since the plan began, the angle offset by the whole turns the
+    pendulum hung at and the rates' deviation the filtered one; clamped."""
+    i = _plan_row(io, k)
+    force = plan[i, 4] - (plan[i, 5] * (x - plan[i, 0]) + plan[i, 6] * (theta - io[PLAN_OFFSET] - plan[i, 1])
+                          + plan[i, 7] * io[PLAN_RATE_X] + plan[i, 8] * io[PLAN_RATE_THETA])
+    limit = io[SWING_LIMIT]
+    return min(max(force, -limit), limit)
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _engage(io, est, mats, kbuf, k):
     """The law takes over (a catch): its integrators from zero, the Kalman filter from the
     model-free estimate (a hand, or the swing, brought the pendulum here)."""
@@ -80,11 +123,12 @@ def _engage(io, est, mats, kbuf, k):
 
 
 @njit(cache=True, nogil=True)
-def decide(io, est, mats, kbuf):
+def decide(io, est, mats, kbuf, plan):
     """Estimate carried to this cycle; the catch, the swing's handover or a failed catch's
-    return to swinging; the law (or the swing-up law); the checks; the force into the
-    estimator's force history and, through the motor's dead zone, into io[FORCE] (the
-    COMMAND's). SEND, NO_SEND (no estimate yet) or TRIPPED."""
+    return to swinging; the law (or the swing-up: the tracked plan while io[PLAN_ON], else
+    the energy law); the checks; the force into the estimator's force history and, through
+    the motor's dead zone, into io[FORCE] (the COMMAND's). SEND, NO_SEND (no estimate yet)
+    or TRIPPED."""
     k = int(io[CYCLE])
     mode = int(io[MODE])
     # until the catch the model-free estimate (a hand may be holding the pendulum; the
@@ -115,17 +159,22 @@ def decide(io, est, mats, kbuf):
         # upright; the estimate rebased by the whole turns the swing went round, so the law
         # sees the angle from upright
         turns = float(round(theta / TWO_PI))
+        window = io[PLAN_HANDOVER_ANGLE] if io[PLAN_ON] != 0.0 else io[HANDOVER_ANGLE]
         if handover_ready(theta - turns * TWO_PI, theta_rate, io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS],
-                          io[HANDOVER_ANGLE]):
+                          window):
             caught = True
             if turns != 0.0:
                 rebase_turns(est, ith, turns)
         else:
             turns = 0.0
+            if io[PLAN_ON] != 0.0 and k - io[PLAN_START] >= io[PLAN_ROWS]:
+                io[PLAN_ON] = 0.0  # the plan ended without a handover: the energy law swings on
     elif have and mode == MODE_RUNNING and io[SWING_RETRIES] > 0.0 and abs(theta) > io[BACK_ANGLE]:
-        # a catch from the swing that failed: swing again (the retries are bounded; once
-        # none is left the angle window trips as in any run)
+        # a catch from the swing that failed: swing again, on the energy law (the plan starts
+        # only from hanging); the retries are bounded, once none is left the angle window
+        # trips as in any run
         io[SWING_RETRIES] -= 1.0
+        io[PLAN_ON] = 0.0
         mode = MODE_SWINGING
         dropped = True
         predict_to(est, mats, k, True)
@@ -146,6 +195,9 @@ def decide(io, est, mats, kbuf):
         status = kernel_step(kbuf)
         if status == KERNEL_OK:
             force = kbuf[int(io[O_TAU])]
+    elif mode == MODE_SWINGING and have and io[PLAN_ON] != 0.0:
+        track_deviation(io, plan, est, int(io[IX]), ith, v, theta_rate)
+        force = tracking_force(io, plan, k, x, theta)
     elif mode == MODE_SWINGING and have:
         force = swingup_force(x, v, theta, theta_rate, io[SWING_GAINS:SWING_GAINS + N_SWING_GAINS],
                               io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS], io[SWING_LIMIT])
@@ -183,7 +235,7 @@ def decide(io, est, mats, kbuf):
 
 
 @njit(cache=True, nogil=True)
-def offer(io, est, mats, kbuf):
+def offer(io, est, mats, kbuf, plan):
     """The SENSOR whose values are in io: STALE_ONLY (ignored), FOLDED_ONLY (folded in,
     older than the loop waits for: keep waiting), or the cycle's decision."""
     age = (int(io[COMMAND_CYCLE]) - int(io[SENSOR_CYCLE])) & WIRE_MASK
@@ -201,48 +253,48 @@ def offer(io, est, mats, kbuf):
     if age > io[DELAY]:
         io[LATE] += 1.0
         return FOLDED_ONLY
-    return decide(io, est, mats, kbuf)
+    return decide(io, est, mats, kbuf, plan)
 
 
 @njit(cache=True, nogil=True)
-def decide_now(io, est, mats, kbuf):
+def decide_now(io, est, mats, kbuf, plan):
     """The cycle's decision on what the estimator has (the SENSOR wait is over)."""
-    return decide(io, est, mats, kbuf)
+    return decide(io, est, mats, kbuf, plan)
 
 
 @njit(cache=True, nogil=True, inline="always")  # in each entry: no call between them
-def _offer_decoded(swork, io, est, mats, kbuf):
+def _offer_decoded(swork, io, est, mats, kbuf, plan):
     """``offer`` on the SENSOR the frame decoder left in ``swork``."""
     io[SENSOR_CYCLE] = sensor_value(swork, FIELD_CYCLE)
     io[CART_COUNTS] = sensor_value(swork, FIELD_CART)
     io[PEND_COUNTS] = sensor_value(swork, FIELD_PEND)
     io[DRIVER_TIME] = sensor_value(swork, FIELD_TIME)
     io[DRIVER_STATE] = sensor_value(swork, FIELD_STATE)
-    return offer(io, est, mats, kbuf)
+    return offer(io, est, mats, kbuf, plan)
 
 
 @njit(cache=True, nogil=True)
-def offer_frame(chunk, swork, tmp, table, io, est, mats, kbuf, cwork, out, body):
+def offer_frame(chunk, swork, tmp, table, io, est, mats, kbuf, plan, cwork, out, body):
     """Serial: ``chunk`` if it is exactly one intact SENSOR frame for this node: offered,
     and when that decides to SEND, the COMMAND frame built into ``out`` (its length in
     io[FRAME_LENGTH]; 0 when the force cannot be framed, or the loop holds the COMMAND back:
     io[MAY_REPLY] = 0). Else DECLINED, nothing changed."""
     if sensor_from_frame(chunk, swork, tmp, table) == 0:
         return DECLINED
-    code = _offer_decoded(swork, io, est, mats, kbuf)
+    code = _offer_decoded(swork, io, est, mats, kbuf, plan)
     if code == SEND and io[MAY_REPLY] != 0.0:
         io[FRAME_LENGTH] = command_frame_of(cwork, int(io[COMMAND_CYCLE]), io[FORCE], out, table, body)
     return code
 
 
 @njit(cache=True, nogil=True)
-def offer_payload(data, swork, io, est, mats, kbuf, cwork, out):
+def offer_payload(data, swork, io, est, mats, kbuf, plan, cwork, out):
     """CAN: the data bytes of a frame with this node's SENSOR id, if they are a valid
     SENSOR: offered, and when that decides to SEND, the COMMAND's data bytes built into
     ``out`` (their count in io[FRAME_LENGTH]). Else DECLINED, nothing changed."""
     if sensor_from_payload(data, swork) == 0:
         return DECLINED
-    code = _offer_decoded(swork, io, est, mats, kbuf)
+    code = _offer_decoded(swork, io, est, mats, kbuf, plan)
     if code == SEND and io[MAY_REPLY] != 0.0:
         io[FRAME_LENGTH] = command_payload_of(cwork, int(io[COMMAND_CYCLE]), io[FORCE], out)
     return code

@@ -289,7 +289,9 @@ class Daemon:
                              "timeout_s": self.cfg.safety.catch_timeout_s},
             "swing": None if loop.swing is None else {
                 "since_s": round((loop.k - loop.swinging_since_k) * self.cfg.dt, 3), "budget_s": loop.swing.budget_s,
-                "handover_rad": loop.swing.handover_rad, "retries_left": loop.decision.swing_retries},
+                "handover_rad": loop.swing.first_handover_rad if loop.decision.tracking else loop.swing.handover_rad,
+                "retries_left": loop.decision.swing_retries,
+                "law": "plan" if loop.decision.tracking else "energy"},
             "telemetry": None if self.run_dir is None else str(self.run_dir),
             "live": None if self.live is None else self.live.status(),
             "events": [f"{e['time']} {e['text']}" for e in self.events if e["kind"] != "clock"][-10:],

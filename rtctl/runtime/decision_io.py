@@ -35,8 +35,14 @@ IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
      ("swing_k_energy", "swing_accel_max", "swing_k_x", "swing_k_v", "swing_energy_target",
       "cart_mass", "pend_mass", "pend_com", "pend_inertia", "rail_friction", "pivot_friction", "gravity",
       "swing_limit", "handover_angle", "back_angle", "swing_rate_limit", "swing_angle_limit")),
-    ("state, set at a command and counted down by the decision: failed catches that may swing again",
-     ("swing_retries",)),
+    ("constants, written at a swing-up: the tracked plan's rows (0: none, the energy law swings) and "
+     "its handover window",
+     ("plan_rows", "plan_handover_angle", "plan_alpha")),
+    ("state, set at a command and changed by the decision: failed catches that may swing again; the "
+     "plan's first cycle, the whole turns its angle is offset by, whether it is still tracked; the "
+     "measured deviation from the plan (cart, pendulum), its filtered rates and the measurement's cycle",
+     ("swing_retries", "plan_start", "plan_offset", "plan_on", "plan_dev_x", "plan_dev_theta", "plan_rate_x",
+      "plan_rate_theta", "plan_seen")),
     ("outputs: the decision (dropped: a catch from the swing failed, swinging again; turns: the "
      "whole turns the angle was rebased by at a catch from the swing)",
      ("force", "kernel_status", "trip", "caught", "dropped", "turns", "frame_length", "age", "have")),
@@ -77,6 +83,14 @@ SWING_GAINS, SWING_PARAMS = SWING_K_ENERGY, CART_MASS  # where the law's two arr
 SWING_LIMIT, HANDOVER_ANGLE, BACK_ANGLE = io_slot("swing_limit"), io_slot("handover_angle"), io_slot("back_angle")
 SWING_RATE_LIMIT, SWING_ANGLE_LIMIT = io_slot("swing_rate_limit"), io_slot("swing_angle_limit")
 SWING_RETRIES = io_slot("swing_retries")
+PLAN_ROWS, PLAN_HANDOVER_ANGLE = io_slot("plan_rows"), io_slot("plan_handover_angle")
+PLAN_START, PLAN_OFFSET, PLAN_ON = io_slot("plan_start"), io_slot("plan_offset"), io_slot("plan_on")
+PLAN_ALPHA, PLAN_SEEN = io_slot("plan_alpha"), io_slot("plan_seen")
+PLAN_DEV_X, PLAN_DEV_THETA = io_slot("plan_dev_x"), io_slot("plan_dev_theta")
+PLAN_RATE_X, PLAN_RATE_THETA = io_slot("plan_rate_x"), io_slot("plan_rate_theta")
+# a row of the tracked plan: the reference state (x, theta from the plan's hanging start at
+# pi, x_dot, theta_dot), the feed-forward force, the tracking gain (4)
+PLAN_WIDTH = 9
 N_SWING_GAINS, N_SWING_PARAMS = SWING_PARAMS - SWING_GAINS, SWING_LIMIT - SWING_PARAMS
 FORCE, KERNEL_STATUS, TRIP, CAUGHT = io_slot("force"), io_slot("kernel_status"), io_slot("trip"), io_slot("caught")
 DROPPED, TURNS = io_slot("dropped"), io_slot("turns")

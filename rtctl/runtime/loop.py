@@ -173,7 +173,10 @@ class ControlLoop:
             sp = self.swing
             self.decision.configure_swingup(sp.gains.vector()[:5], sp.params, force_limit=sp.force_limit,
                                             handover_rad=sp.handover_rad, rate_limit=sp.rate_limit,
-                                            angle_limit=sp.angle_limit)
+                                            angle_limit=sp.angle_limit,
+                                            plan=sp.track.rows if sp.track is not None else None,
+                                            plan_handover_rad=sp.first_handover_rad,
+                                            plan_alpha=sp.track.rate_alpha if sp.track is not None else 1.0)
         self.ring = TelemetryRing(columns_for(self.plant.state_names, self.plant.n2), cfg.telemetry.ring_rows)
         self.col = self.ring.index
         # first column of each estimate block, looked up once (the names are built strings)
@@ -509,8 +512,11 @@ class ControlLoop:
             raise CommandRefused(f"swingup refused: {why}")
         self.swinging_since_k = self.k
         self.decision.swing_retries = sp.retries
-        self._enter(Mode.SWINGING, f"swinging up (|F| <= {sp.force_limit:g} {self.rig.input_unit}, "
-                                   f"caught within {sp.handover_rad:.2f} rad of upright, {sp.budget_s:g} s budget)")
+        law = (f"tracking the {sp.track.horizon_s:.2f} s plan" if self.decision.start_swing(self.k, float(
+            self.xctl[self.ith])) else "on the energy law" + (f" ({sp.no_track})" if sp.no_track else ""))
+        self._enter(Mode.SWINGING, f"swinging up {law} (|F| <= {sp.force_limit:g} {self.rig.input_unit}, "
+                                   f"caught within {sp.first_handover_rad:.2f} rad of upright, {sp.budget_s:g} s "
+                                   f"budget)")
 
     def stop(self) -> None:
         """Force 0, driver disabled: allowed in every mode (it only ever makes the rig safer)."""

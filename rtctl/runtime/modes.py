@@ -18,8 +18,9 @@ class Mode(enum.IntEnum):
     pendulum to enter the catch window) -> RUNNING (the law balances) -> STOPPED; any
     check that trips -> FAULT. CHECKING: the encoder check, cycling with the driver
     IDLE (no ENABLE, no COMMAND), from IDLE or STOPPED. SWINGING: from ARMED with the
-    pendulum hanging, the swing-up law pumps it up and hands over to the law (RUNNING)
-    inside its window; a catch that fails swings again, a bounded number of times.
+    pendulum hanging, the swing-up (the tracked minimum-time plan, or the energy law)
+    swings it up and hands over to the law (RUNNING) inside its window; a catch that
+    fails swings again on the energy law, a bounded number of times.
 
     The rules while SWINGING (the compiled decision's checks, every cycle): the force
     within the clamp and the cart within the travel soft limit, as in every mode; the

@@ -1,9 +1,11 @@
 """The runtime's swing-up: which law the rig config names, and when the command may start it.
 
-The energy law itself (:func:`rtctl.controller.swingup.swingup_force`) runs inside the
-cycle's compiled decision; this module works out its constants once, at the loop's
-construction, and judges the ``swingup`` command's precondition (the pendulum hanging
-nearly still) from the estimate.
+Two laws run inside the cycle's compiled decision: the minimum-time plan tracked by a
+time-varying LQR (when the swing-up file has one and ``swingup.method`` allows it), and
+the energy law (:func:`rtctl.controller.swingup.swingup_force`), which swings again
+after a catch that failed, from wherever the pendulum is. This module works out their
+constants once, at the loop's construction, and judges the ``swingup`` command's
+precondition (the pendulum hanging nearly still) from the estimate.
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from plants.base import Plant
 
 from ..config import ConfigError, RigConfig
 from ..controller.gains import TUNED_DIR
-from ..controller.swingup import SwingupGains, load_swingup, wrap_angle
+from ..controller.swingup import SwingTrack, SwingupGains, load_swing_track, load_swingup, wrap_angle
 
 # While swinging the pendulum may go this far from upright (a turn and a half: from
 # hanging at +-pi, over the top once); further, it is spinning, and that trips.
@@ -39,10 +41,17 @@ class SwingPlan:
     angle_limit: float
     budget_s: float
     retries: int
+    track: SwingTrack | None = None  # the plan tracked from hanging (None: the energy law swings up)
+    no_track: str = ""               # why the file's plan does not fit this rig ("" if it does, or none asked)
 
     @property
     def handover_rad(self) -> float:
         return self.gains.handover_rad
+
+    @property
+    def first_handover_rad(self) -> float:
+        """The handover window of the first swing (the plan's, if it is tracked)."""
+        return self.track.handover_rad if self.track is not None else self.gains.handover_rad
 
 
 def swingup_path(spec: str, plant: Plant) -> Path:
@@ -75,11 +84,41 @@ def swing_plan(cfg: RigConfig, plant: Plant, force_limit: float) -> SwingPlan | 
 
     with open(path, "rb") as f:
         chain = str(tomllib.load(f)["swingup"].get("chain", ""))
+    track, no_track = _track(cfg, path, force_limit)
     params = np.array(plant.param_vector(), dtype=np.float64)
-    rate = cfg.swingup.rate_limit_rad_s or RATE_MARGIN * bottom_rate(gains, params)
+    rate = cfg.swingup.rate_limit_rad_s or RATE_MARGIN * max(
+        bottom_rate(gains, params), float(np.max(np.abs(track.rows[:, 3]))) if track is not None else 0.0)
     return SwingPlan(path=str(path), chain=chain, gains=gains, params=params, force_limit=force_limit,
                      rate_limit=rate, angle_limit=SWING_ANGLE_LIMIT_RAD, budget_s=cfg.swingup.budget_s,
-                     retries=cfg.swingup.retries)
+                     retries=cfg.swingup.retries, track=track, no_track=no_track)
+
+
+def _track(cfg: RigConfig, path: Path, force_limit: float) -> tuple[SwingTrack | None, str]:
+    """The plan to track, as ``swingup.method`` asks, and why there is none when ``auto``
+    found one that does not fit this rig (its rate, clamp or travel); ConfigError when
+    ``plan`` was asked for and there is none that fits."""
+    method = cfg.swingup.method
+    if method == "energy":
+        return None, ""
+    try:
+        track = load_swing_track(str(path))
+    except ValueError as exc:
+        raise ConfigError(f"swingup.gains: {exc}") from None
+    if track is None:
+        why = f"{path} has no [swingup.plan]"
+    elif abs(track.rate_hz - cfg.loop.rate_hz) > 1e-9:
+        why = f"the plan is one row a cycle at {track.rate_hz:g} Hz and loop.rate_hz is {cfg.loop.rate_hz:g}"
+    elif force_limit < track.force_limit_n - 1e-9:
+        why = f"the plan uses up to {track.force_limit_n:g} N, beyond this rig's clamp of {force_limit:g}"
+    elif cfg.safety.travel_soft_limit < track.travel_limit_m - 1e-9:
+        why = (f"the plan was designed for |x| <= {track.travel_limit_m:g} m, beyond safety.travel_soft_limit = "
+               f"{cfg.safety.travel_soft_limit:g}")
+    else:
+        return track, ""
+    if method == "plan":
+        raise ConfigError(f"swingup.method = 'plan': {why} (plan again for this rig with rtctl tune --swingup, "
+                          f"or set swingup.method = 'energy')")
+    return None, why
 
 
 def not_hanging(theta: float, rate: float, cfg: RigConfig) -> str | None:

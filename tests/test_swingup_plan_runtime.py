@@ -1,0 +1,144 @@
+"""The tracked minimum-time plan in the runtime: which law a rig config gets (the plan where
+it fits the rig, the energy law otherwise, with the reason), the plan's file read back as it
+was written, and in the loop the plan tracked from hanging, handing the swing to the energy
+law when it ends without a catch.
+
+The loop runs over a real python-can bus against the minimal responder (as
+tests/test_swingup_runtime.py); the swing-up on the simulated physics is
+tests/test_swingup_hil.py."""
+
+from __future__ import annotations
+
+import math
+import shutil
+import tomllib
+import uuid
+
+import can
+import numpy as np
+import pytest
+
+from rtctl.config import ConfigError, config_from_mapping
+from rtctl.controller.gains import TUNED_DIR
+from rtctl.controller.swingup import TRACK_COLUMNS, load_swing_track
+from rtctl.runtime.link import CanLink
+from rtctl.runtime.loop import ControlLoop
+from rtctl.runtime.modes import Mode
+from rtctl.runtime.swing import swing_plan
+from rtctl.responder import MinimalResponder
+from tests.wall_clock import LOGIC_NOT_TIMING
+import plants
+
+SHIPPED = TUNED_DIR / "cartpole-swingup.toml"
+HANG = -1024  # counts: the pendulum hanging (half of the 2048 a turn)
+
+
+def _cfg(rate_hz: float = 1000.0, soft_limit: float = 0.42, **swingup):
+    return config_from_mapping({"loop": {"rate_hz": rate_hz}, "safety": {"travel_soft_limit": soft_limit},
+                                "swingup": {"gains": "tuned", **swingup}})
+
+
+def _plan(cfg, force_limit: float = 6.0):
+    return swing_plan(cfg, plants.get("cartpole"), force_limit)
+
+
+def test_the_shipped_swingup_tracks_its_plan_at_the_rate_it_was_planned_for():
+    plan = _plan(_cfg())
+    track = plan.track
+    assert track is not None and plan.no_track == ""
+    assert track.rate_hz == 1000.0 and track.rows.shape[1] == len(TRACK_COLUMNS)
+    assert len(track.rows) == round(track.horizon_s * track.rate_hz) + 1
+    assert plan.first_handover_rad == track.handover_rad != plan.handover_rad
+    # the plan's rows start hanging at rest and end upright at rest
+    assert track.rows[0, :4] == pytest.approx([0.0, math.pi, 0.0, 0.0])
+    assert track.rows[-1, :4] == pytest.approx([0.0, 0.0, 0.0, 0.0], abs=1e-6)
+    assert np.max(np.abs(track.rows[:, 0])) < track.travel_limit_m
+
+
+@pytest.mark.parametrize("rig, force, why", [
+    ({"rate_hz": 500.0}, 6.0, "at 1000 Hz and loop.rate_hz is 500"),
+    ({"soft_limit": 0.35}, 6.0, "beyond safety.travel_soft_limit = 0.35"),
+    ({}, 5.0, "beyond this rig's clamp of 5"),
+])
+def test_a_plan_that_does_not_fit_the_rig_leaves_the_energy_law_or_is_refused(rig, force, why):
+    plan = _plan(_cfg(**rig), force)
+    assert plan.track is None and why in plan.no_track  # auto: the energy law, and why
+    with pytest.raises(ConfigError, match="swingup.method = 'plan': ") as refused:
+        _plan(_cfg(**rig, method="plan"), force)
+    assert why in str(refused.value)
+
+
+def test_method_energy_never_reads_the_plan():
+    plan = _plan(_cfg(method="energy"))
+    assert plan.track is None and plan.no_track == ""
+
+
+def test_the_plan_file_reads_back_and_a_broken_one_is_named(tmp_path):
+    shutil.copy(SHIPPED, tmp_path / "s.toml")
+    doc = tomllib.loads(SHIPPED.read_text())
+    rows_name = doc["swingup"]["plan"]["file"]
+    shutil.copy(TUNED_DIR / rows_name, tmp_path / rows_name)
+    track = load_swing_track(str(tmp_path / "s.toml"))
+    assert track is not None and np.array_equal(track.rows, np.load(TUNED_DIR / rows_name)["rows"])
+    # rows of the wrong shape
+    np.savez(tmp_path / rows_name, rows=np.zeros((10, 5)))
+    with pytest.raises(ValueError, match="9 columns"):
+        load_swing_track(str(tmp_path / "s.toml"))
+    # no rows file
+    (tmp_path / rows_name).unlink()
+    with pytest.raises(ValueError, match="cannot read its rows"):
+        load_swing_track(str(tmp_path / "s.toml"))
+    # through the config: the error names the key
+    cfg = _cfg(gains=str(tmp_path / "s.toml"))
+    with pytest.raises(ConfigError, match="swingup.gains: .*cannot read its rows"):
+        _plan(cfg)
+    # a table missing a key
+    text = (tmp_path / "s.toml").read_text().replace("rate_filter_ms", "rate_filter")
+    (tmp_path / "s.toml").write_text(text)
+    with pytest.raises(ValueError, match=r"\[swingup.plan\] lacks rate_filter_ms"):
+        load_swing_track(str(tmp_path / "s.toml"))
+
+
+@pytest.fixture
+def tracking_loop(tmp_path):
+    channel = f"test-{uuid.uuid4().hex}"
+    cfg = config_from_mapping({"transport": {"interface": "virtual", "channel": channel},
+                               "controller": {"gains": "tuned"}, "loop": {"rate_hz": 1000.0, **LOGIC_NOT_TIMING},
+                               "telemetry": {"path": str(tmp_path / "runs"), "ring_rows": 1 << 15},
+                               "swingup": {"gains": "tuned", "rate_limit_rad_s": 1000.0}})
+    responder = MinimalResponder(can.Bus(interface="virtual", channel=channel), pend_counts=HANG)
+    link = CanLink(cfg.transport, 0, bus=can.Bus(interface="virtual", channel=channel))
+    serving = responder.start_thread()
+    loop = ControlLoop(cfg, link)
+    events: list[str] = []
+    loop.on_event = events.append
+    loop.handshake()
+    yield loop, responder, events
+    responder.stop()
+    serving.join(2.0)
+    link.close()
+    responder.bus.shutdown()
+
+
+def test_the_loop_tracks_the_plan_then_swings_on_the_energy_law_when_it_ends_uncaught(tracking_loop):
+    """The responder's pendulum stays hanging whatever the cart does: the plan runs to its
+    end with no handover, and the energy law takes the swing on, within the clamp."""
+    loop, responder, events = tracking_loop
+    loop.command("arm")
+    loop.run(duration_s=0.1)
+    loop.command("swingup")
+    assert loop.mode == Mode.SWINGING and loop.decision.tracking
+    assert any(e.startswith("swinging up tracking the") for e in events), events
+    horizon_cycles = len(loop.swing.track.rows)
+    start = len(responder.commands)
+    while loop.k - loop.swinging_since_k < horizon_cycles // 4:
+        loop.run(duration_s=0.2)
+    assert loop.mode == Mode.SWINGING and loop.decision.tracking
+    forces = np.array(responder.commands[start:])
+    assert np.any(np.abs(forces) > 1.0) and np.max(np.abs(forces)) <= loop.rig.input_limit
+    while loop.k - loop.swinging_since_k <= horizon_cycles + 5:
+        loop.run(duration_s=0.5)
+    assert loop.mode == Mode.SWINGING and not loop.decision.tracking  # the plan ended: the energy law
+    loop.command("stop")
+    loop.listen(0.05)
+    assert loop.mode == Mode.STOPPED and responder.commands[-1] == 0.0
