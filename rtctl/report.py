@@ -216,7 +216,7 @@ def plant_section(plant: Plant, fig_dir: Path, rel: str, progress: Callable[[str
 
 def rig_comparison(plant: Plant, fig_dir: Path, rel: str, certs: dict[str, dict]) -> list[str]:
     """The shipped controller vs its LQR peer on the rig, with 2-D regions beside the limit's."""
-    from .design.run import comparison
+    from .design.certificate_text import comparison
 
     lines = [f"## The rig ({plant.name}): the shipped controller vs its LQR peer (6 N, cart within +-0.5 m)", ""]
     if "tuned" not in certs or "LQR" not in certs:

@@ -17,13 +17,14 @@ from rtctl.controller.kernel import load_kernel
 from rtctl.controller.layout import MAX_STAGES
 from rtctl.design import certificate
 from rtctl.design.certificate import Grid2D
+from rtctl.design.certificate_text import format_certificate
 from rtctl.design.chain import chain_of
 from rtctl.design.families import closed_loop_eigs
 from rtctl.design.polish import _violations, bounds_of, figure_keys, judged_figures
 from rtctl.design.rest_stage import (HELD, REST_SCALE, add_rest_stage, held_bounds, rest_stage_loop,
                                      step_overshoot)
 from rtctl.design.progress import estimate_for
-from rtctl.design.run import TuneRequest, format_certificate, make_plan, rest_stage_designs
+from rtctl.design.run import TuneRequest, make_plan, rest_stage_designs
 
 SHIPPED = "rtctl/tuned/cartpole.toml"
 # the chain the rest-stage searches ran behind (shipped until the rest stage was; without its certificate)
