@@ -14,14 +14,14 @@ import pytest
 import plants
 from rtctl.design.limit import MARGIN
 from rtctl.controller.swingup import load_swing_track
-from rtctl.design.swingup_track import (ENERGY_LAW_WORST_CATCH_S, RIG_SWING_RAD, TRAVEL_HEADROOM_M,
+from rtctl.design.swingup_track import (ENERGY_LAW_WORST_CATCH_S, RATE_FILTER_S, RIG_SWING_RAD, TRAVEL_HEADROOM_M,
                                         TRAVEL_MARGIN_M, MeasuredDeviation, PlanInfeasible, TrackEvaluator,
                                         TrackSettings, add_track, check_starts, held_within, main, plan_swingup,
                                         search_tracking, track_rows, tracking_force)
 
 FORCE, TRAVEL = 6.0, 0.42
 # The search's choice (docs/swingup-limit.md, "Tracking the plan")
-CHOICE = TrackSettings(time_margin=0.2, force_margin=0.02, handover_rad=0.4)
+CHOICE = TrackSettings(time_margin=0.15, force_margin=0.05, handover_rad=0.4)
 # The swing-up limit (rtctl/design/swingup_limit.py, 60 intervals, 0.42 m, 6 N): (3.312, 3.344] s
 LIMIT_S = 3.344
 
@@ -48,8 +48,8 @@ def test_the_limit_is_the_documented_one(evaluator):
 
 
 def test_the_plan_keeps_its_tightened_bounds_from_hanging_to_upright(plan):
-    assert plan.horizon_s == pytest.approx(round(1.2 * plan.min_time_s * 1000) / 1000, abs=1e-12)
-    assert plan.force_bound_n == pytest.approx(0.98 * FORCE)
+    assert plan.horizon_s == pytest.approx(round(1.15 * plan.min_time_s * 1000) / 1000, abs=1e-12)
+    assert plan.force_bound_n == pytest.approx(0.95 * FORCE)
     assert plan.travel_bound_m == pytest.approx(TRAVEL - TRAVEL_MARGIN_M)
     n = plan.steps
     assert n == round(plan.horizon_s * 1000) and plan.x_ref.shape == (n + 1, 4) and plan.K.shape == (n + 1, 4)
@@ -95,7 +95,7 @@ def test_the_loop_sees_counted_positions_and_the_plans_rates_plus_the_deviations
         est = seen(k, plan.x_ref[k])
     assert est[2:] == pytest.approx(plan.x_ref[k, 2:], abs=0.05)
     assert abs(est[1] - plan.x_ref[k, 1]) <= math.pi / 2048 + 1e-12  # within half a count
-    # a deviation growing at 0.5 rad/s: the filtered rate follows it (30 ms time constant)
+    # a deviation growing at 0.5 rad/s: the filtered rate follows it (RATE_FILTER_S)
     for i, k in enumerate(range(k0 + 200, k0 + 400)):
         est = seen(k, plan.x_ref[k] + np.array([0.0, 0.5 * (i + 1) / 1000.0, 0.0, 0.0]))
     assert est[3] - plan.x_ref[k, 3] == pytest.approx(0.5, abs=0.05)
@@ -117,7 +117,7 @@ def test_the_plan_for_the_runtime_reads_back_row_for_row(outcome, tmp_path):
     assert track is not None and track.file == rows_path
     assert np.array_equal(track.rows, track_rows(outcome.plan))
     assert track.handover_rad == CHOICE.handover_rad and track.rate_hz == 1000.0
-    assert track.horizon_s == outcome.plan.horizon_s and track.rate_filter_ms == 30.0
+    assert track.horizon_s == outcome.plan.horizon_s and track.rate_filter_ms == RATE_FILTER_S * 1e3
 
 
 def test_too_short_a_horizon_has_no_plan():
@@ -151,7 +151,7 @@ def test_from_small_random_swings_the_tracker_pulls_in_and_the_chain_catches(out
         err = _swing_error(run, plan)
         assert err[1] < RIG_SWING_RAD + 0.05          # starts up to 0.2 rad and 0.5 rad/s off the plan
         k = int(round(run.caught_s * 1000))           # by the handover the tracker has pulled it in
-        assert np.all(np.abs(run.states[k] - plan.x_ref[k]) < [0.08, 0.05, 0.1, 0.05])
+        assert np.all(np.abs(run.states[k] - plan.x_ref[k]) < [0.08, 0.05, 0.15, 0.15])
 
 
 def test_the_worst_catch_beats_the_energy_law(outcome):
@@ -166,7 +166,7 @@ def test_the_worst_catch_beats_the_energy_law(outcome):
 
 def test_the_command_prints_each_start_and_plots(tmp_path, capsys):
     png = tmp_path / "track.png"
-    rc = main(["--time-margin", "0.2", "--force-margin", "0.02", "--handover", "0.4", "--check", "0",
+    rc = main(["--time-margin", "0.15", "--force-margin", "0.05", "--handover", "0.4", "--check", "0",
                "--plot", str(png)])
     out = capsys.readouterr().out
     assert rc == 0

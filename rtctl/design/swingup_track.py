@@ -47,14 +47,13 @@ PLAN_VERSION = "swingup-track-plan-v1"      # part of the plan's cache key
 TRACK_SEARCH_VERSION = "swingup-track-search-v2"  # part of the search's cache key
 MISS_COST = 100.0   # s: the cost of a start that is not caught and held (as rtctl.design.swingup)
 ENERGY_LAW_WORST_CATCH_S = 5.61  # the energy law's searched worst catch (rtctl.design.swingup), for comparison
-# Bryson scales of the swing's tracking LQR (m, rad, m/s, rad/s): the cart held twice as
-# tightly as the swing-up limit's re-simulation does (swingup_limit.TRACKING_SCALES), since the plan runs
-# within 2 cm of the soft limit and the starts are offset up to 2 cm; with the limit's scales
-# 2 to 5 of 24 further random starts leave the travel limit.
-SWING_TRACKING_SCALES = (0.03, 0.06, 0.3, 0.6)
-# The time constant of the tracked swing's rate estimate (the filtered difference of the
-# measured deviation from the plan: rtctl.runtime's decision does the same)
-RATE_FILTER_S = 0.03
+# Bryson scales of the swing's tracking LQR (m, rad, m/s, rad/s), and the time constant of
+# its rate estimate (the filtered difference of the measured deviation from the plan:
+# rtctl.runtime's decision does the same). Through the loop's counts the gain on the angle
+# turns each count (3 mrad) into force: scales of (0.03, 0.06, 0.3, 0.6) and 30 ms moved the
+# force 1.0 N a cycle on average while swinging; these 0.22 N, with the same catches.
+SWING_TRACKING_SCALES = (0.2, 0.5, 2.0, 4.0)
+RATE_FILTER_S = 0.05
 CHECK_STARTS = 24   # further random hanging starts (seed CHECK_SEED) the chosen settings must also catch
 CHECK_SEED = 7
 # The check starts' box: the rig let go hanging with a swing of up to this angle and rate
@@ -451,6 +450,13 @@ def track_rows(plan: SwingupPlan) -> np.ndarray:
     return np.column_stack([plan.x_ref, plan.u_ff, plan.K])
 
 
+def force_step(out: TrackOutcome) -> float:
+    """How much the force moves a cycle while swinging, on average over the starts (N): what
+    the counts' noise costs the motor."""
+    steps = [float(np.mean(np.abs(np.diff(r.force[r.phase == 0])))) for r in out.runs if np.sum(r.phase == 0) > 1]
+    return float(np.mean(steps)) if steps else 0.0
+
+
 def track_table(out: TrackOutcome, check: TrackOutcome | None, file: str, limit, command: str = "") -> dict:
     """The swing-up file's ``[swingup.plan]`` table: where the rows are, what the runtime
     checks against the rig config, and what was measured of it on the model."""
@@ -466,6 +472,7 @@ def track_table(out: TrackOutcome, check: TrackOutcome | None, file: str, limit,
             "worst_settled_s": out.worst_settled_s, "peak_abs_x_m": max(r.peak_abs_x for r in out.runs),
             "limit_feasible_s": limit.feasible_s, "limit_infeasible_s": limit.infeasible_s,
             "catch_over_limit": out.worst_catch_s / limit.feasible_s,
+            "force_step_n": force_step(out),
         }}
     if check is not None:
         caught = [r for r in check.runs if r.caught]
@@ -524,7 +531,8 @@ def format_outcome(out: TrackOutcome, limit_s: float, limit_lo_s: float | None =
     if out.caught:
         lines.append(f"  worst catch {out.worst_catch_s:.3f} s ({out.worst_catch_s / limit_s:.3f} x the limit), "
                      f"worst settled {out.worst_settled_s:.3f} s ({out.worst_settled_s / limit_s:.3f} x); "
-                     f"the energy law's worst catch {ENERGY_LAW_WORST_CATCH_S:.2f} s (0.42 m, 6 N)")
+                     f"the energy law's worst catch {ENERGY_LAW_WORST_CATCH_S:.2f} s (0.42 m, 6 N); the force "
+                     f"moves {force_step(out):.2f} N a cycle while swinging")
     return "\n".join(lines)
 
 
