@@ -251,7 +251,9 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     import plants
 
     from .design.choices import MIN_POLISH_BUDGET, POLISH_BUDGET, REST_BUDGET
-    from .design.run import ProgressPrinter, TuneRequest, estimate_for, format_certificate, run_tune
+    from .design.certificate_text import format_certificate
+    from .design.progress import ProgressPrinter, estimate_for
+    from .design.run import TuneRequest, run_tune
     from .sim.command import parse_ic
 
     if args.plant not in plants.NAMES:
