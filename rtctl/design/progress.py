@@ -5,10 +5,9 @@ candidates)."""
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING, Callable
+from typing import Callable
 
-if TYPE_CHECKING:  # run.py re-exports these names until cli.py imports them from here
-    from .run import TuneRequest
+from .run import TuneRequest
 
 
 class ProgressPrinter:

@@ -32,10 +32,8 @@ from ..controller.structure import analyse_structure
 from ..sim.region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
 from .certificate import Grid2D, certificate, default_grid
 from .certificate_text import comparison
-from .certificate_text import format_certificate  # noqa: F401 - cli.py's import, until it is re-pointed
 from .choices import DEFAULT_BUDGET, OBJECTIVES, POLISH_BUDGET, REST_BUDGET  # noqa: F401 - re-exported for the tuner's callers
 from .evaluate import Constraints, Objective, TuneConfig, book_direction
-from .progress import ProgressPrinter, estimate_for  # noqa: F401 - cli.py's import, until it is re-pointed
 from .tune import TuneResult, tune, tune_lqr
 
 SEARCH_POINTS = 9          # the search's 2-D grid (the certificate's has 25 x 25)
