@@ -14,7 +14,7 @@ This module sits below both sides, so neither imports the other for a name.
 from __future__ import annotations
 
 import firmware_protocol as fp
-from firmware_protocol.fast_codec import field_names
+from firmware_protocol.messages import field_names
 
 from ..controller.layout import STATUS_OK
 from .modes import Mode
