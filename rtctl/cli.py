@@ -512,7 +512,8 @@ def _format_status(reply: dict) -> str:
                      f"< {window['rate_rad_s']:g} rad/s; trips {window['timeout_s']:g} s after start if it never comes")
     swing = reply.get("swing")
     if reply["mode"] == "SWINGING" and swing:
-        lines.append(f"swinging     {swing['since_s']:.1f} s of the {swing['budget_s']:g} s budget; the law takes over "
+        law = {"plan": ", tracking the plan", "energy": ", on the energy law"}.get(swing.get("law"), "")
+        lines.append(f"swinging     {swing['since_s']:.1f} s of the {swing['budget_s']:g} s budget{law}; the law takes over "
                      f"within {swing['handover_rad']:.2f} rad of upright with the energy to reach it; "
                      f"{swing['retries_left']} failed catch{'es' if swing['retries_left'] != 1 else ''} may swing again")
     c = reply["counters"]

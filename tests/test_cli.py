@@ -224,3 +224,7 @@ def test_ctl_status_while_swinging_says_the_budget_the_handover_and_the_retries(
             "to reach it; 1 failed catch may swing again") in lines
     running = _format_status({**_status_reply(), "mode": "RUNNING", "swing": swing}).splitlines()
     assert not [line for line in running if line.startswith("swinging")]
+    tracking = _format_status({**_status_reply(), "mode": "SWINGING",
+                               "swing": {**swing, "handover_rad": 0.4, "law": "plan"}}).splitlines()
+    assert any(line.startswith("swinging     2.3 s of the 15 s budget, tracking the plan; the law takes over within "
+                               "0.40 rad") for line in tracking), tracking

@@ -84,6 +84,7 @@ def test_the_shipped_examples_swing_up_by_hand_on_the_wall_clock(tmp_path):
         swinging = status(sock)
         assert swinging["mode"] == "SWINGING", swinging
         assert swinging["swing"]["retries_left"] == 3 and 0.0 <= swinging["swing"]["since_s"] < 5.0
+        assert swinging["swing"]["law"] == "plan"  # the shipped example tracks the shipped plan
         caught_and_balancing(sock, 20.0)
         daemon.signal()
         rc, stdout, stderr = daemon.wait()
