@@ -142,3 +142,34 @@ def test_the_loop_tracks_the_plan_then_swings_on_the_energy_law_when_it_ends_unc
     loop.command("stop")
     loop.listen(0.05)
     assert loop.mode == Mode.STOPPED and responder.commands[-1] == 0.0
+
+
+def test_the_plan_moves_on_with_the_deadlines_a_loaded_loop_skipped(tracking_loop):
+    """Under load the loop skips deadlines (loop.overrun_policy = skip) while the rig's time
+    runs on: the plan's row is the deadline's, not the cycle count's."""
+    from rtctl.controller.cycle_estimator import LAST_CYCLE
+    from rtctl.runtime import decision_io as dio
+
+    loop, responder, events = tracking_loop
+    loop.command("arm")
+    loop.run(duration_s=0.1)
+    loop.command("swingup")
+    loop.run(duration_s=0.05)
+    d = loop.decision
+    rows = loop.swing.track.rows
+    start = int(d.io[dio.PLAN_START])
+
+    def force_at(deadline: int) -> tuple[float, float]:
+        io, est, kbuf = d.io.copy(), d._est.copy(), d._kbuf.copy()
+        io[dio.MODE], io[dio.CYCLE], io[dio.DEADLINE] = int(Mode.SWINGING), est[LAST_CYCLE], deadline
+        io[dio.PLAN_SEEN] = deadline  # this measurement's deviation taken already
+        io[dio.PLAN_RATE_X] = io[dio.PLAN_RATE_THETA] = 0.0
+        d._decide_now(io, est, d._mats, kbuf, d._swing_plan)
+        return io[dio.FORCE], io[dio.PLAN_OFFSET]
+
+    x, theta = float(loop.xctl[loop.ix]), float(loop.xctl[loop.ith])
+    for ahead in (200, 900, 1700):
+        force, offset = force_at(start + ahead)
+        r = rows[ahead]
+        expected = r[4] - (r[5] * (x - r[0]) + r[6] * (theta - offset - r[1]))
+        assert force == pytest.approx(max(-6.0, min(6.0, expected)), abs=1e-6), ahead

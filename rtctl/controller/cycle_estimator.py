@@ -390,6 +390,16 @@ def measurement(s, i):
 
 
 @njit(cache=True, nogil=True)
+def set_model_free_rates(s, i, rate_i, j, rate_j):
+    """The filtered difference's rates of coordinates ``i`` and ``j``, and the controller's
+    estimate's (a swing that knew them better: its plan's rates and the deviation's)."""
+    n = int(s[N])
+    o_xd, o_ctl = int(s[O_XDIFF]), int(s[O_XCTL])
+    s[o_xd + n + i], s[o_xd + n + j] = rate_i, rate_j
+    s[o_ctl + n + i], s[o_ctl + n + j] = rate_i, rate_j
+
+
+@njit(cache=True, nogil=True)
 def xctl_offset(s):
     """Where ``xctl`` (the state the controller sees) starts in the state buffer."""
     return int(s[O_XCTL])

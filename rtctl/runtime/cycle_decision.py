@@ -58,7 +58,7 @@ from plants import codegen
 from ..controller import cycle_estimator
 from ..controller import swingup as swingup_law
 from ..controller.templates import template_body
-from .decision_io import (ANGLE_WINDOW, BACK_ANGLE, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE,
+from .decision_io import (ANGLE_WINDOW, BACK_ANGLE, CART_LIMIT, DEADLINE, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE,
                           DEADBAND, DEADBAND_RAMP, DECLINED, DELAY, EXPECT_ENABLED, FOLDED, FOLDED_ONLY, FRAME_LENGTH,
                           HANDOVER_ANGLE, INPUT_LIMIT, IO_SIZE, ITH, IX, LAST_STATE, LATE, MAX_AGE, MAY_REPLY, MODE,
                           N, N2, N_SWING_GAINS, N_SWING_PARAMS, O_CHI, O_REF, O_TAU, O_X, PLAN_HANDOVER_ANGLE,
@@ -201,12 +201,12 @@ class CycleDecision:
         if plan is not None:  # a catch that fails swings again on the energy law: its window too
             io[BACK_ANGLE] = 2.0 * max(handover_rad, plan_handover_rad)
 
-    def start_swing(self, cycle: int, theta: float) -> bool:
-        """A swing-up begins at ``cycle`` with the pendulum at ``theta`` (unwrapped, hanging):
-        the plan, if there is one, is tracked from its first row, its angle offset by the
-        whole turns the pendulum hangs at. Whether a plan is tracked."""
+    def start_swing(self, deadline: int, theta: float) -> bool:
+        """A swing-up begins at ``deadline`` (as ``prepare``'s) with the pendulum at ``theta``
+        (unwrapped, hanging): the plan, if there is one, is tracked from its first row, its
+        angle offset by the whole turns the pendulum hangs at. Whether a plan is tracked."""
         io = self.io
-        io[PLAN_START] = cycle
+        io[PLAN_START] = deadline
         io[PLAN_OFFSET] = 2.0 * math.pi * round((theta - math.pi) / (2.0 * math.pi))
         io[PLAN_ON] = 1.0 if io[PLAN_ROWS] > 0.0 else 0.0
         io[PLAN_SEEN] = -1.0  # the deviation's rates start from the difference filter's
@@ -260,11 +260,13 @@ class CycleDecision:
                               kbuf, self._swing_plan, self._command_work, self._rehearsal_out, self._body)
 
     def prepare(self, mode: int, cycle: int, command_cycle: int, expect_enabled: bool, ref: float,
-                ref_caught: float, may_reply: bool = True) -> None:
+                ref_caught: float, may_reply: bool = True, deadline: int | None = None) -> None:
         """This cycle's inputs (the loop writes them while the SENSOR is on its way);
-        ``may_reply``: the link may write the COMMAND the decision builds on a read."""
+        ``may_reply``: the link may write the COMMAND the decision builds on a read;
+        ``deadline``: the cycle's deadline from the clock's start (default: the cycle)."""
         io = self.io
         io[MAY_REPLY] = 1.0 if may_reply else 0.0
+        io[DEADLINE] = cycle if deadline is None else deadline
         io[MODE] = mode
         io[CYCLE] = cycle
         io[COMMAND_CYCLE] = command_cycle

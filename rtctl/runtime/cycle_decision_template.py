@@ -27,7 +27,7 @@ from numba import njit
 from firmware_protocol.njit_frames import (command_frame_of, command_payload_of, sensor_from_frame,
                                            sensor_from_payload, sensor_value)
 from rtctl.runtime.decision_io import (
-    AGE, ANGLE_WINDOW, BACK_ANGLE, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE,
+    AGE, ANGLE_WINDOW, BACK_ANGLE, DEADLINE, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE,
     DEADBAND, DEADBAND_RAMP, DECLINED, DELAY, DRIVER_STATE, DRIVER_TIME, DROPPED, EXPECT_ENABLED, FIELD_CART,
     FIELD_CYCLE, FIELD_PEND, FIELD_STATE, FIELD_TIME, FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HANDOVER_ANGLE, HAVE,
     INPUT_LIMIT, ITH, IX, KERNEL_OK, KERNEL_STATUS, LAST_CART, LAST_PEND, LAST_STATE, LAST_TIME, LATE, MAX_AGE,
@@ -39,7 +39,7 @@ from rtctl.runtime.decision_io import (
     TRIP_NONE, TRIP_NON_FINITE, TRIP_SWING_ANGLE, TRIP_SWING_RATE, TURNS, WIRE_MASK,
 )
 from rtctl.controller.cycle_estimator import (RATE, adopt_model_free, measure_counts, measurement, predict_to,
-                                              rebase_turns, record_force, xctl_offset)
+                                              rebase_turns, record_force, set_model_free_rates, xctl_offset)
 from rtctl.controller.swingup import handover_ready, swingup_force
 
 TWO_PI = 2.0 * math.pi
@@ -70,41 +70,44 @@ def through_deadband(force, deadband, ramp, limit):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _plan_row(io, cycle):
-    """The plan's row for ``cycle``: its first before the start, its last (upright at
-    rest) after its end."""
-    i = cycle - int(io[PLAN_START])
+def _plan_row(io, deadline):
+    """The plan's row for ``deadline`` (counted as io[DEADLINE]: a deadline the loop skipped
+    under load still moves the plan on, as the rig's time does): its first before the
+    start, its last (upright at rest) after its end."""
+    i = deadline - int(io[PLAN_START])
     last = int(io[PLAN_ROWS]) - 1
     return last if i > last else (0 if i < 0 else i)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def track_deviation(io, plan, est, ix, ith, v, w):
+def track_deviation(io, plan, est, k, ix, ith, v, w):
     """The measured deviation from the plan and its filtered rates, from the newest
     measurement (once per measurement): the plan's rates are exact, only the slow
-    deviation is differenced. The first takes the rates the difference filter had."""
+    deviation is differenced, over the deadlines between the measurements. The first
+    takes the rates the difference filter had."""
     xm, j = measurement(est, ix)
     thm, _ = measurement(est, ith)
-    if j == int(io[PLAN_SEEN]):
+    at = j + int(io[DEADLINE]) - k  # the measurement's deadline
+    if at == int(io[PLAN_SEEN]):
         return
-    r = _plan_row(io, j)
+    r = _plan_row(io, at)
     dx, dth = xm - plan[r, 0], thm - io[PLAN_OFFSET] - plan[r, 1]
     if io[PLAN_SEEN] < 0.0:
         io[PLAN_RATE_X], io[PLAN_RATE_THETA] = v - plan[r, 2], w - plan[r, 3]
     else:
-        per_s = est[RATE] / (j - io[PLAN_SEEN])
+        per_s = est[RATE] / (at - io[PLAN_SEEN])
         a = io[PLAN_ALPHA]
         io[PLAN_RATE_X] += a * ((dx - io[PLAN_DEV_X]) * per_s - io[PLAN_RATE_X])
         io[PLAN_RATE_THETA] += a * ((dth - io[PLAN_DEV_THETA]) * per_s - io[PLAN_RATE_THETA])
-    io[PLAN_DEV_X], io[PLAN_DEV_THETA], io[PLAN_SEEN] = dx, dth, float(j)
+    io[PLAN_DEV_X], io[PLAN_DEV_THETA], io[PLAN_SEEN] = dx, dth, float(at)
 
 
 @njit(cache=True, nogil=True, inline="always")
-def tracking_force(io, plan, k, x, theta):
-    """The tracked plan's force at cycle ``k``: ``u_ff(i) - K(i) (state - ref(i))`` with
-    ``i`` the cycles since the plan began, the angle offset by the whole turns the
-    pendulum hung at and the rates' deviation the filtered one; clamped."""
-    i = _plan_row(io, k)
+def tracking_force(io, plan, x, theta):
+    """The tracked plan's force this cycle: ``u_ff(i) - K(i) (state - ref(i))`` with ``i``
+    the deadlines since the plan began, the angle offset by the whole turns the pendulum
+    hung at and the rates' deviation the filtered one; clamped."""
+    i = _plan_row(io, int(io[DEADLINE]))
     force = plan[i, 4] - (plan[i, 5] * (x - plan[i, 0]) + plan[i, 6] * (theta - io[PLAN_OFFSET] - plan[i, 1])
                           + plan[i, 7] * io[PLAN_RATE_X] + plan[i, 8] * io[PLAN_RATE_THETA])
     limit = io[SWING_LIMIT]
@@ -152,22 +155,33 @@ def decide(io, est, mats, kbuf, plan):
     caught = False
     dropped = False
     turns = 0.0
+    swing_rate = theta_rate
+    ix = int(io[IX])
+    i = 0
     if have and mode == MODE_CATCHING:
         caught = abs(theta) < io[CATCH_ANGLE] and abs(theta_rate) < io[CATCH_RATE]
     elif have and mode == MODE_SWINGING:
+        tracking = io[PLAN_ON] != 0.0
+        if tracking:  # the rates the plan's plus the deviation's: they judge the handover and the bound
+            track_deviation(io, plan, est, k, ix, ith, est[o_x + n + ix], theta_rate)
+            i = _plan_row(io, int(io[DEADLINE]))
+            theta_rate = plan[i, 3] + io[PLAN_RATE_THETA]
+            swing_rate = theta_rate
         # the handover: the angle modulo a turn inside the window, with the energy to reach
         # upright; the estimate rebased by the whole turns the swing went round, so the law
         # sees the angle from upright
         turns = float(round(theta / TWO_PI))
-        window = io[PLAN_HANDOVER_ANGLE] if io[PLAN_ON] != 0.0 else io[HANDOVER_ANGLE]
+        window = io[PLAN_HANDOVER_ANGLE] if tracking else io[HANDOVER_ANGLE]
         if handover_ready(theta - turns * TWO_PI, theta_rate, io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS],
                           window):
             caught = True
+            if tracking:  # the Kalman filter starts from these rates, not the counts' differences
+                set_model_free_rates(est, ix, plan[i, 2] + io[PLAN_RATE_X], ith, theta_rate)
             if turns != 0.0:
                 rebase_turns(est, ith, turns)
         else:
             turns = 0.0
-            if io[PLAN_ON] != 0.0 and k - io[PLAN_START] >= io[PLAN_ROWS]:
+            if tracking and int(io[DEADLINE]) - io[PLAN_START] >= io[PLAN_ROWS]:
                 io[PLAN_ON] = 0.0  # the plan ended without a handover: the energy law swings on
     elif have and mode == MODE_RUNNING and io[SWING_RETRIES] > 0.0 and abs(theta) > io[BACK_ANGLE]:
         # a catch from the swing that failed: swing again, on the energy law (the plan starts
@@ -181,8 +195,8 @@ def decide(io, est, mats, kbuf, plan):
     if caught:
         mode = MODE_RUNNING
         _engage(io, est, mats, kbuf, k)
-    x = est[o_x + int(io[IX])]
-    v = est[o_x + n + int(io[IX])]
+    x = est[o_x + ix]
+    v = est[o_x + n + ix]
     theta = est[o_x + ith]
     theta_rate = est[o_x + n + ith]
     status = KERNEL_OK
@@ -196,8 +210,7 @@ def decide(io, est, mats, kbuf, plan):
         if status == KERNEL_OK:
             force = kbuf[int(io[O_TAU])]
     elif mode == MODE_SWINGING and have and io[PLAN_ON] != 0.0:
-        track_deviation(io, plan, est, int(io[IX]), ith, v, theta_rate)
-        force = tracking_force(io, plan, k, x, theta)
+        force = tracking_force(io, plan, x, theta)
     elif mode == MODE_SWINGING and have:
         force = swingup_force(x, v, theta, theta_rate, io[SWING_GAINS:SWING_GAINS + N_SWING_GAINS],
                               io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS], io[SWING_LIMIT])
@@ -212,7 +225,7 @@ def decide(io, est, mats, kbuf, plan):
             trip = TRIP_ANGLE_WINDOW
         elif balancing and status != KERNEL_OK:
             trip = TRIP_KERNEL_STATUS
-        elif swinging and abs(theta_rate) > io[SWING_RATE_LIMIT]:
+        elif swinging and abs(swing_rate if io[PLAN_ON] != 0.0 else theta_rate) > io[SWING_RATE_LIMIT]:
             trip = TRIP_SWING_RATE
         elif swinging and abs(theta) > io[SWING_ANGLE_LIMIT]:
             trip = TRIP_SWING_ANGLE

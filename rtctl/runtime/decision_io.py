@@ -20,8 +20,9 @@ from ..controller.layout import STATUS_OK
 from .modes import Mode
 
 IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("inputs, per cycle (may_reply: the entry builds the COMMAND for the link to write at once)",
-     ("mode", "cycle", "command_cycle", "expect_enabled", "ref", "ref_caught", "may_reply")),
+    ("inputs, per cycle (may_reply: the entry builds the COMMAND for the link to write at once; "
+     "deadline: the cycle's deadline counted from the clock's start, skipped ones included)",
+     ("mode", "cycle", "command_cycle", "expect_enabled", "ref", "ref_caught", "may_reply", "deadline")),
     ("the SENSOR on offer (written by the frame or payload entry from the bytes it decoded)",
      ("sensor_cycle", "cart_counts", "pend_counts", "driver_time", "driver_state")),
     ("constants, written once: sizes, the actuated (ix) and unactuated (ith) coordinate, kernel offsets",
@@ -39,8 +40,8 @@ IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
      "its handover window",
      ("plan_rows", "plan_handover_angle", "plan_alpha")),
     ("state, set at a command and changed by the decision: failed catches that may swing again; the "
-     "plan's first cycle, the whole turns its angle is offset by, whether it is still tracked; the "
-     "measured deviation from the plan (cart, pendulum), its filtered rates and the measurement's cycle",
+     "plan's first deadline, the whole turns its angle is offset by, whether it is still tracked; the "
+     "measured deviation from the plan (cart, pendulum), its filtered rates and the measurement's deadline",
      ("swing_retries", "plan_start", "plan_offset", "plan_on", "plan_dev_x", "plan_dev_theta", "plan_rate_x",
       "plan_rate_theta", "plan_seen")),
     ("outputs: the decision (dropped: a catch from the swing failed, swinging again; turns: the "
@@ -63,7 +64,7 @@ def io_slot(name: str) -> int:
 
 MODE, CYCLE, COMMAND_CYCLE = io_slot("mode"), io_slot("cycle"), io_slot("command_cycle")
 EXPECT_ENABLED, REF, REF_CAUGHT = io_slot("expect_enabled"), io_slot("ref"), io_slot("ref_caught")
-MAY_REPLY = io_slot("may_reply")
+MAY_REPLY, DEADLINE = io_slot("may_reply"), io_slot("deadline")
 SENSOR_CYCLE, CART_COUNTS, PEND_COUNTS = io_slot("sensor_cycle"), io_slot("cart_counts"), io_slot("pend_counts")
 DRIVER_TIME, DRIVER_STATE = io_slot("driver_time"), io_slot("driver_state")
 N, IX, ITH, N2 = io_slot("n"), io_slot("ix"), io_slot("ith"), io_slot("n2")

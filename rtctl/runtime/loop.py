@@ -189,6 +189,7 @@ class ControlLoop:
         self.driver = DriverView()
         self.k = 0
         self.slot = 0
+        self.deadlines = 0  # deadlines passed since the loop was made, skipped ones too: the plan's clock
         self.t0_ns = 0
         self.run_start_k = 0       # cycle of the catch: the reference's clock starts there
         self.catching_since_k = 0
@@ -512,7 +513,7 @@ class ControlLoop:
             raise CommandRefused(f"swingup refused: {why}")
         self.swinging_since_k = self.k
         self.decision.swing_retries = sp.retries
-        law = (f"tracking the {sp.track.horizon_s:.2f} s plan" if self.decision.start_swing(self.k, float(
+        law = (f"tracking the {sp.track.horizon_s:.2f} s plan" if self.decision.start_swing(self.deadlines, float(
             self.xctl[self.ith])) else "on the energy law" + (f" ({sp.no_track})" if sp.no_track else ""))
         self._enter(Mode.SWINGING, f"swinging up {law} (|F| <= {sp.force_limit:g} {self.rig.input_unit}, "
                                    f"caught within {sp.first_handover_rad:.2f} rad of upright, {sp.budget_s:g} s "
@@ -629,6 +630,7 @@ class ControlLoop:
         self._record(k, (deadline_ns, wake_ns, sync_ns, got_ns, command_ns, end_ns), measured, force, overran, skip)
         self.counters.cycles += 1
         self.k += 1
+        self.deadlines += 1 + skip
         return overran, skip
 
     def _prepare_decision(self, k: int, k_wire: int) -> None:
@@ -642,7 +644,8 @@ class ControlLoop:
         self.decision.prepare(mode, k, k_wire, mode in _ENGAGED and k - self.armed_k > 50,
                               self.reference.peek(t_run) if mode == _RUNNING else 0.0,
                               self.reference.peek(0.0) if mode in _AWAITING_CATCH else 0.0,
-                              self.supervisor.fault is None and not self.ring.overflowed and mode != _CHECKING)
+                              self.supervisor.fault is None and not self.ring.overflowed and mode != _CHECKING,
+                              self.deadlines)
 
     def _account_sensors(self, k: int, got_ns: int) -> bool:
         """This cycle's SENSORs in the counters, the driver view and the supervisor's
