@@ -21,7 +21,7 @@ from rtctl.design.swingup_track import (ENERGY_LAW_WORST_CATCH_S, RATE_FILTER_S,
 
 FORCE, TRAVEL = 6.0, 0.42
 # The search's choice (docs/swingup-limit.md, "Tracking the plan")
-CHOICE = TrackSettings(time_margin=0.15, force_margin=0.05, handover_rad=0.4)
+CHOICE = TrackSettings(time_margin=0.2, force_margin=0.0, handover_rad=0.4)
 # The swing-up limit (rtctl/design/swingup_limit.py, 60 intervals, 0.42 m, 6 N): (3.312, 3.344] s
 LIMIT_S = 3.344
 
@@ -48,8 +48,8 @@ def test_the_limit_is_the_documented_one(evaluator):
 
 
 def test_the_plan_keeps_its_tightened_bounds_from_hanging_to_upright(plan):
-    assert plan.horizon_s == pytest.approx(round(1.15 * plan.min_time_s * 1000) / 1000, abs=1e-12)
-    assert plan.force_bound_n == pytest.approx(0.95 * FORCE)
+    assert plan.horizon_s == pytest.approx(round(1.2 * plan.min_time_s * 1000) / 1000, abs=1e-12)
+    assert plan.force_bound_n == pytest.approx(FORCE)
     assert plan.travel_bound_m == pytest.approx(TRAVEL - TRAVEL_MARGIN_M)
     n = plan.steps
     assert n == round(plan.horizon_s * 1000) and plan.x_ref.shape == (n + 1, 4) and plan.K.shape == (n + 1, 4)
@@ -58,7 +58,7 @@ def test_the_plan_keeps_its_tightened_bounds_from_hanging_to_upright(plan):
     # interval states may bulge out a hair
     assert np.max(np.abs(plan.u_ff)) <= MARGIN * plan.force_bound_n + 1e-9
     assert np.max(np.abs(plan.x_ref[:, 0])) <= plan.travel_bound_m + 2e-3
-    assert np.max(np.abs(plan.x_ref[:, 0])) > 0.9 * plan.travel_bound_m   # it does use the rail
+    assert np.max(np.abs(plan.x_ref[:, 0])) > 0.8 * plan.travel_bound_m   # it uses most of the rail
     assert plan.x_ref[0] == pytest.approx([0.0, math.pi, 0.0, 0.0])
     assert plan.x_ref[-1] == pytest.approx([0.0, 0.0, 0.0, 0.0], abs=1e-6)
     assert np.ptp(plan.x_ref[:, 1]) > math.pi * 0.99
@@ -166,7 +166,7 @@ def test_the_worst_catch_beats_the_energy_law(outcome):
 
 def test_the_command_prints_each_start_and_plots(tmp_path, capsys):
     png = tmp_path / "track.png"
-    rc = main(["--time-margin", "0.15", "--force-margin", "0.05", "--handover", "0.4", "--check", "0",
+    rc = main(["--time-margin", "0.2", "--force-margin", "0.0", "--handover", "0.4", "--check", "0",
                "--plot", str(png)])
     out = capsys.readouterr().out
     assert rc == 0

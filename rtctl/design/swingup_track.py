@@ -61,7 +61,7 @@ CHECK_SEED = 7
 RIG_SWING_RAD, RIG_SWING_RATE_RAD_S = 0.2, 0.5
 # a check start counts only if the cart also kept this far inside the travel limit: the
 # loop's estimate, delay and quantised encoders cost the model's run some of it
-TRAVEL_HEADROOM_M = 0.02
+TRAVEL_HEADROOM_M = 0.035
 TRAVEL_MARGIN_M = 0.04  # the plan's travel bound this far inside the soft limit: room for the feedback
 
 # The search grid (time margin, force margin, handover angle); below a time margin of 0.02
@@ -363,7 +363,7 @@ def _search_key(ev: TrackEvaluator, grid, check: Sequence[np.ndarray]) -> str:
     starts = ([np.round(s, 12).tolist() for s in ev.starts], [np.round(s, 12).tolist() for s in check])
     text = repr((ev.plant.name, plant_module_key(ev.plant), tuple(ev.plant.param_vector()), ev.force_limit_n,
                  ev.travel_limit_m, ev.travel_margin_m, ev.intervals, ev.rate_hz, ev.duration_s, starts, grid,
-                 ev.scales, ev.measured, RATE_FILTER_S, float(ev.limit.feasible_s), FORMULATION, MARGIN, SEARCH_VERSION, PLAN_VERSION, TRACK_SEARCH_VERSION))
+                 ev.scales, ev.measured, RATE_FILTER_S, TRAVEL_HEADROOM_M, float(ev.limit.feasible_s), FORMULATION, MARGIN, SEARCH_VERSION, PLAN_VERSION, TRACK_SEARCH_VERSION))
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
