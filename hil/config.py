@@ -61,8 +61,10 @@ class RigSection:
     lockstep_rate_hz: float = Field(
         1000.0, ge=10.0, le=10_000.0,
         description="clock = lockstep: the host's control rate (one period per SYNC)")
-    scenario_clock: Literal["rig", "release"] = Field(
-        "rig", description="scenario times (at_s) count from the rig's start, or from the hand's release")
+    scenario_clock: Literal["rig", "release", "upright"] = Field(
+        "rig", description="scenario times (at_s) count from the rig's start, from the hand's release, or from "
+                           "the first SYNC that finds the unactuated angle within UPRIGHT_RAD (0.4 rad) of "
+                           "upright, modulo a turn (a rig that swings itself up: the catch)")
     driver: Literal["python", "c"] = Field(
         "python",
         description="the driver firmware: python, the reference (hil/firmware.py); c, the C firmware "

@@ -38,6 +38,12 @@ from .timeline import Timeline
 from .truth import TruthRecorder
 
 _CLOCK_BITS_MASK = 0xFFF  # SENSOR.driver_time_us carries the low 12 bits
+UPRIGHT_RAD = 0.4  # scenario_clock = upright: the clock starts with the angle this close to upright
+
+
+def _wrap(angle: float) -> float:
+    """``angle`` modulo a turn, in [-pi, pi), zero upright."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 _POWER_LIMITS = (0.0, 655.35, -32.768, 32.767)  # DBC ranges of POWER's two signals
 
 
@@ -97,6 +103,8 @@ class Rig:
         self.released_at: float | None = None if self.holding else 0.0
         if config.rig.scenario_clock == "rig":
             self._schedule_scenario(0.0)
+        self._await_upright = config.rig.scenario_clock == "upright"
+        self._unactuated = self.plant.q_names.index(self.plant.unactuated[0])
         self._schedule_driver_faults()
         self.sensors_sent = 0
 
@@ -277,6 +285,9 @@ class Rig:
 
     def _latch(self, msg: Sync) -> None:
         fw, x = self.firmware, self.stepper.x
+        if self._await_upright and abs(_wrap(x[self._unactuated])) < UPRIGHT_RAD:
+            self._await_upright = False
+            self._schedule_scenario(self.t)
         counts = self.encoders.read(x)
         glitch = self.injector.glitch()
         if self._rig_builds_sensor:

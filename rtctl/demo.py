@@ -53,6 +53,9 @@ class Experiment:
     release_at_start: bool = False
     start_command: str = "start"  # or "swingup": from hanging, the swing then the catch
     shown_before_catch_s: float = 0.5  # the figures' time axis starts this long before the catch
+    # when the scenario's clock starts (hil rig.scenario_clock): at the hand's release, or,
+    # swinging up, when the pendulum first comes within 0.4 rad of upright (the catch)
+    scenario_clock: str = "release"
 
 
 EXPERIMENTS: dict[str, Experiment] = {
@@ -80,17 +83,20 @@ EXPERIMENTS: dict[str, Experiment] = {
 }
 
 # From hanging: the swing-up (rtctl/tuned/cartpole-swingup.toml) and the catch, then the
-# law balances and tracks a square wave; no impulse (the swing is the disturbance).
+# book's experiment as from upright, its times counted from the catch: the impulse 8 s after
+# it (the rig's scenario clock starts as the pendulum comes within 0.4 rad of upright, where
+# the law takes over), the square wave from 12 s.
 FROM_HANGING: dict[str, Experiment] = {
     "cartpole": Experiment(
-        plant="cartpole", initial="hanging", scenario=(),
-        reference={"kind": "square", "amplitude": 0.1, "period_s": 8.0, "start_s": 6.0},
-        safety={}, duration_s=18.0, impulse_s=math.nan, settle_window=(3.0, 6.0),
-        tracking_switches=(10.0, 14.0, 18.0), steps=((6.0, 10.0), (10.0, 14.0), (14.0, 18.0)),
-        recover_until=math.nan,
-        book="from hanging: swingup (the shipped energy swing-up, 6 N, the cart within 0.42 m), the law (or the "
-             "peer) catches it; +-0.1 m square wave from 6 s after the catch",
-        start_command="swingup", shown_before_catch_s=8.0,
+        plant="cartpole", initial="hanging", scenario=({"kind": "impulse", "at_s": 8.0, "delta_rate": 0.3},),
+        reference={"kind": "square", "amplitude": 0.1, "period_s": 8.0, "start_s": 12.0},
+        safety={}, duration_s=28.0, impulse_s=8.0, settle_window=(4.0, 8.0),
+        tracking_switches=(16.0, 20.0, 24.0, 28.0), steps=((12.0, 16.0), (16.0, 20.0), (20.0, 24.0), (24.0, 28.0)),
+        recover_until=12.0,
+        book="from hanging: swingup (the shipped swing-up: the minimum-time plan tracked, 6 N, the cart within "
+             "0.42 m), the law (or the peer) catches it; then section 4.6.2: impulse 8 s after the catch, +-0.1 m "
+             "square wave from 12 s",
+        start_command="swingup", shown_before_catch_s=8.0, scenario_clock="upright",
     ),
 }
 STARTS = ("upright", "hanging")
@@ -154,7 +160,7 @@ def _rig_doc(exp: Experiment, transport: str, driver: str = "python") -> dict[st
         "scenario": [dict(event) for event in exp.scenario],
     }
     if exp.scenario:
-        doc["rig"]["scenario_clock"] = "release"
+        doc["rig"]["scenario_clock"] = exp.scenario_clock
     doc["transport"] = {"kind": "serial"} if transport == "serial" else {"kind": "can", "interface": "udp_multicast"}
     return doc
 

@@ -509,3 +509,27 @@ def test_the_scenario_clock_can_start_at_the_release():
     assert rig.stepper.x[3] == 0.0  # upright at rest: nothing moves before the impulse
     rig.advance_to(rig.step + 2)
     assert rig.stepper.x[3] != 0.0 and rig.t == pytest.approx(t_release + 0.2001)
+
+
+def test_the_scenario_clock_can_start_as_the_pendulum_comes_upright():
+    """A rig that swings itself up: the scenario counts from the first SYNC that finds the
+    angle within 0.4 rad of upright, modulo a turn (here rising from 0.5 rad, a turn round)."""
+    from hil.rig import UPRIGHT_RAD
+
+    rig = _enabled_rig({"rig": {"plant": "cartpole", "initial": {"theta": 2 * math.pi + 0.5, "theta_dot": -2.0},
+                                "hold": "none", "scenario_clock": "upright"},
+                        "scenario": [{"kind": "impulse", "at_s": 0.01, "delta_rate": 5.0}]})
+    came_up = None
+    for k in range(200):
+        before = rig.stepper.x[3]
+        rig.handle(Sync(cycle=k))
+        rig.handle(Command(cycle=k, force=0.0))
+        if came_up is None and abs((rig.stepper.x[1] + math.pi) % (2 * math.pi) - math.pi) < UPRIGHT_RAD:
+            came_up = rig.t
+        rig.advance_to(rig.step + STEPS_PER_MS)
+        if rig.stepper.x[3] - before > 4.0:  # the kick
+            kicked = rig.t
+            break
+    else:
+        raise AssertionError("no impulse")
+    assert came_up is not None and kicked == pytest.approx(came_up + 0.01, abs=1.5e-3)
