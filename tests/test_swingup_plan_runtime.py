@@ -12,25 +12,19 @@ from __future__ import annotations
 import math
 import shutil
 import tomllib
-import uuid
 
-import can
 import numpy as np
 import pytest
 
 from rtctl.config import ConfigError, config_from_mapping
 from rtctl.controller.gains import TUNED_DIR
 from rtctl.controller.swingup import TRACK_COLUMNS, load_swing_track
-from rtctl.runtime.link import CanLink
-from rtctl.runtime.loop import ControlLoop
 from rtctl.runtime.modes import Mode
 from rtctl.runtime.swing import swing_plan
-from rtctl.responder import MinimalResponder
-from tests.wall_clock import LOGIC_NOT_TIMING
+from tests.test_swingup_runtime import responder_loop
 import plants
 
 SHIPPED = TUNED_DIR / "cartpole-swingup.toml"
-HANG = -1024  # counts: the pendulum hanging (half of the 2048 a turn)
 
 
 def _cfg(rate_hz: float = 1000.0, soft_limit: float = 0.42, **swingup):
@@ -101,23 +95,9 @@ def test_the_plan_file_reads_back_and_a_broken_one_is_named(tmp_path):
 
 @pytest.fixture
 def tracking_loop(tmp_path):
-    channel = f"test-{uuid.uuid4().hex}"
-    cfg = config_from_mapping({"transport": {"interface": "virtual", "channel": channel},
-                               "controller": {"gains": "tuned"}, "loop": {"rate_hz": 1000.0, **LOGIC_NOT_TIMING},
-                               "telemetry": {"path": str(tmp_path / "runs"), "ring_rows": 1 << 15},
-                               "swingup": {"gains": "tuned", "rate_limit_rad_s": 1000.0}})
-    responder = MinimalResponder(can.Bus(interface="virtual", channel=channel), pend_counts=HANG)
-    link = CanLink(cfg.transport, 0, bus=can.Bus(interface="virtual", channel=channel))
-    serving = responder.start_thread()
-    loop = ControlLoop(cfg, link)
-    events: list[str] = []
-    loop.on_event = events.append
-    loop.handshake()
+    loop, responder, events, close = responder_loop(tmp_path, rate_hz=1000.0, rate_limit_rad_s=1000.0)
     yield loop, responder, events
-    responder.stop()
-    serving.join(2.0)
-    link.close()
-    responder.bus.shutdown()
+    close()
 
 
 def test_the_loop_tracks_the_plan_then_swings_on_the_energy_law_when_it_ends_uncaught(tracking_loop):

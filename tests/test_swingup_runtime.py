@@ -32,10 +32,12 @@ HALF = TURN // 2
 RAD = 2 * math.pi / TURN
 
 
-def _loop(tmp_path, **swingup):
+def responder_loop(tmp_path, rate_hz: float = 500.0, **swingup):
+    """A loop over the in-process python-can bus against the minimal responder, the pendulum
+    hanging: (loop, responder, its events, close)."""
     channel = f"test-{uuid.uuid4().hex}"
     sections = {"transport": {"interface": "virtual", "channel": channel}, "controller": {"gains": "tuned"},
-                "loop": {"rate_hz": 500.0, **LOGIC_NOT_TIMING},
+                "loop": {"rate_hz": rate_hz, **LOGIC_NOT_TIMING},
                 "telemetry": {"path": str(tmp_path / "runs"), "ring_rows": 1 << 15},
                 "swingup": {"gains": "tuned", **swingup}}
     if swingup.get("gains") == "":
@@ -61,7 +63,7 @@ def _loop(tmp_path, **swingup):
 def swing(tmp_path):
     # the responder's pendulum moves in jumps the test makes: its rate estimate spikes at
     # each, so the swing's rate bound is set out of the way where a test does not judge it
-    loop, responder, events, close = _loop(tmp_path, rate_limit_rad_s=1000.0)
+    loop, responder, events, close = responder_loop(tmp_path, rate_limit_rad_s=1000.0)
     yield loop, responder, events
     close()
 
@@ -106,7 +108,7 @@ def test_the_estimate_is_counted_from_upright_again_by_whole_turns():
 
 
 def test_swingup_needs_a_swingup_in_the_config_and_the_pendulum_hanging(tmp_path):
-    loop, responder, events, close = _loop(tmp_path, gains="")
+    loop, responder, events, close = responder_loop(tmp_path, gains="")
     try:
         loop.command("arm")
         loop.run(duration_s=0.1)
@@ -115,7 +117,7 @@ def test_swingup_needs_a_swingup_in_the_config_and_the_pendulum_hanging(tmp_path
         assert loop.mode == Mode.ARMED
     finally:
         close()
-    loop, responder, events, close = _loop(tmp_path)
+    loop, responder, events, close = responder_loop(tmp_path)
     try:
         responder.pend_counts = 3  # upright: nothing to swing up
         loop.command("arm")
@@ -189,7 +191,7 @@ def test_swinging_does_not_spin_the_pendulum_round(swing):
 
 
 def test_swinging_faster_than_its_energy_allows_trips(tmp_path):
-    loop, responder, events, close = _loop(tmp_path)
+    loop, responder, events, close = responder_loop(tmp_path)
     try:
         _swinging(loop, responder)
         limit = loop.swing.rate_limit
@@ -205,7 +207,7 @@ def test_swinging_faster_than_its_energy_allows_trips(tmp_path):
 
 
 def test_a_swing_not_caught_within_its_budget_trips(tmp_path):
-    loop, responder, events, close = _loop(tmp_path, budget_s=1.0)
+    loop, responder, events, close = responder_loop(tmp_path, budget_s=1.0)
     try:
         _swinging(loop, responder)
         loop.run(duration_s=0.8)
