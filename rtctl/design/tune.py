@@ -30,9 +30,7 @@ from ..controller.kernel import Kernel, load_kernel
 from ..controller.linear import linearise, zero_dynamics_eigs
 from ..controller.lqr import design_lqr
 from .evaluate import Evaluation, Evaluator, Objective, TuneConfig
-from .evaluate import peer_excess  # noqa: F401 - docs/tuning.md names it here
 from .families import Family, LawFamily, LqrFamily, WeightedLawFamily
-from .families import _error_gains  # noqa: F401 - docs/book-errata.md names it here
 
 CHUNK = 8                    # candidates per compiled batch (progress is reported after each)
 
