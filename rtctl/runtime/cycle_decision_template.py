@@ -34,7 +34,7 @@ from rtctl.runtime.decision_io import (
     MAY_REPLY, MODE, MODE_CATCHING, MODE_RUNNING, MODE_SWINGING, N, N2, N_SWING_GAINS, N_SWING_PARAMS, NO_SEND, O_CHI,
     O_REF, O_TAU, O_X, PEND_COUNTS, PLAN_ALPHA, PLAN_DEV_THETA, PLAN_DEV_X, PLAN_HANDOVER_ANGLE, PLAN_OFFSET,
     PLAN_ON, PLAN_RATE_THETA, PLAN_RATE_X, PLAN_ROWS, PLAN_SEEN, PLAN_START, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED,
-    STATE_FAULT, SWING_ANGLE_LIMIT, SWING_GAINS, SWING_LIMIT, SWING_PARAMS, SWING_RATE_LIMIT, SWING_RETRIES, TRIP,
+    STATE_FAULT, SWING_ANGLE_LIMIT, SWING_GAINS, SWING_LIMIT, SWING_PARAMS, SWING_RATE, SWING_RATE_LIMIT, SWING_RETRIES, TRIP,
     TRIPPED, TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_KERNEL_STATUS,
     TRIP_NONE, TRIP_NON_FINITE, TRIP_SWING_ANGLE, TRIP_SWING_RATE, TURNS, WIRE_MASK,
 )
@@ -214,6 +214,9 @@ def decide(io, est, mats, kbuf, plan):
     elif mode == MODE_SWINGING and have:
         force = swingup_force(x, v, theta, theta_rate, io[SWING_GAINS:SWING_GAINS + N_SWING_GAINS],
                               io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS], io[SWING_LIMIT])
+    if io[PLAN_ON] == 0.0:  # the energy law's swing: the counts' difference
+        swing_rate = theta_rate
+    io[SWING_RATE] = swing_rate
     if have and trip == TRIP_NONE:
         balancing = mode == MODE_RUNNING
         swinging = mode == MODE_SWINGING
@@ -225,7 +228,7 @@ def decide(io, est, mats, kbuf, plan):
             trip = TRIP_ANGLE_WINDOW
         elif balancing and status != KERNEL_OK:
             trip = TRIP_KERNEL_STATUS
-        elif swinging and abs(swing_rate if io[PLAN_ON] != 0.0 else theta_rate) > io[SWING_RATE_LIMIT]:
+        elif swinging and abs(swing_rate) > io[SWING_RATE_LIMIT]:
             trip = TRIP_SWING_RATE
         elif swinging and abs(theta) > io[SWING_ANGLE_LIMIT]:
             trip = TRIP_SWING_ANGLE

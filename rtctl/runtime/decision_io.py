@@ -45,8 +45,10 @@ IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
      ("swing_retries", "plan_start", "plan_offset", "plan_on", "plan_dev_x", "plan_dev_theta", "plan_rate_x",
       "plan_rate_theta", "plan_seen")),
     ("outputs: the decision (dropped: a catch from the swing failed, swinging again; turns: the "
-     "whole turns the angle was rebased by at a catch from the swing)",
-     ("force", "kernel_status", "trip", "caught", "dropped", "turns", "frame_length", "age", "have")),
+     "whole turns the angle was rebased by at a catch from the swing; swing_rate: the pendulum's rate "
+     "the swing's bound judged)",
+     ("force", "kernel_status", "trip", "caught", "dropped", "turns", "frame_length", "age", "have",
+      "swing_rate")),
     ("outputs: this cycle's SENSORs (counted since prepare) and the newest one folded",
      ("folded", "late", "stale", "last_state", "last_cart", "last_pend", "last_time")),
 )
@@ -94,7 +96,7 @@ PLAN_RATE_X, PLAN_RATE_THETA = io_slot("plan_rate_x"), io_slot("plan_rate_theta"
 PLAN_WIDTH = 9
 N_SWING_GAINS, N_SWING_PARAMS = SWING_PARAMS - SWING_GAINS, SWING_LIMIT - SWING_PARAMS
 FORCE, KERNEL_STATUS, TRIP, CAUGHT = io_slot("force"), io_slot("kernel_status"), io_slot("trip"), io_slot("caught")
-DROPPED, TURNS = io_slot("dropped"), io_slot("turns")
+DROPPED, TURNS, SWING_RATE = io_slot("dropped"), io_slot("turns"), io_slot("swing_rate")
 FRAME_LENGTH, AGE, HAVE = io_slot("frame_length"), io_slot("age"), io_slot("have")
 FOLDED, LATE, STALE = io_slot("folded"), io_slot("late"), io_slot("stale")
 LAST_STATE, LAST_CART, LAST_PEND, LAST_TIME = io_slot("last_state"), io_slot("last_cart"), io_slot("last_pend"), \

@@ -35,7 +35,7 @@ from ..controller.gains import load_controller
 from ..controller.kernel import load_kernel
 from .cycle_decision import CycleDecision
 from .decision_io import (AGE, CAUGHT, DROPPED, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND,
-                          LAST_STATE, LAST_TIME, LATE, SEND, STALE, TRIP, TRIPPED, TURNS)
+                          LAST_STATE, LAST_TIME, LATE, SEND, STALE, SWING_RATE, TRIP, TRIPPED, TURNS)
 from .link import HANDLED, DriverLink, LinkLost
 from .modes import CommandRefused, Mode, check_command
 from .realtime import monotonic_ns, sleep_until_ns, spin_until_ns
@@ -701,7 +701,7 @@ class ControlLoop:
         if code == TRIPPED:
             self.supervisor.decision_trip(int(io[TRIP]), k, x=x[self.ix], theta=x[self.ith],
                                           kernel_status=int(io[KERNEL_STATUS]), driver_state=int(io[LAST_STATE]),
-                                          driver_faults=self.driver.faults, theta_rate=x[self.n + self.ith],
+                                          driver_faults=self.driver.faults, theta_rate=float(io[SWING_RATE]),
                                           swing_bounds=(self.swing.rate_limit, self.swing.angle_limit)
                                           if self.swing is not None else (math.nan, math.nan))
         if self.ring.overflowed:
