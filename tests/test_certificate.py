@@ -87,3 +87,18 @@ def test_the_offset_and_centre_about_the_probe_and_the_wander_at_rest_are_what_i
         wander.append(np.max(np.abs(states[len(states) // 2:, 0])))
     assert perf["x_wander_at_rest"] == pytest.approx(np.median(wander), rel=1e-3)
     assert perf["x_wander_at_rest_range"] == pytest.approx([min(wander), max(wander)], rel=1e-3)
+
+
+def test_every_shipped_controller_states_the_input_limit_it_was_designed_under():
+    """The plant's declared limit (its clamp), or "none" for the book's unlimited inputs."""
+    import tomllib
+
+    from rtctl.controller.gains import TUNED_DIR
+
+    files = [p for p in sorted(TUNED_DIR.glob("*.toml")) if not p.name.endswith("-swingup.toml")]
+    assert len(files) == 16  # the law and the LQR peer of each of the eight plants shipped
+    for path in files:
+        doc = tomllib.loads(path.read_text())
+        plant = plants.get(doc["controller"]["plant"])
+        stated = doc["certificate"]["input_limit"]
+        assert stated == (list(plant.input_limit) if plant.input_limit else "none"), path.name

@@ -335,7 +335,7 @@ def certificate(plant: Plant, kind: str, gains, scenarios: list[Scenario],
         "controllability_rank": structure.controllability_rank,
         "brockett_ok": structure.brockett_ok,
         "verdict": structure.verdict,
-        "input_limit": list(input_limit) if input_limit else None,
+        "input_limit": list(input_limit) if input_limit else "none",  # what it was designed and certified under
         "open_loop_eigs": _pairs(np.linalg.eigvals(lin.A)),
         "gains": gains.as_dict(),
     }
