@@ -126,6 +126,29 @@ def transport_section(info: dict[str, Any]) -> dict[str, Any]:
     return {"kind": "can", "interface": info["interface"], "channel": info["channel"], "port": info["port"]}
 
 
+def thread_states(pid: int) -> str:
+    """Each thread of ``pid`` from /proc: name, state (R runs, S sleeps, D waits on I/O),
+    CPU, scheduling policy and the CPU seconds it used; what a hung process was doing."""
+    out = []
+    tick = os.sysconf("SC_CLK_TCK")
+    policies = {0: "OTHER", 1: "FIFO", 2: "RR", 3: "BATCH", 5: "IDLE"}
+    try:
+        tids = sorted(os.listdir(f"/proc/{pid}/task"), key=int)
+    except OSError as exc:
+        return f"unreadable ({exc.strerror})"
+    for tid in tids:
+        try:
+            stat = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+        except OSError:
+            continue
+        name = stat[stat.index("(") + 1:stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2:].split()  # fields[0] is the state (field 3)
+        cpu_s = (int(fields[11]) + int(fields[12])) / tick
+        out.append(f"{tid} {name} {fields[0]} cpu {fields[36]} {policies.get(int(fields[38]), fields[38])} "
+                   f"{cpu_s:.1f} s")
+    return "; ".join(out)
+
+
 SOCKET_PATH_MAX = 100  # AF_UNIX takes 107 bytes; a margin for the lock file beside it
 
 
@@ -158,7 +181,8 @@ class DaemonProcess:
         self._out, self._err = open(self.stdout_path, "w"), open(self.stderr_path, "w")
         self.started = time.monotonic()
         self.proc = subprocess.Popen(cmd, stdout=self._out, stderr=self._err, preexec_fn=preexec,
-                                     env={**os.environ, **(env or {}), "NOTIFY_SOCKET": str(self.notify_path)})
+                                     env={**os.environ, "PYTHONFAULTHANDLER": "1", **(env or {}),
+                                          "NOTIFY_SOCKET": str(self.notify_path)})
         LIVE.add(self.proc)
         self.notifications: list[tuple[float, str]] = []  # (monotonic time, message)
 
@@ -198,17 +222,29 @@ class DaemonProcess:
 
     def wait(self, timeout_s: float = 60.0) -> tuple[int, str, str]:
         """(exit status, stdout, stderr) once the daemon has exited."""
+        hung = ""
         try:
             rc = self.proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            self.proc.kill()
-            rc = self.proc.wait()
+            hung = f"rtctl harness: the daemon had not exited {timeout_s:g} s after the signal; " \
+                   f"its threads: {thread_states(self.proc.pid)}\n"
+            rc = self._abort()
         LIVE.discard(self.proc)
         for stream in (self._out, self._err):
             stream.close()
         self._notify.close()
         self.notify_path.unlink(missing_ok=True)
-        return rc, self.stdout_path.read_text(), self.stderr_path.read_text()
+        return rc, self.stdout_path.read_text(), self.stderr_path.read_text() + hung
+
+    def _abort(self, grace_s: float = 5.0) -> int:
+        """SIGABRT first (PYTHONFAULTHANDLER prints every thread's Python stack into the
+        stderr file), SIGKILL if even that does not end it."""
+        self.proc.send_signal(signal.SIGABRT)
+        try:
+            return self.proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
 
     def summary(self, stdout: str) -> dict[str, Any]:
         """The ``--json`` summary: stdout is exactly one JSON object."""

@@ -57,3 +57,29 @@ def test_a_deep_workdir_gets_its_sockets_where_a_unix_socket_fits(tmp_path):
     cfg = load_config(daemon_config(deep, {"transport": "serial", "serial_path": "/dev/null"}, {}))
     assert Path(cfg.daemon.socket) == path
     assert socket_path(tmp_path, "rig.sock") == tmp_path.resolve() / "rig.sock"  # short: where it was
+
+
+def test_thread_states_read_what_each_thread_of_a_process_is_doing():
+    """What the harness prints of a daemon that did not exit: a spinning thread shows R and
+    its CPU seconds, a sleeping one S."""
+    import subprocess
+    import sys
+    import time
+
+    from rtctl.harness import thread_states
+
+    code = ("import threading, time\n"
+            "threading.Thread(target=time.sleep, args=(30,), name='sleeper').start()\n"
+            "while True: pass\n")
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    try:
+        time.sleep(1.0)
+        states = thread_states(proc.pid).split("; ")
+    finally:
+        proc.kill()
+        proc.wait()
+    assert len(states) == 2
+    main, sleeper = states
+    assert main.split()[2] == "R" and float(main.split()[-2]) > 0.3
+    assert sleeper.split()[2] == "S" and "OTHER" in sleeper
+    assert "unreadable" in thread_states(proc.pid)

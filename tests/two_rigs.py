@@ -188,6 +188,7 @@ def judge(node: Node, rc: int, stdout: str, stderr: str, run_s: float) -> dict[s
         summary = json.loads(stdout)
     except ValueError:
         out["verdict"] = f"no summary (exit {rc}): {stderr.strip().splitlines()[-1] if stderr.strip() else ''}"
+        print(f"node {node.node_id}: the daemon's stderr, its end:\n" + "\n".join(stderr.splitlines()[-60:]))
         return out
     node.rig.stop()
     truth, rig_summary = node.rig.truth()
