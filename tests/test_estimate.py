@@ -4,7 +4,8 @@ import numpy as np
 
 import plants
 from rtctl.controller.cycle_estimator import CycleEstimator
-from rtctl.controller.estimate import design_kalman, discretise, quantise
+from rtctl.controller.estimate import design_kalman, quantise
+from rtctl.controller.numeric_linear import zoh as discretise
 from rtctl.controller.linear import linearise
 
 

@@ -30,6 +30,7 @@ from plants import codegen
 from plants.base import Plant
 
 from .layout import PackedBlocks
+from .numeric_linear import linear_model, solve_dare, zoh
 
 
 @dataclass(frozen=True)
@@ -114,17 +115,6 @@ def estimator_mats(kf: KalmanDesign) -> np.ndarray:
     return mats
 
 
-def discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Zero-order-hold discretisation via the exponential of the augmented matrix."""
-    import scipy.linalg
-
-    n, m = A.shape[0], B.shape[1]
-    aug = np.zeros((n + m, n + m))
-    aug[:n, :n], aug[:n, n:] = A, B
-    E = scipy.linalg.expm(aug * dt)
-    return E[:n, :n], E[:n, n:]
-
-
 def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
                   accel_noise: float = 0.1, params: list[float] | None = None,
                   push_counts: float = PUSH_COUNTS, gate_counts: float = GATE_COUNTS) -> KalmanDesign:
@@ -143,13 +133,13 @@ def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
     encoder that moved ``gate_counts`` counts per period more than predicted (0: never) is a
     glitch, held off for up to ``GATE_HOLD_S``.
 
-    The design is kept in the generated-code cache (keyed like the kernels, by the
-    plants' source and every input here): the linearisation needs sympy and the
-    Riccati equation scipy, ~1 s of imports a daemon start does not need to pay.
+    The design is numpy alone (:mod:`rtctl.controller.numeric_linear`), so the daemon
+    needs neither sympy nor scipy, and it is kept in the generated-code cache (keyed like
+    the kernels, by the plants' source and every input here).
     """
     values = tuple(plant.param_vector() if params is None else params)
     res = tuple(float(r) for r in np.asarray(resolution, dtype=float))
-    key = codegen.cache_key("kalman-scheduled-gated", plant.name, plant.source_fingerprint(), values,
+    key = codegen.cache_key("kalman-numpy", plant.name, plant.source_fingerprint(), values,
                             float(dt), res, float(accel_noise), float(push_counts), RESTART_VELOCITY_SIGMA,
                             SCHEDULE_SECONDS, float(gate_counts), GATE_HOLD_S)
     path = codegen.cache_dir() / f"rtctl_kalman_{key}.npz"
@@ -174,20 +164,16 @@ def design_kalman(plant: Plant, dt: float, resolution: np.ndarray, *,
 def _design_kalman(plant: Plant, dt: float, resolution: np.ndarray, accel_noise: float,
                    params: list[float], push_counts: float = PUSH_COUNTS,
                    gate_counts: float = GATE_COUNTS) -> KalmanDesign:
-    import scipy.linalg
-
-    from .linear import linearise
-
-    lin = linearise(plant, params)
+    A, B, tau_eq = linear_model(plant, params)
     n = plant.n
-    Ad, Bd = discretise(lin.A, lin.B, dt)
+    Ad, Bd = zoh(A, B, dt)
     C = np.hstack([np.eye(n), np.zeros((n, n))])
     res = np.asarray(resolution, dtype=float)
     # quantisation noise, floored so an exact sensor still gives a well-posed Riccati equation
     Rv = np.diag(np.maximum(res, 1e-7) ** 2 / 12.0)
     G = np.vstack([0.5 * dt**2 * np.eye(n), dt * np.eye(n)])
     Qw = G @ (accel_noise**2 * np.eye(n)) @ G.T + 1e-12 * np.eye(2 * n)
-    P = scipy.linalg.solve_discrete_are(Ad.T, C.T, Qw, Rv)
+    P = solve_dare(Ad, C, Qw, Rv)
     L = P @ C.T @ np.linalg.inv(C @ P @ C.T + Rv)
     # the time-varying gains from "positions to a count, velocities unknown" (the posterior
     # at a restart); a push re-runs them from wherever the estimate is
@@ -208,7 +194,7 @@ def _design_kalman(plant: Plant, dt: float, resolution: np.ndarray, accel_noise:
     for i in plant.unactuated_index:
         push[i] = float(push_counts) * res[i] if res[i] > 0.0 else 0.0
         gate[i] = float(gate_counts) * res[i] if res[i] > 0.0 else 0.0
-    return KalmanDesign(Ad=Ad, Bd=Bd, L=L, tau_eq=lin.tau_eq.copy(), resolution=res, dt=dt, schedule=schedule,
+    return KalmanDesign(Ad=Ad, Bd=Bd, L=L, tau_eq=tau_eq.copy(), resolution=res, dt=dt, schedule=schedule,
                         push=push, gate=gate, gate_hold=int(round(GATE_HOLD_S / dt)))
 
 

@@ -32,14 +32,14 @@ def default_state_scales(plant: Plant) -> np.ndarray:
 def design_lqr(plant: Plant, *, rho: float = 1.0, input_limit: tuple[float, ...] | None = None,
                state_scales: np.ndarray | None = None, dt: float = 1e-3) -> LqrGains:
     """Discrete LQR at period ``dt`` on the plant's linearisation; ValueError if not stabilisable."""
-    from .estimate import discretise
+    from .numeric_linear import zoh
 
     lin = linearise(plant)
     scales = default_state_scales(plant) if state_scales is None else np.asarray(state_scales, dtype=float)
     limit = np.asarray(input_limit or plant.input_limit or [1.0] * len(plant.input_names), dtype=float)
     Q = np.diag(1.0 / scales**2)
     R = rho * np.diag(1.0 / limit**2)
-    Ad, Bd = discretise(lin.A, lin.B, dt)
+    Ad, Bd = zoh(lin.A, lin.B, dt)
     # Weights of the continuous cost integrated over one period (first order).
     Qd, Rd = Q * dt, R * dt
     try:
@@ -56,13 +56,13 @@ def design_lqr(plant: Plant, *, rho: float = 1.0, input_limit: tuple[float, ...]
 def lqr_from_weights(plant: Plant, q_diag: np.ndarray, *, input_limit: tuple[float, ...] | None = None,
                      dt: float = 1e-3) -> LqrGains:
     """Discrete LQR with ``Q = diag(q_diag)`` and Bryson's ``R = diag(1 / tau_max^2)``."""
-    from .estimate import discretise
+    from .numeric_linear import zoh
 
     lin = linearise(plant)
     limit = np.asarray(input_limit or plant.input_limit or [1.0] * len(plant.input_names), dtype=float)
     Q = np.diag(np.asarray(q_diag, dtype=float))
     R = np.diag(1.0 / limit**2)
-    Ad, Bd = discretise(lin.A, lin.B, dt)
+    Ad, Bd = zoh(lin.A, lin.B, dt)
     try:
         X = scipy.linalg.solve_discrete_are(Ad, Bd, Q * dt, R * dt)
     except (np.linalg.LinAlgError, ValueError) as exc:
