@@ -131,7 +131,7 @@ STALL = {"loop_ms": 190.25, "loop_cycle": 4300, "sensor_gap_ms": 191.0, "sensor_
 
 
 def test_ctl_status_names_a_stall_and_its_cause():
-    from rtctl.cli import _format_status
+    from rtctl.commands.ctl import format_status as _format_status
 
     lines = _format_status(_status_reply(stall=STALL)).splitlines()
     assert "stall        longest loop stall 190.2 ms at cycle 4300, SENSOR gap 191.0 ms at cycle 4321; " \
@@ -140,7 +140,7 @@ def test_ctl_status_names_a_stall_and_its_cause():
 
 
 def test_ctl_status_without_a_stall_sentence_or_key():
-    from rtctl.cli import _format_status
+    from rtctl.commands.ctl import format_status as _format_status
 
     quiet = _format_status(_status_reply(stall={**STALL, "loop_ms": 1.2, "text": None})).splitlines()
     assert [line for line in quiet if line.startswith("stall")] == [
@@ -150,7 +150,7 @@ def test_ctl_status_without_a_stall_sentence_or_key():
 
 
 def test_the_run_summary_shows_the_stall_too():
-    from rtctl.cli import _format_run
+    from rtctl.commands.daemon import format_run as _format_run
 
     text = _format_run({"mode": "FAULT", "fault": {"reason": "driver watchdog", "cycle": 9}, "counters": {},
                         "stall": STALL})
@@ -205,7 +205,7 @@ def test_profile_on_a_cpu_another_real_time_task_holds_is_refused_with_its_pid(t
 
 
 def test_a_long_run_s_summary_says_its_figures_are_of_the_newest_rows():
-    from rtctl.cli import _format_run
+    from rtctl.commands.daemon import format_run as _format_run
 
     perf = {"cycles": 600000, "from_cycle": 3014951, "balanced_s": 600.0, "settling_s": None,
             "rms_theta_steady": 0.0118, "force_rms_steady": 0.267}
@@ -216,7 +216,7 @@ def test_a_long_run_s_summary_says_its_figures_are_of_the_newest_rows():
 
 
 def test_ctl_status_while_swinging_says_the_budget_the_handover_and_the_retries():
-    from rtctl.cli import _format_status
+    from rtctl.commands.ctl import format_status as _format_status
 
     swing = {"since_s": 2.345, "budget_s": 15.0, "handover_rad": 0.2516, "retries_left": 1}
     lines = _format_status({**_status_reply(), "mode": "SWINGING", "swing": swing}).splitlines()

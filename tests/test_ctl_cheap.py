@@ -25,7 +25,7 @@ def test_the_default_socket_is_the_configs():
 
 
 def test_the_bench_default_is_the_one_help_shows():
-    from rtctl.cli import CTL_BENCH_CALLS
+    from rtctl.commands.bench import CTL_BENCH_CALLS
     from rtctl.ctl_bench import DEFAULT_CALLS
 
     assert CTL_BENCH_CALLS == DEFAULT_CALLS

@@ -622,7 +622,7 @@ def test_daemon_help_prints_and_exits_without_starting_anything(flag):
 def test_the_summary_of_a_run_stopped_just_after_the_catch_prints(running_rows):
     """SIGTERM a cycle after the catch: one or two RUNNING rows, no steady half to measure.
     The summary says "-" for those figures (it raised a TypeError at the end of the run)."""
-    from rtctl.cli import _format_run
+    from rtctl.commands.daemon import format_run as _format_run
     from rtctl.runtime.daemon import performance
 
     n = 5

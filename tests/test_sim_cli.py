@@ -5,7 +5,7 @@ import json
 import pytest
 
 import plants
-from rtctl import cli
+from rtctl.commands import sim as cli
 from rtctl.sim import command as sim
 from rtctl.cli import main
 from rtctl.controller.gains import tuned_path

@@ -1,0 +1,188 @@
+"""``rtctl tune``: design a controller with a certificate, beside its LQR peer (``--swingup``: the
+swing-up that hands over to it)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+from ..jsonout import strict_dumps
+from .common import CliError, add_command, limits, positive_float, user_message
+
+
+def register(subparsers) -> None:
+    import plants
+
+    from ..design.choices import DEFAULT_BUDGET, OBJECTIVES
+
+    tune = add_command(subparsers, "tune", run, help="design a controller with a certificate, beside its LQR peer",
+                       description="Search the law's gains (and the estimator's bandwidth, digitally) on the "
+                                   "plant's objective, search the LQR peer the same way, compute the physical "
+                                   "limit by trajectory optimisation, and certify both: structure, zero dynamics, "
+                                   "psi, regions against the limit, performance.")
+    tune.add_argument("plant", help=f"one of: {', '.join(plants.NAMES)}")
+    tune.add_argument("--input-limit", type=limits, help="clamp of each physical input (default: the plant's)")
+    tune.add_argument("--box", help="operating box half-widths for the psi search, e.g. theta=1.2,x=0.5")
+    tune.add_argument("--seed", type=int, default=0, help="random seed: the same seed gives the same gains")
+    tune.add_argument("--budget", type=int, default=DEFAULT_BUDGET,
+                      help="candidates each search evaluates (the law's and the peer's: the same)")
+    tune.add_argument("--objective", choices=OBJECTIVES,
+                      help="what is searched for: region (2-D grid share), book (multiple of the book's initial "
+                           "condition), axis (the first unactuated coordinate alone), swing (time to damp it); "
+                           "default: region for the cart-pole, swing for the crane, book otherwise")
+    tune.add_argument("--scenario", choices=("exact", "digital"),
+                      help="what the search scores: exact states, or 1 kHz ZOH + 1 ms delay + 2048-count encoders "
+                           "with the Kalman filter (default: digital for the rig's plants, exact otherwise)")
+    tune.add_argument("--duration", type=positive_float, help="seconds each run may take to settle")
+    tune.add_argument("--no-state-limits", action="store_true", help="drop the plant's state limits (the cart's rail)")
+    tune.add_argument("--max-settle", type=positive_float, metavar="S", help="constraint: settling from the book's condition")
+    tune.add_argument("--max-rms-input", type=positive_float, metavar="U", help="constraint: RMS input at rest")
+    tune.add_argument("--max-slowest-pole", type=float, metavar="P", help="constraint: largest real part of the closed-loop poles")
+    tune.add_argument("--max-offset", type=positive_float, metavar="X", help="constraint: the actuated coordinate's offset at 10 s")
+    tune.add_argument("--max-peak-input", type=positive_float, metavar="U", help="constraint: peak input from the book's condition")
+    tune.add_argument("--stages", type=int, choices=range(1, 5), metavar="N",
+                      help="a chain of N laws (1-4; default: 1, and for the book objective up to 4 while the "
+                           "chain falls short of the book's condition)")
+    tune.add_argument("--reach", action="store_true",
+                      help="region objective: put laws designed for the largest angle from rest in front of the "
+                           "law found (a chain; the law keeps its certified region), kept if it recovers more")
+    tune.add_argument("--polish", action="store_true",
+                      help="then search each design (the law's last stage and the peer alike) along its loop at "
+                           "rest and its filter for the lowest RMS input at rest, no slower to settle and no "
+                           "smaller in region, then offer each the loop the other ends with; with --certify, the files "
+                           "given")
+    tune.add_argument("--rest-stage", action="store_true",
+                      help="then put a quieter law behind the law's last stage, taking over inside a small set "
+                           "near rest that it is certified to hold (a chain one stage longer): the lowest RMS input "
+                           "at rest, settling no slower than the slower design, the region no smaller, the cart held as "
+                           "tightly (kept only then)")
+    tune.add_argument("--polish-budget", type=int, default=None, metavar="N",
+                      help="candidates --polish evaluates per design (default 64) and --rest-stage evaluates (default 160)")
+    tune.add_argument("--lqr", action="store_true", help="design only the LQR peer")
+    tune.add_argument("--no-peer", action="store_true", help="design only the law (no LQR peer to compare with)")
+    tune.add_argument("--no-limit", action="store_true", help="skip the physical limit (trajectory optimisation)")
+    tune.add_argument("--out", metavar="TOML", help="write the controller and its certificate to this file")
+    tune.add_argument("--peer-out", metavar="TOML", help="write the LQR peer and its certificate to this file")
+    tune.add_argument("--json", action="store_true", help="print the certificate as JSON")
+    tune.add_argument("--swingup", action="store_true",
+                      help="design the swing-up from hanging that hands over to the chain (cart-pole): the energy "
+                           "law (--budget evaluations, each four swing-ups), then the minimum-time plan tracked "
+                           "by a time-varying LQR (a grid of margins, about 2 min, cached); --out writes the file, "
+                           "the plan's rows and a figure of each beside it")
+    tune.add_argument("--no-plan", action="store_true",
+                      help="with --swingup: the energy law only (the runtime swings up on it)")
+    tune.add_argument("--chain", default="tuned", help="with --swingup: the chain it hands over to (default: tuned)")
+    tune.add_argument("--travel-limit", type=positive_float, default=0.42, metavar="M",
+                      help="with --swingup: the cart's travel soft limit (default 0.42 m, the rig config's)")
+    tune.add_argument("--certify", nargs="+", metavar="TOML",
+                      help="no search: certify these controller files (the law's, then optionally its LQR "
+                           "peer's) with today's code and limit; with --out/--peer-out, write them back")
+
+
+def run(args: argparse.Namespace) -> int:
+    import plants
+
+    from ..design.choices import MIN_POLISH_BUDGET, POLISH_BUDGET, REST_BUDGET
+    from ..design.certificate_text import format_certificate
+    from ..design.progress import ProgressPrinter, estimate_for
+    from ..design.run import TuneRequest, run_tune
+    from ..sim.command import parse_ic
+
+    if args.plant not in plants.NAMES:
+        raise CliError(f"unknown plant {args.plant!r}; choose one of: {', '.join(plants.NAMES)}")
+    if args.swingup:
+        return _tune_swingup(args, plants.get(args.plant))
+    try:
+        box = parse_ic(args.box) if args.box else None
+    except ValueError as exc:
+        raise CliError(f"--box: {exc}") from None
+    request = TuneRequest(plant=args.plant, input_limit=args.input_limit, box=box, seed=args.seed,
+                          budget=args.budget, lqr=args.lqr, peer=not args.no_peer, scenario=args.scenario,
+                          objective=args.objective, duration_s=args.duration, out=args.out, peer_out=args.peer_out,
+                          no_state_limits=args.no_state_limits, limit=not args.no_limit,
+                          max_settle_s=args.max_settle, max_rms_input=args.max_rms_input,
+                          max_slowest_pole=args.max_slowest_pole, max_offset=args.max_offset,
+                          max_peak_input=args.max_peak_input, stages=args.stages, reach=args.reach,
+                          certify=tuple(args.certify or ()), polish=args.polish,
+                          rest_stage=args.rest_stage,
+                          polish_budget=args.polish_budget if args.polish_budget is not None else POLISH_BUDGET,
+                          rest_budget=args.polish_budget if args.polish_budget is not None else REST_BUDGET)
+    if request.certify and (args.reach or args.stages or args.lqr):
+        raise CliError("--certify certifies the files as they are: --reach, --stages and --lqr are for a search")
+    if args.polish_budget is not None and not (args.polish or args.rest_stage):
+        raise CliError("--polish-budget is the budget of --polish and --rest-stage: give one of them")
+    if args.polish_budget is not None and args.polish_budget < MIN_POLISH_BUDGET:
+        raise CliError(f"--polish-budget must be at least {MIN_POLISH_BUDGET} (a population of 6 and one generation)")
+    if args.rest_stage and args.lqr:
+        raise CliError("--rest-stage puts a stage behind the law's chain: --lqr designs only the peer, which has none")
+    progress = ProgressPrinter(sys.stderr, estimate=estimate_for(request))
+    try:
+        cert = run_tune(request, progress=progress)
+    except (KeyError, ValueError) as exc:
+        raise CliError(user_message(exc)) from None
+    finally:
+        progress.close()
+    cert.pop("_certs", None)
+    cert.pop("_region_maps", None)
+    if args.json:
+        from ..controller.gains import jsonable
+
+        print(strict_dumps(jsonable(cert), indent=1))
+    else:
+        print(format_certificate(cert))
+    return 0
+
+
+def _tune_swingup(args: argparse.Namespace, plant) -> int:
+    from ..design.swingup import (SwingupSettings, format_limit, format_swingup, plot_swingup, swingup_document,
+                                  tune_swingup, write_swingup)
+    from ..design.swingup_limit import swingup_min_time
+
+    if args.lqr or args.certify or args.reach or args.polish or args.rest_stage:
+        raise CliError("--swingup designs the swing-up for the shipped chain: --lqr, --certify, --reach, --polish "
+                       "and --rest-stage are for the chain's own search")
+    force = args.input_limit[0] if args.input_limit else plant.input_limit[0]
+    settings = SwingupSettings(travel_limit_m=args.travel_limit, force_limit_n=force, seed=args.seed)
+    say = lambda text: print(f"rtctl tune --swingup: {text}", file=sys.stderr, flush=True)  # noqa: E731
+    try:
+        design = tune_swingup(plant, chain=args.chain, settings=settings, budget=args.budget, progress=say)
+    except (KeyError, ValueError) as exc:
+        raise CliError(user_message(exc)) from None
+    say("the limit: the minimum time from hanging at rest to upright at rest (trajectory optimisation, cached)")
+    limit = swingup_min_time(plant, force_limit_n=force, travel_limit_m=args.travel_limit, progress=say)
+    print(format_swingup(design))
+    print(format_limit(limit, design))
+    if args.out:
+        command = " ".join(["rtctl", "tune", plant.name, "--swingup", "--budget", str(args.budget), "--seed",
+                            str(args.seed), "--travel-limit", f"{args.travel_limit:g}", "--chain", args.chain])
+        write_swingup(args.out, swingup_document(design, plant, args.chain, command, limit=limit))
+        figure = str(Path(args.out).with_suffix(".png"))
+        worst = max(design.runs, key=lambda run: run.caught_s if run.caught else math.inf)
+        plot_swingup(worst, figure, settings)
+        print(f"wrote {args.out} and {figure} (the latest catch of the starts)")
+    return 0 if args.no_plan else _tune_track(args, plant, force, command if args.out else "")
+
+
+def _tune_track(args: argparse.Namespace, plant, force: float, command: str) -> int:
+    """The minimum-time plan tracked by a time-varying LQR, beside the energy law: searched,
+    printed against the limit, and added to the swing-up file (the runtime tracks it)."""
+    from ..design.swingup_track import PlanInfeasible, add_track, design_track, format_check, format_outcome, plot
+
+    say = lambda text: print(f"rtctl tune --swingup: {text}", file=sys.stderr, flush=True)  # noqa: E731
+    say("the tracked plan: the minimum-time plan with margins, its margins and handover searched (cached)")
+    try:
+        ev, search = design_track(plant, force_limit_n=force, travel_limit_m=args.travel_limit, progress=say)
+    except PlanInfeasible as exc:
+        print(f"  no tracked plan: {exc} (the energy law alone swings up)")
+        return 0
+    print(format_outcome(search.best, ev.limit.feasible_s, ev.limit.infeasible_s))
+    if search.check is not None:
+        print(format_check(search.check, ev.limit.feasible_s))
+    if args.out:
+        rows = add_track(args.out, search.best, search.check, ev.limit, command)
+        figure = str(Path(args.out).with_name(Path(args.out).stem + "-plan.png"))
+        plot(search.best, figure, travel_limit_m=args.travel_limit, force_limit_n=force, limit_s=ev.limit.feasible_s)
+        print(f"wrote {rows}, {figure} and the [swingup.plan] table of {args.out}")
+    return 0
