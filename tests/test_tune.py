@@ -1,6 +1,7 @@
 """Gain design: structure checks, the search, the LQR peer, controller files, the CLI."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -478,3 +479,25 @@ def test_certify_an_lqr_file_alone_writes_an_lqr_file_and_order_does_not_matter(
     assert main(["tune", "vtol", "--no-limit", "--certify", "rtctl/tuned/vtol-lqr.toml", "rtctl/tuned/vtol.toml",
                  "--out", str(law)]) == 0
     assert load_controller(str(law), plant)[0] == "backstepping"
+
+
+def test_a_search_that_builds_no_law_is_a_clear_error_not_a_traceback(monkeypatch):
+    """Furuta under 1 N m: every candidate of the law's search failed, and the certificate
+    used to die on ``None.as_dict()``."""
+    from rtctl.design import run as design_run
+    from rtctl.design.evaluate import Evaluation
+
+    failed = Evaluation(value=math.inf, score=0.0, rms_input=0.0, slowest_pole=0.0, settle_s=None,
+                        final_offset=math.inf, peak_input=math.inf, swing_s=None,
+                        violations={"peak input": True, "settling": True})
+
+    def no_law(plant, config, progress, **kwargs):
+        return design_run.TuneResult(kind="backstepping", gains=None, accel_noise=None, evaluation=failed, start=None,
+                                     start_evaluation=None, evaluations=288, runs=0, seconds=0.0, population=36,
+                                     generations=7)
+
+    monkeypatch.setattr(design_run, "tune", no_law)
+    request = design_run.TuneRequest(plant="furuta", input_limit=(1.0,), peer=False, limit=False, budget=36)
+    with pytest.raises(ValueError, match=r"furuta: the law's search found no gains to certify in 288 evaluations "
+                                         r"\(the best one: peak input, settling\)"):
+        design_run.run_tune(request)

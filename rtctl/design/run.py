@@ -315,6 +315,11 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
                                             if plan.objective.scenario.estimator is not None else ""))))
         if not request.lqr:
             r = tune(plant, config, progress, accel0=rig_accel_noise(), peer=peer)
+            if r.gains is None:
+                why = ", ".join(sorted(r.evaluation.violations)) if r.evaluation is not None else "none built"
+                raise ValueError(f"{plant.name}: the law's search found no gains to certify in {r.evaluations} "
+                                 f"evaluations (the best one: {why}); loosen the constraints or the input "
+                                 f"limit ({plan.input_limit})")
             note = _search_note(r, request, "differential evolution on the LQR peer's weights (the law's "
                                 "linearisation placed on the LQR(Q)'s poles) with the law's own lambda and "
                                 "saturation" + (" and the Kalman filter's acceleration noise"
