@@ -11,7 +11,12 @@ Two jobs, both generic (no plant knowledge here):
   imports the module and its compiled functions without sympy and without
   compiling.
 
-The cache directory is ``$RTCTL_CACHE_DIR`` or ``~/.cache/rtctl``.
+The cache directory is ``$RTCTL_CACHE_DIR`` or ``~/.cache/rtctl``. A miss there looks in
+:data:`SHIPPED_DIR` next: the generated modules the package ships (every plant's model
+and its two kernels at the default parameters, written by ``rtctl build
+--refresh-shipped``), so that an install without sympy runs the shipped controllers.
+A shipped module is copied into the cache before it is imported: generated modules
+import each other by name from there, and Numba writes its machine code beside them.
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ if TYPE_CHECKING:  # pragma: no cover
 
 # Bump when the shape of generated code changes: it is part of every cache key.
 CODEGEN_VERSION = "3"
+SHIPPED_DIR = Path(__file__).parent / "generated"
 
 
 def cache_dir() -> Path:
@@ -90,11 +96,22 @@ def generated_module_path(prefix: str, key: str) -> Path:
     return cache_dir() / f"{module_name(prefix, key)}.py"
 
 
+def source_of(module: str) -> str | None:
+    """Where the generated module named ``module`` would come from: "cache", "shipped"
+    (:data:`SHIPPED_DIR`, copied into the cache on import) or None (to be generated)."""
+    if (cache_dir() / f"{module}.py").exists():
+        return "cache"
+    return "shipped" if (SHIPPED_DIR / f"{module}.py").exists() else None
+
+
 def import_cached_module(prefix: str, key: str) -> ModuleType | None:
     """The generated module for ``key`` if it is on disk, else ``None``."""
     path = generated_module_path(prefix, key)
     if not path.exists():
-        return None
+        shipped = SHIPPED_DIR / path.name
+        if not shipped.exists():
+            return None
+        write_atomically(path, shipped.read_text())
     return _import(path)
 
 
@@ -102,12 +119,16 @@ def load_generated_module(prefix: str, key: str, source: str) -> ModuleType:
     """Write ``source`` (atomically) as the module for ``key`` unless present; import it."""
     path = generated_module_path(prefix, key)
     if not path.exists():
-        # Atomic rename: two processes generating the same kernel never see half a file.
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "w") as fh:
-            fh.write(source)
-        os.replace(tmp, path)
+        write_atomically(path, source)
     return _import(path)
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """Atomic rename: two processes writing the same module never see half a file."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)
 
 
 def _import(path: Path) -> ModuleType:

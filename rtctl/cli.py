@@ -19,6 +19,8 @@ from typing import Callable, Sequence
 
 from .commands.common import EXIT_USAGE, CliError, HelpFormatter
 
+DESIGN_TOOLS = ("sympy", "scipy", "casadi")  # rtctl[design]: a lean install lacks them
+
 # The command modules are imported where they are used, not here: ``rtctl ctl`` (a status call
 # under ``watch``) needs neither them, ``plants`` nor the full parser (main's short way to the
 # ctl parser alone), and ``rtctl hil`` only its own.
@@ -63,9 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     # The commands, one module each, in the order `rtctl --help` lists them: a new command is
     # its module named once more in this import and in the tuple below.
-    from .commands import sim, tune, report, daemon, ctl, demo, plot, export, scope, hil, profile, bench
+    from .commands import bench, build, ctl, daemon, demo, export, hil, plot, profile, report, scope, sim, tune
 
-    for command in (sim, tune, report, daemon, ctl, demo, plot, export, scope, hil, profile, bench):
+    for command in (sim, tune, report, daemon, build, ctl, demo, plot, export, scope, hil, profile, bench):
         command.register(sub)
     return parser
 
@@ -112,6 +114,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return func(args)
     except CliError as exc:
         print(f"rtctl: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except ModuleNotFoundError as exc:
+        if (exc.name or "").split(".")[0] not in DESIGN_TOOLS:
+            raise
+        print(f"rtctl: error: rtctl {argv[0]} needs the design tools and {exc.name} is not installed: "
+              f"pip install 'rtctl[design]'", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("rtctl: interrupted", file=sys.stderr)

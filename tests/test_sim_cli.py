@@ -21,7 +21,7 @@ def run_json(capsys, *argv):
 def without_cold_start(err: str) -> str:
     """stderr less the lines a cold start (an empty kernel cache) adds before the run."""
     return "".join(line for line in err.splitlines(keepends=True)
-                   if not line.startswith(("rtctl: first run", "rtctl: derived")))
+                   if not line.startswith(("rtctl: first run", "rtctl: derived", "rtctl: compiled")))
 
 
 def test_the_cart_leaving_the_rail_is_not_converged(capsys):
@@ -32,6 +32,7 @@ def test_the_cart_leaving_the_rail_is_not_converged(capsys):
     assert summary["peak_abs_state"]["x"] > 0.5
     assert summary["converged"] is False and summary["time_to_converge_s"] is None
     assert code == 1
+    err = without_cold_start(err)
     assert err.count("\n") == 1 and "x left its limit +-0.5 m" in err
 
 
@@ -160,15 +161,28 @@ def test_json_keeps_its_keys(capsys):
 
 
 def test_cold_start_says_what_it_is_doing(tmp_path, monkeypatch, capsys):
-    """An empty kernel cache: the derivation and the compile are announced on stderr, not silent."""
+    """An empty kernel cache and no shipped source: the derivation and the compile are
+    announced on stderr, not silent."""
+    from plants import codegen
+
     monkeypatch.setenv("RTCTL_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(codegen, "SHIPPED_DIR", tmp_path / "nothing-shipped")
     assert main(["sim", "crane", "--duration", "0.05", "--json"]) == 1  # too short to converge
     err = capsys.readouterr().err
     assert "deriving the crane equations of motion (sympy)" in err
     assert "deriving the control law" in err and "compiling the kernel" in err
-    assert "later runs load the kernel from the cache" in err
+    assert "derived, compiled and ran" in err and "later runs load the kernel from the cache" in err
     assert main(["sim", "crane", "--duration", "0.05", "--json"]) == 1
     assert "first run" not in capsys.readouterr().err  # warm: quiet
+
+
+def test_a_cold_start_on_the_shipped_sources_compiles_without_deriving(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("RTCTL_CACHE_DIR", str(tmp_path / "cache"))
+    assert main(["sim", "crane", "--duration", "0.05", "--json"]) == 1
+    err = capsys.readouterr().err
+    assert "taking the shipped source of the crane equations of motion" in err
+    assert "taking the shipped source of the control law" in err and "compiling the kernel" in err
+    assert "deriving" not in err and "rtctl: compiled and ran" in err
 
 
 @pytest.mark.parametrize("plot,needle", [

@@ -32,3 +32,11 @@ def test_the_unit_stops_with_a_safe_stop_signal_offers_no_reload_and_shields_the
     assert "ExecReload" not in keys  # systemctl reload is refused rather than killing the daemon
     assert -1000 < int(keys["OOMScoreAdjust"]) < 0  # killable if it leaks, but after any ordinary process
     assert keys["Type"] == "notify" and keys["Restart"] == "on-failure"
+
+
+def test_the_unit_gives_the_daemon_the_cache_rtctl_build_fills_inside_its_state_directory():
+    keys = _service_keys()
+    name, _, cache = keys["Environment"].partition("=")
+    assert name == "RTCTL_CACHE_DIR"
+    assert cache.startswith(f"/var/lib/{keys['StateDirectory']}/")  # the user's, writable, kept across restarts
+    assert f"RTCTL_CACHE_DIR={cache} " in UNIT.read_text() and "rtctl build --config" in UNIT.read_text()

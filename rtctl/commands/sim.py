@@ -107,8 +107,8 @@ def run(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
     if sim.cold:
-        print(f"rtctl: derived, compiled and ran in {time.perf_counter() - started:.1f} s; later runs load the "
-              f"kernel from the cache", file=sys.stderr, flush=True)
+        print(f"rtctl: {'derived, ' if sim.derived else ''}compiled and ran in {time.perf_counter() - started:.1f} s; "
+              f"later runs load the kernel from the cache", file=sys.stderr, flush=True)
     summary = summarize(sim, request)
     if args.plot:
         try:

@@ -127,7 +127,7 @@ def kernel_key(plant: Plant, params: list[float], kind: str = "backstepping") ->
     )
 
 
-def _generate(plant: Plant, values: list[float], kind: str) -> str:
+def generate_source(plant: Plant, values: list[float], kind: str) -> str:
     """Kernel source on a cache miss (the only place sympy is needed)."""
     if kind == "lqr":
         from .linear import linearise
@@ -145,20 +145,27 @@ def load_kernel(plant: Plant, params: dict[str, float] | None = None, kind: str 
     """The compiled kernel of ``kind`` for ``plant`` with parameter overrides ``params``.
 
     ``progress(what)`` is called before each step of a cache miss (deriving the plant's
-    equations, deriving the law, generating the code); a cached kernel never calls it,
-    so a caller that was called knows that the Numba compile of the new module's
-    functions is still to come, at their first call."""
+    equations, deriving the law and generating its code, or taking the shipped source of
+    either); a cached kernel never calls it, so a caller that was called knows that the
+    Numba compile of the new module's functions is still to come, at their first call."""
     if kind not in KINDS:
         raise ValueError(f"controller kind must be one of {', '.join(KINDS)}, not {kind!r}")
     values = plant.param_vector(params)
-    if progress is not None and not (codegen.cache_dir() / f"{plant_module_name(plant)}.py").exists():
-        progress(f"deriving the {plant.name} equations of motion (sympy)")
-    compiled_plant(plant)  # the kernel module imports the plant's compiled rhs by name
     key = kernel_key(plant, values, kind)
+    law = "LQR peer" if kind == "lqr" else "control law"
+    if progress is not None:
+        for what, module_name, derive in ((f"the {plant.name} equations of motion", plant_module_name(plant),
+                                           "deriving {what} (sympy)"),
+                                          (f"the {law}", codegen.module_name(_PREFIX, key),
+                                           "deriving {what} and generating its code (sympy)")):
+            source = codegen.source_of(module_name)
+            if source is None:
+                progress(derive.format(what=what))
+            elif source == "shipped":
+                progress(f"taking the shipped source of {what}")
+    compiled_plant(plant)  # the kernel module imports the plant's compiled rhs by name
     module = codegen.import_cached_module(_PREFIX, key)
     if module is None:
-        if progress is not None:
-            progress(f"deriving the {'LQR peer' if kind == 'lqr' else 'control law'} and generating its code (sympy)")
-        module = codegen.load_generated_module(_PREFIX, key, _generate(plant, values, kind))
+        module = codegen.load_generated_module(_PREFIX, key, generate_source(plant, values, kind))
     layout = KernelLayout(n=plant.n, n1=plant.n1, n2=plant.n2, m=len(plant.input_names), lqr=kind == "lqr")
     return Kernel(plant=plant, module=module, layout=layout, params=np.array(values, dtype=np.float64), kind=kind)

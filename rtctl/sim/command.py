@@ -102,7 +102,8 @@ class SimRun:
     result: SimResult
     estimator: Any = None     # the KalmanDesign of a digital run
     accel_noise: float | None = None  # its acceleration noise (the controller file's, else the default)
-    cold: bool = False        # the kernel was derived and compiled in this process
+    cold: bool = False        # the kernel was compiled in this process
+    derived: bool = False     # ... and derived with sympy first (no cached or shipped source)
 
 
 def run(request: SimRequest, progress: Callable[[int, int], None] | None = None,
@@ -143,7 +144,8 @@ def run(request: SimRequest, progress: Callable[[int, int], None] | None = None,
                       delay_steps=request.delay_steps, progress=progress, estimator=estimator,
                       params=true_params if request.plant_params else None)
     return SimRun(plant=plant, spec=spec, gains=gains, kernel=kernel, buf=buf, x0=x0, result=result,
-                  estimator=estimator, accel_noise=accel, cold=bool(cold))
+                  estimator=estimator, accel_noise=accel, cold=bool(cold),
+                  derived=any(what.startswith("deriving") for what in cold))
 
 
 def time_to_converge(t: np.ndarray, states: np.ndarray, tol: "float | np.ndarray") -> float | None:

@@ -1,0 +1,163 @@
+"""``rtctl build``: compile what a rig config needs before the daemon first starts.
+
+Two jobs:
+
+- **build a rig config** (the rig PC, after ``pip install rtctl``): the loop is built as
+  the daemon builds it (plant, kernel, estimator, compiled decision; no wire traffic),
+  so Numba writes its machine code into the cache of the user who runs it; a stamp
+  there says the config is built. Under systemd the daemon refuses a config that is
+  not built (:func:`require_built`) rather than compile at its first start.
+- **refresh the shipped sources** (a developer, with ``rtctl[design]``): every plant's
+  model and both its kernels at the default parameters derived with sympy and written
+  to :data:`plants.codegen.SHIPPED_DIR`, which an install without sympy reads.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+import plants
+from plants import codegen
+
+EXAMPLES_DIR = Path(__file__).parent / "examples"
+KERNEL_KINDS = ("backstepping", "lqr")
+
+
+class BuildError(Exception):
+    """A build that cannot be done, in words a user can act on."""
+
+
+@dataclass(frozen=True)
+class Built:
+    """One rig config built: what, how long, and the stamp that says so."""
+
+    config: Path
+    plant: str
+    controller: str
+    seconds: float
+    stamp: Path
+
+
+def under_systemd() -> bool:
+    """systemd sets ``INVOCATION_ID`` for every unit it starts."""
+    return bool(os.environ.get("INVOCATION_ID"))
+
+
+def _compiled_modules(cfg) -> tuple[str, str]:
+    """(controller kind, the decision module's name) of ``cfg``: imports the generated
+    modules (no compile: Numba compiles at the first call)."""
+    from .controller.gains import load_controller
+    from .controller.kernel import load_kernel
+    from .runtime.cycle_decision import load_decision_module
+
+    plant = plants.get(cfg.rig.plant)
+    kind, _ = load_controller(cfg.controller.gains, plant)
+    return kind, load_decision_module(load_kernel(plant, kind=kind)).__name__
+
+
+def stamp_path(cfg) -> Path:
+    """Where the stamp of ``cfg``'s build lives: keyed by the compiled decision (whose
+    name holds the kernel's and the sources' keys), Numba, Python and the CPU."""
+    import numba
+
+    _, decision = _compiled_modules(cfg)
+    key = codegen.cache_key("built", decision, numba.__version__, sys.version, platform.machine())
+    return codegen.cache_dir() / f"built-{key}.json"
+
+
+def build_config(path: str | Path, say: Callable[[str], None] = lambda text: None) -> Built:
+    """Build the loop of the rig config at ``path`` and stamp it built."""
+    from .config import load_config
+    from .jsonout import strict_dumps
+    from .runtime.loop import ControlLoop
+
+    cfg = load_config(path)
+    t0 = time.monotonic()
+    say(f"{path}: building the {cfg.rig.plant} loop (kernel, estimator, compiled decision)")
+    loop = ControlLoop(cfg, link=None)
+    seconds = time.monotonic() - t0
+    stamp = stamp_path(cfg)
+    stamp.write_text(strict_dumps({"config": str(Path(path).resolve()), "plant": cfg.rig.plant,
+                                   "controller": loop.controller_kind, "seconds": round(seconds, 2),
+                                   "built_unix_s": round(time.time())}) + "\n")
+    return Built(Path(path), cfg.rig.plant, loop.controller_kind, seconds, stamp)
+
+
+def require_built(cfg, config_path: str | Path) -> None:
+    """Under systemd: BuildError unless ``rtctl build`` has built ``cfg`` for this user."""
+    if not under_systemd() or stamp_path(cfg).exists():
+        return
+    raise BuildError(f"{config_path} is not built for this user (cache {codegen.cache_dir()}): run "
+                     f"`rtctl build --config {config_path}` as the daemon's user, with the unit's "
+                     f"RTCTL_CACHE_DIR, before starting it under systemd (the first start would "
+                     f"otherwise compile for tens of seconds)")
+
+
+def shipped_configs() -> list[Path]:
+    """The rig configs the package ships (``rtctl/examples``)."""
+    return sorted(EXAMPLES_DIR.glob("rig-*.toml"))
+
+
+def _need_sympy() -> None:
+    try:
+        import sympy  # noqa: F401
+    except ImportError:
+        raise BuildError("refreshing the shipped sources derives them with sympy: "
+                         "pip install 'rtctl[design]'") from None
+
+
+def refresh_shipped(names: Iterable[str] = plants.NAMES, say: Callable[[str], None] = lambda text: None,
+                    target: Path | None = None) -> list[Path]:
+    """Derive every plant's model and kernels at the default parameters into ``target``
+    (default :data:`plants.codegen.SHIPPED_DIR`); files there of older keys are removed."""
+    from plants.numeric import plant_module_key, plant_source
+
+    from .controller.kernel import _PREFIX as KERNEL_PREFIX
+    from .controller.kernel import generate_source, kernel_key
+    from plants.numeric import _PREFIX as PLANT_PREFIX
+
+    _need_sympy()
+    target = codegen.SHIPPED_DIR if target is None else target
+    target.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for name in names:
+        plant = plants.get(name)
+        values = plant.param_vector()
+        t0 = time.monotonic()
+        sources = {codegen.module_name(PLANT_PREFIX, plant_module_key(plant)): lambda p=plant: plant_source(p)}
+        for kind in KERNEL_KINDS:
+            module = codegen.module_name(KERNEL_PREFIX, kernel_key(plant, values, kind))
+            sources[module] = lambda p=plant, k=kind: generate_source(p, p.param_vector(), k)
+        for module, source in sources.items():
+            path = target / f"{module}.py"
+            codegen.write_atomically(path, source())
+            written.append(path)
+        say(f"{name}: model and {len(KERNEL_KINDS)} kernels derived in {time.monotonic() - t0:.1f} s")
+    for stale in set(target.glob("*.py")) - set(written):
+        stale.unlink()
+    return written
+
+
+def missing_shipped(names: Iterable[str] = plants.NAMES) -> list[str]:
+    """The shipped modules the current sources' keys name and :data:`SHIPPED_DIR` lacks."""
+    from plants.numeric import _PREFIX as PLANT_PREFIX
+    from plants.numeric import plant_module_key
+
+    from .controller.kernel import _PREFIX as KERNEL_PREFIX
+    from .controller.kernel import kernel_key
+
+    missing = []
+    for name in names:
+        plant = plants.get(name)
+        modules = [codegen.module_name(PLANT_PREFIX, plant_module_key(plant))]
+        modules += [codegen.module_name(KERNEL_PREFIX, kernel_key(plant, plant.param_vector(), kind))
+                    for kind in KERNEL_KINDS]
+        missing += [f"{name}: {m}" for m in modules if not (codegen.SHIPPED_DIR / f"{m}.py").exists()]
+    return missing
+
