@@ -6,7 +6,7 @@ Two jobs:
   the daemon builds it (plant, kernel, estimator, compiled decision; no wire traffic),
   so Numba writes its machine code into the cache of the user who runs it; a stamp
   there says the config is built. Under systemd the daemon refuses a config that is
-  not built (:func:`require_built`) rather than compile at its first start.
+  not built (:mod:`rtctl.runtime.build_stamp`) rather than compile at its first start.
 - **refresh the shipped sources** (a developer, with ``rtctl[design]``): every plant's
   model and both its kernels at the default parameters derived with sympy and written
   to :data:`plants.codegen.SHIPPED_DIR`, which an install without sympy reads.
@@ -14,9 +14,6 @@ Two jobs:
 
 from __future__ import annotations
 
-import os
-import platform
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +21,8 @@ from typing import Callable, Iterable
 
 import plants
 from plants import codegen
+
+from .runtime.build_stamp import stamp_path
 
 EXAMPLES_DIR = Path(__file__).parent / "examples"
 KERNEL_KINDS = ("backstepping", "lqr")
@@ -44,33 +43,6 @@ class Built:
     stamp: Path
 
 
-def under_systemd() -> bool:
-    """systemd sets ``INVOCATION_ID`` for every unit it starts."""
-    return bool(os.environ.get("INVOCATION_ID"))
-
-
-def _compiled_modules(cfg) -> tuple[str, str]:
-    """(controller kind, the decision module's name) of ``cfg``: imports the generated
-    modules (no compile: Numba compiles at the first call)."""
-    from .controller.gains import load_controller
-    from .controller.kernel import load_kernel
-    from .runtime.cycle_decision import load_decision_module
-
-    plant = plants.get(cfg.rig.plant)
-    kind, _ = load_controller(cfg.controller.gains, plant)
-    return kind, load_decision_module(load_kernel(plant, kind=kind)).__name__
-
-
-def stamp_path(cfg) -> Path:
-    """Where the stamp of ``cfg``'s build lives: keyed by the compiled decision (whose
-    name holds the kernel's and the sources' keys), Numba, Python and the CPU."""
-    import numba
-
-    _, decision = _compiled_modules(cfg)
-    key = codegen.cache_key("built", decision, numba.__version__, sys.version, platform.machine())
-    return codegen.cache_dir() / f"built-{key}.json"
-
-
 def build_config(path: str | Path, say: Callable[[str], None] = lambda text: None) -> Built:
     """Build the loop of the rig config at ``path`` and stamp it built."""
     from .config import load_config
@@ -87,16 +59,6 @@ def build_config(path: str | Path, say: Callable[[str], None] = lambda text: Non
                                    "controller": loop.controller_kind, "seconds": round(seconds, 2),
                                    "built_unix_s": round(time.time())}) + "\n")
     return Built(Path(path), cfg.rig.plant, loop.controller_kind, seconds, stamp)
-
-
-def require_built(cfg, config_path: str | Path) -> None:
-    """Under systemd: BuildError unless ``rtctl build`` has built ``cfg`` for this user."""
-    if not under_systemd() or stamp_path(cfg).exists():
-        return
-    raise BuildError(f"{config_path} is not built for this user (cache {codegen.cache_dir()}): run "
-                     f"`rtctl build --config {config_path}` as the daemon's user, with the unit's "
-                     f"RTCTL_CACHE_DIR, before starting it under systemd (the first start would "
-                     f"otherwise compile for tens of seconds)")
 
 
 def shipped_configs() -> list[Path]:
@@ -116,11 +78,11 @@ def refresh_shipped(names: Iterable[str] = plants.NAMES, say: Callable[[str], No
                     target: Path | None = None) -> list[Path]:
     """Derive every plant's model and kernels at the default parameters into ``target``
     (default :data:`plants.codegen.SHIPPED_DIR`); files there of older keys are removed."""
+    from plants.numeric import _PREFIX as PLANT_PREFIX
     from plants.numeric import plant_module_key, plant_source
 
     from .controller.kernel import _PREFIX as KERNEL_PREFIX
     from .controller.kernel import generate_source, kernel_key
-    from plants.numeric import _PREFIX as PLANT_PREFIX
 
     _need_sympy()
     target = codegen.SHIPPED_DIR if target is None else target

@@ -35,7 +35,8 @@ def _say(text: str) -> None:
 def run(args: argparse.Namespace) -> int:
     from plants import codegen
 
-    from ..build import BuildError, build_config, refresh_shipped, shipped_configs, stamp_path
+    from ..build import BuildError, build_config, refresh_shipped, shipped_configs
+    from ..runtime.build_stamp import stamp_path
     from ..config import ConfigError, load_config
 
     try:

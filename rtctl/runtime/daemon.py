@@ -17,7 +17,7 @@ daemon owns the rig):
    refused here, before it could talk to the driver;
 4. the loop built (kernel, estimator, compiled decision: no wire traffic), the
    telemetry run directory, the control socket bound; under systemd only a config that
-   ``rtctl build`` built (:mod:`rtctl.build`): a first start never compiles there;
+   ``rtctl build`` built (:mod:`rtctl.runtime.build_stamp`): a first start never compiles there;
 5. the link opened (pyserial with ``exclusive=True``), HELLO, watchdog and limits;
 6. ready: ``READY=1`` to systemd (sd_notify), a ``ready`` line on stderr; the loop
    thread pets systemd's watchdog (``WatchdogSec``) while it runs.
@@ -397,12 +397,12 @@ class Daemon:
             raise DaemonRefused(str(exc)) from None
         with self.signals.deferred():
             self.lock.acquire()
-        from ..build import BuildError, require_built
+        from .build_stamp import NotBuilt, require_built
         from .loop import ControlLoop
 
         try:
             require_built(cfg, self.config_path or "the rig config")
-        except BuildError as exc:
+        except NotBuilt as exc:
             raise DaemonRefused(str(exc)) from None
 
         self.loop = ControlLoop(cfg, link=None)
