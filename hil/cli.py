@@ -129,7 +129,25 @@ def place_process(cpus: frozenset[int] | None, fifo: int | None) -> list[str]:
         except OSError as exc:
             warnings.append(f"--fifo {fifo} refused: {exc.strerror} (root or LimitRTPRIO needed); the rig "
                             f"runs at SCHED_OTHER, and a busy machine delays its SENSORs")
+        why = lock_memory()
+        if why:
+            warnings.append(f"--fifo {fifo}: mlockall refused ({why}); a page the kernel dropped stalls the "
+                            f"rig for as long as reading it back takes")
     return warnings
+
+
+def lock_memory() -> str | None:
+    """mlockall(MCL_CURRENT | MCL_FUTURE), as the daemon's loop does: a firmware never waits on
+    a page fault, and neither may the rig standing in for it (a kernel that reclaims cold
+    pages proactively would otherwise make the next SENSOR wait for the disk; see
+    docs/several-rigs.md). None when locked, else why not."""
+    import ctypes
+    import ctypes.util
+
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    if libc.mlockall(1 | 2) == 0:  # MCL_CURRENT | MCL_FUTURE
+        return None
+    return os.strerror(ctypes.get_errno())
 
 
 def leave_realtime() -> None:

@@ -126,3 +126,19 @@ def test_the_rig_leaves_sched_fifo_before_it_writes_its_results():
         assert os.sched_getscheduler(0) == os.SCHED_OTHER
     finally:
         os.sched_setscheduler(0, *before)
+
+
+def test_a_rig_at_sched_fifo_locks_its_memory_as_the_loop_does():
+    """--fifo: the rig's pages are locked (a reclaimed page would make a SENSOR wait for the disk)."""
+    import os
+    import subprocess
+    import sys
+
+    import pytest
+
+    if os.geteuid() != 0:
+        pytest.skip("mlockall of a whole Python process needs root or a large RLIMIT_MEMLOCK")
+    code = ("from hil.cli import lock_memory; why = lock_memory(); "
+            "print(why, [l for l in open('/proc/self/status') if l.startswith('VmLck')][0].split()[1])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60).stdout.split()
+    assert out[0] == "None" and int(out[1]) > 10_000  # kB: the interpreter and what it has loaded

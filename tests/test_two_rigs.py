@@ -29,7 +29,7 @@ def _need_root_and_two_cpus() -> None:
 
 # A trip of this kind is the loop's safety doing its job through a stall of the machine
 # (a stalled rig or loop); any other failure is the software's and is not tried again.
-MACHINE_STALL_TRIPS = ("SENSOR missing", "watchdog")
+MACHINE_STALL_TRIPS = ("sensor missing", "watchdog")  # matched in lower case: "driver fault: WATCHDOG"
 
 
 def _until_both_balance(run, tmp_path, attempts: int = 5) -> list[dict]:
@@ -40,7 +40,7 @@ def _until_both_balance(run, tmp_path, attempts: int = 5) -> list[dict]:
         if all(r["balanced"] for r in results):
             return results
         failures.append(f"attempt {attempt + 1}: " + "; ".join(f"node {r['node']}: {r['verdict']}" for r in results))
-        if not all(r["balanced"] or any(trip in (r.get("fault") or "") for trip in MACHINE_STALL_TRIPS)
+        if not all(r["balanced"] or any(trip in (r.get("fault") or "").lower() for trip in MACHINE_STALL_TRIPS)
                    for r in results):
             break
     raise AssertionError("no attempt balanced both rigs:\n" + "\n".join(failures))

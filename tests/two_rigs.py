@@ -225,11 +225,19 @@ def judge(node: Node, rc: int, stdout: str, stderr: str, run_s: float) -> dict[s
 
 
 def _arm_and_start(nodes: list[Node]) -> None:
+    """Arm both, a pause, start both. A node that tripped in between (a stall of the machine
+    past its driver's watchdog while it waited ARMED) is left in its FAULT: the run goes on
+    and the judge reports that trip, which the caller may try again, instead of this raising."""
     for node in nodes:
-        _check(send_command(node.socket, "arm"), f"node {node.node_id} arm")
+        _check_unless_tripped(send_command(node.socket, "arm"), f"node {node.node_id} arm")
     time.sleep(1.0)  # at human speed: the hands still hold the pendulums
     for node in nodes:
-        _check(send_command(node.socket, "start"), f"node {node.node_id} start")
+        _check_unless_tripped(send_command(node.socket, "start"), f"node {node.node_id} start")
+
+
+def _check_unless_tripped(reply: dict[str, Any], what: str) -> None:
+    if reply.get("mode") != "FAULT":
+        _check(reply, what)
 
 
 def _watch(nodes: list[Node], seconds: float, t0: float, say) -> None:
