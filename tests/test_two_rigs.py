@@ -4,9 +4,12 @@ wall clock (``realtime``; run under ``flock /tmp/rtctl-wallclock.lock``).
 
 Judged from each rig's ground truth (its pendulum never left the angle window) and each
 daemon's summary (no fault, RUNNING the whole run); no latency is asserted. The VM stalls
-for ~100 ms now and then (../shared/MEASURED.md), which a 60 ms driver watchdog rightly
-stops: an attempt that tripped on missing SENSORs is printed and the run tried again, up to
-five times; any other failure fails at once.
+for ~100 ms now and then (docs/several-rigs.md), which the driver's watchdog rightly
+stops: an attempt that tripped on missing SENSORs or the driver's watchdog is printed and
+the run tried again, up to five times; any other failure fails at once. When all five
+tripped so, the machine is probed alone (a 1 ms SCHED_FIFO sleeper on each CPU, 20 s): the
+test is skipped, with the figures, only if the machine by itself then stalls longer than
+the 20 ms watchdog; otherwise it fails.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import os
 
 import pytest
 
-from tests.two_rigs import SECONDS, format_results, run_shipped_examples, run_two_rigs
+from tests.two_rigs import SECONDS, format_results, machine_stall_ms, run_shipped_examples, run_two_rigs
 
 pytestmark = pytest.mark.realtime
 
@@ -30,6 +33,10 @@ def _need_root_and_two_cpus() -> None:
 # A trip of this kind is the loop's safety doing its job through a stall of the machine
 # (a stalled rig or loop); any other failure is the software's and is not tried again.
 MACHINE_STALL_TRIPS = ("sensor missing", "watchdog")  # matched in lower case: "driver fault: WATCHDOG"
+# After five attempts that all tripped on stalls: the machine is probed alone for PROBE_S; the
+# test is skipped, saying so, only if it then stalls longer than the shipped driver watchdog.
+PROBE_S = 20.0
+STALL_BEYOND_WATCHDOG_MS = 20.0
 
 
 def _until_both_balance(run, tmp_path, attempts: int = 5) -> list[dict]:
@@ -42,8 +49,14 @@ def _until_both_balance(run, tmp_path, attempts: int = 5) -> list[dict]:
         failures.append(f"attempt {attempt + 1}: " + "; ".join(f"node {r['node']}: {r['verdict']}" for r in results))
         if not all(r["balanced"] or any(trip in (r.get("fault") or "").lower() for trip in MACHINE_STALL_TRIPS)
                    for r in results):
-            break
-    raise AssertionError("no attempt balanced both rigs:\n" + "\n".join(failures))
+            raise AssertionError("a rig failed other than by a stall:\n" + "\n".join(failures))
+    stall_ms = machine_stall_ms(PROBE_S)
+    if stall_ms > STALL_BEYOND_WATCHDOG_MS:
+        pytest.skip(f"every attempt tripped on a stall, and with nothing of ours running a 1 ms SCHED_FIFO "
+                    f"sleeper on this machine then woke {stall_ms:.0f} ms late (over {PROBE_S:g} s): longer than "
+                    f"the shipped 20 ms driver watchdog, which no software rides through:\n" + "\n".join(failures))
+    raise AssertionError(f"every attempt tripped on a stall, yet the machine alone stalled at most {stall_ms:.1f} "
+                         f"ms just after:\n" + "\n".join(failures))
 
 
 def test_two_planned_rigs_balance_side_by_side_while_the_second_comes_and_goes(tmp_path):

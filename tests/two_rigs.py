@@ -22,6 +22,7 @@ import json
 import math
 import os
 import signal
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -163,6 +164,31 @@ def run_shipped_examples(root: Path, run_s: float, say=lambda text: None) -> lis
                 node.daemon.signal()
             node.rig.stop()
         kill_leftovers()
+
+
+_PROBE = """
+import os, sys
+from rtctl.runtime.realtime import monotonic_ns, sleep_until_ns
+cpu, seconds = int(sys.argv[1]), float(sys.argv[2])
+os.sched_setaffinity(0, {cpu})
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))
+worst, deadline = 0, monotonic_ns() + 1_000_000
+end = deadline + int(seconds * 1e9)
+while deadline < end:
+    sleep_until_ns(deadline)
+    worst = max(worst, monotonic_ns() - deadline)
+    deadline += 1_000_000
+print(worst / 1e6)
+"""
+
+
+def machine_stall_ms(seconds: float = 10.0) -> float:
+    """The longest a 1 ms SCHED_FIFO 80 sleeper woke late on any CPU over ``seconds``, with
+    nothing of the project running (cyclictest's measure, in Python): what the machine itself
+    stalls, which no daemon or rig could ride through."""
+    procs = [subprocess.Popen([sys.executable, "-c", _PROBE, str(cpu), str(seconds)], stdout=subprocess.PIPE,
+                              text=True) for cpu in sorted(os.sched_getaffinity(0))]
+    return max(float(proc.communicate(timeout=seconds + 60)[0]) for proc in procs)
 
 
 def _check(reply: dict[str, Any], what: str) -> None:
