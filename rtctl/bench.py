@@ -239,6 +239,6 @@ def format_startup_bench(result: dict[str, Any]) -> str:
     steal = result["steal_percent"]
     lines.append(f"{result['cpus']} CPUs, load {result['loadavg_1min_before']:.2f} before, steal "
                  f"{'-' if steal is None else format(steal, '.1f')}% during; Python {result['python']}. cold: a "
-                 f"fresh clone's first run (sympy derives the law, Numba compiles it); warm: every later run; "
+                 f"fresh clone's first run (Numba compiles the shipped generated source); warm: every later run; "
                  f"kernel ready: a fresh process with the cached kernel imported and called once")
     return "\n".join(lines)

@@ -13,7 +13,7 @@ CTL_BENCH_CALLS = 30  # rtctl.ctl_bench.DEFAULT_CALLS, restated for --help (a te
 
 DESCRIPTION = ("Benchmarks; figures are printed with their baseline, never asserted. kernel: ns per "
                "control call beside a sympy-lambdify baseline, and a fresh process's start-up with "
-               "the kernel cached; startup: the cold start (empty caches: derive and compile) and "
+               "the kernel cached; startup: the cold start (empty caches: compile the shipped sources) and "
                "the warm start of 'rtctl sim PLANT', as a user meets them, and the daemon's; protocol: "
                "codec cost; faults: balancing on the HIL rig through loss, delay, jitter and "
                "corruption, one at a time and all together; ctl: 'rtctl ctl --config RIG status' in "
