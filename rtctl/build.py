@@ -74,52 +74,47 @@ def _need_sympy() -> None:
                          "pip install 'rtctl[design]'") from None
 
 
-def refresh_shipped(names: Iterable[str] = plants.NAMES, say: Callable[[str], None] = lambda text: None,
-                    target: Path | None = None) -> list[Path]:
-    """Derive every plant's model and kernels at the default parameters into ``target``
-    (default :data:`plants.codegen.SHIPPED_DIR`); files there of older keys are removed."""
+def shipped_sources(plant) -> dict[str, Callable[[], str]]:
+    """The modules shipped for ``plant`` (its model, then its kernels at the default
+    parameters) by name, each with the call that derives its source (sympy)."""
     from plants.numeric import _PREFIX as PLANT_PREFIX
     from plants.numeric import plant_module_key, plant_source
 
     from .controller.kernel import _PREFIX as KERNEL_PREFIX
     from .controller.kernel import generate_source, kernel_key
 
+    values = plant.param_vector()
+    sources = {codegen.module_name(PLANT_PREFIX, plant_module_key(plant)): lambda: plant_source(plant)}
+    for kind in KERNEL_KINDS:
+        sources[codegen.module_name(KERNEL_PREFIX, kernel_key(plant, values, kind))] = (
+            lambda k=kind: generate_source(plant, values, k))
+    return sources
+
+
+def refresh_shipped(names: Iterable[str] = plants.NAMES, say: Callable[[str], None] = lambda text: None,
+                    target: Path | None = None) -> list[Path]:
+    """Derive every plant's model and kernels at the default parameters into ``target``
+    (default :data:`plants.codegen.SHIPPED_DIR`); when every plant is refreshed, files there
+    of older keys are removed."""
     _need_sympy()
+    names = tuple(names)
     target = codegen.SHIPPED_DIR if target is None else target
     target.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
     for name in names:
-        plant = plants.get(name)
-        values = plant.param_vector()
         t0 = time.monotonic()
-        sources = {codegen.module_name(PLANT_PREFIX, plant_module_key(plant)): lambda p=plant: plant_source(p)}
-        for kind in KERNEL_KINDS:
-            module = codegen.module_name(KERNEL_PREFIX, kernel_key(plant, values, kind))
-            sources[module] = lambda p=plant, k=kind: generate_source(p, p.param_vector(), k)
-        for module, source in sources.items():
+        for module, source in shipped_sources(plants.get(name)).items():
             path = target / f"{module}.py"
             codegen.write_atomically(path, source())
             written.append(path)
         say(f"{name}: model and {len(KERNEL_KINDS)} kernels derived in {time.monotonic() - t0:.1f} s")
-    for stale in set(target.glob("*.py")) - set(written):
-        stale.unlink()
+    if set(names) == set(plants.NAMES):
+        for stale in set(target.glob("*.py")) - set(written):
+            stale.unlink()
     return written
 
 
 def missing_shipped(names: Iterable[str] = plants.NAMES) -> list[str]:
     """The shipped modules the current sources' keys name and :data:`SHIPPED_DIR` lacks."""
-    from plants.numeric import _PREFIX as PLANT_PREFIX
-    from plants.numeric import plant_module_key
-
-    from .controller.kernel import _PREFIX as KERNEL_PREFIX
-    from .controller.kernel import kernel_key
-
-    missing = []
-    for name in names:
-        plant = plants.get(name)
-        modules = [codegen.module_name(PLANT_PREFIX, plant_module_key(plant))]
-        modules += [codegen.module_name(KERNEL_PREFIX, kernel_key(plant, plant.param_vector(), kind))
-                    for kind in KERNEL_KINDS]
-        missing += [f"{name}: {m}" for m in modules if not (codegen.SHIPPED_DIR / f"{m}.py").exists()]
-    return missing
-
+    return [f"{name}: {module}" for name in names for module in shipped_sources(plants.get(name))
+            if not (codegen.SHIPPED_DIR / f"{module}.py").exists()]

@@ -39,8 +39,11 @@ def test_the_shipped_generated_sources_match_the_code_that_derives_them():
 
 
 def test_deriving_the_cartpole_again_gives_the_shipped_files_byte_for_byte(tmp_path):
+    other = tmp_path / "rtctl_kernel_of_another_plant.py"
+    other.write_text("")
     written = refresh_shipped(["cartpole"], target=tmp_path)
     assert len(written) == 3  # the model and its two kernels
+    assert other.exists()  # refreshing one plant leaves the others' files
     for path in written:
         assert path.read_bytes() == (codegen.SHIPPED_DIR / path.name).read_bytes(), path.name
 
