@@ -168,23 +168,17 @@ def run_shipped_examples(root: Path, run_s: float, say=lambda text: None) -> lis
 
 _PROBE = """
 import os, sys
-from rtctl.runtime.realtime import monotonic_ns, sleep_until_ns
+from rtctl.profile.wakeup import wakeup_lateness
 cpu, seconds = int(sys.argv[1]), float(sys.argv[2])
 os.sched_setaffinity(0, {cpu})
 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(80))
-worst, deadline = 0, monotonic_ns() + 1_000_000
-end = deadline + int(seconds * 1e9)
-while deadline < end:
-    sleep_until_ns(deadline)
-    worst = max(worst, monotonic_ns() - deadline)
-    deadline += 1_000_000
-print(worst / 1e6)
+print(wakeup_lateness(1000.0, seconds).max() / 1e6)
 """
 
 
 def machine_stall_ms(seconds: float = 10.0) -> float:
     """The longest a 1 ms SCHED_FIFO 80 sleeper woke late on any CPU over ``seconds``, with
-    nothing of the project running (cyclictest's measure, in Python): what the machine itself
+    nothing of the project running (``rtctl profile``'s wake-up measure): what the machine itself
     stalls, which no daemon or rig could ride through."""
     procs = [subprocess.Popen([sys.executable, "-c", _PROBE, str(cpu), str(seconds)], stdout=subprocess.PIPE,
                               text=True) for cpu in sorted(os.sched_getaffinity(0))]
