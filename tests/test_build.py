@@ -14,6 +14,7 @@ from pathlib import Path
 from plants import codegen
 from rtctl.build import missing_shipped, refresh_shipped
 from rtctl.harness import DaemonProcess, RigProcess, daemon_config
+from tests.rig_runs import daemon_sections
 
 ROOT = Path(__file__).resolve().parent.parent
 DESIGN_ONLY = ("sympy", "scipy", "casadi")
@@ -78,7 +79,7 @@ def test_without_sympy_scipy_or_casadi_build_then_the_daemon_under_systemd_balan
     rig = RigProcess(tmp_path, doc, duration_s=300)
     try:
         info = rig.wait_ready(180)
-        config = daemon_config(tmp_path, info, {"rig": {"plant": "cartpole"}})
+        config = daemon_config(tmp_path, info, {**daemon_sections(lockstep=True), "rig": {"plant": "cartpole"}})
         systemd = {**env, "INVOCATION_ID": "0123456789abcdef"}
         refused = DaemonProcess(tmp_path, config, "--no-socket", env=systemd, name="unbuilt")
         rc, _, stderr = refused.wait(timeout_s=120)
