@@ -7,10 +7,12 @@ Asking for ``a = sat(k_e (E* - E) sign(w cos(theta)), a_max) - k_x x - k_v v`` p
 the energy to the target ``E*`` (Astrom and Furuta) while a spring and damper keep the
 cart under the rail; the force that gives ``a`` is the cart's row of the model
 solved for ``F`` (partial feedback linearisation), then clamped to the rig's limit.
-The chain takes over when the angle, modulo a turn, is inside ``handover_rad`` and
-the pendulum has the energy to reach upright (``E >= 0``: a pendulum below it must be
-lifted by the cart, and the law carried the cart past the rail doing so); a catch that
-fails goes back to swinging.
+The chain takes over when the angle, modulo a turn, is inside ``handover_rad``, the
+pendulum has the energy to reach upright (``E >= 0``: a pendulum below it must be
+lifted by the cart, and the law carried the cart past the rail doing so) and, where the
+swing-up file gives the chain a catch band, the angle a moment ahead is inside it (the
+chain cannot stop a pendulum passing upright fast); a catch that fails goes back to
+swinging.
 
 This is the study of the law on the model (``swing_up``); the runtime mode uses the
 same force function.
@@ -65,10 +67,13 @@ def pendulum_energy(theta, w, params):
 
 
 @njit(cache=True, nogil=True)
-def handover_ready(wrapped, w, params, handover_rad):
+def handover_ready(wrapped, w, params, handover_rad, lead_s, band_rad):
     """Whether the chain may take over: the angle modulo a turn (``wrapped``) inside the
-    window and the pendulum with the energy to reach upright."""
-    return abs(wrapped) < handover_rad and pendulum_energy(wrapped, w, params) >= 0.0
+    window, the pendulum with the energy to reach upright, and the angle predicted
+    ``lead_s`` ahead within ``band_rad`` of upright (the chain's catch band: it cannot
+    stop a pendulum that passes upright fast, nor one falling away)."""
+    return (abs(wrapped) < handover_rad and abs(wrapped + lead_s * w) <= band_rad
+            and pendulum_energy(wrapped, w, params) >= 0.0)
 
 
 @njit(cache=True, nogil=True)
@@ -185,6 +190,39 @@ def load_swing_track(path: str) -> SwingTrack | None:
 
 
 @dataclass(frozen=True)
+class CatchBand:
+    """The chain's catch band: it may take over only where the angle predicted ``lead_s``
+    ahead is within ``band_rad`` of upright (fitted inside the chain's recovered region,
+    :mod:`rtctl.design.catch_band`); ``NO_BAND`` leaves the window and the energy alone."""
+
+    lead_s: float = 0.0
+    band_rad: float = math.inf
+
+
+NO_BAND = CatchBand()
+
+
+def load_catch_band(path: str, controller: str) -> CatchBand | None:
+    """The band a swing-up file gives the chain ``controller`` (the rig's
+    ``controller.gains``) in ``[swingup.catch.<controller>]``, or None when it gives none;
+    ValueError names what is wrong."""
+    import tomllib
+
+    with open(path, "rb") as f:
+        table = tomllib.load(f).get("swingup", {}).get("catch", {}).get(controller)
+    if table is None:
+        return None
+    try:
+        lead, band = float(table["lead_s"]), float(table["band_rad"])
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"{path}: [swingup.catch.{controller}] needs numbers lead_s and band_rad") from None
+    if not (0.0 <= lead < 2.0 and 0.0 < band < math.pi / 2):
+        raise ValueError(f"{path}: [swingup.catch.{controller}] lead_s must be in [0, 2) s and band_rad in "
+                         f"(0, pi/2), got {lead!r} and {band!r}")
+    return CatchBand(lead, band)
+
+
+@dataclass(frozen=True)
 class SwingupRun:
     """A swing-up from one start: the handover (if any), the catch and the peaks."""
 
@@ -205,14 +243,17 @@ def swing_up(plant: Plant, gains: SwingupGains, x0: np.ndarray, *, chain_step, c
              chain_layout, duration_s: float = 20.0, rate_hz: float = 1000.0, substeps: int = 10,
              travel_limit_m: float = 0.42, force_limit_n: float = 6.0, max_handovers: int = 3,
              settle_rad: float = 0.05, hold_s: float = 4.0,
-             swing_force: Callable[[int, np.ndarray], float] | None = None) -> SwingupRun:
+             swing_force: Callable[[int, np.ndarray], float] | None = None,
+             band: CatchBand = NO_BAND, start_on_chain: bool = False) -> SwingupRun:
     """Simulate the swing and the chain on the plant's own compiled model (zero-order hold
     at ``rate_hz``). The chain sees the angle modulo a turn; it hands back to swinging if
     the wrapped angle leaves twice the handover window. The run ends ``hold_s`` after a
     handover that held, or at ``duration_s``. Caught: the chain holds to the end with the
     angle inside ``settle_rad`` over the last second and the cart inside the travel limit
     throughout. ``swing_force(k, x)`` replaces the energy law while swinging (step ``k``,
-    the true state ``x``; the result is clamped), for other swing-up methods."""
+    the true state ``x``; the result is clamped), for other swing-up methods; ``band``: the
+    chain's catch band at the handover. With ``start_on_chain`` the chain acts from the first step when the angle is within twice
+    the handover window (a start near upright, as ``start`` does), swinging only if it falls."""
     from plants.numeric import compiled_plant
 
     cp = compiled_plant(plant)
@@ -232,10 +273,13 @@ def swing_up(plant: Plant, gains: SwingupGains, x0: np.ndarray, *, chain_step, c
     force = np.empty(rows)
     phase = np.zeros(rows, dtype=np.int8)
     chain, handovers, first, caught_at = False, 0, math.nan, math.nan
+    if start_on_chain and abs(wrap_angle(x[1])) <= 2.0 * gains.handover_rad:
+        chain, handovers, first, caught_at = True, 1, 0.0, 0.0
     for k in range(rows):
         states[k] = x
         wrapped = wrap_angle(x[1])
-        if not chain and handovers < max_handovers and handover_ready(wrapped, x[3], P, gains.handover_rad):
+        if not chain and handovers < max_handovers and handover_ready(
+                wrapped, x[3], P, gains.handover_rad, band.lead_s, band.band_rad):
             chain, handovers = True, handovers + 1
             buf[ch] = chi0
             first = k / rate_hz if math.isnan(first) else first

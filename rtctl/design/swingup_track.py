@@ -40,6 +40,7 @@ import numpy as np
 
 from plants.base import Plant
 
+from ..controller.swingup import NO_BAND, CatchBand
 from .limit import FORMULATION, MARGIN, TERMINAL_TOL, LimitSolver, _kept, plant_problem
 from .swingup_limit import SEARCH_VERSION, PlanTracker, swingup_min_time
 
@@ -268,9 +269,10 @@ class TrackEvaluator:
     def __init__(self, plant: Plant, *, force_limit_n: float = 6.0, travel_limit_m: float = 0.42,
                  travel_margin_m: float = TRAVEL_MARGIN_M, intervals: int = 60, rate_hz: float = 1000.0,
                  starts: Sequence[np.ndarray] | None = None, chain: str = "tuned", duration_s: float = 12.0,
-                 scales: Sequence[float] = SWING_TRACKING_SCALES, measured: bool = True) -> None:
+                 scales: Sequence[float] = SWING_TRACKING_SCALES, measured: bool = True,
+                 band: CatchBand = NO_BAND) -> None:
         """``measured``: the tracking law sees the state as the loop measures it
-        (:class:`MeasuredDeviation`), else the true state."""
+        (:class:`MeasuredDeviation`), else the true state; ``band``: the chain's catch band."""
         from .swingup import chain_for
 
         self.plant = plant
@@ -284,6 +286,7 @@ class TrackEvaluator:
         self.step, self.buffer, self.layout = chain_for(plant, chain, force_limit_n)
         self.scales = tuple(float(v) for v in scales)
         self.measured = measured
+        self.band = band
         self.tracker = PlanTracker(plant, force_limit_n=force_limit_n, travel_limit_m=travel_limit_m, rate_hz=rate_hz,
                                    scales=self.scales)
         self._plans: dict[tuple[float, float], SwingupPlan | None] = {}
@@ -308,7 +311,7 @@ class TrackEvaluator:
         return swing_up(self.plant, SwingupGains(handover_rad=handover_rad), x0, chain_step=self.step,
                         chain_buffer=self.buffer, chain_layout=self.layout, duration_s=self.duration_s,
                         rate_hz=self.rate_hz, travel_limit_m=self.travel_limit_m, force_limit_n=self.force_limit_n,
-                        swing_force=tracking_force(plan, measured=self.measured))
+                        swing_force=tracking_force(plan, measured=self.measured), band=self.band)
 
     def evaluate(self, s: TrackSettings, starts: Sequence[np.ndarray] | None = None) -> TrackOutcome:
         """The settings from every start (the evaluator's, or ``starts``)."""

@@ -60,7 +60,8 @@ from ..controller import swingup as swingup_law
 from ..controller.templates import template_body
 from .decision_io import (ANGLE_WINDOW, BACK_ANGLE, CART_LIMIT, DEADLINE, CATCH_ANGLE, CATCH_RATE, COMMAND_CYCLE, CYCLE,
                           DEADBAND, DEADBAND_RAMP, DECLINED, DELAY, EXPECT_ENABLED, FOLDED, FOLDED_ONLY, FRAME_LENGTH,
-                          HANDOVER_ANGLE, INPUT_LIMIT, IO_SIZE, ITH, IX, LAST_STATE, LATE, MAX_AGE, MAY_REPLY, MODE,
+                          HANDOVER_ANGLE, HANDOVER_BAND, HANDOVER_LEAD, INPUT_LIMIT, IO_SIZE, ITH, IX, LAST_STATE,
+                          LATE, MAX_AGE, MAY_REPLY, MODE,
                           N, N2, N_SWING_GAINS, N_SWING_PARAMS, O_CHI, O_REF, O_TAU, O_X, PLAN_HANDOVER_ANGLE,
                           PLAN_ALPHA, PLAN_ON, PLAN_OFFSET, PLAN_ROWS, PLAN_SEEN, PLAN_START, PLAN_WIDTH, REF,
                           REF_CAUGHT, SEND,
@@ -173,12 +174,14 @@ class CycleDecision:
 
     def configure_swingup(self, gains: np.ndarray, params: np.ndarray, *, force_limit: float, handover_rad: float,
                           rate_limit: float, angle_limit: float, plan: np.ndarray | None = None,
-                          plan_handover_rad: float = 0.0, plan_alpha: float = 1.0) -> None:
+                          plan_handover_rad: float = 0.0, plan_alpha: float = 1.0, lead_s: float = 0.0,
+                          band_rad: float = math.inf) -> None:
         """The swing-up's constants: the energy law's gains and the cart-pole's parameters
         (:func:`rtctl.controller.swingup.swingup_force`'s arrays), its clamp, the handover
         window (a catch that leaves twice it swings again), the bounds while swinging; the
         tracked plan (rows of ``PLAN_WIDTH``, one a cycle) with its handover window and the
-        weight of each new difference in its deviation's rates (``plan_alpha``), if any."""
+        weight of each new difference in its deviation's rates (``plan_alpha``), if any; the
+        chain's catch band (``lead_s``, ``band_rad``; the default: none)."""
         io = self.io
         if len(gains) != N_SWING_GAINS or len(params) != N_SWING_PARAMS:
             raise ValueError(f"the swing-up takes {N_SWING_GAINS} gains and {N_SWING_PARAMS} parameters, "
@@ -194,6 +197,9 @@ class CycleDecision:
         if not 0.0 < plan_alpha <= 1.0:
             raise ValueError(f"the plan's rate filter weight must be in (0, 1], not {plan_alpha!r}")
         io[PLAN_ALPHA] = plan_alpha
+        if not (0.0 <= lead_s < 2.0 and band_rad > 0.0):
+            raise ValueError(f"the catch band needs a lead in [0, 2) s and a band > 0, not {lead_s!r}, {band_rad!r}")
+        io[HANDOVER_LEAD], io[HANDOVER_BAND] = lead_s, band_rad
         io[SWING_GAINS:SWING_GAINS + N_SWING_GAINS] = gains
         io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS] = params
         io[SWING_LIMIT], io[HANDOVER_ANGLE], io[BACK_ANGLE] = force_limit, handover_rad, 2.0 * handover_rad

@@ -29,7 +29,8 @@ from firmware_protocol.njit_frames import (command_frame_of, command_payload_of,
 from rtctl.runtime.decision_io import (
     AGE, ANGLE_WINDOW, BACK_ANGLE, DEADLINE, CART_COUNTS, CART_LIMIT, CATCH_ANGLE, CATCH_RATE, CAUGHT, COMMAND_CYCLE, CYCLE,
     DEADBAND, DEADBAND_RAMP, DECLINED, DELAY, DRIVER_STATE, DRIVER_TIME, DROPPED, EXPECT_ENABLED, FIELD_CART,
-    FIELD_CYCLE, FIELD_PEND, FIELD_STATE, FIELD_TIME, FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HANDOVER_ANGLE, HAVE,
+    FIELD_CYCLE, FIELD_PEND, FIELD_STATE, FIELD_TIME, FOLDED, FOLDED_ONLY, FORCE, FRAME_LENGTH, HANDOVER_ANGLE,
+    HANDOVER_BAND, HANDOVER_LEAD, HAVE,
     INPUT_LIMIT, ITH, IX, KERNEL_OK, KERNEL_STATUS, LAST_CART, LAST_PEND, LAST_STATE, LAST_TIME, LATE, MAX_AGE,
     MAY_REPLY, MODE, MODE_CATCHING, MODE_RUNNING, MODE_SWINGING, N, N2, N_SWING_GAINS, N_SWING_PARAMS, NO_SEND, O_CHI,
     O_REF, O_TAU, O_X, PEND_COUNTS, PLAN_ALPHA, PLAN_DEV_THETA, PLAN_DEV_X, PLAN_HANDOVER_ANGLE, PLAN_OFFSET,
@@ -168,12 +169,12 @@ def decide(io, est, mats, kbuf, plan):
             theta_rate = plan[i, 3] + io[PLAN_RATE_THETA]
             swing_rate = theta_rate
         # the handover: the angle modulo a turn inside the window, with the energy to reach
-        # upright; the estimate rebased by the whole turns the swing went round, so the law
+        # upright, inside the chain's catch band; the estimate rebased by the whole turns the swing went round, so the law
         # sees the angle from upright
         turns = float(round(theta / TWO_PI))
         window = io[PLAN_HANDOVER_ANGLE] if tracking else io[HANDOVER_ANGLE]
         if handover_ready(theta - turns * TWO_PI, theta_rate, io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS],
-                          window):
+                          window, io[HANDOVER_LEAD], io[HANDOVER_BAND]):
             caught = True
             if tracking:  # the Kalman filter starts from these rates, not the counts' differences
                 set_model_free_rates(est, ix, plan[i, 2] + io[PLAN_RATE_X], ith, theta_rate)

@@ -37,8 +37,9 @@ IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
       "cart_mass", "pend_mass", "pend_com", "pend_inertia", "rail_friction", "pivot_friction", "gravity",
       "swing_limit", "handover_angle", "back_angle", "swing_rate_limit", "swing_angle_limit")),
     ("constants, written at a swing-up: the tracked plan's rows (0: none, the energy law swings) and "
-     "its handover window",
-     ("plan_rows", "plan_handover_angle", "plan_alpha")),
+     "its handover window; the chain's catch band (the angle predicted handover_lead s ahead within "
+     "handover_band of upright)",
+     ("plan_rows", "plan_handover_angle", "plan_alpha", "handover_lead", "handover_band")),
     ("state, set at a command and changed by the decision: failed catches that may swing again; the "
      "plan's first deadline, the whole turns its angle is offset by, whether it is still tracked; the "
      "measured deviation from the plan (cart, pendulum), its filtered rates and the measurement's deadline",
@@ -89,6 +90,7 @@ SWING_RETRIES = io_slot("swing_retries")
 PLAN_ROWS, PLAN_HANDOVER_ANGLE = io_slot("plan_rows"), io_slot("plan_handover_angle")
 PLAN_START, PLAN_OFFSET, PLAN_ON = io_slot("plan_start"), io_slot("plan_offset"), io_slot("plan_on")
 PLAN_ALPHA, PLAN_SEEN = io_slot("plan_alpha"), io_slot("plan_seen")
+HANDOVER_LEAD, HANDOVER_BAND = io_slot("handover_lead"), io_slot("handover_band")
 PLAN_DEV_X, PLAN_DEV_THETA = io_slot("plan_dev_x"), io_slot("plan_dev_theta")
 PLAN_RATE_X, PLAN_RATE_THETA = io_slot("plan_rate_x"), io_slot("plan_rate_theta")
 # a row of the tracked plan: the reference state (x, theta from the plan's hanging start at

@@ -176,7 +176,8 @@ class ControlLoop:
                                             angle_limit=sp.angle_limit,
                                             plan=sp.track.rows if sp.track is not None else None,
                                             plan_handover_rad=sp.first_handover_rad,
-                                            plan_alpha=sp.track.rate_alpha if sp.track is not None else 1.0)
+                                            plan_alpha=sp.track.rate_alpha if sp.track is not None else 1.0,
+                                            lead_s=sp.band.lead_s, band_rad=sp.band.band_rad)
         self.ring = TelemetryRing(columns_for(self.plant.state_names, self.plant.n2), cfg.telemetry.ring_rows)
         self.col = self.ring.index
         # first column of each estimate block, looked up once (the names are built strings)
@@ -515,9 +516,11 @@ class ControlLoop:
         self.decision.swing_retries = sp.retries
         law = (f"tracking the {sp.track.horizon_s:.2f} s plan" if self.decision.start_swing(self.deadlines, float(
             self.xctl[self.ith])) else "on the energy law" + (f" ({sp.no_track})" if sp.no_track else ""))
+        band = (f", the angle {sp.band.lead_s:.2f} s ahead within {sp.band.band_rad:.2f} rad"
+                if math.isfinite(sp.band.band_rad) else "")
         self._enter(Mode.SWINGING, f"swinging up {law} (|F| <= {sp.force_limit:g} {self.rig.input_unit}, "
-                                   f"caught within {sp.first_handover_rad:.2f} rad of upright, {sp.budget_s:g} s "
-                                   f"budget)")
+                                   f"caught within {sp.first_handover_rad:.2f} rad of upright{band}, "
+                                   f"{sp.budget_s:g} s budget)")
 
     def stop(self) -> None:
         """Force 0, driver disabled: allowed in every mode (it only ever makes the rig safer)."""

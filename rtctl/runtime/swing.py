@@ -20,7 +20,8 @@ from plants.base import Plant
 
 from ..config import ConfigError, RigConfig
 from ..controller.gains import TUNED_DIR
-from ..controller.swingup import SwingTrack, SwingupGains, load_swing_track, load_swingup, wrap_angle
+from ..controller.swingup import (NO_BAND, CatchBand, SwingTrack, SwingupGains, load_catch_band, load_swing_track,
+                                  load_swingup, wrap_angle)
 
 # While swinging the pendulum may go this far from upright (a turn and a half: from
 # hanging at +-pi, over the top once); further, it is spinning, and that trips.
@@ -43,6 +44,7 @@ class SwingPlan:
     retries: int
     track: SwingTrack | None = None  # the plan tracked from hanging (None: the energy law swings up)
     no_track: str = ""               # why the file's plan does not fit this rig ("" if it does, or none asked)
+    band: CatchBand = NO_BAND        # the catch band the file gives the rig's controller (none: the window alone)
 
     @property
     def handover_rad(self) -> float:
@@ -85,12 +87,16 @@ def swing_plan(cfg: RigConfig, plant: Plant, force_limit: float) -> SwingPlan | 
     with open(path, "rb") as f:
         chain = str(tomllib.load(f)["swingup"].get("chain", ""))
     track, no_track = _track(cfg, path, force_limit)
+    try:
+        band = load_catch_band(str(path), cfg.controller.gains)
+    except ValueError as exc:
+        raise ConfigError(f"swingup.gains: {exc}") from None
     params = np.array(plant.param_vector(), dtype=np.float64)
     rate = cfg.swingup.rate_limit_rad_s or RATE_MARGIN * max(
         bottom_rate(gains, params), float(np.max(np.abs(track.rows[:, 3]))) if track is not None else 0.0)
     return SwingPlan(path=str(path), chain=chain, gains=gains, params=params, force_limit=force_limit,
                      rate_limit=rate, angle_limit=SWING_ANGLE_LIMIT_RAD, budget_s=cfg.swingup.budget_s,
-                     retries=cfg.swingup.retries, track=track, no_track=no_track)
+                     retries=cfg.swingup.retries, track=track, no_track=no_track, band=band or NO_BAND)
 
 
 def _track(cfg: RigConfig, path: Path, force_limit: float) -> tuple[SwingTrack | None, str]:
