@@ -31,7 +31,7 @@ test_kernel test_law test_limit test_live_child test_loop test_plot_run test_pol
 test_protocol_cantools_codec test_protocol_fuzz test_protocol_njit_frames test_protocol_roundtrip test_report
 test_rest_stage test_scope_browser test_scope_cli test_scope_clients test_scope_live test_sim_cli test_strict_json
 test_telemetry_rotation test_tune test_two_rigs test_swingup test_swingup_limit test_swingup_track
-test_swingup_hil
+test_swingup_hil test_catch_band
 """.split())
 
 

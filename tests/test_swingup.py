@@ -103,7 +103,7 @@ def test_the_search_never_returns_worse_than_its_start():
 def test_tune_swingup_writes_a_file_it_reads_back_and_a_figure(tmp_path):
     out = tmp_path / "swing.toml"
     proc = subprocess.run([sys.executable, "-m", "rtctl.cli", "tune", "cartpole", "--swingup", "--budget", "8",
-                           "--no-plan", "--out", str(out)], capture_output=True, text=True, timeout=600)
+                           "--no-plan", "--no-band", "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr
     assert "worst catch" in proc.stdout and "rtctl tune --swingup:" in proc.stderr
     gains = load_swingup(str(out))
@@ -115,6 +115,7 @@ def test_tune_swingup_writes_a_file_it_reads_back_and_a_figure(tmp_path):
     assert "x the minimum time from hanging at rest" in proc.stdout
     assert certificate["limit_infeasible_s"] < certificate["limit_feasible_s"] < 3.5  # the 6 N, 0.42 m bracket
     assert "plan" not in tomllib.loads(out.read_text())["swingup"]  # --no-plan: the energy law alone
+    assert "catch" not in tomllib.loads(out.read_text())["swingup"]  # --no-band: the window alone
 
 
 @pytest.mark.slow
@@ -131,6 +132,10 @@ def test_tune_swingup_adds_the_tracked_plan_the_runtime_reads(tmp_path):
     shipped = load_swing_track(str(SHIPPED))
     assert track is not None and np.array_equal(track.rows, shipped.rows)  # the shipped plan is what tune makes
     assert (tmp_path / "swing-plan.png").stat().st_size > 10_000
+    from rtctl.controller.swingup import load_catch_band
+
+    assert load_catch_band(str(out), "tuned") is not None  # and the chain's catch band
+    assert "the swing-up and the catch" in proc.stdout
 
 
 def test_the_shipped_certificate_states_the_limit_it_is_measured_against():

@@ -48,6 +48,8 @@ def test_the_lockstep_rig_swings_up_from_hanging_and_balances(tmp_path, method, 
     caught = [e for e in events if e.startswith("caught at cycle") and "from the swing" in e]
     assert len(swung) == 1 and len(caught) == 1, events
     assert ("tracking the" in swung[0]) == (method == "auto"), swung
+    band = SHIPPED["catch"]["tuned"]  # the law's catch band, as the file gives it
+    assert f"the angle {band['lead_s']:.2f} s ahead within {band['band_rad']:.2f} rad" in swung[0], swung
     assert "the catch from the swing held 3 s: balancing (a fall now trips)" in events
     after = float(caught[0].split("s after swingup")[0].rsplit(",", 1)[1])
     if method == "auto":  # within the target of the certificate's limit, through the encoders and the wire

@@ -18,6 +18,7 @@ import pytest
 
 import firmware_protocol as fp
 from rtctl.config import ConfigError, config_from_mapping
+from rtctl.controller.gains import TUNED_DIR
 from rtctl.controller.cycle_estimator import CycleEstimator, history_length, rebase_turns
 from rtctl.controller.estimate import design_kalman
 from rtctl.runtime.link import CanLink
@@ -240,3 +241,41 @@ def test_inside_the_window_without_the_energy_to_reach_upright_the_swing_goes_on
     assert abs(loop.xctl[loop.ith] + TURN * RAD) < loop.swing.handover_rad  # inside the window all along
     _at(loop, responder, -2005)  # a jump: the rate, and with it the energy, to reach upright
     assert loop.mode == Mode.RUNNING
+
+
+def _swingup_file_with_band(tmp_path, lead_s: float, band_rad: float) -> str:
+    """The shipped swing-up file (and its plan) with the law's catch band replaced."""
+    import shutil
+    import tomllib
+
+    import tomli_w
+
+    shipped = TUNED_DIR / "cartpole-swingup.toml"
+    doc = tomllib.loads(shipped.read_text())
+    doc["swingup"]["catch"]["tuned"].update(lead_s=lead_s, band_rad=band_rad)
+    shutil.copy(shipped.with_name(doc["swingup"]["plan"]["file"]), tmp_path / doc["swingup"]["plan"]["file"])
+    path = tmp_path / "swingup.toml"
+    path.write_bytes(tomli_w.dumps(doc).encode())
+    return str(path)
+
+
+@pytest.mark.parametrize("lead_s, band_rad, caught", [(0.28, 0.205, True), (0.01, 0.01, False)])
+def test_the_decision_hands_over_only_inside_the_controllers_catch_band(tmp_path, lead_s, band_rad, caught):
+    """The same approach into the window with the energy to reach upright (73 counts short,
+    the jump's rate decaying from ~4 rad/s): caught inside the shipped band; a band that asks
+    the angle itself within 0.01 rad keeps it swinging."""
+    path = _swingup_file_with_band(tmp_path, lead_s, band_rad)
+    loop, responder, events, close = responder_loop(tmp_path, gains=path, rate_limit_rad_s=1000.0)
+    try:
+        assert loop.swing.band.band_rad == pytest.approx(band_rad)
+        _swinging(loop, responder)
+        assert f"the angle {lead_s:.2f} s ahead within {band_rad:.2f} rad" in events[-1], events[-1]
+        for counts in _APPROACH:
+            _at(loop, responder, counts)
+        _at(loop, responder, -1975, 0.3)  # inside the window, the jump's rate decaying
+        assert (loop.mode == Mode.RUNNING) == caught, loop.mode
+        if not caught:  # the swing goes on: the chain was never handed a pendulum it cannot stop
+            assert loop.mode == Mode.SWINGING
+            assert not [e for e in events if e.startswith("caught at cycle")]
+    finally:
+        close()

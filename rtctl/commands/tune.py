@@ -69,10 +69,12 @@ def register(subparsers) -> None:
     tune.add_argument("--swingup", action="store_true",
                       help="design the swing-up from hanging that hands over to the chain (cart-pole): the energy "
                            "law (--budget evaluations, each four swing-ups), then the minimum-time plan tracked "
-                           "by a time-varying LQR (a grid of margins, about 2 min, cached); --out writes the file, "
-                           "the plan's rows and a figure of each beside it")
+                           "by a time-varying LQR (a grid of margins, about 2 min, cached), then the chain's catch "
+                           "band (about 1 min); --out writes the file, the plan's rows and a figure of each beside it")
     tune.add_argument("--no-plan", action="store_true",
                       help="with --swingup: the energy law only (the runtime swings up on it)")
+    tune.add_argument("--no-band", action="store_true",
+                      help="with --swingup: no catch band (the handover on the window and the energy alone)")
     tune.add_argument("--chain", default="tuned", help="with --swingup: the chain it hands over to (default: tuned)")
     tune.add_argument("--travel-limit", type=positive_float, default=0.42, metavar="M",
                       help="with --swingup: the cart's travel soft limit (default 0.42 m, the rig config's)")
@@ -162,7 +164,30 @@ def _tune_swingup(args: argparse.Namespace, plant) -> int:
         worst = max(design.runs, key=lambda run: run.caught_s if run.caught else math.inf)
         plot_swingup(worst, figure, settings)
         print(f"wrote {args.out} and {figure} (the latest catch of the starts)")
-    return 0 if args.no_plan else _tune_track(args, plant, force, command if args.out else "")
+    code = 0 if args.no_plan else _tune_track(args, plant, force, command if args.out else "")
+    if code or args.no_band:
+        return code
+    return _tune_band(args, plant, force, design.gains, command if args.out else "")
+
+
+def _tune_band(args: argparse.Namespace, plant, force: float, gains, command: str) -> int:
+    """The chain's catch band, fitted on the report's grid and checked by swinging up from
+    every grid point; added to the swing-up file for the chain it was tuned for."""
+    from ..design.catch_band import BandSettings, design_band, format_result, write_bands
+
+    say = lambda text: print(f"rtctl tune --swingup: {text}", file=sys.stderr, flush=True)  # noqa: E731
+    say("the catch band: fitted inside the chain's own region, then the swing-up from every grid point")
+    settings = BandSettings(force_limit_n=force, travel_limit_m=args.travel_limit)
+    try:
+        result = design_band(plant, gains, args.chain, settings, progress=say)
+    except ValueError as exc:
+        print(f"  no catch band: {exc} (the swing-up hands over on the window and the energy alone)")
+        return 0
+    print(format_result(result))
+    if args.out:
+        write_bands(args.out, [result], settings, command)
+        print(f"wrote the [swingup.catch.{args.chain}] table of {args.out}")
+    return 0
 
 
 def _tune_track(args: argparse.Namespace, plant, force: float, command: str) -> int:
