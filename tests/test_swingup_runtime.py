@@ -220,6 +220,21 @@ def test_a_swing_not_caught_within_its_budget_trips(tmp_path):
         close()
 
 
+def test_the_budget_counts_the_deadlines_a_loaded_loop_skips(tmp_path):
+    """Wall time, not cycles run: a loop that skipped the budget's deadlines has used it up."""
+    loop, responder, events, close = responder_loop(tmp_path, budget_s=5.0)
+    try:
+        _swinging(loop, responder)
+        loop.run(duration_s=0.1)
+        assert loop.mode == Mode.SWINGING
+        loop.deadlines += loop.swing_budget_cycles  # as if the loop had skipped 5 s of deadlines
+        loop.run(duration_s=0.05)
+        assert loop.mode == Mode.FAULT
+        assert "not swung up and caught within 5 s of swingup" in loop.supervisor.fault.reason
+    finally:
+        close()
+
+
 def test_the_cart_soft_limit_holds_while_swinging(swing):
     loop, responder, events = swing
     _swinging(loop, responder)

@@ -289,7 +289,7 @@ class Daemon:
                              "rate_rad_s": self.cfg.safety.catch_rate_rad_s,
                              "timeout_s": self.cfg.safety.catch_timeout_s},
             "swing": None if loop.swing is None else {
-                "since_s": round((loop.k - loop.swinging_since_k) * self.cfg.dt, 3), "budget_s": loop.swing.budget_s,
+                "since_s": round(loop.swing_elapsed_s, 3), "budget_s": loop.swing.budget_s,
                 "handover_rad": loop.swing.first_handover_rad if loop.decision.tracking else loop.swing.handover_rad,
                 "retries_left": loop.decision.swing_retries,
                 "law": "plan" if loop.decision.tracking else "energy"},

@@ -193,9 +193,11 @@ class ControlLoop:
         self.deadlines = 0  # deadlines passed since the loop was made, skipped ones too: the plan's clock
         self.t0_ns = 0
         self.run_start_k = 0       # cycle of the catch: the reference's clock starts there
-        self.catching_since_k = 0
+        # the start and swingup commands' cycle and deadline: the catch timeout and the swing's
+        # budget count deadlines (wall time: a loaded loop that skips some still runs out)
+        self.catching_since_k, self.catching_since_deadline = 0, 0
         self.catch_timeout_cycles = int(cfg.safety.catch_timeout_s * cfg.loop.rate_hz)
-        self.swinging_since_k = 0  # cycle of the swingup command: the swing's time budget counts from there
+        self.swinging_since_k, self.swinging_since_deadline = 0, 0
         self.swing_budget_cycles = int(cfg.swingup.budget_s * cfg.loop.rate_hz)
         self.swing_hold_cycles = int(SWING_HOLD_S * cfg.loop.rate_hz)
         self._swing_holds_at: int | None = None  # the cycle a catch from the swing counts as held
@@ -496,6 +498,7 @@ class ControlLoop:
         """From ARMED: wait for the catch window, then balance."""
         check_command("start", self.mode, None)
         self.catching_since_k = self.k
+        self.catching_since_deadline = self.deadlines
         self.decision.swing_retries = 0  # a fall from this catch trips
         self._enter(Mode.CATCHING, "catching")
 
@@ -513,6 +516,7 @@ class ControlLoop:
         if why is not None:
             raise CommandRefused(f"swingup refused: {why}")
         self.swinging_since_k = self.k
+        self.swinging_since_deadline = self.deadlines
         self.decision.swing_retries = sp.retries
         law = (f"tracking the {sp.track.horizon_s:.2f} s plan" if self.decision.start_swing(self.deadlines, float(
             self.xctl[self.ith])) else "on the energy law" + (f" ({sp.no_track})" if sp.no_track else ""))
@@ -521,6 +525,11 @@ class ControlLoop:
         self._enter(Mode.SWINGING, f"swinging up {law} (|F| <= {sp.force_limit:g} {self.rig.input_unit}, "
                                    f"caught within {sp.first_handover_rad:.2f} rad of upright{band}, "
                                    f"{sp.budget_s:g} s budget)")
+
+    @property
+    def swing_elapsed_s(self) -> float:
+        """Seconds of deadlines since the swingup command (skipped ones too)."""
+        return (self.deadlines - self.swinging_since_deadline) * self.cfg.dt
 
     def stop(self) -> None:
         """Force 0, driver disabled: allowed in every mode (it only ever makes the rig safer)."""
@@ -680,7 +689,7 @@ class ControlLoop:
             text = f"caught at cycle {k}: {self.rig.unactuated.name} = {x[self.ith]:+.4f} rad"
             if swung:
                 turns = int(io[TURNS])
-                text += (f" from the swing, {(k - self.swinging_since_k) * self.cfg.dt:.2f} s after swingup"
+                text += (f" from the swing, {self.swing_elapsed_s:.2f} s after swingup"
                          + (f" (the angle counted from upright again: {turns:+d} turn{'s' if abs(turns) != 1 else ''})"
                             if turns else ""))
             self._swing_holds_at = k + self.swing_hold_cycles if swung else None
@@ -696,9 +705,9 @@ class ControlLoop:
                 self._swing_holds_at = None
                 self.decision.swing_retries = 0
                 self.on_event(f"the catch from the swing held {SWING_HOLD_S:g} s: balancing (a fall now trips)")
-        elif self.mode == _CATCHING and k - self.catching_since_k > self.catch_timeout_cycles:
+        elif self.mode == _CATCHING and self.deadlines - self.catching_since_deadline > self.catch_timeout_cycles:
             self.supervisor.trip(f"not caught within {self.cfg.safety.catch_timeout_s:g} s of start", k)
-        elif self.mode == _SWINGING and k - self.swinging_since_k > self.swing_budget_cycles:
+        elif self.mode == _SWINGING and self.deadlines - self.swinging_since_deadline > self.swing_budget_cycles:
             self.supervisor.trip(f"not swung up and caught within {self.cfg.swingup.budget_s:g} s of swingup "
                                  f"(swingup.budget_s)", k)
         if code == TRIPPED:
