@@ -550,7 +550,13 @@ def test_the_ready_event_says_when_the_commands_step_over_a_motor_dead_zone(tmp_
         daemon = Daemon(cfg, link_factory=_virtual_link(channel), say=lambda text: None)
         runner, sock = _serving(daemon)
         try:
-            ready = [e for e in _request(sock, b'{"cmd": "status"}\n')[0]["events"] if " ready: " in e]
+            # the socket answers from before the handshake; the ready event follows it
+            deadline = time.monotonic() + 30
+            while True:
+                ready = [e for e in _request(sock, b'{"cmd": "status"}\n')[0]["events"] if " ready: " in e]
+                if ready or time.monotonic() > deadline:
+                    break
+                time.sleep(0.02)
             assert len(ready) == 1
             assert ("dead zone" in ready[0]) == (said is not None)
             assert said is None or said in ready[0]
