@@ -13,7 +13,8 @@ from plants.numeric import compiled_plant
 from rtctl.config import config_from_mapping
 from rtctl.controller.gains import TUNED_DIR
 from rtctl.controller.swingup import NO_BAND, CatchBand, handover_ready, load_catch_band, load_swingup
-from rtctl.design.catch_band import BandSettings, fit_band, format_result, grid_axes, swing_map, design_band
+from rtctl.design.catch_band import (BandSettings, design_band, fit_band, format_result, grid_axes, plot,
+                                     swing_map)
 from rtctl.design.swingup import chain_for
 from rtctl.runtime.swing import swing_plan
 
@@ -92,8 +93,11 @@ def test_with_the_band_the_swing_up_recovers_grid_points_the_window_alone_loses(
     assert not alone.all()
 
 
-def test_the_study_prints_the_band_and_the_shares_it_measured():
+def test_the_study_prints_the_band_and_the_shares_it_measured_and_draws_the_maps(tmp_path):
     result = design_band(PLANT, load_swingup(str(SHIPPED)), "tuned", BandSettings(points=5), with_limit=False)
     assert result.band_points > 0 and result.chain_map.shape == (5, 5)
     line = format_result(result)
     assert line.startswith("tuned: band |theta + ") and "of the grid, the swing-up and the catch" in line
+    figure = tmp_path / "maps.png"
+    plot([result], str(figure), BandSettings(points=5))
+    assert figure.stat().st_size > 10_000

@@ -179,11 +179,12 @@ def _tune_band(args: argparse.Namespace, plant, force: float, gains, command: st
     say("the catch band: fitted inside the chain's own region, then the swing-up from every grid point")
     settings = BandSettings(force_limit_n=force, travel_limit_m=args.travel_limit)
     try:
-        result = design_band(plant, gains, args.chain, settings, progress=say)
+        result = design_band(plant, gains, args.chain, settings, progress=say, with_limit=False)
     except ValueError as exc:
         print(f"  no catch band: {exc} (the swing-up hands over on the window and the energy alone)")
         return 0
     print(format_result(result))
+    print("  the full-turn limit and the peer's band: python -m rtctl.design.catch_band --swingup FILE")
     if args.out:
         write_bands(args.out, [result], settings, command)
         print(f"wrote the [swingup.catch.{args.chain}] table of {args.out}")

@@ -311,6 +311,8 @@ def plot(results: Sequence[ControllerBand], path: str, settings: BandSettings) -
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
 
+    from .swingup import save_figure
+
     q, p = grid_axes(settings.points)
     fig, axes = plt.subplots(1, len(results), figsize=(6.2 * len(results), 5.2), squeeze=False)
     cmap = ListedColormap(["#d62728", "#9ecae1", "#2ca02c"])
@@ -327,9 +329,7 @@ def plot(results: Sequence[ControllerBand], path: str, settings: BandSettings) -
                      f"green: the chain alone recovers it too; blue: after a full turn; red: missed", fontsize=10)
     fig.suptitle(f"Swing-up and catch from the grid, |F| <= {settings.force_limit_n:g} N, "
                  f"|x| <= {settings.travel_limit_m:g} m; dashed: the catch band", fontsize=11)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
