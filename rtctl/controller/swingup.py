@@ -252,8 +252,9 @@ def swing_up(plant: Plant, gains: SwingupGains, x0: np.ndarray, *, chain_step, c
     angle inside ``settle_rad`` over the last second and the cart inside the travel limit
     throughout. ``swing_force(k, x)`` replaces the energy law while swinging (step ``k``,
     the true state ``x``; the result is clamped), for other swing-up methods; ``band``: the
-    chain's catch band at the handover. With ``start_on_chain`` the chain acts from the first step when the angle is within twice
-    the handover window (a start near upright, as ``start`` does), swinging only if it falls."""
+    chain's catch band at the handover. With ``start_on_chain`` the chain acts from the first
+    step when the angle is within twice the handover window (a start near upright, as
+    ``start`` does), swinging only if it falls."""
     from plants.numeric import compiled_plant
 
     cp = compiled_plant(plant)

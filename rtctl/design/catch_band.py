@@ -290,12 +290,13 @@ def write_bands(path: str, results: Sequence[ControllerBand], settings: BandSett
 
 def format_result(result: ControllerBand) -> str:
     caught = result.catch_s[np.isfinite(result.catch_s)]
+    latest = caught.max() if caught.size else math.nan
     no_band = (f" ({100 * result.no_band_share:.1f}% without the band)" if math.isfinite(result.no_band_share)
                else "")
     line = (f"{result.controller}: band |theta + {result.band.lead_s:.2f} s theta_dot| <= "
             f"{result.band.band_rad:.3f} rad ({result.band_points} grid points); the chain alone recovers "
             f"{100 * result.chain_map.mean():.1f}% of the grid, the swing-up and the catch "
-            f"{100 * result.swing_share:.1f}%{no_band} (latest catch {caught.max() if caught.size else math.nan:.2f} s, "
+            f"{100 * result.swing_share:.1f}%{no_band} (latest catch {latest:.2f} s, "
             f"|x| <= {result.peak_abs_x_m:.3f} m)")
     if result.limit_map is not None:
         line += (f"; the limit with a full turn {100 * result.limit_share:.1f}% (the program found a witness at "

@@ -169,8 +169,8 @@ def decide(io, est, mats, kbuf, plan):
             theta_rate = plan[i, 3] + io[PLAN_RATE_THETA]
             swing_rate = theta_rate
         # the handover: the angle modulo a turn inside the window, with the energy to reach
-        # upright, inside the chain's catch band; the estimate rebased by the whole turns the swing went round, so the law
-        # sees the angle from upright
+        # upright, inside the chain's catch band; the estimate rebased by the whole turns the
+        # swing went round, so the law sees the angle from upright
         turns = float(round(theta / TWO_PI))
         window = io[PLAN_HANDOVER_ANGLE] if tracking else io[HANDOVER_ANGLE]
         if handover_ready(theta - turns * TWO_PI, theta_rate, io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS],
