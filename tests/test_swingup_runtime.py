@@ -35,7 +35,9 @@ RAD = 2 * math.pi / TURN
 
 def responder_loop(tmp_path, rate_hz: float = 500.0, **swingup):
     """A loop over the in-process python-can bus against the minimal responder, the pendulum
-    hanging: (loop, responder, its events, close)."""
+    hanging: (loop, responder, its events, close). The swing's budget is wall time: 300 s
+    unless a test judges it, so that a loaded machine does not run it out mid-test."""
+    swingup = {"budget_s": 300.0, **swingup}
     channel = f"test-{uuid.uuid4().hex}"
     sections = {"transport": {"interface": "virtual", "channel": channel}, "controller": {"gains": "tuned"},
                 "loop": {"rate_hz": rate_hz, **LOGIC_NOT_TIMING},
