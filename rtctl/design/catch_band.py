@@ -83,8 +83,8 @@ def grid_axes(points: int) -> tuple[np.ndarray, np.ndarray]:
 def fit_band(caught: np.ndarray, q: np.ndarray, p: np.ndarray, window_rad: float,
              leads: Sequence[float] = LEADS_S) -> tuple[CatchBand, int]:
     """The band with the most grid points inside ``window_rad`` all of which ``caught`` (bool,
-    (len(q), len(p))) holds, and that count; ties go to the smaller lead. ValueError when the
-    chain does not even recover the point at upright at rest."""
+    (len(q), len(p))) holds, and that count; ties go to the smaller lead. ValueError when no
+    grid point inside the window is recovered by a band at any lead."""
     qq, pp = np.meshgrid(q, p, indexing="ij")
     inside = np.abs(qq) < window_rad
     best: tuple[int, float, float] = (0, 0.0, 0.0)
