@@ -20,6 +20,21 @@ def _no_process_outlives_its_test():
     kill_leftovers()
 
 
+@pytest.fixture
+def cheap_certificates(monkeypatch):
+    """The certificates of ``rtctl tune`` and ``rtctl report`` (run in-process) with the 2-D
+    region on a 9 x 9 grid of the same span (the report's is 25 x 25) and the RMS input at rest
+    over 20 s runs (REST_S is 60): every key and figure is there, computed as before on fewer and
+    shorter runs. For the tests of what a command does with certificates (phases, files, keys,
+    figures drawn), not of their values."""
+    from rtctl.design import certificate, run
+
+    full_grid = certificate.default_grid
+    monkeypatch.setattr(certificate, "REST_S", 20.0)
+    monkeypatch.setattr(certificate, "default_grid", lambda plant, points=9: full_grid(plant, points))
+    monkeypatch.setattr(run, "default_grid", certificate.default_grid)
+
+
 # Modules with a test over 1 s, or over 3 s in all (`pytest -n auto --durations=0`): the rest
 # is the edit loop's `-m quick` set, under a minute with a core busy.
 NOT_QUICK = frozenset("""
@@ -37,6 +52,5 @@ test_swingup_hil test_catch_band
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if item.path.stem not in NOT_QUICK and item.get_closest_marker("slow") is None \
-                and item.get_closest_marker("realtime") is None:
+        if item.path.stem not in NOT_QUICK and not any(item.get_closest_marker(m) for m in ("slow", "heavy", "realtime")):
             item.add_marker(pytest.mark.quick)

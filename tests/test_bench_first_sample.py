@@ -12,6 +12,7 @@ from tests.rig_runs import batch_run, daemon_sections, rig_doc
 ENCODERS = {"pend_counts_per_rev": 65536, "pend_offset_counts": 32768}
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("theta", [0.1, -0.1])
 def test_an_encoder_zeroed_at_the_wire_s_wrap_is_caught_either_side_of_upright(tmp_path, theta):
     doc = rig_doc(initial={"theta": theta}, lockstep=True, encoders=ENCODERS)

@@ -47,6 +47,7 @@ def test_cartpole_catches_balances_rides_the_impulse_and_tracks_the_square_wave(
     assert kalman < difference and kalman < 0.05
 
 
+@pytest.mark.heavy
 def test_crane_moves_the_cart_and_damps_the_swing(tmp_path):
     doc = rig_doc("crane", lockstep=True, initial={"theta": 0.0}, hold="none")
     sections = daemon_sections(lockstep=True,
@@ -64,6 +65,7 @@ def test_crane_moves_the_cart_and_damps_the_swing(tmp_path):
 # inertia wheel is not among them: its wheel spins tens of revolutions while balancing and
 # the driver's SET_LIMITS window (16-bit counts, compared with the 32-bit accumulated count)
 # latches CART_LIMIT after 16 (docs/rig-bring-up.md).
+@pytest.mark.heavy
 @pytest.mark.parametrize("plant, start, impulse", [
     ("furuta", {"phi": 0.0, "theta": 0.1}, 0.3),        # arm phi actuated, pendulum theta
     ("pendubot", {"theta1": 0.0, "theta2": 0.05}, 0.2),  # shoulder actuated, elbow free
@@ -98,6 +100,7 @@ def test_saturation_at_the_force_limit_still_recovers(tmp_path):
     assert float(np.max(np.abs(truth["sync_x"][_window(truth, 7.0, 8.0), 1]))) < 0.01
 
 
+@pytest.mark.heavy
 def test_rides_through_frame_loss_and_corruption(tmp_path):
     """5% of the rig's frames lost, 1% corrupted (serial: a flipped byte): the loop acts on
     what it has, the estimate carried over the gaps."""
@@ -114,6 +117,7 @@ def test_rides_through_frame_loss_and_corruption(tmp_path):
     assert float(np.percentile(np.abs(truth["sync_x"][_window(truth, 4.0, 10.0), 1]), 99)) < 0.01
 
 
+@pytest.mark.heavy
 def test_rides_through_a_sensor_delay_of_three_periods(tmp_path):
     """3 ms of added reply latency at 1 kHz, and the loop told so (sensor_delay_cycles = 3):
     it acts on SENSOR(k-3), predicted three periods on with the forces applied since."""
@@ -140,6 +144,7 @@ def test_the_state_limits_trip_and_the_motor_is_off_after(tmp_path):
     assert faulted.any() and np.all(np.isnan(log["est_theta"][faulted]))  # never an estimate past the trip
 
 
+@pytest.mark.heavy
 def test_the_same_seed_gives_bit_identical_runs(tmp_path):
     faults = {"seed": 5, "tx_loss_rate": 0.02, "latency_jitter": "uniform", "latency_jitter_us": 1000.0,
               "corrupt_rate": 0.005, "duplicate_rate": 0.01, "reorder_rate": 0.01}
@@ -160,6 +165,7 @@ def test_the_same_seed_gives_bit_identical_runs(tmp_path):
     np.testing.assert_array_equal(truth1["cmd_force"], truth2["cmd_force"])
 
 
+@pytest.mark.heavy
 def test_a_motor_dead_zone_stepped_over_balances_as_the_rig_without_one(tmp_path):
     """The driver gives nothing for |F| < 0.05 N (the faults example's dead zone): the law's
     quiet forces at rest go missing. With ``controller.deadband_n`` the COMMAND steps over

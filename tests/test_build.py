@@ -11,6 +11,8 @@ import sys
 import tomllib
 from pathlib import Path
 
+import pytest
+
 from plants import codegen
 from rtctl.build import missing_shipped, refresh_shipped
 from rtctl.harness import DaemonProcess, RigProcess, daemon_config
@@ -72,6 +74,7 @@ def _design_imports_by_rtctl(text: str) -> list[str]:
             and any(part in line.split(" < ")[0] for part in ours)]
 
 
+@pytest.mark.heavy
 def test_without_sympy_scipy_or_casadi_build_then_the_daemon_under_systemd_balances_the_hil_rig(tmp_path):
     env = _absent_design_tools(tmp_path)
     doc = tomllib.loads((ROOT / "hil/examples/cartpole-serial.toml").read_text())

@@ -32,6 +32,7 @@ def _both(tmp_path, doc: dict, sections: dict, duration_s: float):
     return runs
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("controller", ["tuned", "tuned-lqr"])
 def test_both_cartpole_laws_balance_through_the_c_driver_as_through_the_python_one(tmp_path, controller):
     doc = rig_doc(lockstep=True, initial={"theta": 0.1}, scenario=[{"kind": "impulse", "at_s": 5.0, "delta_rate": 0.3}])
@@ -52,6 +53,7 @@ def test_both_cartpole_laws_balance_through_the_c_driver_as_through_the_python_o
     assert list(truth_py["transition_reason"]) == list(truth_c["transition_reason"])
 
 
+@pytest.mark.heavy
 def test_a_reboot_of_the_c_driver_is_seen_and_the_driver_introduced_again(tmp_path):
     doc = rig_doc(initial={"theta": 0.02}, lockstep=True, faults={"driver_reboot_at_s": [2.0]})
     runs = _both(tmp_path, doc, daemon_sections(lockstep=True), 5.0)

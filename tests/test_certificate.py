@@ -24,6 +24,7 @@ def converged(run, scenario) -> bool:
     return bool(inside[-1])
 
 
+@pytest.mark.heavy
 def test_the_2d_region_is_what_independent_runs_find():
     plant = plants.get("cartpole")
     kind, gains = load_controller("tuned-lqr", plant)
@@ -50,6 +51,7 @@ def test_points_a_controller_recovers_count_in_the_limit():
     assert e["limit_share"] == e["share"] and e["ratio_to_limit"] == 1.0
 
 
+@pytest.mark.heavy
 def test_the_offset_and_centre_about_the_probe_and_the_wander_at_rest_are_what_independent_runs_find():
     """The median offset at 10 s over the probes about the book's condition, where the cart is
     centred at 10 s (|its mean over 6.7-13.3 s|, the median and range over the probes), and the

@@ -350,6 +350,7 @@ def test_the_gate_grows_with_the_gap_since_the_last_reading(kf):
         assert est.outliers == held, gap
 
 
+@pytest.mark.heavy
 def test_glitches_in_and_out_of_the_schedule_are_the_written_out_filter(kf):
     """Bursts of independent offsets (up to 40 counts) on the pendulum, one of them while
     the schedule runs after a restart (the gate is shut there), and a jump that stays:

@@ -165,6 +165,7 @@ def _virtual_link(channel: str):
     return lambda transport, node: CanLink(transport, node, bus=can.Bus(interface="virtual", channel=channel))
 
 
+@pytest.mark.heavy
 def test_a_telemetry_write_error_trips_within_two_cycles_and_shutdown_still_completes(tmp_path, bus_channel,
                                                                                     monkeypatch):
     channel, responder = bus_channel
@@ -212,6 +213,7 @@ def _once_cycling(daemon: Daemon, action) -> tuple[threading.Thread, list[int]]:
     return thread, at
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("replace", [False, True])
 def test_a_removed_or_replaced_control_socket_trips_the_rig(tmp_path, bus_channel, replace):
     """The socket file deleted (or another put in its place) while the loop drives the motor:
@@ -240,6 +242,7 @@ def test_a_removed_or_replaced_control_socket_trips_the_rig(tmp_path, bus_channe
     assert path.exists() == replace  # someone else's file stays
 
 
+@pytest.mark.heavy
 def test_a_removed_run_directory_trips_the_rig(tmp_path, bus_channel):
     """The run's telemetry directory deleted while the motor is driven: the rows would go to
     a file no longer on disk, lost unseen until the stop's export failed. A trip instead."""
@@ -257,6 +260,7 @@ def test_a_removed_run_directory_trips_the_rig(tmp_path, bus_channel):
     assert responder.state != fp.DriverState.ENABLED
 
 
+@pytest.mark.heavy
 def test_a_full_disk_trips_the_rig(tmp_path, bus_channel):
     """A real ENOSPC: telemetry on a 64 KiB tmpfs (root can mount one; skipped otherwise)."""
     mount = tmp_path / "small"

@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from rtctl.harness import DaemonProcess, RigProcess, daemon_config
 from rtctl.runtime.modes import Mode
@@ -17,6 +18,7 @@ from rtctl.runtime.telemetry import load
 from .rig_runs import daemon_sections, rig_doc
 
 
+@pytest.mark.heavy
 def test_the_encoder_check_shows_the_rigs_pose_and_never_enables_the_driver(tmp_path):
     doc = rig_doc(initial={"theta": 0.1, "x": 0.05}, lockstep=True, hold="until_enabled")
     rig = RigProcess(tmp_path, doc, duration_s=300)

@@ -107,6 +107,7 @@ def _parts(log: dict) -> list[int]:
     return [0, *(np.flatnonzero(d[1:] <= d[:-1]) + 1).tolist()]
 
 
+@pytest.mark.heavy
 def test_the_run_has_what_the_exports_are_judged_on(run_dir):
     log = load(run_dir)
     assert len(segment_stems(run_dir)) >= 3  # rotated

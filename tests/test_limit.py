@@ -46,6 +46,7 @@ def test_double_integrator_region_is_the_minimum_time_set():
     assert checked >= 25
 
 
+@pytest.mark.heavy
 def test_double_integrator_along_a_direction_and_on_a_grid():
     solver = LimitSolver(double_integrator())
     # from rest at x0: t* = 2 sqrt(x0) <= T  =>  x0 <= T^2 / 4

@@ -176,6 +176,7 @@ def pty_loop(tmp_path):
     proc.wait(timeout=5)
 
 
+@pytest.mark.heavy
 def test_the_cycle_does_not_grow_memory(pty_loop):
     """Live memory after thousands of cycles is what it was after the first thousand
     (frames and messages are freed within their cycle; nothing accumulates)."""

@@ -107,6 +107,7 @@ def test_rest_starts_lie_within_the_floor_counts_and_do_not_change_between_calls
     assert np.array_equal(rest_starts(plant, exact_scenario(plant)), np.zeros((1, 2 * plant.n)))
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("short", [True, pytest.param(False, marks=pytest.mark.slow)], ids=["short", "full"])
 def test_the_polish_returns_a_quieter_design_no_worse_on_settling_and_region_or_the_design_itself(
         short, monkeypatch):
@@ -172,6 +173,7 @@ def test_the_bounds_are_the_constraints_widened_to_what_the_design_already_has()
     assert set(_violations({**before, "x_centre_at_10_s": 3e-3}, b, keys)) == {"final_offset"}
 
 
+@pytest.mark.heavy
 def test_a_design_at_the_other_s_loop_has_that_loop_and_is_judged_as_its_own_candidates(short_rest):
     """The polish's coordinates are the same for both kinds: the law moved to the peer's
     loop coordinates has the peer's linear gain (and filter), and try_loop refuses it with
@@ -199,6 +201,7 @@ def test_a_design_at_the_other_s_loop_has_that_loop_and_is_judged_as_its_own_can
     assert cand is None and found["why"] == "not quieter" and found["rms_input_at_rest"] > 0
 
 
+@pytest.mark.heavy
 def test_each_design_tries_the_loop_the_other_s_polish_found(monkeypatch, short_rest):
     """Whatever loop either design has or its polish finds, both get: here the peer's search
     'finds' its own loop (a stand-in for the search), and the law, left as it was by its own,

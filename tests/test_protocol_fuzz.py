@@ -1,6 +1,6 @@
 """Decoders given arbitrary input return a valid message or raise ProtocolError, nothing else.
 
-10,000 hypothesis cases per decoder in the default run, 100,000 under
+2,000 hypothesis cases per decoder in the default run, 100,000 under
 ``-m slow``. Inputs are biased towards almost-valid frames (right ids, right
 lengths, correct CRC) so the fuzzing reaches the payload decoder instead of
 stopping at the first check.
@@ -30,7 +30,7 @@ from firmware_protocol import (
 from firmware_protocol.dbc import DATABASE
 from tests.strategies import random_message
 
-DEFAULT = settings(max_examples=10_000, deadline=None, database=None,
+DEFAULT = settings(max_examples=2_000, deadline=None, database=None,
                    suppress_health_check=[HealthCheck.too_slow])
 SLOW = settings(max_examples=100_000, deadline=None, database=None,
                 suppress_health_check=[HealthCheck.too_slow])

@@ -1,10 +1,13 @@
 """rtctl report writes the case studies: a table per plant, plots, honest verdicts."""
 
+import pytest
+
 import plants
 from rtctl.report import build_report
 
 
-def test_report_for_a_brockett_failing_plant_says_why(tmp_path):
+@pytest.mark.heavy
+def test_report_for_a_brockett_failing_plant_says_why(tmp_path, cheap_certificates):
     path = build_report(tmp_path, names=("manipulator",), limit=False)
     text = path.read_text()
     assert "Brockett's necessary condition fails" in text
@@ -12,7 +15,8 @@ def test_report_for_a_brockett_failing_plant_says_why(tmp_path):
     assert "achieves:" in text  # which states settle and which stall
 
 
-def test_report_plots_what_it_can_run(tmp_path):
+@pytest.mark.heavy
+def test_report_plots_what_it_can_run(tmp_path, cheap_certificates):
     path = build_report(tmp_path, names=("cartpole",), limit=False)
     text = path.read_text()
     assert plants.get("cartpole").title in text
@@ -21,7 +25,8 @@ def test_report_plots_what_it_can_run(tmp_path):
     assert "| 2-D region share (digital) |" in text and "| RMS input at rest (digital) |" in text
 
 
-def test_a_report_on_some_plants_replaces_their_sections_and_keeps_the_others(tmp_path):
+@pytest.mark.heavy
+def test_a_report_on_some_plants_replaces_their_sections_and_keeps_the_others(tmp_path, cheap_certificates):
     """`rtctl report --plants X` into an existing case-studies.md: X's section is new, every
     other plant's stays where it was (it once wrote a file with X alone)."""
     path = tmp_path / "case-studies.md"

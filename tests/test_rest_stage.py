@@ -73,6 +73,7 @@ def test_a_rest_stage_holds_its_set_and_the_stage_before_still_brings_its_own_in
     assert not loop.certified(at(loop, QUIET_POLES, 1.0))
 
 
+@pytest.mark.heavy
 def test_a_quieter_rest_stage_that_leaves_the_cart_off_centre_at_10_s_is_outside_its_bounds(setting):
     """The rest stage found without the bounds on holding the cart: 17% quieter at rest, no
     slower to settle, and its cart wanders less at rest (3.7 mm against 5.9), but it recentres
@@ -115,6 +116,7 @@ def test_a_rest_stage_that_lets_a_set_point_step_overshoot_more_is_refused_with_
 SHORT_REST_S = 20.0
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("short", [True, pytest.param(False, marks=pytest.mark.slow)], ids=["short", "full"])
 def test_the_search_end_to_end_keeps_only_a_candidate_within_all_its_bounds(setting, short, monkeypatch):
     """A short search (12 candidates) behind the shipped chain: whatever it returns is within
@@ -204,6 +206,7 @@ def test_the_summary_says_what_the_rest_stage_search_found_or_why_not():
             "final_offset 90, settle_s 40, sets or step 7)") in format_certificate(cert)
 
 
+@pytest.mark.heavy
 def test_the_shipped_law_ends_with_a_rest_stage_quieter_and_within_every_bound():
     """The shipped cart-pole law is its chain with a rest stage behind (`rtctl tune cartpole
     --certify ... --polish --rest-stage`): against the same chain without it, quieter at rest by

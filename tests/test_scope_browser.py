@@ -177,6 +177,7 @@ def _check_readout(shown: dict[str, Any], log: dict[str, np.ndarray]) -> int:
     return cycle
 
 
+@pytest.mark.heavy
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason=f"no chromium at {CHROMIUM} (apt-get install chromium)")
 def test_the_page_in_a_browser_shows_the_run_being_written(tmp_path):
     from tests.test_scope_live import ScopeProcess

@@ -56,6 +56,7 @@ def wait_until(check, timeout_s: float = 30.0, what: str = "") -> None:
     raise AssertionError(f"not within {timeout_s} s: {what}")
 
 
+@pytest.mark.heavy
 def test_stuck_and_vanished_clients_change_no_figure_of_the_loop(tmp_path):
     doc = rig_doc(lockstep=True, initial={"theta": 0.1},
                   faults={"seed": 3, "tx_loss_rate": 0.01})

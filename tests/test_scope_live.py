@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from tests.rig_runs import batch_run, daemon_sections, rig_doc
 
@@ -180,6 +181,7 @@ def rows_by_cycle(log: dict[str, np.ndarray]) -> dict[int, int]:
     return {int(c): i for i, c in enumerate(log["cycle"])}
 
 
+@pytest.mark.heavy
 def test_the_page_stream_and_foxglove_carry_the_telemetry_of_a_daemon_run(tmp_path):
     runs = tmp_path / "rig-runs"  # where tests.rig_runs points the daemon's telemetry
     scope = ScopeProcess(runs / "latest", "--rate", "100")

@@ -100,6 +100,7 @@ def test_the_search_never_returns_worse_than_its_start():
     assert design.evaluations == 1 + 3 + 8 or design.evaluations <= 1 + 3 + 8
 
 
+@pytest.mark.heavy
 def test_tune_swingup_writes_a_file_it_reads_back_and_a_figure(tmp_path):
     out = tmp_path / "swing.toml"
     proc = subprocess.run([sys.executable, "-m", "rtctl.cli", "tune", "cartpole", "--swingup", "--budget", "8",

@@ -34,6 +34,7 @@ def _upright(theta: np.ndarray) -> np.ndarray:
 TRACK_TARGET = 1.3
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("method, swing", [("auto", 0.0), ("auto", 0.2), ("energy", 0.0)])
 def test_the_lockstep_rig_swings_up_from_hanging_and_balances(tmp_path, method, swing):
     """The shipped swing-up tracks its plan (auto), from hanging at rest and from a random swing in the

@@ -64,6 +64,7 @@ def _check_witness(r, travel):
     assert np.ptp(r.states[:, 1]) > math.pi * 0.99
 
 
+@pytest.mark.heavy
 def test_cartpole_swingup_with_the_rail(cartpole_limits):
     (limits, again) = cartpole_limits
     r = limits[0.5]

@@ -100,6 +100,7 @@ def tracking_loop(tmp_path):
     close()
 
 
+@pytest.mark.heavy
 def test_the_loop_tracks_the_plan_then_swings_on_the_energy_law_when_it_ends_uncaught(tracking_loop):
     """The responder's pendulum stays hanging whatever the cart does: the plan runs to its
     end with no handover, and the energy law takes the swing on, within the clamp."""

@@ -245,6 +245,7 @@ def test_the_cart_soft_limit_holds_while_swinging(swing):
     assert loop.mode == Mode.FAULT and "beyond the soft limit" in loop.supervisor.fault.reason
 
 
+@pytest.mark.heavy
 def test_inside_the_window_without_the_energy_to_reach_upright_the_swing_goes_on(swing):
     """A pendulum that comes into the window too slowly must be lifted by the cart: the law
     carried the cart past the rail from such a handover (docs/swing-up.md), so it swings on."""

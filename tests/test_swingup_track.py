@@ -183,6 +183,7 @@ def test_the_choice_also_catches_further_random_starts(evaluator):
     assert max(r.peak_abs_x for r in out.runs) <= TRAVEL - TRAVEL_HEADROOM_M
 
 
+@pytest.mark.heavy
 def test_a_small_search_picks_the_earliest_checked_catch(evaluator):
     lines: list[str] = []
     s = search_tracking(evaluator, time_margins=(0.075, 0.2), force_margins=(0.0, 0.02), handovers_rad=(0.3, 0.4),

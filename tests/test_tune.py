@@ -19,19 +19,7 @@ from rtctl.controller.kernel import load_kernel
 from rtctl.controller.layout import STATUS_OK
 
 
-@pytest.fixture
-def cheap_certificates(monkeypatch):
-    """The certificates of ``rtctl tune`` (run in-process here) with the 2-D region on a 9 x 9 grid
-    of the same span (the report's is 25 x 25) and the RMS input at rest over 20 s runs (REST_S
-    is 60): every key and figure is there, computed as before on fewer and shorter runs (the
-    2-D region and the rest runs were most of a certificate's time). For the tests of what the
-    command does with certificates (phases, files, keys), not of their figures."""
-    from rtctl.design import certificate, run
-
-    monkeypatch.setattr(certificate, "REST_S", 20.0)
-    monkeypatch.setattr(run, "default_grid", lambda plant, points=9: certificate.default_grid(plant, points))
-
-
+@pytest.mark.heavy
 def test_brockett_flags_exactly_the_usv_and_the_manipulator():
     failing = {name for name in plants.NAMES if not analyse_structure(plants.get(name)).brockett_ok}
     assert failing == {"usv", "manipulator"}
@@ -43,6 +31,7 @@ def small_config(plant, seed, budget=24):
     return TuneConfig(objective=objective, input_limit=plant.input_limit, seed=seed, budget=budget)
 
 
+@pytest.mark.heavy
 def test_tuning_is_reproducible_for_a_seed_and_never_worse_than_its_start():
     plant = plants.get("cartpole")
     a = tune(plant, small_config(plant, 3, budget=12))
@@ -73,6 +62,7 @@ def test_the_lqr_peer_is_searched_on_the_same_objective_and_budget():
     assert peer.evaluation.value <= peer.start_evaluation.value
 
 
+@pytest.mark.heavy
 def test_progress_shows_from_the_first_evaluation_and_for_each_phase(cheap_certificates):
     """Issue 14: the bar first appeared at 25 s of 30 s, and nothing showed during the certificate."""
     import io
@@ -192,6 +182,7 @@ def test_controller_files_round_trip(tmp_path):
         load_controller(str(tmp_path / "c.toml"), plant)
 
 
+@pytest.mark.heavy
 def test_tune_cli_json_has_the_certificate_fields(tmp_path, capsys, cheap_certificates):
     out = tmp_path / "g.toml"
     peer = tmp_path / "p.toml"
@@ -211,6 +202,7 @@ def test_tune_cli_json_has_the_certificate_fields(tmp_path, capsys, cheap_certif
     assert load_controller(str(peer), plants.get("cartpole"))[0] == "lqr"
 
 
+@pytest.mark.heavy
 def test_tune_says_why_for_a_brockett_failing_plant(capsys, cheap_certificates):
     assert main(["tune", "usv", "--duration", "2", "--json"]) == 0
     cert = json.loads(capsys.readouterr().out)
@@ -246,6 +238,7 @@ def test_digital_runs_are_judged_against_the_controllers_quantisation_floor():
     assert np.all(outcomes(kernel, buf, x0s, judged)[:, 0] == OUTCOME_CONVERGED)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name, expected_failure, phrase", [
     ("tora", "not converged", "does not settle even in 120 s"),  # 4 x the TORA's 30 s span
     ("furuta", "psi near-singular", "the trajectory meets psi = 0 at t ="),
@@ -298,6 +291,7 @@ def test_a_residual_motion_over_the_caps_is_not_a_floor():
     np.testing.assert_array_equal(judged.tol, fixed.tol)
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("name", ["cartpole", "crane"])
 def test_the_peers_best_seeds_the_law_at_the_peers_own_linear_closed_loop(name):
     """The law is searched on the peer's weights; the peer's best point, mapped into the
@@ -332,6 +326,7 @@ def test_the_peers_best_seeds_the_law_at_the_peers_own_linear_closed_loop(name):
     assert peer.theta is not None and seeded.evaluations == peer.evaluations
 
 
+@pytest.mark.heavy
 def test_reach_puts_the_axis_laws_in_front_only_when_the_chain_recovers_more():
     """`rtctl tune --reach`: the law found keeps its certified region at the end of a chain
     whose front is the axis objective's design; the composition is kept only when it
@@ -430,6 +425,7 @@ def test_among_equal_scores_the_law_prefers_a_design_no_worse_than_its_peer():
 
 
 
+@pytest.mark.heavy
 def test_certify_recomputes_a_files_certificate_and_keeps_its_controller_and_search_note(tmp_path, capsys,
                                                                                          cheap_certificates):
     """`rtctl tune PLANT --certify LAW PEER`: no search; the same controllers written back
@@ -469,6 +465,7 @@ def test_certify_names_a_bad_file(tmp_path, capsys):
     assert capsys.readouterr().err == f"rtctl: error: {bad}: missing gains.lambda\n"
 
 
+@pytest.mark.heavy
 def test_certify_an_lqr_file_alone_writes_an_lqr_file_and_order_does_not_matter(tmp_path, capsys,
                                                                                   cheap_certificates):
     plant = plants.get("vtol")
