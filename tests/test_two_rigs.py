@@ -60,21 +60,22 @@ def _until_both_balance(run, tmp_path, attempts: int = 5) -> list[dict]:
 
 
 def test_two_planned_rigs_balance_side_by_side_while_the_second_comes_and_goes(tmp_path):
-    """Node 0 placed by the plan and balancing; 10 s later node 1 comes up, planned with node
-    0's loop in sight (its loop on the other CPU), balances 60 s beside it and stops; node 0
-    balances on through node 1's start-up, arm, start and shutdown."""
+    """Node 0 placed by the plan and balancing; 5 s later node 1 comes up, planned with node
+    0's loop in sight (its loop on the other CPU), balances 30 s beside it and stops; node 0
+    balances on through node 1's start-up, arm, start and shutdown. (The soak is
+    ``python -m tests.two_rigs --seconds S --stagger S``.)"""
     _need_root_and_two_cpus()
-    results = _until_both_balance(lambda where: run_two_rigs(where, 60.0, SECONDS["plan"], stagger_s=10.0),
+    results = _until_both_balance(lambda where: run_two_rigs(where, 30.0, SECONDS["plan"], stagger_s=5.0),
                                   tmp_path)
     node0, node1 = results
-    assert node0["ran_s"] >= 79.0 and node1["ran_s"] >= 59.0
+    assert node0["ran_s"] >= 39.0 and node1["ran_s"] >= 29.0
     cpus0, cpus1 = (r["placement"].split("loop on ")[1].split("]")[0] for r in results)
     assert cpus0 != cpus1  # each loop on a CPU of its own
 
 
 def test_the_shipped_node_examples_balance_side_by_side(tmp_path):
     """rtctl/examples/rig-cartpole{,-node1}.toml with hil/examples/cartpole-udp{,-node1}.toml,
-    started as their headers say, 60 s (node 0's impulse at 47 s included)."""
+    started as their headers say, 50 s (node 0's impulse at 47 s included)."""
     _need_root_and_two_cpus()
-    results = _until_both_balance(lambda where: run_shipped_examples(where, 60.0), tmp_path)
-    assert all(r["ran_s"] >= 59.0 for r in results)
+    results = _until_both_balance(lambda where: run_shipped_examples(where, 50.0), tmp_path)
+    assert all(r["ran_s"] >= 49.0 for r in results)
