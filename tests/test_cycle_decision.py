@@ -13,7 +13,7 @@ import firmware_protocol as fp
 from rtctl.runtime import cycle_decision as cd
 from rtctl.runtime import decision_io as dio
 from rtctl.config import config_from_mapping
-from rtctl.runtime.link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN
+from rtctl.runtime.cycle_decision import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN
 from rtctl.runtime.loop import ControlLoop, Mode
 
 NODE = 0
@@ -38,7 +38,7 @@ def _prepare(loop: ControlLoop, mode: Mode, cycle: int, *, expect_enabled: bool 
 def _offer(loop: ControlLoop, sensor: fp.Sensor) -> int:
     """``sensor`` offered as it comes over CAN (its data bytes): the decision's code when it
     decided the cycle, else DECLINED."""
-    offered = loop.decision.handle_payload(fp.encode_can(sensor, NODE).data)
+    offered = loop.decision.offer_payload(fp.encode_can(sensor, NODE).data)
     return loop.decision.code if offered == OFFER_DECIDED else dio.DECLINED
 
 
@@ -57,8 +57,8 @@ def test_the_frame_and_the_payload_entries_decide_alike_and_each_reply_is_its_tr
         sensor = _sensor(k, cart, pend)
         for loop in (by_frame, by_payload):
             _prepare(loop, Mode.RUNNING, k, ref=0.01)
-        assert by_frame.decision.handle(fp.encode_serial(sensor, NODE)) == OFFER_DECIDED
-        assert by_payload.decision.handle_payload(fp.encode_can(sensor, NODE).data) == OFFER_DECIDED
+        assert by_frame.decision.offer_frame(fp.encode_serial(sensor, NODE)) == OFFER_DECIDED
+        assert by_payload.decision.offer_payload(fp.encode_can(sensor, NODE).data) == OFFER_DECIDED
         assert by_payload.decision.code == by_frame.decision.code == dio.SEND
         for a, b in zip(_snapshot(by_frame), _snapshot(by_payload)):
             np.testing.assert_array_equal(a[:dio.FRAME_LENGTH], b[:dio.FRAME_LENGTH])
@@ -94,7 +94,7 @@ def test_the_frame_entry_declines_anything_else_and_changes_nothing(frame):
     loop = _loop()
     _prepare(loop, Mode.RUNNING, 9)
     before = _snapshot(loop)
-    assert loop.decision.handle(frame) == OFFER_DECLINED
+    assert loop.decision.offer_frame(frame) == OFFER_DECLINED
     assert loop.decision.reply is None and loop.decision.code == dio.DECLINED
     for a, b in zip(before, _snapshot(loop)):
         np.testing.assert_array_equal(a, b)
@@ -113,7 +113,7 @@ def test_the_payload_entry_declines_what_is_not_a_sensor_and_changes_nothing(dat
     loop = _loop()
     _prepare(loop, Mode.RUNNING, 9)
     before = _snapshot(loop)
-    assert loop.decision.handle_payload(data) == OFFER_DECLINED
+    assert loop.decision.offer_payload(data) == OFFER_DECLINED
     assert loop.decision.reply is None and loop.decision.code == dio.DECLINED
     for a, b in zip(before, _snapshot(loop)):
         np.testing.assert_array_equal(a, b)
@@ -123,8 +123,8 @@ def test_the_payload_entry_declines_what_is_not_a_sensor_and_changes_nothing(dat
 def test_a_decision_held_back_for_the_loops_checks_decides_but_leaves_the_command_to_the_loop(wire):
     loop = _loop()
     loop.decision.prepare(int(Mode.RUNNING), 9, 9, False, 0.0, 0.0, may_reply=False)
-    offered = (loop.decision.handle(fp.encode_serial(_sensor(9), NODE)) if wire == "serial"
-               else loop.decision.handle_payload(_SENSOR_DATA))
+    offered = (loop.decision.offer_frame(fp.encode_serial(_sensor(9), NODE)) if wire == "serial"
+               else loop.decision.offer_payload(_SENSOR_DATA))
     assert offered == OFFER_DECIDED and loop.decision.code == dio.SEND
     assert loop.decision.reply is None and not loop.decision.sent_frame
 
@@ -132,17 +132,17 @@ def test_a_decision_held_back_for_the_loops_checks_decides_but_leaves_the_comman
 def test_an_older_sensor_is_folded_without_deciding_and_a_stale_one_changes_nothing():
     loop = _loop(sensor_delay_cycles=1)  # cycle k waits for SENSOR(k-1)
     _prepare(loop, Mode.ARMED, 10)
-    assert loop.decision.handle(fp.encode_serial(_sensor(7, cart=10), NODE)) == OFFER_TAKEN  # 3 cycles old: late
+    assert loop.decision.offer_frame(fp.encode_serial(_sensor(7, cart=10), NODE)) == OFFER_TAKEN  # 3 cycles old: late
     io = loop.decision.io
     assert io[dio.FOLDED] == 1 and io[dio.LATE] == 1 and loop.decision.reply is None
     assert loop.estimator.last_cycle == 7
     before = _snapshot(loop)
-    assert loop.decision.handle(fp.encode_serial(_sensor(6, cart=99), NODE)) == OFFER_TAKEN  # older still: stale
+    assert loop.decision.offer_frame(fp.encode_serial(_sensor(6, cart=99), NODE)) == OFFER_TAKEN  # older still: stale
     after = _snapshot(loop)
     assert after[0][dio.STALE] == 1
     for a, b in zip(before[1:], after[1:]):
         np.testing.assert_array_equal(a, b)
-    assert loop.decision.handle(fp.encode_serial(_sensor(9, cart=12), NODE)) == OFFER_DECIDED  # the one it waits for
+    assert loop.decision.offer_frame(fp.encode_serial(_sensor(9, cart=12), NODE)) == OFFER_DECIDED  # the one it waits for
     assert loop.decision.code == dio.SEND and io[dio.AGE] == 1 and loop.estimator.last_cycle == 9
     assert bytes(loop.decision.reply) == fp.encode_serial(fp.Command(cycle=10, force=0.0), NODE)
 
@@ -158,7 +158,7 @@ def test_each_check_trips_with_its_code_no_command_and_the_supervisors_words(mod
                                                                             words):
     loop = _loop()
     _prepare(loop, mode, 0, expect_enabled=expect_enabled)
-    assert loop.decision.handle(fp.encode_serial(sensor, NODE)) == OFFER_DECIDED
+    assert loop.decision.offer_frame(fp.encode_serial(sensor, NODE)) == OFFER_DECIDED
     io = loop.decision.io
     assert loop.decision.code == dio.TRIPPED and io[dio.TRIP] == trip
     assert io[dio.FORCE] == 0.0 and loop.decision.reply is None
@@ -226,7 +226,7 @@ def test_the_generated_module_imports_the_kernel_and_the_template_must_have_its_
 def test_a_rehearsal_runs_the_whole_decision_and_changes_nothing_the_loop_sees():
     loop = _loop()
     _prepare(loop, Mode.RUNNING, 3)
-    assert loop.decision.handle(fp.encode_serial(_sensor(3, 100, 4), NODE)) == OFFER_DECIDED
+    assert loop.decision.offer_frame(fp.encode_serial(_sensor(3, 100, 4), NODE)) == OFFER_DECIDED
     reply = bytes(loop.decision.reply)
     before = _snapshot(loop)
     loop.decision.rehearse()

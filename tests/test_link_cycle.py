@@ -1,7 +1,8 @@
-"""The link's per-cycle calls (send_sync, recv_cycle, send_command) put the same bytes on
-the wire as the message path and hand every SENSOR of ours to the decision as its bytes
-(a serial frame, a CAN frame's data), over a real pty and a real python-can bus, and
-leave everything else to the message path."""
+"""The link's per-cycle calls (send_sync, read_cycle with taken/declined, write_reply,
+send_command) put the same bytes on the wire as the message path, and the loop's read ->
+decide -> write (``read_until_decided``) hands every SENSOR of ours to the decision as its
+bytes (a serial frame, a CAN frame's data), over a real pty and a real python-can bus,
+leaving everything else to the message path."""
 
 from __future__ import annotations
 
@@ -14,7 +15,10 @@ import pytest
 
 import firmware_protocol as fp
 from rtctl.config import TransportSection
-from rtctl.runtime.link import HANDLED, OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN, CanLink, SerialLink
+from rtctl.runtime.cycle_decision import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN
+from rtctl.runtime.link import CanLink, SerialLink
+from rtctl.runtime.loop import read_until_decided
+from rtctl.runtime.realtime import monotonic_ns
 
 NODE = 3
 SENSOR = fp.Sensor(cycle=65535, cart_counts=-32768, pend_counts=1234, driver_time_us=4095,
@@ -24,8 +28,16 @@ STATUS = fp.Status(state=fp.DriverState.IDLE, watchdog_armed=False, watchdog_act
                    stale_commands=0)
 
 
+def _cycle(link, decision, timeout_s: float) -> tuple[bool, list]:
+    """One cycle's read -> decide -> write through the loop's own function: whether a
+    SENSOR decided it, and the messages read meanwhile."""
+    messages: list = []
+    decided = read_until_decided(link, decision, monotonic_ns() + int(timeout_s * 1e9), messages.append)
+    return decided, messages
+
+
 class _DecidesOnEverySensor:
-    """A SensorHandler that checks what it is offered with the library codec (the oracle)
+    """A decision that checks what it is offered with the library codec (the oracle)
     and decides on every valid SENSOR of ours, answering with ``answer`` (None: nothing
     to write); it declines anything else, as the compiled decision does."""
 
@@ -44,12 +56,14 @@ class _DecidesOnEverySensor:
         self.reply = self.answer
         return OFFER_DECIDED
 
-    def handle(self, chunk: bytes) -> int:
+    def offer(self, chunk: bytes | bytearray) -> int:
+        if type(chunk) is bytearray:  # CAN data bytes
+            return self._offer_payload(chunk)
         if len(chunk) < 3 or chunk[:1] != b"\0" or chunk[-1:] != b"\0" or b"\0" in chunk[1:-1]:
             return OFFER_DECLINED  # not exactly one frame
         return self._decide(lambda: fp.decode_serial_frame(chunk[1:-1]))
 
-    def handle_payload(self, data: bytes | bytearray) -> int:
+    def _offer_payload(self, data: bytearray) -> int:
         sensor_id = fp.encode_can(SENSOR, NODE).arbitration_id
         return self._decide(lambda: fp.decode_can(can.Message(arbitration_id=sensor_id, data=data,
                                                               is_extended_id=False)))
@@ -90,27 +104,27 @@ def test_serial_sync_and_command_bytes_equal_the_message_encoder(pty_link):
         link.send_command(1, 99.0)  # outside the DBC's range: the codec's own error
 
 
-def test_serial_recv_cycle_hands_every_sensor_frame_to_the_decision_and_messages_otherwise(pty_link):
+def test_serial_read_cycle_hands_every_sensor_frame_to_the_decision_and_messages_otherwise(pty_link):
     link, master = pty_link
     decision = _DecidesOnEverySensor()
     frame = fp.encode_serial(SENSOR, NODE)
     os.write(master, frame)  # one whole frame: the read itself is offered
-    assert link.recv_cycle(0.5, decision) is HANDLED
+    assert _cycle(link, decision, 0.5) == (True, [])
     assert decision.sensors == [SENSOR] and decision.offers == 1
     assert link.decoder.stats.frames == 1 and link.stats.received == 1
     os.write(master, frame + fp.encode_serial(STATUS, NODE) + frame)  # several: the stream decoder cuts them
-    got = [link.recv_cycle(0.5, decision) for _ in range(3)]
-    assert got == [HANDLED, STATUS, HANDLED] and decision.sensors == [SENSOR] * 3
+    assert [_cycle(link, decision, 0.5) for _ in range(2)] == [(True, []), (True, [STATUS])]
+    assert decision.sensors == [SENSOR] * 3 and link.stats.received == 4
     os.write(master, fp.encode_serial(SENSOR, NODE + 1))  # another node's
     bad = bytearray(frame)
     bad[4] ^= 0x01
     os.write(master, bytes(bad))  # CRC wrong
-    assert link.recv_cycle(0.1, decision) is None
+    assert _cycle(link, decision, 0.1) == (False, [])
     assert link.stats.foreign == 1 and link.stats.malformed == 1 and link.decoder.stats.crc_errors == 1
     os.write(master, frame[:6])  # a frame split across two reads: the whole frame is offered
-    assert link.recv_cycle(0.05, decision) is None
+    assert _cycle(link, decision, 0.05) == (False, [])
     os.write(master, frame[6:])
-    assert link.recv_cycle(0.5, decision) is HANDLED and decision.sensors[-1] == SENSOR
+    assert _cycle(link, decision, 0.5) == (True, []) and decision.sensors[-1] == SENSOR
     assert link.recv(0.05) is None
 
 
@@ -118,18 +132,18 @@ def test_serial_recv_gives_a_sensor_a_cycle_left_behind_as_its_message(pty_link)
     link, master = pty_link
     frame = fp.encode_serial(SENSOR, NODE)
     os.write(master, frame + frame)  # the stream path keeps the second frame's bytes
-    assert link.recv_cycle(0.5, _DecidesOnEverySensor()) is HANDLED
+    assert _cycle(link, _DecidesOnEverySensor(), 0.5) == (True, [])
     assert link.recv(0.5) == SENSOR
 
 
 class _TakesOnlyCycle:
-    """A SensorHandler that decides on exactly the one SENSOR frame it waits for (and
+    """A decision that decides on exactly the one SENSOR frame it waits for (and
     answers it), takes ``older`` without deciding, and declines everything else."""
 
     def __init__(self, wanted: bytes, answer: bytes | None, older: bytes = b"") -> None:
         self.wanted, self.answer, self.older, self.reply, self.seen = wanted, answer, older, None, []
 
-    def handle(self, chunk: bytes) -> int:
+    def offer(self, chunk: bytes) -> int:
         self.seen.append(chunk)
         self.reply = self.answer if chunk == self.wanted else None
         if chunk == self.wanted:
@@ -137,40 +151,40 @@ class _TakesOnlyCycle:
         return OFFER_TAKEN if chunk == self.older else OFFER_DECLINED
 
 
-def test_serial_recv_cycle_offers_each_read_to_the_handler_and_writes_its_reply(pty_link):
+def test_serial_the_loop_offers_each_read_to_the_decision_and_writes_its_reply(pty_link):
     link, master = pty_link
     frame = fp.encode_serial(SENSOR, NODE)
     answer = fp.encode_serial(fp.Command(cycle=65535, force=1.5), NODE)
-    handler = _TakesOnlyCycle(frame, answer)
+    decision = _TakesOnlyCycle(frame, answer)
     os.write(master, frame)
-    assert link.recv_cycle(0.5, handler) is HANDLED
-    assert _read_all(master) == answer  # written before recv_cycle returned
+    assert _cycle(link, decision, 0.5) == (True, [])
+    assert _read_all(master) == answer  # written before the read -> decide -> write returned
     assert link.stats.received == 1 and link.stats.sent == 1 and link.decoder.stats.frames == 1
     os.write(master, fp.encode_serial(STATUS, NODE))  # declined: decoded as ever
-    assert link.recv_cycle(0.5, handler) == STATUS
-    assert handler.seen[-1] == fp.encode_serial(STATUS, NODE)
-    handler.answer = None  # taken without a reply (a trip): nothing written
+    assert _cycle(link, decision, 0.1) == (False, [STATUS])
+    assert decision.seen[-1] == fp.encode_serial(STATUS, NODE)
+    decision.answer = None  # decided without a reply (a trip): nothing written
     os.write(master, frame)
-    assert link.recv_cycle(0.5, handler) is HANDLED
+    assert _cycle(link, decision, 0.5) == (True, [])
     assert _read_all(master) == b"" and link.stats.sent == 1
 
 
-def test_serial_recv_cycle_keeps_reading_after_a_sensor_taken_without_a_decision(pty_link):
+def test_serial_the_loop_keeps_reading_after_a_sensor_taken_without_a_decision(pty_link):
     import threading
 
     link, master = pty_link
     older = fp.encode_serial(fp.Sensor(cycle=65534, cart_counts=0, pend_counts=0, driver_time_us=0,
                                        state=fp.DriverState.ENABLED, command_missed=False, watchdog_armed=True), NODE)
     frame = fp.encode_serial(SENSOR, NODE)
-    handler = _TakesOnlyCycle(frame, b"", older)
+    decision = _TakesOnlyCycle(frame, b"", older)
     os.write(master, older)
     later = threading.Timer(0.05, lambda: os.write(master, frame))
     later.start()
-    assert link.recv_cycle(1.0, handler) is HANDLED  # the older one was taken, the wait went on
+    assert _cycle(link, decision, 1.0) == (True, [])  # the older one was taken, the wait went on
     later.join()
-    assert handler.seen == [older, frame] and link.stats.received == 2
+    assert decision.seen == [older, frame] and link.stats.received == 2
     os.write(master, older)
-    assert link.recv_cycle(0.05, handler) is None  # taken, nothing decided before the timeout
+    assert _cycle(link, decision, 0.05) == (False, [])  # taken, nothing decided before the timeout
 
 
 @pytest.fixture
@@ -195,32 +209,31 @@ def test_can_sync_and_command_frames_equal_the_message_encoder(can_links):
             (want.arbitration_id, bytes(want.data), want.is_extended_id)
 
 
-def test_can_recv_cycle_hands_sensor_data_to_the_decision_and_writes_its_reply(can_links):
+def test_can_read_cycle_hands_sensor_data_to_the_decision_and_the_loop_writes_its_reply(can_links):
     link, driver = can_links
     answer = fp.encode_can(fp.Command(cycle=65535, force=1.5), NODE)
     decision = _DecidesOnEverySensor(answer=bytes(answer.data))
     driver.send(fp.encode_can(SENSOR, NODE))
-    assert link.recv_cycle(1.0, decision) is HANDLED and decision.sensors == [SENSOR]
-    reply = driver.recv(1.0)  # the COMMAND, written before recv_cycle returned
+    assert _cycle(link, decision, 1.0) == (True, []) and decision.sensors == [SENSOR]
+    reply = driver.recv(1.0)  # the COMMAND, written before the read -> decide -> write returned
     assert (reply.arbitration_id, bytes(reply.data), reply.is_extended_id) == \
         (answer.arbitration_id, bytes(answer.data), False)
     assert link.stats.sent == 1
 
 
-def test_can_recv_cycle_counts_what_the_decision_and_decode_can_reject(can_links):
+def test_can_read_cycle_counts_what_the_decision_and_decode_can_reject(can_links):
     link, driver = can_links
     decision = _DecidesOnEverySensor()
     driver.send(fp.encode_can(SENSOR, NODE))
-    assert link.recv_cycle(1.0, decision) is HANDLED
+    assert _cycle(link, decision, 1.0) == (True, [])
     driver.send(fp.encode_can(STATUS, NODE))
-    assert link.recv_cycle(1.0, decision) == STATUS
     sensor_id = fp.encode_can(SENSOR, NODE).arbitration_id
     data = bytearray(fp.encode_can(SENSOR, NODE).data)
     data[7] = 0xF0  # state = 3: outside the DBC's range
     driver.send(can.Message(arbitration_id=sensor_id, data=data, is_extended_id=False))
     driver.send(can.Message(arbitration_id=sensor_id, data=bytes(8), is_extended_id=True))  # extended id
     driver.send(can.Message(arbitration_id=sensor_id, data=bytes(4), is_extended_id=False))  # too short
-    assert link.recv_cycle(0.2, decision) is None
+    assert _cycle(link, decision, 0.2) == (False, [STATUS])
     assert link.stats.malformed == 3 and link.stats.received == 2 and decision.sensors == [SENSOR]
 
 
@@ -234,5 +247,5 @@ def test_can_frames_with_host_ids_are_foreign_without_a_decode(can_links):
     driver.send(can.Message(arbitration_id=fp.encode_can(fp.Sync(cycle=1), NODE).arbitration_id, data=b"\x01",
                             is_extended_id=False))  # wrong length: still only an echo-like id
     driver.send(fp.encode_can(SENSOR, NODE))
-    assert link.recv_cycle(1.0, decision) is HANDLED and decision.offers == 1
+    assert _cycle(link, decision, 1.0) == (True, []) and decision.offers == 1
     assert link.stats.foreign == 3 and link.stats.malformed == 0

@@ -145,7 +145,7 @@ def test_the_plan_moves_on_with_the_deadlines_a_loaded_loop_skipped(tracking_loo
         io[dio.MODE], io[dio.CYCLE], io[dio.DEADLINE] = int(Mode.SWINGING), est[LAST_CYCLE], deadline
         io[dio.PLAN_SEEN] = deadline  # this measurement's deviation taken already
         io[dio.PLAN_RATE_X] = io[dio.PLAN_RATE_THETA] = 0.0
-        d._decide_now(io, est, d._mats, kbuf, d._swing_plan)
+        d._decide_entry(io, est, d._mats, kbuf, d._swing_plan)
         return io[dio.FORCE], io[dio.PLAN_OFFSET]
 
     x, theta = float(loop.xctl[loop.ix]), float(loop.xctl[loop.ith])

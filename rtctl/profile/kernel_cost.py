@@ -19,7 +19,7 @@ def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[s
 
     from ..runtime.decision_io import SEND
     from ..controller.cycle_estimator import LAST_CYCLE
-    from ..runtime.link import OFFER_DECIDED
+    from ..runtime.cycle_decision import OFFER_DECIDED
     from ..runtime.loop import ControlLoop, Mode
 
     loop = ControlLoop(cfg, link=None)  # the loop's own decision and kernel; no cycle runs
@@ -29,7 +29,7 @@ def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[s
                               cfg.rig.node_id)
     decision.prepare(int(Mode.RUNNING), 7, 7, True, 0.0, 0.0)
     est = loop.estimator.state
-    if not (decision.handle(sensor) == OFFER_DECIDED and decision.code == SEND):
+    if not (decision.offer_frame(sensor) == OFFER_DECIDED and decision.code == SEND):
         raise RuntimeError("the cycle decision did not take a plain SENSOR frame: the profile cannot time it")
     buf = loop.buf.copy()
     step = loop.kernel.module.step
@@ -42,13 +42,13 @@ def kernel_cost(cfg: RigConfig, calls: int = 50_000, repeats: int = 5) -> dict[s
         return s
 
     floor_loop(buf, 10)
-    handle = decision.handle
+    offer = decision.offer_frame
     py, jit = [], []
     for _ in range(repeats):
         t = time.perf_counter_ns()
         for _ in range(calls):
             est[LAST_CYCLE] = 6.0  # SENSOR(7) is new again: each call folds it and decides (~60 ns of this)
-            handle(sensor)
+            offer(sensor)
         py.append((time.perf_counter_ns() - t) / calls)
         t = time.perf_counter_ns()
         floor_loop(buf, calls)

@@ -22,17 +22,17 @@ One compiled route per transport, one body behind them:
 
 * ``offer_frame`` (serial): a wire frame the link read, when it is exactly one intact
   SENSOR frame for this node (else DECLINED, with nothing changed); when that decides
-  to SEND, the COMMAND frame is built in the same call. The link offers every SENSOR
-  frame this way: the usual read that is exactly one frame, and each SENSOR frame its
-  stream decoder cut out of any other read;
+  to SEND, the COMMAND frame is built in the same call. The loop offers every SENSOR
+  frame the link hands it this way: the usual read that is exactly one frame, and each
+  SENSOR frame the link's stream decoder cut out of any other read;
 * ``offer_payload`` (CAN): the data bytes of a frame with this node's SENSOR id; when
   that decides to SEND, the COMMAND's data bytes are built in the same call;
 * ``decide_now``: the SENSOR wait is over (or a fresh enough SENSOR was folded in an
   earlier cycle): decide on the estimate carried to this cycle.
 
-Whether the link may write the COMMAND the decision built is the loop's to say
-(``prepare(..., may_reply)``): not when a Python-side check (a latched fault, a full
-telemetry ring) could stop the cycle first; then the loop writes it after those checks.
+Whether the COMMAND is built on the read, for the loop to write at once, is the loop's
+to say (``prepare(..., may_reply)``): not when a Python-side check (a latched fault, a
+full telemetry ring) could stop the cycle first; then the loop writes it after those checks.
 
 A SENSOR older than the loop waits for (``loop.sensor_delay_cycles``) is folded into
 the estimate and the wait goes on (FOLDED_ONLY); one not newer than the last folded is
@@ -67,12 +67,15 @@ from .decision_io import (ANGLE_WINDOW, BACK_ANGLE, CART_LIMIT, DEADLINE, CATCH_
                           REF_CAUGHT, SEND,
                           STALE, STALE_ONLY, STATE_ENABLED, STATE_FAULT, SWING_ANGLE_LIMIT, SWING_GAINS, SWING_LIMIT,
                           SWING_PARAMS, SWING_RATE_LIMIT, SWING_RETRIES)
-from .link import OFFER_DECIDED, OFFER_DECLINED, OFFER_TAKEN
 from .realtime import monotonic_ns
 
 if TYPE_CHECKING:
     from ..controller.cycle_estimator import CycleEstimator
     from ..controller.kernel import Kernel
+    from .rig_model import RigModel
+
+# What an offer of SENSOR bytes came to (``CycleDecision.offer``)
+OFFER_DECLINED, OFFER_TAKEN, OFFER_DECIDED = 0, 1, 2
 
 _PREFIX = "rtctl_decision"
 _TEMPLATE = Path(__file__).with_name("cycle_decision_template.py")
@@ -115,58 +118,59 @@ _PAYLOAD = types.ByteArray(types.uint8, 1, "C")
 
 
 class CycleDecision:
-    """One loop's decision: its io block, its compiled entries, and the serial link's
-    hook (:meth:`handle`, the link's ``SensorHandler``)."""
+    """One loop's decision: its io block, its compiled entries, and :meth:`offer`, which
+    the loop calls with the SENSOR bytes the link read."""
 
-    def __init__(self, kernel: "Kernel", kernel_buffer: np.ndarray, estimator: "CycleEstimator", *,
-                 node_id: int, actuated: int, unactuated: int, delay_cycles: int, max_age_cycles: int,
-                 catch_angle: float, catch_rate: float, travel_limit: float, angle_window: float,
-                 driver_fault_state: int, driver_enabled_state: int, wire: str = "serial",
-                 input_limit: float = math.inf, deadband: float = 0.0, deadband_ramp: float = 0.0) -> None:
-        """``wire``: the transport's kind ("serial" or "can"), which entry the loop's
-        rehearsal runs. ``deadband``: the motor's dead zone the COMMAND steps over (0: none),
-        with a ramp over ``|F| < deadband_ramp`` and the COMMAND within ``input_limit``."""
-        if deadband > 0.0 and not 0.0 < deadband_ramp:
-            raise ValueError(f"a dead zone of {deadband:g} needs a ramp width > 0, not {deadband_ramp:g}")
+    def __init__(self, kernel: "Kernel", kernel_buffer: np.ndarray, estimator: "CycleEstimator", rig: "RigModel",
+                 *, node_id: int, delay_cycles: int, max_age_cycles: int, catch_angle: float, catch_rate: float,
+                 wire: str = "serial") -> None:
+        """``rig``: which coordinates the encoders read, the travel limit and angle window,
+        the input clamp and the motor's dead zone the COMMAND steps over. ``wire``: the
+        transport's kind ("serial" or "can"): which entry :meth:`offer` and the rehearsal run."""
+        if rig.deadband > 0.0 and not 0.0 < rig.deadband_ramp:
+            raise ValueError(f"a dead zone of {rig.deadband:g} needs a ramp width > 0, not {rig.deadband_ramp:g}")
         module = load_decision_module(kernel)
         L = kernel.layout
         self.io = io = np.zeros(IO_SIZE)
-        io[N], io[IX], io[ITH], io[N2] = kernel.plant.n, actuated, unactuated, kernel.plant.n2
+        io[N], io[N2] = kernel.plant.n, kernel.plant.n2
+        io[IX], io[ITH] = rig.actuated.coordinate, rig.unactuated.coordinate
         io[O_X], io[O_CHI], io[O_REF], io[O_TAU] = L.offset("x"), L.offset("chi"), L.offset("ref"), L.offset("tau")
         io[CATCH_ANGLE], io[CATCH_RATE] = catch_angle, catch_rate
-        io[CART_LIMIT], io[ANGLE_WINDOW], io[DELAY], io[MAX_AGE] = travel_limit, angle_window, delay_cycles, max_age_cycles
-        io[STATE_FAULT], io[STATE_ENABLED] = driver_fault_state, driver_enabled_state
-        io[INPUT_LIMIT], io[DEADBAND], io[DEADBAND_RAMP] = input_limit, deadband, deadband_ramp
+        io[CART_LIMIT], io[ANGLE_WINDOW] = rig.travel_limit, rig.angle_window
+        io[DELAY], io[MAX_AGE] = delay_cycles, max_age_cycles
+        io[STATE_FAULT], io[STATE_ENABLED] = int(fp.DriverState.FAULT), int(fp.DriverState.ENABLED)
+        io[INPUT_LIMIT], io[DEADBAND], io[DEADBAND_RAMP] = rig.input_limit, rig.deadband, rig.deadband_ramp
         self.delay = delay_cycles
         self._kbuf = kernel_buffer
         self._estimator = estimator
         self._est, self._mats = estimator.state, estimator.mats
         self._swing_plan = np.zeros((1, PLAN_WIDTH))  # no tracked plan until configure_swingup gives one
-        self._decide_now = entry_point(module.decide_now, (_F64, _F64, _F64, _F64, _F64_2D))
+        self._decide_entry = entry_point(module.decide_now, (_F64, _F64, _F64, _F64, _F64_2D))
         self._sensor_work = sensor_plan(node_id)
         if self._sensor_work is None:  # a DBC edit the compiled frames cannot follow
             raise RuntimeError("rig.dbc's SENSOR has a signal the compiled frame decoder cannot check")
         self._tmp = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._command_work = command_plan(node_id)
         self._out = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
-        self._rehearsal_out = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)  # never the frame the link may write
+        self._rehearsal_out = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)  # never the frame the loop may write
         self._body = np.zeros(MAX_WIRE_FRAME, dtype=np.uint8)
         self._view = memoryview(self._out)
-        self._offer_frame = entry_point(module.offer_frame,
+        self._frame_entry = entry_point(module.offer_frame,
                                         (_CHUNK, _I64, _U8, _I64, _F64, _F64, _F64, _F64, _F64_2D, _F64, _U8,
                                          _U8))
         # python-can hands over a frame's data as a bytearray; tools and tests may pass bytes
-        self._offer_payload = {kind: entry_point(module.offer_payload,
+        self._payload_entry = {kind: entry_point(module.offer_payload,
                                                  (kind, _I64, _F64, _F64, _F64, _F64, _F64_2D, _F64, _U8))
                                for kind in (_PAYLOAD, _CHUNK)}
         self.wire = wire
+        self.offer = self.offer_frame if wire == "serial" else self.offer_payload
         self.reply: memoryview | None = None
         self.code = DECLINED
         self.read_ns = 0
         # rehearse(): a whole decision on scratch copies, on a SENSOR frame built for it
         self._rehearsal = tuple(np.zeros_like(a) for a in (self.io, self._est, self._kbuf))
         rehearsal_sensor = fp.Sensor(cycle=0, cart_counts=0, pend_counts=0, driver_time_us=0,
-                                     state=fp.DriverState(driver_enabled_state), command_missed=False,
+                                     state=fp.DriverState.ENABLED, command_missed=False,
                                      watchdog_armed=True)
         self._rehearsal_frame = fp.encode_serial(rehearsal_sensor, node_id)
         self._rehearsal_payload = bytearray(fp.encode_can(rehearsal_sensor, node_id).data)
@@ -232,15 +236,22 @@ class CycleDecision:
     def swing_retries(self, retries: int) -> None:
         self.io[SWING_RETRIES] = retries
 
+    def _frame_args(self, io: np.ndarray, est: np.ndarray, kbuf: np.ndarray, out: np.ndarray) -> tuple:
+        """The arrays the serial entry takes after the frame (``offer_frame`` writes them out)."""
+        return (self._sensor_work, self._tmp, CRC_TABLE, io, est, self._mats, kbuf, self._swing_plan,
+                self._command_work, out, self._body)
+
+    def _payload_args(self, io: np.ndarray, est: np.ndarray, kbuf: np.ndarray, out: np.ndarray) -> tuple:
+        """The arrays the CAN entry takes after the data bytes (``offer_payload`` writes them out)."""
+        return (self._sensor_work, io, est, self._mats, kbuf, self._swing_plan, self._command_work, out)
+
     def _warm_up(self) -> None:
         """Every entry once on scratch copies: loaded from the cache now, not in a cycle."""
-        self._decide_now(self.io.copy(), self._est.copy(), self._mats, self._kbuf.copy(), self._swing_plan)
-        self._offer_frame(b"", self._sensor_work.copy(), self._tmp, CRC_TABLE, self.io.copy(), self._est.copy(),
-                          self._mats, self._kbuf.copy(), self._swing_plan, self._command_work.copy(), self._out, self._body)
-        for data in (bytearray(), b""):
-            self._offer_payload[_PAYLOAD if type(data) is bytearray else _CHUNK](
-                data, self._sensor_work.copy(), self.io.copy(), self._est.copy(), self._mats, self._kbuf.copy(),
-                self._swing_plan, self._command_work.copy(), self._rehearsal_out)
+        io, est, kbuf = (a.copy() for a in (self.io, self._est, self._kbuf))
+        self._decide_entry(io, est, self._mats, kbuf, self._swing_plan)
+        self._frame_entry(b"", *self._frame_args(io, est, kbuf, self._rehearsal_out))
+        for kind, data in ((_PAYLOAD, bytearray()), (_CHUNK, b"")):
+            self._payload_entry[kind](data, *self._payload_args(io, est, kbuf, self._rehearsal_out))
 
     def rehearse(self) -> None:
         """Run a whole decision (frame decoded, estimate, law in the loop's current mode,
@@ -258,17 +269,16 @@ class CycleDecision:
         io[FOLDED] = io[LATE] = io[STALE] = 0.0
         est[cycle_estimator.HAVE] = 1.0
         est[cycle_estimator.LAST_CYCLE] = io[CYCLE] - self.delay - 1
+        out = self._rehearsal_out
         if self.wire == "can":
-            self._offer_payload[_PAYLOAD](self._rehearsal_payload, self._sensor_work, io, est, self._mats, kbuf,
-                                          self._swing_plan, self._command_work, self._rehearsal_out)
+            self._payload_entry[_PAYLOAD](self._rehearsal_payload, *self._payload_args(io, est, kbuf, out))
         else:
-            self._offer_frame(self._rehearsal_frame, self._sensor_work, self._tmp, CRC_TABLE, io, est, self._mats,
-                              kbuf, self._swing_plan, self._command_work, self._rehearsal_out, self._body)
+            self._frame_entry(self._rehearsal_frame, *self._frame_args(io, est, kbuf, out))
 
     def prepare(self, mode: int, cycle: int, command_cycle: int, expect_enabled: bool, ref: float,
                 ref_caught: float, may_reply: bool = True, deadline: int | None = None) -> None:
         """This cycle's inputs (the loop writes them while the SENSOR is on its way);
-        ``may_reply``: the link may write the COMMAND the decision builds on a read;
+        ``may_reply``: the decision may build the COMMAND on a read, for the loop to write at once;
         ``deadline``: the cycle's deadline from the clock's start (default: the cycle)."""
         io = self.io
         io[MAY_REPLY] = 1.0 if may_reply else 0.0
@@ -289,15 +299,15 @@ class CycleDecision:
         est = self._est
         return est[cycle_estimator.HAVE] != 0.0 and est[cycle_estimator.LAST_CYCLE] >= self.io[CYCLE] - self.delay
 
-    def handle(self, chunk: bytes) -> int:
-        """The serial link's hook: ``chunk`` if it is exactly one SENSOR frame of ours is
-        offered; OFFER_DECIDED when that decided the cycle (then ``reply`` is the COMMAND
-        frame to write, or None), OFFER_TAKEN when it was folded or ignored (keep
-        reading), OFFER_DECLINED (nothing changed) for anything else."""
+    def offer_frame(self, chunk: bytes) -> int:
+        """Serial: ``chunk``, if it is exactly one SENSOR frame of ours; OFFER_DECIDED when
+        that decided the cycle (then ``reply`` is the COMMAND frame to write, or None),
+        OFFER_TAKEN when it was folded or ignored (keep reading), OFFER_DECLINED (nothing
+        changed) for anything else."""
         self.read_ns = monotonic_ns()  # a SENSOR is in: the loop's SYNC -> SENSOR ends here
-        code = self._offer_frame(chunk, self._sensor_work, self._tmp, CRC_TABLE, self.io, self._est, self._mats,
+        code = self._frame_entry(chunk, self._sensor_work, self._tmp, CRC_TABLE, self.io, self._est, self._mats,
                                  self._kbuf, self._swing_plan, self._command_work, self._out, self._body)
-        # what follows is handle_payload's too, written out in each: a method call more
+        # what follows is offer_payload's too, written out in each: a method call more
         # is ~0.1 us of the ~2 us this hook costs a cycle (rtctl profile's kernel figure)
         if code == DECLINED:
             return OFFER_DECLINED
@@ -308,11 +318,11 @@ class CycleDecision:
         self.reply = self._view[:n] if code == SEND and n else None
         return OFFER_DECIDED
 
-    def handle_payload(self, data: bytes | bytearray) -> int:
-        """The CAN link's hook: the data bytes of a frame with our SENSOR id, offered as
-        ``handle`` offers a frame (``reply``: the COMMAND's data bytes, or None)."""
+    def offer_payload(self, data: bytes | bytearray) -> int:
+        """CAN: the data bytes of a frame with our SENSOR id, offered as ``offer_frame``
+        offers a frame (``reply``: the COMMAND's data bytes, or None)."""
         self.read_ns = monotonic_ns()
-        code = self._offer_payload[_PAYLOAD if type(data) is bytearray else _CHUNK](
+        code = self._payload_entry[_PAYLOAD if type(data) is bytearray else _CHUNK](
             data, self._sensor_work, self.io, self._est, self._mats, self._kbuf, self._swing_plan, self._command_work,
             self._out)
         if code == DECLINED:
@@ -326,10 +336,10 @@ class CycleDecision:
 
     def decide_now(self) -> int:
         """Decide the cycle on the estimate carried to it (no fresher SENSOR is coming)."""
-        self.code = self._decide_now(self.io, self._est, self._mats, self._kbuf, self._swing_plan)
+        self.code = self._decide_entry(self.io, self._est, self._mats, self._kbuf, self._swing_plan)
         return self.code
 
     @property
     def sent_frame(self) -> bool:
-        """The last decision's COMMAND frame went out from the link's read (``handle``)."""
+        """The last decision built its COMMAND on the read (the loop writes ``reply`` at once)."""
         return self.reply is not None

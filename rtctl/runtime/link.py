@@ -3,16 +3,18 @@
 Both transports carry the same messages (``firmware_protocol``); the link hides
 which one, filters what is not for this host (other nodes; on
 ``udp_multicast`` our own frames come back to us) and counts what it dropped.
-The control loop calls ``send``/``recv`` for messages and, every cycle,
-``send_sync``, ``recv_cycle`` and ``send_command``.
+The control loop calls ``send``/``recv`` for messages and, every cycle, ``send_sync``,
+``read_cycle`` (then ``taken`` or ``declined``), ``write_reply`` or ``send_command``.
 
-One compiled route per transport from a SENSOR on the wire to the decision: ``recv_cycle``
-hands the loop's compiled decision (its ``SensorHandler``) the very bytes of every
-SENSOR of ours, a serial frame (the read itself when it is exactly one frame, else each
-SENSOR frame the stream decoder cuts out of it) or a CAN frame's data bytes, and writes
-the COMMAND the decision built in the same call; ``send_sync`` and ``send_command`` build
-theirs in compiled code too (:mod:`firmware_protocol.njit_frames`). The library codecs
-(cantools, :mod:`firmware_protocol.cantools_codec`) do everything else: the cold path.
+The cycle is the loop's: ``read_cycle`` returns the very bytes of every SENSOR of ours
+(on serial the read itself when it may be exactly one frame, else each SENSOR frame the
+stream decoder cut out of a read; on CAN the frame's data bytes), the loop offers them to
+its compiled decision and tells the link whether the decision ``taken`` them or
+``declined`` them (the link then decodes them as usual, counting what was wrong), and
+writes the COMMAND the decision built with ``write_reply``. ``send_sync`` and
+``send_command`` build theirs in compiled code too (:mod:`firmware_protocol.njit_frames`).
+The library codecs (cantools, :mod:`firmware_protocol.cantools_codec`) do everything else:
+the cold path.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from ..config import TransportSection
 
 DRIVER_MESSAGES, HOST_MESSAGES = fp.DRIVER_MESSAGES, fp.HOST_MESSAGES  # from the DBC's transmitters
 
-# The per-cycle messages without message objects (send_sync, recv_cycle, send_command),
+# The per-cycle messages without message objects (send_sync, read_cycle, send_command),
 # inside the SYNC -> COMMAND window: a SENSOR goes to the decision as its bytes; SYNC and
 # COMMAND are built from their values by the compiled writers. Where a writer declines (a
 # value its signal cannot carry), cantools encodes the message, which raises the codec's error.
@@ -58,38 +60,6 @@ class LinkStats:
     raced_reads: int = 0    # reads that found nothing after select() said ready: another reader of the tty
 
 
-# What a SensorHandler says of a read it was offered
-OFFER_DECLINED, OFFER_TAKEN, OFFER_DECIDED = 0, 1, 2
-
-
-class SensorHandler(Protocol):
-    """Acts on SENSOR bytes as they are read (the control loop's compiled decision,
-    :class:`rtctl.runtime.cycle_decision.CycleDecision`)."""
-
-    reply: memoryview | bytes | None  # what to write back at once, if any
-
-    def handle(self, chunk: bytes) -> int:
-        """Serial: OFFER_DECIDED when ``chunk`` was exactly one SENSOR frame of ours and it
-        decided the cycle (``reply``, a COMMAND frame, is then written at once);
-        OFFER_TAKEN when it took the SENSOR without deciding (an older one, folded or
-        ignored: keep reading); OFFER_DECLINED (nothing changed) for anything else, which
-        the link decodes as usual."""
-
-    def handle_payload(self, data: bytes | bytearray) -> int:
-        """CAN: ``handle`` for the data bytes of a frame with our SENSOR id (``reply``: the
-        COMMAND's data bytes); OFFER_DECLINED when they are not a valid SENSOR."""
-
-
-class Handled:
-    """What ``recv_cycle`` returns when its ``handler`` took the read."""
-
-    def __repr__(self) -> str:
-        return "HANDLED"
-
-
-HANDLED = Handled()
-
-
 class DriverLink(Protocol):
     stats: LinkStats
 
@@ -97,10 +67,19 @@ class DriverLink(Protocol):
 
     def recv(self, timeout_s: float) -> fp.Message | None: ...
 
-    def recv_cycle(self, timeout_s: float, handler: SensorHandler) -> fp.Message | Handled | None:
-        """As ``recv``, but every SENSOR of ours goes to ``handler`` as its bytes: HANDLED
-        once one decided the cycle (the handler's reply written), the next other message,
-        or None at the timeout."""
+    def read_cycle(self, timeout_s: float) -> fp.Message | bytes | bytearray | None:
+        """As ``recv``, but a SENSOR of ours comes as its bytes (a serial frame or a CAN
+        frame's data) for the decision, which the caller then says it ``taken`` or
+        ``declined``; the next other message; None at the timeout."""
+
+    def taken(self) -> None:
+        """The decision took the SENSOR bytes ``read_cycle`` returned last: counted."""
+
+    def declined(self, data: bytes | bytearray) -> None:
+        """The decision declined them: decoded as any other read (counted by kind)."""
+
+    def write_reply(self, reply: memoryview | bytes) -> None:
+        """Write the COMMAND the decision built (a serial frame, or a CAN frame's data)."""
 
     def send_command(self, cycle: int, force: float) -> None:
         """Send COMMAND(cycle, force), as ``send(fp.Command(cycle=cycle, force=force))``."""
@@ -164,12 +143,21 @@ class CanLink:
             self._logger.on_message_received(frame)
 
     def recv(self, timeout_s: float) -> fp.Message | None:
-        return self._receive(timeout_s, None)
+        return self._receive(timeout_s, cycle=False)
 
-    def recv_cycle(self, timeout_s: float, handler: SensorHandler) -> fp.Message | Handled | None:
-        return self._receive(timeout_s, handler)
+    def read_cycle(self, timeout_s: float) -> fp.Message | bytearray | None:
+        return self._receive(timeout_s, cycle=True)
 
-    def _receive(self, timeout_s: float, handler: SensorHandler | None) -> fp.Message | Handled | None:
+    def taken(self) -> None:
+        self.stats.received += 1
+
+    def declined(self, data: bytes | bytearray) -> None:
+        self.stats.malformed += 1  # a wrong length or a value outside its signal
+
+    def write_reply(self, reply: memoryview | bytes) -> None:
+        self._send_frame(fp.can_frame(self._command_id, reply))
+
+    def _receive(self, timeout_s: float, cycle: bool) -> fp.Message | bytearray | None:
         import can
 
         deadline = time.monotonic() + max(timeout_s, 0.0)
@@ -183,18 +171,9 @@ class CanLink:
                 return None
             if self._logger is not None:
                 self._logger.on_message_received(frame)
-            if handler is not None and frame.arbitration_id == self._sensor_id and fp.is_classical_data_frame(frame):
-                offered = handler.handle_payload(frame.data)
-                if offered == OFFER_DECLINED:
-                    self.stats.malformed += 1  # a wrong length or a value outside its signal
-                else:
-                    self.stats.received += 1
-                    if offered == OFFER_DECIDED:
-                        reply = handler.reply
-                        if reply is not None:
-                            self._send_frame(fp.can_frame(self._command_id, reply))
-                        return HANDLED
-            elif frame.arbitration_id in self._host_ids and not frame.is_extended_id:
+            if cycle and frame.arbitration_id == self._sensor_id and fp.is_classical_data_frame(frame):
+                return frame.data  # for the decision, which says whether it took them
+            if frame.arbitration_id in self._host_ids and not frame.is_extended_id:
                 self.stats.foreign += 1  # an echo of ours, or another host's: never for us
             else:
                 try:
@@ -239,6 +218,7 @@ class SerialLink:
         self._sync_writer = SyncFrameWriter(node_id)
         self._command_id = fp.arbitration_id(node_id, _COMMAND_CMD_ID).to_bytes(2, "little")
         self._sync_id = fp.arbitration_id(node_id, _SYNC_CMD_ID).to_bytes(2, "little")
+        self._whole_read = False  # the last SENSOR bytes read_cycle returned were a whole read
 
     @property
     def crc_errors(self) -> int:
@@ -287,37 +267,38 @@ class SerialLink:
         self.stats.malformed = self.decoder.stats.rejected
 
     def recv(self, timeout_s: float) -> fp.Message | None:
-        got = self._receive(timeout_s, None)
+        got = self._receive(timeout_s, cycle=False)
         if type(got) is bytes:  # a SENSOR frame a cycle left: decoded by the library here
             return fp.decode_serial_frame(got[1:-1])[1]
         return got
 
-    def recv_cycle(self, timeout_s: float, handler: SensorHandler) -> fp.Message | Handled | None:
-        return self._receive(timeout_s, handler)
+    def read_cycle(self, timeout_s: float) -> fp.Message | bytes | None:
+        return self._receive(timeout_s, cycle=True)
 
-    def _offer(self, handler: SensorHandler, frame: bytes) -> int:
-        """``frame`` offered to the decision; its reply written at once when it decided."""
-        offered = handler.handle(frame)
-        if offered == OFFER_DECIDED:
-            reply = handler.reply
-            if reply is not None:
-                self._write(reply)
-        return offered
+    def taken(self) -> None:
+        if self._whole_read:  # the read itself was the frame: the stream decoder never saw it
+            self.decoder.count_fast_frame()
+            self.stats.received += 1
 
-    def _receive(self, timeout_s: float, handler: SensorHandler | None) -> fp.Message | bytes | Handled | None:
+    def declined(self, data: bytes | bytearray) -> None:
+        if self._whole_read:
+            self._feed(data)
+        # a frame the stream decoder cut out was checked and counted already
+
+    def write_reply(self, reply: memoryview | bytes) -> None:
+        self._write(reply)
+
+    def _receive(self, timeout_s: float, cycle: bool) -> fp.Message | bytes | None:
         # select() on the descriptor rather than pyserial's timeout: setting
         # ``port.timeout`` reconfigures the tty (a tcsetattr) on every call.
         deadline = time.monotonic() + max(timeout_s, 0.0)
         fd = self._fd
         pending = self.pending
         while True:
-            while pending:
-                item = pending.popleft()
-                if handler is None or type(item) is not bytes:
-                    return item
-                # a SENSOR frame the stream decoder cut out (already counted, checked)
-                if self._offer(handler, item) == OFFER_DECIDED:
-                    return HANDLED
+            if pending:
+                # a message, or a SENSOR frame the stream decoder cut out (already counted, checked)
+                self._whole_read = False
+                return pending.popleft()
             remaining = max(deadline - time.monotonic(), 0.0)
             ready, _, _ = select.select([fd], [], [], remaining)
             if not ready:
@@ -341,17 +322,12 @@ class SerialLink:
                     raise LinkLost(f"{self.device}: end of file (the other side closed)")
                 self.stats.raced_reads += 1
                 continue
-            if handler is not None and self.decoder.between_frames:
+            if cycle and self.decoder.between_frames:
                 # The cycle's read is nearly always exactly our SENSOR frame: the decision
-                # takes it as it came. Anything else goes through the stream decoder, which
-                # also counts what was wrong and cuts out each SENSOR frame for the decision.
-                offered = self._offer(handler, chunk)
-                if offered != OFFER_DECLINED:
-                    self.decoder.count_fast_frame()
-                    self.stats.received += 1
-                    if offered == OFFER_DECIDED:
-                        return HANDLED
-                    continue
+                # takes it as it came. What it declines goes through the stream decoder,
+                # which also counts what was wrong and cuts out each SENSOR frame.
+                self._whole_read = True
+                return chunk
             self._feed(chunk)
 
     def _hung_up(self) -> bool:

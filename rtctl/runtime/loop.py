@@ -33,10 +33,10 @@ from ..controller.cycle_estimator import CycleEstimator, history_length
 from ..controller.estimate import design_kalman
 from ..controller.gains import load_controller
 from ..controller.kernel import load_kernel
-from .cycle_decision import CycleDecision
+from .cycle_decision import OFFER_DECIDED, OFFER_DECLINED, CycleDecision
 from .decision_io import (AGE, CAUGHT, DROPPED, FOLDED, FORCE, HAVE, KERNEL_STATUS, LAST_CART, LAST_PEND,
                           LAST_STATE, LAST_TIME, LATE, SEND, STALE, SWING_RATE, TRIP, TRIPPED, TURNS)
-from .link import HANDLED, DriverLink, LinkLost
+from .link import DriverLink, LinkLost
 from .modes import CommandRefused, Mode, check_command
 from .realtime import monotonic_ns, sleep_until_ns, spin_until_ns
 from .reference import Reference
@@ -117,6 +117,34 @@ def fault_names(flags: fp.FaultFlags) -> list[str]:
     return [flag.name for flag in fp.FaultFlags if flag and flag in flags]
 
 
+def read_until_decided(link: DriverLink, decision: CycleDecision, until_ns: int,
+                       absorb: Callable[[fp.Message], None]) -> bool:
+    """Read -> decide -> write: every SENSOR the link reads is offered to ``decision`` as
+    its bytes until one decides the cycle (True; its COMMAND, when the decision built it on
+    the read, written at once) or ``until_ns`` passes (False). What the decision declines
+    the link decodes as any read; every other message goes to ``absorb``."""
+    while True:
+        remaining = (until_ns - monotonic_ns()) * 1e-9
+        if remaining <= 0:
+            return False
+        got = link.read_cycle(remaining)
+        if got is None:
+            return False
+        if type(got) is not bytes and type(got) is not bytearray:
+            absorb(got)
+            continue
+        offered = decision.offer(got)
+        if offered == OFFER_DECLINED:
+            link.declined(got)
+            continue
+        link.taken()
+        if offered == OFFER_DECIDED:
+            reply = decision.reply
+            if reply is not None:
+                link.write_reply(reply)
+            return True
+
+
 class ControlLoop:
     """The rig's control loop over one :class:`DriverLink`."""
 
@@ -159,14 +187,10 @@ class ControlLoop:
         self.supervisor = Supervisor(cfg, rig)
         self.reference = Reference(cfg.reference, cfg.dt)
         # estimate, catch, law and checks: one compiled call per cycle (loaded now, not in a cycle)
-        self.decision = CycleDecision(self.kernel, self.buf, est, node_id=cfg.rig.node_id, actuated=self.ix,
-                                      unactuated=self.ith, delay_cycles=self.delay, max_age_cycles=max_age,
+        self.decision = CycleDecision(self.kernel, self.buf, est, rig, node_id=cfg.rig.node_id,
+                                      delay_cycles=self.delay, max_age_cycles=max_age,
                                       catch_angle=cfg.safety.catch_angle_rad, catch_rate=cfg.safety.catch_rate_rad_s,
-                                      travel_limit=rig.travel_limit, angle_window=rig.angle_window,
-                                      driver_fault_state=int(fp.DriverState.FAULT),
-                                      driver_enabled_state=int(fp.DriverState.ENABLED), wire=cfg.transport.kind,
-                                      input_limit=rig.input_limit, deadband=rig.deadband,
-                                      deadband_ramp=rig.deadband_ramp)
+                                      wire=cfg.transport.kind)
         # the swing-up, if the rig config names one: its constants in the decision once
         self.swing = swing_plan(cfg, self.plant, rig.input_limit)
         if self.swing is not None:
@@ -210,6 +234,8 @@ class ControlLoop:
         self.lockstep = cfg.loop.pacing == "lockstep"
         self.sensor_timeout_ns = int(cfg.loop.sensor_timeout_fraction * cfg.dt * 1e9)
         self.lockstep_timeout_ns = int(cfg.loop.lockstep_timeout_s * 1e9)
+        # how long after SYNC the loop waits for its SENSOR
+        self._sensor_wait_ns = self.lockstep_timeout_ns if self.lockstep else self.sensor_timeout_ns
         # Set by the daemon when a helper the loop relies on fails (the telemetry writer: disk
         # full, I/O error; the control socket): a trip with this reason at the next cycle.
         self.helper_failure: str | None = None
@@ -580,59 +606,20 @@ class ControlLoop:
         return self.mode in _CYCLING
 
     # -- one cycle --------------------------------------------------------------------------
-    def _sense_and_decide(self, until_ns: int) -> int:
-        """Offer every SENSOR that comes until one is as fresh as the loop waits for (the
-        decision then decides the cycle) or ``until_ns``; then decide on what there is.
-        Returns the decision's code."""
-        decision = self.decision
-        link = self.link
-        if decision.fresh():
-            until_ns = 0  # folded already in an earlier cycle: decide now
-        while True:
-            remaining = (until_ns - monotonic_ns()) * 1e-9
-            if remaining <= 0:
-                break
-            got = link.recv_cycle(remaining, decision)
-            if got is None:
-                break
-            if got is HANDLED:
-                if decision.sent_frame:
-                    self.counters.decided_on_read += 1
-                return decision.code
-            self._absorb(got)
-        return decision.decide_now()
-
     def cycle(self, deadline_ns: int, wake_ns: int, period_ns: int) -> tuple[bool, int]:
-        """One control cycle (the loop has already waited for ``deadline_ns``): SYNC, read
-        and decide, the Python-side checks, write the COMMAND, one telemetry row.
+        """One control cycle (the loop has already waited for ``deadline_ns``): SYNC, read ->
+        decide -> write, the checks, one telemetry row.
 
         Returns (overran, deadlines to skip): it overran when it ended after the
         next deadline; with the ``skip`` policy the missed deadlines are skipped."""
-        k = self.k
-        k_wire = fp.wire_cycle(k)
+        k, k_wire = self.k, fp.wire_cycle(self.k)
         self.link.send_sync(k_wire)
         sync_ns = monotonic_ns()
-        # read -> decide: the decision's inputs while the SENSOR is on its way, then every
-        # SENSOR offered until one decides (its COMMAND may go out in that read)
-        self._prepare_decision(k, k_wire)
-        until_ns = sync_ns + (self.sensor_timeout_ns if not self.lockstep else self.lockstep_timeout_ns)
-        code = self._sense_and_decide(until_ns)
-        got_ns = monotonic_ns()
-        command_ns = math.nan
-        if self.decision.sent_frame:
-            command_ns = got_ns  # written by the link right after the decision
-            got_ns = self.decision.read_ns  # SYNC -> SENSOR ends at the read
+        self._prepare_decision(k, k_wire)  # while the SENSOR is on its way
+        code, got_ns, command_ns = self._read_decide_write(sync_ns + self._sensor_wait_ns)
         measured = self._account_sensors(k, got_ns)
         self._after_decision(k, code)
-        # write: zero after a trip (the safe stop has sent it), else the decision's force
-        force = self.decision.io[FORCE]
-        if self.supervisor.fault is not None and self.mode != _FAULT:
-            self._trip(self.supervisor.fault.reason)
-            force = 0.0
-            self.estimator.record_force(k, 0.0)
-        elif code == SEND and self.mode != _FAULT and self.mode != _CHECKING and math.isnan(command_ns):
-            self.link.send_command(k_wire, force)
-            command_ns = monotonic_ns()
+        force, command_ns = self._write_held_back(k, k_wire, code, command_ns)
         end_ns = monotonic_ns()
         next_deadline = deadline_ns + period_ns
         overran = end_ns > next_deadline and not self.lockstep
@@ -645,12 +632,39 @@ class ControlLoop:
         self.deadlines += 1 + skip
         return overran, skip
 
+    def _read_decide_write(self, until_ns: int) -> tuple[int, int, float]:
+        """Read -> decide -> write until a SENSOR decides the cycle or ``until_ns``, then on
+        what there is (:func:`read_until_decided`). Returns the decision's code, when the
+        deciding SENSOR was read (or now) and when its COMMAND was written (NaN: not yet)."""
+        decision = self.decision
+        # a SENSOR as fresh as the loop waits for folded in an earlier cycle: decide now
+        if not decision.fresh() and read_until_decided(self.link, decision, until_ns, self._absorb):
+            if decision.sent_frame:
+                self.counters.decided_on_read += 1
+                return decision.code, decision.read_ns, monotonic_ns()
+            return decision.code, monotonic_ns(), math.nan
+        return decision.decide_now(), monotonic_ns(), math.nan
+
+    def _write_held_back(self, k: int, k_wire: int, code: int, command_ns: float) -> tuple[float, float]:
+        """The COMMAND not written on the read: zero after a trip (the safe stop has sent
+        it), else the decision's force, sent now if the decision said SEND. Returns the
+        force recorded and when the COMMAND went out."""
+        force = self.decision.io[FORCE]
+        if self.supervisor.fault is not None and self.mode != _FAULT:
+            self._trip(self.supervisor.fault.reason)
+            self.estimator.record_force(k, 0.0)
+            return 0.0, command_ns
+        if code == SEND and self.mode != _FAULT and self.mode != _CHECKING and math.isnan(command_ns):
+            self.link.send_command(k_wire, force)
+            command_ns = monotonic_ns()
+        return force, command_ns
+
     def _prepare_decision(self, k: int, k_wire: int) -> None:
         """The decision's inputs for cycle ``k``, the reference included (peeked; it moves
         only if the law runs). The reference's clock is the cycle count since the catch
-        (k dt): the same on a lockstep bench as on the rig. The link may write the
-        decision's COMMAND on the read only when no Python-side check can stop this
-        cycle first (a latched fault, a full telemetry ring)."""
+        (k dt): the same on a lockstep bench as on the rig. The decision builds its
+        COMMAND on the read (for the loop to write at once) only when no Python-side
+        check can stop this cycle first (a latched fault, a full telemetry ring)."""
         mode = self.mode
         t_run = (k - self.run_start_k) * self.cfg.dt
         self.decision.prepare(mode, k, k_wire, mode in _ENGAGED and k - self.armed_k > 50,
