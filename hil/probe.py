@@ -24,6 +24,7 @@ from subprocess import Popen
 
 import firmware_protocol as fp
 from firmware_protocol.bus import MulticastOutsideNamespace, open_bus
+from firmware_protocol.endpoint import BusEndpoint, Endpoint, FdEndpoint
 
 from .strict_json import strict_dumps
 
@@ -53,17 +54,19 @@ class Probe:
         self.info = info
         self.node_id = int(info["node_id"])
         self.seen: collections.deque[fp.Message] = collections.deque(maxlen=100_000)
-        self._pending: collections.deque[fp.Message] = collections.deque()
         if info["transport"] == "serial":
             import serial
 
-            self.port = serial.Serial(info["serial_path"], baudrate=baudrate, timeout=0)
+            self.port = serial.Serial(info["serial_path"], baudrate=baudrate, timeout=0)  # O_NONBLOCK
             self.port.reset_input_buffer()  # heartbeats queued before we opened the port
-            self.decoder = fp.SerialStreamDecoder()
             self.bus = None
+            serial_end = FdEndpoint(self.port.fileno(), self.node_id, fp.DRIVER_MESSAGES)
+            self.decoder = serial_end.decoder  # what the stream decoder counted (CRC errors, rejects)
+            self.endpoint: Endpoint = serial_end
         else:
             self.port = None
             self.bus = self._open_bus(info)
+            self.endpoint = BusEndpoint(self.bus, self.node_id, fp.DRIVER_MESSAGES)
 
     @staticmethod
     def _open_bus(info: dict):
@@ -85,44 +88,16 @@ class Probe:
 
     # -- wire ---------------------------------------------------------------------------
     def send(self, msg: fp.Message) -> None:
-        if self.bus is not None:
-            self.bus.send(fp.encode_can(msg, self.node_id))
-        else:
-            self.port.write(fp.encode_serial(msg, self.node_id))
-
-    def _poll(self, timeout_s: float) -> None:
-        """Receive whatever arrives within ``timeout_s`` (at least one read) into the pending queue."""
-        if self.bus is not None:
-            frame = self.bus.recv(timeout=max(timeout_s, 0.0))
-            while frame is not None:
-                try:
-                    node, msg = fp.decode_can(frame)
-                except fp.ProtocolError:
-                    node, msg = -1, None
-                if node == self.node_id and type(msg) in fp.DRIVER_MESSAGES:
-                    self._pending.append(msg)
-                frame = self.bus.recv(timeout=0.0)
-            return
-        self.port.timeout = max(timeout_s, 0.0)
-        first = self.port.read(1)
-        if first:
-            mine, _ = self.decoder.feed_for(first + self.port.read(self.port.in_waiting), self.node_id,
-                                            fp.DRIVER_MESSAGES)
-            self._pending.extend(msg for msg, _ in mine)
+        self.endpoint.send(msg)
 
     def recv(self, timeout_s: float, kind: type | tuple[type, ...] | None = None) -> fp.Message | None:
         """The next driver message (of ``kind``, if given) within ``timeout_s``; others go to :attr:`seen`."""
         deadline = time.monotonic() + timeout_s
-        while True:
-            while self._pending:
-                msg = self._pending.popleft()
-                self.seen.append(msg)
-                if kind is None or isinstance(msg, kind):
-                    return msg
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return None
-            self._poll(remaining)
+        while (msg := self.endpoint.recv(max(deadline - time.monotonic(), 0.0))) is not None:
+            self.seen.append(msg)
+            if kind is None or isinstance(msg, kind):
+                return msg
+        return None
 
     def expect(self, kind: type, timeout_s: float = 2.0, where=lambda msg: True) -> fp.Message:
         """The next message of ``kind`` satisfying ``where``; ProbeError if none comes in time."""

@@ -13,7 +13,6 @@ It never raises on a bad frame.
 from __future__ import annotations
 
 import os
-import select
 import sys
 import threading
 import time
@@ -23,6 +22,7 @@ import firmware_protocol as fp
 from firmware_protocol.dbc import PROTOCOL_VERSION
 from firmware_protocol.driver_rules import BOOT_LIMITS_CONFIG, BOOT_WATCHDOG_CONFIG, limits_acceptable
 from firmware_protocol.encoder_scales import DEFAULT_CART_COUNTS_PER_METRE, DEFAULT_PEND_COUNTS_PER_REV
+from firmware_protocol.endpoint import BusEndpoint, FdEndpoint
 
 
 class MinimalResponder:
@@ -37,7 +37,9 @@ class MinimalResponder:
                  pend_counts_per_rev: int = DEFAULT_PEND_COUNTS_PER_REV) -> None:
         self.bus = bus
         self.fd = fd
-        self.decoder = fp.SerialStreamDecoder()
+        # the driver's end of the wire: the host's messages to this node
+        self.endpoint = (FdEndpoint(fd, node_id, fp.HOST_MESSAGES) if fd is not None
+                         else BusEndpoint(bus, node_id, fp.HOST_MESSAGES))
         self.record_commands = record_commands
         self.node_id = node_id
         self.cart_counts = cart_counts
@@ -65,10 +67,7 @@ class MinimalResponder:
         self._stop.set()
 
     def _reply(self, msg: fp.Message) -> None:
-        if self.fd is not None:
-            os.write(self.fd, fp.encode_serial(msg, self.node_id))
-        else:
-            self.bus.send(fp.encode_can(msg, self.node_id))
+        self.endpoint.send(msg)
 
     def status(self) -> fp.Status:
         """The STATUS this driver sends now."""
@@ -140,31 +139,13 @@ class MinimalResponder:
             self._reply(self.limits)
 
     def serve(self) -> None:
-        if self.fd is not None:
-            return self._serve_fd()
         while not self._stop.is_set():
-            frame = self.bus.recv(timeout=0.05)
-            if frame is None:
-                continue
             try:
-                node, msg = fp.decode_can(frame)
-            except fp.ProtocolError:
-                continue
-            if node == self.node_id:
-                self.handle(msg)
-
-    def _serve_fd(self) -> None:
-        while not self._stop.is_set():
-            ready, _, _ = select.select([self.fd], [], [], 0.05)
-            if not ready:
-                continue
-            try:
-                data = os.read(self.fd, 4096)
+                msg = self.endpoint.recv(0.05)
             except OSError:  # the other side closed the pty
                 return
-            for node, msg in self.decoder.feed(data):
-                if node == self.node_id:
-                    self.handle(msg)
+            if msg is not None:
+                self.handle(msg)
 
     def start_thread(self) -> threading.Thread:
         thread = threading.Thread(target=self.serve, name="minimal-responder", daemon=True)

@@ -17,7 +17,7 @@ import serial
 
 import firmware_protocol as fp
 from rtctl.config import TransportSection
-from rtctl.runtime import link as link_module
+from firmware_protocol import endpoint as endpoint_module
 from rtctl.runtime.link import LinkLost, SerialLink
 
 REAL_SELECT = select.select
@@ -61,7 +61,7 @@ def test_bytes_taken_by_another_reader_after_select_are_not_a_lost_link(pty_link
             stolen.append(os.read(thief, 4096))  # the other process reads first, this once
         return ready
 
-    monkeypatch.setattr(link_module.select, "select", select_then_the_other_reader_wins)
+    monkeypatch.setattr(endpoint_module.select, "select", select_then_the_other_reader_wins)
     os.write(master, status)
     got = link.recv(1.0)
     assert stolen and stolen[0] == status  # the race happened: the first frame went to the other reader

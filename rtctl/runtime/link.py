@@ -19,17 +19,13 @@ the cold path.
 
 from __future__ import annotations
 
-import os
-import select
 import termios
-import time
-from collections import deque
-from dataclasses import dataclass
 from typing import Protocol
 
 import firmware_protocol as fp
 from firmware_protocol.bus import open_bus
 from firmware_protocol.cantools_codec import encode_payload
+from firmware_protocol.endpoint import BusEndpoint, EndpointStats, FdEndpoint, decode_sensor_frame
 from firmware_protocol.njit_frames import CommandFrameWriter, SyncFrameWriter
 from firmware_protocol.schema import SCHEMA_BY_TYPE
 
@@ -41,7 +37,6 @@ DRIVER_MESSAGES, HOST_MESSAGES = fp.DRIVER_MESSAGES, fp.HOST_MESSAGES  # from th
 # inside the SYNC -> COMMAND window: a SENSOR goes to the decision as its bytes; SYNC and
 # COMMAND are built from their values by the compiled writers. Where a writer declines (a
 # value its signal cannot carry), cantools encodes the message, which raises the codec's error.
-_SENSOR_CMD_ID = SCHEMA_BY_TYPE[fp.Sensor].cmd_id
 _COMMAND_CMD_ID = SCHEMA_BY_TYPE[fp.Command].cmd_id
 _SYNC_CMD_ID = SCHEMA_BY_TYPE[fp.Sync].cmd_id
 
@@ -51,13 +46,7 @@ class LinkLost(OSError):
     the loop trips with this reason; the driver's watchdog stops the motor."""
 
 
-@dataclass
-class LinkStats:
-    sent: int = 0
-    received: int = 0
-    foreign: int = 0        # frames for another node or sent by a host (incl. our own echoes)
-    malformed: int = 0      # frames the codec rejected (ProtocolError)
-    raced_reads: int = 0    # reads that found nothing after select() said ready: another reader of the tty
+LinkStats = EndpointStats  # what the loop reads of the wire's counters
 
 
 class DriverLink(Protocol):
@@ -90,103 +79,52 @@ class DriverLink(Protocol):
     def close(self) -> None: ...
 
 
-class CanLink:
+class CanLink(BusEndpoint):
     """python-can bus (socketcan, udp_multicast, virtual, ...) to one driver node."""
 
     def __init__(self, transport: TransportSection, node_id: int, bus: object | None = None) -> None:
         import can
 
-        self.node_id = node_id
-        self.stats = LinkStats()
         self.channel = transport.channel
         if bus is None:
             bus = open_bus(transport.interface, transport.channel, port=transport.port, bitrate=transport.bitrate,
                            receive_ids=[fp.arbitration_id(node_id, SCHEMA_BY_TYPE[cls].cmd_id)
                                         for cls in DRIVER_MESSAGES],
                            hint="run both sides under `rtctl hil --netns` / `python -m hil.netns --join PID -- ...`")
-        self.bus = bus
+        super().__init__(bus, node_id, DRIVER_MESSAGES)
         self._logger = can.Logger(transport.can_log) if transport.can_log else None
-        self._sensor_id = fp.arbitration_id(node_id, _SENSOR_CMD_ID)
         self._command_id = fp.arbitration_id(node_id, _COMMAND_CMD_ID)
         self._sync_id = fp.arbitration_id(node_id, _SYNC_CMD_ID)
         self._command_writer = CommandFrameWriter(node_id)  # data bytes views: can_frame copies them
         self._sync_writer = SyncFrameWriter(node_id)
-        # Ids of what hosts send to any node: on udp_multicast our own SYNC and COMMAND come
-        # back every cycle, and decoding each echo only to drop it cost ~3 us of the cycle.
-        self._host_ids = frozenset(fp.arbitration_id(node, SCHEMA_BY_TYPE[cls].cmd_id)
-                                   for node in range(fp.MAX_NODE_ID + 1) for cls in HOST_MESSAGES)
-
-    def send(self, msg: fp.Message) -> None:
-        self._send_frame(fp.encode_can(msg, self.node_id))
 
     def send_command(self, cycle: int, force: float) -> None:
         data = self._command_writer.payload(cycle, force)
         if data is None:
             data = encode_payload(fp.Command(cycle=cycle, force=force))[1]
-        self._send_frame(fp.can_frame(self._command_id, data))
+        self.write_frame(fp.can_frame(self._command_id, data))
 
     def send_sync(self, cycle: int) -> None:
         data = self._sync_writer.payload(cycle)
         if data is None:
             data = encode_payload(fp.Sync(cycle=cycle))[1]
-        self._send_frame(fp.can_frame(self._sync_id, data))
+        self.write_frame(fp.can_frame(self._sync_id, data))
 
-    def _send_frame(self, frame: object) -> None:
-        import can
+    def read_cycle(self, timeout_s: float) -> fp.Message | bytearray | None:
+        return self.read(timeout_s, express=True)
 
-        try:
-            self.bus.send(frame)
-        except (can.CanError, OSError) as exc:
-            raise LinkLost(f"CAN {self.channel}: send failed: {exc}") from None
-        self.stats.sent += 1
+    def write_reply(self, reply: memoryview | bytes) -> None:
+        self.write_frame(fp.can_frame(self._command_id, reply))
+
+    def _on_frame(self, frame: object) -> None:
         if self._logger is not None:
             self._logger.on_message_received(frame)
 
-    def recv(self, timeout_s: float) -> fp.Message | None:
-        return self._receive(timeout_s, cycle=False)
+    def _read_failed(self, exc: OSError) -> None:
+        raise LinkLost(f"CAN {self.channel}: receive failed: {exc}") from None
 
-    def read_cycle(self, timeout_s: float) -> fp.Message | bytearray | None:
-        return self._receive(timeout_s, cycle=True)
-
-    def taken(self) -> None:
-        self.stats.received += 1
-
-    def declined(self, data: bytes | bytearray) -> None:
-        self.stats.malformed += 1  # a wrong length or a value outside its signal
-
-    def write_reply(self, reply: memoryview | bytes) -> None:
-        self._send_frame(fp.can_frame(self._command_id, reply))
-
-    def _receive(self, timeout_s: float, cycle: bool) -> fp.Message | bytearray | None:
-        import can
-
-        deadline = time.monotonic() + max(timeout_s, 0.0)
-        while True:
-            remaining = deadline - time.monotonic()
-            try:
-                frame = self.bus.recv(timeout=max(remaining, 0.0))
-            except (can.CanError, OSError) as exc:
-                raise LinkLost(f"CAN {self.channel}: receive failed: {exc}") from None
-            if frame is None:
-                return None
-            if self._logger is not None:
-                self._logger.on_message_received(frame)
-            if cycle and frame.arbitration_id == self._sensor_id and fp.is_classical_data_frame(frame):
-                return frame.data  # for the decision, which says whether it took them
-            if frame.arbitration_id in self._host_ids and not frame.is_extended_id:
-                self.stats.foreign += 1  # an echo of ours, or another host's: never for us
-            else:
-                try:
-                    node, msg = fp.decode_can(frame)
-                except fp.ProtocolError:
-                    self.stats.malformed += 1
-                else:
-                    if node == self.node_id and isinstance(msg, DRIVER_MESSAGES):
-                        self.stats.received += 1
-                        return msg
-                    self.stats.foreign += 1
-            if remaining <= 0:
-                return None
+    def _write_failed(self, exc: OSError) -> None:
+        raise LinkLost(f"CAN {self.channel}: send failed: {exc}") from None
 
     def close(self) -> None:
         if self._logger is not None:
@@ -194,23 +132,21 @@ class CanLink:
         self.bus.shutdown()
 
 
-class SerialLink:
+class SerialLink(FdEndpoint):
     """pyserial port (a USB-serial adapter, or a pty in the HIL bench)."""
 
     def __init__(self, transport: TransportSection, node_id: int, port: object | None = None) -> None:
         import serial
 
-        self.node_id = node_id
-        self.stats = LinkStats()
         # exclusive: a second process opening the port (another daemon on the same config)
         # is refused by the OS instead of reading half of this daemon's replies
         self.port = port or serial.Serial(transport.device, transport.baudrate, timeout=0, exclusive=True)
         self.device = transport.device if port is None else getattr(port, "port", transport.device)
-        self._fd = self.port.fileno()
-        self.decoder = fp.SerialStreamDecoder()
-        # what the stream decoder completed and nobody took yet: messages, and SENSOR frames
-        # of ours as their wire bytes (for the decision's compiled route)
-        self.pending: deque[fp.Message | bytes] = deque()
+        # select() and one os.write on the descriptor rather than pyserial's timeout and write:
+        # setting ``port.timeout`` reconfigures the tty (a tcsetattr) on every call, and its
+        # blocking write follows every write with a select() for writability (~15 us a frame
+        # on the pty, profiled). pyserial opens the descriptor O_NONBLOCK.
+        super().__init__(self.port.fileno(), node_id, DRIVER_MESSAGES)
         # a COMMAND the decision did not write on the read (decided at the SENSOR timeout,
         # or held back for the loop's checks), in compiled code; the library encoder is the
         # cold path that raises the codec's error for a value the frame cannot carry
@@ -218,122 +154,63 @@ class SerialLink:
         self._sync_writer = SyncFrameWriter(node_id)
         self._command_id = fp.arbitration_id(node_id, _COMMAND_CMD_ID).to_bytes(2, "little")
         self._sync_id = fp.arbitration_id(node_id, _SYNC_CMD_ID).to_bytes(2, "little")
-        self._whole_read = False  # the last SENSOR bytes read_cycle returned were a whole read
 
     @property
     def crc_errors(self) -> int:
         """Frames that arrived whole but corrupted (a CAN controller drops those itself)."""
         return self.decoder.stats.crc_errors
 
-    def send(self, msg: fp.Message) -> None:
-        self._write(fp.encode_serial(msg, self.node_id))
-
     def send_command(self, cycle: int, force: float) -> None:
         frame = self._command_writer.frame(cycle, force)
         if frame is None:  # a value the frame cannot carry: cantools raises the codec's error
             frame = fp.serial_frame(self._command_id, encode_payload(fp.Command(cycle=cycle, force=force))[1])
-        self._write(frame)
+        self.write_frame(frame)
 
     def send_sync(self, cycle: int) -> None:
         frame = self._sync_writer.frame(cycle)
         if frame is None:  # as send_command
             frame = fp.serial_frame(self._sync_id, encode_payload(fp.Sync(cycle=cycle))[1])
-        self._write(frame)
-
-    def _write(self, frame: bytes | memoryview) -> None:
-        # One os.write on the descriptor: pyserial's blocking write follows every write
-        # with a select() for writability, which cost ~15 us a frame on the pty
-        # (profiled). A frame is 10-20 bytes, so a short write only happens when the
-        # tty's buffer is full; then pyserial's loop finishes it.
-        try:
-            written = os.write(self._fd, frame)  # the descriptor is O_NONBLOCK (pyserial opens it so)
-        except BlockingIOError:
-            written = 0
-        except OSError as exc:
-            raise LinkLost(f"{self.device}: write failed: {exc.strerror}") from None
-        if written < len(frame):
-            try:
-                self.port.write(frame[written:])
-            except (OSError, ValueError) as exc:  # pyserial's SerialException is an OSError
-                raise LinkLost(f"{self.device}: write failed: {exc}") from None
-        self.stats.sent += 1
-
-    def _feed(self, data: bytes) -> None:
-        mine, foreign = self.decoder.feed_for(data, self.node_id, DRIVER_MESSAGES)
-        for msg, frame in mine:
-            self.pending.append(frame if isinstance(msg, fp.Sensor) else msg)
-        self.stats.received += len(mine)
-        self.stats.foreign += foreign
-        self.stats.malformed = self.decoder.stats.rejected
-
-    def recv(self, timeout_s: float) -> fp.Message | None:
-        got = self._receive(timeout_s, cycle=False)
-        if type(got) is bytes:  # a SENSOR frame a cycle left: decoded by the library here
-            return fp.decode_serial_frame(got[1:-1])[1]
-        return got
+        self.write_frame(frame)
 
     def read_cycle(self, timeout_s: float) -> fp.Message | bytes | None:
-        return self._receive(timeout_s, cycle=True)
-
-    def taken(self) -> None:
-        if self._whole_read:  # the read itself was the frame: the stream decoder never saw it
-            self.decoder.count_fast_frame()
-            self.stats.received += 1
-
-    def declined(self, data: bytes | bytearray) -> None:
-        if self._whole_read:
-            self._feed(data)
-        # a frame the stream decoder cut out was checked and counted already
+        return self.read(timeout_s, express=True)
 
     def write_reply(self, reply: memoryview | bytes) -> None:
-        self._write(reply)
+        self.write_frame(reply)
 
-    def _receive(self, timeout_s: float, cycle: bool) -> fp.Message | bytes | None:
-        # select() on the descriptor rather than pyserial's timeout: setting
-        # ``port.timeout`` reconfigures the tty (a tcsetattr) on every call.
-        deadline = time.monotonic() + max(timeout_s, 0.0)
-        fd = self._fd
-        pending = self.pending
-        while True:
-            if pending:
-                # a message, or a SENSOR frame the stream decoder cut out (already counted, checked)
-                self._whole_read = False
-                return pending.popleft()
-            remaining = max(deadline - time.monotonic(), 0.0)
-            ready, _, _ = select.select([fd], [], [], remaining)
-            if not ready:
-                if remaining <= 0.0:
-                    return None
-                continue
-            try:
-                chunk = os.read(fd, 4096)
-            except BlockingIOError:
-                # EAGAIN after select(): another process reads this tty and took the bytes
-                # first. The link is still there (a lost link is EOF or EIO); what this
-                # costs is missing SENSORs, which the supervisor counts and trips on.
-                self.stats.raced_reads += 1
-                continue
-            except OSError as exc:
-                raise LinkLost(f"{self.device}: read failed: {exc.strerror} (the other side closed?)") from None
-            if not chunk:
-                # Nothing, after select() said ready: a hung-up tty (the adapter unplugged),
-                # or, on a tty read with VMIN = 0, another reader that took the bytes first.
-                if self._hung_up():
-                    raise LinkLost(f"{self.device}: end of file (the other side closed)")
-                self.stats.raced_reads += 1
-                continue
-            if cycle and self.decoder.between_frames:
-                # The cycle's read is nearly always exactly our SENSOR frame: the decision
-                # takes it as it came. What it declines goes through the stream decoder,
-                # which also counts what was wrong and cuts out each SENSOR frame.
-                self._whole_read = True
-                return chunk
-            self._feed(chunk)
+    def _queued(self, msg: fp.Message, frame: bytes) -> fp.Message | bytes:
+        # a SENSOR frame of ours stays its wire bytes, for the decision's compiled route
+        return frame if isinstance(msg, fp.Sensor) else msg
+
+    def _as_message(self, item: fp.Message | bytes | None) -> fp.Message | None:
+        if type(item) is bytes:  # a SENSOR frame a cycle left: decoded by the library here
+            return decode_sensor_frame(item)
+        return item
+
+    def _read_failed(self, exc: OSError) -> None:
+        raise LinkLost(f"{self.device}: read failed: {exc.strerror} (the other side closed?)") from None
+
+    def _empty_read(self) -> None:
+        # a hung-up tty (the adapter unplugged), or another reader that took the bytes first
+        if self._hung_up():
+            raise LinkLost(f"{self.device}: end of file (the other side closed)")
+        self.stats.raced_reads += 1
+
+    def _short_write(self, frame: bytes | memoryview, written: int) -> None:
+        # a frame is 10-20 bytes: only a full tty buffer takes part of one; pyserial finishes it
+        try:
+            self.port.write(frame[written:])
+        except (OSError, ValueError) as exc:  # pyserial's SerialException is an OSError
+            raise LinkLost(f"{self.device}: write failed: {exc}") from None
+        self.stats.sent += 1
+
+    def _write_failed(self, exc: OSError) -> None:
+        raise LinkLost(f"{self.device}: write failed: {exc.strerror}") from None
 
     def _hung_up(self) -> bool:
         """Whether the tty was hung up: its descriptor then fails every ioctl with EIO."""
         try:
-            termios.tcgetattr(self._fd)
+            termios.tcgetattr(self.fd)
         except termios.error:
             return True
         return False

@@ -560,8 +560,7 @@ class ControlLoop:
     def stop(self) -> None:
         """Force 0, driver disabled: allowed in every mode (it only ever makes the rig safer)."""
         if not self.link_dead:
-            self.link.send(fp.Command(cycle=fp.wire_cycle(self.k), force=0.0))
-            self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))
+            self._safe_stop()
         if self.mode != Mode.FAULT:
             self._enter(Mode.STOPPED, "stopped")
         else:
@@ -583,13 +582,17 @@ class ControlLoop:
         """Trip from outside a cycle (a helper of the daemon failed while the loop idled)."""
         return self._trip(reason)
 
+    def _safe_stop(self) -> None:
+        """A zero COMMAND, then the driver disabled."""
+        self.link.send(fp.Command(cycle=fp.wire_cycle(self.k), force=0.0))
+        self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))
+
     def _trip(self, reason: str) -> Fault:
         fault = self.supervisor.trip(reason, self.k)
         if self.mode != Mode.FAULT:
             old, self.mode = self.mode, Mode.FAULT  # at once: nothing below may drive the motor
             try:
-                self.link.send(fp.Command(cycle=fp.wire_cycle(self.k), force=0.0))
-                self.link.send(fp.Control(request=fp.ControlRequest.DISABLE))
+                self._safe_stop()
             except LinkLost:
                 pass  # nothing reaches the driver any more: its watchdog stops the motor
             self.on_mode(old, Mode.FAULT, f"FAULT at cycle {fault.cycle}: {fault.reason}")
