@@ -125,30 +125,44 @@ def _paced_round_trips(rate_hz: float, cycles: int, send: Callable[[int], None],
     return out
 
 
+def _await_sensor(read: Callable[[float], Any],
+                  sensor_for: Callable[[Any, int], bool]) -> Callable[[int, int], int | None]:
+    """The raw ping-pong's wait for a reply: ``read(timeout_s)`` (a raw read of the wire, or
+    None) until ``sensor_for(what_was_read, cycle)``; the time it was read, or None at the
+    deadline. The clock stops when the read returns, before any decode."""
+    def await_sensor(cycle: int, end: int) -> int | None:
+        while (now := monotonic_ns()) < end:
+            got = read((end - now) * 1e-9)
+            if got is not None:
+                arrived = monotonic_ns()
+                if sensor_for(got, cycle):
+                    return arrived
+        return None
+
+    return await_sensor
+
+
 def raw_ping_pong_can(bus: Any, rate_hz: float, cycles: int,
                       wait: Callable[[int], None] = sleep_until_ns) -> np.ndarray:
     """Round trips (ns) of pre-built SYNC frames answered by SENSOR on the loop's own
-    python-can bus: no codec, no loop. The clock stops when the SENSOR frame is in hand;
-    it is decoded after that, to match its cycle (a late reply must not pass for the next)."""
+    python-can bus: no codec, no loop. The SENSOR frame is decoded after the clock stops,
+    to match its cycle (a late reply must not pass for the next)."""
     frames = [fp.encode_can(fp.Sync(cycle=k)) for k in range(RAW_CYCLES)]
     sensor_id = fp.encode_can(fp.Sensor(cycle=0, cart_counts=0, pend_counts=0, driver_time_us=0,
                                         state=fp.DriverState.IDLE, command_missed=False,
                                         watchdog_armed=False)).arbitration_id
 
-    def await_sensor(cycle: int, end: int) -> int | None:
-        while monotonic_ns() < end:
-            frame = bus.recv(timeout=max(end - monotonic_ns(), 0) * 1e-9)
-            # our own SYNC comes back too, and a rig sends STATUS and POWER between
-            if frame is not None and frame.arbitration_id == sensor_id:
-                arrived = monotonic_ns()
-                try:
-                    if fp.decode_can(frame)[1].cycle == cycle:
-                        return arrived
-                except fp.ProtocolError:
-                    pass
-        return None
+    def sensor_for(frame: Any, cycle: int) -> bool:
+        # our own SYNC comes back too, and a rig sends STATUS and POWER between
+        if frame.arbitration_id != sensor_id:
+            return False
+        try:
+            return fp.decode_can(frame)[1].cycle == cycle
+        except fp.ProtocolError:
+            return False
 
-    return _paced_round_trips(rate_hz, cycles, lambda k: bus.send(frames[k % RAW_CYCLES]), await_sensor, wait)
+    return _paced_round_trips(rate_hz, cycles, lambda k: bus.send(frames[k % RAW_CYCLES]),
+                              _await_sensor(lambda timeout_s: bus.recv(timeout=timeout_s), sensor_for), wait)
 
 
 def raw_ping_pong_serial(fd: int, rate_hz: float, cycles: int,
@@ -160,17 +174,14 @@ def raw_ping_pong_serial(fd: int, rate_hz: float, cycles: int,
     frames = [fp.encode_serial(fp.Sync(cycle=k)) for k in range(RAW_CYCLES)]
     decoder = fp.SerialStreamDecoder()
 
-    def await_sensor(cycle: int, end: int) -> int | None:
-        while monotonic_ns() < end:
-            r, _, _ = select.select([fd], [], [], max(end - monotonic_ns(), 0) * 1e-9)
-            if r:
-                data = os.read(fd, 256)
-                arrived = monotonic_ns()
-                if any(isinstance(msg, fp.Sensor) and msg.cycle == cycle for _, msg in decoder.feed(data)):
-                    return arrived
-        return None
+    def read(timeout_s: float) -> bytes | None:
+        return os.read(fd, 256) if select.select([fd], [], [], timeout_s)[0] else None
 
-    return _paced_round_trips(rate_hz, cycles, lambda k: os.write(fd, frames[k % RAW_CYCLES]), await_sensor, wait)
+    def sensor_for(data: bytes, cycle: int) -> bool:
+        return any(isinstance(msg, fp.Sensor) and msg.cycle == cycle for _, msg in decoder.feed(data))
+
+    return _paced_round_trips(rate_hz, cycles, lambda k: os.write(fd, frames[k % RAW_CYCLES]),
+                              _await_sensor(read, sensor_for), wait)
 
 
 def raw_ping_pong(link: Any, rate_hz: float, cycles: int,
