@@ -31,7 +31,7 @@ from firmware_protocol.schema import SCHEMA_BY_TYPE
 
 from ..config import TransportSection
 
-DRIVER_MESSAGES, HOST_MESSAGES = fp.DRIVER_MESSAGES, fp.HOST_MESSAGES  # from the DBC's transmitters
+DRIVER_MESSAGES = fp.DRIVER_MESSAGES  # what the driver sends (from the DBC's transmitters)
 
 # The per-cycle messages without message objects (send_sync, read_cycle, send_command),
 # inside the SYNC -> COMMAND window: a SENSOR goes to the decision as its bytes; SYNC and
