@@ -28,7 +28,7 @@ from .errors import ProtocolError
 from .ids import arbitration_id
 from .messages import Message, Sensor
 from .schema import SCHEMA_BY_TYPE
-from .serial_framing import SerialStreamDecoder, decode_serial_frame, encode_serial
+from .serial_framing import SerialStreamDecoder, encode_serial
 
 _READ_CHUNK = 4096
 
@@ -41,6 +41,12 @@ class EndpointStats:
     malformed: int = 0    # frames the codec (or the caller's decision) rejected
     raced_reads: int = 0  # serial: reads that found nothing after select() said ready (another reader)
     tx_overflow: int = 0  # serial: frames the other side's buffer could not take (nobody reading)
+
+
+def arbitration_ids(node_id: int, kinds: tuple[type, ...]) -> frozenset[int]:
+    """The CAN ids of the messages ``kinds`` for ``node_id``: what a bus endpoint decodes,
+    and the filter its bus is opened with."""
+    return frozenset(arbitration_id(node_id, SCHEMA_BY_TYPE[cls].cmd_id) for cls in kinds)
 
 
 class Endpoint(ABC):
@@ -203,7 +209,7 @@ class BusEndpoint(Endpoint):
     def __init__(self, bus: Any, node_id: int, accepts: tuple[type, ...]) -> None:
         super().__init__(node_id, accepts)
         self.bus = bus
-        self._wanted_ids = frozenset(arbitration_id(node_id, SCHEMA_BY_TYPE[cls].cmd_id) for cls in accepts)
+        self._wanted_ids = arbitration_ids(node_id, accepts)
         self._sensor_id = arbitration_id(node_id, SCHEMA_BY_TYPE[Sensor].cmd_id)
 
     def _read_raw(self, timeout_s: float, express: bool) -> bytearray | None:
@@ -248,7 +254,3 @@ class BusEndpoint(Endpoint):
         self.stats.sent += 1
         self._on_frame(frame)
 
-
-def decode_sensor_frame(frame: bytes) -> Message:
-    """A SENSOR frame kept as its wire bytes (``FdEndpoint._queued``), decoded by the library."""
-    return decode_serial_frame(frame[1:-1])[1]

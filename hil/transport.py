@@ -16,9 +16,7 @@ from typing import Protocol
 
 import firmware_protocol as fp
 from firmware_protocol.bus import open_bus
-from firmware_protocol.endpoint import BusEndpoint, EndpointStats, FdEndpoint
-from firmware_protocol.ids import arbitration_id
-from firmware_protocol.schema import SCHEMA_BY_TYPE
+from firmware_protocol.endpoint import BusEndpoint, EndpointStats, FdEndpoint, arbitration_ids
 
 from .config import TransportSection
 from .faults import TxDecision, corrupt_frame
@@ -43,8 +41,8 @@ class CanEndpoint(BusEndpoint):
         self.section = section
         extra = {"receive_own_messages": False} if section.interface == "virtual" else {}
         # the host's messages to this node, filtered below Python where the interface can
-        host_ids = [arbitration_id(node_id, SCHEMA_BY_TYPE[cls].cmd_id) for cls in fp.HOST_MESSAGES]
-        bus = open_bus(section.interface, section.channel, port=section.port, receive_ids=host_ids,
+        bus = open_bus(section.interface, section.channel, port=section.port,
+                       receive_ids=sorted(arbitration_ids(node_id, fp.HOST_MESSAGES)),
                        hint="start the rig with --netns (or transport.netns = true), or use a pty "
                             "(transport.kind = 'serial')", **extra)
         super().__init__(bus, node_id, fp.HOST_MESSAGES)

@@ -25,7 +25,7 @@ from typing import Protocol
 import firmware_protocol as fp
 from firmware_protocol.bus import open_bus
 from firmware_protocol.cantools_codec import encode_payload
-from firmware_protocol.endpoint import BusEndpoint, EndpointStats, FdEndpoint, decode_sensor_frame
+from firmware_protocol.endpoint import BusEndpoint, EndpointStats, FdEndpoint, arbitration_ids
 from firmware_protocol.njit_frames import CommandFrameWriter, SyncFrameWriter
 from firmware_protocol.schema import SCHEMA_BY_TYPE
 
@@ -88,8 +88,7 @@ class CanLink(BusEndpoint):
         self.channel = transport.channel
         if bus is None:
             bus = open_bus(transport.interface, transport.channel, port=transport.port, bitrate=transport.bitrate,
-                           receive_ids=[fp.arbitration_id(node_id, SCHEMA_BY_TYPE[cls].cmd_id)
-                                        for cls in DRIVER_MESSAGES],
+                           receive_ids=sorted(arbitration_ids(node_id, DRIVER_MESSAGES)),
                            hint="run both sides under `rtctl hil --netns` / `python -m hil.netns --join PID -- ...`")
         super().__init__(bus, node_id, DRIVER_MESSAGES)
         self._logger = can.Logger(transport.can_log) if transport.can_log else None
@@ -184,7 +183,7 @@ class SerialLink(FdEndpoint):
 
     def _as_message(self, item: fp.Message | bytes | None) -> fp.Message | None:
         if type(item) is bytes:  # a SENSOR frame a cycle left: decoded by the library here
-            return decode_sensor_frame(item)
+            return fp.decode_serial_frame(item[1:-1])[1]
         return item
 
     def _read_failed(self, exc: OSError) -> None:
