@@ -115,6 +115,10 @@ class Plant:
     # The state in which the pendulum hangs at rest, where a swing-up starts (empty: the
     # plant has no such start, e.g. the crane, whose zero already hangs)
     hanging: Mapping[str, float] = field(default_factory=dict)
+    # The swinging pendulum's energy, E = I w^2 / 2 + G (cos(theta) - 1) with theta the
+    # unactuated angle from upright and w its rate: (I, G) of the parameter values, the
+    # inertia about the pivot and the gravity moment m g l (None: no swing-up)
+    pendulum: Callable[[Mapping[str, float]], tuple[float, float]] | None = None
 
     def __post_init__(self) -> None:
         if set(self.unactuated) | set(self.actuated) != set(self.q_names):
@@ -184,6 +188,14 @@ class Plant:
                 raise ValueError(f"{self.name}: parameter {key} must be finite, got {value!r}")
             values[key] = float(value)
         return [float(values[k]) for k in self.params]
+
+    def pendulum_constants(self, overrides: Mapping[str, float] | None = None) -> tuple[float, float]:
+        """(I, G) of :attr:`pendulum` at the parameter values; ValueError if it has none."""
+        if self.pendulum is None:
+            raise ValueError(f"{self.name}: the plant declares no swinging pendulum")
+        values = dict(zip(self.params, self.param_vector(overrides)))
+        inertia, moment = self.pendulum(values)
+        return float(inertia), float(moment)
 
     def initial_state(self, overrides: Mapping[str, float] | None = None) -> list[float]:
         """The book's initial condition (zeros where it gives none) with overrides."""

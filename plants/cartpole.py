@@ -83,4 +83,5 @@ PLANT = Plant(
     state_limits={"x": RAIL_HALF_LENGTH_M},
     notes="The book gives no initial condition for the real-time run: 0.1 rad is this project's.",
     hanging={"theta": math.pi},  # the pendulum down, at rest: where a swing-up starts
+    pendulum=lambda P: (P["J"] + P["m"] * P["l"] ** 2, P["m"] * P["g"] * P["l"]),
 )

@@ -76,7 +76,10 @@ PLANT = Plant(
     book_gains=BookGains(K=((1.35,),), c1=15.0, c2=15.0, lam=0.05, source="Table 4.6 (k = 1.35)"),
     book_initial_condition={"phi": 3.141592653589793 / 3, "theta": 3.141592653589793 / 6},
     book_section="4.3, A.3",
-    input_limit=None,
+    # The book gives no hardware for this rig. The limit is a common rotary lab rig's motor:
+    # the Quanser SRV02 servo (high gear, Kg = 70) at its 10 V rating, stall torque
+    # eta_g Kg eta_m k_t V / R_m = 0.9 * 70 * 0.69 * 7.68e-3 * 10 / 2.6 = 0.99 N m at the arm.
+    input_limit=(1.0,),
     book_duration_s=10.0,
     state_units={"phi": "rad", "theta": "rad", "phi_dot": "rad/s", "theta_dot": "rad/s"},
     notes=(
@@ -86,4 +89,6 @@ PLANT = Plant(
         "time axis in the text: 10 s is this project's span."
     ),
     hanging={"theta": math.pi},  # the pendulum down, at rest: where a swing-up starts
+    # the pendulum about its pivot on the arm (the arm held still: the swing's energy)
+    pendulum=lambda P: (P["J2"] + P["m2"] * P["l2"] ** 2, P["m2"] * P["g"] * P["l2"]),
 )

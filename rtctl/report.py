@@ -117,8 +117,10 @@ def plant_section(plant: Plant, fig_dir: Path, rel: str, progress: Callable[[str
         limit_grid, limit_summary = compute_limit(plan)
     lines = [f"## {plant.title}", "", f"`{plant.name}` (book {plant.book_section}). {structure.verdict}.", ""]
     book_ic = ", ".join(f"{k} = {v:.4g}" for k, v in plant.book_initial_condition.items())
-    lines += [f"Book's initial condition: {book_ic}. Input limit: "
-              f"{plant.input_limit if plant.input_limit else 'none in the book'}.", ""]
+    declared = ", ".join(f"|{name}| <= {v:g} {unit}" for name, v, unit in
+                         zip(plant.input_names, plant.input_limit or (), plant.input_units))
+    lines += [f"Book's initial condition: {book_ic}. Input limit: {declared or 'none in the book'}"
+              f"{' (declared in plants/' + plant.name + '.py)' if declared else ''}.", ""]
     q1 = plant.q_names[plant.unactuated_index[0]]
     if limit_summary and "error" not in limit_summary:
         la = limit_summary.get(f"largest_{q1}0")

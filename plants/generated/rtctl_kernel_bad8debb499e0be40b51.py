@@ -2,7 +2,7 @@
 import math
 import numpy as np
 from numba import njit, prange
-from rtctl_plant_338cd0cdb1c4a9b386ac import rhs, rk4_step
+from rtctl_plant_5e0267ff81917006db62 import rhs, rk4_step
 
 N = 2
 NX = 4

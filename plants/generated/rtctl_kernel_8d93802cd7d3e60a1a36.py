@@ -2,7 +2,7 @@
 import math
 import numpy as np
 from numba import njit, prange
-from rtctl_plant_b495f4eab2395a8e0da4 import rhs, rk4_step
+from rtctl_plant_c3739db37b2754c17fef import rhs, rk4_step
 
 N = 2
 NX = 4
