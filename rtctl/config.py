@@ -363,8 +363,8 @@ def config_from_mapping(data: dict[str, Any]) -> RigConfig:
     if missing:
         raise ConfigError(f"realtime.cpu_affinity: CPU {missing[0]} does not exist (this machine has CPUs 0-{cpus - 1})")
     plant = plants.get(cfg.rig.plant)
-    if cfg.swingup.gains and plant.name != "cartpole":
-        raise ConfigError(f"swingup.gains: the swing-up is written for the cart-pole, not {plant.name}; "
+    if cfg.swingup.gains and plant.pendulum is None:
+        raise ConfigError(f"swingup.gains: {plant.name} declares no swinging pendulum (a swing-up needs one); "
                           f"leave it '' for this rig")
     if plant.actuated[0] in plant.state_limits:  # a travel limit: the reference must stay inside it
         if cfg.safety.travel_soft_limit <= cfg.reference.amplitude and cfg.reference.kind != "setpoint":

@@ -564,16 +564,15 @@ def _draw_energy(ax, exp: Experiment, t: np.ndarray, states: np.ndarray) -> None
     the swing-up's target and the handover's floor (the energy to reach upright)."""
     import plants
 
-    from .controller.swingup import load_swingup, pendulum_energy
+    from .controller.swingup import load_swingup, pendulum_energy, pendulum_vector
     from .runtime.swing import swingup_path
 
     plant = plants.get(exp.plant)
-    params = np.array(plant.param_vector(), dtype=np.float64)
-    energy = np.array([pendulum_energy(theta, w, params) for theta, w in zip(states[:, 1], states[:, 3])])
+    pendulum = pendulum_vector(plant)
+    energy = np.array([pendulum_energy(theta, w, pendulum) for theta, w in zip(states[:, 1], states[:, 3])])
     ax.plot(t, energy, lw=0.8, color="tab:orange", label="pendulum energy E (rig's truth)")
     gains = load_swingup(str(swingup_path("tuned", plant)))
-    m, l, g = params[1], params[2], params[6]
-    ax.axhline(gains.energy_target * 2.0 * m * g * l, color="k", lw=0.7, ls="--", label="the swing's target")
+    ax.axhline(gains.energy_target * 2.0 * pendulum[1], color="k", lw=0.7, ls="--", label="the swing's target")
     ax.axhline(0.0, color="tab:green", lw=0.7, ls=":", label="upright at rest (the handover needs E >= 0)")
     ax.set_ylabel("E [J]")
 

@@ -69,7 +69,7 @@ def test_the_shipped_file_gives_the_law_and_the_peer_each_its_band(tmp_path):
 @pytest.mark.parametrize("controller", ["tuned", "tuned-lqr"])
 def test_the_rig_config_takes_the_band_of_its_own_controller(controller):
     cfg = config_from_mapping({"controller": {"gains": controller}, "swingup": {"gains": "tuned"}})
-    sp = swing_plan(cfg, PLANT, 6.0)
+    sp = swing_plan(cfg, PLANT, 6.0, cfg.safety.travel_soft_limit)
     assert sp.band == load_catch_band(str(SHIPPED), controller)
     assert math.isfinite(sp.band.band_rad)
 
@@ -78,7 +78,7 @@ def test_a_controller_the_file_has_no_band_for_keeps_the_window_alone(tmp_path):
     other = tmp_path / "mine.toml"
     other.write_bytes((TUNED_DIR / "cartpole.toml").read_bytes())
     cfg = config_from_mapping({"controller": {"gains": str(other)}, "swingup": {"gains": "tuned"}})
-    assert swing_plan(cfg, PLANT, 6.0).band == NO_BAND
+    assert swing_plan(cfg, PLANT, 6.0, cfg.safety.travel_soft_limit).band == NO_BAND
 
 
 def test_with_the_band_the_swing_up_recovers_grid_points_the_window_alone_loses():

@@ -13,49 +13,67 @@ import pytest
 import plants
 from plants.numeric import compiled_plant
 from rtctl.controller.gains import TUNED_DIR
-from rtctl.controller.swingup import SwingupGains, swing_up, swingup_force, wrap_angle
+from rtctl.controller.swingup import SwingupGains, pendulum_vector, swing_up, swingup_force, wrap_angle
 from rtctl.design.swingup import (SwingupSettings, chain_for, design_swingup, hanging_starts, load_swingup)
 
 PLANT = plants.get("cartpole")
 SHIPPED = TUNED_DIR / "cartpole-swingup.toml"
 
 
-def _energy_rate(x: np.ndarray, force: float) -> float:
-    """dE/dt of the pendulum (about the pivot, zero upright) on the model at ``x`` under ``force``."""
-    cp = compiled_plant(PLANT)
+# the pendulum's inertia about its pivot and gravity moment, written out from each model's bodies
+HAND_PENDULUM = {
+    "cartpole": lambda P: (P["J"] + P["m"] * P["l"] ** 2, P["m"] * P["g"] * P["l"]),
+    "furuta": lambda P: (P["J2"] + P["m2"] * P["l2"] ** 2, P["m2"] * P["g"] * P["l2"]),
+}
+
+
+@pytest.mark.parametrize("name", ["cartpole", "furuta"])
+def test_the_plant_declares_its_pendulum_as_its_bodies_give_it(name):
+    plant = plants.get(name)
+    assert plant.pendulum_constants() == pytest.approx(HAND_PENDULUM[name](plant.params), rel=1e-12)
+    with pytest.raises(ValueError, match="no swinging pendulum"):
+        plants.get("vtol").pendulum_constants()
+
+
+@pytest.mark.parametrize("name, box", [("cartpole", (0.4, 1.0)), ("furuta", (1.5, 3.0))])
+def test_the_energy_term_alone_never_takes_energy_out_below_the_target(name, box):
+    """Against the actuated coordinate held still (the input that gives it no acceleration),
+    the law's input only adds energy to a pendulum below the target, whatever the coupling's
+    sign (the cart's is + cos(theta), the Furuta arm's - cos(theta))."""
+    plant = plants.get(name)
+    cp = compiled_plant(plant)
     P = cp.params()
-    d = cp.derivative(x, [force], P)
-    M, m, l, J = (PLANT.params[k] for k in ("M", "m", "l", "J"))
-    g = PLANT.params["g"]
-    jp = J + m * l * l
-    return jp * x[3] * d[3] - m * g * l * math.sin(x[1]) * x[3]
-
-
-def test_the_energy_term_alone_never_takes_energy_out_below_the_target():
-    rng = np.random.default_rng(3)
+    inertia, moment = HAND_PENDULUM[name](plant.params)
+    pendulum = pendulum_vector(plant)
     pump_only = SwingupGains(k_energy=30.0, accel_max=1e9, k_x=0.0, k_v=0.0, energy_target=0.0).vector()
-    P = compiled_plant(PLANT).params()
+    rng = np.random.default_rng(3)
     checked = 0
     for _ in range(2000):
-        x = np.array([rng.uniform(-0.4, 0.4), rng.uniform(-math.pi, math.pi), rng.uniform(-1, 1), rng.uniform(-3, 3)])
-        m, l, J, g = (PLANT.params[k] for k in ("m", "l", "J", "g"))
-        energy = 0.5 * (J + m * l * l) * x[3] ** 2 + m * g * l * (math.cos(x[1]) - 1.0)
+        x = np.array([rng.uniform(-box[0], box[0]), rng.uniform(-math.pi, math.pi), rng.uniform(-box[1], box[1]),
+                      rng.uniform(-3, 3)])
+        energy = 0.5 * inertia * x[3] ** 2 + moment * (math.cos(x[1]) - 1.0)
         if energy >= 0.0:
             continue
-        force = swingup_force(x[0], x[2], x[1], x[3], pump_only, P, 1e9)
-        # the cart's rail friction is compensated in the force: the pendulum sees only the pump
-        assert _energy_rate(x, force) >= -1e-9, x
+        force = swingup_force(cp, P, x, pump_only, pendulum, 1e9)
+        free, unit = cp.derivative(x, [0.0], P), cp.derivative(x, [1.0], P)
+        still = -free[2] / (unit[2] - free[2])  # the input that leaves the cart (the arm) unaccelerated
+        assert abs(cp.derivative(x, [still], P)[2]) < 1e-9
+        pumped = inertia * x[3] * (cp.derivative(x, [force], P)[3] - cp.derivative(x, [still], P)[3])
+        assert pumped >= -1e-9, x
         checked += 1
     assert checked > 1000
 
 
-def test_the_force_never_leaves_the_clamp():
+@pytest.mark.parametrize("name, limit", [("cartpole", 6.0), ("furuta", 1.0)])
+def test_the_force_never_leaves_the_clamp(name, limit):
+    plant = plants.get(name)
+    cp = compiled_plant(plant)
     rng = np.random.default_rng(4)
     gains = SwingupGains(k_energy=300.0, accel_max=50.0).vector()
-    P = compiled_plant(PLANT).params()
-    forces = [swingup_force(*rng.uniform(-5, 5, 4), gains, P, 6.0) for _ in range(500)]
-    assert max(abs(f) for f in forces) <= 6.0
-    assert max(abs(f) for f in forces) == 6.0  # the strong gains do reach it
+    P = cp.params()
+    forces = [swingup_force(cp, P, rng.uniform(-5, 5, 4), gains, pendulum_vector(plant), limit) for _ in range(500)]
+    assert max(abs(f) for f in forces) <= limit
+    assert max(abs(f) for f in forces) == limit  # the strong gains do reach it
 
 
 def test_wrap_angle_is_modulo_a_turn():
@@ -155,7 +173,7 @@ def test_the_shipped_certificate_states_the_limit_it_is_measured_against():
 def test_tune_swingup_says_why_for_another_plant_or_a_bad_file(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "rtctl.cli", "tune", "crane", "--swingup"],
                           capture_output=True, text=True, timeout=120)
-    assert proc.returncode != 0 and "cart-pole" in proc.stderr
+    assert proc.returncode != 0 and "crane declares no swinging pendulum" in proc.stderr
     bad = tmp_path / "bad.toml"
     bad.write_text("[swingup]\nkind = 'energy'\nk_energy = 1.0\n")
     with pytest.raises(ValueError, match="lacks"):

@@ -33,7 +33,7 @@ def _cfg(rate_hz: float = 1000.0, soft_limit: float = 0.42, **swingup):
 
 
 def _plan(cfg, force_limit: float = 6.0):
-    return swing_plan(cfg, plants.get("cartpole"), force_limit)
+    return swing_plan(cfg, plants.get("cartpole"), force_limit, cfg.safety.travel_soft_limit)
 
 
 def test_the_shipped_swingup_tracks_its_plan_at_the_rate_it_was_planned_for():

@@ -133,7 +133,7 @@ def test_swingup_needs_a_swingup_in_the_config_and_the_pendulum_hanging(tmp_path
 
 
 def test_a_config_naming_a_swingup_for_another_plant_or_a_missing_file_is_refused(tmp_path):
-    with pytest.raises(ConfigError, match="swingup.gains: the swing-up is written for the cart-pole, not crane"):
+    with pytest.raises(ConfigError, match="swingup.gains: crane declares no swinging pendulum"):
         config_from_mapping({"rig": {"plant": "crane"}, "swingup": {"gains": "tuned"}})
     cfg = config_from_mapping({"swingup": {"gains": str(tmp_path / "none.toml")}})
     with pytest.raises(ConfigError, match="swingup.gains: .*none.toml not found"):

@@ -76,8 +76,9 @@ def register(subparsers) -> None:
     tune.add_argument("--no-band", action="store_true",
                       help="with --swingup: no catch band (the handover on the window and the energy alone)")
     tune.add_argument("--chain", default="tuned", help="with --swingup: the chain it hands over to (default: tuned)")
-    tune.add_argument("--travel-limit", type=positive_float, default=0.42, metavar="M",
-                      help="with --swingup: the cart's travel soft limit (default 0.42 m, the rig config's)")
+    tune.add_argument("--travel-limit", type=positive_float, default=None, metavar="M",
+                      help="with --swingup: the actuated coordinate's travel limit (default: the cart's 0.42 m, the "
+                           "rig config's soft limit; the Furuta arm's pi rad, half a turn either way)")
     tune.add_argument("--certify", nargs="+", metavar="TOML",
                       help="no search: certify these controller files (the law's, then optionally its LQR "
                            "peer's) with today's code and limit; with --out/--peer-out, write them back")
@@ -140,12 +141,14 @@ def run(args: argparse.Namespace) -> int:
 def _tune_swingup(args: argparse.Namespace, plant) -> int:
     from ..design.swingup import (SwingupSettings, format_limit, format_swingup, plot_swingup, swingup_document,
                                   tune_swingup, write_swingup)
-    from ..design.swingup_limit import swingup_min_time
+    from ..design.swingup_limit import default_travel, swingup_min_time
 
     if args.lqr or args.certify or args.reach or args.polish or args.rest_stage:
         raise CliError("--swingup designs the swing-up for the shipped chain: --lqr, --certify, --reach, --polish "
                        "and --rest-stage are for the chain's own search")
     force = args.input_limit[0] if args.input_limit else plant.input_limit[0]
+    if args.travel_limit is None:
+        args.travel_limit = default_travel(plant)
     settings = SwingupSettings(travel_limit_m=args.travel_limit, force_limit_n=force, seed=args.seed)
     say = lambda text: print(f"rtctl tune --swingup: {text}", file=sys.stderr, flush=True)  # noqa: E731
     try:
@@ -158,11 +161,12 @@ def _tune_swingup(args: argparse.Namespace, plant) -> int:
     print(format_limit(limit, design))
     if args.out:
         command = " ".join(["rtctl", "tune", plant.name, "--swingup", "--budget", str(args.budget), "--seed",
-                            str(args.seed), "--travel-limit", f"{args.travel_limit:g}", "--chain", args.chain])
+                            str(args.seed), "--travel-limit", f"{args.travel_limit:g}", "--chain", args.chain]
+                           + (["--no-plan"] if args.no_plan else []) + (["--no-band"] if args.no_band else []))
         write_swingup(args.out, swingup_document(design, plant, args.chain, command, limit=limit))
         figure = str(Path(args.out).with_suffix(".png"))
         worst = max(design.runs, key=lambda run: run.caught_s if run.caught else math.inf)
-        plot_swingup(worst, figure, settings)
+        plot_swingup(worst, figure, settings, plant=plant)
         print(f"wrote {args.out} and {figure} (the latest catch of the starts)")
     code = 0 if args.no_plan else _tune_track(args, plant, force, command if args.out else "")
     if code or args.no_band:

@@ -1,21 +1,25 @@
-"""Energy-pumping swing-up of the cart-pole, handing over to the certified chain.
+"""Energy-pumping swing-up of a pendulum on a cart or an arm, handing over to the certified chain.
 
-The pendulum's energy about the pivot, zero upright at rest,
-``E = (J + m l^2) w^2 / 2 + m g l (cos(theta) - 1)``, changes only through the cart's
-acceleration: ``dE/dt = m l cos(theta) w a`` (theta from upright, ``w`` its rate).
-Asking for ``a = sat(k_e (E* - E) sign(w cos(theta)), a_max) - k_x x - k_v v`` pumps
-the energy to the target ``E*`` (Astrom and Furuta) while a spring and damper keep the
-cart under the rail; the force that gives ``a`` is the cart's row of the model
-solved for ``F`` (partial feedback linearisation), then clamped to the rig's limit.
-The chain takes over when the angle, modulo a turn, is inside ``handover_rad``, the
-pendulum has the energy to reach upright (``E >= 0``: a pendulum below it must be
-lifted by the cart, and the law carried the cart past the rail doing so) and, where the
+The pendulum's energy about its pivot, zero upright at rest,
+``E = I w^2 / 2 + G (cos(theta) - 1)`` (theta from upright, ``w`` its rate, ``I`` the
+inertia about the pivot and ``G`` the gravity moment of the plant's declaration
+``Plant.pendulum``), changes through the actuated coordinate's acceleration ``a`` as
+``dE/dt = I w c a + ...`` where ``c`` is the pendulum's acceleration per unit ``a`` (the
+model's coupling: ``m l cos(theta) / I`` on the cart-pole, ``-m2 L1 l2 cos(theta) / I`` on
+the Furuta arm). Asking for ``a = sat(k_e (E* - E) sign(w c), a_max) - k_x q - k_v p``
+pumps the energy to the target ``E*`` (Astrom and Furuta) while a spring and damper keep
+the cart under the rail, or the arm near its zero; the input that gives ``a`` is the
+plant's own model solved for it (partial feedback linearisation: the model is affine in
+the input, so two evaluations of its right-hand side give it), then clamped to the rig's
+limit. The chain takes over when the angle, modulo a turn, is inside ``handover_rad``, the
+pendulum has the energy to reach upright (``E >= 0``: a pendulum below it must be lifted
+by the actuator, and the law carried the cart past the rail doing so) and, where the
 swing-up file gives the chain a catch band, the angle a moment ahead is inside it (the
 chain cannot stop a pendulum passing upright fast); a catch that fails goes back to
 swinging.
 
 This is the study of the law on the model (``swing_up``); the runtime mode uses the
-same force function.
+same compiled functions, with the same model.
 """
 
 from __future__ import annotations
@@ -31,14 +35,17 @@ from plants.base import Plant
 
 # The law's parameters, in this order in the compiled function's array
 GAIN_NAMES = ("k_energy", "accel_max", "k_x", "k_v", "energy_target", "handover_rad")
+# The pendulum's constants, in this order in the compiled functions' array (Plant.pendulum)
+PENDULUM_NAMES = ("inertia", "moment")
 
 
 @dataclass(frozen=True)
 class SwingupGains:
-    """``k_energy`` [m/s^2 per J], ``accel_max`` [m/s^2], ``k_x`` [1/s^2], ``k_v`` [1/s],
-    ``energy_target`` as a fraction of the hanging pendulum's deficit ``2 m g l`` (a little
-    above zero, so that the pendulum passes upright slowly rather than stopping short),
-    ``handover_rad``: the angle modulo a turn inside which the chain takes over."""
+    """``k_energy`` [actuated acceleration per J], ``accel_max`` [m/s^2 or rad/s^2], ``k_x``
+    [1/s^2], ``k_v`` [1/s], ``energy_target`` as a fraction of the hanging pendulum's
+    deficit ``2 G`` (a little above zero, so that the pendulum passes upright slowly rather
+    than stopping short), ``handover_rad``: the angle modulo a turn inside which the chain
+    takes over."""
 
     k_energy: float = 40.0
     accel_max: float = 3.0
@@ -54,55 +61,73 @@ class SwingupGains:
         return asdict(self)
 
 
+def pendulum_vector(plant: Plant) -> np.ndarray:
+    """The plant's (I, G) as the compiled functions take them; ValueError if it has none."""
+    return np.array(plant.pendulum_constants(), dtype=np.float64)
+
+
 def wrap_angle(theta):
     """``theta`` (a number or an array) into [-pi, pi): the angle modulo a turn, zero upright."""
     return (theta + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @njit(cache=True, nogil=True)
-def pendulum_energy(theta, w, params):
-    """``E`` about the pivot, zero upright at rest (``params`` as :func:`swingup_force`'s)."""
-    m, l, J, g = params[1], params[2], params[3], params[6]
-    return 0.5 * (J + m * l * l) * w * w + m * g * l * (math.cos(theta) - 1.0)
+def pendulum_energy(theta, w, pendulum):
+    """``E`` about the pivot, zero upright at rest (``pendulum`` = (I, G))."""
+    return 0.5 * pendulum[0] * w * w + pendulum[1] * (math.cos(theta) - 1.0)
 
 
 @njit(cache=True, nogil=True)
-def handover_ready(wrapped, w, params, handover_rad, lead_s, band_rad):
+def handover_ready(wrapped, w, pendulum, handover_rad, lead_s, band_rad):
     """Whether the chain may take over: the angle modulo a turn (``wrapped``) inside the
     window, the pendulum with the energy to reach upright, and the angle predicted
     ``lead_s`` ahead within ``band_rad`` of upright (the chain's catch band: it cannot
     stop a pendulum that passes upright fast, nor one falling away)."""
     return (abs(wrapped) < handover_rad and abs(wrapped + lead_s * w) <= band_rad
-            and pendulum_energy(wrapped, w, params) >= 0.0)
+            and pendulum_energy(wrapped, w, pendulum) >= 0.0)
 
 
 @njit(cache=True, nogil=True)
-def swingup_force(x, v, theta, w, gains, params, force_limit):
-    """The clamped force of the energy law at the state ``(x, theta, v, w)``.
-
-    ``params`` = (M, m, l, J, b, b_theta, g) of plants/cartpole.py."""
-    M, m, l, J, b, b_theta, g = params[0], params[1], params[2], params[3], params[4], params[5], params[6]
+def swing_input(q, p, theta, w, free, per_input, coupling, gains, pendulum, limit):
+    """The clamped input of the energy law at the actuated coordinate ``q`` (rate ``p``) and
+    the pendulum's ``theta`` (rate ``w``), from the model at that state: the actuated
+    coordinate's acceleration with no input (``free``) and per unit input (``per_input``),
+    the pendulum's per unit input (``coupling``)."""
     k_e, a_max, k_x, k_v, e_frac = gains[0], gains[1], gains[2], gains[3], gains[4]
-    jp = J + m * l * l
-    c, s = math.cos(theta), math.sin(theta)
-    energy = 0.5 * jp * w * w + m * g * l * (c - 1.0)
-    target = e_frac * 2.0 * m * g * l
-    pump = w * c
+    target = e_frac * 2.0 * pendulum[1]
+    # the energy's rate is w times the pendulum's acceleration, which a moves by coupling / per_input
+    pump = w * coupling / per_input
     direction = 1.0 if pump >= 0.0 else -1.0  # at rest: a first push (nothing pumps a still pendulum)
-    a = k_e * (target - energy) * direction
+    a = k_e * (target - pendulum_energy(theta, w, pendulum)) * direction
     if a > a_max:
         a = a_max
     elif a < -a_max:
         a = -a_max
-    a -= k_x * x + k_v * v
-    # cart row with the pendulum's row eliminated: jp w' = m l c a + m g l s - b_theta w
-    force = (M + m - (m * l * c) ** 2 / jp) * a - m * l * c * (m * g * l * s - b_theta * w) / jp \
-        + m * l * s * w * w + b * v
-    if force > force_limit:
-        force = force_limit
-    elif force < -force_limit:
-        force = -force_limit
-    return force
+    a -= k_x * q + k_v * p
+    u = (a - free) / per_input
+    if u > limit:
+        u = limit
+    elif u < -limit:
+        u = -limit
+    return u
+
+
+@njit(cache=True, nogil=True)
+def model_terms(rhs_free, rhs_unit, ia, iu, n):
+    """(free, per_input, coupling) of :func:`swing_input` from the right-hand side at no
+    input and at a unit input (``ia``, ``iu``: the actuated and the pendulum's coordinate)."""
+    return rhs_free[n + ia], rhs_unit[n + ia] - rhs_free[n + ia], rhs_unit[n + iu] - rhs_free[n + iu]
+
+
+def swingup_force(cp, P: np.ndarray, state: np.ndarray, gains: np.ndarray, pendulum: np.ndarray,
+                  limit: float, ia: int = 0, iu: int = 1) -> float:
+    """The energy law's clamped input at ``state`` (model order) on the compiled plant ``cp``."""
+    n = len(state) // 2
+    free, unit = np.empty(2 * n), np.empty(2 * n)
+    cp.rhs(state, np.zeros(1), P, free)
+    cp.rhs(state, np.ones(1), P, unit)
+    f, per, c = model_terms(free, unit, ia, iu, n)
+    return swing_input(state[ia], state[n + ia], state[iu], state[n + iu], f, per, c, gains, pendulum, limit)
 
 
 def load_swingup(path: str) -> SwingupGains:
@@ -265,6 +290,10 @@ def swing_up(plant: Plant, gains: SwingupGains, x0: np.ndarray, *, chain_step, c
     x = np.array(x0, dtype=np.float64)
     tau = np.zeros(1)
     g = gains.vector()
+    pendulum = pendulum_vector(plant)
+    ia, iu, n = plant.actuated_index[0], plant.unactuated_index[0], plant.n
+    if (ia, iu, n) != (0, 1, 2):
+        raise ValueError(f"{plant.name}: the swing-up study is for one actuated coordinate and then the pendulum")
     L = chain_layout
     xs, ch = L.slice("x"), L.slice("chi")
     tau_slice = L.slice("tau")
@@ -274,13 +303,13 @@ def swing_up(plant: Plant, gains: SwingupGains, x0: np.ndarray, *, chain_step, c
     force = np.empty(rows)
     phase = np.zeros(rows, dtype=np.int8)
     chain, handovers, first, caught_at = False, 0, math.nan, math.nan
-    if start_on_chain and abs(wrap_angle(x[1])) <= 2.0 * gains.handover_rad:
+    if start_on_chain and abs(wrap_angle(x[iu])) <= 2.0 * gains.handover_rad:
         chain, handovers, first, caught_at = True, 1, 0.0, 0.0
     for k in range(rows):
         states[k] = x
-        wrapped = wrap_angle(x[1])
+        wrapped = wrap_angle(x[iu])
         if not chain and handovers < max_handovers and handover_ready(
-                wrapped, x[3], P, gains.handover_rad, band.lead_s, band.band_rad):
+                wrapped, x[n + iu], pendulum, gains.handover_rad, band.lead_s, band.band_rad):
             chain, handovers = True, handovers + 1
             buf[ch] = chi0
             first = k / rate_hz if math.isnan(first) else first
@@ -288,13 +317,15 @@ def swing_up(plant: Plant, gains: SwingupGains, x0: np.ndarray, *, chain_step, c
         elif chain and abs(wrapped) > 2.0 * gains.handover_rad:
             chain = False
         if chain:
-            buf[xs] = (x[0], wrapped, x[2], x[3])
+            seen = x.copy()
+            seen[iu] = wrapped
+            buf[xs] = seen
             chain_step(buf)
             tau[0] = max(-force_limit_n, min(force_limit_n, buf[tau_slice][0]))
         elif swing_force is not None:
             tau[0] = max(-force_limit_n, min(force_limit_n, swing_force(k, x)))
         else:
-            tau[0] = swingup_force(x[0], x[2], x[1], x[3], g, P, force_limit_n)
+            tau[0] = swingup_force(cp, P, x, g, pendulum, force_limit_n, ia, iu)
         force[k], phase[k] = tau[0], chain
         cp.rk4_hold(x, tau, P, h, substeps, work)
         if not np.all(np.isfinite(x)) or (chain and k / rate_hz - caught_at >= hold_s):

@@ -23,7 +23,10 @@ from ..controller.swingup import GAIN_NAMES, SwingupGains, SwingupRun, load_swin
 
 MISS_COST = 100.0  # s: a start the chain does not catch and hold
 POLISH_STARTS = 3  # local searches, from the best candidates of the sampling
-# The search box: (low, high, log-scaled)
+# The search box of the cart-pole at its 6 N clamp: (low, high, log-scaled). Another plant
+# or clamp scales the acceleration bound by the actuated acceleration the clamp gives at
+# hanging rest, and the energy gain by that over the pendulum's energy deficit
+# (:func:`search_box`).
 BOX = {
     "k_energy": (5.0, 300.0, True),
     "accel_max": (1.0, 5.5, False),
@@ -32,6 +35,30 @@ BOX = {
     "energy_target": (0.0, 0.3, False),
     "handover_rad": (0.08, 0.5, False),
 }
+
+
+def clamp_acceleration(plant: Plant, force_limit: float) -> float:
+    """The actuated coordinate's acceleration the clamp gives from hanging at rest."""
+    from plants.numeric import compiled_plant
+
+    cp = compiled_plant(plant)
+    x = np.array([float(plant.hanging.get(name, 0.0)) for name in plant.state_names])
+    ia = plant.n + plant.actuated_index[0]
+    return abs(cp.derivative(x, [force_limit])[ia] - cp.derivative(x, [0.0])[ia])
+
+
+def search_box(plant: Plant, force_limit: float) -> dict[str, tuple[float, float, bool]]:
+    """:data:`BOX` scaled to ``plant`` at ``force_limit`` (the cart-pole at 6 N: BOX itself)."""
+    import plants
+
+    reference = plants.get("cartpole")
+    accel = clamp_acceleration(plant, force_limit) / clamp_acceleration(reference, 6.0)
+    energy = accel * reference.pendulum_constants()[1] / plant.pendulum_constants()[1]
+    box = dict(BOX)
+    for name, scale in (("accel_max", accel), ("k_energy", energy)):
+        lo, hi, log = BOX[name]
+        box[name] = (lo * scale, hi * scale, log)
+    return box
 
 
 @dataclass(frozen=True)
@@ -65,19 +92,19 @@ def hanging_starts(settings: SwingupSettings) -> list[np.ndarray]:
     return starts
 
 
-def _to_unit(gains: SwingupGains) -> np.ndarray:
+def _to_unit(gains: SwingupGains, box: dict) -> np.ndarray:
     out = []
     for name in GAIN_NAMES:
-        lo, hi, log = BOX[name]
+        lo, hi, log = box[name]
         value = getattr(gains, name)
         out.append((math.log(value / lo) / math.log(hi / lo)) if log else (value - lo) / (hi - lo))
     return np.array(out)
 
 
-def _from_unit(u: np.ndarray) -> SwingupGains:
+def _from_unit(u: np.ndarray, box: dict) -> SwingupGains:
     values = {}
     for name, ui in zip(GAIN_NAMES, np.clip(u, 0.0, 1.0)):
-        lo, hi, log = BOX[name]
+        lo, hi, log = box[name]
         values[name] = float(lo * (hi / lo) ** ui) if log else float(lo + ui * (hi - lo))
     return SwingupGains(**values)
 
@@ -112,13 +139,17 @@ class Evaluator:
 
 def design_swingup(plant: Plant, chain_step, chain_buffer: np.ndarray, chain_layout, *,
                    settings: SwingupSettings = SwingupSettings(), samples: int = 60, polish: int = 120,
-                   start: SwingupGains = SwingupGains(),
+                   start: SwingupGains | None = None,
                    progress: Callable[[str], None] | None = None) -> SwingupDesign:
     """Search the energy law's gains: ``samples`` random ones, then ``polish`` Nelder-Mead
     evaluations shared by local searches from the best few. Returns the best and its runs."""
     from scipy.optimize import minimize
 
     started = time.perf_counter()
+    box = search_box(plant, settings.force_limit_n)
+    if start is None:  # the default gains, scaled as the box is
+        default = SwingupGains()
+        start = _from_unit(_to_unit(default, BOX), box)
     evaluator = Evaluator(plant, chain_step, chain_buffer, chain_layout, settings)
     rng = np.random.default_rng(settings.seed + 1)
     best_cost, best_runs = evaluator.cost(start)
@@ -128,7 +159,7 @@ def design_swingup(plant: Plant, chain_step, chain_buffer: np.ndarray, chain_lay
     say(f"start: worst catch {best_cost:.2f} s")
     ranked: list[tuple[float, SwingupGains]] = [(best_cost, start)]
     for i in range(samples):
-        candidate = _from_unit(rng.uniform(0.0, 1.0, len(GAIN_NAMES)))
+        candidate = _from_unit(rng.uniform(0.0, 1.0, len(GAIN_NAMES)), box)
         cost, runs = evaluator.cost(candidate)
         ranked.append((cost, candidate))
         if cost < best_cost:
@@ -139,7 +170,7 @@ def design_swingup(plant: Plant, chain_step, chain_buffer: np.ndarray, chain_lay
 
     def objective(u: np.ndarray) -> float:
         nonlocal best, best_cost, best_runs
-        candidate = _from_unit(u)
+        candidate = _from_unit(u, box)
         cost, runs = evaluator.cost(candidate)
         if cost < best_cost:
             best, best_cost, best_runs = candidate, cost, runs
@@ -155,7 +186,7 @@ def design_swingup(plant: Plant, chain_step, chain_buffer: np.ndarray, chain_lay
     for k, seed_gains in enumerate(seeds):
         share = polish // len(seeds) + (1 if k < polish % len(seeds) else 0)
         if share > len(GAIN_NAMES):
-            minimize(objective, _to_unit(seed_gains), method="Nelder-Mead",
+            minimize(objective, _to_unit(seed_gains, box), method="Nelder-Mead",
                      options={"maxfev": share, "xatol": 1e-3, "fatol": 1e-3})
     return SwingupDesign(gains=best, worst_catch_s=best_cost, runs=best_runs, evaluations=evaluator.evaluations,
                          seconds=time.perf_counter() - started, settings=settings, history=history)
@@ -176,8 +207,8 @@ def chain_for(plant: Plant, spec: str, force_limit_n: float):
 def tune_swingup(plant: Plant, *, chain: str = "tuned", settings: SwingupSettings = SwingupSettings(),
                  budget: int = 160, progress: Callable[[str], None] | None = None) -> SwingupDesign:
     """``budget`` candidate evaluations: a quarter random samples, the rest Nelder-Mead."""
-    if plant.name != "cartpole":
-        raise ValueError(f"the energy swing-up is written for the cart-pole, not {plant.name}")
+    if plant.pendulum is None or not plant.hanging:
+        raise ValueError(f"{plant.name} declares no swinging pendulum and no hanging start: nothing to swing up")
     if budget < 8:
         raise ValueError(f"--budget for the swing-up must be at least 8 evaluations, not {budget}")
     step, buf, layout = chain_for(plant, chain, settings.force_limit_n)
@@ -186,12 +217,15 @@ def tune_swingup(plant: Plant, *, chain: str = "tuned", settings: SwingupSetting
                           polish=budget - samples - 1, progress=progress)
 
 
-def limit_fields(limit, worst_settled_s: float) -> dict:
+def limit_fields(limit, worst_settled_s: float, worst_catch_s: float | None = None) -> dict:
     """The certificate's lines on the swing-up limit (``swingup_limit.SwingupLimit``): the
     minimum time's bracket from hanging at rest to upright at rest, and the design's latest
-    settling as a multiple of its feasible end."""
-    return {"limit_feasible_s": limit.feasible_s, "limit_infeasible_s": limit.infeasible_s,
-            "settled_over_limit": worst_settled_s / limit.feasible_s if limit.feasible_s else -1.0}
+    settling (and catch) as a multiple of its feasible end."""
+    out = {"limit_feasible_s": limit.feasible_s, "limit_infeasible_s": limit.infeasible_s,
+           "settled_over_limit": worst_settled_s / limit.feasible_s if limit.feasible_s else -1.0}
+    if worst_catch_s is not None:
+        out["catch_over_limit"] = worst_catch_s / limit.feasible_s if limit.feasible_s else -1.0
+    return out
 
 
 def swingup_document(design: SwingupDesign, plant: Plant, chain: str, command: str = "", limit=None) -> dict:
@@ -200,7 +234,7 @@ def swingup_document(design: SwingupDesign, plant: Plant, chain: str, command: s
     s = design.settings
     runs = design.runs
     settled = [r.settled_s for r in runs if r.caught and math.isfinite(r.settled_s)]
-    extra = limit_fields(limit, max(settled) if settled else math.inf) if limit is not None else {}
+    extra = limit_fields(limit, max(settled) if settled else math.inf, design.worst_catch_s) if limit is not None else {}
     return {"swingup": {
         "kind": "energy", "plant": plant.name, "chain": chain, **design.gains.as_dict(),
         "certificate": {
@@ -228,9 +262,10 @@ def format_limit(limit, design: SwingupDesign) -> str:
     settled = [r.settled_s for r in design.runs if r.caught and math.isfinite(r.settled_s)]
     if limit.feasible_s is None or not settled:
         return "  the swing-up limit: not found within its horizons"
-    return (f"  against the limit: settled upright at {max(settled):.2f} s at the latest = "
+    return (f"  against the limit: caught at {design.worst_catch_s:.2f} s at the latest = "
+            f"{design.worst_catch_s / limit.feasible_s:.2f} x, settled upright at {max(settled):.2f} s = "
             f"{max(settled) / limit.feasible_s:.2f} x the minimum time from hanging at rest "
-            f"({limit.infeasible_s} s infeasible, {limit.feasible_s} s feasible)")
+            f"({limit.infeasible_s:.4g} s infeasible, {limit.feasible_s:.4g} s feasible)")
 
 
 def format_swingup(design: SwingupDesign) -> str:
@@ -247,9 +282,10 @@ def format_swingup(design: SwingupDesign) -> str:
     return "\n".join(lines)
 
 
-def swingup_figure(run: SwingupRun, travel_limit_m: float, force_limit_n: float):
-    """The figure of one swing-up: x, theta (degrees, unwrapped) and F against time, the
-    travel limit and the clamp dashed, the chain's part shaded. Returns (fig, axes)."""
+def swingup_figure(run: SwingupRun, travel_limit_m: float, force_limit_n: float, plant: Plant | None = None):
+    """The figure of one swing-up: the cart (or arm), theta (degrees, unwrapped) and the input
+    against time, the travel limit and the clamp dashed, the chain's part shaded (labels the
+    cart-pole's unless ``plant`` is given). Returns (fig, axes)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -262,7 +298,7 @@ def swingup_figure(run: SwingupRun, travel_limit_m: float, force_limit_n: float)
         if chain.any():
             ax.axvspan(t[np.argmax(chain)], t[-1], color="tab:green", alpha=0.12, label="chain (block backstepping)")
         ax.grid(alpha=0.3)
-    axes[0].plot(t, run.states[:, 0], color="tab:blue", label="x")
+    axes[0].plot(t, run.states[:, 0], color="tab:blue", label=plant.q_names[0] if plant is not None else "x")
     axes[1].plot(t, np.degrees(run.states[:, 1]), color="tab:purple", label="theta")
     axes[2].plot(t, run.force, color="tab:orange", lw=0.9, label="F")
     for sign in (-1, 1):
@@ -270,9 +306,14 @@ def swingup_figure(run: SwingupRun, travel_limit_m: float, force_limit_n: float)
         axes[2].axhline(sign * force_limit_n, color="tab:red", ls="--", lw=1)
     for level in (-360, -180, 0, 180, 360):
         axes[1].axhline(level, color="0.7", lw=0.6)
-    axes[0].set_ylabel("cart x [m]")
+    if plant is None or plant.name == "cartpole":
+        axes[0].set_ylabel("cart x [m]")
+        axes[2].set_ylabel("force [N]")
+    else:
+        q = plant.q_names[0]
+        axes[0].set_ylabel(f"{q} [{plant.state_units.get(q, 'rad')}]")
+        axes[2].set_ylabel(f"{plant.input_names[0]} [{plant.input_units[0]}]")
     axes[1].set_ylabel("theta [deg] (0 upright)")
-    axes[2].set_ylabel("force [N]")
     axes[2].set_xlabel("time [s]")
     return fig, axes
 
@@ -285,10 +326,12 @@ def save_figure(fig, path: str) -> None:
     plt.close(fig)
 
 
-def plot_swingup(run: SwingupRun, path: str, settings: SwingupSettings, title: str = "") -> None:
+def plot_swingup(run: SwingupRun, path: str, settings: SwingupSettings, title: str = "",
+                 plant: Plant | None = None) -> None:
     """The swing-up's figure (:func:`swingup_figure`) with its catch in the title."""
-    fig, axes = swingup_figure(run, settings.travel_limit_m, settings.force_limit_n)
+    fig, axes = swingup_figure(run, settings.travel_limit_m, settings.force_limit_n, plant)
     axes[0].legend(loc="upper right", fontsize=8)
-    default = f"swing-up: caught at {run.caught_s:.2f} s" if run.caught else "swing-up: not caught"
+    name = f"{plant.name} " if plant is not None else ""
+    default = f"{name}swing-up: caught at {run.caught_s:.2f} s" if run.caught else f"{name}swing-up: not caught"
     axes[0].set_title(title or default)
     save_figure(fig, path)

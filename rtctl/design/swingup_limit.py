@@ -328,16 +328,34 @@ def _cache_key(plant: Plant, settings: SwingupLimitSettings) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:20]
 
 
+def default_horizons(plant: Plant) -> tuple[float, float]:
+    """The bracket the bisection starts from (s): a cart on its rail takes several swings
+    (2 to 6 s on the 6 N cart-pole); an arm that may turn swings up in about one and a half
+    (0.5 to 4 s)."""
+    return (2.0, 6.0) if plant.state_limits else (0.5, 4.0)
+
+
+def default_travel(plant: Plant) -> float:
+    """The actuated coordinate's travel limit while swinging, unless told: the cart-pole rig
+    config's 0.42 m soft limit, an arm's half a turn either way (its cables)."""
+    return 0.42 if plant.state_limits else math.pi
+
+
 def swingup_min_time(plant: Plant, *, force_limit_n: float, travel_limit_m: float, intervals: int = 60,
-                     tol_s: float = 0.05, lo_s: float = 2.0, hi_s: float = 6.0, rate_hz: float = 1000.0,
+                     tol_s: float = 0.05, lo_s: float | None = None, hi_s: float | None = None,
+                     rate_hz: float = 1000.0,
                      progress: Callable[[str], None] | None = None, use_cache: bool = True) -> SwingupLimit:
-    """The minimum time from hanging at rest (theta = pi) to upright at rest at x = 0 with
-    |F| <= ``force_limit_n`` and |x| <= ``travel_limit_m``, bracketed to ``tol_s`` by bisection
-    (``intervals`` piecewise-constant inputs over each horizon); kept on disk."""
+    """The minimum time from hanging at rest (theta = pi) to upright at rest at the actuated
+    coordinate's zero with |input| <= ``force_limit_n`` and |q_actuated| <= ``travel_limit_m``,
+    bracketed to ``tol_s`` by bisection from ``lo_s``, ``hi_s`` (:func:`default_horizons`;
+    ``intervals`` piecewise-constant inputs over each horizon); kept on disk."""
     from .limit import plant_problem
 
-    if plant.q_names != ("x", "theta") or len(plant.input_names) != 1:
-        raise ValueError(f"{plant.name}: the swing-up limit is for a cart with a pendulum (x, theta; one force)")
+    lo_s, hi_s = (v if v is not None else d for v, d in zip((lo_s, hi_s), default_horizons(plant)))
+
+    if plant.n != 2 or plant.actuated_index != (0,) or len(plant.input_names) != 1 or not plant.hanging:
+        raise ValueError(f"{plant.name}: the swing-up limit is for one actuated coordinate and then a pendulum "
+                         f"that hangs (a cart or an arm, one input)")
     settings = SwingupLimitSettings(plant.name, float(force_limit_n), float(travel_limit_m), int(intervals), float(tol_s),
                                float(lo_s), float(hi_s), float(rate_hz))
     computed = {"yes": False}
@@ -347,7 +365,7 @@ def swingup_min_time(plant: Plant, *, force_limit_n: float, travel_limit_m: floa
         t0 = time.perf_counter()
         tracker = PlanTracker(plant, force_limit_n=force_limit_n, travel_limit_m=travel_limit_m, rate_hz=rate_hz)
         bound = np.array([travel_limit_m, np.inf, np.inf, np.inf])
-        x0 = np.array([0.0, math.pi, 0.0, 0.0])
+        x0 = np.array([float(plant.hanging.get(name, 0.0)) for name in plant.state_names])
 
         def build(T: float) -> LimitProblem:
             pr = plant_problem(plant, input_limit=(force_limit_n,), state_bound=bound, horizon_s=T,
@@ -392,17 +410,22 @@ def plot(result: SwingupLimit, path: str) -> None:
     for sign in (1, -1):
         axes[0].axhline(sign * s.travel_limit_m, color="k", ls="--", lw=0.8)
         axes[2].axhline(sign * s.force_limit_n, color="k", ls="--", lw=0.8)
-    axes[0].set_ylabel("x (m)")
+    import plants
+
+    plant = plants.get(s.plant)
+    q_unit, u_unit = plant.state_units.get(plant.q_names[0], "rad"), plant.input_units[0]
+    axes[0].set_ylabel(f"{plant.q_names[0]} ({q_unit})")
     axes[1].plot(t, np.degrees(result.states[:, 1]), color="C1")
     axes[1].axhline(0.0, color="k", ls=":", lw=0.8)
     axes[1].set_ylabel("theta (deg, 0 upright)")
     axes[2].step(t, result.force_n, where="post", color="C2")
-    axes[2].set_ylabel("F (N)")
+    axes[2].set_ylabel(f"{plant.input_names[0]} ({u_unit})")
     axes[2].set_xlabel("t (s)")
     lo = "-" if result.infeasible_s is None else f"{result.infeasible_s:.3g}"
     axes[0].set_title(f"{s.plant} swing-up, minimum time in ({lo}, {result.feasible_s:.3g}] s: "
-                      f"the witness at {result.feasible_s:.3g} s\n|F| <= {s.force_limit_n:g} N, "
-                      f"|x| <= {s.travel_limit_m:g} m (dashed), {s.intervals} intervals, re-simulated")
+                      f"the witness at {result.feasible_s:.3g} s\n|{plant.input_names[0]}| <= {s.force_limit_n:g} "
+                      f"{u_unit}, |{plant.q_names[0]}| <= {s.travel_limit_m:.3g} {q_unit} (dashed), {s.intervals} "
+                      f"intervals, re-simulated")
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -412,13 +435,18 @@ def plot(result: SwingupLimit, path: str) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m rtctl.design.swingup_limit",
-                                 description="The minimum time in which any admissible force history swings the "
-                                             "cart-pole from hanging at rest to upright at rest (bisection on the "
+                                 description="The minimum time in which any admissible input history swings the "
+                                             "pendulum from hanging at rest to upright at rest (bisection on the "
                                              "horizon of the catch limit's trajectory optimisation, every feasible "
                                              "horizon re-simulated on the compiled plant). Kept in the rtctl cache.")
-    ap.add_argument("--travel", type=float, default=0.42, help="cart travel limit |x| in m (default 0.42, the rig's "
-                                                                "safety.travel_soft_limit)")
-    ap.add_argument("--force", type=float, default=None, help="force clamp |F| in N (default the plant's, 6)")
+    ap.add_argument("--plant", default="cartpole", choices=("cartpole", "furuta"),
+                    help="the cart-pole (default) or the Furuta pendulum")
+    ap.add_argument("--travel", type=float, default=None,
+                    help="travel limit of the actuated coordinate: the cart's |x| in m (default 0.42, the rig's "
+                         "safety.travel_soft_limit), the Furuta arm's |phi| in rad (default pi: half a turn)")
+    ap.add_argument("--force", type=float, default=None, help="input clamp (default the plant's: 6 N, 1 N m)")
+    ap.add_argument("--lo", type=float, default=None, help="shortest horizon tried in s (default 2 s, the Furuta 0.5)")
+    ap.add_argument("--hi", type=float, default=None, help="longest horizon tried in s (default 6 s, the Furuta 4)")
     ap.add_argument("--intervals", type=int, default=60, help="piecewise-constant input intervals per horizon "
                                                               "(default 60)")
     ap.add_argument("--tol", type=float, default=0.05, help="bisection tolerance on the time in s (default 0.05)")
@@ -428,20 +456,26 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     import plants
 
-    plant = plants.get("cartpole")
+    plant = plants.get(args.plant)
     force = args.force if args.force is not None else float(plant.input_limit[0])
+    travel = args.travel if args.travel is not None else default_travel(plant)
+    lo, hi = args.lo, args.hi
+    args.travel = travel
     t0 = time.perf_counter()
-    r = swingup_min_time(plant, force_limit_n=force, travel_limit_m=args.travel, intervals=args.intervals,
-                         tol_s=args.tol, progress=lambda line: print("  " + line, file=sys.stderr, flush=True),
+    r = swingup_min_time(plant, force_limit_n=force, travel_limit_m=travel, intervals=args.intervals,
+                         tol_s=args.tol, lo_s=lo, hi_s=hi,
+                         progress=lambda line: print("  " + line, file=sys.stderr, flush=True),
                          use_cache=not args.no_cache)
     took = time.perf_counter() - t0
     if r.feasible_s is None:
-        print(f"no swing-up found within the horizons tried (|F| <= {force:g} N, |x| <= {args.travel:g} m)")
+        print(f"no swing-up found within the horizons tried (|{plant.input_names[0]}| <= {force:g}, "
+              f"|{plant.q_names[0]}| <= {args.travel:g})")
         return 1
     lo = "-" if r.infeasible_s is None else f"{r.infeasible_s:.4g}"
-    print(f"swing-up minimum time with |F| <= {force:g} N, |x| <= {args.travel:g} m: infeasible at {lo} s, "
-          f"feasible at {r.feasible_s:.4g} s")
-    print(f"witness (re-simulated): peak |F| {r.peak_force_n:.3f} N, peak |x| {r.peak_travel_m:.3f} m")
+    print(f"{plant.name} swing-up minimum time with |{plant.input_names[0]}| <= {force:g} {plant.input_units[0]}, "
+          f"|{plant.q_names[0]}| <= {args.travel:g}: infeasible at {lo} s, feasible at {r.feasible_s:.4g} s")
+    print(f"witness (re-simulated): peak |{plant.input_names[0]}| {r.peak_force_n:.3f}, "
+          f"peak |{plant.q_names[0]}| {r.peak_travel_m:.3f}")
     origin = "read from the cache" if r.from_cache else "computed"
     print(f"{r.solves} solver runs; {origin} in {took:.1f} s (the computation took {r.seconds:.1f} s)")
     if args.plot:

@@ -135,8 +135,9 @@ def plan_swingup(plant: Plant, *, force_limit_n: float, travel_limit_m: float, t
     time-varying LQR. ``min_time_s`` defaults to the swing-up limit's feasible end at the
     physical bounds (:func:`swingup_min_time`, cached). The program's answer is kept on disk;
     raises :class:`PlanInfeasible` when there is none."""
-    if plant.q_names != ("x", "theta") or len(plant.input_names) != 1:
-        raise ValueError(f"{plant.name}: the swing-up plan is for a cart with a pendulum (x, theta; one force)")
+    if plant.n != 2 or plant.actuated_index != (0,) or len(plant.input_names) != 1 or not plant.hanging:
+        raise ValueError(f"{plant.name}: the swing-up plan is for one actuated coordinate and then a pendulum that "
+                         f"hangs (a cart or an arm, one input)")
     if not (0.0 <= force_margin < 1.0 and time_margin >= 0.0 and 0.0 <= travel_margin_m < travel_limit_m):
         raise ValueError(f"margins out of range: time {time_margin}, force {force_margin}, travel {travel_margin_m}")
     if min_time_s is None:

@@ -22,6 +22,7 @@ law would have done.
 
 import math
 
+import numpy as np
 from numba import njit
 
 from firmware_protocol.njit_frames import (command_frame_of, command_payload_of, sensor_from_frame,
@@ -35,18 +36,22 @@ from rtctl.runtime.decision_io import (
     MAY_REPLY, MODE, MODE_CATCHING, MODE_RUNNING, MODE_SWINGING, N, N2, N_SWING_GAINS, N_SWING_PARAMS, NO_SEND, O_CHI,
     O_REF, O_TAU, O_X, PEND_COUNTS, PLAN_ALPHA, PLAN_DEV_THETA, PLAN_DEV_X, PLAN_HANDOVER_ANGLE, PLAN_OFFSET,
     PLAN_ON, PLAN_RATE_THETA, PLAN_RATE_X, PLAN_ROWS, PLAN_SEEN, PLAN_START, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED,
-    STATE_FAULT, SWING_ANGLE_LIMIT, SWING_GAINS, SWING_LIMIT, SWING_PARAMS, SWING_RATE, SWING_RATE_LIMIT, SWING_RETRIES, TRIP,
+    STATE_FAULT, SWING_ANGLE_LIMIT, SWING_FREE0, SWING_GAINS, SWING_LIMIT, SWING_NX, SWING_PARAMS, SWING_RATE,
+    SWING_S0, SWING_TAU, SWING_UNIT0, SWING_RATE_LIMIT, SWING_RETRIES, TRIP,
     TRIPPED, TRIP_ANGLE_WINDOW, TRIP_CART_LIMIT, TRIP_DRIVER_FAULT, TRIP_DRIVER_NOT_ENABLED, TRIP_KERNEL_STATUS,
     TRIP_NONE, TRIP_NON_FINITE, TRIP_SWING_ANGLE, TRIP_SWING_RATE, TURNS, WIRE_MASK,
 )
 from rtctl.controller.cycle_estimator import (RATE, adopt_model_free, measure_counts, measurement, predict_to,
                                               rebase_turns, record_force, set_model_free_rates, xctl_offset)
-from rtctl.controller.swingup import handover_ready, swingup_force
+from rtctl.controller.swingup import handover_ready, model_terms, swing_input
 
 TWO_PI = 2.0 * math.pi
 
-# rtctl: placeholders begin (the generated module imports one kernel's step here)
+# rtctl: placeholders begin (the generated module imports one kernel's step, the plant's
+# right-hand side and the parameter values it runs at here)
 kernel_step = None
+plant_rhs = None
+PLANT_PARAMS = np.zeros(1)
 # rtctl: placeholders end
 
 
@@ -113,6 +118,27 @@ def tracking_force(io, plan, x, theta):
                           + plan[i, 7] * io[PLAN_RATE_X] + plan[i, 8] * io[PLAN_RATE_THETA])
     limit = io[SWING_LIMIT]
     return min(max(force, -limit), limit)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def energy_swing_force(io, est, o_x, n, ix, ith):
+    """The energy law's input at the estimate, through the plant's own model: the input is
+    affine in the model, so its right-hand side at no input and at a unit input give the
+    acceleration the law asks for (in the io block's scratch: nothing allocated)."""
+    s = io[SWING_S0:SWING_S0 + SWING_NX]
+    for i in range(2 * n):
+        s[i] = est[o_x + i]
+    tau = io[SWING_TAU:SWING_TAU + 1]
+    free = io[SWING_FREE0:SWING_FREE0 + SWING_NX]
+    unit = io[SWING_UNIT0:SWING_UNIT0 + SWING_NX]
+    tau[0] = 0.0
+    plant_rhs(s, tau, PLANT_PARAMS, free)
+    tau[0] = 1.0
+    plant_rhs(s, tau, PLANT_PARAMS, unit)
+    f, per_input, coupling = model_terms(free, unit, ix, ith, n)
+    return swing_input(s[ix], s[n + ix], s[ith], s[n + ith], f, per_input, coupling,
+                       io[SWING_GAINS:SWING_GAINS + N_SWING_GAINS], io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS],
+                       io[SWING_LIMIT])
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -213,8 +239,7 @@ def decide(io, est, mats, kbuf, plan):
     elif mode == MODE_SWINGING and have and io[PLAN_ON] != 0.0:
         force = tracking_force(io, plan, x, theta)
     elif mode == MODE_SWINGING and have:
-        force = swingup_force(x, v, theta, theta_rate, io[SWING_GAINS:SWING_GAINS + N_SWING_GAINS],
-                              io[SWING_PARAMS:SWING_PARAMS + N_SWING_PARAMS], io[SWING_LIMIT])
+        force = energy_swing_force(io, est, o_x, n, ix, ith)
     if io[PLAN_ON] == 0.0:  # the energy law's swing: the counts' difference
         swing_rate = theta_rate
     io[SWING_RATE] = swing_rate

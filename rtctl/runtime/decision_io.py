@@ -31,11 +31,15 @@ IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
      ("catch_angle", "catch_rate", "cart_limit", "angle_window", "delay", "state_fault", "state_enabled",
       "max_age", "input_limit", "deadband", "deadband_ramp")),
     ("constants, written at a swing-up: the energy law's gains (rtctl.controller.swingup's order), the "
-     "cart-pole's parameters, the force clamp, the handover window and where a catch has failed, the "
-     "pendulum's rate and angle bounds while swinging",
+     "pendulum's inertia about its pivot and gravity moment, the input clamp, the handover window and "
+     "where a catch has failed, the pendulum's rate and angle bounds while swinging",
      ("swing_k_energy", "swing_accel_max", "swing_k_x", "swing_k_v", "swing_energy_target",
-      "cart_mass", "pend_mass", "pend_com", "pend_inertia", "rail_friction", "pivot_friction", "gravity",
+      "pend_inertia", "pend_moment",
       "swing_limit", "handover_angle", "back_angle", "swing_rate_limit", "swing_angle_limit")),
+    ("scratch of the energy law's model: the state (model order), the input, the right-hand side at "
+     "no input and at a unit input",
+     ("swing_s0", "swing_s1", "swing_s2", "swing_s3", "swing_tau", "swing_free0", "swing_free1",
+      "swing_free2", "swing_free3", "swing_unit0", "swing_unit1", "swing_unit2", "swing_unit3")),
     ("constants, written at a swing-up: the tracked plan's rows (0: none, the energy law swings) and "
      "its handover window; the chain's catch band (the angle predicted handover_lead s ahead within "
      "handover_band of upright)",
@@ -80,10 +84,17 @@ INPUT_LIMIT, DEADBAND, DEADBAND_RAMP = io_slot("input_limit"), io_slot("deadband
 SWING_K_ENERGY, SWING_ACCEL_MAX, SWING_K_X, SWING_K_V = (io_slot("swing_k_energy"), io_slot("swing_accel_max"),
                                                          io_slot("swing_k_x"), io_slot("swing_k_v"))
 SWING_ENERGY_TARGET = io_slot("swing_energy_target")
-CART_MASS, PEND_MASS, PEND_COM, PEND_INERTIA = (io_slot("cart_mass"), io_slot("pend_mass"), io_slot("pend_com"),
-                                                io_slot("pend_inertia"))
-RAIL_FRICTION, PIVOT_FRICTION, GRAVITY = io_slot("rail_friction"), io_slot("pivot_friction"), io_slot("gravity")
-SWING_GAINS, SWING_PARAMS = SWING_K_ENERGY, CART_MASS  # where the law's two arrays start
+PEND_INERTIA, PEND_MOMENT = io_slot("pend_inertia"), io_slot("pend_moment")
+SWING_GAINS, SWING_PARAMS = SWING_K_ENERGY, PEND_INERTIA  # where the law's two arrays start
+# the energy law's model scratch: the state, the input, the right-hand side at no and at a unit input
+SWING_S0, SWING_S1, SWING_S2, SWING_S3 = (io_slot("swing_s0"), io_slot("swing_s1"), io_slot("swing_s2"),
+                                          io_slot("swing_s3"))
+SWING_TAU = io_slot("swing_tau")
+SWING_FREE0, SWING_FREE1, SWING_FREE2, SWING_FREE3 = (io_slot("swing_free0"), io_slot("swing_free1"),
+                                                      io_slot("swing_free2"), io_slot("swing_free3"))
+SWING_UNIT0, SWING_UNIT1, SWING_UNIT2, SWING_UNIT3 = (io_slot("swing_unit0"), io_slot("swing_unit1"),
+                                                      io_slot("swing_unit2"), io_slot("swing_unit3"))
+SWING_NX = SWING_TAU - SWING_S0  # the state the scratch holds: the rig's two coordinates and their rates
 SWING_LIMIT, HANDOVER_ANGLE, BACK_ANGLE = io_slot("swing_limit"), io_slot("handover_angle"), io_slot("back_angle")
 SWING_RATE_LIMIT, SWING_ANGLE_LIMIT = io_slot("swing_rate_limit"), io_slot("swing_angle_limit")
 SWING_RETRIES = io_slot("swing_retries")

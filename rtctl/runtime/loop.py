@@ -192,7 +192,7 @@ class ControlLoop:
                                       catch_angle=cfg.safety.catch_angle_rad, catch_rate=cfg.safety.catch_rate_rad_s,
                                       wire=cfg.transport.kind)
         # the swing-up, if the rig config names one: its constants in the decision once
-        self.swing = swing_plan(cfg, self.plant, rig.input_limit)
+        self.swing = swing_plan(cfg, self.plant, rig.input_limit, rig.travel_limit)
         if self.swing is not None:
             sp = self.swing
             self.decision.configure_swingup(sp.gains.vector()[:5], sp.params, force_limit=sp.force_limit,

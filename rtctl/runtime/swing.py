@@ -21,7 +21,7 @@ from plants.base import Plant
 from ..config import ConfigError, RigConfig
 from ..controller.gains import TUNED_DIR
 from ..controller.swingup import (NO_BAND, CatchBand, SwingTrack, SwingupGains, load_catch_band, load_swing_track,
-                                  load_swingup, wrap_angle)
+                                  load_swingup, pendulum_vector, wrap_angle)
 
 # While swinging the pendulum may go this far from upright (a turn and a half: from
 # hanging at +-pi, over the top once); further, it is spinning, and that trips.
@@ -36,7 +36,7 @@ class SwingPlan:
     path: str
     chain: str                 # the law the swing-up was tuned to hand over to
     gains: SwingupGains
-    params: np.ndarray         # the cart-pole's (M, m, l, J, b, b_theta, g)
+    params: np.ndarray         # the pendulum's (I, G): inertia about its pivot, gravity moment
     force_limit: float
     rate_limit: float
     angle_limit: float
@@ -61,16 +61,16 @@ def swingup_path(spec: str, plant: Plant) -> Path:
     return TUNED_DIR / f"{plant.name}-swingup.toml" if spec == "tuned" else Path(spec)
 
 
-def bottom_rate(gains: SwingupGains, params: np.ndarray) -> float:
+def bottom_rate(gains: SwingupGains, pendulum: np.ndarray) -> float:
     """The pendulum's rate through the bottom with the swing's target energy (rad/s)."""
-    _M, m, l, J, _b, _bt, g = (float(v) for v in params)
-    jp = J + m * l * l
-    deficit = 2.0 * m * g * l
-    return math.sqrt(2.0 * (gains.energy_target * deficit + deficit) / jp)
+    inertia, moment = (float(v) for v in pendulum)
+    deficit = 2.0 * moment
+    return math.sqrt(2.0 * (gains.energy_target * deficit + deficit) / inertia)
 
 
-def swing_plan(cfg: RigConfig, plant: Plant, force_limit: float) -> SwingPlan | None:
-    """The swing-up the rig config names, or None; ConfigError names a file that is not one."""
+def swing_plan(cfg: RigConfig, plant: Plant, force_limit: float, travel_limit: float) -> SwingPlan | None:
+    """The swing-up the rig config names, or None; ConfigError names a file that is not one.
+    ``force_limit`` and ``travel_limit``: the rig's clamp and soft limit (inf: none declared)."""
     spec = cfg.swingup.gains
     if not spec:
         return None
@@ -86,12 +86,15 @@ def swing_plan(cfg: RigConfig, plant: Plant, force_limit: float) -> SwingPlan | 
 
     with open(path, "rb") as f:
         chain = str(tomllib.load(f)["swingup"].get("chain", ""))
-    track, no_track = _track(cfg, path, force_limit)
+    track, no_track = _track(cfg, path, force_limit, travel_limit)
     try:
         band = load_catch_band(str(path), cfg.controller.gains)
     except ValueError as exc:
         raise ConfigError(f"swingup.gains: {exc}") from None
-    params = np.array(plant.param_vector(), dtype=np.float64)
+    try:
+        params = pendulum_vector(plant)
+    except ValueError as exc:
+        raise ConfigError(f"swingup.gains: {exc}: it cannot swing up") from None
     rate = cfg.swingup.rate_limit_rad_s or RATE_MARGIN * max(
         bottom_rate(gains, params), float(np.max(np.abs(track.rows[:, 3]))) if track is not None else 0.0)
     return SwingPlan(path=str(path), chain=chain, gains=gains, params=params, force_limit=force_limit,
@@ -99,7 +102,7 @@ def swing_plan(cfg: RigConfig, plant: Plant, force_limit: float) -> SwingPlan | 
                      retries=cfg.swingup.retries, track=track, no_track=no_track, band=band or NO_BAND)
 
 
-def _track(cfg: RigConfig, path: Path, force_limit: float) -> tuple[SwingTrack | None, str]:
+def _track(cfg: RigConfig, path: Path, force_limit: float, travel_limit: float) -> tuple[SwingTrack | None, str]:
     """The plan to track, as ``swingup.method`` asks, and why there is none when ``auto``
     found one that does not fit this rig (its rate, clamp or travel); ConfigError when
     ``plan`` was asked for and there is none that fits."""
@@ -116,9 +119,9 @@ def _track(cfg: RigConfig, path: Path, force_limit: float) -> tuple[SwingTrack |
         why = f"the plan is one row a cycle at {track.rate_hz:g} Hz and loop.rate_hz is {cfg.loop.rate_hz:g}"
     elif force_limit < track.force_limit_n - 1e-9:
         why = f"the plan uses up to {track.force_limit_n:g} N, beyond this rig's clamp of {force_limit:g}"
-    elif cfg.safety.travel_soft_limit < track.travel_limit_m - 1e-9:
+    elif travel_limit < track.travel_limit_m - 1e-9:
         why = (f"the plan was designed for |x| <= {track.travel_limit_m:g} m, beyond safety.travel_soft_limit = "
-               f"{cfg.safety.travel_soft_limit:g}")
+               f"{travel_limit:g}")
     else:
         return track, ""
     if method == "plan":
