@@ -221,11 +221,11 @@ def test_digital_runs_are_judged_against_the_controllers_quantisation_floor():
     plant = plants.get("furuta")
     kind, gains = load_controller("tuned-lqr", plant)
     kernel = load_kernel(plant, kind=kind)
-    buf = kernel.new_buffer(gains)
+    buf = kernel.new_buffer(gains, input_limit=plant.input_limit)  # its motor, as certified
     exact = exact_scenario(plant)
     assert judged_scenario(kernel, buf, exact) == (exact, None)
 
-    fixed = digital_scenario(plant)
+    fixed = digital_scenario(plant, accel_noise=gains.accel_noise)  # the filter it was designed with
     judged, floor = judged_scenario(kernel, buf, fixed)
     assert floor is not None and np.all(np.isfinite(floor))
     np.testing.assert_array_equal(judged.tol, np.maximum(fixed.tol, FLOOR_MARGIN * floor))
@@ -285,7 +285,7 @@ def test_a_residual_motion_over_the_caps_is_not_a_floor():
     kind, gains = load_controller("book", plant)
     kernel = load_kernel(plant, kind=kind)
     buf = kernel.new_buffer(gains)
-    fixed = digital_scenario(plant)
+    fixed = digital_scenario(plant, accel_noise=gains.accel_noise)  # the filter it was designed with
     judged, floor = judged_scenario(kernel, buf, fixed)
     assert floor is not None and not floor_within_caps(floor)
     np.testing.assert_array_equal(judged.tol, fixed.tol)
