@@ -178,3 +178,13 @@ def test_tune_swingup_says_why_for_another_plant_or_a_bad_file(tmp_path):
     bad.write_text("[swingup]\nkind = 'energy'\nk_energy = 1.0\n")
     with pytest.raises(ValueError, match="lacks"):
         load_swingup(str(bad))
+
+
+def test_a_model_without_grip_on_the_actuator_gives_no_input_not_a_wild_one():
+    from rtctl.controller.swingup import swing_input
+
+    gains = SwingupGains().vector()
+    pendulum = pendulum_vector(PLANT)
+    assert swing_input(0.0, 0.0, math.pi, 1.0, 0.0, 0.0, 0.1, gains, pendulum, 6.0) == 0.0  # per_input 0
+    assert swing_input(0.0, 0.0, math.pi, 1.0, math.nan, 1.0, 0.1, gains, pendulum, 6.0) == 0.0
+    assert abs(swing_input(0.0, 0.0, math.pi, 1.0, 0.0, 1.0, 0.1, gains, pendulum, 6.0)) > 0.0

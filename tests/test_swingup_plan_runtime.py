@@ -154,3 +154,46 @@ def test_the_plan_moves_on_with_the_deadlines_a_loaded_loop_skipped(tracking_loo
         r = rows[ahead]
         expected = r[4] - (r[5] * (x - r[0]) + r[6] * (theta - offset - r[1]))
         assert force == pytest.approx(max(-6.0, min(6.0, expected)), abs=1e-6), ahead
+
+
+def test_the_plan_names_the_start_it_was_certified_from():
+    track = _plan(_cfg()).track
+    # the shipped cart-pole file names none: the box its check starts were drawn from
+    assert (track.start_swing_rad, track.start_rate_rad_s) == (0.2, 0.5)
+    assert track.outside_start(math.pi + 0.15, -0.4) is None
+    assert track.outside_start(-math.pi - 0.15, 0.4) is None  # whichever turn it hangs at
+    assert "0.25 rad from hanging at +0.00 rad/s, beyond the plan's start 0.2 rad, 0.5 rad/s" in (
+        track.outside_start(math.pi - 0.25, 0.0))
+    assert "beyond the plan's start" in track.outside_start(math.pi, 0.6)
+
+
+def test_a_swing_from_beyond_the_plans_start_is_on_the_energy_law(tmp_path):
+    """Hanging 0.25 rad off (inside the command's 0.3 rad window, beyond the plan's 0.2): the
+    loop swings on the energy law and says why; from inside the box it tracks the plan."""
+    from tests.test_swingup_runtime import HALF
+
+    for offset_counts, tracked in ((82, False), (20, True)):
+        loop, responder, events, close = responder_loop(tmp_path / str(offset_counts), rate_hz=1000.0)
+        try:
+            responder.pend_counts = -HALF + offset_counts
+            loop.command("arm")
+            loop.run(duration_s=0.1)
+            loop.command("swingup")
+            assert loop.mode == Mode.SWINGING and loop.decision.tracking == tracked
+            swung = [e for e in events if e.startswith("swinging up")]
+            if tracked:
+                assert swung[0].startswith("swinging up tracking the"), swung
+            else:
+                assert "on the energy law (the pendulum 0.25 rad from hanging" in swung[0], swung
+            loop.command("stop")
+            loop.listen(0.05)
+            assert loop.mode == Mode.STOPPED and responder.commands[-1] == 0.0
+        finally:
+            close()
+
+
+def test_the_plan_starts_only_with_the_cart_at_its_zero():
+    track = _plan(_cfg()).track
+    assert track.outside_start(math.pi, 0.0, 0.01, "x") is None
+    assert track.outside_start(math.pi, 0.0, -0.05, "x") == (
+        "x = -0.050, not at the zero the plan starts from (at most 0.02 off)")

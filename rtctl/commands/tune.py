@@ -168,7 +168,7 @@ def _tune_swingup(args: argparse.Namespace, plant) -> int:
         worst = max(design.runs, key=lambda run: run.caught_s if run.caught else math.inf)
         plot_swingup(worst, figure, settings, plant=plant)
         print(f"wrote {args.out} and {figure} (the latest catch of the starts)")
-    code = 0 if args.no_plan else _tune_track(args, plant, force, command if args.out else "")
+    code = 0 if args.no_plan else _tune_track(args, plant, force, command if args.out else "", design.worst_catch_s)
     if code or args.no_band:
         return code
     return _tune_band(args, plant, force, design.gains, command if args.out else "")
@@ -195,7 +195,7 @@ def _tune_band(args: argparse.Namespace, plant, force: float, gains, command: st
     return 0
 
 
-def _tune_track(args: argparse.Namespace, plant, force: float, command: str) -> int:
+def _tune_track(args: argparse.Namespace, plant, force: float, command: str, energy_worst_s: float) -> int:
     """The minimum-time plan tracked by a time-varying LQR, beside the energy law: searched,
     printed against the limit, and added to the swing-up file (the runtime tracks it)."""
     from ..design.swingup_track import PlanInfeasible, add_track, design_track, format_check, format_outcome, plot
@@ -203,15 +203,17 @@ def _tune_track(args: argparse.Namespace, plant, force: float, command: str) -> 
     say = lambda text: print(f"rtctl tune --swingup: {text}", file=sys.stderr, flush=True)  # noqa: E731
     say("the tracked plan: the minimum-time plan with margins, its margins and handover searched (cached)")
     try:
-        ev, search = design_track(plant, force_limit_n=force, travel_limit_m=args.travel_limit, progress=say)
+        ev, search, box = design_track(plant, force_limit_n=force, travel_limit_m=args.travel_limit, progress=say)
     except PlanInfeasible as exc:
         print(f"  no tracked plan: {exc} (the energy law alone swings up)")
         return 0
-    print(format_outcome(search.best, ev.limit.feasible_s, ev.limit.infeasible_s))
+    print(format_outcome(search.best, ev.limit.feasible_s, ev.limit.infeasible_s, energy_worst_s))
+    print(f"  certified from hanging within {box[0]:g} rad, {box[1]:g} rad/s (the runtime tracks it only from "
+          f"there, and swings on the energy law from further out)")
     if search.check is not None:
         print(format_check(search.check, ev.limit.feasible_s))
     if args.out:
-        rows = add_track(args.out, search.best, search.check, ev.limit, command)
+        rows = add_track(args.out, search.best, search.check, ev.limit, command, box)
         figure = str(Path(args.out).with_name(Path(args.out).stem + "-plan.png"))
         plot(search.best, figure, travel_limit_m=args.travel_limit, force_limit_n=force, limit_s=ev.limit.feasible_s)
         print(f"wrote {rows}, {figure} and the [swingup.plan] table of {args.out}")

@@ -94,6 +94,8 @@ def swing_input(q, p, theta, w, free, per_input, coupling, gains, pendulum, limi
     coordinate's acceleration with no input (``free``) and per unit input (``per_input``),
     the pendulum's per unit input (``coupling``)."""
     k_e, a_max, k_x, k_v, e_frac = gains[0], gains[1], gains[2], gains[3], gains[4]
+    if not (per_input != 0.0 and math.isfinite(per_input) and math.isfinite(free)):
+        return 0.0  # a model with no grip on the actuator here: no input, not a wild one
     target = e_frac * 2.0 * pendulum[1]
     # the energy's rate is w times the pendulum's acceleration, which a moves by coupling / per_input
     pump = w * coupling / per_input
@@ -105,6 +107,8 @@ def swing_input(q, p, theta, w, free, per_input, coupling, gains, pendulum, limi
         a = -a_max
     a -= k_x * q + k_v * p
     u = (a - free) / per_input
+    if not math.isfinite(u):
+        return 0.0
     if u > limit:
         u = limit
     elif u < -limit:
@@ -157,6 +161,10 @@ def load_swingup(path: str) -> SwingupGains:
     return SwingupGains(**{name: float(value) for name, value in values.items()})
 
 
+# How far from its zero the actuated coordinate may be for the plan to start (m or rad):
+# the plan's own starts have it at zero, a few encoder counts of creep aside
+START_TRAVEL = 0.02
+
 # The columns of a tracked plan's row (rtctl.runtime.decision_io.PLAN_WIDTH of them)
 TRACK_COLUMNS = ("x_ref", "theta_ref", "v_ref", "w_ref", "u_ff", "k_x", "k_theta", "k_v", "k_w")
 
@@ -177,11 +185,27 @@ class SwingTrack:
     horizon_s: float
     min_time_s: float
     rate_filter_ms: float
+    # the start it was certified from: the pendulum within this angle of hanging, swinging
+    # slower than this (a file without them: the cart-pole's 0.2 rad, 0.5 rad/s)
+    start_swing_rad: float = 0.2
+    start_rate_rad_s: float = 0.5
 
     @property
     def rate_alpha(self) -> float:
         """The weight of each new difference in the deviation's filtered rates (one a cycle)."""
         return 1.0 / (1.0 + self.rate_filter_ms * 1e-3 * self.rate_hz)
+
+    def outside_start(self, theta: float, rate: float, actuated: float = 0.0, name: str = "x") -> str | None:
+        """Why a pendulum at ``theta`` (from upright) moving at ``rate``, the actuated
+        coordinate ``name`` at ``actuated``, is beyond the start the plan was certified from, or None
+        (the plan's starts have the cart, or the arm, at its zero: within START_TRAVEL)."""
+        if abs(actuated) > START_TRAVEL:
+            return f"{name} = {actuated:+.3f}, not at the zero the plan starts from (at most {START_TRAVEL:g} off)"
+        off = abs(wrap_angle(theta + math.pi))
+        if off > self.start_swing_rad or abs(rate) > self.start_rate_rad_s:
+            return (f"the pendulum {off:.2f} rad from hanging at {rate:+.2f} rad/s, beyond the plan's start "
+                    f"{self.start_swing_rad:g} rad, {self.start_rate_rad_s:g} rad/s")
+        return None
 
 
 def load_swing_track(path: str) -> SwingTrack | None:
@@ -209,6 +233,11 @@ def load_swing_track(path: str) -> SwingTrack | None:
         raise ValueError(f"{rows_path}: the plan's rows must be finite, {len(TRACK_COLUMNS)} columns "
                          f"({', '.join(TRACK_COLUMNS)}), not an array of shape {rows.shape}")
     numbers = {key: float(table[key]) for key in keys[1:]}
+    for key in ("start_swing_rad", "start_rate_rad_s"):
+        if key in table:
+            numbers[key] = float(table[key])
+            if not 0.0 <= numbers[key] < 10.0:
+                raise ValueError(f"{path}: [swingup.plan] {key} must be in [0, 10), got {table[key]!r}")
     if not 0.0 < numbers["handover_rad"] < math.pi / 2:
         raise ValueError(f"{path}: [swingup.plan] handover_rad must be in (0, pi/2), got {numbers['handover_rad']!r}")
     return SwingTrack(file=str(rows_path), rows=rows, **numbers)

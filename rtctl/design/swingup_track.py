@@ -60,6 +60,10 @@ CHECK_SEED = 7
 # The check starts' box: the rig let go hanging with a swing of up to this angle and rate
 # (the HIL rig's `initial = "hanging"` draws from it), the cart at the centre
 RIG_SWING_RAD, RIG_SWING_RATE_RAD_S = 0.2, 0.5
+# The start boxes a design tries, widest first: the plan is certified for the first whose
+# every search and check start it catches (the runtime tracks it only from inside that box
+# and swings on the energy law from further out). The last is the HIL rig's default swing.
+START_BOXES = ((RIG_SWING_RAD, RIG_SWING_RATE_RAD_S), (0.1, 0.25), (0.05, 0.1))
 # a check start counts only if the cart also kept this far inside the travel limit: the
 # loop's estimate, delay and quantised encoders cost the model's run some of it
 TRAVEL_HEADROOM_M = 0.035
@@ -342,18 +346,21 @@ class TrackSearch:
     from_cache: bool = False
 
 
-def search_starts(count: int = SEARCH_STARTS) -> list[np.ndarray]:
+def search_starts(count: int = SEARCH_STARTS, box: tuple[float, float] = START_BOXES[0]) -> list[np.ndarray]:
     """The search's starts: hanging at rest, then ``count - 1`` random ones of
     :func:`check_starts`' kind (seed 0)."""
-    return [np.array([0.0, math.pi, 0.0, 0.0]), *check_starts(count - 1, seed=0)]
+    return [np.array([0.0, math.pi, 0.0, 0.0]), *check_starts(count - 1, seed=0, box=box)]
 
 
-def check_starts(count: int = CHECK_STARTS, seed: int = CHECK_SEED) -> list[np.ndarray]:
+def check_starts(count: int = CHECK_STARTS, seed: int = CHECK_SEED,
+                 box: tuple[float, float] = START_BOXES[0]) -> list[np.ndarray]:
     """``count`` further random hanging starts as the rig is let go: the cart at the centre,
-    the pendulum within ``RIG_SWING_RAD`` of hanging, swinging at up to ``RIG_SWING_RATE_RAD_S``."""
+    the pendulum within ``box[0]`` of hanging, swinging at up to ``box[1]`` (by default
+    ``RIG_SWING_RAD`` and ``RIG_SWING_RATE_RAD_S``)."""
     rng = np.random.default_rng(seed)
-    return [np.array([0.0, math.pi + rng.uniform(-RIG_SWING_RAD, RIG_SWING_RAD), 0.0,
-                      rng.uniform(-RIG_SWING_RATE_RAD_S, RIG_SWING_RATE_RAD_S)]) for _ in range(count)]
+    swing, rate = box
+    return [np.array([0.0, math.pi + rng.uniform(-swing, swing), 0.0, rng.uniform(-rate, rate)])
+            for _ in range(count)]
 
 
 def held_within(run, travel_limit_m: float) -> bool:
@@ -461,12 +468,15 @@ def force_step(out: TrackOutcome) -> float:
     return float(np.mean(steps)) if steps else 0.0
 
 
-def track_table(out: TrackOutcome, check: TrackOutcome | None, file: str, limit, command: str = "") -> dict:
+def track_table(out: TrackOutcome, check: TrackOutcome | None, file: str, limit, command: str = "",
+                box: tuple[float, float] = START_BOXES[0]) -> dict:
     """The swing-up file's ``[swingup.plan]`` table: where the rows are, what the runtime
-    checks against the rig config, and what was measured of it on the model."""
+    checks against the rig config and the start (``box``: the swing it was certified from),
+    and what was measured of it on the model."""
     plan, s = out.plan, out.settings
     table = {
         "file": file, "rate_hz": plan.settings.rate_hz, "handover_rad": s.handover_rad,
+        "start_swing_rad": box[0], "start_rate_rad_s": box[1],
         "rate_filter_ms": RATE_FILTER_S * 1e3,
         "force_limit_n": plan.settings.force_limit_n, "travel_limit_m": plan.settings.travel_limit_m,
         "horizon_s": plan.horizon_s, "min_time_s": plan.min_time_s, "time_margin": s.time_margin,
@@ -481,14 +491,15 @@ def track_table(out: TrackOutcome, check: TrackOutcome | None, file: str, limit,
     if check is not None:
         caught = [r for r in check.runs if r.caught]
         table["certificate"].update({
-            "check_starts": len(check.runs), "check_seed": CHECK_SEED, "check_swing_rad": RIG_SWING_RAD,
-            "check_swing_rate_rad_s": RIG_SWING_RATE_RAD_S, "check_caught": len(caught),
+            "check_starts": len(check.runs), "check_seed": CHECK_SEED, "check_swing_rad": box[0],
+            "check_swing_rate_rad_s": box[1], "check_caught": len(caught),
             "check_worst_catch_s": max((r.caught_s for r in caught), default=-1.0),
             "check_peak_abs_x_m": max(r.peak_abs_x for r in check.runs)})
     return table
 
 
-def add_track(path: str, out: TrackOutcome, check: TrackOutcome | None, limit, command: str = "") -> str:
+def add_track(path: str, out: TrackOutcome, check: TrackOutcome | None, limit, command: str = "",
+              box: tuple[float, float] = START_BOXES[0]) -> str:
     """Write the plan's rows beside the swing-up file at ``path`` (``<stem>-plan.npz``) and its
     ``[swingup.plan]`` table into the file; the rows' path."""
     import tomllib
@@ -501,23 +512,43 @@ def add_track(path: str, out: TrackOutcome, check: TrackOutcome | None, limit, c
     np.savez_compressed(rows_path, rows=track_rows(out.plan))
     with open(target, "rb") as f:
         doc = tomllib.load(f)
-    doc["swingup"]["plan"] = track_table(out, check, rows_path.name, limit, command)
+    doc["swingup"]["plan"] = track_table(out, check, rows_path.name, limit, command, box)
     with open(target, "wb") as f:
         tomli_w.dump(doc, f)
     return str(rows_path)
 
 
 def design_track(plant: Plant, *, force_limit_n: float, travel_limit_m: float,
-                 progress: Callable[[str], None] | None = None,
-                 use_cache: bool = True) -> tuple[TrackEvaluator, TrackSearch]:
+                 progress: Callable[[str], None] | None = None, use_cache: bool = True,
+                 boxes: Sequence[tuple[float, float]] = START_BOXES,
+                 ) -> tuple[TrackEvaluator, TrackSearch, tuple[float, float]]:
     """The searched plan for the rig's clamp and soft limit (what ``rtctl tune --swingup``
-    ships): the grid over :func:`search_starts`, the choice checked on :func:`check_starts`."""
-    ev = TrackEvaluator(plant, force_limit_n=force_limit_n, travel_limit_m=travel_limit_m)
-    return ev, search_tracking(ev, check=check_starts(), progress=progress, use_cache=use_cache)
+    ships): the grid over :func:`search_starts`, the choice checked on :func:`check_starts`,
+    in the widest of ``boxes`` whose every start the choice catches (the evaluator, the
+    search and that box); PlanInfeasible when none is."""
+    say = progress or (lambda text: None)
+    ev = TrackEvaluator(plant, force_limit_n=force_limit_n, travel_limit_m=travel_limit_m,
+                        starts=search_starts(box=boxes[0]))
+    for i, box in enumerate(boxes):
+        if i:
+            say(f"starts within {box[0]:g} rad, {box[1]:g} rad/s of hanging")
+            ev.starts = search_starts(box=box)
+        check = check_starts(box=box)
+        try:
+            search = search_tracking(ev, check=check, progress=progress, use_cache=use_cache)
+        except PlanInfeasible as exc:
+            say(f"starts within {box[0]:g} rad, {box[1]:g} rad/s of hanging: {exc}")
+            continue
+        if search.check is not None and all(r.caught for r in search.check.runs):
+            return ev, search, box
+        say(f"starts within {box[0]:g} rad, {box[1]:g} rad/s of hanging: the choice misses some check starts")
+    raise PlanInfeasible(f"no settings on the grid catch every start, from any of the start boxes "
+                         f"{', '.join(f'{a:g} rad, {b:g} rad/s' for a, b in boxes)}")
 
 
 # -- command line ------------------------------------------------------------------------
-def format_outcome(out: TrackOutcome, limit_s: float, limit_lo_s: float | None = None) -> str:
+def format_outcome(out: TrackOutcome, limit_s: float, limit_lo_s: float | None = None,
+                   energy_worst_s: float | None = None) -> str:
     s, plan = out.settings, out.plan
     lo = "-" if limit_lo_s is None else f"{limit_lo_s:.3f}"
     lines = [f"tracking the plan: time margin {s.time_margin:g} (T = {plan.horizon_s:.3f} s), force margin "
@@ -535,8 +566,8 @@ def format_outcome(out: TrackOutcome, limit_s: float, limit_lo_s: float | None =
     if out.caught:
         lines.append(f"  worst catch {out.worst_catch_s:.3f} s ({out.worst_catch_s / limit_s:.3f} x the limit), "
                      f"worst settled {out.worst_settled_s:.3f} s ({out.worst_settled_s / limit_s:.3f} x); "
-                     f"the energy law's worst catch {ENERGY_LAW_WORST_CATCH_S:.2f} s (0.42 m, 6 N); the force "
-                     f"moves {force_step(out):.2f} N a cycle while swinging")
+                     + (f"the energy law's worst catch {energy_worst_s:.2f} s; " if energy_worst_s else "")
+                     + f"the input moves {force_step(out):.2f} a cycle while swinging")
     return "\n".join(lines)
 
 
@@ -561,8 +592,10 @@ def plot(out: TrackOutcome, path: str, *, travel_limit_m: float, force_limit_n: 
     reference dotted and the limit's time marked."""
     from .swingup import save_figure, swingup_figure
 
+    import plants
+
     run, plan = worst_run(out), out.plan
-    fig, axes = swingup_figure(run, travel_limit_m, force_limit_n)
+    fig, axes = swingup_figure(run, travel_limit_m, force_limit_n, plants.get(plan.settings.plant))
     for ax in axes:
         ax.axvline(limit_s, color="0.4", lw=0.8, ls="-.", label=f"the limit {limit_s:.3f} s")
     axes[0].plot(plan.t, plan.x_ref[:, 0], color="k", ls=":", lw=1.2, label="plan")
@@ -636,7 +669,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except PlanInfeasible as e:
         print(f"no swing-up: {e}")
         return 1
-    print(format_outcome(out, ev.limit.feasible_s, ev.limit.infeasible_s))
+    print(format_outcome(out, ev.limit.feasible_s, ev.limit.infeasible_s, ENERGY_LAW_WORST_CATCH_S))
     if checked is not None:
         print(format_check(checked, ev.limit.feasible_s))
     print(f"  {how}; {time.perf_counter() - t0:.1f} s")

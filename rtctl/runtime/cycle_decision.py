@@ -221,14 +221,15 @@ class CycleDecision:
         if plan is not None:  # a catch that fails swings again on the energy law: its window too
             io[BACK_ANGLE] = 2.0 * max(handover_rad, plan_handover_rad)
 
-    def start_swing(self, deadline: int, theta: float) -> bool:
+    def start_swing(self, deadline: int, theta: float, track: bool = True) -> bool:
         """A swing-up begins at ``deadline`` (as ``prepare``'s) with the pendulum at ``theta``
-        (unwrapped, hanging): the plan, if there is one, is tracked from its first row, its
-        angle offset by the whole turns the pendulum hangs at. Whether a plan is tracked."""
+        (unwrapped, hanging): the plan, if there is one and ``track``, is tracked from its
+        first row, its angle offset by the whole turns the pendulum hangs at; else the energy
+        law swings. Whether a plan is tracked."""
         io = self.io
         io[PLAN_START] = deadline
         io[PLAN_OFFSET] = 2.0 * math.pi * round((theta - math.pi) / (2.0 * math.pi))
-        io[PLAN_ON] = 1.0 if io[PLAN_ROWS] > 0.0 else 0.0
+        io[PLAN_ON] = 1.0 if track and io[PLAN_ROWS] > 0.0 else 0.0
         io[PLAN_SEEN] = -1.0  # the deviation's rates start from the difference filter's
         return io[PLAN_ON] != 0.0
 

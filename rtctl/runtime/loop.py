@@ -544,8 +544,14 @@ class ControlLoop:
         self.swinging_since_k = self.k
         self.swinging_since_deadline = self.deadlines
         self.decision.swing_retries = sp.retries
-        law = (f"tracking the {sp.track.horizon_s:.2f} s plan" if self.decision.start_swing(self.deadlines, float(
-            self.xctl[self.ith])) else "on the energy law" + (f" ({sp.no_track})" if sp.no_track else ""))
+        theta, rate = float(self.xctl[self.ith]), float(self.xctl[self.n + self.ith])
+        channel = self.rig.actuated
+        outside = (sp.track.outside_start(theta, rate, float(self.xctl[channel.coordinate]), channel.name)
+                   if sp.track is not None else None)
+        why_not = sp.no_track or outside or ""
+        law = (f"tracking the {sp.track.horizon_s:.2f} s plan"
+               if self.decision.start_swing(self.deadlines, theta, track=outside is None)
+               else "on the energy law" + (f" ({why_not})" if why_not else ""))
         band = (f", the angle {sp.band.lead_s:.2f} s ahead within {sp.band.band_rad:.2f} rad"
                 if math.isfinite(sp.band.band_rad) else "")
         self._enter(Mode.SWINGING, f"swinging up {law} (|F| <= {sp.force_limit:g} {self.rig.input_unit}, "
