@@ -311,13 +311,15 @@ def describe_keys() -> str:
 
 def initial_state(rig: RigSection, plant) -> list[float]:
     """The plant's state at the rig's start: ``rig.initial`` by name, or hanging with a
-    small random swing of every hanging coordinate (its angle and its rate)."""
+    small random swing of every hanging coordinate (its angle and its rate), every other
+    coordinate at zero and at rest."""
     if rig.initial != "hanging":
         return list(plant.initial_state(rig.initial))
     import random
 
     draw = random.Random(rig.initial_seed)
-    state = dict(plant.hanging)
+    state = {name: 0.0 for name in plant.state_names}  # at rest where it hangs, not the book's start
+    state.update(plant.hanging)
     for name, angle in plant.hanging.items():
         state[name] = angle + draw.uniform(-rig.hanging_swing_rad, rig.hanging_swing_rad)
         state[f"{name}_dot"] = draw.uniform(-rig.hanging_rate_rad_s, rig.hanging_rate_rad_s)

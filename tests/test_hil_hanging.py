@@ -32,6 +32,12 @@ def test_zero_swing_is_hanging_exactly_at_rest():
     assert rig.stepper.x.tolist() == [0.0, math.pi, 0.0, 0.0]
 
 
+def test_the_furuta_hangs_with_its_arm_at_zero_not_at_the_books_start():
+    rig = Rig(config_from_mapping({"rig": {"plant": "furuta", "initial": "hanging", "hanging_swing_rad": 0.0,
+                                           "hanging_rate_rad_s": 0.0}}))
+    assert rig.stepper.x.tolist() == [0.0, math.pi, 0.0, 0.0]  # the book's start has the arm at pi/3
+
+
 def test_a_plant_without_a_hanging_start_is_refused_naming_those_with_one():
     with pytest.raises(ConfigError, match="crane.*has no hanging start.*cartpole"):
         config_from_mapping({"rig": {"plant": "crane", "initial": "hanging"}})
