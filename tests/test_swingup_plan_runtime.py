@@ -192,8 +192,10 @@ def test_a_swing_from_beyond_the_plans_start_is_on_the_energy_law(tmp_path):
             close()
 
 
-def test_the_plan_starts_only_with_the_cart_at_its_zero():
-    track = _plan(_cfg()).track
-    assert track.outside_start(math.pi, 0.0, 0.01, "x") is None
-    assert track.outside_start(math.pi, 0.0, -0.05, "x") == (
-        "x = -0.050, not at the zero the plan starts from (at most 0.02 off)")
+def test_the_plan_starts_off_its_zero_only_as_far_as_the_travel_limit_leaves():
+    track = _plan(_cfg()).track  # planned for the 0.42 m soft limit
+    assert track.outside_start(math.pi, 0.0, 0.01, "x", 0.42) is None
+    assert track.outside_start(math.pi, 0.0, -0.05, "x", 0.42) == (
+        "x = -0.050, beyond the 0.02 off its zero the plan may start from")
+    # an arm without a travel limit (the Furuta): anywhere, the dynamics do not depend on it
+    assert track.outside_start(math.pi, 0.0, 1.5, "phi") is None

@@ -161,8 +161,8 @@ def load_swingup(path: str) -> SwingupGains:
     return SwingupGains(**{name: float(value) for name, value in values.items()})
 
 
-# How far from its zero the actuated coordinate may be for the plan to start (m or rad):
-# the plan's own starts have it at zero, a few encoder counts of creep aside
+# How far from its zero the actuated coordinate may always be for the plan to start (m or
+# rad): the plan's room for feedback inside the travel limit is 0.04
 START_TRAVEL = 0.02
 
 # The columns of a tracked plan's row (rtctl.runtime.decision_io.PLAN_WIDTH of them)
@@ -195,12 +195,16 @@ class SwingTrack:
         """The weight of each new difference in the deviation's filtered rates (one a cycle)."""
         return 1.0 / (1.0 + self.rate_filter_ms * 1e-3 * self.rate_hz)
 
-    def outside_start(self, theta: float, rate: float, actuated: float = 0.0, name: str = "x") -> str | None:
+    def outside_start(self, theta: float, rate: float, actuated: float = 0.0, name: str = "x",
+                      rig_travel: float = math.inf) -> str | None:
         """Why a pendulum at ``theta`` (from upright) moving at ``rate``, the actuated
-        coordinate ``name`` at ``actuated``, is beyond the start the plan was certified from, or None
-        (the plan's starts have the cart, or the arm, at its zero: within START_TRAVEL)."""
-        if abs(actuated) > START_TRAVEL:
-            return f"{name} = {actuated:+.3f}, not at the zero the plan starts from (at most {START_TRAVEL:g} off)"
+        coordinate ``name`` at ``actuated``, is beyond the start the plan was certified from,
+        or None. The plan runs shifted to where the cart (the arm) is: it may be off its zero
+        by what the rig's travel limit ``rig_travel`` leaves beyond the plan's, and never less
+        than START_TRAVEL."""
+        room = max(START_TRAVEL, rig_travel - self.travel_limit_m)
+        if abs(actuated) > room:
+            return f"{name} = {actuated:+.3f}, beyond the {room:g} off its zero the plan may start from"
         off = abs(wrap_angle(theta + math.pi))
         if off > self.start_swing_rad or abs(rate) > self.start_rate_rad_s:
             return (f"the pendulum {off:.2f} rad from hanging at {rate:+.2f} rad/s, beyond the plan's start "

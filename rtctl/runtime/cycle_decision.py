@@ -64,7 +64,7 @@ from .decision_io import (ANGLE_WINDOW, BACK_ANGLE, CART_LIMIT, DEADLINE, CATCH_
                           HANDOVER_ANGLE, HANDOVER_BAND, HANDOVER_LEAD, INPUT_LIMIT, IO_SIZE, ITH, IX, LAST_STATE,
                           LATE, MAX_AGE, MAY_REPLY, MODE,
                           N, N2, N_SWING_GAINS, N_SWING_PARAMS, O_CHI, O_REF, O_TAU, O_X, PLAN_HANDOVER_ANGLE,
-                          PLAN_ALPHA, PLAN_ON, PLAN_OFFSET, PLAN_ROWS, PLAN_SEEN, PLAN_START, PLAN_WIDTH, REF,
+                          PLAN_ALPHA, PLAN_ON, PLAN_OFFSET, PLAN_OFFSET_X, PLAN_ROWS, PLAN_SEEN, PLAN_START, PLAN_WIDTH, REF,
                           REF_CAUGHT, SEND,
                           STALE, STALE_ONLY, STATE_ENABLED, STATE_FAULT, SWING_ANGLE_LIMIT, SWING_GAINS, SWING_LIMIT,
                           SWING_PARAMS, SWING_RATE_LIMIT, SWING_RETRIES)
@@ -221,14 +221,17 @@ class CycleDecision:
         if plan is not None:  # a catch that fails swings again on the energy law: its window too
             io[BACK_ANGLE] = 2.0 * max(handover_rad, plan_handover_rad)
 
-    def start_swing(self, deadline: int, theta: float, track: bool = True) -> bool:
+    def start_swing(self, deadline: int, theta: float, track: bool = True, actuated: float = 0.0) -> bool:
         """A swing-up begins at ``deadline`` (as ``prepare``'s) with the pendulum at ``theta``
-        (unwrapped, hanging): the plan, if there is one and ``track``, is tracked from its
-        first row, its angle offset by the whole turns the pendulum hangs at; else the energy
-        law swings. Whether a plan is tracked."""
+        (unwrapped, hanging) and the actuated coordinate at ``actuated``: the plan, if there is
+        one and ``track``, is tracked from its first row, its angle offset by the whole turns
+        the pendulum hangs at and its cart (arm) by ``actuated`` (the dynamics do not depend
+        on where it is; the caller checks the travel); else the energy law swings. Whether a
+        plan is tracked."""
         io = self.io
         io[PLAN_START] = deadline
         io[PLAN_OFFSET] = 2.0 * math.pi * round((theta - math.pi) / (2.0 * math.pi))
+        io[PLAN_OFFSET_X] = actuated
         io[PLAN_ON] = 1.0 if track and io[PLAN_ROWS] > 0.0 else 0.0
         io[PLAN_SEEN] = -1.0  # the deviation's rates start from the difference filter's
         return io[PLAN_ON] != 0.0

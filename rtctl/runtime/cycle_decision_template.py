@@ -34,7 +34,7 @@ from rtctl.runtime.decision_io import (
     HANDOVER_BAND, HANDOVER_LEAD, HAVE,
     INPUT_LIMIT, ITH, IX, KERNEL_OK, KERNEL_STATUS, LAST_CART, LAST_PEND, LAST_STATE, LAST_TIME, LATE, MAX_AGE,
     MAY_REPLY, MODE, MODE_CATCHING, MODE_RUNNING, MODE_SWINGING, N, N2, N_SWING_GAINS, N_SWING_PARAMS, NO_SEND, O_CHI,
-    O_REF, O_TAU, O_X, PEND_COUNTS, PLAN_ALPHA, PLAN_DEV_THETA, PLAN_DEV_X, PLAN_HANDOVER_ANGLE, PLAN_OFFSET,
+    O_REF, O_TAU, O_X, PEND_COUNTS, PLAN_ALPHA, PLAN_DEV_THETA, PLAN_DEV_X, PLAN_HANDOVER_ANGLE, PLAN_OFFSET, PLAN_OFFSET_X,
     PLAN_ON, PLAN_RATE_THETA, PLAN_RATE_X, PLAN_ROWS, PLAN_SEEN, PLAN_START, REF, REF_CAUGHT, SEND, SENSOR_CYCLE, STALE, STALE_ONLY, STATE_ENABLED,
     STATE_FAULT, SWING_ANGLE_LIMIT, SWING_FREE0, SWING_GAINS, SWING_LIMIT, SWING_NX, SWING_PARAMS, SWING_RATE,
     SWING_S0, SWING_TAU, SWING_UNIT0, SWING_RATE_LIMIT, SWING_RETRIES, TRIP,
@@ -97,7 +97,7 @@ def track_deviation(io, plan, est, k, ix, ith, v, w):
     if at == int(io[PLAN_SEEN]):
         return
     r = _plan_row(io, at)
-    dx, dth = xm - plan[r, 0], thm - io[PLAN_OFFSET] - plan[r, 1]
+    dx, dth = xm - io[PLAN_OFFSET_X] - plan[r, 0], thm - io[PLAN_OFFSET] - plan[r, 1]
     if io[PLAN_SEEN] < 0.0:
         io[PLAN_RATE_X], io[PLAN_RATE_THETA] = v - plan[r, 2], w - plan[r, 3]
     else:
@@ -112,9 +112,11 @@ def track_deviation(io, plan, est, k, ix, ith, v, w):
 def tracking_force(io, plan, x, theta):
     """The tracked plan's force this cycle: ``u_ff(i) - K(i) (state - ref(i))`` with ``i``
     the deadlines since the plan began, the angle offset by the whole turns the pendulum
-    hung at and the rates' deviation the filtered one; clamped."""
+    hung at, the cart (the arm) by where it began, and the rates' deviation the filtered
+    one; clamped."""
     i = _plan_row(io, int(io[DEADLINE]))
-    force = plan[i, 4] - (plan[i, 5] * (x - plan[i, 0]) + plan[i, 6] * (theta - io[PLAN_OFFSET] - plan[i, 1])
+    force = plan[i, 4] - (plan[i, 5] * (x - io[PLAN_OFFSET_X] - plan[i, 0])
+                          + plan[i, 6] * (theta - io[PLAN_OFFSET] - plan[i, 1])
                           + plan[i, 7] * io[PLAN_RATE_X] + plan[i, 8] * io[PLAN_RATE_THETA])
     limit = io[SWING_LIMIT]
     return min(max(force, -limit), limit)

@@ -45,9 +45,10 @@ IO_BLOCKS: tuple[tuple[str, tuple[str, ...]], ...] = (
      "handover_band of upright)",
      ("plan_rows", "plan_handover_angle", "plan_alpha", "handover_lead", "handover_band")),
     ("state, set at a command and changed by the decision: failed catches that may swing again; the "
-     "plan's first deadline, the whole turns its angle is offset by, whether it is still tracked; the "
-     "measured deviation from the plan (cart, pendulum), its filtered rates and the measurement's deadline",
-     ("swing_retries", "plan_start", "plan_offset", "plan_on", "plan_dev_x", "plan_dev_theta", "plan_rate_x",
+     "plan's first deadline, the whole turns its angle is offset by, the actuated coordinate's offset "
+     "(where the swing began), whether it is still tracked; the measured deviation from the plan (cart, "
+     "pendulum), its filtered rates and the measurement's deadline",
+     ("swing_retries", "plan_start", "plan_offset", "plan_offset_x", "plan_on", "plan_dev_x", "plan_dev_theta", "plan_rate_x",
       "plan_rate_theta", "plan_seen")),
     ("outputs: the decision (dropped: a catch from the swing failed, swinging again; turns: the "
      "whole turns the angle was rebased by at a catch from the swing; swing_rate: the pendulum's rate "
@@ -100,6 +101,7 @@ SWING_RATE_LIMIT, SWING_ANGLE_LIMIT = io_slot("swing_rate_limit"), io_slot("swin
 SWING_RETRIES = io_slot("swing_retries")
 PLAN_ROWS, PLAN_HANDOVER_ANGLE = io_slot("plan_rows"), io_slot("plan_handover_angle")
 PLAN_START, PLAN_OFFSET, PLAN_ON = io_slot("plan_start"), io_slot("plan_offset"), io_slot("plan_on")
+PLAN_OFFSET_X = io_slot("plan_offset_x")
 PLAN_ALPHA, PLAN_SEEN = io_slot("plan_alpha"), io_slot("plan_seen")
 HANDOVER_LEAD, HANDOVER_BAND = io_slot("handover_lead"), io_slot("handover_band")
 PLAN_DEV_X, PLAN_DEV_THETA = io_slot("plan_dev_x"), io_slot("plan_dev_theta")

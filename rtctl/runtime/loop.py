@@ -546,11 +546,12 @@ class ControlLoop:
         self.decision.swing_retries = sp.retries
         theta, rate = float(self.xctl[self.ith]), float(self.xctl[self.n + self.ith])
         channel = self.rig.actuated
-        outside = (sp.track.outside_start(theta, rate, float(self.xctl[channel.coordinate]), channel.name)
+        actuated = float(self.xctl[channel.coordinate])
+        outside = (sp.track.outside_start(theta, rate, actuated, channel.name, self.rig.travel_limit)
                    if sp.track is not None else None)
         why_not = sp.no_track or outside or ""
         law = (f"tracking the {sp.track.horizon_s:.2f} s plan"
-               if self.decision.start_swing(self.deadlines, theta, track=outside is None)
+               if self.decision.start_swing(self.deadlines, theta, track=outside is None, actuated=actuated)
                else "on the energy law" + (f" ({why_not})" if why_not else ""))
         band = (f", the angle {sp.band.lead_s:.2f} s ahead within {sp.band.band_rad:.2f} rad"
                 if math.isfinite(sp.band.band_rad) else "")
