@@ -158,14 +158,16 @@ def log_figure(path: str):
             _hline_pair(ax, soft, SOFT_COLOUR, f"{what} +-{soft:g} {unit}")
         ax.set_ylabel(f"{name} [{unit}]")
     force = axes[-2]
-    input_unit = "N"
-    _draw(force, traces.get("force_raw"), lw=0.5, color="0.6", zorder=2, label="law's force before the clamp")
-    _draw(force, traces["force_cmd"], lw=0.7, color="tab:orange", zorder=3, label="commanded force F")
+    # the plant's input (the cart's force F in N, the Furuta arm's torque tau in N m)
+    input_name, input_unit = (plant.input_names[0], plant.input_units[0]) if plant is not None else ("F", "N")
+    what = "force" if input_unit == "N" else "input"
+    _draw(force, traces.get("force_raw"), lw=0.5, color="0.6", zorder=2, label=f"law's {what} before the clamp")
+    _draw(force, traces["force_cmd"], lw=0.7, color="tab:orange", zorder=3, label=f"commanded {what} {input_name}")
     clamp = force_limit(meta)
     if clamp is not None:
         _hline_pair(force, clamp[0], CLAMP_COLOUR, f"{clamp[1]} +-{clamp[0]:g} {input_unit}")
         _keep_the_clamp_readable(force, traces.get("force_raw"), clamp[0], input_unit)
-    force.set_ylabel(f"F [{input_unit}]")
+    force.set_ylabel(f"{input_name} [{input_unit}]")
     _timing_panel(axes[-1], traces)
 
     for span in layout.modes:

@@ -78,7 +78,8 @@ def format_status(reply: dict) -> str:
              "fault        " + ("none" if fault is None else f"{fault['reason']} (cycle {fault['cycle']})"),
              f"driver       {driver['state']}" + ("" if age is None else f", reported {age:.2f} s ago")
              + (f"; faults {', '.join(driver['faults'])}" if driver["faults"] else ""),
-             f"reference    x = {figure(reply['reference_m'], '+.3f')} m"]
+             "reference    {name} = {value} {unit}".format(value=figure(reply['reference_m'], '+.3f'),
+                                                            **reply.get("reference", {"name": "x", "unit": "m"}))]
     state = reply.get("state")
     if state:  # a figure the daemon has not (a NaN estimate) comes as null: "-"
         lines.append("state        " + ", ".join(f"{name} = {figure(v['value'], '+.4f')} {v['unit']}"

@@ -94,7 +94,7 @@ def format_run(summary: dict) -> str:
         lines.append(f"balanced {figure(perf['balanced_s'], '.2f')} s; settling (|theta| < 0.005 rad) "
                      f"{figure(perf['settling_s'], '.2f')} s; "
                      f"steady RMS theta {figure(perf['rms_theta_steady'], '.2e')} rad; "
-                     f"steady force RMS {figure(perf['force_rms_steady'], '.3f')} N")
+                     f"steady force RMS {figure(perf['force_rms_steady'], '.3f')} {perf.get('input_unit', 'N')}")
     if "lateness_us" in perf:
         la = perf["lateness_us"]
         lines.append(f"wake-up lateness p50 {la['p50']:.1f} us, p99 {la['p99']:.1f} us, max {la['max']:.0f} us")

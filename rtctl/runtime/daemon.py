@@ -282,7 +282,8 @@ class Daemon:
                        "reintroduce": driver.reintroduce or None},
             "stall": self.stall(),
             "counters": loop.all_counters(),
-            "reference_m": float(loop.buf[loop.o_ref]),
+            "reference_m": float(loop.buf[loop.o_ref]),  # in the actuated coordinate's unit (reference's)
+            "reference": {"name": loop.rig.actuated.name, "unit": loop.rig.actuated.unit},
             "state": measured_state(loop),
             "counts": last_counts(loop),
             "catch_window": {"coordinate": loop.rig.unactuated.name, "angle_rad": self.cfg.safety.catch_angle_rad,
@@ -616,6 +617,7 @@ class Daemon:
                               columns=PERFORMANCE_COLUMNS)
                 summary["performance"] = performance(newest, self.cfg.loop.rate_hz)
                 summary["performance"]["from_cycle"] = int(newest["cycle"][0]) if len(newest["cycle"]) else None
+                summary["performance"]["input_unit"] = loop.rig.input_unit
             except (OSError, ValueError, KeyError) as exc:
                 problems.append(f"performance: {exc}")
         if self.run_dir is not None:
