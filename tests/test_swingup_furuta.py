@@ -6,7 +6,6 @@ clock from the shipped examples)."""
 from __future__ import annotations
 
 import math
-import time
 import tomllib
 from pathlib import Path
 
@@ -14,12 +13,11 @@ import numpy as np
 import pytest
 
 import plants
-from rtctl.harness import DaemonProcess, RigProcess
-from rtctl.placement import machine_plan
 from rtctl.runtime.swing import SWING_ANGLE_LIMIT_RAD
 from rtctl.runtime.telemetry import load_meta
-from tests.rig_runs import batch_run, daemon_sections, rig_doc, shipped_examples
-from tests.test_runtime_hil import REPO, caught_and_balancing, ctl, retried, status
+from tests.rig_runs import batch_run, daemon_sections, rig_doc
+from tests.test_runtime_hil import REPO, retried
+from tests.test_swingup_hil import swing_up_by_hand
 
 SHIPPED = tomllib.loads((REPO / "rtctl/tuned/furuta-swingup.toml").read_text())["swingup"]
 TORQUE_LIMIT = plants.get("furuta").input_limit[0]
@@ -99,27 +97,6 @@ def test_the_lockstep_furuta_rig_swings_up_from_hanging_under_its_torque_limit(t
 def test_the_shipped_furuta_examples_swing_up_by_hand_on_the_wall_clock(tmp_path):
     """hil/examples/furuta-serial-hanging.toml and rtctl/examples/rig-furuta-serial.toml as a
     user runs them: `ctl arm`, a pause, `ctl swingup`: the plan is tracked and the law catches."""
-    hil_doc, rig_cfg, config = shipped_examples(tmp_path, "hil/examples/furuta-serial-hanging.toml",
-                                                "rtctl/examples/rig-furuta-serial.toml")
-    rig = RigProcess(tmp_path, hil_doc, duration_s=120, preexec=machine_plan().rig_preexec())
-    try:
-        info = rig.wait_ready()
-        daemon = DaemonProcess(tmp_path, config, netns_pid=info.get("netns_pid"))
-        daemon.wait_ready()
-        assert ctl(config, "arm").returncode == 0
-        time.sleep(1.0)  # at human speed
-        started = ctl(config, "swingup")
-        assert started.returncode == 0, started.stderr
-        sock = rig_cfg["daemon"]["socket"]
-        swinging = status(sock)
-        assert swinging["mode"] == "SWINGING" and swinging["swing"]["law"] == "plan", swinging
-        caught_and_balancing(sock, 20.0)
-        daemon.signal()
-        rc, stdout, stderr = daemon.wait()
-    finally:
-        rig.stop()
-    assert rc == 0, stderr[-2000:]
-    truth, _ = rig.truth()
-    theta = truth["sync_x"][:, 1]
-    assert abs(float(theta[0]) - math.pi) < 0.1
-    assert float(np.max(np.abs(_upright(theta[-1000:])))) < 0.02
+    swinging = swing_up_by_hand(tmp_path, "hil/examples/furuta-serial-hanging.toml",
+                                "rtctl/examples/rig-furuta-serial.toml")
+    assert swinging["mode"] == "SWINGING" and swinging["swing"]["law"] == "plan", swinging

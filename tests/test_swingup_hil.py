@@ -69,11 +69,11 @@ def test_the_lockstep_rig_swings_up_from_hanging_and_balances(tmp_path, method, 
     assert swinging.sum() > 3000 and np.any(np.abs(forces[swinging]) > 5.9)  # the swing used the clamp
 
 
-@pytest.mark.realtime
-@retried()
-def test_the_shipped_examples_swing_up_by_hand_on_the_wall_clock(tmp_path):
-    hil_doc, rig_cfg, config = shipped_examples(tmp_path, "hil/examples/cartpole-serial-hanging.toml",
-                                                "rtctl/examples/rig-cartpole-serial.toml")
+def swing_up_by_hand(tmp_path: Path, hil_example: str, rig_example: str) -> dict:
+    """The shipped examples as a user runs them: the rig, the daemon, `ctl arm`, a pause,
+    `ctl swingup`; caught and balancing, then SIGTERM. The status while swinging; asserts the
+    run started hanging and ended upright, the daemon's exit 0."""
+    hil_doc, rig_cfg, config = shipped_examples(tmp_path, hil_example, rig_example)
     rig = RigProcess(tmp_path, hil_doc, duration_s=120, preexec=machine_plan().rig_preexec())
     try:
         info = rig.wait_ready()
@@ -85,9 +85,6 @@ def test_the_shipped_examples_swing_up_by_hand_on_the_wall_clock(tmp_path):
         assert started.returncode == 0, started.stderr
         sock = rig_cfg["daemon"]["socket"]
         swinging = status(sock)
-        assert swinging["mode"] == "SWINGING", swinging
-        assert swinging["swing"]["retries_left"] == 3 and 0.0 <= swinging["swing"]["since_s"] < 5.0
-        assert swinging["swing"]["law"] == "plan"  # the shipped example tracks the shipped plan
         caught_and_balancing(sock, 20.0)
         daemon.signal()
         rc, stdout, stderr = daemon.wait()
@@ -98,6 +95,17 @@ def test_the_shipped_examples_swing_up_by_hand_on_the_wall_clock(tmp_path):
     theta = truth["sync_x"][:, 1]
     assert abs(float(theta[0]) - math.pi) < 0.1
     assert float(np.max(np.abs(_upright(theta[-1000:])))) < 0.02
+    return swinging
+
+
+@pytest.mark.realtime
+@retried()
+def test_the_shipped_examples_swing_up_by_hand_on_the_wall_clock(tmp_path):
+    swinging = swing_up_by_hand(tmp_path, "hil/examples/cartpole-serial-hanging.toml",
+                                "rtctl/examples/rig-cartpole-serial.toml")
+    assert swinging["mode"] == "SWINGING", swinging
+    assert swinging["swing"]["retries_left"] == 3 and 0.0 <= swinging["swing"]["since_s"] < 5.0
+    assert swinging["swing"]["law"] == "plan"  # the shipped example tracks the shipped plan
 
 
 @pytest.mark.realtime
