@@ -2,7 +2,7 @@
 
 Two laws run inside the cycle's compiled decision: the minimum-time plan tracked by a
 time-varying LQR (when the swing-up file has one and ``swingup.method`` allows it), and
-the energy law (:func:`rtctl.controller.swingup.swingup_force`), which swings again
+the energy law (:func:`rtctl.controller.swingup.swing_input`), which swings again
 after a catch that failed, from wherever the pendulum is. This module works out their
 constants once, at the loop's construction, and judges the ``swingup`` command's
 precondition (the pendulum hanging nearly still) from the estimate.
