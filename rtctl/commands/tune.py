@@ -157,7 +157,7 @@ def _tune_swingup(args: argparse.Namespace, plant) -> int:
         raise CliError(user_message(exc)) from None
     say("the limit: the minimum time from hanging at rest to upright at rest (trajectory optimisation, cached)")
     limit = swingup_min_time(plant, force_limit_n=force, travel_limit_m=args.travel_limit, progress=say)
-    print(format_swingup(design))
+    print(format_swingup(design, plant))
     print(format_limit(limit, design))
     if args.out:
         command = " ".join(["rtctl", "tune", plant.name, "--swingup", "--budget", str(args.budget), "--seed",

@@ -268,16 +268,18 @@ def format_limit(limit, design: SwingupDesign) -> str:
             f"({limit.infeasible_s:.4g} s infeasible, {limit.feasible_s:.4g} s feasible)")
 
 
-def format_swingup(design: SwingupDesign) -> str:
+def format_swingup(design: SwingupDesign, plant: Plant | None = None) -> str:
     s = design.settings
-    lines = [f"swing-up from hanging (energy law, hands over to the chain), |F| <= {s.force_limit_n:g} N, "
-             f"|x| <= {s.travel_limit_m:g} m, {s.starts} starts",
+    u, q = ("F", "x") if plant is None else (plant.input_names[0], plant.q_names[0])
+    u_unit, q_unit = ("N", "m") if plant is None else (plant.input_units[0], plant.state_units.get(q, "rad"))
+    lines = [f"swing-up from hanging (energy law, hands over to the chain), |{u}| <= {s.force_limit_n:g} {u_unit}, "
+             f"|{q}| <= {s.travel_limit_m:.4g} {q_unit}, {s.starts} starts",
              "  " + ", ".join(f"{k} = {v:.4g}" for k, v in design.gains.as_dict().items())]
     for i, run in enumerate(design.runs):
         what = (f"caught at {run.caught_s:.2f} s, settled {run.settled_s:.2f} s" if run.caught
                 else "NOT caught")
-        lines.append(f"  start {i}: {what}; peak |x| {run.peak_abs_x:.3f} m, peak |F| {run.peak_abs_force:.2f} N, "
-                     f"handovers {run.handovers}")
+        lines.append(f"  start {i}: {what}; peak |{q}| {run.peak_abs_x:.3f} {q_unit}, peak |{u}| "
+                     f"{run.peak_abs_force:.2f} {u_unit}, handovers {run.handovers}")
     lines.append(f"  worst catch {design.worst_catch_s:.2f} s ({design.evaluations} evaluations, {design.seconds:.0f} s)")
     return "\n".join(lines)
 
