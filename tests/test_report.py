@@ -45,3 +45,29 @@ def test_merging_appends_a_section_the_old_file_lacks():
 
     merged = merge_sections("# H\n\nold\n\n## A\n\na\n", "# H\n\nnew\n\n## B\n\nb\n\n## A\n\na2\n")
     assert merged == "# H\n\nnew\n\n## A\n\na2\n\n## B\n\nb\n"
+
+
+@pytest.mark.heavy
+def test_the_report_writes_each_plant_as_it_finishes_and_says_how_far_it_is(tmp_path, cheap_certificates):
+    seen = []
+
+    def progress(what: str) -> None:
+        if " of 2 plants written" in what:
+            seen.append((what, (tmp_path / "case-studies.md").read_text()))
+
+    build_report(tmp_path, names=("manipulator", "usv"), limit=False, progress=progress)
+    assert [what.split(" plants")[0] for what, _ in seen] == ["1 of 2", "2 of 2"]
+    first, text = seen[0]
+    assert "about" in first and "s to go" in first  # an estimate of the time left
+    assert plants.get("manipulator").title in text and plants.get("usv").title not in text
+    assert plants.get("usv").title in seen[1][1]
+
+
+def test_the_report_writes_outside_the_repository_unless_told():
+    from pathlib import Path
+
+    from rtctl.cli import build_parser
+
+    args = build_parser().parse_args(["report"])
+    assert Path(args.out) == Path.home() / "rtctl-report"
+    assert build_parser().parse_args(["report", "--out", "docs"]).out == "docs"
