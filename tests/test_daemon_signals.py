@@ -182,3 +182,63 @@ def test_after_the_wire_a_deferred_step_does_not_raise_the_request_stays():
     finally:
         signals.restore()
     assert signals.requested.is_set()
+
+
+_NESTED_AT_EVERY_INSTRUCTION = r"""
+import signal, sys
+from rtctl.runtime.daemon_signals import StopSignals
+
+signals = StopSignals()
+signals.on_wire = True  # past start-up: a stop signal only requests the safe stop
+inside = [False]
+landed = [0]
+
+def second_signal_here(frame, event, arg):
+    # CPython runs a Python signal handler between any two instructions of the main thread,
+    # the running handler's included: this lands a second one at each of them in turn.
+    frame.f_trace_opcodes = True
+    if event == "opcode" and not inside[0]:
+        inside[0] = True
+        try:
+            signals._handle(signal.SIGINT, None)
+        finally:
+            inside[0] = False
+        landed[0] += 1
+    return second_signal_here
+
+sys.settrace(second_signal_here)
+signals._handle(signal.SIGTERM, None)
+sys.settrace(None)
+print(landed[0], signals.requested.is_set(), signals.signal_name)
+"""
+
+
+def test_a_second_stop_signal_at_any_instruction_of_the_first_handler_returns():
+    """Two SIGTERMs microseconds apart once hung the daemon for good: the second handler
+    ran inside the first's ``threading.Event.set`` and waited for the lock its own thread
+    held. Here a second handler lands at every instruction of the first, deterministically
+    (in a child: a deadlock would hang it, and the timeout says so)."""
+    import subprocess
+
+    try:
+        done = subprocess.run([sys.executable, "-c", _NESTED_AT_EVERY_INSTRUCTION], capture_output=True,
+                              text=True, timeout=20)
+    except subprocess.TimeoutExpired:
+        pytest.fail("a stop signal landing inside the first one's handler deadlocked the main thread")
+    assert done.returncode == 0, done.stderr
+    landed, requested, name = done.stdout.split()
+    assert int(landed) >= 5  # the handler's instructions were each interrupted
+    assert requested == "True" and name in ("SIGTERM", "SIGINT")
+
+
+def test_the_stop_flag_waits_up_to_its_timeout_and_sees_a_set_at_once():
+    from rtctl.runtime.daemon_signals import SignalFlag
+
+    flag = SignalFlag()
+    t0 = time.monotonic()
+    assert flag.wait(0.12) is False
+    assert time.monotonic() - t0 >= 0.12
+    threading.Timer(0.05, flag.set).start()
+    t0 = time.monotonic()
+    assert flag.wait(5.0) is True
+    assert time.monotonic() - t0 < 4.0

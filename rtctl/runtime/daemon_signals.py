@@ -22,7 +22,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import sys
-import threading
+import time
 from typing import Any, Callable, Iterator
 
 STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP, signal.SIGQUIT)
@@ -39,13 +39,43 @@ class StartupInterrupted(BaseException):
     and the daemon exited 1 with a traceback; seen once in 20 random SIGTERMs in CI)."""
 
 
+class SignalFlag:
+    """A request a signal handler may set at any instant, as often as signals come.
+
+    ``threading.Event`` is not that: its ``set`` holds a lock, and a second signal that
+    lands while the first handler holds it runs the handler again on the same thread,
+    which then waits for itself forever. Two SIGTERMs microseconds apart hung the daemon
+    that way in CI. A plain attribute takes no lock."""
+
+    __slots__ = ("_set",)
+
+    def __init__(self) -> None:
+        self._set = False
+
+    def set(self) -> None:
+        self._set = True
+
+    def is_set(self) -> bool:
+        return self._set
+
+    def wait(self, timeout_s: float, poll_s: float = 0.05) -> bool:
+        """Whether the flag is set, waiting up to ``timeout_s`` (polled: no lock to wake by)."""
+        end = time.monotonic() + timeout_s
+        while not self._set:
+            left = end - time.monotonic()
+            if left <= 0:
+                return False
+            time.sleep(min(poll_s, left))
+        return True
+
+
 class StopSignals:
     """The stop signals: before the link is open they end start-up at once (raise
     :class:`StartupInterrupted`), after that they only request a safe stop. The noted
     ones are counted in :attr:`ignored` for the daemon to say."""
 
     def __init__(self) -> None:
-        self.requested = threading.Event()
+        self.requested = SignalFlag()
         self.signal_name = ""
         self.on_wire = False
         self.previous: dict[int, Any] = {}
@@ -93,9 +123,10 @@ class StopSignals:
         return taken
 
     def _handle(self, signum: int, frame: object) -> None:  # noqa: ARG002 - signal handler signature
+        # Anything here may run again, nested, at any instruction (the next signal): flags only.
         first = not self.requested.is_set()
-        self.requested.set()
         self.signal_name = self.signal_name or signal.Signals(signum).name
+        self.requested.set()
         if first and not self.on_wire and not self._deferring:
             # Only the first: a second signal must not interrupt the shutdown the first began.
             self.on_wire = True

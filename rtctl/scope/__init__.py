@@ -15,6 +15,8 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from ..runtime.daemon_signals import SignalFlag
+
 __all__ = ["add_arguments", "resolve_run", "run_scope"]
 
 
@@ -70,7 +72,7 @@ def run_scope(args: argparse.Namespace) -> int:
     except ValueError as exc:
         _say(str(exc))
         return 2
-    stop = threading.Event()
+    stop = SignalFlag()  # set by a signal handler: no lock in it
     previous: dict[int, Any] = {}
     if threading.current_thread() is threading.main_thread():
         for signum in (signal.SIGTERM, signal.SIGINT):
