@@ -65,9 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     # The commands, one module each, in the order `rtctl --help` lists them: a new command is
     # its module named once more in this import and in the tuple below.
-    from .commands import bench, build, ctl, daemon, demo, export, hil, plot, profile, report, scope, sim, tune
+    from .commands import bench, build, ctl, daemon, demo, export, hil, plot, profile, report, robust, scope, sim, tune
 
-    for command in (sim, tune, report, daemon, build, ctl, demo, plot, export, scope, hil, profile, bench):
+    for command in (sim, tune, robust, report, daemon, build, ctl, demo, plot, export, scope, hil, profile, bench):
         command.register(sub)
     return parser
 

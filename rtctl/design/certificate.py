@@ -84,10 +84,12 @@ def _pairs(eigs: np.ndarray) -> list[list[float]]:
     return [[float(z.real), float(z.imag)] for z in np.sort_complex(np.asarray(eigs, dtype=complex))]
 
 
-def _walk(kernel, buf, direction: np.ndarray, scenario: Scenario, scales: np.ndarray, refine: bool):
+def _walk(kernel, buf, direction: np.ndarray, scenario: Scenario, scales: np.ndarray, refine: bool,
+          params: np.ndarray | None = None):
     """Every scale run (in parallel); the largest with every smaller one converged, refined by
-    bisection towards the first failure; (scale, settle_s, failure name, failure scale)."""
-    out = batch_runs(kernel, buf, np.outer(scales, direction), spec_of(scenario))[0]
+    bisection towards the first failure; (scale, settle_s, failure name, failure scale).
+    ``params``: the simulated plant's parameters (default: the controller's model's)."""
+    out = batch_runs(kernel, buf, np.outer(scales, direction), spec_of(scenario), params=params)[0]
     ok = out[:, COL_OUTCOME] == OUTCOME_CONVERGED
     if ok.all():
         return float(scales[-1]), float(out[-1, COL_SETTLE] / scenario.rate_hz), None, None
@@ -98,18 +100,18 @@ def _walk(kernel, buf, direction: np.ndarray, scenario: Scenario, scales: np.nda
     scale, settle = float(scales[first - 1]), float(out[first - 1, COL_SETTLE] / scenario.rate_hz)
     if refine:
         r = batch_bisect(kernel, buf, (direction,), spec_of(scenario), lo=scale, hi=float(scales[first]),
-                         iters=REFINE_ITERS)[0, 0]
+                         iters=REFINE_ITERS, params=params)[0, 0]
         if r[0] >= scale and r[1] >= 0:
             scale, settle = float(r[0]), float(r[1])
     return scale, settle, failure, float(scales[first])
 
 
-def largest_along_axis(kernel, buf, plant: Plant, scenario: Scenario) -> float:
+def largest_along_axis(kernel, buf, plant: Plant, scenario: Scenario, params: np.ndarray | None = None) -> float:
     """The largest initial value of the first unactuated coordinate alone recovered (every
     smaller one too, refined by bisection): the certificate's ``largest_<q>0``."""
     axis = np.zeros(2 * plant.n)
     axis[plant.unactuated_index[0]] = 1.0
-    return _walk(kernel, buf, axis, scenario, AXIS_VALUES, refine=True)[0]
+    return _walk(kernel, buf, axis, scenario, AXIS_VALUES, refine=True, params=params)[0]
 
 
 def roa_estimate(plant: Plant, kind: str, gains, scenarios: list[Scenario],

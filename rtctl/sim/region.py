@@ -140,9 +140,11 @@ FLOOR_CAP_POSITION = 0.05   # rad or m
 FLOOR_CAP_VELOCITY = 1.0    # rad/s or m/s
 
 
-def quantisation_floor(kernel: Kernel, buf: np.ndarray, scenario: Scenario) -> np.ndarray | None:
+def quantisation_floor(kernel: Kernel, buf: np.ndarray, scenario: Scenario,
+                       params: np.ndarray | None = None) -> np.ndarray | None:
     """The residual motion quantisation alone causes this controller: the largest |x_i|
-    over the second half of a run started FLOOR_COUNTS counts off the equilibrium.
+    over the second half of a run started FLOOR_COUNTS counts off the equilibrium
+    (of the plant ``params``: default, the controller's model).
 
     None for a scenario with exact states, or when that run itself fails (leaves the
     state limits, diverges, psi): then there is no floor to settle into."""
@@ -155,7 +157,7 @@ def quantisation_floor(kernel: Kernel, buf: np.ndarray, scenario: Scenario) -> n
     x0[:n] = FLOOR_COUNTS * scenario.estimator.resolution
     run = simulate(kernel, buf, x0, duration_s=scenario.duration_s, rate_hz=scenario.rate_hz,
                    internal_hz=scenario.internal_hz, delay_steps=scenario.delay_steps, estimator=scenario.estimator,
-                   estimator_start=scenario.estimator_start)
+                   estimator_start=scenario.estimator_start, params=params)
     states = run.states
     expected = int(round(scenario.duration_s * scenario.rate_hz)) + 1
     if len(states) < expected or not np.all(np.isfinite(states)) or np.any(np.abs(states) > scenario.state_bound):
@@ -169,11 +171,12 @@ def floor_within_caps(floor: np.ndarray) -> bool:
     return bool(np.all(floor[:n] <= FLOOR_CAP_POSITION) and np.all(floor[n:] <= FLOOR_CAP_VELOCITY))
 
 
-def judged_scenario(kernel: Kernel, buf: np.ndarray, scenario: Scenario) -> tuple[Scenario, np.ndarray | None]:
+def judged_scenario(kernel: Kernel, buf: np.ndarray, scenario: Scenario,
+                    params: np.ndarray | None = None) -> tuple[Scenario, np.ndarray | None]:
     """The scenario a controller is judged in, and its residual motion at rest: with
     encoders, the tolerance widens to FLOOR_MARGIN x the floor where that is larger (never
     narrower), if the floor is within the caps."""
-    floor = quantisation_floor(kernel, buf, scenario)
+    floor = quantisation_floor(kernel, buf, scenario, params)
     if floor is None or not floor_within_caps(floor):
         return scenario, floor
     return replace(scenario, tol=np.maximum(scenario.tol, FLOOR_MARGIN * floor)), floor

@@ -1,0 +1,277 @@
+"""How a controller holds up when the rig is not its model: the worst case of its figures
+over a declared box of the plant's physical parameters.
+
+The controller (its law, its Kalman filter, its tolerances) stays the one designed on the
+nominal model; only the simulated plant's parameters move. Each parameter vector of the
+box (the nominal, every corner, and seeded uniform samples inside) is run in the digital
+scenario for: the share of the 2-D grid recovered, the largest first unactuated coordinate
+recovered alone, the settling from the book's condition, the RMS input at rest, and the
+linearised closed loop's slowest pole (its own model's law on the true plant's equations).
+The default box and its argument are in docs/robustness.md.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from plants.base import Plant
+
+from ..controller.kernel import Kernel, load_kernel
+from ..sim.region import Scenario, digital_scenario, judged_scenario, scenario_for, spec_of
+from ..sim.rollout import (COL_OUTCOME, COL_RMS_REST, COL_SETTLE, OUTCOME_CONVERGED, OUTCOME_NOT_CONVERGED,
+                           batch_runs)
+from .certificate import Grid2D, default_grid, largest_along_axis, rest_starts
+from .evaluate import book_direction
+
+# The default box, by the parameter's unit: relative half-widths, or (low, high) factors.
+# A lab weighs a cart and a pendulum to a few percent, but the belt, the carriage and the
+# cable ride along unweighed; a centre of mass is located, not measured; an inertia is
+# computed from a drawing; viscous friction changes with temperature and belt tension.
+RELATIVE_BY_UNIT: Mapping[str, float] = {"kg": 0.10, "m": 0.05, "kg m^2": 0.20}
+FACTORS_BY_UNIT: Mapping[str, tuple[float, float]] = {"kg/s": (0.5, 2.0), "N s/m": (0.5, 2.0),
+                                                      "N m s/rad": (0.5, 2.0)}
+FIXED_UNITS = frozenset({"m/s^2"})   # gravity is known
+OTHER_RELATIVE = 0.10                # a parameter of any other unit
+REST_COUNT = 8                       # rest starts per vector (the certificate runs 32)
+REST_S = 30.0                        # for this long each (the RMS over the second half)
+
+
+@dataclass(frozen=True)
+class ParameterBox:
+    """The declared model error: each varied parameter's (low, high) in its own units."""
+
+    ranges: tuple[tuple[str, float, float], ...]
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in self.ranges:
+            if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+                raise ValueError(f"parameter box: {name} needs finite low <= high, got {lo:g} .. {hi:g}")
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(name for name, _, _ in self.ranges)
+
+    def vectors(self, plant: Plant, samples: int, seed: int = 0) -> tuple[np.ndarray, list[str]]:
+        """The plant's parameter vectors to run, with a label each: the nominal first, then
+        every corner of the box, then ``samples`` uniform points inside it."""
+        names = list(plant.params)
+        nominal = np.array(plant.param_vector(), dtype=np.float64)
+        index = [names.index(name) for name in self.names]
+        rows, labels = [nominal], ["nominal"]
+        for corner in itertools.product(*[(lo, hi) for _, lo, hi in self.ranges]):
+            v = nominal.copy()
+            v[index] = corner
+            rows.append(v)
+            labels.append("corner")
+        rng = np.random.default_rng(seed)
+        lo = np.array([lo for _, lo, _ in self.ranges])
+        hi = np.array([hi for _, _, hi in self.ranges])
+        for _ in range(samples):
+            v = nominal.copy()
+            v[index] = rng.uniform(lo, hi)
+            rows.append(v)
+            labels.append("sample")
+        return np.array(rows), labels
+
+    def describe(self, plant: Plant) -> str:
+        units = plant.param_units or {}
+        parts = []
+        for name, lo, hi in self.ranges:
+            nominal = plant.params[name]
+            rel = f" (x{lo / nominal:.3g} to x{hi / nominal:.3g})" if nominal else ""
+            parts.append(f"{name} {lo:.4g} to {hi:.4g} {units.get(name, '')}".rstrip() + rel)
+        return "; ".join(parts)
+
+    def as_dict(self) -> dict[str, list[float]]:
+        return {name: [lo, hi] for name, lo, hi in self.ranges}
+
+
+def default_parameter_box(plant: Plant) -> ParameterBox:
+    """The box a lab would find reasonable (the rule by unit above); parameters that are zero
+    in the model (no friction declared) and gravity stay as they are."""
+    units = plant.param_units or {}
+    ranges = []
+    for name, nominal in plant.params.items():
+        unit = units.get(name, "")
+        if unit in FIXED_UNITS or nominal == 0.0:
+            continue
+        if unit in FACTORS_BY_UNIT:
+            lo, hi = (f * nominal for f in FACTORS_BY_UNIT[unit])
+        else:
+            rel = RELATIVE_BY_UNIT.get(unit, OTHER_RELATIVE)
+            lo, hi = nominal * (1 - rel), nominal * (1 + rel)
+        ranges.append((name, min(lo, hi), max(lo, hi)))
+    return ParameterBox(tuple(ranges))
+
+
+def parse_parameter_box(text: str, plant: Plant) -> ParameterBox:
+    """``NAME=LO:HI`` as factors of the nominal value, ``NAME=LO..HI`` in the parameter's
+    own units, comma-separated; the default box's other parameters are kept."""
+    ranges = {name: (lo, hi) for name, lo, hi in default_parameter_box(plant).ranges}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in plant.params or (":" not in value and ".." not in value):
+            raise ValueError(f"parameter box: {item!r}: expected NAME=LO:HI or NAME=LO..HI with NAME one of "
+                             f"{', '.join(plant.params)}")
+        absolute = ".." in value
+        lo_text, _, hi_text = value.partition(".." if absolute else ":")
+        try:
+            lo, hi = float(lo_text), float(hi_text)
+        except ValueError:
+            raise ValueError(f"parameter box: {item!r}: LO and HI must be numbers") from None
+        if not absolute:
+            lo, hi = lo * plant.params[name], hi * plant.params[name]
+        if lo == hi:
+            ranges.pop(name, None)  # held at one value: not varied
+            continue
+        ranges[name] = (lo, hi)
+    return ParameterBox(tuple((name, *ranges[name]) for name in plant.params if name in ranges))
+
+
+def slowest_pole(kernel: Kernel, buf: np.ndarray, params: np.ndarray, eps: float = 1e-6) -> float:
+    """The largest real part of the linearised closed loop (the state and the law's integral
+    chi) about the equilibrium, the law's model against the plant ``params`` (central
+    differences of the compiled closed-loop right-hand side). chi is left out where nothing
+    feeds it back (lambda = 0, the LQR peer): its pole at 0 is not the loop's."""
+    L = kernel.layout
+    nx, n2 = 2 * L.n, L.n2
+    work = buf.copy()
+    work[L.slice("dt")] = 0.0   # the caller integrates chi: the rhs returns chi' = z1
+    work[L.slice("tau_max")] = np.inf
+    na = nx + n2
+    J = np.zeros((na, na))
+    out_p, out_m = np.zeros(na), np.zeros(na)
+    P = np.ascontiguousarray(params, dtype=np.float64)
+    for j in range(na):
+        xa = np.zeros(na)
+        xa[j] = eps
+        kernel.module._closed_loop_rhs(xa, work, P, out_p)
+        xa[j] = -eps
+        kernel.module._closed_loop_rhs(xa, work, P, out_m)
+        J[:, j] = (out_p - out_m) / (2 * eps)
+    if np.allclose(J[:nx, nx:], 0.0, atol=1e-9):
+        J = J[:nx, :nx]
+    return float(np.max(np.linalg.eigvals(J).real))
+
+
+@dataclass
+class RobustRun:
+    """One controller's figures at each parameter vector (None where it never settles)."""
+
+    share: list[float | None]
+    fell: list[float | None]   # the grid's share that left the state limits or diverged (not merely slow)
+    largest: list[float]
+    settle_s: list[float | None]
+    rms_at_rest: list[float]
+    slowest_pole: list[float]
+
+
+def run_controller(plant: Plant, kind: str, gains: Any, vectors: np.ndarray, *,
+                   grid: Grid2D | None, scenario: Scenario | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> RobustRun:
+    """Every figure of one controller at every parameter vector, in the digital scenario,
+    judged against the quantisation floor the controller has on that plant (as the
+    certificate judges it on the nominal one)."""
+    kernel = load_kernel(plant, kind=kind)
+    buf = kernel.new_buffer(gains, input_limit=plant.input_limit)
+    sc = scenario_for(plant, scenario or digital_scenario(plant), getattr(gains, "accel_noise", None))
+    book = book_direction(plant)[None, :]
+    X = grid.states(plant.n) if grid is not None else None
+    run = RobustRun([], [], [], [], [], [])
+    for i, P in enumerate(vectors):
+        judged, _ = judged_scenario(kernel, buf, sc, params=P)
+        rest = rest_starts(plant, judged, REST_COUNT)
+        if X is not None:
+            outcome = batch_runs(kernel, buf, X, spec_of(judged), params=P)[0][:, COL_OUTCOME]
+            run.share.append(float(np.mean(outcome == OUTCOME_CONVERGED)))
+            run.fell.append(float(np.mean((outcome != OUTCOME_CONVERGED) & (outcome != OUTCOME_NOT_CONVERGED))))
+        else:
+            run.share.append(None)
+            run.fell.append(None)
+        run.largest.append(largest_along_axis(kernel, buf, plant, judged, params=P))
+        row = batch_runs(kernel, buf, book, spec_of(judged), params=P)[0, 0]
+        run.settle_s.append(float(row[COL_SETTLE] / judged.rate_hz) if row[COL_OUTCOME] == OUTCOME_CONVERGED
+                            else None)
+        at_rest = batch_runs(kernel, buf, rest, spec_of(judged, duration_s=REST_S), params=P)[0]
+        run.rms_at_rest.append(float(np.mean(at_rest[:, COL_RMS_REST])))
+        run.slowest_pole.append(slowest_pole(kernel, buf, P))
+        if progress:
+            progress(i + 1, len(vectors))
+    return run
+
+
+def _worst(values: list[float | None], labels: list[str], factors: list[dict[str, float]], *,
+           higher_is_worse: bool, none_is_worst: bool = True) -> dict[str, Any]:
+    """The nominal value, the worst over the box and where, and the median."""
+    def rank(v: float | None) -> float:
+        if v is None:
+            return math.inf if none_is_worst else -math.inf
+        return v if higher_is_worse else -v
+
+    worst = max(range(len(values)), key=lambda i: rank(values[i]))
+    known = [v for v in values if v is not None]
+    return {"nominal": values[0], "worst": values[worst], "worst_at": factors[worst],
+            "worst_is": labels[worst], "median": float(np.median(known)) if known else None,
+            "failed": sum(v is None for v in values)}
+
+
+def summarise(run: RobustRun, vectors: np.ndarray, labels: list[str], plant: Plant,
+              box: ParameterBox) -> dict[str, Any]:
+    """The worst case of each figure over the vectors (None for settling: never settled)."""
+    names = list(plant.params)
+    factors = [{name: float(v[names.index(name)] / plant.params[name]) for name in box.names} for v in vectors]
+    q1 = plant.q_names[plant.unactuated_index[0]]
+    out = {
+        f"largest_{q1}0": _worst(run.largest, labels, factors, higher_is_worse=False),
+        "settle_s": _worst(run.settle_s, labels, factors, higher_is_worse=True),
+        "rms_input_at_rest": _worst(run.rms_at_rest, labels, factors, higher_is_worse=True),
+        "slowest_pole": _worst(run.slowest_pole, labels, factors, higher_is_worse=True),
+    }
+    out["slowest_pole"]["unstable_vectors"] = int(sum(p >= 0 for p in run.slowest_pole))
+    if run.share[0] is not None:
+        out["region_share"] = _worst(run.share, labels, factors, higher_is_worse=False)
+        out["fell_share"] = _worst(run.fell, labels, factors, higher_is_worse=True)
+    return out
+
+
+def robust_certificate(plant: Plant, controllers: list[tuple[str, str, Any]], box: ParameterBox, *,
+                       samples: int = 16, seed: int = 0, grid: Grid2D | None = None,
+                       progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
+    """The worst case over ``box`` of each (label, kind, gains) controller, all on the same
+    parameter vectors; per-vector figures under ``_runs`` (for the plot)."""
+    grid = default_grid(plant) if grid is None else grid
+    vectors, labels = box.vectors(plant, samples, seed)
+    t0 = time.perf_counter()
+    out: dict[str, Any] = {
+        "plant": plant.name, "box": box.as_dict(), "box_text": box.describe(plant),
+        "vectors": {"nominal": 1, "corners": labels.count("corner"), "samples": labels.count("sample"),
+                    "seed": seed},
+        "scenario": digital_scenario(plant).describe(),
+        "grid": grid.describe(plant) if grid is not None else None,
+        "rest": f"{REST_COUNT} starts x {REST_S:g} s (RMS over the second half)",
+        "controllers": {}, "_runs": {}, "_factors": [],
+    }
+    names = list(plant.params)
+    out["_factors"] = [{name: float(v[names.index(name)] / plant.params[name]) for name in box.names}
+                       for v in vectors]
+    out["_labels"] = labels
+    for label, kind, gains in controllers:
+        def tick(done: int, total: int, label: str = label) -> None:
+            if progress:
+                progress(label, done, total)
+
+        run = run_controller(plant, kind, gains, vectors, grid=grid, progress=tick)
+        out["controllers"][label] = summarise(run, vectors, labels, plant, box)
+        out["_runs"][label] = run
+    out["per_vector"] = [{"is": labels[i], "factors": out["_factors"][i],
+                          **{label: {name: getattr(run, name)[i] for name in RobustRun.__dataclass_fields__}
+                             for label, run in out["_runs"].items()}} for i in range(len(vectors))]
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    return out
