@@ -123,3 +123,53 @@ def test_rtctl_robust_refuses_bad_input_before_any_work(args, says, tmp_path):
     assert done.returncode == 2
     assert says in done.stderr
     assert not list(tmp_path.iterdir())
+
+
+def test_a_candidate_scored_robustly_scores_the_worst_of_the_model_and_the_plants_given():
+    """tune --robust's evaluator: the score is the worst over the model and plant_params."""
+    from dataclasses import replace
+
+    from rtctl.design.evaluate import Evaluator, TuneConfig
+    from rtctl.design.families import LqrFamily
+    from rtctl.design.run import TuneRequest, make_plan
+
+    plan = make_plan(TuneRequest(plant="cartpole"))
+    config = TuneConfig(objective=plan.objective, input_limit=plan.input_limit, budget=12)
+    sc = plan.objective.scenario
+    family = LqrFamily(CARTPOLE, plan.input_limit, 1.0 / sc.rate_hz, digital=True, accel0=0.03)
+    kernel = load_kernel(CARTPOLE, kind="lqr")
+    start = np.atleast_2d(family.start())
+    nominal = Evaluator(kernel, family, config).evaluate(start)[0]
+    same = Evaluator(kernel, family, replace(config, plant_params=(tuple(CARTPOLE.param_vector()),))).evaluate(start)[0]
+    heavy = tuple(CARTPOLE.param_vector({"M": 3.0 * CARTPOLE.params["M"]}))
+    worst = Evaluator(kernel, family, replace(config, plant_params=(heavy,))).evaluate(start)[0]
+    assert same.score == pytest.approx(nominal.score)
+    assert worst.score < nominal.score - 0.05
+    assert worst.settle_s == pytest.approx(nominal.settle_s)  # the constraints stay the model's
+
+
+@pytest.mark.parametrize("args, says", [(["--robust-box", "M=0.9:1.1"], "give it too"),
+                                        (["--robust", "--robust-box", "Q=1:2"], "--robust-box"),
+                                        (["--robust", "--robust-corners", "0"], "at least 1")])
+def test_tune_refuses_robust_options_that_make_no_sense(args, says):
+    done = subprocess.run([sys.executable, "-m", "rtctl.cli", "tune", "cartpole", *args], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 2
+    assert says in done.stderr
+
+
+@pytest.mark.heavy
+def test_tune_robust_records_its_corners_and_certifies_both_over_the_box():
+    done = subprocess.run([sys.executable, "-m", "rtctl.cli", "tune", "cartpole", "--robust", "--robust-box",
+                           "m=1:1,l=1:1,J=1:1,b=1:1", "--robust-corners", "1", "--robust-samples", "0", "--budget", "12",
+                           "--no-limit", "--json"], capture_output=True, text=True, timeout=1200)
+    assert done.returncode == 0, done.stderr[-2000:]
+    cert = json.loads(done.stdout)
+    corners = cert["search"]["robust"]["corners"]
+    assert len(corners) == 1 and set(corners[0]["factors"]) == {"M"}
+    assert corners[0]["factors"]["M"] == pytest.approx(0.9) or corners[0]["factors"]["M"] == pytest.approx(1.1)
+    for side in (cert, cert["peer"]):
+        robust = side["robust"]
+        assert robust["vectors"] == {"nominal": 1, "corners": 2, "samples": 0, "seed": 0}
+        assert 0.0 < robust["region_share"]["worst"] <= robust["region_share"]["nominal"]
+        assert robust["region_share"]["nominal"] == pytest.approx(side["regions_2d"]["digital"]["share"])

@@ -60,6 +60,16 @@ def register(subparsers) -> None:
                            "tightly (kept only then)")
     tune.add_argument("--polish-budget", type=int, default=None, metavar="N",
                       help="candidates --polish evaluates per design (default 64) and --rest-stage evaluates (default 160)")
+    tune.add_argument("--robust", action="store_true",
+                      help="score every candidate of both searches (and a chain's stages) on the worst of the model "
+                           "and the corners of a box of plant parameters where the peer's start does worst, then "
+                           "certify both over the whole box (the corners and samples; see docs/robustness.md)")
+    tune.add_argument("--robust-box", default="", metavar="BOX",
+                      help="with --robust: change the default box (as rtctl robust --box: M=0.9:1.1,b=0.02..0.1)")
+    tune.add_argument("--robust-corners", type=int, default=4, metavar="N",
+                      help="with --robust: the corners each candidate is scored on besides the model")
+    tune.add_argument("--robust-samples", type=int, default=8, metavar="N",
+                      help="with --robust: the robust certificate's samples inside the box, besides every corner")
     tune.add_argument("--lqr", action="store_true", help="design only the LQR peer")
     tune.add_argument("--no-peer", action="store_true", help="design only the law (no LQR peer to compare with)")
     tune.add_argument("--no-limit", action="store_true", help="skip the physical limit (trajectory optimisation)")
@@ -111,7 +121,20 @@ def run(args: argparse.Namespace) -> int:
                           certify=tuple(args.certify or ()), polish=args.polish,
                           rest_stage=args.rest_stage,
                           polish_budget=args.polish_budget if args.polish_budget is not None else POLISH_BUDGET,
-                          rest_budget=args.polish_budget if args.polish_budget is not None else REST_BUDGET)
+                          rest_budget=args.polish_budget if args.polish_budget is not None else REST_BUDGET,
+                          robust=args.robust, robust_box=args.robust_box, robust_corners=args.robust_corners,
+                          robust_samples=args.robust_samples)
+    if not args.robust and (args.robust_box or args.robust_corners != 4 or args.robust_samples != 8):
+        raise CliError("--robust-box, --robust-corners and --robust-samples shape --robust: give it too")
+    if args.robust and (args.robust_corners < 1 or args.robust_samples < 0):
+        raise CliError("--robust-corners must be at least 1 and --robust-samples at least 0")
+    if args.robust:
+        from ..design.robust import parse_parameter_box
+
+        try:
+            parse_parameter_box(args.robust_box, plants.get(args.plant))
+        except ValueError as exc:
+            raise CliError(f"--robust-box: {exc}") from None
     if request.certify and (args.reach or args.stages or args.lqr):
         raise CliError("--certify certifies the files as they are: --reach, --stages and --lqr are for a search")
     if args.polish_budget is not None and not (args.polish or args.rest_stage):
@@ -135,6 +158,11 @@ def run(args: argparse.Namespace) -> int:
         print(strict_dumps(jsonable(cert), indent=1))
     else:
         print(format_certificate(cert))
+        if "robust" in cert:
+            from ..design.robust_text import format_tuned_robust
+
+            print()
+            print(format_tuned_robust(cert, plants.get(args.plant)))
     return 0
 
 

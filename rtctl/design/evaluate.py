@@ -122,6 +122,9 @@ class TuneConfig:
     input_limit: tuple[float, ...] | None
     seed: int = 0
     budget: int = 240             # candidates evaluated by the search (the start included)
+    # plant parameter vectors besides the model's that every candidate is also scored on
+    # (``tune --robust``): its score is the worst of them; the constraints stay the model's
+    plant_params: tuple[tuple[float, ...], ...] = ()
 
 
 class Evaluator:
@@ -189,39 +192,11 @@ class Evaluator:
         bufs = np.stack([self.kernel.new_buffer(cands[i].gains, input_limit=self.config.input_limit) for i in live])
         filters = [self._kalman(cands[i].accel_noise) for i in live]
         Ls = None if any(f is None for f in filters) else filters
-        # pass 1 (digital): the floor, the residual motion at rest from 3 counts off, and the RMS input there
-        tols = np.tile(sc.tol, (len(live), 1))
-        rms = np.zeros(len(live))
-        if self.floor_x0 is not None:
-            first = batch_runs(self.kernel, bufs, self.floor_x0[None, :], self.spec, filters=Ls)[:, 0]
-            self.runs += len(live)
-            for b in range(len(live)):
-                row = first[b]
-                floor = row[COL_FINAL + self.nx:COL_FINAL + 2 * self.nx]
-                rms[b] = row[COL_RMS_REST] if row[COL_OUTCOME] in (OUTCOME_CONVERGED, 1) else math.inf
-                if math.isfinite(rms[b]) and floor_within_caps(floor):
-                    tols[b] = np.maximum(sc.tol, FLOOR_MARGIN * floor)
-        # the probe, judged against each candidate's own floor
-        probe = batch_runs(self.kernel, bufs, obj.probe[None, :], self.spec, tols=tols, filters=Ls)[:, 0]
-        self.runs += len(live)
-        if obj.kind == "region":
-            out = batch_runs(self.kernel, bufs, self.grid, self.spec, tols=tols, filters=Ls)
-            self.runs += out.shape[0] * out.shape[1]
-            ok = out[:, :, COL_OUTCOME] == OUTCOME_CONVERGED
-            scores = (ok * self.weights).sum(axis=1) / self.weights.sum()
-        elif obj.kind == "book":
-            # the walk of the certificate: the largest scale with every smaller one recovered
-            scales = obj.walk_scales()
-            out = batch_runs(self.kernel, bufs, np.outer(scales, obj.direction), self.spec, tols=tols,
-                             filters=Ls)
-            self.runs += out.shape[0] * out.shape[1]
-            ok = out[:, :, COL_OUTCOME] == OUTCOME_CONVERGED
-            first_bad = np.where(ok.all(axis=1), len(scales), np.argmin(ok, axis=1))
-            scores = np.where(first_bad > 0, scales[np.maximum(first_bad - 1, 0)], 0.0)
-        else:
-            conv = probe[:, COL_OUTCOME] == OUTCOME_CONVERGED
-            swing = probe[:, COL_SWING] / sc.rate_hz
-            scores = np.where(conv, -swing, -sc.duration_s * 2)
+        tols, rms = self._floors(bufs, Ls, None)
+        probe, scores = self._scores(bufs, Ls, tols, None)
+        for params in self.config.plant_params:  # --robust: the worst over the plants scored on
+            tols_p, _ = self._floors(bufs, Ls, np.asarray(params, dtype=np.float64))
+            scores = np.minimum(scores, self._scores(bufs, Ls, tols_p, np.asarray(params, dtype=np.float64))[1])
         ia = self.plant.actuated_index[0]
         for b, i in enumerate(live):
             c = cands[i]
@@ -234,6 +209,47 @@ class Evaluator:
             pole = float(np.max(np.real(c.poles)))
             results[i] = self._value(float(scores[b]), settle, float(rms[b]), pole, offset, peak, swing)
         return results  # type: ignore[return-value]
+
+    def _floors(self, bufs: np.ndarray, Ls, params: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """Each candidate's tolerance and RMS input at rest (digital: from the residual motion
+        at rest 3 counts off, which widens the tolerance to its floor), on the plant ``params``."""
+        sc = self.config.objective.scenario
+        tols = np.tile(sc.tol, (len(bufs), 1))
+        rms = np.zeros(len(bufs))
+        if self.floor_x0 is not None:
+            first = batch_runs(self.kernel, bufs, self.floor_x0[None, :], self.spec, filters=Ls, params=params)[:, 0]
+            self.runs += len(bufs)
+            for b in range(len(bufs)):
+                row = first[b]
+                floor = row[COL_FINAL + self.nx:COL_FINAL + 2 * self.nx]
+                rms[b] = row[COL_RMS_REST] if row[COL_OUTCOME] in (OUTCOME_CONVERGED, 1) else math.inf
+                if math.isfinite(rms[b]) and floor_within_caps(floor):
+                    tols[b] = np.maximum(sc.tol, FLOOR_MARGIN * floor)
+        return tols, rms
+
+    def _scores(self, bufs: np.ndarray, Ls, tols: np.ndarray, params: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The probe's runs and each candidate's objective score, judged against its own
+        floor, on the plant ``params``."""
+        obj, sc = self.config.objective, self.config.objective.scenario
+        probe = batch_runs(self.kernel, bufs, obj.probe[None, :], self.spec, tols=tols, filters=Ls, params=params)[:, 0]
+        self.runs += len(bufs)
+        if obj.kind == "region":
+            out = batch_runs(self.kernel, bufs, self.grid, self.spec, tols=tols, filters=Ls, params=params)
+            self.runs += out.shape[0] * out.shape[1]
+            ok = out[:, :, COL_OUTCOME] == OUTCOME_CONVERGED
+            return probe, (ok * self.weights).sum(axis=1) / self.weights.sum()
+        if obj.kind == "book":
+            # the walk of the certificate: the largest scale with every smaller one recovered
+            scales = obj.walk_scales()
+            out = batch_runs(self.kernel, bufs, np.outer(scales, obj.direction), self.spec, tols=tols,
+                             filters=Ls, params=params)
+            self.runs += out.shape[0] * out.shape[1]
+            ok = out[:, :, COL_OUTCOME] == OUTCOME_CONVERGED
+            first_bad = np.where(ok.all(axis=1), len(scales), np.argmin(ok, axis=1))
+            return probe, np.where(first_bad > 0, scales[np.maximum(first_bad - 1, 0)], 0.0)
+        conv = probe[:, COL_OUTCOME] == OUTCOME_CONVERGED
+        swing = probe[:, COL_SWING] / sc.rate_hz
+        return probe, np.where(conv, -swing, -sc.duration_s * 2)
 
     def _value(self, score, settle, rms, pole, offset, peak, swing) -> Evaluation:
         con = self.config.objective.constraints

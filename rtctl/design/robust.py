@@ -275,3 +275,25 @@ def robust_certificate(plant: Plant, controllers: list[tuple[str, str, Any]], bo
                              for label, run in out["_runs"].items()}} for i in range(len(vectors))]
     out["seconds"] = round(time.perf_counter() - t0, 1)
     return out
+
+
+def design_corners(plant: Plant, config: Any, box: ParameterBox, count: int,
+                   accel0: float) -> tuple[tuple[tuple[float, ...], ...], list[float]]:
+    """The ``count`` corners of ``box`` where the LQR peer's starting design (Bryson's
+    weights) scores worst on the search's objective, and those scores: the plants ``rtctl
+    tune --robust`` scores every candidate of both searches on, besides the model (the
+    same for the law and the peer)."""
+    from dataclasses import replace
+
+    from .evaluate import Evaluator
+    from .families import LqrFamily
+
+    sc = config.objective.scenario
+    family = LqrFamily(plant, config.input_limit, 1.0 / sc.rate_hz, digital=sc.estimator is not None, accel0=accel0)
+    kernel = load_kernel(plant, kind="lqr")
+    corners = box.vectors(plant, samples=0)[0][1:]
+    start = np.atleast_2d(family.start())
+    scores = [Evaluator(kernel, family, replace(config, plant_params=(tuple(P),))).evaluate(start)[0].score
+              for P in corners]
+    order = np.argsort(scores, kind="stable")[:count]
+    return tuple(tuple(float(v) for v in corners[i]) for i in order), [float(scores[i]) for i in order]

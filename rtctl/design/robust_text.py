@@ -117,3 +117,18 @@ def plot_robust(result: dict[str, Any], plant: Plant, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+SUMMARY_KEYS = ("vectors", "seconds", "box_text", "scenario", "rest", "grid")
+
+
+def format_tuned_robust(cert: dict[str, Any], plant: Plant) -> str:
+    """The worst case ``rtctl tune --robust`` certified, the law's beside its peer's."""
+    sides = {"law" if cert.get("controller") != "lqr" else "LQR": cert["robust"]}
+    if "peer" in cert and "robust" in cert["peer"]:
+        sides["LQR"] = cert["peer"]["robust"]
+    first = next(iter(sides.values()))
+    result = {**{k: first[k] for k in SUMMARY_KEYS if k in first},
+              "controllers": {label: {k: v for k, v in side.items() if k not in SUMMARY_KEYS}
+                              for label, side in sides.items()}}
+    return format_robust(result, plant)

@@ -70,6 +70,10 @@ class TuneRequest:
     polish_budget: int = POLISH_BUDGET  # candidates each polish evaluates (the law's and the peer's: the same)
     rest_stage: bool = False        # then search a quieter stage behind the law's chain, for rest
     rest_budget: int = REST_BUDGET  # candidates that search evaluates
+    robust: bool = False            # score both searches on the worst of the model and the box's worst corners
+    robust_box: str = ""            # the box (rtctl.design.robust.parse_parameter_box; "": the default)
+    robust_corners: int = 4         # how many corners (those where the peer's start scores worst)
+    robust_samples: int = 8         # the robust certificate's samples inside the box, besides its corners
 
 
 @dataclass
@@ -299,6 +303,23 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
         raise ValueError(f"{plant.name}: the linearisation is not controllable, so there is no LQR peer "
                          f"({structure.verdict})")
     searchable = structure.controllable and structure.brockett_ok
+    robust_box, robust_note = None, None
+    if request.robust:
+        from .robust import design_corners, parse_parameter_box
+
+        robust_box = parse_parameter_box(request.robust_box, plant)
+        if not robust_box.ranges:
+            raise ValueError("--robust-box: no parameter is varied")
+        if progress:
+            progress("robust: the corners the searches are scored on", 0, 1, "")
+        corners, scores = design_corners(plant, config, robust_box, request.robust_corners, rig_accel_noise())
+        config = replace(config, plant_params=corners)
+        names = list(plant.params)
+        robust_note = {"box": robust_box.as_dict(), "corners": [
+            {"factors": {n: c[names.index(n)] / plant.params[n] for n in robust_box.names},
+             "peer_start_score": sc} for c, sc in zip(corners, scores)]}
+        if progress:
+            progress("robust: the corners the searches are scored on", 1, 1, f"{len(corners)} corners")
     limit_grid, limit_summary = (None, None)
     if request.limit and structure.controllable:
         limit_grid, limit_summary = compute_limit(plan, progress)
@@ -356,7 +377,22 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
                           "scenario": plan.objective.scenario.describe()}
         # a recertified file keeps what its own search was scored on
         cert["search"].update({k: note[k] for k in ("objective", "constraints", "scenario") if k in note})
+        if robust_note is not None:
+            cert["search"]["robust"] = robust_note
         certs[label] = cert
+    if robust_box is not None:
+        from .robust import robust_certificate
+
+        def rprog(label: str, done: int, total: int) -> None:
+            if progress:
+                progress(f"robust certificate ({label})", done, total, "")
+
+        worst = robust_certificate(plant, [(label, kind, gains) for label, kind, gains, _ in designs], robust_box,
+                                   samples=request.robust_samples, grid=plan.grid, progress=rprog)
+        for label in certs:
+            certs[label]["robust"] = {**{k: v for k, v in worst.items() if not k.startswith("_")
+                                         and k not in ("controllers", "per_vector")},
+                                      **worst["controllers"][label]}
     main_label = "LQR" if request.lqr or all(label == "LQR" for label, *_ in designs) else "law"
     cert = certs[main_label]
     if "LQR" in certs and "law" in certs:
