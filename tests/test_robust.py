@@ -173,3 +173,19 @@ def test_tune_robust_records_its_corners_and_certifies_both_over_the_box():
         assert robust["vectors"] == {"nominal": 1, "corners": 2, "samples": 0, "seed": 0}
         assert 0.0 < robust["region_share"]["worst"] <= robust["region_share"]["nominal"]
         assert robust["region_share"]["nominal"] == pytest.approx(side["regions_2d"]["digital"]["share"])
+
+
+def test_a_box_of_many_parameters_runs_a_seeded_draw_of_its_corners():
+    acrobot = plants.get("acrobot")
+    box = default_parameter_box(acrobot)
+    assert len(box.ranges) == 8  # 256 corners
+    vectors, labels = box.vectors(acrobot, samples=0, seed=1, max_corners=20)
+    assert labels.count("corner") == 20
+    lo = np.array([lo for _, lo, _ in box.ranges])
+    hi = np.array([hi for _, _, hi in box.ranges])
+    index = [list(acrobot.params).index(name) for name in box.names]
+    at_corner = np.isclose(vectors[1:, index], lo) | np.isclose(vectors[1:, index], hi)
+    assert at_corner.all()
+    assert len({tuple(v) for v in vectors[1:]}) == 20  # distinct
+    again, _ = box.vectors(acrobot, samples=0, seed=1, max_corners=20)
+    assert np.array_equal(again, vectors)

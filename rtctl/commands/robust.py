@@ -76,7 +76,9 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise CliError(f"--out {args.out}: {exc.strerror or exc}") from None
     grid = default_grid(plant, args.grid_points)
-    vectors = 1 + 2 ** len(box.ranges) + args.samples
+    from ..design.robust import MAX_CORNERS
+
+    vectors = 1 + min(2 ** len(box.ranges), MAX_CORNERS) + args.samples
     print(f"rtctl robust: {plant.name}, {vectors} parameter vectors x {len(controllers)} controllers; "
           f"box: {box.describe(plant)}", file=sys.stderr)
     bars: dict[str, object] = {}

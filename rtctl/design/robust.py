@@ -40,6 +40,7 @@ FIXED_UNITS = frozenset({"m/s^2"})   # gravity is known
 OTHER_RELATIVE = 0.10                # a parameter of any other unit
 REST_COUNT = 8                       # rest starts per vector (the certificate runs 32)
 REST_S = 30.0                        # for this long each (the RMS over the second half)
+MAX_CORNERS = 64                     # beyond, that many corners drawn at random (seeded)
 
 
 @dataclass(frozen=True)
@@ -57,19 +58,24 @@ class ParameterBox:
     def names(self) -> tuple[str, ...]:
         return tuple(name for name, _, _ in self.ranges)
 
-    def vectors(self, plant: Plant, samples: int, seed: int = 0) -> tuple[np.ndarray, list[str]]:
+    def vectors(self, plant: Plant, samples: int, seed: int = 0,
+                max_corners: int = MAX_CORNERS) -> tuple[np.ndarray, list[str]]:
         """The plant's parameter vectors to run, with a label each: the nominal first, then
-        every corner of the box, then ``samples`` uniform points inside it."""
+        every corner of the box (``max_corners`` of them drawn at random, seeded, where there
+        are more), then ``samples`` uniform points inside it."""
         names = list(plant.params)
         nominal = np.array(plant.param_vector(), dtype=np.float64)
         index = [names.index(name) for name in self.names]
         rows, labels = [nominal], ["nominal"]
-        for corner in itertools.product(*[(lo, hi) for _, lo, hi in self.ranges]):
+        rng = np.random.default_rng(seed)
+        corners = list(itertools.product(*[(lo, hi) for _, lo, hi in self.ranges]))
+        if len(corners) > max_corners:
+            corners = [corners[i] for i in sorted(rng.choice(len(corners), size=max_corners, replace=False))]
+        for corner in corners:
             v = nominal.copy()
             v[index] = corner
             rows.append(v)
             labels.append("corner")
-        rng = np.random.default_rng(seed)
         lo = np.array([lo for _, lo, _ in self.ranges])
         hi = np.array([hi for _, _, hi in self.ranges])
         for _ in range(samples):
@@ -85,7 +91,8 @@ class ParameterBox:
         for name, lo, hi in self.ranges:
             nominal = plant.params[name]
             rel = f" (x{lo / nominal:.3g} to x{hi / nominal:.3g})" if nominal else ""
-            parts.append(f"{name} {lo:.4g} to {hi:.4g} {units.get(name, '')}".rstrip() + rel)
+            unit = units.get(name, "")
+            parts.append(f"{name} {lo:.4g} to {hi:.4g}" + (f" {unit}" if unit not in ("", "1") else "") + rel)
         return "; ".join(parts)
 
     def as_dict(self) -> dict[str, list[float]]:
@@ -253,6 +260,7 @@ def robust_certificate(plant: Plant, controllers: list[tuple[str, str, Any]], bo
         "plant": plant.name, "box": box.as_dict(), "box_text": box.describe(plant),
         "vectors": {"nominal": 1, "corners": labels.count("corner"), "samples": labels.count("sample"),
                     "seed": seed},
+        "corners_in_box": 2 ** len(box.ranges),
         "scenario": digital_scenario(plant).describe(),
         "grid": grid.describe(plant) if grid is not None else None,
         "rest": f"{REST_COUNT} starts x {REST_S:g} s (RMS over the second half)",

@@ -31,7 +31,9 @@ def _value(v: Any, fmt: str, failed: int = 0, total: int = 0) -> str:
 def format_robust(result: dict[str, Any], plant: Plant) -> str:
     vectors = result["vectors"]
     total = vectors["nominal"] + vectors["corners"] + vectors["samples"]
-    lines = [f"{plant.name}: the worst case over {total} parameter vectors (the nominal, {vectors['corners']} "
+    all_corners = result.get("corners_in_box", vectors["corners"])
+    corners = f"{vectors['corners']}" + (f" of the {all_corners}" if all_corners > vectors["corners"] else "")
+    lines = [f"{plant.name}: the worst case over {total} parameter vectors (the nominal, {corners} "
              f"corners, {vectors['samples']} samples, seed {vectors['seed']}) in {result['seconds']:g} s",
              f"box: {result['box_text']}",
              f"scenario: {result['scenario']}; rest: {result['rest']}"]
@@ -49,7 +51,8 @@ def format_robust(result: dict[str, Any], plant: Plant) -> str:
                 row += f"{'-':>16s}{'-':>18s}"
                 continue
             present = True
-            row += f"{_value(entry['nominal'], fmt):>16s}{_value(entry['worst'], fmt, entry['failed'], total):>18s}"
+            nominal = "never" if entry["nominal"] is None and key == "settle_s" else _value(entry["nominal"], fmt)
+            row += f"{nominal:>16s}{_value(entry['worst'], fmt, entry['failed'], total):>18s}"
         if present:
             lines.append(row)
     unstable = {label: result["controllers"][label]["slowest_pole"]["unstable_vectors"] for label in labels}
@@ -119,7 +122,7 @@ def plot_robust(result: dict[str, Any], plant: Plant, path: Path) -> None:
     plt.close(fig)
 
 
-SUMMARY_KEYS = ("vectors", "seconds", "box_text", "scenario", "rest", "grid")
+SUMMARY_KEYS = ("vectors", "corners_in_box", "seconds", "box_text", "scenario", "rest", "grid")
 
 
 def format_tuned_robust(cert: dict[str, Any], plant: Plant) -> str:
