@@ -189,3 +189,19 @@ def test_a_box_of_many_parameters_runs_a_seeded_draw_of_its_corners():
     assert len({tuple(v) for v in vectors[1:]}) == 20  # distinct
     again, _ = box.vectors(acrobot, samples=0, seed=1, max_corners=20)
     assert np.array_equal(again, vectors)
+
+
+@pytest.mark.heavy
+def test_the_box_on_a_dask_cluster_gives_the_local_figures():
+    """rtctl robust --dask: one task a parameter vector on a LocalCluster of two worker
+    processes, the same figures as in this process, to the bit."""
+    distributed = pytest.importorskip("dask.distributed")
+    kind, gains = load_controller("tuned-lqr", CARTPOLE)
+    box = ParameterBox((("M", 1.0, 1.3), ("b", 0.02, 0.1)))
+    local = robust_certificate(CARTPOLE, [("LQR", kind, gains)], box, samples=1, grid=SMALL_GRID)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None) as cluster:
+        remote = robust_certificate(CARTPOLE, [("LQR", kind, gains)], box, samples=1, grid=SMALL_GRID,
+                                    dask=cluster.scheduler_address)
+    assert remote["per_vector"] == local["per_vector"]
+    assert remote["controllers"] == local["controllers"]
+    assert remote["ran_on"].startswith("the Dask scheduler at tcp://")

@@ -19,12 +19,14 @@ DESCRIPTION = ("Benchmarks; figures are printed with their baseline, never asser
                "corruption, one at a time and all together; ctl: 'rtctl ctl --config RIG status' in "
                "fresh processes against a live control socket, beside 'python -c pass'; live: the "
                "loop's wake-up and SYNC->COMMAND with two live-view clients against none, "
-               "alternating windows of one wall-clock HIL run.")
+               "alternating windows of one wall-clock HIL run; dask: a parameter box of rtctl robust in this "
+               "process, then on a local Dask cluster of one and of two workers, with the ratios and whether "
+               "the figures are the same.")
 
 
 def register(subparsers) -> None:
     bench = add_command(subparsers, "bench", run, help="benchmarks that print figures", description=DESCRIPTION)
-    bench.add_argument("what", choices=("kernel", "startup", "protocol", "faults", "ctl", "live"),
+    bench.add_argument("what", choices=("kernel", "startup", "protocol", "faults", "ctl", "live", "dask"),
                        help="which benchmark")
     bench.add_argument("--plants", help="comma-separated plants (kernel: default all; startup: default cartpole)")
     bench.add_argument("--calls", type=positive_int, metavar="N",
@@ -97,6 +99,16 @@ def run(args: argparse.Namespace) -> int:
 
         # --duration's default is the faults bench's 60 s; the live bench alternates 10 s windows
         return live_bench(["--duration", f"{args.duration:g}"] + (["--json"] if args.json else []))
+    if args.what == "dask":
+        try:
+            import dask.distributed  # noqa: F401 - said before any work
+        except ImportError:
+            raise CliError("bench dask needs dask.distributed: pip install 'rtctl[design]'") from None
+        from ..design.robust_bench import format_dask_bench, run_dask_bench
+
+        result = run_dask_bench(progress=None if args.json else lambda what: print(f"  {what} ...", file=sys.stderr))
+        print(strict_dumps(result, indent=2) if args.json else format_dask_bench(result))
+        return 0 if all(r["same_figures"] for r in result["rows"]) else EXIT_REFUSED
     if args.what == "ctl":
         from ..ctl_bench import format_ctl_bench, run_ctl_bench
 

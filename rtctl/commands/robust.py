@@ -37,6 +37,9 @@ def register(subparsers) -> None:
                         help="points per axis of the 2-D grid (the certificate's: 25)")
     robust.add_argument("--out", default=str(Path.home() / "rtctl-report" / "robust"),
                         help="directory for PLANT.json and PLANT.png (default: ~/rtctl-report/robust)")
+    robust.add_argument("--dask", metavar="ADDRESS",
+                        help="run one task a parameter vector on this Dask scheduler (e.g. tcp://lab-pc:8786; "
+                             "docs/robustness.md says how to start one and its workers); default: this process")
     robust.add_argument("--json", action="store_true", help="print the JSON on stdout instead of the table")
 
 
@@ -93,8 +96,16 @@ def run(args: argparse.Namespace) -> int:
         if done == total:
             bar.close()
 
-    result = robust_certificate(plant, controllers, box, samples=args.samples, seed=args.seed, grid=grid,
-                                progress=progress)
+    if args.dask:
+        try:
+            import dask.distributed  # noqa: F401 - only to say so before any work
+        except ImportError:
+            raise CliError("--dask needs dask.distributed: pip install 'rtctl[design]'") from None
+    try:
+        result = robust_certificate(plant, controllers, box, samples=args.samples, seed=args.seed, grid=grid,
+                                    dask=args.dask, progress=progress)
+    except OSError as exc:  # the scheduler unreachable (distributed raises OSError on a connect timeout)
+        raise CliError(f"--dask {args.dask}: {exc}") from None
     public = {k: v for k, v in result.items() if not k.startswith("_")}
     json_path, png_path = out / f"{plant.name}.json", out / f"{plant.name}.png"
     json_path.write_text(strict_dumps(public, indent=2) + "\n")

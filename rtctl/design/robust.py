@@ -23,7 +23,7 @@ import numpy as np
 from plants.base import Plant
 
 from ..controller.kernel import Kernel, load_kernel
-from ..sim.region import Scenario, digital_scenario, judged_scenario, scenario_for, spec_of
+from ..sim.region import digital_scenario, judged_scenario, scenario_for, spec_of
 from ..sim.rollout import (COL_OUTCOME, COL_RMS_REST, COL_SETTLE, OUTCOME_CONVERGED, OUTCOME_NOT_CONVERGED,
                            batch_runs)
 from .certificate import Grid2D, default_grid, largest_along_axis, rest_starts
@@ -180,38 +180,56 @@ class RobustRun:
     slowest_pole: list[float]
 
 
-def run_controller(plant: Plant, kind: str, gains: Any, vectors: np.ndarray, *,
-                   grid: Grid2D | None, scenario: Scenario | None = None,
-                   progress: Callable[[int, int], None] | None = None) -> RobustRun:
-    """Every figure of one controller at every parameter vector, in the digital scenario,
-    judged against the quantisation floor the controller has on that plant (as the
-    certificate judges it on the nominal one)."""
+def vector_figures(plant_name: str, kind: str, gains: Any, params: np.ndarray,
+                   grid: Grid2D | None) -> dict[str, float | None]:
+    """Every figure of one controller on the plant of ``params``, in the digital scenario,
+    judged against the quantisation floor it has on that plant (as the certificate judges
+    it on the nominal one). A plain function of picklable arguments: one Dask task."""
+    import plants
+
+    plant = plants.get(plant_name)
     kernel = load_kernel(plant, kind=kind)
     buf = kernel.new_buffer(gains, input_limit=plant.input_limit)
-    sc = scenario_for(plant, scenario or digital_scenario(plant), getattr(gains, "accel_noise", None))
-    book = book_direction(plant)[None, :]
-    X = grid.states(plant.n) if grid is not None else None
-    run = RobustRun([], [], [], [], [], [])
-    for i, P in enumerate(vectors):
-        judged, _ = judged_scenario(kernel, buf, sc, params=P)
-        rest = rest_starts(plant, judged, REST_COUNT)
-        if X is not None:
-            outcome = batch_runs(kernel, buf, X, spec_of(judged), params=P)[0][:, COL_OUTCOME]
-            run.share.append(float(np.mean(outcome == OUTCOME_CONVERGED)))
-            run.fell.append(float(np.mean((outcome != OUTCOME_CONVERGED) & (outcome != OUTCOME_NOT_CONVERGED))))
-        else:
-            run.share.append(None)
-            run.fell.append(None)
-        run.largest.append(largest_along_axis(kernel, buf, plant, judged, params=P))
-        row = batch_runs(kernel, buf, book, spec_of(judged), params=P)[0, 0]
-        run.settle_s.append(float(row[COL_SETTLE] / judged.rate_hz) if row[COL_OUTCOME] == OUTCOME_CONVERGED
-                            else None)
-        at_rest = batch_runs(kernel, buf, rest, spec_of(judged, duration_s=REST_S), params=P)[0]
-        run.rms_at_rest.append(float(np.mean(at_rest[:, COL_RMS_REST])))
-        run.slowest_pole.append(slowest_pole(kernel, buf, P))
-        if progress:
-            progress(i + 1, len(vectors))
-    return run
+    sc = scenario_for(plant, digital_scenario(plant), getattr(gains, "accel_noise", None))
+    P = np.ascontiguousarray(params, dtype=np.float64)
+    judged, _ = judged_scenario(kernel, buf, sc, params=P)
+    out: dict[str, float | None] = {"share": None, "fell": None}
+    if grid is not None:
+        outcome = batch_runs(kernel, buf, grid.states(plant.n), spec_of(judged), params=P)[0][:, COL_OUTCOME]
+        out["share"] = float(np.mean(outcome == OUTCOME_CONVERGED))
+        out["fell"] = float(np.mean((outcome != OUTCOME_CONVERGED) & (outcome != OUTCOME_NOT_CONVERGED)))
+    out["largest"] = largest_along_axis(kernel, buf, plant, judged, params=P)
+    row = batch_runs(kernel, buf, book_direction(plant)[None, :], spec_of(judged), params=P)[0, 0]
+    out["settle_s"] = float(row[COL_SETTLE] / judged.rate_hz) if row[COL_OUTCOME] == OUTCOME_CONVERGED else None
+    at_rest = batch_runs(kernel, buf, rest_starts(plant, judged, REST_COUNT), spec_of(judged, duration_s=REST_S),
+                         params=P)[0]
+    out["rms_at_rest"] = float(np.mean(at_rest[:, COL_RMS_REST]))
+    out["slowest_pole"] = slowest_pole(kernel, buf, P)
+    return out
+
+
+def run_controller(plant: Plant, kind: str, gains: Any, vectors: np.ndarray, *,
+                   grid: Grid2D | None, dask: str | None = None,
+                   progress: Callable[[int, int], None] | None = None) -> RobustRun:
+    """:func:`vector_figures` at every parameter vector: in this process (the compiled runs
+    use every CPU), or one task a vector on the Dask scheduler at ``dask`` (its workers need
+    rtctl installed; each compiles the kernel into its own cache the first time)."""
+    figures: list[dict[str, float | None]] = []
+    if dask is None:
+        for i, P in enumerate(vectors):
+            figures.append(vector_figures(plant.name, kind, gains, P, grid))
+            if progress:
+                progress(i + 1, len(vectors))
+    else:
+        from dask.distributed import Client, as_completed
+
+        with Client(dask) as client:
+            futures = [client.submit(vector_figures, plant.name, kind, gains, P, grid, pure=False) for P in vectors]
+            for done, _ in enumerate(as_completed(futures), start=1):
+                if progress:
+                    progress(done, len(vectors))
+            figures = client.gather(futures)
+    return RobustRun(*([f[name] for f in figures] for name in RobustRun.__dataclass_fields__))
 
 
 def _worst(values: list[float | None], labels: list[str], factors: list[dict[str, float]], *,
@@ -249,10 +267,11 @@ def summarise(run: RobustRun, vectors: np.ndarray, labels: list[str], plant: Pla
 
 
 def robust_certificate(plant: Plant, controllers: list[tuple[str, str, Any]], box: ParameterBox, *,
-                       samples: int = 16, seed: int = 0, grid: Grid2D | None = None,
+                       samples: int = 16, seed: int = 0, grid: Grid2D | None = None, dask: str | None = None,
                        progress: Callable[[str, int, int], None] | None = None) -> dict[str, Any]:
     """The worst case over ``box`` of each (label, kind, gains) controller, all on the same
-    parameter vectors; per-vector figures under ``_runs`` (for the plot)."""
+    parameter vectors (on the Dask scheduler at ``dask`` if given); per-vector figures under
+    ``per_vector`` and ``_runs`` (for the plot)."""
     grid = default_grid(plant) if grid is None else grid
     vectors, labels = box.vectors(plant, samples, seed)
     t0 = time.perf_counter()
@@ -275,13 +294,14 @@ def robust_certificate(plant: Plant, controllers: list[tuple[str, str, Any]], bo
             if progress:
                 progress(label, done, total)
 
-        run = run_controller(plant, kind, gains, vectors, grid=grid, progress=tick)
+        run = run_controller(plant, kind, gains, vectors, grid=grid, dask=dask, progress=tick)
         out["controllers"][label] = summarise(run, vectors, labels, plant, box)
         out["_runs"][label] = run
     out["per_vector"] = [{"is": labels[i], "factors": out["_factors"][i],
                           **{label: {name: getattr(run, name)[i] for name in RobustRun.__dataclass_fields__}
                              for label, run in out["_runs"].items()}} for i in range(len(vectors))]
     out["seconds"] = round(time.perf_counter() - t0, 1)
+    out["ran_on"] = f"the Dask scheduler at {dask}" if dask else "this process"
     return out
 
 
