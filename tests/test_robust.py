@@ -205,3 +205,12 @@ def test_the_box_on_a_dask_cluster_gives_the_local_figures():
     assert remote["per_vector"] == local["per_vector"]
     assert remote["controllers"] == local["controllers"]
     assert remote["ran_on"].startswith("the Dask scheduler at tcp://")
+
+
+def test_a_parameter_the_model_leaves_at_zero_is_placed_by_value():
+    box = parse_parameter_box("b_theta=0..0.002,M=1:1,m=1:1,l=1:1,J=1:1,b=1:1", CARTPOLE)
+    from rtctl.design.robust import factors_of
+
+    vectors, _ = box.vectors(CARTPOLE, samples=0)
+    assert [factors_of(CARTPOLE, box, v) for v in vectors] == [{"b_theta": 0.0}, {"b_theta": 0.0},
+                                                               {"b_theta": 0.002}]

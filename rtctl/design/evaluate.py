@@ -188,7 +188,7 @@ class Evaluator:
                                         peak_input=math.inf, swing_s=None, violations={"linearly unstable": True})
         if not live:
             return results  # type: ignore[return-value]
-        obj, sc = self.config.objective, self.config.objective.scenario
+        sc = self.config.objective.scenario
         bufs = np.stack([self.kernel.new_buffer(cands[i].gains, input_limit=self.config.input_limit) for i in live])
         filters = [self._kalman(cands[i].accel_noise) for i in live]
         Ls = None if any(f is None for f in filters) else filters

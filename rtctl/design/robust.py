@@ -99,6 +99,14 @@ class ParameterBox:
         return {name: [lo, hi] for name, lo, hi in self.ranges}
 
 
+def factors_of(plant: Plant, box: ParameterBox, vector: np.ndarray) -> dict[str, float]:
+    """Where a parameter vector lies in the box: each varied parameter as a factor of its
+    nominal value, or as its value where the nominal is 0 (a friction the model leaves out)."""
+    names = list(plant.params)
+    return {name: float(vector[names.index(name)] / plant.params[name]) if plant.params[name]
+            else float(vector[names.index(name)]) for name in box.names}
+
+
 def default_parameter_box(plant: Plant) -> ParameterBox:
     """The box a lab would find reasonable (the rule by unit above); parameters that are zero
     in the model (no friction declared) and gravity stay as they are."""
@@ -250,8 +258,7 @@ def _worst(values: list[float | None], labels: list[str], factors: list[dict[str
 def summarise(run: RobustRun, vectors: np.ndarray, labels: list[str], plant: Plant,
               box: ParameterBox) -> dict[str, Any]:
     """The worst case of each figure over the vectors (None for settling: never settled)."""
-    names = list(plant.params)
-    factors = [{name: float(v[names.index(name)] / plant.params[name]) for name in box.names} for v in vectors]
+    factors = [factors_of(plant, box, v) for v in vectors]
     q1 = plant.q_names[plant.unactuated_index[0]]
     out = {
         f"largest_{q1}0": _worst(run.largest, labels, factors, higher_is_worse=False),
@@ -283,11 +290,9 @@ def robust_certificate(plant: Plant, controllers: list[tuple[str, str, Any]], bo
         "scenario": digital_scenario(plant).describe(),
         "grid": grid.describe(plant) if grid is not None else None,
         "rest": f"{REST_COUNT} starts x {REST_S:g} s (RMS over the second half)",
-        "controllers": {}, "_runs": {}, "_factors": [],
+        "controllers": {}, "_runs": {},
     }
-    names = list(plant.params)
-    out["_factors"] = [{name: float(v[names.index(name)] / plant.params[name]) for name in box.names}
-                       for v in vectors]
+    out["_factors"] = [factors_of(plant, box, v) for v in vectors]
     out["_labels"] = labels
     for label, kind, gains in controllers:
         def tick(done: int, total: int, label: str = label) -> None:

@@ -63,7 +63,8 @@ def format_robust(result: dict[str, Any], plant: Plant) -> str:
     for label in labels:
         at = result["controllers"][label][share_key]["worst_at"]
         lines.append(f"{label}'s worst {share_key.replace('_', ' ')} at: "
-                     + ", ".join(f"{name} x{factor:.3g}" for name, factor in at.items()))
+                     + ", ".join(f"{name} x{factor:.3g}" if plant.params[name] else f"{name} = {factor:.3g}"
+                                 for name, factor in at.items()))
     return "\n".join(lines)
 
 

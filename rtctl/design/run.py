@@ -305,7 +305,7 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
     searchable = structure.controllable and structure.brockett_ok
     robust_box, robust_note = None, None
     if request.robust:
-        from .robust import design_corners, parse_parameter_box
+        from .robust import design_corners, factors_of, parse_parameter_box
 
         robust_box = parse_parameter_box(request.robust_box, plant)
         if not robust_box.ranges:
@@ -314,10 +314,9 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
             progress("robust: the corners the searches are scored on", 0, 1, "")
         corners, scores = design_corners(plant, config, robust_box, request.robust_corners, rig_accel_noise())
         config = replace(config, plant_params=corners)
-        names = list(plant.params)
         robust_note = {"box": robust_box.as_dict(), "corners": [
-            {"factors": {n: c[names.index(n)] / plant.params[n] for n in robust_box.names},
-             "peer_start_score": sc} for c, sc in zip(corners, scores)]}
+            {"factors": factors_of(plant, robust_box, np.array(c)), "peer_start_score": sc}
+            for c, sc in zip(corners, scores)]}
         if progress:
             progress("robust: the corners the searches are scored on", 1, 1, f"{len(corners)} corners")
     limit_grid, limit_summary = (None, None)
