@@ -46,7 +46,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import plants
 
-    from ..controller.gains import GainsError, load_controller
+    from ..controller.gains import ChainGains, GainsError, load_controller
     from ..design.certificate import default_grid
     from ..design.robust import parse_parameter_box, robust_certificate
     from ..design.robust_text import format_robust, plot_robust
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace) -> int:
             kind, gains = load_controller(spec, plant)
         except (GainsError, ValueError) as exc:
             raise CliError(f"{option}: {user_message(exc)}") from None
-        label = "LQR" if kind == "lqr" else ("chain" if type(gains).__name__ == "ChainGains" else "law")
+        label = "LQR" if kind == "lqr" else ("chain" if isinstance(gains, ChainGains) else "law")
         if any(label == seen for seen, _, _ in controllers):
             label = f"{label} ({option[2:]})"
         controllers.append((label, kind, gains))

@@ -128,13 +128,6 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--robust-box, --robust-corners and --robust-samples shape --robust: give it too")
     if args.robust and (args.robust_corners < 1 or args.robust_samples < 0):
         raise CliError("--robust-corners must be at least 1 and --robust-samples at least 0")
-    if args.robust:
-        from ..design.robust import parse_parameter_box
-
-        try:
-            parse_parameter_box(args.robust_box, plants.get(args.plant))
-        except ValueError as exc:
-            raise CliError(f"--robust-box: {exc}") from None
     if request.certify and (args.reach or args.stages or args.lqr):
         raise CliError("--certify certifies the files as they are: --reach, --stages and --lqr are for a search")
     if args.polish_budget is not None and not (args.polish or args.rest_stage):

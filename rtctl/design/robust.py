@@ -16,7 +16,7 @@ import itertools
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping
+from typing import TYPE_CHECKING, Any, Callable, Mapping
 
 import numpy as np
 
@@ -28,6 +28,9 @@ from ..sim.rollout import (COL_OUTCOME, COL_RMS_REST, COL_SETTLE, OUTCOME_CONVER
                            batch_runs)
 from .certificate import Grid2D, default_grid, largest_along_axis, rest_starts
 from .evaluate import book_direction
+
+if TYPE_CHECKING:
+    from .evaluate import TuneConfig
 
 # The default box, by the parameter's unit: relative half-widths, or (low, high) factors.
 # A lab weighs a cart and a pendulum to a few percent, but the belt, the carriage and the
@@ -241,11 +244,12 @@ def run_controller(plant: Plant, kind: str, gains: Any, vectors: np.ndarray, *,
 
 
 def _worst(values: list[float | None], labels: list[str], factors: list[dict[str, float]], *,
-           higher_is_worse: bool, none_is_worst: bool = True) -> dict[str, Any]:
-    """The nominal value, the worst over the box and where, and the median."""
+           higher_is_worse: bool) -> dict[str, Any]:
+    """The nominal value, the worst over the box and where (None, never settled, is the
+    worst of all), and the median."""
     def rank(v: float | None) -> float:
         if v is None:
-            return math.inf if none_is_worst else -math.inf
+            return math.inf
         return v if higher_is_worse else -v
 
     worst = max(range(len(values)), key=lambda i: rank(values[i]))
@@ -255,10 +259,8 @@ def _worst(values: list[float | None], labels: list[str], factors: list[dict[str
             "failed": sum(v is None for v in values)}
 
 
-def summarise(run: RobustRun, vectors: np.ndarray, labels: list[str], plant: Plant,
-              box: ParameterBox) -> dict[str, Any]:
-    """The worst case of each figure over the vectors (None for settling: never settled)."""
-    factors = [factors_of(plant, box, v) for v in vectors]
+def summarise(run: RobustRun, labels: list[str], factors: list[dict[str, float]], plant: Plant) -> dict[str, Any]:
+    """The worst case of each figure over the vectors (``factors``: where each lies)."""
     q1 = plant.q_names[plant.unactuated_index[0]]
     out = {
         f"largest_{q1}0": _worst(run.largest, labels, factors, higher_is_worse=False),
@@ -300,7 +302,7 @@ def robust_certificate(plant: Plant, controllers: list[tuple[str, str, Any]], bo
                 progress(label, done, total)
 
         run = run_controller(plant, kind, gains, vectors, grid=grid, dask=dask, progress=tick)
-        out["controllers"][label] = summarise(run, vectors, labels, plant, box)
+        out["controllers"][label] = summarise(run, labels, out["_factors"], plant)
         out["_runs"][label] = run
     out["per_vector"] = [{"is": labels[i], "factors": out["_factors"][i],
                           **{label: {name: getattr(run, name)[i] for name in RobustRun.__dataclass_fields__}
@@ -310,7 +312,16 @@ def robust_certificate(plant: Plant, controllers: list[tuple[str, str, Any]], bo
     return out
 
 
-def design_corners(plant: Plant, config: Any, box: ParameterBox, count: int,
+# What a robust certificate says of the box and the run, beside each controller's figures
+SUMMARY_KEYS = ("box", "box_text", "vectors", "corners_in_box", "seconds", "ran_on", "scenario", "rest", "grid")
+
+
+def about_the_box(result: dict[str, Any]) -> dict[str, Any]:
+    """The part of :func:`robust_certificate`'s result that is the same for every controller."""
+    return {k: result[k] for k in SUMMARY_KEYS if k in result}
+
+
+def design_corners(plant: Plant, config: "TuneConfig", box: ParameterBox, count: int,
                    accel0: float) -> tuple[tuple[tuple[float, ...], ...], list[float]]:
     """The ``count`` corners of ``box`` where the LQR peer's starting design (Bryson's
     weights) scores worst on the search's objective, and those scores: the plants ``rtctl

@@ -123,11 +123,10 @@ def plot_robust(result: dict[str, Any], plant: Plant, path: Path) -> None:
     plt.close(fig)
 
 
-SUMMARY_KEYS = ("vectors", "corners_in_box", "seconds", "box_text", "scenario", "rest", "grid")
-
-
 def format_tuned_robust(cert: dict[str, Any], plant: Plant) -> str:
     """The worst case ``rtctl tune --robust`` certified, the law's beside its peer's."""
+    from .robust import SUMMARY_KEYS
+
     sides = {"law" if cert.get("controller") != "lqr" else "LQR": cert["robust"]}
     if "peer" in cert and "robust" in cert["peer"]:
         sides["LQR"] = cert["peer"]["robust"]

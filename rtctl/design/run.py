@@ -307,7 +307,10 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
     if request.robust:
         from .robust import design_corners, factors_of, parse_parameter_box
 
-        robust_box = parse_parameter_box(request.robust_box, plant)
+        try:
+            robust_box = parse_parameter_box(request.robust_box, plant)
+        except ValueError as exc:
+            raise ValueError(f"--robust-box: {exc}") from None
         if not robust_box.ranges:
             raise ValueError("--robust-box: no parameter is varied")
         if progress:
@@ -380,7 +383,7 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
             cert["search"]["robust"] = robust_note
         certs[label] = cert
     if robust_box is not None:
-        from .robust import robust_certificate
+        from .robust import about_the_box, robust_certificate
 
         def rprog(label: str, done: int, total: int) -> None:
             if progress:
@@ -389,9 +392,7 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
         worst = robust_certificate(plant, [(label, kind, gains) for label, kind, gains, _ in designs], robust_box,
                                    samples=request.robust_samples, grid=plan.grid, progress=rprog)
         for label in certs:
-            certs[label]["robust"] = {**{k: v for k, v in worst.items() if not k.startswith("_")
-                                         and k not in ("controllers", "per_vector")},
-                                      **worst["controllers"][label]}
+            certs[label]["robust"] = {**about_the_box(worst), **worst["controllers"][label]}
     main_label = "LQR" if request.lqr or all(label == "LQR" for label, *_ in designs) else "law"
     cert = certs[main_label]
     if "LQR" in certs and "law" in certs:
