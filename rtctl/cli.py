@@ -110,6 +110,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE
     if stop_signals is not None:
         args.stop_signals = stop_signals
+    args.argv = argv  # what was asked for: ``rtctl tune`` records it in the certificate
     try:
         return func(args)
     except CliError as exc:

@@ -196,6 +196,13 @@ def test_tune_cli_json_has_the_certificate_fields(tmp_path, capsys, cheap_certif
     assert cert["roa_estimate"]["exact"]["book_ic_scale"] > 0
     assert {r["figure"] for r in cert["comparison"]} >= {"2-D region share (digital)", "RMS input at rest (digital)"}
     assert 0 <= cert["regions_2d"]["digital"]["share"] <= 1
+    # the command is recorded, and the run is set beside the shipped pair (ahead of it nowhere at this budget)
+    command = f"rtctl tune cartpole --budget 16 --duration 3 --seed 2 --out {out} --peer-out {peer} --no-limit --json"
+    assert cert["search"]["commands"] == [command]
+    law = cert["beside_shipped"]["law"]
+    assert law["file"] == "rtctl/tuned/cartpole.toml" and law["shipped_ahead_on"] and law["commands"][0].startswith(
+        "rtctl tune cartpole --reach")
+    assert cert["beside_shipped"]["LQR"]["file"] == "rtctl/tuned/cartpole-lqr.toml"
     # 1 s is too short to settle in: rtctl sim exits 1 then (not converged), 2 if it could not use the file
     assert main(["sim", "cartpole", "--gains", str(out), "--duration", "1", "--json"]) in (0, 1)
     assert json.loads(capsys.readouterr().out)["gains"]["source"] == str(out)
@@ -446,6 +453,9 @@ def test_certify_recomputes_a_files_certificate_and_keeps_its_controller_and_sea
     assert new_peer["lqr"]["K"] == old_peer["lqr"]["K"]
     search = new["certificate"]["search"]
     assert search["seed"] == old["certificate"]["search"]["seed"] and search["recertified"].endswith(str(law_file))
+    assert search["commands"] == [f"rtctl tune vtol --certify {law_file} {peer_file} --no-limit --out {out} "
+                                  f"--peer-out {peer_out}"]  # the file recorded none before this one
+    assert "beside_shipped" not in new["certificate"]  # a recertified file is not set beside itself
     assert any(row["figure"].startswith("settling") for row in new["certificate"]["comparison"])
 
 

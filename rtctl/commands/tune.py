@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import shlex
 import sys
 from pathlib import Path
 
@@ -123,7 +124,8 @@ def run(args: argparse.Namespace) -> int:
                           polish_budget=args.polish_budget if args.polish_budget is not None else POLISH_BUDGET,
                           rest_budget=args.polish_budget if args.polish_budget is not None else REST_BUDGET,
                           robust=args.robust, robust_box=args.robust_box, robust_corners=args.robust_corners,
-                          robust_samples=args.robust_samples)
+                          robust_samples=args.robust_samples,
+                          command=shlex.join(["rtctl", *args.argv]) if getattr(args, "argv", None) else "")
     if not args.robust and (args.robust_box or args.robust_corners != 4 or args.robust_samples != 8):
         raise CliError("--robust-box, --robust-corners and --robust-samples shape --robust: give it too")
     if args.robust and (args.robust_corners < 1 or args.robust_samples < 0):
@@ -156,6 +158,12 @@ def run(args: argparse.Namespace) -> int:
 
             print()
             print(format_tuned_robust(cert, plants.get(args.plant)))
+        if cert.get("beside_shipped"):
+            from ..design.shipped import format_beside_shipped
+
+            for label, entry in sorted(cert["beside_shipped"].items(), key=lambda item: item[0] == "LQR"):
+                print()
+                print(format_beside_shipped(label, entry))
     return 0
 
 

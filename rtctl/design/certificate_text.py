@@ -9,7 +9,8 @@ from .certificate import PROBES
 
 
 def comparison(law: dict, lqr: dict) -> list[dict]:
-    """The figures users compare, the law's beside the LQR peer's (same run)."""
+    """The figures users compare, the law's beside the LQR peer's (same run). A figure a
+    certificate lacks (a file's: TOML has no None) is None: never reached."""
     rows = []
     axis = law["roa_estimate"]["axis"]
 
@@ -27,18 +28,18 @@ def comparison(law: dict, lqr: dict) -> list[dict]:
                     "higher")
         if sc == "digital_catch":
             continue
-        row(f"largest {axis}0 from rest ({sc})", law["roa_estimate"][sc][f"largest_{axis}0"],
-            lqr["roa_estimate"][sc][f"largest_{axis}0"], "higher")
+        row(f"largest {axis}0 from rest ({sc})", law["roa_estimate"][sc].get(f"largest_{axis}0"),
+            lqr["roa_estimate"][sc].get(f"largest_{axis}0"), "higher")
         pa, pb = law["performance"][sc], lqr["performance"][sc]
-        row(f"settling from the book's condition ({sc}) [s]", pa["settle_s"], pb["settle_s"], "lower")
+        row(f"settling from the book's condition ({sc}) [s]", pa.get("settle_s"), pb.get("settle_s"), "lower")
         if sc == "digital":
-            row("RMS input at rest (digital)", pa["rms_input_at_rest"], pb["rms_input_at_rest"], "lower")
+            row("RMS input at rest (digital)", pa.get("rms_input_at_rest"), pb.get("rms_input_at_rest"), "lower")
             wander = next((k for k in pa if k.endswith("_wander_at_rest")), None)
             if wander and wander in pb:
                 row(f"{wander.replace('_', ' ')}, median of the starts (digital) [m or rad]", pa[wander],
                     pb[wander], "lower")
-        off = next(k for k in pa if k.endswith("_s") and "_offset_at_" in k)
-        row(f"{off.replace('_', ' ')} ({sc}) [m or rad]", pa[off], pb[off], "lower")
+        off = next(k for k in {**pb, **pa} if k.endswith("_s") and "_offset_at_" in k)
+        row(f"{off.replace('_', ' ')} ({sc}) [m or rad]", pa.get(off), pb.get(off), "lower")
         if f"{off}_median" in pa and f"{off}_median" in pb:
             row(f"{off.replace('_', ' ')}, median of {PROBES} probes about it ({sc}) [m or rad]", pa[f"{off}_median"],
                 pb[f"{off}_median"], "lower")
@@ -46,11 +47,12 @@ def comparison(law: dict, lqr: dict) -> list[dict]:
         if centre and centre in pb:
             row(f"{centre.replace('_', ' ')} (the mean about then), median of {PROBES} probes ({sc}) [m or rad]",
                 pa[centre], pb[centre], "lower")
-        row(f"peak input from the book's condition ({sc})", pa["peak_input"], pb["peak_input"], "lower")
-        sw = next(k for k in pa if "_stays_below_" in k)
-        row(f"{sw.replace('_', ' ')} ({sc}) [s]", pa[sw], pb[sw], "lower")
-    row("slowest closed-loop pole [1/s]", law["performance"]["exact"]["slowest_pole"],
-        lqr["performance"]["exact"]["slowest_pole"], "lower")
+        row(f"peak input from the book's condition ({sc})", pa.get("peak_input"), pb.get("peak_input"), "lower")
+        sw = next((k for k in {**pb, **pa} if "_stays_below_" in k), None)
+        if sw:
+            row(f"{sw.replace('_', ' ')} ({sc}) [s]", pa.get(sw), pb.get(sw), "lower")
+    row("slowest closed-loop pole [1/s]", law["performance"]["exact"].get("slowest_pole"),
+        lqr["performance"]["exact"].get("slowest_pole"), "lower")
     return rows
 
 

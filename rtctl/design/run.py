@@ -74,6 +74,7 @@ class TuneRequest:
     robust_box: str = ""            # the box (rtctl.design.robust.parse_parameter_box; "": the default)
     robust_corners: int = 4         # how many corners (those where the peer's start scores worst)
     robust_samples: int = 8         # the robust certificate's samples inside the box, besides its corners
+    command: str = ""               # the command line asked for (the certificate's commands list)
 
 
 @dataclass
@@ -366,6 +367,9 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
         designs = polish_designs(plan, request, designs, progress)
     if request.rest_stage:
         designs = rest_stage_designs(plan, request, designs, progress)
+    if request.command:  # how each design was made: its file's commands, then this one
+        designs = [(label, kind, gains, {**note, "commands": [*note.get("commands", []), request.command]})
+                   for label, kind, gains, note in designs]
     certs: dict[str, dict] = {}
     for label, kind, gains, note in designs:
         def cprog(phase: str, done: int, total: int, what: str, _label=label) -> None:
@@ -393,6 +397,12 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
                                    samples=request.robust_samples, grid=plan.grid, progress=rprog)
         for label in certs:
             certs[label]["robust"] = {**about_the_box(worst), **worst["controllers"][label]}
+    if not request.certify:  # a search: where the shipped files are ahead of it, and what made them
+        from .shipped import beside_shipped
+
+        beside = {label: beside_shipped(plant, "lqr" if label == "LQR" else "backstepping", c)
+                  for label, c in certs.items()}
+        beside = {label: entry for label, entry in beside.items() if entry is not None}
     main_label = "LQR" if request.lqr or all(label == "LQR" for label, *_ in designs) else "law"
     cert = certs[main_label]
     if "LQR" in certs and "law" in certs:
@@ -407,6 +417,8 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
         gains = next(g for label, _, g, _ in designs if label == "LQR")
         write_controller_file(request.peer_out, plant, "lqr", gains, _public(certs["LQR"]))
         cert["peer_written_to"] = request.peer_out
+    if not request.certify and beside:
+        cert["beside_shipped"] = beside
     cert["tune_seconds"] = round(time.perf_counter() - t_start, 2)
     cert["_certs"] = certs
     return cert
