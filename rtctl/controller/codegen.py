@@ -29,7 +29,7 @@ from plants.base import Plant
 
 from .backstepping import LawExpressions
 from .layout import STATUS_NON_FINITE, STATUS_OK, STATUS_PSI_SINGULAR, KernelLayout
-from .templates import Source, actuated_ref, kernel_preamble, rollout_source, template_body
+from .templates import Source, actuated_ref, kernel_preamble, rollout_source, stage_offsets, template_body
 
 
 def _solve_lines(n2: int, indent: str) -> list[str]:
@@ -145,17 +145,14 @@ def kernel_source(plant: Plant, law: LawExpressions, params: list[float]) -> str
         "def _law(buf):",
         '    """The law with the gains in the buffer\'s own slots."""',
     ]
-    return emit.join_lines([header, body, tail, ["", ""], template_body("chain_template.py").splitlines(), ["", ""],
-                            rollout_source().splitlines()])
+    return emit.join_lines([header, body, tail, ["", ""], template_body("stage_template.py").splitlines(), ["", ""],
+                            template_body("chain_template.py").splitlines(), ["", ""], rollout_source().splitlines()])
 
 
 def chain_offsets(L: KernelLayout) -> dict[str, int]:
-    """The offsets ``chain_template.py`` reads: the chain's blocks in the buffer (``O_*``),
-    one stage's block (``STAGE0``, ``STAGE_SIZE``) and the slots inside it (``S_*``)."""
-    stage = {name: L.stage_offset(0, name) - L.offset("stage_blocks")
-             for name in ("K1", "sat", "hsat", "psi_min", "rho", "P")}
-    return {"STAGE0": L.offset("stage_blocks"), "STAGE_SIZE": L.stage_size, "O_STAGES": L.offset("stages"),
-            "O_ACTIVE": L.offset("active"), "O_HYST": L.offset("hysteresis"), "O_GAINS": L.offset("K1"),
-            "N_GAINS": 2 * L.n2 * L.n1 + 4, "O_SAT": L.offset("sat"), "O_HSAT": L.offset("hsat"),
-            "O_PSI_MIN": L.offset("psi_min"), "S_GAINS": stage["K1"], "S_SAT": stage["sat"],
-            "S_HSAT": stage["hsat"], "S_PSI_MIN": stage["psi_min"], "S_RHO": stage["rho"], "S_P": stage["P"]}
+    """The offsets ``chain_template.py`` reads besides :func:`stage_offsets`: the law's slots
+    (``O_*``) and where a stage's law lies in its block (``S_*``)."""
+    stage = {name: L.stage_offset(0, name) - L.offset("stage_blocks") for name in ("K1", "sat", "hsat", "psi_min")}
+    return {**stage_offsets(L), "O_GAINS": L.offset("K1"), "N_GAINS": 2 * L.n2 * L.n1 + 4, "O_SAT": L.offset("sat"),
+            "O_HSAT": L.offset("hsat"), "O_PSI_MIN": L.offset("psi_min"), "S_GAINS": stage["K1"],
+            "S_SAT": stage["sat"], "S_HSAT": stage["hsat"], "S_PSI_MIN": stage["psi_min"]}

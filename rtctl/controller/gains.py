@@ -4,7 +4,7 @@ and the LQR peer's, and the TOML controller file that carries either.
 A controller file (written by ``rtctl tune``, or by hand)::
 
     [controller]
-    kind = "backstepping"   # or "lqr" or "chain"; a file with only [gains] is backstepping
+    kind = "backstepping"   # or "chain", "lqr", "lqr-chain"; a file with only [gains] is backstepping
     plant = "cartpole"
 
     [gains]                 # for kind = "backstepping"
@@ -28,6 +28,9 @@ A controller file (written by ``rtctl tune``, or by hand)::
 
     [lqr]                   # for kind = "lqr": tau = tau_eq - K (x - x_ref)
     K = [[...]]             # m rows of 2n values (state order: q then p)
+
+    [[stage]]               # for kind = "lqr-chain": a chain of LQRs, switched as a chain of
+    K = [[...]]             # laws is; each stage's K, rho and P
 
     [estimator]             # optional: the Kalman filter the design assumed; the runtime
     accel_noise = 0.03      # runs it unless the rig configuration sets estimator.accel_noise
@@ -214,6 +217,7 @@ class LqrGains:
 
     def write_into(self, layout: KernelLayout, buf: np.ndarray) -> None:
         buf[layout.slice("K_lqr")] = np.asarray(self.K, dtype=np.float64).ravel()
+        buf[layout.offset("stages")] = 0.0
 
     def as_dict(self) -> dict[str, Any]:
         d = {"kind": "lqr", "K": [list(r) for r in self.K], "rho": self.rho, "source": self.source}
@@ -222,7 +226,72 @@ class LqrGains:
         return d
 
 
-ControllerSpec = tuple[str, "Gains | LqrGains | ChainGains"]
+@dataclass(frozen=True)
+class LqrStage:
+    """One LQR of a chain and its certified region ``e^T P e <= rho`` (e = x - x_ref)."""
+
+    gains: LqrGains
+    rho: float
+    P: tuple[tuple[float, ...], ...]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"K": [list(r) for r in self.gains.K], "rho": self.rho, "P": [list(r) for r in self.P]}
+
+
+@dataclass(frozen=True)
+class LqrChainGains:
+    """A chain of LQRs, switched as the law's chain is: the peer given the law's structure
+    (a front for reach, a stage for rest). ``K`` is the last stage's, the one at rest."""
+
+    stages: tuple[LqrStage, ...]
+    hysteresis: float = 1.2
+    source: str = ""
+    accel_noise: float | None = None  # the Kalman filter's acceleration noise the design assumed
+
+    @property
+    def final(self) -> LqrGains:
+        return self.stages[-1].gains
+
+    @property
+    def K(self) -> tuple[tuple[float, ...], ...]:
+        return self.final.K
+
+    def check(self, plant: Plant) -> "LqrChainGains":
+        from .layout import MAX_STAGES
+
+        if not 1 <= len(self.stages) <= MAX_STAGES:
+            raise GainsError(f"a chain has 1 to {MAX_STAGES} stages, got {len(self.stages)}")
+        nx = 2 * plant.n
+        for i, st in enumerate(self.stages):
+            try:
+                st.gains.check(plant)
+            except ValueError as exc:
+                raise GainsError(f"stage {i + 1}: {exc}") from None
+            if len(st.P) != nx or any(len(r) != nx for r in st.P):
+                raise GainsError(f"stage {i + 1}: P must be {nx} rows of {nx} values")
+            if not (st.rho > 0) or math.isnan(st.rho):
+                raise GainsError(f"stage {i + 1}: rho must be > 0")
+        if not (self.hysteresis >= 1.0 and math.isfinite(self.hysteresis)):
+            raise GainsError("controller.hysteresis must be >= 1")
+        return self
+
+    def write_into(self, layout: KernelLayout, buf: np.ndarray) -> None:
+        self.final.write_into(layout, buf)  # the gain's slots start as the final stage's
+        o = layout.stage_offset
+        for i, st in enumerate(self.stages):
+            buf[o(i, "K"):o(i, "K") + layout.m * 2 * layout.n] = np.asarray(st.gains.K, dtype=np.float64).ravel()
+            buf[o(i, "rho")] = np.inf if i == 0 else st.rho
+            buf[o(i, "P"):o(i, "P") + 4 * layout.n ** 2] = np.asarray(st.P, dtype=np.float64).ravel()
+        buf[layout.offset("stages")] = float(len(self.stages))
+        buf[layout.offset("active")] = -1.0
+        buf[layout.offset("hysteresis")] = self.hysteresis
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**self.final.as_dict(), "kind": "lqr-chain", "hysteresis": self.hysteresis, "source": self.source,
+                "stages": [st.as_dict() for st in self.stages]}
+
+
+ControllerSpec = tuple[str, "Gains | LqrGains | ChainGains | LqrChainGains"]
 
 
 def _matrix(table: Mapping[str, Any], key: str, where: str = "gains.") -> tuple[tuple[float, ...], ...]:
@@ -318,6 +387,33 @@ def chain_from_mapping(data: Mapping[str, Any], plant: Plant, source: str = "") 
     return ChainGains(stages=tuple(stages), hysteresis=hysteresis, source=source).check(plant)
 
 
+def lqr_chain_from_mapping(data: Mapping[str, Any], plant: Plant, source: str = "") -> LqrChainGains:
+    """A chain of LQRs from a parsed file: ``[[stage]]`` tables of K, rho and P (and
+    ``controller.hysteresis``)."""
+    stages_data = data.get("stage")
+    if not isinstance(stages_data, list) or not stages_data or not all(isinstance(s, dict) for s in stages_data):
+        raise GainsError(f"{source}: kind = 'lqr-chain' needs [[stage]] tables")
+    stages = []
+    for i, table in enumerate(stages_data):
+        unknown = sorted(set(table) - {"K", "rho", "P"})
+        if unknown or "K" not in table:
+            why = f"unknown key {unknown[0]!r} (known: K, P, rho)" if unknown else "missing K"
+            raise GainsError(f"{source}: stage {i + 1}: {why}")
+        try:
+            gains = LqrGains(K=_matrix(table, "K", ""), source=source)
+            rho = float(table.get("rho", math.inf))
+            P = _matrix(table, "P", "") if "P" in table else tuple(tuple(0.0 for _ in range(2 * plant.n))
+                                                                  for _ in range(2 * plant.n))
+        except (TypeError, ValueError) as exc:
+            raise GainsError(f"{source}: stage {i + 1}: {exc}") from None
+        stages.append(LqrStage(gains=gains, rho=rho, P=P))
+    try:
+        hysteresis = float(data.get("controller", {}).get("hysteresis", 1.2))
+    except (TypeError, ValueError):
+        raise GainsError(f"{source}: controller.hysteresis must be a number") from None
+    return LqrChainGains(stages=tuple(stages), hysteresis=hysteresis, source=source).check(plant)
+
+
 TUNED_DIR = Path(__file__).parent.parent / "tuned"
 
 
@@ -382,8 +478,11 @@ def _controller_from(data: Mapping[str, Any], controller: Mapping[str, Any], spe
         return "lqr", gains
     if kind == "chain":
         return "backstepping", chain_from_mapping(data, plant, source=str(path))
+    if kind == "lqr-chain":
+        return "lqr", lqr_chain_from_mapping(data, plant, source=str(path))
     if kind != "backstepping":
-        raise GainsError(f"{spec}: controller.kind must be 'backstepping', 'chain' or 'lqr', not {kind!r}")
+        raise GainsError(f"{spec}: controller.kind must be 'backstepping', 'chain', 'lqr' or 'lqr-chain', "
+                         f"not {kind!r}")
     if "gains" not in data or not isinstance(data["gains"], dict):
         raise GainsError(f"{spec}: no [gains] table")
     try:
@@ -414,7 +513,8 @@ def _gains_table(g: Gains) -> dict[str, Any]:
     return table
 
 
-def write_controller_file(path: str | Path, plant: Plant, kind: str, gains: "Gains | LqrGains | ChainGains",
+def write_controller_file(path: str | Path, plant: Plant, kind: str,
+                          gains: "Gains | LqrGains | ChainGains | LqrChainGains",
                           certificate: Mapping[str, Any] | None = None,
                           extra: Mapping[str, Any] | None = None) -> None:
     """Write a controller file that :func:`load_controller` reads back (``extra``: more
@@ -422,7 +522,10 @@ def write_controller_file(path: str | Path, plant: Plant, kind: str, gains: "Gai
     import tomli_w
 
     doc: dict[str, Any] = {"controller": {"kind": kind, "plant": plant.name}}
-    if kind == "lqr":
+    if isinstance(gains, LqrChainGains):
+        doc["controller"] = {"kind": "lqr-chain", "plant": plant.name, "hysteresis": gains.hysteresis}
+        doc["stage"] = [st.as_dict() for st in gains.stages]
+    elif kind == "lqr":
         doc["lqr"] = {"K": [list(r) for r in gains.K], "rho": gains.rho}  # type: ignore[union-attr]
     elif isinstance(gains, ChainGains):
         doc["controller"] = {"kind": "chain", "plant": plant.name, "hysteresis": gains.hysteresis}

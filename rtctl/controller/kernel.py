@@ -31,7 +31,8 @@ _PREFIX = "rtctl_kernel"
 # the simulation loops call its compiled fold/predict_to, and Numba does not recompile a
 # cached caller when a compiled callee in another file changes.
 _GENERATOR_FILES = ("backstepping.py", "codegen.py", "lqr.py", "layout.py", "rollout_loops.py", "templates.py",
-                    "chain_template.py", "lqr_template.py", "rollout_template.py", "kernel.py", "cycle_estimator.py")
+                    "stage_template.py", "chain_template.py", "lqr_template.py", "rollout_template.py", "kernel.py",
+                    "cycle_estimator.py")
 KINDS = ("backstepping", "lqr")
 
 

@@ -35,6 +35,8 @@ Block backstepping kernels append (the generalised output and the chain):
     (2n x 2n, row-major, V(e) = e^T P e)
 LQR kernels append instead:
     K_lqr    m*2n the state-feedback gain, row-major (tau = tau_eq - K_lqr (x - x_ref))
+    stages, active, hysteresis   as above, for a chain of LQRs
+    then MAX_STAGES blocks of STAGE_SIZE: the stage's K (m*2n), rho and P
 
 Both kinds of kernel share every other offset, so the same simulation loops,
 runtime loop and telemetry serve either.
@@ -93,17 +95,24 @@ class KernelLayout(PackedBlocks):
     lqr: bool = False
 
     @property
-    def stage_size(self) -> int:
-        """Floats of one stage block of a chain: K1, K2, c1, c2, lam, gam, sat, hsat, psi_min, rho, P."""
+    def stage_fields(self) -> tuple[tuple[str, int], ...]:
+        """The slots of one stage block of a chain: a law's K1, K2, c1, c2, lam, gam, sat,
+        hsat, psi_min, or an LQR's K; then its region's rho and P."""
         n, n1, n2 = self.n, self.n1, self.n2
-        return 2 * n2 * n1 + 4 + 2 * n2 + 2 + 4 * n * n
+        own = ((("K", self.m * 2 * n),) if self.lqr else
+               (("K1", n2 * n1), ("K2", n2 * n1), ("c1", 1), ("c2", 1), ("lam", 1), ("gam", 1), ("sat", n2),
+                ("hsat", n2), ("psi_min", 1)))
+        return own + (("rho", 1), ("P", 4 * n * n))
+
+    @property
+    def stage_size(self) -> int:
+        """Floats of one stage block of a chain."""
+        return sum(size for _, size in self.stage_fields)
 
     def stage_offset(self, stage: int, name: str) -> int:
         """Offset of ``name`` inside stage block ``stage`` of a chain."""
-        n, n1, n2 = self.n, self.n1, self.n2
         at = self.offset("stage_blocks") + stage * self.stage_size
-        for field, size in (("K1", n2 * n1), ("K2", n2 * n1), ("c1", 1), ("c2", 1), ("lam", 1), ("gam", 1),
-                            ("sat", n2), ("hsat", n2), ("psi_min", 1), ("rho", 1), ("P", 4 * n * n)):
+        for field, size in self.stage_fields:
             if field == name:
                 return at
             at += size
@@ -112,11 +121,11 @@ class KernelLayout(PackedBlocks):
     @property
     def blocks(self) -> tuple[tuple[str, int], ...]:
         n, n1, n2, m = self.n, self.n1, self.n2, self.m
+        chain = [("stages", 1), ("active", 1), ("hysteresis", 1), ("stage_blocks", MAX_STAGES * self.stage_size)]
         if self.lqr:
-            extra = [("K_lqr", m * 2 * n)]
+            extra = [("K_lqr", m * 2 * n)] + chain
         else:
-            extra = [("sat", n2), ("hsat", n2), ("stages", 1), ("active", 1), ("hysteresis", 1),
-                     ("stage_blocks", MAX_STAGES * self.stage_size)]
+            extra = [("sat", n2), ("hsat", n2)] + chain
         return tuple([
             ("x", 2 * n), ("chi", n2), ("ref", n2), ("dt", 1),
             ("K1", n2 * n1), ("K2", n2 * n1), ("c1", 1), ("c2", 1), ("lam", 1), ("gam", 1),
@@ -132,6 +141,6 @@ class KernelLayout(PackedBlocks):
         if not self.lqr:
             for stage in range(MAX_STAGES):
                 buf[self.stage_offset(stage, "gam")] = 1.0
-            buf[self.offset("active")] = -1.0
-            buf[self.offset("hysteresis")] = 1.0
+        buf[self.offset("active")] = -1.0
+        buf[self.offset("hysteresis")] = 1.0
         return buf

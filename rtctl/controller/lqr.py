@@ -21,7 +21,7 @@ from plants.base import Plant
 from .gains import LqrGains
 from .layout import KernelLayout
 from .linear import linearise
-from .templates import Source, actuated_ref, kernel_preamble, rollout_source, template_body
+from .templates import Source, actuated_ref, kernel_preamble, rollout_source, stage_offsets, template_body
 
 
 def default_state_scales(plant: Plant) -> np.ndarray:
@@ -82,6 +82,8 @@ def lqr_kernel_source(plant: Plant, tau_eq: np.ndarray) -> str:
     shared simulation loops."""
     L = KernelLayout(n=plant.n, n1=plant.n1, n2=plant.n2, m=len(plant.input_names), lqr=True)
     constants = {"TAU_EQ": Source(f"np.array({[float(v) for v in tau_eq]!r})"), "REF_OF": actuated_ref(plant),
-                 "O_K_LQR": L.offset("K_lqr")}
+                 "ACTUATED_REF": actuated_ref(plant), "O_K_LQR": L.offset("K_lqr"), **stage_offsets(L),
+                 "S_K": L.stage_offset(0, "K") - L.offset("stage_blocks")}
     lines = kernel_preamble("rtctl.controller.lqr: LQR kernel", plant, L, constants)
-    return "\n".join(lines) + "\n\n\n" + template_body("lqr_template.py") + "\n\n" + rollout_source()
+    return "\n".join(lines) + "\n\n\n" + "\n\n".join(
+        template_body(name) for name in ("stage_template.py", "lqr_template.py")) + "\n\n" + rollout_source()

@@ -1,5 +1,8 @@
 """Template of the LQR peer's ``step(buf)``: ``tau = tau_eq - K (x - x_ref)``, clamped.
 
+A chain of LQRs (``buf[stages] > 0``) switches as the law's chain does
+(``stage_template.py``): on a switch the stage's K is copied into the gain's slots.
+
 This file is not imported to be run: :func:`rtctl.controller.lqr.lqr_kernel_source`
 appends its text, without the placeholder block, to the generated LQR kernel module,
 whose preamble defines the sizes, the buffer's offsets (``BUF_*``, ``O_K_LQR``), the
@@ -18,9 +21,22 @@ from rtctl.controller.layout import STATUS_NON_FINITE, STATUS_OK
 # rtctl: placeholders begin (the generated LQR kernel module defines these)
 NX = N2 = M_IN = 1
 BUF_X = BUF_REF = BUF_TAU_MAX = BUF_U = BUF_TAU = BUF_TAU_RAW = BUF_Z1 = BUF_Z2 = BUF_PSI_DET = BUF_SATURATED = 0
-O_K_LQR = 0
+O_K_LQR = O_STAGES = O_ACTIVE = STAGE0 = STAGE_SIZE = S_K = 0
 TAU_EQ = REF_OF = None
+_stage_in_control = None
 # rtctl: placeholders end
+
+
+@njit(cache=True, nogil=True)
+def _select_lqr_stage(buf):
+    """The chain's switch: a new stage's K into the gain's slots."""
+    cur = int(buf[O_ACTIVE])
+    sel = _stage_in_control(buf)
+    if sel != cur:
+        base = STAGE0 + sel * STAGE_SIZE + S_K
+        for i in range(M_IN * NX):
+            buf[O_K_LQR + i] = buf[base + i]
+        buf[O_ACTIVE] = sel
 
 
 @njit(cache=True, nogil=True)
@@ -31,6 +47,8 @@ def step(buf):
                 buf[BUF_TAU + j] = 0.0
                 buf[BUF_TAU_RAW + j] = 0.0
             return STATUS_NON_FINITE
+    if buf[O_STAGES] > 0.0:
+        _select_lqr_stage(buf)
     saturated = False
     for j in range(M_IN):
         acc = TAU_EQ[j]

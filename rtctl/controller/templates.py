@@ -2,7 +2,7 @@
 (sizes, buffer and log offsets, arrays), the law's generated assignments where there is
 a law, then the bodies of the template modules.
 
-A template (``chain_template.py``, ``lqr_template.py``, ``rollout_template.py``, and the
+A template (``stage_template.py``, ``chain_template.py``, ``lqr_template.py``, ``rollout_template.py``, and the
 runtime's ``cycle_decision_template.py``) is an ordinary, linted Python file. Its placeholder block gives a stand-in value to every
 name the preamble defines, so the file imports and reads as code; :func:`template_body`
 drops that block, so in the generated module the preamble's values stand. Numba then
@@ -21,7 +21,7 @@ from .layout import KernelLayout
 from .rollout_loops import log_columns
 
 PLACEHOLDERS = ("# rtctl: placeholders begin", "# rtctl: placeholders end")
-TEMPLATE_FILES = ("chain_template.py", "lqr_template.py", "rollout_template.py")
+TEMPLATE_FILES = ("stage_template.py", "chain_template.py", "lqr_template.py", "rollout_template.py")
 _HERE = Path(__file__).parent
 
 # The buffer offsets every template may read by name (BUF_X, ...).
@@ -78,3 +78,13 @@ def actuated_ref(plant: Plant) -> Source:
     actuated = list(plant.actuated_index)
     refs = [actuated.index(i) if i in actuated else -1 for i in range(2 * plant.n)]
     return Source(f"np.array({refs!r}, dtype=np.int64)")
+
+
+def stage_offsets(L: KernelLayout) -> dict[str, int]:
+    """The offsets ``stage_template.py`` reads (either kind of kernel): the chain's blocks in
+    the buffer (``O_*``), one stage's block (``STAGE0``, ``STAGE_SIZE``) and its region's
+    slots in it (``S_RHO``, ``S_P``)."""
+    base = L.offset("stage_blocks")
+    return {"STAGE0": base, "STAGE_SIZE": L.stage_size, "O_STAGES": L.offset("stages"),
+            "O_ACTIVE": L.offset("active"), "O_HYST": L.offset("hysteresis"),
+            "S_RHO": L.stage_offset(0, "rho") - base, "S_P": L.stage_offset(0, "P") - base}

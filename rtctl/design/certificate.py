@@ -28,7 +28,7 @@ import numpy as np
 
 from plants.base import Plant
 
-from ..controller.gains import ChainGains
+from ..controller.gains import ChainGains, LqrChainGains
 from ..controller.kernel import load_kernel
 from ..controller.linear import linearise, zero_dynamics_eigs
 from ..controller.structure import StructureReport, analyse_structure
@@ -332,7 +332,8 @@ def certificate(plant: Plant, kind: str, gains, scenarios: list[Scenario],
     lin = linearise(plant)
     cert: dict[str, Any] = {
         "plant": plant.name,
-        "controller": "chain" if isinstance(gains, ChainGains) else kind,
+        "controller": ("chain" if isinstance(gains, ChainGains) else
+                       "lqr-chain" if isinstance(gains, LqrChainGains) else kind),
         "controllable": structure.controllable,
         "controllability_rank": structure.controllability_rank,
         "brockett_ok": structure.brockett_ok,

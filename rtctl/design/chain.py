@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from ..controller.gains import ChainGains, Gains, Stage
+from ..controller.gains import ChainGains, Gains, LqrChainGains, LqrGains, LqrStage, Stage
 from ..controller.kernel import Kernel
 from ..controller.linear import linearise
 from ..sim.region import Scenario, spec_of
@@ -62,8 +62,8 @@ def law_jacobian(kernel: Kernel, gains: Gains, eps: float = 1e-6) -> tuple[np.nd
     return Kx, Kc
 
 
-def region_matrix(kernel: Kernel, gains: Gains, scales: np.ndarray | None = None) -> np.ndarray:
-    """P (2n x 2n) of the stage's region: the chi = 0 block of the Lyapunov matrix of the
+def region_matrix(kernel: Kernel, gains: Gains | LqrGains, scales: np.ndarray | None = None) -> np.ndarray:
+    """P (2n x 2n) of the stage's region (a law's or an LQR's, by its kernel): the chi = 0 block of the Lyapunov matrix of the
     linearised closed loop (x, chi), in units scaled by ``scales`` (metres and radians
     against their rates), normalised to unit largest eigenvalue."""
     plant = kernel.plant
@@ -86,7 +86,7 @@ def region_matrix(kernel: Kernel, gains: Gains, scales: np.ndarray | None = None
         b[L.slice("x")] = -d
         kernel.step(b)
         Cz[:, i] = (zp - b[L.slice("z1")]) / 2e-6
-    lam_on = gains.lam != 0.0
+    lam_on = getattr(gains, "lam", 0.0) != 0.0  # an LQR has no integral state
     if lam_on:
         A = np.block([[lin.A + lin.B @ Kx, lin.B @ Kc], [Cz, np.zeros((n2, n2))]])
     else:
@@ -149,6 +149,13 @@ def certify_level(kernel: Kernel, chain_buf: np.ndarray, P: np.ndarray, scenario
         if lo > 0 and hi / lo < 1.15:
             break
     return Certified(lo, count, hi)
+
+
+def lqr_chain_of(stages: list[tuple[LqrGains, float, np.ndarray]], hysteresis: float = 1.2,
+                 source: str = "rtctl tune (LQR chain)") -> LqrChainGains:
+    """A chain of LQRs from (gains, rho, P) per stage, the last the final one."""
+    return LqrChainGains(stages=tuple(LqrStage(gains=g, rho=float(rho), P=tuple(tuple(float(v) for v in r) for r in P))
+                                      for g, rho, P in stages), hysteresis=hysteresis, source=source)
 
 
 def chain_of(kernel: Kernel, stages: list[tuple[Gains, float, np.ndarray]], hysteresis: float = 1.2,

@@ -37,6 +37,8 @@ STAGE_SIZE = 26
 O_STAGES = 24
 O_ACTIVE = 25
 O_HYST = 26
+S_RHO = 9
+S_P = 10
 O_GAINS = 7
 N_GAINS = 6
 O_SAT = 22
@@ -46,8 +48,6 @@ S_GAINS = 0
 S_SAT = 6
 S_HSAT = 7
 S_PSI_MIN = 8
-S_RHO = 9
-S_P = 10
 
 
 @njit(cache=True, nogil=True)
@@ -169,27 +169,24 @@ def _law(buf):
     return 0
 
 
-"""Template of a block backstepping kernel's ``step(buf)``: one law, or the chain's
-switch and then the law of the stage in control.
+"""Template of a chain's switch, shared by the block backstepping kernel and the LQR kernel:
+which stage is in control.
 
-A chain (``buf[stages] > 0``) is a sequence of laws, the last the one that holds the
-equilibrium, each with its certified region ``V_i(e) = e^T P_i e <= rho_i``, e = x with
-the set point subtracted from the actuated coordinates (stage 0's region is everywhere).
-The stage in control is the last whose region holds the state; the one in control keeps
-it while ``V <= hysteresis * rho`` (no chattering on a region's edge). On a switch the
-stage's gains are copied into the law's slots and chi restarts at zero (each region is
-certified from chi = 0). Allocation-free; no branch on Python objects.
+A chain (``buf[stages] > 0``) is a sequence of controllers, the last the one that holds the
+equilibrium, each with its certified region ``V_i(e) = e^T P_i e <= rho_i``, e = x with the
+set point subtracted from the actuated coordinates (stage 0's region is everywhere). The
+stage in control is the last whose region holds the state; the one in control keeps it
+while ``V <= hysteresis * rho`` (no chattering on a region's edge). What a switch copies
+into the controller's own slots is each kernel's (``chain_template.py``,
+``lqr_template.py``). Allocation-free; no branch on Python objects.
 
-This file is not imported to be run: :mod:`rtctl.controller.codegen` appends its text,
-without the placeholder block, to each generated kernel module after the law
-(``_law``, ``_zero_outputs``) and the preamble's offsets (``STAGE0``, ``S_*``, ``O_*``;
-:func:`rtctl.controller.templates.template_body`); ``_finite`` comes with the
-simulation loops' template.
+This file is not imported to be run: the generators append its text, without the
+placeholder block, to each generated kernel module, whose preamble defines the offsets
+(``STAGE0``, ``STAGE_SIZE``, ``S_RHO``, ``S_P``, ``O_*``) and ``ACTUATED_REF``
+(:func:`rtctl.controller.templates.template_body`).
 """
 
 from numba import njit
-
-from rtctl.controller.layout import STATUS_NON_FINITE
 
 
 
@@ -213,7 +210,8 @@ def _region_value(buf, stage, act):
 
 
 @njit(cache=True, nogil=True)
-def _select_stage(buf):
+def _stage_in_control(buf):
+    """The stage that should be in control now (the buffer is not changed)."""
     count = int(buf[O_STAGES])
     cur = int(buf[O_ACTIVE])
     act = ACTUATED_REF
@@ -227,6 +225,35 @@ def _select_stage(buf):
         rho = buf[STAGE0 + cur * STAGE_SIZE + S_RHO]
         if _region_value(buf, cur, act) <= buf[O_HYST] * rho:
             sel = cur
+    return sel
+
+
+"""Template of a block backstepping kernel's ``step(buf)``: one law, or the chain's
+switch and then the law of the stage in control.
+
+A chain (``buf[stages] > 0``) is a sequence of laws, the last the one that holds the
+equilibrium; which stage is in control is ``stage_template.py``'s. On a switch the
+stage's gains are copied into the law's slots and chi restarts at zero (each region is
+certified from chi = 0). Allocation-free; no branch on Python objects.
+
+This file is not imported to be run: :mod:`rtctl.controller.codegen` appends its text,
+without the placeholder block, to each generated kernel module after the law
+(``_law``, ``_zero_outputs``), the stage template and the preamble's offsets (``STAGE0``,
+``S_*``, ``O_*``; :func:`rtctl.controller.templates.template_body`); ``_finite`` comes
+with the simulation loops' template.
+"""
+
+from numba import njit
+
+from rtctl.controller.layout import STATUS_NON_FINITE
+
+
+
+@njit(cache=True, nogil=True)
+def _select_stage(buf):
+    """The chain's switch (``stage_template.py``): a new stage's law into the law's slots."""
+    cur = int(buf[O_ACTIVE])
+    sel = _stage_in_control(buf)
     if sel != cur:
         base = STAGE0 + sel * STAGE_SIZE
         for i in range(N_GAINS):
