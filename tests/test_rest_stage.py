@@ -159,21 +159,20 @@ def test_a_full_chain_and_a_law_with_integral_action_get_no_rest_stage_and_say_w
 
 
 def test_the_rest_stage_and_its_budget_are_refused_where_they_do_not_apply(capsys):
-    assert main(["tune", "cartpole", "--lqr", "--rest-stage", "--no-limit"]) == 2
-    assert "--rest-stage puts a stage behind the law's chain" in capsys.readouterr().err
     assert main(["tune", "cartpole", "--polish-budget", "100", "--no-limit"]) == 2
     assert "--polish-budget is the budget of --polish and --rest-stage" in capsys.readouterr().err
     assert main(["tune", "cartpole", "--rest-stage", "--polish-budget", "5", "--no-limit"]) == 2
     assert "--polish-budget must be at least 12" in capsys.readouterr().err
 
 
-def test_the_estimate_counts_the_rest_stage_for_the_law_only():
+def test_the_estimate_counts_the_rest_stage_for_each_design():
     base = estimate_for(TuneRequest(plant="cartpole"))(1.0)
     rest = estimate_for(TuneRequest(plant="cartpole", rest_stage=True))(1.0)
     lqr = estimate_for(TuneRequest(plant="cartpole", lqr=True))(1.0)
-    assert rest > base
+    lqr_rest = estimate_for(TuneRequest(plant="cartpole", lqr=True, rest_stage=True))(1.0)
+    assert rest > base and lqr_rest > lqr
     assert estimate_for(TuneRequest(plant="cartpole", rest_stage=True, rest_budget=320))(1.0) > rest
-    assert estimate_for(TuneRequest(plant="cartpole", lqr=True, rest_stage=True))(1.0) == lqr
+    assert rest - base == pytest.approx(2 * (lqr_rest - lqr))  # the law's and the peer's, alike
 
 
 def test_a_design_without_a_filter_of_its_own_is_left_as_it_is_with_why():

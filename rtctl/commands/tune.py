@@ -48,17 +48,19 @@ def register(subparsers) -> None:
                            "chain falls short of the book's condition)")
     tune.add_argument("--reach", action="store_true",
                       help="region objective: put laws designed for the largest angle from rest in front of the "
-                           "law found (a chain; the law keeps its certified region), kept if it recovers more")
+                           "law found (a chain; the law keeps its certified region), kept if it recovers more; the "
+                           "LQR peer gets the same with LQRs (a chain of LQRs), searched alike")
     tune.add_argument("--polish", action="store_true",
                       help="then search each design (the law's last stage and the peer alike) along its loop at "
                            "rest and its filter for the lowest RMS input at rest, no slower to settle and no "
                            "smaller in region, then offer each the loop the other ends with; with --certify, the files "
                            "given")
     tune.add_argument("--rest-stage", action="store_true",
-                      help="then put a quieter law behind the law's last stage, taking over inside a small set "
-                           "near rest that it is certified to hold (a chain one stage longer): the lowest RMS input "
-                           "at rest, settling no slower than the slower design, the region no smaller, the cart held as "
-                           "tightly (kept only then)")
+                      help="then put a quieter controller behind each design's last stage (a law behind the "
+                           "law's, an LQR behind the peer's), taking over inside a small set near rest that it is "
+                           "certified to hold (a chain one stage longer): the lowest RMS input at rest, settling no "
+                           "slower than the slower design, the region no smaller, the cart held as tightly (kept "
+                           "only then)")
     tune.add_argument("--polish-budget", type=int, default=None, metavar="N",
                       help="candidates --polish evaluates per design (default 64) and --rest-stage evaluates (default 160)")
     tune.add_argument("--robust", action="store_true",
@@ -136,8 +138,6 @@ def run(args: argparse.Namespace) -> int:
         raise CliError("--polish-budget is the budget of --polish and --rest-stage: give one of them")
     if args.polish_budget is not None and args.polish_budget < MIN_POLISH_BUDGET:
         raise CliError(f"--polish-budget must be at least {MIN_POLISH_BUDGET} (a population of 6 and one generation)")
-    if args.rest_stage and args.lqr:
-        raise CliError("--rest-stage puts a stage behind the law's chain: --lqr designs only the peer, which has none")
     progress = ProgressPrinter(sys.stderr, estimate=estimate_for(request))
     try:
         cert = run_tune(request, progress=progress)

@@ -56,6 +56,21 @@ def comparison(law: dict, lqr: dict) -> list[dict]:
     return rows
 
 
+def effort(cert: dict[str, Any]) -> dict[str, Any]:
+    """What one design is and what its searches cost: its structure (a single controller or
+    a chain of N) and the candidates every search evaluated (the search, a chain's stages,
+    the reach front's, the polish, the rest stage), as its certificate records them."""
+    s = cert.get("search") or {}
+    stages = len((cert.get("gains") or {}).get("stages") or ()) or 1
+    parts = {"search": s.get("evaluations", 0),
+             "chain": sum(h.get("evaluations", 0) for h in (s.get("chain") or {}).get("history", [])),
+             "reach": (s.get("reach") or {}).get("evaluations", 0),
+             "polish": (s.get("polish") or {}).get("evaluations", 0),
+             "rest_stage": (s.get("rest_stage") or {}).get("evaluations", 0)}
+    return {"structure": "single" if stages == 1 else f"chain of {stages}", "stages": stages,
+            "evaluations": sum(parts.values()), "evaluations_by_search": parts}
+
+
 def format_certificate(cert: dict[str, Any]) -> str:
     """The certificate as a person reads it."""
     def eigs(pairs: list[list[float]]) -> str:
@@ -70,8 +85,10 @@ def format_certificate(cert: dict[str, Any]) -> str:
         f"open loop        {eigs(cert['open_loop_eigs'])}",
     ]
     g = cert["gains"]
-    if cert["controller"] == "lqr":
+    if cert["controller"] in ("lqr", "lqr-chain"):
         lines.append(f"gains            K = {[[round(v, 4) for v in r] for r in g['K']]}")
+        if g.get("stages"):
+            lines.append(f"chain            {len(g['stages'])} LQRs; the last holds the equilibrium")
     else:
         sat = "".join(f"  {key} = {[round(v, 4) for v in g[key]]}" for key in ("sat", "hsat") if g.get(key))
         lines.append(f"gains            K1 = {[[round(v, 4) for v in r] for r in g['K1']]}  "
@@ -188,6 +205,11 @@ def format_certificate(cert: dict[str, Any]) -> str:
     if comp:
         lines.append("")
         lines.append(f"{'the law beside its LQR peer (same objective, optimiser and budget)':<58} {'law':>10} {'LQR':>10}")
+        if cert.get("peer"):
+            mine, theirs = effort(cert), effort(cert["peer"])
+            lines.append(f"  {'structure':<56} {mine['structure']:>10} {theirs['structure']:>10}")
+            lines.append(f"  {'candidates evaluated, every search':<56} {mine['evaluations']:>10} "
+                         f"{theirs['evaluations']:>10}")
         for r in comp:
             lines.append(f"  {r['figure']:<56} {num(r['law'], '.4g'):>10} {num(r['lqr'], '.4g'):>10}")
     if cert.get("written_to"):

@@ -24,7 +24,7 @@ import scipy.optimize
 
 from plants.base import Plant
 
-from ..controller.gains import ChainGains, Gains, LqrGains, Stage
+from ..controller.gains import ChainGains, Gains, LqrChainGains, LqrGains, LqrStage, Stage
 from ..controller.kernel import Kernel
 from ..controller.linear import error_subsystem_eigs, linearise, zero_dynamics_eigs
 from ..controller.lqr import lqr_from_weights
@@ -35,7 +35,7 @@ ZERO_DYNAMICS_MARGIN = 0.05  # 1/s: candidates with slower (or unstable) zero dy
 
 @dataclass(frozen=True)
 class Candidate:
-    gains: Gains | LqrGains | None      # None: rejected before any run (unstable linearisation)
+    gains: Gains | LqrGains | ChainGains | LqrChainGains | None  # None: rejected before any run
     accel_noise: float | None
     poles: np.ndarray
 
@@ -335,6 +335,35 @@ class ChainFamily(Family):
                       psi_min=float(probe[self.kernel.layout.offset("psi_min")]))
         chain = ChainGains(stages=(first, *self.later.stages), hysteresis=self.later.hysteresis,
                            source="rtctl tune (chain)")
+        return Candidate(chain, self.accel, self._final_poles)
+
+
+class LqrChainFamily(Family):
+    """The first stage of a chain of LQRs whose later stages are fixed: the peer's
+    counterpart of :class:`ChainFamily` (the same search for a front stage)."""
+
+    kind = "lqr"
+
+    def __init__(self, lqr: "LqrFamily", later: LqrChainGains, accel_noise: float | None = None) -> None:
+        """``lqr`` without the filter's noise: the chain shares its final stage's (``accel_noise``)."""
+        self.lqr, self.later, self.accel = lqr, later, accel_noise
+        self.names = lqr.names
+        lin = linearise(lqr.plant)
+        self._final_poles = np.linalg.eigvals(lin.A - lin.B @ np.asarray(later.K))
+
+    def bounds(self) -> list[tuple[float, float]]:
+        return self.lqr.bounds()
+
+    def start(self) -> np.ndarray:
+        return self.lqr.start()
+
+    def candidate(self, theta: np.ndarray) -> Candidate:
+        c = self.lqr.candidate(theta)
+        if c.gains is None:
+            return c
+        first = LqrStage(gains=c.gains, rho=math.inf, P=self.later.stages[0].P)
+        chain = LqrChainGains(stages=(first, *self.later.stages), hysteresis=self.later.hysteresis,
+                              source="rtctl tune (LQR chain)")
         return Candidate(chain, self.accel, self._final_poles)
 
 

@@ -38,7 +38,7 @@ import scipy.optimize
 
 from plants.base import Plant
 
-from ..controller.gains import ChainGains, Gains, LqrGains
+from ..controller.gains import ChainGains, Gains, LqrChainGains, LqrGains
 from ..controller.kernel import load_kernel
 from ..controller.linear import linearise
 from ..sim.region import Scenario, judged_scenario, scenario_for, snap_accel
@@ -104,21 +104,53 @@ def _box(x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def lqr_loop(plant: Plant, gains: LqrGains) -> Loop:
-    """The LQR's closed loop by its characteristic polynomial (log of each coefficient) and
-    the filter's noise."""
+def lqr_loop(plant: Plant, gains: LqrGains | LqrChainGains, certified_in: Scenario | None = None,
+             input_limit: tuple[float, ...] | None = None) -> Loop:
+    """The LQR's (a chain's: its last stage's) closed loop by its characteristic polynomial
+    (log of each coefficient) and the filter's noise. A chain's last stage must keep its
+    certified set, as a law's does (``certified_in``: the scenario it was certified in)."""
     lin = linearise(plant)
+    chain = gains if isinstance(gains, LqrChainGains) else None
     coeffs = np.real(np.poly(np.linalg.eigvals(lin.A - lin.B @ np.asarray(gains.K))))[1:][::-1]
     x0 = np.concatenate([np.log(np.maximum(coeffs, 1e-9)), [math.log(gains.accel_noise)]])
 
-    def make(x: np.ndarray) -> LqrGains | None:
+    def make(x: np.ndarray) -> LqrGains | LqrChainGains | None:
         K = ackermann(lin.A, lin.B, np.exp(x[:-1]))
         if not np.all(np.isfinite(K)) or np.max(np.linalg.eigvals(lin.A - lin.B @ K).real) >= 0:
             return None
-        return replace(gains, K=tuple(tuple(float(v) for v in row) for row in K),
-                       accel_noise=snap_accel(math.exp(x[-1])))
+        K = tuple(tuple(float(v) for v in row) for row in K)
+        accel = snap_accel(math.exp(x[-1]))
+        if chain is None:
+            return replace(gains, K=K, accel_noise=accel)
+        last = chain.stages[-1]
+        return replace(chain, stages=(*chain.stages[:-1], replace(last, gains=replace(last.gains, K=K))),
+                       accel_noise=accel)
 
-    return Loop("lqr", x0, *_box(x0), make)
+    def certified(design) -> bool:
+        if chain is None:
+            return True
+        return stage_holds(plant, "lqr", design, certified_in, input_limit)
+
+    return Loop("lqr", x0, *_box(x0), make, certified)
+
+
+def stage_holds(plant: Plant, kind: str, design: ChainGains | LqrChainGains, certified_in: Scenario,
+                input_limit: tuple[float, ...] | None) -> bool:
+    """Whether a chain's last stage alone brings every sample of its set ``{V <= rho}`` to the
+    equilibrium, as the certificate judges it: with encoders, within twice the stage's own
+    quantisation floor where that is wider than the fixed tolerance (a quiet loop's limit
+    cycle in x, 6 mm, is more than half of 0.01 m: held to the fixed tolerance it failed from
+    every sample of any level)."""
+    from .chain import lqr_chain_of
+
+    kernel = load_kernel(plant, kind=kind)
+    last = design.stages[-1]
+    P = np.asarray(last.P)
+    alone = (lqr_chain_of([(last.gains, math.inf, P)]) if kind == "lqr" else
+             chain_of(kernel, [(last.gains, math.inf, P)]))
+    buf = kernel.new_buffer(alone, input_limit=input_limit)
+    sc, _ = judged_scenario(kernel, buf, scenario_for(plant, certified_in, design.accel_noise))
+    return certify_level(kernel, buf, P, sc, rho_hi=last.rho, iters=0).rho >= last.rho
 
 
 def coupled_error_gains(err: np.ndarray) -> tuple[float, float, float] | None:
@@ -206,17 +238,7 @@ def law_loop(plant: Plant, gains: Gains | ChainGains, certified_in: Scenario,
                        accel_noise=accel)
 
     def certified(design) -> bool:
-        if chain is None:
-            return True
-        last = design.stages[-1]
-        P = np.asarray(last.P)
-        alone = kernel.new_buffer(chain_of(kernel, [(last.gains, math.inf, P)]), input_limit=input_limit)
-        # "brought to the equilibrium" as the certificate judges it: with encoders, within twice
-        # the stage's own quantisation floor where that is wider than the fixed tolerance (a quiet
-        # loop's limit cycle in x, 6 mm, is more than half of 0.01 m: held to the fixed tolerance
-        # it failed from every sample of any level)
-        sc, _ = judged_scenario(kernel, alone, scenario_for(plant, certified_in, design.accel_noise))
-        return certify_level(kernel, alone, P, sc, rho_hi=last.rho, iters=0).rho >= last.rho
+        return chain is None or stage_holds(plant, "backstepping", design, certified_in, input_limit)
 
     return Loop("backstepping", x0, *_box(x0), make, certified)
 

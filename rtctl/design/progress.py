@@ -74,10 +74,10 @@ def estimate_for(request: TuneRequest) -> Callable[[float], float]:
     searches = 1 if request.lqr or not request.peer else 2
 
     polish = POLISH_CANDIDATE * request.polish_budget * searches if request.polish else 0
-    polish += REST_CANDIDATE * request.rest_budget if request.rest_stage and not request.lqr else 0
-    # --reach: the axis law's search, at least one chain stage's (as many candidates each) and
-    # the comparison of the law with the chain (about one certificate's worth of regions)
-    reach = REACH_SEARCHES * request.budget + CERTIFICATE_CANDIDATES if request.reach else 0
+    polish += REST_CANDIDATE * request.rest_budget * searches if request.rest_stage else 0
+    # --reach, for each design: the axis search, at least one chain stage's (as many candidates
+    # each) and the comparison of the design with the chain (about one certificate's regions)
+    reach = (REACH_SEARCHES * request.budget + CERTIFICATE_CANDIDATES) * searches if request.reach else 0
 
     def eta(pace: float) -> float:
         return pace * (searches * request.budget + CERTIFICATE_CANDIDATES * searches + polish + reach)

@@ -31,7 +31,7 @@ from ..controller.gains import Gains, write_controller_file
 from ..controller.structure import analyse_structure
 from ..sim.region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
 from .certificate import Grid2D, certificate, default_grid
-from .certificate_text import comparison
+from .certificate_text import comparison, effort
 from .choices import DEFAULT_BUDGET, OBJECTIVES, POLISH_BUDGET, REST_BUDGET  # noqa: F401 - re-exported for the tuner's callers
 from .evaluate import Constraints, Objective, TuneConfig, book_direction
 from .tune import TuneResult, tune, tune_lqr
@@ -333,10 +333,13 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
         peer = None
         if request.lqr or request.peer:
             r = peer = tune_lqr(plant, config, progress, accel0=rig_accel_noise())
-            designs.append(("LQR", "lqr", _with_accel(r),
-                            _search_note(r, request, "differential evolution over log diag(Q) of a discrete LQR"
-                                         + (" and the Kalman filter's acceleration noise"
-                                            if plan.objective.scenario.estimator is not None else ""))))
+            peer_gains = _with_accel(r)
+            peer_note = _search_note(r, request, "differential evolution over log diag(Q) of a discrete LQR"
+                                     + (" and the Kalman filter's acceleration noise"
+                                        if plan.objective.scenario.estimator is not None else ""))
+            if request.reach and plan.objective.kind == "region":  # the law's structure, for the peer too
+                peer_gains, peer_note["reach"] = reach_in_front(plan, request, peer_gains, progress, kind="lqr")
+            designs.append(("LQR", "lqr", peer_gains, peer_note))
         if not request.lqr:
             r = tune(plant, config, progress, accel0=rig_accel_noise(), peer=peer)
             if r.gains is None:
@@ -408,6 +411,7 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
     if "LQR" in certs and "law" in certs:
         cert["peer"] = {k: v for k, v in certs["LQR"].items() if not k.startswith("_")}
         cert["comparison"] = comparison(certs["law"], certs["LQR"])
+        cert["effort"] = {"law": effort(certs["law"]), "LQR": effort(certs["LQR"])}
     if request.out:
         kind = "lqr" if main_label == "LQR" else "backstepping"
         gains = next(g for label, _, g, _ in designs if label == main_label)
@@ -467,7 +471,7 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
     digital = next((s for s in plan.scenarios if s.estimator is not None), None)
 
     def loop_of(kind: str, gains):
-        return lqr_loop(plant, gains) if kind == "lqr" else \
+        return lqr_loop(plant, gains, plan.objective.scenario, plan.input_limit) if kind == "lqr" else \
             law_loop(plant, gains, plan.objective.scenario, plan.input_limit)
 
     loops: dict[str, Any] = {}
@@ -538,10 +542,11 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
 
 def rest_stage_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, str, Any, dict]],
                        progress: Progress | None = None) -> list[tuple[str, str, Any, dict]]:
-    """``--rest-stage``: the law's chain one stage longer, a quieter law behind its last one
-    that takes over near rest (:mod:`rtctl.design.rest_stage`), searched with the polish's
-    seed and bounds (its own budget: few candidates pass all its bounds): settling within the slower of the designs' (the peer's, when it
-    is the slower), the region no smaller. The peer is left as it is (one LQR has no stages)."""
+    """``--rest-stage``: each design's chain one stage longer, a quieter controller of its own
+    kind behind its last one that takes over near rest (:mod:`rtctl.design.rest_stage`; the
+    peer's an LQR, its chain of LQRs), searched alike with the polish's seed and bounds (its
+    own budget: few candidates pass all its bounds): settling within the slower of the
+    designs', the region no smaller."""
     from .polish import judged_figures
     from .rest_stage import add_rest_stage
 
@@ -550,7 +555,7 @@ def rest_stage_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str
     if digital is None or plant.n1 != 1 or plant.n2 != 1:
         why = ("a scenario without encoders has no RMS input at rest to lower" if digital is None
                else f"{plant.name} has more than one actuated or unactuated coordinate")
-        return [(label, kind, gains, {**note, "rest_stage": {"kept": False, "why": why}} if kind != "lqr" else note)
+        return [(label, kind, gains, {**note, "rest_stage": {"kept": False, "why": why}})
                 for label, kind, gains, note in designs]
     figures = {label: judged_figures(plant, kind, gains, digital, plan.input_limit)
                for label, kind, gains, _ in designs if getattr(gains, "accel_noise", None) is not None}
@@ -558,9 +563,6 @@ def rest_stage_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str
     settle_max = max(settles) if settles and None not in settles else None
     out = []
     for label, kind, gains, note in designs:
-        if kind == "lqr":
-            out.append((label, kind, gains, note))
-            continue
         if label not in figures:
             out.append((label, kind, gains, {**note, "rest_stage": {
                 "kept": False, "why": "a design without a filter of its own has no RMS input at rest to lower"}}))
@@ -568,7 +570,7 @@ def rest_stage_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str
         design, rnote = add_rest_stage(plant, gains, digital, plan.objective.scenario, plan.input_limit, plan.grid,
                                        constraints=plan.objective.constraints, settle_max=settle_max,
                                        budget=request.rest_budget, seed=request.seed, label=label,
-                                       before=figures[label], progress=progress)
+                                       before=figures[label], progress=progress, kind=kind)
         out.append((label, kind, design, {**note, "rest_stage": rnote}))
     return out
 
@@ -582,26 +584,48 @@ def _with_accel_value(gains, accel: float | None):
     return gains if accel is None else replace(gains, accel_noise=float(accel))
 
 
-def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: TuneRequest,
-                 progress: Progress | None, max_stages: int = MAX_AUTO_STAGES) -> tuple[Any, dict]:
-    """Sequential composition: certify the law's region, search a law in front of it that
-    brings the state there from further out, and repeat while the chain falls short of the
-    target (at most MAX_STAGES stages). Each stage is the same search, on the chain's score."""
+def _chain_kind(kind: str, plan: Plan):
+    """What a chain of ``kind`` ("backstepping" or "lqr") is made of: (its kernel, the chain
+    from (gains, rho, P) per stage, the family of a front stage in front of a later chain)."""
     from ..controller.kernel import load_kernel
-    from ..controller.layout import MAX_STAGES
-    from .chain import certify_level, chain_of, region_matrix
-    from ..controller.lqr import default_state_scales
-    from .families import ChainFamily, LawFamily
-    from .tune import output_bound_searched, search
+    from .chain import chain_of, lqr_chain_of
+    from .families import ChainFamily, LawFamily, LqrChainFamily, LqrFamily
+    from .tune import output_bound_searched
 
     plant = plan.plant
-    kernel = load_kernel(plant)
+    kernel = load_kernel(plant, kind=kind)
+    if kind == "lqr":
+        dt = 1.0 / plan.objective.scenario.rate_hz
+        return (kernel, lambda stages: lqr_chain_of(stages),
+                lambda head, later, accel: LqrChainFamily(LqrFamily(plant, plan.input_limit, dt, digital=False),
+                                                          later, accel_noise=accel))
+    return (kernel, lambda stages: chain_of(kernel, stages),
+            lambda head, later, accel: ChainFamily(LawFamily(plant, head, digital=False, poles=False,
+                                                             zero_dynamics_margin=-1.0,
+                                                             output_bound=output_bound_searched(plan.objective)),
+                                                   later, kernel, accel_noise=accel))
+
+
+def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: TuneRequest,
+                 progress: Progress | None, max_stages: int = MAX_AUTO_STAGES,
+                 kind: str = "backstepping") -> tuple[Any, dict]:
+    """Sequential composition: certify the design's region, search a design of the same
+    kind (a law, or an LQR for the peer) in front of it that brings the state there from
+    further out, and repeat while the chain falls short of the target (at most MAX_STAGES
+    stages). Each stage is the same search, on the chain's score."""
+    from ..controller.layout import MAX_STAGES
+    from ..controller.lqr import default_state_scales
+    from .chain import certify_level, region_matrix
+    from .tune import search
+
+    plant = plan.plant
+    kernel, build, front_family = _chain_kind(kind, plan)
     scales = default_state_scales(plant)
     sc = plan.objective.scenario
     stages = [(first.gains, math.inf, np.zeros((2 * plant.n, 2 * plant.n)))]
     best_gains, best_score = first.gains, first.score
     history = [{"stages": 1, "score": first.score}]
-    later = None
+    label = "LQR chain" if kind == "lqr" else "chain"
     for count in range(2, min(MAX_STAGES, max_stages) + 1):
         head = stages[0][0]
         try:
@@ -609,21 +633,18 @@ def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: Tun
         except ValueError as exc:
             history.append({"stages": count, "stopped": f"the first stage has no region: {exc}"})
             break
-        probe_chain = chain_of(kernel, [(g, r, p) for g, r, p in stages[1:]]) if len(stages) > 1 else None
-        buf = kernel.new_buffer(head if probe_chain is None else
-                                chain_of(kernel, [(head, math.inf, P)] + stages[1:]), input_limit=plan.input_limit)
+        buf = kernel.new_buffer(head if len(stages) == 1 else build([(head, math.inf, P)] + stages[1:]),
+                                input_limit=plan.input_limit)
         sc_est = sc if first.accel_noise is None else scenario_for(plant, sc, first.accel_noise)
         cert = certify_level(kernel, buf, P, sc_est, rho_hi=1.0)
         if cert.rho <= 0:
             history.append({"stages": count, "stopped": "no sampled level of the first stage's region is certified"})
             break
         stages[0] = (head, cert.rho, P)
-        later = chain_of(kernel, stages)
-        family = ChainFamily(LawFamily(plant, head, digital=False, poles=False, zero_dynamics_margin=-1.0,
-                                       output_bound=output_bound_searched(plan.objective)),
-                             later, kernel, accel_noise=first.accel_noise)
-        r = search(kernel, family, config, progress, phase=f"search (chain, stage {count})")
-        history.append({"stages": count, "score": r.score, "region_rho": cert.rho, "seconds": round(r.seconds, 2)})
+        family = front_family(head, build(stages), first.accel_noise)
+        r = search(kernel, family, config, progress, phase=f"search ({label}, stage {count})")
+        history.append({"stages": count, "score": r.score, "region_rho": cert.rho, "seconds": round(r.seconds, 2),
+                        "evaluations": r.evaluations})
         if r.score <= best_score:
             break
         best_gains, best_score = r.gains, r.score
@@ -634,51 +655,59 @@ def design_chain(plan: Plan, config: TuneConfig, first: TuneResult, request: Tun
                         "score": best_score}
 
 
-def reach_in_front(plan: Plan, request: TuneRequest, law: Gains,
-                   progress: Progress | None = None) -> tuple[Any, dict]:
-    """Sequential composition for the region objective: the law found (quiet at rest, fast
-    to settle, under the constraints) keeps the neighbourhood of the equilibrium it is
-    certified for, and in front of it go the laws of the axis objective (the largest angle
-    from rest, no constraints: they let the cart run and recentre it slowly), designed as
-    their own chain. The composition is kept only when it recovers more of the 2-D grid in
-    the scored scenario and reaches at least as far along the axis from rest; the note says
-    what it found either way."""
-    from ..controller.kernel import load_kernel
+def reach_in_front(plan: Plan, request: TuneRequest, law, progress: Progress | None = None,
+                   kind: str = "backstepping") -> tuple[Any, dict]:
+    """Sequential composition for the region objective: the design found (quiet at rest,
+    fast to settle, under the constraints; the law, or with ``kind="lqr"`` its peer) keeps
+    the neighbourhood of the equilibrium it is certified for, and in front of it go the
+    designs of the same kind for the axis objective (the largest angle from rest, no
+    constraints: they let the cart run and recentre it slowly), designed as their own
+    chain with the same search and budget. The composition is kept only when it recovers
+    more of the 2-D grid in the scored scenario and reaches at least as far along the axis
+    from rest; the note says what it found either way."""
     from ..controller.layout import MAX_STAGES
-    from .certificate import largest_along_axis, regions_2d
-    from .chain import certify_level, chain_of, region_matrix
     from ..controller.lqr import default_state_scales
     from ..sim.region import judged_scenario
+    from .certificate import largest_along_axis, regions_2d
+    from .chain import certify_level, region_matrix
+    from .tune import tune_lqr
 
     t0 = time.perf_counter()
     plant = plan.plant
     axis_request = replace(request, objective="axis", stages=None, reach=False, out=None, peer_out=None)
     axis_plan = make_plan(axis_request)
     axis_config = _config(axis_plan, axis_request)
-    first = tune(plant, axis_config, progress, accel0=rig_accel_noise(), phase="search (reach: the axis law)")
-    front, _ = design_chain(axis_plan, axis_config, first, axis_request, progress, max_stages=MAX_STAGES - 1)
+    if kind == "lqr":
+        first = tune_lqr(plant, axis_config, progress, accel0=rig_accel_noise(), phase="search (reach: the axis LQR)")
+    else:
+        first = tune(plant, axis_config, progress, accel0=rig_accel_noise(), phase="search (reach: the axis law)")
+    front, front_note = design_chain(axis_plan, axis_config, first, axis_request, progress,
+                                     max_stages=MAX_STAGES - 1, kind=kind)
     front_stages = ([(st.gains, st.rho, np.asarray(st.P)) for st in front.stages] if hasattr(front, "stages")
                     else [(front, math.inf, np.zeros((2 * plant.n, 2 * plant.n)))])[:MAX_STAGES - 1]
-    kernel = load_kernel(plant)
+    kernel, build, _ = _chain_kind(kind, plan)
     sc = plan.objective.scenario if law.accel_noise is None else scenario_for(plant, plan.objective.scenario,
                                                                             law.accel_noise)
     P = region_matrix(kernel, law, default_state_scales(plant))
-    alone = kernel.new_buffer(chain_of(kernel, [(law, math.inf, P)]), input_limit=plan.input_limit)
+    alone = kernel.new_buffer(build([(law, math.inf, P)]), input_limit=plan.input_limit)
     level = certify_level(kernel, alone, P, sc, rho_hi=1.0)
-    note: dict[str, Any] = {"method": "the axis objective's laws (their own chain) in front of the law, which "
-                                      "keeps its certified region V <= rho", "front_stages": len(front_stages),
-                            "law_rho": level.rho}
+    what = "LQRs" if kind == "lqr" else "laws"
+    note: dict[str, Any] = {"method": f"the axis objective's {what} (their own chain) in front of the "
+                                      f"{'LQR' if kind == 'lqr' else 'law'}, which keeps its certified region "
+                                      "V <= rho", "front_stages": len(front_stages), "law_rho": level.rho,
+                            "evaluations": first.evaluations + sum(h.get("evaluations", 0)
+                                                                   for h in front_note["history"])}
     if level.rho <= 0:
-        note.update(kept=False, why="no sampled level of the law's region is certified")
+        note.update(kept=False, why="no sampled level of the design's region is certified")
         return law, note
-    chain = replace(chain_of(kernel, front_stages + [(law, level.rho, P)]), accel_noise=law.accel_noise)
+    chain = replace(build(front_stages + [(law, level.rho, P)]), accel_noise=law.accel_noise)
     scored = next(s for s in plan.scenarios if (s.estimator is None) == (sc.estimator is None))
     scored = scored if law.accel_noise is None else scenario_for(plant, scored, law.accel_noise)
     figures = {}
     for name, g in (("law", law), ("chain", chain)):
         buf = kernel.new_buffer(g, input_limit=plan.input_limit)
         judged, _ = judged_scenario(kernel, buf, scored)
-        share = regions_2d(plant, "backstepping", g, [judged], plan.input_limit, plan.grid)[judged.name]["share"] \
+        share = regions_2d(plant, kind, g, [judged], plan.input_limit, plan.grid)[judged.name]["share"] \
             if plan.grid is not None else 0.0
         reach = largest_along_axis(kernel, buf, plant, judged)
         figures[name] = {"region_share": float(share), "largest_from_rest": float(reach)}

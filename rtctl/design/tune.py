@@ -253,9 +253,10 @@ def output_bound_searched(objective: Objective) -> bool:
     return objective.kind == "book"
 
 
-def tune_lqr(plant: Plant, config: TuneConfig, progress: Progress | None = None, accel0: float = 0.03) -> TuneResult:
+def tune_lqr(plant: Plant, config: TuneConfig, progress: Progress | None = None, accel0: float = 0.03,
+             phase: str = "search (LQR)") -> TuneResult:
     """The LQR peer's search: the same optimiser, objective and budget as the law's."""
     kernel = load_kernel(plant, kind="lqr")
     sc = config.objective.scenario
     family = LqrFamily(plant, config.input_limit, 1.0 / sc.rate_hz, digital=sc.estimator is not None, accel0=accel0)
-    return search(kernel, family, config, progress, phase="search (LQR)")
+    return search(kernel, family, config, progress, phase=phase)
