@@ -142,3 +142,37 @@ def test_a_chain_of_lqrs_is_designed_stage_by_stage_on_the_chains_score():
     if "stopped" not in second:
         assert second["evaluations"] == 12 or second["evaluations"] > 0
         assert (isinstance(gains, LqrChainGains) and len(gains.stages) == 2) == (second["score"] > first.score)
+
+
+def test_a_claim_at_rest_is_made_only_where_every_set_of_starts_agrees():
+    from rtctl.design.certificate_text import spread_claims
+
+    rows = spread_claims({"rms_input_at_rest": [0.056, 0.057, 0.056], "x_wander_at_rest": [0.003, 0.005, 0.004]},
+                         {"rms_input_at_rest": [0.073, 0.075, 0.074], "x_wander_at_rest": [0.004, 0.004, 0.004]})
+    assert [(r["law_lower_in"], r["claim"]) for r in rows] == [(3, "law lower"), (1, "within the spread")]
+    assert spread_claims({"a": [2.0, 3.0]}, {"a": [1.0, 1.0]})[0]["claim"] == "LQR lower"
+
+
+def test_the_first_set_of_starts_is_the_certificates_and_another_set_moves_the_figures(monkeypatch):
+    from rtctl.design import certificate
+    from rtctl.sim.region import scenario_for
+
+    monkeypatch.setattr(certificate, "REST_S", 12.0)
+    _, peer = load_controller(PEER, PLANT)
+    plan = make_plan(TuneRequest(plant="cartpole"))
+    digital = next(s for s in plan.scenarios if s.estimator is not None)
+    spread = certificate.rest_spread(PLANT, "lqr", peer, digital, plan.input_limit, 2)
+    perf = certificate.performance(PLANT, "lqr", peer, scenario_for(PLANT, digital, peer.accel_noise), plan.input_limit)
+    assert spread["rms_input_at_rest"][0] == perf["rms_input_at_rest"]
+    assert spread["x_wander_at_rest"][0] == perf["x_wander_at_rest"]
+    assert spread["rms_input_at_rest"][1] != spread["rms_input_at_rest"][0]
+    assert not np.allclose(certificate.rest_starts(PLANT, digital, seed=1), certificate.rest_starts(PLANT, digital))
+
+
+def test_spread_is_refused_without_a_peer_or_with_one_set(capsys):
+    from rtctl.cli import main
+
+    assert main(["tune", "cartpole", "--no-limit", "--spread", "1"]) == 2
+    assert "--spread N needs at least 2 sets" in capsys.readouterr().err
+    assert main(["tune", "cartpole", "--no-limit", "--lqr", "--spread", "4"]) == 2
+    assert "--spread sets the law beside its peer" in capsys.readouterr().err

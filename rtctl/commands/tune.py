@@ -73,6 +73,10 @@ def register(subparsers) -> None:
                       help="with --robust: the corners each candidate is scored on besides the model")
     tune.add_argument("--robust-samples", type=int, default=8, metavar="N",
                       help="with --robust: the robust certificate's samples inside the box, besides every corner")
+    tune.add_argument("--spread", type=int, default=0, metavar="N",
+                      help="then the figures at rest (RMS input, the cart's wander) of the law and the peer over N "
+                           "sets of random starts (set 0 is the certificate's), and which is lower in how many: a "
+                           "side is called lower only when it is in every set")
     tune.add_argument("--lqr", action="store_true", help="design only the LQR peer")
     tune.add_argument("--no-peer", action="store_true", help="design only the law (no LQR peer to compare with)")
     tune.add_argument("--no-limit", action="store_true", help="skip the physical limit (trajectory optimisation)")
@@ -127,7 +131,12 @@ def run(args: argparse.Namespace) -> int:
                           rest_budget=args.polish_budget if args.polish_budget is not None else REST_BUDGET,
                           robust=args.robust, robust_box=args.robust_box, robust_corners=args.robust_corners,
                           robust_samples=args.robust_samples,
-                          command=shlex.join(["rtctl", *args.argv]) if getattr(args, "argv", None) else "")
+                          command=shlex.join(["rtctl", *args.argv]) if getattr(args, "argv", None) else "",
+                          spread=args.spread)
+    if args.spread < 0 or args.spread == 1:
+        raise CliError("--spread N needs at least 2 sets of starts (set 0 is the certificate's)")
+    if args.spread and (args.lqr or args.no_peer):
+        raise CliError("--spread sets the law beside its peer: it needs both (no --lqr, no --no-peer)")
     if not args.robust and (args.robust_box or args.robust_corners != 4 or args.robust_samples != 8):
         raise CliError("--robust-box, --robust-corners and --robust-samples shape --robust: give it too")
     if args.robust and (args.robust_corners < 1 or args.robust_samples < 0):

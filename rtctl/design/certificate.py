@@ -170,7 +170,7 @@ REST_S = 60.0      # and for how long (the RMS is over the second half): the lim
 # law's chain of 2 (before its rest stage) is there sooner: 0.0748 N and 5.4, 6.0, 5.9, 5.9 mm.
 
 
-def rest_starts(plant: Plant, scenario: Scenario, count: int = REST_STARTS) -> np.ndarray:
+def rest_starts(plant: Plant, scenario: Scenario, count: int = REST_STARTS, seed: int = 0) -> np.ndarray:
     """Where the RMS input at rest is measured from: ``count`` states with every position
     within FLOOR_COUNTS counts of the equilibrium (uniform, the same every time), at rest
     (one start, the equilibrium, for exact states).
@@ -181,12 +181,13 @@ def rest_starts(plant: Plant, scenario: Scenario, count: int = REST_STARTS) -> n
     used to use (3 counts off in every position) the shipped law and its LQR peer differed
     by 0.4%, while over many starts the law was 13% above the peer. The mean over these
     starts, over the last 30 s of REST_S each, moves by 0.3-0.8% when a gain moves by 1e-6 to
-    1e-4 (which limit cycle each run falls into); the median wander by 0.1-1 mm."""
+    1e-4 (which limit cycle each run falls into); the median wander by 0.1-1 mm. ``seed`` 0 is
+    the certificate's set; others are other sets of as many starts (:func:`rest_spread`)."""
     n = plant.n
     if scenario.estimator is None:
         return np.zeros((1, 2 * n))
     res = np.asarray(scenario.estimator.resolution, dtype=float)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     x = np.zeros((count, 2 * n))
     x[:, :n] = rng.uniform(-FLOOR_COUNTS, FLOOR_COUNTS, size=(count, n)) * res
     return x
@@ -209,6 +210,32 @@ def probes_about(plant: Plant, x0: np.ndarray) -> np.ndarray:
             x[i1] += w
             out.append(x)
     return np.array(out)
+
+
+def _at_rest(kernel, buf: np.ndarray, plant: Plant, scenario: Scenario, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """From each of :func:`rest_starts` (set ``seed``): the RMS input over the second half of
+    REST_S, and how far the actuated coordinate wanders in the limit cycle there (the largest
+    |q| over the second half): a quieter loop may hold the cart less tightly."""
+    rest = batch_runs(kernel, buf, rest_starts(plant, scenario, seed=seed),
+                      spec_of(scenario, duration_s=max(REST_S, scenario.duration_s)))[0]
+    return rest[:, COL_RMS_REST], rest[:, COL_FINAL + 2 * plant.n + plant.actuated_index[0]]
+
+
+def rest_spread(plant: Plant, kind: str, gains, scenario: Scenario, input_limit: tuple[float, ...] | None,
+                sets: int) -> dict[str, list[float]]:
+    """The certificate's figures at rest (the mean RMS input, the median wander of the actuated
+    coordinate) over ``sets`` sets of REST_STARTS starts each (set 0 is the certificate's): how
+    much another set of random starts moves them."""
+    kernel = load_kernel(plant, kind=kind)
+    buf = kernel.new_buffer(gains, input_limit=input_limit)
+    scenario = scenario_for(plant, scenario, getattr(gains, "accel_noise", None))
+    key = f"{plant.q_names[plant.actuated_index[0]]}_wander_at_rest"
+    out: dict[str, list[float]] = {"rms_input_at_rest": [], key: []}
+    for seed in range(sets):
+        rms, wander = _at_rest(kernel, buf, plant, scenario, seed)
+        out["rms_input_at_rest"].append(float(np.mean(rms)))
+        out[key].append(float(np.median(wander)))
+    return out
 
 
 def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit: tuple[float, ...] | None,
@@ -240,12 +267,7 @@ def performance(plant: Plant, kind: str, gains, scenario: Scenario, input_limit:
                          spec_of(scenario, duration_s=CENTRE_SPAN * probe_s))[0]
     centre = np.abs(centred[:, COL_FINAL + 4 * plant.n + ia])
     conv = row[COL_OUTCOME] == OUTCOME_CONVERGED
-    rest = batch_runs(kernel, buf, rest_starts(plant, scenario),
-                      spec_of(scenario, duration_s=max(REST_S, scenario.duration_s)))[0]
-    rest_rms = rest[:, COL_RMS_REST]
-    # how far the actuated coordinate wanders in the limit cycle at rest (the largest |q| over the
-    # second half, the median over the starts): a quieter loop may hold the cart less tightly
-    wander = rest[:, COL_FINAL + 2 * plant.n + ia]
+    rest_rms, wander = _at_rest(kernel, buf, plant, scenario)
     lin = linearise(plant)
     if kind == "lqr":
         poles = np.linalg.eigvals(lin.A - lin.B @ np.asarray(gains.K))

@@ -71,6 +71,20 @@ def effort(cert: dict[str, Any]) -> dict[str, Any]:
             "evaluations": sum(parts.values()), "evaluations_by_search": parts}
 
 
+def spread_claims(law: dict[str, list[float]], lqr: dict[str, list[float]]) -> list[dict[str, Any]]:
+    """Each figure at rest over the sets of starts, the law's beside the peer's: in how many
+    sets the law is lower, and the claim that holds (a side is lower only when it is lower in
+    every set; otherwise the difference is within the spread and no claim is made)."""
+    rows = []
+    for key, mine in law.items():
+        theirs = lqr[key]
+        lower = sum(a < b for a, b in zip(mine, theirs))
+        claim = "law lower" if lower == len(mine) else "LQR lower" if lower == 0 else "within the spread"
+        rows.append({"figure": key, "law": mine, "lqr": theirs, "law_lower_in": lower, "sets": len(mine),
+                     "claim": claim})
+    return rows
+
+
 def format_certificate(cert: dict[str, Any]) -> str:
     """The certificate as a person reads it."""
     def eigs(pairs: list[list[float]]) -> str:
@@ -212,6 +226,10 @@ def format_certificate(cert: dict[str, Any]) -> str:
                          f"{theirs['evaluations']:>10}")
         for r in comp:
             lines.append(f"  {r['figure']:<56} {num(r['law'], '.4g'):>10} {num(r['lqr'], '.4g'):>10}")
+    for r in cert.get("spread") or ():
+        lines.append(f"  {r['figure'].replace('_', ' ')} over {r['sets']} sets of starts: law "
+                     f"{min(r['law']):.4g}-{max(r['law']):.4g}, LQR {min(r['lqr']):.4g}-{max(r['lqr']):.4g}; the law "
+                     f"lower in {r['law_lower_in']} of {r['sets']}: {r['claim']}")
     if cert.get("written_to"):
         lines.append(f"written to       {cert['written_to']}")
     if cert.get("peer_written_to"):

@@ -31,7 +31,7 @@ from ..controller.gains import Gains, write_controller_file
 from ..controller.structure import analyse_structure
 from ..sim.region import Scenario, digital_scenario, exact_scenario, rig_accel_noise, scenario_for
 from .certificate import Grid2D, certificate, default_grid
-from .certificate_text import comparison, effort
+from .certificate_text import comparison, effort, spread_claims
 from .choices import DEFAULT_BUDGET, OBJECTIVES, POLISH_BUDGET, REST_BUDGET  # noqa: F401 - re-exported for the tuner's callers
 from .evaluate import Constraints, Objective, TuneConfig, book_direction
 from .tune import TuneResult, tune, tune_lqr
@@ -75,6 +75,7 @@ class TuneRequest:
     robust_corners: int = 4         # how many corners (those where the peer's start scores worst)
     robust_samples: int = 8         # the robust certificate's samples inside the box, besides its corners
     command: str = ""               # the command line asked for (the certificate's commands list)
+    spread: int = 0                 # the figures at rest over this many sets of starts (0: the certificate's one)
 
 
 @dataclass
@@ -412,6 +413,17 @@ def run_tune(request: TuneRequest, progress: Progress | None = None) -> dict[str
         cert["peer"] = {k: v for k, v in certs["LQR"].items() if not k.startswith("_")}
         cert["comparison"] = comparison(certs["law"], certs["LQR"])
         cert["effort"] = {"law": effort(certs["law"]), "LQR": effort(certs["LQR"])}
+        digital = next((sc for sc in plan.scenarios if sc.estimator is not None), None)
+        if request.spread > 1 and digital is not None:
+            from .certificate import rest_spread
+
+            if progress:
+                progress("the figures at rest over sets of starts", 0, 2, "")
+            by = {label: rest_spread(plant, kind, gains, digital, plan.input_limit, request.spread)
+                  for label, kind, gains, _ in designs}
+            if progress:
+                progress("the figures at rest over sets of starts", 2, 2, "")
+            cert["spread"] = spread_claims(by["law"], by["LQR"])
     if request.out:
         kind = "lqr" if main_label == "LQR" else "backstepping"
         gains = next(g for label, _, g, _ in designs if label == main_label)
