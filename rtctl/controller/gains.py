@@ -128,6 +128,39 @@ class Gains:
         return d
 
 
+def _check_chain(plant: Plant, stages: tuple, hysteresis: float) -> None:
+    """Raise :class:`GainsError` unless a chain (of laws or of LQRs) fits ``plant``: its stage
+    count, each stage's gains, P and rho, and the hysteresis."""
+    from .layout import MAX_STAGES
+
+    if not 1 <= len(stages) <= MAX_STAGES:
+        raise GainsError(f"a chain has 1 to {MAX_STAGES} stages, got {len(stages)}")
+    nx = 2 * plant.n
+    for i, st in enumerate(stages):
+        try:
+            st.gains.check(plant)
+        except ValueError as exc:  # a GainsError, or an LQR's shape error
+            raise GainsError(f"stage {i + 1}: {exc}") from None
+        if len(st.P) != nx or any(len(r) != nx for r in st.P):
+            raise GainsError(f"stage {i + 1}: P must be {nx} rows of {nx} values")
+        if not (st.rho > 0) or math.isnan(st.rho):
+            raise GainsError(f"stage {i + 1}: rho must be > 0")
+    if not (hysteresis >= 1.0 and math.isfinite(hysteresis)):
+        raise GainsError("controller.hysteresis must be >= 1")
+
+
+def _write_regions(layout: KernelLayout, buf: np.ndarray, stages: tuple, hysteresis: float) -> None:
+    """A chain's regions (each stage's rho and P; the first's is everywhere), its stage count,
+    no stage in control yet, and the hysteresis, into the buffer."""
+    o = layout.stage_offset
+    for i, st in enumerate(stages):
+        buf[o(i, "rho")] = np.inf if i == 0 else st.rho
+        buf[o(i, "P"):o(i, "P") + 4 * layout.n ** 2] = np.asarray(st.P, dtype=np.float64).ravel()
+    buf[layout.offset("stages")] = float(len(stages))
+    buf[layout.offset("active")] = -1.0
+    buf[layout.offset("hysteresis")] = hysteresis
+
+
 @dataclass(frozen=True)
 class Stage:
     """One law of a chain and its certified region ``e^T P e <= rho`` (e = x - x_ref)."""
@@ -156,22 +189,7 @@ class ChainGains:
         return self.stages[-1].gains
 
     def check(self, plant: Plant) -> "ChainGains":
-        from .layout import MAX_STAGES
-
-        if not 1 <= len(self.stages) <= MAX_STAGES:
-            raise GainsError(f"a chain has 1 to {MAX_STAGES} stages, got {len(self.stages)}")
-        nx = 2 * plant.n
-        for i, st in enumerate(self.stages):
-            try:
-                st.gains.check(plant)
-            except GainsError as exc:
-                raise GainsError(f"stage {i + 1}: {exc}") from None
-            if len(st.P) != nx or any(len(r) != nx for r in st.P):
-                raise GainsError(f"stage {i + 1}: P must be {nx} rows of {nx} values")
-            if not (st.rho > 0) or math.isnan(st.rho):
-                raise GainsError(f"stage {i + 1}: rho must be > 0")
-        if not (self.hysteresis >= 1.0 and math.isfinite(self.hysteresis)):
-            raise GainsError("controller.hysteresis must be >= 1")
+        _check_chain(plant, self.stages, self.hysteresis)
         return self
 
     def write_into(self, layout: KernelLayout, buf: np.ndarray) -> None:
@@ -186,11 +204,7 @@ class ChainGains:
             buf[o(i, "sat"):o(i, "sat") + layout.n2] = g.sat_values(layout.n2)
             buf[o(i, "hsat"):o(i, "hsat") + layout.n2] = g.hsat_values(layout.n2)
             buf[o(i, "psi_min")] = st.psi_min
-            buf[o(i, "rho")] = np.inf if i == 0 else st.rho
-            buf[o(i, "P"):o(i, "P") + 4 * layout.n ** 2] = np.asarray(st.P, dtype=np.float64).ravel()
-        buf[layout.offset("stages")] = float(len(self.stages))
-        buf[layout.offset("active")] = -1.0
-        buf[layout.offset("hysteresis")] = self.hysteresis
+        _write_regions(layout, buf, self.stages, self.hysteresis)
 
     def as_dict(self) -> dict[str, Any]:
         return {**self.final.as_dict(), "kind": "chain", "hysteresis": self.hysteresis, "source": self.source,
@@ -257,22 +271,7 @@ class LqrChainGains:
         return self.final.K
 
     def check(self, plant: Plant) -> "LqrChainGains":
-        from .layout import MAX_STAGES
-
-        if not 1 <= len(self.stages) <= MAX_STAGES:
-            raise GainsError(f"a chain has 1 to {MAX_STAGES} stages, got {len(self.stages)}")
-        nx = 2 * plant.n
-        for i, st in enumerate(self.stages):
-            try:
-                st.gains.check(plant)
-            except ValueError as exc:
-                raise GainsError(f"stage {i + 1}: {exc}") from None
-            if len(st.P) != nx or any(len(r) != nx for r in st.P):
-                raise GainsError(f"stage {i + 1}: P must be {nx} rows of {nx} values")
-            if not (st.rho > 0) or math.isnan(st.rho):
-                raise GainsError(f"stage {i + 1}: rho must be > 0")
-        if not (self.hysteresis >= 1.0 and math.isfinite(self.hysteresis)):
-            raise GainsError("controller.hysteresis must be >= 1")
+        _check_chain(plant, self.stages, self.hysteresis)
         return self
 
     def write_into(self, layout: KernelLayout, buf: np.ndarray) -> None:
@@ -280,11 +279,7 @@ class LqrChainGains:
         o = layout.stage_offset
         for i, st in enumerate(self.stages):
             buf[o(i, "K"):o(i, "K") + layout.m * 2 * layout.n] = np.asarray(st.gains.K, dtype=np.float64).ravel()
-            buf[o(i, "rho")] = np.inf if i == 0 else st.rho
-            buf[o(i, "P"):o(i, "P") + 4 * layout.n ** 2] = np.asarray(st.P, dtype=np.float64).ravel()
-        buf[layout.offset("stages")] = float(len(self.stages))
-        buf[layout.offset("active")] = -1.0
-        buf[layout.offset("hysteresis")] = self.hysteresis
+        _write_regions(layout, buf, self.stages, self.hysteresis)
 
     def as_dict(self) -> dict[str, Any]:
         return {**self.final.as_dict(), "kind": "lqr-chain", "hysteresis": self.hysteresis, "source": self.source,
