@@ -88,3 +88,33 @@ def test_the_rail_free_figures_in_the_docs_are_what_certifying_the_shipped_pair_
             assert mine["roa_estimate"][sc]["largest_theta0"] == pytest.approx(shipped[sc]["largest_theta0"], abs=2e-3)
     assert round(cert["roa_estimate"]["exact"]["largest_theta0"], 3) == 0.416
     assert round(cert["peer"]["roa_estimate"]["exact"]["largest_theta0"], 3) == 0.338
+
+
+LIKE_PEER = "rtctl/tuned/like-for-like/cartpole-lqr.toml"
+
+
+def test_the_like_for_like_peer_ships_as_a_chain_of_lqrs_with_what_made_it():
+    """The peer given the law's structure (docs/tuning.md, "Like for like"): a reach front, its
+    last stage polished, a rest stage; three LQRs, run by the LQR kernel."""
+    from rtctl.controller.gains import LqrChainGains, load_controller
+
+    kind, gains = load_controller(LIKE_PEER, plants.get("cartpole"))
+    assert kind == "lqr" and isinstance(gains, LqrChainGains) and len(gains.stages) == 3
+    search = tomllib.loads(open(LIKE_PEER).read())["certificate"]["search"]
+    assert "--reach --seed 1" in search["commands"][0] and "--polish --rest-stage" in search["commands"][1]
+    assert search["reach"]["kept"] and search["polish"]["kept"] and search["rest_stage"]["kept"]
+
+
+@pytest.mark.heavy
+def test_the_like_for_like_peer_recertifies_to_its_figures(capsys):
+    import json
+
+    from rtctl.cli import main
+
+    assert main(["tune", "cartpole", "--no-limit", "--certify", LIKE_PEER, "--json"]) == 0
+    cert = json.loads(capsys.readouterr().out)
+    shipped = tomllib.loads(open(LIKE_PEER).read())["certificate"]
+    assert cert["controller"] == "lqr-chain"
+    assert cert["regions_2d"]["digital"]["share"] == pytest.approx(shipped["regions_2d"]["digital"]["share"], abs=0.002)
+    assert cert["performance"]["digital"]["rms_input_at_rest"] == pytest.approx(
+        shipped["performance"]["digital"]["rms_input_at_rest"], rel=0.01)
