@@ -216,11 +216,12 @@ def test_each_design_tries_the_loop_the_other_s_polish_found(monkeypatch, short_
     plan = replace(plan, grid=coarse(plan.grid))
     _, law = load_controller(CHAIN_OF_2, plant)
     _, lqr = load_controller(SHIPPED_PEER, plant)
-    calls = []
+    calls, held = [], {}
 
     def fake_polish(plant, loop, design, scored, input_limit, grid, *, constraints, settle_max=None, label="",
                     before=None, **kw):
         calls.append(label)
+        held[label] = (kw["extra_bounds"]["wander_at_rest"], before["x_wander_at_rest"])
         note = {"before": {"rms_input_at_rest": 0.09, "settle_s": 1.95}, "bounds": {"settle_s": 1.96},
                 "evaluations": 0, "seconds": 0.0}
         if label == "LQR":
@@ -232,6 +233,12 @@ def test_each_design_tries_the_loop_the_other_s_polish_found(monkeypatch, short_
     out = polish_designs(plan, TuneRequest(plant="cartpole", polish=True),
                          [("law", "backstepping", law, {}), ("LQR", "lqr", lqr, {})])
     assert calls == ["law", "LQR"]
+    from rtctl.design.rest_stage import WANDER_MARGIN, one_count
+
+    count = one_count(plant, next(sc for sc in plan.scenarios if sc.estimator is not None))
+    assert set(held) == {"law", "LQR"}
+    for bound, wander in held.values():  # each holds the cart as tightly at rest, as a rest stage must
+        assert bound == pytest.approx(max(wander * (1 + WANDER_MARGIN), wander + count))
     (_, _, got_law, law_note), (_, _, got_lqr, lqr_note) = out
     other = law_note["polish"]["other_loop"]
     assert other["from"] == "LQR" and "rms_input_at_rest" in other

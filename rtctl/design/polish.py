@@ -9,6 +9,8 @@ Kalman filter's noise, for the lowest RMS input at rest, subject to:
   ``rtctl tune --polish`` the same for both, the slower of the two designs'), and within
   the objective's constraints (slowest pole, offset at 10 s, RMS);
 - the 2-D region in the scored scenario no smaller than before;
+- in ``rtctl tune --polish``, the cart held as tightly at rest (its wander, as a rest stage's:
+  :func:`rtctl.design.rest_stage.held_bounds`);
 - a chain's last stage still brings every sample of the set the front hands it,
   ``{V <= rho}`` at the same ``P`` and ``rho``, to the equilibrium (the stage's certificate).
 

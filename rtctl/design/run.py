@@ -478,6 +478,7 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
     (polished or not), judged as its own candidates are: whatever loop either has or finds,
     both designs get. The search note of each says what it found."""
     from .polish import judged_figures, law_loop, lqr_loop, polish, try_loop
+    from .rest_stage import held_bounds
 
     plant = plan.plant
     digital = next((s for s in plan.scenarios if s.estimator is not None), None)
@@ -506,10 +507,12 @@ def polish_designs(plan: Plan, request: TuneRequest, designs: list[tuple[str, st
     polished: dict[str, tuple[Any, dict]] = {}
     for label, kind, gains, _ in designs:
         if label in loops:
+            # the cart held as tightly at rest, as a rest stage must (a quieter loop may let it wander)
             polished[label] = polish(plant, loops[label], gains, digital, plan.input_limit, plan.grid,
                                      constraints=plan.objective.constraints, settle_max=settle_max,
                                      budget=request.polish_budget, seed=request.seed, label=label,
-                                     before=figures[label], progress=progress)
+                                     before=figures[label], extra_bounds=held_bounds(plant, figures[label], digital),
+                                     progress=progress)
     # each design's loop after its own polish (polished or as it was): the other may take it
     found = {label: loop_of(kind, polished[label][0]).x0 for label, kind, _, _ in designs if label in polished}
     out = []
