@@ -178,6 +178,14 @@ class Plant:
             return i, self.state_units.get(self.q_names[i], "rad")
         return channel(self.actuated_index[0]), channel(self.unactuated_index[0])
 
+    def __reduce__(self):
+        """Sent to another process (a Dask worker) by name: the plant is the registry's."""
+        from . import get
+
+        if get(self.name) is not self:
+            raise TypeError(f"{self.name}: only the registry's plant (plants.get) can be sent by name")
+        return get, (self.name,)
+
     def param_vector(self, overrides: Mapping[str, float] | None = None) -> list[float]:
         """Parameter values in declaration order, with overrides applied and checked."""
         values = dict(self.params)

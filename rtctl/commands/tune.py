@@ -77,6 +77,10 @@ def register(subparsers) -> None:
                       help="then the figures at rest (RMS input, the cart's wander) of the law and the peer over N "
                            "sets of random starts (set 0 is the certificate's), and which is lower in how many: a "
                            "side is called lower only when it is in every set")
+    tune.add_argument("--dask", metavar="ADDRESS",
+                      help="run the searches' populations on the Dask scheduler at ADDRESS (tcp://host:8786; its "
+                           "workers need rtctl installed), the same designs as here; the polish, the rest stage "
+                           "and the certificates run in this process (docs/robustness.md says how a lab starts one)")
     tune.add_argument("--lqr", action="store_true", help="design only the LQR peer")
     tune.add_argument("--no-peer", action="store_true", help="design only the law (no LQR peer to compare with)")
     tune.add_argument("--no-limit", action="store_true", help="skip the physical limit (trajectory optimisation)")
@@ -132,7 +136,12 @@ def run(args: argparse.Namespace) -> int:
                           robust=args.robust, robust_box=args.robust_box, robust_corners=args.robust_corners,
                           robust_samples=args.robust_samples,
                           command=shlex.join(["rtctl", *args.argv]) if getattr(args, "argv", None) else "",
-                          spread=args.spread)
+                          spread=args.spread, dask=args.dask)
+    if args.dask:
+        try:
+            import dask.distributed  # noqa: F401 - said before any work
+        except ModuleNotFoundError:
+            raise CliError("--dask needs dask.distributed: pip install 'rtctl[design]'") from None
     if args.spread < 0 or args.spread == 1:
         raise CliError("--spread N needs at least 2 sets of starts (set 0 is the certificate's)")
     if args.spread and (args.lqr or args.no_peer):

@@ -65,6 +65,11 @@ class Kernel:
     params: np.ndarray
     kind: str = "backstepping"
 
+    def __reduce__(self):
+        """Sent to another process (a Dask worker) as what it is loaded from: the plant, its
+        parameter values and the kind (the worker loads the compiled module from its cache)."""
+        return _kernel_of, (self.plant, tuple(float(v) for v in self.params), self.kind)
+
     @property
     def step(self) -> Callable[[np.ndarray], int]:
         """The Numba dispatcher ``step(buf) -> status``."""
@@ -139,6 +144,11 @@ def generate_source(plant: Plant, values: list[float], kind: str) -> str:
     from .codegen import kernel_source
 
     return kernel_source(plant, derive_law(plant), values)
+
+
+def _kernel_of(plant: Plant, values: tuple[float, ...], kind: str) -> Kernel:
+    """The kernel of ``plant`` with these parameter values (a pickled :class:`Kernel`)."""
+    return load_kernel(plant, dict(zip(plant.params, values)), kind=kind)
 
 
 def load_kernel(plant: Plant, params: dict[str, float] | None = None, kind: str = "backstepping",

@@ -125,6 +125,7 @@ class TuneConfig:
     # plant parameter vectors besides the model's that every candidate is also scored on
     # (``tune --robust``): its score is the worst of them; the constraints stay the model's
     plant_params: tuple[tuple[float, ...], ...] = ()
+    dask: str | None = None       # a Dask scheduler's address: the populations run on its workers
 
 
 class Evaluator:

@@ -76,6 +76,7 @@ class TuneRequest:
     robust_samples: int = 8         # the robust certificate's samples inside the box, besides its corners
     command: str = ""               # the command line asked for (the certificate's commands list)
     spread: int = 0                 # the figures at rest over this many sets of starts (0: the certificate's one)
+    dask: str | None = None         # a Dask scheduler's address: the searches' populations run on its workers
 
 
 @dataclass
@@ -256,7 +257,7 @@ def compute_limit(plan: Plan, progress: Progress | None = None) -> tuple[Any, di
 # -- the whole run ----------------------------------------------------------------------
 def _config(plan: Plan, request: TuneRequest) -> TuneConfig:
     return TuneConfig(objective=plan.objective, input_limit=plan.input_limit, seed=request.seed,
-                      budget=request.budget)
+                      budget=request.budget, dask=request.dask)
 
 
 def _with_accel(result: TuneResult):

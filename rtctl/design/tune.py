@@ -104,12 +104,21 @@ def search(kernel: Kernel, family: Family, config: TuneConfig, progress: Progres
     first = {"theta": None, "eval": None}
     history: list[float] = []
 
+    pool = None
+    if config.dask:
+        from .dask_search import DaskChunks
+
+        pool = DaskChunks(config.dask, kernel, family, config, reference)
+    evaluated = [0]
+
     def f(x: np.ndarray) -> np.ndarray:
         thetas = np.atleast_2d(x.T)
         values = np.empty(len(thetas))
-        for a in range(0, len(thetas), CHUNK):
-            chunk = thetas[a:a + CHUNK]
-            evs = ev.evaluate(chunk)
+        starts = range(0, len(thetas), CHUNK)
+        chunks = [thetas[a:a + CHUNK] for a in starts]
+        results = (ev.evaluate(c) for c in chunks) if pool is None else pool.results(chunks)
+        for a, chunk, evs in zip(starts, chunks, results):
+            evaluated[0] += len(chunk)
             for j, e in enumerate(evs):
                 values[a + j] = e.value
                 if first["eval"] is None:
@@ -118,24 +127,29 @@ def search(kernel: Kernel, family: Family, config: TuneConfig, progress: Progres
                     best.update(value=e.value, theta=chunk[j].copy(), eval=e)
             if progress:
                 be = best["eval"]
-                progress(phase, min(ev.evaluations, total), total,
+                progress(phase, min(evaluated[0], total), total,
                          f"best {be.score:.3g}" + (" (constraints violated)" if be.violations else ""))
         return values
 
     def callback(intermediate_result) -> None:
         history.append(float(best["eval"].score))
 
-    scipy.optimize.differential_evolution(
-        f, bounds, init=init, rng=config.seed, maxiter=generations, tol=0.0, atol=0.0,
-        mutation=(0.5, 1.0), recombination=0.7, polish=False, updating="deferred", vectorized=True,
-        callback=callback,
-    )
+    try:
+        scipy.optimize.differential_evolution(
+            f, bounds, init=init, rng=config.seed, maxiter=generations, tol=0.0, atol=0.0,
+            mutation=(0.5, 1.0), recombination=0.7, polish=False, updating="deferred", vectorized=True,
+            callback=callback,
+        )
+    finally:
+        if pool is not None:
+            pool.close()
     # never worse than where it started (the start is the population's first member)
     cand = family.candidate(best["theta"])
     start_cand = family.candidate(start)
     return TuneResult(kind=family.kind, gains=cand.gains, accel_noise=cand.accel_noise, evaluation=best["eval"],
-                      start=start_cand.gains, start_evaluation=first["eval"], evaluations=ev.evaluations,
-                      runs=ev.runs, seconds=time.perf_counter() - t0, population=pop, generations=generations,
+                      start=start_cand.gains, start_evaluation=first["eval"], evaluations=evaluated[0],
+                      runs=ev.runs if pool is None else pool.runs, seconds=time.perf_counter() - t0,
+                      population=pop, generations=generations,
                       history=history, theta=np.array(best["theta"]))
 
 
