@@ -356,11 +356,25 @@ def _vector(table: Mapping[str, Any], key: str, where: str = "gains.") -> tuple[
         raise GainsError(f"{where}{key} must be a list of numbers, got {table[key]!r}") from None
 
 
+def _stage_tables(data: Mapping[str, Any], source: str, kind: str) -> list[dict]:
+    """A chain file's ``[[stage]]`` tables (at least one), or :class:`GainsError`."""
+    tables = data.get("stage")
+    if not isinstance(tables, list) or not tables or not all(isinstance(t, dict) for t in tables):
+        raise GainsError(f"{source}: kind = '{kind}' needs [[stage]] tables")
+    return tables
+
+
+def _hysteresis_of(data: Mapping[str, Any], source: str) -> float:
+    """A chain file's ``controller.hysteresis`` (1.2 when absent), or :class:`GainsError`."""
+    try:
+        return float(data.get("controller", {}).get("hysteresis", 1.2))
+    except (TypeError, ValueError):
+        raise GainsError(f"{source}: controller.hysteresis must be a number") from None
+
+
 def chain_from_mapping(data: Mapping[str, Any], plant: Plant, source: str = "") -> ChainGains:
     """A chain from a parsed file: ``[[stage]]`` tables (and ``controller.hysteresis``)."""
-    stages_data = data.get("stage")
-    if not isinstance(stages_data, list) or not stages_data or not all(isinstance(s, dict) for s in stages_data):
-        raise GainsError(f"{source}: kind = 'chain' needs [[stage]] tables")
+    stages_data = _stage_tables(data, source, "chain")
     stages = []
     for i, table in enumerate(stages_data):
         try:
@@ -375,19 +389,14 @@ def chain_from_mapping(data: Mapping[str, Any], plant: Plant, source: str = "") 
         except (TypeError, ValueError, GainsError) as exc:
             raise GainsError(f"{source}: stage {i + 1}: {exc}") from None
         stages.append(Stage(gains=gains, rho=rho, P=P, psi_min=psi_min))
-    try:
-        hysteresis = float(data.get("controller", {}).get("hysteresis", 1.2))
-    except (TypeError, ValueError):
-        raise GainsError(f"{source}: controller.hysteresis must be a number") from None
+    hysteresis = _hysteresis_of(data, source)
     return ChainGains(stages=tuple(stages), hysteresis=hysteresis, source=source).check(plant)
 
 
 def lqr_chain_from_mapping(data: Mapping[str, Any], plant: Plant, source: str = "") -> LqrChainGains:
     """A chain of LQRs from a parsed file: ``[[stage]]`` tables of K, rho and P (and
     ``controller.hysteresis``)."""
-    stages_data = data.get("stage")
-    if not isinstance(stages_data, list) or not stages_data or not all(isinstance(s, dict) for s in stages_data):
-        raise GainsError(f"{source}: kind = 'lqr-chain' needs [[stage]] tables")
+    stages_data = _stage_tables(data, source, "lqr-chain")
     stages = []
     for i, table in enumerate(stages_data):
         unknown = sorted(set(table) - {"K", "rho", "P"})
@@ -402,10 +411,7 @@ def lqr_chain_from_mapping(data: Mapping[str, Any], plant: Plant, source: str = 
         except (TypeError, ValueError) as exc:
             raise GainsError(f"{source}: stage {i + 1}: {exc}") from None
         stages.append(LqrStage(gains=gains, rho=rho, P=P))
-    try:
-        hysteresis = float(data.get("controller", {}).get("hysteresis", 1.2))
-    except (TypeError, ValueError):
-        raise GainsError(f"{source}: controller.hysteresis must be a number") from None
+    hysteresis = _hysteresis_of(data, source)
     return LqrChainGains(stages=tuple(stages), hysteresis=hysteresis, source=source).check(plant)
 
 
